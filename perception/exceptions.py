@@ -1,0 +1,30 @@
+"""Exceptions raised by `perception`: one root, specific subclasses."""
+
+from __future__ import annotations
+
+
+class PerceptionError(Exception):
+    """Root of every error raised by perception."""
+
+
+class InvalidInputError(PerceptionError, ValueError):
+    """An array has the wrong shape, dtype, or holds NaN/inf."""
+
+
+class RecordError(PerceptionError):
+    """An ObjectRecord file is missing, corrupt, or of another format version."""
+
+
+class CheckpointError(PerceptionError):
+    """A network checkpoint is missing, damaged, or does not match its config."""
+
+
+class UnknownEstimatorError(PerceptionError, KeyError):
+    """An estimator name is not registered."""
+
+    def __init__(self, name: str, valid: list[str] | tuple[str, ...]) -> None:
+        self.name, self.valid = name, tuple(valid)
+        super().__init__(f"unknown estimator {name!r}; valid: {', '.join(sorted(self.valid))}")
+
+    def __str__(self) -> str:
+        return str(self.args[0])

@@ -1,0 +1,190 @@
+"""The one in-memory form of a graspable object, and how it enters an `MjSpec`.
+
+Procedural objects, imported MuJoCo object folders and bare mesh files all become an
+`ObjectAsset`; the scene builder only ever sees this type, so there is one code path that
+puts an object into a scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from scenes.exceptions import AssetError
+
+__all__ = ["VisualMesh", "ObjectAsset", "add_object"]
+
+# Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
+# Google Scanned Objects / YCB conversions).
+VISUAL_GROUP = 2
+COLLISION_GROUP = 3
+
+
+@dataclass(frozen=True, eq=False)
+class VisualMesh:
+    """A triangle mesh drawn with a texture or a flat colour, in the object frame (metres).
+
+    vertices: [V, 3] float64; faces: [F, 3] int32; uv: [V, 2] float32 in [0, 1], OBJ convention as trimesh gives it (v up from
+    the bottom row of the texture), or None;
+    texture: [H, W, 3] uint8 RGB or None (then `rgba` is used).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    rgba: tuple[float, float, float, float] = (0.7, 0.7, 0.7, 1.0)
+
+    def __post_init__(self) -> None:
+        v, f = np.asarray(self.vertices), np.asarray(self.faces)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) < 4 or not np.isfinite(v).all():
+            raise AssetError(f"visual mesh vertices must be finite [V>=4, 3], got {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+            raise AssetError(f"visual mesh faces must be [F, 3] indices < {len(v)}, got {f.shape}")
+        if self.uv is not None and np.asarray(self.uv).shape != (len(v), 2):
+            raise AssetError(f"uv must be [{len(v)}, 2], got {np.asarray(self.uv).shape}")
+        if self.texture is not None:
+            t = np.asarray(self.texture)
+            if t.ndim != 3 or t.shape[2] != 3 or t.dtype != np.uint8:
+                raise AssetError(f"texture must be [H, W, 3] uint8, got {t.shape} {t.dtype}")
+            if self.uv is None:
+                raise AssetError("a textured visual mesh needs uv coordinates")
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectAsset:
+    """A rigid object: visual meshes, convex collision parts, mass, and metadata.
+
+    Everything is in the object frame, which is the frame of the object's MuJoCo body.
+    `collision` holds convex parts as vertex arrays [Vi, 3] (MuJoCo takes their hulls).
+    `source` says where it came from (`procedural:mug:7`, a folder path, a mesh path).
+    """
+
+    name: str
+    visual: tuple[VisualMesh, ...]
+    collision: tuple[np.ndarray, ...]
+    mass: float
+    symmetric: bool = False
+    textured: bool = True
+    source: str = ""
+    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.visual:
+            raise AssetError(f"object {self.name!r} has no visual mesh")
+        if not self.collision:
+            raise AssetError(f"object {self.name!r} has no collision geometry")
+        for part in self.collision:
+            p = np.asarray(part)
+            if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 or not np.isfinite(p).all():
+                raise AssetError(f"object {self.name!r}: collision part must be [V>=4, 3]")
+        if not (np.isfinite(self.mass) and self.mass > 0):
+            raise AssetError(f"object {self.name!r}: mass must be positive, got {self.mass}")
+
+    @property
+    def model_points(self) -> np.ndarray:
+        """Vertices of the visual meshes [N, 3] (metres, object frame): the metrics' points."""
+        return np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])
+
+    @property
+    def box_min(self) -> np.ndarray:
+        """Minimum corner [3] of the axis-aligned box of the visual mesh, object frame."""
+        return self.model_points.min(axis=0)
+
+    @property
+    def box_max(self) -> np.ndarray:
+        """Maximum corner [3] of the axis-aligned box of the visual mesh, object frame."""
+        return self.model_points.max(axis=0)
+
+    @property
+    def extents(self) -> np.ndarray:
+        """Side lengths [3] of the axis-aligned box, metres."""
+        return self.box_max - self.box_min
+
+
+def add_object(
+    spec: mujoco.MjSpec,
+    asset: ObjectAsset,
+    name: str,
+    pos: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    quat: np.ndarray | tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
+    free: bool = True,
+) -> mujoco.MjsBody:
+    """Add `asset` to `spec` as a body called `name` (a free body unless `free=False`).
+
+    quat is MuJoCo order (w, x, y, z). Visual geoms are in group 2 without contacts; collision
+    geoms are in group 3, invisible in renders. Returns the new body. Geom names are
+    `{name}/visual{i}` and `{name}/collision{i}`, so segmentation can map geoms to objects.
+    """
+    body = spec.worldbody.add_body(
+        name=name, pos=list(map(float, pos)), quat=list(map(float, quat))
+    )
+    if free:
+        body.add_freejoint(name=f"{name}/free")
+    for i, vm in enumerate(asset.visual):
+        mesh = spec.add_mesh(name=f"{name}/visual{i}")
+        mesh.uservert = np.asarray(vm.vertices, dtype=np.float64).ravel().tolist()
+        mesh.userface = np.asarray(vm.faces, dtype=np.int32).ravel().tolist()
+        material = spec.add_material(name=f"{name}/mat{i}")
+        material.specular, material.shininess = 0.2, 0.2
+        if vm.texture is not None:
+            mesh.usertexcoord = _flip_v(np.asarray(vm.uv, dtype=np.float32)).ravel().tolist()
+            tex = spec.add_texture(
+                name=f"{name}/tex{i}",
+                type=mujoco.mjtTexture.mjTEXTURE_2D,
+                width=vm.texture.shape[1],
+                height=vm.texture.shape[0],
+                nchannel=3,
+            )
+            tex.data = np.ascontiguousarray(vm.texture).tobytes()
+            material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+            material.rgba = [1.0, 1.0, 1.0, 1.0]
+        else:
+            material.rgba = list(map(float, vm.rgba))
+        body.add_geom(
+            name=f"{name}/visual{i}",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=mesh.name,
+            material=material.name,
+            contype=0,
+            conaffinity=0,
+            group=VISUAL_GROUP,
+            density=0.0,
+        )
+    volumes = []
+    for i, part in enumerate(asset.collision):
+        mesh = spec.add_mesh(name=f"{name}/collision{i}")
+        mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
+        volumes.append(_hull_volume(np.asarray(part)))
+    density = asset.mass / max(sum(volumes), 1e-9)
+    for i in range(len(asset.collision)):
+        body.add_geom(
+            name=f"{name}/collision{i}",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=f"{name}/collision{i}",
+            group=COLLISION_GROUP,
+            density=density,
+            friction=list(asset.friction),
+            condim=4,
+            rgba=[0.5, 0.5, 0.5, 0.0],
+        )
+    return body
+
+
+def _flip_v(uv: np.ndarray) -> np.ndarray:
+    """OBJ-convention uv (v up) to MuJoCo's texcoords (v down from the first image row)."""
+    out = uv.copy()
+    out[:, 1] = 1.0 - out[:, 1]
+    return out
+
+
+def _hull_volume(points: np.ndarray) -> float:
+    from scipy.spatial import ConvexHull
+
+    try:
+        return float(ConvexHull(points).volume)
+    except Exception as exc:  # qhull raises its own error type for flat input
+        raise AssetError(f"collision part is degenerate (flat or too few points): {exc}") from exc

@@ -1,0 +1,5 @@
+"""A compiled scene at run time: stepping, rendering, cameras, ground truth, arm control."""
+
+from sim.exceptions import ControlError, InvalidName, RenderBackendError, SimError
+
+__all__ = ["SimError", "RenderBackendError", "InvalidName", "ControlError"]

@@ -1,0 +1,51 @@
+"""Camera model of MuJoCo cameras: intrinsics and the one MuJoCo-to-OpenCV axis conversion.
+
+Pure geometry (projection, look-at, inverses) lives in `perception.geometry`, which knows
+nothing of MuJoCo.
+
+Camera frame is OpenCV: x right, y down, z forward. MuJoCo cameras look down their -z with
+y up; `mujoco_to_opencv` is the only place that conversion happens.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "intrinsics_from_fovy",
+    "fovy_from_intrinsics",
+    "mujoco_to_opencv",
+    "T_world_cam_from_mujoco",
+]
+
+# Rotation taking OpenCV camera axes to MuJoCo camera axes (and back: it is its own inverse).
+_R_MJ_CV = np.diag([1.0, -1.0, -1.0])
+
+
+def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
+    """K [3, 3] of a MuJoCo camera with vertical field of view `fovy_deg` (square pixels).
+
+    The centre of the top-left pixel is (0, 0), so the principal point is ((W-1)/2, (H-1)/2).
+    """
+    f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def fovy_from_intrinsics(K: np.ndarray, height: int) -> float:
+    """Vertical field of view in degrees of intrinsics K [3, 3] for an image `height` tall."""
+    return math.degrees(2.0 * math.atan(0.5 * height / float(K[1, 1])))
+
+
+def mujoco_to_opencv(R_world_mjcam: np.ndarray) -> np.ndarray:
+    """Rotation [3, 3] of a MuJoCo camera (looks down -z, y up) to an OpenCV camera frame."""
+    return np.asarray(R_world_mjcam, dtype=np.float64) @ _R_MJ_CV
+
+
+def T_world_cam_from_mujoco(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
+    """T_world_cam [4, 4] (OpenCV axes) from MuJoCo's `data.cam_xpos`, `data.cam_xmat` rows."""
+    T = np.eye(4)
+    T[:3, :3] = mujoco_to_opencv(np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3))
+    T[:3, 3] = cam_xpos
+    return T

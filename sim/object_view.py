@@ -1,0 +1,122 @@
+"""Render one object alone (no table, no arm) from any camera pose: reference views,
+training crops, and the denominator of the visible fraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from scenes.asset import ObjectAsset, add_object
+from sim.camera import intrinsics_from_fovy, mujoco_to_opencv
+from sim.exceptions import SimError
+from sim.render import make_renderer
+
+__all__ = ["ObjectView", "ObjectViewRenderer"]
+
+
+@dataclass(frozen=True)
+class ObjectView:
+    """One rendered view of an object alone.
+
+    rgb [H, W, 3] uint8 (background composited), depth [H, W] float32 metres (0 where empty),
+    mask [H, W] bool, K [3, 3], T_cam_obj [4, 4].
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    K: np.ndarray
+    T_cam_obj: np.ndarray
+
+
+class ObjectViewRenderer:
+    """Renders `asset` alone at the world origin from arbitrary `T_cam_obj` poses.
+
+    Create it in the process that uses it (never fork after) and `close()` it, or use it as a
+    context manager. `light_dir` is the world direction of a directional light (None: the
+    headlight only).
+    """
+
+    def __init__(
+        self,
+        asset: ObjectAsset,
+        width: int = 128,
+        height: int = 128,
+        fovy_deg: float = 30.0,
+        light_dir: tuple[float, float, float] | None = (0.3, 0.2, -1.0),
+    ) -> None:
+        if width <= 0 or height <= 0:
+            raise SimError(f"image size must be positive, got {width}x{height}")
+        spec = mujoco.MjSpec()
+        spec.stat.extent = 1.0
+        spec.visual.map.znear = 0.005
+        spec.visual.map.zfar = 20.0
+        spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+        spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
+        spec.visual.global_.offwidth = max(width, 64)
+        spec.visual.global_.offheight = max(height, 64)
+        add_object(spec, asset, "object", free=False)
+        if light_dir is not None:
+            spec.worldbody.add_light(
+                name="key",
+                type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                dir=list(map(float, light_dir)),
+                diffuse=[0.6, 0.6, 0.6],
+                castshadow=False,
+            )
+        spec.worldbody.add_camera(name="view", fovy=fovy_deg)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.width, self.height = width, height
+        self.K = intrinsics_from_fovy(fovy_deg, width, height)
+        self._rgb = make_renderer(self.model, height, width)
+        self._depth = make_renderer(self.model, height, width)
+        self._depth.enable_depth_rendering()
+
+    def render(self, T_cam_obj: np.ndarray, background: np.ndarray | None = None) -> ObjectView:
+        """Render the object seen from a camera at `T_cam_obj` [4, 4] (OpenCV axes).
+
+        background: [H, W, 3] uint8 composited behind the object (None: black).
+        """
+        T_cam_obj = np.asarray(T_cam_obj, dtype=np.float64)
+        if T_cam_obj.shape != (4, 4) or not np.isfinite(T_cam_obj).all():
+            raise SimError(f"T_cam_obj must be a finite [4, 4] transform, got {T_cam_obj.shape}")
+        R_obj_cam = T_cam_obj[:3, :3].T
+        t_obj_cam = -R_obj_cam @ T_cam_obj[:3, 3]
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, mujoco_to_opencv(R_obj_cam).ravel())
+        self.model.cam_pos[0] = t_obj_cam
+        self.model.cam_quat[0] = quat
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        self._rgb.update_scene(self.data, camera=0)
+        rgb = self._rgb.render().copy()
+        self._depth.update_scene(self.data, camera=0)
+        depth = self._depth.render().astype(np.float32)
+        mask = depth < 0.99 * self.model.vis.map.zfar * self.model.stat.extent
+        depth[~mask] = 0.0
+        if background is None:
+            rgb[~mask] = 0
+        else:
+            background = np.asarray(background)
+            if background.shape != rgb.shape or background.dtype != np.uint8:
+                raise SimError(
+                    f"background must be {rgb.shape} uint8, got {background.shape} "
+                    f"{background.dtype}"
+                )
+            rgb = np.where(mask[..., None], rgb, background)
+        return ObjectView(rgb=rgb, depth=depth, mask=mask, K=self.K.copy(), T_cam_obj=T_cam_obj)
+
+    def close(self) -> None:
+        """Free the GL contexts."""
+        for r in (self._rgb, self._depth):
+            r.close()
+
+    def __enter__(self) -> ObjectViewRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

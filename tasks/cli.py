@@ -1,0 +1,65 @@
+"""The `boxgrasp` command line: one subcommand per module in `tasks.commands`.
+
+Every subcommand module defines `NAME`, `HELP`, `add_arguments(parser)` and `run(args) -> int`.
+Errors of the project's own exception roots, and bad arguments, become one line on stderr and
+exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from perception.exceptions import PerceptionError
+from scenes.exceptions import SceneError
+from sim.exceptions import SimError
+from tasks.exceptions import TaskError
+
+__all__ = ["main"]
+
+COMMANDS = ("demo", "render", "register", "train", "eval", "stress")
+
+_USER_ERRORS = (SceneError, SimError, PerceptionError, TaskError, FileNotFoundError)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line and exit 2, as argparse does, no usage
+        sys.stderr.write(f"boxgrasp: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    parser = _Parser(prog="boxgrasp", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    modules = {}
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"tasks.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"tasks.commands.{name}":
+                raise
+            continue  # a command not built yet
+        p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        modules[module.NAME] = module
+    return parser, modules
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `boxgrasp` command; returns the exit code."""
+    parser, modules = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(modules[args.command].run(args) or 0)
+    except _USER_ERRORS as exc:
+        sys.stderr.write(f"boxgrasp {args.command}: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"boxgrasp {args.command}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
