@@ -26,8 +26,8 @@ COLLISION_GROUP = 3
 class VisualMesh:
     """A triangle mesh drawn with a texture or a flat colour, in the object frame (metres).
 
-    vertices: [V, 3] float64; faces: [F, 3] int32; uv: [V, 2] float32 in [0, 1], OBJ convention as trimesh gives it (v up from
-    the bottom row of the texture), or None;
+    vertices: [V, 3] float64; faces: [F, 3] int32; uv: [V, 2] float32 in [0, 1], OBJ
+    convention as trimesh gives it (v up from the bottom row of the texture), or None;
     texture: [H, W, 3] uint8 RGB or None (then `rgba` is used).
     """
 
