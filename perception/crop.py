@@ -1,0 +1,129 @@
+"""Square crops around a 2D box, resized to a fixed size, with the intrinsics that go with them.
+
+A crop is a scale-and-shift of the image plane: crop pixel u' = s (u - x0), v' = s (v - y0),
+where (x0, y0) is the full-image position of the centre of crop pixel (0, 0) and s = size /
+side. The camera frame does not change, so a pose found with `crop_intrinsics(K, crop)` on crop
+pixels is the pose in the full image. Pixel convention: the centre of the top-left pixel is
+(0, 0) in both images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from perception.exceptions import InvalidInputError
+
+__all__ = ["Crop", "square_crop", "crop_intrinsics", "crop_image", "CROP_SCALE"]
+
+CROP_SCALE = 1.1  # side of the square crop over max(w, h) of the 2D box (BoxDreamer)
+
+
+@dataclass(frozen=True)
+class Crop:
+    """A square crop: full-image position (x0, y0) of crop pixel (0, 0), scale s, output size.
+
+    `side` (= size / s) is the side of the cropped square in full-image pixels.
+    """
+
+    x0: float
+    y0: float
+    scale: float
+    size: int
+
+    @property
+    def side(self) -> float:
+        """Side of the cropped square in full-image pixels."""
+        return self.size / self.scale
+
+    @property
+    def affine(self) -> np.ndarray:
+        """Affine [2, 3] mapping full-image pixels to crop pixels (for cv2.warpAffine)."""
+        s = self.scale
+        return np.array([[s, 0.0, -s * self.x0], [0.0, s, -s * self.y0]])
+
+    def to_crop(self, uv: np.ndarray) -> np.ndarray:
+        """Full-image pixels uv [..., 2] to crop pixels [..., 2]."""
+        uv = np.asarray(uv, dtype=np.float64)
+        return (uv - np.array([self.x0, self.y0])) * self.scale
+
+    def to_image(self, uv_crop: np.ndarray) -> np.ndarray:
+        """Crop pixels [..., 2] back to full-image pixels [..., 2]."""
+        uv_crop = np.asarray(uv_crop, dtype=np.float64)
+        return uv_crop / self.scale + np.array([self.x0, self.y0])
+
+
+def square_crop(box_xyxy: np.ndarray, size: int, scale: float = CROP_SCALE) -> Crop:
+    """The square crop of side `scale` x max(w, h) centred on a 2D box, resized to `size`.
+
+    box_xyxy [4]: (u_min, v_min, u_max, v_max), full-image pixels, the continuous extent of
+    the object (a mask's extent is u_min - 0.5 .. u_max + 0.5 in the pixel-centre convention).
+    """
+    box = np.asarray(box_xyxy, dtype=np.float64).reshape(-1)
+    if box.shape != (4,) or not np.isfinite(box).all():
+        raise InvalidInputError(f"box_xyxy must be 4 finite numbers, got {box}")
+    w, h = box[2] - box[0], box[3] - box[1]
+    if w <= 0 or h <= 0:
+        raise InvalidInputError(f"box_xyxy must have u_max > u_min and v_max > v_min, got {box}")
+    if int(size) != size or size < 2:
+        raise InvalidInputError(f"crop size must be an integer >= 2, got {size}")
+    if not scale > 0:
+        raise InvalidInputError(f"crop scale must be positive, got {scale}")
+    side = scale * max(w, h)
+    s = size / side
+    cu, cv = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+    # Crop pixel j covers [j - 0.5, j + 0.5]: its centre is at side-fraction (j + 0.5) / size.
+    x0 = cu - 0.5 * side + 0.5 / s
+    y0 = cv - 0.5 * side + 0.5 / s
+    return Crop(x0=float(x0), y0=float(y0), scale=float(s), size=int(size))
+
+
+def crop_intrinsics(K: np.ndarray, crop: Crop) -> np.ndarray:
+    """Intrinsics [3, 3] of the crop: fx' = s fx, cx' = s (cx - x0) (and the same for y)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise InvalidInputError(f"K must be a finite [3, 3] matrix, got {K.shape}")
+    A = np.vstack([crop.affine, [0.0, 0.0, 1.0]])
+    return A @ K
+
+
+def crop_image(
+    image: np.ndarray, crop: Crop, interpolation: int = cv2.INTER_LINEAR, border_value: float = 0
+) -> np.ndarray:
+    """Cut `crop` out of image [H, W] or [H, W, C] into [size, size(, C)], same dtype.
+
+    Parts outside the image are filled with `border_value`. Use cv2.INTER_NEAREST for masks,
+    segmentation and depth. When shrinking by more than 2x, linear interpolation is applied to
+    a Gaussian-smoothed image so that fine texture does not alias.
+    """
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or image.shape[0] == 0 or image.shape[1] == 0:
+        raise InvalidInputError(f"image must be [H, W] or [H, W, C], got {image.shape}")
+    is_bool = image.dtype == np.bool_
+    src = image.astype(np.uint8) if is_bool else image
+    if crop.scale < 0.5 and interpolation != cv2.INTER_NEAREST:
+        # Blur only the region that is cropped, so a small crop of a big image stays cheap.
+        sigma = 0.5 / crop.scale
+        pad = int(np.ceil(3 * sigma))
+        h, w = src.shape[:2]
+        u0 = max(int(np.floor(crop.x0 - 0.5 / crop.scale)) - pad, 0)
+        v0 = max(int(np.floor(crop.y0 - 0.5 / crop.scale)) - pad, 0)
+        u1 = min(int(np.ceil(crop.x0 + crop.side)) + pad, w)
+        v1 = min(int(np.ceil(crop.y0 + crop.side)) + pad, h)
+        if u1 > u0 and v1 > v0:
+            region = cv2.GaussianBlur(src[v0:v1, u0:u1], (0, 0), sigma)
+            crop = Crop(crop.x0 - u0, crop.y0 - v0, crop.scale, crop.size)
+            src = region
+    out = cv2.warpAffine(
+        src,
+        crop.affine,
+        (crop.size, crop.size),
+        flags=interpolation,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=border_value,
+    )
+    if out.ndim == 2 and image.ndim == 3:
+        out = out[..., None]
+    return out.astype(bool) if is_bool else out
