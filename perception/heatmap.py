@@ -93,11 +93,12 @@ def decode_topk(heatmaps: np.ndarray, k: int = TOPK) -> np.ndarray:
     return np.stack([(idx % w).mean(axis=-1), (idx // w).mean(axis=-1)], axis=-1)
 
 
-def decode_soft_argmax(heatmaps: np.ndarray, temperature: float = 0.05) -> np.ndarray:
+def decode_soft_argmax(heatmaps: np.ndarray, temperature: float = 0.02) -> np.ndarray:
     """Corners uv [..., C, 2] (pixels): expected position under softmax(heatmap / temperature).
 
-    heatmaps: [..., C, H, W]. The temperature is in heatmap units: 0.05 on [0, 1] maps is
-    sharp enough that the wide tails of an exp(-d/s) map barely pull the estimate.
+    heatmaps: [..., C, H, W]. The temperature is in heatmap units: 0.02 on [0, 1] maps is
+    sharp enough that the wide tails of an exp(-d/s) map barely pull the estimate
+    (0.05 biases corners near the border by more than a pixel).
     """
     heatmaps = _check_heatmaps(heatmaps).astype(np.float64)
     if not temperature > 0:

@@ -32,10 +32,10 @@ def heatmap_target(uv: torch.Tensor, size: int | tuple[int, int]) -> torch.Tenso
     return 2.0 * corner_heatmaps(uv, size) - 1.0
 
 
-def soft_argmax(heatmaps: torch.Tensor, temperature: float = 0.05) -> torch.Tensor:
+def soft_argmax(heatmaps: torch.Tensor, temperature: float = 0.02) -> torch.Tensor:
     """Corners uv [..., C, 2] (pixels), differentiable: expectation under softmax(h / T).
 
-    heatmaps: [..., C, H, W]; temperature in heatmap units (0.05 on [0, 1] maps; use 0.1 on
+    heatmaps: [..., C, H, W]; temperature in heatmap units (0.02 on [0, 1] maps; use 0.04 on
     [-1, 1] maps for the same sharpness).
     """
     h, w = heatmaps.shape[-2:]

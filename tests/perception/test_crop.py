@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+
+from perception.box import Box3D
+from perception.crop import crop_image, crop_intrinsics, square_crop
+from perception.exceptions import InvalidInputError
+from perception.geometry import invert, look_at, project
+
+K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def test_crop_is_square_with_side_1_1_of_longest_box_edge():
+    crop = square_crop([100.0, 50.0, 200.0, 250.0], size=224)
+    assert crop.side == pytest.approx(1.1 * 200.0)
+    # Its centre lies on the box centre.
+    np.testing.assert_allclose(crop.to_image([111.5, 111.5]), [150.0, 150.0])
+
+
+def test_crop_intrinsics_keep_projections_consistent():
+    rng = np.random.default_rng(1)
+    box = Box3D([-0.04, -0.03, -0.05], [0.04, 0.03, 0.05])
+    for _ in range(20):
+        eye = rng.normal(size=3)
+        eye *= rng.uniform(0.3, 0.8) / np.linalg.norm(eye)
+        T = invert(look_at(eye, rng.normal(0, 0.02, 3)))
+        uv = project(K, T, box.corners())
+        crop = square_crop([*uv.min(0), *uv.max(0)], size=int(rng.integers(64, 256)))
+        uv_crop = project(crop_intrinsics(K, crop), T, box.corners())
+        np.testing.assert_allclose(uv_crop, crop.to_crop(uv), atol=1e-9)
+        np.testing.assert_allclose(crop.to_image(uv_crop), uv, atol=1e-9)
+        assert (uv_crop > -1).all() and (uv_crop < crop.size).all()
+
+
+def test_crop_image_samples_the_pixel_the_affine_names():
+    image = np.zeros((480, 640), np.float32)
+    image[200, 300] = 1.0
+    # Scale 1 and an integer offset: no resampling.
+    crop = square_crop([250.5, 150.5, 350.5, 250.5], size=110)
+    out = crop_image(image, crop, interpolation=0)
+    v, u = np.unravel_index(out.argmax(), out.shape)
+    np.testing.assert_allclose(crop.to_image([u, v]), [300, 200], atol=1e-6)
+
+
+def test_crop_image_keeps_dtype_and_fills_outside():
+    rgb = np.full((100, 100, 3), 200, np.uint8)
+    out = crop_image(rgb, square_crop([-50.0, -50.0, 50.0, 50.0], size=64))
+    assert out.shape == (64, 64, 3) and out.dtype == np.uint8
+    assert out[0, 0].tolist() == [0, 0, 0] and out[-1, -1].tolist() == [200, 200, 200]
+    mask = np.ones((100, 100), bool)
+    assert crop_image(mask, square_crop([0.0, 0.0, 10.0, 10.0], 32), 0).dtype == np.bool_
+
+
+def test_square_crop_rejects_empty_box():
+    with pytest.raises(InvalidInputError, match="u_max > u_min"):
+        square_crop([10.0, 10.0, 10.0, 20.0], size=64)
