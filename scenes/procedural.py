@@ -8,9 +8,9 @@ are welded), centred on its axis-aligned box, and carries a UV-mapped "printed l
 convex hull for convex families and a hand-made convex decomposition for concave ones (mug, cup,
 bowl, L-block), built from the parts the generator knows, so no decomposition tool is needed.
 
-Texture layout (uv in OBJ convention, v up): the label covers v in [0.25, 1] and is wrapped
-around the sides; the bottom quarter of the image holds square tiles for the top and bottom
-caps and a strip for small parts (mug handle).
+Texture atlas [1.5 S, S, 3] (uv in OBJ convention, v up): an S x S label at the top, wrapped
+around the sides without stretching (a band of it where the side is long and low), and two
+S/2 x S/2 tiles below it for the top and bottom caps.
 
 Generator seeds are split: `TRAIN_SEEDS` for training data, `TEST_SEEDS` for evaluation.
 """
@@ -76,14 +76,14 @@ SPLITS: types.MappingProxyType[str, range] = types.MappingProxyType(
 )
 
 DENSITY_RANGE = (300.0, 800.0)  # kg/m^3
-TEXTURE_SIZE = 256
+TEXTURE_SIZE = 256  # the label is TEXTURE_SIZE square; the atlas is 1.5 times as tall
 TEXTURED_PROBABILITY = 0.8
 
 _SEGMENTS = 48  # columns of a surface of revolution
-_LABEL = (0.0, 0.25, 1.0, 1.0)  # uv region (u0, v0, u1, v1)
-_CAP_TOP = (0.0, 0.0, 0.25, 0.25)
-_CAP_BOTTOM = (0.25, 0.0, 0.5, 0.25)
-_MISC = (0.5, 0.0, 1.0, 0.25)
+_LABEL = (0.0, 1.0 / 3.0, 1.0, 1.0)  # uv region (u0, v0, u1, v1), a square of the atlas
+_CAP_TOP = (0.0, 0.0, 0.5, 1.0 / 3.0)
+_CAP_BOTTOM = (0.5, 0.0, 1.0, 1.0 / 3.0)
+_MISC = (0.0, 0.5, 1.0, 2.0 / 3.0)  # a band of the label, for small parts (mug handle)
 _CM = 0.01
 
 
@@ -127,7 +127,7 @@ def make_object(family: str, seed: int, *, textured: bool = True) -> ObjectAsset
 
     tex_rng = np.random.default_rng(tex_seq)
     if textured:
-        visual = VisualMesh(vertices, faces, uv=uv, texture=label_texture(tex_rng, TEXTURE_SIZE))
+        visual = VisualMesh(vertices, faces, uv=uv, texture=_atlas(tex_rng))
     else:
         visual = VisualMesh(vertices, faces, rgba=random_rgba(tex_rng))
     return ObjectAsset(
@@ -434,11 +434,12 @@ def _revolve(profile: np.ndarray) -> _Part:
             )
         else:
             s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rows, axis=0), axis=1))])
+            region = _label_region(2 * np.pi * rows[:, 0].mean(), s[-1])
             s = s / max(s[-1], 1e-12)
             if rows[-1, 1] < rows[0, 1]:  # an inner wall runs downwards: keep the label upright
                 s = 1.0 - s
             uu, vv = np.meshgrid(u, s)
-            uv = _in_region(_LABEL, uu, vv)
+            uv = _in_region(region, uu, vv)
         idx = np.arange(len(rows) * (n + 1)).reshape(len(rows), n + 1)
         faces = []
         for k in range(len(rows) - 1):
@@ -452,7 +453,7 @@ def _revolve(profile: np.ndarray) -> _Part:
             _Part(ring.reshape(-1, 3), np.concatenate(faces), uv.reshape(-1, 2).astype(np.float32))
         )
         start = i
-    return _orient_outward(_concatenate_parts(parts))
+    return _closed_part(parts)
 
 
 def _extrude(outline: np.ndarray, c0: float, c1: float, axis: int) -> _Part:
@@ -469,16 +470,13 @@ def _extrude(outline: np.ndarray, c0: float, c1: float, axis: int) -> _Part:
 
     closed = np.concatenate([outline, outline[:1]])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    region = _label_region(s[-1], abs(c1 - c0))
     s = s / s[-1]
     side_v = np.concatenate(
         [to_xyz(closed[:, 0], closed[:, 1], np.full(p + 1, c)) for c in (c0, c1)]
     )
-    if axis == 2:  # v up the prism
-        uv = np.concatenate([_in_region(_LABEL, s, np.full(p + 1, v)) for v in (0.0, 1.0)])
-    else:  # v follows z on the outline, u the perimeter: the label reads along the outline
-        lo, hi = closed.min(axis=0), closed.max(axis=0)
-        zn = (closed[:, 1] - lo[1]) / (hi[1] - lo[1])
-        uv = np.concatenate([_in_region(_LABEL, s, 0.15 + 0.7 * zn + 0.15 * w) for w in (0, 1)])
+    # v runs along the prism axis (up for axis 2; across the L or wedge for axis 1).
+    uv = np.concatenate([_in_region(region, s, np.full(p + 1, v)) for v in (0.0, 1.0)])
     i = np.arange(p)
     side_f = np.concatenate(
         [np.stack([i, i + 1, i + p + 2], 1), np.stack([i, i + p + 2, i + p + 1], 1)]
@@ -491,7 +489,7 @@ def _extrude(outline: np.ndarray, c0: float, c1: float, axis: int) -> _Part:
         verts = to_xyz(outline[:, 0], outline[:, 1], np.full(p, c))
         cap_uv = _in_region(region, (outline[:, 0] - lo[0]) / span, (outline[:, 1] - lo[1]) / span)
         parts.append(_Part(verts, faces, cap_uv.astype(np.float32)))
-    return _orient_outward(_concatenate_parts(parts))
+    return _closed_part(parts)
 
 
 def _tube(path: np.ndarray, radius: float, region: tuple) -> tuple[_Part, list[np.ndarray]]:
@@ -523,7 +521,7 @@ def _tube(path: np.ndarray, radius: float, region: tuple) -> tuple[_Part, list[n
         fan = np.stack([np.zeros(m, int), 1 + j, 1 + (j + 1) % m], axis=1)
         cap_uv = _in_region(region, np.full(m + 1, t[end]), np.full(m + 1, 0.5))
         parts.append(_Part(verts, fan[:, ::-1] if flip else fan, cap_uv))
-    return _orient_outward(_concatenate_parts(parts)), [r[:m] for r in rings]
+    return _closed_part(parts), [r[:m] for r in rings]
 
 
 def _ring_points(profile: np.ndarray | list, n: int = 16) -> np.ndarray:
@@ -563,6 +561,27 @@ def _box_points(x: tuple, y: tuple, z: tuple) -> np.ndarray:
     return np.array([[a, b, c] for a in x for b in y for c in z], dtype=np.float64)
 
 
+def _label_region(width: float, height: float) -> tuple[float, float, float, float]:
+    """The part of the label region that covers a surface `width` x `height` (metres) without
+    stretching the image: the full label in one direction, a centred band in the other."""
+    u0, v0, u1, v1 = _LABEL
+    aspect = width / max(height, 1e-9)  # the label is square in pixels
+    if aspect >= 1.0:
+        half = 0.5 * (v1 - v0) / aspect
+        vm = 0.5 * (v0 + v1)
+        return (u0, vm - half, u1, vm + half)
+    half = 0.5 * (u1 - u0) * aspect
+    um = 0.5 * (u0 + u1)
+    return (um - half, v0, um + half, v1)
+
+
+def _atlas(rng: np.random.Generator) -> np.ndarray:
+    """Label [S, S] above the top and bottom cap tiles [S/2, S/2]: [1.5 S, S, 3] uint8."""
+    label = label_texture(rng, TEXTURE_SIZE)
+    caps = [label_texture(rng, TEXTURE_SIZE // 2) for _ in range(2)]
+    return np.concatenate([label, np.concatenate(caps, axis=1)], axis=0)
+
+
 def _in_region(region: tuple, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     u0, v0, u1, v1 = region
     return np.stack([u0 + (u1 - u0) * np.asarray(u), v0 + (v1 - v0) * np.asarray(v)], axis=-1)
@@ -590,10 +609,23 @@ def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
-def _orient_outward(part: _Part) -> _Part:
-    if _signed_volume(part.vertices, part.faces) < 0:
-        return _Part(part.vertices, part.faces[:, ::-1].copy(), part.uv)
-    return part
+def _closed_part(parts: Sequence[_Part]) -> _Part:
+    """Join the pieces of one closed surface: faces turned outward, and each piece's u
+    mirrored where needed so that its texture reads unmirrored seen from outside (a
+    counter-clockwise outward triangle must stay counter-clockwise in uv)."""
+    v, f, _ = _concatenate(parts)
+    flip = _signed_volume(v, f) < 0
+    fixed = []
+    for p in parts:
+        faces = p.faces[:, ::-1].copy() if flip else p.faces
+        a, b, c = (p.uv[faces[:, i]].astype(np.float64) for i in range(3))
+        ab, ac = b - a, c - a
+        uv = p.uv
+        if (ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]).sum() < 0:
+            uv = p.uv.copy()
+            uv[:, 0] = p.uv[:, 0].min() + p.uv[:, 0].max() - p.uv[:, 0]
+        fixed.append(_Part(p.vertices, faces, uv))
+    return _concatenate_parts(fixed)
 
 
 def _closed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -46,16 +46,21 @@ def random_rgba(rng: np.random.Generator) -> tuple[float, float, float, float]:
 def label_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """A random label image [size, size, 3] uint8 RGB; row 0 is the top of the label.
 
-    Layers: a background, 1-2 stripe sets, 0-6 blobs, 1-3 rows of glyphs, fine noise.
+    Layers: a background, 1-2 stripe sets, 2-8 blobs, 2-5 rows of glyphs (partly in black or
+    white ink for contrast), smooth noise and grain.
     """
     palette = random_palette(rng, int(rng.integers(3, 6)))
+    # Ink: black or white, whichever contrasts with the background, so every label has
+    # sharp, high-contrast detail.
+    ink = np.array([[20, 20, 20]] if palette[0].mean() > 110 else [[240, 240, 240]], np.uint8)
+    inked = np.concatenate([palette, ink, ink])
     img = _background(rng, size, palette)
     for _ in range(int(rng.integers(1, 3))):
         _stripes(rng, img, palette)
-    for _ in range(int(rng.integers(0, 7))):
-        _blob(rng, img, palette)
-    for _ in range(int(rng.integers(1, 4))):
-        _glyph_row(rng, img, palette)
+    for _ in range(int(rng.integers(2, 9))):
+        _blob(rng, img, inked)
+    for _ in range(int(rng.integers(2, 6))):
+        _glyph_row(rng, img, inked)
     noise = rng.normal(0.0, rng.uniform(2.0, 10.0), size=(size // 8, size // 8, 1))
     noise = cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)[..., None]
     grain = rng.normal(0.0, 3.0, size=(size, size, 1))
