@@ -1,0 +1,103 @@
+"""The one interface every pose estimator implements, and the registry that builds them.
+
+`estimate(rgb, K, detection, record) -> PoseEstimate`: a full RGB image [H, W, 3] uint8, its
+intrinsics K [3, 3], the target's Detection (2D box, maybe a mask) and its ObjectRecord. The
+query crop is made from the detection's box, never from a true pose. An estimator that needs
+per-object features computes them once in `prepare(views, record)`, and registration caches
+the result in `record.features[name]`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+
+from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
+from perception.record import ObjectRecord
+from perception.registration import ReferenceView
+from perception.types import Detection, PoseEstimate
+
+__all__ = ["Estimator", "make_estimator", "estimator_names", "check_query", "stopwatch"]
+
+# name -> "module:Class"; imported on demand so that numpy-only users never import torch.
+_REGISTRY = {
+    "oracle": "perception.estimators.oracle:OracleEstimator",
+    "matching": "perception.estimators.matching:MatchingEstimator",
+    "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
+}
+REFINE_SUFFIX = "+icp"
+
+
+class Estimator(ABC):
+    """A 6D pose estimator for registered objects (see the module docstring)."""
+
+    name: str = "estimator"
+    #: True when `estimate` needs the query depth (then it takes `depth=` [H, W] metres).
+    needs_depth: bool = False
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """Per-object reference features to cache in `record.features[self.name]` (default
+        none). `views` are the full reference views with the poses the record holds."""
+        return {}
+
+    @abstractmethod
+    def estimate(
+        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
+    ) -> PoseEstimate:
+        """Pose of the detected object in the camera of `rgb` (see the module docstring)."""
+
+
+def check_query(rgb: np.ndarray, K: np.ndarray, detection: Detection) -> tuple:
+    """Validated (rgb [H, W, 3] uint8, K [3, 3] float64); raises InvalidInputError otherwise."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidInputError(f"K must be finite [3, 3] intrinsics with fx, fy > 0, got {K}")
+    if not isinstance(detection, Detection):
+        raise InvalidInputError(f"detection must be a Detection, got {type(detection).__name__}")
+    if detection.mask is not None and detection.mask.shape != rgb.shape[:2]:
+        raise InvalidInputError(
+            f"detection mask {detection.mask.shape} does not match the image {rgb.shape[:2]}"
+        )
+    return rgb, K
+
+
+@contextmanager
+def stopwatch(timings_ms: dict[str, float], key: str) -> Iterator[None]:
+    """Adds the milliseconds spent in the `with` block to timings_ms[key]."""
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings_ms[key] = timings_ms.get(key, 0.0) + 1e3 * (time.perf_counter() - t)
+
+
+def estimator_names() -> tuple[str, ...]:
+    """Registered estimator names (each also exists with the "+icp" depth refinement)."""
+    return tuple(_REGISTRY)
+
+
+def make_estimator(name: str, **kwargs: object) -> Estimator:
+    """The estimator called `name`, built with `kwargs`. "NAME+icp" wraps NAME in the depth
+    refinement `perception.estimators.icp.Refined`. Unknown names raise UnknownEstimatorError
+    listing the valid ones."""
+    if name.endswith(REFINE_SUFFIX):
+        from perception.estimators.icp import Refined
+
+        return Refined(make_estimator(name[: -len(REFINE_SUFFIX)], **kwargs))
+    if name not in _REGISTRY:
+        valid = [*_REGISTRY, *(n + REFINE_SUFFIX for n in _REGISTRY)]
+        raise UnknownEstimatorError(name, valid)
+    module_name, cls_name = _REGISTRY[name].split(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), cls_name)
+    except (ModuleNotFoundError, AttributeError) as exc:
+        raise PerceptionError(f"estimator {name!r} is not available ({exc})") from exc
+    return cls(**kwargs)

@@ -1,0 +1,52 @@
+"""The oracle: returns the ground-truth pose it was given. The upper bound for grasping.
+
+It needs ground truth from outside the image, so it says so in its interface: pass the pose
+at construction or with `set_ground_truth` before each query. Each pose answers one query,
+so a stale pose is never returned for the next one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perception.estimators.base import Estimator, check_query, stopwatch
+from perception.exceptions import InvalidInputError, PerceptionError
+from perception.geometry import project
+from perception.record import ObjectRecord
+from perception.types import Detection, PoseEstimate
+
+__all__ = ["OracleEstimator"]
+
+
+class OracleEstimator(Estimator):
+    """Ground truth as an estimate (confidence 1, corners of the record's box projected)."""
+
+    name = "oracle"
+
+    def __init__(self, T_cam_obj: np.ndarray | None = None) -> None:
+        self._T: np.ndarray | None = None
+        if T_cam_obj is not None:
+            self.set_ground_truth(T_cam_obj)
+
+    def set_ground_truth(self, T_cam_obj: np.ndarray) -> None:
+        """The true T_cam_obj [4, 4] of the next query's target."""
+        T = np.asarray(T_cam_obj, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise InvalidInputError(f"ground truth must be a finite [4, 4] pose, got {T.shape}")
+        self._T = T.copy()
+
+    def estimate(
+        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
+    ) -> PoseEstimate:
+        """The ground-truth pose set for this query (consumed)."""
+        timings: dict[str, float] = {}
+        with stopwatch(timings, "total"):
+            rgb, K = check_query(rgb, K, detection)
+            if self._T is None:
+                raise PerceptionError(
+                    "oracle has no ground truth for this query: call set_ground_truth(T_cam_obj) "
+                    "before each estimate"
+                )
+            T, self._T = self._T, None
+            corners = project(K, T, record.box.corners())
+        return PoseEstimate(T, 1.0, corners, timings)
