@@ -36,7 +36,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     up = np.asarray(up, dtype=np.float64)
     if abs(np.dot(z, up) / np.linalg.norm(up)) > 0.999:
         up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(z, -up)  # image y points down, so "up" is -y
+    x = np.cross(z, up)  # image y points down (y = z x x), so "up" ends up along -y
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     T = np.eye(4)
