@@ -1,0 +1,70 @@
+"""Save a built scene as MJCF XML that plain MuJoCo loads (`mujoco.MjModel.from_xml_path`).
+
+`MjSpec.to_xml` cannot write in-memory textures ("no support for buffer textures"), so each
+one is written as a PNG into an `assets/` folder beside the XML and referenced by file on a
+copy of the spec. Meshes built from vertex arrays are written inline. The settled object
+poses are in the bodies' pos/quat and in the keyframe `initial` (which also holds the arm's
+home pose and servo targets): `mj_resetDataKeyframe(model, data, 0)` restores the scene.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from scenes.builder import Scene
+from scenes.exceptions import SceneError
+
+__all__ = ["ASSETS_DIR", "save_scene"]
+
+ASSETS_DIR = "assets"
+
+
+def save_scene(scene: Scene, path: str | Path, copy_files: bool = False) -> Path:
+    """Write `scene` to `path` (an .xml file) with its textures in `assets/` beside it.
+
+    copy_files: also copy files the spec references by absolute path (the Panda's meshes,
+    from the installed gymnasium-robotics wheel) into `assets/`, making the folder
+    self-contained; by default they stay referenced where they are installed.
+    Returns the XML path. Same scene, same bytes.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".xml":
+        raise SceneError(f"scene file must end in .xml, got {path.name!r}")
+    out_dir = path.parent
+    assets = out_dir / ASSETS_DIR
+    assets.mkdir(parents=True, exist_ok=True)
+    spec = scene.spec.copy()
+    for i, tex in enumerate(spec.textures):
+        data = bytes(tex.data)
+        if not data:
+            continue  # a builtin or file texture writes itself
+        image = np.frombuffer(data, dtype=np.uint8).reshape(tex.height, tex.width, tex.nchannel)
+        rel = f"{ASSETS_DIR}/{i:03d}_{_slug(tex.name)}.png"
+        if tex.nchannel == 3:
+            image = image[..., ::-1]
+        elif tex.nchannel == 4:
+            image = image[..., [2, 1, 0, 3]]
+        if not cv2.imwrite(str(out_dir / rel), np.ascontiguousarray(image)):
+            raise SceneError(f"could not write texture {rel} under {out_dir}")
+        tex.file = rel
+        tex.data = b""
+    if copy_files:
+        for i, item in enumerate([*spec.meshes, *spec.textures]):
+            src = Path(item.file) if item.file else None
+            if src is not None and src.is_absolute():
+                rel = f"{ASSETS_DIR}/{i:03d}_{src.name}"
+                shutil.copyfile(src, out_dir / rel)
+                item.file = rel
+    spec.modelfiledir = str(out_dir.resolve()) + "/"
+    xml = spec.to_xml()
+    path.write_text(xml)
+    return path
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "texture"
