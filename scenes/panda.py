@@ -165,13 +165,15 @@ def add_panda(
     pos: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
     quat: tuple[float, float, float, float] | np.ndarray = (1.0, 0.0, 0.0, 0.0),
     prefix: str = "panda/",
+    visual: bool = True,
 ) -> None:
     """Write the Panda arm, hand, gripper actuator, grasp site and wrist camera into `spec`.
 
     pos (metres) and quat (w, x, y, z) place the base (link0, whose origin is the centre of the
     base's bottom face) in the world; the arm faces the base's +x. Names are listed in the
     module docstring. After compiling, call `set_panda_state` to put the arm in a pose (the
-    joints' zero is outside joint 4's range).
+    joints' zero is outside joint 4's range). `visual=False` leaves out the visual meshes and the
+    camera (a kinematic copy for inverse kinematics compiles faster without them).
     """
     pos_a, quat_a = np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
     if pos_a.shape != (3,) or not np.isfinite(pos_a).all():
@@ -193,17 +195,18 @@ def add_panda(
 
     def shell(body: mujoco.MjsBody, name: str, mass: float, material: str, **frame) -> None:
         """Visual mesh plus convex collision mesh of one link part."""
-        body.add_geom(
-            name=f"{prefix}{name}_visual",
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=mesh(name, "visual"),
-            material=material,
-            contype=0,
-            conaffinity=0,
-            group=_VISUAL_GROUP,
-            density=0.0,
-            **frame,
-        )
+        if visual:
+            body.add_geom(
+                name=f"{prefix}{name}_visual",
+                type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=mesh(name, "visual"),
+                material=material,
+                contype=0,
+                conaffinity=0,
+                group=_VISUAL_GROUP,
+                density=0.0,
+                **frame,
+            )
         body.add_geom(
             name=f"{prefix}{name}_collision",
             type=mujoco.mjtGeom.mjGEOM_MESH,
@@ -248,8 +251,9 @@ def add_panda(
         rgba=[1.0, 0.2, 0.2, 0.0],
         group=4,
     )
-    _add_wrist_camera(hand, prefix)
-    finger_mesh = mesh("finger", "visual")
+    if visual:
+        _add_wrist_camera(hand, prefix)
+    finger_mesh = mesh("finger", "visual") if visual else None
     for side, sign in (("left", 1.0), ("right", -1.0)):
         _add_finger(spec, hand, prefix, side, sign, finger_mesh, dark.name)
 
@@ -308,7 +312,7 @@ def _add_finger(
     prefix: str,
     side: str,
     sign: float,
-    visual_mesh: str,
+    visual_mesh: str | None,
     material: str,
 ) -> None:
     """One finger: slides along its +y (away from the centre line) from 0 to 0.04 m.
@@ -332,16 +336,17 @@ def _add_finger(
         armature=0.01,
         damping=2.0,
     )
-    finger.add_geom(
-        name=f"{prefix}finger_{side}_visual",
-        type=mujoco.mjtGeom.mjGEOM_MESH,
-        meshname=visual_mesh,
-        material=material,
-        contype=0,
-        conaffinity=0,
-        group=_VISUAL_GROUP,
-        density=0.0,
-    )
+    if visual_mesh is not None:
+        finger.add_geom(
+            name=f"{prefix}finger_{side}_visual",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=visual_mesh,
+            material=material,
+            contype=0,
+            conaffinity=0,
+            group=_VISUAL_GROUP,
+            density=0.0,
+        )
     # Finger body behind the pad, set back 2 mm from the inner face so only the pad grips.
     finger.add_geom(
         name=f"{prefix}finger_{side}_collision",

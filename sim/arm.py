@@ -1,0 +1,696 @@
+"""Arm control of the Panda: mink differential IK whose solution the joint servos track.
+
+`ArmController` owns the physics loop of a motion. Each control tick it moves a Cartesian
+reference along a straight line, solves one differential-IK step on its own kinematic copy of
+the arm (a separate `mink.Configuration`: FrameTask on the grasp site, PostureTask toward the
+home pose, configuration, velocity and hand-vs-table collision-avoidance limits, solver daqp),
+writes the integrated joint angles to the position actuators, and steps the real physics
+(`mj_step`) for the tick. Contacts are checked every tick: an arm geom touching a geom the
+caller did not allow stops the motion, and the result says so.
+
+The kinematic copy is the arm alone (plus copies of the avoid geoms), built with the same
+`scenes.panda.add_panda`, so its cost does not grow with the number of objects in the scene.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable
+
+import mink
+import mujoco
+import numpy as np
+from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
+from mink.limits.limit import Constraint
+
+from scenes.panda import (
+    GRIPPER_MAX_OPENING,
+    HOME_QPOS,
+    add_panda,
+    panda_geom_ids,
+)
+from sim.exceptions import ControlError, InvalidName
+from sim.motions import (
+    ControllerConfig,
+    IKSolution,
+    MotionResult,
+    MotionStatus,
+    PoseError,
+    check_transform,
+    check_vector,
+    closer_flip,
+    interpolate_pose,
+    pose_error,
+    smoothstep,
+)
+
+__all__ = ["ArmController", "MotionResult", "ControllerConfig", "IKSolution", "PoseError"]
+
+TickCallback = Callable[[mujoco.MjModel, mujoco.MjData], None]
+
+_SOLVER = "daqp"  # quadprog is GPL: never used
+_HAND_PARTS = (
+    "hand_collision",
+    "link7_collision",
+    "finger_left_collision",
+    "finger_right_collision",
+    "pad_left",
+    "pad_right",
+)
+_TRACKING_STALL_RAD = 0.02  # commanded minus measured joint angle that counts as blocked
+_STILL_RAD_S = 0.02  # joint speed norm under which the arm counts as standing still
+_STILL_M_S = 0.004  # opening speed under which the fingers count as standing still
+
+
+class ArmController:
+    """Moves the Panda of a compiled scene with IK, stepping the physics itself.
+
+    model, data: the scene (it must contain a Panda written by `scenes.panda.add_panda` with
+    `prefix`). avoid_geoms: names of static geoms the hand must keep `config.clearance_m` away
+    from (the table). on_tick: called as `on_tick(model, data)` after every control tick, for
+    rendering or recording. Motions return a `MotionResult`; bad targets raise ControlError.
+
+    The controller keeps the commanded joint angles between motions (so a held object's weight
+    does not make the arm creep); after changing `data.qpos` yourself, call `sync()`.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        prefix: str = "panda/",
+        avoid_geoms: Iterable[str] = ("table",),
+        config: ControllerConfig | None = None,
+        on_tick: TickCallback | None = None,
+    ) -> None:
+        config = ControllerConfig() if config is None else config
+        self.model, self.data, self.prefix, self.config = model, data, prefix, config
+        self.on_tick = on_tick
+        n_sub = config.control_dt / model.opt.timestep
+        if abs(n_sub - round(n_sub)) > 1e-6 or round(n_sub) < 1:
+            raise ControlError(
+                f"control_dt {config.control_dt} s must be a multiple of the model timestep "
+                f"{model.opt.timestep} s"
+            )
+        self._n_sub = int(round(n_sub))
+        self._ids = _PandaIds(model, prefix)
+        self._avoid = tuple(avoid_geoms)
+        for name in self._avoid:
+            _geom_id(model, name)
+        self._arm_geom = np.zeros(model.ngeom, dtype=bool)
+        self._arm_geom[panda_geom_ids(model, prefix)] = True
+
+        self.ik_model = _build_ik_model(model, data, prefix, self._avoid)
+        self._cfg = mink.Configuration(self.ik_model)
+        self._scratch = mink.Configuration(self.ik_model)
+        self._frame_task = mink.FrameTask(
+            f"{prefix}grasp",
+            "site",
+            position_cost=config.position_cost,
+            orientation_cost=config.orientation_cost,
+            lm_damping=1e-3,
+        )
+        self._posture_task = mink.PostureTask(self.ik_model, cost=config.posture_cost)
+        posture = np.concatenate([HOME_QPOS, [GRIPPER_MAX_OPENING / 2] * 2])
+        self._posture_task.set_target(posture)
+        joints = [f"{prefix}joint{i}" for i in range(1, 8)]
+        self._config_limit = mink.ConfigurationLimit(self.ik_model)
+        limits: list[mink.Limit] = [
+            self._config_limit,
+            mink.VelocityLimit(
+                self.ik_model, dict(zip(joints, config.joint_speed_limits, strict=True))
+            ),
+        ]
+        self._collision_limit = None
+        if self._avoid:
+            self._collision_limit = _ClearanceLimit(
+                self.ik_model,
+                [f"{prefix}{part}" for part in _HAND_PARTS],
+                list(self._avoid),
+                gain=config.collision_gain,
+                clearance_m=config.clearance_m,
+                detection_m=config.collision_detection_m,
+            )
+            limits.append(self._collision_limit)
+        self._limits = limits
+        self._ik_lo = self.ik_model.jnt_range[:, 0].copy()
+        self._ik_hi = self.ik_model.jnt_range[:, 1].copy()
+        self._gripper_cmd = float(data.ctrl[self._ids.gripper_act])
+        self._ik_wall = 0.0
+        self._physics_wall = 0.0
+        self.sync()
+
+    # ---------------------------------------------------------------- state
+
+    def sync(self) -> None:
+        """Take the commanded joint angles from the measured ones (after an external reset)."""
+        q = self._ik_q_from_data()
+        self._cfg.update(q)
+        self._gripper_cmd = float(np.clip(self.opening(), 0.0, GRIPPER_MAX_OPENING))
+        self._command_arm(q[:7])
+
+    def arm_qpos(self) -> np.ndarray:
+        """Measured arm joint angles [7] (rad)."""
+        return self.data.qpos[self._ids.arm_qadr].copy()
+
+    def commanded_qpos(self) -> np.ndarray:
+        """Joint angles [7] (rad) the servos are driving toward."""
+        return self._cfg.q[:7].copy()
+
+    def opening(self) -> float:
+        """Measured distance between the pads (m)."""
+        return float(self.data.ten_length[self._ids.opening_tendon])
+
+    def grasp_pose(self) -> np.ndarray:
+        """Measured T_world_grasp [4, 4] of the grasp site (frame: see scenes.panda)."""
+        return _site_pose(self.data, self._ids.grasp_site)
+
+    def commanded_grasp_pose(self) -> np.ndarray:
+        """T_world_grasp [4, 4] of the IK's commanded configuration."""
+        return _site_pose(self._cfg.data, self._ids.ik_grasp_site)
+
+    def held_bodies(self) -> tuple[str, ...]:
+        """Names of root bodies touched by both pads now (objects between the fingers)."""
+        touching: dict[int, set[int]] = {self._ids.pad_left: set(), self._ids.pad_right: set()}
+        for g1, g2 in self._contact_pairs():
+            for pad, other in ((g1, g2), (g2, g1)):
+                if pad in touching and not self._arm_geom[other]:
+                    touching[pad].add(int(self.model.body_rootid[self.model.geom_bodyid[other]]))
+        both = touching[self._ids.pad_left] & touching[self._ids.pad_right]
+        return tuple(sorted(self.model.body(b).name for b in both))
+
+    # ------------------------------------------------------------- kinematics
+
+    def solve_ik(
+        self,
+        T_world_grasp: np.ndarray,
+        q_init: np.ndarray | None = None,
+        max_iters: int = 60,
+        avoid_collisions: bool = True,
+        allow_flip: bool = True,
+    ) -> IKSolution:
+        """Joint angles [7] that put the grasp site at T_world_grasp [4, 4], without physics.
+
+        Iterates damped IK steps on a scratch copy of the arm (the simulation is untouched),
+        from q_init [7] (default: the commanded angles), inside the joint limits and, with
+        `avoid_collisions`, keeping the hand off the avoid geoms. ok when the remaining error
+        is within the controller's tolerances. `allow_flip`: as in `move_to`, relative to the
+        hand orientation at q_init.
+        """
+        T = check_transform(T_world_grasp, "IK target T_world_grasp")
+        q0 = self._cfg.q.copy()
+        if q_init is not None:
+            q0[:7] = check_vector(q_init, 7, "q_init")
+        self._scratch.update(np.clip(q0, self._ik_lo, self._ik_hi))
+        if allow_flip:
+            T = closer_flip(_site_pose(self._scratch.data, self._ids.ik_grasp_site), T)
+        self._frame_task.set_target(mink.SE3.from_matrix(T))
+        # No velocity limit: these are whole steps toward the target, not a trajectory.
+        limits = [self._config_limit]
+        if avoid_collisions and self._collision_limit is not None:
+            limits.append(self._collision_limit)
+        tasks = [self._frame_task, self._posture_task]
+        err = self._err_to(self._scratch, T)
+        for _ in range(max_iters):
+            if err.pos_m < self.config.pos_tol_m / 4 and err.rot_rad < self.config.rot_tol_rad / 4:
+                break
+            try:
+                v = mink.solve_ik(
+                    self._scratch, tasks, 1.0, _SOLVER, self.config.ik_damping, limits=limits
+                )
+            except mink.NoSolutionFound:
+                break
+            self._scratch.integrate_inplace(v, 1.0)
+            err = self._err_to(self._scratch, T)
+        ok = err.pos_m < self.config.pos_tol_m and err.rot_rad < self.config.rot_tol_rad
+        return IKSolution(self._scratch.q[:7].copy(), bool(ok), err)
+
+    # ---------------------------------------------------------------- motions
+
+    def move_to(
+        self,
+        T_world_grasp: np.ndarray,
+        allowed: Iterable[str] = (),
+        timeout_s: float | None = None,
+        allow_flip: bool = True,
+    ) -> MotionResult:
+        """Move the grasp site to T_world_grasp [4, 4] along a straight line.
+
+        allowed: geom or body names the arm may touch (bodies held between the pads are
+        always allowed). Ends on arrival, timeout or an unexpected contact. The two-finger
+        gripper is symmetric under a half turn about the approach (z) axis: with `allow_flip`
+        the goal is whichever of T_world_grasp and its half-turned twin is closer to the
+        current hand orientation (the result's errors refer to that one).
+        """
+        T_goal = check_transform(T_world_grasp, "move_to target T_world_grasp")
+        if allow_flip:
+            self._resync_if_diverged()
+            T_goal = closer_flip(self.commanded_grasp_pose(), T_goal)
+        return self._cartesian(T_goal, allowed, timeout_s)
+
+    def approach(
+        self,
+        direction: np.ndarray,
+        distance: float,
+        allowed: Iterable[str] = (),
+        timeout_s: float | None = None,
+    ) -> MotionResult:
+        """Move the grasp site `distance` metres along the world-frame `direction` [3] in a
+        straight line, keeping its orientation (e.g. along the grasp's z to approach)."""
+        d = check_vector(direction, 3, "approach direction")
+        if np.linalg.norm(d) < 1e-9:
+            raise ControlError("approach direction must be a nonzero 3-vector, got zeros")
+        if not (math.isfinite(distance) and distance >= 0):
+            raise ControlError(f"approach distance must be finite and >= 0 m, got {distance}")
+        self._resync_if_diverged()
+        T_goal = self.commanded_grasp_pose()
+        T_goal[:3, 3] += distance * d / np.linalg.norm(d)
+        return self._cartesian(T_goal, allowed, timeout_s)
+
+    def lift(
+        self, height: float, allowed: Iterable[str] = (), timeout_s: float | None = None
+    ) -> MotionResult:
+        """Raise the grasp site `height` metres straight up (world +z)."""
+        if not math.isfinite(height):
+            raise ControlError(f"lift height must be finite, got {height}")
+        return self.approach(np.array([0.0, 0.0, 1.0]), height, allowed, timeout_s)
+
+    def go_home(self, allowed: Iterable[str] = (), timeout_s: float | None = None) -> MotionResult:
+        """Move the arm to `HOME_QPOS` in joint space (the gripper keeps its command)."""
+        self._resync_if_diverged()
+        q_start = self._cfg.q[:7].copy()
+        q_goal = np.asarray(HOME_QPOS)
+        speeds = np.asarray(self.config.joint_speed_limits) * 0.5
+        duration = max(float(np.max(np.abs(q_goal - q_start) / speeds)) * 1.5, 0.2)
+        self._scratch.update(np.concatenate([q_goal, self._cfg.q[7:]]))
+        T_home = _site_pose(self._scratch.data, self._ids.ik_grasp_site)
+        allowed_mask = self._allowed_mask(allowed)
+        deadline = duration + (self.config.settle_s if timeout_s is None else timeout_s - duration)
+        ticks, t, unexpected, status = 0, 0.0, (), "timeout"
+        while t < deadline - 1e-9:
+            s = smoothstep(t / duration)
+            q = q_start + s * (q_goal - q_start)
+            self._cfg.update(np.concatenate([q, self._finger_q()]))
+            self._command_arm(q)
+            unexpected = self._tick(allowed_mask)
+            ticks, t = ticks + 1, t + self.config.control_dt
+            if unexpected:
+                status = "unexpected_contact"
+                self._freeze()
+                break
+            if t >= duration and np.max(np.abs(self.arm_qpos() - q_goal)) < 0.005:
+                status = "arrived"
+                break
+        return self._result(status, ticks, T_home, unexpected)
+
+    def close_gripper(
+        self, allowed: Iterable[str] | None = None, timeout_s: float = 2.0
+    ) -> MotionResult:
+        """Close the fingers until they stall on something or close fully, then squeeze.
+
+        status `stalled`: stopped on an object (see `held` for what is between the pads);
+        `arrived`: closed fully on nothing. allowed: geoms or bodies the arm may touch
+        meanwhile; None (default) allows every contact.
+        """
+        return self._gripper(0.0, allowed, timeout_s)
+
+    def open_gripper(
+        self,
+        width: float = GRIPPER_MAX_OPENING,
+        allowed: Iterable[str] | None = None,
+        timeout_s: float = 2.0,
+    ) -> MotionResult:
+        """Open the fingers to `width` metres between the pads (0..0.08)."""
+        if not (math.isfinite(width) and 0.0 <= width <= GRIPPER_MAX_OPENING):
+            raise ControlError(
+                f"gripper width must be in [0, {GRIPPER_MAX_OPENING}] m, got {width}"
+            )
+        return self._gripper(width, allowed, timeout_s)
+
+    def hold(self, duration_s: float) -> MotionResult:
+        """Keep every command as it is for `duration_s` simulated seconds (contacts allowed)."""
+        if not (math.isfinite(duration_s) and duration_s >= 0):
+            raise ControlError(f"hold duration must be finite and >= 0 s, got {duration_s}")
+        T_goal = self.commanded_grasp_pose()
+        n = int(round(duration_s / self.config.control_dt))
+        for _ in range(n):
+            self._tick(None)
+        return self._result("arrived", n, T_goal, ())
+
+    # --------------------------------------------------------------- internals
+
+    def _cartesian(
+        self, T_goal: np.ndarray, allowed: Iterable[str], timeout_s: float | None
+    ) -> MotionResult:
+        self._resync_if_diverged()
+        allowed_mask = self._allowed_mask(allowed)
+        T_start = self.commanded_grasp_pose()
+        err = pose_error(T_start, T_goal)
+        cfg = self.config
+        duration = max(
+            1.5 * err.pos_m / cfg.max_linear_speed, 1.5 * err.rot_rad / cfg.max_angular_speed, 0.1
+        )
+        deadline = duration + cfg.settle_s if timeout_s is None else float(timeout_s)
+        if not (math.isfinite(deadline) and deadline > 0):
+            raise ControlError(f"timeout_s must be finite and positive, got {timeout_s}")
+        tasks = [self._frame_task, self._posture_task]
+        ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
+        status: MotionStatus = "timeout"
+        while t < deadline - 1e-9:
+            s = smoothstep(t / duration)
+            self._frame_task.set_target(mink.SE3.from_matrix(interpolate_pose(T_start, T_goal, s)))
+            self._ik_step(tasks)
+            unexpected = self._tick(allowed_mask)
+            ticks, t = ticks + 1, t + cfg.control_dt
+            if unexpected:
+                status = "unexpected_contact"
+                self._freeze()
+                break
+            e = pose_error(self.grasp_pose(), T_goal)
+            if t >= duration and e.pos_m < cfg.pos_tol_m and e.rot_rad < cfg.rot_tol_rad:
+                status = "arrived"
+                break
+            still_s = still_s + cfg.control_dt if self._arm_blocked() else 0.0
+            if still_s >= cfg.stall_s:
+                status = "stalled"
+                break
+        return self._result(status, ticks, T_goal, unexpected)
+
+    def _gripper(
+        self, target: float, allowed: Iterable[str] | None, timeout_s: float
+    ) -> MotionResult:
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ControlError(f"timeout_s must be finite and positive, got {timeout_s}")
+        self._resync_if_diverged()
+        cfg = self.config
+        allowed_mask = None if allowed is None else self._allowed_mask(allowed)
+        T_goal = self.commanded_grasp_pose()
+        cmd = float(np.clip(min(self._gripper_cmd, self.opening() + 0.002), 0.0, 0.08))
+        if target > cmd:
+            cmd = max(self._gripper_cmd, self.opening() - 0.002)
+        ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
+        status: MotionStatus = "timeout"
+        step = cfg.gripper_speed * cfg.control_dt
+        while t < timeout_s - 1e-9:
+            cmd = max(cmd - step, target) if target < cmd else min(cmd + step, target)
+            self._gripper_cmd = cmd
+            self.data.ctrl[self._ids.gripper_act] = cmd
+            before = self.opening()
+            unexpected = self._tick(allowed_mask)
+            ticks, t = ticks + 1, t + cfg.control_dt
+            if unexpected:
+                status = "unexpected_contact"
+                break
+            opening = self.opening()
+            if abs(opening - target) < 0.001 and cmd == target:
+                status = "arrived"
+                break
+            moving = abs(opening - before) / cfg.control_dt > _STILL_M_S
+            lagging = abs(cmd - opening) > 0.003
+            still_s = still_s + cfg.control_dt if (lagging and not moving) else 0.0
+            if still_s >= cfg.stall_s:
+                status = "stalled"
+                break
+        if status == "stalled" and target < self.opening():
+            # Squeeze: the servo saturates at its force limit on anything wider than 3.5 cm.
+            self._gripper_cmd = target
+            self.data.ctrl[self._ids.gripper_act] = target
+            for _ in range(int(round(cfg.gripper_settle_s / cfg.control_dt))):
+                self._tick(None)
+                ticks += 1
+        return self._result(status, ticks, T_goal, unexpected, gripper=True)
+
+    def _ik_step(self, tasks: list) -> None:
+        t0 = time.perf_counter()
+        dt = self.config.control_dt
+        try:
+            v = mink.solve_ik(
+                self._cfg, tasks, dt, _SOLVER, self.config.ik_damping, limits=self._limits
+            )
+        except mink.NoSolutionFound:
+            v = np.zeros(self.ik_model.nv)  # hold still: the result will report it
+        q = self._cfg.integrate(v, dt)
+        q[7:] = self._finger_q()
+        self._cfg.update(np.clip(q, self._ik_lo, self._ik_hi))
+        self._command_arm(self._cfg.q[:7])
+        self._ik_wall += time.perf_counter() - t0
+
+    def _tick(self, allowed_mask: np.ndarray | None) -> tuple[tuple[str, str], ...]:
+        """Step physics for one control period; return the unexpected contacts, if any."""
+        t0 = time.perf_counter()
+        mujoco.mj_step(self.model, self.data, nstep=self._n_sub)
+        self._physics_wall += time.perf_counter() - t0
+        if self.on_tick is not None:
+            self.on_tick(self.model, self.data)
+        if allowed_mask is None:
+            return ()
+        return tuple(
+            self._name_pair(g1, g2)
+            for g1, g2 in self._contact_pairs()
+            if self._arm_geom[g1] != self._arm_geom[g2]
+            and not (allowed_mask[g1] or allowed_mask[g2])
+        )
+
+    def _contact_pairs(self) -> list[tuple[int, int]]:
+        n = self.data.ncon
+        if n == 0:
+            return []
+        geoms = self.data.contact.geom[:n]
+        return [(int(a), int(b)) for a, b in geoms]
+
+    def _arm_contacts(self) -> tuple[tuple[str, str], ...]:
+        return tuple(
+            self._name_pair(g1, g2)
+            for g1, g2 in self._contact_pairs()
+            if self._arm_geom[g1] != self._arm_geom[g2]
+        )
+
+    def _name_pair(self, g1: int, g2: int) -> tuple[str, str]:
+        arm, other = (g1, g2) if self._arm_geom[g1] else (g2, g1)
+        return (self.model.geom(arm).name, self.model.geom(other).name)
+
+    def _allowed_mask(self, allowed: Iterable[str]) -> np.ndarray:
+        """Geoms [ngeom] the arm may touch: the named geoms, all geoms of the named bodies
+        (and their subtrees), and every geom of the bodies held between the pads."""
+        if isinstance(allowed, str):
+            allowed = (allowed,)
+        mask = np.zeros(self.model.ngeom, dtype=bool)
+        roots = [
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self.held_bodies()
+        ]
+        for name in allowed:
+            g = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+            b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+            if g >= 0:
+                mask[g] = True
+            elif b >= 0:
+                roots.append(b)
+            else:
+                valid = [self.model.body(i).name for i in range(1, self.model.nbody)]
+                raise InvalidName("allowed geom or body", name, valid)
+        for b in roots:
+            mask |= np.isin(self.model.geom_bodyid, _subtree(self.model, b))
+        return mask
+
+    def _arm_blocked(self) -> bool:
+        """The servos lag their command and the arm stands still: something holds it."""
+        lag = np.max(np.abs(self._cfg.q[:7] - self.arm_qpos()))
+        speed = np.linalg.norm(self.data.qvel[self._ids.arm_dofadr])
+        return bool(lag > _TRACKING_STALL_RAD and speed < _STILL_RAD_S)
+
+    def _freeze(self) -> None:
+        """Stop where the arm is: command the measured angles."""
+        q = self._ik_q_from_data()
+        self._cfg.update(q)
+        self._command_arm(q[:7])
+
+    def _resync_if_diverged(self) -> None:
+        if np.max(np.abs(self._cfg.q[:7] - self.arm_qpos())) > 0.1:
+            self.sync()
+
+    def _command_arm(self, q: np.ndarray) -> None:
+        self.data.ctrl[self._ids.arm_act] = q
+
+    def _finger_q(self) -> np.ndarray:
+        return np.clip(self.data.qpos[self._ids.finger_qadr], 0.0, GRIPPER_MAX_OPENING / 2)
+
+    def _ik_q_from_data(self) -> np.ndarray:
+        q = np.concatenate([self.data.qpos[self._ids.arm_qadr], self._finger_q()])
+        return np.clip(q, self._ik_lo, self._ik_hi)
+
+    def _err_to(self, configuration: mink.Configuration, T: np.ndarray) -> PoseError:
+        return pose_error(_site_pose(configuration.data, self._ids.ik_grasp_site), T)
+
+    def _result(
+        self,
+        status: MotionStatus,
+        ticks: int,
+        T_goal: np.ndarray,
+        unexpected: tuple[tuple[str, str], ...],
+        gripper: bool = False,
+    ) -> MotionResult:
+        err = PoseError(0.0, 0.0) if gripper else pose_error(self.grasp_pose(), T_goal)
+        result = MotionResult(
+            status=status,
+            steps=ticks * self._n_sub,
+            sim_time=ticks * self.config.control_dt,
+            final_pos_err_m=err.pos_m,
+            final_rot_err_rad=err.rot_rad,
+            contacts=self._arm_contacts(),
+            unexpected=tuple(dict.fromkeys(unexpected)),
+            gripper_opening_m=self.opening(),
+            held=self.held_bodies(),
+            ik_wall_s=self._ik_wall,
+            physics_wall_s=self._physics_wall,
+        )
+        self._ik_wall = self._physics_wall = 0.0
+        return result
+
+
+class _ClearanceLimit(mink.CollisionAvoidanceLimit):
+    """mink's collision avoidance between two geom groups, with the bound on the IK step.
+
+    mink 1.3 bounds the approach per step by gain * (d - d_min) / dt although its QP variable
+    is the step dq, not a velocity (with dt = 0.01 s the hand overshoots the clearance by a
+    whole step), and once inside d_min it only forbids approaching further, so the hand creeps
+    on. Here each step may close at most `gain` of the gap above the clearance, and a hand
+    inside the clearance is pushed back out by `gain` of the violation (as dm_robotics' LSQP
+    controller, which mink's limit adapts, does in velocity form).
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        group_a: list[str],
+        group_b: list[str],
+        gain: float,
+        clearance_m: float,
+        detection_m: float,
+    ) -> None:
+        super().__init__(
+            model,
+            [(group_a, group_b)],
+            gain=gain,
+            minimum_distance_from_collisions=clearance_m,
+            collision_detection_distance=detection_m,
+            broadphase=False,
+        )
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
+        del dt  # the bound is on the step itself
+        model, data = self.model, configuration.data
+        G = np.zeros((self.max_num_contacts, model.nv))
+        h = np.full(self.max_num_contacts, np.inf)
+        for row, (g1, g2) in enumerate(self.geom_id_pairs):
+            dist = mujoco.mj_geomDistance(
+                model, data, g1, g2, self.collision_detection_distance, self._fromto
+            )
+            if dist >= self.collision_detection_distance - 1e-12:
+                continue
+            jac_row = compute_contact_normal_jacobian(
+                model, data, g1, g2, self._fromto, self._normal, self._jac1, self._jac2
+            )
+            # The fromto normal flips when the geoms overlap; keep it pointing apart.
+            G[row] = (-1.0 if dist >= 0 else 1.0) * jac_row
+            h[row] = self.gain * (dist - self.minimum_distance_from_collisions)
+        return Constraint(G=G, h=h)
+
+
+class _PandaIds:
+    """Addresses of the Panda's joints, actuators, tendon, site and pads in a model."""
+
+    def __init__(self, model: mujoco.MjModel, prefix: str) -> None:
+        def lookup(kind: mujoco.mjtObj, label: str, name: str) -> int:
+            i = mujoco.mj_name2id(model, kind, name)
+            if i < 0:
+                n = {
+                    mujoco.mjtObj.mjOBJ_JOINT: model.njnt,
+                    mujoco.mjtObj.mjOBJ_ACTUATOR: model.nu,
+                    mujoco.mjtObj.mjOBJ_SITE: model.nsite,
+                    mujoco.mjtObj.mjOBJ_TENDON: model.ntendon,
+                    mujoco.mjtObj.mjOBJ_GEOM: model.ngeom,
+                }[kind]
+                valid = [mujoco.mj_id2name(model, kind, j) or "" for j in range(n)]
+                raise InvalidName(f"{label} (is the Panda prefix {prefix!r}?)", name, valid)
+            return i
+
+        J, A = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR
+        joints = [lookup(J, "joint", f"{prefix}joint{i}") for i in range(1, 8)]
+        fingers = [lookup(J, "joint", f"{prefix}finger_{s}") for s in ("left", "right")]
+        self.arm_qadr = model.jnt_qposadr[joints].copy()
+        self.arm_dofadr = model.jnt_dofadr[joints].copy()
+        self.finger_qadr = model.jnt_qposadr[fingers].copy()
+        self.arm_act = np.array(
+            [lookup(A, "actuator", f"{prefix}actuator{i}") for i in range(1, 8)]
+        )
+        self.gripper_act = lookup(A, "actuator", f"{prefix}gripper")
+        self.opening_tendon = lookup(mujoco.mjtObj.mjOBJ_TENDON, "tendon", f"{prefix}opening")
+        self.grasp_site = lookup(mujoco.mjtObj.mjOBJ_SITE, "site", f"{prefix}grasp")
+        self.ik_grasp_site = 0  # the IK copy has exactly one site
+        G = mujoco.mjtObj.mjOBJ_GEOM
+        self.pad_left = lookup(G, "geom", f"{prefix}pad_left")
+        self.pad_right = lookup(G, "geom", f"{prefix}pad_right")
+
+
+def _geom_id(model: mujoco.MjModel, name: str) -> int:
+    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+    if g < 0:
+        valid = [model.geom(i).name for i in range(model.ngeom) if model.geom(i).name]
+        raise InvalidName("avoid geom", name, valid)
+    return g
+
+
+def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
+    inside = np.zeros(model.nbody, dtype=bool)
+    inside[root] = True
+    for b in range(root + 1, model.nbody):
+        inside[b] = inside[model.body_parentid[b]]
+    return np.flatnonzero(inside)
+
+
+def _site_pose(data: mujoco.MjData, site: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = data.site_xmat[site].reshape(3, 3)
+    T[:3, 3] = data.site_xpos[site]
+    return T
+
+
+def _build_ik_model(
+    model: mujoco.MjModel, data: mujoco.MjData, prefix: str, avoid: tuple[str, ...]
+) -> mujoco.MjModel:
+    """The arm alone at its base pose in the scene, plus static copies of the avoid geoms."""
+    scratch = mujoco.MjData(model)
+    scratch.qpos[:] = data.qpos
+    mujoco.mj_kinematics(model, scratch)
+    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{prefix}link0")
+    spec = mujoco.MjSpec()
+    add_panda(spec, scratch.xpos[base], scratch.xquat[base], prefix=prefix, visual=False)
+    for name in avoid:
+        g = _geom_id(model, name)
+        if model.body_weldid[model.geom_bodyid[g]] != 0:
+            raise ControlError(f"avoid geom {name!r} moves; only static geoms (a table) work")
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, scratch.geom_xmat[g])
+        kw = {}
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            m = model.geom_dataid[g]
+            adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
+            mesh = spec.add_mesh(name=f"{name}/mesh")
+            mesh.uservert = model.mesh_vert[adr : adr + n].ravel().tolist()
+            kw["meshname"] = mesh.name
+        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_HFIELD:
+            raise ControlError(f"avoid geom {name!r} is a height field, which is not supported")
+        spec.worldbody.add_geom(
+            name=name,
+            type=mujoco.mjtGeom(model.geom_type[g]),
+            size=model.geom_size[g].tolist(),
+            pos=scratch.geom_xpos[g].tolist(),
+            quat=quat.tolist(),
+            contype=1,
+            conaffinity=1,
+            **kw,
+        )
+    ik_model = spec.compile()
+    assert ik_model.nq == 9 and ik_model.nsite == 1, "IK copy must be the bare arm"
+    return ik_model
