@@ -12,7 +12,6 @@ import `sim`.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,8 +32,11 @@ __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fra
 ALONE_GROUP = 5
 
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
-_CANDIDATES = 24  # candidate occluder poses tried per occluder (kinematically, then one settled)
+_CANDIDATES = 32  # candidate occluder poses tried per occluder (kinematically, then one settled)
 _ASSET_TRIES = 4  # occluder assets tried per occluder slot
+_TARGET_TRIES = 3  # targets tried before giving up
+_DRAWS = 3  # assets drawn per occluder, the tallest kept
+_SCORE_WIDTH = 240  # image width at which candidates are scored (the final check is full size)
 
 
 def segment_geoms(
@@ -92,7 +94,6 @@ def reach_visible_fraction(
     Raises PlacementError saying what it reached.
     """
     lo, hi = config.target_visible
-    middle = 0.5 * (lo + hi)
     with _Probe(world) as probe:
         fractions = {p.name: probe.fraction(world, p.name) for p in world.placements}
     eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
@@ -101,19 +102,50 @@ def reach_visible_fraction(
             f"no object is at least {lo:.2f} visible before occluders (best "
             f"{max(fractions.values()):.2f}); lower the minimum visible fraction"
         )
-    target = eligible[int(rng.integers(len(eligible)))]
-    v = best = fractions[target]
+    order = rng.permutation(len(eligible))[:_TARGET_TRIES]
+    failures = []
+    for k in order:
+        target = eligible[int(k)]
+        try:
+            occluded, names, v = _occlude(world, target, fractions[target], config, draw, rng)
+        except _Unreached as exc:
+            failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
+            continue
+        return OcclusionResult(
+            world=occluded, target=target, occluders=tuple(names), visible_fraction=v
+        )
+    raise PlacementError(
+        f"could not bring a target's visible fraction into [{lo:.2f}, {hi:.2f}] with at most "
+        f"{config.max_occluders} occluders ({'; '.join(failures)}); widen the range or allow "
+        "more occluders (max_occluders)"
+    )
+
+
+class _Unreached(Exception):
+    def __init__(self, best: float, tries: int) -> None:
+        self.best, self.tries = best, tries
+
+
+def _occlude(
+    world: Layout,
+    target: str,
+    v: float,
+    config: SceneConfig,
+    draw: Callable[[], ObjectAsset],
+    rng: np.random.Generator,
+) -> tuple[Layout, list[str], float]:
+    """Add occluders in front of `target` (visible fraction `v` now) until v is in range."""
+    lo, hi = config.target_visible
+    middle = 0.5 * (lo + hi)
+    best = v
     occluders: list[str] = []
     tries = 0
     while not lo <= v <= hi:
         if len(occluders) >= config.max_occluders or tries >= config.max_occluders * _ASSET_TRIES:
-            raise PlacementError(
-                f"could not bring the visible fraction of {target} into [{lo:.2f}, {hi:.2f}]: "
-                f"reached {best:.2f} with {len(occluders)} occluders in {tries} tries; widen "
-                "the range or allow more occluders (max_occluders)"
-            )
+            raise _Unreached(best, tries)
         tries += 1
-        asset = draw()
+        # The tallest of a few draws: from a camera looking down, low objects hide little.
+        asset = max((draw() for _ in range(_DRAWS)), key=lambda a: float(a.extents[2]))
         target_p = next(p for p in world.resting_placements() if p.name == target)
         centre = _line_of_sight_sampler(world.eye, target_p, asset)
         candidates = [world.draw_placement(asset, rng, centre) for _ in range(_CANDIDATES)]
@@ -121,11 +153,11 @@ def reach_visible_fraction(
         if not candidates:
             continue
         trial = world.with_object(candidates[0])
-        with _Probe(trial) as probe:
+        with _Probe(trial, max_width=_SCORE_WIDTH) as probe:
             alone = max(probe.alone_pixels(trial, target), 1)
             scores = []
             for p in candidates:
-                _pose_resting(trial, p)
+                _pose(trial, p, on_table=True)
                 scores.append(probe.visible_pixels(trial, target) / alone)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
@@ -135,7 +167,8 @@ def reach_visible_fraction(
             pick = int(np.argmin(scores))
         else:  # the least hiding of those that hide too much
             pick = int(np.argmax(np.where(scores < lo, scores, -1.0)))
-        trial = world.with_object(candidates[pick])
+        _pose(trial, candidates[pick], on_table=False)
+        trial.placements[-1] = candidates[pick]
         trial.settle(config.settle_time, config.settle_tol)
         if trial.problem(config.settle_tol) is not None:
             continue
@@ -144,12 +177,10 @@ def reach_visible_fraction(
         if abs(v_new - middle) < abs(best - middle):
             best = v_new
         if v_new < lo:
-            continue
+            continue  # hides too much: leave it out, draw another
         world, v = trial, v_new
         occluders.append(candidates[pick].name)
-    return OcclusionResult(
-        world=world, target=target, occluders=tuple(occluders), visible_fraction=v
-    )
+    return world, occluders, v
 
 
 def _line_of_sight_sampler(
@@ -157,7 +188,7 @@ def _line_of_sight_sampler(
 ) -> Callable[[np.random.Generator], np.ndarray]:
     """Centres on the table between the target and the camera's ground projection.
 
-    Along the line: from just clear of the target to 15 cm further; across it: up to the
+    Along the line: from touching the target to 12 cm beyond; across it: up to about the
     distance at which the occluder stops covering the target.
     """
     t_xy = np.asarray(target.pos[:2], dtype=np.float64)
@@ -169,36 +200,44 @@ def _line_of_sight_sampler(
     n = np.array([-u[1], u[0]])
     r_t = float(np.max(np.linalg.norm(target.hull - t_xy, axis=1)))
     r_o = float(np.max(np.linalg.norm(asset.model_points[:, :2], axis=1)))
-    near = r_t + r_o + 0.005
-    far = min(near + 0.15, dist - 0.05)
+    near = 0.3 * (r_t + r_o)  # closer than the radii allow; footprint checks reject overlaps
+    far = min(r_t + r_o + 0.12, dist - 0.05)
 
     def centre(rng: np.random.Generator) -> np.ndarray:
-        s = rng.uniform(near, max(near, far))
-        lateral = rng.uniform(-1.0, 1.0) * (r_t + r_o) * math.sqrt(rng.random())
+        s = near + (max(near, far) - near) * rng.random() ** 2  # denser close to the target
+        lateral = rng.uniform(-0.9, 0.9) * (r_t + r_o)
         return t_xy + s * u + lateral * n
 
     return centre
 
 
-def _pose_resting(world: Layout, p: Placement) -> None:
-    """Pose the last body (the occluder) as `p`, standing on the table, and update kinematics."""
+def _pose(world: Layout, p: Placement, on_table: bool) -> None:
+    """Pose the occluder body as `p` (standing on the table, or at its drop height), at rest."""
     b = world.body_id(p.name)
-    adr = world.model.jnt_qposadr[world.model.body_jntadr[b]]
+    jnt = world.model.body_jntadr[b]
+    adr, dof = world.model.jnt_qposadr[jnt], world.model.jnt_dofadr[jnt]
     pos = np.array(p.pos, dtype=np.float64)
-    pos[2] -= world.config.drop_height
+    if on_table:
+        pos[2] -= world.config.drop_height
     world.data.qpos[adr : adr + 3] = pos
     world.data.qpos[adr + 3 : adr + 7] = p.quat
-    mujoco.mj_kinematics(world.model, world.data)
+    world.data.qvel[dof : dof + 6] = 0.0
+    if on_table:
+        mujoco.mj_kinematics(world.model, world.data)
+    else:
+        mujoco.mj_forward(world.model, world.data)
 
 
 class _Probe:
     """A segmentation renderer on a world's model at the scene camera's resolution."""
 
-    def __init__(self, world: Layout) -> None:
+    def __init__(self, world: Layout, max_width: int | None = None) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         cam = world.config.camera
+        scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
+        width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
         try:
-            self.renderer = mujoco.Renderer(world.model, height=cam.height, width=cam.width)
+            self.renderer = mujoco.Renderer(world.model, height=height, width=width)
         except Exception as exc:
             raise SceneError(
                 f"occluder placement needs offscreen rendering, which failed "
