@@ -23,10 +23,13 @@ Units are checked, not guessed silently: an object whose largest extent is over 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
 
 from scenes.asset import ObjectAsset, VisualMesh
 from scenes.exceptions import AssetError
@@ -122,8 +125,8 @@ def _load_mujoco(xml: Path) -> ObjectAsset:
     try:
         model = mujoco.MjSpec.from_file(str(xml)).compile()
     except Exception as exc:  # mujoco raises ValueError for parse and compile errors alike
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise AssetError(f"{xml}: MuJoCo cannot load it: {first}") from exc
+        detail = " ".join(str(exc).split())[:300] or type(exc).__name__
+        raise AssetError(f"{xml}: MuJoCo cannot load it: {detail}") from exc
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     body = _object_body(model, xml)
@@ -264,8 +267,6 @@ def _geom_texture(model: mujoco.MjModel, g: int) -> np.ndarray | None:
 
 
 def _primitive_mesh(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
     size = model.geom_size[g]
     kind = model.geom_type[g]
     G = mujoco.mjtGeom
@@ -312,8 +313,6 @@ def _read_source(folder: Path) -> dict:
 
 
 def _load_mesh(path: Path) -> ObjectAsset:
-    import trimesh
-
     try:
         scene = trimesh.load(str(path), force="scene")
         geometries = scene.dump(concatenate=False)
@@ -347,7 +346,7 @@ def _load_mesh(path: Path) -> ObjectAsset:
     )
 
 
-def _visual_from_trimesh(mesh) -> VisualMesh:
+def _visual_from_trimesh(mesh: trimesh.Trimesh) -> VisualMesh:
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int32)
     vis = mesh.visual
@@ -372,8 +371,6 @@ def _visual_from_trimesh(mesh) -> VisualMesh:
 
 
 def _hull_volume(points: np.ndarray) -> float:
-    from scipy.spatial import ConvexHull
-
     try:
         return float(ConvexHull(points).volume)
     except Exception as exc:  # qhull's error type for flat input
@@ -414,6 +411,4 @@ def _scaled(asset: ObjectAsset, s: float) -> ObjectAsset:
 
 
 def _renamed(asset: ObjectAsset, name: str) -> ObjectAsset:
-    from dataclasses import replace
-
     return replace(asset, name=name)
