@@ -272,7 +272,7 @@ def check_fits_table(asset: ObjectAsset, config: SceneConfig) -> None:
             f"object {asset.name!r} ({asset.source or 'no source'}) is "
             f"{ex[0]:.3g} x {ex[1]:.3g} x {ex[2]:.3g} m, too large for the table: it must fit "
             f"the {ws[0]:.2f} x {ws[1]:.2f} m workspace and be under {_MAX_HEIGHT} m tall; "
-            "check its unit or give a scale (load_object(path, scale=...))"
+            "check its unit or give a scale (--scale, or load_object(path, scale=...))"
         )
 
 
