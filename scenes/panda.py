@@ -110,9 +110,10 @@ _SERVO = (
 _ARM_ARMATURE, _ARM_DAMPING = 0.1, 1.0
 
 # Gripper servo on the opening (sum of both finger slides): the force saturates at
-# _GRIP_FORCE_N for any object wider than _GRIP_FORCE_N / _GRIP_KP, so the squeeze is about
-# constant. Franka's hand: 70 N continuous.
-_GRIP_KP, _GRIP_KV, _GRIP_FORCE_N = 2000.0, 40.0, 70.0
+# _GRIP_FORCE_N for any object wider than _GRIP_FORCE_N / _GRIP_KP (2 cm), so the squeeze is
+# about constant. Franka's hand gives up to 70 N continuous; 40 N holds a 1 kg object with margin
+# and creeps less on slanted walls (bowls, cups), where the squeeze itself loads the friction.
+_GRIP_KP, _GRIP_KV, _GRIP_FORCE_N = 2000.0, 40.0, 40.0
 
 # Pads: box half sizes (x across the finger, y thickness, z along it) and centre height in the
 # finger frame; the inner face lies on the finger's y = 0 plane, so the opening between the
@@ -120,6 +121,11 @@ _GRIP_KP, _GRIP_KV, _GRIP_FORCE_N = 2000.0, 40.0, 70.0
 _PAD_HALF = (0.009, 0.003, 0.0095)
 _PAD_Z = 0.0445
 _PAD_FRICTION = (1.5, 0.02, 0.0002)
+# Near-hard pad contacts: MuJoCo's soft friction lets a squeezed object creep at a speed that
+# grows with 1 - impedance; at 0.998..0.9998 a pinched bowl creeps 0.3 mm/s where the default
+# (0.9, 0.95) lets it slide over 2 mm/s. Priority 1 makes the pads' friction, solref and solimp
+# the contact's, whatever the object's are.
+_PAD_SOLIMP = (0.998, 0.9998, 0.0005, 0.5, 2.0)
 _GRASP_Z = _FINGER_Z + _PAD_Z
 
 _WHITE = (0.95, 0.95, 0.93, 1.0)
@@ -366,7 +372,7 @@ def _add_finger(
         friction=list(_PAD_FRICTION),
         rgba=[0.2, 0.2, 0.2, 0.0],
         solref=[0.01, 1.0],
-        solimp=[0.95, 0.99, 0.001, 0.5, 2.0],
+        solimp=list(_PAD_SOLIMP),
         priority=1,
         **_collision_kw(),
     )

@@ -237,8 +237,9 @@ class ArmController:
     ) -> MotionResult:
         """Move the grasp site to T_world_grasp [4, 4] along a straight line.
 
-        allowed: geom or body names the arm may touch (bodies held between the pads are
-        always allowed). Ends on arrival, timeout or an unexpected contact. The two-finger
+        allowed: geom or body names the arm may touch (bodies held between the pads, and
+        geoms it touches when the motion starts, are always allowed). Ends on arrival, timeout
+        or an unexpected contact. The two-finger
         gripper is symmetric under a half turn about the approach (z) axis: with `allow_flip`
         the goal is whichever of T_world_grasp and its half-turned twin is closer to the
         current hand orientation (the result's errors refer to that one).
@@ -413,7 +414,7 @@ class ArmController:
                 status = "stalled"
                 break
         if status == "stalled" and target < self.opening():
-            # Squeeze: the servo saturates at its force limit on anything wider than 3.5 cm.
+            # Squeeze: the servo saturates at its force limit on anything wider than 2 cm.
             self._gripper_cmd = target
             self.data.ctrl[self._ids.gripper_act] = target
             for _ in range(int(round(cfg.gripper_settle_s / cfg.control_dt))):
@@ -472,7 +473,8 @@ class ArmController:
 
     def _allowed_mask(self, allowed: Iterable[str]) -> np.ndarray:
         """Geoms [ngeom] the arm may touch: the named geoms, all geoms of the named bodies
-        (and their subtrees), and every geom of the bodies held between the pads."""
+        (and their subtrees), every geom of the bodies held between the pads, and the geoms
+        the arm touches already (so a motion can back away from a reported contact)."""
         if isinstance(allowed, str):
             allowed = (allowed,)
         mask = np.zeros(self.model.ngeom, dtype=bool)
@@ -491,6 +493,9 @@ class ArmController:
                 raise InvalidName("allowed geom or body", name, valid)
         for b in roots:
             mask |= np.isin(self.model.geom_bodyid, _subtree(self.model, b))
+        for g1, g2 in self._contact_pairs():
+            if self._arm_geom[g1] != self._arm_geom[g2]:
+                mask[g2 if self._arm_geom[g1] else g1] = True
         return mask
 
     def _arm_blocked(self) -> bool:

@@ -159,6 +159,8 @@ def test_hitting_an_object_that_is_not_allowed_is_reported(model):
     assert result.status == "unexpected_contact"
     assert {other for _, other in result.unexpected} == {"obstacle/collision0"}
     assert np.linalg.norm(data.body("obstacle").xpos - start) < 0.01
+    # A contact present when a motion starts does not stop it, so the arm can back away.
+    assert arm.go_home().arrived
 
 
 def test_nan_inf_and_non_rigid_targets_raise_control_error(model):

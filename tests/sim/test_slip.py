@@ -23,7 +23,11 @@ def _object_in_grasp_frame(arm: ArmController, data: mujoco.MjData) -> np.ndarra
     return np.linalg.inv(arm.grasp_pose()) @ T_world_obj
 
 
-@pytest.mark.parametrize(("family", "seed"), [("box", 1), ("cylinder", 1)])
+# A box, a can, and the hard cases: a bowl's slanted wall (the squeeze itself pushes it along
+# the pads) and a light mug's thin wall.
+@pytest.mark.parametrize(
+    ("family", "seed"), [("box", 1), ("cylinder", 1), ("bowl", 511821), ("mug", 600100)]
+)
 def test_pinched_object_does_not_slip_while_held_for_1s(family, seed):
     asset = make_object(family, seed, textured=False)
     assert asset.extents[1] < 0.075, "the test grasps across y; it must fit the gripper"
@@ -41,11 +45,12 @@ def test_pinched_object_does_not_slip_while_held_for_1s(family, seed):
         mujoco.mj_step(model, data)
     arm = ArmController(model, data)
 
-    # Pinch 2 cm below the top, fingers closing across the object's y extent.
+    # Pinch 2 cm below the top (pads 1.5 cm above the table at least), fingers closing
+    # across the object's y extent.
     top = data.body("target").xpos[2] + asset.box_max[2]
     T = np.eye(4)
     T[:3, :3] = R_TOP_DOWN
-    T[:3, 3] = [*data.body("target").xpos[:2], top - 0.02]
+    T[:3, 3] = [*data.body("target").xpos[:2], max(top - 0.02, 0.015)]
     T_pre = T.copy()
     T_pre[2, 3] += 0.1
     assert arm.move_to(T_pre).arrived
