@@ -1,0 +1,171 @@
+"""`boxgrasp eval`: a logged experiment of pose estimation (and grasping) over seeded episodes.
+
+Writes `config.json`, `episodes.jsonl` (one line per episode, target and estimator, appended
+as each episode finishes), `summary.json`, `report.md` with `plots/`, `overlays/` and a grasp
+video into --out. The same command run again resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "config_from_args", "print_summary"]
+
+NAME = "eval"
+HELP = "evaluate pose estimators (and grasps from their poses) over seeded episodes"
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, out_required: bool = True) -> None:
+    """Options of `boxgrasp eval` (shared by `boxgrasp stress`)."""
+    parser.add_argument(
+        "--objects",
+        default="procedural",
+        metavar="procedural|PATH",
+        help="'procedural' (test split of generator seeds) or a folder of objects",
+    )
+    parser.add_argument(
+        "--estimator",
+        default="matching",
+        metavar="NAME[,NAME...]",
+        help="boxdreamer, matching, oracle (each also NAME+icp), comma-separated",
+    )
+    parser.add_argument("--refs", type=int, default=5, help="reference views per object (5)")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes (20)")
+    parser.add_argument("--seed", type=int, default=0, help="run seed (0)")
+    parser.add_argument(
+        "--visible",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=None,
+        help="occlude the target to a visible fraction in [MIN, MAX] (default: no occluders)",
+    )
+    parser.add_argument("--clutter", type=int, default=5, help="objects on the table (5)")
+    parser.add_argument(
+        "--detection-noise",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="std of each detection box edge as a fraction of the box size (0)",
+    )
+    parser.add_argument("--no-grasp", action="store_true", help="evaluate poses only")
+    parser.add_argument(
+        "--closed-loop", action="store_true", help="re-estimate the pose during the approach"
+    )
+    parser.add_argument(
+        "--perturb",
+        type=float,
+        default=0.0,
+        metavar="D",
+        help="push the object by up to D metres during the approach (0)",
+    )
+    parser.add_argument(
+        "--targets",
+        choices=("target", "all"),
+        default="target",
+        help="evaluate the scene's occluded target, or every object (target)",
+    )
+    parser.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        default=(640, 480),
+        help="scene camera image size (640 480)",
+    )
+    parser.add_argument("--ref-size", type=int, default=256, help="reference render size (256)")
+    parser.add_argument(
+        "--box-source",
+        choices=("depth", "rgb", "true"),
+        default="depth",
+        help="how registration finds the box (depth)",
+    )
+    parser.add_argument(
+        "--box-noise",
+        type=float,
+        default=0.0,
+        help="std of each registered box bound, fraction of the extent (0)",
+    )
+    parser.add_argument(
+        "--lighting", default="default", help="default, dim, bright or grazing (default)"
+    )
+    tex = parser.add_mutually_exclusive_group()
+    tex.add_argument("--textured", dest="textured", action="store_const", const=True)
+    tex.add_argument("--textureless", dest="textured", action="store_const", const=False)
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (1)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local", help="(local)")
+    parser.add_argument(
+        "--overlays", type=int, default=4, help="episodes whose overlay images are kept (4)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--out", required=out_required, default=None, metavar="DIR", help="output folder"
+    )
+
+
+def config_from_args(args: argparse.Namespace, **overrides: object):
+    """The EvalConfig of parsed `args` (ConfigError for invalid values)."""
+    from tasks.evaluation.config import EvalConfig
+
+    estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    kw = dict(
+        objects=args.objects,
+        estimators=estimators,
+        n_refs=args.refs,
+        episodes=args.episodes,
+        seed=args.seed,
+        visible=None if args.visible is None else tuple(args.visible),
+        clutter=args.clutter,
+        detection_noise=args.detection_noise,
+        grasp=not args.no_grasp,
+        closed_loop=args.closed_loop,
+        perturb=args.perturb,
+        targets=args.targets,
+        image_size=tuple(args.image_size),
+        ref_size=args.ref_size,
+        box_source=args.box_source,
+        box_noise=args.box_noise,
+        lighting=args.lighting,
+        textured=args.textured,
+        workers=args.workers,
+        backend=args.backend,
+        out=str(args.out) if args.out is not None else "eval-out",
+        overlays=args.overlays,
+    )
+    kw.update(overrides)
+    return EvalConfig(**kw)
+
+
+def print_summary(summary: dict) -> None:
+    """A short table of the main metrics per estimator on stdout."""
+    keys = ("ADD(S)-0.1d", "Proj2D@5px", "ADD-AUC", "rot_err_deg_median", "trans_err_cm_median",
+            "grasp_success", "n_queries")  # fmt: skip
+    print(f"{'estimator':<14}" + "".join(f"{k:>20}" for k in keys))
+    for name, est in summary["estimators"].items():
+        cells = []
+        for k in keys:
+            v = est["metrics"][k]
+            if v is None:
+                cells.append("-")
+            elif k == "n_queries":
+                cells.append(str(v))
+            elif k.endswith("median"):
+                cells.append(f"{v:.2f}")
+            else:
+                cells.append(f"{100 * v:.1f}%")
+        print(f"{name:<14}" + "".join(f"{c:>20}" for c in cells))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run or resume the evaluation; print the summary and where the outputs are."""
+    from tasks.evaluation.runner import run_eval
+
+    config = config_from_args(args)
+    result = run_eval(config, progress=not args.quiet)
+    if result.skipped:
+        print(f"resumed: {result.skipped} episodes were already done, ran {result.ran}")
+    if result.errors:
+        print(f"{result.errors} episodes failed twice (see {result.out}/errors.jsonl)")
+    print_summary(result.summary)
+    print(f"wrote {result.out}/summary.json, report.md, episodes.jsonl ({result.seconds:.0f} s)")
+    return 0

@@ -1,0 +1,239 @@
+"""`EvalConfig`: everything an evaluation run depends on, checked once, and episode seeds.
+
+An episode is a pure function of (config, episode index): its seed is derived from the run
+seed and the index alone (`episode_seed`), and every phase of the episode draws from its own
+stream of that seed (`phase_rng`), so adding an estimator or changing the number of references
+leaves the scene of episode i unchanged.
+
+Fields that only say *how* a run is executed (`workers`, `backend`, `out`, `overlays`) do not
+change any record; `result_fields()` is the rest, which a resumed run must match.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from scenes.builder import LightConfig
+from tasks.exceptions import ConfigError
+
+__all__ = [
+    "EvalConfig",
+    "LIGHTING",
+    "BACKENDS",
+    "TARGETS",
+    "BOX_SOURCES",
+    "VISIBILITY_BINS",
+    "episode_seed",
+    "phase_rng",
+    "check_estimators",
+]
+
+BACKENDS = ("local", "ray")
+TARGETS = ("target", "all")  # the scene's one target, or every object on the table
+BOX_SOURCES = ("depth", "rgb", "true")
+
+# Named lighting conditions for the lighting sweep (scene lights, `scenes.builder.LightConfig`).
+LIGHTING: MappingProxyType[str, LightConfig] = MappingProxyType(
+    {
+        "default": LightConfig(),
+        "dim": LightConfig(count=(1, 1), intensity=(0.12, 0.22), ambient=0.08),
+        "bright": LightConfig(count=(2, 3), intensity=(1.0, 1.3), ambient=0.5),
+        "grazing": LightConfig(count=(1, 1), intensity=(0.6, 0.8), elevation_deg=(8.0, 20.0)),
+    }
+)
+
+# Visible-fraction bins of DESIGN.md: [lo, hi), the last one closed.
+VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
+    ("0.0-0.3", 0.0, 0.3),
+    ("0.3-0.5", 0.3, 0.5),
+    ("0.5-0.7", 0.5, 0.7),
+    ("0.7-0.9", 0.7, 0.9),
+    ("0.9-1.0", 0.9, 1.0),
+)
+
+# Fields that change how a run executes, never what it records.
+_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "episodes")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run.
+
+    objects: "procedural" (the test split of generator seeds) or a folder of objects
+    (`scenes.importer.load_objects`). estimators: names for `perception.estimators.make_estimator`.
+    n_refs: reference views per registered object. episodes, seed: how many episodes and the run
+    seed they derive from. visible: (min, max) visible fraction the scene's target is occluded
+    to (None: no occluders, whatever the clutter hides). clutter: objects on the table.
+    detection_noise: standard deviation of each detection box edge, as a fraction of the box
+    size (0: the exact box of the segmentation). grasp: grasp each target from each estimate.
+    closed_loop: re-estimate during the approach; perturb: push the object by up to this many
+    metres during the approach. targets: "target" (the scene's target) or "all" objects.
+    image_size: scene camera (width, height) pixels. ref_size: reference render size (pixels).
+    box_source: how registration recovers the box ("depth", "rgb", "true"). box_noise: standard
+    deviation of each registered box bound, as a fraction of the box's extent on that axis.
+    lighting: a name of `LIGHTING`. textured: None (as the source has them), True or False
+    (only textured / textureless objects). workers, backend: where episodes run. out: output
+    folder. overlays: episodes whose overlay images are kept. video: record one grasp.
+    """
+
+    objects: str = "procedural"
+    estimators: tuple[str, ...] = ("matching",)
+    n_refs: int = 5
+    episodes: int = 20
+    seed: int = 0
+    visible: tuple[float, float] | None = None
+    clutter: int = 5
+    detection_noise: float = 0.0
+    grasp: bool = True
+    closed_loop: bool = False
+    perturb: float = 0.0
+    targets: str = "target"
+    image_size: tuple[int, int] = (640, 480)
+    ref_size: int = 256
+    box_source: str = "depth"
+    box_noise: float = 0.0
+    lighting: str = "default"
+    textured: bool | None = None
+    workers: int = 1
+    backend: str = "local"
+    out: str = "eval-out"
+    overlays: int = 4
+    video: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "estimators", tuple(self.estimators))
+        if self.visible is not None:
+            object.__setattr__(self, "visible", tuple(float(v) for v in self.visible))
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        self.check()
+
+    def check(self) -> None:
+        """Raise ConfigError naming the first invalid field, what it must be and what came."""
+        if not self.estimators:
+            raise ConfigError("estimators: give at least one estimator name")
+        if len(set(self.estimators)) != len(self.estimators):
+            raise ConfigError(f"estimators: names repeat in {list(self.estimators)}")
+        _positive_int("n_refs", self.n_refs)
+        _positive_int("episodes", self.episodes, hint="an eval needs at least one episode")
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.visible is not None:
+            if len(self.visible) != 2 or not 0.0 <= self.visible[0] < self.visible[1] <= 1.0:
+                raise ConfigError(
+                    f"visible must be MIN MAX with 0 <= MIN < MAX <= 1, got {self.visible}"
+                )
+        _positive_int("clutter", self.clutter, hint="a scene needs at least one object")
+        _finite_range("detection_noise", self.detection_noise, 0.0, 1.0)
+        _finite_range("perturb", self.perturb, 0.0, 0.2)
+        _finite_range("box_noise", self.box_noise, 0.0, 1.0)
+        if self.perturb > 0 and not self.grasp:
+            raise ConfigError("perturb pushes the object during the grasp approach: it needs grasp")
+        if self.closed_loop and not self.grasp:
+            raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
+        _choice("targets", self.targets, TARGETS)
+        _choice("box_source", self.box_source, BOX_SOURCES)
+        _choice("lighting", self.lighting, tuple(LIGHTING))
+        _choice("backend", self.backend, BACKENDS)
+        w, h = self.image_size
+        if not (16 <= w <= 1920 and 16 <= h <= 1440):
+            raise ConfigError(
+                f"image_size must be (width, height) in 16..1920 x 16..1440, got {(w, h)}"
+            )
+        if not 32 <= self.ref_size <= 1024:
+            raise ConfigError(f"ref_size must be in 32..1024 pixels, got {self.ref_size}")
+        _positive_int("workers", self.workers)
+        if not isinstance(self.overlays, int) or self.overlays < 0:
+            raise ConfigError(f"overlays must be a non-negative integer, got {self.overlays!r}")
+        if self.textured is not None and not isinstance(self.textured, bool):
+            raise ConfigError(f"textured must be None, True or False, got {self.textured!r}")
+
+    def to_dict(self) -> dict:
+        """JSON-able dict of every field (tuples as lists)."""
+        return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def result_fields(self) -> dict:
+        """The fields records depend on (a resumed run must match these)."""
+        return {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> EvalConfig:
+        """Inverse of `to_dict`; unknown keys raise ConfigError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(
+                f"unknown EvalConfig fields {sorted(unknown)}; valid: {sorted(names)}"
+            )
+        kw = dict(d)
+        for key in ("estimators", "image_size"):
+            if key in kw:
+                kw[key] = tuple(kw[key])
+        if kw.get("visible") is not None:
+            kw["visible"] = tuple(kw["visible"])
+        return cls(**kw)
+
+    @property
+    def out_dir(self) -> Path:
+        """`out` as a Path."""
+        return Path(self.out)
+
+    def with_(self, **changes: object) -> EvalConfig:
+        """A copy with `changes` applied (checked again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def episode_seed(run_seed: int, index: int) -> int:
+    """Seed (63-bit int) of episode `index`: child `index` of SeedSequence(run_seed).
+
+    Equal to `np.random.SeedSequence(run_seed).spawn(index + 1)[index]`, made directly so
+    one episode can be re-run alone.
+    """
+    ss = np.random.SeedSequence(int(run_seed), spawn_key=(int(index),))
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def phase_rng(seed: int, *stream: int) -> np.random.Generator:
+    """A generator for one phase of an episode: stream (phase, target index, ...) of `seed`."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=tuple(stream)))
+
+
+def check_estimators(names: tuple[str, ...]) -> None:
+    """Raise UnknownEstimatorError (listing the valid names) for a name no estimator has."""
+    from perception.estimators.base import estimator_names
+    from perception.exceptions import UnknownEstimatorError
+
+    valid = estimator_names()
+    for name in names:
+        base = name[: -len("+icp")] if name.endswith("+icp") else name
+        if base not in valid:
+            raise UnknownEstimatorError(name, [*valid, *(n + "+icp" for n in valid)])
+
+
+def _positive_int(name: str, value: object, hint: str = "") -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        extra = f" ({hint})" if hint else ""
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}{extra}")
+
+
+def _finite_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or not lo <= value <= hi:
+        raise ConfigError(f"{name} must be a number in [{lo}, {hi}], got {value!r}")
+
+
+def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:
+    if value not in valid:
+        raise ConfigError(f"{name} must be one of {list(valid)}, got {value!r}")
+
+
+def _jsonable(v: object) -> object:
+    if isinstance(v, tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.integer):
+        return int(v)
+    return v

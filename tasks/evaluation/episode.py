@@ -1,0 +1,473 @@
+"""One evaluation episode: a pure function of (EvalConfig, episode index) returning its records.
+
+An episode builds a scene (the target occluded to the requested visible fraction), renders the
+scene camera, registers each target from `n_refs` rendered reference views (once per object
+asset), makes its detection from the segmentation (with noise), estimates its pose with each
+estimator, scores the estimate against the ground truth with the asset's model points, and,
+with grasping on, grasps the target from each estimate starting from the same settled state.
+
+Records are JSON-ready dicts, one per (target, estimator), with the keys listed in
+`RECORD_KEYS`. Errors that are infinite (a failed estimate) are written as null. Every phase
+draws from its own stream of the episode seed (`config.phase_rng`): the scene does not depend
+on the estimators, nor the references on the scene's other objects.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from perception.box import Box3D
+from perception.detection import detection_from_mask
+from perception.estimators.base import Estimator, make_estimator
+from perception.exceptions import PerceptionError
+from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
+from perception.record import ObjectRecord
+from scenes.asset import ObjectAsset
+from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
+from scenes.exceptions import PlacementError
+from sim.scene_render import SceneRenderer
+from sim.simulation import Simulation
+from sim.visibility import pixel_counts
+from tasks.evaluation.config import LIGHTING, EvalConfig, episode_seed, phase_rng
+from tasks.evaluation.overlay import box_overlay
+from tasks.exceptions import ConfigError
+
+__all__ = [
+    "EpisodeResult",
+    "RECORD_KEYS",
+    "run_episode",
+    "error_records",
+    "scene_config",
+    "object_source",
+]
+
+RECORD_KEYS = (
+    "episode", "seed", "target", "object", "estimator", "n_refs", "visible_fraction",
+    "add_m", "adds_m", "proj2d_px", "rot_err_deg", "trans_err_cm", "diameter_m", "symmetric",
+    "add_01d", "adds_01d", "adds_or_add_01d", "proj2d_5px", "confidence", "grasp_success",
+    "grasp_failure", "failure", "error", "n_records", "T_cam_obj_gt", "T_cam_obj_est",
+    "timings",
+)  # fmt: skip
+
+_SCENE_ATTEMPTS = 3  # scenes drawn (from streams 0, 1, 2 of the seed) before the episode fails
+# Phase streams of the episode seed.
+_SCENE, _REGISTER, _DETECT, _BOX_NOISE, _GRASP = range(5)
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeResult:
+    """What one episode gives back: its records, overlay images (file name -> RGB [H, W, 3]
+    uint8) and the frames of one grasp (empty when none was recorded)."""
+
+    index: int
+    seed: int
+    records: tuple[dict, ...]
+    overlays: dict[str, np.ndarray] = field(default_factory=dict)
+    video: tuple[np.ndarray, ...] = ()
+
+
+def run_episode(
+    config: EvalConfig, index: int, *, on_step: Callable[[str], None] | None = None
+) -> EpisodeResult:
+    """Episode `index` of `config` (its seed from `episode_seed(config.seed, index)`).
+
+    on_step: called with a short description after each step (progress display only).
+    Estimator failures become records with a `failure` reason and infinite errors; anything
+    else that goes wrong raises (the runner records it as an episode error).
+    """
+    step = on_step or (lambda _msg: None)
+    seed = episode_seed(config.seed, index)
+    t_start = time.perf_counter()
+    t = time.perf_counter()
+    scene = _build_scene(config, seed)
+    scene_s = time.perf_counter() - t
+    step("scene built")
+    sim = Simulation(scene)
+    estimators = {name: _estimator(name) for name in config.estimators}
+    with SceneRenderer(sim, *config.image_size) as renderer:
+        t = time.perf_counter()
+        camera = scene.camera
+        rgb = renderer.rgb(camera)
+        seg = renderer.segmentation(camera)
+        depth = renderer.depth(camera) if any(e.needs_depth for e in estimators.values()) else None
+        K = renderer.K(camera)
+        T_world_cam = sim.T_world_cam(camera)
+        targets = [scene.target] if config.targets == "target" else list(scene.objects)
+        counts = pixel_counts(sim, renderer, camera, targets)
+        render_s = time.perf_counter() - t
+        step("scene rendered")
+
+        records: list[dict] = []
+        overlays: dict[str, np.ndarray] = {}
+        video: tuple[np.ndarray, ...] = ()
+        registered: dict[str, tuple[ObjectRecord, float]] = {}
+        for ti, name in enumerate(targets):
+            asset = scene.assets[name]
+            if asset.name not in registered:
+                t = time.perf_counter()
+                rec = _register(asset, config, seed, ti)
+                registered[asset.name] = (rec, time.perf_counter() - t)
+            record, register_s = registered[asset.name]
+            step(f"registered {name}")
+            t = time.perf_counter()
+            visible, alone = counts[name]
+            detection = detection_from_mask(
+                seg == sim.object_id(name),
+                phase_rng(seed, _DETECT, ti),
+                box_jitter=config.detection_noise,
+            )
+            detect_ms = 1e3 * (time.perf_counter() - t)
+            T_gt = sim.T_cam_obj(camera, name)
+            pts = asset.model_points
+            diam = _diameter(asset)
+            for estimator_name, estimator in estimators.items():
+                t = time.perf_counter()
+                T_est, confidence, failure = _estimate(
+                    estimator, rgb, depth, K, detection, record, T_gt
+                )
+                estimate_ms = 1e3 * (time.perf_counter() - t)
+                row = _score(pts, diam, asset.symmetric, K, T_gt, T_est)
+                row.update(
+                    episode=index,
+                    seed=seed,
+                    target=name,
+                    object=asset.name,
+                    estimator=estimator_name,
+                    n_refs=config.n_refs,
+                    visible_fraction=visible / alone if alone else 0.0,
+                    confidence=float(confidence),
+                    failure=failure,
+                    error=None,
+                    T_cam_obj_gt=T_gt.tolist(),
+                    T_cam_obj_est=None if T_est is None else T_est.tolist(),
+                    grasp_success=None,
+                    grasp_failure=None,
+                )
+                timings = {
+                    "scene_s": scene_s,
+                    "render_s": render_s,
+                    "register_s": register_s,
+                    "detect_ms": detect_ms,
+                    "estimate_ms": estimate_ms,
+                }
+                if config.grasp:
+                    want_frames = config.video and index == 0 and not video
+                    outcome = _grasp(
+                        config, sim, renderer, name, T_world_cam, T_est, record, estimator,
+                        (seed, ti, config.estimators.index(estimator_name)), want_frames,
+                    )  # fmt: skip
+                    row["grasp_success"] = bool(outcome.success)
+                    row["grasp_failure"] = outcome.failure
+                    row["grasp_info"] = outcome.info
+                    timings["grasp_plan_s"] = outcome.timings_s.get("plan", 0.0)
+                    timings["grasp_exec_s"] = outcome.timings_s.get("execute", 0.0)
+                    if want_frames and outcome.frames:
+                        video = outcome.frames
+                    step(f"grasped {name} ({estimator_name})")
+                row["timings"] = timings
+                records.append(row)
+                if index < config.overlays:
+                    label = f"{estimator_name}: " + (
+                        f"{row['rot_err_deg']:.1f} deg, {row['trans_err_cm']:.1f} cm"
+                        if T_est is not None
+                        else f"failed ({failure})"
+                    )
+                    overlays[f"ep{index:04d}_{name}_{estimator_name}.png"] = box_overlay(
+                        rgb, K, T_gt, Box3D(asset.box_min, asset.box_max), T_est, record.box,
+                        label=label,
+                    )  # fmt: skip
+    episode_s = time.perf_counter() - t_start
+    for row in records:
+        row["timings"]["episode_s"] = episode_s
+        row["n_records"] = len(records)
+    return EpisodeResult(index, seed, tuple(records), overlays, video)
+
+
+def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
+    """The records of an episode that crashed: one per estimator, no target, errors infinite,
+    `failure` saying what happened and `error` holding it."""
+    seed = episode_seed(config.seed, index)
+    rows = []
+    for name in config.estimators:
+        row = _score(None, None, False, None, None, None)
+        row.update(
+            episode=index, seed=seed, target=None, object=None, estimator=name,
+            n_refs=config.n_refs, visible_fraction=None, confidence=0.0,
+            failure=f"episode error: {error.splitlines()[0] if error else 'unknown'}",
+            error=error, T_cam_obj_gt=None, T_cam_obj_est=None,
+            grasp_success=False if config.grasp else None, grasp_failure=None, timings={},
+            n_records=len(config.estimators),
+        )  # fmt: skip
+        rows.append(row)
+    return rows
+
+
+def format_exception(exc: BaseException) -> str:
+    """`Type: message` and the last frames of the traceback, for an episode's error field."""
+    tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__, limit=-4))
+    return f"{type(exc).__name__}: {exc}\n{tb}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Scene
+
+
+def object_source(config: EvalConfig) -> ProceduralObjects | tuple[ObjectAsset, ...]:
+    """The scene's object source: procedural test-split objects, or the folder's objects."""
+    if config.objects == "procedural":
+        return ProceduralObjects(split="test", textured=config.textured)
+    assets = _load_folder(str(Path(config.objects).resolve()))
+    if config.textured is not None:
+        assets = tuple(a for a in assets if a.textured == config.textured)
+        if not assets:
+            kind = "textured" if config.textured else "textureless"
+            raise ConfigError(f"{config.objects} holds no {kind} objects")
+    return assets
+
+
+@functools.lru_cache(maxsize=4)
+def _load_folder(folder: str) -> tuple[ObjectAsset, ...]:
+    from scenes.importer import load_objects
+
+    return tuple(load_objects(folder))
+
+
+def scene_config(config: EvalConfig) -> SceneConfig:
+    """The SceneConfig an episode of `config` builds."""
+    w, h = config.image_size
+    return SceneConfig(
+        n_objects=config.clutter,
+        objects=object_source(config),
+        camera=CameraConfig(width=w, height=h),
+        lights=LIGHTING[config.lighting],
+        target_visible=config.visible,
+        wrist_camera=config.closed_loop,
+    )
+
+
+def _build_scene(config: EvalConfig, seed: int) -> Scene:
+    cfg = scene_config(config)
+    for attempt in range(_SCENE_ATTEMPTS):
+        try:
+            return build_scene(cfg, phase_rng(seed, _SCENE, attempt))
+        except PlacementError:
+            if attempt == _SCENE_ATTEMPTS - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
+# ---------------------------------------------------------------------------------------------
+# Registration, estimation, scoring
+
+
+@functools.lru_cache(maxsize=16)
+def _estimator(name: str) -> Estimator:
+    """One estimator per name per process (a network loads its checkpoint once)."""
+    return make_estimator(name)
+
+
+def _feature_names(config: EvalConfig) -> tuple[str, ...]:
+    names = []
+    for name in config.estimators:
+        base = name[: -len("+icp")] if name.endswith("+icp") else name
+        if base != "oracle" and base not in names:
+            names.append(base)
+    return tuple(names)
+
+
+def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):
+    """The asset's ObjectRecord from n_refs rendered references (box noise applied)."""
+    from perception.references import register, render_references
+    from perception.registration import box_from_depth, box_from_silhouettes, build_record
+
+    rng = phase_rng(seed, _REGISTER, target_index)
+    features = _feature_names(config)
+    if config.box_noise == 0.0:
+        return register(
+            asset,
+            config.n_refs,
+            rng,
+            box_source=config.box_source,
+            render_size=config.ref_size,
+            features=features,
+        )
+    views = render_references(asset, config.n_refs, rng, size=config.ref_size)
+    if config.box_source == "depth":
+        box = box_from_depth(views)
+    elif config.box_source == "rgb":
+        box = box_from_silhouettes(views)
+    else:
+        box = Box3D(asset.box_min, asset.box_max)
+    noisy = noisy_box(box, config.box_noise, phase_rng(seed, _BOX_NOISE, target_index))
+    return build_record(
+        views,
+        rng,
+        name=asset.name,
+        symmetric=asset.symmetric,
+        box_source="true",
+        true_box=(noisy.min, noisy.max),
+        features=features,
+        meta={"source": asset.source, "box_noise": config.box_noise, "box_from": config.box_source},
+    )
+
+
+def noisy_box(box: Box3D, sigma: float, rng: np.random.Generator) -> Box3D:
+    """`box` with each of its 6 bounds moved by N(0, sigma * extent on that axis) (metres);
+    the result keeps at least 10 % of each extent."""
+    ext = box.extents
+    lo = box.min + rng.normal(0.0, sigma, 3) * ext
+    hi = box.max + rng.normal(0.0, sigma, 3) * ext
+    mid = 0.5 * (lo + hi)
+    half = np.maximum(0.5 * (hi - lo), 0.05 * ext)
+    return Box3D(mid - half, mid + half)
+
+
+def _estimate(
+    estimator: Estimator,
+    rgb: np.ndarray,
+    depth: np.ndarray | None,
+    K: np.ndarray,
+    detection,
+    record: ObjectRecord,
+    T_gt: np.ndarray,
+) -> tuple[np.ndarray | None, float, str | None]:
+    """(T_cam_obj or None, confidence, failure reason or None) of one query."""
+    if detection is None:
+        return None, 0.0, "target not visible (empty detection)"
+    if hasattr(estimator, "set_ground_truth"):
+        estimator.set_ground_truth(T_gt)
+    try:
+        if estimator.needs_depth:
+            est = estimator.estimate(rgb, K, detection, record, depth=depth)
+        else:
+            est = estimator.estimate(rgb, K, detection, record)
+    except PerceptionError as exc:
+        return None, 0.0, f"{type(exc).__name__}: {exc}"
+    if not est.ok:
+        return None, 0.0, est.failure
+    return np.asarray(est.T_cam_obj, dtype=np.float64), float(est.confidence), None
+
+
+def _diameter(asset: ObjectAsset) -> float:
+    return _diameter_of(asset.name, asset.model_points.tobytes())
+
+
+@functools.lru_cache(maxsize=256)
+def _diameter_of(name: str, points: bytes) -> float:
+    return diameter(np.frombuffer(points, dtype=np.float64).reshape(-1, 3))
+
+
+def _finite(x: float) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _score(
+    pts: np.ndarray | None,
+    diam: float | None,
+    symmetric: bool,
+    K: np.ndarray | None,
+    T_gt: np.ndarray | None,
+    T_est: np.ndarray | None,
+) -> dict:
+    """Errors (null when infinite) and thresholded flags of one estimate."""
+    if pts is None or T_gt is None:
+        e_add = e_adds = e_proj = e_rot = e_trans = np.inf
+    else:
+        e_add = float(add(pts, T_gt, T_est))
+        e_adds = float(adds(pts, T_gt, T_est))
+        e_proj = float(proj2d(pts, K, T_gt, T_est))
+        e_rot = float(rotation_error_deg(T_gt, T_est))
+        e_trans = float(translation_error_cm(T_gt[:3, 3], None if T_est is None else T_est[:3, 3]))
+    thr = np.inf if diam is None else 0.1 * diam
+    e_adds_or_add = e_adds if symmetric else e_add
+    return {
+        "add_m": _finite(e_add),
+        "adds_m": _finite(e_adds),
+        "proj2d_px": _finite(e_proj),
+        "rot_err_deg": _finite(e_rot),
+        "trans_err_cm": _finite(e_trans),
+        "diameter_m": diam,
+        "symmetric": bool(symmetric),
+        "add_01d": bool(e_add < thr),
+        "adds_01d": bool(e_adds < thr),
+        "adds_or_add_01d": bool(e_adds_or_add < thr),
+        "proj2d_5px": bool(e_proj < 5.0),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Grasping
+
+
+def _grasp(
+    config: EvalConfig,
+    sim: Simulation,
+    renderer: SceneRenderer,
+    target: str,
+    T_world_cam: np.ndarray,
+    T_cam_obj_est: np.ndarray | None,
+    record: ObjectRecord,
+    estimator: Estimator,
+    stream: tuple[int, int, int],
+    record_frames: bool,
+):
+    """Grasp `target` from the estimate, starting from the scene's settled state."""
+    from tasks.evaluation.grasping import GraspOutcome, attempt_grasp
+
+    if T_cam_obj_est is None:
+        return GraspOutcome(False, "no pose estimate")
+    seed, ti, ei = stream
+    sim.reset()
+    rng = phase_rng(seed, _GRASP, ti, ei)
+    reestimate = None
+    if config.closed_loop:
+        reestimate = _reestimator(sim, renderer, target, estimator, record, config, rng)
+    return attempt_grasp(
+        sim,
+        target,
+        T_world_cam @ T_cam_obj_est,
+        record,
+        rng,
+        reestimate=reestimate,
+        perturb_m=config.perturb,
+        renderer=renderer,
+        record_frames=record_frames,
+    )
+
+
+def _reestimator(
+    sim: Simulation,
+    renderer: SceneRenderer,
+    target: str,
+    estimator: Estimator,
+    record: ObjectRecord,
+    config: EvalConfig,
+    rng: np.random.Generator,
+) -> Callable[[], np.ndarray | None]:
+    """Closed loop: a new T_world_obj estimate [4, 4] from the scene camera's current view
+    (None when the target is hidden, e.g. by the arm, or the estimator fails)."""
+    camera = sim.scene.camera
+
+    def reestimate() -> np.ndarray | None:
+        rgb = renderer.rgb(camera)
+        seg = renderer.segmentation(camera)
+        depth = renderer.depth(camera) if estimator.needs_depth else None
+        K = renderer.K(camera)
+        det = detection_from_mask(
+            seg == sim.object_id(target), rng, box_jitter=config.detection_noise
+        )
+        T_gt = sim.T_cam_obj(camera, target)
+        T, _, failure = _estimate(estimator, rgb, depth, K, det, record, T_gt)
+        if T is None or failure is not None:
+            return None
+        return sim.T_world_cam(camera) @ T
+
+    return reestimate

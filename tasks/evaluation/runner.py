@@ -1,0 +1,228 @@
+"""Running an evaluation: checks, the output folder, resuming, dispatch, retries, outputs.
+
+`run_eval(config)` writes into `config.out`:
+- `config.json`: the configuration (a resumed run must match its result fields);
+- `episodes.jsonl`: one line per (episode, target, estimator), appended as each episode ends;
+- `errors.jsonl`: every episode attempt that raised or whose worker died (each is retried
+  once; an episode that fails twice is recorded in `episodes.jsonl` with its error);
+- `overlays/*.png`, `grasp.gif` (one grasp), `summary.json`, `report.md` and `plots/`.
+Running the same command again skips the finished episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+
+from tasks.evaluation.backends import make_backend
+from tasks.evaluation.config import EvalConfig, check_estimators
+from tasks.evaluation.episode import EpisodeResult, error_records, object_source
+from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog, read_records
+from tasks.evaluation.summary import summarize, write_summary
+from tasks.exceptions import ConfigError
+
+__all__ = [
+    "RunResult",
+    "run_eval",
+    "check_run",
+    "load_run",
+    "CONFIG_FILE",
+    "SUMMARY_FILE",
+    "ERRORS_FILE",
+    "OVERLAY_DIR",
+    "VIDEO_FILE",
+]
+
+CONFIG_FILE = "config.json"
+SUMMARY_FILE = "summary.json"
+ERRORS_FILE = "errors.jsonl"
+OVERLAY_DIR = "overlays"
+VIDEO_FILE = "grasp.gif"
+_ATTEMPTS = 2  # an episode that fails is retried once
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What `run_eval` did: output folder, summary, episodes run now, already done before,
+    episodes recorded with an error, bytes of an incomplete tail dropped on resume."""
+
+    out: Path
+    summary: dict
+    ran: int
+    skipped: int
+    errors: int
+    dropped_bytes: int
+    seconds: float
+
+
+def check_run(config: EvalConfig) -> None:
+    """Everything that can be checked before the first episode (raises the project's errors):
+    estimator names, the object folder, grasping and Ray availability."""
+    check_estimators(config.estimators)
+    if config.objects != "procedural":
+        path = Path(config.objects)
+        if not path.is_dir():
+            raise ConfigError(
+                f"--objects {config.objects}: no such folder; give 'procedural' or a folder of "
+                "objects (subfolders with a model.xml, or mesh files)"
+            )
+    object_source(config)  # loads the folder once: bad objects fail here, not per episode
+    if config.grasp:
+        from tasks.evaluation.grasping import require_grasping
+
+        require_grasping()
+    if config.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ModuleNotFoundError as exc:
+            raise ConfigError(
+                "--backend ray needs Ray: pip install 'boxgrasp[ray]' (or use --backend local)"
+            ) from exc
+
+
+def _prepare_out(config: EvalConfig) -> Path:
+    out = config.out_dir
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a folder; choose another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(
+            f"cannot create the output folder {out} ({exc}); choose another --out"
+        ) from exc
+    if not os.access(out, os.R_OK | os.W_OK | os.X_OK):
+        raise ConfigError(
+            f"the output folder {out} is not readable and writable; choose another --out"
+        )
+    probe = out / ".write-test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"cannot write into {out} ({exc}); choose another --out") from exc
+    cfg_path = out / CONFIG_FILE
+    mine = config.result_fields()
+    if cfg_path.exists():
+        try:
+            theirs = json.loads(cfg_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{cfg_path} is unreadable ({exc}); choose another --out") from exc
+        # Compare the result fields, and any field this version does not know.
+        theirs = {k: v for k, v in theirs.items() if k in mine or k not in config.to_dict()}
+        diff = sorted(k for k in set(mine) | set(theirs) if theirs.get(k) != mine.get(k))
+        if diff:
+            what = "; ".join(f"{k}: {theirs.get(k)!r} there, {mine.get(k)!r} now" for k in diff)
+            raise ConfigError(
+                f"{out} holds a run with another configuration ({what}); rerun it with the same "
+                "settings to resume, or choose another --out"
+            )
+    elif (out / EPISODES_FILE).exists():
+        raise ConfigError(f"{out} has {EPISODES_FILE} but no {CONFIG_FILE}; choose another --out")
+    tmp = cfg_path.with_name(CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    os.replace(tmp, cfg_path)
+    return out
+
+
+def run_eval(config: EvalConfig, *, progress: bool = True, report: bool = True) -> RunResult:
+    """Run (or resume) the evaluation `config` describes; see the module docstring."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    check_run(config)
+    out = _prepare_out(config)
+    n_errors = 0
+    with EpisodeLog(out / EPISODES_FILE) as log:
+        todo = [i for i in range(config.episodes) if i not in log.done]
+        skipped = config.episodes - len(todo)
+        bar = tqdm(
+            total=config.episodes,
+            initial=skipped,
+            unit="episode",
+            desc="eval",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+
+        def on_step(msg: str) -> None:
+            bar.set_postfix_str(msg, refresh=True)
+
+        attempts = dict.fromkeys(todo, 1)
+        with make_backend(config, on_step) as backend:
+            for i in todo:
+                backend.submit(i)
+            while backend.pending:
+                index, (status, value) = backend.next_done()
+                if status == "error":
+                    _log_error(out, index, attempts[index], value)
+                    if attempts[index] < _ATTEMPTS:
+                        attempts[index] += 1
+                        backend.submit(index)
+                        continue
+                    log.append(error_records(config, index, value))
+                    n_errors += 1
+                else:
+                    _save_episode(out, config, value, log)
+                bar.update(1)
+        bar.close()
+        dropped = log.dropped_bytes
+    summary = write_outputs(out, config, report=report)
+    return RunResult(
+        out=out,
+        summary=summary,
+        ran=len(todo),
+        skipped=skipped,
+        errors=n_errors,
+        dropped_bytes=dropped,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _save_episode(out: Path, config: EvalConfig, result: EpisodeResult, log: EpisodeLog) -> None:
+    if result.overlays:
+        (out / OVERLAY_DIR).mkdir(exist_ok=True)
+        for name, img in result.overlays.items():
+            cv2.imwrite(str(out / OVERLAY_DIR / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if result.video and not (out / VIDEO_FILE).exists():
+        from tasks.evaluation.video import write_gif
+
+        write_gif(result.video, out / VIDEO_FILE)
+    log.append(result.records)  # last: an episode is done only once all of it is on disk
+
+
+def _log_error(out: Path, index: int, attempt: int, error: str) -> None:
+    line = {"episode": index, "attempt": attempt, "error": error, "time": time.time()}
+    with open(out / ERRORS_FILE, "a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+def load_run(out: str | os.PathLike) -> tuple[EvalConfig, list[dict]]:
+    """The configuration and the records (episodes below config.episodes) of a run folder."""
+    out = Path(out)
+    cfg_path = out / CONFIG_FILE
+    if not cfg_path.is_file():
+        raise ConfigError(f"{out} holds no {CONFIG_FILE}: not an eval output folder")
+    try:
+        config = EvalConfig.from_dict(json.loads(cfg_path.read_text()))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{cfg_path} is unreadable ({exc})") from exc
+    records = [r for r in read_records(out / EPISODES_FILE) if r["episode"] < config.episodes]
+    records.sort(key=lambda r: (r["episode"], config.estimators.index(r["estimator"])))
+    return config, records
+
+
+def write_outputs(out: Path, config: EvalConfig, *, report: bool = True) -> dict:
+    """summary.json (and report.md with its plots) from the run folder's records."""
+    _, records = load_run(out)
+    summary = summarize(records, config.to_dict(), config.estimators)
+    write_summary(summary, out / SUMMARY_FILE)
+    if report:
+        from tasks.evaluation.report import write_report
+
+        write_report(out)
+    return summary

@@ -1,0 +1,127 @@
+"""`summary.json` from the records of `episodes.jsonl`: a pure function of the records.
+
+Schema: `{"config": {...}, "estimators": {NAME: {"metrics": M, "by_visibility": {BIN: M},
+"timing": {...}}}}`. M has the keys of `METRIC_KEYS` (fractions in [0, 1], errors in degrees
+and centimetres, `n_queries` a count); a value that cannot be computed (no queries, no grasp,
+or an infinite median) is null. A failed estimate counts as a miss with infinite error, never
+skipped; so does a crashed episode (it is in `metrics`, but not in any visibility bin, since
+its target's visibility is unknown).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from perception.metrics import add_01d, add_or_adds, auc, proj2d_5px
+from tasks.evaluation.config import VISIBILITY_BINS
+
+__all__ = [
+    "METRIC_KEYS",
+    "TIMING_KEYS",
+    "summarize",
+    "metrics",
+    "write_summary",
+    "visibility_bin",
+    "errors",
+]
+
+METRIC_KEYS = (
+    "ADD-0.1d",
+    "ADD-S-0.1d",
+    "ADD(S)-0.1d",
+    "Proj2D@5px",
+    "ADD-AUC",
+    "ADD-S-AUC",
+    "rot_err_deg_median",
+    "trans_err_cm_median",
+    "grasp_success",
+    "n_queries",
+)
+TIMING_KEYS = ("estimate_ms_median", "estimate_ms_p90", "register_s_median")
+
+
+def errors(rows: Sequence[dict], key: str) -> np.ndarray:
+    """Column `key` [N] of `rows` as floats, null (a failure) read as inf."""
+    return np.array([np.inf if r[key] is None else float(r[key]) for r in rows], np.float64)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def metrics(rows: Sequence[dict]) -> dict:
+    """The `METRIC_KEYS` of a set of records (see the module docstring)."""
+    out: dict = dict.fromkeys(METRIC_KEYS)
+    out["n_queries"] = len(rows)
+    if not rows:
+        return out
+    e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
+    diam = np.array([r["diameter_m"] or 0.0 for r in rows], np.float64)
+    symmetric = np.array([bool(r["symmetric"]) for r in rows])
+    out["ADD-0.1d"] = add_01d(e_add, diam)
+    out["ADD-S-0.1d"] = add_01d(e_adds, diam)
+    out["ADD(S)-0.1d"] = add_01d(add_or_adds(e_add, e_adds, symmetric), diam)
+    out["Proj2D@5px"] = proj2d_5px(errors(rows, "proj2d_px"))
+    out["ADD-AUC"] = auc(e_add, 0.1)
+    out["ADD-S-AUC"] = auc(e_adds, 0.1)
+    out["rot_err_deg_median"] = _finite_or_none(np.median(errors(rows, "rot_err_deg")))
+    out["trans_err_cm_median"] = _finite_or_none(np.median(errors(rows, "trans_err_cm")))
+    grasps = [r["grasp_success"] for r in rows if r.get("grasp_success") is not None]
+    out["grasp_success"] = float(np.mean(grasps)) if grasps else None
+    return out
+
+
+def visibility_bin(fraction: float | None) -> str | None:
+    """Name of the DESIGN.md visibility bin of `fraction` ([lo, hi), the last closed)."""
+    if fraction is None:
+        return None
+    for name, lo, hi in VISIBILITY_BINS:
+        if lo <= fraction < hi or (hi == VISIBILITY_BINS[-1][2] and fraction == hi):
+            return name
+    return None
+
+
+def _timing(rows: Sequence[dict]) -> dict:
+    est = [r["timings"]["estimate_ms"] for r in rows if "estimate_ms" in r.get("timings", {})]
+    reg: dict[tuple, float] = {}
+    for r in rows:
+        if "register_s" in r.get("timings", {}):
+            reg[(r["episode"], r["object"])] = r["timings"]["register_s"]
+    return {
+        "estimate_ms_median": float(np.median(est)) if est else None,
+        "estimate_ms_p90": float(np.percentile(est, 90)) if est else None,
+        "register_s_median": float(np.median(list(reg.values()))) if reg else None,
+    }
+
+
+def summarize(records: Iterable[dict], config: dict, estimators: Sequence[str]) -> dict:
+    """The summary of `records` for `estimators` (in that order); `config` is stored as is."""
+    rows = list(records)
+    out: dict = {"config": config, "estimators": {}}
+    for name in estimators:
+        mine = [r for r in rows if r["estimator"] == name]
+        bins = {b: [] for b, _, _ in VISIBILITY_BINS}
+        for r in mine:
+            b = visibility_bin(r["visible_fraction"])
+            if b is not None:
+                bins[b].append(r)
+        out["estimators"][name] = {
+            "metrics": metrics(mine),
+            "by_visibility": {b: metrics(rs) for b, rs in bins.items()},
+            "timing": _timing(mine),
+        }
+    return out
+
+
+def write_summary(summary: dict, path: str | os.PathLike) -> Path:
+    """Write `summary` as JSON to `path` atomically (a temporary file renamed into place)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path
