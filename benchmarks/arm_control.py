@@ -97,11 +97,12 @@ def pick(arm: ArmController, data: mujoco.MjData, body: str, T: np.ndarray) -> d
     results.append(held)
     wall = time.perf_counter() - t0
     rise = float(data.body(body).xpos[2] - rest_z)
-    ticks = sum(r.steps for r in results) / arm._n_sub
-    ik_ticks = sum(r.steps for r in results[:-1] if r.ik_wall_s > 0) / arm._n_sub
+    ticks = sum(r.steps for r in results) / arm.steps_per_tick
+    ik_ticks = sum(r.steps for r in results[:-1] if r.ik_wall_s > 0) / arm.steps_per_tick
     return {
         "success": bool(grasped and rise >= 0.10 and body in held.held),
         "statuses": [r.status for r in results],
+        "unexpected": sorted({other for r in results for _, other in r.unexpected}),
         "rise_m": rise,
         "slip_mm": slip_mm if body in held.held else None,
         "wall_s": wall,
@@ -182,7 +183,7 @@ def main() -> None:
         "clutter_10": summary(clutter_runs),
         "free_physics_steps_per_s_arm_plus_10_objects": float(np.mean(rates)) if rates else None,
         "failures": [
-            {k: r[k] for k in ("object", "statuses", "rise_m") if k in r}
+            {k: r[k] for k in ("object", "statuses", "unexpected", "rise_m") if k in r}
             for r in cube_runs + clutter_runs
             if not r["success"]
         ],

@@ -143,6 +143,11 @@ class ArmController:
 
     # ---------------------------------------------------------------- state
 
+    @property
+    def steps_per_tick(self) -> int:
+        """Physics steps (`mj_step`) per control tick."""
+        return self._n_sub
+
     def sync(self) -> None:
         """Take the commanded joint angles from the measured ones (after an external reset)."""
         q = self._ik_q_from_data()
@@ -287,7 +292,7 @@ class ArmController:
         self._scratch.update(np.concatenate([q_goal, self._cfg.q[7:]]))
         T_home = _site_pose(self._scratch.data, self._ids.ik_grasp_site)
         allowed_mask = self._allowed_mask(allowed)
-        deadline = duration + (self.config.settle_s if timeout_s is None else timeout_s - duration)
+        deadline = _deadline(duration + self.config.settle_s, timeout_s)
         ticks, t, unexpected, status = 0, 0.0, (), "timeout"
         while t < deadline - 1e-9:
             s = smoothstep(t / duration)
@@ -352,9 +357,7 @@ class ArmController:
         duration = max(
             1.5 * err.pos_m / cfg.max_linear_speed, 1.5 * err.rot_rad / cfg.max_angular_speed, 0.1
         )
-        deadline = duration + cfg.settle_s if timeout_s is None else float(timeout_s)
-        if not (math.isfinite(deadline) and deadline > 0):
-            raise ControlError(f"timeout_s must be finite and positive, got {timeout_s}")
+        deadline = _deadline(duration + cfg.settle_s, timeout_s)
         tasks = [self._frame_task, self._posture_task]
         ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
         status: MotionStatus = "timeout"
@@ -381,15 +384,17 @@ class ArmController:
     def _gripper(
         self, target: float, allowed: Iterable[str] | None, timeout_s: float
     ) -> MotionResult:
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise ControlError(f"timeout_s must be finite and positive, got {timeout_s}")
+        timeout_s = _deadline(timeout_s, timeout_s)
         self._resync_if_diverged()
         cfg = self.config
         allowed_mask = None if allowed is None else self._allowed_mask(allowed)
         T_goal = self.commanded_grasp_pose()
-        cmd = float(np.clip(min(self._gripper_cmd, self.opening() + 0.002), 0.0, 0.08))
-        if target > cmd:
-            cmd = max(self._gripper_cmd, self.opening() - 0.002)
+        # Ramp from where the fingers are, not from a stale command beyond them.
+        opening = self.opening()
+        if target < opening:
+            cmd = min(self._gripper_cmd, opening + 0.002)
+        else:
+            cmd = max(self._gripper_cmd, opening - 0.002)
         ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
         status: MotionStatus = "timeout"
         step = cfg.gripper_speed * cfg.control_dt
@@ -636,6 +641,19 @@ class _PandaIds:
         G = mujoco.mjtObj.mjOBJ_GEOM
         self.pad_left = lookup(G, "geom", f"{prefix}pad_left")
         self.pad_right = lookup(G, "geom", f"{prefix}pad_right")
+
+
+def _deadline(default_s: float, timeout_s: float | None) -> float:
+    """The motion's time limit (s): `timeout_s` when given, else the default."""
+    if timeout_s is None:
+        return default_s
+    try:
+        limit = float(timeout_s)
+    except (TypeError, ValueError):
+        limit = math.nan
+    if not (math.isfinite(limit) and limit > 0):
+        raise ControlError(f"timeout_s must be a finite number of seconds > 0, got {timeout_s!r}")
+    return limit
 
 
 def _geom_id(model: mujoco.MjModel, name: str) -> int:

@@ -86,11 +86,16 @@ class ControllerConfig:
     each IK step closes at most `collision_gain` of the gap left above that clearance (and
     pushes a hand found inside it back out by that fraction of the violation).
     `stall_s`: how long an arm or fingers must stand still short of the goal to count as stalled.
+    joint_speed_limits: rad/s per arm joint (Franka datasheet). Costs and `ik_damping` weigh
+    the IK's FrameTask (position, orientation), PostureTask (toward the home pose, resolving
+    the 7th degree of freedom) and Levenberg-Marquardt damping. The gripper command moves at
+    `gripper_speed` (m/s of opening); after the fingers stall on an object they squeeze for
+    `gripper_settle_s` before the motion returns.
     """
 
     control_dt: float = 0.01
-    max_linear_speed: float = 0.3
-    max_angular_speed: float = 1.5
+    max_linear_speed: float = 0.5
+    max_angular_speed: float = 2.5
     joint_speed_limits: tuple[float, ...] = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
     pos_tol_m: float = 0.002
     rot_tol_rad: float = math.radians(1.0)
@@ -102,9 +107,9 @@ class ControllerConfig:
     clearance_m: float = 0.002
     collision_gain: float = 0.5
     collision_detection_m: float = 0.05
-    gripper_speed: float = 0.1
-    gripper_settle_s: float = 0.25
-    stall_s: float = 0.25
+    gripper_speed: float = 0.15
+    gripper_settle_s: float = 0.15
+    stall_s: float = 0.15
 
     def __post_init__(self) -> None:
         positive = {

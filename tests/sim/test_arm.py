@@ -185,6 +185,10 @@ def test_nan_inf_and_non_rigid_targets_raise_control_error(model):
         arm.open_gripper(float("nan"))
     with pytest.raises(ControlError):
         arm.open_gripper(0.09)
+    with pytest.raises(ControlError, match="timeout_s"):
+        arm.move_to(pose([0.5, 0.0, 0.2]), timeout_s=float("nan"))
+    with pytest.raises(ControlError, match="timeout_s"):
+        arm.close_gripper(timeout_s=-1.0)
     with pytest.raises(InvalidName, match="valid"):
         arm.move_to(pose([0.5, 0.0, 0.2]), allowed=["no_such_object"])
     with pytest.raises(InvalidName, match="avoid geom"):
