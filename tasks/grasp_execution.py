@@ -1,0 +1,260 @@
+"""Executing a parallel-jaw grasp with the Panda and judging it by DESIGN.md's rule.
+
+`execute_grasp` runs open -> pre-grasp -> approach -> close -> lift -> hold on the real
+physics through `sim.arm.ArmController` and returns a `GraspOutcome`:
+
+- success: the target was lifted at least `success_lift_m` (10 cm) above its resting height
+  and is still held between both fingers (both pads touch it, or part of it lies between the
+  pads) after `hold_s` (1 s) of simulated holding;
+- touched: the other scene objects any arm geom touched during the attempt (a grasp in clutter
+  that shoves neighbours is reported, not hidden);
+- the outcome of every motion, and wall-time per phase kind (IK, physics).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import mujoco
+import numpy as np
+
+from scenes.panda import GRIPPER_MAX_OPENING, panda_geom_ids
+from sim.arm import ArmController
+from sim.motions import MotionResult, check_transform
+from sim.simulation import Simulation
+from tasks.exceptions import ConfigError
+from tasks.grasp_planner import PAD_HALF_LENGTH, PAD_HALF_WIDTH
+
+__all__ = ["ExecutionConfig", "GraspOutcome", "execute_grasp", "held_between_pads"]
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Settings of a grasp attempt (metres, seconds).
+
+    pregrasp_m: start this far back along the approach; overshoot_m: approach this much past
+    the grasp pose (pads slide onto the object instead of stopping just short of it when the
+    pose is a little off; 0 to stop exactly there). lift_m: lift height; success_lift_m: how
+    high the object must end up above its resting height; hold_s: holding time before judging.
+    """
+
+    pregrasp_m: float = 0.10
+    overshoot_m: float = 0.0
+    lift_m: float = 0.15
+    success_lift_m: float = 0.10
+    hold_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        values = {
+            "pregrasp_m": self.pregrasp_m,
+            "lift_m": self.lift_m,
+            "success_lift_m": self.success_lift_m,
+            "hold_s": self.hold_s,
+        }
+        bad = {k: v for k, v in values.items() if not (np.isfinite(v) and v >= 0)}
+        if bad or not (np.isfinite(self.overshoot_m) and self.overshoot_m >= 0):
+            raise ConfigError(f"ExecutionConfig values must be finite and >= 0, got {bad}")
+        if self.lift_m < self.success_lift_m:
+            raise ConfigError(
+                f"lift_m {self.lift_m} must be at least success_lift_m {self.success_lift_m}"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class GraspOutcome:
+    """Result of one grasp attempt.
+
+    success = lifted and held (see module docstring); lift_m: target height gain over its
+    resting height at the end (m); both_pads: both pads touch the target at the end;
+    between_pads: part of the target lies between the pads at the end; touched: other objects
+    the arm touched at any time; failed_phase: the motion that ended the attempt early (None
+    when every phase ran); motions: phase name -> MotionResult, in order; timings_s: wall
+    seconds ("ik", "physics", "total").
+    """
+
+    success: bool
+    lift_m: float
+    both_pads: bool
+    between_pads: bool
+    touched: tuple[str, ...]
+    failed_phase: str | None
+    motions: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    timings_s: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+
+    @property
+    def held(self) -> bool:
+        """Still between both fingers: both pads touch it or it lies between them."""
+        return self.both_pads or self.between_pads
+
+    @property
+    def touched_others(self) -> bool:
+        """True when the arm touched an object other than the target."""
+        return bool(self.touched)
+
+    def summary(self) -> dict:
+        """JSON-able facts of the attempt (for `info` dicts and logs)."""
+        return {
+            "success": self.success,
+            "lift_m": self.lift_m,
+            "both_pads": self.both_pads,
+            "between_pads": self.between_pads,
+            "held": self.held,
+            "touched_others": list(self.touched),
+            "failed_phase": self.failed_phase,
+            "motions": {k: _motion_summary(m) for k, m in self.motions.items()},
+            "timings_s": dict(self.timings_s),
+        }
+
+
+def _motion_summary(m: MotionResult) -> dict:
+    return {
+        "status": m.status,
+        "sim_time": m.sim_time,
+        "final_pos_err_m": m.final_pos_err_m,
+        "final_rot_err_rad": m.final_rot_err_rad,
+        "unexpected": [list(p) for p in m.unexpected],
+        "held": list(m.held),
+        "gripper_opening_m": m.gripper_opening_m,
+    }
+
+
+class _ContactLog:
+    """Per-tick record of the scene objects an arm geom touches (an `on_tick` callback)."""
+
+    def __init__(self, sim: Simulation, exclude: str) -> None:
+        model = sim.model
+        self._arm = np.zeros(model.ngeom, dtype=bool)
+        self._arm[panda_geom_ids(model)] = True
+        self._object = np.full(model.ngeom, -1, dtype=np.int64)
+        for i, name in enumerate(sim.objects):
+            if name != exclude:
+                self._object[model.geom_bodyid == sim.body_id(name)] = i
+        self._names = sim.objects
+        self.touched: set[str] = set()
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        n = data.ncon
+        if n == 0:
+            return
+        g = data.contact.geom[:n]
+        a, b = g[:, 0], g[:, 1]
+        hit = np.concatenate([self._object[b][self._arm[a]], self._object[a][self._arm[b]]])
+        for i in np.unique(hit[hit >= 0]):
+            self.touched.add(self._names[int(i)])
+
+
+def execute_grasp(
+    sim: Simulation,
+    arm: ArmController,
+    T_world_grasp: np.ndarray,
+    opening_m: float,
+    target: str,
+    config: ExecutionConfig | None = None,
+) -> GraspOutcome:
+    """Attempt to grasp `target` at T_world_grasp [4, 4] (grasp-site pose, z approach, x
+    closing) with the gripper opened to `opening_m` (0..0.08 m) on approach.
+
+    Starts from the current state (call `sim.reset()` and `arm.sync()` before for a fresh
+    attempt). An unreachable pose or an unexpected contact ends the attempt at that phase.
+    """
+    config = ExecutionConfig() if config is None else config
+    T = check_transform(T_world_grasp, "grasp pose T_world_grasp")
+    if not (np.isfinite(opening_m) and 0.0 <= opening_m <= GRIPPER_MAX_OPENING):
+        raise ConfigError(
+            f"gripper opening must be in [0, {GRIPPER_MAX_OPENING}] m, got {opening_m}"
+        )
+    sim.object_id(target)  # name check
+    t0 = time.perf_counter()
+    rest_z = float(sim.T_world_obj(target)[2, 3])
+    approach = T[:3, 2]
+    T_pre = T.copy()
+    T_pre[:3, 3] -= config.pregrasp_m * approach
+    log = _ContactLog(sim, exclude=target)
+    previous_tick = arm.on_tick
+    arm.on_tick = log if previous_tick is None else _chain(previous_tick, log)
+    motions: dict[str, MotionResult] = {}
+    failed: str | None = None
+    try:
+        phases = (
+            ("open", lambda: arm.open_gripper(opening_m)),
+            ("pregrasp", lambda: arm.move_to(T_pre)),
+            (
+                "approach",
+                lambda: arm.approach(
+                    approach, config.pregrasp_m + config.overshoot_m, allowed=(target,)
+                ),
+            ),
+            ("close", lambda: arm.close_gripper()),
+            ("lift", lambda: arm.lift(config.lift_m, allowed=(target,))),
+            ("hold", lambda: arm.hold(config.hold_s)),
+        )
+        for name, run in phases:
+            result = run()
+            motions[name] = result
+            if not _phase_ok(name, result):
+                failed = name
+                break
+    finally:
+        arm.on_tick = previous_tick
+    lift = float(sim.T_world_obj(target)[2, 3]) - rest_z
+    both = target in arm.held_bodies()
+    between = held_between_pads(sim, target)
+    success = failed is None and lift >= config.success_lift_m and (both or between)
+    timings = {
+        "ik": sum(m.ik_wall_s for m in motions.values()),
+        "physics": sum(m.physics_wall_s for m in motions.values()),
+        "total": time.perf_counter() - t0,
+    }
+    return GraspOutcome(
+        success=bool(success),
+        lift_m=lift,
+        both_pads=bool(both),
+        between_pads=bool(between),
+        touched=tuple(sorted(log.touched)),
+        failed_phase=failed,
+        motions=MappingProxyType(motions),
+        timings_s=MappingProxyType(timings),
+    )
+
+
+def _phase_ok(name: str, result: MotionResult) -> bool:
+    """Whether the attempt goes on after this motion."""
+    if result.status == "unexpected_contact":
+        return False
+    if name == "pregrasp":
+        return result.arrived
+    if name == "approach":
+        return result.status in ("arrived", "stalled")  # stalled: pushed against the target
+    if name == "close":
+        return result.status == "stalled"  # closed fully on nothing: missed
+    return True
+
+
+def _chain(first, second):
+    def both(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        first(model, data)
+        second(model, data)
+
+    return both
+
+
+def held_between_pads(sim: Simulation, target: str, prefix: str = "panda/") -> bool:
+    """Whether any of the target's mesh points lies in the space between the two pads now."""
+    data = sim.data
+    left = sim.geom_id(f"{prefix}pad_left")
+    right = sim.geom_id(f"{prefix}pad_right")
+    site = sim.site_id(f"{prefix}grasp")
+    R, p = data.site_xmat[site].reshape(3, 3), data.site_xpos[site]
+    # Pad centres sit half a pad thickness (3 mm) outside their inner faces.
+    half_gap = 0.5 * float(np.linalg.norm(data.geom_xpos[left] - data.geom_xpos[right])) - 0.003
+    T = sim.T_world_obj(target)
+    pts = sim.asset(target).model_points @ T[:3, :3].T + T[:3, 3]
+    local = (pts - p) @ R
+    inside = (
+        (np.abs(local[:, 0]) <= half_gap)
+        & (np.abs(local[:, 1]) <= PAD_HALF_WIDTH)
+        & (np.abs(local[:, 2]) <= PAD_HALF_LENGTH)
+    )
+    return bool(inside.any())
