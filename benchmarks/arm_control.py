@@ -21,7 +21,13 @@ import trimesh
 
 from scenes.asset import ObjectAsset, VisualMesh, add_object
 from scenes.builder import SceneConfig, build_scene
-from scenes.panda import GRIPPER_MAX_OPENING, add_panda, configure_physics, set_panda_state
+from scenes.panda import (
+    GRIPPER_MAX_OPENING,
+    HOME_QPOS,
+    add_panda,
+    configure_physics,
+    set_panda_state,
+)
 from sim.arm import ArmController
 
 RESULTS = Path(__file__).parent / "results" / "arm_control.json"
@@ -142,6 +148,22 @@ def main() -> None:
         T = top_down_grasp(data, "cube", [-0.025] * 3, [0.025] * 3)
         cube_runs.append(pick(arm, data, "cube", T))
 
+    # Reachability checks as a grasp planner makes them: top-down targets over the workspace.
+    model, data = _cube_scene(rng)
+    arm = ArmController(model, data)
+    ik_ms, ik_ok = [], []
+    for _ in range(50):
+        yaw = rng.uniform(-math.pi, math.pi)
+        xyz = (rng.uniform(0.35, 0.7), rng.uniform(-0.25, 0.25), rng.uniform(0.02, 0.2))
+        T = np.eye(4)
+        T[:3, :3] = np.array(
+            [[math.cos(yaw), math.sin(yaw), 0], [math.sin(yaw), -math.cos(yaw), 0], [0, 0, -1]]
+        )
+        T[:3, 3] = xyz
+        t0 = time.perf_counter()
+        ik_ok.append(arm.solve_ik(T, q_init=HOME_QPOS).ok)
+        ik_ms.append(1000 * (time.perf_counter() - t0))
+
     clutter_runs, rates = [], []
     for seed in range(args.scenes):
         scene = build_scene(SceneConfig(n_objects=10), np.random.default_rng(seed))
@@ -182,6 +204,8 @@ def main() -> None:
         "cube_5cm": summary(cube_runs),
         "clutter_10": summary(clutter_runs),
         "free_physics_steps_per_s_arm_plus_10_objects": float(np.mean(rates)) if rates else None,
+        "solve_ik_ms_median": float(np.median(ik_ms)),
+        "solve_ik_ok_rate": float(np.mean(ik_ok)),
         "failures": [
             {k: r[k] for k in ("object", "statuses", "unexpected", "rise_m") if k in r}
             for r in cube_runs + clutter_runs
@@ -196,6 +220,10 @@ def main() -> None:
         print(f"{k:<24}" + "".join(f"{v:>14.3f}" if v is not None else f"{'-':>14}" for v in row))
     rate = report["free_physics_steps_per_s_arm_plus_10_objects"]
     print(f"free physics steps/s, arm + 10 objects: {rate:.0f}" if rate else "")
+    print(
+        f"solve_ik (top-down targets over the workspace): {report['solve_ik_ms_median']:.1f} ms "
+        f"median, {100 * report['solve_ik_ok_rate']:.0f} % solved"
+    )
     for f in report["failures"]:
         print("failed:", f)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

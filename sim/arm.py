@@ -58,7 +58,7 @@ _HAND_PARTS = (
     "pad_left",
     "pad_right",
 )
-_TRACKING_STALL_RAD = 0.02  # commanded minus measured joint angle that counts as blocked
+_TRACKING_STALL_RAD = 0.005  # commanded minus measured joint angle that counts as blocked
 _STILL_RAD_S = 0.02  # joint speed norm under which the arm counts as standing still
 _STILL_M_S = 0.004  # opening speed under which the fingers count as standing still
 
@@ -244,10 +244,10 @@ class ArmController:
 
         allowed: geom or body names the arm may touch (bodies held between the pads, and
         geoms it touches when the motion starts, are always allowed). Ends on arrival, timeout
-        or an unexpected contact. The two-finger
-        gripper is symmetric under a half turn about the approach (z) axis: with `allow_flip`
-        the goal is whichever of T_world_grasp and its half-turned twin is closer to the
-        current hand orientation (the result's errors refer to that one).
+        or an unexpected contact. The two-finger gripper is symmetric under a half turn about
+        the approach (z) axis: with `allow_flip` the goal is whichever of T_world_grasp and its
+        half-turned twin is closer to the current hand orientation (the result's errors refer
+        to that one).
         """
         T_goal = check_transform(T_world_grasp, "move_to target T_world_grasp")
         if allow_flip:
@@ -277,13 +277,17 @@ class ArmController:
     def lift(
         self, height: float, allowed: Iterable[str] = (), timeout_s: float | None = None
     ) -> MotionResult:
-        """Raise the grasp site `height` metres straight up (world +z)."""
-        if not math.isfinite(height):
-            raise ControlError(f"lift height must be finite, got {height}")
+        """Raise the grasp site `height` metres (>= 0) straight up (world +z)."""
+        if not (math.isfinite(height) and height >= 0):
+            raise ControlError(f"lift height must be finite and >= 0 m, got {height}")
         return self.approach(np.array([0.0, 0.0, 1.0]), height, allowed, timeout_s)
 
     def go_home(self, allowed: Iterable[str] = (), timeout_s: float | None = None) -> MotionResult:
-        """Move the arm to `HOME_QPOS` in joint space (the gripper keeps its command)."""
+        """Move the arm to `HOME_QPOS` by joint interpolation (the gripper keeps its command).
+
+        No IK and so no table clearance on the way: lift out of clutter first. Contacts are
+        still checked as in `move_to`; the errors refer to the home pose of the grasp site.
+        """
         self._resync_if_diverged()
         q_start = self._cfg.q[:7].copy()
         q_goal = np.asarray(HOME_QPOS)

@@ -163,6 +163,18 @@ def test_hitting_an_object_that_is_not_allowed_is_reported(model):
     assert arm.go_home().arrived
 
 
+def test_pressing_on_an_allowed_object_stalls_the_arm(model):
+    data, arm = fresh(model)
+    cube = data.body("cube").xpos.copy()
+    assert arm.move_to(pose(cube + [0.0, 0.0, 0.1])).arrived
+    assert arm.close_gripper().status == "arrived"  # closed on nothing
+    result = arm.approach([0.0, 0.0, -1.0], 0.1, allowed=["cube"])
+    assert result.status == "stalled"
+    assert result.unexpected == ()
+    assert result.final_pos_err_m > 0.01
+    assert any(other == "cube/collision0" for _, other in result.contacts)
+
+
 def test_nan_inf_and_non_rigid_targets_raise_control_error(model):
     data, arm = fresh(model)
     bad = pose([0.5, 0.0, 0.2])
