@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import re
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -473,48 +474,78 @@ def sample_placement(
 ) -> Placement | None:
     """A drop pose for `asset` whose footprint overlaps none of `placed`, or None.
 
-    The centre is drawn uniformly in `region` (x range, y range) unless `centre(rng)` gives
-    it; the footprint must lie on the table and outside the robot's base.
+    Orientation: a random yaw, tipped onto a stable side with probability `config.lying_prob`
+    (never when `upright`). The centre is drawn uniformly in `region` (x range, y range)
+    unless `centre(rng)` gives it; the footprint must lie on the table, clear of the robot.
     """
-    points = np.concatenate([asset.model_points, *map(np.asarray, asset.collision)])
+    poses = _rest_poses(asset)
+    lying = poses[1:]
+    circles = [_circle(q.hull) for q in placed]
     for _ in range(tries):
-        quat = _random_orientation(points, config.lying_prob if not upright else 0.0, rng)
-        R = _quat_to_mat(quat)
-        rotated = points @ R.T
-        hull0 = _hull2d(rotated[:, :2])
+        yaw = rng.uniform(-math.pi, math.pi)
+        tip = poses[0]
+        if not upright and lying and rng.random() < config.lying_prob:
+            tip = lying[int(rng.integers(len(lying)))]
+        c, s = math.cos(yaw), math.sin(yaw)
         xy = (
             centre(rng)
             if centre is not None
             else np.array([rng.uniform(*region[0]), rng.uniform(*region[1])])
         )
-        hull = hull0 + xy
+        hull = tip.hull @ np.array([[c, s], [-s, c]]) + xy
         if not _on_table(hull, config.table_size):
             continue
-        if np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT and config.with_robot:
+        if config.with_robot and np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT:
             continue
-        if any(polygons_overlap(hull, q.hull, _FOOTPRINT_GAP) for q in placed):
+        centre_xy, radius = _circle(hull)
+        if any(
+            np.linalg.norm(centre_xy - cq) < radius + rq + _FOOTPRINT_GAP
+            and polygons_overlap(hull, q.hull, _FOOTPRINT_GAP)
+            for q, (cq, rq) in zip(placed, circles, strict=True)
+        ):
             continue
-        z = config.drop_height - rotated[:, 2].min()
-        return Placement(name=name, asset=asset, pos=np.array([*xy, z]), quat=quat, hull=hull)
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(
+            quat, np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), tip.quat
+        )
+        pos = np.array([*xy, config.drop_height - tip.z_min])
+        return Placement(name=name, asset=asset, pos=pos, quat=quat, hull=hull)
     return None
 
 
-def _random_orientation(
-    points: np.ndarray, lying_prob: float, rng: np.random.Generator
-) -> np.ndarray:
-    """A random yaw, composed with a 90-degree tip onto a stable side with `lying_prob`."""
-    yaw = rng.uniform(-math.pi, math.pi)
-    q_yaw = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-    if rng.random() >= lying_prob:
-        return q_yaw
-    s = math.sqrt(0.5)
-    tips = [np.array(q) for q in ((s, s, 0, 0), (s, -s, 0, 0), (s, 0, s, 0), (s, 0, -s, 0))]
-    stable = [q for q in tips if _is_stable(points @ _quat_to_mat(q).T)]
-    if not stable:
-        return q_yaw
-    q = np.empty(4)
-    mujoco.mju_mulQuat(q, q_yaw, stable[int(rng.integers(len(stable)))])
-    return q
+@dataclass(frozen=True, eq=False)
+class _RestPose:
+    """An orientation an object can rest in (before yaw): quat [4], footprint hull [M, 2]
+    about the body origin, and the height of its lowest point below the origin."""
+
+    quat: np.ndarray
+    hull: np.ndarray
+    z_min: float
+
+
+_REST_POSES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _rest_poses(asset: ObjectAsset) -> list[_RestPose]:
+    """Upright first, then the 90-degree tips onto a side that are stable (cached per asset)."""
+    if asset not in _REST_POSES:
+        points = np.concatenate([asset.model_points, *map(np.asarray, asset.collision)])
+        s = math.sqrt(0.5)
+        tips = [(1.0, 0, 0, 0), (s, s, 0, 0), (s, -s, 0, 0), (s, 0, s, 0), (s, 0, -s, 0)]
+        poses = []
+        for i, q in enumerate(tips):
+            quat = np.array(q, dtype=np.float64)
+            rotated = points @ _quat_to_mat(quat).T
+            if i == 0 or _is_stable(rotated):
+                poses.append(_RestPose(quat, _hull2d(rotated[:, :2]), float(rotated[:, 2].min())))
+        _REST_POSES[asset] = poses
+    return _REST_POSES[asset]
+
+
+def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
+    """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
+    centre = hull.mean(axis=0)
+    return centre, float(np.max(np.linalg.norm(hull - centre, axis=1)))
 
 
 def _is_stable(points: np.ndarray, band: float = 0.002) -> bool:
@@ -579,9 +610,11 @@ def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
 
 @dataclass(eq=False)
 class Layout:
-    """A stage plus placed objects, compiled, with its MjData: what settling works on.
+    """A stage plus objects, compiled, with its MjData: what settling and occluding work on.
 
-    Internal to `scenes` (the builder and `scenes.occlusion`).
+    placements: the scene's objects, in order. parked: bodies compiled into the model but not
+    (yet) part of the scene, resting on the floor out of every camera's view (occluder
+    candidates). Internal to `scenes` (the builder and `scenes.occlusion`).
     """
 
     stage: _Stage
@@ -589,23 +622,38 @@ class Layout:
     model: mujoco.MjModel
     data: mujoco.MjData
     config: SceneConfig
+    parked: list[Placement] = field(default_factory=list)
 
     @classmethod
-    def create(cls, stage: _Stage, placements: list[Placement], config: SceneConfig) -> Layout:
+    def create(
+        cls,
+        stage: _Stage,
+        placements: Sequence[Placement],
+        config: SceneConfig,
+        parked: Sequence[ObjectAsset] = (),
+        parked_names: Sequence[str] = (),
+    ) -> Layout:
+        """Compile `placements` at their poses (and `parked` assets off stage), arm at home."""
         spec = stage.spec.copy()
         for p in placements:
             add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
+        parked_p = [
+            _parking(asset, name, k)
+            for k, (asset, name) in enumerate(zip(parked, parked_names, strict=True))
+        ]
+        for p in parked_p:
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
         model = spec.compile()
         data = mujoco.MjData(model)
-        world = cls(stage, list(placements), model, data, config)
-        world.home_robot()
+        world = cls(stage, list(placements), model, data, config, parked_p)
+        if stage.robot:
+            set_panda_state(model, data)
         mujoco.mj_forward(model, data)
         return world
 
-    def home_robot(self) -> None:
-        """Put the arm at its home pose, gripper open, held there by the servos."""
-        if self.stage.robot:
-            set_panda_state(self.model, self.data)
+    def without_parked(self) -> Layout:
+        """A fresh layout of the scene's objects at their resting poses, nothing parked."""
+        return Layout.create(self.stage, self.resting_placements(), self.config)
 
     def body_id(self, name: str) -> int:
         return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
@@ -615,30 +663,59 @@ class Layout:
         """World position [3] of the scene camera."""
         return self.stage.eye
 
-    def with_object(self, placement: Placement) -> Layout:
-        """A new layout: this one's objects at rest plus `placement`, compiled."""
-        return Layout.create(self.stage, [*self.resting_placements(), placement], self.config)
+    @property
+    def camera(self) -> str:
+        """Name of the scene camera."""
+        return self.stage.camera
 
     def draw_placement(
         self,
         asset: ObjectAsset,
+        name: str,
         rng: np.random.Generator,
         centre: Callable[[np.random.Generator], np.ndarray],
         tries: int = 20,
+        placed: Sequence[Placement] | None = None,
     ) -> Placement | None:
-        """An upright pose for a new object `asset` centred by `centre(rng)`, clear of the rest."""
-        check_fits_table(asset, self.config)
-        name = object_name(len(self.placements), asset)
+        """An upright pose for `asset` centred by `centre(rng)`, clear of `placed` (default:
+        the scene's objects where they are now)."""
         return sample_placement(
             asset,
             name,
-            self.resting_placements(),
+            self.resting_placements() if placed is None else placed,
             self.config,
             rng,
             tries=tries,
             centre=centre,
             upright=True,
         )
+
+    def pose_body(self, p: Placement, on_table: bool) -> None:
+        """Put body `p.name` at rest at p's pose (lowered by the drop height when on_table);
+        kinematics only when on_table (for a quick look), a full mj_forward otherwise."""
+        b = self.body_id(p.name)
+        jnt = self.model.body_jntadr[b]
+        adr, dof = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
+        pos = np.array(p.pos, dtype=np.float64)
+        if on_table:
+            pos[2] -= self.config.drop_height
+        self.data.qpos[adr : adr + 3] = pos
+        self.data.qpos[adr + 3 : adr + 7] = p.quat
+        self.data.qvel[dof : dof + 6] = 0.0
+        if on_table:
+            mujoco.mj_kinematics(self.model, self.data)
+        else:
+            mujoco.mj_forward(self.model, self.data)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, list[Placement]]:
+        """State to come back to with `restore`: (qpos, qvel, placements)."""
+        return self.data.qpos.copy(), self.data.qvel.copy(), list(self.placements)
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray, list[Placement]]) -> None:
+        """Return to a `snapshot` (positions, velocities and the scene's object list)."""
+        self.data.qpos[:], self.data.qvel[:] = snap[0], snap[1]
+        self.placements = list(snap[2])
+        mujoco.mj_forward(self.model, self.data)
 
     def object_speeds(self) -> np.ndarray:
         """Surface speed bound (m/s) of each object: |v| + |w| * radius."""
@@ -677,7 +754,7 @@ class Layout:
         return None
 
     def resting_placements(self) -> list[Placement]:
-        """The placements with their settled poses (hulls updated)."""
+        """The scene's objects at their current poses (hulls updated)."""
         out = []
         for p in self.placements:
             b = self.body_id(p.name)
@@ -688,12 +765,19 @@ class Layout:
         return out
 
     def object_geoms(self, name: str) -> np.ndarray:
-        """Ids of the visual geoms of object `name`."""
+        """Ids of the visual geoms of body `name`."""
         b = self.body_id(name)
-        ids = np.flatnonzero(
+        return np.flatnonzero(
             (self.model.geom_bodyid == b) & (self.model.geom_group == VISUAL_GROUP)
         )
-        return ids
+
+
+def _parking(asset: ObjectAsset, name: str, k: int) -> Placement:
+    """A resting pose on the floor behind the robot, out of the cameras' view, slot k."""
+    rest = _rest_poses(asset)[0]
+    xy = np.array([-1.2 - 0.3 * (k % 5), -1.2 - 0.3 * (k // 5)])
+    pos = np.array([*xy, _FLOOR_Z - rest.z_min])
+    return Placement(name, asset, pos, rest.quat.copy(), rest.hull + xy)
 
 
 def settle(

@@ -32,10 +32,11 @@ __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fra
 ALONE_GROUP = 5
 
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
-_CANDIDATES = 32  # candidate occluder poses tried per occluder (kinematically, then one settled)
-_ASSET_TRIES = 4  # occluder assets tried per occluder slot
+_POOL_PER_OCCLUDER = 3  # occluder assets drawn from the source per allowed occluder
+_ASSETS_PER_TRY = 3  # pool assets (the tallest unused) tried for each occluder
+_CANDIDATES = 30  # candidate poses scored per occluder (kinematically), the best one settled
+_ASSET_TRIES = 4  # settled tries per allowed occluder
 _TARGET_TRIES = 3  # targets tried before giving up
-_DRAWS = 3  # assets drawn per occluder, the tallest kept
 _SCORE_WIDTH = 240  # image width at which candidates are scored (the final check is full size)
 
 
@@ -86,39 +87,63 @@ def reach_visible_fraction(
 ) -> OcclusionResult:
     """Place occluders until a target's visible fraction is in `config.target_visible`.
 
-    world: the builder's settled layout; draw: the scene's object source. The target is drawn
-    among the objects at least as visible as the range's minimum. Each occluder is drawn from
-    the source and tried at `_CANDIDATES` poses on the ground projection of the line of sight
-    (kinematically, one segmentation pass each); the best is dropped, settled, and the
-    fraction measured again. An occluder that hides too much is taken away and another drawn.
+    world: the builder's settled layout; draw: the scene's object source. A pool of occluder
+    assets is drawn from the source and compiled into one model, parked out of view, so the
+    search needs one compile and two renderers. The target is drawn among the objects at least
+    as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
+    tallest unused pool assets are tried at poses on the ground projection of the line of
+    sight (kinematically, scored at low resolution); the best is dropped and settled and the
+    fraction measured at full size. An occluder that hides too much is taken away again.
     Raises PlacementError saying what it reached.
     """
+    from scenes.builder import Layout, Placement, check_fits_table, object_name
+
     lo, hi = config.target_visible
-    with _Probe(world) as probe:
-        fractions = {p.name: probe.fraction(world, p.name) for p in world.placements}
-    eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
-    if not eligible:
-        raise PlacementError(
-            f"no object is at least {lo:.2f} visible before occluders (best "
-            f"{max(fractions.values()):.2f}); lower the minimum visible fraction"
-        )
-    order = rng.permutation(len(eligible))[:_TARGET_TRIES]
-    failures = []
-    for k in order:
-        target = eligible[int(k)]
-        try:
-            occluded, names, v = _occlude(world, target, fractions[target], config, draw, rng)
-        except _Unreached as exc:
-            failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
-            continue
-        return OcclusionResult(
-            world=occluded, target=target, occluders=tuple(names), visible_fraction=v
-        )
-    raise PlacementError(
-        f"could not bring a target's visible fraction into [{lo:.2f}, {hi:.2f}] with at most "
-        f"{config.max_occluders} occluders ({'; '.join(failures)}); widen the range or allow "
-        "more occluders (max_occluders)"
-    )
+    pool = [draw() for _ in range(_POOL_PER_OCCLUDER * config.max_occluders)]
+    for asset in pool:
+        check_fits_table(asset, config)
+    names = [f"occluder{k}" for k in range(len(pool))]
+    stage = world.stage
+    search = Layout.create(stage, world.resting_placements(), config, pool, names)
+    start = search.snapshot()
+    with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH) as fast:
+        fractions = {p.name: full.fraction(search, p.name) for p in search.placements}
+        eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
+        if not eligible:
+            raise PlacementError(
+                f"no object is at least {lo:.2f} visible before occluders (best "
+                f"{max(fractions.values()):.2f}); lower the minimum visible fraction"
+            )
+        failures = []
+        for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
+            target = eligible[int(k)]
+            search.restore(start)
+            try:
+                used, v = _occlude(
+                    search, target, fractions[target], search.parked, full, fast, rng
+                )
+            except _Unreached as exc:
+                failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
+                continue
+            break
+        else:
+            raise PlacementError(
+                f"could not bring a target's visible fraction into [{lo:.2f}, {hi:.2f}] with at "
+                f"most {config.max_occluders} occluders ({'; '.join(failures)}); widen the "
+                "range or allow more occluders (max_occluders)"
+            )
+    # Rebuild without the parked bodies; occluders get the scene's object names.
+    n_base = len(world.placements)
+    final = []
+    for p in search.resting_placements():
+        if p.name in used:
+            p = Placement(
+                object_name(n_base + used.index(p.name), p.asset), p.asset, p.pos, p.quat, p.hull
+            )
+        final.append(p)
+    result = Layout.create(stage, final, config)
+    occluders = tuple(p.name for p in final[n_base:])
+    return OcclusionResult(world=result, target=target, occluders=occluders, visible_fraction=v)
 
 
 class _Unreached(Exception):
@@ -130,35 +155,46 @@ def _occlude(
     world: Layout,
     target: str,
     v: float,
-    config: SceneConfig,
-    draw: Callable[[], ObjectAsset],
+    pool: list[Placement],
+    full: _Probe,
+    fast: _Probe,
     rng: np.random.Generator,
-) -> tuple[Layout, list[str], float]:
-    """Add occluders in front of `target` (visible fraction `v` now) until v is in range."""
+) -> tuple[list[str], float]:
+    """Bring parked pool bodies in front of `target` (visible fraction `v` now) until v is in
+    range; returns the names of the pool bodies used, in order, and the fraction reached."""
+    config = world.config
     lo, hi = config.target_visible
     middle = 0.5 * (lo + hi)
     best = v
-    occluders: list[str] = []
+    used: list[str] = []
+    unused = sorted(pool, key=lambda p: -float(p.asset.extents[2]))  # tallest first
     tries = 0
     while not lo <= v <= hi:
-        if len(occluders) >= config.max_occluders or tries >= config.max_occluders * _ASSET_TRIES:
+        if len(used) >= config.max_occluders or tries >= config.max_occluders * _ASSET_TRIES:
+            raise _Unreached(best, tries)
+        if not unused:
             raise _Unreached(best, tries)
         tries += 1
-        # The tallest of a few draws: from a camera looking down, low objects hide little.
-        asset = max((draw() for _ in range(_DRAWS)), key=lambda a: float(a.extents[2]))
-        target_p = next(p for p in world.resting_placements() if p.name == target)
-        centre = _line_of_sight_sampler(world.eye, target_p, asset)
-        candidates = [world.draw_placement(asset, rng, centre) for _ in range(_CANDIDATES)]
-        candidates = [p for p in candidates if p is not None]
+        before = world.snapshot()
+        resting = world.resting_placements()
+        target_p = next(p for p in resting if p.name == target)
+        candidates = []
+        for parked in unused[:_ASSETS_PER_TRY]:
+            centre = _line_of_sight_sampler(world.eye, target_p, parked.asset)
+            for _ in range(_CANDIDATES // _ASSETS_PER_TRY):
+                p = world.draw_placement(parked.asset, parked.name, rng, centre, placed=resting)
+                if p is not None:
+                    candidates.append(p)
         if not candidates:
+            unused = unused[_ASSETS_PER_TRY:]
             continue
-        trial = world.with_object(candidates[0])
-        with _Probe(trial, max_width=_SCORE_WIDTH) as probe:
-            alone = max(probe.alone_pixels(trial, target), 1)
-            scores = []
-            for p in candidates:
-                _pose(trial, p, on_table=True)
-                scores.append(probe.visible_pixels(trial, target) / alone)
+        alone = max(fast.alone_pixels(world, target), 1)
+        scores = []
+        for p in candidates:
+            world.pose_body(p, on_table=True)
+            world.placements.append(p)
+            scores.append(fast.visible_pixels(world, target, objects_only=True) / alone)
+            world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
         if len(inside):
@@ -167,20 +203,20 @@ def _occlude(
             pick = int(np.argmin(scores))
         else:  # the least hiding of those that hide too much
             pick = int(np.argmax(np.where(scores < lo, scores, -1.0)))
-        _pose(trial, candidates[pick], on_table=False)
-        trial.placements[-1] = candidates[pick]
-        trial.settle(config.settle_time, config.settle_tol)
-        if trial.problem(config.settle_tol) is not None:
-            continue
-        with _Probe(trial) as probe:
-            v_new = probe.fraction(trial, target)
-        if abs(v_new - middle) < abs(best - middle):
+        chosen = candidates[pick]
+        unused = [p for p in unused if p.name != chosen.name]
+        world.pose_body(chosen, on_table=False)
+        world.placements.append(chosen)
+        world.settle(config.settle_time, config.settle_tol)
+        v_new = full.fraction(world, target) if world.problem(config.settle_tol) is None else -1.0
+        if v_new >= 0.0 and abs(v_new - middle) < abs(best - middle):
             best = v_new
-        if v_new < lo:
-            continue  # hides too much: leave it out, draw another
-        world, v = trial, v_new
-        occluders.append(candidates[pick].name)
-    return world, occluders, v
+        if v_new < lo:  # hides too much, or the layout went wrong: take it away again
+            world.restore(before)
+            continue
+        v = v_new
+        used.append(chosen.name)
+    return used, v
 
 
 def _line_of_sight_sampler(
@@ -211,23 +247,6 @@ def _line_of_sight_sampler(
     return centre
 
 
-def _pose(world: Layout, p: Placement, on_table: bool) -> None:
-    """Pose the occluder body as `p` (standing on the table, or at its drop height), at rest."""
-    b = world.body_id(p.name)
-    jnt = world.model.body_jntadr[b]
-    adr, dof = world.model.jnt_qposadr[jnt], world.model.jnt_dofadr[jnt]
-    pos = np.array(p.pos, dtype=np.float64)
-    if on_table:
-        pos[2] -= world.config.drop_height
-    world.data.qpos[adr : adr + 3] = pos
-    world.data.qpos[adr + 3 : adr + 7] = p.quat
-    world.data.qvel[dof : dof + 6] = 0.0
-    if on_table:
-        mujoco.mj_kinematics(world.model, world.data)
-    else:
-        mujoco.mj_forward(world.model, world.data)
-
-
 class _Probe:
     """A segmentation renderer on a world's model at the scene camera's resolution."""
 
@@ -251,8 +270,13 @@ class _Probe:
     def __exit__(self, *exc: object) -> None:
         self.renderer.close()
 
-    def visible_pixels(self, world: Layout, name: str) -> int:
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera)
+    def visible_pixels(self, world: Layout, name: str, objects_only: bool = False) -> int:
+        """Pixels of `name` seen in the scene; objects_only leaves out the table, the floor and
+        the robot (an approximation for scoring candidates: its many triangles cost time)."""
+        only = None
+        if objects_only:
+            only = np.concatenate([world.object_geoms(p.name) for p in world.placements])
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
         return int(np.isin(ids, world.object_geoms(name)).sum())
 
     def alone_pixels(self, world: Layout, name: str) -> int:

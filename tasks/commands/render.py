@@ -18,12 +18,13 @@ import dataclasses
 import json
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from scenes.builder import SceneConfig, build_scene
+from scenes.builder import Scene, SceneConfig, build_scene
 from scenes.mjcf_io import save_scene
 from scenes.presets import get_preset
 from sim.scene_render import SceneRenderer
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"--out {out} exists and is not an empty folder; choose another")
-    scene_files = render_scene(config, args.seed)
+    scene, scene_files = render_scene(config, args.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:
@@ -90,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    print(f"wrote {out}")
+    reached = scene.meta.get("target_visible_fraction")
+    note = f", visible fraction {reached:.3f}" if reached is not None else ""
+    print(f"wrote {out} (target {scene.target}{note})")
     return 0
 
 
@@ -141,8 +144,8 @@ def _load_source(path: Path, scale: float | None) -> tuple:
     return (load_object(path, scale=scale),)
 
 
-def render_scene(config: SceneConfig, seed: int):
-    """Build the scene of (config, seed) and return `write(folder)`, which renders into it.
+def render_scene(config: SceneConfig, seed: int) -> tuple[Scene, Callable[[Path], None]]:
+    """Build the scene of (config, seed); return it and `write(folder)`, which renders into it.
 
     Building comes first so that bad input fails before any file exists.
     """
@@ -182,7 +185,7 @@ def render_scene(config: SceneConfig, seed: int):
         }
         (folder / "gt.json").write_text(_to_json(gt) + "\n")
 
-    return write
+    return scene, write
 
 
 def _to_json(value: object, indent: str = "") -> str:

@@ -96,6 +96,17 @@ def test_same_seed_same_bytes_in_process_and_in_another_process(rendered, tmp_pa
     assert _hashes(child) == _hashes(rendered)
 
 
+def test_render_reaches_the_requested_visible_fraction(tmp_path, capsys):
+    out = tmp_path / "occluded"
+    args = ["render", "--seed", "2", "--objects", "3", "--visible", "0.2", "0.5", "--no-robot"]
+    assert main([*args, *SMALL, "--out", str(out)]) == 0
+    target = capsys.readouterr().out.split("(target ")[1].split(",")[0]
+    gt = json.loads((out / "gt.json").read_text())
+    fractions = {o["name"]: o["visible_fraction"] for o in gt["objects"]}
+    assert 0.2 <= fractions[target] <= 0.5
+    assert len(fractions) > 3  # occluders are objects of the scene too
+
+
 def test_render_refuses_a_non_empty_output_folder(rendered, capsys):
     before = _hashes(rendered)
     assert main(["render", "--seed", "1", "--out", str(rendered)]) == 2
