@@ -66,7 +66,11 @@ def main() -> None:
 
     rows: list[tuple[str, float, str]] = []
     results: dict = {
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "load_average_at_start": os.getloadavg(),
+        },
         "args": vars(args),
     }
 
@@ -87,6 +91,14 @@ def main() -> None:
     results["physics_realtime_factor"] = sps * sim.timestep
     rows.append(("physics, arm + 10 objects", sps, "steps/s"))
     rows.append(("  = real-time factor", sps * sim.timestep, "x"))
+
+    no_arm = dataclasses.replace(ten, with_robot=False)
+    sim = Simulation(build_scene(no_arm, np.random.default_rng(0)))
+    with SceneRenderer(sim) as r:
+        for mode, fn in (("rgb", r.rgb), ("segmentation", r.segmentation)):
+            fps = _fps(lambda fn=fn: fn("scene"), args.frames)
+            results[f"render_fps[{mode}, 640x480, shadows off, no arm]"] = fps
+            rows.append((f"render {mode} 640x480, no arm", fps, f"fps ({1000 / fps:.1f} ms)"))
 
     for shadows in (False, True):
         config = dataclasses.replace(ten, shadows=shadows)
