@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
+
+# MuJoCo picks its GL backend when first imported: headless EGL unless the user chose one.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from perception.exceptions import PerceptionError
 from scenes.exceptions import SceneError

@@ -53,6 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser, *, out_required: bool = True)
         "--closed-loop", action="store_true", help="re-estimate the pose during the approach"
     )
     parser.add_argument(
+        "--closed-loop-camera",
+        choices=("wrist", "scene"),
+        default="wrist",
+        help="camera closed loop re-estimates from (wrist)",
+    )
+    parser.add_argument(
         "--perturb",
         type=float,
         default=0.0,
@@ -119,6 +125,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         detection_noise=args.detection_noise,
         grasp=not args.no_grasp,
         closed_loop=args.closed_loop,
+        closed_loop_camera=args.closed_loop_camera,
         perturb=args.perturb,
         targets=args.targets,
         image_size=tuple(args.image_size),

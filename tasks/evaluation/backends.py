@@ -75,10 +75,10 @@ class SerialBackend(Backend):
 
 
 class _Worker:
-    def __init__(self, ctx: mp.context.SpawnContext) -> None:
+    def __init__(self, ctx: mp.context.SpawnContext, run: Callable | None) -> None:
         self.conn, child = ctx.Pipe()
         self.process = ctx.Process(
-            target=_worker_entry, args=(child,), daemon=True, name="boxgrasp-eval-worker"
+            target=_worker_entry, args=(child, run), daemon=True, name="boxgrasp-eval-worker"
         )
         saved = {k: os.environ.get(k) for k in WORKER_ENV}
         os.environ.update(WORKER_ENV)  # inherited at spawn: set before anything in it renders
@@ -105,19 +105,24 @@ class _Worker:
         self.conn.close()
 
 
-def _worker_entry(conn) -> None:
+def _worker_entry(conn, run: Callable | None) -> None:
     from tasks.evaluation.worker import worker_main
 
-    worker_main(conn)
+    worker_main(conn, run)
 
 
 class PoolBackend(Backend):
-    """K spawned worker processes, one episode each at a time, each with one render thread."""
+    """K spawned worker processes, one episode each at a time, each with one render thread.
 
-    def __init__(self, config: EvalConfig, workers: int):
+    run: the function a worker calls with (config, index) (default
+    `tasks.evaluation.worker.execute`; a module-level function, as spawn pickles it by name).
+    """
+
+    def __init__(self, config: EvalConfig, workers: int, run: Callable | None = None):
         self.config = config
+        self._run = run
         self._ctx = mp.get_context("spawn")
-        self._workers = [_Worker(self._ctx) for _ in range(workers)]
+        self._workers = [_Worker(self._ctx, run) for _ in range(workers)]
         self._queue: collections.deque[int] = collections.deque()
         self._closed = False
 
@@ -170,7 +175,7 @@ class PoolBackend(Backend):
         except OSError:
             pass
         i = self._workers.index(dead)
-        self._workers[i] = _Worker(self._ctx)
+        self._workers[i] = _Worker(self._ctx, self._run)
 
     def close(self) -> None:
         if self._closed:
@@ -196,7 +201,8 @@ class RayBackend(Backend):
         from tasks.evaluation.worker import ray_execute
 
         self._ray = ray
-        if not ray.is_initialized():
+        self._started = not ray.is_initialized()
+        if self._started:
             ray.init(log_to_driver=False)
         env = {**WORKER_ENV, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         self._task = ray.remote(ray_execute).options(
@@ -227,6 +233,8 @@ class RayBackend(Backend):
         for ref in list(self._refs):
             self._ray.cancel(ref, force=True)
         self._refs.clear()
+        if self._started and self._ray.is_initialized():
+            self._ray.shutdown()  # only the instance this backend started
 
 
 def make_backend(config: EvalConfig, on_step: Callable[[str], None] | None = None) -> Backend:

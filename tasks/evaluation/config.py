@@ -27,6 +27,7 @@ __all__ = [
     "LIGHTING",
     "BACKENDS",
     "TARGETS",
+    "CAMERAS",
     "BOX_SOURCES",
     "VISIBILITY_BINS",
     "episode_seed",
@@ -35,6 +36,7 @@ __all__ = [
 ]
 
 BACKENDS = ("local", "ray")
+CAMERAS = ("wrist", "scene")  # cameras closed loop can re-estimate from
 TARGETS = ("target", "all")  # the scene's one target, or every object on the table
 BOX_SOURCES = ("depth", "rgb", "true")
 
@@ -72,7 +74,8 @@ class EvalConfig:
     to (None: no occluders, whatever the clutter hides). clutter: objects on the table.
     detection_noise: standard deviation of each detection box edge, as a fraction of the box
     size (0: the exact box of the segmentation). grasp: grasp each target from each estimate.
-    closed_loop: re-estimate during the approach; perturb: push the object by up to this many
+    closed_loop: re-estimate at the pre-grasp pose, during the approach, from
+    closed_loop_camera ("wrist" or "scene"); perturb: push the object by up to this many
     metres during the approach. targets: "target" (the scene's target) or "all" objects.
     image_size: scene camera (width, height) pixels. ref_size: reference render size (pixels).
     box_source: how registration recovers the box ("depth", "rgb", "true"). box_noise: standard
@@ -92,6 +95,7 @@ class EvalConfig:
     detection_noise: float = 0.0
     grasp: bool = True
     closed_loop: bool = False
+    closed_loop_camera: str = "wrist"
     perturb: float = 0.0
     targets: str = "target"
     image_size: tuple[int, int] = (640, 480)
@@ -137,6 +141,7 @@ class EvalConfig:
         if self.closed_loop and not self.grasp:
             raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
         _choice("targets", self.targets, TARGETS)
+        _choice("closed_loop_camera", self.closed_loop_camera, CAMERAS)
         _choice("box_source", self.box_source, BOX_SOURCES)
         _choice("lighting", self.lighting, tuple(LIGHTING))
         _choice("backend", self.backend, BACKENDS)

@@ -425,7 +425,6 @@ def _grasp(
     if T_cam_obj_est is None:
         return GraspOutcome(False, "no pose estimate")
     seed, ti, ei = stream
-    sim.reset()
     rng = phase_rng(seed, _GRASP, ti, ei)
     reestimate = None
     if config.closed_loop:
@@ -452,9 +451,10 @@ def _reestimator(
     config: EvalConfig,
     rng: np.random.Generator,
 ) -> Callable[[], np.ndarray | None]:
-    """Closed loop: a new T_world_obj estimate [4, 4] from the scene camera's current view
-    (None when the target is hidden, e.g. by the arm, or the estimator fails)."""
-    camera = sim.scene.camera
+    """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
+    `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
+    or the estimator fails)."""
+    camera = "panda/wrist" if config.closed_loop_camera == "wrist" else sim.scene.camera
 
     def reestimate() -> np.ndarray | None:
         rgb = renderer.rgb(camera)

@@ -6,7 +6,9 @@ import them.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -19,6 +21,7 @@ from tasks.exceptions import ConfigError
 
 __all__ = ["GraspOutcome", "attempt_grasp", "grasp_unavailable", "require_grasping"]
 
+VIDEO_WIDTH = 320  # width of recorded grasp frames (pixels)
 # Modules the grasp path needs (the grasp planner and executor of the grasping issue).
 _GRASP_MODULES = ("tasks.grasp_planner", "tasks.grasp_execution")
 
@@ -72,14 +75,157 @@ def attempt_grasp(
     perturb_m: float = 0.0,
     renderer: SceneRenderer | None = None,
     record_frames: bool = False,
+    frame_every: int = 5,
 ) -> GraspOutcome:
     """Plan a grasp of `target` from T_world_obj_est [4, 4] and the registered box of
-    `record`, and execute it on `sim` from its current state.
+    `record` (`tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
+    (`tasks.grasp_execution.execute_grasp`) from the scene's settled state (`sim` is reset).
 
-    reestimate: closed loop; called during the approach, returns a new T_world_obj estimate
-    (or None when it has none). perturb_m: the object is pushed by up to this many metres
-    (direction and size from `rng`) during the approach. renderer: renders `frames` when
+    With `perturb_m` > 0 or `reestimate`, the arm first goes to the pre-grasp pose; there the
+    object is pushed (moved in the table plane by up to perturb_m metres, direction and size
+    from `rng`, then settled), and `reestimate()` (closed loop) gives a new T_world_obj
+    estimate from which the grasp is planned again before the approach; None keeps the old
+    one. renderer: renders a scene-camera frame every `frame_every` control ticks when
     record_frames.
     """
     require_grasping()
-    raise ConfigError("grasp execution is not wired in yet; run with --no-grasp")
+    from sim.arm import ArmController
+    from tasks.grasp_planner import GraspPlanner
+
+    sim.reset()
+    arm = ArmController(sim.model, sim.data)
+    planner = GraspPlanner(sim, arm)
+    frames: list[np.ndarray] = []
+    frame_renderer = None
+    if record_frames:
+        # Its own small renderer: video frames need not be full size, and cost 4x less so.
+        w, h = (renderer.width, renderer.height) if renderer is not None else (640, 480)
+        scale = min(1.0, VIDEO_WIDTH / w)
+        frame_renderer = SceneRenderer(sim, max(16, round(w * scale)), max(16, round(h * scale)))
+        camera = sim.scene.camera
+        ticks = [0]
+
+        def record_frame(model, data) -> None:
+            if ticks[0] % frame_every == 0:
+                frames.append(frame_renderer.rgb(camera))
+            ticks[0] += 1
+
+        arm.on_tick = record_frame
+        frames.append(frame_renderer.rgb(camera))
+    try:
+        outcome = _attempt(
+            sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m
+        )
+        if frame_renderer is not None:
+            frames.append(frame_renderer.rgb(sim.scene.camera))
+    finally:
+        if frame_renderer is not None:
+            frame_renderer.close()
+    return dataclasses.replace(outcome, frames=tuple(frames))
+
+
+def _attempt(
+    sim: Simulation,
+    arm,
+    planner,
+    target: str,
+    T_world_obj_est: np.ndarray,
+    record: ObjectRecord,
+    rng: np.random.Generator,
+    reestimate: Callable[[], np.ndarray | None] | None,
+    perturb_m: float,
+) -> GraspOutcome:
+    from tasks.exceptions import PlanningError
+    from tasks.grasp_execution import execute_grasp
+
+    timings = {"plan": 0.0, "execute": 0.0}
+    info: dict = {}
+
+    def plan(T_world_obj: np.ndarray):
+        t = time.perf_counter()
+        try:
+            return planner.plan(T_world_obj, record.box, target)[0], None
+        except PlanningError as exc:
+            return None, str(exc)
+        finally:
+            timings["plan"] += time.perf_counter() - t
+
+    grasp, why = plan(T_world_obj_est)
+    if grasp is None:
+        return GraspOutcome(False, f"planning: {why}", timings, info)
+    info["grasp"] = {"approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m}
+    if perturb_m > 0 or reestimate is not None:
+        t = time.perf_counter()
+        arm.open_gripper(grasp.opening_m)
+        moved = arm.move_to(grasp.T_world_pregrasp)
+        timings["execute"] += time.perf_counter() - t
+        if not moved.arrived:
+            info["pregrasp"] = moved.status
+        if perturb_m > 0:
+            info["perturbation_m"] = push_object(sim, target, perturb_m, rng)
+            arm.sync()
+        if reestimate is not None:
+            T_new = reestimate()
+            info["reestimated"] = T_new is not None
+            if T_new is not None:
+                replanned, why = plan(T_new)
+                if replanned is None:
+                    info["replan_failed"] = why
+                else:
+                    grasp = replanned
+    t = time.perf_counter()
+    outcome = execute_grasp(sim, arm, grasp.T_world_grasp, grasp.opening_m, target)
+    timings["execute"] += time.perf_counter() - t
+    timings["ik"] = float(outcome.timings_s.get("ik", 0.0))
+    timings["physics"] = float(outcome.timings_s.get("physics", 0.0))
+    info.update(
+        lift_m=float(outcome.lift_m),
+        held=bool(outcome.held),
+        touched_others=list(outcome.touched),
+        failed_phase=outcome.failed_phase,
+    )
+    failure = None
+    if not outcome.success:
+        if outcome.failed_phase is not None:
+            status = outcome.motions[outcome.failed_phase].status
+            failure = f"{outcome.failed_phase}: {status}"
+        elif not outcome.held:
+            failure = "not held after lifting"
+        else:
+            failure = f"lifted only {100 * outcome.lift_m:.1f} cm"
+    return GraspOutcome(bool(outcome.success), failure, timings, info)
+
+
+def push_object(
+    sim: Simulation, target: str, max_m: float, rng: np.random.Generator, tries: int = 8
+) -> float:
+    """Move `target` in the table plane by a random offset of length up to `max_m` (metres)
+    into a spot where it does not penetrate anything, settle the scene for up to 0.5 s, and
+    return the distance its centre actually moved. A push that finds no free spot is 0."""
+    import mujoco
+
+    model, data = sim.model, sim.data
+    body = sim.body_id(target)
+    adr = model.jnt_qposadr[model.body_jntadr[body]]
+    start = data.qpos[adr : adr + 3].copy()
+    dof = model.jnt_dofadr[model.body_jntadr[body]]
+    own = model.geom_bodyid == body
+    for _ in range(tries):
+        angle = rng.uniform(-np.pi, np.pi)
+        dist = max_m * np.sqrt(rng.uniform(0.0, 1.0))
+        data.qpos[adr : adr + 2] = start[:2] + dist * np.array([np.cos(angle), np.sin(angle)])
+        mujoco.mj_forward(model, data)
+        g = data.contact.geom[: data.ncon]
+        mine = own[g[:, 0]] | own[g[:, 1]]
+        other = np.where(own[g[:, 0]], g[:, 1], g[:, 0])
+        # The table is a world geom: resting on it is no clash.
+        clash = mine & (model.geom_bodyid[other] != 0) & (data.contact.dist[: data.ncon] < -1e-3)
+        if not clash.any():
+            break
+    else:
+        data.qpos[adr : adr + 3] = start
+        mujoco.mj_forward(model, data)
+        return 0.0
+    data.qvel[dof : dof + 6] = 0.0
+    sim.settle(max_time=0.5)
+    return float(np.linalg.norm(data.qpos[adr : adr + 2] - start[:2]))

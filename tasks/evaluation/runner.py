@@ -19,7 +19,7 @@ from pathlib import Path
 
 import cv2
 
-from tasks.evaluation.backends import make_backend
+from tasks.evaluation.backends import Backend, make_backend
 from tasks.evaluation.config import EvalConfig, check_estimators
 from tasks.evaluation.episode import EpisodeResult, error_records, object_source
 from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog, read_records
@@ -129,8 +129,17 @@ def _prepare_out(config: EvalConfig) -> Path:
     return out
 
 
-def run_eval(config: EvalConfig, *, progress: bool = True, report: bool = True) -> RunResult:
-    """Run (or resume) the evaluation `config` describes; see the module docstring."""
+def run_eval(
+    config: EvalConfig,
+    *,
+    progress: bool = True,
+    report: bool = True,
+    backend: Backend | None = None,
+) -> RunResult:
+    """Run (or resume) the evaluation `config` describes; see the module docstring.
+
+    backend: where episodes run (default `make_backend(config)`; closed when done).
+    """
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -153,7 +162,7 @@ def run_eval(config: EvalConfig, *, progress: bool = True, report: bool = True) 
             bar.set_postfix_str(msg, refresh=True)
 
         attempts = dict.fromkeys(todo, 1)
-        with make_backend(config, on_step) as backend:
+        with backend or make_backend(config, on_step) as backend:
             for i in todo:
                 backend.submit(i)
             while backend.pending:

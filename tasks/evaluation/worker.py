@@ -8,6 +8,7 @@ worker then renders on one core and K workers do not oversubscribe K cores).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 
 __all__ = ["WORKER_ENV", "Outcome", "limit_threads", "execute", "ray_execute", "worker_main"]
@@ -44,9 +45,11 @@ def ray_execute(config, index: int) -> Outcome:
     return execute(config, index)
 
 
-def worker_main(conn: Connection) -> None:
-    """Loop of a local pool worker: receive (config, index), send the outcome; None stops."""
+def worker_main(conn: Connection, run: Callable[[object, int], Outcome] | None = None) -> None:
+    """Loop of a local pool worker: receive (config, index), send `run(config, index)`
+    (default `execute`); None stops."""
     limit_threads()
+    run = run or execute
     while True:
         try:
             msg = conn.recv()
@@ -55,7 +58,7 @@ def worker_main(conn: Connection) -> None:
         if msg is None:
             return
         config, index = msg
-        outcome = execute(config, index)
+        outcome = run(config, index)
         try:
             conn.send((index, outcome))
         except (BrokenPipeError, OSError):

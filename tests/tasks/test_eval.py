@@ -1,0 +1,267 @@
+"""The evaluation harness on real scenes, renders, registration and estimators (tiny images).
+
+One serial run of three episodes is shared by the module; the other backends, a killed and
+resumed run, and a re-run of one episode alone are compared with it record by record.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tasks.evaluation.backends import PoolBackend
+from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig, episode_seed
+from tasks.evaluation.episode import run_episode
+from tasks.evaluation.episode_log import EpisodeLog, read_records
+from tasks.evaluation.runner import run_eval
+from tasks.evaluation.summary import METRIC_KEYS, TIMING_KEYS
+
+TINY = dict(
+    estimators=("oracle", "matching"),
+    episodes=3,
+    seed=7,
+    clutter=3,
+    grasp=False,
+    image_size=(320, 240),
+    ref_size=128,
+    overlays=1,
+)
+
+
+def _cli_args(out: Path, episodes: int) -> list[str]:
+    return [
+        "eval", "--estimator", "oracle,matching", "--episodes", str(episodes), "--seed", "7",
+        "--clutter", "3", "--no-grasp", "--image-size", "320", "240", "--ref-size", "128",
+        "--overlays", "1", "--quiet", "--out", str(out),
+    ]  # fmt: skip
+
+
+def _comparable(records: list[dict]) -> list[dict]:
+    """Records without their timings, in (episode, estimator) order."""
+    rows = [{k: v for k, v in r.items() if k != "timings"} for r in records]
+    return sorted(rows, key=lambda r: (r["episode"], r["target"] or "", r["estimator"]))
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory) -> tuple[EvalConfig, list[dict], dict, Path]:
+    out = tmp_path_factory.mktemp("serial")
+    config = EvalConfig(**TINY, out=str(out))
+    result = run_eval(config, progress=False)
+    records = read_records(out / "episodes.jsonl")
+    return config, records, result.summary, out
+
+
+def test_jsonl_has_one_valid_line_per_episode_target_and_estimator(serial):
+    config, records, _, out = serial
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]  # strict JSON: no NaN or Infinity
+    assert len(rows) == config.episodes * len(config.estimators)
+    keys = {
+        "episode", "seed", "target", "object", "estimator", "n_refs", "visible_fraction",
+        "add_m", "adds_m", "proj2d_px", "rot_err_deg", "trans_err_cm", "add_01d", "adds_01d",
+        "adds_or_add_01d", "proj2d_5px", "grasp_success", "failure", "timings",
+    }  # fmt: skip
+    for r in rows:
+        assert keys <= set(r)
+        assert r["seed"] == episode_seed(config.seed, r["episode"])
+        assert 0.0 <= r["visible_fraction"] <= 1.0
+        assert r["grasp_success"] is None  # grasping off
+        assert (r["add_m"] is None) == (r["failure"] is not None)
+        assert r["timings"]["estimate_ms"] >= 0.0
+    pairs = {(r["episode"], r["target"], r["estimator"]) for r in rows}
+    assert len(pairs) == len(rows)
+    oracle = [r for r in rows if r["estimator"] == "oracle"]
+    assert all(r["add_m"] < 1e-9 and r["adds_or_add_01d"] for r in oracle)
+
+
+def _recompute(rows: list[dict]) -> dict:
+    """The summary metrics from the JSONL columns, with plain loops."""
+    inf = float("inf")
+
+    def col(key):
+        return [inf if r[key] is None else r[key] for r in rows]
+
+    add, adds, proj = col("add_m"), col("adds_m"), col("proj2d_px")
+    n = len(rows)
+    hit = [a < 0.1 * r["diameter_m"] for a, r in zip(add, rows, strict=True)]
+    hit_s = [a < 0.1 * r["diameter_m"] for a, r in zip(adds, rows, strict=True)]
+    either = [hs if r["symmetric"] else h for h, hs, r in zip(hit, hit_s, rows, strict=True)]
+    return {
+        "ADD-0.1d": sum(hit) / n,
+        "ADD-S-0.1d": sum(hit_s) / n,
+        "ADD(S)-0.1d": sum(either) / n,
+        "Proj2D@5px": sum(p < 5 for p in proj) / n,
+        "ADD-AUC": sum(max(0.0, 1 - a / 0.1) for a in add) / n,
+        "ADD-S-AUC": sum(max(0.0, 1 - a / 0.1) for a in adds) / n,
+        "n_queries": n,
+    }
+
+
+def test_summary_matches_a_recomputation_from_the_jsonl(serial):
+    config, records, summary, out = serial
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk == summary
+    assert on_disk["config"]["estimators"] == list(config.estimators)
+    assert list(on_disk["estimators"]) == list(config.estimators)
+    for name, est in on_disk["estimators"].items():
+        assert set(est) == {"metrics", "by_visibility", "timing"}
+        assert list(est["metrics"]) == list(METRIC_KEYS)
+        assert set(est["timing"]) == set(TIMING_KEYS)
+        assert list(est["by_visibility"]) == [b for b, _, _ in VISIBILITY_BINS]
+        mine = [r for r in records if r["estimator"] == name]
+        for key, value in _recompute(mine).items():
+            assert est["metrics"][key] == pytest.approx(value), (name, key)
+        rot = [np.inf if r["rot_err_deg"] is None else r["rot_err_deg"] for r in mine]
+        median = float(np.median(rot))
+        assert est["metrics"]["rot_err_deg_median"] == (
+            pytest.approx(median) if np.isfinite(median) else None
+        )
+        assert est["metrics"]["grasp_success"] is None
+        assert sum(b["n_queries"] for b in est["by_visibility"].values()) == len(mine)
+        for b, lo, hi in VISIBILITY_BINS:
+            inside = [
+                r
+                for r in mine
+                if lo <= r["visible_fraction"] < hi or r["visible_fraction"] == hi == 1.0
+            ]
+            assert est["by_visibility"][b]["n_queries"] == len(inside)
+            if inside:
+                assert est["by_visibility"][b]["ADD-0.1d"] == pytest.approx(
+                    _recompute(inside)["ADD-0.1d"]
+                )
+    oracle = on_disk["estimators"]["oracle"]["metrics"]
+    assert oracle["ADD(S)-0.1d"] == 1.0 and oracle["ADD-AUC"] == pytest.approx(1.0)
+
+
+def test_report_builds_with_tables_plots_and_overlays(serial):
+    config, _, _, out = serial
+    text = (out / "report.md").read_text()
+    for heading in ("## Accuracy", "## By visibility", "## Per object", "## Overlays"):
+        assert heading in text
+    for plot in ("accuracy_vs_visibility.png", "accuracy_vs_refs.png"):
+        data = (out / "plots" / plot).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    overlays = sorted((out / "overlays").glob("ep0000_*.png"))
+    assert len(overlays) == len(config.estimators)
+    for name in config.estimators:
+        assert f"| {name} |" in text
+
+
+def test_an_episode_rerun_alone_gives_the_same_records(serial):
+    config, records, _, _ = serial
+    alone = run_episode(config, 2)
+    assert _comparable(list(alone.records)) == _comparable(
+        [r for r in records if r["episode"] == 2]
+    )
+
+
+def crash_first_attempt_of_episode_1(config: EvalConfig, index: int):
+    """A worker function that kills its process the first time it is given episode 1."""
+    from tasks.evaluation.worker import execute
+
+    marker = Path(config.out) / f".crashed-{index}"
+    if index == 1 and not marker.exists():
+        marker.write_text("")
+        os._exit(3)
+    return execute(config, index)
+
+
+def always_crash(config: EvalConfig, index: int):
+    """A worker function whose process dies on every episode."""
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_parallel_run_matches_serial_and_a_crashed_worker_costs_one_retry(serial, tmp_path):
+    config, records, _, _ = serial
+    parallel = config.with_(out=str(tmp_path), workers=2)
+    backend = PoolBackend(parallel, 2, run=crash_first_attempt_of_episode_1)
+    result = run_eval(parallel, progress=False, report=False, backend=backend)
+    assert result.errors == 0
+    assert _comparable(read_records(tmp_path / "episodes.jsonl")) == _comparable(records)
+    errors = [json.loads(x) for x in (tmp_path / "errors.jsonl").read_text().splitlines()]
+    assert [(e["episode"], e["attempt"]) for e in errors] == [(1, 1)]
+    assert "WorkerCrashed" in errors[0]["error"]
+
+
+def test_an_episode_that_crashes_twice_is_recorded_with_its_error(tmp_path):
+    config = EvalConfig(**{**TINY, "episodes": 1}, out=str(tmp_path), workers=1)
+    result = run_eval(
+        config, progress=False, report=False, backend=PoolBackend(config, 1, run=always_crash)
+    )
+    assert result.errors == 1
+    rows = read_records(tmp_path / "episodes.jsonl")
+    assert [r["estimator"] for r in rows] == list(config.estimators)
+    assert all(r["error"] and r["failure"].startswith("episode error") for r in rows)
+    assert result.summary["estimators"]["oracle"]["metrics"]["ADD(S)-0.1d"] == 0.0  # a miss
+    assert len((tmp_path / "errors.jsonl").read_text().splitlines()) == 2
+
+
+def test_ray_backend_gives_the_same_records_as_local(serial, tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is optional: pip install 'boxgrasp[ray]'")
+    config, records, _, _ = serial
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_eval(config.with_(out=str(tmp_path), backend="ray"), progress=False, report=False)
+    finally:
+        ray.shutdown()
+    assert _comparable(read_records(tmp_path / "episodes.jsonl")) == _comparable(records)
+
+
+def test_a_killed_run_resumes_without_losing_or_duplicating_episodes(serial, tmp_path):
+    _, records, _, _ = serial
+    log = tmp_path / "episodes.jsonl"
+    cmd = [sys.executable, "-m", "tasks.cli", *_cli_args(tmp_path, episodes=4)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and read_records(log):
+            break
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait()
+    done_before = {r["episode"] for r in read_records(log)}
+    assert 1 <= len(done_before) < 4, "the run was killed after its first episode"
+    with open(log, "ab") as f:  # as if killed in the middle of writing a line
+        f.write(b'{"episode": 3, "seed": 12, "tar')
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "resumed" in rerun.stdout
+    rows = read_records(log)
+    lines = log.read_text().splitlines()
+    assert len(lines) == len(rows) == 4 * 2  # nothing dropped, nothing twice, no cut line
+    assert sorted({r["episode"] for r in rows}) == [0, 1, 2, 3]
+    first3 = [r for r in rows if r["episode"] < 3]
+    assert _comparable(first3) == _comparable(records)
+
+
+def test_resuming_with_another_configuration_is_refused(serial, capsys):
+    from tasks.cli import main
+
+    _, _, _, out = serial
+    args = _cli_args(out, episodes=3)
+    args[args.index("--seed") + 1] = "8"
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another configuration" in err[0] and "seed" in err[0]
+
+
+def test_episode_log_drops_an_incomplete_last_episode(tmp_path):
+    path = tmp_path / "episodes.jsonl"
+    full = [{"episode": 0, "n_records": 2, "x": 1}, {"episode": 0, "n_records": 2, "x": 2}]
+    with EpisodeLog(path) as log:
+        log.append(full)
+    with open(path, "ab") as f:  # one of two lines of episode 1, then a cut line
+        f.write(b'{"episode":1,"n_records":2,"x":1}\n{"episode":1,"n_re')
+    with EpisodeLog(path) as log:
+        assert log.done == {0} and log.dropped_bytes > 0
+        log.append([{"episode": 1, "n_records": 1, "x": 3}])
+    assert [r["x"] for r in read_records(path)] == [1, 2, 3]
+    assert len(path.read_text().splitlines()) == 3
