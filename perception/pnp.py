@@ -140,6 +140,52 @@ def solve_pnp(
     return PnPResult(best, best_err, np.arange(len(xyz)))
 
 
+def _local_optimisation(
+    xyz: np.ndarray,
+    uv: np.ndarray,
+    K: np.ndarray,
+    rvec: np.ndarray,
+    tvec: np.ndarray,
+    inl: np.ndarray,
+    thr: float,
+    rounds: int = 5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refit on the inliers and re-collect them while the MSAC score improves (LO-RANSAC,
+    Chum et al. 2003; MSAC: Torr and Zisserman 2000). A minimal-sample pose is noisy, and
+    with near-planar points a pose that counts as many inliers can still be the wrong one of
+    the two planar solutions; scoring by truncated squared error and trying a global SQPNP
+    solve on the inliers beside the local Levenberg-Marquardt refinement avoids both."""
+
+    def score(r: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray]:
+        err, _ = _reprojection(xyz, uv, K, _pose(r, t))
+        return float(np.minimum(err, thr) ** 2 @ np.ones(len(err))), np.flatnonzero(err < thr)
+
+    best_score, _ = score(rvec, tvec)
+    best = (rvec, tvec, inl)
+    for _ in range(rounds):
+        rvec, tvec, inl = best
+        if len(inl) < 4:
+            break
+        candidates = []
+        try:
+            candidates.append(
+                cv2.solvePnPRefineLM(xyz[inl], uv[inl], K, None, rvec.copy(), tvec.copy())
+            )
+            ok, r2, t2 = cv2.solvePnP(xyz[inl], uv[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
+            if ok:
+                candidates.append(cv2.solvePnPRefineLM(xyz[inl], uv[inl], K, None, r2, t2))
+        except cv2.error:
+            pass  # degenerate inlier set (e.g. all points nearly equal): keep what we have
+        improved = False
+        for r, t in candidates:
+            sc, new = score(r, t)
+            if sc < best_score - 1e-9:
+                best_score, best, improved = sc, (r, t, new), True
+        if not improved:
+            break
+    return best
+
+
 def solve_pnp_ransac(
     xyz: np.ndarray,
     uv: np.ndarray,
@@ -155,7 +201,8 @@ def solve_pnp_ransac(
     """Robust pose from many noisy correspondences xyz [N, 3] <-> uv [N, 2] (N >= 4).
 
     cv2.solvePnPRansac with inlier threshold `reproj_px`, then Levenberg-Marquardt on the
-    inliers and a second inlier pass. Fails when fewer than `min_inliers` agree.
+    inliers with local optimisation (refit, re-collect inliers, repeat). Fails when fewer
+    than `min_inliers` agree.
     """
     xyz, uv, K = _check_inputs(xyz, uv, K, min_points=4)
     if len(xyz) < min_inliers:
@@ -178,12 +225,9 @@ def solve_pnp_ransac(
         return PnPResult.failed(f"RANSAC found {n} inliers, fewer than {min_inliers} needed")
     inl = inl.reshape(-1)
     if refine:
-        rvec, tvec = cv2.solvePnPRefineLM(xyz[inl], uv[inl], K, None, rvec, tvec)
-        err, _ = _reprojection(xyz, uv, K, _pose(rvec, tvec))
-        inl2 = np.flatnonzero(err < reproj_px)
-        if len(inl2) >= min_inliers:
-            inl = inl2
-            rvec, tvec = cv2.solvePnPRefineLM(xyz[inl], uv[inl], K, None, rvec, tvec)
+        rvec, tvec, inl = _local_optimisation(xyz, uv, K, rvec, tvec, inl, float(reproj_px))
+        if len(inl) < min_inliers:
+            return PnPResult.failed(f"{len(inl)} inliers after refinement, below {min_inliers}")
     T = _pose(rvec, tvec)
     err, reason = _validate(xyz[inl], uv[inl], K, T, float(reproj_px))
     if reason is not None:

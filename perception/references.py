@@ -11,13 +11,21 @@ import cv2
 import numpy as np
 
 from perception.exceptions import InvalidInputError
+from perception.geometry import invert, look_at
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView, build_record, reference_poses
+from perception.registration import ReferenceView, build_record, camera_distance, reference_poses
 from scenes.asset import ObjectAsset
 from scenes.textures import label_texture
+from sim.camera import fovy_from_intrinsics
 from sim.object_view import ObjectViewRenderer
 
-__all__ = ["render_references", "register", "random_background", "BACKGROUNDS"]
+__all__ = [
+    "render_references",
+    "register",
+    "render_query",
+    "random_background",
+    "BACKGROUNDS",
+]
 
 BACKGROUNDS = ("random", "plain", "textured", "black")
 
@@ -131,3 +139,29 @@ def register(
     timings["render"] = 1e3 * (t_render - t0)
     timings["total"] = 1e3 * (time.perf_counter() - t0)
     return dataclasses.replace(record, meta={**record.meta, "timings_ms": timings})
+
+
+def render_query(
+    renderer: ObjectViewRenderer,
+    asset: ObjectAsset,
+    rng: np.random.Generator,
+    *,
+    fill_range: tuple[float, float] = (0.3, 0.7),
+    background: str = "random",
+) -> ReferenceView:
+    """A random view of `asset` alone, for testing estimators: a random viewing direction,
+    roll and distance (the bounding sphere spans `fill_range` of the view), aimed within the
+    central half of the image, on a random background. `renderer` must render `asset`."""
+    radius = 0.5 * float(np.linalg.norm(asset.extents))
+    centre = 0.5 * (asset.box_min + asset.box_max)
+    fovy = fovy_from_intrinsics(renderer.K, renderer.height)
+    d = camera_distance(radius, fovy, float(rng.uniform(*fill_range)))
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    T_cam_obj = invert(look_at(centre + d * direction, centre, up=rng.normal(size=3)))
+    # Shift the object off-centre by up to a quarter of the view.
+    half_width = d * np.tan(np.radians(fovy) / 2.0)
+    T_cam_obj[:2, 3] += rng.uniform(-0.25, 0.25, 2) * half_width
+    bg = random_background(rng, renderer.height, renderer.width, background)
+    v = renderer.render(T_cam_obj, bg)
+    return ReferenceView(v.rgb, v.depth, v.mask, v.K, v.T_cam_obj)
