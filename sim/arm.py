@@ -61,6 +61,7 @@ _HAND_PARTS = (
 _TRACKING_STALL_RAD = 0.005  # commanded minus measured joint angle that counts as blocked
 _STILL_RAD_S = 0.02  # joint speed norm under which the arm counts as standing still
 _STILL_M_S = 0.004  # opening speed under which the fingers count as standing still
+_IK_MAX_STEP_RAD = 0.3  # largest joint change per solve_ik iteration
 
 
 class ArmController:
@@ -215,17 +216,25 @@ class ArmController:
         limits = [self._config_limit]
         if avoid_collisions and self._collision_limit is not None:
             limits.append(self._collision_limit)
-        tasks = [self._frame_task, self._posture_task]
         err = self._err_to(self._scratch, T)
         for _ in range(max_iters):
             if err.pos_m < self.config.pos_tol_m / 4 and err.rot_rad < self.config.rot_tol_rad / 4:
                 break
+            # The posture task picks the branch of solutions near home; close to the target it
+            # would leave a residual (its pull against the frame task), so it is dropped there.
+            near = err.pos_m < 0.01 and err.rot_rad < 0.1
+            tasks = [self._frame_task] if near else [self._frame_task, self._posture_task]
             try:
                 v = mink.solve_ik(
                     self._scratch, tasks, 1.0, _SOLVER, self.config.ik_damping, limits=limits
                 )
             except mink.NoSolutionFound:
                 break
+            # Trust region: a full Gauss-Newton step far from the target can throw the arm
+            # into a distant branch of solutions; cap the largest joint step instead.
+            largest = float(np.max(np.abs(v[:7])))
+            if largest > _IK_MAX_STEP_RAD:
+                v *= _IK_MAX_STEP_RAD / largest
             self._scratch.integrate_inplace(v, 1.0)
             err = self._err_to(self._scratch, T)
         ok = err.pos_m < self.config.pos_tol_m and err.rot_rad < self.config.rot_tol_rad
