@@ -27,7 +27,13 @@ from sim.simulation import Simulation
 from tasks.exceptions import ConfigError
 from tasks.grasp_planner import PAD_HALF_LENGTH, PAD_HALF_WIDTH
 
-__all__ = ["ExecutionConfig", "GraspOutcome", "execute_grasp", "held_between_pads"]
+__all__ = [
+    "ExecutionConfig",
+    "GraspOutcome",
+    "ContactLog",
+    "execute_grasp",
+    "held_between_pads",
+]
 
 
 @dataclass(frozen=True)
@@ -120,8 +126,9 @@ def _motion_summary(m: MotionResult) -> dict:
     }
 
 
-class _ContactLog:
-    """Per-tick record of the scene objects an arm geom touches (an `on_tick` callback)."""
+class ContactLog:
+    """Per-tick record of the scene objects other than `exclude` that an arm geom touches
+    (an `ArmController.on_tick` callback); `touched` holds their names, `clear()` forgets."""
 
     def __init__(self, sim: Simulation, exclude: str) -> None:
         model = sim.model
@@ -133,6 +140,10 @@ class _ContactLog:
                 self._object[model.geom_bodyid == sim.body_id(name)] = i
         self._names = sim.objects
         self.touched: set[str] = set()
+
+    def clear(self) -> None:
+        """Forget what was touched so far."""
+        self.touched = set()
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         n = data.ncon
@@ -171,7 +182,7 @@ def execute_grasp(
     approach = T[:3, 2]
     T_pre = T.copy()
     T_pre[:3, 3] -= config.pregrasp_m * approach
-    log = _ContactLog(sim, exclude=target)
+    log = ContactLog(sim, exclude=target)
     previous_tick = arm.on_tick
     arm.on_tick = log if previous_tick is None else _chain(previous_tick, log)
     motions: dict[str, MotionResult] = {}

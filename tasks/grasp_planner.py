@@ -31,7 +31,6 @@ from types import MappingProxyType
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from perception.box import Box3D
 from scenes.asset import ObjectAsset
@@ -47,9 +46,7 @@ __all__ = [
     "GraspPlanner",
     "OracleGraspPlanner",
     "grasp_candidates",
-    "grasp_action",
     "surface_points",
-    "pose_from_action",
     "PAD_HALF_WIDTH",
     "PAD_HALF_LENGTH",
     "HAND_BACK_OFFSET",
@@ -176,32 +173,12 @@ class GraspCandidate:
                 object.__setattr__(self, key, a)
         object.__setattr__(self, "terms", MappingProxyType(dict(self.terms)))
 
-    def to_action(self) -> np.ndarray:
-        """This grasp as a `GraspPose-v0` action [7] float32: position, rotation vector,
-        gripper opening."""
-        return grasp_action(self.T_world_grasp, self.opening_m)
-
     def __repr__(self) -> str:
         p = np.round(self.T_world_grasp[:3, 3], 3).tolist()
         return (
             f"GraspCandidate({self.approach} on {self.face}, closing {self.closing_axis}, "
             f"at {p}, width {self.width_m:.3f} m, score {self.score:.3f})"
         )
-
-
-def grasp_action(T_world_grasp: np.ndarray, opening_m: float) -> np.ndarray:
-    """A `GraspPose-v0` action [7] float32 from a grasp-site pose [4, 4] and an opening (m):
-    position (3, m), rotation vector (3, rad, norm <= pi), opening (1, m)."""
-    rotvec = Rotation.from_matrix(np.asarray(T_world_grasp)[:3, :3]).as_rotvec()
-    return np.concatenate([T_world_grasp[:3, 3], rotvec, [opening_m]]).astype(np.float32)
-
-
-def pose_from_action(position: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """T_world_grasp [4, 4] from a position [3] (m) and a rotation vector [3] (rad)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
-    T[:3, 3] = position
-    return T
 
 
 def grasp_candidates(

@@ -1,0 +1,245 @@
+"""Grasp success through `GraspPose-v0`: the oracle planner, and the box planner fed by estimators.
+
+Run: python benchmarks/bench_grasp_quality.py [--single N] [--clutter N] [--estimators LIST]
+Prints a table and writes benchmarks/results/grasp_quality.json (one record per attempt
+plus summaries, and grasp success against pose error in rotation and translation bins).
+
+Scenes: procedural objects of the test split; "single" is one object, "clutter" six (the
+target drawn by the scene builder). Scene seed i is used for every method, and each attempt
+starts from the same settled scene (`reset(options={"keep_scene": True})`). Methods:
+
+- `oracle_planner`: `OracleGraspPlanner` on the true pose and the true mesh (the upper bound);
+- `box+EST`: `GraspPlanner` on the pose estimated by EST from the scene camera (detection box
+  from the segmentation) and the box registered from 5 rendered reference views (depth).
+
+A planning failure counts as a failed grasp, as does a failed estimate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from perception.estimators import make_estimator
+from perception.geometry import invert
+from perception.references import register
+from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
+from tasks.exceptions import PlanningError
+from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner
+
+RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
+ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
+TRANS_BINS_CM = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, math.inf)
+
+
+def _attempt(env: GraspPoseEnv, candidate) -> dict:
+    env.reset(options={"keep_scene": True, "target": env.target})
+    _, reward, _, _, info = env.step(grasp_action(candidate.T_world_grasp, candidate.opening_m))
+    g = info["grasp"]
+    return {
+        "success": bool(reward > 0),
+        "failed_phase": g["failed_phase"],
+        "touched_others": g["touched_others"],
+        "lift_m": g["lift_m"],
+        "timings_s": dict(env.last_timings),
+    }
+
+
+def _pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    dT = invert(T_true) @ T_est
+    cos = np.clip((np.trace(dT[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos))), float(100 * np.linalg.norm(dT[:3, 3]))
+
+
+def run_scene(
+    env: GraspPoseEnv, kind: str, seed: int, estimators: dict, rng, n_views: int = 5
+) -> list[dict]:
+    """Every method on the scene of `seed`: one record per method."""
+    t0 = time.perf_counter()
+    env.reset(seed=seed)
+    target = env.target
+    asset = env.target_asset
+    base = {
+        "kind": kind,
+        "seed": seed,
+        "target": target,
+        "family": asset.name.split("_")[0],
+        "visible_fraction": env.visible_fractions.get(target, 0.0),
+        "reset_s": time.perf_counter() - t0,
+    }
+    out = []
+    planner = OracleGraspPlanner(env.sim, env.arm)
+    t = time.perf_counter()
+    try:
+        cands = planner.plan_object(target)
+        rec = {**base, "method": "oracle_planner", "planning_s": time.perf_counter() - t}
+        rec.update(_attempt(env, cands[0]))
+    except PlanningError as exc:
+        rec = {**base, "method": "oracle_planner", "success": False, "planning_error": str(exc)}
+    out.append(rec)
+    if not estimators:
+        return out
+    env.reset(options={"keep_scene": True, "target": target})
+    view = env.perception_view()
+    t = time.perf_counter()
+    record = register(asset, n_views, rng, features=tuple(e.name for e in estimators.values()))
+    register_s = time.perf_counter() - t
+    for name, est in estimators.items():
+        rec = {**base, "method": f"box+{name}", "register_s": register_s}
+        if view.detection is None:
+            out.append({**rec, "success": False, "estimate_error": "target not in view"})
+            continue
+        if hasattr(est, "set_ground_truth"):
+            est.set_ground_truth(view.T_cam_target)
+        t = time.perf_counter()
+        pe = est.estimate(view.rgb, view.K, view.detection, record)
+        rec["estimate_s"] = time.perf_counter() - t
+        if not pe.ok:
+            out.append({**rec, "success": False, "estimate_error": pe.failure})
+            continue
+        rot, trans = _pose_errors(pe.T_cam_obj, view.T_cam_target)
+        rec.update(rot_err_deg=rot, trans_err_cm=trans)
+        T_world_obj = view.T_world_cam @ pe.T_cam_obj
+        planner = GraspPlanner(env.sim, env.arm)
+        t = time.perf_counter()
+        try:
+            cands = planner.plan(T_world_obj, record.box, target=target)
+        except PlanningError as exc:
+            out.append({**rec, "success": False, "planning_error": str(exc)})
+            continue
+        rec["planning_s"] = time.perf_counter() - t
+        rec.update(_attempt(env, cands[0]))
+        out.append(rec)
+    return out
+
+
+def _bins(records: list[dict], key: str, edges: tuple) -> list[dict]:
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = [r for r in records if key in r and lo <= r[key] < hi]
+        if sel:
+            rows.append(
+                {
+                    "bin": [lo, hi if math.isfinite(hi) else None],
+                    "n": len(sel),
+                    "success_rate": float(np.mean([r["success"] for r in sel])),
+                }
+            )
+    return rows
+
+
+def summarise(records: list[dict]) -> dict:
+    out = {}
+    for kind in sorted({r["kind"] for r in records}):
+        for method in sorted({r["method"] for r in records}):
+            sel = [r for r in records if r["kind"] == kind and r["method"] == method]
+            if not sel:
+                continue
+            attempted = [r for r in sel if "failed_phase" in r]
+            entry = {
+                "n": len(sel),
+                "success_rate": float(np.mean([r["success"] for r in sel])),
+                "planning_failures": sum("planning_error" in r for r in sel),
+                "estimate_failures": sum("estimate_error" in r for r in sel),
+                "touched_others_rate": (
+                    float(np.mean([bool(r["touched_others"]) for r in attempted]))
+                    if attempted
+                    else None
+                ),
+                "step_s_median": (
+                    float(np.median([r["timings_s"]["total"] for r in attempted]))
+                    if attempted
+                    else None
+                ),
+                "planning_s_median": float(
+                    np.median([r["planning_s"] for r in sel if "planning_s" in r] or [np.nan])
+                ),
+            }
+            if method != "oracle_planner":
+                entry["by_rot_err_deg"] = _bins(sel, "rot_err_deg", ROT_BINS_DEG)
+                entry["by_trans_err_cm"] = _bins(sel, "trans_err_cm", TRANS_BINS_CM)
+            out[f"{kind}/{method}"] = entry
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--single", type=int, default=100, help="single-object scenes")
+    p.add_argument("--clutter", type=int, default=100, help="scenes of --clutter-objects")
+    p.add_argument("--clutter-objects", type=int, default=6)
+    p.add_argument("--estimators", default="oracle,matching", help="comma list; '' for none")
+    p.add_argument("--views", type=int, default=5, help="reference views for registration")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--seed0", type=int, default=0, help="first scene seed")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args(argv)
+
+    estimators = {}
+    for name in filter(None, args.estimators.split(",")):
+        try:
+            estimators[name] = make_estimator(name)
+        except Exception as exc:  # an estimator still being written must not stop the run
+            print(f"skipping estimator {name}: {exc}", file=sys.stderr)
+    rng = np.random.default_rng(12345)
+    records: list[dict] = []
+    runs = [("single", 1, args.single), ("clutter", args.clutter_objects, args.clutter)]
+    t_start = time.perf_counter()
+    for kind, n_objects, n_scenes in runs:
+        if n_scenes <= 0:
+            continue
+        env = GraspPoseEnv(
+            preset="single" if n_objects == 1 else "clutter",
+            n_objects=n_objects,
+            width=args.width,
+            height=args.height,
+        )
+        try:
+            for i in range(n_scenes):
+                seed = args.seed0 + i
+                recs = run_scene(env, kind, seed, estimators, rng, args.views)
+                records.extend(recs)
+                line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
+                print(f"[{kind} {i + 1}/{n_scenes}] seed {seed} {recs[0]['target']}: {line}")
+                sys.stdout.flush()
+                _write(args.out, records, args, t_start)
+        finally:
+            env.close()
+    summary = _write(args.out, records, args, t_start)
+    print(f"\n{'scenes/method':32s} {'n':>4s} {'success':>8s} {'plan fail':>9s} {'touched':>8s}")
+    for key, s in summary.items():
+        touched = "-" if s["touched_others_rate"] is None else f"{s['touched_others_rate']:.2f}"
+        print(
+            f"{key:32s} {s['n']:4d} {s['success_rate']:8.3f} {s['planning_failures']:9d} "
+            f"{touched:>8s}"
+        )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _write(path: Path, records: list[dict], args, t_start: float) -> dict:
+    summary = summarise(records)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    payload = {
+        "command": " ".join(sys.argv),
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "load_average": os.getloadavg(),
+        "elapsed_s": time.perf_counter() - t_start,
+        "summary": summary,
+        "records": records,
+    }
+    tmp.write_text(json.dumps(payload, indent=1, default=str))
+    tmp.replace(path)
+    return summary
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,164 @@
+"""Wrappers for the boxgrasp envs.
+
+`PoseEstimateObservation` adds a pose estimate of the target to the observation, made from the
+scene camera every k steps by any estimator of `perception.estimators`, so a policy (or a grasp
+planner) can consume estimated poses instead of the truth. On reset it registers the target
+from rendered reference views (`perception.references.register`; records are cached per
+object asset), the way the evaluation protocol does: the estimator never sees the mesh.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from perception.estimators import Estimator, make_estimator
+from perception.geometry import invert
+from perception.record import ObjectRecord
+from perception.references import register
+from perception.types import PoseEstimate
+from tasks.envs.scene_env import SceneEnv
+from tasks.exceptions import ConfigError
+
+__all__ = ["PoseEstimateObservation", "POSE_KEY"]
+
+POSE_KEY = "target_pose_est"
+_POS_BOUND = 2.0
+
+
+class PoseEstimateObservation(gym.Wrapper):
+    """Adds `target_pose_est` to a boxgrasp env's Dict observation.
+
+    `target_pose_est`: Box(8,) float32 = world position of the target's object frame (3, m),
+    its orientation as a quaternion (w, x, y, z) (4), and the estimator's confidence (1, 0 when
+    the estimate failed or the target was not in view). Estimated on reset and then every
+    `every` steps from the scene camera's current image and the target's detection box (from
+    the segmentation, with optional `box_jitter` standing for a detector); in between, and after
+    a failed estimate, the last good estimate is repeated (its confidence kept as it was, or 0
+    before the first good one). `info["pose_estimate"]` holds that step's PoseEstimate-facts
+    (when one was made): ok, failure, confidence, translation and rotation error against the
+    truth (cm, degrees); the PoseEstimate itself (with its timings) is `last_estimate`.
+
+    estimator: a name for `make_estimator` ("oracle", "matching", "boxdreamer", with "+icp")
+    or an Estimator. n_views: reference views for registration; register_kwargs go to
+    `perception.references.register`. The oracle gets the ground truth through
+    `set_ground_truth` before each query. Randomness (reference viewpoints, box jitter) comes
+    from a generator seeded by `reset(seed=...)`, independent of the env's own.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        estimator: str | Estimator = "oracle",
+        every: int = 1,
+        n_views: int = 5,
+        box_jitter: float = 0.0,
+        register_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(env)
+        if not isinstance(env.unwrapped, SceneEnv):
+            raise ConfigError(
+                f"PoseEstimateObservation wraps boxgrasp envs, got {type(env.unwrapped).__name__}"
+            )
+        if not isinstance(env.observation_space, spaces.Dict):
+            raise ConfigError("PoseEstimateObservation needs a Dict observation space")
+        if not (isinstance(every, int) and every >= 1):
+            raise ConfigError(f"every must be an int >= 1, got {every!r}")
+        if not (isinstance(n_views, int) and n_views >= 1):
+            raise ConfigError(f"n_views must be an int >= 1, got {n_views!r}")
+        self.estimator = make_estimator(estimator) if isinstance(estimator, str) else estimator
+        self.every, self.n_views, self.box_jitter = every, n_views, float(box_jitter)
+        self.register_kwargs = dict(register_kwargs or {})
+        self.register_kwargs.setdefault("features", (self.estimator.name,))
+        low = np.array([-_POS_BOUND] * 3 + [-1.0] * 4 + [0.0], np.float32)
+        high = np.array([_POS_BOUND] * 3 + [1.0] * 4 + [1.0], np.float32)
+        self.observation_space = spaces.Dict(
+            {**env.observation_space.spaces, POSE_KEY: spaces.Box(low, high, dtype=np.float32)}
+        )
+        self._rng = np.random.default_rng()
+        self._records: dict[int, tuple[Any, ObjectRecord]] = {}
+        self._pose = np.zeros(8, np.float32)
+        self._T_world_obj: np.ndarray | None = None
+        self._steps = 0
+        self.record: ObjectRecord | None = None
+        self.last_estimate: PoseEstimate | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Reset the env, register its target (cached per asset) and estimate its pose."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._records.clear()
+        self.record = self._record_for(self.env.unwrapped.target_asset)
+        self._pose = np.zeros(8, np.float32)
+        self._T_world_obj = None
+        self._steps = 0
+        info = dict(info)
+        info["pose_estimate"] = self._estimate()
+        return self._with_pose(obs), info
+
+    def step(self, action: Any) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        """Step the env; estimate the target's pose again every `every` steps."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        if self._steps % self.every == 0:
+            info = dict(info)
+            info["pose_estimate"] = self._estimate()
+        return self._with_pose(obs), reward, terminated, truncated, info
+
+    def _record_for(self, asset) -> ObjectRecord:
+        key = id(asset)
+        cached = self._records.get(key)
+        if cached is not None and cached[0] is asset:
+            return cached[1]
+        record = register(asset, self.n_views, self._rng, **self.register_kwargs)
+        self._records[key] = (asset, record)
+        return record
+
+    def _estimate(self) -> dict[str, Any]:
+        env: SceneEnv = self.env.unwrapped
+        view = env.perception_view(self._rng if self.box_jitter else None, self.box_jitter)
+        if view.detection is None:
+            est = PoseEstimate.failed("target not in view")
+        else:
+            if hasattr(self.estimator, "set_ground_truth"):
+                self.estimator.set_ground_truth(view.T_cam_target)
+            kwargs = {"depth": view.depth} if self.estimator.needs_depth else {}
+            est = self.estimator.estimate(view.rgb, view.K, view.detection, self.record, **kwargs)
+        facts: dict[str, Any] = {
+            "ok": est.ok,
+            "failure": est.failure or "",
+            "confidence": float(est.confidence),
+        }
+        self.last_estimate = est
+        if est.ok:
+            T_world_obj = view.T_world_cam @ est.T_cam_obj
+            self._T_world_obj = T_world_obj
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, np.ascontiguousarray(T_world_obj[:3, :3]).ravel())
+            pos = np.clip(T_world_obj[:3, 3], -_POS_BOUND, _POS_BOUND)
+            self._pose = np.concatenate([pos, q, [np.clip(est.confidence, 0, 1)]]).astype(
+                np.float32
+            )
+            T_err = invert(view.T_cam_target) @ est.T_cam_obj
+            cos = np.clip((np.trace(T_err[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+            facts["rot_err_deg"] = float(np.degrees(np.arccos(cos)))
+            facts["trans_err_cm"] = float(
+                100 * np.linalg.norm(est.T_cam_obj[:3, 3] - view.T_cam_target[:3, 3])
+            )
+        return facts
+
+    def _with_pose(self, obs: dict[str, Any]) -> dict[str, Any]:
+        out = dict(obs)
+        out[POSE_KEY] = self._pose.copy()
+        return out
+
+    def estimated_T_world_obj(self) -> np.ndarray | None:
+        """The current estimate as T_world_obj [4, 4] (None before a good one)."""
+        return None if self._T_world_obj is None else self._T_world_obj.copy()
