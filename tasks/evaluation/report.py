@@ -34,7 +34,7 @@ ROT_BINS_DEG = (0.0, 2.5, 5.0, 10.0, 20.0, 45.0)
 TRANS_BINS_CM = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
 PLOTS_DIR = "plots"
 _MAIN = "ADD(S)-0.1d"
-_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
+COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,7 +232,7 @@ def plot_accuracy_vs_visibility(summary: dict, path: Path) -> Path:
     widths = np.array([hi - lo for _, lo, hi in VISIBILITY_BINS])
     counts = None
     for i, (name, est) in enumerate(summary["estimators"].items()):
-        c = _COLORS[i % len(_COLORS)]
+        c = COLORS[i % len(COLORS)]
         by = est["by_visibility"]
         n = np.array([by[b]["n_queries"] for b in bins])
         counts = n if counts is None else counts
@@ -271,7 +271,7 @@ def plot_accuracy_vs_refs(runs: Sequence[Run], path: Path) -> Path:
             ]
             v = metrics(recs)[_MAIN] if recs else None
             ys.append(np.nan if v is None else 100 * v)
-        ax.plot(refs, ys, "-o", color=_COLORS[i % len(_COLORS)], label=name, lw=2)
+        ax.plot(refs, ys, "-o", color=COLORS[i % len(COLORS)], label=name, lw=2)
     ax.set_xscale("log", base=2)
     ax.set_xticks(refs, [str(n) for n in refs])
     ax.set_ylim(-2, 102)

@@ -1,0 +1,39 @@
+"""`boxgrasp stress NAME`: a sweep of one factor, each value an eval run, one combined report.
+
+Sweeps: visibility (visible-fraction bins from heavy occlusion to none), refs (1, 2, 3, 5, 8,
+16 references), detection-noise, lighting, texture (textured against textureless objects),
+box-noise (noise on the registered box). Every other option is the eval's, applied to each
+run; the swept option is set by the sweep. Writes --out/<value>/ (one eval run each, resumable)
+and --out/report.md, stress.json and plots/.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from tasks.commands import eval as eval_command
+
+__all__ = ["NAME", "HELP", "add_arguments", "run"]
+
+NAME = "stress"
+HELP = "sweep one stress factor (visibility, refs, detection-noise, lighting, texture, box-noise)"
+
+_SWEEPS = ("visibility", "refs", "detection-noise", "lighting", "texture", "box-noise")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The sweep name, then the options of `boxgrasp eval` (--out defaults to stress-NAME)."""
+    parser.add_argument("sweep", metavar="NAME", choices=_SWEEPS, help=", ".join(_SWEEPS))
+    eval_command.add_arguments(parser, out_required=False)
+    parser.set_defaults(episodes=10)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every value of the sweep, then print where the combined report is."""
+    from tasks.evaluation.stress import run_stress
+
+    out = args.out if args.out is not None else f"stress-{args.sweep}"
+    base = eval_command.config_from_args(args, out=str(out))
+    report = run_stress(args.sweep, base, out, progress=not args.quiet)
+    print(f"wrote {report}")
+    return 0

@@ -1,0 +1,84 @@
+"""`boxgrasp eval` and `boxgrasp stress` refuse bad arguments with one clear line and exit 2,
+before any episode runs."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tasks.cli import main
+
+
+def _eval(out, *extra: str) -> list[str]:
+    return ["eval", "--estimator", "oracle", "--episodes", "1", "--no-grasp", "--quiet",
+            "--out", str(out), *extra]  # fmt: skip
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_unknown_estimator_lists_the_valid_names(tmp_path, capsys):
+    assert main([*_eval(tmp_path / "o"), "--estimator", "oracle,nope"]) == 2
+    line = _one_error_line(capsys)
+    assert "nope" in line and "matching" in line and "oracle" in line
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_object_folder_is_named(tmp_path, capsys):
+    missing = tmp_path / "no_such_objects"
+    assert main([*_eval(tmp_path / "o"), "--objects", str(missing)]) == 2
+    line = _one_error_line(capsys)
+    assert str(missing) in line and "procedural" in line
+
+
+def test_zero_episodes_is_refused(tmp_path, capsys):
+    assert main([*_eval(tmp_path / "o"), "--episodes", "0"]) == 2
+    assert "episodes" in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize(
+    "flag, value", [("--refs", "0"), ("--visible", "0.8 0.2"), ("--detection-noise", "-1")]
+)
+def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value):
+    assert main([*_eval(tmp_path / "o"), flag, *value.split()]) == 2
+    assert flag.lstrip("-").split("-")[0] in _one_error_line(capsys)
+
+
+def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(_eval(blocker)) == 2
+    assert "choose another --out" in _one_error_line(capsys)
+    assert main(_eval(blocker / "sub")) == 2
+    assert "choose another --out" in _one_error_line(capsys)
+
+
+def test_an_unreadable_episode_log_is_refused(tmp_path, capsys):
+    out = tmp_path / "o"
+    (out / "episodes.jsonl").mkdir(parents=True)  # a folder where the log should be
+    assert main(_eval(out)) == 2
+    assert "choose another --out" in _one_error_line(capsys)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes any folder")
+def test_an_output_folder_without_permissions_is_refused(tmp_path, capsys):
+    out = tmp_path / "locked"
+    out.mkdir()
+    out.chmod(0o000)
+    try:
+        assert main(_eval(out)) == 2
+    finally:
+        out.chmod(0o755)
+    assert "choose another --out" in _one_error_line(capsys)
+
+
+def test_unknown_stress_sweep_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["stress", "weather", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "weather" in _one_error_line(capsys)
