@@ -1,0 +1,205 @@
+"""The `boxdreamer` estimator: the corner network dreams the 8 box corners in the query crop,
+PnP on them gives the pose (Yu et al., ICCV 2025).
+
+Per object (once, cached in `record.features["boxdreamer"]` by registration, or on first use):
+the network's reference tokens, heatmap embeddings and descriptors of every reference view in
+the record (the "database" of M farthest-point views). Per query: crop from the detection box,
+encode the query, choose the K (default 5) references whose masked mean-pooled descriptors are
+most similar (cosine) to the query's, decode the corner heatmaps, soft-argmax (the decode the
+network is trained with), PnP with the crop intrinsics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from perception.corner_net import (
+    CornerNet,
+    CornerNetConfig,
+    ReferenceCache,
+    load_weights,
+    pool_descriptors,
+    select_references,
+)
+from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
+from perception.estimators.base import Estimator, check_query, stopwatch
+from perception.exceptions import CheckpointError, InvalidInputError
+from perception.geometry import project
+from perception.heatmap_torch import heatmap_target
+from perception.pnp import solve_pnp
+from perception.record import ObjectRecord
+from perception.registration import ReferenceView
+from perception.types import Detection, PoseEstimate
+
+__all__ = ["BoxDreamerEstimator", "DEFAULT_CHECKPOINT", "network_references", "zoom_crops"]
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "small.safetensors"
+_CACHE_KEYS = ("tokens", "heat", "desc", "pooled")
+
+
+def zoom_crops(
+    images: np.ndarray, Ks: np.ndarray, size: int, factor: float, interpolation: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Crops images [N, s, s(, C)] with intrinsics Ks [N, 3, 3] resampled to `size` and
+    zoomed about their centre by `factor` (< 1 zooms out; the new border is zero): [N, size,
+    size(, C)] and the new intrinsics [N, 3, 3]."""
+    s_in = images.shape[1]
+    f = size / s_in * factor
+    t = 0.5 * (size - 1) - f * 0.5 * (s_in - 1)
+    A = np.array([[f, 0.0, t], [0.0, f, t], [0.0, 0.0, 1.0]])
+    is_bool = images.dtype == np.bool_
+    src = images.astype(np.uint8) if is_bool else images
+    out = np.stack(
+        [cv2.warpAffine(im, A[:2], (size, size), flags=interpolation, borderValue=0) for im in src]
+    )
+    if out.ndim < images.ndim:
+        out = out[..., None]
+    return (out.astype(bool) if is_bool else out), A @ Ks
+
+
+def network_references(
+    crops: np.ndarray,
+    masks: np.ndarray,
+    Ks: np.ndarray,
+    T_cam_obj: np.ndarray,
+    corners: np.ndarray,
+    cfg: CornerNetConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Registration's reference crops (square, CROP_SCALE x the mask box, any size) turned
+    into the network's: size cfg.image_size, zoomed out to cfg.crop_scale x the box (the new
+    border is black), so corners outside the registration crop still show in the heatmaps.
+
+    crops [N, s, s, 3] uint8, masks [N, s, s] bool, Ks [N, 3, 3], T_cam_obj [N, 4, 4],
+    corners [8, 3] (object frame) -> crops [N, S, S, 3], masks [N, S, S], Ks [N, 3, 3],
+    corner pixels uv [N, 8, 2].
+    """
+    size, factor = cfg.image_size, CROP_SCALE / cfg.crop_scale
+    interp = cv2.INTER_AREA if size * factor < crops.shape[1] else cv2.INTER_LINEAR
+    out, Ks_new = zoom_crops(crops, Ks, size, factor, interp)
+    m, _ = zoom_crops(masks, Ks, size, factor, cv2.INTER_NEAREST)
+    uv = np.stack([project(K, T, corners) for K, T in zip(Ks_new, T_cam_obj, strict=True)])
+    return out, m, Ks_new, uv
+
+
+class BoxDreamerEstimator(Estimator):
+    """Corner-network pose estimator (see the module docstring).
+
+    checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`);
+    n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
+    checkpoint's); threads: torch threads (None: leave torch's setting).
+    """
+
+    name = "boxdreamer"
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        n_refs: int = 5,
+        attention: str | None = None,
+        threads: int | None = None,
+        model: CornerNet | None = None,
+    ) -> None:
+        if n_refs < 1:
+            raise InvalidInputError(f"n_refs must be >= 1, got {n_refs}")
+        if threads is not None:
+            torch.set_num_threads(threads)
+        path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+        if model is None:
+            if not path.is_file():
+                raise CheckpointError(
+                    f"corner-network checkpoint {path} is missing; reinstall boxgrasp or pass "
+                    "checkpoint= a file written by `boxgrasp train`"
+                )
+            model = load_weights(path)
+            self.checkpoint_id = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+        else:
+            self.checkpoint_id = f"model-{id(model)}"
+        self.model = model.eval()
+        self.n_refs = n_refs
+        self.attention = attention or model.cfg.attention
+        self._memo: dict[int, tuple[ObjectRecord, ReferenceCache]] = {}
+
+    # -- per object ----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _compute_cache(self, record: ObjectRecord) -> ReferenceCache:
+        cfg = self.model.cfg
+        s = cfg.image_size
+        crops, masks, _, uv = network_references(
+            record.crops, record.masks, record.K_crops, record.T_cam_obj, record.box.corners(), cfg
+        )
+        heat = heatmap_target(torch.from_numpy(uv).float(), s)
+        return self.model.reference_cache(torch.from_numpy(crops), heat, torch.from_numpy(masks))
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """Reference features of every view in `record`, to cache in the record."""
+        cache = self._compute_cache(record)
+        out = {k: getattr(cache, k).float().numpy() for k in _CACHE_KEYS}
+        out["checkpoint_id"] = np.array(self.checkpoint_id)
+        return out
+
+    def reference_cache(self, record: ObjectRecord) -> ReferenceCache:
+        """The record's reference cache: from `record.features` when it was made with this
+        checkpoint, else computed now (and remembered for this record object)."""
+        memo = self._memo.get(id(record))
+        if memo is not None and memo[0] is record:
+            return memo[1]
+        feats = record.features.get(self.name, {})
+        if feats and str(feats.get("checkpoint_id", "")) == self.checkpoint_id:
+            cache = ReferenceCache(*(torch.from_numpy(np.asarray(feats[k])) for k in _CACHE_KEYS))
+        else:
+            cache = self._compute_cache(record)
+        if self.attention == "cross" and cache.layers is None:
+            with torch.no_grad():
+                cache.layers = torch.stack(self.model._reference_stream(cache.tokens))
+        if len(self._memo) > 64:
+            self._memo.clear()
+        self._memo[id(record)] = (record, cache)
+        return cache
+
+    # -- per query -----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def estimate(
+        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
+    ) -> PoseEstimate:
+        """Pose of the detected object (see the module docstring). timings_ms has "crop",
+        "references" (cache lookup / first-use computation), "encoder", "decoder", "pnp",
+        "total"."""
+        t0 = time.perf_counter()
+        rgb, K = check_query(rgb, K, detection)
+        timings: dict[str, float] = {}
+        s = self.model.cfg.image_size
+        with stopwatch(timings, "crop"):
+            crop = square_crop(detection.box_xyxy, s, self.model.cfg.crop_scale)
+            q = crop_image(rgb, crop)
+            K_crop = crop_intrinsics(K, crop)
+            mask = None
+            if detection.mask is not None:
+                mask = torch.from_numpy(crop_image(detection.mask, crop, cv2.INTER_NEAREST))[None]
+        with stopwatch(timings, "references"):
+            cache = self.reference_cache(record)
+        with stopwatch(timings, "encoder"):
+            feats, desc = self.model.encode(torch.from_numpy(q)[None])
+            pooled = pool_descriptors(desc, mask, self.model.cfg.patch_size)
+        with stopwatch(timings, "decoder"):
+            idx = select_references(cache.pooled, pooled[0], self.n_refs)
+            heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)
+        uv_crop = uv[0].double().numpy()
+        corners_uv = crop.to_image(uv_crop)
+        with stopwatch(timings, "pnp"):
+            res = solve_pnp(record.box.corners(), uv_crop, K_crop)
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        if not res.ok:
+            return PoseEstimate.failed(
+                f"PnP on the dreamed corners: {res.failure}", timings, corners_uv
+            )
+        peak = ((heat[0].flatten(1).amax(1) + 1.0) / 2.0).mean().item()
+        confidence = float(np.clip(peak * np.exp(-res.reproj_error_px / s * 10.0), 0.0, 1.0))
+        return PoseEstimate(res.T_cam_obj, confidence, corners_uv, timings)

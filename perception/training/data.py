@@ -1,0 +1,155 @@
+"""A disk cache of synthetic samples, filled by spawn worker processes, read by the trainer.
+
+Each object's samples are one `.npz` file (`ObjectSamples` fields) in the cache folder, named
+by split and object index, so a run that is stopped and resumed keeps what was generated and
+generation can go on while training reads. Workers use the spawn start method and make their
+renderer inside the worker (never fork after a renderer exists).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+
+from perception.exceptions import PerceptionError
+
+__all__ = [
+    "save_samples",
+    "load_samples",
+    "ObjectPool",
+    "start_workers",
+    "generate_objects",
+]
+
+
+def save_samples(path: Path, samples) -> None:  # noqa: ANN001 (ObjectSamples, imported lazily)
+    """Write one object's `ObjectSamples` to `path` (.npz, uncompressed), atomically."""
+    fields = {f.name: np.asarray(getattr(samples, f.name)) for f in dataclasses.fields(samples)}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **fields)
+    os.replace(tmp, path)
+
+
+def load_samples(path: Path):  # noqa: ANN201
+    """Read an `ObjectSamples` written by `save_samples`."""
+    from perception.training.synthetic import ObjectSamples
+
+    with np.load(path) as f:
+        kw = {k: f[k] for k in f.files}
+    kw["diameter"] = float(kw["diameter"])
+    kw["symmetric"] = bool(kw["symmetric"])
+    return ObjectSamples(**kw)
+
+
+def generate_objects(
+    cache: Path, split: str, start: int, stop: int, step: int, seed: int, cfg_dict: dict
+) -> None:
+    """Worker body: render objects start, start + step, ... < stop of `split` into `cache`.
+
+    Object i uses rng seed (seed, i, split), so the data does not depend on how many workers
+    made it. Existing files are skipped (resume).
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ["LP_NUM_THREADS"] = "1"
+    from perception.training.synthetic import (
+        SyntheticConfig,
+        _Occluders,
+        render_object_samples,
+        sample_training_object,
+    )
+
+    cache.mkdir(parents=True, exist_ok=True)
+    todo = [i for i in range(start, stop, step) if not (cache / f"{split}_{i:06d}.npz").exists()]
+    if not todo:
+        return
+    cfg = SyntheticConfig(**cfg_dict)
+    occluders = _Occluders()
+    warm = np.random.default_rng([seed, 999, start])
+    for _ in range(8):  # a few cut-outs so the first objects can be occluded too
+        asset = sample_training_object(warm, split)
+        s = render_object_samples(
+            asset, dataclasses.replace(cfg, n_database=4, queries_per_object=0), warm, occluders
+        )
+        del s
+    split_id = 0 if split == "train" else 1
+    for i in todo:
+        path = cache / f"{split}_{i:06d}.npz"
+        rng = np.random.default_rng([seed, i, split_id])
+        asset = sample_training_object(rng, split)
+        samples = render_object_samples(asset, cfg, rng, occluders, augment=split == "train")
+        if samples is not None:
+            save_samples(path, samples)
+
+
+def start_workers(
+    cache: Path, split: str, n_objects: int, workers: int, seed: int, cfg_dict: dict
+) -> list[mp.Process]:
+    """Start `workers` spawn processes that fill `cache` with `n_objects` objects of
+    `split`; returns them (daemonic: they end with the trainer)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    ctx = mp.get_context("spawn")
+    procs = []
+    for w in range(workers):
+        p = ctx.Process(
+            target=generate_objects,
+            args=(cache, split, w, n_objects, workers, seed, cfg_dict),
+            daemon=True,
+        )
+        p.start()
+        procs.append(p)
+    return procs
+
+
+class ObjectPool:
+    """The objects of one split found in a cache folder, held in memory; `refresh()` picks up
+    files the workers wrote since."""
+
+    def __init__(self, cache: Path, split: str) -> None:
+        self.cache, self.split = Path(cache), split
+        self.objects: list = []
+        self._seen: set[str] = set()
+
+    def refresh(self) -> int:
+        """Load new files; returns the number of objects held."""
+        for path in sorted(self.cache.glob(f"{self.split}_*.npz")):
+            if path.name in self._seen or path.name.endswith(".tmp.npz"):
+                continue
+            try:
+                self.objects.append(load_samples(path))
+            except (OSError, ValueError, KeyError) as exc:
+                raise PerceptionError(f"cache file {path} is damaged ({exc}); delete it") from exc
+            self._seen.add(path.name)
+        return len(self.objects)
+
+    @property
+    def n_queries(self) -> int:
+        """Number of query samples held."""
+        return sum(len(o.query_rgb) for o in self.objects)
+
+    def batch(
+        self, rng: np.random.Generator, size: int, min_visible: float = 0.0
+    ) -> dict[str, np.ndarray]:
+        """A random batch of `size` queries with their references: query [B, S, S, 3],
+        refs [B, K, S, S, 3], query_uv [B, 8, 2], ref_uv [B, K, 8, 2], corr [B, P, K].
+
+        min_visible: draw only queries at least this visible (the curriculum), where the
+        object has any."""
+        if not self.objects:
+            raise PerceptionError(f"no {self.split} samples in {self.cache} yet")
+        out: dict[str, list] = {k: [] for k in ("query", "refs", "query_uv", "ref_uv", "corr")}
+        for _ in range(size):
+            o = self.objects[int(rng.integers(len(self.objects)))]
+            easy = np.flatnonzero(o.visible >= min_visible)
+            q = int(rng.choice(easy)) if len(easy) else int(rng.integers(len(o.query_rgb)))
+            perm = rng.permutation(o.ref_idx.shape[1])  # the network must not rely on order
+            idx = o.ref_idx[q][perm]
+            out["query"].append(o.query_rgb[q])
+            out["refs"].append(o.ref_rgb[idx])
+            out["query_uv"].append(o.query_uv[q])
+            out["ref_uv"].append(o.ref_uv[q][perm])
+            out["corr"].append(o.corr[q][:, perm])
+        return {k: np.stack(v) for k, v in out.items()}

@@ -1,0 +1,398 @@
+"""Training loop of the corner network: AdamW, warm-up + cosine, validation with real PnP,
+resumable checkpoints, CSV log and a loss-curve PNG.
+
+Run it with `boxgrasp train --config small --steps N --out DIR [--resume]`. Files in DIR:
+`last.safetensors` (weights), `last_optim.pt` (optimiser state, tensors and numbers only,
+loaded with weights_only=True), `progress.json` (step, wall time), `best.safetensors` (best
+validation ADD(S)-0.1d), `log.csv`, `val.csv`, `curve.png`, and `cache/` with the generated
+samples (train objects are made by worker processes while training runs).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.corner_net import (
+    CornerNet,
+    CornerNetConfig,
+    load_weights,
+    pool_descriptors,
+    save_weights,
+    select_references,
+)
+from perception.exceptions import CheckpointError, PerceptionError
+from perception.heatmap_torch import heatmap_target
+from perception.metrics import add, add_01d, adds, proj2d, proj2d_5px
+from perception.pnp import solve_pnp
+from perception.training.data import ObjectPool, generate_objects, start_workers
+from perception.training.losses import LossWeights, corner_losses
+
+__all__ = ["TrainConfig", "train", "validate", "autocast", "make_batch_tensors"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs besides the network config."""
+
+    steps: int = 20000
+    batch_size: int = 16
+    lr: float = 1e-3
+    min_lr_frac: float = 0.05
+    warmup: int = 300
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    cross_prob: float = 0.5  # steps trained with "cross" attention (weights shared)
+    # curriculum: (until step, minimum visible fraction of the queries drawn)
+    curriculum: tuple[tuple[int, float], ...] = ((800, 0.85), (1600, 0.5))
+    val_every: int = 500
+    val_objects: int = 48
+    ckpt_minutes: float = 4.0
+    train_objects: int = 4000
+    workers: int = 1
+    min_objects: int = 24
+    seed: int = 0
+    threads: int = 2
+    losses: LossWeights = field(default_factory=LossWeights)
+    synthetic: dict = field(default_factory=dict)
+
+
+def autocast(device: torch.device):  # noqa: ANN201
+    """bf16 autocast: the training precision, used for validation and inference too."""
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def make_batch_tensors(batch: dict[str, np.ndarray], size: int, device: torch.device) -> dict:
+    """numpy batch from `ObjectPool.batch` -> tensors on `device`, with reference heatmaps
+    [B, K, 8, S, S] in [-1, 1]."""
+    t = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
+    t["ref_heatmaps"] = heatmap_target(t["ref_uv"].float(), size)
+    t["corr"] = t["corr"].long()
+    return t
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Learning rate at `step`: linear warm-up, then cosine down to min_lr_frac x lr."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = min((step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1), 1.0)
+    return cfg.lr * (cfg.min_lr_frac + (1 - cfg.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+@torch.no_grad()
+def validate(
+    model: CornerNet,
+    objects: list,
+    n_refs: int = 5,
+    attention: str | None = None,
+    device: torch.device | None = None,
+    image_K: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Accuracy on validation objects (ObjectSamples, axis-aligned boxes): for each query the
+    `n_refs` database views most similar by pooled descriptors, soft-argmax corners, PnP.
+
+    Returns add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median
+    corner error in the crop, true corners clamped into it) and the same split by visibility.
+    """
+    device = device or next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    s = model.cfg.image_size
+    hits, p2d, cerr, vis = [], [], [], []
+    for o in objects:
+        corners_obj = o.corners_obj[0]
+        ref_uv = np.stack(
+            [_project(o.ref_K[j], o.ref_T[j], corners_obj) for j in range(len(o.ref_T))]
+        )
+        with autocast(device):
+            cache = model.reference_cache(
+                torch.from_numpy(o.ref_rgb).to(device),
+                heatmap_target(torch.from_numpy(ref_uv).float().to(device), s),
+                torch.from_numpy(o.ref_mask).to(device),
+            )
+            q = torch.from_numpy(o.query_rgb).to(device)
+            feats, desc = model.encode(q)
+            pooled = pool_descriptors(
+                desc, torch.from_numpy(o.query_mask).to(device), model.cfg.patch_size
+            )
+            for i in range(len(q)):
+                idx = select_references(cache.pooled, pooled[i], n_refs)
+                _, uv = model.decode(
+                    feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
+                )
+                uv = uv[0].float().cpu().numpy()
+                gt_uv = np.clip(o.query_uv[i], 0, s - 1)
+                cerr.append(float(np.linalg.norm(uv - gt_uv, axis=1).mean()))
+                res = solve_pnp(corners_obj, uv.astype(np.float64), o.query_K[i])
+                T_est = res.T_cam_obj if res.ok else None
+                T_gt = o.query_T[i]
+                e = adds(o.points, T_gt, T_est) if o.symmetric else add(o.points, T_gt, T_est)
+                hits.append(float(e) < 0.1 * o.diameter)
+                K_full = image_K if image_K is not None else o.query_K[i]
+                p2d.append(float(proj2d(o.points, K_full, T_gt, T_est)))
+                vis.append(float(o.visible[i]))
+    model.train(was_training)
+    hits_a, p2d_a, vis_a = np.array(hits), np.array(p2d), np.array(vis)
+    out = {
+        "add01d": float(hits_a.mean()),
+        "proj2d5": proj2d_5px(p2d_a),
+        "corner_px": float(np.median(cerr)),
+        "n": len(hits),
+    }
+    for name, lo, hi in (("vis_lt_0.5", 0.0, 0.5), ("vis_ge_0.9", 0.9, 1.01)):
+        sel = (vis_a >= lo) & (vis_a < hi)
+        out[f"add01d_{name}"] = float(hits_a[sel].mean()) if sel.any() else float("nan")
+    _ = add_01d  # same threshold as perception.metrics.add_01d, per object diameter
+    return out
+
+
+def _project(K: np.ndarray, T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    from perception.geometry import project
+
+    return project(K, T, xyz).astype(np.float32)
+
+
+def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, state: dict) -> None:
+    save_weights(model, out / "last.safetensors.tmp")
+    torch.save(opt.state_dict(), out / "last_optim.pt.tmp")
+    (out / "last.safetensors.tmp").replace(out / "last.safetensors")
+    (out / "last_optim.pt.tmp").replace(out / "last_optim.pt")
+    (out / "progress.json").write_text(json.dumps(state, indent=1))
+
+
+def _plot(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    step = np.array([float(r["step"]) for r in rows])
+    for key in ("heatmap", "corners", "correspondence"):
+        if key in rows[0] and rows[0][key] != "":
+            y = np.array([float(r[key]) for r in rows])
+            k = max(len(y) // 50, 1)
+            ys = np.convolve(y, np.ones(k) / k, mode="valid")
+            axes[0 if key != "correspondence" else 1].plot(step[k - 1 :], ys, label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_title("training loss (smoothed)")
+    axes[1].set_title("correspondence InfoNCE")
+    for ax in axes[:2]:
+        ax.set_xlabel("step")
+        ax.legend()
+    if (out / "val.csv").exists():
+        vrows = list(csv.DictReader(open(out / "val.csv")))
+        if vrows:
+            vs = [float(r["step"]) for r in vrows]
+            for key in ("add01d", "proj2d5", "add01d_vis_ge_0.9", "add01d_vis_lt_0.5"):
+                axes[2].plot(vs, [float(r[key]) for r in vrows], marker="o", label=key)
+            ax2 = axes[2].twinx()
+            ax2.plot(vs, [float(r["corner_px"]) for r in vrows], "k--", label="corner px")
+            ax2.set_ylabel("median corner error (crop px)")
+            axes[2].set_title("validation (test seeds, 5 refs)")
+            axes[2].legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=80)
+    plt.close(fig)
+
+
+def _val_objects(out: Path, cfg: TrainConfig, synthetic: dict) -> list:
+    """The validation objects (test split), generated once into out/cache in-process."""
+    cache = out / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    pool = ObjectPool(cache, "test")
+    if pool.refresh() < cfg.val_objects:
+        # a spawn child, so this process never holds a renderer before workers start
+        import multiprocessing as mp
+
+        p = mp.get_context("spawn").Process(
+            target=generate_objects,
+            args=(cache, "test", 0, cfg.val_objects, 1, cfg.seed + 1, synthetic),
+        )
+        p.start()
+        p.join()
+        pool.refresh()
+    return pool.objects[: cfg.val_objects]
+
+
+def train(
+    net_cfg: CornerNetConfig,
+    cfg: TrainConfig,
+    out: Path,
+    resume: bool = False,
+    log=print,  # noqa: ANN001
+    until_step: int | None = None,
+) -> dict:
+    """Train (or resume) a corner network into folder `out`; returns the last validation.
+
+    until_step: stop (with a checkpoint) at this step, keeping the schedule of cfg.steps, so
+    a run can be done in pieces with `resume`."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    synthetic = dict(cfg.synthetic)
+    synthetic.setdefault("image_size", net_cfg.image_size)
+    synthetic.setdefault("patch_size", net_cfg.patch_size)
+    synthetic.setdefault("crop_scale", net_cfg.crop_scale)
+    if resume and (out / "last.safetensors").exists():
+        model = load_weights(out / "last.safetensors", net_cfg).to(device)
+        state = json.loads((out / "progress.json").read_text())
+    elif resume:
+        raise CheckpointError(f"--resume: no checkpoint in {out}; start without --resume")
+    else:
+        if (out / "last.safetensors").exists():
+            raise PerceptionError(f"{out} already holds a run; pass --resume or another --out")
+        torch.manual_seed(cfg.seed)
+        model = CornerNet(net_cfg).to(device)
+        state = {"step": 0, "wall_s": 0.0, "samples": 0}
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW(
+        [
+            {"params": decay, "weight_decay": cfg.weight_decay},
+            {"params": no_decay, "weight_decay": 0},
+        ],
+        lr=cfg.lr,
+    )
+    if resume:
+        opt.load_state_dict(torch.load(out / "last_optim.pt", weights_only=True))
+    (out / "config.json").write_text(
+        json.dumps({"net": asdict(net_cfg), "train": asdict(cfg)}, indent=1, default=str)
+    )
+    val_objs = _val_objects(out, cfg, synthetic)
+    from perception.training.synthetic import SyntheticConfig
+    from sim.camera import intrinsics_from_fovy
+
+    syn = SyntheticConfig(**synthetic)
+    image_K = intrinsics_from_fovy(syn.fovy_deg, syn.render_size, syn.render_size)
+    workers = start_workers(
+        out / "cache", "train", cfg.train_objects, cfg.workers, cfg.seed, synthetic
+    )
+    pool = ObjectPool(out / "cache", "train")
+    while pool.refresh() < min(cfg.min_objects, cfg.train_objects):
+        if not any(p.is_alive() for p in workers):
+            break
+        time.sleep(2.0)
+    log(f"training on {device}: {pool.refresh()} objects so far, {len(val_objs)} val objects")
+    new_log = not (out / "log.csv").exists()
+    log_f = open(out / "log.csv", "a", newline="")
+    log_w = csv.writer(log_f)
+    if new_log:
+        log_w.writerow(
+            [
+                "step",
+                "lr",
+                "total",
+                "heatmap",
+                "corners",
+                "correspondence",
+                "mode",
+                "objects",
+                "samples_per_s",
+                "wall_s",
+            ]
+        )
+    best = -1.0
+    if (out / "val.csv").exists():
+        for r in csv.DictReader(open(out / "val.csv")):
+            best = max(best, float(r["add01d"]))
+    s = net_cfg.image_size
+    last_ckpt = time.time()
+    t_start = time.time() - state["wall_s"]
+    bar = tqdm(
+        total=cfg.steps,
+        initial=state["step"],
+        file=sys.stderr,
+        mininterval=5.0 if sys.stderr.isatty() else 60.0,
+        dynamic_ncols=True,
+    )
+    rate_t, rate_n = time.time(), 0
+    result: dict = {}
+    step = state["step"]
+    stop = cfg.steps if until_step is None else min(until_step, cfg.steps)
+    while step < stop:
+        rng = np.random.default_rng([cfg.seed, step])
+        if step % 50 == 0:
+            pool.refresh()
+        min_vis = next((v for until, v in cfg.curriculum if step < until), 0.0)
+        batch = make_batch_tensors(pool.batch(rng, cfg.batch_size, min_vis), s, device)
+        mode = "cross" if rng.random() < cfg.cross_prob else "full"
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        with autocast(device):
+            o = model(batch["query"], batch["refs"], batch["ref_heatmaps"], attention=mode)
+        terms = corner_losses(o, batch["query_uv"], batch["corr"], cfg.losses)
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        rate_n += cfg.batch_size
+        state["samples"] += cfg.batch_size
+        rate = rate_n / max(time.time() - rate_t, 1e-6)
+        if rate_n >= 20 * cfg.batch_size:
+            rate_t, rate_n = time.time(), 0
+        vals = {k: float(v.detach()) for k, v in terms.items()}
+        log_w.writerow(
+            [
+                step,
+                f"{lr_at(step - 1, cfg):.3g}",
+                f"{vals['total']:.5f}",
+                f"{vals['heatmap']:.5f}",
+                f"{vals['corners']:.5f}",
+                f"{vals.get('correspondence', float('nan')):.4f}",
+                mode,
+                len(pool.objects),
+                f"{rate:.1f}",
+                f"{time.time() - t_start:.0f}",
+            ]
+        )
+        bar.set_postfix(
+            loss=f"{vals['total']:.4f}",
+            c=f"{vals['corners'] * s:.1f}px",
+            nce=f"{vals.get('correspondence', 0):.2f}",
+            sps=f"{rate:.1f}",
+            obj=len(pool.objects),
+        )
+        bar.update(1)
+        state.update(step=step, wall_s=time.time() - t_start)
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            result = validate(model, val_objs, attention="full", device=device, image_K=image_K)
+            cross = validate(model, val_objs, attention="cross", device=device, image_K=image_K)
+            result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
+            new_val = not (out / "val.csv").exists()
+            with open(out / "val.csv", "a", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=["step", "wall_s", *result])
+                if new_val:
+                    w.writeheader()
+                w.writerow({"step": step, "wall_s": round(state["wall_s"]), **result})
+            log(f"step {step}: val {json.dumps({k: round(v, 4) for k, v in result.items()})}")
+            if result["add01d"] >= best:
+                best = result["add01d"]
+                save_weights(model, out / "best.safetensors")
+            log_f.flush()
+            _plot(out)
+        if time.time() - last_ckpt > 60 * cfg.ckpt_minutes or step == stop:
+            log_f.flush()
+            _save_checkpoint(out, model, opt, state)
+            _plot(out)
+            last_ckpt = time.time()
+    bar.close()
+    log_f.close()
+    for p in workers:
+        p.terminate()
+    return result

@@ -1,0 +1,58 @@
+"""`boxgrasp train`: train the corner network on synthetic procedural objects (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from tasks.exceptions import ConfigError
+
+NAME = "train"
+HELP = "train the BoxDreamer corner network on rendered procedural objects (resumable)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `boxgrasp train`."""
+    parser.add_argument("--config", default="small", help="network config: tiny, small, base")
+    parser.add_argument("--steps", type=int, default=20000, help="total optimiser steps")
+    parser.add_argument("--out", type=Path, required=True, help="run folder")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate")
+    parser.add_argument("--warmup", type=int, default=300, help="warm-up steps")
+    parser.add_argument("--val-every", type=int, default=500, help="steps between validations")
+    parser.add_argument("--val-objects", type=int, default=48, help="test-split objects")
+    parser.add_argument("--train-objects", type=int, default=4000, help="objects to generate")
+    parser.add_argument("--workers", type=int, default=1, help="data generation processes")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the configs from the arguments and train; prints the last validation."""
+    from perception.corner_net import CONFIGS
+    from perception.training.trainer import TrainConfig, train
+
+    if args.config not in CONFIGS:
+        raise ConfigError(f"unknown config {args.config!r}; valid: {', '.join(CONFIGS)}")
+    if args.steps <= 0 or args.batch_size <= 0:
+        raise ConfigError(
+            f"--steps and --batch-size must be positive, got {args.steps}, {args.batch_size}"
+        )
+    cfg = replace(
+        TrainConfig(),
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup=args.warmup,
+        val_every=args.val_every,
+        val_objects=args.val_objects,
+        train_objects=args.train_objects,
+        workers=args.workers,
+        threads=args.threads,
+        seed=args.seed,
+    )
+    result = train(CONFIGS[args.config], cfg, args.out, resume=args.resume)
+    print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
+    return 0

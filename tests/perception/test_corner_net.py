@@ -1,0 +1,182 @@
+"""The corner network: shapes, output range, learning, caching paths, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from perception.corner_net import (
+    CONFIGS,
+    CornerNet,
+    load_weights,
+    pool_descriptors,
+    save_weights,
+    select_references,
+)
+from perception.exceptions import CheckpointError, InvalidInputError
+from perception.heatmap_torch import heatmap_target
+from perception.training.losses import corner_losses
+
+TINY = CONFIGS["tiny"]
+S = TINY.image_size
+
+
+def _random_inputs(b: int, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    query = torch.randint(0, 256, (b, S, S, 3), dtype=torch.uint8, generator=g)
+    refs = torch.randint(0, 256, (b, n, S, S, 3), dtype=torch.uint8, generator=g)
+    ref_uv = torch.rand(b, n, 8, 2, generator=g) * S
+    query_uv = torch.rand(b, 8, 2, generator=g) * S
+    corr = torch.randint(-1, TINY.tokens_per_view, (b, TINY.tokens_per_view, n), generator=g)
+    return query, refs, heatmap_target(ref_uv, S), query_uv, corr
+
+
+@pytest.fixture(scope="module")
+def model() -> CornerNet:
+    torch.manual_seed(0)
+    m = CornerNet(TINY)
+    with torch.no_grad():  # a non-zero head, so outputs are not trivially constant
+        m.head.weight.normal_(std=0.5)
+    return m.eval()
+
+
+@pytest.mark.parametrize("n_refs", [1, 2, 5, 16])
+@pytest.mark.parametrize("attention", ["full", "cross"])
+def test_shapes_for_1_to_16_references(model: CornerNet, n_refs: int, attention: str) -> None:
+    query, refs, heat, _, _ = _random_inputs(2, n_refs)
+    with torch.no_grad():
+        out = model(query, refs, heat, attention=attention)
+    assert out.heatmaps.shape == (2, 8, S, S)
+    assert out.corners.shape == (2, 8, 2)
+    assert out.query_desc.shape == (2, TINY.tokens_per_view, TINY.desc_dim)
+    assert out.ref_desc.shape == (2, n_refs, TINY.tokens_per_view, TINY.desc_dim)
+
+
+def test_heatmap_head_output_lies_in_minus_one_to_one(model: CornerNet) -> None:
+    query, refs, heat, _, _ = _random_inputs(2, 3)
+    with torch.no_grad():
+        out = model(query, refs, heat)
+    assert out.heatmaps.min() >= -1.0 and out.heatmaps.max() <= 1.0
+    assert out.heatmaps.std() > 0.01
+    assert (out.corners >= 0).all() and (out.corners <= S - 1).all()
+
+
+def test_one_optimisation_step_lowers_the_loss_on_a_fixed_batch() -> None:
+    torch.manual_seed(1)
+    m = CornerNet(TINY)
+    query, refs, heat, query_uv, corr = _random_inputs(4, 3, seed=1)
+    opt = torch.optim.SGD(m.parameters(), lr=0.05)
+    before = corner_losses(m(query, refs, heat), query_uv, corr)["total"]
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    after = corner_losses(m(query, refs, heat), query_uv, corr)["total"]
+    assert after.item() < before.item()
+
+
+def test_tiny_model_overfits_one_rendered_sample_to_subpixel_corners() -> None:
+    from perception.training.synthetic import SyntheticConfig, render_object_samples
+    from scenes.procedural import make_object
+
+    syn = SyntheticConfig(
+        image_size=S,
+        patch_size=TINY.patch_size,
+        crop_scale=TINY.crop_scale,
+        render_size=96,
+        n_database=5,
+        queries_per_object=1,
+        occlusion_prob=0.0,
+        box_rotation_prob=0.0,
+    )
+    s = render_object_samples(make_object("box", 3), syn, np.random.default_rng(0), augment=False)
+    assert s is not None
+    query = torch.from_numpy(s.query_rgb[:1])
+    refs = torch.from_numpy(s.ref_rgb[s.ref_idx[:1]])
+    heat = heatmap_target(torch.from_numpy(s.ref_uv[:1]), S)
+    query_uv = torch.from_numpy(s.query_uv[:1])
+    corr = torch.from_numpy(s.corr[:1]).long()
+    torch.manual_seed(0)
+    m = CornerNet(TINY)
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    for _ in range(60):
+        out = m(query, refs, heat)
+        loss = corner_losses(out, query_uv, corr)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        out = m(query, refs, heat)
+    err = (out.corners - query_uv.clamp(0, S - 1)).norm(dim=-1).mean().item()
+    assert err < 1.0, f"mean corner error {err:.2f} px after 60 steps"
+
+
+@pytest.mark.parametrize("attention", ["full", "cross"])
+def test_cached_reference_path_matches_the_training_forward(attention: str) -> None:
+    torch.manual_seed(2)
+    m = CornerNet(dataclasses.replace(TINY, attention=attention)).eval()
+    with torch.no_grad():
+        m.head.weight.normal_(std=0.5)
+        query, refs, heat, _, _ = _random_inputs(1, 4, seed=2)
+        full = m(query, refs, heat)
+        cache = m.reference_cache(refs[0], heat[0])
+        assert (cache.layers is not None) == (attention == "cross")
+        feats, desc = m.encode(query)
+        heat_q, uv = m.decode(feats, desc, cache)
+    torch.testing.assert_close(heat_q, full.heatmaps, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(uv, full.corners, atol=1e-3, rtol=1e-4)
+
+
+def test_reference_subset_of_cache_matches_a_cache_of_that_subset(model: CornerNet) -> None:
+    _, refs, heat, _, _ = _random_inputs(1, 6, seed=3)
+    idx = [4, 1, 2]
+    with torch.no_grad():
+        sub = model.reference_cache(refs[0], heat[0]).select(idx)
+        direct = model.reference_cache(refs[0, idx], heat[0, idx])
+    torch.testing.assert_close(sub.tokens, direct.tokens)
+    torch.testing.assert_close(sub.pooled, direct.pooled)
+
+
+def test_reference_choice_takes_the_most_similar_pooled_descriptors() -> None:
+    desc = torch.nn.functional.normalize(torch.randn(6, 16, 8), dim=-1)
+    pooled = pool_descriptors(desc, None, 4)
+    idx = select_references(pooled, pooled[3], 2)
+    assert idx[0].item() == 3 and len(idx) == 2
+    # the mask decides which patches count: masking out all but patch 0 gives its descriptor
+    mask = torch.zeros(1, 16, 16, dtype=torch.bool)
+    mask[0, :4, :4] = True
+    torch.testing.assert_close(pool_descriptors(desc[:1], mask, 4)[0], desc[0, 0])
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(model: CornerNet, tmp_path) -> None:
+    path = tmp_path / "m.safetensors"
+    save_weights(model, path)
+    loaded = load_weights(path).eval()
+    assert loaded.cfg == model.cfg
+    query, refs, heat, _, _ = _random_inputs(1, 3, seed=4)
+    with torch.no_grad():
+        a, b = model(query, refs, heat), loaded(query, refs, heat)
+    assert torch.equal(a.heatmaps, b.heatmaps)
+
+
+def test_loading_weights_of_another_config_names_the_mismatch(model: CornerNet, tmp_path) -> None:
+    path = tmp_path / "m.safetensors"
+    save_weights(model, path)
+    with pytest.raises(CheckpointError, match="dim"):
+        load_weights(path, CONFIGS["small"])
+
+
+def test_missing_or_damaged_checkpoint_gives_checkpoint_error(tmp_path) -> None:
+    with pytest.raises(CheckpointError, match="not found"):
+        load_weights(tmp_path / "none.safetensors")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match="damaged"):
+        load_weights(bad)
+
+
+def test_wrong_image_size_is_rejected(model: CornerNet) -> None:
+    with pytest.raises(InvalidInputError, match=f"{S}, {S}, 3"):
+        model.encode(torch.zeros(1, S + 8, S + 8, 3, dtype=torch.uint8))

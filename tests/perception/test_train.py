@@ -1,0 +1,145 @@
+"""Training: seed splits, synthetic samples, losses, schedule, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from perception.corner_net import CONFIGS, load_weights
+from perception.geometry import project
+from perception.training.data import ObjectPool, generate_objects
+from perception.training.losses import correspondence_nce
+from perception.training.synthetic import (
+    SyntheticConfig,
+    render_object_samples,
+    rotated_box_corners,
+    sample_training_object,
+)
+from perception.training.trainer import TrainConfig, lr_at, train
+from scenes.procedural import TEST_SEEDS, TRAIN_SEEDS, make_object
+
+TINY = CONFIGS["tiny"]
+SYN = dict(
+    image_size=TINY.image_size,
+    patch_size=TINY.patch_size,
+    crop_scale=TINY.crop_scale,
+    render_size=96,
+    n_database=6,
+    queries_per_object=3,
+)
+
+
+def test_train_and_test_seed_splits_are_disjoint() -> None:
+    assert set(TRAIN_SEEDS).isdisjoint(TEST_SEEDS)
+    rng = np.random.default_rng(0)
+    for split, seeds in (("train", TRAIN_SEEDS), ("test", TEST_SEEDS)):
+        for _ in range(10):
+            seed = int(sample_training_object(rng, split).source.rsplit(":", 1)[1])
+            assert seed in seeds
+
+
+@pytest.fixture(scope="module")
+def samples():
+    cfg = SyntheticConfig(**SYN)
+    return render_object_samples(make_object("mug", 5), cfg, np.random.default_rng(1))
+
+
+def test_sample_corners_are_the_projections_of_the_box_in_every_crop(samples) -> None:
+    for q in range(len(samples.query_rgb)):
+        c = samples.corners_obj[q]
+        uv = project(samples.query_K[q], samples.query_T[q], c)
+        np.testing.assert_allclose(samples.query_uv[q], uv, atol=1e-3)
+        for k, j in enumerate(samples.ref_idx[q]):
+            uv = project(samples.ref_K[j], samples.ref_T[j], c)
+            np.testing.assert_allclose(samples.ref_uv[q, k], uv, atol=1e-3)
+
+
+def test_patch_correspondences_point_at_the_same_surface_point(samples) -> None:
+    """A corresponding reference patch must hold object pixels (it sees the point)."""
+    p = SYN["patch_size"]
+    g = SYN["image_size"] // p
+    found = 0
+    for q in range(len(samples.query_rgb)):
+        for k, j in enumerate(samples.ref_idx[q]):
+            for idx in samples.corr[q, :, k]:
+                if idx < 0:
+                    continue
+                r, c = divmod(int(idx), g)
+                assert samples.ref_mask[j, r * p : (r + 1) * p, c * p : (c + 1) * p].any()
+                found += 1
+    assert found > 0
+
+
+def test_box_rotation_augmentation_keeps_points_inside_the_box() -> None:
+    pts = make_object("bottle", 2).model_points
+    rng = np.random.default_rng(3)
+    from perception.training.synthetic import random_rotation
+
+    R = random_rotation(rng)
+    corners = rotated_box_corners(pts, R)
+    local = pts @ R.T
+    lo, hi = (corners @ R.T).min(0), (corners @ R.T).max(0)
+    assert (local >= lo - 1e-9).all() and (local <= hi + 1e-9).all()
+    np.testing.assert_allclose(rotated_box_corners(pts, None)[6], pts.max(0))
+
+
+def test_correspondence_loss_is_lower_for_matching_descriptors() -> None:
+    torch.manual_seed(0)
+    b, n, p, c = 2, 3, 4, 8
+    ref = torch.nn.functional.normalize(torch.randn(b, n, p, c), dim=-1)
+    corr = torch.full((b, p, n), -1, dtype=torch.long)
+    corr[:, :, 1] = torch.arange(p)  # query patch i matches patch i of reference 1
+    matching = ref[:, 1]
+    random = torch.nn.functional.normalize(torch.randn(b, p, c), dim=-1)
+    assert correspondence_nce(matching, ref, corr, 0.1) < correspondence_nce(random, ref, corr, 0.1)
+
+
+def test_learning_rate_warms_up_then_decays_by_cosine() -> None:
+    cfg = TrainConfig(steps=1000, warmup=100, lr=1e-3, min_lr_frac=0.1)
+    assert lr_at(0, cfg) == pytest.approx(1e-5)
+    assert lr_at(99, cfg) == pytest.approx(1e-3)
+    assert lr_at(550, cfg) == pytest.approx(0.55e-3)
+    assert lr_at(1000, cfg) == pytest.approx(1e-4)
+
+
+def test_resumed_training_gives_the_same_weights_as_an_uninterrupted_run(tmp_path) -> None:
+    cache = tmp_path / "a" / "cache"
+    generate_objects(cache, "train", 0, 2, 1, 0, SYN)
+    generate_objects(cache, "test", 0, 1, 1, 1, SYN)
+    assert ObjectPool(cache, "train").refresh() == 2
+    shutil.copytree(cache, tmp_path / "b" / "cache")
+    cfg = TrainConfig(
+        steps=4,
+        batch_size=2,
+        warmup=2,
+        val_every=1000,
+        val_objects=1,
+        train_objects=2,
+        min_objects=2,
+        threads=1,
+        synthetic=SYN,
+    )
+    quiet = lambda *_: None  # noqa: E731
+    train(TINY, cfg, tmp_path / "a", log=quiet)
+    train(TINY, cfg, tmp_path / "b", log=quiet, until_step=2)
+    assert load_weights(tmp_path / "b" / "last.safetensors") is not None
+    train(TINY, cfg, tmp_path / "b", resume=True, log=quiet)
+    wa = load_weights(tmp_path / "a" / "last.safetensors").state_dict()
+    wb = load_weights(tmp_path / "b" / "last.safetensors").state_dict()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    assert (tmp_path / "a" / "curve.png").is_file()
+    assert (tmp_path / "a" / "val.csv").is_file()
+
+
+def test_starting_over_an_existing_run_without_resume_is_refused(tmp_path) -> None:
+    from perception.exceptions import PerceptionError
+
+    (tmp_path / "last.safetensors").write_bytes(b"x")
+    cfg = dataclasses.replace(TrainConfig(), steps=1)
+    with pytest.raises(PerceptionError, match="--resume"):
+        train(TINY, cfg, tmp_path)
