@@ -29,8 +29,10 @@ class PickEnv(SceneEnv):
     """Closed-loop picking: move the hand with delta commands at 10 Hz, grasp and lift the target.
 
     Each step moves the reference of the Panda's grasp site by the commanded delta along a
-    straight line over 0.1 s (differential IK with mink tracking it on the real physics, as
-    `sim.arm.ArmController` does) and sets the gripper's opening command.
+    straight line over 0.1 s (`sim.arm.ArmController.move_to`: differential IK with mink at
+    `controller.control_dt`, 20 ms by default here, joint servos tracking it on the real
+    physics) and sets the gripper's opening command. The hand covers about 90 % of a delta
+    within its step and the rest early in the next.
 
     ## Action space
 
@@ -73,7 +75,8 @@ class PickEnv(SceneEnv):
     the episode then terminates (unless terminate_on_success=False). `truncated` after
     max_steps steps. `info` also holds the ground truth of `GraspPose-v0` (target and object
     poses, visible fractions at reset, camera pose and intrinsics), `lift_m`, `held`,
-    `touched_others` (other objects an arm geom touched this step) and `action_clipped`.
+    `touched_others` (other objects an arm geom touches at the end of the step) and
+    `action_clipped`.
 
     ## Arguments
 
@@ -126,7 +129,7 @@ class PickEnv(SceneEnv):
             cameras=cameras,
             render_mode=render_mode,
             episodes_per_scene=episodes_per_scene,
-            controller=controller,
+            controller=ControllerConfig(control_dt=0.02) if controller is None else controller,
         )
         self.obs_mode, self.max_steps = obs_mode, max_steps
         self.terminate_on_success = terminate_on_success
@@ -164,19 +167,14 @@ class PickEnv(SceneEnv):
         dR = Rotation.from_rotvec(MAX_DELTA_ROT_RAD * a[3:6]).as_matrix()
         T_goal[:3, :3] = dR @ T_goal[:3, :3]
         self.sim.data.ctrl[self._gripper_act] = 0.5 * (a[6] + 1.0) * GRIPPER_MAX_OPENING
+        result = self.arm.move_to(T_goal, allowed=self._allowed, timeout_s=period, allow_flip=False)
+        rest = period - result.sim_time
+        if rest > 0.5 * self.arm.config.control_dt:
+            self.arm.hold(rest)
+        # Contacts are looked at once per step (per IK tick they cost as much as the physics).
         touched = self._touches
         touched.clear()
-        previous = self.arm.on_tick
-        self.arm.on_tick = touched
-        try:
-            result = self.arm.move_to(
-                T_goal, allowed=self._allowed, timeout_s=period, allow_flip=False
-            )
-            rest = period - result.sim_time
-            if rest > 0.5 * self.arm.config.control_dt:
-                self.arm.hold(rest)
-        finally:
-            self.arm.on_tick = previous
+        touched(self.sim.model, self.sim.data)
         self._steps += 1
 
         lift = self.target_lift_m()

@@ -1,0 +1,141 @@
+"""Grasp planning: candidates respect the gripper, feasibility is checked, the oracle grasps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from perception.box import Box3D
+from scenes.builder import ProceduralObjects, SceneConfig, build_scene
+from scenes.panda import GRIPPER_MAX_OPENING
+from sim.arm import ArmController
+from sim.simulation import Simulation
+from tasks.exceptions import PlanningError
+from tasks.grasp_execution import execute_grasp
+from tasks.grasp_planner import (
+    GraspPlanner,
+    OracleGraspPlanner,
+    PlannerConfig,
+    grasp_candidates,
+)
+
+
+def random_pose(rng: np.random.Generator, upright: bool) -> np.ndarray:
+    T = np.eye(4)
+    if upright:
+        T[:3, :3] = Rotation.from_euler("z", rng.uniform(-math.pi, math.pi)).as_matrix()
+    else:
+        T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+    T[:3, 3] = [rng.uniform(0.35, 0.7), rng.uniform(-0.25, 0.25), rng.uniform(0.0, 0.1)]
+    return T
+
+
+@pytest.fixture(scope="module")
+def single_scene():
+    """A settled one-object scene of the procedural test split, with its arm."""
+    scene = build_scene(
+        SceneConfig(n_objects=1, objects=ProceduralObjects(split="test")),
+        np.random.default_rng(3),
+    )
+    sim = Simulation(scene)
+    return sim, ArmController(sim.model, sim.data)
+
+
+def test_candidates_respect_the_8_cm_opening_with_margin():
+    rng = np.random.default_rng(0)
+    config = PlannerConfig()
+    for trial in range(200):
+        extents = rng.uniform(0.01, 0.15, 3)
+        box = Box3D(-extents / 2, extents / 2)
+        T = random_pose(rng, upright=trial % 2 == 0)
+        candidates, _ = grasp_candidates(T, box, config)
+        for c in candidates:
+            assert c.width_m <= config.max_width_m + 1e-12
+            assert c.width_m <= c.opening_m <= GRIPPER_MAX_OPENING + 1e-12
+            R = c.T_world_grasp[:3, :3]
+            np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+            assert np.linalg.det(R) == pytest.approx(1.0)
+            # Never from below; the pre-grasp lies back along the approach.
+            assert R[2, 2] <= config.max_approach_up + 1e-9
+            back = c.T_world_grasp[:3, 3] - c.T_world_pregrasp[:3, 3]
+            np.testing.assert_allclose(back, config.pregrasp_m * R[:, 2], atol=1e-12)
+
+
+def test_closing_axis_is_a_box_axis_when_not_rolled():
+    rng = np.random.default_rng(1)
+    box = Box3D([-0.02, -0.03, -0.05], [0.02, 0.03, 0.05])
+    T = random_pose(rng, upright=True)
+    candidates, _ = grasp_candidates(T, box)
+    assert candidates
+    for c in candidates:
+        if c.roll_rad == 0.0:
+            axis = "xyz".index(c.closing_axis)
+            cos = abs(float(c.T_world_grasp[:3, 0] @ T[:3, axis]))
+            assert cos == pytest.approx(1.0)
+
+
+def test_box_wider_than_the_gripper_everywhere_has_no_candidate(single_scene):
+    sim, arm = single_scene
+    box = Box3D([-0.06, -0.06, -0.06], [0.06, 0.06, 0.06])
+    T = sim.T_world_obj(sim.objects[0])
+    assert grasp_candidates(T, box)[0] == []
+    with pytest.raises(PlanningError, match="0.070"):
+        GraspPlanner(sim, arm).plan(T, box, target=sim.objects[0])
+
+
+def test_unreachable_object_raises_planning_error_with_the_reason(single_scene):
+    sim, arm = single_scene
+    T = np.eye(4)
+    T[:3, 3] = [1.6, 0.0, 0.05]  # twice the Panda's reach
+    box = Box3D([-0.02, -0.02, -0.05], [0.02, 0.02, 0.05])
+    with pytest.raises(PlanningError, match="unreachable"):
+        GraspPlanner(sim, arm).plan(T, box)
+
+
+def test_planning_leaves_the_simulation_untouched(single_scene):
+    sim, arm = single_scene
+    sim.reset()
+    arm.sync()
+    qpos, ctrl, time0 = sim.data.qpos.copy(), sim.data.ctrl.copy(), sim.time
+    OracleGraspPlanner(sim, arm).plan_object(sim.objects[0])
+    np.testing.assert_array_equal(sim.data.qpos, qpos)
+    np.testing.assert_array_equal(sim.data.ctrl, ctrl)
+    assert sim.time == time0
+
+
+def test_feasible_grasps_are_ranked_and_have_ik_solutions(single_scene):
+    sim, arm = single_scene
+    grasps = OracleGraspPlanner(sim, arm).plan_object(sim.objects[0])
+    scores = [g.score for g in grasps]
+    assert scores == sorted(scores, reverse=True)
+    for g in grasps:
+        assert g.q_grasp is not None and g.q_pregrasp is not None
+        assert g.q_grasp.shape == (7,) and not g.q_grasp.flags.writeable
+        assert set(g.terms) >= {"gravity", "centred", "width", "aligned", "joint_margin"}
+
+
+def test_oracle_grasp_of_a_single_procedural_object_succeeds(single_scene):
+    sim, arm = single_scene
+    sim.reset()
+    arm.sync()
+    name = sim.objects[0]
+    best = OracleGraspPlanner(sim, arm).plan_object(name)[0]
+    outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
+    assert outcome.success, outcome.summary()
+    assert outcome.lift_m >= 0.10 and outcome.held
+    assert outcome.failed_phase is None and outcome.touched == ()
+
+
+def test_box_planner_on_the_true_pose_and_box_succeeds(single_scene):
+    sim, arm = single_scene
+    sim.reset()
+    arm.sync()
+    name = sim.objects[0]
+    asset = sim.asset(name)
+    box = Box3D(asset.box_min, asset.box_max)
+    best = GraspPlanner(sim, arm).plan(sim.T_world_obj(name), box, target=name)[0]
+    outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
+    assert outcome.success, outcome.summary()
