@@ -60,7 +60,7 @@ VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
 )
 
 # Fields that change how a run executes, never what it records.
-_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "episodes")
+_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "video", "episodes")
 
 
 @dataclass(frozen=True)

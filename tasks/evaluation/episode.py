@@ -154,6 +154,8 @@ def run_episode(
                     "scene_s": scene_s,
                     "render_s": render_s,
                     "register_s": register_s,
+                    "register_render_s": 1e-3
+                    * record.meta.get("timings_ms", {}).get("render", 0.0),
                     "detect_ms": detect_ms,
                     "estimate_ms": estimate_ms,
                 }

@@ -1,6 +1,6 @@
 """The evaluation harness on real scenes, renders, registration and estimators (tiny images).
 
-One serial run of three episodes is shared by the module; the other backends, a killed and
+One serial run of two episodes is shared by the module; the other backends, a killed and
 resumed run, and a re-run of one episode alone are compared with it record by record.
 """
 
@@ -26,10 +26,10 @@ from tasks.evaluation.summary import METRIC_KEYS, TIMING_KEYS
 
 TINY = dict(
     estimators=("oracle", "matching"),
-    episodes=3,
+    episodes=2,
     seed=7,
     clutter=3,
-    grasp=False,
+    grasp=True,
     image_size=(320, 240),
     ref_size=128,
     overlays=1,
@@ -39,7 +39,7 @@ TINY = dict(
 def _cli_args(out: Path, episodes: int) -> list[str]:
     return [
         "eval", "--estimator", "oracle,matching", "--episodes", str(episodes), "--seed", "7",
-        "--clutter", "3", "--no-grasp", "--image-size", "320", "240", "--ref-size", "128",
+        "--clutter", "3", "--image-size", "320", "240", "--ref-size", "128",
         "--overlays", "1", "--quiet", "--out", str(out),
     ]  # fmt: skip
 
@@ -73,7 +73,9 @@ def test_jsonl_has_one_valid_line_per_episode_target_and_estimator(serial):
         assert keys <= set(r)
         assert r["seed"] == episode_seed(config.seed, r["episode"])
         assert 0.0 <= r["visible_fraction"] <= 1.0
-        assert r["grasp_success"] is None  # grasping off
+        assert isinstance(r["grasp_success"], bool)
+        if r["failure"] is not None:
+            assert not r["grasp_success"] and r["grasp_failure"] == "no pose estimate"
         assert (r["add_m"] is None) == (r["failure"] is not None)
         assert r["timings"]["estimate_ms"] >= 0.0
     pairs = {(r["episode"], r["target"], r["estimator"]) for r in rows}
@@ -124,7 +126,8 @@ def test_summary_matches_a_recomputation_from_the_jsonl(serial):
         assert est["metrics"]["rot_err_deg_median"] == (
             pytest.approx(median) if np.isfinite(median) else None
         )
-        assert est["metrics"]["grasp_success"] is None
+        grasps = [r["grasp_success"] for r in mine]
+        assert est["metrics"]["grasp_success"] == pytest.approx(sum(grasps) / len(grasps))
         assert sum(b["n_queries"] for b in est["by_visibility"].values()) == len(mine)
         for b, lo, hi in VISIBILITY_BINS:
             inside = [
@@ -144,9 +147,17 @@ def test_summary_matches_a_recomputation_from_the_jsonl(serial):
 def test_report_builds_with_tables_plots_and_overlays(serial):
     config, _, _, out = serial
     text = (out / "report.md").read_text()
-    for heading in ("## Accuracy", "## By visibility", "## Per object", "## Overlays"):
+    for heading in (
+        "## Accuracy",
+        "## By visibility",
+        "## Per object",
+        "## Grasp success against pose error",
+        "## Overlays",
+        "## One grasp",
+    ):
         assert heading in text
-    for plot in ("accuracy_vs_visibility.png", "accuracy_vs_refs.png"):
+    assert (out / "grasp.gif").read_bytes()[:3] == b"GIF"
+    for plot in ("accuracy_vs_visibility.png", "accuracy_vs_refs.png", "grasp_vs_error.png"):
         data = (out / "plots" / plot).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
     overlays = sorted((out / "overlays").glob("ep0000_*.png"))
@@ -157,9 +168,9 @@ def test_report_builds_with_tables_plots_and_overlays(serial):
 
 def test_an_episode_rerun_alone_gives_the_same_records(serial):
     config, records, _, _ = serial
-    alone = run_episode(config, 2)
+    alone = run_episode(config, 1)
     assert _comparable(list(alone.records)) == _comparable(
-        [r for r in records if r["episode"] == 2]
+        [r for r in records if r["episode"] == 1]
     )
 
 
@@ -218,7 +229,7 @@ def test_ray_backend_gives_the_same_records_as_local(serial, tmp_path):
 def test_a_killed_run_resumes_without_losing_or_duplicating_episodes(serial, tmp_path):
     _, records, _, _ = serial
     log = tmp_path / "episodes.jsonl"
-    cmd = [sys.executable, "-m", "tasks.cli", *_cli_args(tmp_path, episodes=4)]
+    cmd = [sys.executable, "-m", "tasks.cli", *_cli_args(tmp_path, episodes=3)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:
@@ -228,25 +239,25 @@ def test_a_killed_run_resumes_without_losing_or_duplicating_episodes(serial, tmp
     proc.kill()
     proc.wait()
     done_before = {r["episode"] for r in read_records(log)}
-    assert 1 <= len(done_before) < 4, "the run was killed after its first episode"
+    assert 1 <= len(done_before) < 3, "the run was killed after its first episode"
     with open(log, "ab") as f:  # as if killed in the middle of writing a line
-        f.write(b'{"episode": 3, "seed": 12, "tar')
+        f.write(b'{"episode": 2, "seed": 12, "tar')
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert "resumed" in rerun.stdout
     rows = read_records(log)
     lines = log.read_text().splitlines()
-    assert len(lines) == len(rows) == 4 * 2  # nothing dropped, nothing twice, no cut line
-    assert sorted({r["episode"] for r in rows}) == [0, 1, 2, 3]
-    first3 = [r for r in rows if r["episode"] < 3]
-    assert _comparable(first3) == _comparable(records)
+    assert len(lines) == len(rows) == 3 * 2  # nothing dropped, nothing twice, no cut line
+    assert sorted({r["episode"] for r in rows}) == [0, 1, 2]
+    first = [r for r in rows if r["episode"] < 2]
+    assert _comparable(first) == _comparable(records)
 
 
 def test_resuming_with_another_configuration_is_refused(serial, capsys):
     from tasks.cli import main
 
     _, _, _, out = serial
-    args = _cli_args(out, episodes=3)
+    args = _cli_args(out, episodes=2)
     args[args.index("--seed") + 1] = "8"
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
