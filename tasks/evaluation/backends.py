@@ -20,7 +20,7 @@ from collections.abc import Callable
 from multiprocessing.connection import wait
 
 from tasks.evaluation.config import EvalConfig
-from tasks.evaluation.worker import WORKER_ENV, Outcome
+from tasks.evaluation.worker import WORKER_ENV, Outcome, worker_main
 from tasks.exceptions import ConfigError
 
 __all__ = ["Backend", "SerialBackend", "PoolBackend", "RayBackend", "make_backend"]
@@ -78,10 +78,11 @@ class _Worker:
     def __init__(self, ctx: mp.context.SpawnContext, run: Callable | None) -> None:
         self.conn, child = ctx.Pipe()
         self.process = ctx.Process(
-            target=_worker_entry, args=(child, run), daemon=True, name="boxgrasp-eval-worker"
+            target=worker_main, args=(child, run), daemon=True, name="boxgrasp-eval-worker"
         )
-        saved = {k: os.environ.get(k) for k in WORKER_ENV}
-        os.environ.update(WORKER_ENV)  # inherited at spawn: set before anything in it renders
+        env = {**WORKER_ENV, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        saved = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)  # inherited at spawn: set before anything in it renders
         try:
             self.process.start()
         finally:
@@ -103,12 +104,6 @@ class _Worker:
             self.process.kill()
             self.process.join()
         self.conn.close()
-
-
-def _worker_entry(conn, run: Callable | None) -> None:
-    from tasks.evaluation.worker import worker_main
-
-    worker_main(conn, run)
 
 
 class PoolBackend(Backend):

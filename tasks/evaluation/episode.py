@@ -179,7 +179,7 @@ def run_episode(
                     label = f"{estimator_name}: " + (
                         f"{row['rot_err_deg']:.1f} deg, {row['trans_err_cm']:.1f} cm"
                         if T_est is not None
-                        else f"failed ({failure})"
+                        else "failed"
                     )
                     overlays[f"ep{index:04d}_{name}_{estimator_name}.png"] = box_overlay(
                         rgb, K, T_gt, Box3D(asset.box_min, asset.box_max), T_est, record.box,

@@ -82,11 +82,14 @@ def box_overlay(
     K_crop = K.copy()
     K_crop[0, 2] -= x0
     K_crop[1, 2] -= y0
-    draw_box(crop, K_crop, T_gt, box_gt, GREEN, scale=s)
     if T_est is not None:
-        draw_box(crop, K_crop, T_est, box_est, BLUE, scale=s)
+        draw_box(crop, K_crop, T_est, box_est, BLUE, thickness=3, scale=s)
+    # Ground truth on top and thinner, so it stays visible where the estimate coincides.
+    draw_box(crop, K_crop, T_gt, box_gt, GREEN, thickness=1, scale=s)
     if label:
         color = (255, 255, 255) if T_est is not None else RED
-        cv2.putText(crop, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(crop, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+        band = crop[: th + 12, : tw + 12]
+        band[:] = (0.35 * band).astype(np.uint8)
+        cv2.putText(crop, label, (6, th + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
     return crop
