@@ -52,7 +52,7 @@ RECORD_KEYS = (
     "episode", "seed", "target", "object", "estimator", "n_refs", "visible_fraction",
     "add_m", "adds_m", "proj2d_px", "rot_err_deg", "trans_err_cm", "diameter_m", "symmetric",
     "add_01d", "adds_01d", "adds_or_add_01d", "proj2d_5px", "confidence", "grasp_success",
-    "grasp_failure", "failure", "error", "n_records", "T_cam_obj_gt", "T_cam_obj_est",
+    "grasp_failure", "grasp_info", "failure", "error", "n_records", "T_cam_obj_gt", "T_cam_obj_est",
     "timings",
 )  # fmt: skip
 
@@ -149,6 +149,7 @@ def run_episode(
                     T_cam_obj_est=None if T_est is None else T_est.tolist(),
                     grasp_success=None,
                     grasp_failure=None,
+                    grasp_info=None,
                 )
                 timings = {
                     "scene_s": scene_s,
@@ -204,7 +205,8 @@ def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
             n_refs=config.n_refs, visible_fraction=None, confidence=0.0,
             failure=f"episode error: {error.splitlines()[0] if error else 'unknown'}",
             error=error, T_cam_obj_gt=None, T_cam_obj_est=None,
-            grasp_success=False if config.grasp else None, grasp_failure=None, timings={},
+            grasp_success=False if config.grasp else None, grasp_failure=None, grasp_info=None,
+            timings={},
             n_records=len(config.estimators),
         )  # fmt: skip
         rows.append(row)

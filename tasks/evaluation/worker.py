@@ -8,6 +8,7 @@ worker then renders on one core and K workers do not oversubscribe K cores).
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 
@@ -48,6 +49,8 @@ def ray_execute(config, index: int) -> Outcome:
 def worker_main(conn: Connection, run: Callable[[object, int], Outcome] | None = None) -> None:
     """Loop of a local pool worker: receive (config, index), send `run(config, index)`
     (default `execute`); None stops."""
+    # Ctrl-C reaches the whole process group: the parent stops the workers, so they ignore it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     limit_threads()
     run = run or execute
     while True:
