@@ -92,7 +92,8 @@ class BoxDreamerEstimator(Estimator):
 
     checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`);
     n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
-    checkpoint's); threads: torch threads (None: leave torch's setting).
+    checkpoint's); threads: torch threads (None: leave torch's setting); precision "bf16"
+    (the training precision, default) or "fp32".
     """
 
     name = "boxdreamer"
@@ -104,7 +105,11 @@ class BoxDreamerEstimator(Estimator):
         attention: str | None = None,
         threads: int | None = None,
         model: CornerNet | None = None,
+        precision: str = "bf16",
     ) -> None:
+        if precision not in ("bf16", "fp32"):
+            raise InvalidInputError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
+        self.precision = precision
         if n_refs < 1:
             raise InvalidInputError(f"n_refs must be >= 1, got {n_refs}")
         if threads is not None:
@@ -124,6 +129,9 @@ class BoxDreamerEstimator(Estimator):
         self.n_refs = n_refs
         self.attention = attention or model.cfg.attention
         self._memo: dict[int, tuple[ObjectRecord, ReferenceCache]] = {}
+
+    def _autocast(self) -> torch.autocast:
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     # -- per object ----------------------------------------------------------------------
 
@@ -156,7 +164,7 @@ class BoxDreamerEstimator(Estimator):
         else:
             cache = self._compute_cache(record)
         if self.attention == "cross" and cache.layers is None:
-            with torch.no_grad():
+            with torch.no_grad(), self._autocast():
                 cache.layers = torch.stack(self.model._reference_stream(cache.tokens))
         if len(self._memo) > 64:
             self._memo.clear()
@@ -185,10 +193,10 @@ class BoxDreamerEstimator(Estimator):
                 mask = torch.from_numpy(crop_image(detection.mask, crop, cv2.INTER_NEAREST))[None]
         with stopwatch(timings, "references"):
             cache = self.reference_cache(record)
-        with stopwatch(timings, "encoder"):
+        with stopwatch(timings, "encoder"), self._autocast():
             feats, desc = self.model.encode(torch.from_numpy(q)[None])
             pooled = pool_descriptors(desc, mask, self.model.cfg.patch_size)
-        with stopwatch(timings, "decoder"):
+        with stopwatch(timings, "decoder"), self._autocast():
             idx = select_references(cache.pooled, pooled[0], self.n_refs)
             heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)
         uv_crop = uv[0].double().numpy()

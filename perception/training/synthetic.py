@@ -61,7 +61,9 @@ class SyntheticConfig:
     truncation_prob: float = 0.1
     masking_prob: float = 0.15
     background_prob: float = 0.8
-    box_rotation_prob: float = 0.5
+    box_rotation_prob: float = 0.25
+    upright_prob: float = 0.6  # queries whose image "up" is near object +z, as the references
+    roll_jitter_deg: float = 25.0
     box_jitter: float = 0.08
     ref_fill: float = 0.8  # as perception.references.render_references
 
@@ -249,7 +251,17 @@ def _photometric(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def _random_up(direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _query_up(direction: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig) -> np.ndarray:
+    """The image-up direction of a query camera looking along -direction: near object +z
+    (rolled by up to roll_jitter_deg) with upright_prob, like an object standing on a table
+    seen by an upright camera, else random."""
+    if rng.random() < cfg.upright_prob and abs(direction[2]) < 0.95:
+        z = np.array([0.0, 0.0, 1.0])
+        up = z - direction * (z @ direction)
+        up /= np.linalg.norm(up)
+        side = np.cross(direction, up)
+        a = np.radians(rng.uniform(-cfg.roll_jitter_deg, cfg.roll_jitter_deg))
+        return np.cos(a) * up + np.sin(a) * side
     up = rng.normal(size=3)
     up -= direction * (up @ direction)
     return up / max(np.linalg.norm(up), 1e-9)
@@ -309,7 +321,7 @@ def render_object_samples(
             offset_scale = 0.25 if rng.random() > cfg.truncation_prob else 1.1
             lateral = rng.uniform(-offset_scale, offset_scale, 3) * dist * tan_half
             lateral -= d * (lateral @ d)
-            T = _camera(center + dist * d, center + lateral, _random_up(d, rng))
+            T = _camera(center + dist * d, center + lateral, _query_up(d, rng, cfg))
             kind = "random" if rng.random() < cfg.background_prob else "black"
             bg = random_background(rng, R, R, kind)
             view = renderer.render(T, background=bg)

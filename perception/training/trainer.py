@@ -233,11 +233,12 @@ def train(
     resume: bool = False,
     log=print,  # noqa: ANN001
     until_step: int | None = None,
+    init: Path | None = None,
 ) -> dict:
     """Train (or resume) a corner network into folder `out`; returns the last validation.
 
     until_step: stop (with a checkpoint) at this step, keeping the schedule of cfg.steps, so
-    a run can be done in pieces with `resume`."""
+    a run can be done in pieces with `resume`. init: start a new run from these weights."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -257,7 +258,7 @@ def train(
         if (out / "last.safetensors").exists():
             raise PerceptionError(f"{out} already holds a run; pass --resume or another --out")
         torch.manual_seed(cfg.seed)
-        model = CornerNet(net_cfg).to(device)
+        model = (load_weights(init, net_cfg) if init else CornerNet(net_cfg)).to(device)
         state = {"step": 0, "wall_s": 0.0, "samples": 0}
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
     no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]

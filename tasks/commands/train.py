@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="data generation processes")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--init", type=Path, default=None, help="start from these weights")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +54,6 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         seed=args.seed,
     )
-    result = train(CONFIGS[args.config], cfg, args.out, resume=args.resume)
+    result = train(CONFIGS[args.config], cfg, args.out, resume=args.resume, init=args.init)
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
     return 0

@@ -1,0 +1,125 @@
+"""Corner-network speed: latency per query with 5 references (end to end from the RGB image and
+detection to the pose), its breakdown (crop, encoder, decoder, PnP), for full self-attention
+and query-to-cached-reference cross-attention, bf16 and fp32; and training samples/s.
+
+    python benchmarks/bench_corner_net.py [--checkpoint PATH] [--threads 2] [--queries 60]
+
+Prints a table and writes benchmarks/results/bench_corner_net.json. Uses the shipped checkpoint
+when it exists (else a randomly initialised `small` network: same cost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _percentiles(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs)
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90))}
+
+
+def main() -> None:
+    from perception.corner_net import CONFIGS, CornerNet
+    from perception.detection import mask_box
+    from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT, BoxDreamerEstimator
+    from perception.references import register, render_query
+    from perception.types import Detection
+    from scenes.procedural import make_object
+    from sim.object_view import ObjectViewRenderer
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--queries", type=int, default=60)
+    ap.add_argument("--train-steps", type=int, default=6)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    asset = make_object("mug", 1_000_003)
+    record = register(asset, 16, rng, features=())
+    with ObjectViewRenderer(asset, 640, 480, 45.0) as r:
+        queries = [render_query(r, asset, rng) for _ in range(args.queries)]
+    have_ckpt = args.checkpoint.is_file()
+    results: dict = {
+        "threads": args.threads,
+        "checkpoint": str(args.checkpoint) if have_ckpt else "random init (small)",
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
+    }
+    rows = []
+    for attention in ("full", "cross"):
+        for precision in ("bf16", "fp32"):
+            kw = dict(n_refs=5, attention=attention, precision=precision)
+            if have_ckpt:
+                est = BoxDreamerEstimator(checkpoint=args.checkpoint, **kw)
+            else:
+                est = BoxDreamerEstimator(model=CornerNet(CONFIGS["small"]), **kw)
+            est.reference_cache(record)  # registration-time work, not per query
+            timings: dict[str, list[float]] = {}
+            for i, q in enumerate(queries + queries[:5]):
+                det = Detection(mask_box(q.mask), q.mask)
+                out = est.estimate(q.rgb, q.K, det, record)
+                if i < 5:
+                    continue  # warm-up
+                for k, v in out.timings_ms.items():
+                    timings.setdefault(k, []).append(v)
+            stats = {k: _percentiles(v) for k, v in timings.items()}
+            results[f"{attention}_{precision}"] = stats
+            rows.append((attention, precision, stats))
+    # training throughput (one process, random batch of the shipped size)
+    cfg = CONFIGS["small"]
+    model = CornerNet(cfg)
+    opt = torch.optim.AdamW(model.parameters(), 1e-3)
+    from perception.heatmap_torch import heatmap_target
+    from perception.training.losses import corner_losses
+
+    b, s = 16, cfg.image_size
+    g = torch.Generator().manual_seed(0)
+    query = torch.randint(0, 256, (b, s, s, 3), dtype=torch.uint8, generator=g)
+    refs = torch.randint(0, 256, (b, 5, s, s, 3), dtype=torch.uint8, generator=g)
+    ref_uv, query_uv = torch.rand(b, 5, 8, 2) * s, torch.rand(b, 8, 2) * s
+    corr = torch.randint(-1, cfg.tokens_per_view, (b, cfg.tokens_per_view, 5))
+    step_s = []
+    for i in range(args.train_steps + 1):
+        t = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(query, refs, heatmap_target(ref_uv, s), attention="full")
+        loss = corner_losses(out, query_uv, corr)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i:
+            step_s.append(time.perf_counter() - t)
+    results["train_samples_per_s"] = b / float(np.median(step_s))
+    results["params"] = sum(p.numel() for p in model.parameters())
+
+    print(
+        f"corner network, 5 references, {args.threads} threads, load {results['load_avg_1min']:.1f}"
+    )
+    print(
+        f"{'attention':>9} {'prec':>5} | {'total med':>9} {'p90':>7} | {'crop':>6} {'encoder':>8} "
+        f"{'decoder':>8} {'pnp':>6}  (ms)"
+    )
+    for attention, precision, st in rows:
+        print(
+            f"{attention:>9} {precision:>5} | {st['total']['median']:9.2f} {st['total']['p90']:7.2f} | "
+            f"{st['crop']['median']:6.2f} {st['encoder']['median']:8.2f} "
+            f"{st['decoder']['median']:8.2f} {st['pnp']['median']:6.2f}"
+        )
+    print(f"training: {results['train_samples_per_s']:.1f} samples/s (batch {b}, bf16 autocast)")
+    out_dir = Path(__file__).parent / "results"
+    out_dir.mkdir(exist_ok=True)
+    (out_dir / "bench_corner_net.json").write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
