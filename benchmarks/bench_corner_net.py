@@ -111,7 +111,8 @@ def main() -> None:
     )
     for attention, precision, st in rows:
         print(
-            f"{attention:>9} {precision:>5} | {st['total']['median']:9.2f} {st['total']['p90']:7.2f} | "
+            f"{attention:>9} {precision:>5} | {st['total']['median']:9.2f} "
+            f"{st['total']['p90']:7.2f} | "
             f"{st['crop']['median']:6.2f} {st['encoder']['median']:8.2f} "
             f"{st['decoder']['median']:8.2f} {st['pnp']['median']:6.2f}"
         )
