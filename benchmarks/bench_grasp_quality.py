@@ -10,7 +10,9 @@ starts from the same settled scene (`reset(options={"keep_scene": True})`). Meth
 
 - `oracle_planner`: `OracleGraspPlanner` on the true pose and the true mesh (the upper bound);
 - `box+EST`: `GraspPlanner` on the pose estimated by EST from the scene camera (detection box
-  from the segmentation) and the box registered from 5 rendered reference views (depth).
+  from the segmentation) and the box registered from 5 rendered reference views (depth);
+- `points+EST`: the same plus the registration's surface points (`record_points`: masked
+  reference depth back-projected), to which the candidates are fitted.
 
 A planning failure counts as a failed grasp, as does a failed estimate.
 """
@@ -32,7 +34,7 @@ from perception.geometry import invert
 from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError
-from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner
+from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points
 
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
 ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
@@ -59,7 +61,13 @@ def _pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 
 def run_scene(
-    env: GraspPoseEnv, kind: str, seed: int, estimators: dict, rng, n_views: int = 5
+    env: GraspPoseEnv,
+    kind: str,
+    seed: int,
+    estimators: dict,
+    rng,
+    n_views: int = 5,
+    planners: tuple[str, ...] = ("oracle", "box", "points"),
 ) -> list[dict]:
     """Every method on the scene of `seed`: one record per method."""
     t0 = time.perf_counter()
@@ -75,48 +83,61 @@ def run_scene(
         "reset_s": time.perf_counter() - t0,
     }
     out = []
-    planner = OracleGraspPlanner(env.sim, env.arm)
-    t = time.perf_counter()
-    try:
-        cands = planner.plan_object(target)
-        rec = {**base, "method": "oracle_planner", "planning_s": time.perf_counter() - t}
-        rec.update(_attempt(env, cands[0]))
-    except PlanningError as exc:
-        rec = {**base, "method": "oracle_planner", "success": False, "planning_error": str(exc)}
-    out.append(rec)
-    if not estimators:
+    if "oracle" in planners:
+        planner = OracleGraspPlanner(env.sim, env.arm)
+        t = time.perf_counter()
+        try:
+            cands = planner.plan_object(target)
+            rec = {**base, "method": "oracle_planner", "planning_s": time.perf_counter() - t}
+            rec.update(_attempt(env, cands[0]))
+        except PlanningError as exc:
+            rec = {**base, "method": "oracle_planner", "success": False}
+            rec["planning_error"] = str(exc)
+        out.append(rec)
+    box_planners = [p for p in planners if p in ("box", "points")]
+    if not estimators or not box_planners:
         return out
     env.reset(options={"keep_scene": True, "target": target})
     view = env.perception_view()
     t = time.perf_counter()
     record = register(asset, n_views, rng, features=tuple(e.name for e in estimators.values()))
     register_s = time.perf_counter() - t
+    points = record_points(record)
     for name, est in estimators.items():
-        rec = {**base, "method": f"box+{name}", "register_s": register_s}
+        base_est = {**base, "register_s": register_s}
         if view.detection is None:
-            out.append({**rec, "success": False, "estimate_error": "target not in view"})
+            failed = {**base_est, "success": False, "estimate_error": "target not in view"}
+            out.extend({**failed, "method": f"{p}+{name}"} for p in box_planners)
             continue
         if hasattr(est, "set_ground_truth"):
             est.set_ground_truth(view.T_cam_target)
         t = time.perf_counter()
         pe = est.estimate(view.rgb, view.K, view.detection, record)
-        rec["estimate_s"] = time.perf_counter() - t
+        base_est["estimate_s"] = time.perf_counter() - t
         if not pe.ok:
-            out.append({**rec, "success": False, "estimate_error": pe.failure})
+            failed = {**base_est, "success": False, "estimate_error": pe.failure}
+            out.extend({**failed, "method": f"{p}+{name}"} for p in box_planners)
             continue
         rot, trans = _pose_errors(pe.T_cam_obj, view.T_cam_target)
-        rec.update(rot_err_deg=rot, trans_err_cm=trans)
+        base_est.update(rot_err_deg=rot, trans_err_cm=trans)
         T_world_obj = view.T_world_cam @ pe.T_cam_obj
-        planner = GraspPlanner(env.sim, env.arm)
-        t = time.perf_counter()
-        try:
-            cands = planner.plan(T_world_obj, record.box, target=target)
-        except PlanningError as exc:
-            out.append({**rec, "success": False, "planning_error": str(exc)})
-            continue
-        rec["planning_s"] = time.perf_counter() - t
-        rec.update(_attempt(env, cands[0]))
-        out.append(rec)
+        for p in box_planners:
+            rec = {**base_est, "method": f"{p}+{name}"}
+            planner = GraspPlanner(env.sim, env.arm)
+            t = time.perf_counter()
+            try:
+                cands = planner.plan(
+                    T_world_obj,
+                    record.box,
+                    target=target,
+                    points_obj=points if p == "points" else None,
+                )
+            except PlanningError as exc:
+                out.append({**rec, "success": False, "planning_error": str(exc)})
+                continue
+            rec["planning_s"] = time.perf_counter() - t
+            rec.update(_attempt(env, cands[0]))
+            out.append(rec)
     return out
 
 
@@ -176,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clutter-objects", type=int, default=6)
     p.add_argument("--estimators", default="oracle,matching", help="comma list; '' for none")
     p.add_argument("--views", type=int, default=5, help="reference views for registration")
+    p.add_argument("--planners", default="oracle,box,points", help="comma list of planners")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--seed0", type=int, default=0, help="first scene seed")
@@ -204,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for i in range(n_scenes):
                 seed = args.seed0 + i
-                recs = run_scene(env, kind, seed, estimators, rng, args.views)
+                recs = run_scene(
+                    env, kind, seed, estimators, rng, args.views, tuple(args.planners.split(","))
+                )
                 records.extend(recs)
                 line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
                 print(f"[{kind} {i + 1}/{n_scenes}] seed {seed} {recs[0]['target']}: {line}")

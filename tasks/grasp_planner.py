@@ -33,6 +33,8 @@ import mujoco
 import numpy as np
 
 from perception.box import Box3D
+from perception.record import ObjectRecord
+from perception.registration import backproject
 from scenes.asset import ObjectAsset
 from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids
 from sim.arm import ArmController
@@ -47,6 +49,7 @@ __all__ = [
     "OracleGraspPlanner",
     "grasp_candidates",
     "surface_points",
+    "record_points",
     "PAD_HALF_WIDTH",
     "PAD_HALF_LENGTH",
     "HAND_BACK_OFFSET",
@@ -329,17 +332,36 @@ class GraspPlanner:
         self.last_timings: dict[str, float] = {}
 
     def plan(
-        self, T_world_obj: np.ndarray, box: Box3D, target: str | None = None
+        self,
+        T_world_obj: np.ndarray,
+        box: Box3D,
+        target: str | None = None,
+        points_obj: np.ndarray | None = None,
     ) -> list[GraspCandidate]:
         """Feasible grasps on `box` at T_world_obj [4, 4], best first (at most max_results).
 
         target: the scene object the estimate is of; the clearance check ignores its geometry
-        (the planner knows only its box). Raises PlanningError, saying why, when none is
-        feasible. `last_timings` holds the wall seconds of the call ("total", "ik", "collision").
+        (the planner knows only its box). points_obj [M, 3]: object-frame surface points known
+        from registration (`record_points`); with them every candidate is fitted as the
+        oracle's are to the mesh (pads centred on the slice between them, opening sized to it,
+        grasps that would close on nothing dropped); without, the box stands for the object.
+        Raises PlanningError, saying why, when none is feasible. `last_timings` holds the wall
+        seconds of the call ("total", "ik", "collision").
         """
-        candidates, rejected = grasp_candidates(T_world_obj, box, self.config)
         ignore = () if target is None else (target,)
-        return self._feasible(candidates, rejected, ignore)
+        if points_obj is None:
+            candidates, rejected = grasp_candidates(T_world_obj, box, self.config)
+            return self._feasible(candidates, rejected, ignore)
+        pts = np.asarray(points_obj, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
+            raise PlanningError(f"points_obj must be finite [M>0, 3] points, got {pts.shape}")
+        T = np.asarray(T_world_obj, dtype=np.float64)
+        candidates, rejected = grasp_candidates(T, box, self.config, max_width_m=np.inf)
+        return self._feasible(
+            _fitted(candidates, pts @ T[:3, :3].T + T[:3, 3], self.config, rejected),
+            rejected,
+            ignore,
+        )
 
     def _feasible(
         self, candidates: list[GraspCandidate], rejected: Counter, ignore: tuple[str, ...]
@@ -447,14 +469,40 @@ class OracleGraspPlanner(GraspPlanner):
         # Every box axis is a candidate: the mesh slice between the pads decides the width.
         candidates, rejected = grasp_candidates(T, box, self.config, max_width_m=np.inf)
         points = surface_points(asset) @ T[:3, :3].T + T[:3, 3]
-        refined = []
-        for c in candidates:
-            r = _fit_to_points(c, points, self.config)
-            if isinstance(r, str):
-                rejected[r] += 1
-            else:
-                refined.append(r)
-        return self._feasible(refined, rejected, ())
+        return self._feasible(_fitted(candidates, points, self.config, rejected), rejected, ())
+
+
+def _fitted(
+    candidates: list[GraspCandidate], points_world: np.ndarray, config: PlannerConfig, rejected
+) -> list[GraspCandidate]:
+    """The candidates fitted to the points (`_fit_to_points`); failures counted in rejected."""
+    out = []
+    for c in candidates:
+        r = _fit_to_points(c, points_world, config)
+        if isinstance(r, str):
+            rejected[r] += 1
+        else:
+            out.append(r)
+    return out
+
+
+def record_points(record: ObjectRecord, max_points: int = 6000) -> np.ndarray:
+    """Object-frame surface points [M, 3] of a registered object: the masked reference depth
+    back-projected with the registered poses (empty for an RGB-only registration), evenly
+    thinned to at most `max_points`."""
+    clouds = []
+    for depth, mask, K, T in zip(
+        record.depths, record.masks, record.K_crops, record.T_cam_obj, strict=True
+    ):
+        xyz = backproject(depth, K, mask)
+        if len(xyz):
+            T_obj_cam = np.linalg.inv(T)
+            clouds.append(xyz @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3])
+    if not clouds:
+        return np.zeros((0, 3))
+    pts = np.concatenate(clouds)
+    step = max(1, int(np.ceil(len(pts) / max_points)))
+    return pts[::step]
 
 
 def _fit_to_points(

@@ -68,15 +68,16 @@ class PickEnv(SceneEnv):
     ## Reward, termination, info
 
     Dense, three named terms in `info["reward_terms"]` that add up to the reward:
-    `reach` = 1 - tanh(10 d) (d: grasp site to the target's box centre, m), `grasp` = 1 while
+    `reach` = 1 - tanh(3 d) (d: grasp site to the target's box centre, m), `grasp` = 1 while
     both pads touch the target, `lift` = 2 min(h / 0.10, 1) while it is held (h: height above
     its resting height). `info["success"]` (sparse): the target has been at least 10 cm above
     its resting height and between both fingers for the last 1 s (10 steps), DESIGN.md's rule;
     the episode then terminates (unless terminate_on_success=False). `truncated` after
     max_steps steps. `info` also holds the ground truth of `GraspPose-v0` (target and object
     poses, visible fractions at reset, camera pose and intrinsics), `lift_m`, `held`,
-    `touched_others` (other objects an arm geom touches at the end of the step) and
-    `action_clipped`.
+    `touched_others` (other objects an arm geom touches at the end of the step),
+    `motion_status` (the step's `MotionResult.status`: "timeout" is the normal case, the period
+    ended with the hand still moving) and `action_clipped`.
 
     ## Arguments
 
@@ -185,7 +186,7 @@ class PickEnv(SceneEnv):
         centre = self.sim.T_world_obj(self.target) @ np.append(_box_centre(self), 1.0)
         d = float(np.linalg.norm(self.arm.grasp_pose()[:3, 3] - centre[:3]))
         terms = {
-            "reach": float(1.0 - np.tanh(10.0 * d)),
+            "reach": float(1.0 - np.tanh(3.0 * d)),
             "grasp": 1.0 if both else 0.0,
             "lift": 2.0 * min(max(lift, 0.0) / 0.10, 1.0) if held else 0.0,
         }

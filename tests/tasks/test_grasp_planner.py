@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from perception.box import Box3D
+from perception.references import register
 from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from scenes.panda import GRIPPER_MAX_OPENING
 from sim.arm import ArmController
@@ -20,6 +21,7 @@ from tasks.grasp_planner import (
     OracleGraspPlanner,
     PlannerConfig,
     grasp_candidates,
+    record_points,
 )
 
 
@@ -137,5 +139,24 @@ def test_box_planner_on_the_true_pose_and_box_succeeds(single_scene):
     asset = sim.asset(name)
     box = Box3D(asset.box_min, asset.box_max)
     best = GraspPlanner(sim, arm).plan(sim.T_world_obj(name), box, target=name)[0]
+    outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
+    assert outcome.success, outcome.summary()
+
+
+def test_registered_points_let_the_box_planner_grasp_an_l_block():
+    """The box of an L-block is centred on its empty corner: fitted to the surface points of
+    its registration, the grasp closes on material instead."""
+    config = SceneConfig(
+        n_objects=1,
+        objects=ProceduralObjects(split="test", families=("lblock",)),
+        lying_prob=0.0,
+    )
+    sim = Simulation(build_scene(config, np.random.default_rng(0)))
+    arm = ArmController(sim.model, sim.data)
+    name = sim.objects[0]
+    record = register(sim.asset(name), 5, np.random.default_rng(0), features=())
+    points = record_points(record)
+    assert points.shape[1] == 3 and len(points) > 1000
+    best = GraspPlanner(sim, arm).plan(sim.T_world_obj(name), record.box, name, points)[0]
     outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
     assert outcome.success, outcome.summary()
