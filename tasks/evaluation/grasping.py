@@ -77,8 +77,9 @@ def attempt_grasp(
     record_frames: bool = False,
     frame_every: int = 5,
 ) -> GraspOutcome:
-    """Plan a grasp of `target` from T_world_obj_est [4, 4] and the registered box of
-    `record` (`tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
+    """Plan a grasp of `target` from T_world_obj_est [4, 4] and what registration knows of it
+    (`record`: its box, and its surface points from the reference depth where there is
+    depth; `tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
     (`tasks.grasp_execution.execute_grasp`) from the scene's settled state (`sim` is reset).
 
     With `perturb_m` > 0 or `reestimate`, the arm first goes to the pre-grasp pose; there the
@@ -137,14 +138,20 @@ def _attempt(
 ) -> GraspOutcome:
     from tasks.exceptions import PlanningError
     from tasks.grasp_execution import execute_grasp
+    from tasks.grasp_planner import record_points
 
     timings = {"plan": 0.0, "execute": 0.0}
     info: dict = {}
+    t = time.perf_counter()
+    # The registration's surface points shape the grasp where it has depth (RGB-only: the box).
+    points = record_points(record)
+    points = points if len(points) else None
+    timings["plan"] += time.perf_counter() - t
 
     def plan(T_world_obj: np.ndarray):
         t = time.perf_counter()
         try:
-            return planner.plan(T_world_obj, record.box, target)[0], None
+            return planner.plan(T_world_obj, record.box, target, points_obj=points)[0], None
         except PlanningError as exc:
             return None, str(exc)
         finally:
