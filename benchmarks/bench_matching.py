@@ -29,9 +29,17 @@ from scenes.procedural import FAMILIES, TEST_SEEDS, TRAIN_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
 
 RESULTS = Path(__file__).parent / "results"
+# Bins of the object's 2D box side in the 256 x 256 query (references: about 200 px).
+SIZE_BINS_PX = ((0, 100), (100, 150), (150, 200), (200, 257))
 
 
-def make_dataset(seeds: list[int], n_views: int, n_queries: int, seed: int) -> list[dict]:
+def make_dataset(
+    seeds: list[int],
+    n_views: int,
+    n_queries: int,
+    seed: int,
+    fill_range: tuple[float, float] = (0.3, 0.9),
+) -> list[dict]:
     """One object per family and seed: its reference views, a record without features, and
     n_queries query views."""
     out = []
@@ -41,14 +49,14 @@ def make_dataset(seeds: list[int], n_views: int, n_queries: int, seed: int) -> l
         views = render_references(asset, n_views, rng)
         record = register(asset, n_views, np.random.default_rng([seed, k]), features=())
         with ObjectViewRenderer(asset, 256, 256) as r:
-            queries = [render_query(r, asset, rng) for _ in range(n_queries)]
+            queries = [render_query(r, asset, rng, fill_range=fill_range) for _ in range(n_queries)]
         out.append({"asset": asset, "views": views, "record": record, "queries": queries})
     return out
 
 
 def evaluate(estimator, dataset: list[dict]) -> dict:
     """ADD-0.1d, ADD(-S)-0.1d, failure rate and median time per query of `estimator`."""
-    add_e, adds_e, diam, sym, ms, failed = [], [], [], [], [], 0
+    add_e, adds_e, diam, sym, ms, size_px, failed = [], [], [], [], [], [], 0
     base = estimator.inner if isinstance(estimator, Refined) else estimator
     for item in dataset:
         feats = base.prepare(item["views"], item["record"])
@@ -59,6 +67,7 @@ def evaluate(estimator, dataset: list[dict]) -> dict:
         d = diameter(pts)
         for q in item["queries"]:
             det = detection_from_mask(q.mask)
+            size_px.append(max(det.box_xyxy[2:] - det.box_xyxy[:2]))
             kw = {"depth": q.depth} if estimator.needs_depth else {}
             est = estimator.estimate(q.rgb, q.K, det, record, **kw)
             ms.append(est.timings_ms["total"])
@@ -67,10 +76,19 @@ def evaluate(estimator, dataset: list[dict]) -> dict:
             adds_e.append(adds(pts, q.T_cam_obj, est.T_cam_obj))
             diam.append(d)
             sym.append(item["asset"].symmetric)
-    add_e, adds_e = np.array(add_e), np.array(adds_e)
+    add_e, adds_e, diam, size_px = map(np.array, (add_e, adds_e, diam, size_px))
+    by_size = {}
+    for lo, hi in SIZE_BINS_PX:
+        sel = (size_px >= lo) & (size_px < hi)
+        if sel.any():
+            by_size[f"{lo}-{hi}px"] = {
+                "add_01d": add_01d(add_e[sel], diam[sel]),
+                "n": int(sel.sum()),
+            }
     return {
-        "add_01d": add_01d(add_e, np.array(diam)),
-        "add_s_01d": add_01d(add_or_adds(add_e, adds_e, np.array(sym)), np.array(diam)),
+        "add_01d_by_object_size": by_size,
+        "add_01d": add_01d(add_e, diam),
+        "add_s_01d": add_01d(add_or_adds(add_e, adds_e, np.array(sym)), diam),
         "failure_rate": failed / len(add_e),
         "median_ms": float(np.median(ms)),
         "n_queries": len(add_e),
@@ -80,19 +98,18 @@ def evaluate(estimator, dataset: list[dict]) -> dict:
 def tune(args: argparse.Namespace) -> None:
     """Coordinate-descent sweep on training seeds; prints and saves every setting tried."""
     data = make_dataset(list(TRAIN_SEEDS[: args.objects]), 16, args.queries, seed=1)
+    best = {**asdict(MatchingConfig()), "n_features": 0}
     grid = {
-        "contrast_threshold": [0.02, 0.01, 0.005],
+        "contrast_threshold": [0.01, 0.005, 0.0025],
         "ratio": [0.75, 0.8, 0.85, 0.9],
         "mutual": [True, False],
         "reproj_px": [2.0, 3.0, 4.0, 6.0],
         "root_sift": [True, False],
         "pnp": ["ap3p", "sqpnp", "epnp"],
-        "crop_size": [192, 256, 320],
-        "n_features": [0, 1000],
+        "colour": [False, True],
     }
-    best = asdict(MatchingConfig())
     tried = []
-    for _ in range(2):
+    for _ in range(args.passes):
         for key, values in grid.items():
             scores = {}
             for value in values:
@@ -100,8 +117,12 @@ def tune(args: argparse.Namespace) -> None:
                 r = evaluate(MatchingEstimator(**cfg), data)
                 tried.append({"config": cfg, **r})
                 scores[value] = r["add_01d"]
-                print(f"{key}={value}: ADD-0.1d {r['add_01d']:.3f}, {r['median_ms']:.0f} ms")
-            best[key] = max(scores, key=lambda v: (scores[v], v == best[key]))
+                print(
+                    f"{key}={value}: ADD-0.1d {r['add_01d']:.3f}, {r['median_ms']:.0f} ms",
+                    flush=True,
+                )
+            # Ties keep the current (cheaper) value.
+            best[key] = max(scores, key=lambda v, k=key: (scores[v], v == best[k]))
         print("best so far:", best)
     RESULTS.mkdir(exist_ok=True)
     out = {"best": best, "tried": tried}
@@ -113,6 +134,7 @@ def main() -> None:
     parser.add_argument("--tune", action="store_true")
     parser.add_argument("--objects", type=int, default=20)
     parser.add_argument("--queries", type=int, default=10)
+    parser.add_argument("--passes", type=int, default=1, help="coordinate-descent passes (--tune)")
     args = parser.parse_args()
     if args.tune:
         tune(args)

@@ -202,17 +202,18 @@ def _initial_extent(views: list[ReferenceView]) -> float:
 
 
 def box_from_silhouettes(
-    views: list[ReferenceView], *, resolution: int = 48, levels: int = 2, tolerance_px: int = 0
+    views: list[ReferenceView], *, resolution: int = 48, levels: int = 2
 ) -> Box3D:
     """The object's box (object frame) from silhouettes and known poses only (no depth).
 
     Carves a voxel grid (`resolution`^3 centres) with every mask and takes the box of the
-    surviving voxels, grown by half a voxel; `levels` - 1 finer passes re-carve inside that
-    box plus a voxel of margin. The visual hull contains the object, so the box errs large
-    where no view sees a side edge-on.
+    surviving voxels; `levels` - 1 finer passes re-carve inside that box plus a voxel of
+    margin. The visual hull contains the object, so the box errs large where no view sees a
+    side edge-on (thin objects, few views). Pushing faces in while the box's projection
+    still covers every silhouette was tried and gained nothing: that constraint is weak.
     """
     _check_views(views, need_depth=False)
-    masks = [_dilate(v.mask, tolerance_px) for v in views]
+    masks = [v.mask for v in views]
     r = _initial_extent(views)
     lo, hi = np.full(3, -r), np.full(3, r)
     for _ in range(max(levels, 1)):
@@ -325,6 +326,7 @@ def build_record(
     timings = {"box": 1e3 * (t_box - t0), "crops": 1e3 * (t_crops - t_box)}
     for est_name in features:
         t = time.perf_counter()
-        record = record.with_features(est_name, make_estimator(est_name).prepare(views, record))
+        estimator = make_estimator(est_name)
+        record = record.with_features(estimator.feature_key, estimator.prepare(views, record))
         timings[f"features/{est_name}"] = 1e3 * (time.perf_counter() - t)
     return dataclasses.replace(record, meta={**record.meta, "timings_ms": timings})

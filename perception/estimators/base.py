@@ -4,7 +4,8 @@
 intrinsics K [3, 3], the target's Detection (2D box, maybe a mask) and its ObjectRecord. The
 query crop is made from the detection's box, never from a true pose. An estimator that needs
 per-object features computes them once in `prepare(views, record)`, and registration caches
-the result in `record.features[name]`.
+the result in `record.features[estimator.feature_key]` (the estimator's name unless it
+shares features with others).
 """
 
 from __future__ import annotations
@@ -40,8 +41,14 @@ class Estimator(ABC):
     #: True when `estimate` needs the query depth (then it takes `depth=` [H, W] metres).
     needs_depth: bool = False
 
+    @property
+    def feature_key(self) -> str:
+        """Where registration caches what `prepare` returns: record.features[feature_key]
+        (the estimator's name unless it shares features with others)."""
+        return self.name
+
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
-        """Per-object reference features to cache in `record.features[self.name]` (default
+        """Per-object reference features to cache in `record.features[self.feature_key]` (default
         none). `views` are the full reference views with the poses the record holds."""
         return {}
 

@@ -104,6 +104,7 @@ class Refined(Estimator):
     """`inner` followed by ICP on the query depth. `estimate` needs depth=[H, W] metres."""
 
     needs_depth = True
+    feature_key = FEATURE_KEY
 
     def __init__(
         self,
@@ -121,16 +122,16 @@ class Refined(Estimator):
         self._trees: dict[int, tuple[ObjectRecord, cKDTree]] = {}
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
-        """The inner estimator's features are cached separately, under its own name; this
-        returns the reference cloud (voxel: 1/200 of the box diagonal), cached as "icp"."""
+        """The reference cloud (voxel: 1/200 of the box diagonal), cached under "icp"; the
+        inner estimator's features are cached separately, under its own key."""
         return reference_cloud(views, voxel_m=max(record.box.diagonal / 200.0, 1e-4))
 
     def _cloud(self, record: ObjectRecord) -> tuple[np.ndarray, np.ndarray, cKDTree]:
-        feats = record.features.get(FEATURE_KEY) or record.features.get(self.name)
+        feats = record.features.get(FEATURE_KEY)
         if feats is None:
             raise PerceptionError(
                 f"record {record.name!r} has no ICP reference cloud; register it with "
-                f"features=(..., {FEATURE_KEY!r})"
+                f"features=(..., {self.name!r})"
             )
         cached = self._trees.get(id(record))
         if cached is None or cached[0] is not record:

@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from perception.detection import detection_from_mask
+from perception.estimators import estimator_names, make_estimator
+from perception.estimators.icp import Refined
+from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
+from perception.geometry import make_T
+from perception.metrics import add, add_01d, diameter
+from perception.references import register, render_query
+from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
+from sim.object_view import ObjectViewRenderer
+
+
+def test_unknown_estimator_lists_the_valid_names():
+    with pytest.raises(UnknownEstimatorError, match="matching") as info:
+        make_estimator("sift")
+    assert set(estimator_names()) <= set(info.value.valid)
+    assert "matching+icp" in info.value.valid
+
+
+@pytest.fixture(scope="module")
+def mug():
+    asset = make_object("mug", TEST_SEEDS[3])
+    record = register(asset, 16, np.random.default_rng(0), features=("matching", "matching+icp"))
+    with ObjectViewRenderer(asset, 256, 256) as r:
+        queries = [render_query(r, asset, np.random.default_rng([1, i])) for i in range(4)]
+    return asset, record, queries
+
+
+def test_oracle_returns_ground_truth_once_per_query(mug):
+    asset, record, queries = mug
+    q = queries[0]
+    oracle = make_estimator("oracle", T_cam_obj=q.T_cam_obj)
+    est = oracle.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+    assert est.ok and est.confidence == 1.0
+    np.testing.assert_array_equal(est.T_cam_obj, q.T_cam_obj)
+    assert est.corners_uv.shape == (8, 2) and "total" in est.timings_ms
+    with pytest.raises(PerceptionError, match="set_ground_truth"):
+        oracle.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+
+
+def test_estimators_reject_bad_queries(mug):
+    asset, record, queries = mug
+    q = queries[0]
+    det = detection_from_mask(q.mask)
+    matching = make_estimator("matching")
+    with pytest.raises(InvalidInputError, match="uint8"):
+        matching.estimate(q.rgb.astype(np.float32), q.K, det, record)
+    with pytest.raises(InvalidInputError, match="K"):
+        matching.estimate(q.rgb, np.full((3, 3), np.nan), det, record)
+    with pytest.raises(InvalidInputError, match="depth"):
+        make_estimator("matching+icp").estimate(q.rgb, q.K, det, record)
+
+
+def test_matching_fails_with_a_reason_instead_of_a_garbage_pose(mug):
+    asset, record, queries = mug
+    q = queries[0]
+    blank = np.full_like(q.rgb, 128)
+    est = make_estimator("matching").estimate(blank, q.K, detection_from_mask(q.mask), record)
+    assert not est.ok and est.T_cam_obj is None and "keypoints" in est.failure
+
+
+def test_icp_refines_a_perturbed_pose_with_the_query_depth(mug):
+    asset, record, queries = mug
+    pts = asset.model_points
+    before, after = [], []
+    for i, q in enumerate(queries):
+        # 3 degrees about the object's own origin and 6 mm: a typical RGB estimate's error.
+        rng = np.random.default_rng(i)
+        axis = rng.normal(size=3)
+        delta = make_T(
+            Rotation.from_rotvec(np.radians(3.0) * axis / np.linalg.norm(axis)).as_matrix(),
+            0.006 * rng.normal(size=3) / np.sqrt(3),
+        )
+        T0 = q.T_cam_obj @ delta
+        refined = Refined(make_estimator("oracle", T_cam_obj=T0))
+        est = refined.estimate(q.rgb, q.K, detection_from_mask(q.mask), record, depth=q.depth)
+        assert est.ok and "icp" in est.timings_ms
+        before.append(add(pts, q.T_cam_obj, T0))
+        after.append(add(pts, q.T_cam_obj, est.T_cam_obj))
+    # Most converge to the true pose; none ends worse than it started.
+    assert np.median(after) < 0.1 * np.median(before)
+    assert (np.array(after) < np.array(before)).all()
+
+
+def test_matching_reaches_90_percent_add_01d_with_16_references():
+    """Unoccluded textured procedural objects (test seeds, every family), 16 references;
+    queries at a random viewpoint and roll with the object about as large as in the
+    references (its bounding sphere spans 60 to 90 % of a 256 x 256 view)."""
+    matching = make_estimator("matching")
+    errors, diameters = [], []
+    for k, family in enumerate(FAMILIES):
+        asset = make_object(family, TEST_SEEDS[10 + k])
+        record = register(asset, 16, np.random.default_rng(k), features=("matching",))
+        rng = np.random.default_rng([2, k])
+        with ObjectViewRenderer(asset, 256, 256) as r:
+            for _ in range(4):
+                q = render_query(r, asset, rng, fill_range=(0.6, 0.9))
+                est = matching.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+                errors.append(add(asset.model_points, q.T_cam_obj, est.T_cam_obj))
+                diameters.append(diameter(asset.model_points))
+    assert add_01d(np.array(errors), np.array(diameters)) >= 0.9
