@@ -213,7 +213,7 @@ def test_env_works_in_vector_envs(env_id, mode):
 def test_record_video_writes_a_video(env_id, tmp_path):
     env = gym.wrappers.RecordVideo(
         make(env_id, render_mode="rgb_array"),
-        video_folder=str(tmp_path),
+        video_folder=str(tmp_path / "videos"),
         episode_trigger=lambda episode: True,
         disable_logger=True,
     )
@@ -225,7 +225,7 @@ def test_record_video_writes_a_video(env_id, tmp_path):
                 break
     finally:
         env.close()
-    videos = list(tmp_path.glob("*.mp4"))
+    videos = list((tmp_path / "videos").glob("*.mp4"))
     assert videos and videos[0].stat().st_size > 0
 
 
