@@ -98,7 +98,7 @@ def evaluate(estimator, dataset: list[dict]) -> dict:
 def tune(args: argparse.Namespace) -> None:
     """Coordinate-descent sweep on training seeds; prints and saves every setting tried."""
     data = make_dataset(list(TRAIN_SEEDS[: args.objects]), 16, args.queries, seed=1)
-    best = {**asdict(MatchingConfig()), "n_features": 0}
+    best = asdict(MatchingConfig())
     grid = {
         "contrast_threshold": [0.01, 0.005, 0.0025],
         "ratio": [0.75, 0.8, 0.85, 0.9],
@@ -106,7 +106,6 @@ def tune(args: argparse.Namespace) -> None:
         "reproj_px": [2.0, 3.0, 4.0, 6.0],
         "root_sift": [True, False],
         "pnp": ["ap3p", "sqpnp", "epnp"],
-        "colour": [False, True],
     }
     tried = []
     for _ in range(args.passes):

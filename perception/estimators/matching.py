@@ -43,15 +43,17 @@ class MatchingConfig:
     mutual nearest neighbours. reproj_px, ransac_iterations, min_inliers, pnp: PnP-RANSAC.
     mask_dilate_px: the query's keypoints are kept inside its detection mask grown by this
     (no mask: the whole crop). root_sift: compare descriptors in the Hellinger metric
-    (RootSIFT, Arandjelovic and Zisserman 2012). colour: also detect on the a and b channels
-    of CIELAB (contrast-stretched), for textures whose colours differ more than their
-    brightness. tilts: simulated camera tilts for the reference views (ASIFT, Morel and Yu
-    2009): each tilt t adds copies squeezed by 1/t at in-plane angles 0, 72/t, ... degrees.
+    (RootSIFT, Arandjelovic and Zisserman 2012).
+
+    Tuned on training seeds (benchmarks/bench_matching.py --tune): a low contrast threshold
+    and no keypoint cap matter most (these textures have few strong corners). Also tried
+    and dropped: SIFT on CIELAB channels besides grey (-6 points ADD-0.1d, 2x slower) and
+    ASIFT-style simulated tilts of the references (-1 point in an early check, 2x slower).
     """
 
     crop_size: int = 256
-    n_features: int = 1000
-    contrast_threshold: float = 0.02
+    n_features: int = 0
+    contrast_threshold: float = 0.005
     ratio: float = 0.8
     mutual: bool = True
     reproj_px: float = 4.0
@@ -60,8 +62,6 @@ class MatchingConfig:
     pnp: str = "ap3p"
     mask_dilate_px: int = 4
     root_sift: bool = True
-    colour: bool = False
-    tilts: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.pnp not in _PNP_METHODS:
@@ -83,56 +83,10 @@ class MatchingEstimator(Estimator):
             nfeatures=self.config.n_features, contrastThreshold=self.config.contrast_threshold
         )
 
-    def _channels(self, rgb: np.ndarray) -> list[np.ndarray]:
-        if not self.config.colour:
-            return [_gray(rgb)]
-        lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
-        ab = [cv2.normalize(lab[..., c], None, 0, 255, cv2.NORM_MINMAX) for c in (1, 2)]
-        return [lab[..., 0], *ab]
-
     def _detect(self, rgb: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoints uv [M, 2] (pixels of rgb) and descriptors [M, 128] in every channel."""
-        uvs, descs = [], []
-        for channel in self._channels(rgb):
-            uv, desc = self._detect_one(channel, mask)
-            uvs.append(uv)
-            descs.append(desc)
-        return np.concatenate(uvs), np.concatenate(descs)
-
-    def _detect_tilted(self, rgb: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`_detect` on rgb and on its simulated tilts (ASIFT); uv in rgb's pixels."""
-        uvs, descs = [], []
-        uv, desc = self._detect(rgb, mask)
-        uvs.append(uv)
-        descs.append(desc)
-        size = rgb.shape[1], rgb.shape[0]
-        centre = (0.5 * (size[0] - 1), 0.5 * (size[1] - 1))
-        for t in self.config.tilts:
-            squeeze = np.array([[1.0 / t, 0.0, centre[0] * (1.0 - 1.0 / t)], [0.0, 1.0, 0.0]])
-            for phi in np.arange(0.0, 180.0, 72.0 / t):
-                R = cv2.getRotationMatrix2D(centre, float(phi), 1.0)
-                A = squeeze @ np.vstack([R, [0.0, 0.0, 1.0]])
-                # Anti-alias across the squeezed direction (ASIFT: sigma 0.8 sqrt(t^2 - 1)).
-                img = cv2.GaussianBlur(
-                    cv2.warpAffine(rgb, R, size),
-                    (0, 0),
-                    sigmaX=0.8 * np.sqrt(t * t - 1),
-                    sigmaY=0.01,
-                )
-                img = cv2.warpAffine(img, squeeze, size)
-                m = cv2.warpAffine(mask.astype(np.uint8), A, size, flags=cv2.INTER_NEAREST)
-                uv_t, desc_t = self._detect(img, m.astype(bool))
-                if len(uv_t):
-                    Ai = cv2.invertAffineTransform(A)
-                    uvs.append(uv_t @ Ai[:, :2].T + Ai[:, 2])
-                    descs.append(desc_t)
-        return np.concatenate(uvs), np.concatenate(descs)
-
-    def _detect_one(
-        self, gray: np.ndarray, mask: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints uv [M, 2] (pixels of rgb) and descriptors [M, 128] float32."""
         m = None if mask is None else mask.astype(np.uint8) * 255
-        kps, desc = self._sift.detectAndCompute(gray, m)
+        kps, desc = self._sift.detectAndCompute(_gray(rgb), m)
         if desc is None or len(kps) == 0:
             return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
         desc = desc.astype(np.float32)
@@ -157,7 +111,7 @@ class MatchingEstimator(Estimator):
                 )
             crop = square_crop(mask_box(v.mask), size)
             cmask = crop_image(v.mask, crop, cv2.INTER_NEAREST)
-            uv_crop, desc = self._detect_tilted(crop_image(v.rgb, crop), cmask)
+            uv_crop, desc = self._detect(crop_image(v.rgb, crop), cmask)
             uv = crop.to_image(uv_crop)
             # Depth from the nearest pixel, only well inside the mask (no edge mixing).
             inner = cv2.erode(v.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -182,10 +136,7 @@ class MatchingEstimator(Estimator):
 
     def _settings(self) -> np.ndarray:
         c = self.config
-        return np.array(
-            [c.crop_size, c.n_features, c.contrast_threshold, c.root_sift, c.colour, *c.tilts],
-            float,
-        )
+        return np.array([c.crop_size, c.n_features, c.contrast_threshold, c.root_sift], float)
 
     def _features(self, record: ObjectRecord) -> dict[str, np.ndarray]:
         feats = record.features.get(self.feature_key)
@@ -198,7 +149,7 @@ class MatchingEstimator(Estimator):
         if got.shape != expected.shape or not np.allclose(got, expected):
             raise PerceptionError(
                 f"record {record.name!r} has matching features made with (crop_size, "
-                f"n_features, contrast_threshold, root_sift, colour, tilts...) = {got.tolist()}, "
+                f"n_features, contrast_threshold, root_sift) = {got.tolist()}, "
                 f"this estimator uses {expected.tolist()}; register again with these settings"
             )
         return feats
