@@ -6,7 +6,8 @@ Prints a table and writes benchmarks/results/bench_envs.json.
 
 Fetch (`FetchPickAndPlace-v4`, its default 480x480 render) is stepped with random actions and
 `render()` after every step. Pick-v0 renders its observation images every step (scene camera,
-plus the wrist camera in its default configuration). Blocks of each env alternate over
+plus the wrist camera in its default configuration; no multisampling by default, 4x as Fetch
+in the "4xMSAA" row). Blocks of each env alternate over
 `--rounds` rounds so load from other processes hits them alike; the median round is reported.
 Reset time is excluded from steps/s (reported apart). GraspPose-v0 (one step = one whole grasp
 attempt) is timed with the oracle planner's grasp, split into planning, IK, physics and
@@ -110,6 +111,10 @@ def bench_speed(rounds: int, steps: int) -> dict:
         "fetch_pick_and_place 480x480": (make_fetch, True),
         "Pick-v0 640x480 scene+wrist": (
             lambda: gym.make("tasks:boxgrasp/Pick-v0", max_steps=10_000),
+            False,
+        ),
+        "Pick-v0 640x480 scene+wrist 4xMSAA": (
+            lambda: gym.make("tasks:boxgrasp/Pick-v0", multisamples=4, max_steps=10_000),
             False,
         ),
         "Pick-v0 640x480 scene": (

@@ -118,6 +118,8 @@ class GraspPoseEnv(SceneEnv):
     | execution          | None         | `ExecutionConfig` (pre-grasp, lift, hold time)     |
     | controller         | None         | `sim.motions.ControllerConfig` of the arm (None:   |
     |                    |              | the defaults with IK ticks of 20 ms)               |
+    | multisamples       | 4            | anti-aliasing samples of the images (0: off, 2-3x  |
+    |                    |              | faster with software rendering)                    |
 
     Seeding: `reset(seed=s)` builds the scene from `s` (same seed: same scene, same images,
     same outcome for the same action, in any process). `reset(options=...)` takes `target`
@@ -143,6 +145,7 @@ class GraspPoseEnv(SceneEnv):
         episodes_per_scene: int = 1,
         execution: ExecutionConfig | None = None,
         controller: ControllerConfig | None = None,
+        multisamples: int = 4,
     ) -> None:
         super().__init__(
             object_set=object_set,
@@ -154,6 +157,7 @@ class GraspPoseEnv(SceneEnv):
             cameras=cameras,
             render_mode=render_mode,
             episodes_per_scene=episodes_per_scene,
+            multisamples=multisamples,
             # IK every 20 ms: same grasp success as 10 ms, a fifth less wall time per attempt.
             controller=ControllerConfig(control_dt=0.02) if controller is None else controller,
         )

@@ -90,6 +90,9 @@ class PickEnv(SceneEnv):
     | obs_mode             | "rgb"              | "rgb" (images + proprio), "state"        |
     | max_steps            | 100                | steps before `truncated` (10 s)          |
     | terminate_on_success | True               | end the episode on success               |
+    | multisamples         | 0                  | anti-aliasing samples of the images (0:  |
+    |                      |                    | off, 2-3x cheaper in software GL; 4 is   |
+    |                      |                    | GraspPose-v0's and MuJoCo's default)     |
 
     Seeding as in `GraspPose-v0`: same seed, same scene, same images, same episode for the
     same actions.
@@ -115,6 +118,7 @@ class PickEnv(SceneEnv):
         max_steps: int = 100,
         terminate_on_success: bool = True,
         controller: ControllerConfig | None = None,
+        multisamples: int = 0,
     ) -> None:
         if obs_mode not in _OBS_MODES:
             raise ConfigError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
@@ -130,6 +134,7 @@ class PickEnv(SceneEnv):
             cameras=cameras,
             render_mode=render_mode,
             episodes_per_scene=episodes_per_scene,
+            multisamples=multisamples,
             controller=ControllerConfig(control_dt=0.02) if controller is None else controller,
         )
         self.obs_mode, self.max_steps = obs_mode, max_steps

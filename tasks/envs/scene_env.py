@@ -51,6 +51,13 @@ PROPRIO_DIM = 15  # arm joints (7), gripper opening (1), grasp site position (3)
 _DEPTH_MAX = 10.0  # metres; depth is 0 where nothing is hit
 _POS_BOUND = 2.0  # metres: the grasp site stays inside this cube around the base
 _RESET_OPTIONS = ("target", "keep_scene")
+_PROPRIO_LOW = np.array(
+    [lim[0] for lim in ARM_JOINT_LIMITS] + [0.0] + [-_POS_BOUND] * 3 + [-1.0] * 4, np.float32
+)
+_PROPRIO_HIGH = np.array(
+    [lim[1] for lim in ARM_JOINT_LIMITS] + [GRIPPER_MAX_OPENING] + [_POS_BOUND] * 3 + [1.0] * 4,
+    np.float32,
+)
 
 
 class ResetNeeded(TaskError):
@@ -113,6 +120,7 @@ class SceneEnv(gym.Env):
         render_mode: str | None = None,
         episodes_per_scene: int = 1,
         controller: ControllerConfig | None = None,
+        multisamples: int = 4,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(
@@ -137,6 +145,9 @@ class SceneEnv(gym.Env):
             object_set, n_objects, preset, target_visible, width, height, "wrist" in cameras
         )
         self.controller_config = controller
+        if not (isinstance(multisamples, int) and 0 <= multisamples <= 16):
+            raise ConfigError(f"multisamples must be an int in 0..16, got {multisamples!r}")
+        self.multisamples = multisamples
         cfg = self.scene_config
         self.max_objects = cfg.n_objects + (cfg.max_occluders if cfg.target_visible else 0)
         self.scene: Scene | None = None
@@ -169,10 +180,7 @@ class SceneEnv(gym.Env):
 
     @staticmethod
     def _proprio_space() -> spaces.Box:
-        lo = [lim[0] for lim in ARM_JOINT_LIMITS] + [0.0] + [-_POS_BOUND] * 3 + [-1.0] * 4
-        hi = [lim[1] for lim in ARM_JOINT_LIMITS] + [GRIPPER_MAX_OPENING] + [_POS_BOUND] * 3
-        hi += [1.0] * 4
-        return spaces.Box(np.array(lo, np.float32), np.array(hi, np.float32), dtype=np.float32)
+        return spaces.Box(_PROPRIO_LOW, _PROPRIO_HIGH, dtype=np.float32)
 
     # ------------------------------------------------------------------- reset
 
@@ -212,6 +220,8 @@ class SceneEnv(gym.Env):
         self.scene = scene
         self.sim = Simulation(scene)
         self.arm = ArmController(self.sim.model, self.sim.data, config=self.controller_config)
+        # Multisample anti-aliasing is set per model; software GL pays 2-3x for 4 samples.
+        self.sim.model.vis.quality.offsamples = self.multisamples
         self._renderer = SceneRenderer(self.sim, self.width, self.height)
         self._episodes_on_scene = 0
 
@@ -261,8 +271,7 @@ class SceneEnv(gym.Env):
         T = arm.grasp_pose()
         quat = _mat_to_quat(T[:3, :3])
         v = np.concatenate([arm.arm_qpos(), [arm.opening()], T[:3, 3], quat])
-        space = self._proprio_space()
-        return np.clip(v, space.low, space.high).astype(np.float32)
+        return np.clip(v, _PROPRIO_LOW, _PROPRIO_HIGH).astype(np.float32)
 
     # ------------------------------------------------------------ ground truth
 
