@@ -3,17 +3,23 @@
 Candidates are laid out on the box (`grasp_candidates`, pure): the fingers close along a box
 axis whose extent fits the 8 cm opening with a margin, the hand approaches one of the faces
 across the two other axes (from above and from the sides; never from below), at a few
-positions along the remaining axis. Each candidate's grasp frame is the `panda/grasp` site's:
-z is the approach direction, x the closing direction, and the site sits between the pad
-centres (see `scenes.panda`).
+positions along the remaining axis, and at the face centre also turned about the approach
+(rolls) and tilted about the closing axis (pitches) to dodge neighbours. Each candidate's
+grasp frame is the `panda/grasp` site's: z is the approach direction, x the closing
+direction, and the site sits between the pad centres (see `scenes.panda`).
 
-`GraspPlanner.plan` scores them by alignment with gravity, centring on the box and width margin,
-and keeps only those that are reachable (inverse kinematics of the pre-grasp and grasp poses
-within the joint limits, `ArmController.solve_ik`, which never touches the simulation) and clear
-(the open hand at the pre-grasp, half-way and grasp poses touches neither the table nor any
-other object: MuJoCo's collision detection on a scratch copy of the scene's `MjData` with the
-arm set to the IK solution). The estimated object's own geometry is unknown to the planner, so
+`GraspPlanner.plan` scores them by alignment with gravity, alignment with the box axes (rolls
+and tilts come last), centring, width margin and joint-limit margin, and keeps only those
+that are reachable (inverse kinematics of the pre-grasp and grasp poses within the joint
+limits, `ArmController.solve_ik`, which never touches the simulation) and clear (the open
+hand at the pre-grasp, half-way and grasp poses touches neither the table nor any other
+object: MuJoCo's collision detection on a scratch copy of the scene's `MjData` with the arm
+set to the IK solution). The estimated object's own geometry is unknown to the planner, so
 contacts with the target body are ignored there; the opening clears its *box* by construction.
+
+Given the registration's surface points as well (`record_points`: the masked reference depth
+back-projected with the registered poses), `plan` fits each candidate to them as the oracle
+does to the mesh; this rescues concave shapes whose box centre is empty (an L-block).
 
 `OracleGraspPlanner` is the upper bound: the true pose and the true mesh points. It centres
 the pads on the mesh slice they would close on, sizes the opening from it, drops grasps whose
