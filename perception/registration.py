@@ -133,6 +133,15 @@ def _check_views(views: list[ReferenceView], need_depth: bool) -> None:
             )
 
 
+def _rigid(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Points xyz [M, 3] mapped by the rigid transform T [4, 4].
+
+    einsum, not `@`: multi-threaded BLAS on a (M, 3) x (3, 3) product is 10-50x slower than
+    this when the cores are shared (its threads spin-wait on each other).
+    """
+    return np.einsum("ij,nj->ni", T[:3, :3], xyz) + T[:3, 3]
+
+
 def _inside_all(xyz: np.ndarray, views: list[ReferenceView], masks: list[np.ndarray]) -> np.ndarray:
     """Bool [M]: object-frame points xyz [M, 3] project inside every mask (and in front)."""
     keep = np.ones(len(xyz), dtype=bool)
@@ -140,12 +149,13 @@ def _inside_all(xyz: np.ndarray, views: list[ReferenceView], masks: list[np.ndar
         idx = np.flatnonzero(keep)
         if len(idx) == 0:
             break
-        p = xyz[idx] @ view.T_cam_obj[:3, :3].T + view.T_cam_obj[:3, 3]
+        p = _rigid(view.T_cam_obj, xyz[idx])
         z = p[:, 2]
         front = z > 1e-6
-        uvw = p @ view.K.T
-        u = np.rint(uvw[:, 0] / np.where(front, uvw[:, 2], 1.0)).astype(np.int64)
-        w = np.rint(uvw[:, 1] / np.where(front, uvw[:, 2], 1.0)).astype(np.int64)
+        zs = np.where(front, z, 1.0)
+        K = view.K
+        u = np.rint(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
+        w = np.rint(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
         h_img, w_img = mask.shape
         ok = front & (u >= 0) & (u < w_img) & (w >= 0) & (w < h_img)
         ok[ok] = mask[w[ok], u[ok]]
@@ -161,23 +171,25 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
 
 
 def box_from_depth(
-    views: list[ReferenceView], *, tolerance_px: int = 1, max_points_per_view: int = 4000
+    views: list[ReferenceView], *, tolerance_px: int = 1, max_points_per_view: int = 2000
 ) -> Box3D:
     """The object's box (object frame) from masked depth of reference views with known poses.
 
     Each view's masked depth is back-projected into the object frame; points that project
     outside any reference mask (dilated by `tolerance_px` for rasterisation and small pose
-    errors) are dropped; the box of the rest is returned. Views are subsampled to at most
-    `max_points_per_view` points (every k-th pixel, deterministic).
+    errors) are dropped; the box of the rest is returned. Each view keeps every pixel of
+    its silhouette's rim (where the image-plane extremes are) and every k-th interior pixel,
+    about `max_points_per_view` in all (deterministic).
     """
     _check_views(views, need_depth=True)
     pts = []
+    kernel = np.ones((3, 3), np.uint8)
     for v in views:
-        p_cam = backproject(v.depth, v.K, v.mask)
-        step = max(1, len(p_cam) // max_points_per_view)
-        p_cam = p_cam[::step]
-        T_obj_cam = invert(v.T_cam_obj)
-        pts.append(p_cam @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3])
+        interior = cv2.erode(v.mask.astype(np.uint8), kernel).astype(bool)
+        rim = backproject(v.depth, v.K, v.mask & ~interior)
+        inner = backproject(v.depth, v.K, interior)
+        step = max(1, len(inner) // max(max_points_per_view - len(rim), 1))
+        pts.append(_rigid(invert(v.T_cam_obj), np.concatenate([rim, inner[::step]])))
     xyz = np.concatenate(pts)
     masks = [_dilate(v.mask, tolerance_px) for v in views]
     keep = _inside_all(xyz, views, masks)

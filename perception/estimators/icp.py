@@ -29,7 +29,10 @@ FEATURE_KEY = "icp"
 
 def _voxel_downsample(xyz: np.ndarray, voxel: float) -> np.ndarray:
     keys = np.floor(xyz / voxel).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]  # 1-D: fast unique
+    _, idx = np.unique(flat, return_index=True)
     return xyz[np.sort(idx)]
 
 
@@ -50,7 +53,7 @@ def reference_cloud(views: list[ReferenceView], voxel_m: float) -> dict[str, np.
         inner = cv2.erode(v.mask.astype(np.uint8), kernel).astype(bool)
         p_cam = backproject(v.depth, v.K, inner)
         T = invert(v.T_cam_obj)
-        pts.append(p_cam @ T[:3, :3].T + T[:3, 3])
+        pts.append(np.einsum("ij,nj->ni", T[:3, :3], p_cam) + T[:3, 3])  # no BLAS threads
     xyz = np.concatenate(pts)
     if len(xyz) < 10:
         raise PerceptionError(
@@ -122,9 +125,9 @@ class Refined(Estimator):
         self._trees: dict[int, tuple[ObjectRecord, cKDTree]] = {}
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
-        """The reference cloud (voxel: 1/200 of the box diagonal), cached under "icp"; the
+        """The reference cloud (voxel: 1/100 of the box diagonal), cached under "icp"; the
         inner estimator's features are cached separately, under its own key."""
-        return reference_cloud(views, voxel_m=max(record.box.diagonal / 200.0, 1e-4))
+        return reference_cloud(views, voxel_m=max(record.box.diagonal / 100.0, 1e-4))
 
     def _cloud(self, record: ObjectRecord) -> tuple[np.ndarray, np.ndarray, cKDTree]:
         feats = record.features.get(FEATURE_KEY)
