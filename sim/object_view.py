@@ -37,7 +37,8 @@ class ObjectViewRenderer:
 
     Create it in the process that uses it (never fork after) and `close()` it, or use it as a
     context manager. `light_dir` is the world direction of a directional light (None: the
-    headlight only).
+    headlight only). `multisamples` is the anti-aliasing sample count (0 turns it off: about
+    twice as fast in software GL, with jagged silhouettes).
     """
 
     def __init__(
@@ -47,6 +48,7 @@ class ObjectViewRenderer:
         height: int = 128,
         fovy_deg: float = 30.0,
         light_dir: tuple[float, float, float] | None = (0.3, 0.2, -1.0),
+        multisamples: int = 4,
     ) -> None:
         if width <= 0 or height <= 0:
             raise SimError(f"image size must be positive, got {width}x{height}")
@@ -58,6 +60,7 @@ class ObjectViewRenderer:
         spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
         spec.visual.global_.offwidth = max(width, 64)
         spec.visual.global_.offheight = max(height, 64)
+        spec.visual.quality.offsamples = multisamples
         add_object(spec, asset, "object", free=False)
         if light_dir is not None:
             spec.worldbody.add_light(
@@ -72,9 +75,8 @@ class ObjectViewRenderer:
         self.data = mujoco.MjData(self.model)
         self.width, self.height = width, height
         self.K = intrinsics_from_fovy(fovy_deg, width, height)
-        self._rgb = make_renderer(self.model, height, width)
-        self._depth = make_renderer(self.model, height, width)
-        self._depth.enable_depth_rendering()
+        # One GL context serves both passes: creating a context costs more than a render.
+        self._renderer = make_renderer(self.model, height, width)
 
     def render(self, T_cam_obj: np.ndarray, background: np.ndarray | None = None) -> ObjectView:
         """Render the object seen from a camera at `T_cam_obj` [4, 4] (OpenCV axes).
@@ -92,10 +94,13 @@ class ObjectViewRenderer:
         self.model.cam_quat[0] = quat
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
-        self._rgb.update_scene(self.data, camera=0)
-        rgb = self._rgb.render().copy()
-        self._depth.update_scene(self.data, camera=0)
-        depth = self._depth.render().astype(np.float32)
+        self._renderer.update_scene(self.data, camera=0)
+        rgb = self._renderer.render().copy()
+        self._renderer.enable_depth_rendering()
+        try:
+            depth = self._renderer.render().astype(np.float32)
+        finally:
+            self._renderer.disable_depth_rendering()
         mask = depth < 0.99 * self.model.vis.map.zfar * self.model.stat.extent
         depth[~mask] = 0.0
         if background is None:
@@ -111,9 +116,8 @@ class ObjectViewRenderer:
         return ObjectView(rgb=rgb, depth=depth, mask=mask, K=self.K.copy(), T_cam_obj=T_cam_obj)
 
     def close(self) -> None:
-        """Free the GL contexts."""
-        for r in (self._rgb, self._depth):
-            r.close()
+        """Free the GL context."""
+        self._renderer.close()
 
     def __enter__(self) -> ObjectViewRenderer:
         return self
