@@ -3,9 +3,11 @@
 Writes into DIR: rgb.png, depth.npy (float32, metres, 0 where nothing is hit),
 segmentation.png (16-bit object ids, 0 = background, table and robot), scene.xml (with its
 textures in assets/), and gt.json:
-{"width", "height", "K": 3x3, "T_world_cam": 4x4, "objects": [{"name", "segmentation_id",
-"T_cam_obj": 4x4, "box3d_min", "box3d_max", "visible_fraction", "symmetric"}]}
-with box3d in the object frame and T_world_cam in OpenCV axes. Same seed, same bytes.
+{"width", "height", "K": 3x3, "T_world_cam": 4x4, "target", "objects": [{"name",
+"segmentation_id", "T_cam_obj": 4x4, "box3d_min", "box3d_max", "visible_fraction",
+"symmetric"}]} with box3d in the object frame, T_world_cam in OpenCV axes, and "target" the
+scene's target object (the one a visible-fraction request is made for). Same seed, same
+bytes.
 
 Everything is written into a temporary sibling folder that is renamed to DIR at the end, so a
 failed run never leaves a complete-looking DIR behind.
@@ -170,6 +172,7 @@ def render_scene(config: SceneConfig, seed: int) -> tuple[Scene, Callable[[Path]
             "height": renderer.height,
             "K": K.tolist(),
             "T_world_cam": sim.T_world_cam(cam).tolist(),
+            "target": sim.target,
             "objects": [
                 {
                     "name": name,

@@ -45,7 +45,8 @@ def rendered(tmp_path_factory):
 def test_render_writes_images_scene_and_ground_truth(rendered):
     assert {p.name for p in rendered.iterdir()} == FILES
     gt = json.loads((rendered / "gt.json").read_text())
-    assert set(gt) == {"width", "height", "K", "T_world_cam", "objects"}
+    assert set(gt) == {"width", "height", "K", "T_world_cam", "target", "objects"}
+    assert gt["target"] in {obj["name"] for obj in gt["objects"]}
     assert (gt["width"], gt["height"]) == (160, 120)
     rgb = cv2.imread(str(rendered / "rgb.png"), cv2.IMREAD_UNCHANGED)
     depth = np.load(rendered / "depth.npy")
