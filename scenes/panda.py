@@ -29,9 +29,14 @@ Every arm body has `gravcomp = 1`, so the position servos need no gravity feed-f
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import importlib.util
 import math
+import os
+import tempfile
 from pathlib import Path
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -45,11 +50,13 @@ __all__ = [
     "FINGER_MAX_TRAVEL",
     "GRIPPER_MAX_OPENING",
     "HOME_QPOS",
+    "VISUAL_FACES",
     "add_panda",
     "configure_physics",
     "franka_mesh_dir",
     "panda_geom_ids",
     "panda_geom_names",
+    "reduced_visual_mesh",
     "set_panda_state",
 ]
 
@@ -128,6 +135,13 @@ _PAD_FRICTION = (1.5, 0.02, 0.0002)
 _PAD_SOLIMP = (0.998, 0.9998, 0.0005, 0.5, 2.0)
 _GRASP_Z = _FINGER_Z + _PAD_Z
 
+# Faces kept of all visual meshes together at visual_detail="reduced" (the franka_ros visuals
+# have 134k; a 640x480 frame of the arm costs about 9 ms of software GL at that count). Each
+# mesh keeps the same share of its own faces, at least _MIN_VISUAL_FACES.
+VISUAL_FACES = 15_000
+_FULL_VISUAL_FACES = 134_300
+_MIN_VISUAL_FACES = 700  # the fingers (624) stay whole: the wrist camera sees them close up
+
 _WHITE = (0.95, 0.95, 0.93, 1.0)
 _DARK = (0.25, 0.25, 0.27, 1.0)
 
@@ -157,6 +171,73 @@ def franka_mesh_dir() -> Path:
     return mesh_dir
 
 
+def reduced_visual_mesh(path: Path, share: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The STL mesh at `path` decimated (quadric error, `fast-simplification`) to `share` of its
+    faces (default VISUAL_FACES / 134k), at least 700: vertices [V, 3] float32 (the file's
+    units, metres) and faces [F, 3] int32.
+
+    Cached in-process, and on disk (decimating all Panda visuals takes about 0.5 s) under
+    `$XDG_CACHE_HOME/boxgrasp/panda_visual` (default ~/.cache), keyed by the file's SHA-256 and
+    the face count; a cache that cannot be written is skipped.
+    """
+    share = VISUAL_FACES / _FULL_VISUAL_FACES if share is None else share
+    data = Path(path).read_bytes()
+    # Binary STL: 80-byte header, uint32 triangle count, 50 bytes per triangle.
+    n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
+    n_faces = n if len(data) == 84 + 50 * n else None
+    return _reduced_mesh(hashlib.sha256(data).hexdigest(), str(path), float(share), n_faces)
+
+
+@functools.cache
+def _reduced_mesh(
+    digest: str, path: str, share: float, n_faces: int | None
+) -> tuple[np.ndarray, np.ndarray]:
+    if n_faces is not None:
+        target = max(_MIN_VISUAL_FACES, round(n_faces * share))
+        cache = _cache_dir() / f"{digest[:32]}_{target}.npz"
+        try:
+            with np.load(cache) as z:
+                vertices, faces = z["vertices"], z["faces"]
+            vertices.flags.writeable = faces.flags.writeable = False
+            return vertices, faces
+        except (OSError, ValueError, KeyError):
+            pass
+    import trimesh
+
+    mesh = trimesh.load_mesh(path, file_type="stl")
+    target = max(_MIN_VISUAL_FACES, round((n_faces or len(mesh.faces)) * share))
+    cache = _cache_dir() / f"{digest[:32]}_{target}.npz"
+    if target < len(mesh.faces):
+        try:
+            mesh = mesh.simplify_quadric_decimation(face_count=target)
+        except ImportError as e:
+            raise AssetError(
+                "reduced Panda visuals need the fast-simplification package; fix: pip install "
+                "fast-simplification, or pass visual_detail='full'"
+            ) from e
+    vertices = np.asarray(mesh.vertices, dtype=np.float32)
+    faces = np.asarray(mesh.faces, dtype=np.int32)
+    vertices.flags.writeable = faces.flags.writeable = False
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=cache.parent, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, vertices=vertices, faces=faces)
+            os.replace(tmp, cache)  # atomic: readers see the old file or the whole new one
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError:
+        pass  # read-only home: decimate again next process
+    return vertices, faces
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "boxgrasp" / "panda_visual"
+
+
 def configure_physics(spec: mujoco.MjSpec) -> None:
     """Contact settings under which a pinched object does not slip: elliptic friction cones,
     impratio 10, timestep 0.002 s, implicitfast integration (stable with stiff servos)."""
@@ -172,6 +253,7 @@ def add_panda(
     quat: tuple[float, float, float, float] | np.ndarray = (1.0, 0.0, 0.0, 0.0),
     prefix: str = "panda/",
     visual: bool = True,
+    visual_detail: Literal["reduced", "full"] = "reduced",
 ) -> None:
     """Write the Panda arm, hand, gripper actuator, grasp site and wrist camera into `spec`.
 
@@ -180,7 +262,15 @@ def add_panda(
     module docstring. After compiling, call `set_panda_state` to put the arm in a pose (the
     joints' zero is outside joint 4's range). `visual=False` leaves out the visual meshes and the
     camera (a kinematic copy for inverse kinematics compiles faster without them).
+    `visual_detail="reduced"` draws visual meshes decimated to about `VISUAL_FACES` faces in all
+    (same look at camera distance, several times cheaper frames; decimated once per source file
+    and cached on disk, see `reduced_visual_mesh`); "full" draws the original meshes.
     """
+    if visual_detail not in ("reduced", "full"):
+        raise AssetError(
+            f"visual_detail must be 'reduced' or 'full', got {visual_detail!r}; fix: pass one "
+            "of those"
+        )
     pos_a, quat_a = np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
     if pos_a.shape != (3,) or not np.isfinite(pos_a).all():
         raise AssetError(f"Panda base pos must be 3 finite numbers (metres), got {pos!r}")
@@ -196,7 +286,14 @@ def add_panda(
 
     def mesh(name: str, kind: str) -> str:
         mesh_name = f"{prefix}{name}_{kind}"
-        spec.add_mesh(name=mesh_name, file=str(mesh_dir / kind / f"{name}.stl"))
+        path = mesh_dir / kind / f"{name}.stl"
+        if kind == "visual" and visual_detail == "reduced":
+            vertices, faces = reduced_visual_mesh(path)
+            spec.add_mesh(
+                name=mesh_name, uservert=vertices.ravel().tolist(), userface=faces.ravel().tolist()
+            )
+        else:
+            spec.add_mesh(name=mesh_name, file=str(path))
         return mesh_name
 
     def shell(body: mujoco.MjsBody, name: str, mass: float, material: str, **frame) -> None:
