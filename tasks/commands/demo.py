@@ -32,10 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="scene seed (0)")
     parser.add_argument("--objects", type=int, default=5, help="objects on the table (5)")
     parser.add_argument("--no-grasp", action="store_true", help="estimate poses only")
+    from tasks.commands.eval import add_rerun_argument
+
+    add_rerun_argument(parser)
 
 
-def demo_config(out: str, seed: int, n_objects: int, grasp: bool):
-    """The demo's EvalConfig: one scene, every object a target, 5 references."""
+def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | None = None):
+    """The demo's EvalConfig: one scene, every object a target, 5 references (rerun: a .rrd
+    file to log the episode to, or None)."""
     from tasks.evaluation.config import EvalConfig
 
     estimators = ["boxdreamer"] if CHECKPOINT.is_file() else []
@@ -51,6 +55,7 @@ def demo_config(out: str, seed: int, n_objects: int, grasp: bool):
         grasp=grasp,
         out=out,
         overlays=1,
+        rerun=rerun,
     )
 
 
@@ -100,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
             f"note: no boxdreamer checkpoint at {CHECKPOINT.relative_to(CHECKPOINT.parents[2])}; "
             "skipping boxdreamer (estimating with matching and the oracle)"
         )
-    config = demo_config(str(args.out), args.seed, args.objects, grasp)
+    config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun)
     per_target = 1 + (len(config.estimators) if grasp else 0)
     bar = tqdm(total=2 + args.objects * per_target, unit="step", desc="demo", dynamic_ncols=True)
 

@@ -9,14 +9,20 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["NAME", "HELP", "add_arguments", "run", "config_from_args", "print_summary"]
+__all__ = [
+    "NAME", "HELP", "add_arguments", "add_rerun_argument", "run", "config_from_args",
+    "print_summary",
+]  # fmt: skip
 
 NAME = "eval"
 HELP = "evaluate pose estimators (and grasps from their poses) over seeded episodes"
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, out_required: bool = True) -> None:
-    """Options of `boxgrasp eval` (shared by `boxgrasp stress`)."""
+def add_arguments(
+    parser: argparse.ArgumentParser, *, out_required: bool = True, rerun: bool = True
+) -> None:
+    """Options of `boxgrasp eval` (shared by `boxgrasp stress`, which passes rerun=False:
+    its many runs would overwrite one recording)."""
     parser.add_argument(
         "--objects",
         default="procedural",
@@ -104,8 +110,23 @@ def add_arguments(parser: argparse.ArgumentParser, *, out_required: bool = True)
         "--overlays", type=int, default=4, help="episodes whose overlay images are kept (4)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    if rerun:
+        add_rerun_argument(parser)
     parser.add_argument(
         "--out", required=out_required, default=None, metavar="DIR", help="output folder"
+    )
+
+
+def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
+    """`--rerun FILE.rrd` (shared by `boxgrasp demo`)."""
+    parser.add_argument(
+        "--rerun",
+        default=None,
+        metavar="FILE.rrd",
+        help="log each episode run now (scene image, camera, true boxes green and estimates "
+        "blue, the arm's motion over simulated time) to a Rerun recording; works with any "
+        "--workers and --backend (logged by the parent process); a resumed run's file holds "
+        "only the episodes it ran. Needs pip install 'boxgrasp[rerun]'",
     )
 
 
@@ -138,6 +159,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         backend=args.backend,
         out=str(args.out) if args.out is not None else "eval-out",
         overlays=args.overlays,
+        rerun=getattr(args, "rerun", None),
     )
     kw.update(overrides)
     return EvalConfig(**kw)

@@ -24,7 +24,7 @@ _SWEEPS = ("visibility", "refs", "detection-noise", "lighting", "texture", "box-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The sweep name, then the options of `boxgrasp eval` (--out defaults to stress-NAME)."""
     parser.add_argument("sweep", metavar="NAME", choices=_SWEEPS, help=", ".join(_SWEEPS))
-    eval_command.add_arguments(parser, out_required=False)
+    eval_command.add_arguments(parser, out_required=False, rerun=False)
     parser.set_defaults(episodes=10)
 
 

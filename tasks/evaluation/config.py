@@ -60,7 +60,7 @@ VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
 )
 
 # Fields that change how a run executes, never what it records.
-_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "video", "episodes")
+_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "video", "episodes", "rerun")
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,7 @@ class EvalConfig:
     lighting: a name of `LIGHTING`. textured: None (as the source has them), True or False
     (only textured / textureless objects). workers, backend: where episodes run. out: output
     folder. overlays: episodes whose overlay images are kept. video: record one grasp.
+    rerun: a .rrd file to log every episode run now to (`tasks.evaluation.rerun_log`), or None.
     """
 
     objects: str = "procedural"
@@ -109,6 +110,7 @@ class EvalConfig:
     out: str = "eval-out"
     overlays: int = 4
     video: bool = True
+    rerun: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))

@@ -64,13 +64,15 @@ _SCENE, _REGISTER, _DETECT, _BOX_NOISE, _GRASP = range(5)
 @dataclass(frozen=True, eq=False)
 class EpisodeResult:
     """What one episode gives back: its records, overlay images (file name -> RGB [H, W, 3]
-    uint8) and the frames of one grasp (empty when none was recorded)."""
+    uint8) and the frames of one grasp (empty when none was recorded); with `config.rerun`,
+    the episode's `tasks.evaluation.rerun_log.EpisodeTrace` for the parent process to log."""
 
     index: int
     seed: int
     records: tuple[dict, ...]
     overlays: dict[str, np.ndarray] = field(default_factory=dict)
     video: tuple[np.ndarray, ...] = ()
+    trace: object | None = None  # a rerun_log.EpisodeTrace when config.rerun is set
 
 
 def run_episode(
@@ -108,6 +110,7 @@ def run_episode(
         overlays: dict[str, np.ndarray] = {}
         video: tuple[np.ndarray, ...] = ()
         registered: dict[str, tuple[ObjectRecord, float]] = {}
+        traced: list = []  # rerun_log.TargetTrace per target, when config.rerun
         for ti, name in enumerate(targets):
             asset = scene.assets[name]
             if asset.name not in registered:
@@ -127,6 +130,7 @@ def run_episode(
             T_gt = sim.T_cam_obj(camera, name)
             pts = asset.model_points
             diam = _diameter(asset)
+            estimate_traces: list = []
             for estimator_name, estimator in estimators.items():
                 t = time.perf_counter()
                 T_est, confidence, failure = _estimate(
@@ -174,6 +178,13 @@ def run_episode(
                     if want_frames and outcome.frames:
                         video = outcome.frames
                     step(f"grasped {name} ({estimator_name})")
+                if config.rerun is not None:
+                    estimate_traces.append(
+                        _estimate_trace(
+                            estimator_name, T_world_cam, T_est, record,
+                            outcome.trace if config.grasp else None,
+                        )
+                    )  # fmt: skip
                 row["timings"] = timings
                 records.append(row)
                 if index < config.overlays:
@@ -186,11 +197,33 @@ def run_episode(
                         rgb, K, T_gt, Box3D(asset.box_min, asset.box_max), T_est, record.box,
                         label=label,
                     )  # fmt: skip
+            if config.rerun is not None:
+                from tasks.evaluation.rerun_log import TargetTrace
+
+                traced.append(
+                    TargetTrace(
+                        name, asset.name, T_world_cam @ T_gt,
+                        Box3D(asset.box_min, asset.box_max), tuple(estimate_traces),
+                    )
+                )  # fmt: skip
     episode_s = time.perf_counter() - t_start
     for row in records:
         row["timings"]["episode_s"] = episode_s
         row["n_records"] = len(records)
-    return EpisodeResult(index, seed, tuple(records), overlays, video)
+    trace = None
+    if config.rerun is not None:
+        from tasks.evaluation.rerun_log import EpisodeTrace
+
+        trace = EpisodeTrace(rgb, K, T_world_cam, tuple(traced))
+    return EpisodeResult(index, seed, tuple(records), overlays, video, trace)
+
+
+def _estimate_trace(estimator_name, T_world_cam, T_est, record, grasp_trace):
+    """A rerun_log.EstimateTrace: the estimate in the world frame, the registered box."""
+    from tasks.evaluation.rerun_log import EstimateTrace
+
+    T_world_obj = None if T_est is None else T_world_cam @ T_est
+    return EstimateTrace(estimator_name, T_world_obj, record.box, grasp_trace)
 
 
 def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
@@ -443,6 +476,7 @@ def _grasp(
         perturb_m=config.perturb,
         renderer=renderer,
         record_frames=record_frames,
+        trace=config.rerun is not None,
     )
 
 

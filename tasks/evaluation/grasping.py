@@ -41,6 +41,7 @@ class GraspOutcome:
     timings_s: dict[str, float] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     frames: tuple[np.ndarray, ...] = ()
+    trace: object | None = None  # a rerun_log.GraspTrace when asked for (attempt_grasp trace=)
 
 
 def grasp_unavailable() -> str | None:
@@ -76,6 +77,7 @@ def attempt_grasp(
     renderer: SceneRenderer | None = None,
     record_frames: bool = False,
     frame_every: int = 5,
+    trace: bool = False,
 ) -> GraspOutcome:
     """Plan a grasp of `target` from T_world_obj_est [4, 4] and what registration knows of it
     (`record`: its box, and its surface points from the reference depth where there is
@@ -87,7 +89,8 @@ def attempt_grasp(
     from `rng`, then settled), and `reestimate()` (closed loop) gives a new T_world_obj
     estimate from which the grasp is planned again before the approach; None keeps the old
     one. renderer: renders a scene-camera frame every `frame_every` control ticks when
-    record_frames.
+    record_frames. trace: sample the grasp site and the target at about 20 Hz of simulated time
+    into `GraspOutcome.trace` (a `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
     """
     require_grasping()
     from sim.arm import ArmController
@@ -113,6 +116,15 @@ def attempt_grasp(
 
         arm.on_tick = record_frame
         frames.append(frame_renderer.rgb(camera))
+    tracer = None
+    if trace:
+        from tasks.evaluation.rerun_log import GraspTracer
+
+        tracer = GraspTracer(sim, target)
+        if arm.on_tick is None:
+            arm.on_tick = tracer
+        else:
+            arm.on_tick = _both(arm.on_tick, tracer)
     try:
         outcome = _attempt(
             sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m
@@ -122,7 +134,17 @@ def attempt_grasp(
     finally:
         if frame_renderer is not None:
             frame_renderer.close()
-    return dataclasses.replace(outcome, frames=tuple(frames))
+    return dataclasses.replace(
+        outcome, frames=tuple(frames), trace=None if tracer is None else tracer.trace()
+    )
+
+
+def _both(first: Callable, second: Callable) -> Callable:
+    def tick(model, data) -> None:
+        first(model, data)
+        second(model, data)
+
+    return tick
 
 
 def _attempt(

@@ -5,12 +5,15 @@
 - `episodes.jsonl`: one line per (episode, target, estimator), appended as each episode ends;
 - `errors.jsonl`: every episode attempt that raised or whose worker died (each is retried
   once; an episode that fails twice is recorded in `episodes.jsonl` with its error);
-- `overlays/*.png`, `grasp.gif` (one grasp), `summary.json`, `report.md` and `plots/`.
+- `overlays/*.png`, `grasp.gif` (one grasp), `summary.json`, `report.md` and `plots/`;
+- with `config.rerun`, a Rerun recording (.rrd) of the episodes run now, logged here in the
+  parent as each episode returns (`tasks.evaluation.rerun_log`), whatever the backend.
 Running the same command again skips the finished episodes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -76,6 +79,10 @@ def check_run(config: EvalConfig) -> None:
         from tasks.evaluation.grasping import require_grasping
 
         require_grasping()
+    if config.rerun is not None:
+        from tasks.evaluation.rerun_log import require_rerun
+
+        require_rerun()
     if config.backend == "ray":
         try:
             import ray  # noqa: F401
@@ -146,7 +153,12 @@ def run_eval(
     check_run(config)
     out = _prepare_out(config)
     n_errors = 0
-    with EpisodeLog(out / EPISODES_FILE) as log:
+    rerun_log = None
+    if config.rerun is not None:
+        from tasks.evaluation.rerun_log import RerunLog
+
+        rerun_log = RerunLog(config.rerun)
+    with EpisodeLog(out / EPISODES_FILE) as log, rerun_log or contextlib.nullcontext():
         todo = [i for i in range(config.episodes) if i not in log.done]
         skipped = config.episodes - len(todo)
         bar = tqdm(
@@ -177,6 +189,8 @@ def run_eval(
                     n_errors += 1
                 else:
                     _save_episode(out, config, value, log)
+                    if rerun_log is not None and value.trace is not None:
+                        rerun_log.log_episode(index, value.trace, value.records)
                 bar.update(1)
         bar.close()
         dropped = log.dropped_bytes
