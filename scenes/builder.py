@@ -41,6 +41,8 @@ __all__ = [
     "SCENE_CAMERA",
     "INITIAL_KEY",
     "WORKSPACE",
+    "GRASP_WIDTH_MAX",
+    "grasp_width",
 ]
 
 SCENE_CAMERA = "scene"
@@ -53,6 +55,8 @@ _FLOOR_Z = -0.75
 _MAX_HEIGHT = 0.6  # tallest object accepted: the arm reaches about this high above the table
 _ROBOT_KEEPOUT = 0.2  # radius around the Panda's base that no object may cover (metres)
 _FOOTPRINT_GAP = 0.004  # clearance between footprints when sampled (metres)
+# Widest horizontal extent the Panda's 8 cm gripper closes across with room to spare (metres).
+GRASP_WIDTH_MAX = 0.07
 
 
 @dataclass(frozen=True)
@@ -475,16 +479,19 @@ def sample_placement(
     """A drop pose for `asset` whose footprint overlaps none of `placed`, or None.
 
     Orientation: a random yaw, tipped onto a stable side with probability `config.lying_prob`
-    (never when `upright`). The centre is drawn uniformly in `region` (x range, y range)
-    unless `centre(rng)` gives it; the footprint must lie on the table, clear of the robot.
+    (never when `upright`). Only rest poses the gripper can grasp are drawn (`grasp_width` under
+    GRASP_WIDTH_MAX); an object that is graspable only lying always lies (unless `upright`), one
+    graspable in no pose stands upright. The centre is drawn uniformly in `region` (x range,
+    y range) unless `centre(rng)` gives it; the footprint must lie on the table, clear of the robot.
     """
     poses = _rest_poses(asset)
-    lying = poses[1:]
+    lying = [q for q in poses[1:] if q.graspable]
+    always_lying = not poses[0].graspable and bool(lying)
     circles = [_circle(q.hull) for q in placed]
     for _ in range(tries):
         yaw = rng.uniform(-math.pi, math.pi)
         tip = poses[0]
-        if not upright and lying and rng.random() < config.lying_prob:
+        if not upright and lying and (always_lying or rng.random() < config.lying_prob):
             tip = lying[int(rng.integers(len(lying)))]
         c, s = math.cos(yaw), math.sin(yaw)
         xy = (
@@ -516,11 +523,13 @@ def sample_placement(
 @dataclass(frozen=True, eq=False)
 class _RestPose:
     """An orientation an object can rest in (before yaw): quat [4], footprint hull [M, 2]
-    about the body origin, and the height of its lowest point below the origin."""
+    about the body origin, the height of its lowest point below the origin, and whether the
+    gripper can grasp it there (`grasp_width` <= GRASP_WIDTH_MAX)."""
 
     quat: np.ndarray
     hull: np.ndarray
     z_min: float
+    graspable: bool
 
 
 _REST_POSES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -537,9 +546,34 @@ def _rest_poses(asset: ObjectAsset) -> list[_RestPose]:
             quat = np.array(q, dtype=np.float64)
             rotated = points @ _quat_to_mat(quat).T
             if i == 0 or _is_stable(rotated):
-                poses.append(_RestPose(quat, _hull2d(rotated[:, :2]), float(rotated[:, 2].min())))
+                hull = _hull2d(rotated[:, :2])
+                graspable = grasp_width(hull) <= GRASP_WIDTH_MAX
+                poses.append(_RestPose(quat, hull, float(rotated[:, 2].min()), graspable))
         _REST_POSES[asset] = poses
     return _REST_POSES[asset]
+
+
+def grasp_width(xy: np.ndarray) -> float:
+    """Narrowest horizontal extent (metres) of a resting object with points (or footprint) xy
+    [N, 2], world frame: the least width of their convex hull over all directions.
+
+    This is what a parallel gripper must close across. From above the fingers close along a
+    horizontal direction of the gripper's choosing (its yaw), so the narrowest one counts; from
+    the side they close across a horizontal direction too (the same widths), or across the
+    height, which would need a finger under the object, through the table. So the height alone
+    never makes an object graspable, and a low object qualifies exactly when it is narrow.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    try:
+        ring = xy[ConvexHull(xy).vertices]
+    except (QhullError, ValueError):  # collinear or too few points: a segment
+        d = xy - xy.mean(axis=0)
+        return float(0.0 if len(xy) < 2 else np.ptp(d @ np.linalg.svd(d)[2][-1]))
+    edges = np.roll(ring, -1, axis=0) - ring
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    proj = ring @ normals.T  # [M points, M directions]
+    return float(np.min(proj.max(axis=0) - proj.min(axis=0)))  # rotating calipers
 
 
 def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:

@@ -11,12 +11,14 @@ import trimesh
 
 from scenes.asset import ObjectAsset, VisualMesh
 from scenes.builder import (
+    GRASP_WIDTH_MAX,
     INITIAL_KEY,
     WORKSPACE,
     CameraConfig,
     LightConfig,
     SceneConfig,
     build_scene,
+    grasp_width,
     polygons_overlap,
 )
 from scenes.exceptions import AssetError, SceneError, UnknownNameError
@@ -113,6 +115,44 @@ def test_lying_objects_rest_on_a_face():
         # The object's z axis lies flat (tipped over) and one of its axes points straight up.
         assert abs(R[2, 2]) < 0.1, name
         assert np.max(np.abs(R[2])) > 0.99, name
+
+
+def test_every_settled_object_is_narrow_enough_for_the_gripper():
+    # Lying wherever allowed, the case that used to lay wide boxes flat.
+    config = SceneConfig(n_objects=6, with_robot=False, lying_prob=1.0, camera=SMALL_CAMERA)
+    widths = []
+    for seed in range(6):
+        scene = build_scene(config, np.random.default_rng(100 + seed))
+        data = _settled_data(scene)
+        for name in scene.objects:
+            width = grasp_width(_world_points(scene, data, name)[:, :2])
+            widths.append(width)
+            # Settling may tilt an object a little; 5 mm of slack stays inside the 8 cm opening.
+            assert width < GRASP_WIDTH_MAX + 0.005, (seed, name, width)
+    assert len(widths) == 36
+
+
+def test_object_graspable_only_lying_is_laid_on_its_side():
+    # 9 x 9 cm upright (too wide to grasp); on a side its footprint is 9 x 4 cm.
+    config = SceneConfig(
+        n_objects=1,
+        objects=[_box_asset("slab", (0.09, 0.09, 0.04))],
+        with_robot=False,
+        lying_prob=0.0,
+        camera=SMALL_CAMERA,
+    )
+    scene = build_scene(config, np.random.default_rng(0))
+    data = _settled_data(scene)
+    (name,) = scene.objects
+    assert abs(data.xmat[scene.body_ids[name]].reshape(3, 3)[2, 2]) < 0.1  # z axis lies flat
+    assert grasp_width(_world_points(scene, data, name)[:, :2]) == pytest.approx(0.04, abs=0.003)
+
+
+def test_grasp_width_is_the_narrowest_extent_over_all_directions():
+    square = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.05], [0.0, 0.05]])
+    c, s = np.cos(0.7), np.sin(0.7)
+    assert grasp_width(square @ np.array([[c, s], [-s, c]])) == pytest.approx(0.05)
+    assert grasp_width(np.array([[0.0, 0.0], [0.1, 0.1], [0.2, 0.2]])) == pytest.approx(0.0)
 
 
 def test_lights_and_camera_are_randomised_within_their_config():
