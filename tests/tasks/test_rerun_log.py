@@ -104,3 +104,12 @@ def test_missing_rerun_gives_one_line_naming_the_extra_and_exit_2(tmp_path, monk
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install 'boxgrasp[rerun]'" in err[0], err
     assert not (tmp_path / "x.rrd").exists()
+
+
+def test_parallel_workers_log_every_episode_from_the_parent(tmp_path):
+    rrd = tmp_path / "w2.rrd"
+    args = _eval(tmp_path / "out", rrd, "--no-grasp", "--workers", "2")
+    args[args.index("--episodes") + 1] = "2"
+    assert main(args) == 0
+    episodes = _column(_chunks(rrd)["/world/camera/image"], "episode")
+    assert sorted(episodes) == [0, 1]
