@@ -6,12 +6,13 @@ Reading guide (Yu et al., ICCV 2025, Sec. 3.2; DESIGN.md "The corner network"):
     reference tokens = features + Linear(patchified 8-channel corner heatmap) + 2D sin-cos pos
     query tokens     = features + one learned token + 2D sin-cos pos
                        (+ correspondence transfer: the heatmap embeddings of the reference
-                        patches most similar to each query patch, see `_transfer`)
+                        patches most similar to each query patch, see `decode`)
     decoder: pre-LN blocks with QK-norm, either
         "full":  self-attention over all (N + 1) x P tokens (the published model), or
         "cross": reference tokens attend within their own view only (so every layer of them is
                  cached once per object), query tokens attend to [query; references]
-    head: Linear(D -> p x p x 8), unpatchify, 2 sigmoid - 1  -> heatmaps [B, 8, S, S] in [-1, 1]
+    head: Linear(D -> p x p x 8), unpatchify, + gain x transferred reference heatmaps (the
+          prior), 2 sigmoid - 1  -> heatmaps [B, 8, S, S] in [-1, 1]
 
 No pretrained backbone is available here, so the image encoder is trained with the decoder.
 The descriptors are trained by an auxiliary InfoNCE loss on ground-truth patch correspondences
@@ -232,6 +233,7 @@ class ReferenceCache:
 
     tokens [N, P, D]: encoder features + heatmap embedding + positions (the decoder input);
     heat [N, P, D]: the heatmap embeddings alone (for the correspondence transfer);
+    heat_raw [N, P, 8 (p / heat_pool)^2]: the pooled heatmaps, patchified (for the prior);
     desc [N, P, C]: unit patch descriptors; pooled [N, C]: their masked mean, unit norm, for
     choosing references; layers [depth, N, P, D] or None: the reference tokens entering each
     block in "cross" mode (per view, so any subset of views can be taken).
@@ -239,6 +241,7 @@ class ReferenceCache:
 
     tokens: torch.Tensor
     heat: torch.Tensor
+    heat_raw: torch.Tensor
     desc: torch.Tensor
     pooled: torch.Tensor
     layers: torch.Tensor | None = None
@@ -246,9 +249,13 @@ class ReferenceCache:
     def select(self, idx: torch.Tensor | list[int]) -> ReferenceCache:
         """The cache of the views `idx` [K], in that order."""
         idx = torch.as_tensor(idx, dtype=torch.long)
-        layers = None if self.layers is None else self.layers[:, idx]
         return ReferenceCache(
-            self.tokens[idx], self.heat[idx], self.desc[idx], self.pooled[idx], layers
+            tokens=self.tokens[idx],
+            heat=self.heat[idx],
+            heat_raw=self.heat_raw[idx],
+            desc=self.desc[idx],
+            pooled=self.pooled[idx],
+            layers=None if self.layers is None else self.layers[:, idx],
         )
 
 
@@ -275,6 +282,7 @@ class CornerNet(nn.Module):
         self.heat_embed = nn.Linear(N_CORNERS * (p // cfg.heat_pool) ** 2, cfg.dim)
         self.query_token = nn.Parameter(torch.zeros(cfg.dim))
         self.transfer_scale = nn.Parameter(torch.tensor(10.0))
+        self.prior_gain = nn.Parameter(torch.tensor(3.0))
         self.register_buffer("pos", sincos_position_embedding(cfg.grid, cfg.dim), persistent=False)
         self.blocks = nn.ModuleList(
             Block(cfg.dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth)
@@ -303,14 +311,14 @@ class CornerNet(nn.Module):
         feats = self.encoder(self.preprocess(images))
         return feats, F.normalize(self.to_desc(feats).float(), dim=-1)
 
-    def embed_heatmaps(self, heatmaps: torch.Tensor) -> torch.Tensor:
-        """Reference heatmaps [B, 8, S, S] in [-1, 1] -> heatmap tokens [B, P, D].
+    def pool_heatmaps(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        """Reference heatmaps [B, 8, S, S] in [-1, 1] -> pooled patches [B, P, 8 (p/k)^2].
 
-        The maps are smooth, so they are average-pooled by `heat_pool` before patchifying:
-        16x less work than the full-resolution Linear, for the same information."""
+        The maps are smooth, so they are average-pooled by k = `heat_pool` before
+        patchifying: 16x less work than the full-resolution Linear, for the same information."""
         k = self.cfg.heat_pool
         pooled = F.avg_pool2d(heatmaps, k) if k > 1 else heatmaps
-        return self.heat_embed(patchify(pooled, self.cfg.patch_size // k))
+        return patchify(pooled, self.cfg.patch_size // k)
 
     def reference_cache(
         self,
@@ -321,13 +329,14 @@ class CornerNet(nn.Module):
         """Cache of N views of one object: images uint8 [N, S, S, 3], heatmaps [N, 8, S, S] in
         [-1, 1], masks bool [N, S, S] (None: whole crop) for the pooled descriptors."""
         feats, desc = self.encode(images)
-        heat = self.embed_heatmaps(heatmaps)
+        heat_raw = self.pool_heatmaps(heatmaps)
+        heat = self.heat_embed(heat_raw)
         tokens = feats + heat + self.pos
         pooled = pool_descriptors(desc, masks, self.cfg.patch_size)
         layers = None
         if self.cfg.attention == "cross":
             layers = torch.stack(self._reference_stream(tokens))
-        return ReferenceCache(tokens, heat, desc, pooled, layers)
+        return ReferenceCache(tokens, heat, heat_raw, desc, pooled, layers)
 
     def _reference_stream(self, ref_tokens: torch.Tensor) -> list[torch.Tensor]:
         """ref_tokens [M, P, D] (views independent) -> the tokens entering each block, depth x
@@ -338,17 +347,11 @@ class CornerNet(nn.Module):
             x = blk(x)
         return out
 
-    def _transfer(
-        self, q_desc: torch.Tensor, r_desc: torch.Tensor, r_heat: torch.Tensor
-    ) -> torch.Tensor:
-        """Correspondence transfer: each query patch takes the heatmap embeddings of the
-        reference patches its descriptor matches, softmax-weighted over all N x P.
-
-        q_desc [B, P, C], r_desc [B, N*P, C], r_heat [B, N*P, D] -> [B, P, D].
-        """
+    def _transfer_weights(self, q_desc: torch.Tensor, r_desc: torch.Tensor) -> torch.Tensor:
+        """Correspondence weights: softmax over all N x P reference patches of the descriptor
+        similarity. q_desc [B, P, C], r_desc [B, N*P, C] -> [B, P, N*P]."""
         sim = q_desc @ r_desc.transpose(1, 2)
-        w = torch.softmax(self.transfer_scale * sim, dim=-1)
-        return w.to(r_heat.dtype) @ r_heat
+        return torch.softmax(self.transfer_scale * sim, dim=-1)
 
     def decode(
         self,
@@ -367,10 +370,20 @@ class CornerNet(nn.Module):
         r_tokens = torch.stack([r.tokens for r in refs])  # [B, N, P, D]
         n = r_tokens.shape[1]
         x = q_feats + self.query_token + self.pos
+        prior = None
         if self.cfg.transfer:
+            # Each query patch takes the heatmap embedding (as a token) and the pooled heatmap
+            # (as a prior added to the output logits) of the reference patches it matches:
+            # a pose-free "copy the matching reference" guess that the decoder corrects.
             r_desc = torch.stack([r.desc for r in refs]).reshape(b, n * p, -1)
+            w = self._transfer_weights(q_desc, r_desc)
             r_heat = torch.stack([r.heat for r in refs]).reshape(b, n * p, d)
-            x = x + self._transfer(q_desc, r_desc, r_heat)
+            x = x + w.to(r_heat.dtype) @ r_heat
+            r_raw = torch.stack([r.heat_raw for r in refs]).reshape(b, n * p, -1).float()
+            k = self.cfg.heat_pool
+            prior = unpatchify(w.float() @ r_raw, self.cfg.patch_size // k, N_CORNERS)
+            if k > 1:
+                prior = F.interpolate(prior, scale_factor=k, mode="bilinear", align_corners=False)
         if mode == "full":
             x = torch.cat([x, r_tokens.reshape(b, n * p, d)], dim=1)
             for blk in self.blocks:
@@ -387,8 +400,10 @@ class CornerNet(nn.Module):
                 x = blk(x, ctx)
         else:
             raise InvalidInputError(f"attention must be one of {ATTENTION_MODES}, got {mode!r}")
-        logits = unpatchify(self.head(self.norm(x)), self.cfg.patch_size, N_CORNERS)
-        heatmaps = 2.0 * torch.sigmoid(logits.float()) - 1.0
+        logits = unpatchify(self.head(self.norm(x)), self.cfg.patch_size, N_CORNERS).float()
+        if prior is not None:
+            logits = logits + self.prior_gain * prior
+        heatmaps = 2.0 * torch.sigmoid(logits) - 1.0
         return heatmaps, soft_argmax(heatmaps, SOFT_ARGMAX_TEMPERATURE)
 
     # -- training-time forward -----------------------------------------------------------
@@ -419,10 +434,15 @@ class CornerNet(nn.Module):
         q_feats, q_desc = feats[:b], desc[:b]
         r_feats = feats[b:].reshape(b, n, *feats.shape[1:])
         r_desc = desc[b:].reshape(b, n, *desc.shape[1:])
-        heat = self.embed_heatmaps(ref_heatmaps.reshape(b * n, N_CORNERS, s, s))
+        heat_raw = self.pool_heatmaps(ref_heatmaps.reshape(b * n, N_CORNERS, s, s))
+        heat = self.heat_embed(heat_raw)
+        heat_raw = heat_raw.reshape(b, n, *heat_raw.shape[1:])
         heat = heat.reshape(b, n, *heat.shape[1:])
         tokens = r_feats + heat + self.pos
-        refs = [ReferenceCache(tokens[i], heat[i], r_desc[i], r_desc[i, :, 0]) for i in range(b)]
+        refs = [
+            ReferenceCache(tokens[i], heat[i], heat_raw[i], r_desc[i], r_desc[i, :, 0])
+            for i in range(b)
+        ]
         heatmaps, corners = self.decode(q_feats, q_desc, refs, attention)
         return CornerNetOutput(heatmaps, corners, q_desc, r_desc)
 

@@ -40,7 +40,7 @@ from perception.types import Detection, PoseEstimate
 __all__ = ["BoxDreamerEstimator", "DEFAULT_CHECKPOINT", "network_references", "zoom_crops"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "small.safetensors"
-_CACHE_KEYS = ("tokens", "heat", "desc", "pooled")
+_CACHE_KEYS = ("tokens", "heat", "heat_raw", "desc", "pooled")
 
 
 def zoom_crops(
@@ -160,7 +160,8 @@ class BoxDreamerEstimator(Estimator):
             return memo[1]
         feats = record.features.get(self.name, {})
         if feats and str(feats.get("checkpoint_id", "")) == self.checkpoint_id:
-            cache = ReferenceCache(*(torch.from_numpy(np.asarray(feats[k])) for k in _CACHE_KEYS))
+            arrays = {k: torch.from_numpy(np.asarray(feats[k])) for k in _CACHE_KEYS}
+            cache = ReferenceCache(**arrays)
         else:
             cache = self._compute_cache(record)
         if self.attention == "cross" and cache.layers is None:

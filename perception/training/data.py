@@ -56,8 +56,8 @@ def generate_objects(
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ["LP_NUM_THREADS"] = "1"
     from perception.training.synthetic import (
+        OccluderPool,
         SyntheticConfig,
-        _Occluders,
         render_object_samples,
         sample_training_object,
     )
@@ -67,7 +67,7 @@ def generate_objects(
     if not todo:
         return
     cfg = SyntheticConfig(**cfg_dict)
-    occluders = _Occluders()
+    occluders = OccluderPool()
     warm = np.random.default_rng([seed, 999, start])
     for _ in range(8):  # a few cut-outs so the first objects can be occluded too
         asset = sample_training_object(warm, split)

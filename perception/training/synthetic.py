@@ -1,7 +1,8 @@
 """Synthetic training and validation samples for the corner network, rendered with `sim`.
 
 One object at a time: a database of M reference views (farthest-point viewpoints on a sphere,
-upright camera, plain background, as registration renders them) and Q query views (random
+object +z up, random plain or textured background, cropped at 1.1 x as registration does, then
+zoomed out to the network's crop as the estimator does) and Q query views (random
 viewpoint, roll, distance, light; composited on random backgrounds; occluded by pasted
 renders of other objects and random shapes; truncated by the image border; randomly masked;
 colour jitter, blur and noise). The query crop comes from the jittered 2D box of the *visible*
@@ -39,7 +40,10 @@ __all__ = [
     "ObjectSamples",
     "render_object_samples",
     "rotated_box_corners",
+    "random_rotation",
     "patch_correspondences",
+    "OccluderPool",
+    "sample_training_object",
 ]
 
 
@@ -161,7 +165,7 @@ def _camera(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return invert(look_at(eye, target, up))
 
 
-class _Occluders:
+class OccluderPool:
     """A pool of rendered object cut-outs (rgb, mask) pasted over queries as occluders."""
 
     def __init__(self, capacity: int = 64) -> None:
@@ -271,7 +275,7 @@ def render_object_samples(
     asset: ObjectAsset,
     cfg: SyntheticConfig,
     rng: np.random.Generator,
-    occluders: _Occluders | None = None,
+    occluders: OccluderPool | None = None,
     augment: bool = True,
 ) -> ObjectSamples | None:
     """Render the reference database and the queries of one object (None if the object

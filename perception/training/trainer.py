@@ -25,15 +25,13 @@ from perception.corner_net import (
     CornerNet,
     CornerNetConfig,
     load_weights,
-    pool_descriptors,
     save_weights,
-    select_references,
 )
 from perception.exceptions import CheckpointError, PerceptionError
 from perception.heatmap_torch import heatmap_target
-from perception.metrics import add, add_01d, adds, proj2d, proj2d_5px
-from perception.pnp import solve_pnp
+from perception.metrics import proj2d_5px
 from perception.training.data import ObjectPool, generate_objects, start_workers
+from perception.training.evaluate import evaluate_queries
 from perception.training.losses import LossWeights, corner_losses
 
 __all__ = ["TrainConfig", "train", "validate", "autocast", "make_batch_tensors"]
@@ -87,7 +85,6 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_frac + (1 - cfg.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-@torch.no_grad()
 def validate(
     model: CornerNet,
     objects: list,
@@ -96,68 +93,37 @@ def validate(
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Accuracy on validation objects (ObjectSamples, axis-aligned boxes): for each query the
-    `n_refs` database views most similar by pooled descriptors, soft-argmax corners, PnP.
-
-    Returns add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median
-    corner error in the crop, true corners clamped into it) and the same split by visibility.
-    """
-    device = device or next(model.parameters()).device
-    was_training = model.training
-    model.eval()
-    s = model.cfg.image_size
-    hits, p2d, cerr, vis = [], [], [], []
-    for o in objects:
-        corners_obj = o.corners_obj[0]
-        ref_uv = np.stack(
-            [_project(o.ref_K[j], o.ref_T[j], corners_obj) for j in range(len(o.ref_T))]
-        )
-        with autocast(device):
-            cache = model.reference_cache(
-                torch.from_numpy(o.ref_rgb).to(device),
-                heatmap_target(torch.from_numpy(ref_uv).float().to(device), s),
-                torch.from_numpy(o.ref_mask).to(device),
-            )
-            q = torch.from_numpy(o.query_rgb).to(device)
-            feats, desc = model.encode(q)
-            pooled = pool_descriptors(
-                desc, torch.from_numpy(o.query_mask).to(device), model.cfg.patch_size
-            )
-            for i in range(len(q)):
-                idx = select_references(cache.pooled, pooled[i], n_refs)
-                _, uv = model.decode(
-                    feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
-                )
-                uv = uv[0].float().cpu().numpy()
-                gt_uv = np.clip(o.query_uv[i], 0, s - 1)
-                cerr.append(float(np.linalg.norm(uv - gt_uv, axis=1).mean()))
-                res = solve_pnp(corners_obj, uv.astype(np.float64), o.query_K[i])
-                T_est = res.T_cam_obj if res.ok else None
-                T_gt = o.query_T[i]
-                e = adds(o.points, T_gt, T_est) if o.symmetric else add(o.points, T_gt, T_est)
-                hits.append(float(e) < 0.1 * o.diameter)
-                K_full = image_K if image_K is not None else o.query_K[i]
-                p2d.append(float(proj2d(o.points, K_full, T_gt, T_est)))
-                vis.append(float(o.visible[i]))
-    model.train(was_training)
-    hits_a, p2d_a, vis_a = np.array(hits), np.array(p2d), np.array(vis)
+    """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
+    add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
+    error in the crop, true corners clamped into it), n, and add01d by visibility."""
+    rows = evaluate_queries(model, objects, n_refs, attention, device, image_K)
+    hits = np.array([r["add01d"] for r in rows])
+    vis = np.array([r["visible"] for r in rows])
     out = {
-        "add01d": float(hits_a.mean()),
-        "proj2d5": proj2d_5px(p2d_a),
-        "corner_px": float(np.median(cerr)),
-        "n": len(hits),
+        "add01d": float(hits.mean()),
+        "proj2d5": proj2d_5px(np.array([r["proj2d_px"] for r in rows])),
+        "corner_px": float(np.median([r["corner_px"] for r in rows])),
+        "n": len(rows),
     }
     for name, lo, hi in (("vis_lt_0.5", 0.0, 0.5), ("vis_ge_0.9", 0.9, 1.01)):
-        sel = (vis_a >= lo) & (vis_a < hi)
-        out[f"add01d_{name}"] = float(hits_a[sel].mean()) if sel.any() else float("nan")
-    _ = add_01d  # same threshold as perception.metrics.add_01d, per object diameter
+        sel = (vis >= lo) & (vis < hi)
+        out[f"add01d_{name}"] = float(hits[sel].mean()) if sel.any() else float("nan")
     return out
 
 
-def _project(K: np.ndarray, T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    from perception.geometry import project
+def _init_from(model: CornerNet, path: Path) -> None:
+    """Copy every tensor of checkpoint `path` whose name and shape match (an earlier attempt,
+    perhaps without newer parameters); the rest keep their initialisation."""
+    from safetensors.torch import load_file
 
-    return project(K, T, xyz).astype(np.float32)
+    if not path.is_file():
+        raise CheckpointError(f"--init: no checkpoint at {path}")
+    state = load_file(str(path))
+    own = model.state_dict()
+    same = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    if not same:
+        raise CheckpointError(f"--init: no tensor of {path} fits config {model.cfg.name!r}")
+    model.load_state_dict(same, strict=False)
 
 
 def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, state: dict) -> None:
@@ -258,7 +224,10 @@ def train(
         if (out / "last.safetensors").exists():
             raise PerceptionError(f"{out} already holds a run; pass --resume or another --out")
         torch.manual_seed(cfg.seed)
-        model = (load_weights(init, net_cfg) if init else CornerNet(net_cfg)).to(device)
+        model = CornerNet(net_cfg)
+        if init is not None:
+            _init_from(model, Path(init))
+        model = model.to(device)
         state = {"step": 0, "wall_s": 0.0, "samples": 0}
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
     no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]

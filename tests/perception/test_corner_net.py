@@ -180,3 +180,58 @@ def test_missing_or_damaged_checkpoint_gives_checkpoint_error(tmp_path) -> None:
 def test_wrong_image_size_is_rejected(model: CornerNet) -> None:
     with pytest.raises(InvalidInputError, match=f"{S}, {S}, 3"):
         model.encode(torch.zeros(1, S + 8, S + 8, 3, dtype=torch.uint8))
+
+
+# -- the estimator ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def registered():
+    from perception.references import register, render_query
+    from scenes.procedural import make_object
+    from sim.object_view import ObjectViewRenderer
+
+    rng = np.random.default_rng(7)
+    asset = make_object("box", 1_000_001)
+    record = register(asset, 6, rng, render_size=128, crop_size=96, features=())
+    with ObjectViewRenderer(asset, 160, 120, 45.0) as r:
+        query = render_query(r, asset, rng, background="plain")
+    return asset, record, query
+
+
+def test_estimator_without_its_checkpoint_gives_one_clear_error(tmp_path) -> None:
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+
+    with pytest.raises(CheckpointError, match="missing"):
+        BoxDreamerEstimator(checkpoint=tmp_path / "small.safetensors")
+
+
+@pytest.mark.parametrize("attention", ["full", "cross"])
+def test_estimator_runs_end_to_end_and_reports_its_stages(registered, attention: str) -> None:
+    from perception.detection import mask_box
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+    from perception.types import Detection
+
+    _, record, query = registered
+    torch.manual_seed(0)
+    est = BoxDreamerEstimator(model=CornerNet(TINY), attention=attention, n_refs=3)
+    out = est.estimate(query.rgb, query.K, Detection(mask_box(query.mask), query.mask), record)
+    assert out.corners_uv.shape == (8, 2)
+    assert {"crop", "references", "encoder", "decoder", "pnp", "total"} <= set(out.timings_ms)
+    assert out.ok or out.failure
+
+
+def test_reference_features_cached_in_the_record_give_the_same_estimate(registered) -> None:
+    from perception.detection import mask_box
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+    from perception.types import Detection
+
+    _, record, query = registered
+    torch.manual_seed(0)
+    model = CornerNet(TINY)
+    det = Detection(mask_box(query.mask), query.mask)
+    fresh = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, record)
+    est = BoxDreamerEstimator(model=model)
+    cached = record.with_features(est.name, est.prepare([], record))
+    again = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, cached)
+    np.testing.assert_allclose(again.corners_uv, fresh.corners_uv, atol=1e-3)

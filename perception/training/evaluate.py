@@ -1,0 +1,180 @@
+"""Accuracy of a corner-network checkpoint on rendered test objects, per query and by bin.
+
+    python -m perception.training.evaluate --checkpoint perception/checkpoints/small.safetensors
+        --cache runs/small_v2/cache [--refs 1,2,3,5,8,16] [--attention full,cross]
+
+Queries are the validation samples of the test split of generator seeds (`ObjectSamples`):
+random viewpoints, pasted occluders, truncation, masking, jittered detection boxes. For each
+query the K database views most similar by pooled descriptors are fed to the network, the
+soft-argmax corners go through PnP with the crop intrinsics. Prints tables by visible-fraction
+bin (DESIGN.md) and writes JSON beside the checkpoint unless --json says where.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.corner_net import CornerNet, pool_descriptors, select_references
+from perception.geometry import project
+from perception.heatmap_torch import heatmap_target
+from perception.metrics import (
+    add,
+    adds,
+    auc,
+    proj2d,
+    rotation_error_deg,
+    translation_error_cm,
+)
+from perception.pnp import solve_pnp
+
+__all__ = ["evaluate_queries", "summarise", "VISIBLE_BINS"]
+
+VISIBLE_BINS = ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.01))
+
+
+@torch.no_grad()
+def evaluate_queries(
+    model: CornerNet,
+    objects: list,
+    n_refs: int = 5,
+    attention: str | None = None,
+    device: torch.device | None = None,
+    image_K: np.ndarray | None = None,
+    ref_choice: str = "similarity",
+) -> list[dict]:
+    """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
+    add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
+    corner_px (mean over corners, crop pixels, truth clamped into the crop), rot_err_deg,
+    trans_err_cm. Runs under bf16 autocast, the training precision. ref_choice "similarity"
+    (pooled descriptors, as the estimator) or "nearest" (the database views nearest to the
+    true viewing direction: an oracle choice, for diagnosis)."""
+    device = device or next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    s = model.cfg.image_size
+    rows = []
+    for o in objects:
+        corners = o.corners_obj[0]
+        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            cache = model.reference_cache(
+                torch.from_numpy(o.ref_rgb).to(device),
+                heatmap_target(torch.from_numpy(ref_uv).float().to(device), s),
+                torch.from_numpy(o.ref_mask).to(device),
+            )
+            feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
+            pooled = pool_descriptors(
+                desc, torch.from_numpy(o.query_mask).to(device), model.cfg.patch_size
+            )
+            for i in range(len(feats)):
+                if ref_choice == "nearest":
+                    idx = torch.as_tensor(o.ref_idx[i][:n_refs].astype(np.int64))
+                else:
+                    idx = select_references(cache.pooled, pooled[i], n_refs)
+                refs = cache.select(idx)
+                _, uv = model.decode(feats[i : i + 1], desc[i : i + 1], refs, attention)
+                uv = uv[0].float().cpu().numpy().astype(np.float64)
+                res = solve_pnp(corners, uv, o.query_K[i])
+                T_est = res.T_cam_obj if res.ok else None
+                T_gt = o.query_T[i]
+                R_est = None if T_est is None else T_est[:3, :3]
+                t_est = None if T_est is None else T_est[:3, 3]
+                e_add = float(add(o.points, T_gt, T_est))
+                e_adds = float(adds(o.points, T_gt, T_est))
+                e = e_adds if o.symmetric else e_add
+                K_img = image_K if image_K is not None else o.query_K[i]
+                rows.append(
+                    {
+                        "visible": float(o.visible[i]),
+                        "add01d": e < 0.1 * o.diameter,
+                        "adds_or_add_m": e,
+                        "adds_m": e_adds,
+                        "proj2d_px": float(proj2d(o.points, K_img, T_gt, T_est)),
+                        "corner_px": float(
+                            np.linalg.norm(uv - np.clip(o.query_uv[i], 0, s - 1), axis=1).mean()
+                        ),
+                        "rot_err_deg": float(rotation_error_deg(T_gt[:3, :3], R_est)),
+                        "trans_err_cm": float(translation_error_cm(T_gt[:3, 3], t_est)),
+                    }
+                )
+    model.train(was_training)
+    return rows
+
+
+def summarise(rows: list[dict]) -> dict:
+    """ADD(S)-0.1d, Proj2D@5px, ADD-S-AUC, median rotation / translation error and median
+    corner error, for all queries and per visible-fraction bin."""
+
+    def stats(rs: list[dict]) -> dict:
+        if not rs:
+            return {"n": 0}
+        return {
+            "n": len(rs),
+            "ADD(S)-0.1d": float(np.mean([r["add01d"] for r in rs])),
+            "Proj2D@5px": float(np.mean([r["proj2d_px"] < 5.0 for r in rs])),
+            "ADD-S-AUC": auc(np.array([r["adds_m"] for r in rs])),
+            "rot_err_deg_median": float(np.median([r["rot_err_deg"] for r in rs])),
+            "trans_err_cm_median": float(np.median([r["trans_err_cm"] for r in rs])),
+            "corner_px_median": float(np.median([r["corner_px"] for r in rs])),
+        }
+
+    out = {"all": stats(rows)}
+    for lo, hi in VISIBLE_BINS:
+        out[f"[{lo}, {min(hi, 1.0)}]"] = stats([r for r in rows if lo <= r["visible"] < hi])
+    return out
+
+
+def main() -> None:
+    """Command line (see the module docstring)."""
+    from perception.corner_net import load_weights
+    from perception.training.data import ObjectPool
+    from perception.training.synthetic import SyntheticConfig
+    from sim.camera import intrinsics_from_fovy
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, required=True, help="folder with test_*.npz samples")
+    ap.add_argument("--objects", type=int, default=32)
+    ap.add_argument("--refs", default="5")
+    ap.add_argument("--attention", default="full")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    model = load_weights(args.checkpoint)
+    pool = ObjectPool(args.cache, "test")
+    pool.refresh()
+    objects = pool.objects[: args.objects]
+    syn = SyntheticConfig()
+    image_K = intrinsics_from_fovy(syn.fovy_deg, syn.render_size, syn.render_size)
+    results = {}
+    for attention in args.attention.split(","):
+        for k in (int(x) for x in args.refs.split(",")):
+            summary = summarise(evaluate_queries(model, objects, k, attention, image_K=image_K))
+            results[f"{attention}/refs={k}"] = summary
+            print(f"\n{attention} attention, {k} references, {len(objects)} test objects")
+            print(
+                f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
+                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10}"
+            )
+            for name, st in summary.items():
+                if st["n"] == 0:
+                    continue
+                print(
+                    f"{name:>12} {st['n']:5d} {100 * st['ADD(S)-0.1d']:11.1f}% "
+                    f"{100 * st['Proj2D@5px']:10.1f}% {100 * st['ADD-S-AUC']:9.1f}% "
+                    f"{st['rot_err_deg_median']:8.1f} {st['trans_err_cm_median']:9.2f} "
+                    f"{st['corner_px_median']:10.1f}"
+                )
+    path = args.json or args.checkpoint.with_suffix(".eval.json")
+    path.write_text(json.dumps(results, indent=1))
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()
