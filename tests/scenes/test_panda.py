@@ -7,6 +7,7 @@ import math
 import mujoco
 import numpy as np
 import pytest
+import trimesh
 
 from scenes.exceptions import AssetError
 from scenes.panda import (
@@ -20,6 +21,7 @@ from scenes.panda import (
     franka_mesh_dir,
     panda_geom_ids,
     panda_geom_names,
+    reduced_visual_mesh,
     set_panda_state,
 )
 
@@ -237,3 +239,35 @@ def test_bad_base_pose_and_bad_state_are_refused(scene):
         set_panda_state(model, data, qpos=(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0))
     with pytest.raises(AssetError, match="opening"):
         set_panda_state(model, data, opening=0.1)
+
+
+def _visual_meshes(model: mujoco.MjModel) -> dict[str, int]:
+    """Name -> face count of the visual meshes."""
+    out = {}
+    for m in range(model.nmesh):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MESH, m)
+        if name.endswith("_visual"):
+            out[name] = int(model.mesh_facenum[m])
+    return out
+
+
+def test_reduced_visuals_keep_about_15k_faces_and_the_shape(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # keep the test's disk cache aside
+    meshes = {}
+    for detail in ("reduced", "full"):
+        spec = mujoco.MjSpec()
+        add_panda(spec, visual_detail=detail)
+        meshes[detail] = _visual_meshes(spec.compile())
+    reduced, full = meshes["reduced"], meshes["full"]
+    assert 10_000 <= sum(reduced.values()) <= 20_000
+    assert sum(full.values()) > 100_000
+    assert reduced.keys() == full.keys()
+    for path in sorted((franka_mesh_dir() / "visual").glob("*.stl")):
+        # Decimation keeps the shape: each mesh spans its original's box to within 3 mm
+        # (compared in the file's frame; MuJoCo recentres mesh_vert on each mesh's centroid).
+        vertices, _ = reduced_visual_mesh(path)
+        bounds = trimesh.load_mesh(path).bounds
+        np.testing.assert_allclose(vertices.min(axis=0), bounds[0], atol=0.003, err_msg=path.name)
+        np.testing.assert_allclose(vertices.max(axis=0), bounds[1], atol=0.003, err_msg=path.name)
+    with pytest.raises(AssetError, match="visual_detail"):
+        add_panda(mujoco.MjSpec(), visual_detail="medium")
