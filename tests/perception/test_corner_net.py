@@ -235,3 +235,27 @@ def test_reference_features_cached_in_the_record_give_the_same_estimate(register
     cached = record.with_features(est.name, est.prepare([], record))
     again = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, cached)
     np.testing.assert_allclose(again.corners_uv, fresh.corners_uv, atol=1e-3)
+
+
+def test_zooming_reference_crops_keeps_the_projection_of_the_box(registered) -> None:
+    from perception.estimators.boxdreamer import network_references
+    from perception.geometry import project
+
+    _, record, _ = registered
+    crops, masks, Ks, uv = network_references(
+        record.crops, record.masks, record.K_crops, record.T_cam_obj, record.box.corners(), TINY
+    )
+    assert crops.shape == (record.n_views, S, S, 3) and masks.shape == (record.n_views, S, S)
+    f = S / record.crop_size * (1.1 / TINY.crop_scale)
+    c_old, c_new = 0.5 * (record.crop_size - 1), 0.5 * (S - 1)
+    for i in range(record.n_views):
+        old = project(record.K_crops[i], record.T_cam_obj[i], record.box.corners())
+        np.testing.assert_allclose(uv[i], f * (old - c_old) + c_new, atol=1e-6)
+        # the mask moved with the pixels: its centre of mass follows the same map
+        ys, xs = np.nonzero(record.masks[i])
+        ys2, xs2 = np.nonzero(masks[i])
+        np.testing.assert_allclose(
+            [xs2.mean(), ys2.mean()],
+            f * (np.array([xs.mean(), ys.mean()]) - c_old) + c_new,
+            atol=1.0,
+        )
