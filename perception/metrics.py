@@ -27,6 +27,8 @@ __all__ = [
     "add_01d",
     "add_or_adds",
     "proj2d_5px",
+    "VISIBILITY_BINS",
+    "visibility_bin",
 ]
 
 
@@ -192,3 +194,23 @@ def add_or_adds(
 def proj2d_5px(errors_px: np.ndarray) -> float:
     """Proj2D@5px: fraction of Proj2D errors [N] below 5 pixels."""
     return accuracy(errors_px, 5.0)
+
+
+# Visible-fraction bins of the evaluation protocol (DESIGN.md): [lo, hi), the last one closed.
+VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
+    ("0.0-0.3", 0.0, 0.3),
+    ("0.3-0.5", 0.3, 0.5),
+    ("0.5-0.7", 0.5, 0.7),
+    ("0.7-0.9", 0.7, 0.9),
+    ("0.9-1.0", 0.9, 1.0),
+)
+
+
+def visibility_bin(fraction: float | None) -> str | None:
+    """Name of the visibility bin of `fraction` ([lo, hi), the last closed); None outside."""
+    if fraction is None:
+        return None
+    for name, lo, hi in VISIBILITY_BINS:
+        if lo <= fraction < hi or (hi == VISIBILITY_BINS[-1][2] and fraction == hi):
+            return name
+    return None

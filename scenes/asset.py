@@ -14,7 +14,7 @@ import numpy as np
 
 from scenes.exceptions import AssetError
 
-__all__ = ["VisualMesh", "ObjectAsset", "add_object"]
+__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume"]
 
 # Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
 # Google Scanned Objects / YCB conversions).
@@ -158,7 +158,7 @@ def add_object(
     for i, part in enumerate(asset.collision):
         mesh = spec.add_mesh(name=f"{name}/collision{i}")
         mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
-        volumes.append(_hull_volume(np.asarray(part)))
+        volumes.append(hull_volume(np.asarray(part)))
     density = asset.mass / max(sum(volumes), 1e-9)
     for i in range(len(asset.collision)):
         body.add_geom(
@@ -181,10 +181,11 @@ def _flip_v(uv: np.ndarray) -> np.ndarray:
     return out
 
 
-def _hull_volume(points: np.ndarray) -> float:
+def hull_volume(points: np.ndarray) -> float:
+    """Volume (m^3) of the convex hull of points [N, 3]; AssetError when it is flat."""
     from scipy.spatial import ConvexHull
 
     try:
         return float(ConvexHull(points).volume)
     except Exception as exc:  # qhull raises its own error type for flat input
-        raise AssetError(f"collision part is degenerate (flat or too few points): {exc}") from exc
+        raise AssetError(f"geometry is flat or degenerate (no volume): {exc}") from exc

@@ -29,9 +29,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull
 
-from scenes.asset import ObjectAsset, VisualMesh
+from scenes.asset import ObjectAsset, VisualMesh, hull_volume
 from scenes.exceptions import AssetError
 
 __all__ = ["MESH_SUFFIXES", "DEFAULT_DENSITY", "load_object", "load_objects"]
@@ -155,7 +154,7 @@ def _load_mujoco(xml: Path) -> ObjectAsset:
     source = _read_source(xml.parent)
     mass = float(model.body_subtreemass[body])
     if mass <= 0:
-        mass = DEFAULT_DENSITY * sum(_hull_volume(c) for c in collision)
+        mass = DEFAULT_DENSITY * sum(hull_volume(c) for c in collision)
         notes.append(f"model has no mass: {DEFAULT_DENSITY} kg/m^3 times the hull volume")
     textured = any(m.texture is not None for m in visual)
     if "textured" in source and bool(source["textured"]) != textured:
@@ -333,7 +332,7 @@ def _load_mesh(path: Path) -> ObjectAsset:
     if closed.is_watertight and closed.volume > 0:
         volume, how = float(closed.volume), "mesh volume"
     else:
-        volume, how = _hull_volume(points), "convex hull volume (mesh not closed)"
+        volume, how = hull_volume(points), "convex hull volume (mesh not closed)"
     return ObjectAsset(
         name=path.stem,
         visual=tuple(visual),
@@ -368,13 +367,6 @@ def _visual_from_trimesh(mesh: trimesh.Trimesh) -> VisualMesh:
 
 
 # --- shared ---------------------------------------------------------------------------------
-
-
-def _hull_volume(points: np.ndarray) -> float:
-    try:
-        return float(ConvexHull(points).volume)
-    except Exception as exc:  # qhull's error type for flat input
-        raise AssetError(f"the object is flat or degenerate (no volume): {exc}") from exc
 
 
 def _check_size(asset: ObjectAsset, path: Path, scale: float | None) -> None:

@@ -23,18 +23,18 @@ from perception.corner_net import CornerNet, pool_descriptors, select_references
 from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
+    VISIBILITY_BINS,
     add,
     adds,
     auc,
     proj2d,
     rotation_error_deg,
     translation_error_cm,
+    visibility_bin,
 )
 from perception.pnp import solve_pnp
 
-__all__ = ["evaluate_queries", "summarise", "VISIBLE_BINS"]
-
-VISIBLE_BINS = ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.01))
+__all__ = ["evaluate_queries", "summarise"]
 
 
 @torch.no_grad()
@@ -124,8 +124,8 @@ def summarise(rows: list[dict]) -> dict:
         }
 
     out = {"all": stats(rows)}
-    for lo, hi in VISIBLE_BINS:
-        out[f"[{lo}, {min(hi, 1.0)}]"] = stats([r for r in rows if lo <= r["visible"] < hi])
+    for name, lo, hi in VISIBILITY_BINS:
+        out[f"[{lo}, {hi}]"] = stats([r for r in rows if visibility_bin(r["visible"]) == name])
     return out
 
 

@@ -19,6 +19,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from tasks.exceptions import ConfigError
 
@@ -48,15 +49,6 @@ LIGHTING: MappingProxyType[str, LightConfig] = MappingProxyType(
         "bright": LightConfig(count=(2, 3), intensity=(1.0, 1.3), ambient=0.5),
         "grazing": LightConfig(count=(1, 1), intensity=(0.6, 0.8), elevation_deg=(8.0, 20.0)),
     }
-)
-
-# Visible-fraction bins of DESIGN.md: [lo, hi), the last one closed.
-VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
-    ("0.0-0.3", 0.0, 0.3),
-    ("0.3-0.5", 0.3, 0.5),
-    ("0.5-0.7", 0.5, 0.7),
-    ("0.7-0.9", 0.7, 0.9),
-    ("0.9-1.0", 0.9, 1.0),
 )
 
 # Fields that change how a run executes, never what it records.

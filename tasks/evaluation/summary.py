@@ -17,8 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.metrics import add_01d, add_or_adds, auc, proj2d_5px
-from tasks.evaluation.config import VISIBILITY_BINS
+from perception.metrics import (
+    VISIBILITY_BINS,
+    add_01d,
+    add_or_adds,
+    auc,
+    proj2d_5px,
+    visibility_bin,
+)
 
 __all__ = [
     "METRIC_KEYS",
@@ -74,16 +80,6 @@ def metrics(rows: Sequence[dict]) -> dict:
     grasps = [r["grasp_success"] for r in rows if r.get("grasp_success") is not None]
     out["grasp_success"] = float(np.mean(grasps)) if grasps else None
     return out
-
-
-def visibility_bin(fraction: float | None) -> str | None:
-    """Name of the DESIGN.md visibility bin of `fraction` ([lo, hi), the last closed)."""
-    if fraction is None:
-        return None
-    for name, lo, hi in VISIBILITY_BINS:
-        if lo <= fraction < hi or (hi == VISIBILITY_BINS[-1][2] and fraction == hi):
-            return name
-    return None
 
 
 def _timing(rows: Sequence[dict]) -> dict:
