@@ -5,9 +5,10 @@ Run: python benchmarks/bench_envs.py [--rounds 3] [--steps 40] [--grasp-scenes 8
 Prints a table and writes benchmarks/results/bench_envs.json.
 
 Fetch (`FetchPickAndPlace-v4`, its default 480x480 render) is stepped with random actions and
-`render()` after every step. Pick-v0 renders its observation images every step (scene camera,
-plus the wrist camera in its default configuration; no multisampling by default, 4x as Fetch
-in the "4xMSAA" row). Blocks of each env alternate over
+`render()` after every step. Pick-v0 (20 Hz; Fetch steps at 25 Hz) renders its observation
+images every step: by default the scene camera at 640x480 and the wrist camera at 128x128,
+no multisampling, no skybox; the other rows vary that (4x MSAA and the sky as Fetch draws
+them in the "4xMSAA sky" row). Blocks of each env alternate over
 `--rounds` rounds so load from other processes hits them alike; the median round is reported.
 Reset time is excluded from steps/s (reported apart). GraspPose-v0 (one step = one whole grasp
 attempt) is timed with the oracle planner's grasp, split into planning, IK, physics and
@@ -85,13 +86,23 @@ def make_fetch() -> gym.Env:
     return gym.make("FetchPickAndPlace-v4", render_mode="rgb_array")
 
 
+def render_fetch(env: gym.Env) -> np.ndarray:
+    """Fetch's frame, drawn in Fetch's own GL context.
+
+    Gymnasium's MujocoRenderer makes its context current only when it holds more than one
+    viewer; with other renderers in the process (ours) it would draw into whichever context
+    was made current last, which is faster and wrong (it made Fetch look 2-4x faster here)."""
+    env.unwrapped.mujoco_renderer._get_viewer("rgb_array").make_context_current()
+    return env.render()
+
+
 def time_block(env: gym.Env, steps: int, seed: int, render: bool) -> dict:
     """Reset once, then `steps` random steps (resetting on episode end, not timed)."""
     env.action_space.seed(seed)
     t = time.perf_counter()
     env.reset(seed=seed)
     if render:
-        env.render()
+        render_fetch(env)
     reset_s = time.perf_counter() - t
     stepping = 0.0
     for _ in range(steps):
@@ -99,7 +110,7 @@ def time_block(env: gym.Env, steps: int, seed: int, render: bool) -> dict:
         t = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(a)
         if render:
-            env.render()
+            render_fetch(env)
         stepping += time.perf_counter() - t
         if terminated or truncated:
             env.reset()
@@ -109,16 +120,26 @@ def time_block(env: gym.Env, steps: int, seed: int, render: bool) -> dict:
 def bench_speed(rounds: int, steps: int) -> dict:
     configs = {
         "fetch_pick_and_place 480x480": (make_fetch, True),
-        "Pick-v0 640x480 scene+wrist": (
+        "Pick-v0 640x480 scene + 128x128 wrist (default)": (
             lambda: gym.make("tasks:boxgrasp/Pick-v0", max_steps=10_000),
-            False,
-        ),
-        "Pick-v0 640x480 scene+wrist 4xMSAA": (
-            lambda: gym.make("tasks:boxgrasp/Pick-v0", multisamples=4, max_steps=10_000),
             False,
         ),
         "Pick-v0 640x480 scene": (
             lambda: gym.make("tasks:boxgrasp/Pick-v0", cameras=("scene",), max_steps=10_000),
+            False,
+        ),
+        "Pick-v0 640x480 scene+wrist": (
+            lambda: gym.make("tasks:boxgrasp/Pick-v0", wrist_size=(640, 480), max_steps=10_000),
+            False,
+        ),
+        "Pick-v0 640x480 scene+wrist 4xMSAA sky": (
+            lambda: gym.make(
+                "tasks:boxgrasp/Pick-v0",
+                wrist_size=(640, 480),
+                multisamples=4,
+                skybox=True,
+                max_steps=10_000,
+            ),
             False,
         ),
         "Pick-v0 128x128 scene+wrist": (
@@ -248,10 +269,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(payload, indent=1))
-    print(f"\n{'env':34s} {'steps/s':>8s} {'x Fetch':>8s} {'reset s':>8s}")
+    print(f"\n{'env':48s} {'steps/s':>8s} {'x Fetch':>8s} {'reset s':>8s}")
     for name, e in speed.items():
         print(
-            f"{name:34s} {e['steps_per_s_median']:8.1f} {e['ratio_to_fetch']:8.2f} "
+            f"{name:48s} {e['steps_per_s_median']:8.1f} {e['ratio_to_fetch']:8.2f} "
             f"{e['reset_s_median']:8.2f}"
         )
     print(

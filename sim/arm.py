@@ -323,6 +323,39 @@ class ArmController:
                 break
         return self._result(status, ticks, T_home, unexpected)
 
+    def servo(
+        self, T_world_grasp: np.ndarray, duration_s: float, allowed: Iterable[str] = ()
+    ) -> MotionResult:
+        """Track a reference that moves linearly from the commanded pose to T_world_grasp
+        [4, 4] over `duration_s` (rounded to whole control ticks, at least one), one IK solve
+        per tick: the end-effector servo of a teleoperation or policy step, no smoothstep,
+        no settling. Ends "arrived" (within tolerance at the last tick), "timeout" (the hand
+        lags: the next call starts from the commanded pose, so the lag does not accumulate)
+        or "unexpected_contact"."""
+        T_goal = check_transform(T_world_grasp, "servo target T_world_grasp")
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise ControlError(f"servo duration must be finite and > 0 s, got {duration_s}")
+        self._resync_if_diverged()
+        allowed_mask = self._allowed_mask(allowed)
+        T_start = self.commanded_grasp_pose()
+        n = max(1, int(round(duration_s / self.config.control_dt)))
+        tasks = [self._frame_task, self._posture_task]
+        unexpected: tuple[tuple[str, str], ...] = ()
+        status: MotionStatus = "timeout"
+        for i in range(n):
+            T_ref = interpolate_pose(T_start, T_goal, (i + 1) / n)
+            self._frame_task.set_target(mink.SE3.from_matrix(T_ref))
+            self._ik_step(tasks)
+            unexpected = self._tick(allowed_mask)
+            if unexpected:
+                status = "unexpected_contact"
+                self._freeze()
+                return self._result(status, i + 1, T_goal, unexpected)
+        e = pose_error(self.grasp_pose(), T_goal)
+        if e.pos_m < self.config.pos_tol_m and e.rot_rad < self.config.rot_tol_rad:
+            status = "arrived"
+        return self._result(status, n, T_goal, unexpected)
+
     def close_gripper(
         self, allowed: Iterable[str] | None = None, timeout_s: float = 2.0
     ) -> MotionResult:

@@ -2,11 +2,13 @@
 
 One GL context per `SceneRenderer`; create it in the process that uses it (forking after a
 renderer exists hangs EGL and OSMesa) and `close()` it, or use it as a context manager.
-Shadows follow the scene (`SceneConfig.shadows`, off by default: about 7x cheaper).
+Shadows follow the scene (`SceneConfig.shadows`, off by default: about 7x cheaper); the skybox
+can be left out (`skybox=False`) where the background does not matter.
 """
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from scenes.occlusion import segment_geoms
@@ -24,7 +26,14 @@ class SceneRenderer:
     surface is hit); segmentation: [H, W] uint16 object ids (0: background, table, robot).
     """
 
-    def __init__(self, sim: Simulation, width: int | None = None, height: int | None = None):
+    def __init__(
+        self,
+        sim: Simulation,
+        width: int | None = None,
+        height: int | None = None,
+        *,
+        skybox: bool = True,
+    ):
         cam = sim.scene.config.camera
         self.width = cam.width if width is None else int(width)
         self.height = cam.height if height is None else int(height)
@@ -37,6 +46,9 @@ class SceneRenderer:
             )
         self.sim = sim
         self._renderer = make_renderer(sim.model, self.height, self.width)
+        # The sky is a textured sphere drawn behind everything: ~15 % of a software-GL frame.
+        # Without it the background is black; tabletop views from above rarely see the sky.
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = bool(skybox)
         self._lut = np.concatenate([[0], sim.geom_object_ids]).astype(np.uint16)
         self._far = 0.99 * sim.model.vis.map.zfar * sim.model.stat.extent
 

@@ -1,4 +1,4 @@
-"""`boxgrasp/Pick-v0`: closed-loop picking at 10 Hz with end-effector delta actions."""
+"""`boxgrasp/Pick-v0`: closed-loop picking at 20 Hz with end-effector delta actions."""
 
 from __future__ import annotations
 
@@ -16,9 +16,10 @@ from tasks.grasp_execution import ContactLog, held_between_pads
 
 __all__ = ["PickEnv", "CONTROL_HZ", "MAX_DELTA_POS_M", "MAX_DELTA_ROT_RAD"]
 
-CONTROL_HZ = 10.0
-MAX_DELTA_POS_M = 0.03  # per step at |action| = 1: 0.3 m/s
-MAX_DELTA_ROT_RAD = 0.15  # per step at |action| = 1: 1.5 rad/s
+CONTROL_HZ = 20.0
+MAX_DELTA_POS_M = 0.015  # per step at |action| = 1: 0.3 m/s
+MAX_DELTA_ROT_RAD = 0.075  # per step at |action| = 1: 1.5 rad/s
+CONTROL_DT_S = 0.05  # one IK solve per step; the joint servos track it on the real physics
 # The hand's reference stays in this world box (metres): above the table, in front of the base.
 _REACH_LOW = np.array([0.15, -0.45, 0.0])
 _REACH_HIGH = np.array([0.85, 0.45, 0.55])
@@ -26,13 +27,13 @@ _OBS_MODES = ("rgb", "state")
 
 
 class PickEnv(SceneEnv):
-    """Closed-loop picking: move the hand with delta commands at 10 Hz, grasp and lift the target.
+    """Closed-loop picking: move the hand with delta commands at 20 Hz, grasp and lift the target.
 
     Each step moves the reference of the Panda's grasp site by the commanded delta along a
-    straight line over 0.1 s (`sim.arm.ArmController.move_to`: differential IK with mink at
-    `controller.control_dt`, 20 ms by default here, joint servos tracking it on the real
-    physics) and sets the gripper's opening command. The hand covers about 90 % of a delta
-    within its step and the rest early in the next.
+    straight line over 0.05 s (`sim.arm.ArmController.servo`: differential IK with mink, one
+    solve per `controller.control_dt`, 50 ms by default here, joint servos tracking it on the
+    real physics) and sets the gripper's opening command. At full speed the hand lags its
+    reference by about one step (it covers 12.5 of 15 cm in 10 steps).
 
     ## Action space
 
@@ -40,8 +41,8 @@ class PickEnv(SceneEnv):
 
     | index | meaning                                                         | at +-1        |
     |-------|-----------------------------------------------------------------|---------------|
-    | 0-2   | change of the grasp-site position, world frame                  | +-3 cm        |
-    | 3-5   | change of its orientation, rotation vector in the world frame   | +-0.15 rad    |
+    | 0-2   | change of the grasp-site position, world frame                  | +-1.5 cm      |
+    | 3-5   | change of its orientation, rotation vector in the world frame   | +-0.075 rad   |
     | 6     | gripper opening command: -1 closed, +1 open (8 cm), linear       | 0..0.08 m     |
 
     The position reference stays in x 0.15..0.85, y -0.45..0.45, z 0..0.55 m; the IK keeps the
@@ -55,7 +56,8 @@ class PickEnv(SceneEnv):
     | key       | space                         | meaning                                   |
     |-----------|-------------------------------|-------------------------------------------|
     | rgb       | Box(0, 255, (H, W, 3), uint8) | scene camera colour image                 |
-    | wrist_rgb | Box(0, 255, (H, W, 3), uint8) | wrist camera (with "wrist" in cameras)    |
+    | wrist_rgb | Box(0, 255, (h, w, 3), uint8) | wrist camera (with "wrist" in cameras),   |
+    |           |                               | (w, h) = wrist_size                       |
     | target    | Discrete(max_objects + 1)     | segmentation id of the target (1..N)      |
     | proprio   | Box(15,) float32              | joint angles (7, rad), gripper opening    |
     |           |                               | (m), grasp-site position (3, m) and       |
@@ -71,7 +73,7 @@ class PickEnv(SceneEnv):
     `reach` = 1 - tanh(3 d) (d: grasp site to the target's box centre, m), `grasp` = 1 while
     both pads touch the target, `lift` = 2 min(h / 0.10, 1) while it is held (h: height above
     its resting height). `info["success"]` (sparse): the target has been at least 10 cm above
-    its resting height and between both fingers for the last 1 s (10 steps), DESIGN.md's rule;
+    its resting height and between both fingers for the last 1 s (20 steps), DESIGN.md's rule;
     the episode then terminates (unless terminate_on_success=False). `truncated` after
     max_steps steps. `info` also holds the ground truth of `GraspPose-v0` (target and object
     poses, visible fractions at reset, camera pose and intrinsics), `lift_m`, `held`,
@@ -88,19 +90,25 @@ class PickEnv(SceneEnv):
     |----------------------|--------------------|------------------------------------------|
     | cameras              | ("scene", "wrist") | cameras observed in obs_mode "rgb"       |
     | obs_mode             | "rgb"              | "rgb" (images + proprio), "state"        |
-    | max_steps            | 100                | steps before `truncated` (10 s)          |
+    | max_steps            | 200                | steps before `truncated` (10 s)          |
     | terminate_on_success | True               | end the episode on success               |
     | multisamples         | 0                  | anti-aliasing samples of the images (0:  |
     |                      |                    | off, 2-3x cheaper in software GL; 4 is   |
     |                      |                    | GraspPose-v0's and MuJoCo's default)     |
+    | wrist_size           | (128, 128)         | wrist image (width, height), its own     |
+    |                      |                    | renderer when it differs from the scene's|
+    | skybox               | False              | draw the sky (15 % of a frame in software|
+    |                      |                    | GL; the views are of the table)          |
 
     Seeding as in `GraspPose-v0`: same seed, same scene, same images, same episode for the
     same actions.
 
     ## Version history
 
-    - v0: initial version.
+    - v0: initial version (20 Hz; an unreleased 10 Hz draft had 3 cm / 0.15 rad per step).
     """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(CONTROL_HZ)}
 
     def __init__(
         self,
@@ -115,10 +123,12 @@ class PickEnv(SceneEnv):
         render_mode: str | None = None,
         episodes_per_scene: int = 1,
         obs_mode: str = "rgb",
-        max_steps: int = 100,
+        max_steps: int = 200,
         terminate_on_success: bool = True,
         controller: ControllerConfig | None = None,
         multisamples: int = 0,
+        wrist_size: tuple[int, int] = (128, 128),
+        skybox: bool = False,
     ) -> None:
         if obs_mode not in _OBS_MODES:
             raise ConfigError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
@@ -135,7 +145,11 @@ class PickEnv(SceneEnv):
             render_mode=render_mode,
             episodes_per_scene=episodes_per_scene,
             multisamples=multisamples,
-            controller=ControllerConfig(control_dt=0.02) if controller is None else controller,
+            wrist_size=wrist_size,
+            skybox=skybox,
+            controller=(
+                ControllerConfig(control_dt=CONTROL_DT_S) if controller is None else controller
+            ),
         )
         self.obs_mode, self.max_steps = obs_mode, max_steps
         self.terminate_on_success = terminate_on_success
@@ -163,7 +177,7 @@ class PickEnv(SceneEnv):
         return self._observation(), self._truth()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict]:
-        """One 0.1 s control period (see the class docstring)."""
+        """One 0.05 s control period (see the class docstring)."""
         if self._done:
             raise ResetNeeded("this episode is over (terminated or truncated): call reset()")
         a, clipped = check_action(action, self.action_space)
@@ -173,10 +187,7 @@ class PickEnv(SceneEnv):
         dR = Rotation.from_rotvec(MAX_DELTA_ROT_RAD * a[3:6]).as_matrix()
         T_goal[:3, :3] = dR @ T_goal[:3, :3]
         self.sim.data.ctrl[self._gripper_act] = 0.5 * (a[6] + 1.0) * GRIPPER_MAX_OPENING
-        result = self.arm.move_to(T_goal, allowed=self._allowed, timeout_s=period, allow_flip=False)
-        rest = period - result.sim_time
-        if rest > 0.5 * self.arm.config.control_dt:
-            self.arm.hold(rest)
+        result = self.arm.servo(T_goal, period, allowed=self._allowed)
         # Contacts are looked at once per step (per IK tick they cost as much as the physics).
         touched = self._touches
         touched.clear()

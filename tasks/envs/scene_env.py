@@ -121,6 +121,8 @@ class SceneEnv(gym.Env):
         episodes_per_scene: int = 1,
         controller: ControllerConfig | None = None,
         multisamples: int = 4,
+        wrist_size: tuple[int, int] | None = None,
+        skybox: bool = True,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(
@@ -138,8 +140,16 @@ class SceneEnv(gym.Env):
             )
         if not (isinstance(episodes_per_scene, int) and episodes_per_scene >= 1):
             raise ConfigError(f"episodes_per_scene must be an int >= 1, got {episodes_per_scene}")
+        wrist_size = (width, height) if wrist_size is None else tuple(wrist_size)
+        if not (
+            len(wrist_size) == 2 and all(isinstance(v, int) and 0 < v <= 640 for v in wrist_size)
+        ):
+            raise ConfigError(
+                f"wrist_size must be (width, height) ints in 1..640, got {wrist_size!r}"
+            )
         self.render_mode = render_mode
         self.width, self.height, self.cameras = width, height, cameras
+        self.wrist_size, self.skybox = wrist_size, bool(skybox)
         self.episodes_per_scene = episodes_per_scene
         self.scene_config = _scene_config(
             object_set, n_objects, preset, target_visible, width, height, "wrist" in cameras
@@ -154,6 +164,7 @@ class SceneEnv(gym.Env):
         self.sim: Simulation | None = None
         self.arm: ArmController | None = None
         self._renderer: SceneRenderer | None = None
+        self._wrist_renderer: SceneRenderer | None = None  # when wrist_size differs
         self._episodes_on_scene = 0
         self.target: str | None = None
         self._rest_z = 0.0
@@ -166,7 +177,8 @@ class SceneEnv(gym.Env):
         out: dict[str, spaces.Space] = {}
         for cam in self.cameras:
             key = "rgb" if cam == "scene" else f"{cam}_rgb"
-            out[key] = spaces.Box(0, 255, (self.height, self.width, 3), np.uint8)
+            w, h = self.wrist_size if cam == "wrist" else (self.width, self.height)
+            out[key] = spaces.Box(0, 255, (h, w, 3), np.uint8)
         return out
 
     def _target_spaces(self) -> dict[str, spaces.Space]:
@@ -215,14 +227,15 @@ class SceneEnv(gym.Env):
             scene = build_scene(self.scene_config, rng)
         except SceneError as exc:
             raise TaskError(f"could not build a scene for this episode: {exc}") from exc
-        if self._renderer is not None:
-            self._renderer.close()
+        self._close_renderers()
         self.scene = scene
         self.sim = Simulation(scene)
         self.arm = ArmController(self.sim.model, self.sim.data, config=self.controller_config)
         # Multisample anti-aliasing is set per model; software GL pays 2-3x for 4 samples.
         self.sim.model.vis.quality.offsamples = self.multisamples
-        self._renderer = SceneRenderer(self.sim, self.width, self.height)
+        self._renderer = SceneRenderer(self.sim, self.width, self.height, skybox=self.skybox)
+        if "wrist" in self.cameras and self.wrist_size != (self.width, self.height):
+            self._wrist_renderer = SceneRenderer(self.sim, *self.wrist_size, skybox=self.skybox)
         self._episodes_on_scene = 0
 
     def _choose_target(self, requested: Any, fresh: bool) -> str:
@@ -247,7 +260,8 @@ class SceneEnv(gym.Env):
     def _images(self) -> dict[str, np.ndarray]:
         out = {}
         for cam in self.cameras:
-            rgb = self._renderer.rgb(CAMERAS[cam])
+            renderer = self._wrist_renderer if cam == "wrist" else None
+            rgb = (renderer or self._renderer).rgb(CAMERAS[cam])
             if cam == "scene":
                 self._frame = rgb
                 out["rgb"] = rgb.copy()
@@ -350,11 +364,15 @@ class SceneEnv(gym.Env):
         return self._frame.copy()
 
     def close(self) -> None:
-        """Free the renderer (idempotent)."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Free the renderers (idempotent)."""
+        self._close_renderers()
         super().close()
+
+    def _close_renderers(self) -> None:
+        for renderer in (self._renderer, self._wrist_renderer):
+            if renderer is not None:
+                renderer.close()
+        self._renderer = self._wrist_renderer = None
 
 
 def _scene_config(
