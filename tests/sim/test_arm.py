@@ -13,6 +13,7 @@ from scenes.asset import ObjectAsset, VisualMesh, add_object
 from scenes.panda import HOME_QPOS, add_panda, configure_physics, set_panda_state
 from sim.arm import ArmController
 from sim.exceptions import ControlError, InvalidName
+from sim.motions import ControllerConfig
 
 CUBE = 0.05
 CUBE_XY = (0.5, 0.0)
@@ -82,6 +83,30 @@ def test_move_to_reaches_reachable_targets_within_5mm_and_3deg(model):
         # The reported error is the measured one.
         err = np.linalg.norm(arm.grasp_pose()[:3, 3] - T[:3, 3])
         assert err == pytest.approx(result.final_pos_err_m, abs=1e-9)
+
+
+def test_servo_tracks_a_small_step_in_whole_ticks_and_rejects_bad_durations(model):
+    data, arm = fresh(model, config=ControllerConfig(control_dt=0.05))
+    start = arm.commanded_grasp_pose()
+    goal = start.copy()
+    goal[:3, 3] += [0.01, -0.005, 0.0]
+    t0 = data.time
+    result = arm.servo(goal, 0.05)
+    assert result.sim_time == pytest.approx(0.05) and data.time == pytest.approx(t0 + 0.05)
+    # the IK reference is on the goal after the step; the hand follows within a few steps
+    assert np.linalg.norm(arm.commanded_grasp_pose()[:3, 3] - goal[:3, 3]) < 1e-3
+    for _ in range(6):
+        result = arm.servo(goal, 0.05)
+    assert result.status == "arrived", result
+    assert result.final_pos_err_m < 0.002
+    with pytest.raises(ControlError, match="duration"):
+        arm.servo(goal, float("nan"))
+    with pytest.raises(ControlError, match="duration"):
+        arm.servo(goal, 0.0)
+    bad = goal.copy()
+    bad[1, 3] = np.inf
+    with pytest.raises(ControlError):
+        arm.servo(bad, 0.05)
 
 
 def test_move_to_an_unreachable_target_times_out(model):
