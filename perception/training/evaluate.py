@@ -34,7 +34,9 @@ from perception.metrics import (
 )
 from perception.pnp import solve_pnp
 
-__all__ = ["evaluate_queries", "summarise"]
+__all__ = ["evaluate_queries", "summarise", "REF_CHOICES"]
+
+REF_CHOICES = ("similarity", "nearest", "foreign")
 
 
 @torch.no_grad()
@@ -51,21 +53,27 @@ def evaluate_queries(
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
     corner_px (mean over corners, crop pixels, truth clamped into the crop), rot_err_deg,
     trans_err_cm. Runs under bf16 autocast, the training precision. ref_choice "similarity"
-    (pooled descriptors, as the estimator) or "nearest" (the database views nearest to the
-    true viewing direction: an oracle choice, for diagnosis)."""
+    (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
+    true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
+    views of the *next* object in `objects`, with that object's box: a control that shows
+    how much the network's answer depends on the right references)."""
+    if ref_choice not in REF_CHOICES:
+        raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     device = device or next(model.parameters()).device
     was_training = model.training
     model.eval()
     s = model.cfg.image_size
     rows = []
-    for o in objects:
+    for n, o in enumerate(objects):
         corners = o.corners_obj[0]
-        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
+        r = objects[(n + 1) % len(objects)] if ref_choice == "foreign" else o
+        r_corners = r.corners_obj[0]
+        ref_uv = np.stack([project(K, T, r_corners) for K, T in zip(r.ref_K, r.ref_T, strict=True)])
         with torch.autocast(device.type, dtype=torch.bfloat16):
             cache = model.reference_cache(
-                torch.from_numpy(o.ref_rgb).to(device),
+                torch.from_numpy(r.ref_rgb).to(device),
                 heatmap_target(torch.from_numpy(ref_uv).float().to(device), s),
-                torch.from_numpy(o.ref_mask).to(device),
+                torch.from_numpy(r.ref_mask).to(device),
             )
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = pool_descriptors(
@@ -143,6 +151,7 @@ def main() -> None:
     ap.add_argument("--refs", default="5")
     ap.add_argument("--attention", default="full")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -155,9 +164,15 @@ def main() -> None:
     results = {}
     for attention in args.attention.split(","):
         for k in (int(x) for x in args.refs.split(",")):
-            summary = summarise(evaluate_queries(model, objects, k, attention, image_K=image_K))
-            results[f"{attention}/refs={k}"] = summary
-            print(f"\n{attention} attention, {k} references, {len(objects)} test objects")
+            rows = evaluate_queries(
+                model, objects, k, attention, image_K=image_K, ref_choice=args.ref_choice
+            )
+            summary = summarise(rows)
+            results[f"{attention}/refs={k}/{args.ref_choice}"] = summary
+            print(
+                f"\n{attention} attention, {k} references ({args.ref_choice}), "
+                f"{len(objects)} test objects"
+            )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
                 f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10}"
