@@ -11,6 +11,14 @@ the score is the fraction matched to the right patch (chance: 1 / patches per vi
 the signal the corner network's correspondence transfer and attention need. Dense SIFT is
 RootSIFT computed at every patch centre at three keypoint sizes (OpenCV); the learned
 descriptors are the network encoder's (`CornerNet.encode`).
+
+Second table, reference choice: the K = 5 of each object's 16 database views fed to the
+network, chosen by (a) cosine of masked mean-pooled descriptors (what the estimator does),
+(b) the mean over masked query patches of their best match in the reference's masked patches,
+(c) pooled encoder features, (d) re-choosing the views nearest to the viewing direction of the
+pose that PnP gives for the corners predicted with (a), and (e) the oracle: the views nearest
+to the true viewing direction. Scored by how many of the true 5 nearest it picks and by the
+median corner error of the network's prediction with that choice.
 """
 
 from __future__ import annotations
@@ -25,7 +33,9 @@ import cv2
 import numpy as np
 import torch
 
-from perception.corner_net import load_weights
+from perception.corner_net import load_weights, patchify, pool_descriptors
+from perception.geometry import project
+from perception.heatmap_torch import heatmap_target
 from perception.training.data import ObjectPool
 
 RESULTS = Path(__file__).parent / "results" / "bench_descriptors.json"
@@ -60,6 +70,84 @@ def top1_hits(q_desc: np.ndarray, r_desc: np.ndarray, samples) -> list[bool]:  #
                 best = (q_desc[q] @ r_desc[ref].T).argmax(1)
                 hits.extend((best[ok] == truth[ok]).tolist())
     return hits
+
+
+def _predict(net, feats, desc, cache, i: int, idx: torch.Tensor) -> np.ndarray:  # noqa: ANN001
+    """Corners [8, 2] the network predicts for query i with the references idx of cache."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, uv = net.decode(feats[i : i + 1], desc[i : i + 1], cache.select(idx))
+    return uv[0].float().numpy().astype(np.float64)
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _view_dirs(T_cam_obj: np.ndarray) -> np.ndarray:
+    """Unit directions [N, 3] from the object origin to the cameras T_cam_obj [N, 4, 4]."""
+    return _unit(-np.einsum("nji,nj->ni", T_cam_obj[:, :3, :3], T_cam_obj[:, :3, 3]))
+
+
+@torch.no_grad()
+def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
+    """Nearest-view overlap and median corner error per way of choosing k references."""
+    s, p = net.cfg.image_size, net.cfg.patch_size
+    names = ("pooled descriptors", "patch best-match", "pooled features", "PnP view", "oracle")
+    overlap: dict[str, list] = {n: [] for n in names}
+    err: dict[str, list] = {n: [] for n in names}
+    for o in objects:
+        corners = o.corners_obj[0]
+        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
+        masks_r, masks_q = torch.from_numpy(o.ref_mask), torch.from_numpy(o.query_mask)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            heat = heatmap_target(torch.from_numpy(ref_uv).float(), s)
+            cache = net.reference_cache(torch.from_numpy(o.ref_rgb), heat, masks_r)
+            feats, desc = net.encode(torch.from_numpy(o.query_rgb))
+            r_feats, _ = net.encode(torch.from_numpy(o.ref_rgb))
+        q_pooled = pool_descriptors(desc, masks_q, p)
+        unit_f = torch.nn.functional.normalize
+        r_fpool = pool_descriptors(unit_f(r_feats.float(), dim=-1), masks_r, p)
+        q_fpool = pool_descriptors(unit_f(feats.float(), dim=-1), masks_q, p)
+        q_w = patchify(masks_q[:, None].float(), p).mean(-1) > 0.3
+        r_w = patchify(masks_r[:, None].float(), p).mean(-1) > 0.3
+        r_dirs, q_dirs = _view_dirs(o.ref_T), _view_dirs(o.query_T)
+
+        for i in range(len(feats)):
+            top = lambda score: torch.argsort(torch.as_tensor(score), descending=True)[:k]  # noqa: E731
+            sim = torch.einsum("pc,mqc->mpq", desc[i].float(), cache.desc.float())
+            sim = sim.masked_fill(~r_w[:, None, :], -2.0)
+            qm = q_w[i] if q_w[i].any() else torch.ones_like(q_w[i])
+            pooled = top(cache.pooled.float() @ q_pooled[i].float())
+            uv0 = _predict(net, feats, desc, cache, i, pooled)
+            ok, rvec, tvec = cv2.solvePnP(
+                corners, uv0, o.query_K[i], None, flags=cv2.SOLVEPNP_SQPNP
+            )
+            if ok:
+                R, _ = cv2.Rodrigues(rvec)
+                pnp_view = top(r_dirs @ _unit(-R.T @ tvec.ravel()))
+            else:
+                pnp_view = pooled
+            choices = {
+                "pooled descriptors": pooled,
+                "patch best-match": top(sim[:, qm].max(-1).values.mean(-1)),
+                "pooled features": top(r_fpool @ q_fpool[i]),
+                "PnP view": pnp_view,
+                "oracle": top(r_dirs @ q_dirs[i]),
+            }
+            nearest = set(np.argsort(-(r_dirs @ q_dirs[i]))[:k].tolist())
+            truth = np.clip(o.query_uv[i], 0, s - 1)
+            for name, idx in choices.items():
+                uv = (
+                    uv0
+                    if name == "pooled descriptors"
+                    else _predict(net, feats, desc, cache, i, idx)
+                )
+                overlap[name].append(len(nearest & set(idx.tolist())))
+                err[name].append(float(np.linalg.norm(uv - truth, axis=1).mean()))
+    return {
+        n: {"nearest_overlap": float(np.mean(overlap[n])), "corner_px": float(np.median(err[n]))}
+        for n in names
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,12 +195,18 @@ def main(argv: list[str] | None = None) -> int:
     chance = 1.0 / net.cfg.tokens_per_view
     payload = {"command": " ".join(sys.argv), "objects": len(objects), "chance": chance}
     payload["methods"] = methods
+    payload["reference_choice"] = choice = reference_choice(net, objects)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(payload, indent=1))
     print(f"{'descriptor':40s} {'top-1':>7s} {'pairs':>7s} {'ms/crop':>8s}")
     for name, m in methods.items():
         print(f"{name:40s} {m['top1']:7.3f} {m['pairs']:7d} {m['ms_per_crop']:8.2f}")
-    print(f"chance {chance:.3f}; wrote {args.out}")
+    print(
+        f"chance {chance:.3f}\n\n{'reference choice (K = 5 of 16)':40s} {'nearest':>8s} {'px':>6s}"
+    )
+    for name, c in choice.items():
+        print(f"{name:40s} {c['nearest_overlap']:8.2f} {c['corner_px']:6.1f}")
+    print(f"wrote {args.out}")
     return 0
 
 
