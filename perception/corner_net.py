@@ -40,6 +40,8 @@ __all__ = [
     "CONFIGS",
     "select_references",
     "pool_descriptors",
+    "mask_weights",
+    "RetrievalHead",
     "SOFT_ARGMAX_TEMPERATURE",
     "save_weights",
     "load_weights",
@@ -67,6 +69,7 @@ class CornerNetConfig:
     heat_pool: int = 4
     attention: str = "full"
     transfer: bool = True
+    retrieval_dim: int = 0  # > 0: a view-retrieval head chooses the references (0: pooled desc)
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
@@ -104,7 +107,7 @@ CONFIGS: dict[str, CornerNetConfig] = {
     "tiny": CornerNetConfig(
         name="tiny", image_size=64, patch_size=16, dim=64, depth=2, heads=2, desc_dim=32
     ),
-    "small": CornerNetConfig(),
+    "small": CornerNetConfig(retrieval_dim=64),
     "base": CornerNetConfig(
         name="base",
         image_size=128,
@@ -227,6 +230,26 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class RetrievalHead(nn.Module):
+    """Masked patch features -> a unit view embedding whose cosine ranks references by how
+    close their viewpoint is to the query's (trained by `perception.training.retrieval`).
+
+    Unlike a mean over patches it keeps the layout: each token is projected to 32 channels,
+    background patches are zeroed by the mask, and the 6 x 6 x 32 grid goes through an MLP."""
+
+    def __init__(self, cfg: CornerNetConfig) -> None:
+        super().__init__()
+        self.reduce = nn.Linear(cfg.dim, 32)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.tokens_per_view * 32, 256), nn.GELU(), nn.Linear(256, cfg.retrieval_dim)
+        )
+
+    def forward(self, feats: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """feats [B, P, D], weights [B, P] (patch fraction inside the mask) -> unit [B, R]."""
+        x = self.reduce(feats.float()) * weights[..., None].to(feats.device, torch.float32)
+        return F.normalize(self.mlp(x.flatten(1)), dim=-1)
+
+
 @dataclass
 class ReferenceCache:
     """What the network needs of N reference views, computed once per object.
@@ -234,9 +257,9 @@ class ReferenceCache:
     tokens [N, P, D]: encoder features + heatmap embedding + positions (the decoder input);
     heat [N, P, D]: the heatmap embeddings alone (for the correspondence transfer);
     heat_raw [N, P, 8 (p / heat_pool)^2]: the pooled heatmaps, patchified (for the prior);
-    desc [N, P, C]: unit patch descriptors; pooled [N, C]: their masked mean, unit norm, for
-    choosing references; layers [depth, N, P, D] or None: the reference tokens entering each
-    block in "cross" mode (per view, so any subset of views can be taken).
+    desc [N, P, C]: unit patch descriptors; pooled [N, C']: the view embeddings that choose
+    references (`CornerNet.view_embedding`); layers [depth, N, P, D] or None: the reference
+    tokens entering each block in "cross" mode (per view, so any subset of views can be taken).
     """
 
     tokens: torch.Tensor
@@ -289,6 +312,7 @@ class CornerNet(nn.Module):
         )
         self.norm = nn.LayerNorm(cfg.dim)
         self.head = nn.Linear(cfg.dim, p * p * N_CORNERS)
+        self.retrieval = RetrievalHead(cfg) if cfg.retrieval_dim > 0 else None
         nn.init.normal_(self.query_token, std=0.02)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
@@ -332,11 +356,21 @@ class CornerNet(nn.Module):
         heat_raw = self.pool_heatmaps(heatmaps)
         heat = self.heat_embed(heat_raw)
         tokens = feats + heat + self.pos
-        pooled = pool_descriptors(desc, masks, self.cfg.patch_size)
+        pooled = self.view_embedding(feats, desc, masks)
         layers = None
         if self.cfg.attention == "cross":
             layers = torch.stack(self._reference_stream(tokens))
         return ReferenceCache(tokens, heat, heat_raw, desc, pooled, layers)
+
+    def view_embedding(
+        self, feats: torch.Tensor, desc: torch.Tensor, masks: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The unit embedding [B, C'] whose cosine chooses references: the retrieval head's
+        when the config has one, else the masked mean of the descriptors desc [B, P, C].
+        feats [B, P, D]; masks bool [B, S, S] or None (whole crop)."""
+        if self.retrieval is None:
+            return pool_descriptors(desc, masks, self.cfg.patch_size)
+        return self.retrieval(feats, mask_weights(masks, feats.shape[:2], self.cfg.patch_size))
 
     def _reference_stream(self, ref_tokens: torch.Tensor) -> list[torch.Tensor]:
         """ref_tokens [M, P, D] (views independent) -> the tokens entering each block, depth x
@@ -447,16 +481,23 @@ class CornerNet(nn.Module):
         return CornerNetOutput(heatmaps, corners, q_desc, r_desc)
 
 
+def mask_weights(
+    masks: torch.Tensor | None, shape: tuple[int, int] | torch.Size, patch_size: int
+) -> torch.Tensor:
+    """Per-patch weights [B, P]: the fraction of each patch's pixels inside masks bool
+    [B, S, S]; all ones where masks is None or a mask is empty."""
+    if masks is None:
+        return torch.ones(tuple(shape))
+    w = patchify(masks[:, None].float(), patch_size).mean(-1)
+    return torch.where(w.sum(1, keepdim=True) > 0, w, torch.ones_like(w))
+
+
 def pool_descriptors(
     desc: torch.Tensor, masks: torch.Tensor | None, patch_size: int
 ) -> torch.Tensor:
     """Masked mean of patch descriptors desc [B, P, C] with masks bool [B, S, S] (a patch
     counts by the fraction of its pixels inside) -> unit [B, C]. None: plain mean."""
-    if masks is None:
-        w = torch.ones(desc.shape[:2], dtype=desc.dtype, device=desc.device)
-    else:
-        w = patchify(masks[:, None].to(desc.dtype), patch_size).mean(-1)  # [B, P]
-        w = torch.where(w.sum(1, keepdim=True) > 0, w, torch.ones_like(w))
+    w = mask_weights(masks, desc.shape[:2], patch_size).to(desc.dtype).to(desc.device)
     pooled = (w[..., None] * desc).sum(1) / w.sum(1, keepdim=True)
     return F.normalize(pooled, dim=-1)
 

@@ -24,7 +24,6 @@ from perception.corner_net import (
     CornerNetConfig,
     ReferenceCache,
     load_weights,
-    pool_descriptors,
     select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
@@ -196,7 +195,7 @@ class BoxDreamerEstimator(Estimator):
             cache = self.reference_cache(record)
         with stopwatch(timings, "encoder"), self._autocast():
             feats, desc = self.model.encode(torch.from_numpy(q)[None])
-            pooled = pool_descriptors(desc, mask, self.model.cfg.patch_size)
+            pooled = self.model.view_embedding(feats, desc, mask)
         with stopwatch(timings, "decoder"), self._autocast():
             idx = select_references(cache.pooled, pooled[0], self.n_refs)
             heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)

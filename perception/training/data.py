@@ -106,16 +106,18 @@ def start_workers(
 
 class ObjectPool:
     """The objects of one split found in a cache folder, held in memory; `refresh()` picks up
-    files the workers wrote since."""
+    files the workers wrote since (at most `limit` objects in all, None: no limit)."""
 
-    def __init__(self, cache: Path, split: str) -> None:
-        self.cache, self.split = Path(cache), split
+    def __init__(self, cache: Path, split: str, limit: int | None = None) -> None:
+        self.cache, self.split, self.limit = Path(cache), split, limit
         self.objects: list = []
         self._seen: set[str] = set()
 
     def refresh(self) -> int:
         """Load new files; returns the number of objects held."""
         for path in sorted(self.cache.glob(f"{self.split}_*.npz")):
+            if self.limit is not None and len(self.objects) >= self.limit:
+                break
             if path.name in self._seen or path.name.endswith(".tmp.npz"):
                 continue
             try:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.corner_net import CornerNet, pool_descriptors, select_references
+from perception.corner_net import CornerNet, select_references
 from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
@@ -76,9 +76,7 @@ def evaluate_queries(
                 torch.from_numpy(r.ref_mask).to(device),
             )
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
-            pooled = pool_descriptors(
-                desc, torch.from_numpy(o.query_mask).to(device), model.cfg.patch_size
-            )
+            pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):
                 if ref_choice == "nearest":
                     idx = torch.as_tensor(o.ref_idx[i][:n_refs].astype(np.int64))
