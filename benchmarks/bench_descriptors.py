@@ -13,7 +13,8 @@ RootSIFT computed at every patch centre at three keypoint sizes (OpenCV); the le
 descriptors are the network encoder's (`CornerNet.encode`).
 
 Second table, reference choice: the K = 5 of each object's 16 database views fed to the
-network, chosen by (a) cosine of masked mean-pooled descriptors (what the estimator does),
+network, chosen by (a) the network's view embedding, what the estimator uses (the retrieval
+head's when the checkpoint has one, else the cosine of masked mean-pooled descriptors),
 (b) the mean over masked query patches of their best match in the reference's masked patches,
 (c) pooled encoder features, (d) re-choosing the views nearest to the viewing direction of the
 pose that PnP gives for the corners predicted with (a), and (e) the oracle: the views nearest
@@ -92,7 +93,8 @@ def _view_dirs(T_cam_obj: np.ndarray) -> np.ndarray:
 def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
     """Nearest-view overlap and median corner error per way of choosing k references."""
     s, p = net.cfg.image_size, net.cfg.patch_size
-    names = ("pooled descriptors", "patch best-match", "pooled features", "PnP view", "oracle")
+    first = "retrieval head" if net.retrieval is not None else "pooled descriptors"
+    names = (first, "patch best-match", "pooled features", "PnP view", "oracle")
     overlap: dict[str, list] = {n: [] for n in names}
     err: dict[str, list] = {n: [] for n in names}
     for o in objects:
@@ -104,7 +106,7 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
             cache = net.reference_cache(torch.from_numpy(o.ref_rgb), heat, masks_r)
             feats, desc = net.encode(torch.from_numpy(o.query_rgb))
             r_feats, _ = net.encode(torch.from_numpy(o.ref_rgb))
-        q_pooled = pool_descriptors(desc, masks_q, p)
+        q_pooled = net.view_embedding(feats, desc, masks_q)
         unit_f = torch.nn.functional.normalize
         r_fpool = pool_descriptors(unit_f(r_feats.float(), dim=-1), masks_r, p)
         q_fpool = pool_descriptors(unit_f(feats.float(), dim=-1), masks_q, p)
@@ -128,7 +130,7 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
             else:
                 pnp_view = pooled
             choices = {
-                "pooled descriptors": pooled,
+                first: pooled,
                 "patch best-match": top(sim[:, qm].max(-1).values.mean(-1)),
                 "pooled features": top(r_fpool @ q_fpool[i]),
                 "PnP view": pnp_view,
@@ -137,11 +139,7 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
             nearest = set(np.argsort(-(r_dirs @ q_dirs[i]))[:k].tolist())
             truth = np.clip(o.query_uv[i], 0, s - 1)
             for name, idx in choices.items():
-                uv = (
-                    uv0
-                    if name == "pooled descriptors"
-                    else _predict(net, feats, desc, cache, i, idx)
-                )
+                uv = uv0 if name == first else _predict(net, feats, desc, cache, i, idx)
                 overlap[name].append(len(nearest & set(idx.tolist())))
                 err[name].append(float(np.linalg.norm(uv - truth, axis=1).mean()))
     return {
