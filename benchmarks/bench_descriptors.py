@@ -73,6 +73,19 @@ def top1_hits(q_desc: np.ndarray, r_desc: np.ndarray, samples) -> list[bool]:  #
     return hits
 
 
+def score(objects: list, describe) -> dict:  # noqa: ANN001
+    """Top-1 correspondence rate of `describe` (uint8 crops [N, S, S, 3] -> unit descriptors
+    [N, P, C]) over the queries of `objects`, the number of pairs, and its time per crop."""
+    hits, t, n = [], 0.0, 0
+    for o in objects:
+        t0 = time.perf_counter()
+        q, r = describe(o.query_rgb), describe(o.ref_rgb)
+        t += time.perf_counter() - t0
+        n += len(q) + len(r)
+        hits += top1_hits(q, r, o)
+    return {"top1": float(np.mean(hits)), "pairs": len(hits), "ms_per_crop": 1e3 * t / n}
+
+
 def _predict(net, feats, desc, cache, i: int, idx: torch.Tensor) -> np.ndarray:  # noqa: ANN001
     """Corners [8, 2] the network predicts for query i with the references idx of cache."""
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -164,32 +177,13 @@ def main(argv: list[str] | None = None) -> int:
     patch = net.cfg.patch_size
     methods: dict[str, dict] = {}
     for size in (16.0, 24.0, 32.0):
-        hits, t, n = [], 0.0, 0
-        for o in objects:
-            t0 = time.perf_counter()
-            q, r = dense_rootsift(o.query_rgb, patch, size), dense_rootsift(o.ref_rgb, patch, size)
-            t += time.perf_counter() - t0
-            n += len(q) + len(r)
-            hits += top1_hits(q, r, o)
-        methods[f"dense RootSIFT, size {size:.0f} px"] = {
-            "top1": float(np.mean(hits)),
-            "pairs": len(hits),
-            "ms_per_crop": 1e3 * t / n,
-        }
-    hits, t, n = [], 0.0, 0
+        methods[f"dense RootSIFT, size {size:.0f} px"] = score(
+            objects, lambda images, size=size: dense_rootsift(images, patch, size)
+        )
     with torch.no_grad():
-        for o in objects:
-            t0 = time.perf_counter()
-            q = net.encode(torch.from_numpy(o.query_rgb))[1].numpy()
-            r = net.encode(torch.from_numpy(o.ref_rgb))[1].numpy()
-            t += time.perf_counter() - t0
-            n += len(q) + len(r)
-            hits += top1_hits(q, r, o)
-    methods[f"learned ({args.checkpoint.name})"] = {
-        "top1": float(np.mean(hits)),
-        "pairs": len(hits),
-        "ms_per_crop": 1e3 * t / n,
-    }
+        methods[f"learned ({args.checkpoint.name})"] = score(
+            objects, lambda images: net.encode(torch.from_numpy(images))[1].numpy()
+        )
     chance = 1.0 / net.cfg.tokens_per_view
     payload = {"command": " ".join(sys.argv), "objects": len(objects), "chance": chance}
     payload["methods"] = methods

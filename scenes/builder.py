@@ -38,6 +38,7 @@ __all__ = [
     "SceneConfig",
     "Scene",
     "build_scene",
+    "offscreen_size",
     "SCENE_CAMERA",
     "INITIAL_KEY",
     "WORKSPACE",
@@ -357,13 +358,20 @@ class _Stage:
     camera: str = SCENE_CAMERA
 
 
+def offscreen_size(width: int, height: int) -> tuple[int, int]:
+    """The offscreen buffer (width, height) of a scene whose camera renders width x height:
+    at least 640 x 480, so any renderer up to that size (a wrist camera, a preview) fits."""
+    return max(width, 640), max(height, 480)
+
+
 def _base_stage(config: SceneConfig, rng: np.random.Generator) -> _Stage:
     spec = mujoco.MjSpec()
     spec.modelname = "boxgrasp_scene"
     configure_physics(spec)
     cam = config.camera
-    spec.visual.global_.offwidth = max(cam.width, 640)
-    spec.visual.global_.offheight = max(cam.height, 480)
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = offscreen_size(
+        cam.width, cam.height
+    )
     spec.stat.extent = 2.0
     spec.stat.center = [0.4, 0.0, 0.0]
     spec.visual.map.znear = 0.005  # x extent: 1 cm

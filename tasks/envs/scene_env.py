@@ -23,7 +23,14 @@ from gymnasium import spaces
 
 from perception.detection import detection_from_mask, mask_box
 from perception.types import Detection
-from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
+from scenes.builder import (
+    CameraConfig,
+    ProceduralObjects,
+    Scene,
+    SceneConfig,
+    build_scene,
+    offscreen_size,
+)
 from scenes.exceptions import SceneError
 from scenes.panda import ARM_JOINT_LIMITS, GRIPPER_MAX_OPENING
 from scenes.presets import PRESETS
@@ -141,11 +148,16 @@ class SceneEnv(gym.Env):
         if not (isinstance(episodes_per_scene, int) and episodes_per_scene >= 1):
             raise ConfigError(f"episodes_per_scene must be an int >= 1, got {episodes_per_scene}")
         wrist_size = (width, height) if wrist_size is None else tuple(wrist_size)
+        buffer = offscreen_size(width, height)
         if not (
-            len(wrist_size) == 2 and all(isinstance(v, int) and 0 < v <= 640 for v in wrist_size)
+            len(wrist_size) == 2
+            and all(
+                isinstance(v, int) and 0 < v <= m for v, m in zip(wrist_size, buffer, strict=True)
+            )
         ):
             raise ConfigError(
-                f"wrist_size must be (width, height) ints in 1..640, got {wrist_size!r}"
+                f"wrist_size must be (width, height) ints of at most {buffer[0]}x{buffer[1]} "
+                f"(the offscreen buffer of a {width}x{height} scene camera), got {wrist_size!r}"
             )
         self.render_mode = render_mode
         self.width, self.height, self.cameras = width, height, cameras

@@ -256,6 +256,10 @@ def test_bad_constructor_arguments_fail_at_once_with_the_valid_choices():
         make("boxgrasp/Pick-v0", object_set="/no/such/folder")
     with pytest.raises(ValueError, match="obs_mode"):
         make("boxgrasp/Pick-v0", obs_mode="pixels")
+    with pytest.raises(ValueError, match="wrist_size"):
+        make("boxgrasp/Pick-v0", wrist_size=(128, 481))  # above the 640x480 offscreen buffer
+    with pytest.raises(ValueError, match="wrist_size"):
+        make("boxgrasp/Pick-v0", wrist_size=(128.0, 128))
 
 
 def test_pick_reward_is_the_sum_of_its_named_terms():
