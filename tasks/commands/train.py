@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -28,19 +29,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="start from these weights")
+    parser.add_argument(
+        "--nce-weight",
+        type=float,
+        default=None,
+        help="weight of the correspondence InfoNCE term (default: LossWeights, 0.5)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Build the configs from the arguments and train; prints the last validation."""
     from perception.corner_net import CONFIGS
+    from perception.training.losses import LossWeights
     from perception.training.trainer import TrainConfig, train
 
     if args.config not in CONFIGS:
         raise ConfigError(f"unknown config {args.config!r}; valid: {', '.join(CONFIGS)}")
+    nce = LossWeights().correspondence if args.nce_weight is None else args.nce_weight
+    if not (math.isfinite(nce) and nce >= 0):
+        raise ConfigError(f"--nce-weight must be a finite number >= 0, got {nce}")
     if args.steps <= 0 or args.batch_size <= 0:
         raise ConfigError(
             f"--steps and --batch-size must be positive, got {args.steps}, {args.batch_size}"
         )
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ConfigError(f"--lr must be a finite number > 0, got {args.lr}")
+    for flag, value, low in (
+        ("--warmup", args.warmup, 0),
+        ("--val-every", args.val_every, 1),
+        ("--val-objects", args.val_objects, 1),
+        ("--workers", args.workers, 0),
+        ("--threads", args.threads, 1),
+    ):
+        if value < low:
+            raise ConfigError(f"{flag} must be at least {low}, got {value}")
     cfg = replace(
         TrainConfig(),
         steps=args.steps,
@@ -53,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         threads=args.threads,
         seed=args.seed,
+        losses=replace(LossWeights(), correspondence=nce),
     )
     result = train(CONFIGS[args.config], cfg, args.out, resume=args.resume, init=args.init)
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
