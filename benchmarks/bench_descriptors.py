@@ -17,9 +17,12 @@ network, chosen by (a) the network's view embedding, what the estimator uses (th
 head's when the checkpoint has one, else the cosine of masked mean-pooled descriptors),
 (b) the mean over masked query patches of their best match in the reference's masked patches,
 (c) pooled encoder features, (d) re-choosing the views nearest to the viewing direction of the
-pose that PnP gives for the corners predicted with (a), and (e) the oracle: the views nearest
-to the true viewing direction. Scored by how many of the true 5 nearest it picks and by the
-median corner error of the network's prediction with that choice.
+pose that PnP gives for the corners predicted with (a), (e, f) the network's own answer with
+each database view alone as the reference: the views whose one-reference heatmaps peak
+highest (e), or whose one-reference corners PnP explains best (f: reprojection residual over
+the corners' spread), and (g) the oracle: the views nearest to the true viewing direction.
+Scored by how many of the true 5 nearest it picks and by the median corner error of the
+network's prediction with that choice.
 """
 
 from __future__ import annotations
@@ -93,6 +96,26 @@ def _predict(net, feats, desc, cache, i: int, idx: torch.Tensor) -> np.ndarray: 
     return uv[0].float().numpy().astype(np.float64)
 
 
+def _single_reference_scores(net, feats, desc, cache, i, corners, K):  # noqa: ANN001, ANN202
+    """For each of the M cached views used alone as the reference: the mean heatmap peak
+    [M] and the PnP reprojection residual of the predicted corners over their spread [M]."""
+    m = len(cache.tokens)
+    singles = [cache.select([j]) for j in range(m)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        hm, uv = net.decode(
+            feats[i : i + 1].expand(m, -1, -1), desc[i : i + 1].expand(m, -1, -1), singles
+        )
+    peak = hm.float().flatten(2).amax(-1).mean(-1).numpy()
+    residual = np.full(m, np.inf)
+    for j, uv_j in enumerate(uv.float().numpy().astype(np.float64)):
+        ok, rvec, tvec = cv2.solvePnP(corners, uv_j, K, None, flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            proj, _ = cv2.projectPoints(corners, rvec, tvec, K, None)
+            spread = np.sqrt(((uv_j - uv_j.mean(0)) ** 2).sum(1).mean())
+            residual[j] = np.linalg.norm(proj[:, 0] - uv_j, axis=1).mean() / max(spread, 1.0)
+    return peak, residual
+
+
 def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.linalg.norm(x, axis=-1, keepdims=True)
 
@@ -107,7 +130,15 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
     """Nearest-view overlap and median corner error per way of choosing k references."""
     s, p = net.cfg.image_size, net.cfg.patch_size
     first = "retrieval head" if net.retrieval is not None else "pooled descriptors"
-    names = (first, "patch best-match", "pooled features", "PnP view", "oracle")
+    names = (
+        first,
+        "patch best-match",
+        "pooled features",
+        "PnP view",
+        "one-reference peak",
+        "one-reference PnP",
+        "oracle",
+    )
     overlap: dict[str, list] = {n: [] for n in names}
     err: dict[str, list] = {n: [] for n in names}
     for o in objects:
@@ -142,11 +173,16 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
                 pnp_view = top(r_dirs @ _unit(-R.T @ tvec.ravel()))
             else:
                 pnp_view = pooled
+            peak, residual = _single_reference_scores(
+                net, feats, desc, cache, i, corners, o.query_K[i]
+            )
             choices = {
                 first: pooled,
                 "patch best-match": top(sim[:, qm].max(-1).values.mean(-1)),
                 "pooled features": top(r_fpool @ q_fpool[i]),
                 "PnP view": pnp_view,
+                "one-reference peak": top(peak),
+                "one-reference PnP": top(-residual),
                 "oracle": top(r_dirs @ q_dirs[i]),
             }
             nearest = set(np.argsort(-(r_dirs @ q_dirs[i]))[:k].tolist())

@@ -1,0 +1,319 @@
+"""Multi-view correspondence pretraining of the corner network's encoder, on our own renders.
+
+The published model gets descriptors that match across views from DINOv2; ours must learn
+them. Joint training sees 5 query -> reference view pairs per sample; every cached object has
+16 database views, so 240 ordered view pairs, and pretraining uses them all: multi-positive
+InfoNCE (`losses.correspondence_nce`) of each view's patch descriptors against the patches of
+the object's other views, plus the query -> reference term of joint training (queries are
+occluded and augmented; database views are clean). Only the encoder and the descriptor
+projection learn; the rest of the network is carried over unchanged, to be fine-tuned by
+`boxgrasp train --init`.
+
+    python -m perception.training.pretrain --init perception/checkpoints/small.safetensors \\
+        --cache runs/data/cache --steps 3000 --out runs/pretrain/encoder.safetensors
+
+Positives between two database views come from the object's model points (the cache holds
+no reference depth): a patch centre takes the nearest model point visible there (a point is
+visible where it is within a depth tolerance of the nearest point of its 8 px cell), which is
+then projected into the other view and must be visible there too
+(`view_correspondences`; measured against the depth-based query correspondences in the
+tests). Objects with fewer than MIN_POINTS model points (mesh vertices: boxes and other
+low-poly families) are left out of pretraining, their points are too sparse for this rule.
+Validation: top-1 patch matching on the test split, the score of
+`benchmarks/bench_descriptors.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.corner_net import CornerNet, load_weights, save_weights
+from perception.exceptions import CheckpointError, InvalidInputError, PerceptionError
+from perception.training.data import ObjectPool
+from perception.training.losses import correspondence_nce
+
+__all__ = ["view_correspondences", "patch_match_top1", "pretrain_step", "main"]
+
+CELL_PX = 8
+MIN_POINTS = 300
+
+
+def _visible_points(
+    points: np.ndarray, K: np.ndarray, T: np.ndarray, size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """uv [N, 2], depth z [N] and a visibility flag [N] of the model points in one view: in
+    the crop and within 1 cm + 3 % of depth of the nearest point of their CELL_PX cell."""
+    p = points @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    uv = (p @ K.T)[:, :2] / np.maximum(z[:, None], 1e-9)
+    inside = (z > 0) & (uv >= 0).all(1) & (uv < size).all(1)
+    g = size // CELL_PX
+    cell = np.where(
+        inside,
+        (np.clip(uv[:, 1], 0, size - 1) // CELL_PX).astype(int) * g
+        + (np.clip(uv[:, 0], 0, size - 1) // CELL_PX).astype(int),
+        0,
+    )
+    zmin = np.full(g * g, np.inf)
+    np.minimum.at(zmin, cell[inside], z[inside])
+    visible = inside & (z <= zmin[cell] + 0.01 + 0.03 * z)
+    return uv, z, visible
+
+
+def view_correspondences(
+    points: np.ndarray,
+    K: np.ndarray,
+    T: np.ndarray,
+    masks: np.ndarray,
+    patch: int,
+    max_px: float | None = None,
+) -> np.ndarray:
+    """Patch correspondences between every pair of M views of one object, from its model
+    points: [M, P, M] int16, entry (a, i, b) the patch of view b that sees the surface point at
+    the centre of patch i of view a (-1: none; (a, i, a) is i where the patch is on the object).
+
+    points [N, 3] (object frame), K [M, 3, 3], T [M, 4, 4] (T_cam_obj), masks bool [M, S, S];
+    max_px: how far from a patch centre its nearest visible point may be (default patch / 2).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InvalidInputError(f"points must be [N, 3] with N > 0, got {points.shape}")
+    m, size = masks.shape[0], masks.shape[1]
+    if K.shape != (m, 3, 3) or T.shape != (m, 4, 4):
+        raise InvalidInputError(
+            f"K must be [{m}, 3, 3] and T [{m}, 4, 4] for {m} masks, got {K.shape}, {T.shape}"
+        )
+    g = size // patch
+    max_px = patch / 2 if max_px is None else max_px
+    c = (np.arange(g) + 0.5) * patch - 0.5
+    centres = np.stack(np.meshgrid(c, c), -1).reshape(-1, 2)  # [P, 2] (u, v), row-major
+    ic = np.round(centres).astype(int)
+    views = [_visible_points(points, K[a], T[a], size) for a in range(m)]
+    # the surface point at each patch centre of each view: the inverse-distance mean of the
+    # (up to 4) nearest visible model points within max_px, [M, P, 3] (NaN: none)
+    centre_xyz = np.full((m, g * g, 3), np.nan)
+    for a, (uv, _, vis) in enumerate(views):
+        on_object = masks[a][ic[:, 1], ic[:, 0]]
+        idx = np.flatnonzero(vis)
+        if len(idx) == 0:
+            continue
+        d = np.linalg.norm(centres[:, None] - uv[idx][None], axis=2)  # [P, n]
+        near = np.argsort(d, axis=1)[:, :4]
+        dn = np.take_along_axis(d, near, 1)
+        w = np.where(dn <= max_px, 1.0 / (dn + 1.0), 0.0)
+        ok = on_object & (w.sum(1) > 0)
+        xyz = (w[..., None] * points[idx[near]]).sum(1) / np.maximum(w.sum(1), 1e-9)[:, None]
+        centre_xyz[a, ok] = xyz[ok]
+    has = np.isfinite(centre_xyz[..., 0])
+    flat = np.where(has[..., None], centre_xyz, 0.0).reshape(-1, 3)
+    out = np.full((m, g * g, m), -1, dtype=np.int16)
+    gc = size // CELL_PX
+    for b, (uv_pts, z_pts, vis) in enumerate(views):
+        zmin = np.full(gc * gc, np.inf)
+        cell_pts = (np.clip(uv_pts[:, 1], 0, size - 1) // CELL_PX).astype(int) * gc + (
+            np.clip(uv_pts[:, 0], 0, size - 1) // CELL_PX
+        ).astype(int)
+        np.minimum.at(zmin, cell_pts[vis], z_pts[vis])
+        p = flat @ T[b, :3, :3].T + T[b, :3, 3]
+        z = p[:, 2]
+        uv = (p @ K[b].T)[:, :2] / np.maximum(z[:, None], 1e-9)
+        inside = (z > 0) & (uv >= 0).all(1) & (uv < size).all(1)
+        u, v = np.clip(uv[:, 0], 0, size - 1), np.clip(uv[:, 1], 0, size - 1)
+        cell = (v // CELL_PX).astype(int) * gc + (u // CELL_PX).astype(int)
+        seen = has.reshape(-1) & inside & (z <= zmin[cell] + 0.01 + 0.03 * z)
+        seen &= masks[b][v.astype(int), u.astype(int)]
+        patch_b = (v // patch).astype(int) * g + (u // patch).astype(int)
+        out[:, :, b] = np.where(seen, patch_b, -1).reshape(m, g * g)
+    return out
+
+
+def patch_match_top1(
+    query_desc: torch.Tensor, ref_desc: torch.Tensor, corr: torch.Tensor
+) -> tuple[int, int]:
+    """(hits, pairs): how many query patches with a correspondence have it as their most
+    similar patch of that reference. query_desc [B, P, C], ref_desc [B, N, P, C], corr
+    [B, P, N] long (-1: none)."""
+    sim = torch.einsum("bpc,bnqc->bpnq", query_desc.float(), ref_desc.float())
+    best = sim.argmax(-1)  # [B, P, N]
+    valid = corr >= 0
+    return int(((best == corr) & valid).sum()), int(valid.sum())
+
+
+def _encoder_parameters(model: CornerNet) -> list[torch.nn.Parameter]:
+    return [*model.encoder.parameters(), *model.to_desc.parameters()]
+
+
+def _object_batch(objects: list, corr_cache: dict, rng: np.random.Generator, n_obj: int,
+                  n_query: int, patch: int) -> dict[str, np.ndarray]:  # fmt: skip
+    """Database views, view-pair correspondences and a few queries of n_obj random objects."""
+    out: dict[str, list] = {k: [] for k in ("refs", "ref_corr", "query", "ref_idx", "corr")}
+    for _ in range(n_obj):
+        j = int(rng.integers(len(objects)))
+        o = objects[j]
+        if j not in corr_cache:
+            corr_cache[j] = view_correspondences(o.points, o.ref_K, o.ref_T, o.ref_mask, patch)
+        q = rng.choice(len(o.query_rgb), size=min(n_query, len(o.query_rgb)), replace=False)
+        out["refs"].append(o.ref_rgb)
+        out["ref_corr"].append(corr_cache[j])
+        out["query"].append(o.query_rgb[q])
+        out["ref_idx"].append(o.ref_idx[q])
+        out["corr"].append(o.corr[q])
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def pretrain_loss(model: CornerNet, batch: dict[str, np.ndarray], temperature: float) -> dict:
+    """InfoNCE over every ordered pair of database views ("views") and of each query with its
+    references ("queries"); their mean is "total". batch from `_object_batch`: refs
+    [B, M, S, S, 3], ref_corr [B, M, P, M], query [B, Q, S, S, 3], ref_idx [B, Q, K],
+    corr [B, Q, P, K]."""
+    refs = torch.from_numpy(batch["refs"])
+    query = torch.from_numpy(batch["query"])
+    b, m, s = refs.shape[:3]
+    q = query.shape[1]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, desc = model.encode(
+            torch.cat([refs.reshape(b * m, s, s, 3), query.reshape(b * q, s, s, 3)])
+        )
+    r_desc = desc[: b * m].reshape(b, m, *desc.shape[1:])  # [B, M, P, C]
+    q_desc = desc[b * m :].reshape(b, q, *desc.shape[1:])
+    p = r_desc.shape[2]
+    # every view a against the other M - 1 views of its object
+    others = torch.tensor([[j for j in range(m) if j != a] for a in range(m)])  # [M, M-1]
+    ref_corr = torch.from_numpy(batch["ref_corr"]).long()  # [B, M, P, M]
+    pair_corr = torch.gather(ref_corr, 3, others[None, :, None, :].expand(b, m, p, m - 1))
+    pair_ref = r_desc[:, others]  # [B, M, M-1, P, C]
+    views = correspondence_nce(
+        r_desc.reshape(b * m, p, -1),
+        pair_ref.reshape(b * m, m - 1, p, -1),
+        pair_corr.reshape(b * m, p, m - 1),
+        temperature,
+    )
+    ref_idx = torch.from_numpy(batch["ref_idx"]).long()  # [B, Q, K]
+    k = ref_idx.shape[2]
+    q_ref = torch.stack([r_desc[i, ref_idx[i]] for i in range(b)])  # [B, Q, K, P, C]
+    queries = correspondence_nce(
+        q_desc.reshape(b * q, p, -1),
+        q_ref.reshape(b * q, k, p, -1),
+        torch.from_numpy(batch["corr"]).long().reshape(b * q, p, k),
+        temperature,
+    )
+    return {"views": views, "queries": queries, "total": 0.5 * (views + queries)}
+
+
+def pretrain_step(
+    model: CornerNet, opt: torch.optim.Optimizer, batch: dict, temperature: float
+) -> dict[str, float]:
+    """One AdamW step on `pretrain_loss`; returns the loss terms (before the step)."""
+    terms = pretrain_loss(model, batch, temperature)
+    opt.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    torch.nn.utils.clip_grad_norm_(_encoder_parameters(model), 1.0)
+    opt.step()
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
+@torch.no_grad()
+def validate_top1(model: CornerNet, objects: list) -> float:
+    """Top-1 patch matching of every validation query against its references."""
+    hits = pairs = 0
+    for o in objects:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            _, r_desc = model.encode(torch.from_numpy(o.ref_rgb))
+            _, q_desc = model.encode(torch.from_numpy(o.query_rgb))
+        idx = torch.from_numpy(o.ref_idx.astype(np.int64))
+        h, n = patch_match_top1(q_desc, r_desc[idx], torch.from_numpy(o.corr).long())
+        hits, pairs = hits + h, pairs + n
+    return hits / max(pairs, 1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line (see the module docstring)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--init", type=Path, required=True, help="corner-network checkpoint")
+    ap.add_argument("--cache", type=Path, required=True, help="folder with train_/test_*.npz")
+    ap.add_argument("--out", type=Path, required=True, help="output .safetensors")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--objects-per-step", type=int, default=4)
+    ap.add_argument("--queries-per-object", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-objects", type=int, default=32)
+    ap.add_argument("--train-objects", type=int, default=None, help="limit (default: all)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    try:
+        if args.steps <= 0 or args.objects_per_step <= 0 or args.val_every <= 0:
+            raise PerceptionError("--steps, --objects-per-step and --val-every must be positive")
+        if args.out.suffix != ".safetensors":
+            raise PerceptionError(f"--out must end in .safetensors, got {args.out}")
+        if not args.init.is_file():
+            raise CheckpointError(f"--init: no checkpoint at {args.init}")
+        torch.set_num_threads(args.threads)
+        torch.manual_seed(args.seed)
+        model = load_weights(args.init)
+        train_pool = ObjectPool(args.cache, "train", limit=args.train_objects)
+        val_pool = ObjectPool(args.cache, "test", limit=args.val_objects)
+        if train_pool.refresh() == 0 or val_pool.refresh() == 0:
+            raise PerceptionError(
+                f"{args.cache} needs train_*.npz and test_*.npz samples (boxgrasp train makes them)"
+            )
+        train_objects = [o for o in train_pool.objects if len(o.points) >= MIN_POINTS]
+        if not train_objects:
+            raise PerceptionError(
+                f"no training object in {args.cache} has {MIN_POINTS} model points or more"
+            )
+    except PerceptionError as exc:
+        print(f"pretrain: error: {exc}", file=sys.stderr)
+        return 2
+    opt = torch.optim.AdamW(_encoder_parameters(model), lr=args.lr, weight_decay=0.05)
+    temperature = 0.1
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = args.out.with_suffix(".csv")
+    rng = np.random.default_rng(args.seed)
+    corr_cache: dict = {}
+    patch = model.cfg.patch_size
+    top1 = validate_top1(model, val_pool.objects)
+    print(
+        f"{len(train_objects)} of {len(train_pool.objects)} training objects have >= "
+        f"{MIN_POINTS} points; step 0: val top-1 {top1:.4f}",
+        flush=True,
+    )
+    rows = [{"step": 0, "views": "", "queries": "", "val_top1": top1, "wall_s": 0}]
+    t0, recent = time.time(), []
+    for step in range(1, args.steps + 1):
+        for g in opt.param_groups:  # warm-up then cosine
+            warm = min(step / 100, 1.0)
+            g["lr"] = args.lr * warm * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * step / args.steps)))
+        batch = _object_batch(train_objects, corr_cache, rng, args.objects_per_step,
+                              args.queries_per_object, patch)  # fmt: skip
+        recent.append(pretrain_step(model, opt, batch, temperature))
+        if step % args.val_every == 0 or step == args.steps:
+            top1 = validate_top1(model, val_pool.objects)
+            mean = {k: float(np.mean([r[k] for r in recent])) for k in ("views", "queries")}
+            rows.append({"step": step, **mean, "val_top1": top1, "wall_s": round(time.time() - t0)})
+            print(
+                f"step {step}: nce views {mean['views']:.3f} queries {mean['queries']:.3f} "
+                f"val top-1 {top1:.4f} ({time.time() - t0:.0f} s)",
+                flush=True,
+            )
+            recent = []
+            tmp = args.out.with_name(args.out.name + ".tmp")
+            save_weights(model, tmp)
+            tmp.replace(args.out)
+            with open(log_path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
