@@ -39,6 +39,16 @@ __all__ = ["evaluate_queries", "summarise", "REF_CHOICES"]
 REF_CHOICES = ("similarity", "nearest", "foreign")
 
 
+def _set_error(uv: np.ndarray, truth: np.ndarray) -> float:
+    """Mean distance [px] between corners uv [8, 2] and truth [8, 2] under the one-to-one
+    assignment that minimises it."""
+    from scipy.optimize import linear_sum_assignment
+
+    cost = np.linalg.norm(uv[:, None] - truth[None], axis=2)
+    r, c = linear_sum_assignment(cost)
+    return float(cost[r, c].mean())
+
+
 @torch.no_grad()
 def evaluate_queries(
     model: CornerNet,
@@ -51,7 +61,9 @@ def evaluate_queries(
 ) -> list[dict]:
     """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
-    corner_px (mean over corners, crop pixels, truth clamped into the crop), rot_err_deg,
+    corner_px (mean over corners, crop pixels, truth clamped into the crop), corner_set_px
+    (the same under the best one-to-one assignment of predicted to true corners: how well the
+    8 points are placed regardless of which corner is which), rot_err_deg,
     trans_err_cm. Runs under bf16 autocast, the training precision. ref_choice "similarity"
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
@@ -85,6 +97,7 @@ def evaluate_queries(
                 refs = cache.select(idx)
                 _, uv = model.decode(feats[i : i + 1], desc[i : i + 1], refs, attention)
                 uv = uv[0].float().cpu().numpy().astype(np.float64)
+                truth = np.clip(o.query_uv[i], 0, s - 1)
                 res = solve_pnp(corners, uv, o.query_K[i])
                 T_est = res.T_cam_obj if res.ok else None
                 T_gt = o.query_T[i]
@@ -101,9 +114,8 @@ def evaluate_queries(
                         "adds_or_add_m": e,
                         "adds_m": e_adds,
                         "proj2d_px": float(proj2d(o.points, K_img, T_gt, T_est)),
-                        "corner_px": float(
-                            np.linalg.norm(uv - np.clip(o.query_uv[i], 0, s - 1), axis=1).mean()
-                        ),
+                        "corner_px": float(np.linalg.norm(uv - truth, axis=1).mean()),
+                        "corner_set_px": _set_error(uv, truth),
                         "rot_err_deg": float(rotation_error_deg(T_gt[:3, :3], R_est)),
                         "trans_err_cm": float(translation_error_cm(T_gt[:3, 3], t_est)),
                     }
@@ -127,6 +139,7 @@ def summarise(rows: list[dict]) -> dict:
             "rot_err_deg_median": float(np.median([r["rot_err_deg"] for r in rs])),
             "trans_err_cm_median": float(np.median([r["trans_err_cm"] for r in rs])),
             "corner_px_median": float(np.median([r["corner_px"] for r in rs])),
+            "corner_set_px_median": float(np.median([r["corner_set_px"] for r in rs])),
         }
 
     out = {"all": stats(rows)}
@@ -173,7 +186,7 @@ def main() -> None:
             )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
-                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10}"
+                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10} {'as set':>7}"
             )
             for name, st in summary.items():
                 if st["n"] == 0:
@@ -182,7 +195,7 @@ def main() -> None:
                     f"{name:>12} {st['n']:5d} {100 * st['ADD(S)-0.1d']:11.1f}% "
                     f"{100 * st['Proj2D@5px']:10.1f}% {100 * st['ADD-S-AUC']:9.1f}% "
                     f"{st['rot_err_deg_median']:8.1f} {st['trans_err_cm_median']:9.2f} "
-                    f"{st['corner_px_median']:10.1f}"
+                    f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f}"
                 )
     path = args.json or args.checkpoint.with_suffix(".eval.json")
     path.write_text(json.dumps(results, indent=1))

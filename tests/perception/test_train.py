@@ -143,3 +143,13 @@ def test_starting_over_an_existing_run_without_resume_is_refused(tmp_path) -> No
     cfg = dataclasses.replace(TrainConfig(), steps=1)
     with pytest.raises(PerceptionError, match="--resume"):
         train(TINY, cfg, tmp_path)
+
+
+def test_set_error_ignores_which_corner_is_which() -> None:
+    from perception.training.evaluate import _set_error
+
+    truth = np.random.default_rng(0).uniform(0, 96, size=(8, 2))
+    swapped = truth[[1, 0, 3, 2, 5, 4, 7, 6]]
+    assert _set_error(swapped, truth) == pytest.approx(0.0, abs=1e-9)
+    assert np.linalg.norm(swapped - truth, axis=1).mean() > 1.0
+    assert _set_error(truth + [3.0, 4.0], truth) == pytest.approx(5.0)
