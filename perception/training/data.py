@@ -72,7 +72,10 @@ def generate_objects(
     for _ in range(8):  # a few cut-outs so the first objects can be occluded too
         asset = sample_training_object(warm, split)
         s = render_object_samples(
-            asset, dataclasses.replace(cfg, n_database=4, queries_per_object=0), warm, occluders
+            asset,
+            dataclasses.replace(cfg, n_database=4, n_refs=min(cfg.n_refs, 4), queries_per_object=0),
+            warm,
+            occluders,
         )
         del s
     split_id = 0 if split == "train" else 1

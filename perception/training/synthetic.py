@@ -27,6 +27,7 @@ from perception.box import Box3D
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
 from perception.estimators.boxdreamer import zoom_crops
+from perception.exceptions import InvalidInputError
 from perception.geometry import invert, look_at, project
 from perception.metrics import diameter
 from perception.references import random_background
@@ -70,6 +71,25 @@ class SyntheticConfig:
     roll_jitter_deg: float = 25.0
     box_jitter: float = 0.08
     ref_fill: float = 0.8  # as perception.references.render_references
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.patch_size:
+            raise InvalidInputError(
+                f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"
+            )
+        if not 1 <= self.n_refs <= self.n_database:
+            raise InvalidInputError(
+                f"n_refs must be between 1 and n_database ({self.n_database}), got {self.n_refs}"
+            )
+        if self.queries_per_object < 0 or self.render_size <= 0:
+            raise InvalidInputError(
+                "queries_per_object must be >= 0 and render_size > 0, got "
+                f"{self.queries_per_object} and {self.render_size}"
+            )
+        probs = {k: v for k, v in vars(self).items() if k.endswith("_prob")}
+        bad = {k: v for k, v in probs.items() if not 0.0 <= v <= 1.0}
+        if bad:
+            raise InvalidInputError(f"probabilities must lie in [0, 1], got {bad}")
 
 
 @dataclass(frozen=True, eq=False)
