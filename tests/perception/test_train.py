@@ -153,3 +153,20 @@ def test_set_error_ignores_which_corner_is_which() -> None:
     assert _set_error(swapped, truth) == pytest.approx(0.0, abs=1e-9)
     assert np.linalg.norm(swapped - truth, axis=1).mean() > 1.0
     assert _set_error(truth + [3.0, 4.0], truth) == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "named"),
+    [
+        ("n_refs", 20, "n_refs"),
+        ("n_refs", 0, "n_refs"),
+        ("patch_size", 20, "patch_size"),
+        ("occlusion_prob", 1.5, "occlusion_prob"),
+        ("queries_per_object", -1, "queries_per_object"),
+    ],
+)
+def test_impossible_synthetic_configs_are_refused(field: str, value, named: str) -> None:
+    from perception.exceptions import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match=named):
+        SyntheticConfig(**{field: value})
