@@ -200,12 +200,17 @@ def train(
     log=print,  # noqa: ANN001
     until_step: int | None = None,
     init: Path | None = None,
+    max_minutes: float | None = None,
 ) -> dict:
     """Train (or resume) a corner network into folder `out`; returns the last validation.
 
     until_step: stop (with a checkpoint) at this step, keeping the schedule of cfg.steps, so
-    a run can be done in pieces with `resume`. init: start a new run from these weights."""
+    a run can be done in pieces with `resume`. init: start a new run from these weights.
+    max_minutes: wall-clock budget from this call on; when it is spent the run validates,
+    checkpoints and stops (the schedule of cfg.steps is kept, so `resume` continues it)."""
     from tqdm import tqdm
+
+    deadline = None if max_minutes is None else time.time() + 60.0 * max_minutes
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -340,7 +345,8 @@ def train(
         )
         bar.update(1)
         state.update(step=step, wall_s=time.time() - t_start)
-        if step % cfg.val_every == 0 or step == cfg.steps:
+        out_of_time = deadline is not None and time.time() > deadline
+        if step % cfg.val_every == 0 or step == cfg.steps or out_of_time:
             result = validate(model, val_objs, attention="full", device=device, image_K=image_K)
             cross = validate(model, val_objs, attention="cross", device=device, image_K=image_K)
             result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
@@ -356,11 +362,14 @@ def train(
                 save_weights(model, out / "best.safetensors")
             log_f.flush()
             _plot(out)
-        if time.time() - last_ckpt > 60 * cfg.ckpt_minutes or step == stop:
+        if time.time() - last_ckpt > 60 * cfg.ckpt_minutes or step == stop or out_of_time:
             log_f.flush()
             _save_checkpoint(out, model, opt, state)
             _plot(out)
             last_ckpt = time.time()
+        if out_of_time and step < stop:
+            log(f"stopped at step {step} of {cfg.steps}: {max_minutes} minutes spent")
+            break
     bar.close()
     log_f.close()
     for p in workers:

@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="start from these weights")
     parser.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="wall-clock budget: validate, checkpoint and stop when it is spent (resumable)",
+    )
+    parser.add_argument(
         "--nce-weight",
         type=float,
         default=None,
@@ -52,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--steps and --batch-size must be positive, got {args.steps}, {args.batch_size}"
         )
+    if args.max_minutes is not None and not (
+        math.isfinite(args.max_minutes) and args.max_minutes > 0
+    ):
+        raise ConfigError(f"--max-minutes must be a finite number > 0, got {args.max_minutes}")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise ConfigError(f"--lr must be a finite number > 0, got {args.lr}")
     for flag, value, low in (
@@ -77,6 +87,13 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         losses=replace(LossWeights(), correspondence=nce),
     )
-    result = train(CONFIGS[args.config], cfg, args.out, resume=args.resume, init=args.init)
+    result = train(
+        CONFIGS[args.config],
+        cfg,
+        args.out,
+        resume=args.resume,
+        init=args.init,
+        max_minutes=args.max_minutes,
+    )
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
     return 0

@@ -170,3 +170,23 @@ def test_impossible_synthetic_configs_are_refused(field: str, value, named: str)
 
     with pytest.raises(InvalidInputError, match=named):
         SyntheticConfig(**{field: value})
+
+
+def test_a_spent_time_budget_validates_checkpoints_and_stops(tmp_path) -> None:
+    import json
+
+    cache = tmp_path / "r" / "cache"
+    generate_objects(cache, "train", 0, 1, 1, 0, SYN)
+    generate_objects(cache, "test", 0, 1, 1, 1, SYN)
+    cfg = TrainConfig(
+        steps=3, batch_size=2, warmup=1, val_every=1000, val_objects=1, train_objects=1,
+        min_objects=1, threads=1, synthetic=SYN,
+    )  # fmt: skip
+    lines: list[str] = []
+    train(TINY, cfg, tmp_path / "r", log=lines.append, max_minutes=1e-9)
+    progress = json.loads((tmp_path / "r" / "progress.json").read_text())
+    assert progress["step"] == 1
+    assert "stopped at step 1 of 3" in lines[-1]
+    assert (tmp_path / "r" / "val.csv").read_text().count("\n") == 2  # header + the stop
+    train(TINY, cfg, tmp_path / "r", resume=True, log=lines.append)
+    assert json.loads((tmp_path / "r" / "progress.json").read_text())["step"] == 3

@@ -38,6 +38,8 @@ def test_unknown_config_lists_the_valid_names(tmp_path, capsys):
         ("--warmup", "-5", "--warmup"),
         ("--val-every", "0", "--val-every"),
         ("--threads", "0", "--threads"),
+        ("--max-minutes", "0", "--max-minutes"),
+        ("--max-minutes", "nan", "--max-minutes"),
     ],
 )
 def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value, named):
