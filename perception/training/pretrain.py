@@ -12,13 +12,13 @@ projection learn; the rest of the network is carried over unchanged, to be fine-
     python -m perception.training.pretrain --init perception/checkpoints/small.safetensors \\
         --cache runs/data/cache --steps 3000 --out runs/pretrain/encoder.safetensors
 
-Positives between two database views come from the object's model points (the cache holds
-no reference depth): a patch centre takes the nearest model point visible there (a point is
-visible where it is within a depth tolerance of the nearest point of its 8 px cell), which is
-then projected into the other view and must be visible there too
-(`view_correspondences`; measured against the depth-based query correspondences in the
-tests). Objects with fewer than MIN_POINTS model points (mesh vertices: boxes and other
-low-poly families) are left out of pretraining, their points are too sparse for this rule.
+Positives between two database views come from the object's model points, the cache holding
+no reference depth (`view_correspondences`: the surface point at a patch centre, from the
+nearby visible points, projected into the other view; on the objects with MIN_POINTS or more
+among the first 70 cached training objects it names the same query -> reference patch as the
+rendered depth for 70 % of the patches where both give one, that patch or its neighbour for
+95 %). Objects with fewer than MIN_POINTS model points (mesh
+vertices: boxes and other low-poly families) are left out, too sparse for this rule.
 Validation: top-1 patch matching on the test split, the score of
 `benchmarks/bench_descriptors.py`.
 """
@@ -45,26 +45,23 @@ CELL_PX = 8
 MIN_POINTS = 300
 
 
-def _visible_points(
-    points: np.ndarray, K: np.ndarray, T: np.ndarray, size: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """uv [N, 2], depth z [N] and a visibility flag [N] of the model points in one view: in
-    the crop and within 1 cm + 3 % of depth of the nearest point of their CELL_PX cell."""
-    p = points @ T[:3, :3].T + T[:3, 3]
+def _project(xyz: np.ndarray, K: np.ndarray, T: np.ndarray, size: int) -> tuple:
+    """Pixels uv [N, 2] (clipped into the crop), depth z [N], whether each point lands in the
+    crop [N], and its CELL_PX cell index [N]."""
+    p = xyz @ T[:3, :3].T + T[:3, 3]
     z = p[:, 2]
     uv = (p @ K.T)[:, :2] / np.maximum(z[:, None], 1e-9)
     inside = (z > 0) & (uv >= 0).all(1) & (uv < size).all(1)
+    uv = np.clip(uv, 0, size - 1)
     g = size // CELL_PX
-    cell = np.where(
-        inside,
-        (np.clip(uv[:, 1], 0, size - 1) // CELL_PX).astype(int) * g
-        + (np.clip(uv[:, 0], 0, size - 1) // CELL_PX).astype(int),
-        0,
-    )
-    zmin = np.full(g * g, np.inf)
-    np.minimum.at(zmin, cell[inside], z[inside])
-    visible = inside & (z <= zmin[cell] + 0.01 + 0.03 * z)
-    return uv, z, visible
+    cell = (uv[:, 1] // CELL_PX).astype(int) * g + (uv[:, 0] // CELL_PX).astype(int)
+    return uv, z, inside, cell
+
+
+def _depth_tolerance(z: np.ndarray) -> np.ndarray:
+    """How far behind the nearest surface a point may lie and still count as seen: 1 cm + 3 %
+    of its depth, as `synthetic.patch_correspondences` checks against rendered depth."""
+    return 0.01 + 0.03 * z
 
 
 def view_correspondences(
@@ -77,10 +74,15 @@ def view_correspondences(
 ) -> np.ndarray:
     """Patch correspondences between every pair of M views of one object, from its model
     points: [M, P, M] int16, entry (a, i, b) the patch of view b that sees the surface point at
-    the centre of patch i of view a (-1: none; (a, i, a) is i where the patch is on the object).
+    the centre of patch i of view a (-1: none). (a, i, a) is i, or at a patch border its
+    neighbour, where patch i of view a is on the object.
 
-    points [N, 3] (object frame), K [M, 3, 3], T [M, 4, 4] (T_cam_obj), masks bool [M, S, S];
-    max_px: how far from a patch centre its nearest visible point may be (default patch / 2).
+    Per view, a point is visible when it lies within `_depth_tolerance` of the nearest point in
+    its CELL_PX cell (a depth buffer made of the points); the surface point at a patch centre is
+    the inverse-distance mean of the (up to 4) nearest visible points within max_px (default
+    patch / 2) of it, on the mask; it is seen from view b when it passes b's depth buffer and
+    lands on b's mask. points [N, 3] (object frame), K [M, 3, 3], T [M, 4, 4] (T_cam_obj),
+    masks bool [M, S, S].
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
@@ -95,41 +97,30 @@ def view_correspondences(
     c = (np.arange(g) + 0.5) * patch - 0.5
     centres = np.stack(np.meshgrid(c, c), -1).reshape(-1, 2)  # [P, 2] (u, v), row-major
     ic = np.round(centres).astype(int)
-    views = [_visible_points(points, K[a], T[a], size) for a in range(m)]
-    # the surface point at each patch centre of each view: the inverse-distance mean of the
-    # (up to 4) nearest visible model points within max_px, [M, P, 3] (NaN: none)
-    centre_xyz = np.full((m, g * g, 3), np.nan)
-    for a, (uv, _, vis) in enumerate(views):
-        on_object = masks[a][ic[:, 1], ic[:, 0]]
-        idx = np.flatnonzero(vis)
+    zbuf, centre_xyz = [], np.full((m, g * g, 3), np.nan)  # NaN: no surface point
+    for a in range(m):
+        uv, z, inside, cell = _project(points, K[a], T[a], size)
+        zmin = np.full((size // CELL_PX) ** 2, np.inf)
+        np.minimum.at(zmin, cell[inside], z[inside])
+        zbuf.append(zmin)
+        idx = np.flatnonzero(inside & (z <= zmin[cell] + _depth_tolerance(z)))
         if len(idx) == 0:
             continue
         d = np.linalg.norm(centres[:, None] - uv[idx][None], axis=2)  # [P, n]
         near = np.argsort(d, axis=1)[:, :4]
         dn = np.take_along_axis(d, near, 1)
         w = np.where(dn <= max_px, 1.0 / (dn + 1.0), 0.0)
-        ok = on_object & (w.sum(1) > 0)
+        ok = masks[a][ic[:, 1], ic[:, 0]] & (w.sum(1) > 0)
         xyz = (w[..., None] * points[idx[near]]).sum(1) / np.maximum(w.sum(1), 1e-9)[:, None]
         centre_xyz[a, ok] = xyz[ok]
-    has = np.isfinite(centre_xyz[..., 0])
-    flat = np.where(has[..., None], centre_xyz, 0.0).reshape(-1, 3)
+    has = np.isfinite(centre_xyz[..., 0]).reshape(-1)
+    flat = np.where(has[:, None], centre_xyz.reshape(-1, 3), 0.0)
     out = np.full((m, g * g, m), -1, dtype=np.int16)
-    gc = size // CELL_PX
-    for b, (uv_pts, z_pts, vis) in enumerate(views):
-        zmin = np.full(gc * gc, np.inf)
-        cell_pts = (np.clip(uv_pts[:, 1], 0, size - 1) // CELL_PX).astype(int) * gc + (
-            np.clip(uv_pts[:, 0], 0, size - 1) // CELL_PX
-        ).astype(int)
-        np.minimum.at(zmin, cell_pts[vis], z_pts[vis])
-        p = flat @ T[b, :3, :3].T + T[b, :3, 3]
-        z = p[:, 2]
-        uv = (p @ K[b].T)[:, :2] / np.maximum(z[:, None], 1e-9)
-        inside = (z > 0) & (uv >= 0).all(1) & (uv < size).all(1)
-        u, v = np.clip(uv[:, 0], 0, size - 1), np.clip(uv[:, 1], 0, size - 1)
-        cell = (v // CELL_PX).astype(int) * gc + (u // CELL_PX).astype(int)
-        seen = has.reshape(-1) & inside & (z <= zmin[cell] + 0.01 + 0.03 * z)
-        seen &= masks[b][v.astype(int), u.astype(int)]
-        patch_b = (v // patch).astype(int) * g + (u // patch).astype(int)
+    for b in range(m):
+        uv, z, inside, cell = _project(flat, K[b], T[b], size)
+        seen = has & inside & (z <= zbuf[b][cell] + _depth_tolerance(z))
+        seen &= masks[b][uv[:, 1].astype(int), uv[:, 0].astype(int)]
+        patch_b = (uv[:, 1] // patch).astype(int) * g + (uv[:, 0] // patch).astype(int)
         out[:, :, b] = np.where(seen, patch_b, -1).reshape(m, g * g)
     return out
 

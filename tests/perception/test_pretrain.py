@@ -59,7 +59,7 @@ def test_point_correspondences_agree_with_depth_within_a_patch(samples) -> None:
         dv = np.abs(points[m] // g - depth[m] // g)
         near += ((du <= 1) & (dv <= 1)).sum()
     assert both >= 10
-    assert near / both >= 0.75  # 0.82 on this object, 0.94 over 40 cached training objects
+    assert near / both >= 0.75  # 0.82 here, 0.95 over cached training objects
 
 
 def test_a_view_corresponds_to_itself_and_off_object_patches_to_nothing(samples) -> None:
