@@ -17,7 +17,7 @@ no reference depth (`view_correspondences`: the surface point at a patch centre,
 nearby visible points, projected into the other view; on the objects with MIN_POINTS or more
 among the first 70 cached training objects it names the same query -> reference patch as the
 rendered depth for 70 % of the patches where both give one, that patch or its neighbour for
-95 %). Objects with fewer than MIN_POINTS model points (mesh
+95 %: `--check-correspondences 70`). Objects with fewer than MIN_POINTS model points (mesh
 vertices: boxes and other low-poly families) are left out, too sparse for this rule.
 Validation: top-1 patch matching on the test split, the score of
 `benchmarks/bench_descriptors.py`.
@@ -39,7 +39,13 @@ from perception.exceptions import CheckpointError, InvalidInputError, Perception
 from perception.training.data import ObjectPool
 from perception.training.losses import correspondence_nce
 
-__all__ = ["view_correspondences", "patch_match_top1", "pretrain_step", "main"]
+__all__ = [
+    "view_correspondences",
+    "correspondence_agreement",
+    "patch_match_top1",
+    "pretrain_step",
+    "main",
+]
 
 CELL_PX = 8
 MIN_POINTS = 300
@@ -123,6 +129,33 @@ def view_correspondences(
         patch_b = (uv[:, 1] // patch).astype(int) * g + (uv[:, 0] // patch).astype(int)
         out[:, :, b] = np.where(seen, patch_b, -1).reshape(m, g * g)
     return out
+
+
+def correspondence_agreement(objects: list, patch: int) -> dict[str, float]:
+    """How `view_correspondences` compares with the depth-based query -> reference
+    correspondences the cache holds (`ObjectSamples.corr`), over every query of `objects`:
+    same (the same patch where both give one), neighbour (that patch or one of its 8
+    neighbours), recall (of the depth-based ones, the share the point rule gives too)."""
+    same = near = both = depth = 0
+    for o in objects:
+        g = o.query_rgb.shape[1] // patch
+        for q in range(len(o.query_rgb)):
+            idx = o.ref_idx[q].astype(int)
+            rule = view_correspondences(
+                o.points,
+                np.concatenate([o.query_K[q : q + 1], o.ref_K[idx]]),
+                np.concatenate([o.query_T[q : q + 1], o.ref_T[idx]]),
+                np.concatenate([o.query_mask[q : q + 1], o.ref_mask[idx]]),
+                patch,
+            )[0, :, 1:]
+            truth = o.corr[q]
+            m = (rule >= 0) & (truth >= 0)
+            both, depth = both + int(m.sum()), depth + int((truth >= 0).sum())
+            same += int((rule[m] == truth[m]).sum())
+            du, dv = np.abs(rule[m] % g - truth[m] % g), np.abs(rule[m] // g - truth[m] // g)
+            near += int(((du <= 1) & (dv <= 1)).sum())
+    return {"same": same / max(both, 1), "neighbour": near / max(both, 1),
+            "recall": both / max(depth, 1)}  # fmt: skip
 
 
 def patch_match_top1(
@@ -239,6 +272,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-objects", type=int, default=None, help="limit (default: all)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--check-correspondences",
+        type=int,
+        metavar="N",
+        default=0,
+        help="only compare the point rule with rendered depth on the first N training objects",
+    )
     args = ap.parse_args(argv)
     try:
         if args.steps <= 0 or args.objects_per_step <= 0 or args.val_every <= 0:
@@ -257,6 +297,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.cache} needs train_*.npz and test_*.npz samples (boxgrasp train makes them)"
             )
         train_objects = [o for o in train_pool.objects if len(o.points) >= MIN_POINTS]
+        if args.check_correspondences:
+            first = train_pool.objects[: args.check_correspondences]
+            dense = [o for o in first if len(o.points) >= MIN_POINTS]
+            agreement = correspondence_agreement(dense, model.cfg.patch_size)
+            print(
+                f"{len(dense)} objects: " + ", ".join(f"{k} {v:.3f}" for k, v in agreement.items())
+            )
+            return 0
         if not train_objects:
             raise PerceptionError(
                 f"no training object in {args.cache} has {MIN_POINTS} model points or more"

@@ -11,6 +11,7 @@ from perception.exceptions import InvalidInputError
 from perception.training.data import save_samples
 from perception.training.pretrain import (
     _object_batch,
+    correspondence_agreement,
     main,
     patch_match_top1,
     pretrain_loss,
@@ -146,3 +147,9 @@ def test_command_line_refuses_a_missing_checkpoint_with_one_line(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope.safetensors" in err[0]
     assert not (tmp_path / "o.safetensors").exists()
+
+
+def test_agreement_of_the_point_rule_with_depth_is_measured(samples) -> None:
+    a = correspondence_agreement([samples], SMALL.patch_size)
+    assert 0.5 <= a["same"] <= a["neighbour"] <= 1.0
+    assert 0.3 <= a["recall"] <= 1.0
