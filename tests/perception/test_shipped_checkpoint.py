@@ -86,5 +86,5 @@ def test_shipped_corners_beat_the_best_fixed_layout_on_unseen_objects(unseen) ->
     runs = {"shipped": err, "untrained": err_untrained, "layout": layout_err}
     medians = {k: float(np.median(v)) for k, v in runs.items()}
     print("median corner px:", medians)
-    assert medians["shipped"] < 0.8 * medians["layout"]
+    assert medians["shipped"] < 0.7 * medians["layout"]  # measured: 16.8 against 30.2 px
     assert medians["untrained"] > 0.9 * medians["layout"]  # the bar is not trivial
