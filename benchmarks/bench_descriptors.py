@@ -38,9 +38,8 @@ import numpy as np
 import torch
 
 from perception.corner_net import load_weights, patchify, pool_descriptors
-from perception.geometry import project
-from perception.heatmap_torch import heatmap_target
 from perception.training.data import ObjectPool
+from perception.training.evaluate import samples_reference_cache
 
 RESULTS = Path(__file__).parent / "results" / "bench_descriptors.json"
 DEFAULT_CHECKPOINT = Path(__file__).parents[1] / "perception" / "checkpoints" / "small.safetensors"
@@ -143,11 +142,9 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
     err: dict[str, list] = {n: [] for n in names}
     for o in objects:
         corners = o.corners_obj[0]
-        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
         masks_r, masks_q = torch.from_numpy(o.ref_mask), torch.from_numpy(o.query_mask)
+        cache = samples_reference_cache(net, o)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            heat = heatmap_target(torch.from_numpy(ref_uv).float(), s)
-            cache = net.reference_cache(torch.from_numpy(o.ref_rgb), heat, masks_r)
             feats, desc = net.encode(torch.from_numpy(o.query_rgb))
             r_feats, _ = net.encode(torch.from_numpy(o.ref_rgb))
         q_pooled = net.view_embedding(feats, desc, masks_q)

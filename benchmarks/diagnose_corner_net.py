@@ -27,10 +27,9 @@ import torch
 
 from perception.box import CORNER_SIGNS
 from perception.corner_net import SOFT_ARGMAX_TEMPERATURE, load_weights, select_references
-from perception.geometry import project
-from perception.heatmap_torch import heatmap_target, soft_argmax
+from perception.heatmap_torch import soft_argmax
 from perception.training.data import ObjectPool
-from perception.training.evaluate import _set_error
+from perception.training.evaluate import _set_error, samples_reference_cache
 
 RESULTS = Path(__file__).parent / "results" / "diagnose_corner_net.json"
 DEFAULT_CHECKPOINT = Path(__file__).parents[1] / "perception" / "checkpoints" / "small.safetensors"
@@ -80,14 +79,7 @@ def diagnose(net, objects: list, layout: np.ndarray) -> dict[str, float]:  # noq
         rows.setdefault(key, []).append(float(value))
 
     for o in objects:
-        corners = o.corners_obj[0]
-        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            cache = net.reference_cache(
-                torch.from_numpy(o.ref_rgb),
-                heatmap_target(torch.from_numpy(ref_uv).float(), s),
-                torch.from_numpy(o.ref_mask),
-            )
+        cache = samples_reference_cache(net, o)
         for f in (1.0, *RESAMPLE):
             images = o.query_rgb if f == 1.0 else _resample(o.query_rgb, f)
             with torch.autocast("cpu", dtype=torch.bfloat16):

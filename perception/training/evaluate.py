@@ -34,9 +34,26 @@ from perception.metrics import (
 )
 from perception.pnp import solve_pnp
 
-__all__ = ["evaluate_queries", "summarise", "REF_CHOICES"]
+__all__ = ["evaluate_queries", "samples_reference_cache", "summarise", "REF_CHOICES"]
 
 REF_CHOICES = ("similarity", "nearest", "foreign")
+
+
+def samples_reference_cache(model: CornerNet, samples, device: torch.device | None = None):  # noqa: ANN001, ANN201
+    """The network's ReferenceCache of the database views of one `ObjectSamples`, their
+    heatmaps drawn from the box of its first query (validation boxes are not rotated, so every
+    query shares it), under bf16 autocast."""
+    device = device or next(model.parameters()).device
+    corners = samples.corners_obj[0]
+    ref_uv = np.stack(
+        [project(K, T, corners) for K, T in zip(samples.ref_K, samples.ref_T, strict=True)]
+    )
+    with torch.autocast(device.type, dtype=torch.bfloat16):
+        return model.reference_cache(
+            torch.from_numpy(samples.ref_rgb).to(device),
+            heatmap_target(torch.from_numpy(ref_uv).float().to(device), model.cfg.image_size),
+            torch.from_numpy(samples.ref_mask).to(device),
+        )
 
 
 def _set_error(uv: np.ndarray, truth: np.ndarray) -> float:
@@ -79,14 +96,8 @@ def evaluate_queries(
     for n, o in enumerate(objects):
         corners = o.corners_obj[0]
         r = objects[(n + 1) % len(objects)] if ref_choice == "foreign" else o
-        r_corners = r.corners_obj[0]
-        ref_uv = np.stack([project(K, T, r_corners) for K, T in zip(r.ref_K, r.ref_T, strict=True)])
+        cache = samples_reference_cache(model, r, device)
         with torch.autocast(device.type, dtype=torch.bfloat16):
-            cache = model.reference_cache(
-                torch.from_numpy(r.ref_rgb).to(device),
-                heatmap_target(torch.from_numpy(ref_uv).float().to(device), s),
-                torch.from_numpy(r.ref_mask).to(device),
-            )
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):

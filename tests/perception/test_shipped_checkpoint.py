@@ -15,8 +15,7 @@ import torch
 
 from perception.corner_net import CONFIGS, CornerNet, load_weights, select_references
 from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT
-from perception.geometry import project
-from perception.heatmap_torch import heatmap_target
+from perception.training.evaluate import samples_reference_cache
 from perception.training.synthetic import (
     SyntheticConfig,
     render_object_samples,
@@ -48,14 +47,8 @@ def _corner_errors(net: CornerNet, objects: list) -> tuple[np.ndarray, np.ndarra
     s = net.cfg.image_size
     pred, truth = [], []
     for o in objects:
-        corners = o.corners_obj[0]
-        ref_uv = np.stack([project(K, T, corners) for K, T in zip(o.ref_K, o.ref_T, strict=True)])
+        cache = samples_reference_cache(net, o)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            cache = net.reference_cache(
-                torch.from_numpy(o.ref_rgb),
-                heatmap_target(torch.from_numpy(ref_uv).float(), s),
-                torch.from_numpy(o.ref_mask),
-            )
             feats, desc = net.encode(torch.from_numpy(o.query_rgb))
             pooled = net.view_embedding(feats, desc, torch.from_numpy(o.query_mask))
             for i in range(len(feats)):
