@@ -25,11 +25,13 @@ import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from perception.exceptions import CheckpointError, InvalidInputError
+from perception.geometry import viewing_directions
 from perception.heatmap_torch import soft_argmax
 
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "ReferenceCache",
     "CONFIGS",
     "select_references",
+    "nearest_references",
     "pool_descriptors",
     "mask_weights",
     "RetrievalHead",
@@ -585,3 +588,16 @@ def select_references(ref_pooled: torch.Tensor, query_pooled: torch.Tensor, k: i
     first. k larger than M takes all M."""
     sim = ref_pooled.float() @ query_pooled.float()
     return torch.argsort(sim, descending=True)[: min(k, len(sim))]
+
+
+def nearest_references(
+    ref_T_cam_obj: np.ndarray, T_cam_obj: np.ndarray, center: np.ndarray, k: int
+) -> torch.Tensor:
+    """Indices [k] of the references whose viewing direction (about the box `center` [3],
+    object frame) is nearest to that of the pose T_cam_obj [4, 4], nearest first:
+    ref_T_cam_obj [M, 4, 4]. The second pass of the estimator feeds these, the choice the
+    network is mostly trained with, once a first pose exists."""
+    dirs = viewing_directions(ref_T_cam_obj, center)
+    d = viewing_directions(T_cam_obj, center)[0]
+    order = np.argsort(-(dirs @ d), kind="stable")[: min(k, len(dirs))]
+    return torch.as_tensor(order.astype(np.int64))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["look_at", "project", "transform", "invert", "make_T"]
+__all__ = ["look_at", "project", "transform", "invert", "make_T", "viewing_directions"]
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -59,3 +59,12 @@ def invert(T: np.ndarray) -> np.ndarray:
     Ti[:3, :3] = R.T
     Ti[:3, 3] = -R.T @ T[:3, 3]
     return Ti
+
+
+def viewing_directions(T_cam_obj: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """Unit directions [N, 3], in the object frame, from `center` [3] to the camera of each
+    pose T_cam_obj [N, 4, 4] (or one [4, 4]: then [1, 3])."""
+    T = np.asarray(T_cam_obj, dtype=np.float64).reshape(-1, 4, 4)
+    eye = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # -R^T t
+    d = eye - np.asarray(center, dtype=np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)

@@ -6,7 +6,10 @@ the network's reference tokens, heatmap embeddings and descriptors of every refe
 the record (the "database" of M farthest-point views). Per query: crop from the detection box,
 encode the query, choose the K (default 5) references whose masked mean-pooled descriptors are
 most similar (cosine) to the query's, decode the corner heatmaps, soft-argmax (the decode the
-network is trained with), PnP with the crop intrinsics.
+network is trained with), PnP with the crop intrinsics. Second pass (passes=2, the default):
+the K references nearest in viewing direction to that first pose (the choice the network is
+mostly trained with) are decoded again and PnP gives the returned pose; if the second PnP
+fails, the first pose is kept.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from perception.corner_net import (
     CornerNetConfig,
     ReferenceCache,
     load_weights,
+    nearest_references,
     select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
@@ -92,7 +96,8 @@ class BoxDreamerEstimator(Estimator):
     checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`);
     n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
     checkpoint's); threads: torch threads (None: leave torch's setting); precision "bf16"
-    (the training precision, default) or "fp32".
+    (the training precision, default) or "fp32"; passes: 1 (references by similarity only)
+    or 2 (then again with the references nearest to the first pose's viewpoint).
     """
 
     name = "boxdreamer"
@@ -105,9 +110,13 @@ class BoxDreamerEstimator(Estimator):
         threads: int | None = None,
         model: CornerNet | None = None,
         precision: str = "bf16",
+        passes: int = 2,
     ) -> None:
         if precision not in ("bf16", "fp32"):
             raise InvalidInputError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
+        if passes not in (1, 2):
+            raise InvalidInputError(f"passes must be 1 or 2, got {passes!r}")
+        self.passes = passes
         self.precision = precision
         if n_refs < 1:
             raise InvalidInputError(f"n_refs must be >= 1, got {n_refs}")
@@ -179,7 +188,7 @@ class BoxDreamerEstimator(Estimator):
     ) -> PoseEstimate:
         """Pose of the detected object (see the module docstring). timings_ms has "crop",
         "references" (cache lookup / first-use computation), "encoder", "decoder", "pnp",
-        "total"."""
+        "decoder_2" and "pnp_2" (the second pass, when it ran), "total"."""
         t0 = time.perf_counter()
         rgb, K = check_query(rgb, K, detection)
         timings: dict[str, float] = {}
@@ -196,13 +205,24 @@ class BoxDreamerEstimator(Estimator):
         with stopwatch(timings, "encoder"), self._autocast():
             feats, desc = self.model.encode(torch.from_numpy(q)[None])
             pooled = self.model.view_embedding(feats, desc, mask)
+        corners = record.box.corners()
         with stopwatch(timings, "decoder"), self._autocast():
             idx = select_references(cache.pooled, pooled[0], self.n_refs)
             heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)
         uv_crop = uv[0].double().numpy()
-        corners_uv = crop.to_image(uv_crop)
         with stopwatch(timings, "pnp"):
-            res = solve_pnp(record.box.corners(), uv_crop, K_crop)
+            res = solve_pnp(corners, uv_crop, K_crop)
+        if self.passes == 2 and res.ok:
+            with stopwatch(timings, "decoder_2"), self._autocast():
+                idx = nearest_references(
+                    record.T_cam_obj, res.T_cam_obj, corners.mean(0), self.n_refs
+                )
+                heat_2, uv_2 = self.model.decode(feats, desc, cache.select(idx), self.attention)
+            with stopwatch(timings, "pnp_2"):
+                res_2 = solve_pnp(corners, uv_2[0].double().numpy(), K_crop)
+            if res_2.ok:
+                heat, uv_crop, res = heat_2, uv_2[0].double().numpy(), res_2
+        corners_uv = crop.to_image(uv_crop)
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         if not res.ok:
             return PoseEstimate.failed(

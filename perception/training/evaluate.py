@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.corner_net import CornerNet, select_references
+from perception.corner_net import CornerNet, nearest_references, select_references
 from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
@@ -75,6 +75,7 @@ def evaluate_queries(
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
     ref_choice: str = "similarity",
+    passes: int = 2,
 ) -> list[dict]:
     """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
@@ -85,9 +86,13 @@ def evaluate_queries(
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references)."""
+    how much the network's answer depends on the right references). passes 2: decode again
+    with the references nearest to the first pose's viewpoint, as the estimator does (the
+    first pose is kept where either PnP fails)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
+    if passes not in (1, 2):
+        raise ValueError(f"passes must be 1 or 2, got {passes!r}")
     device = device or next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -105,11 +110,21 @@ def evaluate_queries(
                     idx = torch.as_tensor(o.ref_idx[i][:n_refs].astype(np.int64))
                 else:
                     idx = select_references(cache.pooled, pooled[i], n_refs)
-                refs = cache.select(idx)
-                _, uv = model.decode(feats[i : i + 1], desc[i : i + 1], refs, attention)
+                _, uv = model.decode(
+                    feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
+                )
                 uv = uv[0].float().cpu().numpy().astype(np.float64)
-                truth = np.clip(o.query_uv[i], 0, s - 1)
                 res = solve_pnp(corners, uv, o.query_K[i])
+                if passes == 2 and res.ok:
+                    idx = nearest_references(r.ref_T, res.T_cam_obj, corners.mean(0), n_refs)
+                    _, uv_2 = model.decode(
+                        feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
+                    )
+                    uv_2 = uv_2[0].float().cpu().numpy().astype(np.float64)
+                    res_2 = solve_pnp(corners, uv_2, o.query_K[i])
+                    if res_2.ok:
+                        uv, res = uv_2, res_2
+                truth = np.clip(o.query_uv[i], 0, s - 1)
                 T_est = res.T_cam_obj if res.ok else None
                 T_gt = o.query_T[i]
                 R_est = None if T_est is None else T_est[:3, :3]
@@ -174,6 +189,13 @@ def main() -> None:
     ap.add_argument("--attention", default="full")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
+    ap.add_argument(
+        "--passes",
+        type=int,
+        default=2,
+        choices=(1, 2),
+        help="2: decode again with the references nearest to the first pose (the estimator's)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -187,13 +209,19 @@ def main() -> None:
     for attention in args.attention.split(","):
         for k in (int(x) for x in args.refs.split(",")):
             rows = evaluate_queries(
-                model, objects, k, attention, image_K=image_K, ref_choice=args.ref_choice
+                model,
+                objects,
+                k,
+                attention,
+                image_K=image_K,
+                ref_choice=args.ref_choice,
+                passes=args.passes,
             )
             summary = summarise(rows)
-            results[f"{attention}/refs={k}/{args.ref_choice}"] = summary
+            results[f"{attention}/refs={k}/{args.ref_choice}/passes={args.passes}"] = summary
             print(
-                f"\n{attention} attention, {k} references ({args.ref_choice}), "
-                f"{len(objects)} test objects"
+                f"\n{attention} attention, {k} references ({args.ref_choice}, "
+                f"{args.passes} pass{'es' if args.passes > 1 else ''}), {len(objects)} test objects"
             )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "

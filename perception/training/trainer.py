@@ -95,8 +95,9 @@ def validate(
 ) -> dict[str, float]:
     """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
     add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
-    error in the crop, true corners clamped into it), n, and add01d by visibility."""
-    rows = evaluate_queries(model, objects, n_refs, attention, device, image_K)
+    error in the crop, true corners clamped into it), n, and add01d by visibility. One pass
+    of reference choice (by similarity), as every training curve so far was measured."""
+    rows = evaluate_queries(model, objects, n_refs, attention, device, image_K, passes=1)
     hits = np.array([r["add01d"] for r in rows])
     vis = np.array([r["visible"] for r in rows])
     out = {

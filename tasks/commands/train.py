@@ -30,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="start from these weights")
     parser.add_argument(
+        "--curriculum",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="start on easy, visible queries (--no-curriculum: the full task from step 0, "
+        "for a continuation from --init)",
+    )
+    parser.add_argument(
         "--max-minutes",
         type=float,
         default=None,
@@ -87,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         losses=replace(LossWeights(), correspondence=nce),
     )
+    if not args.curriculum:
+        cfg = replace(cfg, curriculum=())
     result = train(
         CONFIGS[args.config],
         cfg,

@@ -12,6 +12,7 @@ from perception.corner_net import (
     CONFIGS,
     CornerNet,
     load_weights,
+    nearest_references,
     pool_descriptors,
     save_weights,
     select_references,
@@ -150,6 +151,24 @@ def test_reference_choice_takes_the_most_similar_pooled_descriptors() -> None:
     torch.testing.assert_close(pool_descriptors(desc[:1], mask, 4)[0], desc[0, 0])
 
 
+def test_nearest_references_rank_views_by_viewing_direction_not_roll() -> None:
+    from perception.geometry import invert, look_at
+
+    center = np.array([0.02, -0.01, 0.03])  # the box centre need not be the object origin
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(12, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    refs = np.stack([invert(look_at(center + 0.5 * d, center)) for d in dirs])
+    # a query near view 4's direction, from farther away and rolled about its optical axis
+    d = dirs[4] + 0.05 * rng.normal(size=3)
+    T = invert(look_at(center + 0.9 * d / np.linalg.norm(d), center, up=rng.normal(size=3)))
+    idx = nearest_references(refs, T, center, 3)
+    assert idx.tolist()[0] == 4 and len(idx) == 3
+    cos = dirs[idx.numpy()] @ (d / np.linalg.norm(d))
+    assert (np.diff(cos) <= 1e-12).all()  # nearest first
+    assert len(nearest_references(refs, T, center, 50)) == 12
+
+
 def test_checkpoint_round_trip_gives_identical_outputs(model: CornerNet, tmp_path) -> None:
     path = tmp_path / "m.safetensors"
     save_weights(model, path)
@@ -219,6 +238,22 @@ def test_estimator_runs_end_to_end_and_reports_its_stages(registered, attention:
     assert out.corners_uv.shape == (8, 2)
     assert {"crop", "references", "encoder", "decoder", "pnp", "total"} <= set(out.timings_ms)
     assert out.ok or out.failure
+
+
+def test_second_pass_reports_its_stages_and_keeps_a_pose_the_first_found(registered) -> None:
+    from perception.detection import mask_box
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+    from perception.types import Detection
+
+    _, record, query = registered
+    det = Detection(mask_box(query.mask), query.mask)
+    one = BoxDreamerEstimator(passes=1, n_refs=3).estimate(query.rgb, query.K, det, record)
+    two = BoxDreamerEstimator(passes=2, n_refs=3).estimate(query.rgb, query.K, det, record)
+    assert "decoder_2" not in one.timings_ms
+    assert one.ok, one.failure  # the shipped network finds some pose for a plain, whole box
+    assert two.ok and {"decoder_2", "pnp_2"} <= set(two.timings_ms)
+    with pytest.raises(InvalidInputError, match="passes"):
+        BoxDreamerEstimator(passes=3)
 
 
 def test_reference_features_cached_in_the_record_give_the_same_estimate(registered) -> None:
