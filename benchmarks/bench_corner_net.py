@@ -1,6 +1,7 @@
 """Corner-network speed: latency per query with 5 references (end to end from the RGB image and
-detection to the pose), its breakdown (crop, encoder, decoder, PnP), for full self-attention
-and query-to-cached-reference cross-attention, bf16 and fp32; and training samples/s.
+detection to the pose), its breakdown (crop, encoder, decoder, PnP, and the second pass's
+decoder and PnP), for full self-attention and query-to-cached-reference cross-attention, bf16
+and fp32, one and two passes of reference choice; and training samples/s.
 
     python benchmarks/bench_corner_net.py [--checkpoint PATH] [--threads 2] [--queries 60]
 
@@ -11,6 +12,7 @@ when it exists (else a randomly initialised `small` network: same cost).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import time
@@ -56,25 +58,26 @@ def main() -> None:
         "load_avg_1min": os.getloadavg()[0],
     }
     rows = []
-    for attention in ("full", "cross"):
-        for precision in ("bf16", "fp32"):
-            kw = dict(n_refs=5, attention=attention, precision=precision)
-            if have_ckpt:
-                est = BoxDreamerEstimator(checkpoint=args.checkpoint, **kw)
-            else:
-                est = BoxDreamerEstimator(model=CornerNet(CONFIGS["small"]), **kw)
-            est.reference_cache(record)  # registration-time work, not per query
-            timings: dict[str, list[float]] = {}
-            for i, q in enumerate(queries + queries[:5]):
-                det = Detection(mask_box(q.mask), q.mask)
-                out = est.estimate(q.rgb, q.K, det, record)
-                if i < 5:
-                    continue  # warm-up
-                for k, v in out.timings_ms.items():
-                    timings.setdefault(k, []).append(v)
-            stats = {k: _percentiles(v) for k, v in timings.items()}
-            results[f"{attention}_{precision}"] = stats
-            rows.append((attention, precision, stats))
+    for attention, precision, passes in itertools.product(
+        ("full", "cross"), ("bf16", "fp32"), (1, 2)
+    ):
+        kw = dict(n_refs=5, attention=attention, precision=precision, passes=passes)
+        if have_ckpt:
+            est = BoxDreamerEstimator(checkpoint=args.checkpoint, **kw)
+        else:
+            est = BoxDreamerEstimator(model=CornerNet(CONFIGS["small"]), **kw)
+        est.reference_cache(record)  # registration-time work, not per query
+        timings: dict[str, list[float]] = {}
+        for i, q in enumerate(queries + queries[:5]):
+            det = Detection(mask_box(q.mask), q.mask)
+            out = est.estimate(q.rgb, q.K, det, record)
+            if i < 5:
+                continue  # warm-up
+            for k, v in out.timings_ms.items():
+                timings.setdefault(k, []).append(v)
+        stats = {k: _percentiles(v) for k, v in timings.items()}
+        results[f"{attention}_{precision}_passes{passes}"] = stats
+        rows.append((attention, precision, passes, stats))
     # training throughput (one process, random batch of the shipped size)
     cfg = CONFIGS["small"]
     model = CornerNet(cfg)
@@ -106,15 +109,17 @@ def main() -> None:
         f"corner network, 5 references, {args.threads} threads, load {results['load_avg_1min']:.1f}"
     )
     print(
-        f"{'attention':>9} {'prec':>5} | {'total med':>9} {'p90':>7} | {'crop':>6} {'encoder':>8} "
-        f"{'decoder':>8} {'pnp':>6}  (ms)"
+        f"{'attention':>9} {'prec':>5} {'passes':>6} | {'total med':>9} {'p90':>7} | {'crop':>6} "
+        f"{'encoder':>8} {'decoder':>8} {'pnp':>6} {'decoder 2':>9} {'pnp 2':>6}  (ms)"
     )
-    for attention, precision, st in rows:
+    for attention, precision, passes, st in rows:
+        second = {k: st.get(k, {"median": 0.0})["median"] for k in ("decoder_2", "pnp_2")}
         print(
-            f"{attention:>9} {precision:>5} | {st['total']['median']:9.2f} "
+            f"{attention:>9} {precision:>5} {passes:6d} | {st['total']['median']:9.2f} "
             f"{st['total']['p90']:7.2f} | "
             f"{st['crop']['median']:6.2f} {st['encoder']['median']:8.2f} "
-            f"{st['decoder']['median']:8.2f} {st['pnp']['median']:6.2f}"
+            f"{st['decoder']['median']:8.2f} {st['pnp']['median']:6.2f} "
+            f"{second['decoder_2']:9.2f} {second['pnp_2']:6.2f}"
         )
     print(f"training: {results['train_samples_per_s']:.1f} samples/s (batch {b}, bf16 autocast)")
     out_dir = Path(__file__).parent / "results"

@@ -124,6 +124,13 @@ class Refined(Estimator):
         self.max_points, self.mask_erosion_px = max_points, mask_erosion_px
         self._trees: dict[int, tuple[ObjectRecord, cKDTree]] = {}
 
+    def __getattr__(self, name: str):  # noqa: ANN204
+        """Anything else is the inner estimator's (e.g. the oracle's `set_ground_truth`, so
+        "oracle+icp" is driven like "oracle")."""
+        if name == "inner":  # not set yet (unpickling, or __init__ not run)
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
         """The reference cloud (voxel: 1/100 of the box diagonal), cached under "icp"; the
         inner estimator's features are cached separately, under its own key."""

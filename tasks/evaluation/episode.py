@@ -311,12 +311,15 @@ def _estimator(name: str) -> Estimator:
 
 
 def _feature_names(config: EvalConfig) -> tuple[str, ...]:
+    """What registration caches for the estimators: each one's own features, and the ICP
+    reference cloud (one, shared by every "+icp" estimator) where any refines with depth."""
     names = []
     for name in config.estimators:
         base = name[: -len("+icp")] if name.endswith("+icp") else name
         if base != "oracle" and base not in names:
             names.append(base)
-    return tuple(names)
+    refined = [name for name in config.estimators if name.endswith("+icp")]
+    return (*names, *refined[:1])
 
 
 def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):

@@ -174,6 +174,19 @@ def test_an_episode_rerun_alone_gives_the_same_records(serial):
     )
 
 
+def test_depth_refined_estimators_get_their_reference_cloud_at_registration(tmp_path):
+    config = EvalConfig(
+        **{**TINY, "estimators": ("oracle+icp", "matching+icp"), "grasp": False, "overlays": 0},
+        out=str(tmp_path),
+    )
+    records = list(run_episode(config, 0).records)
+    assert {r["estimator"] for r in records} == {"oracle+icp", "matching+icp"}
+    for r in records:
+        assert "reference cloud" not in (r["failure"] or ""), r["failure"]
+    oracle = [r for r in records if r["estimator"] == "oracle+icp"]
+    assert oracle and all(r["adds_or_add_01d"] for r in oracle)  # ICP keeps a true pose true
+
+
 def crash_first_attempt_of_episode_1(config: EvalConfig, index: int):
     """A worker function that kills its process the first time it is given episode 1."""
     from tasks.evaluation.worker import execute
