@@ -86,9 +86,10 @@ def evaluate_queries(
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references). passes 2: decode again
-    with the references nearest to the first pose's viewpoint, as the estimator does (the
-    first pose is kept where either PnP fails)."""
+    how much the network's answer depends on the right references). passes 2 (with
+    "similarity" only; the other choices are fixed controls): decode again with the
+    references nearest to the first pose's viewpoint, as the estimator does (the first pose
+    is kept where either PnP fails)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
@@ -115,7 +116,7 @@ def evaluate_queries(
                 )
                 uv = uv[0].float().cpu().numpy().astype(np.float64)
                 res = solve_pnp(corners, uv, o.query_K[i])
-                if passes == 2 and res.ok:
+                if passes == 2 and ref_choice == "similarity" and res.ok:
                     idx = nearest_references(r.ref_T, res.T_cam_obj, corners.mean(0), n_refs)
                     _, uv_2 = model.decode(
                         feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
