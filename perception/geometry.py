@@ -8,7 +8,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["look_at", "project", "transform", "invert", "make_T", "viewing_directions"]
+__all__ = [
+    "look_at",
+    "project",
+    "transform",
+    "invert",
+    "make_T",
+    "viewing_directions",
+    "farthest_point_indices",
+]
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -68,3 +76,16 @@ def viewing_directions(T_cam_obj: np.ndarray, center: np.ndarray) -> np.ndarray:
     eye = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # -R^T t
     d = eye - np.asarray(center, dtype=np.float64)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def farthest_point_indices(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Indices [min(n, N)] of points [N, D] by farthest-point sampling from `start`: each next
+    one is the point farthest from those already taken (ties: the lowest index)."""
+    pts = np.asarray(points, dtype=np.float64)
+    picked = [int(start)]
+    dist = np.linalg.norm(pts - pts[picked[0]], axis=1)
+    for _ in range(min(n, len(pts)) - 1):
+        i = int(dist.argmax())
+        picked.append(i)
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[i], axis=1))
+    return np.asarray(picked, dtype=np.int64)

@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from perception.exceptions import PerceptionError
+from perception.geometry import farthest_point_indices, project, viewing_directions
 
 __all__ = [
+    "sparse_references",
     "save_samples",
     "load_samples",
     "ObjectPool",
@@ -136,13 +138,19 @@ class ObjectPool:
         return sum(len(o.query_rgb) for o in self.objects)
 
     def batch(
-        self, rng: np.random.Generator, size: int, min_visible: float = 0.0
+        self,
+        rng: np.random.Generator,
+        size: int,
+        min_visible: float = 0.0,
+        sparse_prob: float = 0.0,
     ) -> dict[str, np.ndarray]:
         """A random batch of `size` queries with their references: query [B, S, S, 3],
         refs [B, K, S, S, 3], query_uv [B, 8, 2], ref_uv [B, K, 8, 2], corr [B, P, K].
 
         min_visible: draw only queries at least this visible (the curriculum), where the
-        object has any."""
+        object has any. sparse_prob: the share of queries given a sparse reference set, as
+        registration gives one (`sparse_references`), instead of the views stored with it
+        (mostly the nearest to the query)."""
         if not self.objects:
             raise PerceptionError(f"no {self.split} samples in {self.cache} yet")
         out: dict[str, list] = {k: [] for k in ("query", "refs", "query_uv", "ref_uv", "corr")}
@@ -150,11 +158,33 @@ class ObjectPool:
             o = self.objects[int(rng.integers(len(self.objects)))]
             easy = np.flatnonzero(o.visible >= min_visible)
             q = int(rng.choice(easy)) if len(easy) else int(rng.integers(len(o.query_rgb)))
-            perm = rng.permutation(o.ref_idx.shape[1])  # the network must not rely on order
-            idx = o.ref_idx[q][perm]
+            if sparse_prob > 0 and rng.random() < sparse_prob:
+                idx, ref_uv, corr = sparse_references(o, q, rng)
+            else:
+                idx, ref_uv, corr = o.ref_idx[q], o.ref_uv[q], o.corr[q]
+            perm = rng.permutation(len(idx))  # the network must not rely on order
             out["query"].append(o.query_rgb[q])
-            out["refs"].append(o.ref_rgb[idx])
+            out["refs"].append(o.ref_rgb[idx[perm]])
             out["query_uv"].append(o.query_uv[q])
-            out["ref_uv"].append(o.ref_uv[q][perm])
-            out["corr"].append(o.corr[q][:, perm])
+            out["ref_uv"].append(ref_uv[perm])
+            out["corr"].append(corr[:, perm])
         return {k: np.stack(v) for k, v in out.items()}
+
+
+def sparse_references(o, q: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:  # noqa: ANN001
+    """A sparse reference set for query q of ObjectSamples o, as registration makes one: K of
+    the object's database views by farthest-point sampling of their viewing directions from
+    a random start, whatever the query's viewpoint. Returns the view indices [K], their corner
+    pixels [K, 8, 2] (of the query's box) and patch correspondences [P, K], which are known
+    only for views stored with the query (-1 elsewhere: no correspondence term there)."""
+    corners = o.corners_obj[q]
+    k = o.ref_idx.shape[1]
+    dirs = viewing_directions(o.ref_T, corners.mean(0))
+    idx = farthest_point_indices(dirs, k, int(rng.integers(len(dirs))))
+    ref_uv = np.stack([project(o.ref_K[j], o.ref_T[j], corners) for j in idx])
+    corr = np.full((o.corr.shape[1], k), -1, dtype=o.corr.dtype)
+    stored = {int(j): c for c, j in enumerate(o.ref_idx[q])}
+    for c, j in enumerate(idx):
+        if int(j) in stored:
+            corr[:, c] = o.corr[q][:, stored[int(j)]]
+    return idx, ref_uv.astype(o.ref_uv.dtype), corr

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from perception.corner_net import CornerNet, nearest_references, select_references
-from perception.geometry import project
+from perception.geometry import farthest_point_indices, project, viewing_directions
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
     VISIBILITY_BINS,
@@ -34,9 +34,15 @@ from perception.metrics import (
 )
 from perception.pnp import solve_pnp
 
-__all__ = ["evaluate_queries", "samples_reference_cache", "summarise", "REF_CHOICES"]
+__all__ = [
+    "evaluate_queries",
+    "samples_reference_cache",
+    "sparse_database",
+    "summarise",
+    "REF_CHOICES",
+]
 
-REF_CHOICES = ("similarity", "nearest", "foreign")
+REF_CHOICES = ("similarity", "nearest", "foreign", "sparse")
 
 
 def samples_reference_cache(model: CornerNet, samples, device: torch.device | None = None):  # noqa: ANN001, ANN201
@@ -54,6 +60,14 @@ def samples_reference_cache(model: CornerNet, samples, device: torch.device | No
             heatmap_target(torch.from_numpy(ref_uv).float().to(device), model.cfg.image_size),
             torch.from_numpy(samples.ref_mask).to(device),
         )
+
+
+def sparse_database(samples, n: int, seed: int) -> np.ndarray:  # noqa: ANN001
+    """Indices [n] of n of the database views of one `ObjectSamples`, farthest-point sampled
+    by viewing direction from a start drawn with `seed`: a sparse set like registration's."""
+    dirs = viewing_directions(samples.ref_T, samples.corners_obj[0].mean(0))
+    start = int(np.random.default_rng(seed).integers(len(dirs)))
+    return farthest_point_indices(dirs, n, start)
 
 
 def _set_error(uv: np.ndarray, truth: np.ndarray) -> float:
@@ -86,7 +100,9 @@ def evaluate_queries(
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references). passes 2 (with
+    how much the network's answer depends on the right references) or "sparse" (the
+    deployment DESIGN.md fixes: the database is n_refs of the views, farthest-point sampled
+    by viewing direction from a start drawn per object, and all of them are fed). passes 2 (with
     "similarity" only; the other choices are fixed controls): decode again with the
     references nearest to the first pose's viewpoint, as the estimator does (the first pose
     is kept where either PnP fails)."""
@@ -109,6 +125,8 @@ def evaluate_queries(
             for i in range(len(feats)):
                 if ref_choice == "nearest":
                     idx = torch.as_tensor(o.ref_idx[i][:n_refs].astype(np.int64))
+                elif ref_choice == "sparse":
+                    idx = torch.as_tensor(sparse_database(o, n_refs, n))
                 else:
                     idx = select_references(cache.pooled, pooled[i], n_refs)
                 _, uv = model.decode(

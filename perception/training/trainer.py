@@ -49,6 +49,7 @@ class TrainConfig:
     weight_decay: float = 0.05
     grad_clip: float = 1.0
     cross_prob: float = 0.5  # steps trained with "cross" attention (weights shared)
+    sparse_ref_prob: float = 0.0  # queries given a sparse (farthest-point) reference set
     # curriculum: (until step, minimum visible fraction of the queries drawn)
     curriculum: tuple[tuple[int, float], ...] = ((800, 0.85), (1600, 0.5))
     val_every: int = 500
@@ -92,12 +93,15 @@ def validate(
     attention: str | None = None,
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
+    ref_choice: str = "similarity",
 ) -> dict[str, float]:
     """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
     add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
     error in the crop, true corners clamped into it), n, and add01d by visibility. One pass
-    of reference choice (by similarity), as every training curve so far was measured."""
-    rows = evaluate_queries(model, objects, n_refs, attention, device, image_K, passes=1)
+    of reference choice, as every training curve so far was measured."""
+    rows = evaluate_queries(
+        model, objects, n_refs, attention, device, image_K, ref_choice=ref_choice, passes=1
+    )
     hits = np.array([r["add01d"] for r in rows])
     vis = np.array([r["visible"] for r in rows])
     out = {
@@ -305,7 +309,9 @@ def train(
         if step % 50 == 0:
             pool.refresh()
         min_vis = next((v for until, v in cfg.curriculum if step < until), 0.0)
-        batch = make_batch_tensors(pool.batch(rng, cfg.batch_size, min_vis), s, device)
+        batch = make_batch_tensors(
+            pool.batch(rng, cfg.batch_size, min_vis, cfg.sparse_ref_prob), s, device
+        )
         mode = "cross" if rng.random() < cfg.cross_prob else "full"
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
@@ -351,6 +357,15 @@ def train(
             result = validate(model, val_objs, attention="full", device=device, image_K=image_K)
             cross = validate(model, val_objs, attention="cross", device=device, image_K=image_K)
             result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
+            sparse = validate(
+                model,
+                val_objs,
+                attention="full",
+                device=device,
+                image_K=image_K,
+                ref_choice="sparse",
+            )
+            result.update({f"sparse_{k}": v for k, v in sparse.items() if k != "n"})
             new_val = not (out / "val.csv").exists()
             with open(out / "val.csv", "a", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=["step", "wall_s", *result])

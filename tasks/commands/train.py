@@ -30,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="start from these weights")
     parser.add_argument(
+        "--sparse-refs",
+        type=float,
+        default=0.0,
+        help="share of queries trained with a sparse farthest-point reference set, as "
+        "registration gives (default 0: the views nearest the query, mostly)",
+    )
+    parser.add_argument(
         "--curriculum",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -61,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
     nce = LossWeights().correspondence if args.nce_weight is None else args.nce_weight
     if not (math.isfinite(nce) and nce >= 0):
         raise ConfigError(f"--nce-weight must be a finite number >= 0, got {nce}")
+    if not 0.0 <= args.sparse_refs <= 1.0:
+        raise ConfigError(f"--sparse-refs must be a share in [0, 1], got {args.sparse_refs}")
     if args.steps <= 0 or args.batch_size <= 0:
         raise ConfigError(
             f"--steps and --batch-size must be positive, got {args.steps}, {args.batch_size}"
@@ -93,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         seed=args.seed,
         losses=replace(LossWeights(), correspondence=nce),
+        sparse_ref_prob=args.sparse_refs,
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())

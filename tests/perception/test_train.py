@@ -58,6 +58,35 @@ def test_sample_corners_are_the_projections_of_the_box_in_every_crop(samples) ->
             np.testing.assert_allclose(samples.ref_uv[q, k], uv, atol=1e-3)
 
 
+def test_sparse_references_are_projected_and_keep_only_known_correspondences(samples) -> None:
+    from perception.training.data import sparse_references
+
+    rng = np.random.default_rng(3)
+    k = samples.ref_idx.shape[1]
+    for q in range(len(samples.query_rgb)):
+        idx, uv, corr = sparse_references(samples, q, rng)
+        assert len(set(idx.tolist())) == k and uv.shape == (k, 8, 2) and corr.shape[1] == k
+        stored = samples.ref_idx[q].tolist()
+        for c, j in enumerate(idx.tolist()):
+            expected = project(samples.ref_K[j], samples.ref_T[j], samples.corners_obj[q])
+            np.testing.assert_allclose(uv[c], expected, atol=1e-3)
+            if j in stored:
+                np.testing.assert_array_equal(corr[:, c], samples.corr[q][:, stored.index(j)])
+            else:
+                assert (corr[:, c] == -1).all()
+
+
+def test_farthest_point_sampling_takes_one_point_of_each_far_cluster() -> None:
+    from perception.geometry import farthest_point_indices
+
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    pts = np.concatenate([c + 0.1 * rng.normal(size=(10, 3)) for c in centres])
+    idx = farthest_point_indices(pts, 3, start=4)
+    assert idx[0] == 4 and sorted(i // 10 for i in idx) == [0, 1, 2]
+    assert len(farthest_point_indices(pts, 99)) == len(pts)
+
+
 def test_patch_correspondences_point_at_the_same_surface_point(samples) -> None:
     """A corresponding reference patch must hold object pixels (it sees the point)."""
     p = SYN["patch_size"]
@@ -121,6 +150,7 @@ def test_resumed_training_gives_the_same_weights_as_an_uninterrupted_run(tmp_pat
         train_objects=2,
         min_objects=2,
         threads=1,
+        sparse_ref_prob=0.5,
         synthetic=SYN,
     )
     quiet = lambda *_: None  # noqa: E731

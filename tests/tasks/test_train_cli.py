@@ -40,6 +40,8 @@ def test_unknown_config_lists_the_valid_names(tmp_path, capsys):
         ("--threads", "0", "--threads"),
         ("--max-minutes", "0", "--max-minutes"),
         ("--max-minutes", "nan", "--max-minutes"),
+        ("--sparse-refs", "1.5", "--sparse-refs"),
+        ("--sparse-refs", "nan", "--sparse-refs"),
     ],
 )
 def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value, named):
