@@ -237,10 +237,12 @@ def main() -> None:
                 passes=args.passes,
             )
             summary = summarise(rows)
-            results[f"{attention}/refs={k}/{args.ref_choice}/passes={args.passes}"] = summary
+            choice = args.ref_choice
+            if choice == "similarity":  # the only choice with a second pass
+                choice += f", {args.passes} pass{'es' if args.passes > 1 else ''}"
+            results[f"{attention}/refs={k}/{choice}"] = summary
             print(
-                f"\n{attention} attention, {k} references ({args.ref_choice}, "
-                f"{args.passes} pass{'es' if args.passes > 1 else ''}), {len(objects)} test objects"
+                f"\n{attention} attention, {k} references ({choice}), {len(objects)} test objects"
             )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
