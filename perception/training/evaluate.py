@@ -42,7 +42,7 @@ __all__ = [
     "REF_CHOICES",
 ]
 
-REF_CHOICES = ("similarity", "nearest", "foreign", "sparse")
+REF_CHOICES = ("similarity", "nearest", "foreign")
 
 
 def samples_reference_cache(model: CornerNet, samples, device: torch.device | None = None):  # noqa: ANN001, ANN201
@@ -90,6 +90,7 @@ def evaluate_queries(
     image_K: np.ndarray | None = None,
     ref_choice: str = "similarity",
     passes: int = 2,
+    database: int | None = None,
 ) -> list[dict]:
     """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
@@ -100,12 +101,12 @@ def evaluate_queries(
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references) or "sparse" (the
-    deployment DESIGN.md fixes: the database is n_refs of the views, farthest-point sampled
-    by viewing direction from a start drawn per object, and all of them are fed). passes 2 (with
+    how much the network's answer depends on the right references). passes 2 (with
     "similarity" only; the other choices are fixed controls): decode again with the
     references nearest to the first pose's viewpoint, as the estimator does (the first pose
-    is kept where either PnP fails)."""
+    is kept where either PnP fails). database: choose from only this many of the object's
+    views, farthest-point sampled by viewing direction (`sparse_database`), as registration
+    gives a sparse set (None: all of them)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
@@ -118,15 +119,15 @@ def evaluate_queries(
     for n, o in enumerate(objects):
         corners = o.corners_obj[0]
         r = objects[(n + 1) % len(objects)] if ref_choice == "foreign" else o
-        cache = samples_reference_cache(model, r, device)
+        db = np.arange(len(r.ref_T)) if database is None else sparse_database(r, database, n)
+        cache = samples_reference_cache(model, r, device).select(db)
+        ref_T = r.ref_T[db]
         with torch.autocast(device.type, dtype=torch.bfloat16):
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):
                 if ref_choice == "nearest":
-                    idx = torch.as_tensor(o.ref_idx[i][:n_refs].astype(np.int64))
-                elif ref_choice == "sparse":
-                    idx = torch.as_tensor(sparse_database(o, n_refs, n))
+                    idx = nearest_references(ref_T, o.query_T[i], corners.mean(0), n_refs)
                 else:
                     idx = select_references(cache.pooled, pooled[i], n_refs)
                 _, uv = model.decode(
@@ -135,7 +136,7 @@ def evaluate_queries(
                 uv = uv[0].float().cpu().numpy().astype(np.float64)
                 res = solve_pnp(corners, uv, o.query_K[i])
                 if passes == 2 and ref_choice == "similarity" and res.ok:
-                    idx = nearest_references(r.ref_T, res.T_cam_obj, corners.mean(0), n_refs)
+                    idx = nearest_references(ref_T, res.T_cam_obj, corners.mean(0), n_refs)
                     _, uv_2 = model.decode(
                         feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
                     )
@@ -215,6 +216,12 @@ def main() -> None:
         choices=(1, 2),
         help="2: decode again with the references nearest to the first pose (the estimator's)",
     )
+    ap.add_argument(
+        "--database",
+        type=int,
+        default=None,
+        help="choose from M farthest-point views only, as registration gives (default: all 16)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -235,11 +242,14 @@ def main() -> None:
                 image_K=image_K,
                 ref_choice=args.ref_choice,
                 passes=args.passes,
+                database=args.database,
             )
             summary = summarise(rows)
             choice = args.ref_choice
             if choice == "similarity":  # the only choice with a second pass
                 choice += f", {args.passes} pass{'es' if args.passes > 1 else ''}"
+            if args.database is not None:
+                choice += f", of {args.database} farthest-point views"
             results[f"{attention}/refs={k}/{choice}"] = summary
             print(
                 f"\n{attention} attention, {k} references ({choice}), {len(objects)} test objects"

@@ -93,14 +93,15 @@ def validate(
     attention: str | None = None,
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
-    ref_choice: str = "similarity",
+    database: int | None = None,
 ) -> dict[str, float]:
     """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
     add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
     error in the crop, true corners clamped into it), n, and add01d by visibility. One pass
-    of reference choice, as every training curve so far was measured."""
+    of reference choice, as every training curve so far was measured; database: choose from
+    that many farthest-point views only (the sparse setting of registration)."""
     rows = evaluate_queries(
-        model, objects, n_refs, attention, device, image_K, ref_choice=ref_choice, passes=1
+        model, objects, n_refs, attention, device, image_K, passes=1, database=database
     )
     hits = np.array([r["add01d"] for r in rows])
     vis = np.array([r["visible"] for r in rows])
@@ -363,7 +364,7 @@ def train(
                 attention="full",
                 device=device,
                 image_K=image_K,
-                ref_choice="sparse",
+                database=5,  # all five fed, as registration gives them
             )
             result.update({f"sparse_{k}": v for k, v in sparse.items() if k != "n"})
             new_val = not (out / "val.csv").exists()
