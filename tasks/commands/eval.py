@@ -8,6 +8,7 @@ video into --out. The same command run again resumes where it stopped.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 __all__ = [
     "NAME", "HELP", "add_arguments", "add_rerun_argument", "run", "config_from_args",
@@ -36,6 +37,12 @@ def add_arguments(
         help="boxdreamer, matching, oracle (each also NAME+icp), comma-separated",
     )
     parser.add_argument("--refs", type=int, default=5, help="reference views per object (5)")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="corner-network weights for boxdreamer (default: the shipped checkpoint)",
+    )
     parser.add_argument("--episodes", type=int, default=20, help="episodes (20)")
     parser.add_argument("--seed", type=int, default=0, help="run seed (0)")
     parser.add_argument(
@@ -139,6 +146,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         objects=args.objects,
         estimators=estimators,
         n_refs=args.refs,
+        checkpoint=None if args.checkpoint is None else str(args.checkpoint),
         episodes=args.episodes,
         seed=args.seed,
         visible=None if args.visible is None else tuple(args.visible),
@@ -190,6 +198,10 @@ def run(args: argparse.Namespace) -> int:
     from tasks.evaluation.runner import run_eval
 
     config = config_from_args(args)
+    if config.checkpoint is not None:
+        from perception.corner_net import load_weights
+
+        load_weights(config.checkpoint)  # a damaged file fails here, before any episode
     result = run_eval(config, progress=not args.quiet)
     if result.skipped:
         print(f"resumed: {result.skipped} episodes were already done, ran {result.ran}")

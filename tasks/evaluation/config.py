@@ -76,6 +76,7 @@ class EvalConfig:
     (only textured / textureless objects). workers, backend: where episodes run. out: output
     folder. overlays: episodes whose overlay images are kept. video: record one grasp.
     rerun: a .rrd file to log every episode run now to (`tasks.evaluation.rerun_log`), or None.
+    checkpoint: the corner-network weights "boxdreamer" loads (None: the shipped file).
     """
 
     objects: str = "procedural"
@@ -103,6 +104,7 @@ class EvalConfig:
     overlays: int = 4
     video: bool = True
     rerun: str | None = None
+    checkpoint: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -149,6 +151,11 @@ class EvalConfig:
         _positive_int("workers", self.workers)
         if not isinstance(self.overlays, int) or self.overlays < 0:
             raise ConfigError(f"overlays must be a non-negative integer, got {self.overlays!r}")
+        if self.checkpoint is not None and not Path(self.checkpoint).is_file():
+            raise ConfigError(
+                f"checkpoint: no file at {self.checkpoint}; give a .safetensors file written by "
+                "`boxgrasp train`, or leave it out for the shipped weights"
+            )
         if self.textured is not None and not isinstance(self.textured, bool):
             raise ConfigError(f"textured must be None, True or False, got {self.textured!r}")
 

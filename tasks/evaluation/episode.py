@@ -92,7 +92,7 @@ def run_episode(
     scene_s = time.perf_counter() - t
     step("scene built")
     sim = Simulation(scene)
-    estimators = {name: _estimator(name) for name in config.estimators}
+    estimators = {name: _estimator(name, config.checkpoint) for name in config.estimators}
     with SceneRenderer(sim, *config.image_size) as renderer:
         t = time.perf_counter()
         camera = scene.camera
@@ -305,8 +305,12 @@ def _build_scene(config: EvalConfig, seed: int) -> Scene:
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(name: str) -> Estimator:
-    """One estimator per name per process (a network loads its checkpoint once)."""
+def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
+    """One estimator per name (and checkpoint) per process: a network loads its weights once.
+    checkpoint: the weights of "boxdreamer" (and "boxdreamer+icp"); None: the shipped file."""
+    base = name[: -len("+icp")] if name.endswith("+icp") else name
+    if base == "boxdreamer" and checkpoint is not None:
+        return make_estimator(name, checkpoint=checkpoint)
     return make_estimator(name)
 
 

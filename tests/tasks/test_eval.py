@@ -187,6 +187,29 @@ def test_depth_refined_estimators_get_their_reference_cloud_at_registration(tmp_
     assert oracle and all(r["adds_or_add_01d"] for r in oracle)  # ICP keeps a true pose true
 
 
+def test_boxdreamer_runs_with_the_checkpoint_it_is_given(tmp_path):
+    import torch
+
+    from perception.corner_net import load_weights, save_weights
+    from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped checkpoint")
+    model = load_weights(DEFAULT_CHECKPOINT)
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(0)
+        model.head.weight.add_(0.05 * torch.randn(model.head.weight.shape, generator=g))
+    other = tmp_path / "other.safetensors"
+    save_weights(model, other)
+    base = {**TINY, "estimators": ("boxdreamer",), "grasp": False, "overlays": 0}
+    poses = []
+    for checkpoint in (None, str(DEFAULT_CHECKPOINT), str(other)):
+        config = EvalConfig(**base, out=str(tmp_path / "o"), checkpoint=checkpoint)
+        poses.append([r["T_cam_obj_est"] for r in run_episode(config, 0).records])
+    assert poses[0] == poses[1]  # the default is the shipped file
+    assert poses[2] != poses[0]  # and another file is used when named
+
+
 def crash_first_attempt_of_episode_1(config: EvalConfig, index: int):
     """A worker function that kills its process the first time it is given episode 1."""
     from tasks.evaluation.worker import execute

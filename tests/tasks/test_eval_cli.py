@@ -49,6 +49,18 @@ def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value):
     assert flag.lstrip("-").split("-")[0] in _one_error_line(capsys)
 
 
+def test_a_missing_or_damaged_checkpoint_is_named_before_any_episode(tmp_path, capsys):
+    missing = tmp_path / "none.safetensors"
+    assert main([*_eval(tmp_path / "o"), "--checkpoint", str(missing)]) == 2
+    line = _one_error_line(capsys)
+    assert "checkpoint" in line and str(missing) in line
+    damaged = tmp_path / "damaged.safetensors"
+    damaged.write_bytes(b"not weights")
+    assert main([*_eval(tmp_path / "p"), "--checkpoint", str(damaged)]) == 2
+    assert str(damaged) in _one_error_line(capsys)
+    assert not (tmp_path / "p" / "episodes.jsonl").exists()
+
+
 def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
