@@ -591,13 +591,20 @@ def select_references(ref_pooled: torch.Tensor, query_pooled: torch.Tensor, k: i
 
 
 def nearest_references(
-    ref_T_cam_obj: np.ndarray, T_cam_obj: np.ndarray, center: np.ndarray, k: int
+    ref_T_cam_obj: np.ndarray,
+    T_cam_obj: np.ndarray,
+    center: np.ndarray,
+    k: int,
+    max_angle_deg: float | None = None,
 ) -> torch.Tensor:
-    """Indices [k] of the references whose viewing direction (about the box `center` [3],
-    object frame) is nearest to that of the pose T_cam_obj [4, 4], nearest first:
-    ref_T_cam_obj [M, 4, 4]. The second pass of the estimator feeds these, the choice the
+    """Indices of the references whose viewing direction (about the box `center` [3], object
+    frame) is nearest to that of the pose T_cam_obj [4, 4], nearest first, at most k:
+    ref_T_cam_obj [M, 4, 4]. max_angle_deg: keep only views within this angle of it (but
+    always the nearest one). The second pass of the estimator feeds these, the choice the
     network is mostly trained with, once a first pose exists."""
     dirs = viewing_directions(ref_T_cam_obj, center)
-    d = viewing_directions(T_cam_obj, center)[0]
-    order = np.argsort(-(dirs @ d), kind="stable")[: min(k, len(dirs))]
+    cos = dirs @ viewing_directions(T_cam_obj, center)[0]
+    order = np.argsort(-cos, kind="stable")[: min(k, len(dirs))]
+    if max_angle_deg is not None:
+        order = order[: max(1, int((cos[order] >= np.cos(np.radians(max_angle_deg))).sum()))]
     return torch.as_tensor(order.astype(np.int64))

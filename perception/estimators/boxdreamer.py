@@ -7,9 +7,10 @@ the record (the "database" of M farthest-point views). Per query: crop from the 
 encode the query, choose the K (default 5) references whose masked mean-pooled descriptors are
 most similar (cosine) to the query's, decode the corner heatmaps, soft-argmax (the decode the
 network is trained with), PnP with the crop intrinsics. Second pass (passes=2, the default):
-the K references nearest in viewing direction to that first pose (the choice the network is
-mostly trained with) are decoded again and PnP gives the returned pose; if the second PnP
-fails, the first pose is kept.
+the references nearest in viewing direction to that first pose (the choice the network is
+mostly trained with; at most K, and only those within `near_deg`, 60 by default, but at least
+the nearest one) are decoded again and PnP gives the returned pose; if the second PnP fails,
+the first pose is kept.
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ class BoxDreamerEstimator(Estimator):
     n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
     checkpoint's); threads: torch threads (None: leave torch's setting); precision "bf16"
     (the training precision, default) or "fp32"; passes: 1 (references by similarity only)
-    or 2 (then again with the references nearest to the first pose's viewpoint).
+    or 2 (then again with the references nearest to the first pose's viewpoint, those within
+    near_deg degrees of it).
     """
 
     name = "boxdreamer"
@@ -111,12 +113,15 @@ class BoxDreamerEstimator(Estimator):
         model: CornerNet | None = None,
         precision: str = "bf16",
         passes: int = 2,
+        near_deg: float = 60.0,
     ) -> None:
         if precision not in ("bf16", "fp32"):
             raise InvalidInputError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
         if passes not in (1, 2):
             raise InvalidInputError(f"passes must be 1 or 2, got {passes!r}")
-        self.passes = passes
+        if not 0.0 < near_deg <= 180.0:  # also refuses NaN
+            raise InvalidInputError(f"near_deg must be in (0, 180] degrees, got {near_deg!r}")
+        self.passes, self.near_deg = passes, float(near_deg)
         self.precision = precision
         if n_refs < 1:
             raise InvalidInputError(f"n_refs must be >= 1, got {n_refs}")

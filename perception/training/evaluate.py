@@ -91,6 +91,7 @@ def evaluate_queries(
     ref_choice: str = "similarity",
     passes: int = 2,
     database: int | None = None,
+    near_deg: float = 60.0,
 ) -> list[dict]:
     """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
@@ -103,10 +104,10 @@ def evaluate_queries(
     views of the *next* object in `objects`, with that object's box: a control that shows
     how much the network's answer depends on the right references). passes 2 (with
     "similarity" only; the other choices are fixed controls): decode again with the
-    references nearest to the first pose's viewpoint, as the estimator does (the first pose
-    is kept where either PnP fails). database: choose from only this many of the object's
-    views, farthest-point sampled by viewing direction (`sparse_database`), as registration
-    gives a sparse set (None: all of them)."""
+    references nearest to the first pose's viewpoint, those within near_deg of it (at least
+    one), as the estimator does (the first pose is kept where either PnP fails). database:
+    choose from only this many of the object's views, farthest-point sampled by viewing
+    direction (`sparse_database`), as registration gives a sparse set (None: all of them)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
@@ -136,7 +137,9 @@ def evaluate_queries(
                 uv = uv[0].float().cpu().numpy().astype(np.float64)
                 res = solve_pnp(corners, uv, o.query_K[i])
                 if passes == 2 and ref_choice == "similarity" and res.ok:
-                    idx = nearest_references(ref_T, res.T_cam_obj, corners.mean(0), n_refs)
+                    idx = nearest_references(
+                        ref_T, res.T_cam_obj, corners.mean(0), n_refs, near_deg
+                    )
                     _, uv_2 = model.decode(
                         feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
                     )
@@ -217,6 +220,12 @@ def main() -> None:
         help="2: decode again with the references nearest to the first pose (the estimator's)",
     )
     ap.add_argument(
+        "--near-deg",
+        type=float,
+        default=60.0,
+        help="second pass: only references within this angle of the first pose (60; 180: all)",
+    )
+    ap.add_argument(
         "--database",
         type=int,
         default=None,
@@ -243,6 +252,7 @@ def main() -> None:
                 ref_choice=args.ref_choice,
                 passes=args.passes,
                 database=args.database,
+                near_deg=args.near_deg,
             )
             summary = summarise(rows)
             choice = args.ref_choice

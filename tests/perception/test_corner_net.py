@@ -167,6 +167,11 @@ def test_nearest_references_rank_views_by_viewing_direction_not_roll() -> None:
     cos = dirs[idx.numpy()] @ (d / np.linalg.norm(d))
     assert (np.diff(cos) <= 1e-12).all()  # nearest first
     assert len(nearest_references(refs, T, center, 50)) == 12
+    # an angle limit keeps the views within it, and always the nearest one
+    within = np.degrees(np.arccos(np.clip(dirs @ (d / np.linalg.norm(d)), -1, 1))) <= 70.0
+    assert len(nearest_references(refs, T, center, 12, 70.0)) == within.sum()
+    assert nearest_references(refs, T, center, 5, 1e-3).tolist() == [4]
+    assert len(nearest_references(refs, T, center, 5, 180.0)) == 5
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(model: CornerNet, tmp_path) -> None:
@@ -254,6 +259,8 @@ def test_second_pass_reports_its_stages_and_keeps_a_pose_the_first_found(registe
     assert two.ok and {"decoder_2", "pnp_2"} <= set(two.timings_ms)
     with pytest.raises(InvalidInputError, match="passes"):
         BoxDreamerEstimator(passes=3)
+    with pytest.raises(InvalidInputError, match="near_deg"):
+        BoxDreamerEstimator(near_deg=float("nan"))
 
 
 def test_reference_features_cached_in_the_record_give_the_same_estimate(registered) -> None:
