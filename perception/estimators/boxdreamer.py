@@ -220,7 +220,7 @@ class BoxDreamerEstimator(Estimator):
         if self.passes == 2 and res.ok:
             with stopwatch(timings, "decoder_2"), self._autocast():
                 idx = nearest_references(
-                    record.T_cam_obj, res.T_cam_obj, corners.mean(0), self.n_refs
+                    record.T_cam_obj, res.T_cam_obj, corners.mean(0), self.n_refs, self.near_deg
                 )
                 heat_2, uv_2 = self.model.decode(feats, desc, cache.select(idx), self.attention)
             with stopwatch(timings, "pnp_2"):

@@ -257,6 +257,10 @@ def test_second_pass_reports_its_stages_and_keeps_a_pose_the_first_found(registe
     assert "decoder_2" not in one.timings_ms
     assert one.ok, one.failure  # the shipped network finds some pose for a plain, whole box
     assert two.ok and {"decoder_2", "pnp_2"} <= set(two.timings_ms)
+    # the angle limit decides which views the second pass feeds: one view, or the 3 nearest
+    narrow = BoxDreamerEstimator(n_refs=3, near_deg=1e-3).estimate(query.rgb, query.K, det, record)
+    wide = BoxDreamerEstimator(n_refs=3, near_deg=180.0).estimate(query.rgb, query.K, det, record)
+    assert np.abs(narrow.corners_uv - wide.corners_uv).max() > 1.0
     with pytest.raises(InvalidInputError, match="passes"):
         BoxDreamerEstimator(passes=3)
     with pytest.raises(InvalidInputError, match="near_deg"):
