@@ -4,13 +4,17 @@ PnP on them gives the pose (Yu et al., ICCV 2025).
 Per object (once, cached in `record.features["boxdreamer"]` by registration, or on first use):
 the network's reference tokens, heatmap embeddings and descriptors of every reference view in
 the record (the "database" of M farthest-point views). Per query: crop from the detection box,
-encode the query, choose the K (default 5) references whose masked mean-pooled descriptors are
-most similar (cosine) to the query's, decode the corner heatmaps, soft-argmax (the decode the
-network is trained with), PnP with the crop intrinsics. Second pass (passes=2, the default):
-the references nearest in viewing direction to that first pose (the choice the network is
-mostly trained with; at most K, and only those within `near_deg`, 60 by default, but at least
-the nearest one) are decoded again and PnP gives the returned pose; if the second PnP fails,
-the first pose is kept.
+encode the query, choose K (default 5) references, decode the corner heatmaps, soft-argmax
+(the decode the network is trained with), PnP with the crop intrinsics.
+
+The references fed are a neighbourhood of views, as in training (where a query's references
+are mostly the views nearest to it, the 5th at a median 66 degrees): the views within
+`near_deg` (60) of a viewpoint estimate, nearest first, at most K, at least one. First pass:
+around the view whose masked, mean-pooled view embedding is most similar (cosine) to the
+query's. Second pass (passes=2, the default): around the first PnP pose; its pose is returned
+(the first where the second PnP fails). With a sparse database (registration's 5
+farthest-point views, 90 degrees or more apart) that is one or two views; with a dense one,
+up to K. near_deg=180 feeds the K most similar, then the K nearest to the first pose.
 """
 
 from __future__ import annotations
@@ -98,8 +102,8 @@ class BoxDreamerEstimator(Estimator):
     n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
     checkpoint's); threads: torch threads (None: leave torch's setting); precision "bf16"
     (the training precision, default) or "fp32"; passes: 1 (references by similarity only)
-    or 2 (then again with the references nearest to the first pose's viewpoint, those within
-    near_deg degrees of it).
+    or 2 (then again around the first pose's viewpoint); near_deg: the neighbourhood of
+    views fed (see the module docstring).
     """
 
     name = "boxdreamer"
@@ -213,6 +217,11 @@ class BoxDreamerEstimator(Estimator):
         corners = record.box.corners()
         with stopwatch(timings, "decoder"), self._autocast():
             idx = select_references(cache.pooled, pooled[0], self.n_refs)
+            if self.near_deg < 180.0:
+                idx = nearest_references(
+                    record.T_cam_obj, record.T_cam_obj[int(idx[0])], corners.mean(0),
+                    self.n_refs, self.near_deg,
+                )  # fmt: skip
             heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)
         uv_crop = uv[0].double().numpy()
         with stopwatch(timings, "pnp"):

@@ -104,10 +104,12 @@ def evaluate_queries(
     views of the *next* object in `objects`, with that object's box: a control that shows
     how much the network's answer depends on the right references). passes 2 (with
     "similarity" only; the other choices are fixed controls): decode again with the
-    references nearest to the first pose's viewpoint, those within near_deg of it (at least
-    one), as the estimator does (the first pose is kept where either PnP fails). database:
-    choose from only this many of the object's views, farthest-point sampled by viewing
-    direction (`sparse_database`), as registration gives a sparse set (None: all of them)."""
+    references nearest to the first pose's viewpoint, as the estimator does (the first pose
+    is kept where either PnP fails). near_deg: with "similarity", the references fed are the
+    views within near_deg of the most similar view, then of the first pose (at most n_refs,
+    at least one; 180: the n_refs most similar, then nearest), as in `BoxDreamerEstimator`.
+    database: choose from only this many of the object's views, farthest-point sampled by
+    viewing direction (`sparse_database`), as registration gives a sparse set (None: all)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
@@ -131,6 +133,10 @@ def evaluate_queries(
                     idx = nearest_references(ref_T, o.query_T[i], corners.mean(0), n_refs)
                 else:
                     idx = select_references(cache.pooled, pooled[i], n_refs)
+                    if ref_choice == "similarity" and near_deg < 180.0:  # as the estimator
+                        idx = nearest_references(
+                            ref_T, ref_T[int(idx[0])], corners.mean(0), n_refs, near_deg
+                        )
                 _, uv = model.decode(
                     feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
                 )
@@ -223,7 +229,8 @@ def main() -> None:
         "--near-deg",
         type=float,
         default=60.0,
-        help="second pass: only references within this angle of the first pose (60; 180: all)",
+        help="feed the views within this angle of the most similar view, then of the first "
+        "pose (60; 180: the K most similar, then the K nearest)",
     )
     ap.add_argument(
         "--database",
