@@ -205,7 +205,9 @@ def test_boxdreamer_runs_with_the_checkpoint_it_is_given(tmp_path):
     poses = []
     for checkpoint in (None, str(DEFAULT_CHECKPOINT), str(other)):
         config = EvalConfig(**base, out=str(tmp_path / "o"), checkpoint=checkpoint)
-        poses.append([r["T_cam_obj_est"] for r in run_episode(config, 0).records])
+        records = [r for i in (0, 1) for r in run_episode(config, i).records]
+        # a pose, or a failure that names its PnP residual: either differs between weights
+        poses.append([(r["T_cam_obj_est"], r["failure"]) for r in records])
     assert poses[0] == poses[1]  # the default is the shipped file
     assert poses[2] != poses[0]  # and another file is used when named
 
