@@ -21,7 +21,7 @@ from perception.box import Box3D
 from perception.crop import crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, look_at, project
+from perception.geometry import farthest_point_indices, invert, look_at, project
 from perception.heatmap import corner_heatmaps
 from perception.record import ObjectRecord
 
@@ -70,13 +70,7 @@ def fps_directions(
     cand /= np.linalg.norm(cand, axis=1, keepdims=True)
     if hemisphere:
         cand[:, 2] = np.abs(cand[:, 2])
-    picked = [int(rng.integers(len(cand)))]
-    dist = np.linalg.norm(cand - cand[picked[0]], axis=1)
-    for _ in range(n - 1):
-        i = int(dist.argmax())
-        picked.append(i)
-        dist = np.minimum(dist, np.linalg.norm(cand - cand[i], axis=1))
-    return cand[picked]
+    return cand[farthest_point_indices(cand, n, start=int(rng.integers(len(cand))))]
 
 
 def camera_distance(radius_m: float, fovy_deg: float, fill: float = 0.8) -> float:
