@@ -98,11 +98,13 @@ def validate(
     """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
     add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
     error in the crop, true corners clamped into it), n, and add01d by visibility. One pass
-    of reference choice, as every training curve so far was measured; database: choose from
-    that many farthest-point views only (the sparse setting of registration)."""
+    of session 3's reference choice (the n_refs most similar views), as every training curve
+    so far was measured; database: choose from that many farthest-point views only (the
+    sparse setting of registration)."""
     rows = evaluate_queries(
-        model, objects, n_refs, attention, device, image_K, passes=1, database=database
-    )
+        model, objects, n_refs, attention, device, image_K, passes=1, database=database,
+        near_deg=180.0,
+    )  # fmt: skip
     hits = np.array([r["add01d"] for r in rows])
     vis = np.array([r["visible"] for r in rows])
     out = {
