@@ -137,6 +137,15 @@ def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def check_checkpoint(config) -> None:  # noqa: ANN001 (EvalConfig)
+    """Load the config's corner-network weights once, so that a damaged file fails with one
+    line before any episode runs (CheckpointError)."""
+    if config.checkpoint is not None:
+        from perception.corner_net import load_weights
+
+        load_weights(config.checkpoint)
+
+
 def config_from_args(args: argparse.Namespace, **overrides: object):
     """The EvalConfig of parsed `args` (ConfigError for invalid values)."""
     from tasks.evaluation.config import EvalConfig
@@ -198,10 +207,7 @@ def run(args: argparse.Namespace) -> int:
     from tasks.evaluation.runner import run_eval
 
     config = config_from_args(args)
-    if config.checkpoint is not None:
-        from perception.corner_net import load_weights
-
-        load_weights(config.checkpoint)  # a damaged file fails here, before any episode
+    check_checkpoint(config)
     result = run_eval(config, progress=not args.quiet)
     if result.skipped:
         print(f"resumed: {result.skipped} episodes were already done, ran {result.ran}")

@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else f"stress-{args.sweep}"
     base = eval_command.config_from_args(args, out=str(out))
+    eval_command.check_checkpoint(base)
     report = run_stress(args.sweep, base, out, progress=not args.quiet)
     print(f"wrote {report}")
     return 0

@@ -59,6 +59,11 @@ def test_a_missing_or_damaged_checkpoint_is_named_before_any_episode(tmp_path, c
     assert main([*_eval(tmp_path / "p"), "--checkpoint", str(damaged)]) == 2
     assert str(damaged) in _one_error_line(capsys)
     assert not (tmp_path / "p" / "episodes.jsonl").exists()
+    stress = ["stress", "refs", "--estimator", "boxdreamer", "--episodes", "1", "--no-grasp"]
+    assert (
+        main([*stress, "--quiet", "--out", str(tmp_path / "s"), "--checkpoint", str(damaged)]) == 2
+    )
+    assert str(damaged) in _one_error_line(capsys)
 
 
 def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys):
