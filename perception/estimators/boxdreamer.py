@@ -40,12 +40,18 @@ from perception.estimators.base import Estimator, check_query, stopwatch
 from perception.exceptions import CheckpointError, InvalidInputError
 from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
-from perception.pnp import solve_pnp
+from perception.pnp import PnPResult, solve_pnp
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
 from perception.types import Detection, PoseEstimate
 
-__all__ = ["BoxDreamerEstimator", "DEFAULT_CHECKPOINT", "network_references", "zoom_crops"]
+__all__ = [
+    "BoxDreamerEstimator",
+    "DEFAULT_CHECKPOINT",
+    "decode_pose",
+    "network_references",
+    "zoom_crops",
+]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "small.safetensors"
 _CACHE_KEYS = ("tokens", "heat", "heat_raw", "desc", "pooled")
@@ -93,6 +99,52 @@ def network_references(
     m, _ = zoom_crops(masks, Ks, size, factor, cv2.INTER_NEAREST)
     uv = np.stack([project(K, T, corners) for K, T in zip(Ks_new, T_cam_obj, strict=True)])
     return out, m, Ks_new, uv
+
+
+def decode_pose(
+    model: CornerNet,
+    feats: torch.Tensor,
+    desc: torch.Tensor,
+    cache: ReferenceCache,
+    ref_T_cam_obj: np.ndarray,
+    ranked: torch.Tensor,
+    corners: np.ndarray,
+    K_crop: np.ndarray,
+    *,
+    n_refs: int,
+    near_deg: float,
+    passes: int,
+    attention: str | None,
+    timings: dict[str, float] | None = None,
+) -> tuple[torch.Tensor, np.ndarray, PnPResult]:
+    """The references chosen and decoded, and PnP, for one query (see the module docstring):
+    heatmaps [1, 8, S, S], corners uv [8, 2] (crop pixels) and the PnP result of the pass
+    kept. feats, desc: the query's encoding [1, ...]; cache: the record's references, whose
+    poses are ref_T_cam_obj [M, 4, 4]; ranked: reference indices, most similar first;
+    corners [8, 3] of the box; K_crop the query crop's intrinsics. Runs under the caller's
+    autocast; timings gets "decoder", "pnp", and "decoder_2", "pnp_2" when a second pass runs.
+    """
+    timings = {} if timings is None else timings
+    center = corners.mean(0)
+
+    def run(idx: torch.Tensor, suffix: str) -> tuple[torch.Tensor, np.ndarray, PnPResult]:
+        with stopwatch(timings, "decoder" + suffix):
+            heat, uv = model.decode(feats, desc, cache.select(idx), attention)
+        uv = uv[0].float().cpu().numpy().astype(np.float64)
+        with stopwatch(timings, "pnp" + suffix):
+            return heat, uv, solve_pnp(corners, uv, K_crop)
+
+    idx = ranked[:n_refs]
+    if near_deg < 180.0:
+        anchor = ref_T_cam_obj[int(ranked[0])]
+        idx = nearest_references(ref_T_cam_obj, anchor, center, n_refs, near_deg)
+    heat, uv, res = run(idx, "")
+    if passes == 2 and res.ok:
+        idx = nearest_references(ref_T_cam_obj, res.T_cam_obj, center, n_refs, near_deg)
+        second = run(idx, "_2")
+        if second[2].ok:
+            heat, uv, res = second
+    return heat, uv, res
 
 
 class BoxDreamerEstimator(Estimator):
@@ -214,28 +266,13 @@ class BoxDreamerEstimator(Estimator):
         with stopwatch(timings, "encoder"), self._autocast():
             feats, desc = self.model.encode(torch.from_numpy(q)[None])
             pooled = self.model.view_embedding(feats, desc, mask)
-        corners = record.box.corners()
-        with stopwatch(timings, "decoder"), self._autocast():
-            idx = select_references(cache.pooled, pooled[0], self.n_refs)
-            if self.near_deg < 180.0:
-                idx = nearest_references(
-                    record.T_cam_obj, record.T_cam_obj[int(idx[0])], corners.mean(0),
-                    self.n_refs, self.near_deg,
-                )  # fmt: skip
-            heat, uv = self.model.decode(feats, desc, cache.select(idx), self.attention)
-        uv_crop = uv[0].double().numpy()
-        with stopwatch(timings, "pnp"):
-            res = solve_pnp(corners, uv_crop, K_crop)
-        if self.passes == 2 and res.ok:
-            with stopwatch(timings, "decoder_2"), self._autocast():
-                idx = nearest_references(
-                    record.T_cam_obj, res.T_cam_obj, corners.mean(0), self.n_refs, self.near_deg
-                )
-                heat_2, uv_2 = self.model.decode(feats, desc, cache.select(idx), self.attention)
-            with stopwatch(timings, "pnp_2"):
-                res_2 = solve_pnp(corners, uv_2[0].double().numpy(), K_crop)
-            if res_2.ok:
-                heat, uv_crop, res = heat_2, uv_2[0].double().numpy(), res_2
+        with self._autocast():
+            ranked = select_references(cache.pooled, pooled[0], len(cache.pooled))
+            heat, uv_crop, res = decode_pose(
+                self.model, feats, desc, cache, record.T_cam_obj, ranked, record.box.corners(),
+                K_crop, n_refs=self.n_refs, near_deg=self.near_deg, passes=self.passes,
+                attention=self.attention, timings=timings,
+            )  # fmt: skip
         corners_uv = crop.to_image(uv_crop)
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         if not res.ok:

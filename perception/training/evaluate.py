@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from perception.corner_net import CornerNet, nearest_references, select_references
+from perception.estimators.boxdreamer import decode_pose
 from perception.geometry import farthest_point_indices, project, viewing_directions
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
@@ -32,7 +33,6 @@ from perception.metrics import (
     translation_error_cm,
     visibility_bin,
 )
-from perception.pnp import solve_pnp
 
 __all__ = [
     "evaluate_queries",
@@ -102,12 +102,10 @@ def evaluate_queries(
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references). passes 2 (with
-    "similarity" only; the other choices are fixed controls): decode again with the
-    references nearest to the first pose's viewpoint, as the estimator does (the first pose
-    is kept where either PnP fails). near_deg: with "similarity", the references fed are the
-    views within near_deg of the most similar view, then of the first pose (at most n_refs,
-    at least one; 180: the n_refs most similar, then nearest), as in `BoxDreamerEstimator`.
+    how much the network's answer depends on the right references). With "similarity" the
+    references are chosen and decoded exactly as the estimator does
+    (`perception.estimators.boxdreamer.decode_pose`, with passes and near_deg); the other
+    choices are fixed controls (their n_refs views, one pass).
     database: choose from only this many of the object's views, farthest-point sampled by
     viewing direction (`sparse_database`), as registration gives a sparse set (None: all)."""
     if ref_choice not in REF_CHOICES:
@@ -129,30 +127,16 @@ def evaluate_queries(
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):
-                if ref_choice == "nearest":
-                    idx = nearest_references(ref_T, o.query_T[i], corners.mean(0), n_refs)
+                if ref_choice == "nearest":  # a fixed control: the oracle's views, one pass
+                    ranked = nearest_references(ref_T, o.query_T[i], corners.mean(0), n_refs)
                 else:
-                    idx = select_references(cache.pooled, pooled[i], n_refs)
-                    if ref_choice == "similarity" and near_deg < 180.0:  # as the estimator
-                        idx = nearest_references(
-                            ref_T, ref_T[int(idx[0])], corners.mean(0), n_refs, near_deg
-                        )
-                _, uv = model.decode(
-                    feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
-                )
-                uv = uv[0].float().cpu().numpy().astype(np.float64)
-                res = solve_pnp(corners, uv, o.query_K[i])
-                if passes == 2 and ref_choice == "similarity" and res.ok:
-                    idx = nearest_references(
-                        ref_T, res.T_cam_obj, corners.mean(0), n_refs, near_deg
-                    )
-                    _, uv_2 = model.decode(
-                        feats[i : i + 1], desc[i : i + 1], cache.select(idx), attention
-                    )
-                    uv_2 = uv_2[0].float().cpu().numpy().astype(np.float64)
-                    res_2 = solve_pnp(corners, uv_2, o.query_K[i])
-                    if res_2.ok:
-                        uv, res = uv_2, res_2
+                    ranked = select_references(cache.pooled, pooled[i], len(cache.pooled))
+                estimator = ref_choice == "similarity"  # the others are fixed controls
+                _, uv, res = decode_pose(
+                    model, feats[i : i + 1], desc[i : i + 1], cache, ref_T, ranked, corners,
+                    o.query_K[i], n_refs=n_refs, near_deg=near_deg if estimator else 180.0,
+                    passes=passes if estimator else 1, attention=attention,
+                )  # fmt: skip
                 truth = np.clip(o.query_uv[i], 0, s - 1)
                 T_est = res.T_cam_obj if res.ok else None
                 T_gt = o.query_T[i]
