@@ -20,6 +20,7 @@ from perception.geometry import farthest_point_indices, project, viewing_directi
 
 __all__ = [
     "sparse_references",
+    "neighbourhood_references",
     "save_samples",
     "load_samples",
     "ObjectPool",
@@ -143,6 +144,7 @@ class ObjectPool:
         size: int,
         min_visible: float = 0.0,
         sparse_prob: float = 0.0,
+        n_refs: int | None = None,
     ) -> dict[str, np.ndarray]:
         """A random batch of `size` queries with their references: query [B, S, S, 3],
         refs [B, K, S, S, 3], query_uv [B, 8, 2], ref_uv [B, K, 8, 2], corr [B, P, K].
@@ -150,7 +152,9 @@ class ObjectPool:
         min_visible: draw only queries at least this visible (the curriculum), where the
         object has any. sparse_prob: the share of queries given a sparse reference set, as
         registration gives one (`sparse_references`), instead of the views stored with it
-        (mostly the nearest to the query)."""
+        (mostly the nearest to the query). n_refs: feed this many references, chosen as the
+        estimator chooses them (`neighbourhood_references`, of a sparse database for the
+        `sparse_prob` share), instead of the stored ones."""
         if not self.objects:
             raise PerceptionError(f"no {self.split} samples in {self.cache} yet")
         out: dict[str, list] = {k: [] for k in ("query", "refs", "query_uv", "ref_uv", "corr")}
@@ -158,7 +162,10 @@ class ObjectPool:
             o = self.objects[int(rng.integers(len(self.objects)))]
             easy = np.flatnonzero(o.visible >= min_visible)
             q = int(rng.choice(easy)) if len(easy) else int(rng.integers(len(o.query_rgb)))
-            if sparse_prob > 0 and rng.random() < sparse_prob:
+            sparse = sparse_prob > 0 and rng.random() < sparse_prob
+            if n_refs is not None:
+                idx, ref_uv, corr = neighbourhood_references(o, q, rng, n_refs, sparse)
+            elif sparse:
                 idx, ref_uv, corr = sparse_references(o, q, rng)
             else:
                 idx, ref_uv, corr = o.ref_idx[q], o.ref_uv[q], o.corr[q]
@@ -177,14 +184,57 @@ def sparse_references(o, q: int, rng: np.random.Generator) -> tuple[np.ndarray, 
     a random start, whatever the query's viewpoint. Returns the view indices [K], their corner
     pixels [K, 8, 2] (of the query's box) and patch correspondences [P, K], which are known
     only for views stored with the query (-1 elsewhere: no correspondence term there)."""
+    dirs = viewing_directions(o.ref_T, o.corners_obj[q].mean(0))
+    idx = farthest_point_indices(dirs, o.ref_idx.shape[1], int(rng.integers(len(dirs))))
+    return (idx, *_reference_targets(o, q, idx))
+
+
+def neighbourhood_references(
+    o,  # noqa: ANN001 (ObjectSamples)
+    q: int,
+    rng: np.random.Generator,
+    k: int,
+    sparse: bool,
+    anchor_noise_deg: float = 20.0,
+    wrong_anchor_prob: float = 0.2,
+) -> tuple[np.ndarray, ...]:
+    """The k references the estimator would feed for query q of ObjectSamples o: the database
+    views nearest in viewing direction to a viewpoint estimate, nearest first. The database is
+    all the object's views, or (sparse) as many as are stored per query by farthest-point
+    sampling, as registration gives; the estimate is the query's true direction turned by
+    |N(0, anchor_noise_deg)| degrees, or for `wrong_anchor_prob` of queries a random database
+    view (a first guess that retrieval got wrong). Returns what `sparse_references` does."""
+    center = o.corners_obj[q].mean(0)
+    dirs = viewing_directions(o.ref_T, center)
+    if sparse:
+        database = farthest_point_indices(dirs, o.ref_idx.shape[1], int(rng.integers(len(dirs))))
+    else:
+        database = np.arange(len(dirs))
+    if rng.random() < wrong_anchor_prob:
+        anchor = dirs[int(rng.choice(database))]
+    else:
+        anchor = _turn(viewing_directions(o.query_T[q], center)[0], anchor_noise_deg, rng)
+    order = np.argsort(-(dirs[database] @ anchor), kind="stable")[: min(k, len(database))]
+    return (database[order], *_reference_targets(o, q, database[order]))
+
+
+def _turn(u: np.ndarray, sigma_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit vector u [3] turned by |N(0, sigma_deg)| degrees towards a random direction."""
+    w = rng.normal(size=3)
+    w -= (w @ u) * u
+    w /= np.linalg.norm(w)
+    a = np.radians(abs(rng.normal(0.0, sigma_deg)))
+    return np.cos(a) * u + np.sin(a) * w
+
+
+def _reference_targets(o, q: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    """Corner pixels [K, 8, 2] of query q's box in database views idx [K], and the patch
+    correspondences [P, K] from the query, known only for views stored with it (-1 elsewhere)."""
     corners = o.corners_obj[q]
-    k = o.ref_idx.shape[1]
-    dirs = viewing_directions(o.ref_T, corners.mean(0))
-    idx = farthest_point_indices(dirs, k, int(rng.integers(len(dirs))))
     ref_uv = np.stack([project(o.ref_K[j], o.ref_T[j], corners) for j in idx])
-    corr = np.full((o.corr.shape[1], k), -1, dtype=o.corr.dtype)
+    corr = np.full((o.corr.shape[1], len(idx)), -1, dtype=o.corr.dtype)
     stored = {int(j): c for c, j in enumerate(o.ref_idx[q])}
     for c, j in enumerate(idx):
         if int(j) in stored:
             corr[:, c] = o.corr[q][:, stored[int(j)]]
-    return idx, ref_uv.astype(o.ref_uv.dtype), corr
+    return ref_uv.astype(o.ref_uv.dtype), corr

@@ -50,6 +50,10 @@ class TrainConfig:
     grad_clip: float = 1.0
     cross_prob: float = 0.5  # steps trained with "cross" attention (weights shared)
     sparse_ref_prob: float = 0.0  # queries given a sparse (farthest-point) reference set
+    # vary_refs: each step feeds 1..n_refs references (uniform), those nearest a noisy
+    # viewpoint estimate, as the estimator chooses them (`neighbourhood_references`)
+    vary_refs: bool = False
+    n_refs: int = 5
     # curriculum: (until step, minimum visible fraction of the queries drawn)
     curriculum: tuple[tuple[int, float], ...] = ((800, 0.85), (1600, 0.5))
     val_every: int = 500
@@ -312,8 +316,9 @@ def train(
         if step % 50 == 0:
             pool.refresh()
         min_vis = next((v for until, v in cfg.curriculum if step < until), 0.0)
+        k = int(rng.integers(1, cfg.n_refs + 1)) if cfg.vary_refs else None
         batch = make_batch_tensors(
-            pool.batch(rng, cfg.batch_size, min_vis, cfg.sparse_ref_prob), s, device
+            pool.batch(rng, cfg.batch_size, min_vis, cfg.sparse_ref_prob, k), s, device
         )
         mode = "cross" if rng.random() < cfg.cross_prob else "full"
         for g in opt.param_groups:

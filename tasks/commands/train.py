@@ -37,6 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "registration gives (default 0: the views nearest the query, mostly)",
     )
     parser.add_argument(
+        "--vary-refs",
+        action="store_true",
+        help="feed 1-5 references per step (uniform), those nearest a noisy viewpoint estimate, "
+        "as the estimator feeds them (default: always the 5 stored with the query)",
+    )
+    parser.add_argument(
         "--curriculum",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -103,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         losses=replace(LossWeights(), correspondence=nce),
         sparse_ref_prob=args.sparse_refs,
+        vary_refs=args.vary_refs,
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())

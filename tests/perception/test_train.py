@@ -76,6 +76,44 @@ def test_sparse_references_are_projected_and_keep_only_known_correspondences(sam
                 assert (corr[:, c] == -1).all()
 
 
+def test_neighbourhood_references_are_the_views_nearest_the_viewpoint_estimate(samples) -> None:
+    from perception.corner_net import nearest_references
+    from perception.geometry import farthest_point_indices, viewing_directions
+    from perception.training.data import neighbourhood_references
+
+    rng = np.random.default_rng(4)
+    m, stored = len(samples.ref_rgb), samples.ref_idx.shape[1]
+    for q in range(len(samples.query_rgb)):
+        center = samples.corners_obj[q].mean(0)
+        for k in (1, 3, m):
+            idx, uv, corr = neighbourhood_references(samples, q, rng, k, False, 0.0, 0.0)
+            nearest = nearest_references(samples.ref_T, samples.query_T[q], center, k).numpy()
+            np.testing.assert_array_equal(idx, nearest)  # exact estimate: the true nearest
+            assert uv.shape == (k, 8, 2) and corr.shape == (samples.corr.shape[1], k)
+            for c, j in enumerate(idx.tolist()):
+                expected = project(samples.ref_K[j], samples.ref_T[j], samples.corners_obj[q])
+                np.testing.assert_allclose(uv[c], expected, atol=1e-3)
+                known = j in samples.ref_idx[q].tolist()
+                assert known or (corr[:, c] == -1).all()
+        # sparse: at most the stored number, all of one farthest-point set of the database
+        dirs = viewing_directions(samples.ref_T, center)
+        fps_sets = [set(farthest_point_indices(dirs, stored, s).tolist()) for s in range(m)]
+        idx, uv, _ = neighbourhood_references(samples, q, rng, m, True)
+        assert len(idx) == stored and set(idx.tolist()) in fps_sets
+
+
+def test_pool_batches_feed_the_asked_number_of_references(tmp_path) -> None:
+    cache = tmp_path / "cache"
+    generate_objects(cache, "train", 0, 1, 1, 0, SYN)
+    pool = ObjectPool(cache, "train")
+    pool.refresh()
+    rng = np.random.default_rng(0)
+    for k in (1, 2, 5):
+        b = pool.batch(rng, 3, sparse_prob=0.5, n_refs=k)
+        assert b["refs"].shape[:2] == (3, k) and b["ref_uv"].shape == (3, k, 8, 2)
+        assert b["corr"].shape[2] == k
+
+
 def test_farthest_point_sampling_takes_one_point_of_each_far_cluster() -> None:
     from perception.geometry import farthest_point_indices
 
@@ -135,7 +173,10 @@ def test_learning_rate_warms_up_then_decays_by_cosine() -> None:
     assert lr_at(1000, cfg) == pytest.approx(1e-4)
 
 
-def test_resumed_training_gives_the_same_weights_as_an_uninterrupted_run(tmp_path) -> None:
+@pytest.mark.parametrize("vary_refs", [False, True])
+def test_resumed_training_gives_the_same_weights_as_an_uninterrupted_run(
+    tmp_path, vary_refs: bool
+) -> None:
     cache = tmp_path / "a" / "cache"
     generate_objects(cache, "train", 0, 2, 1, 0, SYN)
     generate_objects(cache, "test", 0, 1, 1, 1, SYN)
@@ -151,6 +192,7 @@ def test_resumed_training_gives_the_same_weights_as_an_uninterrupted_run(tmp_pat
         min_objects=2,
         threads=1,
         sparse_ref_prob=0.5,
+        vary_refs=vary_refs,
         synthetic=SYN,
     )
     quiet = lambda *_: None  # noqa: E731
