@@ -70,6 +70,11 @@ def sparse_database(samples, n: int, seed: int) -> np.ndarray:  # noqa: ANN001
     return farthest_point_indices(dirs, n, start)
 
 
+def _spread(uv: np.ndarray) -> float:
+    """RMS distance [px] of corners uv [8, 2] from their mean."""
+    return float(np.sqrt(((uv - uv.mean(0)) ** 2).sum(1).mean()))
+
+
 def _set_error(uv: np.ndarray, truth: np.ndarray) -> float:
     """Mean distance [px] between corners uv [8, 2] and truth [8, 2] under the one-to-one
     assignment that minimises it."""
@@ -157,15 +162,26 @@ def evaluate_queries(
                         "corner_set_px": _set_error(uv, truth),
                         "rot_err_deg": float(rotation_error_deg(T_gt[:3, :3], R_est)),
                         "trans_err_cm": float(translation_error_cm(T_gt[:3, 3], t_est)),
+                        "spread_ratio": _spread(uv) / _spread(o.query_uv[i]),
+                        "depth_ratio": np.nan if t_est is None else float(t_est[2] / T_gt[2, 3]),
                     }
                 )
     model.train(was_training)
     return rows
 
 
+def _nanmedian(xs: list[float]) -> float | None:
+    """Median of the finite values of xs (None if there are none)."""
+    a = np.asarray(xs, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if len(a) else None
+
+
 def summarise(rows: list[dict]) -> dict:
-    """ADD(S)-0.1d, Proj2D@5px, ADD-S-AUC, median rotation / translation error and median
-    corner error, for all queries and per visible-fraction bin."""
+    """ADD(S)-0.1d, Proj2D@5px, ADD-S-AUC, median rotation / translation error, median
+    corner error, and the median spread of the predicted corners and PnP depth as multiples
+    of the truth's (below 1 and above 1: the box shrinks and is placed too far), for all
+    queries and per visible-fraction bin."""
 
     def stats(rs: list[dict]) -> dict:
         if not rs:
@@ -179,6 +195,8 @@ def summarise(rows: list[dict]) -> dict:
             "trans_err_cm_median": float(np.median([r["trans_err_cm"] for r in rs])),
             "corner_px_median": float(np.median([r["corner_px"] for r in rs])),
             "corner_set_px_median": float(np.median([r["corner_set_px"] for r in rs])),
+            "spread_ratio_median": float(np.median([r["spread_ratio"] for r in rs])),
+            "depth_ratio_median": _nanmedian([r["depth_ratio"] for r in rs]),
         }
 
     out = {"all": stats(rows)}
@@ -257,7 +275,8 @@ def main() -> None:
             )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
-                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10} {'as set':>7}"
+                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10} {'as set':>7} "
+                f"{'spread':>7} {'depth':>6}"
             )
             for name, st in summary.items():
                 if st["n"] == 0:
@@ -266,7 +285,8 @@ def main() -> None:
                     f"{name:>12} {st['n']:5d} {100 * st['ADD(S)-0.1d']:11.1f}% "
                     f"{100 * st['Proj2D@5px']:10.1f}% {100 * st['ADD-S-AUC']:9.1f}% "
                     f"{st['rot_err_deg_median']:8.1f} {st['trans_err_cm_median']:9.2f} "
-                    f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f}"
+                    f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f} "
+                    f"{st['spread_ratio_median']:7.2f} {st['depth_ratio_median'] or np.nan:6.2f}"
                 )
     path = args.json or args.checkpoint.with_suffix(".eval.json")
     path.write_text(json.dumps(results, indent=1))

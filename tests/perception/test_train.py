@@ -227,6 +227,22 @@ def test_set_error_ignores_which_corner_is_which() -> None:
     assert _set_error(truth + [3.0, 4.0], truth) == pytest.approx(5.0)
 
 
+def test_evaluation_reports_how_much_the_corners_shrink_and_the_box_recedes() -> None:
+    from perception.training.evaluate import _spread, summarise
+
+    truth = np.random.default_rng(1).uniform(0, 96, size=(8, 2))
+    shrunk = truth.mean(0) + 0.5 * (truth - truth.mean(0)) + [3.0, -2.0]
+    assert _spread(shrunk) / _spread(truth) == pytest.approx(0.5)
+    row = dict(visible=1.0, add01d=False, adds_or_add_m=0.1, adds_m=0.1, proj2d_px=9.0)
+    row |= dict(corner_px=9.0, corner_set_px=8.0, rot_err_deg=10.0, trans_err_cm=5.0)
+    rows = [row | {"spread_ratio": r, "depth_ratio": d} for r, d in ((0.5, 2.0), (0.7, np.nan))]
+    rows.append(row | {"spread_ratio": 0.9, "depth_ratio": 1.2})
+    st = summarise(rows)["all"]
+    assert st["spread_ratio_median"] == pytest.approx(0.7)
+    assert st["depth_ratio_median"] == pytest.approx(1.6)  # failed PnP (NaN) left out
+    assert summarise(rows[1:2])["all"]["depth_ratio_median"] is None
+
+
 @pytest.mark.parametrize(
     ("field", "value", "named"),
     [
