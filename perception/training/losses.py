@@ -3,6 +3,9 @@
 - coarse: SmoothL1 between predicted and target heatmaps, both in [-1, 1];
 - fine: lambda x L1 between soft-argmax corners and the true corners clamped into the crop
   (coordinates divided by the crop size), the same decode the estimator uses;
+- spread (optional, weight 0 by default): |log| of the ratio of the soft-argmax corners' RMS
+  spread about their mean to the true (clamped) corners', so that uncertainty does not pull
+  the corners towards their mean, which shrinks the box and puts PnP's pose too far away;
 - correspondence: InfoNCE of each query patch descriptor against all N x P reference patch
   descriptors, positives from depth and poses (any reference patch that sees the same surface
   point). It gives the encoder matching gradient from the first step, which is what the
@@ -24,11 +27,12 @@ __all__ = ["LossWeights", "corner_losses", "correspondence_nce"]
 
 @dataclass(frozen=True)
 class LossWeights:
-    """Weights of the three terms; `nce_temperature` scales descriptor cosine similarities."""
+    """Weights of the terms; `nce_temperature` scales descriptor cosine similarities."""
 
     heatmap: float = 1.0
     corners: float = 2.0
     correspondence: float = 0.5
+    spread: float = 0.0
     nce_temperature: float = 0.1
 
 
@@ -66,9 +70,20 @@ def corner_losses(
     fine = (out.corners - query_uv.clamp(0, size - 1)).abs().mean() / size
     terms = {"heatmap": coarse, "corners": fine}
     total = weights.heatmap * coarse + weights.corners * fine
+    if weights.spread > 0:
+        truth = query_uv.float().clamp(0, size - 1)
+        ratio = torch.log(_spread(out.corners.float())) - torch.log(_spread(truth))
+        terms["spread"] = ratio.abs().mean()
+        total = total + weights.spread * terms["spread"]
     if out.ref_desc is not None and weights.correspondence > 0:
         nce = correspondence_nce(out.query_desc, out.ref_desc, corr, weights.nce_temperature)
         terms["correspondence"] = nce
         total = total + weights.correspondence * nce
     terms["total"] = total
     return terms
+
+
+def _spread(uv: torch.Tensor) -> torch.Tensor:
+    """RMS distance [B] of corners uv [B, 8, 2] from their mean (at least 1e-3 px)."""
+    d2 = ((uv - uv.mean(1, keepdim=True)) ** 2).sum(-1).mean(1)
+    return d2.clamp_min(1e-6).sqrt()

@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wall-clock budget: validate, checkpoint and stop when it is spent (resumable)",
     )
     parser.add_argument(
+        "--spread-weight",
+        type=float,
+        default=0.0,
+        help="weight of the corner-spread term (|log| of predicted over true spread; default 0)",
+    )
+    parser.add_argument(
         "--nce-weight",
         type=float,
         default=None,
@@ -74,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     nce = LossWeights().correspondence if args.nce_weight is None else args.nce_weight
     if not (math.isfinite(nce) and nce >= 0):
         raise ConfigError(f"--nce-weight must be a finite number >= 0, got {nce}")
+    if not (math.isfinite(args.spread_weight) and args.spread_weight >= 0):
+        raise ConfigError(f"--spread-weight must be a finite number >= 0, got {args.spread_weight}")
     if not 0.0 <= args.sparse_refs <= 1.0:
         raise ConfigError(f"--sparse-refs must be a share in [0, 1], got {args.sparse_refs}")
     if args.steps <= 0 or args.batch_size <= 0:
@@ -107,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         threads=args.threads,
         seed=args.seed,
-        losses=replace(LossWeights(), correspondence=nce),
+        losses=replace(LossWeights(), correspondence=nce, spread=args.spread_weight),
         sparse_ref_prob=args.sparse_refs,
         vary_refs=args.vary_refs,
     )

@@ -165,6 +165,28 @@ def test_correspondence_loss_is_lower_for_matching_descriptors() -> None:
     assert correspondence_nce(matching, ref, corr, 0.1) < correspondence_nce(random, ref, corr, 0.1)
 
 
+def test_spread_term_pushes_shrunk_corners_back_out_and_is_zero_at_the_true_scale() -> None:
+    from perception.corner_net import CornerNetOutput
+    from perception.training.losses import LossWeights, corner_losses
+
+    truth = torch.tensor(np.random.default_rng(2).uniform(20, 76, size=(1, 8, 2)))
+    only_spread = LossWeights(heatmap=0.0, corners=0.0, correspondence=0.0, spread=1.0)
+    heat = torch.zeros(1, 8, 96, 96)
+
+    def loss(corners: torch.Tensor) -> torch.Tensor:
+        out = CornerNetOutput(heat, corners, torch.zeros(1, 36, 8), None)
+        return corner_losses(out, truth, torch.zeros(1, 36, 1), only_spread)["total"]
+
+    moved = truth + torch.tensor([4.0, -3.0])  # same spread elsewhere in the crop
+    assert loss(moved).item() == pytest.approx(0.0, abs=1e-6)
+    shrunk = (truth.mean(1, keepdim=True) + 0.7 * (truth - truth.mean(1, keepdim=True))).float()
+    shrunk.requires_grad_(True)
+    loss(shrunk).backward()
+    stepped = shrunk.detach() - 50.0 * shrunk.grad
+    spread = lambda uv: (uv - uv.mean(1, keepdim=True)).pow(2).sum(-1).mean().sqrt()  # noqa: E731
+    assert spread(shrunk.detach()) < spread(stepped) <= spread(truth.float()) * 1.05
+
+
 def test_learning_rate_warms_up_then_decays_by_cosine() -> None:
     cfg = TrainConfig(steps=1000, warmup=100, lr=1e-3, min_lr_frac=0.1)
     assert lr_at(0, cfg) == pytest.approx(1e-5)

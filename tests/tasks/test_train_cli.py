@@ -35,6 +35,8 @@ def test_unknown_config_lists_the_valid_names(tmp_path, capsys):
         ("--lr", "0", "--lr"),
         ("--nce-weight", "-1", "--nce-weight"),
         ("--nce-weight", "inf", "--nce-weight"),
+        ("--spread-weight", "-0.5", "--spread-weight"),
+        ("--spread-weight", "nan", "--spread-weight"),
         ("--warmup", "-5", "--warmup"),
         ("--val-every", "0", "--val-every"),
         ("--threads", "0", "--threads"),
