@@ -11,8 +11,9 @@
 # back their minutes), STEPS (schedule length, 20000), BATCH (64), WORKERS (14), OBJECTS
 # (20000), VAL_EVERY (1000), SPARSE (0.5: share of queries with sparse farthest-point
 # references, as registration gives), VARY (1: --vary-refs, 1-5 references per step, those
-# nearest a noisy viewpoint estimate, as the estimator feeds them; 0: always 5), INIT (a
-# checkpoint to start from, optional).
+# nearest a noisy viewpoint estimate, as the estimator feeds them; 0: always 5), SPREAD (0.5:
+# weight of the corner-spread loss term, the shipped attempt 11's), INIT (a checkpoint to start
+# from, optional).
 # It runs on a CPU machine too (no .whl needed where the packages are installed), which is
 # how it is checked: CONFIG=tiny MINUTES=0.5 WORKERS=1 OUT=/tmp/o bash scripts/device_train.sh
 set -euo pipefail
@@ -34,6 +35,7 @@ python3 -m tasks.cli train --config "$CONFIG" --steps "${STEPS:-20000}" --out "$
     --batch-size "${BATCH:-64}" --workers "${WORKERS:-14}" --threads 2 \
     --train-objects "${OBJECTS:-20000}" --val-objects 32 --val-every "${VAL_EVERY:-1000}" \
     --sparse-refs "${SPARSE:-0.5}" $([ "${VARY:-1}" = 1 ] && echo --vary-refs) \
+    --spread-weight "${SPREAD:-0.5}" \
     --max-minutes "${MINUTES:-8.5}" ${INIT:+--init "$INIT"} 2>&1 | tr '\r' '\n' | grep -v "it/s" \
     | tee "$OUT/train.log"
 set +x
