@@ -151,11 +151,14 @@ class BoxDreamerEstimator(Estimator):
     """Corner-network pose estimator (see the module docstring).
 
     checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`);
-    n_refs: references fed to the network (K); attention: "full" or "cross" (None: the
-    checkpoint's); threads: torch threads (None: leave torch's setting); precision "bf16"
-    (the training precision, default) or "fp32"; passes: 1 (references by similarity only)
-    or 2 (then again around the first pose's viewpoint); near_deg: the neighbourhood of
-    views fed (see the module docstring).
+    n_refs: references fed to the network (K); attention: "cross" (default: query tokens
+    attend to the cached reference tokens) or "full" (self-attention over all tokens, the
+    published form and the training mode; None: the checkpoint's); threads: torch threads
+    (None: leave torch's setting); precision "fp32" (default) or "bf16" (the training
+    precision); passes: 1 (references by similarity only) or 2 (then again around the first
+    pose's viewpoint); near_deg: the neighbourhood of views fed (see the module docstring).
+    The defaults are the fastest of the four attention x precision variants on a CPU, and as
+    accurate as the others (model card, "Speed").
     """
 
     name = "boxdreamer"
@@ -164,10 +167,10 @@ class BoxDreamerEstimator(Estimator):
         self,
         checkpoint: str | Path | None = None,
         n_refs: int = 5,
-        attention: str | None = None,
+        attention: str | None = "cross",
         threads: int | None = None,
         model: CornerNet | None = None,
-        precision: str = "bf16",
+        precision: str = "fp32",
         passes: int = 2,
         near_deg: float = 60.0,
     ) -> None:

@@ -40,21 +40,33 @@ __all__ = [
     "sparse_database",
     "summarise",
     "REF_CHOICES",
+    "PRECISIONS",
 ]
 
 REF_CHOICES = ("similarity", "nearest", "foreign")
+PRECISIONS = ("bf16", "fp32")
 
 
-def samples_reference_cache(model: CornerNet, samples, device: torch.device | None = None):  # noqa: ANN001, ANN201
+def _autocast(device: torch.device, precision: str) -> torch.autocast:
+    """bf16 autocast, or none (fp32) for precision "fp32"."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def samples_reference_cache(  # noqa: ANN201
+    model: CornerNet,
+    samples,  # noqa: ANN001
+    device: torch.device | None = None,
+    precision: str = "bf16",
+):
     """The network's ReferenceCache of the database views of one `ObjectSamples`, their
     heatmaps drawn from the box of its first query (validation boxes are not rotated, so every
-    query shares it), under bf16 autocast."""
+    query shares it), under bf16 autocast (precision "bf16") or in fp32 ("fp32")."""
     device = device or next(model.parameters()).device
     corners = samples.corners_obj[0]
     ref_uv = np.stack(
         [project(K, T, corners) for K, T in zip(samples.ref_K, samples.ref_T, strict=True)]
     )
-    with torch.autocast(device.type, dtype=torch.bfloat16):
+    with _autocast(device, precision):
         return model.reference_cache(
             torch.from_numpy(samples.ref_rgb).to(device),
             heatmap_target(torch.from_numpy(ref_uv).float().to(device), model.cfg.image_size),
@@ -97,13 +109,15 @@ def evaluate_queries(
     passes: int = 2,
     database: int | None = None,
     near_deg: float = 60.0,
+    precision: str = "bf16",
 ) -> list[dict]:
     """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
     add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
     corner_px (mean over corners, crop pixels, truth clamped into the crop), corner_set_px
     (the same under the best one-to-one assignment of predicted to true corners: how well the
     8 points are placed regardless of which corner is which), rot_err_deg,
-    trans_err_cm. Runs under bf16 autocast, the training precision. ref_choice "similarity"
+    trans_err_cm. Runs under bf16 autocast, the training precision, or in fp32 (precision
+    "fp32", the estimator's option). ref_choice "similarity"
     (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
@@ -117,6 +131,8 @@ def evaluate_queries(
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
         raise ValueError(f"passes must be 1 or 2, got {passes!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     device = device or next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -126,9 +142,9 @@ def evaluate_queries(
         corners = o.corners_obj[0]
         r = objects[(n + 1) % len(objects)] if ref_choice == "foreign" else o
         db = np.arange(len(r.ref_T)) if database is None else sparse_database(r, database, n)
-        cache = samples_reference_cache(model, r, device).select(db)
+        cache = samples_reference_cache(model, r, device, precision).select(db)
         ref_T = r.ref_T[db]
-        with torch.autocast(device.type, dtype=torch.bfloat16):
+        with _autocast(device, precision):
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):
@@ -240,6 +256,12 @@ def main() -> None:
         default=None,
         help="choose from M farthest-point views only, as registration gives (default: all 16)",
     )
+    ap.add_argument(
+        "--precision",
+        default="bf16",
+        choices=PRECISIONS,
+        help="bf16 autocast (the training precision) or fp32, as the estimator's option",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -262,6 +284,7 @@ def main() -> None:
                 passes=args.passes,
                 database=args.database,
                 near_deg=args.near_deg,
+                precision=args.precision,
             )
             summary = summarise(rows)
             choice = args.ref_choice
@@ -269,6 +292,8 @@ def main() -> None:
                 choice += f", {args.passes} pass{'es' if args.passes > 1 else ''}"
             if args.database is not None:
                 choice += f", of {args.database} farthest-point views"
+            if args.precision != "bf16":
+                choice += f", {args.precision}"
             results[f"{attention}/refs={k}/{choice}"] = summary
             print(
                 f"\n{attention} attention, {k} references ({choice}), {len(objects)} test objects"
