@@ -307,3 +307,23 @@ def test_zooming_reference_crops_keeps_the_projection_of_the_box(registered) -> 
             f * (np.array([xs.mean(), ys.mean()]) - c_old) + c_new,
             atol=1.0,
         )
+
+
+@pytest.mark.parametrize("attention", ["full", "cross"])
+def test_fp32_and_bf16_estimates_agree(registered, attention: str) -> None:
+    """The estimator's default precision (fp32) and the training precision (bf16) give the
+    same answer to within bf16 rounding (8 mantissa bits; through the soft-argmax of flat
+    heatmaps that moves a corner by up to a pixel or two): shipped weights."""
+    from perception.detection import mask_box
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+    from perception.types import Detection
+
+    _, record, query = registered
+    det = Detection(mask_box(query.mask), query.mask)
+    a, b = (
+        BoxDreamerEstimator(n_refs=3, attention=attention, precision=p).estimate(
+            query.rgb, query.K, det, record
+        )
+        for p in ("fp32", "bf16")
+    )
+    assert np.abs(a.corners_uv - b.corners_uv).max() < 3.0
