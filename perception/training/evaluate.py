@@ -1,13 +1,16 @@
 """Accuracy of a corner-network checkpoint on rendered test objects, per query and by bin.
 
     python -m perception.training.evaluate --checkpoint perception/checkpoints/small.safetensors
-        --cache runs/small_v2/cache [--refs 1,2,3,5,8,16] [--attention full,cross]
+        --cache runs/small_v2/cache [--refs 1,2,3,5,8,16] [--attention cross,full]
+        [--precision fp32|bf16] [--database 5]
 
 Queries are the validation samples of the test split of generator seeds (`ObjectSamples`):
 random viewpoints, pasted occluders, truncation, masking, jittered detection boxes. For each
-query the K database views most similar by pooled descriptors are fed to the network, the
-soft-argmax corners go through PnP with the crop intrinsics. Prints tables by visible-fraction
-bin (DESIGN.md) and writes JSON beside the checkpoint unless --json says where.
+query the references are chosen and decoded as the estimator does (a neighbourhood of views
+around the most similar one, then around the first pose: `decode_pose`), by default in the
+estimator's attention and precision (cross, fp32); the soft-argmax corners go through PnP
+with the crop intrinsics. Prints tables by visible-fraction bin (DESIGN.md) and writes JSON
+beside the checkpoint unless --json says where.
 """
 
 from __future__ import annotations
@@ -117,8 +120,8 @@ def evaluate_queries(
     (the same under the best one-to-one assignment of predicted to true corners: how well the
     8 points are placed regardless of which corner is which), rot_err_deg,
     trans_err_cm. Runs under bf16 autocast, the training precision, or in fp32 (precision
-    "fp32", the estimator's option). ref_choice "similarity"
-    (pooled descriptors, as the estimator), "nearest" (the database views nearest to the
+    "fp32", the estimator's default). ref_choice "similarity" (pooled descriptors, as the
+    estimator), "nearest" (the database views nearest to the
     true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
     how much the network's answer depends on the right references). With "similarity" the
@@ -233,7 +236,11 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, required=True, help="folder with test_*.npz samples")
     ap.add_argument("--objects", type=int, default=32)
     ap.add_argument("--refs", default="5")
-    ap.add_argument("--attention", default="full")
+    ap.add_argument(
+        "--attention",
+        default="cross",
+        help="comma list of full, cross (default cross, the estimator's)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
     ap.add_argument(
@@ -258,9 +265,9 @@ def main() -> None:
     )
     ap.add_argument(
         "--precision",
-        default="bf16",
+        default="fp32",
         choices=PRECISIONS,
-        help="bf16 autocast (the training precision) or fp32, as the estimator's option",
+        help="fp32 (the estimator's default) or bf16 autocast (the training precision)",
     )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -292,7 +299,7 @@ def main() -> None:
                 choice += f", {args.passes} pass{'es' if args.passes > 1 else ''}"
             if args.database is not None:
                 choice += f", of {args.database} farthest-point views"
-            if args.precision != "bf16":
+            if args.precision != "bf16":  # keys of bf16 runs as before --precision existed
                 choice += f", {args.precision}"
             results[f"{attention}/refs={k}/{choice}"] = summary
             print(
