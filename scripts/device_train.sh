@@ -12,7 +12,7 @@
 # (20000), VAL_EVERY (1000), SPARSE (0.5: share of queries with sparse farthest-point
 # references, as registration gives), VARY (1: --vary-refs, 1-5 references per step, those
 # nearest a noisy viewpoint estimate, as the estimator feeds them; 0: always 5), SPREAD (0.5:
-# weight of the corner-spread loss term, the shipped attempt 11's), INIT (a checkpoint to start
+# weight of the corner-spread loss term, the shipped recipe's), INIT (a checkpoint to start
 # from, optional).
 # It runs on a CPU machine too (no .whl needed where the packages are installed), which is
 # how it is checked: CONFIG=tiny MINUTES=0.5 WORKERS=1 OUT=/tmp/o bash scripts/device_train.sh

@@ -121,8 +121,8 @@ def evaluate_queries(
     8 points are placed regardless of which corner is which), rot_err_deg,
     trans_err_cm. Runs under bf16 autocast, the training precision, or in fp32 (precision
     "fp32", the estimator's default). ref_choice "similarity" (pooled descriptors, as the
-    estimator), "nearest" (the database views nearest to the
-    true viewing direction: an oracle choice, for diagnosis) or "foreign" (the most similar
+    estimator), "nearest" (the database views nearest to the true viewing direction: an
+    oracle choice, for diagnosis) or "foreign" (the most similar
     views of the *next* object in `objects`, with that object's box: a control that shows
     how much the network's answer depends on the right references). With "similarity" the
     references are chosen and decoded exactly as the estimator does
