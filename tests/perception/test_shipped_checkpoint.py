@@ -4,7 +4,7 @@ easiest query there is (a registered view itself, unoccluded, among its referenc
 its corners lands within ADD(S)-0.1d on a fair share of views.
 
 On unoccluded queries from random viewpoints the shipped weights reach ADD(S)-0.1d on only
-about 13 % (perception/checkpoints/MODEL_CARD.md); these tests guard what they do reach, so a
+about 17 % (perception/checkpoints/MODEL_CARD.md); these tests guard what they do reach, so a
 damaged, stale or untrained file fails them.
 """
 
