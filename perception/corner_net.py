@@ -48,11 +48,20 @@ __all__ = [
     "SOFT_ARGMAX_TEMPERATURE",
     "save_weights",
     "load_weights",
+    "autocast",
+    "PRECISIONS",
 ]
 
 N_CORNERS = 8
 ATTENTION_MODES = ("full", "cross")
+PRECISIONS = ("bf16", "fp32")  # bf16 autocast (the training precision) or plain fp32
 SOFT_ARGMAX_TEMPERATURE = 0.1  # on [-1, 1] maps: the decode used in training and at inference
+
+
+def autocast(device: torch.device | str, precision: str = "bf16") -> torch.autocast:
+    """The context the network runs in: bf16 autocast for precision "bf16", none for "fp32"."""
+    device_type = device if isinstance(device, str) else device.type
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,11 @@ import numpy as np
 import torch
 
 from perception.corner_net import (
+    PRECISIONS,
     CornerNet,
     CornerNetConfig,
     ReferenceCache,
+    autocast,
     load_weights,
     nearest_references,
     select_references,
@@ -174,8 +176,8 @@ class BoxDreamerEstimator(Estimator):
         passes: int = 2,
         near_deg: float = 60.0,
     ) -> None:
-        if precision not in ("bf16", "fp32"):
-            raise InvalidInputError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
+        if precision not in PRECISIONS:
+            raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if passes not in (1, 2):
             raise InvalidInputError(f"passes must be 1 or 2, got {passes!r}")
         if not 0.0 < near_deg <= 180.0:  # also refuses NaN
@@ -201,9 +203,6 @@ class BoxDreamerEstimator(Estimator):
         self.n_refs = n_refs
         self.attention = attention or model.cfg.attention
         self._memo: dict[int, tuple[ObjectRecord, ReferenceCache]] = {}
-
-    def _autocast(self) -> torch.autocast:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     # -- per object ----------------------------------------------------------------------
 
@@ -237,7 +236,7 @@ class BoxDreamerEstimator(Estimator):
         else:
             cache = self._compute_cache(record)
         if self.attention == "cross" and cache.layers is None:
-            with torch.no_grad(), self._autocast():
+            with torch.no_grad(), autocast("cpu", self.precision):
                 cache.layers = torch.stack(self.model._reference_stream(cache.tokens))
         if len(self._memo) > 64:
             self._memo.clear()
@@ -266,10 +265,10 @@ class BoxDreamerEstimator(Estimator):
                 mask = torch.from_numpy(crop_image(detection.mask, crop, cv2.INTER_NEAREST))[None]
         with stopwatch(timings, "references"):
             cache = self.reference_cache(record)
-        with stopwatch(timings, "encoder"), self._autocast():
+        with stopwatch(timings, "encoder"), autocast("cpu", self.precision):
             feats, desc = self.model.encode(torch.from_numpy(q)[None])
             pooled = self.model.view_embedding(feats, desc, mask)
-        with self._autocast():
+        with autocast("cpu", self.precision):
             ranked = select_references(cache.pooled, pooled[0], len(cache.pooled))
             heat, uv_crop, res = decode_pose(
                 self.model, feats, desc, cache, record.T_cam_obj, ranked, record.box.corners(),

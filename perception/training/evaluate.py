@@ -22,7 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.corner_net import CornerNet, nearest_references, select_references
+from perception.corner_net import (
+    PRECISIONS,
+    CornerNet,
+    autocast,
+    nearest_references,
+    select_references,
+)
 from perception.estimators.boxdreamer import decode_pose
 from perception.geometry import farthest_point_indices, project, viewing_directions
 from perception.heatmap_torch import heatmap_target
@@ -47,12 +53,6 @@ __all__ = [
 ]
 
 REF_CHOICES = ("similarity", "nearest", "foreign")
-PRECISIONS = ("bf16", "fp32")
-
-
-def _autocast(device: torch.device, precision: str) -> torch.autocast:
-    """bf16 autocast, or none (fp32) for precision "fp32"."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def samples_reference_cache(  # noqa: ANN201
@@ -69,7 +69,7 @@ def samples_reference_cache(  # noqa: ANN201
     ref_uv = np.stack(
         [project(K, T, corners) for K, T in zip(samples.ref_K, samples.ref_T, strict=True)]
     )
-    with _autocast(device, precision):
+    with autocast(device, precision):
         return model.reference_cache(
             torch.from_numpy(samples.ref_rgb).to(device),
             heatmap_target(torch.from_numpy(ref_uv).float().to(device), model.cfg.image_size),
@@ -147,7 +147,7 @@ def evaluate_queries(
         db = np.arange(len(r.ref_T)) if database is None else sparse_database(r, database, n)
         cache = samples_reference_cache(model, r, device, precision).select(db)
         ref_T = r.ref_T[db]
-        with _autocast(device, precision):
+        with autocast(device, precision):
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):

@@ -24,6 +24,7 @@ import torch
 from perception.corner_net import (
     CornerNet,
     CornerNetConfig,
+    autocast,
     load_weights,
     save_weights,
 )
@@ -34,7 +35,7 @@ from perception.training.data import ObjectPool, generate_objects, start_workers
 from perception.training.evaluate import evaluate_queries
 from perception.training.losses import LossWeights, corner_losses
 
-__all__ = ["TrainConfig", "train", "validate", "autocast", "make_batch_tensors"]
+__all__ = ["TrainConfig", "train", "validate", "make_batch_tensors"]
 
 
 @dataclass(frozen=True)
@@ -66,11 +67,6 @@ class TrainConfig:
     threads: int = 2
     losses: LossWeights = field(default_factory=LossWeights)
     synthetic: dict = field(default_factory=dict)
-
-
-def autocast(device: torch.device):  # noqa: ANN201
-    """bf16 autocast: the training precision, used for validation and inference too."""
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def make_batch_tensors(batch: dict[str, np.ndarray], size: int, device: torch.device) -> dict:
