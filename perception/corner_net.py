@@ -77,6 +77,9 @@ class CornerNetConfig:
     heads: int = 4
     mlp_ratio: float = 2.0
     stem_channels: tuple[int, ...] = (48, 96)
+    # ConvNeXt-style blocks per encoder resolution: at stride 4, after each further stem
+    # stage, and on the token grid (len(stem_channels) + 1 entries; all 0 = none)
+    mix_blocks: tuple[int, ...] = (0, 0, 0)
     desc_dim: int = 64
     heat_pool: int = 4
     attention: str = "full"
@@ -92,6 +95,11 @@ class CornerNetConfig:
             raise InvalidInputError(
                 f"patch_size {self.patch_size} must be 4 * 2^len(stem_channels) = "
                 f"{4 * 2 ** len(self.stem_channels)} (see ConvEncoder)"
+            )
+        if len(self.mix_blocks) != len(self.stem_channels) + 1 or min(self.mix_blocks) < 0:
+            raise InvalidInputError(
+                f"mix_blocks {self.mix_blocks} needs {len(self.stem_channels) + 1} counts >= 0, "
+                "one per encoder resolution (stride 4, each stem stage, the token grid)"
             )
         if self.attention not in ATTENTION_MODES:
             raise InvalidInputError(
@@ -120,6 +128,8 @@ CONFIGS: dict[str, CornerNetConfig] = {
         name="tiny", image_size=64, patch_size=16, dim=64, depth=2, heads=2, desc_dim=32
     ),
     "small": CornerNetConfig(retrieval_dim=64),
+    # `small` with a deeper encoder (ConvNeXt blocks at 12 x 12 and on the token grid)
+    "small_mix": CornerNetConfig(name="small_mix", retrieval_dim=64, mix_blocks=(0, 1, 2)),
     "base": CornerNetConfig(
         name="base",
         image_size=128,
@@ -170,7 +180,9 @@ class ConvEncoder(nn.Module):
     """Image -> patch features. A stride-4 patchifying conv to stem_channels[0], then per
     further stage a stride-2 conv and a residual 3x3 conv, then a stride-2 conv to `dim`:
     total stride 4 * 2^len(stem_channels) = patch_size. Cheap on purpose: on 2 CPU cores the
-    encoder, not attention, dominates training time."""
+    encoder, not attention, dominates training time. `cfg.mix_blocks` adds ConvNeXt blocks
+    (7x7 depthwise, pointwise MLP) at each resolution; their last layer starts at zero, so
+    added to trained weights (`boxgrasp train --init`) they start as the identity."""
 
     def __init__(self, cfg: CornerNetConfig) -> None:
         super().__init__()
@@ -182,10 +194,18 @@ class ConvEncoder(nn.Module):
         self.stem = nn.Sequential(*layers)
         self.to_tokens = nn.Conv2d(cfg.stem_channels[-1], cfg.dim, 2, stride=2)
         self.norm = nn.LayerNorm(cfg.dim)
+        widths = (*cfg.stem_channels, cfg.dim)
+        self.mix = nn.ModuleList(
+            nn.Sequential(*(_MixBlock(c) for _ in range(n)))
+            for c, n in zip(widths, cfg.mix_blocks, strict=True)
+        )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, 3, S, S] normalised floats -> features [B, P, D]."""
-        x = self.to_tokens(self.stem(images))
+        x = self.mix[0](self.stem[:3](images))
+        for i in range(len(self.mix) - 2):  # one stem stage = conv, norm, gelu, residual conv
+            x = self.mix[i + 1](self.stem[3 + 4 * i : 7 + 4 * i](x))
+        x = self.mix[-1](self.to_tokens(x))
         return self.norm(x.flatten(2).transpose(1, 2))
 
 
@@ -198,6 +218,23 @@ class _ResidualConv(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, C, H, W] -> [B, C, H, W]."""
         return x + F.gelu(self.norm(self.conv(x)))
+
+
+class _MixBlock(nn.Module):
+    """ConvNeXt block: x + pw(gelu(pw(norm(dw7x7(x))))), the MLP 2x wide, last layer zero."""
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.dw = nn.Conv2d(c, c, 7, padding=3, groups=c)
+        self.norm = nn.GroupNorm(1, c)
+        self.up = nn.Conv2d(c, 2 * c, 1)
+        self.down = nn.Conv2d(2 * c, c, 1)
+        nn.init.zeros_(self.down.weight)
+        nn.init.zeros_(self.down.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, C, H, W] -> [B, C, H, W]."""
+        return x + self.down(F.gelu(self.up(self.norm(self.dw(x)))))
 
 
 class Attention(nn.Module):

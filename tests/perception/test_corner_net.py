@@ -192,6 +192,39 @@ def test_loading_weights_of_another_config_names_the_mismatch(model: CornerNet, 
         load_weights(path, CONFIGS["small"])
 
 
+def test_encoder_blocks_added_to_trained_weights_start_as_the_identity_and_learn(
+    model: CornerNet, tmp_path
+) -> None:
+    from perception.training.trainer import _init_from
+
+    path = tmp_path / "m.safetensors"
+    save_weights(model, path)
+    grown_cfg = dataclasses.replace(TINY, name="tiny_mix", mix_blocks=(1, 1, 2))
+    grown = CornerNet(grown_cfg)
+    _init_from(grown, path)  # what `boxgrasp train --init` does
+    query, refs, heat, query_uv, corr = _random_inputs(2, 3, seed=5)
+    with torch.no_grad():
+        a, b = model(query, refs, heat), grown.eval()(query, refs, heat)
+    assert torch.allclose(a.heatmaps, b.heatmaps, atol=1e-6)
+
+    grown.train()
+    opt = torch.optim.SGD(grown.parameters(), lr=0.05)
+    corner_losses(grown(query, refs, heat), query_uv, corr)["total"].backward()
+    opt.step()
+    down = [blk.down.weight for stage in grown.encoder.mix for blk in stage]
+    assert len(down) == 4 and all(w.abs().sum() > 0 for w in down)
+
+    save_weights(grown, tmp_path / "grown.safetensors")  # the counts survive the metadata
+    assert load_weights(tmp_path / "grown.safetensors").cfg == grown_cfg
+
+
+def test_encoder_block_counts_must_name_every_resolution() -> None:
+    with pytest.raises(InvalidInputError, match="mix_blocks"):
+        dataclasses.replace(TINY, mix_blocks=(1, 1))
+    with pytest.raises(InvalidInputError, match="mix_blocks"):
+        dataclasses.replace(TINY, mix_blocks=(0, -1, 0))
+
+
 def test_missing_or_damaged_checkpoint_gives_checkpoint_error(tmp_path) -> None:
     with pytest.raises(CheckpointError, match="not found"):
         load_weights(tmp_path / "none.safetensors")
