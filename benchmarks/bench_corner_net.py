@@ -58,6 +58,7 @@ def main() -> None:
         "load_avg_1min": os.getloadavg()[0],
     }
     rows = []
+    cfg = CONFIGS["small"]
     for attention, precision, passes in itertools.product(
         ("full", "cross"), ("bf16", "fp32"), (1, 2)
     ):
@@ -65,7 +66,8 @@ def main() -> None:
         if have_ckpt:
             est = BoxDreamerEstimator(checkpoint=args.checkpoint, **kw)
         else:
-            est = BoxDreamerEstimator(model=CornerNet(CONFIGS["small"]), **kw)
+            est = BoxDreamerEstimator(model=CornerNet(cfg), **kw)
+        cfg = est.model.cfg  # the checkpoint's config, for the training throughput below
         est.reference_cache(record)  # registration-time work, not per query
         timings: dict[str, list[float]] = {}
         for i, q in enumerate(queries + queries[:5]):
@@ -78,8 +80,7 @@ def main() -> None:
         stats = {k: _percentiles(v) for k, v in timings.items()}
         results[f"{attention}_{precision}_passes{passes}"] = stats
         rows.append((attention, precision, passes, stats))
-    # training throughput (one process, random batch of the shipped size)
-    cfg = CONFIGS["small"]
+    # training throughput (one process, random batch of the shipped size and config)
     model = CornerNet(cfg)
     opt = torch.optim.AdamW(model.parameters(), 1e-3)
     from perception.heatmap_torch import heatmap_target
@@ -104,6 +105,7 @@ def main() -> None:
             step_s.append(time.perf_counter() - t)
     results["train_samples_per_s"] = b / float(np.median(step_s))
     results["params"] = sum(p.numel() for p in model.parameters())
+    results["config"] = cfg.name
 
     print(
         f"corner network, 5 references, {args.threads} threads, load {results['load_avg_1min']:.1f}"
