@@ -194,6 +194,10 @@ class ConvEncoder(nn.Module):
         self.stem = nn.Sequential(*layers)
         self.to_tokens = nn.Conv2d(cfg.stem_channels[-1], cfg.dim, 2, stride=2)
         self.norm = nn.LayerNorm(cfg.dim)
+        # the stem's layers at each resolution: the stride-4 conv, then 4 layers per stage
+        self._stages = [(0, 3)] + [
+            (3 + 4 * i, 7 + 4 * i) for i in range(len(cfg.stem_channels) - 1)
+        ]
         widths = (*cfg.stem_channels, cfg.dim)
         self.mix = nn.ModuleList(
             nn.Sequential(*(_MixBlock(c) for _ in range(n)))
@@ -202,9 +206,9 @@ class ConvEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, 3, S, S] normalised floats -> features [B, P, D]."""
-        x = self.mix[0](self.stem[:3](images))
-        for i in range(len(self.mix) - 2):  # one stem stage = conv, norm, gelu, residual conv
-            x = self.mix[i + 1](self.stem[3 + 4 * i : 7 + 4 * i](x))
+        x = images
+        for (start, stop), mix in zip(self._stages, self.mix[:-1], strict=True):
+            x = mix(self.stem[start:stop](x))
         x = self.mix[-1](self.to_tokens(x))
         return self.norm(x.flatten(2).transpose(1, 2))
 
