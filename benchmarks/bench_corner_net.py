@@ -30,7 +30,7 @@ def _percentiles(xs: list[float]) -> dict[str, float]:
 
 
 def main() -> None:
-    from perception.corner_net import CONFIGS, CornerNet
+    from perception.corner_net import CONFIGS, CornerNet, autocast, load_weights
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT, BoxDreamerEstimator
     from perception.references import register, render_query
@@ -58,16 +58,13 @@ def main() -> None:
         "load_avg_1min": os.getloadavg()[0],
     }
     rows = []
-    cfg = CONFIGS["small"]
+    model = load_weights(args.checkpoint) if have_ckpt else CornerNet(CONFIGS["small"])
+    cfg = model.cfg  # also the config whose training throughput is measured below
     for attention, precision, passes in itertools.product(
         ("full", "cross"), ("bf16", "fp32"), (1, 2)
     ):
         kw = dict(n_refs=5, attention=attention, precision=precision, passes=passes)
-        if have_ckpt:
-            est = BoxDreamerEstimator(checkpoint=args.checkpoint, **kw)
-        else:
-            est = BoxDreamerEstimator(model=CornerNet(cfg), **kw)
-        cfg = est.model.cfg  # the checkpoint's config, for the training throughput below
+        est = BoxDreamerEstimator(model=model, **kw)
         est.reference_cache(record)  # registration-time work, not per query
         timings: dict[str, list[float]] = {}
         for i, q in enumerate(queries + queries[:5]):
@@ -81,8 +78,8 @@ def main() -> None:
         results[f"{attention}_{precision}_passes{passes}"] = stats
         rows.append((attention, precision, passes, stats))
     # training throughput (one process, random batch of the shipped size and config)
-    model = CornerNet(cfg)
-    opt = torch.optim.AdamW(model.parameters(), 1e-3)
+    trainee = CornerNet(cfg)  # fresh weights: the cost of a step does not depend on them
+    opt = torch.optim.AdamW(trainee.parameters(), 1e-3)
     from perception.heatmap_torch import heatmap_target
     from perception.training.losses import corner_losses
 
@@ -95,8 +92,8 @@ def main() -> None:
     step_s = []
     for i in range(args.train_steps + 1):
         t = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            out = model(query, refs, heatmap_target(ref_uv, s), attention="full")
+        with autocast("cpu", "bf16"):
+            out = trainee(query, refs, heatmap_target(ref_uv, s), attention="full")
         loss = corner_losses(out, query_uv, corr)["total"]
         opt.zero_grad()
         loss.backward()
@@ -104,7 +101,7 @@ def main() -> None:
         if i:
             step_s.append(time.perf_counter() - t)
     results["train_samples_per_s"] = b / float(np.median(step_s))
-    results["params"] = sum(p.numel() for p in model.parameters())
+    results["params"] = sum(p.numel() for p in trainee.parameters())
     results["config"] = cfg.name
 
     print(

@@ -179,8 +179,9 @@ def unpatchify(x: torch.Tensor, p: int, c: int) -> torch.Tensor:
 class ConvEncoder(nn.Module):
     """Image -> patch features. A stride-4 patchifying conv to stem_channels[0], then per
     further stage a stride-2 conv and a residual 3x3 conv, then a stride-2 conv to `dim`:
-    total stride 4 * 2^len(stem_channels) = patch_size. Cheap on purpose: on 2 CPU cores the
-    encoder, not attention, dominates training time. `cfg.mix_blocks` adds ConvNeXt blocks
+    total stride 4 * 2^len(stem_channels) = patch_size. Cheap on purpose: training encodes
+    every view of every sample (for `small` on 2 CPU cores about 40 % of a step: 0.09 s of
+    0.24 s, forward and backward). `cfg.mix_blocks` adds ConvNeXt blocks
     (7x7 depthwise, pointwise MLP) at each resolution; their last layer starts at zero, so
     added to trained weights (`boxgrasp train --init`) they start as the identity."""
 
