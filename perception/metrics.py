@@ -27,6 +27,7 @@ __all__ = [
     "add_01d",
     "add_or_adds",
     "proj2d_5px",
+    "bootstrap_interval",
     "VISIBILITY_BINS",
     "visibility_bin",
 ]
@@ -194,6 +195,44 @@ def add_or_adds(
 def proj2d_5px(errors_px: np.ndarray) -> float:
     """Proj2D@5px: fraction of Proj2D errors [N] below 5 pixels."""
     return accuracy(errors_px, 5.0)
+
+
+def bootstrap_interval(
+    values: np.ndarray,
+    groups: np.ndarray | None = None,
+    *,
+    level: float = 0.95,
+    reps: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval (lo, hi) of the mean of values [N] (0/1 successes, or
+    per-query differences between two estimators for a paired comparison).
+
+    groups [N]: a cluster label per value (the object, the episode). Whole clusters are
+    resampled with replacement, because the queries of one object or one scene are not
+    independent; None treats every value as its own cluster. Seeded: the same call gives
+    the same interval.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(v) == 0:
+        raise InvalidInputError("bootstrap_interval needs at least one value")
+    if not np.isfinite(v).all():
+        raise InvalidInputError("values hold NaN or inf: score failures as 0, not inf")
+    if not 0.0 < level < 1.0:
+        raise InvalidInputError(f"level must be in (0, 1), got {level}")
+    if reps < 1:
+        raise InvalidInputError(f"reps must be >= 1, got {reps}")
+    g = np.arange(len(v)) if groups is None else np.asarray(groups).reshape(-1)
+    if len(g) != len(v):
+        raise InvalidInputError(f"groups has {len(g)} labels for {len(v)} values")
+    _, label = np.unique(g, return_inverse=True)
+    sums = np.bincount(label, weights=v)
+    counts = np.bincount(label).astype(np.float64)
+    pick = np.random.default_rng(seed).integers(0, len(sums), size=(reps, len(sums)))
+    means = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
+    tail = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.percentile(means, [tail, 100.0 - tail])
+    return float(lo), float(hi)
 
 
 # Visible-fraction bins of the evaluation protocol (DESIGN.md): [lo, hi), the last one closed.

@@ -10,7 +10,10 @@ query the references are chosen and decoded as the estimator does (a neighbourho
 around the most similar one, then around the first pose: `decode_pose`), by default in the
 estimator's attention and precision (cross, fp32); the soft-argmax corners go through PnP
 with the crop intrinsics. Prints tables by visible-fraction bin (DESIGN.md) and writes JSON
-beside the checkpoint unless --json says where.
+beside the checkpoint unless --json says where: a summary per variant, each ADD(S)-0.1d with
+a 95 % bootstrap interval over objects (an object's queries are not independent), and under
+"queries" every query's row, which `python -m perception.training.compare A.json B.json`
+pairs to compare two checkpoints on the same queries.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from perception.metrics import (
     add,
     adds,
     auc,
+    bootstrap_interval,
     proj2d,
     rotation_error_deg,
     translation_error_cm,
@@ -114,22 +118,22 @@ def evaluate_queries(
     near_deg: float = 60.0,
     precision: str = "bf16",
 ) -> list[dict]:
-    """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): visible,
-    add01d (bool), adds_or_add_m, adds_m, proj2d_px (with image_K, else crop pixels),
-    corner_px (mean over corners, crop pixels, truth clamped into the crop), corner_set_px
-    (the same under the best one-to-one assignment of predicted to true corners: how well the
-    8 points are placed regardless of which corner is which), rot_err_deg,
-    trans_err_cm. Runs under bf16 autocast, the training precision, or in fp32 (precision
-    "fp32", the estimator's default). ref_choice "similarity" (pooled descriptors, as the
-    estimator), "nearest" (the database views nearest to the true viewing direction: an
-    oracle choice, for diagnosis) or "foreign" (the most similar
-    views of the *next* object in `objects`, with that object's box: a control that shows
-    how much the network's answer depends on the right references). With "similarity" the
-    references are chosen and decoded exactly as the estimator does
+    """One dict per query of `objects` (ObjectSamples with axis-aligned boxes): object and query
+    (indices into `objects` and its queries), visible, add01d (bool), adds_or_add_m, adds_m,
+    proj2d_px (with image_K, else crop pixels), corner_px (mean over corners, crop pixels, truth
+    clamped into the crop), corner_set_px (the same under the best one-to-one assignment of
+    predicted to true corners: how well the 8 points are placed regardless of which corner is
+    which), rot_err_deg, trans_err_cm. Runs under bf16 autocast, the training precision, or in
+    fp32 (precision "fp32", the estimator's default). ref_choice "similarity" (pooled
+    descriptors, as the estimator), "nearest" (the database views nearest to the true viewing
+    direction: an oracle choice, for diagnosis) or "foreign" (the most similar views of the
+    *next* object in `objects`, with that object's box: a control that shows how much the
+    network's answer depends on the right references). With "similarity" the references are
+    chosen and decoded exactly as the estimator does
     (`perception.estimators.boxdreamer.decode_pose`, with passes and near_deg); the other
-    choices are fixed controls (their n_refs views, one pass).
-    database: choose from only this many of the object's views, farthest-point sampled by
-    viewing direction (`sparse_database`), as registration gives a sparse set (None: all)."""
+    choices are fixed controls (their n_refs views, one pass). database: choose from only this
+    many of the object's views, farthest-point sampled by viewing direction (`sparse_database`),
+    as registration gives a sparse set (None: all)."""
     if ref_choice not in REF_CHOICES:
         raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
     if passes not in (1, 2):
@@ -172,8 +176,10 @@ def evaluate_queries(
                 K_img = image_K if image_K is not None else o.query_K[i]
                 rows.append(
                     {
+                        "object": n,
+                        "query": i,
                         "visible": float(o.visible[i]),
-                        "add01d": e < 0.1 * o.diameter,
+                        "add01d": bool(e < 0.1 * o.diameter),
                         "adds_or_add_m": e,
                         "adds_m": e_adds,
                         "proj2d_px": float(proj2d(o.points, K_img, T_gt, T_est)),
@@ -197,7 +203,8 @@ def _nanmedian(xs: list[float]) -> float | None:
 
 
 def summarise(rows: list[dict]) -> dict:
-    """ADD(S)-0.1d, Proj2D@5px, ADD-S-AUC, median rotation / translation error, median
+    """ADD(S)-0.1d with its 95 % bootstrap interval (over objects where the rows name them,
+    else over queries), Proj2D@5px, ADD-S-AUC, median rotation / translation error, median
     corner error, and the median spread of the predicted corners and PnP depth as multiples
     of the truth's (below 1 and above 1: the box shrinks and is placed too far), for all
     queries and per visible-fraction bin."""
@@ -205,9 +212,14 @@ def summarise(rows: list[dict]) -> dict:
     def stats(rs: list[dict]) -> dict:
         if not rs:
             return {"n": 0}
+        hits = np.array([r["add01d"] for r in rs], dtype=np.float64)
+        groups = [r.get("object") for r in rs]
         return {
             "n": len(rs),
-            "ADD(S)-0.1d": float(np.mean([r["add01d"] for r in rs])),
+            "ADD(S)-0.1d": float(hits.mean()),
+            "ADD(S)-0.1d_ci95": list(
+                bootstrap_interval(hits, None if None in groups else np.array(groups))
+            ),
             "Proj2D@5px": float(np.mean([r["proj2d_px"] < 5.0 for r in rs])),
             "ADD-S-AUC": auc(np.array([r["adds_m"] for r in rs])),
             "rot_err_deg_median": float(np.median([r["rot_err_deg"] for r in rs])),
@@ -224,7 +236,11 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
-def main() -> None:
+def _percent_interval(ci: list[float]) -> str:
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def main(argv: list[str] | None = None) -> None:
     """Command line (see the module docstring)."""
     from perception.corner_net import load_weights
     from perception.training.data import ObjectPool
@@ -270,7 +286,7 @@ def main() -> None:
         help="fp32 (the estimator's default) or bf16 autocast (the training precision)",
     )
     ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = load_weights(args.checkpoint)
     pool = ObjectPool(args.cache, "test")
@@ -278,7 +294,8 @@ def main() -> None:
     objects = pool.objects[: args.objects]
     syn = SyntheticConfig()
     image_K = intrinsics_from_fovy(syn.fovy_deg, syn.render_size, syn.render_size)
-    results = {}
+    results: dict = {}
+    queries: dict = {}
     for attention in args.attention.split(","):
         for k in (int(x) for x in args.refs.split(",")):
             rows = evaluate_queries(
@@ -302,12 +319,14 @@ def main() -> None:
             if args.precision != "bf16":  # keys of bf16 runs as before --precision existed
                 choice += f", {args.precision}"
             results[f"{attention}/refs={k}/{choice}"] = summary
+            queries[f"{attention}/refs={k}/{choice}"] = rows
             print(
                 f"\n{attention} attention, {k} references ({choice}), {len(objects)} test objects"
             )
             print(
-                f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'Proj2D@5px':>11} "
-                f"{'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} {'corner px':>10} {'as set':>7} "
+                f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'95 % interval':>14} "
+                f"{'Proj2D@5px':>11} {'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} "
+                f"{'corner px':>10} {'as set':>7} "
                 f"{'spread':>7} {'depth':>6}"
             )
             for name, st in summary.items():
@@ -315,12 +334,14 @@ def main() -> None:
                     continue
                 print(
                     f"{name:>12} {st['n']:5d} {100 * st['ADD(S)-0.1d']:11.1f}% "
+                    f"{_percent_interval(st['ADD(S)-0.1d_ci95']):>14} "
                     f"{100 * st['Proj2D@5px']:10.1f}% {100 * st['ADD-S-AUC']:9.1f}% "
                     f"{st['rot_err_deg_median']:8.1f} {st['trans_err_cm_median']:9.2f} "
                     f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f} "
                     f"{st['spread_ratio_median']:7.2f} {st['depth_ratio_median'] or np.nan:6.2f}"
                 )
     path = args.json or args.checkpoint.with_suffix(".eval.json")
+    results["queries"] = queries
     path.write_text(json.dumps(results, indent=1))
     print(f"\nwrote {path}")
 

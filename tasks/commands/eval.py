@@ -200,6 +200,14 @@ def print_summary(summary: dict) -> None:
             else:
                 cells.append(f"{100 * v:.1f}%")
         print(f"{name:<14}" + "".join(f"{c:>20}" for c in cells))
+    for pair, by in summary["paired"].items():
+        d = by["all"]["ADD(S)-0.1d"]
+        if d is not None:
+            lo, hi = (100 * x for x in d["ci95"])
+            print(
+                f"{pair}: ADD(S)-0.1d {100 * d['difference']:+.1f} points "
+                f"(95 % interval over episodes {lo:+.1f} to {hi:+.1f})"
+            )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig
-from tasks.evaluation.summary import METRIC_KEYS, errors, metrics, summarize
+from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, errors, metrics, summarize
 
 __all__ = [
     "Run",
@@ -160,6 +160,24 @@ def visibility_table(summary: dict) -> str:
             cells.append(f"{_fmt(m[_MAIN])} ({m['n_queries']})")
         rows.append([b, *cells])
     return _table(["visible fraction", *(f"{n}: {_MAIN} % (queries)" for n in names)], rows)
+
+
+def paired_table(summary: dict) -> str:
+    """Per pair of estimators and visibility bin: the paired difference of each of
+    `PAIRED_KEYS` in points, with its 95 % bootstrap interval over episodes."""
+    rows = []
+    for pair, by in summary["paired"].items():
+        for b, d in by.items():
+            if not d["n_queries"]:
+                continue
+            cells = [
+                f"{100 * d[k]['difference']:+.1f} [{100 * d[k]['ci95'][0]:+.1f}, "
+                f"{100 * d[k]['ci95'][1]:+.1f}]"
+                for k in PAIRED_KEYS
+            ]
+            rows.append([pair, b, *cells, str(d["n_queries"])])
+    header = ["pair", "visible fraction", *(f"{k} points [95 % interval]" for k in PAIRED_KEYS)]
+    return _table([*header, "shared queries"], rows)
 
 
 def _bin_labels(edges: Sequence[float]) -> list[str]:
@@ -377,6 +395,13 @@ def report_markdown(run: Run, out: Path) -> str:
         visibility_table(summary),
         f"![accuracy against visible fraction]({PLOTS_DIR}/accuracy_vs_visibility.png)",
         "",
+        "## Paired differences",
+        "",
+        "A minus B on the queries both answered (the same episode and target), with a 95 % "
+        "bootstrap interval over episodes: an interval that excludes 0 is a difference the "
+        "episodes drawn do not explain by luck.",
+        "",
+        paired_table(summary) if summary["paired"] else "(one estimator: nothing to pair)\n",
         "## By number of references",
         "",
         f"![accuracy against references]({PLOTS_DIR}/accuracy_vs_refs.png)",

@@ -1,11 +1,18 @@
 """`summary.json` from the records of `episodes.jsonl`: a pure function of the records.
 
 Schema: `{"config": {...}, "estimators": {NAME: {"metrics": M, "by_visibility": {BIN: M},
-"timing": {...}}}}`. M has the keys of `METRIC_KEYS` (fractions in [0, 1], errors in degrees
-and centimetres, `n_queries` a count); a value that cannot be computed (no queries, no grasp,
-or an infinite median) is null. A failed estimate counts as a miss with infinite error, never
-skipped; so does a crashed episode (it is in `metrics`, but not in any visibility bin, since
-its target's visibility is unknown).
+"timing": {...}}}, "paired": {"A - B": {"all": D, BIN: D}}}`. M has the keys of
+`METRIC_KEYS` (fractions in [0, 1], errors in degrees and centimetres, `n_queries` a count); a
+value that cannot be computed (no queries, no grasp, or an infinite median) is null. A failed
+estimate counts as a miss with infinite error, never skipped; so does a crashed episode (it is
+in `metrics`, but not in any visibility bin, since its target's visibility is unknown).
+
+"paired" compares every two estimators (A listed before B) on the queries both answered (the
+same episode and object): D is `{"n_queries": n, KEY: {"difference": A - B, "ci95": [lo,
+hi]}}` for each of `PAIRED_KEYS`, the interval a bootstrap over episodes
+(`perception.metrics.bootstrap_interval`), since the queries of one scene are not
+independent. An interval that excludes 0 says the difference is more than the luck of the
+episodes drawn; null where there are no shared queries.
 """
 
 from __future__ import annotations
@@ -22,15 +29,18 @@ from perception.metrics import (
     add_01d,
     add_or_adds,
     auc,
+    bootstrap_interval,
     proj2d_5px,
     visibility_bin,
 )
 
 __all__ = [
     "METRIC_KEYS",
+    "PAIRED_KEYS",
     "TIMING_KEYS",
     "summarize",
     "metrics",
+    "paired",
     "write_summary",
     "visibility_bin",
     "errors",
@@ -49,6 +59,8 @@ METRIC_KEYS = (
     "n_queries",
 )
 TIMING_KEYS = ("estimate_ms_median", "estimate_ms_p90", "register_s_median")
+PAIRED_KEYS = ("ADD(S)-0.1d", "ADD-S-AUC")
+AUC_MAX_M = 0.1  # the AUCs integrate accuracy over 0-10 cm
 
 
 def errors(rows: Sequence[dict], key: str) -> np.ndarray:
@@ -73,12 +85,41 @@ def metrics(rows: Sequence[dict]) -> dict:
     out["ADD-S-0.1d"] = add_01d(e_adds, diam)
     out["ADD(S)-0.1d"] = add_01d(add_or_adds(e_add, e_adds, symmetric), diam)
     out["Proj2D@5px"] = proj2d_5px(errors(rows, "proj2d_px"))
-    out["ADD-AUC"] = auc(e_add, 0.1)
-    out["ADD-S-AUC"] = auc(e_adds, 0.1)
+    out["ADD-AUC"] = auc(e_add, AUC_MAX_M)
+    out["ADD-S-AUC"] = auc(e_adds, AUC_MAX_M)
     out["rot_err_deg_median"] = _finite_or_none(np.median(errors(rows, "rot_err_deg")))
     out["trans_err_cm_median"] = _finite_or_none(np.median(errors(rows, "trans_err_cm")))
     grasps = [r["grasp_success"] for r in rows if r.get("grasp_success") is not None]
     out["grasp_success"] = float(np.mean(grasps)) if grasps else None
+    return out
+
+
+def _scores(rows: Sequence[dict]) -> dict[str, np.ndarray]:
+    """Per-query scores [N] whose means are the `PAIRED_KEYS` metrics of `rows`."""
+    e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
+    diam = np.array([r["diameter_m"] or 0.0 for r in rows], np.float64)
+    symmetric = np.array([bool(r["symmetric"]) for r in rows])
+    e = add_or_adds(e_add, e_adds, symmetric)
+    return {
+        "ADD(S)-0.1d": (e < 0.1 * diam).astype(np.float64),
+        "ADD-S-AUC": np.clip(1.0 - e_adds / AUC_MAX_M, 0.0, 1.0),
+    }
+
+
+def paired(rows_a: Sequence[dict], rows_b: Sequence[dict]) -> dict:
+    """D (see the module docstring) of estimator A's records against B's, matched by
+    (episode, object)."""
+    b_by_key = {(r["episode"], r["object"]): r for r in rows_b}
+    pairs = [(a, b_by_key[k]) for a in rows_a if (k := (a["episode"], a["object"])) in b_by_key]
+    out: dict = {"n_queries": len(pairs), **dict.fromkeys(PAIRED_KEYS)}
+    if not pairs:
+        return out
+    sa, sb = _scores([a for a, _ in pairs]), _scores([b for _, b in pairs])
+    episodes = np.array([a["episode"] for a, _ in pairs])
+    for key in PAIRED_KEYS:
+        diff = sa[key] - sb[key]
+        lo, hi = bootstrap_interval(diff, episodes)
+        out[key] = {"difference": float(diff.mean()), "ci95": [lo, hi]}
     return out
 
 
@@ -111,6 +152,17 @@ def summarize(records: Iterable[dict], config: dict, estimators: Sequence[str]) 
             "by_visibility": {b: metrics(rs) for b, rs in bins.items()},
             "timing": _timing(mine),
         }
+    out["paired"] = {}
+    for i, a in enumerate(estimators):
+        for b in estimators[i + 1 :]:
+            mine_a = [r for r in rows if r["estimator"] == a]
+            mine_b = [r for r in rows if r["estimator"] == b]
+            comparison = {"all": paired(mine_a, mine_b)}
+            for name, _, _ in VISIBILITY_BINS:
+                comparison[name] = paired(
+                    [r for r in mine_a if visibility_bin(r["visible_fraction"]) == name], mine_b
+                )
+            out["paired"][f"{a} - {b}"] = comparison
     return out
 
 

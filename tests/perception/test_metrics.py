@@ -92,3 +92,44 @@ def test_failed_estimates_count_as_infinite_error():
         0.5,
         1.0,
     ]
+
+
+def test_bootstrap_interval_covers_the_true_rate_about_as_often_as_its_level():
+    rng = np.random.default_rng(3)
+    covered = [
+        lo <= 0.3 <= hi
+        for lo, hi in (
+            metrics.bootstrap_interval(rng.random(200) < 0.3, seed=s, reps=1000) for s in range(200)
+        )
+    ]
+    assert 0.88 <= np.mean(covered) <= 0.99
+
+
+def test_bootstrap_interval_resamples_whole_clusters():
+    # 10 objects whose queries all succeed or all fail: 500 values, but only 10 independent ones.
+    per_object = np.random.default_rng(4).random(10) < 0.5
+    values = np.repeat(per_object, 50).astype(float)
+    groups = np.repeat(np.arange(10), 50)
+    lo, hi = metrics.bootstrap_interval(values, groups)
+    lo_iid, hi_iid = metrics.bootstrap_interval(values)
+    assert hi - lo > 3 * (hi_iid - lo_iid)
+    # equal-size clusters: the same as bootstrapping the 10 cluster means
+    assert (lo, hi) == pytest.approx(metrics.bootstrap_interval(per_object.astype(float)))
+    assert lo <= values.mean() <= hi
+    assert metrics.bootstrap_interval(values, groups) == (lo, hi)  # seeded
+    assert metrics.bootstrap_interval(np.ones(7)) == (1.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("values", "kwargs", "match"),
+    [
+        ([], {}, "at least one"),
+        ([0.0, np.nan], {}, "NaN"),
+        ([0.0, 1.0], {"groups": [0]}, "1 labels for 2"),
+        ([0.0, 1.0], {"level": 1.0}, "level"),
+        ([0.0, 1.0], {"reps": 0}, "reps"),
+    ],
+)
+def test_bootstrap_interval_refuses_bad_input(values, kwargs, match):
+    with pytest.raises(metrics.InvalidInputError, match=match):
+        metrics.bootstrap_interval(np.array(values), **kwargs)

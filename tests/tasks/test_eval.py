@@ -22,7 +22,7 @@ from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig, episode_seed
 from tasks.evaluation.episode import run_episode
 from tasks.evaluation.episode_log import EpisodeLog, read_records
 from tasks.evaluation.runner import run_eval
-from tasks.evaluation.summary import METRIC_KEYS, TIMING_KEYS
+from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, TIMING_KEYS, paired
 
 TINY = dict(
     estimators=("oracle", "matching"),
@@ -144,12 +144,36 @@ def test_summary_matches_a_recomputation_from_the_jsonl(serial):
     assert oracle["ADD(S)-0.1d"] == 1.0 and oracle["ADD-AUC"] == pytest.approx(1.0)
 
 
+def test_paired_differences_are_the_metric_differences_on_shared_queries(serial):
+    config, records, summary, _ = serial
+    assert list(summary["paired"]) == ["oracle - matching"]
+    both = summary["paired"]["oracle - matching"]
+    assert list(both) == ["all", *(b for b, _, _ in VISIBILITY_BINS)]
+    oracle, matching = summary["estimators"]["oracle"], summary["estimators"]["matching"]
+    assert both["all"]["n_queries"] == oracle["metrics"]["n_queries"]  # every query shared
+    for key in PAIRED_KEYS:
+        d = both["all"][key]
+        assert d["difference"] == pytest.approx(oracle["metrics"][key] - matching["metrics"][key])
+        lo, hi = d["ci95"]
+        assert lo <= d["difference"] <= hi
+    for b, _, _ in VISIBILITY_BINS:
+        assert both[b]["n_queries"] == oracle["by_visibility"][b]["n_queries"]
+    # swapping the two negates the difference and mirrors its interval
+    mine = {n: [r for r in records if r["estimator"] == n] for n in config.estimators}
+    there, back = paired(mine["oracle"], mine["matching"]), paired(mine["matching"], mine["oracle"])
+    for key in PAIRED_KEYS:
+        assert back[key]["difference"] == pytest.approx(-there[key]["difference"])
+        assert back[key]["ci95"] == pytest.approx([-x for x in there[key]["ci95"][::-1]])
+    assert paired(mine["oracle"], [])["n_queries"] == 0
+
+
 def test_report_builds_with_tables_plots_and_overlays(serial):
     config, _, _, out = serial
     text = (out / "report.md").read_text()
     for heading in (
         "## Accuracy",
         "## By visibility",
+        "## Paired differences",
         "## Per object",
         "## Grasp success against pose error",
         "## Overlays",
