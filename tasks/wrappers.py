@@ -43,8 +43,8 @@ class PoseEstimateObservation(gym.Wrapper):
     (when one was made): ok, failure, confidence, translation and rotation error against the
     truth (cm, degrees); the PoseEstimate itself (with its timings) is `last_estimate`.
 
-    estimator: a name for `make_estimator` ("oracle", "matching", "boxdreamer", with "+icp")
-    or an Estimator. n_views: reference views for registration; register_kwargs go to
+    estimator: a name for `make_estimator` ("oracle", "matching", "boxdreamer", with "+icp"
+    or "+sift") or an Estimator. n_views: reference views for registration; register_kwargs go to
     `perception.references.register`. The oracle gets the ground truth through
     `set_ground_truth` before each query. Randomness (reference viewpoints, box jitter) comes
     from a generator seeded by `reset(seed=...)`, independent of the env's own.

@@ -23,7 +23,15 @@ from perception.record import ObjectRecord
 from perception.registration import ReferenceView
 from perception.types import Detection, PoseEstimate
 
-__all__ = ["Estimator", "make_estimator", "estimator_names", "check_query", "stopwatch"]
+__all__ = [
+    "Estimator",
+    "make_estimator",
+    "estimator_names",
+    "split_refinements",
+    "REFINEMENTS",
+    "check_query",
+    "stopwatch",
+]
 
 # name -> "module:Class"; imported on demand so that numpy-only users never import torch.
 _REGISTRY = {
@@ -31,7 +39,12 @@ _REGISTRY = {
     "matching": "perception.estimators.matching:MatchingEstimator",
     "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
 }
-REFINE_SUFFIX = "+icp"
+# suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+icp"
+# aligns the query depth (needs depth), "+sift" matches SIFT keypoints guided by the pose.
+REFINEMENTS = {
+    "+icp": "perception.estimators.icp:Refined",
+    "+sift": "perception.estimators.guided:Guided",
+}
 
 
 class Estimator(ABC):
@@ -87,21 +100,39 @@ def stopwatch(timings_ms: dict[str, float], key: str) -> Iterator[None]:
 
 
 def estimator_names() -> tuple[str, ...]:
-    """Registered estimator names (each also exists with the "+icp" depth refinement)."""
+    """Registered estimator names (each also exists with refinements: `REFINEMENTS`)."""
     return tuple(_REGISTRY)
 
 
-def make_estimator(name: str, **kwargs: object) -> Estimator:
-    """The estimator called `name`, built with `kwargs`. "NAME+icp" wraps NAME in the depth
-    refinement `perception.estimators.icp.Refined`. Unknown names raise UnknownEstimatorError
-    listing the valid ones."""
-    if name.endswith(REFINE_SUFFIX):
-        from perception.estimators.icp import Refined
+def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
+    """A name's base estimator and its refinement suffixes, innermost first:
+    "boxdreamer+sift+icp" -> ("boxdreamer", ("+sift", "+icp"))."""
+    suffixes: list[str] = []
+    while True:
+        suffix = next((s for s in REFINEMENTS if name.endswith(s) and len(name) > len(s)), None)
+        if suffix is None:
+            return name, tuple(reversed(suffixes))
+        suffixes.append(suffix)
+        name = name[: -len(suffix)]
 
-        return Refined(make_estimator(name[: -len(REFINE_SUFFIX)], **kwargs))
-    if name not in _REGISTRY:
-        valid = [*_REGISTRY, *(n + REFINE_SUFFIX for n in _REGISTRY)]
-        raise UnknownEstimatorError(name, valid)
+
+def _valid_names() -> list[str]:
+    return [*_REGISTRY, *(n + s for s in REFINEMENTS for n in _REGISTRY)]
+
+
+def make_estimator(name: str, **kwargs: object) -> Estimator:
+    """The estimator called `name`, built with `kwargs` (given to the base estimator).
+    "NAME+icp" wraps NAME in the depth refinement `perception.estimators.icp.Refined`,
+    "NAME+sift" in the pose-guided SIFT matching `perception.estimators.guided.Guided`; they
+    chain ("boxdreamer+sift+icp"). Unknown names raise UnknownEstimatorError listing the
+    valid ones."""
+    base, suffixes = split_refinements(name)
+    if base not in _REGISTRY:
+        raise UnknownEstimatorError(name, _valid_names())
+    if suffixes:
+        module_name, cls_name = REFINEMENTS[suffixes[-1]].split(":")
+        wrapper = getattr(importlib.import_module(module_name), cls_name)
+        return wrapper(make_estimator(name[: -len(suffixes[-1])], **kwargs))
     module_name, cls_name = _REGISTRY[name].split(":")
     try:
         cls = getattr(importlib.import_module(module_name), cls_name)

@@ -138,7 +138,27 @@ class MatchingEstimator(Estimator):
         c = self.config
         return np.array([c.crop_size, c.n_features, c.contrast_threshold, c.root_sift], float)
 
-    def _features(self, record: ObjectRecord) -> dict[str, np.ndarray]:
+    def query_keypoints(
+        self, rgb: np.ndarray, K: np.ndarray, detection: Detection
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SIFT keypoints uv [M, 2] and descriptors [M, 128] of the query's square crop about
+        the detection box (inside its mask grown by mask_dilate_px, if it has one), and the
+        crop's intrinsics K_crop [3, 3] (uv are crop pixels)."""
+        c = self.config
+        crop = square_crop(detection.box_xyxy, c.crop_size)
+        image = crop_image(rgb, crop)
+        cmask = None
+        if detection.mask is not None:
+            cmask = crop_image(detection.mask, crop, cv2.INTER_NEAREST)
+            if c.mask_dilate_px > 0:
+                k = 2 * c.mask_dilate_px + 1
+                cmask = cv2.dilate(cmask.astype(np.uint8), np.ones((k, k), np.uint8))
+        uv_q, desc_q = self._detect(image, cmask)
+        return uv_q, desc_q, crop_intrinsics(K, crop)
+
+    def reference_features(self, record: ObjectRecord) -> dict[str, np.ndarray]:
+        """The record's cached reference features (`prepare`); raises PerceptionError when it
+        has none or they were made with other settings."""
         feats = record.features.get(self.feature_key)
         if feats is None:
             raise PerceptionError(
@@ -198,17 +218,9 @@ class MatchingEstimator(Estimator):
     ) -> PoseEstimate:
         c = self.config
         rgb, K = check_query(rgb, K, detection)
-        feats = self._features(record)
+        feats = self.reference_features(record)
         with stopwatch(timings, "features"):
-            crop = square_crop(detection.box_xyxy, c.crop_size)
-            image = crop_image(rgb, crop)
-            cmask = None
-            if detection.mask is not None:
-                cmask = crop_image(detection.mask, crop, cv2.INTER_NEAREST)
-                if c.mask_dilate_px > 0:
-                    k = 2 * c.mask_dilate_px + 1
-                    cmask = cv2.dilate(cmask.astype(np.uint8), np.ones((k, k), np.uint8))
-            uv_q, desc_q = self._detect(image, cmask)
+            uv_q, desc_q, K_crop = self.query_keypoints(rgb, K, detection)
         if len(uv_q) < c.min_inliers:
             return PoseEstimate.failed(f"{len(uv_q)} SIFT keypoints in the query")
         with stopwatch(timings, "match"):
@@ -219,7 +231,7 @@ class MatchingEstimator(Estimator):
             res = solve_pnp_ransac(
                 feats["xyz"][ri].astype(np.float64),
                 uv_q[qi],
-                crop_intrinsics(K, crop),
+                K_crop,
                 reproj_px=c.reproj_px,
                 iterations=c.ransac_iterations,
                 min_inliers=c.min_inliers,

@@ -25,7 +25,7 @@ import numpy as np
 
 from perception.box import Box3D
 from perception.detection import detection_from_mask
-from perception.estimators.base import Estimator, make_estimator
+from perception.estimators.base import Estimator, make_estimator, split_refinements
 from perception.exceptions import PerceptionError
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
@@ -307,21 +307,23 @@ def _build_scene(config: EvalConfig, seed: int) -> Scene:
 @functools.lru_cache(maxsize=16)
 def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
     """One estimator per name (and checkpoint) per process: a network loads its weights once.
-    checkpoint: the weights of "boxdreamer" (and "boxdreamer+icp"); None: the shipped file."""
-    base = name[: -len("+icp")] if name.endswith("+icp") else name
-    if base == "boxdreamer" and checkpoint is not None:
+    checkpoint: the weights of "boxdreamer" (and its refinements, "boxdreamer+icp"...); None:
+    the shipped file."""
+    if split_refinements(name)[0] == "boxdreamer" and checkpoint is not None:
         return make_estimator(name, checkpoint=checkpoint)
     return make_estimator(name)
 
 
 def _feature_names(config: EvalConfig) -> tuple[str, ...]:
-    """What registration caches for the estimators: each one's own features, and the ICP
-    reference cloud (one, shared by every "+icp" estimator) where any refines with depth."""
+    """What registration caches for the estimators: each base estimator's own features, the
+    matching features where any refines with guided SIFT ("+sift"), and the ICP reference
+    cloud (one, shared by every "+icp" estimator) where any refines with depth."""
     names = []
     for name in config.estimators:
-        base = name[: -len("+icp")] if name.endswith("+icp") else name
-        if base != "oracle" and base not in names:
-            names.append(base)
+        base, suffixes = split_refinements(name)
+        for need in (base, "matching" if "+sift" in suffixes else "oracle"):
+            if need != "oracle" and need not in names:
+                names.append(need)
     refined = [name for name in config.estimators if name.endswith("+icp")]
     return (*names, *refined[:1])
 

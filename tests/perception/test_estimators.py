@@ -102,3 +102,81 @@ def test_matching_reaches_90_percent_add_01d_with_16_references():
                 errors.append(add(asset.model_points, q.T_cam_obj, est.T_cam_obj))
                 diameters.append(diameter(asset.model_points))
     assert add_01d(np.array(errors), np.array(diameters)) >= 0.9
+
+
+def test_box_half_turns_map_the_box_onto_itself():
+    from perception.box import Box3D
+    from perception.estimators.guided import box_half_turns
+
+    box = Box3D(np.array([-0.02, 0.01, -0.05]), np.array([0.04, 0.03, 0.01]))
+    corners = box.corners()
+    turns = box_half_turns(box.min, box.max)
+    assert turns.shape == (4, 4, 4)
+    np.testing.assert_array_equal(turns[0], np.eye(4))
+    for S in turns:
+        R = S[:3, :3]
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+        moved = corners @ R.T + S[:3, 3]
+        # the same 8 points, in another order (a half turn swaps faces)
+        dist = np.linalg.norm(moved[:, None] - corners[None], axis=-1)
+        assert np.allclose(dist.min(axis=1), 0.0, atol=1e-12)
+    assert len({tuple(np.round(S.ravel(), 9)) for S in turns}) == 4
+
+
+def test_guided_sift_makes_near_poses_precise_and_undoes_half_turns(mug):
+    from perception.estimators.guided import Guided, box_half_turns
+
+    asset, record, queries = mug
+    pts, d = asset.model_points, diameter(asset.model_points)
+    turns = box_half_turns(record.box.min, record.box.max)
+    before, plain, turned = [], [], []
+    for i, q in enumerate(queries):
+        rng = np.random.default_rng(i)
+        axis, shift = rng.normal(size=(2, 3))
+        delta = make_T(  # 10 degrees about the object's origin and 1.5 cm, random directions
+            Rotation.from_rotvec(np.radians(10.0) * axis / np.linalg.norm(axis)).as_matrix(),
+            0.015 * shift / np.linalg.norm(shift),
+        )
+        T0 = q.T_cam_obj @ delta
+        before.append(add(pts, q.T_cam_obj, T0) / d)
+        # the near pose, and the same turned half about one of the box's axes: the corners of
+        # a box cannot tell these apart, its texture can
+        for T, out in ((T0, plain), (T0 @ turns[1 + i % 3], turned)):
+            est = Guided(make_estimator("oracle", T_cam_obj=T)).estimate(
+                q.rgb, q.K, detection_from_mask(q.mask), record
+            )
+            assert est.ok and "sift" in est.timings_ms
+            out.append(add(pts, q.T_cam_obj, est.T_cam_obj) / d)
+    assert min(before) > 0.1  # none within ADD-0.1d
+    assert (np.array(plain) < 0.1).sum() >= 3, plain
+    assert (np.array(turned) < 0.1).sum() >= 3, turned
+
+
+def test_guided_sift_keeps_the_inner_pose_when_the_texture_gives_nothing(mug):
+    from perception.estimators.guided import Guided
+
+    asset, record, queries = mug
+    q = queries[0]
+    blank = np.full_like(q.rgb, 128)
+    est = Guided(make_estimator("oracle", T_cam_obj=q.T_cam_obj)).estimate(
+        blank, q.K, detection_from_mask(q.mask), record
+    )
+    np.testing.assert_array_equal(est.T_cam_obj, q.T_cam_obj)  # unchanged, not a failure
+
+
+def test_refinements_chain_by_name():
+    from perception.estimators.base import split_refinements
+    from perception.estimators.guided import Guided
+
+    assert split_refinements("boxdreamer+sift+icp") == ("boxdreamer", ("+sift", "+icp"))
+    assert split_refinements("matching") == ("matching", ())
+    est = make_estimator("matching+sift+icp")
+    assert isinstance(est, Refined) and isinstance(est.inner, Guided)
+    assert est.name == "matching+sift+icp" and est.needs_depth
+    assert not make_estimator("oracle+sift").needs_depth
+    assert make_estimator("oracle+sift").feature_key == "matching"  # shares its features
+    with pytest.raises(UnknownEstimatorError) as info:
+        make_estimator("nothing+sift")
+    assert "boxdreamer+sift" in info.value.valid
+    with pytest.raises(InvalidInputError, match="radii_px"):
+        Guided(make_estimator("matching"), radii_px=(40.0, 0.0))

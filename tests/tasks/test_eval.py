@@ -211,6 +211,18 @@ def test_depth_refined_estimators_get_their_reference_cloud_at_registration(tmp_
     assert oracle and all(r["adds_or_add_01d"] for r in oracle)  # ICP keeps a true pose true
 
 
+def test_sift_refined_estimators_get_the_matching_features_at_registration(tmp_path):
+    config = EvalConfig(
+        **{**TINY, "estimators": ("oracle+sift", "oracle+sift+icp"), "grasp": False, "overlays": 0},
+        out=str(tmp_path),
+    )
+    records = list(run_episode(config, 0).records)
+    assert {r["estimator"] for r in records} == {"oracle+sift", "oracle+sift+icp"}
+    for r in records:
+        assert r["failure"] is None and not r.get("error"), r
+        assert r["adds_or_add_01d"]  # a true pose refined stays within ADD(S)-0.1d
+
+
 def test_boxdreamer_runs_with_the_checkpoint_it_is_given(tmp_path):
     import torch
 

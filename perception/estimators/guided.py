@@ -1,0 +1,258 @@
+"""Optional RGB refinement: SIFT matching guided by another estimator's pose ("NAME+sift").
+
+`Guided(inner)` runs `inner` (typically `boxdreamer`, whose coarse poses are often close but
+rarely within ADD-0.1d), then matches the query's SIFT keypoints to the registered reference
+keypoints (the `matching` estimator's features: descriptors lifted to the object frame) only
+where the pose says they should be: a reference keypoint is a candidate for a query keypoint
+when, under the pose, it projects within a radius of it and was seen from the query's side
+of the object. Lowe's ratio test and the mutual check run among the candidates, so a
+repeated texture elsewhere on the object cannot win, and PnP-RANSAC on the accepted matches
+gives the pose. Rounds with shrinking radii, each about the last round's pose, collect the
+matches a wide gate loses among its many candidates; the last round's inliers decide.
+
+The corners of a box do not tell its faces apart under a half turn about one of its axes,
+and a corner network often returns such a turned pose; SIFT does tell them apart. So the
+inner pose and its three half turns about the box's axes (through the box centre) are each
+refined, and the one with most inliers wins. With fewer than `min_inliers` for all four,
+the inner estimate is returned unchanged: the refinement never turns an estimate into a
+failure. Needs the record's `matching` features (register with features=(..., "matching")).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from perception.estimators.base import Estimator, check_query, stopwatch
+from perception.estimators.matching import _PNP_METHODS, MatchingEstimator
+from perception.exceptions import InvalidInputError
+from perception.geometry import invert, make_T, project
+from perception.metrics import rotation_error_deg
+from perception.pnp import solve_pnp_ransac
+from perception.record import ObjectRecord
+from perception.registration import ReferenceView
+from perception.types import Detection, PoseEstimate
+
+__all__ = ["Guided", "guided_matches", "box_half_turns"]
+
+_MIN_ROUND = 6  # matches (and PnP-RANSAC inliers) a round needs to go on to the next
+
+
+def box_half_turns(box_min: np.ndarray, box_max: np.ndarray) -> np.ndarray:
+    """The identity and the half turns about the box's three axes through its centre, as
+    object-frame transforms [4, 4, 4]: each maps the box's corners onto themselves."""
+    c = 0.5 * (np.asarray(box_min, np.float64) + np.asarray(box_max, np.float64))
+    out = []
+    for flip in (np.ones(3), [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]):
+        R = np.diag(flip)
+        out.append(make_T(R, c - R @ c))
+    return np.stack(out)
+
+
+def guided_matches(
+    uv_q: np.ndarray,
+    d2: np.ndarray,
+    xyz: np.ndarray,
+    seen_from: np.ndarray,
+    K: np.ndarray,
+    T_cam_obj: np.ndarray,
+    *,
+    radius_px: float,
+    ratio: float,
+    max_angle_deg: float = 90.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Matches (query [N], reference [N] indices) accepted among the reference keypoints that
+    the pose T_cam_obj projects (intrinsics K) within radius_px of each query keypoint.
+
+    uv_q [Q, 2] query keypoints; d2 [Q, M] squared descriptor distances; xyz [M, 3]
+    reference keypoints (object frame); seen_from [M, 3] unit direction from each keypoint
+    towards the camera that saw it (object frame): a keypoint seen more than max_angle_deg
+    away from the query camera's direction is on the far side and never a candidate. Among
+    a query keypoint's candidates the best must pass Lowe's ratio against the second best
+    (a single candidate passes) and be mutual (no other query keypoint prefers it)."""
+    p = xyz @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    front = p[:, 2] > 1e-3
+    uv = (p[:, :2] / np.where(front, p[:, 2], 1.0)[:, None]) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    eye = -T_cam_obj[:3, :3].T @ T_cam_obj[:3, 3]  # the query camera in the object frame
+    to_eye = eye - xyz
+    to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-9)
+    facing = (to_eye * seen_from).sum(1) > np.cos(np.radians(max_angle_deg))
+    near = ((uv_q[:, None, :] - uv[None]) ** 2).sum(-1) < radius_px**2
+    gated = np.where(near & (front & facing)[None], d2, np.inf)
+    if gated.shape[1] == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    rows = np.arange(len(uv_q))
+    best = gated.argmin(axis=1)
+    a = gated[rows, best]
+    gated[rows, best] = np.inf
+    b = gated.min(axis=1)
+    gated[rows, best] = a
+    ok = np.isfinite(a) & (~np.isfinite(b) | (a < ratio**2 * b))
+    ok &= gated.argmin(axis=0)[best] == rows
+    return rows[ok], best[ok]
+
+
+class Guided(Estimator):
+    """`inner` followed by pose-guided SIFT matching (see the module docstring).
+
+    radii_px: the gate of each round (crop pixels of the matching crop, 256 by default),
+    each round about the pose of the one before; ratio: Lowe's ratio among the candidates;
+    min_inliers: PnP-RANSAC inliers of the last round needed to replace the inner pose;
+    half_turns: also try the box's three half turns of the inner pose; unguided: also
+    refine the matching estimator's own pose (from unguided matches), so that the texture
+    can win where the inner pose is far off; max_change_deg, max_shift: how far (degrees,
+    and multiples of the box diagonal) a refined pose may move from where it started (a
+    pose that moves further matched a repeated texture elsewhere, and is dropped);
+    turn_margin: a half turn or the unguided pose replaces the refined inner pose only with
+    more than this many times its inliers (repeated textures fit a turned box too);
+    max_angle_deg: see `guided_matches`."""
+
+    def __init__(
+        self,
+        inner: Estimator,
+        *,
+        radii_px: tuple[float, ...] = (40.0, 16.0, 6.0),
+        ratio: float = 0.9,
+        min_inliers: int = 12,
+        half_turns: bool = True,
+        unguided: bool = False,
+        max_angle_deg: float = 90.0,
+        max_change_deg: float = 30.0,
+        max_shift: float = 0.5,
+        turn_margin: float = 1.0,
+    ) -> None:
+        if not (radii_px and min(radii_px) > 0 and 0 < ratio <= 1 and min_inliers >= _MIN_ROUND):
+            raise InvalidInputError(
+                f"radii_px must be one or more radii > 0, ratio in (0, 1], min_inliers >= "
+                f"{_MIN_ROUND}; got {radii_px}, {ratio}, {min_inliers}"
+            )
+        self.inner = inner
+        self.name = f"{inner.name}+sift"
+        self.matcher = MatchingEstimator()
+        self.radii_px = tuple(float(r) for r in radii_px)
+        self.ratio, self.min_inliers = float(ratio), int(min_inliers)
+        self.half_turns, self.max_angle_deg = bool(half_turns), float(max_angle_deg)
+        self.unguided = bool(unguided)
+        self.max_change_deg, self.max_shift = float(max_change_deg), float(max_shift)
+        self.turn_margin = float(turn_margin)
+
+    @property
+    def needs_depth(self) -> bool:  # type: ignore[override]
+        return self.inner.needs_depth
+
+    @property
+    def feature_key(self) -> str:
+        """The matching estimator's features, shared with it."""
+        return self.matcher.feature_key
+
+    def __getattr__(self, name: str):  # noqa: ANN204
+        """Anything else is the inner estimator's (e.g. the oracle's `set_ground_truth`)."""
+        if name == "inner":  # not set yet (unpickling, or __init__ not run)
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """The matching features (SIFT keypoints lifted to the object frame) with the
+        direction each keypoint was seen from; the inner estimator's features are cached
+        under its own key."""
+        feats = self.matcher.prepare(views, record)
+        return feats | {"seen_from": self._seen_from(feats, record)}
+
+    def _near(self, start: np.ndarray, T: np.ndarray, diagonal: float) -> bool:
+        """Whether T is within max_change_deg and max_shift (x the box diagonal) of start."""
+        turn = rotation_error_deg(start[:3, :3], T[:3, :3])
+        shift = np.linalg.norm(start[:3, 3] - T[:3, 3])
+        return bool(turn <= self.max_change_deg and shift <= self.max_shift * diagonal)
+
+    @staticmethod
+    def _seen_from(feats: dict[str, np.ndarray], record: ObjectRecord) -> np.ndarray:
+        eyes = np.stack([invert(T)[:3, 3] for T in record.T_cam_obj])  # cameras, object frame
+        d = eyes[feats["view"]] - feats["xyz"].astype(np.float64)
+        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+
+    def estimate(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        detection: Detection,
+        record: ObjectRecord,
+        **kwargs: object,
+    ) -> PoseEstimate:
+        """The inner estimate, refined by SIFT matches gated by it (and its half turns)."""
+        rgb, K = check_query(rgb, K, detection)
+        estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
+        if not estimate.ok:
+            return estimate
+        timings = dict(estimate.timings_ms)
+        with stopwatch(timings, "sift"):
+            best = self._refine(rgb, K, detection, record, estimate.T_cam_obj)
+        timings["total"] = timings.get("total", 0.0) + timings["sift"]
+        if best is None:
+            return dataclasses.replace(estimate, timings_ms=timings)
+        T, n_inliers = best
+        corners = project(K, T, record.box.corners())
+        return PoseEstimate(T, min(1.0, n_inliers / 50.0), corners, timings)
+
+    def _refine(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        detection: Detection,
+        record: ObjectRecord,
+        T0: np.ndarray,
+    ) -> tuple[np.ndarray, int] | None:
+        """(pose, inliers) of the best refined hypothesis, or None when none has enough."""
+        feats = self.matcher.reference_features(record)
+        seen_from = feats.get("seen_from")
+        if seen_from is None:
+            seen_from = self._seen_from(feats, record)
+        uv_q, desc_q, K_crop = self.matcher.query_keypoints(rgb, K, detection)
+        if len(uv_q) < self.min_inliers:
+            return None
+        ref = feats["descriptors"]
+        xyz = feats["xyz"].astype(np.float64)
+        d2 = (desc_q * desc_q).sum(1)[:, None] + (ref * ref).sum(1)[None] - 2.0 * desc_q @ ref.T
+        np.maximum(d2, 0.0, out=d2)
+        turns = box_half_turns(record.box.min, record.box.max)
+        hypotheses = [T0 @ S for S in (turns if self.half_turns else turns[:1])]
+        if self.unguided:  # the matching estimator's own pose, refined like the others
+            qi, ri = self.matcher._match(desc_q, feats)
+            if len(qi) >= self.matcher.config.min_inliers:
+                c = self.matcher.config
+                res = solve_pnp_ransac(
+                    xyz[ri], uv_q[qi], K_crop, reproj_px=c.reproj_px,
+                    iterations=c.ransac_iterations, min_inliers=c.min_inliers,
+                    method=_PNP_METHODS[c.pnp],
+                )  # fmt: skip
+                if res.ok:
+                    hypotheses.append(res.T_cam_obj)
+        best: tuple[np.ndarray, int] | None = None
+        best_score = 0.0
+        for k, start in enumerate(hypotheses):
+            T = start
+            for radius in self.radii_px:
+                qi, ri = guided_matches(
+                    uv_q, d2, xyz, seen_from, K_crop, T, radius_px=radius, ratio=self.ratio,
+                    max_angle_deg=self.max_angle_deg,
+                )  # fmt: skip
+                res = None
+                if len(qi) < _MIN_ROUND:
+                    break
+                res = solve_pnp_ransac(
+                    xyz[ri], uv_q[qi], K_crop, reproj_px=self.matcher.config.reproj_px,
+                    iterations=2000, min_inliers=_MIN_ROUND,
+                    method=_PNP_METHODS[self.matcher.config.pnp],
+                )  # fmt: skip
+                if not res.ok:
+                    break
+                T = res.T_cam_obj
+            if res is None or not res.ok or len(res.inliers) < self.min_inliers:
+                continue
+            if not self._near(start, T, record.box.diagonal):
+                continue  # a refinement, not a jump: repeated textures match elsewhere too
+            # the inner pose itself is the likelier one: others must beat it by a margin
+            score = len(res.inliers) / (1.0 if k == 0 else self.turn_margin)
+            if score > best_score:
+                best, best_score = (T, len(res.inliers)), score
+        return best
