@@ -13,9 +13,12 @@ matches a wide gate loses among its many candidates; the last round's inliers de
 The corners of a box do not tell its faces apart under a half turn about one of its axes,
 and a corner network often returns such a turned pose; SIFT does tell them apart. So the
 inner pose and its three half turns about the box's axes (through the box centre) are each
-refined, and the one with most inliers wins. With fewer than `min_inliers` for all four,
-the inner estimate is returned unchanged: the refinement never turns an estimate into a
-failure. Needs the record's `matching` features (register with features=(..., "matching")).
+refined, and so is the pose of plain (unguided) matching where it finds one; the one with
+most inliers wins, if it moved no further than a refinement should. With fewer than
+`min_inliers` for all of them the inner estimate is returned unchanged: the refinement
+never turns an estimate into a failure. Settings chosen on episodes that are not the model
+card's (seeds 31 and 32; see the card). Needs the record's `matching` features (register
+with features=(..., "matching")).
 """
 
 from __future__ import annotations
@@ -104,8 +107,6 @@ class Guided(Estimator):
     can win where the inner pose is far off; max_change_deg, max_shift: how far (degrees,
     and multiples of the box diagonal) a refined pose may move from where it started (a
     pose that moves further matched a repeated texture elsewhere, and is dropped);
-    turn_margin: a half turn or the unguided pose replaces the refined inner pose only with
-    more than this many times its inliers (repeated textures fit a turned box too);
     max_angle_deg: see `guided_matches`."""
 
     def __init__(
@@ -116,11 +117,10 @@ class Guided(Estimator):
         ratio: float = 0.9,
         min_inliers: int = 12,
         half_turns: bool = True,
-        unguided: bool = False,
+        unguided: bool = True,
         max_angle_deg: float = 90.0,
         max_change_deg: float = 30.0,
         max_shift: float = 0.5,
-        turn_margin: float = 1.0,
     ) -> None:
         if not (radii_px and min(radii_px) > 0 and 0 < ratio <= 1 and min_inliers >= _MIN_ROUND):
             raise InvalidInputError(
@@ -135,7 +135,6 @@ class Guided(Estimator):
         self.half_turns, self.max_angle_deg = bool(half_turns), float(max_angle_deg)
         self.unguided = bool(unguided)
         self.max_change_deg, self.max_shift = float(max_change_deg), float(max_shift)
-        self.turn_margin = float(turn_margin)
 
     @property
     def needs_depth(self) -> bool:  # type: ignore[override]
@@ -217,7 +216,7 @@ class Guided(Estimator):
         turns = box_half_turns(record.box.min, record.box.max)
         hypotheses = [T0 @ S for S in (turns if self.half_turns else turns[:1])]
         if self.unguided:  # the matching estimator's own pose, refined like the others
-            qi, ri = self.matcher._match(desc_q, feats)
+            qi, ri = self.matcher.match(desc_q, feats)
             if len(qi) >= self.matcher.config.min_inliers:
                 c = self.matcher.config
                 res = solve_pnp_ransac(
@@ -228,8 +227,7 @@ class Guided(Estimator):
                 if res.ok:
                     hypotheses.append(res.T_cam_obj)
         best: tuple[np.ndarray, int] | None = None
-        best_score = 0.0
-        for k, start in enumerate(hypotheses):
+        for start in hypotheses:
             T = start
             for radius in self.radii_px:
                 qi, ri = guided_matches(
@@ -251,8 +249,6 @@ class Guided(Estimator):
                 continue
             if not self._near(start, T, record.box.diagonal):
                 continue  # a refinement, not a jump: repeated textures match elsewhere too
-            # the inner pose itself is the likelier one: others must beat it by a margin
-            score = len(res.inliers) / (1.0 if k == 0 else self.turn_margin)
-            if score > best_score:
-                best, best_score = (T, len(res.inliers)), score
+            if best is None or len(res.inliers) > best[1]:
+                best = (T, len(res.inliers))
         return best

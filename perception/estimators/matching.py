@@ -174,8 +174,10 @@ class MatchingEstimator(Estimator):
             )
         return feats
 
-    def _match(self, q: np.ndarray, feats: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (query [K], reference [K]) of the accepted matches."""
+    def match(self, q: np.ndarray, feats: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (query [K], reference [K]) of the matches of query descriptors q [Q, 128]
+        to the reference features that pass the ratio test within a view (and the mutual
+        check)."""
         ref, views = feats["descriptors"], feats["view"]
         # Squared L2 distances, all query x all reference descriptors, in one product.
         d2 = (q * q).sum(1)[:, None] + (ref * ref).sum(1)[None] - 2.0 * q @ ref.T
@@ -224,7 +226,7 @@ class MatchingEstimator(Estimator):
         if len(uv_q) < c.min_inliers:
             return PoseEstimate.failed(f"{len(uv_q)} SIFT keypoints in the query")
         with stopwatch(timings, "match"):
-            qi, ri = self._match(desc_q, feats)
+            qi, ri = self.match(desc_q, feats)
         if len(qi) < c.min_inliers:
             return PoseEstimate.failed(f"{len(qi)} matches after the ratio test")
         with stopwatch(timings, "pnp"):
