@@ -81,7 +81,8 @@ def guided_matches(
     to_eye = eye - xyz
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-9)
     facing = (to_eye * seen_from).sum(1) > np.cos(np.radians(max_angle_deg))
-    near = ((uv_q[:, None, :] - uv[None]) ** 2).sum(-1) < radius_px**2
+    du, dv = uv_q[:, :1] - uv[None, :, 0], uv_q[:, 1:] - uv[None, :, 1]  # [Q, M] each
+    near = du * du + dv * dv < radius_px**2
     gated = np.where(near & (front & facing)[None], d2, np.inf)
     if gated.shape[1] == 0:
         return np.zeros(0, int), np.zeros(0, int)
