@@ -25,6 +25,7 @@ from perception.types import Detection, PoseEstimate
 
 __all__ = [
     "Estimator",
+    "Refinement",
     "make_estimator",
     "estimator_names",
     "split_refinements",
@@ -70,6 +71,19 @@ class Estimator(ABC):
         self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
     ) -> PoseEstimate:
         """Pose of the detected object in the camera of `rgb` (see the module docstring)."""
+
+
+class Refinement(Estimator):
+    """An estimator that runs `self.inner` and refines its pose (the "+icp" and "+sift"
+    suffixes). Attributes it does not have are the inner estimator's (e.g. the oracle's
+    `set_ground_truth`, so "oracle+icp" is driven like "oracle")."""
+
+    inner: Estimator
+
+    def __getattr__(self, name: str):  # noqa: ANN204
+        if name == "inner":  # not set yet (unpickling, or __init__ not run)
+            raise AttributeError(name)
+        return getattr(self.inner, name)
 
 
 def check_query(rgb: np.ndarray, K: np.ndarray, detection: Detection) -> tuple:

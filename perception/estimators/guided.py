@@ -27,7 +27,7 @@ import dataclasses
 
 import numpy as np
 
-from perception.estimators.base import Estimator, check_query, stopwatch
+from perception.estimators.base import Estimator, Refinement, check_query, stopwatch
 from perception.estimators.matching import _PNP_METHODS, MatchingEstimator
 from perception.exceptions import InvalidInputError
 from perception.geometry import invert, make_T, project
@@ -97,7 +97,7 @@ def guided_matches(
     return rows[ok], best[ok]
 
 
-class Guided(Estimator):
+class Guided(Refinement):
     """`inner` followed by pose-guided SIFT matching (see the module docstring).
 
     radii_px: the gate of each round (crop pixels of the matching crop, 256 by default),
@@ -145,12 +145,6 @@ class Guided(Estimator):
     def feature_key(self) -> str:
         """The matching estimator's features, shared with it."""
         return self.matcher.feature_key
-
-    def __getattr__(self, name: str):  # noqa: ANN204
-        """Anything else is the inner estimator's (e.g. the oracle's `set_ground_truth`)."""
-        if name == "inner":  # not set yet (unpickling, or __init__ not run)
-            raise AttributeError(name)
-        return getattr(self.inner, name)
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
         """The matching features (SIFT keypoints lifted to the object frame) with the

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from perception.estimators.base import Estimator, check_query, stopwatch
+from perception.estimators.base import Estimator, Refinement, check_query, stopwatch
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.geometry import invert, project
 from perception.record import ObjectRecord
@@ -103,7 +103,7 @@ def icp_point_to_plane(
     return invert(T_obj_cam), rms, n_pairs
 
 
-class Refined(Estimator):
+class Refined(Refinement):
     """`inner` followed by ICP on the query depth. `estimate` needs depth=[H, W] metres."""
 
     needs_depth = True
@@ -123,13 +123,6 @@ class Refined(Estimator):
         self.iterations, self.max_dist_m = iterations, max_dist_m
         self.max_points, self.mask_erosion_px = max_points, mask_erosion_px
         self._trees: dict[int, tuple[ObjectRecord, cKDTree]] = {}
-
-    def __getattr__(self, name: str):  # noqa: ANN204
-        """Anything else is the inner estimator's (e.g. the oracle's `set_ground_truth`, so
-        "oracle+icp" is driven like "oracle")."""
-        if name == "inner":  # not set yet (unpickling, or __init__ not run)
-            raise AttributeError(name)
-        return getattr(self.inner, name)
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
         """The reference cloud (voxel: 1/100 of the box diagonal), cached under "icp"; the
