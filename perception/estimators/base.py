@@ -29,6 +29,7 @@ __all__ = [
     "make_estimator",
     "estimator_names",
     "split_refinements",
+    "valid_names",
     "REFINEMENTS",
     "check_query",
     "stopwatch",
@@ -130,7 +131,8 @@ def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
         name = name[: -len(suffix)]
 
 
-def _valid_names() -> list[str]:
+def valid_names() -> list[str]:
+    """Every base name and each with one refinement suffix (what an error lists)."""
     return [*_REGISTRY, *(n + s for s in REFINEMENTS for n in _REGISTRY)]
 
 
@@ -142,7 +144,7 @@ def make_estimator(name: str, **kwargs: object) -> Estimator:
     valid ones."""
     base, suffixes = split_refinements(name)
     if base not in _REGISTRY:
-        raise UnknownEstimatorError(name, _valid_names())
+        raise UnknownEstimatorError(name, valid_names())
     if suffixes:
         module_name, cls_name = REFINEMENTS[suffixes[-1]].split(":")
         wrapper = getattr(importlib.import_module(module_name), cls_name)

@@ -211,15 +211,12 @@ def phase_rng(seed: int, *stream: int) -> np.random.Generator:
 
 def check_estimators(names: tuple[str, ...]) -> None:
     """Raise UnknownEstimatorError (listing the valid names) for a name no estimator has."""
-    from perception.estimators.base import REFINEMENTS, estimator_names, split_refinements
+    from perception.estimators.base import estimator_names, split_refinements, valid_names
     from perception.exceptions import UnknownEstimatorError
 
-    valid = estimator_names()
     for name in names:
-        if split_refinements(name)[0] not in valid:
-            raise UnknownEstimatorError(
-                name, [*valid, *(n + s for s in REFINEMENTS for n in valid)]
-            )
+        if split_refinements(name)[0] not in estimator_names():
+            raise UnknownEstimatorError(name, valid_names())
 
 
 def _positive_int(name: str, value: object, hint: str = "") -> None:
