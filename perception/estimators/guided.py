@@ -147,11 +147,10 @@ class Guided(Refinement):
         return self.matcher.feature_key
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
-        """The matching features (SIFT keypoints lifted to the object frame) with the
-        direction each keypoint was seen from; the inner estimator's features are cached
-        under its own key."""
-        feats = self.matcher.prepare(views, record)
-        return feats | {"seen_from": self._seen_from(feats, record)}
+        """The matching features (SIFT keypoints lifted to the object frame), the same the
+        matching estimator caches; the inner estimator's features are cached under its own
+        key."""
+        return self.matcher.prepare(views, record)
 
     def _near(self, start: np.ndarray, T: np.ndarray, diagonal: float) -> bool:
         """Whether T is within max_change_deg and max_shift (x the box diagonal) of start."""
@@ -161,6 +160,7 @@ class Guided(Refinement):
 
     @staticmethod
     def _seen_from(feats: dict[str, np.ndarray], record: ObjectRecord) -> np.ndarray:
+        """Unit directions [M, 3] from each reference keypoint to the camera that saw it."""
         eyes = np.stack([invert(T)[:3, 3] for T in record.T_cam_obj])  # cameras, object frame
         d = eyes[feats["view"]] - feats["xyz"].astype(np.float64)
         return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
@@ -198,9 +198,7 @@ class Guided(Refinement):
     ) -> tuple[np.ndarray, int] | None:
         """(pose, inliers) of the best refined hypothesis, or None when none has enough."""
         feats = self.matcher.reference_features(record)
-        seen_from = feats.get("seen_from")
-        if seen_from is None:
-            seen_from = self._seen_from(feats, record)
+        seen_from = self._seen_from(feats, record)  # O(M): cheaper to derive than to cache
         uv_q, desc_q, K_crop = self.matcher.query_keypoints(rgb, K, detection)
         if len(uv_q) < self.min_inliers:
             return None

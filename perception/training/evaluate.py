@@ -318,8 +318,8 @@ def main(argv: list[str] | None = None) -> None:
                 choice += f", of {args.database} farthest-point views"
             if args.precision != "bf16":  # keys of bf16 runs as before --precision existed
                 choice += f", {args.precision}"
-            results[f"{attention}/refs={k}/{choice}"] = summary
-            queries[f"{attention}/refs={k}/{choice}"] = rows
+            variant = f"{attention}/refs={k}/{choice}"
+            results[variant], queries[variant] = summary, rows
             print(
                 f"\n{attention} attention, {k} references ({choice}), {len(objects)} test objects"
             )

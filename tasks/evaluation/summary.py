@@ -72,18 +72,24 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+def _pose_errors(rows: Sequence[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """ADD, ADD-S and ADD(S) errors [N] (m, inf for a failure) and diameters [N] of rows."""
+    e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
+    diam = np.array([r["diameter_m"] or 0.0 for r in rows], np.float64)
+    symmetric = np.array([bool(r["symmetric"]) for r in rows])
+    return e_add, e_adds, add_or_adds(e_add, e_adds, symmetric), diam
+
+
 def metrics(rows: Sequence[dict]) -> dict:
     """The `METRIC_KEYS` of a set of records (see the module docstring)."""
     out: dict = dict.fromkeys(METRIC_KEYS)
     out["n_queries"] = len(rows)
     if not rows:
         return out
-    e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
-    diam = np.array([r["diameter_m"] or 0.0 for r in rows], np.float64)
-    symmetric = np.array([bool(r["symmetric"]) for r in rows])
+    e_add, e_adds, e_either, diam = _pose_errors(rows)
     out["ADD-0.1d"] = add_01d(e_add, diam)
     out["ADD-S-0.1d"] = add_01d(e_adds, diam)
-    out["ADD(S)-0.1d"] = add_01d(add_or_adds(e_add, e_adds, symmetric), diam)
+    out["ADD(S)-0.1d"] = add_01d(e_either, diam)
     out["Proj2D@5px"] = proj2d_5px(errors(rows, "proj2d_px"))
     out["ADD-AUC"] = auc(e_add, AUC_MAX_M)
     out["ADD-S-AUC"] = auc(e_adds, AUC_MAX_M)
@@ -96,12 +102,9 @@ def metrics(rows: Sequence[dict]) -> dict:
 
 def _scores(rows: Sequence[dict]) -> dict[str, np.ndarray]:
     """Per-query scores [N] whose means are the `PAIRED_KEYS` metrics of `rows`."""
-    e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
-    diam = np.array([r["diameter_m"] or 0.0 for r in rows], np.float64)
-    symmetric = np.array([bool(r["symmetric"]) for r in rows])
-    e = add_or_adds(e_add, e_adds, symmetric)
+    _, e_adds, e_either, diam = _pose_errors(rows)
     return {
-        "ADD(S)-0.1d": (e < 0.1 * diam).astype(np.float64),
+        "ADD(S)-0.1d": (e_either < 0.1 * diam).astype(np.float64),
         "ADD-S-AUC": np.clip(1.0 - e_adds / AUC_MAX_M, 0.0, 1.0),
     }
 
