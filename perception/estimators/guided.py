@@ -15,10 +15,12 @@ and a corner network often returns such a turned pose; SIFT does tell them apart
 inner pose and its three half turns about the box's axes (through the box centre) are each
 refined, and so is the pose of plain (unguided) matching where it finds one; the one with
 most inliers wins, if it moved no further than a refinement should. With fewer than
-`min_inliers` for all of them the inner estimate is returned unchanged: the refinement
-never turns an estimate into a failure. Settings chosen on episodes that are not the model
-card's (seeds 31 and 32; see the card). Needs the record's `matching` features (register
-with features=(..., "matching")).
+`min_inliers` for all of them, or where the inner estimator failed, plain matching's own
+pose is returned where it found one (it is more often right than a coarse pose that no
+texture confirms), else the inner estimate unchanged: the refinement never turns an
+estimate into a failure. Settings chosen on episodes that are not the model card's (seeds
+31 and 32; see the card). Needs the record's `matching` features (register with
+features=(..., "matching")).
 """
 
 from __future__ import annotations
@@ -108,7 +110,9 @@ class Guided(Refinement):
     can win where the inner pose is far off; max_change_deg, max_shift: how far (degrees,
     and multiples of the box diagonal) a refined pose may move from where it started (a
     pose that moves further matched a repeated texture elsewhere, and is dropped);
-    max_angle_deg: see `guided_matches`."""
+    max_angle_deg: see `guided_matches`; fallback: where no refined hypothesis has
+    min_inliers, or the inner estimator failed, return plain matching's pose if it found one
+    (as the matching estimator would), instead of the inner estimate."""
 
     def __init__(
         self,
@@ -122,6 +126,7 @@ class Guided(Refinement):
         max_angle_deg: float = 90.0,
         max_change_deg: float = 30.0,
         max_shift: float = 0.5,
+        fallback: bool = True,
     ) -> None:
         if not (radii_px and min(radii_px) > 0 and 0 < ratio <= 1 and min_inliers >= _MIN_ROUND):
             raise InvalidInputError(
@@ -134,7 +139,7 @@ class Guided(Refinement):
         self.radii_px = tuple(float(r) for r in radii_px)
         self.ratio, self.min_inliers = float(ratio), int(min_inliers)
         self.half_turns, self.max_angle_deg = bool(half_turns), float(max_angle_deg)
-        self.unguided = bool(unguided)
+        self.unguided, self.fallback = bool(unguided), bool(fallback)
         self.max_change_deg, self.max_shift = float(max_change_deg), float(max_shift)
 
     @property
@@ -176,9 +181,14 @@ class Guided(Refinement):
         """The inner estimate, refined by SIFT matches gated by it (and its half turns)."""
         rgb, K = check_query(rgb, K, detection)
         estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
-        if not estimate.ok:
-            return estimate
         timings = dict(estimate.timings_ms)
+        if not estimate.ok:
+            if not self.fallback:
+                return estimate
+            with stopwatch(timings, "sift"):
+                plain = self.matcher.estimate(rgb, K, detection, record)
+            timings["total"] = timings.get("total", 0.0) + timings["sift"]
+            return dataclasses.replace(plain if plain.ok else estimate, timings_ms=timings)
         with stopwatch(timings, "sift"):
             best = self._refine(rgb, K, detection, record, estimate.T_cam_obj)
         timings["total"] = timings.get("total", 0.0) + timings["sift"]
@@ -196,29 +206,36 @@ class Guided(Refinement):
         record: ObjectRecord,
         T0: np.ndarray,
     ) -> tuple[np.ndarray, int] | None:
-        """(pose, inliers) of the best refined hypothesis, or None when none has enough."""
+        """(pose, inliers) of the best refined hypothesis; where none has enough, plain
+        matching's (with `fallback`), or None."""
         feats = self.matcher.reference_features(record)
         seen_from = self._seen_from(feats, record)  # O(M): cheaper to derive than to cache
         uv_q, desc_q, K_crop = self.matcher.query_keypoints(rgb, K, detection)
-        if len(uv_q) < self.min_inliers:
+        c = self.matcher.config
+        if len(uv_q) < min(self.min_inliers, c.min_inliers):
             return None
-        ref = feats["descriptors"]
         xyz = feats["xyz"].astype(np.float64)
-        d2 = (desc_q * desc_q).sum(1)[:, None] + (ref * ref).sum(1)[None] - 2.0 * desc_q @ ref.T
-        np.maximum(d2, 0.0, out=d2)
-        turns = box_half_turns(record.box.min, record.box.max)
-        hypotheses = [T0 @ S for S in (turns if self.half_turns else turns[:1])]
-        if self.unguided:  # the matching estimator's own pose, refined like the others
+        plain: tuple[np.ndarray, int] | None = None  # the matching estimator's own answer
+        if self.unguided or self.fallback:
             qi, ri = self.matcher.match(desc_q, feats)
-            if len(qi) >= self.matcher.config.min_inliers:
-                c = self.matcher.config
+            if len(qi) >= c.min_inliers:
                 res = solve_pnp_ransac(
                     xyz[ri], uv_q[qi], K_crop, reproj_px=c.reproj_px,
                     iterations=c.ransac_iterations, min_inliers=c.min_inliers,
                     method=_PNP_METHODS[c.pnp],
                 )  # fmt: skip
                 if res.ok:
-                    hypotheses.append(res.T_cam_obj)
+                    plain = (res.T_cam_obj, len(res.inliers))
+        fallback = plain if self.fallback else None
+        if len(uv_q) < self.min_inliers:
+            return fallback
+        ref = feats["descriptors"]
+        d2 = (desc_q * desc_q).sum(1)[:, None] + (ref * ref).sum(1)[None] - 2.0 * desc_q @ ref.T
+        np.maximum(d2, 0.0, out=d2)
+        turns = box_half_turns(record.box.min, record.box.max)
+        hypotheses = [T0 @ S for S in (turns if self.half_turns else turns[:1])]
+        if self.unguided and plain is not None:  # refined like the others
+            hypotheses.append(plain[0])
         best: tuple[np.ndarray, int] | None = None
         for start in hypotheses:
             T = start
@@ -244,4 +261,4 @@ class Guided(Refinement):
                 continue  # a refinement, not a jump: repeated textures match elsewhere too
             if best is None or len(res.inliers) > best[1]:
                 best = (T, len(res.inliers))
-        return best
+        return best if best is not None else fallback

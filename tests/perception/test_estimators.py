@@ -4,11 +4,13 @@ from scipy.spatial.transform import Rotation
 
 from perception.detection import detection_from_mask
 from perception.estimators import estimator_names, make_estimator
+from perception.estimators.base import Estimator
 from perception.estimators.icp import Refined
 from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
 from perception.geometry import make_T
 from perception.metrics import add, add_01d, diameter
 from perception.references import register, render_query
+from perception.types import PoseEstimate
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
 
@@ -162,6 +164,41 @@ def test_guided_sift_keeps_the_inner_pose_when_the_texture_gives_nothing(mug):
         blank, q.K, detection_from_mask(q.mask), record
     )
     np.testing.assert_array_equal(est.T_cam_obj, q.T_cam_obj)  # unchanged, not a failure
+
+
+def test_guided_sift_falls_back_to_plain_matching_where_the_inner_pose_is_far_off(mug):
+    from perception.estimators.guided import Guided
+
+    asset, record, queries = mug
+    matching = make_estimator("matching")
+    for q in queries:
+        plain = matching.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+        if plain.ok and add(asset.model_points, q.T_cam_obj, plain.T_cam_obj) < 0.1 * diameter(
+            asset.model_points
+        ):
+            break
+    else:
+        pytest.fail("plain matching found no precise pose among the test's queries")
+    # 90 degrees and 20 cm away: no reference keypoint projects near any query keypoint
+    far = q.T_cam_obj @ make_T(Rotation.from_rotvec([np.pi / 2, 0.0, 0.0]).as_matrix(), [0.2, 0, 0])
+    outcomes = {}
+    for fallback in (True, False):
+        guided = Guided(make_estimator("oracle", T_cam_obj=far), unguided=False, fallback=fallback)
+        outcomes[fallback] = guided.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+    np.testing.assert_allclose(outcomes[True].T_cam_obj, plain.T_cam_obj, atol=1e-9)
+    np.testing.assert_array_equal(outcomes[False].T_cam_obj, far)  # the inner pose, unchanged
+
+    class Fails(Estimator):  # any estimator that finds nothing, as a user might write one
+        def estimate(self, rgb, K, detection, record):
+            return PoseEstimate.failed("found nothing")
+
+    rescued = Guided(Fails()).estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+    np.testing.assert_allclose(rescued.T_cam_obj, plain.T_cam_obj, atol=1e-9)
+    assert (
+        not Guided(Fails(), fallback=False)
+        .estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+        .ok
+    )
 
 
 def test_refinements_chain_by_name():
