@@ -183,8 +183,9 @@ class Guided(Refinement):
         estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
         timings = dict(estimate.timings_ms)
         if not estimate.ok:
-            if not self.fallback:
-                return estimate
+            same = getattr(self.inner, "config", None) == self.matcher.config
+            if not self.fallback or (isinstance(self.inner, MatchingEstimator) and same):
+                return estimate  # (plain matching would fail the same way)
             with stopwatch(timings, "sift"):
                 plain = self.matcher.estimate(rgb, K, detection, record)
             timings["total"] = timings.get("total", 0.0) + timings["sift"]
