@@ -18,6 +18,7 @@ import argparse
 import itertools
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -27,6 +28,7 @@ import torch
 from perception.detection import detection_from_mask
 from perception.estimators import make_estimator
 from perception.estimators.base import split_refinements
+from perception.exceptions import InvalidInputError, PerceptionError
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
@@ -44,9 +46,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=RESULTS / "refinements.json")
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
     names = [n.strip() for n in args.estimators.split(",") if n.strip()]
-    estimators = {n: make_estimator(n) for n in names}
+    try:
+        if min(args.objects, args.queries, args.threads) < 1 or not names:
+            msg = "--objects, --queries and --threads must be >= 1, --estimators not empty"
+            raise InvalidInputError(msg)
+        estimators = {n: make_estimator(n) for n in names}
+    except PerceptionError as exc:
+        print(f"bench_refinements: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    torch.set_num_threads(args.threads)
     features = []  # as the harness registers: each base's own, and matching's for "+sift"
     for n in names:
         base, suffixes = split_refinements(n)
@@ -65,6 +74,8 @@ def main(argv: list[str] | None = None) -> None:
         for q in queries:
             det = detection_from_mask(q.mask)
             for n, est in estimators.items():
+                if hasattr(est, "set_ground_truth"):  # the oracle (and its refinements)
+                    est.set_ground_truth(q.T_cam_obj)
                 t = time.perf_counter()
                 out = est.estimate(q.rgb, q.K, det, record)
                 row = rows[n]
