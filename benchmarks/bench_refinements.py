@@ -27,7 +27,7 @@ import torch
 
 from perception.detection import detection_from_mask
 from perception.estimators import make_estimator
-from perception.estimators.base import split_refinements
+from perception.estimators.base import registration_features
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query
@@ -56,18 +56,13 @@ def main(argv: list[str] | None = None) -> None:
         print(f"bench_refinements: error: {exc}", file=sys.stderr)
         sys.exit(2)
     torch.set_num_threads(args.threads)
-    features = []  # as the harness registers: each base's own, and matching's for "+sift"
-    for n in names:
-        base, suffixes = split_refinements(n)
-        for need in (base, "matching" if "+sift" in suffixes else "oracle"):
-            if need != "oracle" and need not in features:
-                features.append(need)
+    features = registration_features(names)  # as the evaluation harness registers
     rows = {n: {"ms": [], "stages": {}, "err": [], "ok": 0} for n in names}
     pairs = itertools.cycle(FAMILIES)
     for k, (family, s) in enumerate(zip(pairs, TEST_SEEDS[: args.objects], strict=False)):
         asset = make_object(family, s)
         rng = np.random.default_rng([args.seed, k])
-        record = register(asset, 5, rng, features=tuple(features))
+        record = register(asset, 5, rng, features=features)
         pts, d, sym = asset.model_points, diameter(asset.model_points), asset.symmetric
         with ObjectViewRenderer(asset, 256, 256) as r:
             queries = [render_query(r, asset, rng) for _ in range(args.queries)]
@@ -77,7 +72,8 @@ def main(argv: list[str] | None = None) -> None:
                 if hasattr(est, "set_ground_truth"):  # the oracle (and its refinements)
                     est.set_ground_truth(q.T_cam_obj)
                 t = time.perf_counter()
-                out = est.estimate(q.rgb, q.K, det, record)
+                kw = {"depth": q.depth} if est.needs_depth else {}
+                out = est.estimate(q.rgb, q.K, det, record, **kw)
                 row = rows[n]
                 row["ms"].append(1e3 * (time.perf_counter() - t))
                 for stage, ms in out.timings_ms.items():

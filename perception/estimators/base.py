@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import numpy as np
@@ -29,6 +29,7 @@ __all__ = [
     "make_estimator",
     "estimator_names",
     "split_refinements",
+    "registration_features",
     "valid_names",
     "REFINEMENTS",
     "check_query",
@@ -129,6 +130,20 @@ def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
             return name, tuple(reversed(suffixes))
         suffixes.append(suffix)
         name = name[: -len(suffix)]
+
+
+def registration_features(names: Sequence[str]) -> tuple[str, ...]:
+    """What registration must cache for the estimators `names`: each base estimator's own
+    features, the matching features where any refines with guided SIFT ("+sift"), and the
+    ICP reference cloud (one, shared by every "+icp" estimator, named by the first of them)."""
+    out: list[str] = []
+    for name in names:
+        base, suffixes = split_refinements(name)
+        for need in (base, "matching" if "+sift" in suffixes else "oracle"):
+            if need != "oracle" and need not in out:
+                out.append(need)
+    refined = [name for name in names if name.endswith("+icp")]
+    return (*out, *refined[:1])
 
 
 def valid_names() -> list[str]:

@@ -140,6 +140,10 @@ class Guided(Refinement):
         self.ratio, self.min_inliers = float(ratio), int(min_inliers)
         self.half_turns, self.max_angle_deg = bool(half_turns), float(max_angle_deg)
         self.unguided, self.fallback = bool(unguided), bool(fallback)
+        # plain matching itself as the inner estimator: its failure is plain matching's
+        self._inner_is_plain = (
+            isinstance(inner, MatchingEstimator) and inner.config == self.matcher.config
+        )
         self.max_change_deg, self.max_shift = float(max_change_deg), float(max_shift)
 
     @property
@@ -183,9 +187,8 @@ class Guided(Refinement):
         estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
         timings = dict(estimate.timings_ms)
         if not estimate.ok:
-            same = getattr(self.inner, "config", None) == self.matcher.config
-            if not self.fallback or (isinstance(self.inner, MatchingEstimator) and same):
-                return estimate  # (plain matching would fail the same way)
+            if not self.fallback or self._inner_is_plain:
+                return estimate
             with stopwatch(timings, "sift"):
                 plain = self.matcher.estimate(rgb, K, detection, record)
             timings["total"] = timings.get("total", 0.0) + timings["sift"]
@@ -220,11 +223,7 @@ class Guided(Refinement):
         if self.unguided or self.fallback:
             qi, ri = self.matcher.match(desc_q, feats)
             if len(qi) >= c.min_inliers:
-                res = solve_pnp_ransac(
-                    xyz[ri], uv_q[qi], K_crop, reproj_px=c.reproj_px,
-                    iterations=c.ransac_iterations, min_inliers=c.min_inliers,
-                    method=_PNP_METHODS[c.pnp],
-                )  # fmt: skip
+                res = self.matcher.solve(xyz[ri], uv_q[qi], K_crop)
                 if res.ok:
                     plain = (res.T_cam_obj, len(res.inliers))
         fallback = plain if self.fallback else None

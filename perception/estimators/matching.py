@@ -23,7 +23,7 @@ from perception.detection import mask_box
 from perception.estimators.base import Estimator, check_query, stopwatch
 from perception.exceptions import PerceptionError
 from perception.geometry import invert, project
-from perception.pnp import solve_pnp_ransac
+from perception.pnp import PnPResult, solve_pnp_ransac
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
 from perception.types import Detection, PoseEstimate
@@ -201,6 +201,15 @@ class MatchingEstimator(Estimator):
             return np.zeros(0, int), np.zeros(0, int)
         return np.concatenate(qi_all), np.concatenate(ri_all)
 
+    def solve(self, xyz: np.ndarray, uv: np.ndarray, K_crop: np.ndarray) -> PnPResult:
+        """PnP-RANSAC with this config on matched reference points xyz [K, 3] (object frame)
+        and query keypoints uv [K, 2] (crop pixels, intrinsics K_crop)."""
+        c = self.config
+        return solve_pnp_ransac(
+            xyz, uv, K_crop, reproj_px=c.reproj_px, iterations=c.ransac_iterations,
+            min_inliers=c.min_inliers, method=_PNP_METHODS[c.pnp],
+        )  # fmt: skip
+
     def estimate(
         self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
     ) -> PoseEstimate:
@@ -230,15 +239,7 @@ class MatchingEstimator(Estimator):
         if len(qi) < c.min_inliers:
             return PoseEstimate.failed(f"{len(qi)} matches after the ratio test")
         with stopwatch(timings, "pnp"):
-            res = solve_pnp_ransac(
-                feats["xyz"][ri].astype(np.float64),
-                uv_q[qi],
-                K_crop,
-                reproj_px=c.reproj_px,
-                iterations=c.ransac_iterations,
-                min_inliers=c.min_inliers,
-                method=_PNP_METHODS[c.pnp],
-            )
+            res = self.solve(feats["xyz"][ri].astype(np.float64), uv_q[qi], K_crop)
         if not res.ok:
             return PoseEstimate.failed(f"PnP-RANSAC: {res.failure}")
         confidence = min(1.0, len(res.inliers) / 50.0)

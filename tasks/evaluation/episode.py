@@ -25,7 +25,12 @@ import numpy as np
 
 from perception.box import Box3D
 from perception.detection import detection_from_mask
-from perception.estimators.base import Estimator, make_estimator, split_refinements
+from perception.estimators.base import (
+    Estimator,
+    make_estimator,
+    registration_features,
+    split_refinements,
+)
 from perception.exceptions import PerceptionError
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
@@ -314,27 +319,13 @@ def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
     return make_estimator(name)
 
 
-def _feature_names(config: EvalConfig) -> tuple[str, ...]:
-    """What registration caches for the estimators: each base estimator's own features, the
-    matching features where any refines with guided SIFT ("+sift"), and the ICP reference
-    cloud (one, shared by every "+icp" estimator) where any refines with depth."""
-    names = []
-    for name in config.estimators:
-        base, suffixes = split_refinements(name)
-        for need in (base, "matching" if "+sift" in suffixes else "oracle"):
-            if need != "oracle" and need not in names:
-                names.append(need)
-    refined = [name for name in config.estimators if name.endswith("+icp")]
-    return (*names, *refined[:1])
-
-
 def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):
     """The asset's ObjectRecord from n_refs rendered references (box noise applied)."""
     from perception.references import register, render_references
     from perception.registration import box_from_depth, box_from_silhouettes, build_record
 
     rng = phase_rng(seed, _REGISTER, target_index)
-    features = _feature_names(config)
+    features = registration_features(config.estimators)
     if config.box_noise == 0.0:
         return register(
             asset,
