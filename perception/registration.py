@@ -237,12 +237,24 @@ def box_from_silhouettes(
     return Box3D(lo + 0.5 * step, hi - 0.5 * step)
 
 
+def _check_pose_noise(rot_deg: float, trans_m: float) -> tuple[float, float]:
+    """(rot_deg, trans_m) as floats; InvalidInputError unless both are finite and >= 0."""
+    rot_deg, trans_m = float(rot_deg), float(trans_m)
+    if not (math.isfinite(rot_deg) and math.isfinite(trans_m) and min(rot_deg, trans_m) >= 0):
+        raise InvalidInputError(
+            f"pose noise must be two finite standard deviations >= 0 (degrees, metres), "
+            f"got ({rot_deg}, {trans_m})"
+        )
+    return rot_deg, trans_m
+
+
 def perturb_poses(
     T_cam_obj: np.ndarray, rng: np.random.Generator, *, rot_deg: float, trans_m: float
 ) -> np.ndarray:
     """Noisy copies [N, 4, 4] of reference poses T_cam_obj [N, 4, 4], standing for a
     reconstruction (e.g. DUSt3R): each camera is rotated about a random axis by an angle drawn
     from N(0, rot_deg) and shifted by N(0, trans_m) per axis (camera frame)."""
+    rot_deg, trans_m = _check_pose_noise(rot_deg, trans_m)
     T = np.array(T_cam_obj, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InvalidInputError(f"T_cam_obj must be [N, 4, 4], got {T.shape}")
@@ -285,7 +297,7 @@ def build_record(
     if box_source not in BOX_SOURCES:
         raise InvalidInputError(f"box_source must be one of {BOX_SOURCES}, got {box_source!r}")
     t0 = time.perf_counter()
-    rot_deg, trans_m = pose_noise
+    rot_deg, trans_m = _check_pose_noise(*pose_noise)
     if rot_deg > 0 or trans_m > 0:
         noisy = perturb_poses(
             np.stack([v.T_cam_obj for v in views]), rng, rot_deg=rot_deg, trans_m=trans_m

@@ -323,7 +323,10 @@ def _load_mesh(path: Path) -> ObjectAsset:
         if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0 and len(g.vertices) >= 4
     ]
     if not meshes:
-        raise AssetError(f"{path}: no triangles found (the file is empty, corrupt or not a mesh)")
+        raise AssetError(
+            f"{path}: no triangles found (the file is empty, corrupt, not a mesh or a lone flat "
+            "triangle)"
+        )
     visual = [_visual_from_trimesh(m) for m in meshes]
     points = np.concatenate([m.vertices for m in visual])
     whole = trimesh.util.concatenate(meshes)

@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-grasp", action="store_true", help="estimate poses only")
     from tasks.commands.eval import add_rerun_argument
 
-    add_rerun_argument(parser)
+    add_rerun_argument(parser, backends=False)
 
 
 def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | None = None):

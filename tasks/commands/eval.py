@@ -125,16 +125,17 @@ def add_arguments(
     )
 
 
-def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
-    """`--rerun FILE.rrd` (shared by `boxgrasp demo`)."""
+def add_rerun_argument(parser: argparse.ArgumentParser, *, backends: bool = True) -> None:
+    """`--rerun FILE.rrd` (shared by `boxgrasp demo`, which has no --workers or --backend)."""
+    where = "works with any --workers and --backend (logged by the parent process); "
     parser.add_argument(
         "--rerun",
         default=None,
         metavar="FILE.rrd",
         help="log each episode run now (scene image, camera, true boxes green and estimates "
-        "blue, the arm's motion over simulated time) to a Rerun recording; works with any "
-        "--workers and --backend (logged by the parent process); a resumed run's file holds "
-        "only the episodes it ran. Needs pip install 'boxgrasp[rerun]'",
+        "blue, the arm's motion over simulated time) to a Rerun recording; "
+        f"{where if backends else ''}a resumed run's file holds only the episodes it ran. "
+        "Needs pip install 'boxgrasp[rerun]'",
     )
 
 

@@ -68,6 +68,10 @@ def run(args: argparse.Namespace) -> int:
     """Register the object and write DIR/NAME.npz; prints the time it took."""
     if args.crop_size < 16:
         raise ConfigError(f"--crop-size must be at least 16 px, got {args.crop_size}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a file, not a folder; choose another --out")
     t0 = time.perf_counter()
     asset = load_asset(args.object)
     t_load = time.perf_counter()

@@ -102,9 +102,13 @@ def run(args: argparse.Namespace) -> int:
         ("--val-objects", args.val_objects, 1),
         ("--workers", args.workers, 0),
         ("--threads", args.threads, 1),
+        ("--train-objects", args.train_objects, 1),
+        ("--seed", args.seed, 0),
     ):
         if value < low:
             raise ConfigError(f"{flag} must be at least {low}, got {value}")
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out} is a file, not a folder; choose another --out")
     cfg = replace(
         TrainConfig(),
         steps=args.steps,

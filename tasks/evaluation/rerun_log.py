@@ -147,6 +147,16 @@ def require_rerun():
     return rerun
 
 
+def check_rerun_path(path: str | os.PathLike) -> None:
+    """ConfigError unless `path` names a .rrd file in an existing folder."""
+    path = os.fspath(path)
+    if not path.endswith(".rrd"):
+        raise ConfigError(f"--rerun wants a file name ending in .rrd, got {path!r}")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise ConfigError(f"--rerun {path}: the folder {parent} does not exist")
+
+
 class RerunLog:
     """One Rerun recording streamed to `path` (.rrd); `log_episode` adds an episode.
 
@@ -157,11 +167,7 @@ class RerunLog:
         rr = require_rerun()
         self._rr = rr
         self.path = os.fspath(path)
-        if not self.path.endswith(".rrd"):
-            raise ConfigError(f"--rerun wants a file name ending in .rrd, got {self.path!r}")
-        parent = os.path.dirname(os.path.abspath(self.path))
-        if not os.path.isdir(parent):
-            raise ConfigError(f"--rerun {self.path}: the folder {parent} does not exist")
+        check_rerun_path(self.path)
         self._rec = rr.RecordingStream(application_id)
         try:
             self._rec.save(self.path)

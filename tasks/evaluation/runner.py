@@ -8,7 +8,8 @@
 - `overlays/*.png`, `grasp.gif` (one grasp), `summary.json`, `report.md` and `plots/`;
 - with `config.rerun`, a Rerun recording (.rrd) of the episodes run now, logged here in the
   parent as each episode returns (`tasks.evaluation.rerun_log`), whatever the backend.
-Running the same command again skips the finished episodes.
+Running the same command again skips the finished episodes. A run whose every episode
+failed has no result: it raises TaskError with the first error and writes no summary.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from tasks.evaluation.config import EvalConfig, check_estimators
 from tasks.evaluation.episode import EpisodeResult, error_records, object_source
 from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog, read_records
 from tasks.evaluation.summary import summarize, write_summary
-from tasks.exceptions import ConfigError
+from tasks.exceptions import ConfigError, TaskError
 
 __all__ = [
     "RunResult",
@@ -65,7 +66,7 @@ class RunResult:
 
 def check_run(config: EvalConfig) -> None:
     """Everything that can be checked before the first episode (raises the project's errors):
-    estimator names, the object folder, grasping and Ray availability."""
+    estimator names, the object folder, grasping, the Rerun file and Ray availability."""
     check_estimators(config.estimators)
     if config.objects != "procedural":
         path = Path(config.objects)
@@ -80,8 +81,9 @@ def check_run(config: EvalConfig) -> None:
 
         require_grasping()
     if config.rerun is not None:
-        from tasks.evaluation.rerun_log import require_rerun
+        from tasks.evaluation.rerun_log import check_rerun_path, require_rerun
 
+        check_rerun_path(config.rerun)
         require_rerun()
     if config.backend == "ray":
         try:
@@ -119,6 +121,8 @@ def _prepare_out(config: EvalConfig) -> Path:
             theirs = json.loads(cfg_path.read_text())
         except (OSError, ValueError) as exc:
             raise ConfigError(f"{cfg_path} is unreadable ({exc}); choose another --out") from exc
+        if not isinstance(theirs, dict):
+            raise ConfigError(f"{cfg_path} is not an eval configuration; choose another --out")
         # Compare the result fields, and any field this version does not know.
         theirs = {k: v for k, v in theirs.items() if k in mine or k not in config.to_dict()}
         diff = sorted(k for k in set(mine) | set(theirs) if theirs.get(k) != mine.get(k))
@@ -152,7 +156,7 @@ def run_eval(
     t0 = time.perf_counter()
     check_run(config)
     out = _prepare_out(config)
-    n_errors = 0
+    n_errors, first_error = 0, ""
     rerun_log = None
     if config.rerun is not None:
         from tasks.evaluation.rerun_log import RerunLog
@@ -187,6 +191,7 @@ def run_eval(
                         continue
                     log.append(error_records(config, index, value))
                     n_errors += 1
+                    first_error = first_error or value.splitlines()[0]
                 else:
                     _save_episode(out, config, value, log)
                     if rerun_log is not None and value.trace is not None:
@@ -194,6 +199,11 @@ def run_eval(
                 bar.update(1)
         bar.close()
         dropped = log.dropped_bytes
+    if n_errors == config.episodes:  # no result at all: say why, and write no summary
+        raise TaskError(
+            f"all {n_errors} episodes failed, e.g. {first_error} (each error is in "
+            f"{out / ERRORS_FILE})"
+        )
     summary = write_outputs(out, config, report=report)
     return RunResult(
         out=out,
@@ -232,7 +242,7 @@ def load_run(out: str | os.PathLike) -> tuple[EvalConfig, list[dict]]:
         raise ConfigError(f"{out} holds no {CONFIG_FILE}: not an eval output folder")
     try:
         config = EvalConfig.from_dict(json.loads(cfg_path.read_text()))
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, TypeError) as exc:
         raise ConfigError(f"{cfg_path} is unreadable ({exc})") from exc
     records = [r for r in read_records(out / EPISODES_FILE) if r["episode"] < config.episodes]
     records.sort(key=lambda r: (r["episode"], config.estimators.index(r["estimator"])))

@@ -23,6 +23,7 @@ from tasks.evaluation.episode import run_episode
 from tasks.evaluation.episode_log import EpisodeLog, read_records
 from tasks.evaluation.runner import run_eval
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, TIMING_KEYS, paired
+from tasks.exceptions import TaskError
 
 TINY = dict(
     estimators=("oracle", "matching"),
@@ -264,6 +265,15 @@ def always_crash(config: EvalConfig, index: int):
     os.kill(os.getpid(), signal.SIGKILL)
 
 
+def always_crash_episode_0(config: EvalConfig, index: int):
+    """A worker function whose process dies whenever it is given episode 0."""
+    from tasks.evaluation.worker import execute
+
+    if index == 0:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return execute(config, index)
+
+
 def test_parallel_run_matches_serial_and_a_crashed_worker_costs_one_retry(serial, tmp_path):
     config, records, _, _ = serial
     parallel = config.with_(out=str(tmp_path), workers=2)
@@ -277,16 +287,23 @@ def test_parallel_run_matches_serial_and_a_crashed_worker_costs_one_retry(serial
 
 
 def test_an_episode_that_crashes_twice_is_recorded_with_its_error(tmp_path):
-    config = EvalConfig(**{**TINY, "episodes": 1}, out=str(tmp_path), workers=1)
-    result = run_eval(
-        config, progress=False, report=False, backend=PoolBackend(config, 1, run=always_crash)
-    )
+    config = EvalConfig(**{**TINY, "grasp": False}, out=str(tmp_path), workers=1)
+    backend = PoolBackend(config, 1, run=always_crash_episode_0)
+    result = run_eval(config, progress=False, report=False, backend=backend)
     assert result.errors == 1
-    rows = read_records(tmp_path / "episodes.jsonl")
+    rows = [r for r in read_records(tmp_path / "episodes.jsonl") if r["episode"] == 0]
     assert [r["estimator"] for r in rows] == list(config.estimators)
     assert all(r["error"] and r["failure"].startswith("episode error") for r in rows)
-    assert result.summary["estimators"]["oracle"]["metrics"]["ADD(S)-0.1d"] == 0.0  # a miss
+    oracle = result.summary["estimators"]["oracle"]["metrics"]
+    assert oracle["n_queries"] == 2 and oracle["ADD(S)-0.1d"] == 0.5  # the crash is a miss
     assert len((tmp_path / "errors.jsonl").read_text().splitlines()) == 2
+
+
+def test_a_run_whose_every_episode_fails_raises_and_writes_no_summary(tmp_path):
+    config = EvalConfig(**{**TINY, "episodes": 1}, out=str(tmp_path), workers=1)
+    with pytest.raises(TaskError, match="all 1 episodes failed, e.g. WorkerCrashed"):
+        run_eval(config, progress=False, backend=PoolBackend(config, 1, run=always_crash))
+    assert not (tmp_path / "summary.json").exists() and not (tmp_path / "report.md").exists()
 
 
 def test_ray_backend_gives_the_same_records_as_local(serial, tmp_path):

@@ -82,6 +82,16 @@ def test_an_unreadable_episode_log_is_refused(tmp_path, capsys):
     assert "choose another --out" in _one_error_line(capsys)
 
 
+@pytest.mark.parametrize("text", ["[1, 2]", "7", "{not json"])
+def test_an_output_folder_with_a_foreign_config_is_refused(tmp_path, capsys, text):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "config.json").write_text(text)
+    assert main(_eval(out)) == 2
+    assert "config.json" in _one_error_line(capsys)
+    assert (out / "config.json").read_text() == text and not (out / "episodes.jsonl").exists()
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes any folder")
 def test_an_output_folder_without_permissions_is_refused(tmp_path, capsys):
     out = tmp_path / "locked"

@@ -21,8 +21,19 @@ def test_register_command_turns_bad_input_into_exit_2(tmp_path, capsys):
         (["--object", "procedural:teapot:1", "--views", "3"], "teapot"),
         (["--object", "procedural:box:1", "--views", "0"], "1..64"),
         (["--object", str(tmp_path / "nothing.obj"), "--views", "3"], "nothing.obj"),
+        (["--object", "procedural:box:1", "--seed", "-1"], "--seed"),
+        (["--object", "procedural:box:1", "--pose-noise", "nan", "0"], "pose noise"),
+        (["--object", "procedural:box:1", "--pose-noise", "-5", "0"], "pose noise"),
     ]
     for args, message in cases:
         code = main(["register", *args, "--out", str(tmp_path / "out")])
         err = capsys.readouterr().err
         assert code == 2 and message in err and "Traceback" not in err
+
+
+def test_register_command_refuses_a_file_as_its_output_folder(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("keep me")
+    code = main(["register", "--object", "procedural:box:1", "--views", "1", "--out", str(taken)])
+    err = capsys.readouterr().err
+    assert code == 2 and "is a file" in err and taken.read_text() == "keep me"

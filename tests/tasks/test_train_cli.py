@@ -44,6 +44,8 @@ def test_unknown_config_lists_the_valid_names(tmp_path, capsys):
         ("--max-minutes", "nan", "--max-minutes"),
         ("--sparse-refs", "1.5", "--sparse-refs"),
         ("--sparse-refs", "nan", "--sparse-refs"),
+        ("--seed", "-1", "--seed"),
+        ("--train-objects", "0", "--train-objects"),
     ],
 )
 def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value, named):
@@ -71,3 +73,10 @@ def test_a_missing_init_checkpoint_is_named(tmp_path, capsys):
     missing = tmp_path / "nowhere.safetensors"
     assert main([*_train(tmp_path / "r"), "--init", str(missing)]) == 2
     assert str(missing) in _one_error_line(capsys)
+
+
+def test_a_file_as_the_run_folder_is_refused(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("keep me")
+    assert main(_train(taken)) == 2
+    assert "is a file" in _one_error_line(capsys) and taken.read_text() == "keep me"
