@@ -48,6 +48,7 @@ __all__ = [
     "SOFT_ARGMAX_TEMPERATURE",
     "save_weights",
     "load_weights",
+    "read_checkpoint",
     "autocast",
     "PRECISIONS",
 ]
@@ -568,28 +569,45 @@ def save_weights(model: CornerNet, path: str | Path) -> None:
     save_file(state, str(path), metadata=meta)
 
 
-def _config_from_meta(meta: dict[str, str]) -> CornerNetConfig:
+def _meta_value(raw: str, default: object) -> object:
+    """A config field as `save_weights` writes it, read as the type of its default; raises
+    ValueError when raw is not one (or is a NaN or infinite float)."""
+    if isinstance(default, bool):
+        if raw not in ("True", "False"):
+            raise ValueError(raw)
+        return raw == "True"
+    if isinstance(default, tuple):
+        return tuple(int(x) for x in raw.strip("()").split(",") if x.strip())
+    value = type(default)(raw)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(raw)
+    return value
+
+
+def _config_from_meta(meta: dict[str, str], path: Path) -> CornerNetConfig:
+    """The config stored in the metadata of checkpoint `path`; CheckpointError when a field
+    does not parse or the fields do not make a valid config."""
     base = CornerNetConfig()
     kwargs = {}
     for key, default in asdict(base).items():
         if key not in meta:
             continue
-        raw = meta[key]
-        if isinstance(default, bool):
-            kwargs[key] = raw == "True"
-        elif isinstance(default, tuple):
-            kwargs[key] = tuple(int(x) for x in raw.strip("()").split(",") if x.strip())
-        else:
-            kwargs[key] = type(default)(raw)
-    return replace(base, **kwargs)
+        try:
+            kwargs[key] = _meta_value(meta[key], default)
+        except ValueError:
+            raise CheckpointError(
+                f"checkpoint {path} is damaged: its config field {key} is {meta[key]!r}, "
+                f"not a {type(default).__name__}"
+            ) from None
+    try:
+        return replace(base, **kwargs)
+    except InvalidInputError as exc:
+        raise CheckpointError(f"checkpoint {path} stores an impossible config: {exc}") from None
 
 
-def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> CornerNet:
-    """A CornerNet with the weights of a safetensors file written by `save_weights`.
-
-    cfg None: the config stored in the file. Raises CheckpointError when the file is missing or
-    damaged, or when its tensors do not match `cfg` (naming the first mismatches).
-    """
+def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and metadata of a safetensors checkpoint. Raises CheckpointError when the
+    file is missing, is not safetensors, or holds a NaN or infinite value."""
     from safetensors import safe_open
 
     path = Path(path)
@@ -601,7 +619,25 @@ def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> Corner
             state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
     except Exception as exc:  # safetensors raises its own error types for damaged files
         raise CheckpointError(f"checkpoint {path} is damaged or not safetensors: {exc}") from exc
-    stored = _config_from_meta(meta) if meta else None
+    bad = [k for k, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise CheckpointError(
+            f"checkpoint {path} holds NaN or infinite weights ({len(bad)} tensors, first "
+            f"{bad[0]}): it is damaged or its training diverged; use an earlier checkpoint"
+        )
+    return state, meta
+
+
+def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> CornerNet:
+    """A CornerNet with the weights of a safetensors file written by `save_weights`.
+
+    cfg None: the config stored in the file. Raises CheckpointError when the file is missing,
+    damaged (not safetensors, non-finite weights, unreadable config), or when its tensors do
+    not match `cfg` (naming the first mismatches).
+    """
+    path = Path(path)
+    state, meta = read_checkpoint(path)
+    stored = _config_from_meta(meta, path) if meta else None
     cfg = cfg or stored
     if cfg is None:
         raise CheckpointError(f"checkpoint {path} stores no config; pass cfg explicitly")

@@ -8,8 +8,8 @@ and queries of the cache, checked by their visible fractions), prints A - B in p
 ADD(S)-0.1d for all queries and per visible-fraction bin, with a 95 % interval from a
 bootstrap over objects: the queries of one object are not independent, and with a few
 hundred queries a difference of a few points is often luck. Bad input (a missing or
-unreadable file, a file without per-query rows, queries that differ) is one line on stderr
-and exit code 2.
+unreadable file, a file without per-query rows or with malformed ones, queries that differ)
+is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -26,10 +26,18 @@ from perception.metrics import VISIBILITY_BINS, bootstrap_interval, visibility_b
 
 __all__ = ["load_queries", "paired_difference"]
 
+# what `paired_difference` reads of each row, and its type (add01d: a bool, a kind of int)
+_ROW_TYPES = {"object": int, "query": int, "visible": (int, float), "add01d": (int, float)}
+
+
+def _is_row(row: object) -> bool:
+    return isinstance(row, dict) and all(isinstance(row.get(k), t) for k, t in _ROW_TYPES.items())
+
 
 def load_queries(path: str | Path) -> dict[str, list[dict]]:
     """The per-query rows of an evaluation JSON, by variant. Raises InvalidInputError when the
-    file is missing, is not JSON, or holds no per-query rows (written before they were)."""
+    file is missing, is not JSON, or holds no per-query rows (written before they were) or
+    malformed ones (each variant must be a non-empty list of rows with `_ROW_TYPES`)."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -43,6 +51,12 @@ def load_queries(path: str | Path) -> dict[str, list[dict]]:
             f"{path} has no per-query rows; evaluate again with "
             "`python -m perception.training.evaluate ... --json PATH` to write them"
         )
+    for variant, rows in queries.items():
+        if not (isinstance(rows, list) and rows and all(_is_row(r) for r in rows)):
+            raise InvalidInputError(
+                f"{path}: the rows of {variant!r} are not a list of per-query rows with "
+                "object, query (integers), visible and add01d (numbers); evaluate again"
+            )
     return queries
 
 

@@ -13,19 +13,23 @@ with the crop intrinsics. Prints tables by visible-fraction bin (DESIGN.md) and 
 beside the checkpoint unless --json says where: a summary per variant, each ADD(S)-0.1d with
 a 95 % bootstrap interval over objects (an object's queries are not independent), and under
 "queries" every query's row, which `python -m perception.training.compare A.json B.json`
-pairs to compare two checkpoints on the same queries.
+pairs to compare two checkpoints on the same queries. The JSON is written only once every
+variant is evaluated; bad input (a missing or damaged checkpoint, a cache without test
+samples, an option out of range) is one line on stderr and exit code 2, and writes nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from perception.corner_net import (
+    ATTENTION_MODES,
     PRECISIONS,
     CornerNet,
     autocast,
@@ -33,6 +37,7 @@ from perception.corner_net import (
     select_references,
 )
 from perception.estimators.boxdreamer import decode_pose
+from perception.exceptions import InvalidInputError, PerceptionError
 from perception.geometry import farthest_point_indices, project, viewing_directions
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
@@ -48,6 +53,7 @@ from perception.metrics import (
 )
 
 __all__ = [
+    "check_counts",
     "evaluate_queries",
     "samples_reference_cache",
     "sparse_database",
@@ -240,64 +246,45 @@ def _percent_interval(ci: list[float]) -> str:
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line (see the module docstring)."""
-    from perception.corner_net import load_weights
-    from perception.training.data import ObjectPool
+def check_counts(**counts: int | None) -> None:
+    """Raise InvalidInputError naming every command-line count below 1 (None: not given);
+    keyword objects_per_step stands for --objects-per-step. The training modules share it."""
+    low = [f"--{k.replace('_', '-')} {v}" for k, v in counts.items() if v is not None and v < 1]
+    if low:
+        raise InvalidInputError(f"{', '.join(low)}: must be at least 1")
+
+
+def _options(args: argparse.Namespace) -> tuple[list[str], list[int]]:
+    """The attention modes and reference counts asked for; InvalidInputError when an option
+    is out of range."""
+    attentions = args.attention.split(",")
+    if bad := [a for a in attentions if a not in ATTENTION_MODES]:
+        raise InvalidInputError(f"--attention: unknown {bad}; a comma list of {ATTENTION_MODES}")
+    try:
+        refs = [int(x) for x in args.refs.split(",")]
+    except ValueError:
+        refs = []
+    if not refs or min(refs) < 1:
+        raise InvalidInputError(f"--refs must be a comma list of counts >= 1, got {args.refs!r}")
+    check_counts(objects=args.objects, threads=args.threads, database=args.database)
+    if not 0.0 < args.near_deg <= 180.0:  # also refuses NaN
+        raise InvalidInputError(f"--near-deg must be in (0, 180] degrees, got {args.near_deg}")
+    return attentions, refs
+
+
+def _evaluate(
+    args: argparse.Namespace, model: CornerNet, objects: list, attentions: list, refs: list
+) -> tuple[dict, dict]:
+    """Summaries and per-query rows by variant, each variant's table printed."""
     from perception.training.synthetic import SyntheticConfig
     from sim.camera import intrinsics_from_fovy
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True)
-    ap.add_argument("--cache", type=Path, required=True, help="folder with test_*.npz samples")
-    ap.add_argument("--objects", type=int, default=32)
-    ap.add_argument("--refs", default="5")
-    ap.add_argument(
-        "--attention",
-        default="cross",
-        help="comma list of full, cross (default cross, the estimator's)",
-    )
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
-    ap.add_argument(
-        "--passes",
-        type=int,
-        default=2,
-        choices=(1, 2),
-        help="2: decode again with the references nearest to the first pose (the estimator's)",
-    )
-    ap.add_argument(
-        "--near-deg",
-        type=float,
-        default=60.0,
-        help="feed the views within this angle of the most similar view, then of the first "
-        "pose (60; 180: the K most similar, then the K nearest)",
-    )
-    ap.add_argument(
-        "--database",
-        type=int,
-        default=None,
-        help="choose from M farthest-point views only, as registration gives (default: all 16)",
-    )
-    ap.add_argument(
-        "--precision",
-        default="fp32",
-        choices=PRECISIONS,
-        help="fp32 (the estimator's default) or bf16 autocast (the training precision)",
-    )
-    ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    model = load_weights(args.checkpoint)
-    pool = ObjectPool(args.cache, "test")
-    pool.refresh()
-    objects = pool.objects[: args.objects]
     syn = SyntheticConfig()
     image_K = intrinsics_from_fovy(syn.fovy_deg, syn.render_size, syn.render_size)
     results: dict = {}
     queries: dict = {}
-    for attention in args.attention.split(","):
-        for k in (int(x) for x in args.refs.split(",")):
+    for attention in attentions:
+        for k in refs:
             rows = evaluate_queries(
                 model,
                 objects,
@@ -340,11 +327,81 @@ def main(argv: list[str] | None = None) -> None:
                     f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f} "
                     f"{st['spread_ratio_median']:7.2f} {st['depth_ratio_median'] or np.nan:6.2f}"
                 )
+    return results, queries
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line (see the module docstring); returns the exit code."""
+    from perception.corner_net import load_weights
+    from perception.training.data import ObjectPool
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, required=True, help="folder with test_*.npz samples")
+    ap.add_argument("--objects", type=int, default=32)
+    ap.add_argument("--refs", default="5")
+    ap.add_argument(
+        "--attention",
+        default="cross",
+        help="comma list of full, cross (default cross, the estimator's)",
+    )
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
+    ap.add_argument(
+        "--passes",
+        type=int,
+        default=2,
+        choices=(1, 2),
+        help="2: decode again with the references nearest to the first pose (the estimator's)",
+    )
+    ap.add_argument(
+        "--near-deg",
+        type=float,
+        default=60.0,
+        help="feed the views within this angle of the most similar view, then of the first "
+        "pose (60; 180: the K most similar, then the K nearest)",
+    )
+    ap.add_argument(
+        "--database",
+        type=int,
+        default=None,
+        help="choose from M farthest-point views only, as registration gives (default: all 16)",
+    )
+    ap.add_argument(
+        "--precision",
+        default="fp32",
+        choices=PRECISIONS,
+        help="fp32 (the estimator's default) or bf16 autocast (the training precision)",
+    )
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    try:
+        attentions, refs = _options(args)
+        torch.set_num_threads(args.threads)
+        model = load_weights(args.checkpoint)
+        pool = ObjectPool(args.cache, "test", limit=args.objects)
+        if pool.refresh() == 0:
+            raise PerceptionError(
+                f"no test_*.npz samples in {args.cache}; pass the cache/ folder of a "
+                "`boxgrasp train` run"
+            )
+        results, queries = _evaluate(args, model, pool.objects, attentions, refs)
+    except PerceptionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     path = args.json or args.checkpoint.with_suffix(".eval.json")
     results["queries"] = queries
-    path.write_text(json.dumps(results, indent=1))
+    tmp = path.with_name(path.name + ".tmp")  # a file cut short never looks complete
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(results, indent=1))
+        tmp.replace(path)
+    except OSError as exc:
+        print(f"error: cannot write {path}: {exc.strerror}", file=sys.stderr)
+        return 2
     print(f"\nwrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

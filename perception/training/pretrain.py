@@ -37,6 +37,7 @@ import torch
 from perception.corner_net import CornerNet, load_weights, save_weights
 from perception.exceptions import CheckpointError, InvalidInputError, PerceptionError
 from perception.training.data import ObjectPool
+from perception.training.evaluate import check_counts
 from perception.training.losses import correspondence_nce
 
 __all__ = [
@@ -281,8 +282,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     try:
-        if args.steps <= 0 or args.objects_per_step <= 0 or args.val_every <= 0:
-            raise PerceptionError("--steps, --objects-per-step and --val-every must be positive")
+        check_counts(
+            steps=args.steps,
+            objects_per_step=args.objects_per_step,
+            queries_per_object=args.queries_per_object,
+            val_every=args.val_every,
+            val_objects=args.val_objects,
+            train_objects=args.train_objects,
+            threads=args.threads,
+        )
+        if not 0.0 < args.lr < float("inf"):  # also refuses NaN
+            raise InvalidInputError(f"--lr must be a positive number, got {args.lr}")
+        if args.check_correspondences < 0:
+            raise InvalidInputError(
+                f"--check-correspondences must be 0 (off) or more, got {args.check_correspondences}"
+            )
         if args.out.suffix != ".safetensors":
             raise PerceptionError(f"--out must end in .safetensors, got {args.out}")
         if not args.init.is_file():

@@ -10,7 +10,9 @@ the corner predictions do not change) on the cached synthetic samples of the tra
 a query and all M database views of its object, the cosine of the head's embeddings, scaled by
 1 / `TEMPERATURE`, is fitted by cross-entropy to a soft target, the softmax over the views of
 the cosine between their true viewing directions and the query's, scaled by 1 / `VIEW_SHARPNESS`.
-Seeded; writes the whole network (safetensors) with the trained head.
+Seeded; writes the whole network (safetensors) with the trained head, only once trained: bad
+input (a missing or damaged checkpoint, no samples, a count below 1) is one line on stderr and
+exit code 2.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from perception.corner_net import CONFIGS, CornerNet, load_weights, save_weights
-from perception.exceptions import PerceptionError
+from perception.exceptions import InvalidInputError, PerceptionError
 
 __all__ = ["view_directions", "retrieval_loss", "train_retrieval", "TEMPERATURE"]
 
@@ -120,6 +122,7 @@ def train_retrieval(
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     from perception.training.data import ObjectPool
+    from perception.training.evaluate import check_counts
     from perception.training.trainer import _init_from
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -132,15 +135,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, required=True, help="safetensors file to write")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    if args.config not in CONFIGS:
-        print(f"error: unknown config {args.config!r}; one of {sorted(CONFIGS)}", file=sys.stderr)
-        return 2
     try:
+        if args.config not in CONFIGS:
+            raise InvalidInputError(f"unknown config {args.config!r}; one of {sorted(CONFIGS)}")
+        check_counts(objects=args.objects, steps=args.steps, threads=args.threads)
+        torch.set_num_threads(args.threads)
         model = CornerNet(CONFIGS[args.config])
         _init_from(model, args.checkpoint)  # the head is new: everything else is copied
         pool = ObjectPool(args.cache, "train", limit=args.objects)
-        print(f"{pool.refresh()} training objects")
+        if pool.refresh() == 0:
+            raise PerceptionError(
+                f"no train_*.npz samples in {args.cache}; pass the cache/ folder of a "
+                "`boxgrasp train` run"
+            )
+        print(f"{len(pool.objects)} training objects")
         train_retrieval(model, pool.objects, args.steps, args.seed)
     except PerceptionError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -26,6 +26,7 @@ from perception.corner_net import (
     CornerNetConfig,
     autocast,
     load_weights,
+    read_checkpoint,
     save_weights,
 )
 from perception.exceptions import CheckpointError, PerceptionError
@@ -122,16 +123,47 @@ def validate(
 def _init_from(model: CornerNet, path: Path) -> None:
     """Copy every tensor of checkpoint `path` whose name and shape match (an earlier attempt,
     perhaps without newer parameters); the rest keep their initialisation."""
-    from safetensors.torch import load_file
-
-    if not path.is_file():
-        raise CheckpointError(f"--init: no checkpoint at {path}")
-    state = load_file(str(path))
+    state, _ = read_checkpoint(path)
     own = model.state_dict()
     same = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     if not same:
-        raise CheckpointError(f"--init: no tensor of {path} fits config {model.cfg.name!r}")
+        raise CheckpointError(f"no tensor of checkpoint {path} fits config {model.cfg.name!r}")
     model.load_state_dict(same, strict=False)
+
+
+def _damaged(path: Path, why: str) -> CheckpointError:
+    return CheckpointError(
+        f"{path} is {why}: delete the run folder, or start without --resume in another --out"
+    )
+
+
+def _load_progress(out: Path) -> dict:
+    """progress.json of run folder `out`: step, wall_s, samples."""
+    path = out / "progress.json"
+    try:
+        state = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise _damaged(path, "missing") from None
+    except (OSError, ValueError):  # ValueError: not JSON, or not text
+        raise _damaged(path, "damaged") from None
+    number = (int, float)
+    if not (
+        isinstance(state, dict)
+        and isinstance(state.get("step"), int)
+        and all(isinstance(state.get(k), number) for k in ("wall_s", "samples"))
+    ):
+        raise _damaged(path, "damaged")
+    return state
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, out: Path) -> None:
+    path = out / "last_optim.pt"
+    try:
+        opt.load_state_dict(torch.load(path, weights_only=True))
+    except FileNotFoundError:
+        raise _damaged(path, "missing") from None
+    except Exception:  # unpickling, zip and state-shape errors have no common type
+        raise _damaged(path, "damaged") from None
 
 
 def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, state: dict) -> None:
@@ -221,7 +253,6 @@ def train(
     deadline = None if max_minutes is None else time.time() + 60.0 * max_minutes
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     synthetic = dict(cfg.synthetic)
@@ -230,7 +261,7 @@ def train(
     synthetic.setdefault("crop_scale", net_cfg.crop_scale)
     if resume and (out / "last.safetensors").exists():
         model = load_weights(out / "last.safetensors", net_cfg).to(device)
-        state = json.loads((out / "progress.json").read_text())
+        state = _load_progress(out)
     elif resume:
         raise CheckpointError(f"--resume: no checkpoint in {out}; start without --resume")
     else:
@@ -252,7 +283,8 @@ def train(
         lr=cfg.lr,
     )
     if resume:
-        opt.load_state_dict(torch.load(out / "last_optim.pt", weights_only=True))
+        _load_optimizer(opt, out)
+    out.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves no folder behind
     (out / "config.json").write_text(
         json.dumps({"net": asdict(net_cfg), "train": asdict(cfg)}, indent=1, default=str)
     )

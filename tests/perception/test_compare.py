@@ -83,3 +83,23 @@ def test_bad_files_are_one_line_and_exit_code_2(two_runs, tmp_path, capsys):
         assert compare.main([str(two_runs[0]), str(bad)]) == 2
         err = capsys.readouterr().err.strip()
         assert says in err and "\n" not in err
+
+
+@pytest.mark.parametrize(
+    "queries",
+    [
+        {"v": [{"query": 0, "visible": 1.0, "add01d": True}]},  # no object
+        {"v": "abc"},
+        {"v": []},
+        {"v": ["row"]},
+        {"v": [{"object": 0, "query": 0, "visible": "abc", "add01d": True}]},
+    ],
+)
+def test_malformed_rows_are_refused_with_one_line(tmp_path, capsys, queries) -> None:
+    path = tmp_path / "q.json"
+    path.write_text(json.dumps({"queries": queries}))
+    with pytest.raises(InvalidInputError, match="not a list of per-query rows"):
+        compare.load_queries(path)
+    assert compare.main([str(path), str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "q.json" in err and "\n" not in err

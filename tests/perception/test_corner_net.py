@@ -360,3 +360,49 @@ def test_fp32_and_bf16_estimates_agree(registered, attention: str) -> None:
         for p in ("fp32", "bf16")
     )
     assert np.abs(a.corners_uv - b.corners_uv).max() < 3.0
+
+
+def test_checkpoint_with_non_finite_weights_is_refused_by_every_loader(tmp_path) -> None:
+    from perception.training.trainer import _init_from
+
+    broken = CornerNet(TINY)
+    with torch.no_grad():
+        broken.head.weight.fill_(float("nan"))
+    path = tmp_path / "nan.safetensors"
+    save_weights(broken, path)
+    with pytest.raises(CheckpointError, match="NaN or infinite.*head.weight"):
+        load_weights(path)
+    with pytest.raises(CheckpointError, match="NaN or infinite"):
+        _init_from(CornerNet(TINY), path)
+
+
+def test_damaged_checkpoint_given_to_init_names_the_file_not_a_flag(tmp_path) -> None:
+    from perception.training.trainer import _init_from
+
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\xff" * 64)
+    with pytest.raises(CheckpointError, match="bad.safetensors is damaged") as info:
+        _init_from(CornerNet(TINY), bad)
+    assert "--init" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("field", "raw", "says"),
+    [
+        ("dim", "abc", "field dim is 'abc'"),
+        ("transfer", "maybe", "field transfer"),
+        ("crop_scale", "nan", "field crop_scale"),
+        ("mix_blocks", "(0, x, 0)", "field mix_blocks"),
+        ("heads", "3", "impossible config"),  # dim 64 is not divisible by 3 heads
+    ],
+)
+def test_checkpoint_with_unreadable_config_metadata_is_damaged(
+    model: CornerNet, tmp_path, field: str, raw: str, says: str
+) -> None:
+    from safetensors.torch import save_file
+
+    meta = {k: str(v) for k, v in dataclasses.asdict(TINY).items()} | {field: raw}
+    path = tmp_path / "meta.safetensors"
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path), meta)
+    with pytest.raises(CheckpointError, match=says):
+        load_weights(path)

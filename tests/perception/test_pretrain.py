@@ -153,3 +153,26 @@ def test_agreement_of_the_point_rule_with_depth_is_measured(samples) -> None:
     a = correspondence_agreement([samples], SMALL.patch_size)
     assert 0.5 <= a["same"] <= a["neighbour"] <= 1.0
     assert 0.3 <= a["recall"] <= 1.0
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--threads", "0"], "--threads 0"),
+        (["--lr", "nan"], "--lr"),
+        (["--lr", "0"], "--lr"),
+        (["--queries-per-object", "0"], "--queries-per-object 0"),
+        (["--val-objects", "0"], "--val-objects 0"),
+        (["--train-objects", "0"], "--train-objects 0"),
+    ],
+)
+def test_command_line_refuses_impossible_options_with_one_line(
+    tmp_path, capsys, extra: list[str], says: str
+) -> None:
+    init, out = tmp_path / "init.safetensors", tmp_path / "o.safetensors"
+    save_weights(CornerNet(CONFIGS["tiny"]), init)
+    args = ["--init", str(init), "--cache", str(tmp_path), "--out", str(out), *extra]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0]
+    assert not out.exists() and not out.with_suffix(".csv").exists()

@@ -94,3 +94,37 @@ def test_command_line_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     )
     assert code == 2 and not out.exists()
     assert "error:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--steps", "0"], "--steps 0"),
+        (["--steps", "-3"], "--steps -3"),
+        (["--objects", "0"], "--objects 0"),
+        (["--threads", "0"], "--threads 0"),
+        (["--config", "huge"], "unknown config 'huge'"),
+        ([], "no train_*.npz samples in"),  # the cache is named
+    ],
+)
+def test_command_line_bad_counts_and_an_empty_cache_exit_2_and_write_nothing(
+    tmp_path, capsys, extra: list[str], says: str
+) -> None:
+    ckpt, out = tmp_path / "net.safetensors", tmp_path / "out" / "r.safetensors"
+    save_weights(CornerNet(TINY_R), ckpt)
+    args = ["--checkpoint", str(ckpt), "--cache", str(tmp_path / "none"), "--out", str(out)]
+    assert main(args + extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and "\n" not in err
+    assert not out.parent.exists()
+    if not extra:
+        assert str(tmp_path / "none") in err
+
+
+def test_command_line_damaged_checkpoint_is_named_without_the_init_flag(tmp_path, capsys):
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\xff" * 64)
+    out = tmp_path / "r.safetensors"
+    assert main(["--checkpoint", str(bad), "--cache", str(tmp_path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad.safetensors is damaged" in err and "--init" not in err and not out.exists()

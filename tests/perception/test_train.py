@@ -300,3 +300,76 @@ def test_a_spent_time_budget_validates_checkpoints_and_stops(tmp_path) -> None:
     assert (tmp_path / "r" / "val.csv").read_text().count("\n") == 2  # header + the stop
     train(TINY, cfg, tmp_path / "r", resume=True, log=lines.append)
     assert json.loads((tmp_path / "r" / "progress.json").read_text())["step"] == 3
+
+
+@pytest.fixture
+def shipped_copy(tmp_path):
+    """A copy of the shipped checkpoint in tmp_path, so a stray default JSON lands there."""
+    from pathlib import Path
+
+    src = Path(__file__).parents[2] / "perception" / "checkpoints" / "small.safetensors"
+    return Path(shutil.copy(src, tmp_path / "small.safetensors"))
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        ([], "no test_*.npz samples in"),
+        (["--objects", "0"], "--objects 0"),
+        (["--refs", "0"], "--refs"),
+        (["--refs", "abc"], "--refs"),
+        (["--attention", "bogus"], "bogus"),
+        (["--near-deg", "nan"], "--near-deg"),
+        (["--database", "0"], "--database 0"),
+        (["--threads", "0"], "--threads 0"),
+    ],
+)
+def test_evaluation_with_bad_input_exits_2_and_writes_no_json(
+    shipped_copy, tmp_path, capsys, extra: list[str], says: str
+) -> None:
+    from perception.training.evaluate import main
+
+    (tmp_path / "empty").mkdir()
+    out = tmp_path / "x.json"
+    args = ["--checkpoint", str(shipped_copy), "--cache", str(tmp_path / "empty")]
+    assert main([*args, "--json", str(out), *extra]) == 2
+    assert main(args + extra) == 2  # the default JSON beside the checkpoint
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and err[0] == err[1] and says in err[0]
+    assert not out.exists() and not shipped_copy.with_suffix(".eval.json").exists()
+
+
+def test_evaluation_of_a_damaged_checkpoint_exits_2_naming_it(tmp_path, capsys) -> None:
+    from perception.training.evaluate import main
+
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\xff" * 64)
+    assert main(["--checkpoint", str(bad), "--cache", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad.safetensors is damaged" in err and "\n" not in err
+    assert not bad.with_suffix(".eval.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("progress", "optim", "says"),
+    [
+        ("{", b"", "progress.json is damaged"),
+        ('{"step": "x"}', b"", "progress.json is damaged"),
+        (None, b"", "progress.json is missing"),
+        ('{"step": 2, "wall_s": 1.0, "samples": 4}', b"garbage bytes", "last_optim.pt is damaged"),
+        ('{"step": 2, "wall_s": 1.0, "samples": 4}', None, "last_optim.pt is missing"),
+    ],
+)
+def test_resuming_a_damaged_run_raises_checkpoint_error(tmp_path, progress, optim, says) -> None:
+    from perception.corner_net import CornerNet, save_weights
+    from perception.exceptions import CheckpointError
+
+    save_weights(CornerNet(TINY), tmp_path / "last.safetensors")
+    if progress is not None:
+        (tmp_path / "progress.json").write_text(progress)
+    if optim is not None:
+        (tmp_path / "last_optim.pt").write_bytes(optim)
+    cfg = TrainConfig(steps=1, threads=1, synthetic=SYN)
+    with pytest.raises(CheckpointError, match=f"{says}: delete the run folder"):
+        train(TINY, cfg, tmp_path, resume=True)
+    assert not (tmp_path / "config.json").exists()

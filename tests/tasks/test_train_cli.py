@@ -58,6 +58,7 @@ def test_resume_without_a_checkpoint_says_how_to_start(tmp_path, capsys):
     assert main([*_train(tmp_path / "r"), "--resume"]) == 2
     line = _one_error_line(capsys)
     assert "no checkpoint" in line and "without --resume" in line
+    assert not (tmp_path / "r").exists()
 
 
 def test_an_existing_run_is_not_overwritten(tmp_path, capsys):
@@ -73,6 +74,7 @@ def test_a_missing_init_checkpoint_is_named(tmp_path, capsys):
     missing = tmp_path / "nowhere.safetensors"
     assert main([*_train(tmp_path / "r"), "--init", str(missing)]) == 2
     assert str(missing) in _one_error_line(capsys)
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_file_as_the_run_folder_is_refused(tmp_path, capsys):
