@@ -9,7 +9,6 @@ side of the box), so they measure the controller, not a planner or an estimator.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import trimesh
+from _cli import Parser, at_least, user_errors
 
 from scenes.asset import ObjectAsset, VisualMesh, add_object
 from scenes.builder import SceneConfig, build_scene
@@ -135,10 +135,11 @@ def physics_rate(model: mujoco.MjModel, data: mujoco.MjData, steps: int = 2000) 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--picks", type=int, default=20, help="single 5 cm cubes to pick")
     parser.add_argument("--scenes", type=int, default=3, help="10-object scenes to clear")
     args = parser.parse_args()
+    at_least(1, picks=args.picks, scenes=args.scenes)
     rng = np.random.default_rng(0)
 
     cube_runs = []
@@ -232,4 +233,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

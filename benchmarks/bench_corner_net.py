@@ -3,15 +3,15 @@ detection to the pose), its breakdown (crop, encoder, decoder, PnP, and the seco
 decoder and PnP), for full self-attention and query-to-cached-reference cross-attention, bf16
 and fp32, one and two passes of reference choice; and training samples/s.
 
-    python benchmarks/bench_corner_net.py [--checkpoint PATH] [--threads 2] [--queries 60]
+    python benchmarks/bench_corner_net.py [--checkpoint PATH | --random-init] [--threads 2]
+        [--queries 60]
 
 Prints a table and writes benchmarks/results/bench_corner_net.json. Uses the shipped checkpoint
-when it exists (else a randomly initialised `small` network: same cost).
+unless told another, or --random-init (a randomly initialised `small` network: same cost).
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import os
@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _cli import BadArgument, Parser, at_least, user_errors
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+WARMUP = 5  # queries estimated once before the timed ones
 
 
 def _percentiles(xs: list[float]) -> dict[str, float]:
@@ -38,27 +39,34 @@ def main() -> None:
     from scenes.procedural import make_object
     from sim.object_view import ObjectViewRenderer
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    ap = Parser(description=__doc__.splitlines()[0])
+    weights = ap.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    weights.add_argument("--random-init", action="store_true", help="random `small` weights")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--queries", type=int, default=60)
     ap.add_argument("--train-steps", type=int, default=6)
     args = ap.parse_args()
+    at_least(1, threads=args.threads, queries=args.queries, train_steps=args.train_steps)
+    if not args.random_init and not args.checkpoint.is_file():
+        raise BadArgument(
+            f"--checkpoint {args.checkpoint}: no such file; give a .safetensors checkpoint, "
+            "or --random-init to time a randomly initialised network"
+        )
+    model = CornerNet(CONFIGS["small"]) if args.random_init else load_weights(args.checkpoint)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     asset = make_object("mug", 1_000_003)
     record = register(asset, 16, rng, features=())
     with ObjectViewRenderer(asset, 640, 480, 45.0) as r:
         queries = [render_query(r, asset, rng) for _ in range(args.queries)]
-    have_ckpt = args.checkpoint.is_file()
     results: dict = {
         "threads": args.threads,
-        "checkpoint": str(args.checkpoint) if have_ckpt else "random init (small)",
+        "checkpoint": "random init (small)" if args.random_init else str(args.checkpoint),
         "cpu_count": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0],
     }
     rows = []
-    model = load_weights(args.checkpoint) if have_ckpt else CornerNet(CONFIGS["small"])
     cfg = model.cfg  # also the config whose training throughput is measured below
     for attention, precision, passes in itertools.product(
         ("full", "cross"), ("bf16", "fp32"), (1, 2)
@@ -67,11 +75,12 @@ def main() -> None:
         est = BoxDreamerEstimator(model=model, **kw)
         est.reference_cache(record)  # registration-time work, not per query
         timings: dict[str, list[float]] = {}
-        for i, q in enumerate(queries + queries[:5]):
+        warmup = queries[:WARMUP]
+        for i, q in enumerate(warmup + queries):
             det = Detection(mask_box(q.mask), q.mask)
             out = est.estimate(q.rgb, q.K, det, record)
-            if i < 5:
-                continue  # warm-up
+            if i < len(warmup):
+                continue
             for k, v in out.timings_ms.items():
                 timings.setdefault(k, []).append(v)
         stats = {k: _percentiles(v) for k, v in timings.items()}
@@ -127,4 +136,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -27,7 +27,6 @@ network's prediction with that choice.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -36,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.corner_net import load_weights, patchify, pool_descriptors
 from perception.training.data import ObjectPool
@@ -195,18 +195,18 @@ def reference_choice(net, objects: list, k: int = 5) -> dict:  # noqa: ANN001
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", type=Path, required=True, help="synthetic cache with test_*.npz")
     p.add_argument("--objects", type=int, default=32)
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
-    pool = ObjectPool(args.cache, "test")
-    if pool.refresh() == 0:
-        print(f"error: no test_*.npz samples in {args.cache}; generate them first", file=sys.stderr)
-        return 2
-    objects = pool.objects[: args.objects]
+    at_least(1, objects=args.objects)
     net = load_weights(args.checkpoint).eval()
+    pool = ObjectPool(args.cache, "test", limit=args.objects)
+    if pool.refresh() == 0:
+        raise BadArgument(f"no test_*.npz samples in {args.cache}; generate them first")
+    objects = pool.objects
     patch = net.cfg.patch_size
     methods: dict[str, dict] = {}
     for size in (16.0, 24.0, 32.0):
@@ -236,4 +236,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    with user_errors():
+        raise SystemExit(main())

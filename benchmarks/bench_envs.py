@@ -21,7 +21,6 @@ replaces those four helpers here, in the benchmark only.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -31,6 +30,7 @@ from pathlib import Path
 import gymnasium as gym
 import mujoco
 import numpy as np
+from _cli import Parser, at_least, user_errors
 
 import tasks  # noqa: F401  (registers the boxgrasp envs)
 from perception.box import Box3D
@@ -250,12 +250,13 @@ def bench_grasp_pose(scenes: int, sizes: list[tuple[int, int]]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--steps", type=int, default=40, help="timed steps per env per round")
     p.add_argument("--grasp-scenes", type=int, default=8)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
+    at_least(1, rounds=args.rounds, steps=args.steps, grasp_scenes=args.grasp_scenes)
     load_before = os.getloadavg()
     speed = bench_speed(args.rounds, args.steps)
     grasp = bench_grasp_pose(args.grasp_scenes, [(640, 480), (128, 128)])
@@ -267,8 +268,6 @@ def main(argv: list[str] | None = None) -> int:
         "speed": speed,
         "grasp_pose": grasp,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(payload, indent=1))
     print(f"\n{'env':48s} {'steps/s':>8s} {'x Fetch':>8s} {'reset s':>8s}")
     for name, e in speed.items():
         print(
@@ -280,15 +279,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{'plan':>6s}"
     )
     for name, e in grasp.items():
+        if not e["n"]:
+            print(f"{name:34s} no scene: the oracle planner found no grasp")
+            continue
         m = e["median"]
         print(
             f"{name:34s} {m['step_s']:6.3f} {m['ik_s']:6.3f} {m['physics_s']:6.3f} "
             f"{m['rendering_s']:6.3f} {m['planning_s']:6.3f}"
         )
     print(f"load average before {load_before}, after {payload['load_average_after']}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(payload, indent=1))
     print(f"wrote {args.out}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    with user_errors():
+        raise SystemExit(main())

@@ -9,7 +9,6 @@ load average before each run is recorded beside it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
@@ -17,10 +16,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _cli import Parser, user_errors
 
 from tasks.evaluation.config import EvalConfig
 from tasks.evaluation.episode_log import read_records
-from tasks.evaluation.runner import run_eval
+from tasks.evaluation.runner import check_run, run_eval
 
 RESULTS = Path(__file__).parent / "results" / "bench_eval.json"
 PHASES = (
@@ -56,21 +56,14 @@ def _phase_medians(records: list[dict]) -> dict:
     return out
 
 
-def bench(episodes: int, estimators: tuple[str, ...], seed: int) -> list[dict]:
+def bench(base: EvalConfig) -> list[dict]:
+    """Run `base` with grasping off and on, each with 1 and 2 workers."""
     rows = []
+    episodes = base.episodes
     for grasp in (False, True):
         for workers in (1, 2):
             with tempfile.TemporaryDirectory() as tmp:
-                config = EvalConfig(
-                    estimators=estimators,
-                    episodes=episodes,
-                    seed=seed,
-                    grasp=grasp,
-                    workers=workers,
-                    out=tmp,
-                    overlays=0,
-                    video=False,
-                )
+                config = base.with_(grasp=grasp, workers=workers, out=tmp)
                 load = os.getloadavg()[0]
                 t = time.perf_counter()
                 result = run_eval(config, progress=False, report=False)
@@ -100,13 +93,17 @@ def bench(episodes: int, estimators: tuple[str, ...], seed: int) -> list[dict]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--estimators", default="oracle,matching")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     estimators = tuple(args.estimators.split(","))
-    rows = bench(args.episodes, estimators, args.seed)
+    base = EvalConfig(
+        estimators=estimators, episodes=args.episodes, seed=args.seed, overlays=0, video=False
+    )
+    check_run(base)  # estimator names, grasping: before the first run
+    rows = bench(base)
     print()
     head = f"{'':36}" + "".join(
         f"{'grasp ' + ('on' if r['grasp'] else 'off') + ', ' + str(r['workers']) + 'w':>18}"
@@ -136,4 +133,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -2,7 +2,8 @@
 
 Run: python benchmarks/bench_grasp_quality.py [--single N] [--clutter N] [--estimators LIST]
 Prints a table and writes benchmarks/results/grasp_quality.json (one record per attempt
-plus summaries, and grasp success against pose error in rotation and translation bins).
+plus summaries, and grasp success against pose error in rotation and translation bins); while
+it runs, the scenes done so far are in grasp_quality.partial.json beside it.
 
 Scenes: procedural objects of the test split; "single" is one object, "clutter" six (the
 target drawn by the scene builder). Scene seed i is used for every method, and each attempt
@@ -19,7 +20,6 @@ A planning failure counts as a failed grasp, as does a failed estimate.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.estimators import make_estimator
 from perception.geometry import invert
@@ -39,6 +40,7 @@ from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
 ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
 TRANS_BINS_CM = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, math.inf)
+PLANNERS = ("oracle", "box", "points")
 
 
 def _attempt(env: GraspPoseEnv, candidate) -> dict:
@@ -67,7 +69,7 @@ def run_scene(
     estimators: dict,
     rng,
     n_views: int = 5,
-    planners: tuple[str, ...] = ("oracle", "box", "points"),
+    planners: tuple[str, ...] = PLANNERS,
 ) -> list[dict]:
     """Every method on the scene of `seed`: one record per method."""
     t0 = time.perf_counter()
@@ -191,25 +193,33 @@ def summarise(records: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--single", type=int, default=100, help="single-object scenes")
     p.add_argument("--clutter", type=int, default=100, help="scenes of --clutter-objects")
     p.add_argument("--clutter-objects", type=int, default=6)
     p.add_argument("--estimators", default="oracle,matching", help="comma list; '' for none")
     p.add_argument("--views", type=int, default=5, help="reference views for registration")
-    p.add_argument("--planners", default="oracle,box,points", help="comma list of planners")
+    p.add_argument("--planners", default=",".join(PLANNERS), help="comma list of planners")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--seed0", type=int, default=0, help="first scene seed")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
-
-    estimators = {}
-    for name in filter(None, args.estimators.split(",")):
-        try:
-            estimators[name] = make_estimator(name)
-        except Exception as exc:  # an estimator still being written must not stop the run
-            print(f"skipping estimator {name}: {exc}", file=sys.stderr)
+    at_least(0, single=args.single, clutter=args.clutter, seed0=args.seed0)
+    at_least(1, clutter_objects=args.clutter_objects, views=args.views)
+    at_least(1, width=args.width, height=args.height)
+    if args.single + args.clutter == 0:
+        raise BadArgument("--single and --clutter are both 0; give at least one scene")
+    planners = tuple(filter(None, args.planners.split(",")))
+    if not planners or not set(planners) <= set(PLANNERS):
+        raise BadArgument(
+            f"--planners {args.planners!r}: give a comma list of {', '.join(PLANNERS)}"
+        )
+    names = tuple(filter(None, args.estimators.split(",")))
+    if not names and "oracle" not in planners:
+        raise BadArgument("--planners box and points grasp from estimates: give --estimators")
+    estimators = {name: make_estimator(name) for name in names}
+    partial = args.out.with_suffix(".partial.json")
     rng = np.random.default_rng(12345)
     records: list[dict] = []
     runs = [("single", 1, args.single), ("clutter", args.clutter_objects, args.clutter)]
@@ -226,17 +236,16 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for i in range(n_scenes):
                 seed = args.seed0 + i
-                recs = run_scene(
-                    env, kind, seed, estimators, rng, args.views, tuple(args.planners.split(","))
-                )
+                recs = run_scene(env, kind, seed, estimators, rng, args.views, planners)
                 records.extend(recs)
                 line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
                 print(f"[{kind} {i + 1}/{n_scenes}] seed {seed} {recs[0]['target']}: {line}")
                 sys.stdout.flush()
-                _write(args.out, records, args, t_start)
+                _write(partial, records, args, t_start)
         finally:
             env.close()
     summary = _write(args.out, records, args, t_start)
+    partial.unlink(missing_ok=True)
     print(f"\n{'scenes/method':32s} {'n':>4s} {'success':>8s} {'plan fail':>9s} {'touched':>8s}")
     for key, s in summary.items():
         touched = "-" if s["touched_others_rate"] is None else f"{s['touched_others_rate']:.2f}"
@@ -266,4 +275,5 @@ def _write(path: Path, records: list[dict], args, t_start: float) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    with user_errors():
+        raise SystemExit(main())

@@ -19,6 +19,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from _cli import Parser, at_least, user_errors
 
 from perception.detection import detection_from_mask
 from perception.estimators.icp import Refined
@@ -129,12 +130,13 @@ def tune(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--tune", action="store_true")
     parser.add_argument("--objects", type=int, default=20)
     parser.add_argument("--queries", type=int, default=10)
     parser.add_argument("--passes", type=int, default=1, help="coordinate-descent passes (--tune)")
     args = parser.parse_args()
+    at_least(1, objects=args.objects, queries=args.queries, passes=args.passes)
     if args.tune:
         tune(args)
         return
@@ -159,4 +161,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -14,21 +14,19 @@ writes benchmarks/results/refinements.json.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.detection import detection_from_mask
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
-from perception.exceptions import InvalidInputError, PerceptionError
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
@@ -38,7 +36,7 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--estimators", default="boxdreamer,boxdreamer+sift,matching")
     p.add_argument("--objects", type=int, default=8)
     p.add_argument("--queries", type=int, default=8, help="queries per object")
@@ -47,14 +45,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=RESULTS / "refinements.json")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.estimators.split(",") if n.strip()]
-    try:
-        if min(args.objects, args.queries, args.threads) < 1 or not names:
-            msg = "--objects, --queries and --threads must be >= 1, --estimators not empty"
-            raise InvalidInputError(msg)
-        estimators = {n: make_estimator(n) for n in names}
-    except PerceptionError as exc:
-        print(f"bench_refinements: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    at_least(1, objects=args.objects, queries=args.queries, threads=args.threads)
+    at_least(0, seed=args.seed)
+    if not names:
+        raise BadArgument("--estimators is empty; give a comma list such as boxdreamer,matching")
+    estimators = {n: make_estimator(n) for n in names}
     torch.set_num_threads(args.threads)
     features = registration_features(names)  # as the evaluation harness registers
     rows = {n: {"ms": [], "stages": {}, "err": [], "ok": 0} for n in names}
@@ -114,4 +109,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -10,11 +10,11 @@ the box diagonal). Writes benchmarks/results/registration.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
+from _cli import Parser, at_least, user_errors
 
 from perception.references import register
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
@@ -23,10 +23,11 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    at_least(1, objects=args.objects, repeats=args.repeats)
     assets = [make_object(FAMILIES[k % len(FAMILIES)], TEST_SEEDS[k]) for k in range(args.objects)]
     results = {}
     for n_views in (5, 16):
@@ -66,4 +67,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

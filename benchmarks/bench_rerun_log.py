@@ -9,42 +9,41 @@ benchmarks/results/bench_rerun_log.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from _cli import Parser, user_errors
 
 
 def main() -> None:
     from tasks.evaluation.config import EvalConfig
+    from tasks.evaluation.rerun_log import require_rerun
     from tasks.evaluation.runner import run_eval
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--image-size", type=int, nargs=2, default=(640, 480))
     args = ap.parse_args()
+    base = EvalConfig(
+        estimators=("oracle", "matching"),
+        episodes=args.episodes,
+        seed=3,
+        clutter=3,
+        image_size=tuple(args.image_size),
+        overlays=0,
+        video=False,
+    )
+    require_rerun()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for grasp in (False, True):
             for rerun in (False, True):
                 tag = f"grasp{int(grasp)}_rerun{int(rerun)}"
                 rrd = str(Path(tmp) / f"{tag}.rrd") if rerun else None
-                config = EvalConfig(
-                    estimators=("oracle", "matching"),
-                    episodes=args.episodes,
-                    seed=3,
-                    clutter=3,
-                    grasp=grasp,
-                    image_size=tuple(args.image_size),
-                    overlays=0,
-                    video=False,
-                    out=str(Path(tmp) / tag),
-                    rerun=rrd,
-                )
+                config = base.with_(grasp=grasp, out=str(Path(tmp) / tag), rerun=rrd)
                 t = time.perf_counter()
                 run_eval(config, progress=False, report=False)
                 seconds = time.perf_counter() - t
@@ -62,4 +61,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

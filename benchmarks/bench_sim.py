@@ -11,7 +11,6 @@ shadow maps off (the default) and on.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -21,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _cli import Parser, at_least, user_errors
 
 from scenes.builder import SceneConfig, build_scene
 from scenes.presets import CLUTTER, HEAVY_OCCLUSION
@@ -57,12 +57,12 @@ def _fps(render, frames: int) -> float:
 
 def main() -> None:
     """Run the benchmark, print a table, write the JSON file."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5, help="scenes built per configuration")
     parser.add_argument("--frames", type=int, default=30, help="frames rendered per mode")
     parser.add_argument("--steps", type=int, default=5000, help="physics steps timed")
     args = parser.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    at_least(1, seeds=args.seeds, frames=args.frames, steps=args.steps)
 
     rows: list[tuple[str, float, str]] = []
     results: dict = {
@@ -134,4 +134,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -16,7 +16,6 @@ scene targets are.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.box import CORNER_SIGNS
 from perception.corner_net import SOFT_ARGMAX_TEMPERATURE, load_weights, select_references
@@ -64,7 +64,7 @@ def mean_layout(cache: Path, size: int, every: int = 10) -> np.ndarray:
         with np.load(path) as f:
             uv.append(np.clip(f["query_uv"], 0, size - 1))
     if not uv:
-        raise SystemExit(f"error: no train_*.npz samples in {cache} for the mean layout")
+        raise BadArgument(f"no train_*.npz samples in {cache} for the mean layout")
     return np.concatenate(uv).mean(0)
 
 
@@ -109,19 +109,19 @@ def diagnose(net, objects: list, layout: np.ndarray) -> dict[str, float]:  # noq
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", type=Path, required=True, help="synthetic cache (train_, test_)")
     p.add_argument("--objects", type=int, default=32)
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
+    at_least(1, objects=args.objects, threads=args.threads)
     torch.set_num_threads(args.threads)
+    net = load_weights(args.checkpoint).eval()
     pool = ObjectPool(args.cache, "test", limit=args.objects)
     if pool.refresh() == 0:
-        print(f"error: no test_*.npz samples in {args.cache}; generate them first", file=sys.stderr)
-        return 2
-    net = load_weights(args.checkpoint).eval()
+        raise BadArgument(f"no test_*.npz samples in {args.cache}; generate them first")
     layout = mean_layout(args.cache, net.cfg.image_size)
     result = diagnose(net, pool.objects, layout)
     n = sum(len(o.query_rgb) for o in pool.objects)
@@ -138,4 +138,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    with user_errors():
+        raise SystemExit(main())

@@ -1,0 +1,73 @@
+"""Bad input to a benchmark: one line on stderr saying what was wrong, and exit code 2.
+
+Each benchmark checks its arguments before any work or any write, and runs inside
+`user_errors`, which turns BadArgument and the project's own errors into that line:
+
+    def main() -> None:
+        args = Parser(description=...).parse_args()
+        at_least(1, objects=args.objects)
+        ...
+
+    if __name__ == "__main__":
+        with user_errors():
+            main()
+
+Importing this module makes MuJoCo render headless (EGL) unless MUJOCO_GL says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import NoReturn
+
+# MuJoCo picks its GL backend when first imported (below): headless EGL unless the user chose one.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from perception.exceptions import PerceptionError
+from scenes.exceptions import SceneError
+from sim.exceptions import SimError
+from tasks.exceptions import TaskError
+
+PROG = Path(sys.argv[0]).stem
+
+
+class BadArgument(Exception):
+    """A command-line value the benchmark cannot run with."""
+
+
+USER_ERRORS = (BadArgument, PerceptionError, SceneError, SimError, TaskError)
+
+
+def fail(message: str) -> NoReturn:
+    """Print `PROG: error: message` as one line on stderr and exit with code 2."""
+    print(f"{PROG}: error: {' '.join(message.splitlines())}", file=sys.stderr)
+    sys.exit(2)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose own errors (a bad int, an unknown option) are one line too."""
+
+    def error(self, message: str) -> NoReturn:
+        fail(message)
+
+
+@contextlib.contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn BadArgument and the project's own errors raised inside into `fail`."""
+    try:
+        yield
+    except USER_ERRORS as exc:
+        fail(str(exc))
+
+
+def at_least(minimum: int, **options: int) -> None:
+    """Raise BadArgument naming the first option (keyword `grasp_scenes`: --grasp-scenes)
+    whose value is below `minimum`."""
+    for name, value in options.items():
+        if value < minimum:
+            raise BadArgument(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
