@@ -1,7 +1,13 @@
 """Scene composition: procedural objects, mesh import, MJCF assembly (MjSpec), presets."""
 
 from scenes.asset import ObjectAsset, VisualMesh, add_object
-from scenes.exceptions import AssetError, PlacementError, SceneError, UnknownNameError
+from scenes.exceptions import (
+    AssetError,
+    InvalidValueError,
+    PlacementError,
+    SceneError,
+    UnknownNameError,
+)
 
 __all__ = [
     "ObjectAsset",
@@ -11,4 +17,5 @@ __all__ = [
     "AssetError",
     "PlacementError",
     "UnknownNameError",
+    "InvalidValueError",
 ]

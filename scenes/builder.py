@@ -43,6 +43,7 @@ __all__ = [
     "INITIAL_KEY",
     "WORKSPACE",
     "GRASP_WIDTH_MAX",
+    "IMAGE_SIDE_RANGE",
     "grasp_width",
 ]
 
@@ -58,6 +59,8 @@ _ROBOT_KEEPOUT = 0.2  # radius around the Panda's base that no object may cover 
 _FOOTPRINT_GAP = 0.004  # clearance between footprints when sampled (metres)
 # Widest horizontal extent the Panda's 8 cm gripper closes across with room to spare (metres).
 GRASP_WIDTH_MAX = 0.07
+# Smallest and largest width or height (pixels, inclusive) of the scene camera's image.
+IMAGE_SIDE_RANGE = (16, 4096)
 
 
 @dataclass(frozen=True)
@@ -200,8 +203,10 @@ class Placement:
 def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     """Build, settle and compile a scene from `config`, drawing every random choice from `rng`.
 
-    Raises AssetError for an object that cannot fit on the table, PlacementError when the
-    objects or occluders cannot be placed as asked (the message says what was reached).
+    Raises SceneError for an invalid config (naming the field and its valid range: image
+    sides in `IMAGE_SIDE_RANGE`, probabilities in [0, 1], finite times and heights, ...),
+    AssetError for an object that cannot fit on the table, PlacementError when the objects or
+    occluders cannot be placed as asked (the message says what was reached).
     """
     _check_config(config)
     draw = _asset_drawer(config.objects, rng)
@@ -282,20 +287,18 @@ def check_fits_table(asset: ObjectAsset, config: SceneConfig) -> None:
         )
 
 
+_MIN_CAMERA_DISTANCE = 0.01  # metres between eye and target, after the largest jitter
+
+
 def _check_config(config: SceneConfig) -> None:
-    if not isinstance(config.n_objects, (int, np.integer)) or config.n_objects < 0:
+    if not _is_int(config.n_objects) or config.n_objects < 0:
         raise SceneError(f"n_objects must be a non-negative integer, got {config.n_objects!r}")
-    if config.max_occluders < 0:
-        raise SceneError(f"max_occluders must be >= 0, got {config.max_occluders}")
-    cam = config.camera
-    if cam.width <= 0 or cam.height <= 0 or not 1.0 < cam.fovy_deg < 170.0:
-        raise SceneError(
-            f"camera must have a positive size and a fovy in (1, 170) degrees, got "
-            f"{cam.width}x{cam.height} fovy {cam.fovy_deg}"
-        )
-    lo, hi = config.lights.count
-    if not 0 <= lo <= hi:
-        raise SceneError(f"lights.count must be a range 0 <= min <= max, got {(lo, hi)}")
+    if not _is_int(config.max_occluders) or config.max_occluders < 0:
+        raise SceneError(f"max_occluders must be an integer >= 0, got {config.max_occluders!r}")
+    if not _is_int(config.max_attempts) or config.max_attempts < 1:
+        raise SceneError(f"max_attempts must be an integer >= 1, got {config.max_attempts!r}")
+    _check_camera(config.camera)
+    _check_lights(config.lights)
     if config.target_visible is not None:
         vmin, vmax = config.target_visible
         if not 0.0 <= vmin <= vmax <= 1.0:
@@ -305,12 +308,89 @@ def _check_config(config: SceneConfig) -> None:
             )
         if config.n_objects < 1:
             raise SceneError("target_visible needs a target: n_objects must be at least 1")
-    tx, ty = config.table_size
+    tx, ty = _finite_vector(config.table_size, 2, "table_size")
     if tx < 1.0 or ty < 2 * max(abs(WORKSPACE[1][0]), abs(WORKSPACE[1][1])) + 0.1:
         raise SceneError(
             f"table_size {config.table_size} does not cover the workspace x {WORKSPACE[0]} "
             f"y {WORKSPACE[1]}; use at least (1.0, 0.6)"
         )
+    _check_number(config.lying_prob, "lying_prob", 0.0, 1.0, "a probability")
+    _check_number(config.drop_height, "drop_height", 0.0, math.inf, "a height above the table (m)")
+    _check_number(config.settle_time, "settle_time", 0.0, math.inf, "a time (s)", open_low=True)
+    _check_number(config.settle_tol, "settle_tol", 0.0, math.inf, "a speed (m/s)", open_low=True)
+
+
+def _check_camera(cam: CameraConfig) -> None:
+    lo, hi = IMAGE_SIDE_RANGE
+    sides = (cam.width, cam.height)
+    fovy_ok = _is_number(cam.fovy_deg) and 1.0 < cam.fovy_deg < 170.0
+    if not all(_is_int(v) and lo <= v <= hi for v in sides) or not fovy_ok:
+        raise SceneError(
+            f"camera must have an integer width and height of {lo}..{hi} pixels and a fovy in "
+            f"(1, 170) degrees, got {cam.width}x{cam.height} fovy {cam.fovy_deg}"
+        )
+    eye = _finite_vector(cam.eye, 3, "camera.eye")
+    target = _finite_vector(cam.target, 3, "camera.target")
+    _check_number(cam.eye_jitter, "camera.eye_jitter", 0.0, math.inf, "a distance (m)")
+    _check_number(cam.target_jitter, "camera.target_jitter", 0.0, math.inf, "a distance (m)")
+    reach = math.sqrt(3.0) * (cam.eye_jitter + cam.target_jitter)
+    if np.linalg.norm(eye - target) <= reach + _MIN_CAMERA_DISTANCE:
+        raise SceneError(
+            f"camera eye {cam.eye} is too close to its target {cam.target} (jitter "
+            f"{cam.eye_jitter}, {cam.target_jitter}): the view direction is undefined; keep them "
+            f"more than {_MIN_CAMERA_DISTANCE} m apart beyond the jitter"
+        )
+
+
+def _check_lights(lights: LightConfig) -> None:
+    lo, hi = lights.count
+    if not (_is_int(lo) and _is_int(hi) and 0 <= lo <= hi):
+        raise SceneError(f"lights.count must be a range 0 <= min <= max, got {(lo, hi)}")
+    for name, pair, rule, low, high in (
+        ("intensity", lights.intensity, "0 <= min <= max", 0.0, math.inf),
+        ("elevation_deg", lights.elevation_deg, "0 <= min <= max <= 90", 0.0, 90.0),
+        ("azimuth_deg", lights.azimuth_deg, "min <= max", -math.inf, math.inf),
+    ):
+        a, b = _finite_vector(pair, 2, f"lights.{name}")
+        if not low <= a <= b <= high:
+            raise SceneError(f"lights.{name} must be a range (min, max) with {rule}, got {pair}")
+    _check_number(lights.ambient, "lights.ambient", 0.0, 1.0, "a grey level")
+
+
+def _finite_vector(value: object, n: int, name: str) -> np.ndarray:
+    """value as a float [n] array; SceneError when it is not n finite numbers."""
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        v = np.full(0, np.nan)
+    if v.shape != (n,) or not np.isfinite(v).all():
+        raise SceneError(f"{name} must be {n} finite numbers, got {value!r}")
+    return v
+
+
+def _check_number(
+    value: object, name: str, low: float, high: float, what: str, open_low: bool = False
+) -> None:
+    """SceneError unless value is a finite number in [low, high] (above low with open_low)."""
+    if high < math.inf:
+        rule = f"in [{low}, {high}]"
+    else:
+        rule = f"> {low}" if open_low else f">= {low}"
+    if (
+        not _is_number(value)
+        or not math.isfinite(value)
+        or not low <= value <= high
+        or (open_low and value == low)
+    ):
+        raise SceneError(f"{name} must be {what}, a finite number {rule}; got {value!r}")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _asset_drawer(

@@ -22,5 +22,9 @@ class UnknownNameError(SceneError, KeyError):
         return str(self.args[0])
 
 
+class InvalidValueError(SceneError, ValueError):
+    """An argument has the wrong type or is out of range (a generator seed, ...)."""
+
+
 class PlacementError(SceneError):
     """Objects or occluders could not be placed as requested."""

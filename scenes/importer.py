@@ -313,8 +313,12 @@ def _read_source(folder: Path) -> dict:
 
 def _load_mesh(path: Path) -> ObjectAsset:
     try:
+        # Unprocessed first: processing silently drops NaN/inf vertices with their faces.
+        _check_finite_vertices(trimesh.load(str(path), force="scene", process=False), path)
         scene = trimesh.load(str(path), force="scene")
         geometries = scene.dump(concatenate=False)
+    except AssetError:
+        raise
     except Exception as exc:  # trimesh's loaders raise many unrelated types on bad bytes
         raise AssetError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") from exc
     meshes = [
@@ -346,6 +350,19 @@ def _load_mesh(path: Path) -> ObjectAsset:
         source=str(path),
         meta={"notes": [f"collision: one convex hull; mass: {DEFAULT_DENSITY} kg/m^3 x {how}"]},
     )
+
+
+def _check_finite_vertices(scene: trimesh.Scene, path: Path) -> None:
+    """AssetError naming the first NaN or infinite vertex of any mesh in `scene` (as read)."""
+    for name, geometry in scene.geometry.items():
+        vertices = np.asarray(getattr(geometry, "vertices", np.zeros((0, 3))), dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
+        if len(bad):
+            i = int(bad[0])
+            raise AssetError(
+                f"{path}: vertex {i} of mesh {name!r} is NaN/inf: {vertices[i].tolist()} "
+                f"({len(bad)} of its {len(vertices)} vertices are); fix or remove them in the file"
+            )
 
 
 def _visual_from_trimesh(mesh: trimesh.Trimesh) -> VisualMesh:

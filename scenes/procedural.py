@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scenes.asset import ObjectAsset, VisualMesh
-from scenes.exceptions import UnknownNameError
+from scenes.exceptions import InvalidValueError, UnknownNameError
 from scenes.textures import label_texture, random_rgba
 
 __all__ = [
@@ -106,13 +106,18 @@ def make_object(family: str, seed: int, *, textured: bool = True) -> ObjectAsset
     """The object of `family` made from generator `seed` (any int >= 0), deterministically.
 
     The textured and textureless variants of one (family, seed) share their geometry and mass.
-    Raises UnknownNameError for an unknown family.
+    Raises UnknownNameError for an unknown family, InvalidValueError for a seed that is not
+    an integer >= 0 (Python or numpy).
     """
     if family not in _BUILDERS:
         raise UnknownNameError("family", family, FAMILIES)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InvalidValueError(
+            f"seed must be an integer >= 0 (train seeds are {TRAIN_SEEDS.start}.."
+            f"{TRAIN_SEEDS.stop - 1}, test seeds {TEST_SEEDS.start}..{TEST_SEEDS.stop - 1}), "
+            f"got {seed!r}"
+        )
     seed = int(seed)
-    if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
     root = np.random.SeedSequence([zlib.crc32(family.encode()), seed])
     geom_seq, tex_seq, mass_seq = root.spawn(3)
     shape = _BUILDERS[family](np.random.default_rng(geom_seq))

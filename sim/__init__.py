@@ -1,5 +1,11 @@
 """A compiled scene at run time: stepping, rendering, cameras, ground truth, arm control."""
 
-from sim.exceptions import ControlError, InvalidName, RenderBackendError, SimError
+from sim.exceptions import (
+    ControlError,
+    InvalidName,
+    InvalidValueError,
+    RenderBackendError,
+    SimError,
+)
 
-__all__ = ["SimError", "RenderBackendError", "InvalidName", "ControlError"]
+__all__ = ["SimError", "RenderBackendError", "InvalidName", "InvalidValueError", "ControlError"]

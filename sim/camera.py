@@ -10,8 +10,11 @@ y up; `mujoco_to_opencv` is the only place that conversion happens.
 from __future__ import annotations
 
 import math
+from numbers import Integral, Real
 
 import numpy as np
+
+from sim.exceptions import InvalidValueError
 
 __all__ = [
     "intrinsics_from_fovy",
@@ -28,14 +31,40 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
     """K [3, 3] of a MuJoCo camera with vertical field of view `fovy_deg` (square pixels).
 
     The centre of the top-left pixel is (0, 0), so the principal point is ((W-1)/2, (H-1)/2).
+    Raises InvalidValueError unless 0 < fovy_deg < 180 and width, height are integers >= 1.
     """
+    _check_side(width, "width")
+    _check_side(height, "height")
+    if isinstance(fovy_deg, bool) or not isinstance(fovy_deg, Real) or not 0 < fovy_deg < 180:
+        raise InvalidValueError(
+            f"fovy_deg must be a vertical field of view in (0, 180) degrees, got {fovy_deg!r}"
+        )
     f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
 def fovy_from_intrinsics(K: np.ndarray, height: int) -> float:
-    """Vertical field of view in degrees of intrinsics K [3, 3] for an image `height` tall."""
+    """Vertical field of view in degrees of intrinsics K [3, 3] for an image `height` tall.
+
+    Raises InvalidValueError for a K that is not a finite [3, 3] with focal length fy > 0, or
+    a height that is not an integer >= 1.
+    """
+    _check_side(height, "height")
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidValueError(f"K must be a 3x3 array of numbers: {exc}") from exc
+    if K.shape != (3, 3) or not np.isfinite(K).all() or not K[1, 1] > 0.0:
+        raise InvalidValueError(
+            f"K must be finite 3x3 intrinsics with a focal length fy = K[1, 1] > 0, got "
+            f"{K.tolist()}"
+        )
     return math.degrees(2.0 * math.atan(0.5 * height / float(K[1, 1])))
+
+
+def _check_side(value: int, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+        raise InvalidValueError(f"image {name} must be an integer >= 1 (pixels), got {value!r}")
 
 
 def mujoco_to_opencv(R_world_mjcam: np.ndarray) -> np.ndarray:

@@ -22,5 +22,10 @@ class InvalidName(SimError, KeyError):
         return str(self.args[0])
 
 
+class InvalidValueError(SimError, ValueError):
+    """An argument has the wrong type, is not finite, or is out of range (a field of view, an
+    image size, a step count, a transform, ...)."""
+
+
 class ControlError(SimError):
     """The arm controller was asked for something it cannot do (bad target, NaN, ...)."""

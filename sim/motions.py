@@ -11,7 +11,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from sim.exceptions import ControlError
+from sim.exceptions import ControlError, SimError
 
 __all__ = [
     "MotionStatus",
@@ -148,20 +148,23 @@ class IKSolution(NamedTuple):
     err: PoseError
 
 
-def check_transform(T: np.ndarray, what: str = "target pose") -> np.ndarray:
-    """T as a float [4, 4] rigid transform; ControlError when it is not finite or not rigid."""
+def check_transform(
+    T: np.ndarray, what: str = "target pose", error: type[SimError] = ControlError
+) -> np.ndarray:
+    """T as a float [4, 4] rigid transform; `error` (ControlError by default) when it is not
+    finite or not rigid."""
     try:
         T = np.asarray(T, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ControlError(f"{what} must be a 4x4 array of numbers: {exc}") from exc
+        raise error(f"{what} must be a 4x4 array of numbers: {exc}") from exc
     if T.shape != (4, 4):
-        raise ControlError(f"{what} must be a 4x4 homogeneous transform, got shape {T.shape}")
+        raise error(f"{what} must be a 4x4 homogeneous transform, got shape {T.shape}")
     if not np.isfinite(T).all():
-        raise ControlError(f"{what} contains NaN or inf: {T.tolist()}; pass a finite pose")
+        raise error(f"{what} contains NaN or inf: {T.tolist()}; pass a finite pose")
     R = T[:3, :3]
     ortho = float(np.abs(R.T @ R - np.eye(3)).max())
     if ortho > 1e-5 or np.linalg.det(R) < 0 or not np.allclose(T[3], (0, 0, 0, 1)):
-        raise ControlError(
+        raise error(
             f"{what} must be rigid (orthonormal rotation, det +1, last row 0 0 0 1); "
             f"rotation is off by {ortho:.2e}; orthonormalise it (e.g. via a quaternion)"
         )

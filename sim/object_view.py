@@ -11,7 +11,8 @@ import numpy as np
 
 from scenes.asset import ObjectAsset, add_object
 from sim.camera import intrinsics_from_fovy, mujoco_to_opencv
-from sim.exceptions import SimError
+from sim.exceptions import InvalidValueError, SimError
+from sim.motions import check_transform
 from sim.render import make_renderer
 
 __all__ = ["ObjectView", "ObjectViewRenderer"]
@@ -38,7 +39,9 @@ class ObjectViewRenderer:
     Create it in the process that uses it (never fork after) and `close()` it, or use it as a
     context manager. `light_dir` is the world direction of a directional light (None: the
     headlight only). `multisamples` is the anti-aliasing sample count (0 turns it off: about
-    twice as fast in software GL, with jagged silhouettes).
+    twice as fast in software GL, with jagged silhouettes). InvalidValueError for a size that
+    is not an integer >= 1, a fovy_deg outside (0, 180), a non-finite or zero light_dir or a
+    negative multisamples.
     """
 
     def __init__(
@@ -50,8 +53,14 @@ class ObjectViewRenderer:
         light_dir: tuple[float, float, float] | None = (0.3, 0.2, -1.0),
         multisamples: int = 4,
     ) -> None:
-        if width <= 0 or height <= 0:
-            raise SimError(f"image size must be positive, got {width}x{height}")
+        K = intrinsics_from_fovy(fovy_deg, width, height)  # checks the size and fovy
+        key_dir = None if light_dir is None else _light_direction(light_dir)
+        if (
+            isinstance(multisamples, bool)
+            or not isinstance(multisamples, (int, np.integer))
+            or multisamples < 0
+        ):
+            raise InvalidValueError(f"multisamples must be an integer >= 0, got {multisamples!r}")
         spec = mujoco.MjSpec()
         spec.stat.extent = 1.0
         spec.visual.map.znear = 0.005
@@ -62,11 +71,11 @@ class ObjectViewRenderer:
         spec.visual.global_.offheight = max(height, 64)
         spec.visual.quality.offsamples = multisamples
         add_object(spec, asset, "object", free=False)
-        if light_dir is not None:
+        if key_dir is not None:
             spec.worldbody.add_light(
                 name="key",
                 type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                dir=list(map(float, light_dir)),
+                dir=key_dir.tolist(),
                 diffuse=[0.6, 0.6, 0.6],
                 castshadow=False,
             )
@@ -74,7 +83,7 @@ class ObjectViewRenderer:
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.width, self.height = width, height
-        self.K = intrinsics_from_fovy(fovy_deg, width, height)
+        self.K = K
         # One GL context serves both passes: creating a context costs more than a render.
         self._renderer = make_renderer(self.model, height, width)
 
@@ -82,10 +91,9 @@ class ObjectViewRenderer:
         """Render the object seen from a camera at `T_cam_obj` [4, 4] (OpenCV axes).
 
         background: [H, W, 3] uint8 composited behind the object (None: black).
+        InvalidValueError when T_cam_obj is not a finite rigid transform.
         """
-        T_cam_obj = np.asarray(T_cam_obj, dtype=np.float64)
-        if T_cam_obj.shape != (4, 4) or not np.isfinite(T_cam_obj).all():
-            raise SimError(f"T_cam_obj must be a finite [4, 4] transform, got {T_cam_obj.shape}")
+        T_cam_obj = check_transform(T_cam_obj, "T_cam_obj", error=InvalidValueError)
         R_obj_cam = T_cam_obj[:3, :3].T
         t_obj_cam = -R_obj_cam @ T_cam_obj[:3, 3]
         quat = np.empty(4)
@@ -124,3 +132,16 @@ class ObjectViewRenderer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _light_direction(light_dir: tuple[float, float, float]) -> np.ndarray:
+    """light_dir as a float [3]; InvalidValueError when it is not a finite non-zero vector."""
+    try:
+        d = np.asarray(light_dir, dtype=np.float64)
+    except (TypeError, ValueError):
+        d = np.full(0, np.nan)
+    if d.shape != (3,) or not np.isfinite(d).all() or not np.any(d):
+        raise InvalidValueError(
+            f"light_dir must be 3 finite numbers, not all zero (or None), got {light_dir!r}"
+        )
+    return d

@@ -7,6 +7,9 @@ they belong to, which `scenes.asset.add_object` names `{name}/visual{i}`.
 
 from __future__ import annotations
 
+import math
+from numbers import Integral, Real
+
 import mujoco
 import numpy as np
 
@@ -14,7 +17,7 @@ from perception.geometry import invert
 from scenes.asset import VISUAL_GROUP, ObjectAsset
 from scenes.builder import Scene, settle
 from sim.camera import T_world_cam_from_mujoco, intrinsics_from_fovy
-from sim.exceptions import InvalidName, SimError
+from sim.exceptions import InvalidName, InvalidValueError
 
 __all__ = ["Simulation"]
 
@@ -47,7 +50,12 @@ class Simulation:
     # -- state -----------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None) -> None:
-        """Back to the settled initial state (objects at rest, arm at home); reseeds `rng`."""
+        """Back to the settled initial state (objects at rest, arm at home); reseeds `rng`.
+
+        seed: an integer >= 0, or None for fresh entropy; InvalidValueError otherwise.
+        """
+        if seed is not None and not (_is_count(seed) and seed >= 0):
+            raise InvalidValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
         if self._key >= 0:
             mujoco.mj_resetDataKeyframe(self.model, self.data, self._key)
         else:
@@ -56,17 +64,28 @@ class Simulation:
         self.rng = np.random.default_rng(seed)
 
     def step(self, n: int = 1) -> None:
-        """Advance physics by `n` timesteps (`model.opt.timestep` seconds each)."""
-        if n < 0:
-            raise SimError(f"step count must be >= 0, got {n}")
+        """Advance physics by `n` timesteps (`model.opt.timestep` seconds each).
+
+        n: an integer >= 0; InvalidValueError otherwise (a duration in seconds is
+        `round(seconds / sim.timestep)` steps).
+        """
+        if not _is_count(n) or n < 0:
+            raise InvalidValueError(f"step count must be an integer >= 0, got {n!r}")
         if n:
             mujoco.mj_step(self.model, self.data, nstep=int(n))
 
     def settle(self, max_time: float = 3.0, tol: float = 0.005) -> float:
         """Step until every object moves slower than `tol` (m/s, surface speed) for 0.1 s.
 
-        Returns the simulated seconds spent (at most about `max_time`).
+        Returns the simulated seconds spent (at most about `max_time`). InvalidValueError unless
+        max_time is finite and >= 0 and tol finite and > 0.
         """
+        if not (_is_finite(max_time) and max_time >= 0):
+            raise InvalidValueError(
+                f"max_time must be a finite number of seconds >= 0, got {max_time!r}"
+            )
+        if not (_is_finite(tol) and tol > 0):
+            raise InvalidValueError(f"tol must be a finite speed > 0 (m/s), got {tol!r}")
         return settle(self.model, self.data, self.object_speeds, max_time, tol)
 
     def forward(self) -> None:
@@ -204,3 +223,13 @@ class Simulation:
         w = self.scene.config.camera.width if width is None else width
         h = self.scene.config.camera.height if height is None else height
         return intrinsics_from_fovy(float(self.model.cam_fovy[c]), w, h)
+
+
+def _is_count(value: object) -> bool:
+    """Whether value is an integer (Python or numpy; a bool is not)."""
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def _is_finite(value: object) -> bool:
+    """Whether value is a finite real number (Python or numpy; a bool is not)."""
+    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -11,5 +11,9 @@ class ConfigError(TaskError, ValueError):
     """An experiment or env configuration is invalid."""
 
 
+class InvalidActionError(TaskError, ValueError):
+    """An env action has the wrong shape or is not finite (the env was not stepped)."""
+
+
 class PlanningError(TaskError):
     """No feasible grasp could be planned."""

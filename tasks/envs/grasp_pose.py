@@ -68,7 +68,8 @@ class GraspPoseEnv(SceneEnv):
     hand), x the closing direction; the site sits between the pad centres. `grasp_action(T,
     opening)` and `grasp_from_action(a)` convert; `GraspCandidate`s of `tasks.grasp_planner`
     give T and the opening. Out-of-bounds actions are clipped into the box (`info
-    ["action_clipped"]` says so); NaN or inf raises ValueError and leaves the sim untouched.
+    ["action_clipped"]` says so); NaN or inf, or a wrong shape, raises `InvalidActionError`
+    (`tasks.exceptions`, a ValueError) and leaves the sim untouched.
 
     ## Observation space
 
@@ -110,7 +111,7 @@ class GraspPoseEnv(SceneEnv):
     | preset             | "single"     | "single", "clutter", "heavy_occlusion"             |
     | target_visible     | None         | (min, max) visible fraction of the target, reached |
     |                    |              | with occluders (None: the preset's)                |
-    | width, height      | 640, 480     | image size of every camera                         |
+    | width, height      | 640, 480     | image size of every camera, 16..4096 pixels each   |
     | cameras            | ("scene",)   | "scene" first, optionally "wrist"                  |
     | render_mode        | None         | None or "rgb_array" (the scene camera)             |
     | episodes_per_scene | 1            | resets that reuse a scene before a new one is      |

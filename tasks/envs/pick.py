@@ -47,7 +47,8 @@ class PickEnv(SceneEnv):
 
     The position reference stays in x 0.15..0.85, y -0.45..0.45, z 0..0.55 m; the IK keeps the
     hand 2 mm off the table. Out-of-bounds actions are clipped into [-1, 1] (`info
-    ["action_clipped"]`); NaN or inf raises ValueError and leaves the sim untouched.
+    ["action_clipped"]`); NaN or inf, or a wrong shape, raises `InvalidActionError`
+    (`tasks.exceptions`, a ValueError) and leaves the sim untouched.
 
     ## Observation space
 

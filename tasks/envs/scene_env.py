@@ -24,6 +24,7 @@ from gymnasium import spaces
 from perception.detection import detection_from_mask, mask_box
 from perception.types import Detection
 from scenes.builder import (
+    IMAGE_SIDE_RANGE,
     CameraConfig,
     ProceduralObjects,
     Scene,
@@ -39,7 +40,7 @@ from sim.motions import ControllerConfig
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from sim.visibility import visible_fractions
-from tasks.exceptions import ConfigError, TaskError
+from tasks.exceptions import ConfigError, InvalidActionError, TaskError
 
 __all__ = [
     "SceneEnv",
@@ -91,17 +92,20 @@ class PerceptionView:
 def check_action(action: Any, space: spaces.Box) -> tuple[np.ndarray, bool]:
     """The action as float64 [n] clipped into `space`, and whether clipping changed it.
 
-    NaN or infinite entries and a wrong shape raise ValueError (before anything moves).
+    NaN or infinite entries, a wrong shape or something that is not numbers raise
+    InvalidActionError (a TaskError and a ValueError) before anything moves.
     """
     try:
         a = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"action must be {space.shape[0]} numbers, got {action!r}") from exc
+        raise InvalidActionError(
+            f"action must be {space.shape[0]} numbers, got {action!r}"
+        ) from exc
     if a.shape != space.shape:
-        raise ValueError(f"action must have shape {space.shape}, got {a.shape}")
+        raise InvalidActionError(f"action must have shape {space.shape}, got {a.shape}")
     if not np.isfinite(a).all():
         bad = np.flatnonzero(~np.isfinite(a)).tolist()
-        raise ValueError(
+        raise InvalidActionError(
             f"action contains NaN or inf at indices {bad}: {a.tolist()}; the env was not "
             "stepped; pass finite numbers (out-of-range values are clipped)"
         )
@@ -136,8 +140,9 @@ class SceneEnv(gym.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got "
                 f"{render_mode!r}"
             )
-        if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
-            raise ConfigError(f"width and height must be positive ints, got {width}x{height}")
+        lo, hi = IMAGE_SIDE_RANGE
+        if not all(isinstance(v, int) and lo <= v <= hi for v in (width, height)):
+            raise ConfigError(f"width and height must be ints in {lo}..{hi}, got {width}x{height}")
         cameras = tuple(cameras)
         unknown = [c for c in cameras if c not in CAMERAS]
         if unknown or not cameras or cameras[0] != "scene" or len(set(cameras)) != len(cameras):

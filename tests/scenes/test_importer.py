@@ -306,6 +306,28 @@ def test_missing_empty_and_faceless_inputs_raise_asset_error(tmp_path):
         load_object(tmp_path / "notes.txt")
 
 
+@pytest.mark.parametrize("line", ["v nan nan nan", "v nan 0 0.05", "v 0.03 inf 0.05"])
+def test_obj_with_a_non_finite_vertex_names_it(tmp_path, line):
+    path = tmp_path / "box.obj"
+    trimesh.creation.box(extents=(0.06, 0.04, 0.1)).export(path)
+    lines = path.read_text().splitlines()
+    third = [i for i, text in enumerate(lines) if text.startswith("v ")][2]
+    lines[third] = line
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(AssetError, match="vertex 2 of mesh .* is NaN/inf"):
+        load_object(path)
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".ply", ".stl"])
+def test_binary_mesh_with_a_nan_vertex_is_refused(tmp_path, suffix):
+    box = trimesh.creation.box(extents=(0.06, 0.04, 0.1))
+    vertices = box.vertices.copy()
+    vertices[3] = np.nan
+    trimesh.Trimesh(vertices, box.faces, process=False).export(tmp_path / f"box{suffix}")
+    with pytest.raises(AssetError, match="is NaN/inf"):
+        load_object(tmp_path / f"box{suffix}")
+
+
 def test_load_objects_takes_mesh_files_and_one_mesh_subfolders(tmp_path):
     trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(tmp_path / "cube.stl")
     (tmp_path / "boxy").mkdir()

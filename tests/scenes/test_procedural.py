@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from scenes.asset import ObjectAsset, VisualMesh, add_object
-from scenes.exceptions import UnknownNameError
+from scenes.exceptions import InvalidValueError, UnknownNameError
 from scenes.procedural import (
     DENSITY_RANGE,
     FAMILIES,
@@ -165,6 +165,19 @@ def test_unknown_names_raise_with_the_valid_ones():
         sample_object(np.random.default_rng(0), "val")
     with pytest.raises(UnknownNameError):
         sample_object(np.random.default_rng(0), families=("box", "teapot"))
+
+
+@pytest.mark.parametrize("seed", [-1, float("nan"), 1.7, 2.0, True, "3", None])
+def test_seed_that_is_not_an_integer_at_least_zero_is_refused(seed):
+    with pytest.raises(InvalidValueError, match="seed must be an integer >= 0") as err:
+        make_object("box", seed)
+    assert isinstance(err.value, ValueError)
+
+
+def test_numpy_integer_seed_gives_the_same_object_as_the_int():
+    a, b = make_object("box", np.int64(3)), make_object("box", 3)
+    assert a.name == b.name == "box_3" and type(a.meta["seed"]) is int
+    np.testing.assert_array_equal(a.visual[0].vertices, b.visual[0].vertices)
 
 
 def test_label_textures_are_rgb_uint8_and_differ_by_rng():

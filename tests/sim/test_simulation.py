@@ -1,4 +1,5 @@
-"""Simulation: stepping, reset, name checks, frames; SceneRenderer outputs and options."""
+"""Simulation: stepping, reset, name checks, frames; SceneRenderer outputs and options;
+bad arguments of the simulation, the camera model and ObjectViewRenderer."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import pytest
 
 from perception.geometry import invert
 from scenes.builder import CameraConfig, SceneConfig, build_scene
-from sim.camera import intrinsics_from_fovy
-from sim.exceptions import InvalidName, SimError
+from scenes.procedural import make_object
+from sim.camera import fovy_from_intrinsics, intrinsics_from_fovy
+from sim.exceptions import InvalidName, InvalidValueError, SimError
+from sim.object_view import ObjectViewRenderer
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 
@@ -134,3 +137,92 @@ def test_shadows_option_changes_the_image_and_is_off_by_default():
         with SceneRenderer(sim) as r:
             images.append(r.rgb("scene").astype(int))
     assert np.abs(images[0] - images[1]).max() > 20  # shadows darken some table pixels
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda sim: sim.step(1.5), "step count must be an integer >= 0"),
+        (lambda sim: sim.step(-1), "step count"),
+        (lambda sim: sim.settle(float("nan")), "max_time must be a finite"),
+        (lambda sim: sim.settle(-1.0), "max_time"),
+        (lambda sim: sim.settle(1.0, tol=0.0), "tol must be a finite speed > 0"),
+        (lambda sim: sim.reset(-1), "seed must be an integer >= 0 or None"),
+        (lambda sim: sim.reset(1.5), "seed"),
+    ],
+)
+def test_bad_step_settle_and_reset_arguments_raise_before_anything_moves(sim, call, message):
+    sim.reset()
+    sim.step(3)
+    time0, qpos = sim.time, sim.data.qpos.copy()
+    with pytest.raises(InvalidValueError, match=message) as err:
+        call(sim)
+    assert isinstance(err.value, (SimError, ValueError))
+    assert sim.time == time0
+    np.testing.assert_array_equal(sim.data.qpos, qpos)
+
+
+def test_numpy_integer_step_counts_and_seeds_are_accepted(sim):
+    sim.reset(np.int64(4))
+    sim.step(np.int32(2))
+    assert sim.time == pytest.approx(2 * sim.timestep)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ((0.0, 64, 48), "fovy_deg must be a vertical field of view in \\(0, 180\\)"),
+        ((180.0, 64, 48), "fovy_deg"),
+        ((float("nan"), 64, 48), "fovy_deg"),
+        ((45.0, 0, 0), "image width must be an integer >= 1"),
+        ((45.0, 64, 47.5), "image height"),
+    ],
+)
+def test_intrinsics_from_fovy_refuses_bad_fovy_and_sizes(args, message):
+    with pytest.raises(InvalidValueError, match=message):
+        intrinsics_from_fovy(*args)
+
+
+@pytest.mark.parametrize(
+    "K, height, message",
+    [
+        (np.zeros((3, 3)), 48, "focal length fy"),
+        (np.full((3, 3), np.nan), 48, "finite 3x3"),
+        (np.eye(2), 48, "3x3"),
+        (np.eye(3), 0, "image height"),
+    ],
+)
+def test_fovy_from_intrinsics_refuses_bad_K_and_height(K, height, message):
+    with pytest.raises(InvalidValueError, match=message):
+        fovy_from_intrinsics(K, height)
+
+
+def test_fovy_and_intrinsics_round_trip():
+    assert fovy_from_intrinsics(intrinsics_from_fovy(37.5, 64, 48), 48) == pytest.approx(37.5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"fovy_deg": float("nan")}, "fovy_deg"),
+        ({"width": 0}, "image width"),
+        ({"light_dir": (np.nan, 0.0, -1.0)}, "light_dir must be 3 finite"),
+        ({"multisamples": -1}, "multisamples"),
+    ],
+)
+def test_object_view_renderer_refuses_bad_arguments(kwargs, message):
+    with pytest.raises(InvalidValueError, match=message):
+        ObjectViewRenderer(make_object("box", 0), **{"width": 64, "height": 48, **kwargs})
+
+
+def test_object_view_render_requires_a_rigid_transform():
+    T = np.eye(4)
+    T[2, 3] = 0.5
+    with ObjectViewRenderer(make_object("box", 0), 16, 16, multisamples=0) as renderer:
+        assert renderer.render(T).mask.any()
+        scaled = T.copy()
+        scaled[:3, :3] *= 2.0
+        with pytest.raises(InvalidValueError, match="T_cam_obj must be rigid"):
+            renderer.render(scaled)
+        with pytest.raises(InvalidValueError, match="T_cam_obj contains NaN"):
+            renderer.render(np.full((4, 4), np.nan))

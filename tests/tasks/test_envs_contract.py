@@ -9,10 +9,12 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env, data_equivalence
 
 import tasks
-from tasks.envs.scene_env import ResetNeeded
+from tasks.envs.scene_env import ResetNeeded, check_action
+from tasks.exceptions import InvalidActionError, TaskError
 
 # Small and fast: 64x64 images, one object, Pick episodes of 4 steps.
 SMALL = {
@@ -134,7 +136,7 @@ def test_different_seeds_give_different_scenes(env_id):
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_nan_action_raises_value_error_and_leaves_the_sim_untouched(env_id):
+def test_nan_action_raises_invalid_action_error_and_leaves_the_sim_untouched(env_id):
     env = make(env_id)
     try:
         env.reset(seed=0)
@@ -142,7 +144,7 @@ def test_nan_action_raises_value_error_and_leaves_the_sim_untouched(env_id):
         qpos, time0 = sim.data.qpos.copy(), sim.time
         bad = env.action_space.sample()
         bad[1] = np.nan
-        with pytest.raises(ValueError, match="NaN"):
+        with pytest.raises(InvalidActionError, match="NaN"):
             env.step(bad)
         assert sim.time == time0
         np.testing.assert_array_equal(sim.data.qpos, qpos)
@@ -150,6 +152,23 @@ def test_nan_action_raises_value_error_and_leaves_the_sim_untouched(env_id):
         assert obs in env.observation_space
     finally:
         env.close()
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        (np.zeros(6), r"shape \(7,\), got \(6,\)"),
+        (0.5, r"shape \(7,\), got \(\)"),
+        ([0.0] * 6 + [np.inf], r"NaN or inf at indices \[6\]"),
+        (["a"] * 7, "must be 7 numbers"),
+        (None, r"shape \(7,\), got \(\)"),
+    ],
+)
+def test_check_action_raises_invalid_action_error_saying_what_is_wrong(action, message):
+    space = spaces.Box(-1.0, 1.0, (7,), np.float32)
+    with pytest.raises(InvalidActionError, match=message) as err:
+        check_action(action, space)
+    assert isinstance(err.value, TaskError) and isinstance(err.value, ValueError)
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -256,6 +275,8 @@ def test_bad_constructor_arguments_fail_at_once_with_the_valid_choices():
         make("boxgrasp/Pick-v0", object_set="/no/such/folder")
     with pytest.raises(ValueError, match="obs_mode"):
         make("boxgrasp/Pick-v0", obs_mode="pixels")
+    with pytest.raises(ValueError, match="16..4096"):
+        make("boxgrasp/GraspPose-v0", width=8)
     with pytest.raises(ValueError, match="wrist_size"):
         make("boxgrasp/Pick-v0", wrist_size=(128, 481))  # above the 640x480 offscreen buffer
     with pytest.raises(ValueError, match="wrist_size"):
