@@ -6,8 +6,15 @@ Gymnasium (string entry points: nothing heavy is imported), so
 """
 
 from tasks.envs import ENV_IDS, register_envs
-from tasks.exceptions import ConfigError, PlanningError, TaskError
+from tasks.exceptions import ConfigError, InvalidActionError, PlanningError, TaskError
 
 register_envs()
 
-__all__ = ["TaskError", "ConfigError", "PlanningError", "ENV_IDS", "register_envs"]
+__all__ = [
+    "TaskError",
+    "ConfigError",
+    "InvalidActionError",
+    "PlanningError",
+    "ENV_IDS",
+    "register_envs",
+]
