@@ -9,16 +9,31 @@ pixels is the pose in the full image. Pixel convention: the centre of the top-le
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from perception.exceptions import InvalidInputError
+from perception.geometry import check_intrinsics
 
-__all__ = ["Crop", "square_crop", "crop_intrinsics", "crop_image", "CROP_SCALE"]
+__all__ = [
+    "Crop",
+    "square_crop",
+    "crop_intrinsics",
+    "crop_image",
+    "CROP_SCALE",
+    "MAX_CROP_SIZE",
+    "MAX_CROP_IMAGES",
+]
 
 CROP_SCALE = 1.1  # side of the square crop over max(w, h) of the 2D box (BoxDreamer)
+MAX_CROP_SIZE = 4096  # output side, pixels: far above any crop a network or SIFT takes
+# A crop's side may be at most this many times the image's larger side (a crop of any box the
+# estimators accept, up to 4x the image, fits); a larger one would blur for seconds.
+MAX_CROP_IMAGES = 16.0
+_DTYPES = (np.uint8, np.uint16, np.float32, np.float64, np.bool_)
 
 
 @dataclass(frozen=True)
@@ -32,6 +47,20 @@ class Crop:
     y0: float
     scale: float
     size: int
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.x0) and math.isfinite(self.y0)):
+            raise InvalidInputError(f"crop origin must be finite, got ({self.x0}, {self.y0})")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise InvalidInputError(f"crop scale must be finite and > 0, got {self.scale}")
+        if (
+            isinstance(self.size, bool)
+            or not isinstance(self.size, (int, np.integer))
+            or not 1 <= self.size <= MAX_CROP_SIZE
+        ):
+            raise InvalidInputError(
+                f"crop size must be an integer in 1..{MAX_CROP_SIZE} (pixels), got {self.size!r}"
+            )
 
     @property
     def side(self) -> float:
@@ -67,10 +96,10 @@ def square_crop(box_xyxy: np.ndarray, size: int, scale: float = CROP_SCALE) -> C
     w, h = box[2] - box[0], box[3] - box[1]
     if w <= 0 or h <= 0:
         raise InvalidInputError(f"box_xyxy must have u_max > u_min and v_max > v_min, got {box}")
-    if int(size) != size or size < 2:
-        raise InvalidInputError(f"crop size must be an integer >= 2, got {size}")
-    if not scale > 0:
-        raise InvalidInputError(f"crop scale must be positive, got {scale}")
+    if int(size) != size or not 2 <= size <= MAX_CROP_SIZE:
+        raise InvalidInputError(f"crop size must be an integer in 2..{MAX_CROP_SIZE}, got {size}")
+    if not (math.isfinite(scale) and scale > 0):
+        raise InvalidInputError(f"crop scale must be finite and positive, got {scale}")
     side = scale * max(w, h)
     s = size / side
     cu, cv = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
@@ -82,9 +111,7 @@ def square_crop(box_xyxy: np.ndarray, size: int, scale: float = CROP_SCALE) -> C
 
 def crop_intrinsics(K: np.ndarray, crop: Crop) -> np.ndarray:
     """Intrinsics [3, 3] of the crop: fx' = s fx, cx' = s (cx - x0) (and the same for y)."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise InvalidInputError(f"K must be a finite [3, 3] matrix, got {K.shape}")
+    K = check_intrinsics(K)
     A = np.vstack([crop.affine, [0.0, 0.0, 1.0]])
     return A @ K
 
@@ -96,11 +123,25 @@ def crop_image(
 
     Parts outside the image are filled with `border_value`. Use cv2.INTER_NEAREST for masks,
     segmentation and depth. When shrinking by more than 2x, linear interpolation is applied to
-    a Gaussian-smoothed image so that fine texture does not alias.
+    a Gaussian-smoothed image so that fine texture does not alias. Raises InvalidInputError
+    for an image of another dtype than uint8, uint16, float32, float64 or bool, or a crop more
+    than MAX_CROP_IMAGES times the image.
     """
     image = np.asarray(image)
     if image.ndim not in (2, 3) or image.shape[0] == 0 or image.shape[1] == 0:
         raise InvalidInputError(f"image must be [H, W] or [H, W, C], got {image.shape}")
+    if image.dtype not in _DTYPES:
+        raise InvalidInputError(
+            f"image dtype must be one of uint8, uint16, float32, float64, bool, got "
+            f"{image.dtype}; convert it first (e.g. depth.astype(np.float32))"
+        )
+    if not isinstance(crop, Crop):
+        raise InvalidInputError(f"crop must be a Crop (see square_crop), got {type(crop).__name__}")
+    if crop.side > MAX_CROP_IMAGES * max(image.shape[:2]):
+        raise InvalidInputError(
+            f"crop side {crop.side:.4g} px is more than {MAX_CROP_IMAGES:g}x the "
+            f"{image.shape[1]} x {image.shape[0]} image; is the box in pixels of this image?"
+        )
     is_bool = image.dtype == np.bool_
     src = image.astype(np.uint8) if is_bool else image
     if crop.scale < 0.5 and interpolation != cv2.INTER_NEAREST:

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from perception.exceptions import InvalidInputError
+
 __all__ = [
+    "check_intrinsics",
     "look_at",
     "project",
     "transform",
@@ -17,6 +20,20 @@ __all__ = [
     "viewing_directions",
     "farthest_point_indices",
 ]
+
+
+def check_intrinsics(K: np.ndarray) -> np.ndarray:
+    """K as float64 [3, 3] pinhole intrinsics: finite, fx, fy > 0, last row [0, 0, 1] (a
+    crop's intrinsics qualify). Raises InvalidInputError otherwise."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise InvalidInputError(f"K must be finite [3, 3] intrinsics, got shape {K.shape}: {K}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-6:
+        raise InvalidInputError(
+            "K must be pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 "
+            f"(pixels), got {K.tolist()}"
+        )
+    return K
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:

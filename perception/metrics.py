@@ -14,6 +14,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from scipy.spatial.distance import pdist
 
 from perception.exceptions import InvalidInputError
+from perception.geometry import check_intrinsics
 
 __all__ = [
     "add",
@@ -42,6 +43,28 @@ def _points(pts: np.ndarray) -> np.ndarray:
     return pts
 
 
+def _broadcast_shape(name_a: str, a: np.ndarray, name_b: str, b: np.ndarray) -> tuple:
+    """The shape a and b broadcast to; InvalidInputError naming both where they do not."""
+    try:
+        return np.broadcast_shapes(a.shape, b.shape)
+    except ValueError:
+        raise InvalidInputError(
+            f"{name_a} {a.shape} and {name_b} {b.shape} do not match: pass one per query "
+            "(or one of them for all)"
+        ) from None
+
+
+def _check_rotations(R: np.ndarray, name: str) -> None:
+    """Raises unless every R [..., 3, 3] is a rotation (orthonormal within 1e-3, det > 0)."""
+    RtR = np.einsum("...ji,...jk->...ik", R, R)
+    ortho = float(np.abs(RtR - np.eye(3)).max(initial=0.0))
+    if not ortho <= 1e-3 or (np.linalg.det(R) <= 0).any():
+        raise InvalidInputError(
+            f"{name} must hold rotation matrices (orthonormal, det +1), got max |R^T R - I| = "
+            f"{ortho:.3g} and det {np.linalg.det(R).min(initial=np.inf):.3g}"
+        )
+
+
 def _poses(T_gt: np.ndarray, T_est: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Broadcast to [..., 4, 4] pairs; `failed` [...] marks estimates that are None or NaN."""
     T_gt = np.asarray(T_gt, dtype=np.float64)
@@ -52,6 +75,7 @@ def _poses(T_gt: np.ndarray, T_est: np.ndarray | None) -> tuple[np.ndarray, np.n
     T_est = np.asarray(T_est, dtype=np.float64)
     if T_est.shape[-2:] != (4, 4):
         raise InvalidInputError(f"T_est must be [..., 4, 4], got {T_est.shape}")
+    _broadcast_shape("T_gt", T_gt, "T_est", T_est)
     T_gt, T_est = np.broadcast_arrays(T_gt, T_est)
     failed = ~np.isfinite(T_est).all(axis=(-2, -1))
     T_est = np.where(failed[..., None, None], np.eye(4), T_est)
@@ -97,43 +121,66 @@ def proj2d(
     pts: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_est: np.ndarray | None
 ) -> np.ndarray:
     """Proj2D [...] (pixels): mean image distance of the model points projected with K [3, 3]
-    under T_gt and T_est. Points behind the camera under T_est make the error inf."""
+    under T_gt and T_est. Points behind the camera under T_est make the error inf, and so do
+    points behind it under T_gt (their projection is undefined); T_gt with every point behind
+    the camera raises InvalidInputError (poses use OpenCV axes: z forward)."""
     pts = _points(pts)
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise InvalidInputError(f"K must be [3, 3], got {K.shape}")
+    K = check_intrinsics(K)
     T_gt, T_est, failed = _poses(T_gt, T_est)
 
-    def uv(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def uv(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         p = _apply(T, pts) @ K.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            return p[..., :2] / p[..., 2:3], (p[..., 2] > 0).all(axis=-1)
+            front = p[..., 2] > 0
+            return p[..., :2] / p[..., 2:3], front.all(axis=-1), front.any(axis=-1)
 
-    (uv_gt, _), (uv_est, front) = uv(T_gt), uv(T_est)
+    (uv_gt, gt_front, gt_any), (uv_est, front, _) = uv(T_gt), uv(T_est)
+    if not gt_any.all():
+        raise InvalidInputError(
+            "T_gt puts every model point behind the camera; poses must be T_cam_obj in OpenCV "
+            "axes (x right, y down, z forward), not OpenGL's (z backward)"
+        )
     d = np.linalg.norm(uv_gt - uv_est, axis=-1).mean(axis=-1)
-    return np.where(failed | ~front, np.inf, d)
+    return np.where(failed | ~front | ~gt_front, np.inf, d)
 
 
 def rotation_error_deg(R_gt: np.ndarray, R_est: np.ndarray | None) -> np.ndarray:
-    """Geodesic rotation error [...] (degrees) between rotations [..., 3, 3] (or the
-    rotation blocks of [..., 4, 4] poses). None or NaN gives inf."""
-    R_gt = np.asarray(R_gt, dtype=np.float64)[..., :3, :3]
-    if R_est is None:
-        R_est = np.full(R_gt.shape, np.nan)
-    R_est = np.asarray(R_est, dtype=np.float64)[..., :3, :3]
+    """Geodesic rotation error [...] (degrees) between rotations [..., 3, 3], or between the
+    rotation blocks of poses [..., 4, 4] (both of one kind). None or NaN in R_est gives inf;
+    a matrix that is no rotation raises InvalidInputError."""
+    R_gt = np.asarray(R_gt, dtype=np.float64)
+    R_est = np.full(R_gt.shape, np.nan) if R_est is None else np.asarray(R_est, dtype=np.float64)
+    if R_gt.shape[-2:] not in ((3, 3), (4, 4)) or R_est.shape[-2:] != R_gt.shape[-2:]:
+        raise InvalidInputError(
+            "rotation_error_deg needs two rotations [..., 3, 3] or two poses [..., 4, 4], got "
+            f"{R_gt.shape} and {R_est.shape}"
+        )
+    _broadcast_shape("R_gt", R_gt, "R_est", R_est)
+    R_gt, R_est = R_gt[..., :3, :3], R_est[..., :3, :3]
+    if not np.isfinite(R_gt).all():
+        raise InvalidInputError("R_gt holds NaN or inf")
+    _check_rotations(R_gt, "R_gt")
     failed = ~np.isfinite(R_est).all(axis=(-2, -1))
-    cos = (np.einsum("...ij,...ij->...", R_gt, np.nan_to_num(R_est)) - 1.0) / 2.0
+    R_est = np.where(failed[..., None, None], np.eye(3), R_est)
+    _check_rotations(R_est, "R_est")
+    cos = (np.einsum("...ij,...ij->...", R_gt, R_est) - 1.0) / 2.0
     angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return np.where(failed, np.inf, angle)
 
 
 def translation_error_cm(t_gt: np.ndarray, t_est: np.ndarray | None) -> np.ndarray:
     """Translation error [...] (centimetres) between translations [..., 3] in metres.
-    None or NaN gives inf."""
+    None or NaN in t_est gives inf."""
     t_gt = np.asarray(t_gt, dtype=np.float64)
-    if t_est is None:
-        t_est = np.full(t_gt.shape, np.nan)
-    d = 100.0 * np.linalg.norm(t_gt - np.asarray(t_est, dtype=np.float64), axis=-1)
+    t_est = np.full(t_gt.shape, np.nan) if t_est is None else np.asarray(t_est, dtype=np.float64)
+    if t_gt.shape[-1:] != (3,) or t_est.shape[-1:] != (3,):
+        raise InvalidInputError(
+            f"translations must be [..., 3] metres, got {t_gt.shape} and {t_est.shape}"
+        )
+    _broadcast_shape("t_gt", t_gt, "t_est", t_est)
+    if not np.isfinite(t_gt).all():
+        raise InvalidInputError("t_gt holds NaN or inf")
+    d = 100.0 * np.linalg.norm(t_gt - t_est, axis=-1)
     return np.where(np.isfinite(d), d, np.inf)
 
 
@@ -157,39 +204,65 @@ def diameter(pts: np.ndarray) -> float:
     )
 
 
+def _errors(errors: np.ndarray, what: str) -> np.ndarray:
+    """errors [N] as float64: at least one, no NaN (a failure is inf)."""
+    e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if len(e) == 0:
+        raise InvalidInputError(f"{what} needs at least one error")
+    if np.isnan(e).any():
+        raise InvalidInputError("errors hold NaN: mark failures with inf")
+    return e
+
+
 def auc(errors_m: np.ndarray, max_m: float = 0.1) -> float:
     """Area under the accuracy-threshold curve for thresholds 0..max_m, normalised to [0, 1].
 
     Exact integral of the step curve: each error e contributes max(0, 1 - e / max_m); inf
-    (a failure) contributes 0. errors_m: [N] metres.
+    (a failure) contributes 0. errors_m: [N] metres; max_m finite > 0.
     """
-    e = np.asarray(errors_m, dtype=np.float64).reshape(-1)
-    if len(e) == 0:
-        raise InvalidInputError("auc needs at least one error")
-    if np.isnan(e).any():
-        raise InvalidInputError("errors hold NaN: mark failures with inf")
+    e = _errors(errors_m, "auc")
+    if not (np.isfinite(max_m) and max_m > 0):
+        raise InvalidInputError(f"max_m must be a finite threshold > 0 metres, got {max_m}")
     return float(np.clip(1.0 - e / max_m, 0.0, 1.0).mean())
 
 
 def accuracy(errors: np.ndarray, threshold: float | np.ndarray) -> float:
-    """Fraction of errors [N] strictly below `threshold` (scalar or [N]); inf never passes."""
-    e = np.asarray(errors, dtype=np.float64).reshape(-1)
-    if len(e) == 0:
-        raise InvalidInputError("accuracy needs at least one error")
-    return float((e < np.asarray(threshold, dtype=np.float64)).mean())
+    """Fraction of errors [N] strictly below `threshold` (scalar or [N]); inf never passes,
+    NaN is refused (mark failures with inf)."""
+    e = _errors(errors, "accuracy")
+    thr = np.asarray(threshold, dtype=np.float64)
+    if thr.shape not in ((), (1,), (len(e),)):
+        raise InvalidInputError(
+            f"threshold must be a scalar or one per error ({len(e)}), got shape {thr.shape}"
+        )
+    if np.isnan(thr).any():
+        raise InvalidInputError("threshold holds NaN")
+    return float((e < thr).mean())
 
 
 def add_01d(errors_m: np.ndarray, diameter_m: float | np.ndarray) -> float:
     """ADD-0.1d (or ADD-S-0.1d with ADD-S errors): fraction of errors below 10 % of the
-    diameter. errors_m [N]; diameter_m scalar or [N] (one per error's object)."""
-    return accuracy(errors_m, 0.1 * np.asarray(diameter_m, dtype=np.float64))
+    diameter. errors_m [N]; diameter_m scalar or [N] (one per error's object), finite and
+    >= 0 (0 where the object is unknown: its errors never pass)."""
+    d = np.asarray(diameter_m, dtype=np.float64)
+    if not (np.isfinite(d) & (d >= 0)).all():
+        raise InvalidInputError(f"diameters must be finite and >= 0 metres, got {d}")
+    return accuracy(errors_m, 0.1 * d)
 
 
 def add_or_adds(
     add_errors_m: np.ndarray, adds_errors_m: np.ndarray, symmetric: bool | np.ndarray
 ) -> np.ndarray:
-    """ADD(-S) errors [N]: ADD-S where the object is flagged symmetric, else ADD."""
-    return np.where(np.asarray(symmetric, dtype=bool), adds_errors_m, add_errors_m)
+    """ADD(-S) errors [N]: ADD-S where the object is flagged symmetric, else ADD.
+    symmetric: one flag, or one per error [N]."""
+    e_add, e_adds = np.asarray(add_errors_m), np.asarray(adds_errors_m)
+    sym = np.asarray(symmetric, dtype=bool)
+    if e_add.shape != e_adds.shape or sym.shape not in ((), e_add.shape):
+        raise InvalidInputError(
+            f"ADD errors {e_add.shape}, ADD-S errors {e_adds.shape} and symmetric flags "
+            f"{sym.shape} must match (one per query; one flag may serve all)"
+        )
+    return np.where(sym, e_adds, e_add)
 
 
 def proj2d_5px(errors_px: np.ndarray) -> float:
@@ -246,9 +319,12 @@ VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
 
 
 def visibility_bin(fraction: float | None) -> str | None:
-    """Name of the visibility bin of `fraction` ([lo, hi), the last closed); None outside."""
+    """Name of the visibility bin of `fraction` in [0, 1] ([lo, hi), the last closed); None
+    for None (an episode without a target). Other values raise InvalidInputError."""
     if fraction is None:
         return None
+    if not 0.0 <= fraction <= 1.0:  # also refuses NaN
+        raise InvalidInputError(f"visible fraction must be in [0, 1], got {fraction}")
     for name, lo, hi in VISIBILITY_BINS:
         if lo <= fraction < hi or (hi == VISIBILITY_BINS[-1][2] and fraction == hi):
             return name

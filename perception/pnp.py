@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from perception.exceptions import InvalidInputError
-from perception.geometry import make_T
+from perception.geometry import check_intrinsics, make_T
 
 __all__ = ["PnPResult", "solve_pnp", "solve_pnp_ransac", "MIN_DEPTH_M"]
 
@@ -49,14 +49,12 @@ class PnPResult:
 def _check_inputs(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, min_points: int) -> tuple:
     xyz = np.asarray(xyz, dtype=np.float64)
     uv = np.asarray(uv, dtype=np.float64)
-    K = np.asarray(K, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InvalidInputError(f"xyz must be [N, 3] object points, got {xyz.shape}")
     if uv.shape != (len(xyz), 2):
         raise InvalidInputError(f"uv must be [{len(xyz)}, 2] pixels to match xyz, got {uv.shape}")
-    if K.shape != (3, 3):
-        raise InvalidInputError(f"K must be [3, 3], got {K.shape}")
-    for name, a in (("xyz", xyz), ("uv", uv), ("K", K)):
+    K = check_intrinsics(K)
+    for name, a in (("xyz", xyz), ("uv", uv)):
         if not np.isfinite(a).all():
             raise InvalidInputError(f"{name} holds NaN or inf; drop those correspondences first")
     if len(xyz) < min_points:
@@ -111,9 +109,14 @@ def solve_pnp(
     Runs SQPNP and ITERATIVE (from EPnP), refines each with Levenberg-Marquardt and keeps the
     one with the smaller reprojection error. max_reproj_px bounds the mean reprojection error
     of a valid pose (default: a quarter of the RMS spread of uv about its mean, at least 1 px).
-    Raises InvalidInputError on NaN/inf or wrong shapes.
+    Raises InvalidInputError on NaN/inf, wrong shapes, K that is not pinhole intrinsics, or a
+    max_reproj_px that is not > 0.
     """
     xyz, uv, K = _check_inputs(xyz, uv, K, min_points=4)
+    if max_reproj_px is not None and not max_reproj_px > 0:  # also refuses NaN
+        raise InvalidInputError(
+            f"max_reproj_px must be > 0 pixels (or None for the default), got {max_reproj_px}"
+        )
     bound = _default_bound(uv) if max_reproj_px is None else float(max_reproj_px)
     if np.ptp(uv, axis=0).max() < 1e-6:
         return PnPResult.failed("all 2D points coincide")
@@ -202,9 +205,16 @@ def solve_pnp_ransac(
 
     cv2.solvePnPRansac with inlier threshold `reproj_px`, then Levenberg-Marquardt on the
     inliers with local optimisation (refit, re-collect inliers, repeat). Fails when fewer
-    than `min_inliers` agree.
+    than `min_inliers` agree. Raises InvalidInputError on NaN/inf, wrong shapes, or settings
+    out of range (reproj_px finite > 0, iterations >= 1, confidence in (0, 1)).
     """
     xyz, uv, K = _check_inputs(xyz, uv, K, min_points=4)
+    if not (np.isfinite(reproj_px) and reproj_px > 0):
+        raise InvalidInputError(f"reproj_px must be a finite threshold > 0 pixels, got {reproj_px}")
+    if isinstance(iterations, bool) or not float(iterations).is_integer() or iterations < 1:
+        raise InvalidInputError(f"iterations must be an integer >= 1, got {iterations!r}")
+    if not 0.0 < confidence < 1.0:  # also refuses NaN
+        raise InvalidInputError(f"confidence must be in (0, 1), got {confidence}")
     if len(xyz) < min_inliers:
         return PnPResult.failed(f"{len(xyz)} correspondences, fewer than {min_inliers} needed")
     try:

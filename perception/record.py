@@ -30,6 +30,14 @@ FORMAT_VERSION = 1
 _FEATURE_PREFIX = "feat/"
 
 
+def _umask() -> int:
+    """The process umask. Reading it means setting it: to owner-only meanwhile, so that a file
+    another thread creates in that instant is never more open than it should be."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
+
+
 @dataclass(frozen=True, eq=False)
 class ObjectRecord:
     """A registered object. N reference views, crops S x S.
@@ -120,6 +128,7 @@ class ObjectRecord:
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **arrays)
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600, made what open() would give
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -134,12 +143,20 @@ class ObjectRecord:
         if not path.is_file():
             raise RecordError(f"no object record at {path} (register the object first)")
         try:
-            with np.load(path, allow_pickle=False) as z:
+            loaded = np.load(path, allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise RecordError(
+                    f"{path} holds a single array, not an object record (a .npz written by "
+                    "ObjectRecord.save; register the object first)"
+                )
+            with loaded as z:
                 data = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             raise RecordError(f"{path} is not a readable object record ({exc})") from exc
         if "format_version" not in data or "meta_json" not in data:
             raise RecordError(f"{path} is not an object record (no format_version)")
+        if data["format_version"].shape != () or data["format_version"].dtype.kind not in "iu":
+            raise RecordError(f"{path} is a damaged object record (format_version is no integer)")
         version = int(data["format_version"])
         if version != FORMAT_VERSION:
             raise RecordError(

@@ -64,8 +64,13 @@ def fps_directions(
     z >= 0); the first pick is random, each next one the candidate farthest from those
     picked. Deterministic given rng.
     """
-    if not 1 <= n <= 64:
-        raise InvalidInputError(f"number of reference views must be in 1..64, got {n}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 64:
+        raise InvalidInputError(f"number of reference views must be an integer in 1..64, got {n!r}")
+    if not isinstance(rng, np.random.Generator):
+        raise InvalidInputError(
+            f"rng must be a np.random.Generator (e.g. np.random.default_rng(seed)), got "
+            f"{type(rng).__name__} {rng!r}"
+        )
     cand = rng.normal(size=(max(pool, 4 * n), 3))
     cand /= np.linalg.norm(cand, axis=1, keepdims=True)
     if hemisphere:

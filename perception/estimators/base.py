@@ -11,6 +11,7 @@ shares features with others).
 from __future__ import annotations
 
 import importlib
+import inspect
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
@@ -19,6 +20,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
+from perception.geometry import check_intrinsics
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
 from perception.types import Detection, PoseEstimate
@@ -33,8 +35,22 @@ __all__ = [
     "valid_names",
     "REFINEMENTS",
     "check_query",
+    "implausible_pose",
     "stopwatch",
+    "MIN_BOX_PX",
+    "MAX_BOX_IMAGES",
+    "MAX_DEPTH_FACTOR",
 ]
+
+# A detection box narrower or lower than this (pixels) holds nothing to estimate from. One
+# pixel, not more: a one-pixel mask (a target all but hidden) gives a 1 px box, and the env
+# wrapper (tasks/wrappers.py) passes such detections on.
+MIN_BOX_PX = 1.0
+# A detection box more than this many times the image's width or height is not a detection.
+MAX_BOX_IMAGES = 4.0
+# An estimate is implausible when its box centre lies farther than this many times the depth
+# at which the whole box would look as big as the detection (see `implausible_pose`).
+MAX_DEPTH_FACTOR = 10.0
 
 # name -> "module:Class"; imported on demand so that numpy-only users never import torch.
 _REGISTRY = {
@@ -88,21 +104,71 @@ class Refinement(Estimator):
         return getattr(self.inner, name)
 
 
-def check_query(rgb: np.ndarray, K: np.ndarray, detection: Detection) -> tuple:
-    """Validated (rgb [H, W, 3] uint8, K [3, 3] float64); raises InvalidInputError otherwise."""
+def check_query(
+    rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
+) -> tuple:
+    """Validated (rgb [H, W, 3] uint8, K [3, 3] float64) of a query; raises InvalidInputError
+    when an input is of the wrong type or shape, K is not pinhole intrinsics, or the
+    detection box is under MIN_BOX_PX on a side, misses the image, or is more than
+    MAX_BOX_IMAGES times its size."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InvalidInputError(f"K must be finite [3, 3] intrinsics with fx, fy > 0, got {K}")
+    K = check_intrinsics(K)
     if not isinstance(detection, Detection):
         raise InvalidInputError(f"detection must be a Detection, got {type(detection).__name__}")
+    if not isinstance(record, ObjectRecord):
+        raise InvalidInputError(
+            f"record must be an ObjectRecord (from perception.references.register or "
+            f"ObjectRecord.load), got {type(record).__name__}"
+        )
+    h, w = rgb.shape[:2]
+    box = detection.box_xyxy.tolist()  # floats: cheaper than numpy scalars
+    u0, v0, u1, v1 = box
+    where = "boxes are (u_min, v_min, u_max, v_max) in pixels of this image"
+    if min(u1 - u0, v1 - v0) < MIN_BOX_PX:
+        raise InvalidInputError(
+            f"detection box {box} is {u1 - u0:.3g} x {v1 - v0:.3g} px, under {MIN_BOX_PX:g} px "
+            f"on a side: too small to estimate a pose from ({where})"
+        )
+    # The image spans -0.5 .. w - 0.5 (pixel-centre convention, as the box does).
+    if u1 <= -0.5 or v1 <= -0.5 or u0 >= w - 0.5 or v0 >= h - 0.5:
+        raise InvalidInputError(
+            f"detection box {box} does not overlap the {w} x {h} image; {where}"
+        )
+    if u1 - u0 > MAX_BOX_IMAGES * w or v1 - v0 > MAX_BOX_IMAGES * h:
+        raise InvalidInputError(
+            f"detection box {box} is more than {MAX_BOX_IMAGES:g}x the {w} x {h} image; {where}"
+        )
     if detection.mask is not None and detection.mask.shape != rgb.shape[:2]:
         raise InvalidInputError(
             f"detection mask {detection.mask.shape} does not match the image {rgb.shape[:2]}"
         )
     return rgb, K
+
+
+def implausible_pose(
+    T_cam_obj: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
+) -> str | None:
+    """Why the pose T_cam_obj [4, 4] of the detected object cannot be right, or None.
+
+    A pose must put the record's box centre in front of the camera, and not farther than
+    MAX_DEPTH_FACTOR x f d / s, where d is the box diagonal (m), f = max(fx, fy) and s the
+    detection box's longer side (px): farther, the whole box would look smaller than the
+    detection shows. Occlusion and truncation only make the detection smaller, which raises
+    the bound, so a right pose passes however little of the object is seen; the factor
+    leaves room for a detection box larger than the object and for perspective.
+    """
+    box = record.box
+    z = float(T_cam_obj[2, :3] @ box.center + T_cam_obj[2, 3])
+    size_px = float(max(detection.box_xyxy[2:] - detection.box_xyxy[:2]))
+    z_max = MAX_DEPTH_FACTOR * max(K[0, 0], K[1, 1]) * box.diagonal / size_px
+    if not 0.0 < z <= z_max:
+        return (
+            f"implausible pose: box centre at depth {z:.3g} m, outside (0, {z_max:.3g}] m "
+            f"for a {box.diagonal:.3g} m box seen {size_px:.3g} px wide"
+        )
+    return None
 
 
 @contextmanager
@@ -157,6 +223,11 @@ def make_estimator(name: str, **kwargs: object) -> Estimator:
     "NAME+sift" in the pose-guided SIFT matching `perception.estimators.guided.Guided`; they
     chain ("boxdreamer+sift+icp"). Unknown names raise UnknownEstimatorError listing the
     valid ones."""
+    if not isinstance(name, str):
+        raise InvalidInputError(
+            f"estimator name must be a str, got {type(name).__name__} {name!r}; valid: "
+            f"{', '.join(sorted(valid_names()))}"
+        )
     base, suffixes = split_refinements(name)
     if base not in _REGISTRY:
         raise UnknownEstimatorError(name, valid_names())
@@ -169,4 +240,12 @@ def make_estimator(name: str, **kwargs: object) -> Estimator:
         cls = getattr(importlib.import_module(module_name), cls_name)
     except (ModuleNotFoundError, AttributeError) as exc:
         raise PerceptionError(f"estimator {name!r} is not available ({exc})") from exc
+    try:
+        inspect.signature(cls).bind(**kwargs)
+    except TypeError as exc:
+        accepted = [p for p in inspect.signature(cls).parameters if p not in ("self", "args")]
+        raise InvalidInputError(
+            f"estimator {name!r} does not take {sorted(kwargs)} ({exc}); it takes: "
+            f"{', '.join(accepted)}"
+        ) from exc
     return cls(**kwargs)

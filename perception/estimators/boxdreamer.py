@@ -38,8 +38,8 @@ from perception.corner_net import (
     select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
-from perception.estimators.base import Estimator, check_query, stopwatch
-from perception.exceptions import CheckpointError, InvalidInputError
+from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
+from perception.exceptions import CheckpointError, InvalidInputError, RecordError
 from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
@@ -231,6 +231,13 @@ class BoxDreamerEstimator(Estimator):
             return memo[1]
         feats = record.features.get(self.name, {})
         if feats and str(feats.get("checkpoint_id", "")) == self.checkpoint_id:
+            bad = [k for k in _CACHE_KEYS if np.shape(feats.get(k))[:1] != (record.n_views,)]
+            if bad:
+                raise RecordError(
+                    f"record {record.name!r} has missing or damaged boxdreamer features {bad} "
+                    f"(each needs one row per reference view, {record.n_views}); register it "
+                    "again with features=('boxdreamer',)"
+                )
             arrays = {k: torch.from_numpy(np.asarray(feats[k])) for k in _CACHE_KEYS}
             cache = ReferenceCache(**arrays)
         else:
@@ -253,7 +260,7 @@ class BoxDreamerEstimator(Estimator):
         "references" (cache lookup / first-use computation), "encoder", "decoder", "pnp",
         "decoder_2" and "pnp_2" (the second pass, when it ran), "total"."""
         t0 = time.perf_counter()
-        rgb, K = check_query(rgb, K, detection)
+        rgb, K = check_query(rgb, K, detection, record)
         timings: dict[str, float] = {}
         s = self.model.cfg.image_size
         with stopwatch(timings, "crop"):
@@ -281,6 +288,9 @@ class BoxDreamerEstimator(Estimator):
             return PoseEstimate.failed(
                 f"PnP on the dreamed corners: {res.failure}", timings, corners_uv
             )
+        reason = implausible_pose(res.T_cam_obj, K, detection, record)
+        if reason is not None:
+            return PoseEstimate.failed(reason, timings, corners_uv)
         peak = ((heat[0].flatten(1).amax(1) + 1.0) / 2.0).mean().item()
         confidence = float(np.clip(peak * np.exp(-res.reproj_error_px / s * 10.0), 0.0, 1.0))
         return PoseEstimate(res.T_cam_obj, confidence, corners_uv, timings)

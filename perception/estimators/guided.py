@@ -29,7 +29,13 @@ import dataclasses
 
 import numpy as np
 
-from perception.estimators.base import Estimator, Refinement, check_query, stopwatch
+from perception.estimators.base import (
+    Estimator,
+    Refinement,
+    check_query,
+    implausible_pose,
+    stopwatch,
+)
 from perception.estimators.matching import _PNP_METHODS, MatchingEstimator
 from perception.exceptions import InvalidInputError
 from perception.geometry import invert, make_T, project
@@ -183,7 +189,7 @@ class Guided(Refinement):
         **kwargs: object,
     ) -> PoseEstimate:
         """The inner estimate, refined by SIFT matches gated by it (and its half turns)."""
-        rgb, K = check_query(rgb, K, detection)
+        rgb, K = check_query(rgb, K, detection, record)
         estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
         timings = dict(estimate.timings_ms)
         if not estimate.ok:
@@ -196,7 +202,7 @@ class Guided(Refinement):
         with stopwatch(timings, "sift"):
             best = self._refine(rgb, K, detection, record, estimate.T_cam_obj)
         timings["total"] = timings.get("total", 0.0) + timings["sift"]
-        if best is None:
+        if best is None or implausible_pose(best[0], K, detection, record) is not None:
             return dataclasses.replace(estimate, timings_ms=timings)
         T, n_inliers = best
         corners = project(K, T, record.box.corners())

@@ -15,8 +15,14 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from perception.estimators.base import Estimator, Refinement, check_query, stopwatch
-from perception.exceptions import InvalidInputError, PerceptionError
+from perception.estimators.base import (
+    Estimator,
+    Refinement,
+    check_query,
+    implausible_pose,
+    stopwatch,
+)
+from perception.exceptions import InvalidInputError, PerceptionError, RecordError
 from perception.geometry import invert, project
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView, backproject
@@ -131,10 +137,14 @@ class Refined(Refinement):
 
     def _cloud(self, record: ObjectRecord) -> tuple[np.ndarray, np.ndarray, cKDTree]:
         feats = record.features.get(FEATURE_KEY)
+        again = f"register it with features=(..., {self.name!r})"
         if feats is None:
-            raise PerceptionError(
-                f"record {record.name!r} has no ICP reference cloud; register it with "
-                f"features=(..., {self.name!r})"
+            raise RecordError(f"record {record.name!r} has no ICP reference cloud; {again}")
+        shapes = [np.shape(feats.get(k)) for k in ("points", "normals")]
+        if len(shapes[0]) != 2 or shapes[0][1:] != (3,) or shapes[1] != shapes[0]:
+            raise RecordError(
+                f"record {record.name!r} has a damaged ICP reference cloud (points, normals "
+                f"{shapes}, expected [N, 3] each); {again}"
             )
         cached = self._trees.get(id(record))
         if cached is None or cached[0] is not record:
@@ -155,7 +165,7 @@ class Refined(Refinement):
         depth: np.ndarray | None = None,
     ) -> PoseEstimate:
         """The inner estimate, refined by ICP of the masked query depth [H, W] (metres)."""
-        rgb, K = check_query(rgb, K, detection)
+        rgb, K = check_query(rgb, K, detection, record)
         if depth is None or np.asarray(depth).shape != rgb.shape[:2]:
             got = None if depth is None else np.asarray(depth).shape
             raise InvalidInputError(
@@ -187,7 +197,11 @@ class Refined(Refinement):
                 tree=tree,
             )
         timings["total"] = timings.get("total", 0.0) + timings["icp"]
-        if not np.isfinite(rms) or n_pairs < 0.3 * max(len(src), 1):
+        if (
+            not np.isfinite(rms)
+            or n_pairs < 0.3 * max(len(src), 1)
+            or implausible_pose(T, K, detection, record) is not None
+        ):
             return dataclasses.replace(estimate, timings_ms=timings)
         corners = project(K, T, record.box.corners())
         return PoseEstimate(T, estimate.confidence, corners, timings)

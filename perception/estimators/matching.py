@@ -20,8 +20,8 @@ import numpy as np
 
 from perception.crop import crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
-from perception.estimators.base import Estimator, check_query, stopwatch
-from perception.exceptions import PerceptionError
+from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
+from perception.exceptions import InvalidInputError, PerceptionError, RecordError
 from perception.geometry import invert, project
 from perception.pnp import PnPResult, solve_pnp_ransac
 from perception.record import ObjectRecord
@@ -78,6 +78,14 @@ class MatchingEstimator(Estimator):
     name = "matching"
 
     def __init__(self, config: MatchingConfig | None = None, **overrides: object) -> None:
+        valid = [f.name for f in dataclasses.fields(MatchingConfig)]
+        unknown = sorted(set(overrides) - set(valid))
+        if unknown:
+            raise InvalidInputError(
+                f"unknown MatchingConfig setting(s) {unknown}; valid: {', '.join(valid)}"
+            )
+        if config is not None and not isinstance(config, MatchingConfig):
+            raise InvalidInputError(f"config must be a MatchingConfig, got {type(config).__name__}")
         self.config = MatchingConfig(**{**asdict(config or MatchingConfig()), **overrides})
         self._sift = cv2.SIFT_create(
             nfeatures=self.config.n_features, contrastThreshold=self.config.contrast_threshold
@@ -157,13 +165,29 @@ class MatchingEstimator(Estimator):
         return uv_q, desc_q, crop_intrinsics(K, crop)
 
     def reference_features(self, record: ObjectRecord) -> dict[str, np.ndarray]:
-        """The record's cached reference features (`prepare`); raises PerceptionError when it
-        has none or they were made with other settings."""
+        """The record's cached reference features (`prepare`); raises RecordError when it has
+        none or they are incomplete, PerceptionError when they were made with other
+        settings."""
         feats = record.features.get(self.feature_key)
+        again = "register it again with features=('matching',)"
         if feats is None:
-            raise PerceptionError(
-                f"record {record.name!r} has no matching features; register it with "
-                "features=('matching',)"
+            raise RecordError(f"record {record.name!r} has no matching features; {again}")
+        missing = [k for k in ("descriptors", "xyz", "view", "settings") if k not in feats]
+        if missing:
+            raise RecordError(f"record {record.name!r} lacks matching features {missing}; {again}")
+        desc, xyz, view = feats["descriptors"], feats["xyz"], feats["view"]
+        m = len(desc)
+        if (
+            desc.shape != (m, 128)
+            or xyz.shape != (m, 3)
+            or view.shape != (m,)
+            or not np.issubdtype(view.dtype, np.integer)
+            or (m and not 0 <= view[0] <= view[-1] < record.n_views)
+        ):
+            raise RecordError(
+                f"record {record.name!r} has damaged matching features: descriptors "
+                f"{desc.shape}, xyz {xyz.shape}, view {view.shape} {view.dtype}, expected [M, "
+                f"128], [M, 3], [M] ints in 0..{record.n_views - 1}; {again}"
             )
         expected, got = self._settings(), feats["settings"]
         if got.shape != expected.shape or not np.allclose(got, expected):
@@ -228,7 +252,7 @@ class MatchingEstimator(Estimator):
         timings: dict[str, float],
     ) -> PoseEstimate:
         c = self.config
-        rgb, K = check_query(rgb, K, detection)
+        rgb, K = check_query(rgb, K, detection, record)
         feats = self.reference_features(record)
         with stopwatch(timings, "features"):
             uv_q, desc_q, K_crop = self.query_keypoints(rgb, K, detection)
@@ -242,6 +266,9 @@ class MatchingEstimator(Estimator):
             res = self.solve(feats["xyz"][ri].astype(np.float64), uv_q[qi], K_crop)
         if not res.ok:
             return PoseEstimate.failed(f"PnP-RANSAC: {res.failure}")
+        reason = implausible_pose(res.T_cam_obj, K, detection, record)
+        if reason is not None:
+            return PoseEstimate.failed(reason)
         confidence = min(1.0, len(res.inliers) / 50.0)
         corners = project(K, res.T_cam_obj, record.box.corners())
         return PoseEstimate(res.T_cam_obj, confidence, corners)

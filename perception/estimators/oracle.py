@@ -41,7 +41,7 @@ class OracleEstimator(Estimator):
         """The ground-truth pose set for this query (consumed)."""
         timings: dict[str, float] = {}
         with stopwatch(timings, "total"):
-            rgb, K = check_query(rgb, K, detection)
+            rgb, K = check_query(rgb, K, detection, record)
             if self._T is None:
                 raise PerceptionError(
                     "oracle has no ground truth for this query: call set_ground_truth(T_cam_obj) "

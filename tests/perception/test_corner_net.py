@@ -17,7 +17,7 @@ from perception.corner_net import (
     save_weights,
     select_references,
 )
-from perception.exceptions import CheckpointError, InvalidInputError
+from perception.exceptions import CheckpointError, InvalidInputError, RecordError
 from perception.heatmap_torch import heatmap_target
 from perception.training.losses import corner_losses
 
@@ -316,6 +316,21 @@ def test_reference_features_cached_in_the_record_give_the_same_estimate(register
     cached = record.with_features(est.name, est.prepare([], record))
     again = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, cached)
     np.testing.assert_allclose(again.corners_uv, fresh.corners_uv, atol=1e-3)
+
+
+@pytest.mark.parametrize("damage", ["drop", "truncate"])
+def test_damaged_cached_reference_features_say_register_again(registered, damage: str) -> None:
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+
+    _, record, _ = registered
+    est = BoxDreamerEstimator(model=CornerNet(TINY))
+    feats = est.prepare([], record)
+    if damage == "drop":
+        del feats["desc"]
+    else:
+        feats["desc"] = feats["desc"][:1]  # one view's row for six views
+    with pytest.raises(RecordError, match=r"damaged boxdreamer features \['desc'\]"):
+        est.reference_cache(record.with_features(est.name, feats))
 
 
 def test_zooming_reference_crops_keeps_the_projection_of_the_box(registered) -> None:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from perception.box import Box3D
-from perception.crop import crop_image, crop_intrinsics, square_crop
+from perception.crop import Crop, crop_image, crop_intrinsics, square_crop
 from perception.exceptions import InvalidInputError
 from perception.geometry import invert, look_at, project
 
@@ -53,3 +53,37 @@ def test_crop_image_keeps_dtype_and_fills_outside():
 def test_square_crop_rejects_empty_box():
     with pytest.raises(InvalidInputError, match="u_max > u_min"):
         square_crop([10.0, 10.0, 10.0, 20.0], size=64)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"scale": float("nan")}, "scale"),
+        ({"scale": 0.0}, "scale"),
+        ({"scale": float("inf")}, "scale"),
+        ({"size": 0}, "size"),
+        ({"size": 100_000}, "size"),
+        ({"size": 64.5}, "size"),
+        ({"x0": float("nan")}, "origin"),
+    ],
+)
+def test_crop_refuses_a_scale_size_or_origin_out_of_range(kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        Crop(**{"x0": 0.0, "y0": 0.0, "scale": 1.0, "size": 64, **kwargs})
+    if "size" in kwargs:
+        with pytest.raises(InvalidInputError, match="size"):
+            square_crop([0.0, 0.0, 10.0, 10.0], size=kwargs["size"])
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.float16, np.complex64, object])
+def test_crop_image_refuses_dtypes_cv2_cannot_warp(dtype):
+    with pytest.raises(InvalidInputError, match="dtype"):
+        crop_image(np.zeros((20, 20), dtype), square_crop([0.0, 0.0, 10.0, 10.0], 16))
+
+
+def test_crop_image_refuses_a_crop_far_larger_than_the_image_at_once():
+    crop = square_crop([-1e9, -1e9, 1e9, 1e9], size=96)  # blurring this took seconds, then failed
+    with pytest.raises(InvalidInputError, match="16x"):
+        crop_image(np.zeros((240, 320, 3), np.uint8), crop)
+    with pytest.raises(InvalidInputError, match="pinhole"):
+        crop_intrinsics(np.zeros((3, 3)), crop)

@@ -4,13 +4,18 @@ from scipy.spatial.transform import Rotation
 
 from perception.detection import detection_from_mask
 from perception.estimators import estimator_names, make_estimator
-from perception.estimators.base import Estimator
+from perception.estimators.base import Estimator, implausible_pose
 from perception.estimators.icp import Refined
-from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
+from perception.exceptions import (
+    InvalidInputError,
+    PerceptionError,
+    RecordError,
+    UnknownEstimatorError,
+)
 from perception.geometry import make_T
 from perception.metrics import add, add_01d, diameter
 from perception.references import register, render_query
-from perception.types import PoseEstimate
+from perception.types import Detection, PoseEstimate
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
 
@@ -217,3 +222,92 @@ def test_refinements_chain_by_name():
     assert "boxdreamer+sift" in info.value.valid
     with pytest.raises(InvalidInputError, match="radii_px"):
         Guided(make_estimator("matching"), radii_px=(40.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def estimators():
+    return {n: make_estimator(n) for n in ("oracle", "matching", "boxdreamer", "boxdreamer+sift")}
+
+
+def _bad_K(q):
+    K = q.K.copy()
+    K[2, 2] = 0.0
+    return K
+
+
+@pytest.mark.parametrize(
+    ("query", "match"),
+    [
+        (lambda q, d, r: (q.K, Detection([10, 10, 10.01, 10.01]), r), "too small"),
+        (lambda q, d, r: (q.K, Detection([1000, 1000, 1100, 1100]), r), "does not overlap"),
+        (lambda q, d, r: (q.K, Detection([-1e9, -1e9, 1e9, 1e9]), r), "more than 4x"),
+        (lambda q, d, r: (q.K, d, None), "must be an ObjectRecord"),
+        (lambda q, d, r: (q.K, d, "mug.npz"), "must be an ObjectRecord"),
+        (lambda q, d, r: (_bad_K(q), d, r), "pinhole intrinsics"),
+    ],
+)
+def test_estimators_refuse_degenerate_boxes_records_and_intrinsics(mug, estimators, query, match):
+    asset, record, queries = mug
+    q = queries[0]
+    K, det, rec = query(q, detection_from_mask(q.mask), record)
+    for est in estimators.values():
+        est_T = getattr(est, "set_ground_truth", None)
+        if est_T is not None:
+            est_T(q.T_cam_obj)
+        with pytest.raises(InvalidInputError, match=match):
+            est.estimate(q.rgb, K, det, rec)
+
+
+def test_a_one_pixel_detection_from_a_mask_is_still_a_query(mug, estimators):
+    asset, record, queries = mug
+    q = queries[0]
+    v, u = np.argwhere(q.mask)[len(np.argwhere(q.mask)) // 2]
+    one = np.zeros_like(q.mask)
+    one[v, u] = True  # all but one pixel of the target hidden: a 1 x 1 px box
+    det = detection_from_mask(one)
+    for name in ("matching", "boxdreamer"):
+        est = estimators[name].estimate(q.rgb, q.K, det, record)
+        assert est.ok or est.failure  # an answer, not an exception
+
+
+def test_true_poses_are_plausible_however_little_is_seen_and_far_poses_are_not(mug):
+    asset, record, queries = mug
+    for q in queries:
+        det = detection_from_mask(q.mask)
+        (u0, v0, u1, v1), (cu, cv) = det.box_xyxy, 0.5 * (det.box_xyxy[:2] + det.box_xyxy[2:])
+        sliver = Detection([cu - 1.5, cv - 1.5, cu + 1.5, cv + 1.5])  # 3 px of it visible
+        grown = Detection([1.5 * u0 - 0.5 * u1, v0, 1.5 * u1 - 0.5 * u0, v1])  # 2x wider box
+        for d in (det, sliver, grown):
+            assert implausible_pose(q.T_cam_obj, q.K, d, record) is None
+        far, behind = q.T_cam_obj.copy(), q.T_cam_obj.copy()
+        far[:3, 3] *= 30.0  # the same image position, 30x too far for the box seen
+        behind[:3, 3] *= -1.0
+        for T in (far, behind):
+            assert "implausible pose" in implausible_pose(T, q.K, det, record)
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs", "match", "listed"),
+    [
+        ("matching", {"foo": 1}, "unknown MatchingConfig setting", "ratio"),
+        ("oracle", {"foo": 1}, "does not take", "T_cam_obj"),
+        ("boxdreamer+icp", {"foo": 1}, "does not take", "n_refs"),
+        (123, {}, "must be a str", "boxdreamer+sift"),
+        (None, {}, "must be a str", "boxdreamer+sift"),
+    ],
+)
+def test_make_estimator_refuses_unknown_settings_and_names_that_are_no_string(
+    name, kwargs, match, listed
+):
+    with pytest.raises(InvalidInputError, match=match) as info:
+        make_estimator(name, **kwargs)
+    assert listed in str(info.value)  # names the valid settings or estimators
+
+
+def test_icp_with_a_damaged_reference_cloud_says_register_again(mug):
+    asset, record, queries = mug
+    q = queries[0]
+    damaged = record.with_features("icp", {"points": record.features["icp"]["points"]})
+    est = make_estimator("oracle+icp", T_cam_obj=q.T_cam_obj)
+    with pytest.raises(RecordError, match="damaged ICP reference cloud"):
+        est.estimate(q.rgb, q.K, detection_from_mask(q.mask), damaged, depth=q.depth)

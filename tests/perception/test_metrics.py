@@ -3,6 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from perception import metrics
+from perception.exceptions import InvalidInputError
 from perception.geometry import make_T
 
 
@@ -133,3 +134,59 @@ def test_bootstrap_interval_resamples_whole_clusters():
 def test_bootstrap_interval_refuses_bad_input(values, kwargs, match):
     with pytest.raises(metrics.InvalidInputError, match=match):
         metrics.bootstrap_interval(np.array(values), **kwargs)
+
+
+_EYES = np.stack([np.eye(3)] * 3)
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: metrics.rotation_error_deg(np.eye(3), 5 * np.eye(3)), "rotation matrices"),
+        (lambda: metrics.rotation_error_deg(np.diag([1.0, 1, -1]), np.eye(3)), "det"),
+        (lambda: metrics.rotation_error_deg(np.eye(3), np.eye(4)), "two rotations"),
+        (lambda: metrics.rotation_error_deg(_EYES[:3], _EYES[:2]), "do not match"),
+        (lambda: metrics.translation_error_cm(np.zeros(3), np.zeros(2)), r"\[\.\.\., 3\]"),
+        (lambda: metrics.translation_error_cm(np.zeros((3, 3)), np.zeros((2, 3))), "do not match"),
+        (lambda: metrics.auc(np.array([0.01]), max_m=0.0), "max_m"),
+        (lambda: metrics.auc(np.array([0.01]), max_m=np.nan), "max_m"),
+        (lambda: metrics.accuracy(np.array([np.nan, 0.1]), 0.5), "mark failures with inf"),
+        (lambda: metrics.accuracy(np.ones(3), np.ones(2)), "one per error"),
+        (lambda: metrics.accuracy(np.ones(3), np.nan), "threshold holds NaN"),
+        (lambda: metrics.add_01d(np.array([0.01]), np.nan), "diameters"),
+        (lambda: metrics.add_01d(np.array([0.01]), -1.0), "diameters"),
+        (lambda: metrics.add_or_adds(np.ones(3), np.ones(2), True), "must match"),
+        (lambda: metrics.add_or_adds(np.ones(3), np.ones(3), [True, False]), "must match"),
+        (lambda: metrics.visibility_bin(1.5), r"\[0, 1\]"),
+        (lambda: metrics.visibility_bin(-0.1), r"\[0, 1\]"),
+        (lambda: metrics.visibility_bin(float("nan")), r"\[0, 1\]"),
+    ],
+)
+def test_metrics_refuse_bad_input_with_a_clear_error(call, match):
+    with pytest.raises(InvalidInputError, match=match):
+        call()
+
+
+def test_metrics_keep_the_encodings_callers_use():
+    # a failure is None or NaN in the estimate, or inf in the errors: an infinite error
+    assert np.isinf(metrics.rotation_error_deg(np.eye(4), None))
+    assert np.isinf(metrics.rotation_error_deg(np.eye(3), np.full((3, 3), np.nan)))
+    assert metrics.rotation_error_deg(np.eye(4), np.eye(4)) == 0.0  # poses, both [4, 4]
+    assert metrics.accuracy(np.array([np.inf, 0.1]), 0.5) == 0.5
+    # diameter 0 stands for an unknown object (tasks/evaluation/summary.py): never a hit
+    assert metrics.add_01d(np.array([0.0, 0.001]), np.array([0.0, 0.1])) == 0.5
+    assert metrics.visibility_bin(None) is None
+    assert metrics.visibility_bin(1.0) == "0.9-1.0" and metrics.visibility_bin(0.0) == "0.0-0.3"
+
+
+def test_proj2d_is_infinite_or_an_error_where_the_truth_is_behind_the_camera():
+    pts = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    straddling = make_T(np.eye(3), [0.0, 0.0, -0.05])  # one point in front, three behind
+    assert np.isinf(metrics.proj2d(pts, K, straddling, straddling))
+    behind = make_T(np.eye(3), [0.0, 0.0, -0.6])  # an OpenGL-convention pose, say
+    with pytest.raises(InvalidInputError, match="OpenCV"):
+        metrics.proj2d(pts, K, behind, make_T(np.eye(3), [0.0, 0.0, 0.6]))
+    K[2, 2] = 0.0
+    with pytest.raises(InvalidInputError, match="pinhole"):
+        metrics.proj2d(pts, K, np.eye(4), np.eye(4))

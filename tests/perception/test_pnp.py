@@ -76,3 +76,44 @@ def test_ransac_pnp_ignores_outliers():
     assert np.isin(np.flatnonzero(outliers), res.inliers).mean() < 0.05
     assert np.isin(np.flatnonzero(~outliers), res.inliers).mean() > 0.95
     assert solve_pnp_ransac(xyz[:5], uv[:5], K).failure is not None
+
+
+def _K_with(i, j, value):
+    bad = K.copy()
+    bad[i, j] = value
+    return bad
+
+
+@pytest.mark.parametrize(
+    "bad_K", [_K_with(2, 2, 0.0), _K_with(2, 0, 1e-3), _K_with(0, 0, -600.0), _K_with(1, 1, 0.0)]
+)
+def test_pnp_rejects_intrinsics_that_are_not_a_pinhole_camera(bad_K):
+    uv = project(K, _random_pose(np.random.default_rng(5)), BOX.corners())
+    with pytest.raises(InvalidInputError, match="pinhole intrinsics"):
+        solve_pnp(BOX.corners(), uv, bad_K)
+    with pytest.raises(InvalidInputError, match="pinhole intrinsics"):
+        solve_pnp_ransac(BOX.corners(), uv, bad_K)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"confidence": 2.0}, "confidence"),
+        ({"confidence": float("nan")}, "confidence"),
+        ({"reproj_px": -1.0}, "reproj_px"),
+        ({"reproj_px": float("nan")}, "reproj_px"),
+        ({"iterations": 0}, "iterations"),
+        ({"iterations": 2.5}, "iterations"),
+    ],
+)
+def test_ransac_pnp_rejects_settings_out_of_range(kwargs, match):
+    uv = project(K, _random_pose(np.random.default_rng(6)), BOX.corners())
+    with pytest.raises(InvalidInputError, match=match):
+        solve_pnp_ransac(BOX.corners(), uv, K, **kwargs)
+
+
+@pytest.mark.parametrize("bound", [float("nan"), 0.0, -1.0])
+def test_pnp_rejects_a_reprojection_bound_that_is_not_positive(bound):
+    uv = project(K, _random_pose(np.random.default_rng(7)), BOX.corners())
+    with pytest.raises(InvalidInputError, match="max_reproj_px"):
+        solve_pnp(BOX.corners(), uv, K, max_reproj_px=bound)

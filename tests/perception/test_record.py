@@ -1,12 +1,15 @@
 import json
+import os
 import zipfile
 
 import numpy as np
 import pytest
 
+from perception.estimators import make_estimator
 from perception.exceptions import RecordError
 from perception.record import FORMAT_VERSION, ObjectRecord
 from perception.references import register
+from perception.types import Detection
 from scenes.procedural import make_object
 
 
@@ -60,3 +63,50 @@ def test_loading_another_version_or_a_corrupt_file_is_a_clear_error(record, tmp_
         ObjectRecord.load(tmp_path / "partial.npz")
     with pytest.raises(RecordError, match="no object record"):
         ObjectRecord.load(tmp_path / "missing.npz")
+
+
+def test_loading_a_plain_npy_array_is_a_record_error(tmp_path):
+    np.save(tmp_path / "x.npy", np.zeros(3))
+    with pytest.raises(RecordError, match="single array, not an object record"):
+        ObjectRecord.load(tmp_path / "x.npy")
+
+
+def test_saved_record_gets_the_mode_a_new_file_gets_not_mkstemps_0600(record, tmp_path):
+    old = os.umask(0o027)
+    try:
+        path = record.save(tmp_path / "rec.npz")
+    finally:
+        os.umask(old)
+    assert os.stat(path).st_mode & 0o777 == 0o640
+
+
+def _with_matching_features(record, tmp_path, **changes):
+    """The record saved and loaded with its matching features changed (None: dropped)."""
+    feats = {**record.features["matching"], **changes}
+    feats = {k: a for k, a in feats.items() if a is not None}
+    edited = record.with_features("matching", feats)
+    return ObjectRecord.load(edited.save(tmp_path / "edited.npz"))
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"descriptors": None}, r"lacks matching features \['descriptors'\]"),
+        ({"settings": None}, r"lacks matching features \['settings'\]"),
+        ({"descriptors": np.zeros((5, 64), np.float32)}, "damaged matching features"),
+        ({"view": np.full(5, 99, np.int32)}, "damaged matching features"),
+    ],
+)
+def test_estimating_with_missing_or_damaged_features_says_register_again(
+    record, tmp_path, changes, match
+):
+    loaded = _with_matching_features(record, tmp_path, **changes)
+    rgb = np.zeros((128, 128, 3), np.uint8)
+    K = np.array([[100.0, 0.0, 63.5], [0.0, 100.0, 63.5], [0.0, 0.0, 1.0]])
+    for name in ("matching", "oracle+sift"):
+        with pytest.raises(RecordError, match=match) as info:
+            est = make_estimator(name)
+            if name.startswith("oracle"):
+                est.set_ground_truth(record.T_cam_obj[0])
+            est.estimate(rgb, K, Detection([30.0, 30.0, 90.0, 90.0]), loaded)
+        assert "features=('matching',)" in str(info.value)

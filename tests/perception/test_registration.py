@@ -6,7 +6,7 @@ import pytest
 from perception.exceptions import InvalidInputError
 from perception.geometry import project
 from perception.metrics import rotation_error_deg
-from perception.references import render_references
+from perception.references import register, render_references
 from perception.registration import (
     box_from_depth,
     box_from_silhouettes,
@@ -101,3 +101,17 @@ def test_pose_noise_has_the_requested_size_and_degrades_the_box_gracefully(objec
         )
         errs.append(np.abs(np.r_[box.min - asset.box_min, box.max - asset.box_max]).max())
     assert errs[0] < errs[1] < 0.03
+
+
+@pytest.mark.parametrize(
+    ("n_views", "rng", "match"),
+    [
+        (2.5, np.random.default_rng(0), "integer in 1..64"),
+        (True, np.random.default_rng(0), "integer in 1..64"),
+        (3, 0, "np.random.Generator"),
+        (3, np.random.RandomState(0), "np.random.Generator"),
+    ],
+)
+def test_register_refuses_a_fractional_view_count_or_a_seed_for_an_rng(n_views, rng, match):
+    with pytest.raises(InvalidInputError, match=match):
+        register(make_object("box", 1_000_001), n_views, rng)
