@@ -6,7 +6,8 @@ For each object of one scene (each attempt starts from the same settled scene): 
 object from 5 rendered reference views, estimate its pose in the scene camera's image from its
 detection box, plan a grasp on the estimated pose and the registered box (fitted to the
 registration's surface points unless --box-only), execute it as one `GraspPose-v0` step.
-Prints a line per object and writes a contact sheet of the lifted objects to grasp_clutter.png.
+Prints a line per object and writes a contact sheet of the lifted objects to grasp_clutter.png
+(rows of four panels, the last row padded with black).
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ The descriptors are trained by an auxiliary InfoNCE loss on ground-truth patch c
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -31,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from perception.exceptions import CheckpointError, InvalidInputError
+from perception.files import new_file_mode
 from perception.geometry import viewing_directions
 from perception.heatmap_torch import soft_argmax
 
@@ -567,6 +569,7 @@ def save_weights(model: CornerNet, path: str | Path) -> None:
     meta = {k: str(v) for k, v in asdict(model.cfg).items()}
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     save_file(state, str(path), metadata=meta)
+    os.chmod(path, new_file_mode())  # safetensors writes 0600; give what open() would
 
 
 def _meta_value(raw: str, default: object) -> object:

@@ -23,19 +23,12 @@ import numpy as np
 
 from perception.box import Box3D
 from perception.exceptions import RecordError
+from perception.files import new_file_mode
 
 __all__ = ["ObjectRecord", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 _FEATURE_PREFIX = "feat/"
-
-
-def _umask() -> int:
-    """The process umask. Reading it means setting it: to owner-only meanwhile, so that a file
-    another thread creates in that instant is never more open than it should be."""
-    mask = os.umask(0o077)
-    os.umask(mask)
-    return mask
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,7 +121,7 @@ class ObjectRecord:
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **arrays)
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600, made what open() would give
+            os.chmod(tmp, new_file_mode())  # mkstemp's 0600, made what open() would give
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

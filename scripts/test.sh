@@ -5,7 +5,8 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 . .venv/bin/activate
 pip install -q --upgrade pip
-# The CPU build of torch first, so no dependency pulls a CUDA build.
+# torch pinned first, so no dependency picks another build (on this project's machines the pin
+# resolves to the CPU wheel they hold; elsewhere see the README for the CPU index).
 pip install -q torch==2.13.0
 pip install -q -e ".[test]"
 ruff check .

@@ -425,7 +425,8 @@ class GraspPlanner:
         if not feasible:
             reasons = ", ".join(f"{n} {why}" for why, n in rejected.most_common()) or "none"
             raise PlanningError(
-                f"no feasible grasp among {len(candidates)} candidates (rejected: {reasons}); "
+                f"no feasible grasp: of {sum(rejected.values())} poses tried, {len(candidates)} "
+                f"passed the geometric checks and none the arm's (rejected: {reasons}); "
                 "the object may be too wide for the 8 cm opening, out of reach or boxed in"
             )
         feasible.sort(key=lambda g: -g.score)

@@ -44,7 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `boxgrasp render`."""
     parser.add_argument("--seed", type=int, default=0, help="scene seed (>= 0), default 0")
     parser.add_argument(
-        "--objects", type=int, default=None, help="number of objects (default: the preset's)"
+        "--objects",
+        type=int,
+        default=None,
+        help="number of objects (default: the preset's; occluders the preset places come on top)",
     )
     parser.add_argument(
         "--objects-from",

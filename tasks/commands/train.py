@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())
-    result = train(
+    train(
         CONFIGS[args.config],
         cfg,
         args.out,
@@ -135,5 +135,5 @@ def run(args: argparse.Namespace) -> int:
         init=args.init,
         max_minutes=args.max_minutes,
     )
-    print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
+    print(f"wrote {args.out / 'last.safetensors'} (the last validation is above)")
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -172,6 +173,15 @@ def test_nearest_references_rank_views_by_viewing_direction_not_roll() -> None:
     assert len(nearest_references(refs, T, center, 12, 70.0)) == within.sum()
     assert nearest_references(refs, T, center, 5, 1e-3).tolist() == [4]
     assert len(nearest_references(refs, T, center, 5, 180.0)) == 5
+
+
+def test_saved_weights_get_the_mode_a_new_file_gets(model: CornerNet, tmp_path) -> None:
+    old = os.umask(0o027)
+    try:
+        save_weights(model, tmp_path / "m.safetensors")
+    finally:
+        os.umask(old)
+    assert os.stat(tmp_path / "m.safetensors").st_mode & 0o777 == 0o640  # not safetensors' 0600
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(model: CornerNet, tmp_path) -> None:
