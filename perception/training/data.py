@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.exceptions import PerceptionError
+from perception.exceptions import InvalidInputError, PerceptionError
 from perception.geometry import farthest_point_indices, project, viewing_directions
 
 __all__ = [
+    "check_counts",
     "sparse_references",
     "neighbourhood_references",
     "save_samples",
@@ -238,3 +239,11 @@ def _reference_targets(o, q: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarr
         if int(j) in stored:
             corr[:, c] = o.corr[q][:, stored[int(j)]]
     return ref_uv.astype(o.ref_uv.dtype), corr
+
+
+def check_counts(**counts: int | None) -> None:
+    """Raise InvalidInputError naming every command-line count below 1 (None: not given);
+    keyword objects_per_step stands for --objects-per-step. The training command lines share it."""
+    low = [f"--{k.replace('_', '-')} {v}" for k, v in counts.items() if v is not None and v < 1]
+    if low:
+        raise InvalidInputError(f"{', '.join(low)}: must be at least 1")

@@ -53,7 +53,6 @@ from perception.metrics import (
 )
 
 __all__ = [
-    "check_counts",
     "evaluate_queries",
     "samples_reference_cache",
     "sparse_database",
@@ -246,14 +245,6 @@ def _percent_interval(ci: list[float]) -> str:
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
 
 
-def check_counts(**counts: int | None) -> None:
-    """Raise InvalidInputError naming every command-line count below 1 (None: not given);
-    keyword objects_per_step stands for --objects-per-step. The training modules share it."""
-    low = [f"--{k.replace('_', '-')} {v}" for k, v in counts.items() if v is not None and v < 1]
-    if low:
-        raise InvalidInputError(f"{', '.join(low)}: must be at least 1")
-
-
 def _options(args: argparse.Namespace) -> tuple[list[str], list[int]]:
     """The attention modes and reference counts asked for; InvalidInputError when an option
     is out of range."""
@@ -266,6 +257,8 @@ def _options(args: argparse.Namespace) -> tuple[list[str], list[int]]:
         refs = []
     if not refs or min(refs) < 1:
         raise InvalidInputError(f"--refs must be a comma list of counts >= 1, got {args.refs!r}")
+    from perception.training.data import check_counts
+
     check_counts(objects=args.objects, threads=args.threads, database=args.database)
     if not 0.0 < args.near_deg <= 180.0:  # also refuses NaN
         raise InvalidInputError(f"--near-deg must be in (0, 180] degrees, got {args.near_deg}")

@@ -36,8 +36,7 @@ import torch
 
 from perception.corner_net import CornerNet, load_weights, save_weights
 from perception.exceptions import CheckpointError, InvalidInputError, PerceptionError
-from perception.training.data import ObjectPool
-from perception.training.evaluate import check_counts
+from perception.training.data import ObjectPool, check_counts
 from perception.training.losses import correspondence_nce
 
 __all__ = [

@@ -121,8 +121,7 @@ def train_retrieval(
 
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring)."""
-    from perception.training.data import ObjectPool
-    from perception.training.evaluate import check_counts
+    from perception.training.data import ObjectPool, check_counts
     from perception.training.trainer import _init_from
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
