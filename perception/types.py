@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.exceptions import InvalidInputError
+from perception.geometry import check_intrinsics
 
-__all__ = ["Detection", "PoseEstimate"]
+__all__ = ["Detection", "PoseEstimate", "Query"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +37,73 @@ class Detection:
             mask = np.asarray(self.mask)
             if mask.ndim != 2 or mask.dtype != np.bool_:
                 raise InvalidInputError(f"mask must be [H, W] bool, got {mask.shape} {mask.dtype}")
+
+
+@dataclass(frozen=True, eq=False)
+class Query:
+    """What an estimator is given: one camera frame and the detected target in it.
+
+    rgb [H, W, 3] uint8; K [3, 3] pinhole intrinsics (pixels); detection: the target's box
+    (and mask, where the detector gives one) in this image; depth [H, W] float32 metres along
+    the optical axis, 0 or NaN where the sensor has no reading, or None for an RGB-only camera.
+
+    Construction checks shapes and types and raises InvalidInputError: depth must match the
+    image, hold no negative or infinite value and at least one valid reading (an all-NaN map
+    is no depth; pass None). A map of zeros is valid input: an estimator that needs depth then
+    fails with a reason, as it does when `depth` is None.
+    """
+
+    rgb: np.ndarray
+    K: np.ndarray
+    detection: Detection
+    depth: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        rgb = np.asarray(self.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
+        object.__setattr__(self, "rgb", rgb)
+        object.__setattr__(self, "K", check_intrinsics(self.K))
+        if not isinstance(self.detection, Detection):
+            raise InvalidInputError(
+                f"detection must be a Detection, got {type(self.detection).__name__}"
+            )
+        mask = self.detection.mask
+        if mask is not None and mask.shape != rgb.shape[:2]:
+            raise InvalidInputError(
+                f"detection mask {mask.shape} does not match the image {rgb.shape[:2]}"
+            )
+        if self.depth is not None:
+            object.__setattr__(self, "depth", _check_depth(self.depth, rgb.shape[:2]))
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the image, pixels."""
+        return int(self.rgb.shape[1]), int(self.rgb.shape[0])
+
+
+def _check_depth(depth: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
+    """depth as float32 [H, W] with NaN turned into 0 (no reading); see `Query`."""
+    d = np.asarray(depth)
+    if d.shape != tuple(hw) or d.dtype.kind not in "fiu":
+        raise InvalidInputError(
+            f"depth must be [H, W] = {tuple(hw)} metres (float) matching the image, got "
+            f"{d.shape} {d.dtype}"
+        )
+    d = d.astype(np.float32)
+    nan = np.isnan(d)
+    if nan.all():
+        raise InvalidInputError(
+            "depth is NaN everywhere: no reading at all; pass depth=None for an RGB-only camera"
+        )
+    if np.isinf(d).any() or (d[~nan] < 0).any():
+        raise InvalidInputError(
+            "depth must be metres >= 0 (0 or NaN where there is no reading), got "
+            f"{'infinite' if np.isinf(d).any() else 'negative'} values"
+        )
+    if nan.any():
+        d = np.where(nan, np.float32(0.0), d)
+    return d
 
 
 @dataclass(frozen=True, eq=False)
