@@ -62,6 +62,23 @@ def add_arguments(
         metavar="F",
         help="std of each detection box edge as a fraction of the box size (0)",
     )
+    parser.add_argument(
+        "--depth-noise",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="degrade depth as a real sensor does, S times a RealSense D435 at 640x480: noise "
+        "growing with distance squared, no reading at depth edges, on grazing surfaces and in "
+        "random holes (0: exact depth)",
+    )
+    parser.add_argument(
+        "--mask-noise",
+        type=float,
+        default=0.0,
+        metavar="PX",
+        help="move the detection mask's boundary in and out by PX pixels on average, bleeding "
+        "onto touching neighbours, as a real detector's mask errs (0: the exact mask)",
+    )
     parser.add_argument("--no-grasp", action="store_true", help="evaluate poses only")
     parser.add_argument(
         "--closed-loop", action="store_true", help="re-estimate the pose during the approach"
@@ -163,6 +180,8 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         visible=None if args.visible is None else tuple(args.visible),
         clutter=args.clutter,
         detection_noise=args.detection_noise,
+        depth_noise=args.depth_noise,
+        mask_noise=args.mask_noise,
         grasp=not args.no_grasp,
         closed_loop=args.closed_loop,
         closed_loop_camera=args.closed_loop_camera,

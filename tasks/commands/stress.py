@@ -1,10 +1,11 @@
 """`boxgrasp stress NAME`: a sweep of one factor, each value an eval run, one combined report.
 
 Sweeps: visibility (visible-fraction bins from heavy occlusion to none), refs (1, 2, 3, 5, 8,
-16 references), detection-noise, lighting, texture (textured against textureless objects),
-box-noise (noise on the registered box). Every other option is the eval's, applied to each
-run; the swept option is set by the sweep. Writes --out/<value>/ (one eval run each, resumable)
-and --out/report.md, stress.json and plots/.
+16 references), detection-noise, depth-noise (0, 0.5, 1, 2, 4 times a D435's depth noise),
+mask-noise (0, 1, 2, 4, 8 px of detection-mask error), lighting, texture (textured against
+textureless objects), box-noise (noise on the registered box). Every other option is the
+eval's, applied to each run; the swept option is set by the sweep. Writes --out/<value>/ (one
+eval run each, resumable) and --out/report.md, stress.json and plots/.
 """
 
 from __future__ import annotations
@@ -16,9 +17,17 @@ from tasks.commands import eval as eval_command
 __all__ = ["NAME", "HELP", "add_arguments", "run"]
 
 NAME = "stress"
-HELP = "sweep one stress factor (visibility, refs, detection-noise, lighting, texture, box-noise)"
+HELP = (
+    "sweep one stress factor (visibility, refs, detection-noise, depth-noise, mask-noise, "
+    "lighting, texture, box-noise)"
+)
 
-_SWEEPS = ("visibility", "refs", "detection-noise", "lighting", "texture", "box-noise")
+# The names of tasks.evaluation.stress.SWEEPS (a test keeps them equal), here so that parsing
+# the command line does not import the evaluation.
+_SWEEPS = (
+    "visibility", "refs", "detection-noise", "depth-noise", "mask-noise", "lighting", "texture",
+    "box-noise",
+)  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -51,6 +51,11 @@ LIGHTING: MappingProxyType[str, LightConfig] = MappingProxyType(
     }
 )
 
+# Upper ends of the sensor-noise options: a depth-noise scale past 10 leaves too few valid
+# pixels to mean anything, and a mask that errs by 50 px has lost its object.
+MAX_DEPTH_NOISE = 10.0
+MAX_MASK_NOISE_PX = 50.0
+
 # Fields that change how a run executes, never what it records.
 _EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "video", "episodes", "rerun")
 
@@ -65,7 +70,11 @@ class EvalConfig:
     seed they derive from. visible: (min, max) visible fraction the scene's target is occluded
     to (None: no occluders, whatever the clutter hides). clutter: objects on the table.
     detection_noise: standard deviation of each detection box edge, as a fraction of the box
-    size (0: the exact box of the segmentation). grasp: grasp each target from each estimate.
+    size (0: the exact box of the segmentation). depth_noise: scale s of the depth sensor's
+    degradation (`sim.depth_noise.DepthNoise.scaled`: 0 exact rendered depth, 1 a RealSense
+    D435-like camera at 640x480, 2 twice its noise and dropout). mask_noise: mean distance in
+    pixels by which the detection mask's boundary errs (`perception.detection.noisy_mask`; 0:
+    the exact mask of the segmentation). grasp: grasp each target from each estimate.
     closed_loop: re-estimate at the pre-grasp pose, during the approach, from
     closed_loop_camera ("wrist" or "scene"); perturb: push the object by up to this many
     metres during the approach. targets: "target" (the scene's target) or "all" objects.
@@ -87,6 +96,8 @@ class EvalConfig:
     visible: tuple[float, float] | None = None
     clutter: int = 5
     detection_noise: float = 0.0
+    depth_noise: float = 0.0
+    mask_noise: float = 0.0
     grasp: bool = True
     closed_loop: bool = False
     closed_loop_camera: str = "wrist"
@@ -130,6 +141,8 @@ class EvalConfig:
                 )
         _positive_int("clutter", self.clutter, hint="a scene needs at least one object")
         _finite_range("detection_noise", self.detection_noise, 0.0, 1.0)
+        _finite_range("depth_noise", self.depth_noise, 0.0, MAX_DEPTH_NOISE)
+        _finite_range("mask_noise", self.mask_noise, 0.0, MAX_MASK_NOISE_PX)
         _finite_range("perturb", self.perturb, 0.0, 0.2)
         _finite_range("box_noise", self.box_noise, 0.0, 1.0)
         if self.perturb > 0 and not self.grasp:
@@ -168,8 +181,16 @@ class EvalConfig:
         return {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
 
     @classmethod
+    def with_defaults(cls, d: dict) -> dict:
+        """A stored `to_dict` `d` with every field it lacks at its default: fields added
+        after a run folder was written default to what that run did (no depth or mask noise,
+        ...), so the folder still resumes. Other keys are kept as they are."""
+        return {**{f.name: _jsonable(f.default) for f in dataclasses.fields(cls)}, **d}
+
+    @classmethod
     def from_dict(cls, d: dict) -> EvalConfig:
-        """Inverse of `to_dict`; unknown keys raise ConfigError."""
+        """Inverse of `to_dict` (missing fields at their defaults); unknown keys raise
+        ConfigError."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:

@@ -123,7 +123,9 @@ def _prepare_out(config: EvalConfig) -> Path:
             raise ConfigError(f"{cfg_path} is unreadable ({exc}); choose another --out") from exc
         if not isinstance(theirs, dict):
             raise ConfigError(f"{cfg_path} is not an eval configuration; choose another --out")
-        # Compare the result fields, and any field this version does not know.
+        # Compare the result fields (those newer than the folder at their defaults), and any
+        # field this version does not know.
+        theirs = EvalConfig.with_defaults(theirs)
         theirs = {k: v for k, v in theirs.items() if k in mine or k not in config.to_dict()}
         diff = sorted(k for k in set(mine) | set(theirs) if theirs.get(k) != mine.get(k))
         if diff:

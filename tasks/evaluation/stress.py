@@ -56,6 +56,18 @@ SWEEPS: dict[str, Sweep] = {
             "std of each detection box edge, fraction of the box size",
         ),
         Sweep(
+            "depth-noise",
+            "depth_noise",
+            (0.0, 0.5, 1.0, 2.0, 4.0),
+            "depth sensor noise, times a RealSense D435 at 640x480 (0: exact depth)",
+        ),
+        Sweep(
+            "mask-noise",
+            "mask_noise",
+            (0.0, 1.0, 2.0, 4.0, 8.0),
+            "mean error of the detection mask's boundary, pixels",
+        ),
+        Sweep(
             "lighting",
             "lighting",
             ("dim", "default", "bright", "grazing"),

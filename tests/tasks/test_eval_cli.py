@@ -42,7 +42,16 @@ def test_zero_episodes_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "flag, value", [("--refs", "0"), ("--visible", "0.8 0.2"), ("--detection-noise", "-1")]
+    "flag, value",
+    [
+        ("--refs", "0"),
+        ("--visible", "0.8 0.2"),
+        ("--detection-noise", "-1"),
+        ("--depth-noise", "-1"),
+        ("--depth-noise", "nan"),
+        ("--mask-noise", "-1"),
+        ("--mask-noise", "inf"),
+    ],
 )
 def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value):
     assert main([*_eval(tmp_path / "o"), flag, *value.split()]) == 2
@@ -109,3 +118,11 @@ def test_unknown_stress_sweep_is_refused(tmp_path, capsys):
         main(["stress", "weather", "--out", str(tmp_path)])
     assert exc.value.code == 2
     assert "weather" in _one_error_line(capsys)
+
+
+def test_the_stress_command_offers_every_sweep():
+    from tasks.commands.stress import _SWEEPS
+    from tasks.evaluation.stress import sweep_names
+
+    assert _SWEEPS == sweep_names()
+    assert {"depth-noise", "mask-noise"} <= set(_SWEEPS)
