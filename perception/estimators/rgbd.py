@@ -1,0 +1,626 @@
+"""`rgbd`: a model-free RGB-D pose estimator by global hypothesis search.
+
+After FoundationPose (Wen et al., CVPR 2024) in its model-free setting, with its networks
+replaced by geometry: the object model is fused from the registered reference depth
+(`perception.object_model`), and the pose in the query is found by
+
+1. hypotheses: an icosphere of viewpoints x in-plane angles (504 rotations by default), each
+   rotation about the ray through the observed points, with the translation that puts the
+   model surface facing the camera onto the observed points' centroid;
+2. a coarse stage vectorised over all hypotheses: point-to-plane Gauss-Newton steps (Chen and
+   Medioni 1992) against the model's nearest-point grid, with successive halving (the worse
+   half of the hypotheses dropped between rounds, the survivors given more points);
+3. scoring by how well a pose explains the observation: the trimmed mean distance of the
+   observed points to the model surface, plus a free-space penalty for model surface that would
+   stand in front of what the camera saw (behind it is allowed: clutter hides it), which is
+   also a silhouette check, since model surface outside the mask lies in front of background;
+4. a fine stage: the best few hypotheses, at least `min_separation_deg` apart, refined by
+   trimmed point-to-plane ICP against a KD-tree, coarse to fine, and scored again;
+5. a tie-break among geometrically equivalent poses (a box's half turns, a can's spin) by
+   appearance: each candidate pose carries the observed points into the reference views,
+   where the points a reference sees (its depth agrees) take that reference's colour, and the
+   candidate whose reference colours correlate best with the observed ones wins.
+
+Confidence: how well the winner fits (its surface distance against the model voxel and its
+free-space share), times its margin over the nearest different pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
+from perception.exceptions import InvalidInputError, RecordError
+from perception.geometry import project
+from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
+from perception.record import ObjectRecord
+from perception.registration import ReferenceView
+from perception.types import PoseEstimate, Query
+
+__all__ = ["RGBDEstimator", "SearchConfig", "rotation_grid", "icosphere"]
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Settings of the hypothesis search (lengths in metres unless said).
+
+    subdivisions: icosphere subdivisions of the viewpoints (1: 42, 2: 162); inplane: in-plane
+    angles per viewpoint; rounds: (hypotheses kept, query points, Gauss-Newton steps) of each
+    coarse round; keep: poses given to the fine stage; fine_iterations: its ICP steps, the last
+    fine_exact_iterations of them against the KD-tree (the others against the grid); min_separation_deg: their least
+    rotation apart; fine_points: observed points of the fine stage; trim: share of the
+    observed points the fit is averaged over (the best-fitting ones); free_space_tol_m: how far
+    model surface may stand in front of the observed depth before it counts; free_space_weight_m:
+    the cost of a free-space share of 1, in metres of fit; tie_ratio, tie_m: fine poses with a
+    cost within max(tie_ratio x best, best + tie_m) are tied and broken by colour;
+    coarse_tie_ratio: the same for coarse survivors, whose colour order also feeds the fine stage.
+    """
+
+    subdivisions: int = 1
+    inplane: int = 12
+    rounds: tuple[tuple[int, int, int], ...] = ((504, 64, 3), (96, 256, 4))
+    keep: int = 8
+    min_separation_deg: float = 10.0
+    fine_points: int = 800
+    fine_iterations: int = 10
+    fine_exact_iterations: int = 3
+    trim: float = 0.8
+    free_space_tol_m: float = 0.01
+    free_space_weight_m: float = 0.05
+    model_samples: int = 200
+    tie_ratio: float = 1.25
+    coarse_tie_ratio: float = 1.5
+    tie_m: float = 0.0005
+    mask_erosion_px: int = 1
+
+    def __post_init__(self) -> None:
+        ints = {
+            "subdivisions": (self.subdivisions, 0, 3),
+            "inplane": (self.inplane, 1, 72),
+            "keep": (self.keep, 1, 64),
+            "fine_points": (self.fine_points, 10, 100_000),
+            "fine_iterations": (self.fine_iterations, 0, 100),
+            "fine_exact_iterations": (self.fine_exact_iterations, 0, 100),
+            "model_samples": (self.model_samples, 10, 10_000),
+            "mask_erosion_px": (self.mask_erosion_px, 0, 10),
+        }
+        for key, (value, lo, hi) in ints.items():
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise InvalidInputError(f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}")
+        for key in ("min_separation_deg", "free_space_tol_m", "free_space_weight_m", "tie_m"):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value >= 0):
+                raise InvalidInputError(f"SearchConfig.{key} must be finite and >= 0, got {value!r}")
+        if not 0.1 <= self.trim <= 1.0 or not min(self.tie_ratio, self.coarse_tie_ratio) >= 1.0:
+            raise InvalidInputError(
+                f"SearchConfig.trim must be in [0.1, 1] and tie_ratio >= 1, got {self.trim}, "
+                f"{self.tie_ratio}"
+            )
+        if not self.rounds or any(len(r) != 3 or min(r) < 1 for r in self.rounds):
+            raise InvalidInputError(
+                f"SearchConfig.rounds must be (kept, points, steps) triples >= 1, got {self.rounds}"
+            )
+
+
+# ---------------------------------------------------------------------------------------------
+# Rotations
+
+
+def icosphere(subdivisions: int) -> np.ndarray:
+    """Unit vectors [V, 3] at the vertices of a subdivided icosahedron (12, 42, 162, 642)."""
+    phi = (1.0 + 5.0**0.5) / 2.0
+    v = [(-1, phi, 0), (1, phi, 0), (-1, -phi, 0), (1, -phi, 0), (0, -1, phi), (0, 1, phi),
+         (0, -1, -phi), (0, 1, -phi), (phi, 0, -1), (phi, 0, 1), (-phi, 0, -1), (-phi, 0, 1)]  # fmt: skip
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
+         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
+         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]  # fmt: skip
+    verts = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in v]
+    faces = list(f)
+    for _ in range(subdivisions):
+        cache: dict[tuple[int, int], int] = {}
+
+        def mid(a: int, b: int) -> int:
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        new = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = new
+    return np.stack(verts)
+
+
+def _frame_looking_along(v: np.ndarray) -> np.ndarray:
+    """R_cam_obj [V, 3, 3] of cameras whose direction to the object is -v [V, 3] (object
+    frame), i.e. the object seen from direction v: row 3 of R is -v."""
+    z = -v
+    a = np.where(np.abs(z[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def rotation_grid(subdivisions: int = 1, inplane: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """(R [V * inplane, 3, 3], viewpoint index [V * inplane]): rotations R_cam_obj of an object
+    seen along the optical axis from each icosphere viewpoint, turned about that axis by
+    `inplane` equal steps."""
+    views = icosphere(subdivisions)
+    R0 = _frame_looking_along(views)
+    ang = 2.0 * np.pi * np.arange(inplane) / inplane
+    c, s = np.cos(ang), np.sin(ang)
+    Rz = np.zeros((inplane, 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    R = np.einsum("aij,vjk->vaik", Rz, R0).reshape(-1, 3, 3)
+    return R, np.repeat(np.arange(len(views)), inplane)
+
+
+def _rotation_to(direction: np.ndarray) -> np.ndarray:
+    """The rotation [3, 3] taking the optical axis (0, 0, 1) onto the unit `direction`."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, direction)
+    s, c = np.linalg.norm(axis), float(direction @ z)
+    if s < 1e-9:
+        return np.eye(3)
+    return cv2.Rodrigues(axis / s * np.arctan2(s, c))[0]
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices [H, 3, 3] of axis-angle vectors w [H, 3]."""
+    theta = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(theta, 1e-12)[:, None]
+    Kx = np.zeros((len(w), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
+    return np.eye(3) + s * Kx + c * (Kx @ Kx)
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Geodesic angles (degrees) between rotations Ra [..., 3, 3] and Rb [..., 3, 3]."""
+    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The observation
+
+
+@dataclass(frozen=True, eq=False)
+class _Observation:
+    """The query's masked depth: camera points [M, 3] with their colours [M, 3] float, and
+    the min-filtered depth [h, w] (inf: no reading) of a window at (u0, v0) for free space."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    window: np.ndarray
+    u0: int
+    v0: int
+    K: np.ndarray
+
+
+def _observe(query: Query, record: ObjectRecord, erode_px: int) -> _Observation | str:
+    """The observation of the query's target, or why there is none."""
+    mask = query.detection.mask
+    depth = query.depth
+    valid = mask & (depth > 0)
+    if erode_px > 0:
+        k = 2 * erode_px + 1
+        eroded = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        if eroded.sum() >= 10:
+            valid = eroded
+    v, u = np.nonzero(valid)
+    if len(u) < 10:
+        return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
+    z = depth[v, u].astype(np.float64)
+    near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
+    u, v, z = u[near], v[near], z[near]
+    K = query.K
+    points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    colors = query.rgb[v, u].astype(np.float64)
+    h, w = depth.shape
+    x0, y0, x1, y1 = query.detection.box_xyxy
+    mu, mv = 0.5 * (x1 - x0) + 10, 0.5 * (y1 - y0) + 10
+    u0, v0 = int(max(0, np.floor(x0 - mu))), int(max(0, np.floor(y0 - mv)))
+    u1, v1 = int(min(w, np.ceil(x1 + mu) + 1)), int(min(h, np.ceil(y1 + mv) + 1))
+    win = depth[v0:v1, u0:u1].astype(np.float32)
+    win = np.where(win > 0, win, np.float32(np.inf))
+    # A 5 x 5 minimum: the silhouette's own edge pixels must not count against the true pose.
+    win = cv2.erode(win, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return _Observation(points, colors, win, u0, v0, K)
+
+
+def _subsample(n_total: int, n: int) -> np.ndarray:
+    """n (or all) indices spread evenly over range(n_total): deterministic."""
+    if n_total <= n:
+        return np.arange(n_total)
+    return np.linspace(0, n_total - 1, n).round().astype(np.intp)
+
+
+# ---------------------------------------------------------------------------------------------
+# The search
+
+
+@dataclass
+class _Prepared:
+    """Per-record state: the model, its KD-tree, a farthest-spread sample for free space, and
+    the facing-surface centroid of each grid viewpoint."""
+
+    record: ObjectRecord
+    model: ObjectModel
+    tree: cKDTree
+    points: np.ndarray
+    normals: np.ndarray
+    sample: np.ndarray
+    facing_centroids: np.ndarray
+    points_planes: np.ndarray  # [3, N]: points.T, contiguous
+    normals_planes: np.ndarray
+
+
+class RGBDEstimator(Estimator):
+    """Model-free RGB-D pose by hypothesis search (see the module docstring). Needs the
+    query's depth and detection mask, and the record's object model (registration with
+    features=("rgbd",) fuses it)."""
+
+    name = "rgbd"
+    feature_key = FEATURE_KEY
+
+    def __init__(self, config: SearchConfig | None = None) -> None:
+        self.config = config or SearchConfig()
+        if not isinstance(self.config, SearchConfig):
+            raise InvalidInputError(f"config must be a SearchConfig, got {type(config).__name__}")
+        self._rotations, self._viewpoint = rotation_grid(self.config.subdivisions, self.config.inplane)
+        self._views = icosphere(self.config.subdivisions)
+        self._prepared: _Prepared | None = None
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """The fused object model (`perception.object_model`), cached under "rgbd"."""
+        return fuse_object_model(views, record.box).to_arrays()
+
+    def _state(self, record: ObjectRecord) -> _Prepared:
+        if self._prepared is not None and self._prepared.record is record:
+            return self._prepared
+        arrays = record.features.get(FEATURE_KEY)
+        if arrays is None:
+            raise RecordError(
+                f"record {record.name!r} has no object model; register it with "
+                f"features=(..., 'rgbd') (boxgrasp register --features rgbd)"
+            )
+        model = ObjectModel.from_arrays(arrays)
+        pts, nrm = model.points.astype(np.float64), model.normals.astype(np.float64)
+        sample = _subsample(len(pts), self.config.model_samples)
+        facing = nrm @ self._views.T > 0.3  # [N, V]
+        counts = np.maximum(facing.sum(axis=0), 1)
+        centroids = (facing.T.astype(np.float64) @ pts) / counts[:, None]
+        self._prepared = _Prepared(
+            record, model, cKDTree(pts), pts, nrm, sample, centroids,
+            np.ascontiguousarray(pts.T), np.ascontiguousarray(nrm.T),
+        )  # fmt: skip
+        return self._prepared
+
+    # -- the steps ---------------------------------------------------------------------------
+
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """The pose of the query's target (see the module docstring)."""
+        check_query(query, record)
+        timings: dict[str, float] = {}
+        with stopwatch(timings, "total"):
+            if query.depth is None:
+                return PoseEstimate.failed("rgbd needs depth: the query has none (RGB-only camera)")
+            if query.detection.mask is None:
+                return PoseEstimate.failed("rgbd needs a detection mask to select the depth")
+            with stopwatch(timings, "prepare"):
+                state = self._state(record)
+                obs = _observe(query, record, self.config.mask_erosion_px)
+            if isinstance(obs, str):
+                return PoseEstimate.failed(obs, timings)
+            with stopwatch(timings, "hypotheses"):
+                A, b = self._hypotheses(obs, state)
+            with stopwatch(timings, "coarse"):
+                A, b, cost = self._coarse(obs, state, A, b)
+            with stopwatch(timings, "fine"):
+                A, b = self._select(obs, record, A, b, cost)
+                A, b, cost, fit, free = self._fine(obs, state, A, b)
+            with stopwatch(timings, "scoring"):
+                best, margin = self._choose(obs, record, A, b, cost)
+        T = _to_T_cam_obj(A[best], b[best])
+        why = implausible_pose(T, query.K, query.detection, record)
+        if why is not None:
+            return PoseEstimate.failed(why, timings)
+        fit_q = float(np.exp(-fit[best] / (2.0 * state.model.voxel_m)))
+        confidence = fit_q * (1.0 - float(free[best])) * margin
+        corners = project(query.K, T, record.box.corners())
+        return PoseEstimate(T, float(np.clip(confidence, 0.0, 1.0)), corners, timings)
+
+    def _hypotheses(self, obs: _Observation, state: _Prepared) -> tuple[np.ndarray, np.ndarray]:
+        """T_obj_cam of every grid rotation as (A [H, 3, 3], b [H, 3]): x_obj = A x_cam + b."""
+        centre = obs.points.mean(axis=0)
+        R_ray = _rotation_to(centre / np.linalg.norm(centre))
+        R = R_ray @ self._rotations  # R_cam_obj [H, 3, 3]
+        c = state.facing_centroids[self._viewpoint]  # [H, 3]
+        t = centre - np.einsum("hij,hj->hi", R, c)
+        A = R.transpose(0, 2, 1)
+        return A, -np.einsum("hij,hj->hi", A, t)
+
+    def _coarse(
+        self, obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Successive halving: each round keeps its best hypotheses and refines them with
+        more points. Returns the survivors and their costs."""
+        cfg = self.config
+        diag = state.record.box.diagonal
+        cost = np.zeros(len(A))
+        for n_keep, n_points, steps in cfg.rounds:
+            if len(A) > n_keep:
+                order = np.argsort(cost, kind="stable")[:n_keep]
+                A, b = A[order], b[order]
+            q = obs.points[_subsample(len(obs.points), n_points)]
+            thr = max(0.1 * diag, 4 * state.model.voxel_m)
+            for _ in range(steps):
+                A, b = _gauss_newton(A, b, q, state, thr, grid=True)
+            cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
+        return A, b, cost
+
+    def _select(
+        self, obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, cost: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The poses the fine stage refines: `keep` distinct coarse survivors, taken in turn
+        from the geometric order and, among those geometrically tied with the best, from the
+        colour order (a pose that fits the depth as well as the best and looks right must not
+        be crowded out by its mirror images); and the box half turns of the first two."""
+        cfg = self.config
+        by_cost = np.argsort(cost, kind="stable")
+        limit = max(cfg.coarse_tie_ratio * cost[by_cost[0]], cost[by_cost[0]] + cfg.tie_m)
+        tied = by_cost[cost[by_cost] <= limit]
+        order = by_cost
+        if len(tied) > 1:
+            agreement = _colour_agreement(obs, record, A[tied], b[tied])
+            by_colour = tied[np.argsort(-agreement, kind="stable")]
+            turns = np.stack([tied, by_colour], axis=1).ravel()
+            order = np.concatenate([turns, by_cost])
+        A, b = _distinct(A, b, order, cfg.keep, cfg.min_separation_deg)
+        At, bt = _half_turns(A[:2], b[:2], record.box.center)
+        return np.concatenate([A, At]), np.concatenate([b, bt])
+
+    def _fine(
+        self, obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Trimmed point-to-plane ICP of each kept pose against the exact nearest points,
+        the correspondence distance shrinking from max(0.1 d, 4 voxels) to half a voxel."""
+        cfg = self.config
+        q = obs.points[_subsample(len(obs.points), cfg.fine_points)]
+        voxel = state.model.voxel_m
+        hi = max(0.1 * state.record.box.diagonal, 4 * voxel)
+        schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
+        for i, thr in enumerate(schedule):
+            exact = i >= len(schedule) - cfg.fine_exact_iterations
+            A, b = _gauss_newton(A, b, q, state, thr, grid=not exact)
+        cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
+        return A, b, cost, fit, free
+
+    def _cost(
+        self,
+        obs: _Observation,
+        state: _Prepared,
+        A: np.ndarray,
+        b: np.ndarray,
+        q: np.ndarray,
+        *,
+        grid: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cost, fit, free-space share) [H] of poses (A, b) for the observed points q [M, 3]:
+        fit = the trimmed mean distance of q to the model surface (capped at d / 4), free =
+        the share of camera-facing model samples that stand more than free_space_tol_m in
+        front of the observed depth; cost = fit + free_space_weight_m x free."""
+        cfg = self.config
+        x = _apply(A, b, q)
+        _, _, dist = _nearest(x, state, grid)
+        cap = 0.25 * state.record.box.diagonal
+        dist = np.minimum(dist, cap)
+        k = max(1, int(cfg.trim * dist.shape[1]))
+        fit = np.partition(dist, k - 1, axis=1)[:, :k].mean(axis=1)
+        free = _free_space(obs, state, A, b, cfg.free_space_tol_m)
+        return fit + cfg.free_space_weight_m * free, fit, free
+
+    def _choose(
+        self, obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, cost: np.ndarray
+    ) -> tuple[int, float]:
+        """The winner among the fine poses, and its margin in [0, 1] over the best pose that
+        is not the same (at least min_separation_deg away): geometric ties are broken by
+        colour agreement with the references."""
+        cfg = self.config
+        best = int(np.argmin(cost))
+        limit = max(cfg.tie_ratio * cost[best], cost[best] + cfg.tie_m)
+        tied = np.flatnonzero(cost <= limit)
+        if len(tied) > 1:
+            agreement = _colour_agreement(obs, record, A[tied], b[tied])
+            best = int(tied[np.argmax(agreement)])
+        R = A.transpose(0, 2, 1)
+        others = _angle_deg(R, R[best][None]) >= cfg.min_separation_deg
+        if not others.any():
+            return best, 1.0
+        rival = float(cost[others].min())
+        margin = np.clip((rival - cost[best]) / max(rival, 1e-9), 0.0, 1.0)
+        return best, float(0.5 + 0.5 * margin)
+
+
+# ---------------------------------------------------------------------------------------------
+# Vectorised pieces
+
+
+def _apply(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] under each
+    (A, b). Planes of [H, M], not [H, M, 3]: the small products then run as wide array
+    operations instead of einsum's 3-vectors (about 5x faster here)."""
+    return (
+        A[:, :, 0, None] * q[:, 0] + A[:, :, 1, None] * q[:, 1] + A[:, :, 2, None] * q[:, 2]
+        + b[:, :, None]
+    ).transpose(1, 0, 2)  # fmt: skip
+
+
+def _nearest(
+    x: np.ndarray, state: _Prepared, grid: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(index [H, M], nearest model point planes [3, H, M], distance [H, M]) of each point of
+    x [3, H, M]: from the model's grid, or exact from its KD-tree."""
+    if grid:
+        idx = state.model.nearest_index_planes(x)
+    else:
+        _, idx = state.tree.query(np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1), k=1)
+        idx = idx.reshape(x.shape[1:])
+    p = state.points_planes[:, idx]
+    d = x - p
+    return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+def _gauss_newton(
+    A: np.ndarray, b: np.ndarray, q: np.ndarray, state: _Prepared, thr: float, *, grid: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """One point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each observed
+    point with its nearest model point closer than thr. A hypothesis with fewer than 6 pairs,
+    or a singular system, is given no step."""
+    x = _apply(A, b, q)
+    idx, p, dist = _nearest(x, state, grid)
+    n = state.normals_planes[:, idx]  # [3, H, M]
+    d = x - p
+    r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
+    w = (dist < thr).astype(np.float64)
+    # d r / d (omega, tau) with x' = x + omega x x + tau: rows (x x n, n), [H, 6, M].
+    J = np.stack(
+        [x[1] * n[2] - x[2] * n[1], x[2] * n[0] - x[0] * n[2], x[0] * n[1] - x[1] * n[0],
+         n[0], n[1], n[2]],
+        axis=1,
+    )  # fmt: skip
+    Jw = J * w[:, None, :]
+    H = Jw @ J.transpose(0, 2, 1)
+    g = (Jw @ r[:, :, None])[..., 0]
+    H += 1e-9 * np.eye(6)
+    ok = w.sum(axis=1) >= 6
+    step = np.zeros((len(A), 6))
+    try:
+        step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        for i in np.flatnonzero(ok):
+            try:
+                step[i] = -np.linalg.solve(H[i], g[i])
+            except np.linalg.LinAlgError:
+                pass
+    dR = _rodrigues(step[:, :3])
+    return dR @ A, (dR @ b[:, :, None])[..., 0] + step[:, 3:]
+
+
+def _free_space(
+    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float
+) -> np.ndarray:
+    """Share [H] of the camera-facing model samples that each pose puts more than tol in
+    front of the observed (min-filtered) depth; samples off the window give no evidence."""
+    R = A.transpose(0, 2, 1)
+    t = -(R @ b[:, :, None])[..., 0]
+    p = _apply(R, t, state.points[state.sample])  # camera frame [3, H, S]
+    n = _apply(R, np.zeros_like(t), state.normals[state.sample])
+    facing = (p * n).sum(axis=0) < 0.0
+    z = np.maximum(p[2], 1e-6)
+    K = obs.K
+    u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
+    v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
+    h, w = obs.window.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
+    seen = np.full(z.shape, np.inf, dtype=np.float64)
+    seen[inside] = obs.window[v[inside], u[inside]]
+    violates = facing & (z < seen - tol)
+    return violates.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
+
+
+def _distinct(
+    A: np.ndarray, b: np.ndarray, order: np.ndarray, keep: int, min_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The first `keep` poses of `order` (indices, repeats allowed) each at least min_deg in
+    rotation from those taken before it."""
+    R = A.transpose(0, 2, 1)
+    chosen: list[int] = []
+    for i in order:
+        if i not in chosen and all(_angle_deg(R[i], R[j]) >= min_deg for j in chosen):
+            chosen.append(int(i))
+            if len(chosen) == keep:
+                break
+    return A[chosen], b[chosen]
+
+
+def _half_turns(
+    A: np.ndarray, b: np.ndarray, centre: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The poses (A, b) [P] turned by half a turn about each box axis through the box centre
+    [3] (object frame): [3 P] poses, the geometric twins 8 corners or a symmetric-looking
+    depth cannot tell apart. With S the half turn, T_obj_cam' = S T_obj_cam."""
+    out_A, out_b = [], []
+    for axis in range(3):
+        S = -np.eye(3)
+        S[axis, axis] = 1.0
+        out_A.append(S @ A)
+        out_b.append((b - centre) @ S.T + centre)
+    return np.concatenate(out_A), np.concatenate(out_b)
+
+
+def _to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = A.T
+    T[:3, 3] = -A.T @ b
+    return T
+
+
+def _colour_agreement(
+    obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, n_points: int = 400
+) -> np.ndarray:
+    """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance: the
+    correlation between the observed points' colours and the colours the reference crops show
+    where the pose carries those points, over the points some reference sees (its depth within
+    2 voxels of the point's; the mean where several do); per channel, averaged, and scaled by
+    the share of points seen (a pose that puts the observation where no reference looked
+    earns nothing)."""
+    sel = _subsample(len(obs.points), n_points)
+    x = _apply(A, b, obs.points[sel])  # object frame [3, H, M]
+    col = obs.colors[sel]  # [M, 3]
+    s = record.crop_size
+    tol = 2.0 * _voxel_of(record)
+    total = np.zeros((3,) + x.shape[1:])
+    count = np.zeros(x.shape[1:])
+    for j in range(record.n_views):
+        T = record.T_cam_obj[j]
+        p = _apply(T[None, :3, :3], T[None, :3, 3], x.reshape(3, -1).T)[:, 0].reshape(x.shape)
+        K = record.K_crops[j]
+        z = np.maximum(p[2], 1e-6)
+        u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp)
+        v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp)
+        ok = (u >= 0) & (u < s) & (v >= 0) & (v < s)
+        uo, vo = u[ok], v[ok]
+        good = record.masks[j][vo, uo] & (np.abs(record.depths[j][vo, uo] - z[ok]) < tol)
+        hit = np.zeros_like(ok)
+        hit[ok] = good
+        total[:, hit] += record.crops[j][vo[good], uo[good]].T
+        count[hit] += 1
+    seen = count > 0
+    n_seen = seen.sum(axis=1)
+    ref = total / np.maximum(count, 1)  # [3, H, M]
+    w = seen.astype(np.float64)
+    obs_c = np.broadcast_to(col.T[:, None, :], ref.shape)
+    mean_r = (ref * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
+    mean_o = (obs_c * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
+    dr, do = (ref - mean_r) * w, (obs_c - mean_o) * w
+    num = (dr * do).sum(axis=2)
+    den = np.sqrt((dr * dr).sum(axis=2) * (do * do).sum(axis=2))
+    corr = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).mean(axis=0)
+    return np.where(n_seen >= 10, corr * n_seen / len(sel), -1.0)
+
+
+def _voxel_of(record: ObjectRecord) -> float:
+    return float(record.features[FEATURE_KEY]["voxel_m"])
+

@@ -1,0 +1,241 @@
+"""An object model fused from the RGB-D reference views: oriented, coloured surface points.
+
+The masked reference depth (masks eroded, so that no edge pixel mixes object and background)
+is back-projected, each pixel's normal taken from the depth image's neighbours and turned
+towards the camera that saw it (a camera sees the outside of a surface, so these normals
+point outwards), and everything is mapped into the object frame with the registered poses
+and averaged into voxels. This is the model-free object model of FoundationPose (Wen et al.,
+CVPR 2024) without its neural field: points, normals and colours.
+
+With it goes a nearest-point grid: for every cell of a regular grid around the object, the
+index of the model point nearest its centre. It turns the nearest-neighbour query of a
+hypothesis search's ICP into an array lookup (exact up to the cell size; the fine stage uses
+a KD-tree). Both are computed once, at registration, and stored in the `ObjectRecord` under
+`FEATURE_KEY` (see `ObjectModel.to_arrays`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from perception.box import Box3D
+from perception.exceptions import InvalidInputError, RecordError
+from perception.registration import ReferenceView
+
+__all__ = ["ObjectModel", "fuse_object_model", "model_voxel_m", "FEATURE_KEY"]
+
+FEATURE_KEY = "rgbd"
+# Voxel of the fused model: the box diagonal / 40, clipped to 2-10 mm (the prototype's
+# setting: finer adds points without adding accuracy at 5 references of 256 px).
+_VOXEL_PER_DIAGONAL = 40.0
+_VOXEL_RANGE_M = (0.002, 0.010)
+# The nearest-point grid covers the box padded by this share of its diagonal on each side;
+# farther points are looked up at the grid's border (their error is large anyway).
+_GRID_PAD = 0.35
+_MAX_GRID_CELLS = 96**3
+
+
+def model_voxel_m(box: Box3D) -> float:
+    """The fused model's voxel size (metres) for an object with this box."""
+    return float(np.clip(box.diagonal / _VOXEL_PER_DIAGONAL, *_VOXEL_RANGE_M))
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectModel:
+    """A fused object model, object frame.
+
+    points [N, 3] float32 metres; normals [N, 3] float32 unit, outwards; colors [N, 3] uint8
+    (mean RGB of the views that saw each voxel); voxel_m: the fusion voxel; grid_origin [3]
+    (metres, the centre of cell (0, 0, 0)), grid_cell_m, grid_nearest [X, Y, Z] int32: the
+    index of the point nearest each cell centre.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    voxel_m: float
+    grid_origin: np.ndarray
+    grid_cell_m: float
+    grid_nearest: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        expected = {
+            "points": ((n, 3), np.float32),
+            "normals": ((n, 3), np.float32),
+            "colors": ((n, 3), np.uint8),
+            "grid_origin": ((3,), np.float64),
+        }
+        for key, (shape, dtype) in expected.items():
+            a = getattr(self, key)
+            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dtype:
+                got = (getattr(a, "shape", None), getattr(a, "dtype", type(a).__name__))
+                raise RecordError(f"ObjectModel.{key} must be {shape} {dtype}, got {got}")
+        g = self.grid_nearest
+        if not isinstance(g, np.ndarray) or g.ndim != 3 or g.dtype != np.int32:
+            raise RecordError(f"ObjectModel.grid_nearest must be [X, Y, Z] int32, got {g!r:.80}")
+        if n < 10 or not np.isfinite(self.points).all() or not np.isfinite(self.normals).all():
+            raise RecordError(f"ObjectModel needs >= 10 finite points, got {n}")
+        if g.size and (g.min() < 0 or g.max() >= n):
+            raise RecordError("ObjectModel.grid_nearest indexes points that do not exist")
+        if not (self.voxel_m > 0 and self.grid_cell_m > 0):
+            raise RecordError(
+                f"ObjectModel voxel and cell sizes must be > 0, got {self.voxel_m}, "
+                f"{self.grid_cell_m}"
+            )
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def nearest_index(self, xyz: np.ndarray) -> np.ndarray:
+        """Index [...] of the model point nearest each object-frame point xyz [..., 3], up to
+        the grid's cell (points outside the grid take its nearest border cell)."""
+        ijk = np.rint((xyz - self.grid_origin) / self.grid_cell_m).astype(np.intp)
+        dims = self.grid_nearest.shape
+        i = np.clip(ijk[..., 0], 0, dims[0] - 1)
+        j = np.clip(ijk[..., 1], 0, dims[1] - 1)
+        k = np.clip(ijk[..., 2], 0, dims[2] - 1)
+        return self.grid_nearest[i, j, k]
+
+    def nearest_index_planes(self, xyz: np.ndarray) -> np.ndarray:
+        """`nearest_index` of points given as planes xyz [3, ...] (x, y, z arrays)."""
+        dims = self.grid_nearest.shape
+        flat = np.zeros(xyz.shape[1:], dtype=np.intp)
+        for axis in range(3):
+            i = np.rint((xyz[axis] - self.grid_origin[axis]) * (1.0 / self.grid_cell_m))
+            np.clip(i, 0, dims[axis] - 1, out=i)
+            flat = flat * dims[axis] + i.astype(np.intp)
+        return self.grid_nearest.ravel()[flat]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The model as named arrays, for `ObjectRecord.features[FEATURE_KEY]`."""
+        return {
+            "points": self.points,
+            "normals": self.normals,
+            "colors": self.colors,
+            "voxel_m": np.array(self.voxel_m),
+            "grid_origin": self.grid_origin,
+            "grid_cell_m": np.array(self.grid_cell_m),
+            "grid_nearest": self.grid_nearest,
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> ObjectModel:
+        """The model from `to_arrays`'s output; RecordError when an array is missing or
+        damaged."""
+        missing = [k for k in _ARRAY_KEYS if k not in arrays]
+        if missing:
+            raise RecordError(f"object model is missing {missing}")
+        try:
+            return cls(
+                points=np.asarray(arrays["points"]),
+                normals=np.asarray(arrays["normals"]),
+                colors=np.asarray(arrays["colors"]),
+                voxel_m=float(arrays["voxel_m"]),
+                grid_origin=np.asarray(arrays["grid_origin"]),
+                grid_cell_m=float(arrays["grid_cell_m"]),
+                grid_nearest=np.asarray(arrays["grid_nearest"]),
+            )
+        except (TypeError, ValueError) as exc:
+            raise RecordError(f"object model is damaged ({exc})") from exc
+
+
+_ARRAY_KEYS = ("points", "normals", "colors", "voxel_m", "grid_origin", "grid_cell_m", "grid_nearest")
+
+
+def _view_surface(
+    view: ReferenceView, erode_px: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points [M, 3], unit normals [M, 3] facing the camera and colours [M, 3]
+    of a view's masked depth. A pixel's normal is the cross product of its neighbours'
+    differences (central, 1 px), kept where all four neighbours are inside the eroded mask."""
+    depth = view.depth.astype(np.float64)
+    mask = view.mask & (view.depth > 0)
+    if erode_px > 0:
+        k = 2 * erode_px + 1
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    inner = mask.copy()
+    inner[1:-1, 1:-1] &= mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    inner[[0, -1], :] = False
+    inner[:, [0, -1]] = False
+    K = view.K
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    xyz = np.stack(
+        [(u - K[0, 2]) * depth / K[0, 0], (v - K[1, 2]) * depth / K[1, 1], depth], axis=-1
+    )
+    vi, ui = np.nonzero(inner)
+    du = xyz[vi, ui + 1] - xyz[vi, ui - 1]
+    dv = xyz[vi + 1, ui] - xyz[vi - 1, ui]
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    p, n = xyz[vi, ui][ok], n[ok] / norm[ok, None]
+    n *= -np.sign(np.einsum("ij,ij->i", n, p))[:, None]  # towards the camera
+    return p, n, view.rgb[vi[ok], ui[ok]]
+
+
+def fuse_object_model(
+    views: list[ReferenceView], box: Box3D, *, voxel_m: float | None = None, erode_px: int = 2
+) -> ObjectModel:
+    """Fuse the views' masked depth into an ObjectModel (object frame; see the module
+    docstring). voxel_m: the fusion voxel (default `model_voxel_m(box)`). Raises
+    InvalidInputError when the views hold too little depth (RGB-only registration)."""
+    voxel = model_voxel_m(box) if voxel_m is None else float(voxel_m)
+    if not np.isfinite(voxel) or voxel <= 0:
+        raise InvalidInputError(f"voxel_m must be a finite length > 0, got {voxel_m!r}")
+    pts, nrm, col = [], [], []
+    for view in views:
+        p, n, c = _view_surface(view, erode_px)
+        R, t = view.T_cam_obj[:3, :3], view.T_cam_obj[:3, 3]
+        pts.append(np.einsum("ji,nj->ni", R, p - t))  # R^T (p - t), no BLAS threads
+        nrm.append(np.einsum("ji,nj->ni", R, n))
+        col.append(c)
+    xyz = np.concatenate(pts) if pts else np.zeros((0, 3))
+    if len(xyz) < 10:
+        raise InvalidInputError(
+            f"the reference views hold {len(xyz)} depth points inside their masks, too few for "
+            "an object model: register with depth (box_source='depth' or 'true')"
+        )
+    normals, colors = np.concatenate(nrm), np.concatenate(col).astype(np.float64)
+    keys = np.floor(xyz / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+
+    def mean(a: np.ndarray) -> np.ndarray:
+        out = np.stack([np.bincount(inverse, a[:, i]) for i in range(a.shape[1])], axis=1)
+        return out / counts[:, None]
+
+    points, normals, colors = mean(xyz), mean(normals), mean(colors)
+    length = np.linalg.norm(normals, axis=1)
+    keep = length > 0.3  # views disagree on the side of a thin wall: drop the voxel
+    points, normals, colors = points[keep], normals[keep] / length[keep, None], colors[keep]
+    return _with_grid(points, normals, np.rint(colors).astype(np.uint8), voxel, box)
+
+
+def _with_grid(
+    points: np.ndarray, normals: np.ndarray, colors: np.ndarray, voxel: float, box: Box3D
+) -> ObjectModel:
+    pad = _GRID_PAD * box.diagonal
+    lo = np.minimum(box.min, points.min(axis=0)) - pad
+    hi = np.maximum(box.max, points.max(axis=0)) + pad
+    cell = max(voxel, float(np.prod(hi - lo) / _MAX_GRID_CELLS) ** (1.0 / 3.0))
+    dims = np.maximum(np.ceil((hi - lo) / cell).astype(int) + 1, 1)
+    axes = [lo[i] + cell * np.arange(dims[i]) for i in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    _, nearest = cKDTree(points).query(centres, k=1)
+    return ObjectModel(
+        points=points.astype(np.float32),
+        normals=normals.astype(np.float32),
+        colors=colors,
+        voxel_m=voxel,
+        grid_origin=lo.astype(np.float64),
+        grid_cell_m=float(cell),
+        grid_nearest=nearest.reshape(tuple(dims)).astype(np.int32),
+    )
