@@ -35,7 +35,7 @@ def main() -> None:
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT, BoxDreamerEstimator
     from perception.references import register, render_query
-    from perception.types import Detection
+    from perception.types import Detection, Query
     from scenes.procedural import make_object
     from sim.object_view import ObjectViewRenderer
 
@@ -77,8 +77,7 @@ def main() -> None:
         timings: dict[str, list[float]] = {}
         warmup = queries[:WARMUP]
         for i, q in enumerate(warmup + queries):
-            det = Detection(mask_box(q.mask), q.mask)
-            out = est.estimate(q.rgb, q.K, det, record)
+            out = est.estimate(Query(q.rgb, q.K, Detection(mask_box(q.mask), q.mask)), record)
             if i < len(warmup):
                 continue
             for k, v in out.timings_ms.items():

@@ -107,14 +107,14 @@ def run_scene(
     points = record_points(record)
     for name, est in estimators.items():
         base_est = {**base, "register_s": register_s}
-        if view.detection is None:
+        if view.query is None:
             failed = {**base_est, "success": False, "estimate_error": "target not in view"}
             out.extend({**failed, "method": f"{p}+{name}"} for p in box_planners)
             continue
         if hasattr(est, "set_ground_truth"):
             est.set_ground_truth(view.T_cam_target)
         t = time.perf_counter()
-        pe = est.estimate(view.rgb, view.K, view.detection, record)
+        pe = est.estimate(view.query, record)
         base_est["estimate_s"] = time.perf_counter() - t
         if not pe.ok:
             failed = {**base_est, "success": False, "estimate_error": pe.failure}

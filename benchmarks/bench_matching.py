@@ -26,6 +26,7 @@ from perception.estimators.icp import Refined
 from perception.estimators.matching import MatchingConfig, MatchingEstimator
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query, render_references
+from perception.types import Query
 from scenes.procedural import FAMILIES, TEST_SEEDS, TRAIN_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
 
@@ -69,8 +70,7 @@ def evaluate(estimator, dataset: list[dict]) -> dict:
         for q in item["queries"]:
             det = detection_from_mask(q.mask)
             size_px.append(max(det.box_xyxy[2:] - det.box_xyxy[:2]))
-            kw = {"depth": q.depth} if estimator.needs_depth else {}
-            est = estimator.estimate(q.rgb, q.K, det, record, **kw)
+            est = estimator.estimate(Query(q.rgb, q.K, det, q.depth), record)
             ms.append(est.timings_ms["total"])
             failed += not est.ok
             add_e.append(add(pts, q.T_cam_obj, est.T_cam_obj))

@@ -29,6 +29,7 @@ from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query
+from perception.types import Query
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
 
@@ -62,13 +63,12 @@ def main(argv: list[str] | None = None) -> None:
         with ObjectViewRenderer(asset, 256, 256) as r:
             queries = [render_query(r, asset, rng) for _ in range(args.queries)]
         for q in queries:
-            det = detection_from_mask(q.mask)
+            query = Query(q.rgb, q.K, detection_from_mask(q.mask), q.depth)
             for n, est in estimators.items():
                 if hasattr(est, "set_ground_truth"):  # the oracle (and its refinements)
                     est.set_ground_truth(q.T_cam_obj)
                 t = time.perf_counter()
-                kw = {"depth": q.depth} if est.needs_depth else {}
-                out = est.estimate(q.rgb, q.K, det, record, **kw)
+                out = est.estimate(query, record)
                 row = rows[n]
                 row["ms"].append(1e3 * (time.perf_counter() - t))
                 for stage, ms in out.timings_ms.items():

@@ -36,18 +36,20 @@ class PoseEstimateObservation(gym.Wrapper):
     `target_pose_est`: Box(8,) float32 = world position of the target's object frame (3, m),
     its orientation as a quaternion (w, x, y, z) (4), and the estimator's confidence (1, 0 when
     the estimate failed or the target was not in view). Estimated on reset and then every
-    `every` steps from the scene camera's current image and the target's detection box (from
-    the segmentation, with optional `box_jitter` standing for a detector); in between, and after
-    a failed estimate, the last good estimate is repeated (its confidence kept as it was, or 0
-    before the first good one). `info["pose_estimate"]` holds that step's PoseEstimate-facts
-    (when one was made): ok, failure, confidence, translation and rotation error against the
-    truth (cm, degrees); the PoseEstimate itself (with its timings) is `last_estimate`.
+    `every` steps from the scene camera's current query (`SceneEnv.perception_view`: RGB,
+    depth and the target's detection from the segmentation, with optional `box_jitter`
+    standing for a detector); in between, and after a failed estimate, the last good
+    estimate is repeated (its confidence kept as it was, or 0 before the first good one).
+    `info["pose_estimate"]` holds that step's PoseEstimate-facts (when one was made): ok,
+    failure, confidence, translation and rotation error against the truth (cm, degrees); the
+    PoseEstimate itself (with its timings) is `last_estimate`.
 
     estimator: a name for `make_estimator` ("oracle", "matching", "boxdreamer", with "+icp"
     or "+sift") or an Estimator. n_views: reference views for registration; register_kwargs go to
     `perception.references.register`. The oracle gets the ground truth through
     `set_ground_truth` before each query. Randomness (reference viewpoints, box jitter) comes
     from a generator seeded by `reset(seed=...)`, independent of the env's own.
+    Each estimate is `estimator.estimate(query, record)`.
     """
 
     def __init__(
@@ -124,13 +126,12 @@ class PoseEstimateObservation(gym.Wrapper):
     def _estimate(self) -> dict[str, Any]:
         env: SceneEnv = self.env.unwrapped
         view = env.perception_view(self._rng if self.box_jitter else None, self.box_jitter)
-        if view.detection is None:
+        if view.query is None:
             est = PoseEstimate.failed("target not in view")
         else:
             if hasattr(self.estimator, "set_ground_truth"):
                 self.estimator.set_ground_truth(view.T_cam_target)
-            kwargs = {"depth": view.depth} if self.estimator.needs_depth else {}
-            est = self.estimator.estimate(view.rgb, view.K, view.detection, self.record, **kwargs)
+            est = self.estimator.estimate(view.query, self.record)
         facts: dict[str, Any] = {
             "ok": est.ok,
             "failure": est.failure or "",

@@ -1,8 +1,12 @@
 """The one interface every pose estimator implements, and the registry that builds them.
 
-`estimate(rgb, K, detection, record) -> PoseEstimate`: a full RGB image [H, W, 3] uint8, its
-intrinsics K [3, 3], the target's Detection (2D box, maybe a mask) and its ObjectRecord. The
+`estimate(query, record) -> PoseEstimate`: a `perception.types.Query` (the full RGB image
+[H, W, 3] uint8, its intrinsics K [3, 3], the target's Detection: 2D box, maybe a mask, and
+the depth [H, W] in metres or None for an RGB-only camera) and the target's ObjectRecord. The
 query crop is made from the detection's box, never from a true pose. An estimator that needs
+depth and gets a query without it (or with no valid reading inside the detection mask)
+returns a failed estimate saying so; it does not raise. `perception.sim_query.
+query_from_camera` builds the query of a simulated camera. An estimator that needs
 per-object features computes them once in `prepare(views, record)`, and registration caches
 the result in `record.features[estimator.feature_key]` (the estimator's name unless it
 shares features with others).
@@ -20,10 +24,9 @@ from contextlib import contextmanager
 import numpy as np
 
 from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
-from perception.geometry import check_intrinsics
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
-from perception.types import Detection, PoseEstimate
+from perception.types import Detection, PoseEstimate, Query
 
 __all__ = [
     "Estimator",
@@ -59,7 +62,8 @@ _REGISTRY = {
     "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
 }
 # suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+icp"
-# aligns the query depth (needs depth), "+sift" matches SIFT keypoints guided by the pose.
+# aligns the query depth (a query without depth fails), "+sift" matches SIFT keypoints
+# guided by the pose.
 REFINEMENTS = {
     "+icp": "perception.estimators.icp:Refined",
     "+sift": "perception.estimators.guided:Guided",
@@ -70,8 +74,6 @@ class Estimator(ABC):
     """A 6D pose estimator for registered objects (see the module docstring)."""
 
     name: str = "estimator"
-    #: True when `estimate` needs the query depth (then it takes `depth=` [H, W] metres).
-    needs_depth: bool = False
 
     @property
     def feature_key(self) -> str:
@@ -85,10 +87,8 @@ class Estimator(ABC):
         return {}
 
     @abstractmethod
-    def estimate(
-        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
-    ) -> PoseEstimate:
-        """Pose of the detected object in the camera of `rgb` (see the module docstring)."""
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """Pose of the query's detected object in its camera (see the module docstring)."""
 
 
 class Refinement(Estimator):
@@ -104,26 +104,24 @@ class Refinement(Estimator):
         return getattr(self.inner, name)
 
 
-def check_query(
-    rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
-) -> tuple:
-    """Validated (rgb [H, W, 3] uint8, K [3, 3] float64) of a query; raises InvalidInputError
-    when an input is of the wrong type or shape, K is not pinhole intrinsics, or the
+def check_query(query: Query, record: ObjectRecord) -> Query:
+    """The query, checked against what an estimator needs beyond what a Query checks itself
+    (image, intrinsics, detection and depth are checked when it is made): raises
+    InvalidInputError when `query` is not a Query or `record` not an ObjectRecord, or the
     detection box is under MIN_BOX_PX on a side, misses the image, or is more than
     MAX_BOX_IMAGES times its size."""
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
-    K = check_intrinsics(K)
-    if not isinstance(detection, Detection):
-        raise InvalidInputError(f"detection must be a Detection, got {type(detection).__name__}")
+    if not isinstance(query, Query):
+        raise InvalidInputError(
+            f"query must be a perception.types.Query(rgb, K, detection, depth=None), got "
+            f"{type(query).__name__}"
+        )
     if not isinstance(record, ObjectRecord):
         raise InvalidInputError(
             f"record must be an ObjectRecord (from perception.references.register or "
             f"ObjectRecord.load), got {type(record).__name__}"
         )
-    h, w = rgb.shape[:2]
-    box = detection.box_xyxy.tolist()  # floats: cheaper than numpy scalars
+    w, h = query.image_size
+    box = query.detection.box_xyxy.tolist()  # floats: cheaper than numpy scalars
     u0, v0, u1, v1 = box
     where = "boxes are (u_min, v_min, u_max, v_max) in pixels of this image"
     if min(u1 - u0, v1 - v0) < MIN_BOX_PX:
@@ -140,11 +138,7 @@ def check_query(
         raise InvalidInputError(
             f"detection box {box} is more than {MAX_BOX_IMAGES:g}x the {w} x {h} image; {where}"
         )
-    if detection.mask is not None and detection.mask.shape != rgb.shape[:2]:
-        raise InvalidInputError(
-            f"detection mask {detection.mask.shape} does not match the image {rgb.shape[:2]}"
-        )
-    return rgb, K
+    return query
 
 
 def implausible_pose(

@@ -15,6 +15,9 @@ query's. Second pass (passes=2, the default): around the first PnP pose; its pos
 (the first where the second PnP fails). With a sparse database (registration's 5
 farthest-point views, 90 degrees or more apart) that is one or two views; with a dense one,
 up to K. near_deg=180 feeds the K most similar, then the K nearest to the first pose.
+
+`estimate(query, record)` as every estimator (`perception.estimators.base`); RGB only: the
+query's depth is not used.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
-from perception.types import Detection, PoseEstimate
+from perception.types import PoseEstimate, Query
 
 __all__ = [
     "BoxDreamerEstimator",
@@ -253,14 +256,13 @@ class BoxDreamerEstimator(Estimator):
     # -- per query -----------------------------------------------------------------------
 
     @torch.no_grad()
-    def estimate(
-        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
-    ) -> PoseEstimate:
-        """Pose of the detected object (see the module docstring). timings_ms has "crop",
-        "references" (cache lookup / first-use computation), "encoder", "decoder", "pnp",
-        "decoder_2" and "pnp_2" (the second pass, when it ran), "total"."""
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """Pose of the query's detected object (see the module docstring). timings_ms has
+        "crop", "references" (cache lookup / first-use computation), "encoder", "decoder",
+        "pnp", "decoder_2" and "pnp_2" (the second pass, when it ran), "total"."""
         t0 = time.perf_counter()
-        rgb, K = check_query(rgb, K, detection, record)
+        check_query(query, record)
+        rgb, K, detection = query.rgb, query.K, query.detection
         timings: dict[str, float] = {}
         s = self.model.cfg.image_size
         with stopwatch(timings, "crop"):

@@ -20,7 +20,8 @@ pose is returned where it found one (it is more often right than a coarse pose t
 texture confirms), else the inner estimate unchanged: the refinement never turns an
 estimate into a failure. Settings chosen on episodes that are not the model card's (seeds
 31 and 32; see the card). Needs the record's `matching` features (register with
-features=(..., "matching")).
+features=(..., "matching")). `estimate(query, record)` as every estimator
+(`perception.estimators.base`); the whole query, depth included, goes to `inner`.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from perception.metrics import rotation_error_deg
 from perception.pnp import solve_pnp_ransac
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
-from perception.types import Detection, PoseEstimate
+from perception.types import PoseEstimate, Query
 
 __all__ = ["Guided", "guided_matches", "box_half_turns"]
 
@@ -153,10 +154,6 @@ class Guided(Refinement):
         self.max_change_deg, self.max_shift = float(max_change_deg), float(max_shift)
 
     @property
-    def needs_depth(self) -> bool:  # type: ignore[override]
-        return self.inner.needs_depth
-
-    @property
     def feature_key(self) -> str:
         """The matching estimator's features, shared with it."""
         return self.matcher.feature_key
@@ -180,47 +177,36 @@ class Guided(Refinement):
         d = eyes[feats["view"]] - feats["xyz"].astype(np.float64)
         return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
 
-    def estimate(
-        self,
-        rgb: np.ndarray,
-        K: np.ndarray,
-        detection: Detection,
-        record: ObjectRecord,
-        **kwargs: object,
-    ) -> PoseEstimate:
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """The inner estimate, refined by SIFT matches gated by it (and its half turns)."""
-        rgb, K = check_query(rgb, K, detection, record)
-        estimate = self.inner.estimate(rgb, K, detection, record, **kwargs)
+        check_query(query, record)
+        estimate = self.inner.estimate(query, record)
         timings = dict(estimate.timings_ms)
         if not estimate.ok:
             if not self.fallback or self._inner_is_plain:
                 return estimate
             with stopwatch(timings, "sift"):
-                plain = self.matcher.estimate(rgb, K, detection, record)
+                plain = self.matcher.estimate(query, record)
             timings["total"] = timings.get("total", 0.0) + timings["sift"]
             return dataclasses.replace(plain if plain.ok else estimate, timings_ms=timings)
         with stopwatch(timings, "sift"):
-            best = self._refine(rgb, K, detection, record, estimate.T_cam_obj)
+            best = self._refine(query, record, estimate.T_cam_obj)
         timings["total"] = timings.get("total", 0.0) + timings["sift"]
-        if best is None or implausible_pose(best[0], K, detection, record) is not None:
+        K = query.K
+        if best is None or implausible_pose(best[0], K, query.detection, record) is not None:
             return dataclasses.replace(estimate, timings_ms=timings)
         T, n_inliers = best
         corners = project(K, T, record.box.corners())
         return PoseEstimate(T, min(1.0, n_inliers / 50.0), corners, timings)
 
     def _refine(
-        self,
-        rgb: np.ndarray,
-        K: np.ndarray,
-        detection: Detection,
-        record: ObjectRecord,
-        T0: np.ndarray,
+        self, query: Query, record: ObjectRecord, T0: np.ndarray
     ) -> tuple[np.ndarray, int] | None:
         """(pose, inliers) of the best refined hypothesis; where none has enough, plain
         matching's (with `fallback`), or None."""
         feats = self.matcher.reference_features(record)
         seen_from = self._seen_from(feats, record)  # O(M): cheaper to derive than to cache
-        uv_q, desc_q, K_crop = self.matcher.query_keypoints(rgb, K, detection)
+        uv_q, desc_q, K_crop = self.matcher.query_keypoints(query)
         c = self.matcher.config
         if len(uv_q) < min(self.min_inliers, c.min_inliers):
             return None

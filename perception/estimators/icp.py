@@ -5,6 +5,11 @@ reference points, after any RGB estimator.
 aligns those points to the object's reference point cloud (fused from the reference depth
 at registration) with trimmed point-to-plane ICP (Chen and Medioni 1992). If ICP has too
 few correspondences or ends worse than it started, the inner estimate is returned unchanged.
+
+`estimate(query, record)` as every estimator (`perception.estimators.base`). It needs depth:
+a query whose `depth` is None, or holds no valid reading (> 0) inside the detection mask,
+gives a failed estimate saying so (before the inner estimator runs), not an exception; a
+query without a detection mask raises InvalidInputError.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from perception.exceptions import InvalidInputError, PerceptionError, RecordErro
 from perception.geometry import invert, project
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView, backproject
-from perception.types import Detection, PoseEstimate
+from perception.types import PoseEstimate, Query
 
 __all__ = ["Refined", "icp_point_to_plane", "reference_cloud", "FEATURE_KEY"]
 
@@ -110,9 +115,8 @@ def icp_point_to_plane(
 
 
 class Refined(Refinement):
-    """`inner` followed by ICP on the query depth. `estimate` needs depth=[H, W] metres."""
+    """`inner` followed by ICP on the query depth (see the module docstring)."""
 
-    needs_depth = True
     feature_key = FEATURE_KEY
 
     def __init__(
@@ -155,26 +159,30 @@ class Refined(Refinement):
             (self._trees[id(record)][1]),
         )
 
-    def estimate(
-        self,
-        rgb: np.ndarray,
-        K: np.ndarray,
-        detection: Detection,
-        record: ObjectRecord,
-        *,
-        depth: np.ndarray | None = None,
-    ) -> PoseEstimate:
-        """The inner estimate, refined by ICP of the masked query depth [H, W] (metres)."""
-        rgb, K = check_query(rgb, K, detection, record)
-        if depth is None or np.asarray(depth).shape != rgb.shape[:2]:
-            got = None if depth is None else np.asarray(depth).shape
-            raise InvalidInputError(
-                f"{self.name} needs the query depth=[H, W] metres matching the image "
-                f"{rgb.shape[:2]}, got {got}"
+    def _missing_depth(self, query: Query) -> str | None:
+        """Why the query's depth cannot be refined against, or None."""
+        if query.depth is None:
+            return (
+                f"{self.name} needs depth: the query has none (depth=None, an RGB-only "
+                "camera); give the Query a depth [H, W] in metres"
             )
+        if not (query.depth[query.detection.mask] > 0).any():
+            return f"{self.name} needs depth: no valid reading (> 0 m) inside the detection mask"
+        return None
+
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """The inner estimate, refined by ICP of the query depth inside the detection mask;
+        a failed estimate where the query has no depth there (see the module docstring)."""
+        check_query(query, record)
+        detection, depth, K = query.detection, query.depth, query.K
         if detection.mask is None:
             raise InvalidInputError(f"{self.name} needs a detection mask to select the depth")
-        estimate = self.inner.estimate(rgb, K, detection, record)
+        checked: dict[str, float] = {}
+        with stopwatch(checked, "total"):
+            missing = self._missing_depth(query)
+        if missing is not None:
+            return PoseEstimate.failed(missing, checked)
+        estimate = self.inner.estimate(query, record)
         if not estimate.ok:
             return estimate
         timings = dict(estimate.timings_ms)
@@ -184,7 +192,7 @@ class Refined(Refinement):
             if self.mask_erosion_px > 0:
                 k = 2 * self.mask_erosion_px + 1
                 mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-            src = backproject(np.asarray(depth, dtype=np.float32), K, mask)
+            src = backproject(depth, K, mask)
             if len(src) > self.max_points:
                 src = src[:: len(src) // self.max_points + 1]
             T, rms, n_pairs = icp_point_to_plane(

@@ -7,7 +7,8 @@ with its depth and the registered pose. Query keypoints are matched to each refe
 separately (Lowe's ratio test within a view, so the same surface point seen in two views does
 not fail the test, and a mutual nearest-neighbour check), all matches are pooled, and
 PnP-RANSAC followed by Levenberg-Marquardt on the inliers gives the pose. Defaults were tuned
-on training-seed objects (benchmarks/bench_matching.py --tune).
+on training-seed objects (benchmarks/bench_matching.py --tune). `estimate(query, record)` as
+every estimator (`perception.estimators.base`); RGB only: the query's depth is not used.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from perception.geometry import invert, project
 from perception.pnp import PnPResult, solve_pnp_ransac
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
-from perception.types import Detection, PoseEstimate
+from perception.types import PoseEstimate, Query
 
 __all__ = ["MatchingConfig", "MatchingEstimator"]
 
@@ -146,15 +147,14 @@ class MatchingEstimator(Estimator):
         c = self.config
         return np.array([c.crop_size, c.n_features, c.contrast_threshold, c.root_sift], float)
 
-    def query_keypoints(
-        self, rgb: np.ndarray, K: np.ndarray, detection: Detection
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def query_keypoints(self, query: Query) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """SIFT keypoints uv [M, 2] and descriptors [M, 128] of the query's square crop about
         the detection box (inside its mask grown by mask_dilate_px, if it has one), and the
         crop's intrinsics K_crop [3, 3] (uv are crop pixels)."""
         c = self.config
+        detection = query.detection
         crop = square_crop(detection.box_xyxy, c.crop_size)
-        image = crop_image(rgb, crop)
+        image = crop_image(query.rgb, crop)
         cmask = None
         if detection.mask is not None:
             cmask = crop_image(detection.mask, crop, cv2.INTER_NEAREST)
@@ -162,7 +162,7 @@ class MatchingEstimator(Estimator):
                 k = 2 * c.mask_dilate_px + 1
                 cmask = cv2.dilate(cmask.astype(np.uint8), np.ones((k, k), np.uint8))
         uv_q, desc_q = self._detect(image, cmask)
-        return uv_q, desc_q, crop_intrinsics(K, crop)
+        return uv_q, desc_q, crop_intrinsics(query.K, crop)
 
     def reference_features(self, record: ObjectRecord) -> dict[str, np.ndarray]:
         """The record's cached reference features (`prepare`); raises RecordError when it has
@@ -234,28 +234,21 @@ class MatchingEstimator(Estimator):
             min_inliers=c.min_inliers, method=_PNP_METHODS[c.pnp],
         )  # fmt: skip
 
-    def estimate(
-        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
-    ) -> PoseEstimate:
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """Pose from SIFT matches to the reference views (see the module docstring)."""
         timings: dict[str, float] = {}
         with stopwatch(timings, "total"):
-            estimate = self._estimate(rgb, K, detection, record, timings)
+            estimate = self._estimate(query, record, timings)
         return dataclasses.replace(estimate, timings_ms=timings)
 
     def _estimate(
-        self,
-        rgb: np.ndarray,
-        K: np.ndarray,
-        detection: Detection,
-        record: ObjectRecord,
-        timings: dict[str, float],
+        self, query: Query, record: ObjectRecord, timings: dict[str, float]
     ) -> PoseEstimate:
         c = self.config
-        rgb, K = check_query(rgb, K, detection, record)
+        check_query(query, record)
         feats = self.reference_features(record)
         with stopwatch(timings, "features"):
-            uv_q, desc_q, K_crop = self.query_keypoints(rgb, K, detection)
+            uv_q, desc_q, K_crop = self.query_keypoints(query)
         if len(uv_q) < c.min_inliers:
             return PoseEstimate.failed(f"{len(uv_q)} SIFT keypoints in the query")
         with stopwatch(timings, "match"):
@@ -266,9 +259,9 @@ class MatchingEstimator(Estimator):
             res = self.solve(feats["xyz"][ri].astype(np.float64), uv_q[qi], K_crop)
         if not res.ok:
             return PoseEstimate.failed(f"PnP-RANSAC: {res.failure}")
-        reason = implausible_pose(res.T_cam_obj, K, detection, record)
+        reason = implausible_pose(res.T_cam_obj, query.K, query.detection, record)
         if reason is not None:
             return PoseEstimate.failed(reason)
         confidence = min(1.0, len(res.inliers) / 50.0)
-        corners = project(K, res.T_cam_obj, record.box.corners())
+        corners = project(query.K, res.T_cam_obj, record.box.corners())
         return PoseEstimate(res.T_cam_obj, confidence, corners)

@@ -1,5 +1,8 @@
 """The oracle: returns the ground-truth pose it was given. The upper bound for grasping.
 
+`estimate(query, record)` as every estimator (`perception.estimators.base`); the image is
+not looked at beyond the query's checks.
+
 It needs ground truth from outside the image, so it says so in its interface: pass the pose
 at construction or with `set_ground_truth` before each query. Each pose answers one query,
 so a stale pose is never returned for the next one.
@@ -13,7 +16,7 @@ from perception.estimators.base import Estimator, check_query, stopwatch
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.geometry import project
 from perception.record import ObjectRecord
-from perception.types import Detection, PoseEstimate
+from perception.types import PoseEstimate, Query
 
 __all__ = ["OracleEstimator"]
 
@@ -35,18 +38,16 @@ class OracleEstimator(Estimator):
             raise InvalidInputError(f"ground truth must be a finite [4, 4] pose, got {T.shape}")
         self._T = T.copy()
 
-    def estimate(
-        self, rgb: np.ndarray, K: np.ndarray, detection: Detection, record: ObjectRecord
-    ) -> PoseEstimate:
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """The ground-truth pose set for this query (consumed)."""
         timings: dict[str, float] = {}
         with stopwatch(timings, "total"):
-            rgb, K = check_query(rgb, K, detection, record)
+            check_query(query, record)
             if self._T is None:
                 raise PerceptionError(
                     "oracle has no ground truth for this query: call set_ground_truth(T_cam_obj) "
                     "before each estimate"
                 )
             T, self._T = self._T, None
-            corners = project(K, T, record.box.corners())
+            corners = project(query.K, T, record.box.corners())
         return PoseEstimate(T, 1.0, corners, timings)

@@ -21,8 +21,9 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from perception.detection import detection_from_mask, mask_box
-from perception.types import Detection
+from perception.detection import mask_box
+from perception.sim_query import query_from_camera
+from perception.types import Query
 from scenes.builder import (
     IMAGE_SIDE_RANGE,
     CameraConfig,
@@ -76,16 +77,13 @@ class ResetNeeded(TaskError):
 class PerceptionView:
     """What a pose estimator gets from the scene camera now, plus the truth to score it.
 
-    rgb [H, W, 3] uint8; depth [H, W] float32 metres; K [3, 3]; T_world_cam [4, 4] (OpenCV
-    axes); detection: the target's Detection from the segmentation (None when it is not in
-    view); T_cam_target [4, 4]: ground truth, for the oracle and for scoring only.
+    query: the target's `perception.types.Query` (RGB, K, its detection from the
+    segmentation, depth in metres), None when no pixel of it is in view; T_world_cam [4, 4]
+    (OpenCV axes); T_cam_target [4, 4]: ground truth, for the oracle and for scoring only.
     """
 
-    rgb: np.ndarray
-    depth: np.ndarray
-    K: np.ndarray
+    query: Query | None
     T_world_cam: np.ndarray
-    detection: Detection | None
     T_cam_target: np.ndarray
 
 
@@ -335,28 +333,20 @@ class SceneEnv(gym.Env):
         }
 
     def perception_view(
-        self,
-        rng: np.random.Generator | None = None,
-        box_jitter: float = 0.0,
-        mask_erosion_px: int = 0,
+        self, rng: np.random.Generator | None = None, box_jitter: float = 0.0
     ) -> PerceptionView:
-        """The scene camera's RGB and depth now, with the target's detection from the
-        segmentation (noise as in `perception.detection.detection_from_mask`)."""
+        """The target's query from the scene camera now (`perception.sim_query.
+        query_from_camera`: RGB, depth and the detection from the segmentation, its box
+        jittered by `box_jitter` x its size, drawn from `rng`), with the camera pose and the
+        truth."""
         if self.sim is None:
             raise ResetNeeded("call reset() before perception_view()")
-        seg = self._renderer.segmentation("scene")
-        mask = seg == self.sim.object_id(self.target)
-        det = None
-        if mask.any():
-            det = detection_from_mask(
-                mask, rng, box_jitter=box_jitter, mask_erosion_px=mask_erosion_px
-            )
+        query = query_from_camera(
+            self.sim, self._renderer, "scene", self.target, rng, detection_noise=box_jitter
+        )
         return PerceptionView(
-            rgb=self._renderer.rgb("scene"),
-            depth=self._renderer.depth("scene"),
-            K=self._renderer.K("scene"),
+            query=query,
             T_world_cam=self.sim.T_world_cam("scene"),
-            detection=det,
             T_cam_target=self.sim.T_cam_obj("scene", self.target),
         )
 

@@ -1,10 +1,12 @@
 """One evaluation episode: a pure function of (EvalConfig, episode index) returning its records.
 
 An episode builds a scene (the target occluded to the requested visible fraction), renders the
-scene camera, registers each target from `n_refs` rendered reference views (once per object
-asset), makes its detection from the segmentation (with noise), estimates its pose with each
-estimator, scores the estimate against the ground truth with the asset's model points, and,
-with grasping on, grasps the target from each estimate starting from the same settled state.
+scene camera (RGB, segmentation and depth), registers each target from `n_refs` rendered
+reference views (once per object asset), makes its query (`perception.sim_query.
+query_from_camera`: the detection from the segmentation, with noise, and the depth),
+estimates its pose with each estimator (`estimate(query, record)`), scores the estimate
+against the ground truth with the asset's model points, and, with grasping on, grasps the
+target from each estimate starting from the same settled state.
 
 Records are JSON-ready dicts, one per (target, estimator), with the keys listed in
 `RECORD_KEYS`. Errors that are infinite (a failed estimate) are written as null. Every phase
@@ -24,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from perception.box import Box3D
-from perception.detection import detection_from_mask
 from perception.estimators.base import (
     Estimator,
     make_estimator,
@@ -34,6 +35,8 @@ from perception.estimators.base import (
 from perception.exceptions import PerceptionError
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
+from perception.sim_query import query_from_camera, render_frame
+from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
 from scenes.exceptions import PlacementError
@@ -101,10 +104,8 @@ def run_episode(
     with SceneRenderer(sim, *config.image_size) as renderer:
         t = time.perf_counter()
         camera = scene.camera
-        rgb = renderer.rgb(camera)
-        seg = renderer.segmentation(camera)
-        depth = renderer.depth(camera) if any(e.needs_depth for e in estimators.values()) else None
-        K = renderer.K(camera)
+        frame = render_frame(renderer, camera)
+        rgb, K = frame.rgb, frame.K
         T_world_cam = sim.T_world_cam(camera)
         targets = [scene.target] if config.targets == "target" else list(scene.objects)
         counts = pixel_counts(sim, renderer, camera, targets)
@@ -126,11 +127,10 @@ def run_episode(
             step(f"registered {name}")
             t = time.perf_counter()
             visible, alone = counts[name]
-            detection = detection_from_mask(
-                seg == sim.object_id(name),
-                phase_rng(seed, _DETECT, ti),
-                box_jitter=config.detection_noise,
-            )
+            query = query_from_camera(
+                sim, renderer, camera, name, phase_rng(seed, _DETECT, ti),
+                detection_noise=config.detection_noise, frame=frame,
+            )  # fmt: skip
             detect_ms = 1e3 * (time.perf_counter() - t)
             T_gt = sim.T_cam_obj(camera, name)
             pts = asset.model_points
@@ -138,9 +138,7 @@ def run_episode(
             estimate_traces: list = []
             for estimator_name, estimator in estimators.items():
                 t = time.perf_counter()
-                T_est, confidence, failure = _estimate(
-                    estimator, rgb, depth, K, detection, record, T_gt
-                )
+                T_est, confidence, failure = _estimate(estimator, query, record, T_gt)
                 estimate_ms = 1e3 * (time.perf_counter() - t)
                 row = _score(pts, diam, asset.symmetric, K, T_gt, T_est)
                 row.update(
@@ -367,24 +365,16 @@ def noisy_box(box: Box3D, sigma: float, rng: np.random.Generator) -> Box3D:
 
 
 def _estimate(
-    estimator: Estimator,
-    rgb: np.ndarray,
-    depth: np.ndarray | None,
-    K: np.ndarray,
-    detection,
-    record: ObjectRecord,
-    T_gt: np.ndarray,
+    estimator: Estimator, query: Query | None, record: ObjectRecord, T_gt: np.ndarray
 ) -> tuple[np.ndarray | None, float, str | None]:
-    """(T_cam_obj or None, confidence, failure reason or None) of one query."""
-    if detection is None:
+    """(T_cam_obj or None, confidence, failure reason or None) of one query (None: the
+    target is not visible)."""
+    if query is None:
         return None, 0.0, "target not visible (empty detection)"
     if hasattr(estimator, "set_ground_truth"):
         estimator.set_ground_truth(T_gt)
     try:
-        if estimator.needs_depth:
-            est = estimator.estimate(rgb, K, detection, record, depth=depth)
-        else:
-            est = estimator.estimate(rgb, K, detection, record)
+        est = estimator.estimate(query, record)
     except PerceptionError as exc:
         return None, 0.0, f"{type(exc).__name__}: {exc}"
     if not est.ok:
@@ -495,15 +485,11 @@ def _reestimator(
     camera = "panda/wrist" if config.closed_loop_camera == "wrist" else sim.scene.camera
 
     def reestimate() -> np.ndarray | None:
-        rgb = renderer.rgb(camera)
-        seg = renderer.segmentation(camera)
-        depth = renderer.depth(camera) if estimator.needs_depth else None
-        K = renderer.K(camera)
-        det = detection_from_mask(
-            seg == sim.object_id(target), rng, box_jitter=config.detection_noise
+        query = query_from_camera(
+            sim, renderer, camera, target, rng, detection_noise=config.detection_noise
         )
         T_gt = sim.T_cam_obj(camera, target)
-        T, _, failure = _estimate(estimator, rgb, depth, K, det, record, T_gt)
+        T, _, failure = _estimate(estimator, query, record, T_gt)
         if T is None or failure is not None:
             return None
         return sim.T_world_cam(camera) @ T

@@ -277,12 +277,14 @@ def test_estimator_without_its_checkpoint_gives_one_clear_error(tmp_path) -> Non
 def test_estimator_runs_end_to_end_and_reports_its_stages(registered, attention: str) -> None:
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import BoxDreamerEstimator
-    from perception.types import Detection
+    from perception.types import Detection, Query
 
     _, record, query = registered
     torch.manual_seed(0)
     est = BoxDreamerEstimator(model=CornerNet(TINY), attention=attention, n_refs=3)
-    out = est.estimate(query.rgb, query.K, Detection(mask_box(query.mask), query.mask), record)
+    out = est.estimate(
+        Query(query.rgb, query.K, Detection(mask_box(query.mask), query.mask)), record
+    )
     assert out.corners_uv.shape == (8, 2)
     assert {"crop", "references", "encoder", "decoder", "pnp", "total"} <= set(out.timings_ms)
     assert out.ok or out.failure
@@ -291,20 +293,20 @@ def test_estimator_runs_end_to_end_and_reports_its_stages(registered, attention:
 def test_second_pass_reports_its_stages_and_keeps_a_pose_the_first_found(registered) -> None:
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import BoxDreamerEstimator
-    from perception.types import Detection
+    from perception.types import Detection, Query
 
     _, record, query = registered
-    det = Detection(mask_box(query.mask), query.mask)
-    one = BoxDreamerEstimator(passes=1, n_refs=3).estimate(query.rgb, query.K, det, record)
-    two = BoxDreamerEstimator(passes=2, n_refs=3).estimate(query.rgb, query.K, det, record)
+    q = Query(query.rgb, query.K, Detection(mask_box(query.mask), query.mask))
+    one = BoxDreamerEstimator(passes=1, n_refs=3).estimate(q, record)
+    two = BoxDreamerEstimator(passes=2, n_refs=3).estimate(q, record)
     assert "decoder_2" not in one.timings_ms
     if one.ok:  # the second pass ran around the first pose, and a pose is kept
         assert two.ok and {"decoder_2", "pnp_2"} <= set(two.timings_ms)
     else:  # no first pose (which depends on the weights): no second pass, the same failure
         assert "decoder_2" not in two.timings_ms and two.failure == one.failure
     # the angle limit decides which views the second pass feeds: one view, or the 3 nearest
-    narrow = BoxDreamerEstimator(n_refs=3, near_deg=1e-3).estimate(query.rgb, query.K, det, record)
-    wide = BoxDreamerEstimator(n_refs=3, near_deg=180.0).estimate(query.rgb, query.K, det, record)
+    narrow = BoxDreamerEstimator(n_refs=3, near_deg=1e-3).estimate(q, record)
+    wide = BoxDreamerEstimator(n_refs=3, near_deg=180.0).estimate(q, record)
     assert np.abs(narrow.corners_uv - wide.corners_uv).max() > 1.0
     with pytest.raises(InvalidInputError, match="passes"):
         BoxDreamerEstimator(passes=3)
@@ -315,16 +317,16 @@ def test_second_pass_reports_its_stages_and_keeps_a_pose_the_first_found(registe
 def test_reference_features_cached_in_the_record_give_the_same_estimate(registered) -> None:
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import BoxDreamerEstimator
-    from perception.types import Detection
+    from perception.types import Detection, Query
 
     _, record, query = registered
     torch.manual_seed(0)
     model = CornerNet(TINY)
-    det = Detection(mask_box(query.mask), query.mask)
-    fresh = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, record)
+    q = Query(query.rgb, query.K, Detection(mask_box(query.mask), query.mask))
+    fresh = BoxDreamerEstimator(model=model).estimate(q, record)
     est = BoxDreamerEstimator(model=model)
     cached = record.with_features(est.name, est.prepare([], record))
-    again = BoxDreamerEstimator(model=model).estimate(query.rgb, query.K, det, cached)
+    again = BoxDreamerEstimator(model=model).estimate(q, cached)
     np.testing.assert_allclose(again.corners_uv, fresh.corners_uv, atol=1e-3)
 
 
@@ -374,14 +376,12 @@ def test_fp32_and_bf16_estimates_agree(registered, attention: str) -> None:
     heatmaps that moves a corner by up to a pixel or two): shipped weights."""
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import BoxDreamerEstimator
-    from perception.types import Detection
+    from perception.types import Detection, Query
 
     _, record, query = registered
-    det = Detection(mask_box(query.mask), query.mask)
+    q = Query(query.rgb, query.K, Detection(mask_box(query.mask), query.mask))
     a, b = (
-        BoxDreamerEstimator(n_refs=3, attention=attention, precision=p).estimate(
-            query.rgb, query.K, det, record
-        )
+        BoxDreamerEstimator(n_refs=3, attention=attention, precision=p).estimate(q, record)
         for p in ("fp32", "bf16")
     )
     assert np.abs(a.corners_uv - b.corners_uv).max() < 3.0

@@ -15,9 +15,16 @@ from perception.exceptions import (
 from perception.geometry import make_T
 from perception.metrics import add, add_01d, diameter
 from perception.references import register, render_query
-from perception.types import Detection, PoseEstimate
+from perception.types import Detection, PoseEstimate, Query
 from scenes.procedural import FAMILIES, TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
+
+
+def _query(view, detection=None, *, depth=True):
+    """The Query of a view rendered by render_query: its detection from its mask (unless
+    given), its depth (unless depth=False)."""
+    det = detection_from_mask(view.mask) if detection is None else detection
+    return Query(view.rgb, view.K, det, view.depth if depth else None)
 
 
 def test_unknown_estimator_lists_the_valid_names():
@@ -40,32 +47,29 @@ def test_oracle_returns_ground_truth_once_per_query(mug):
     asset, record, queries = mug
     q = queries[0]
     oracle = make_estimator("oracle", T_cam_obj=q.T_cam_obj)
-    est = oracle.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+    est = oracle.estimate(_query(q), record)
     assert est.ok and est.confidence == 1.0
     np.testing.assert_array_equal(est.T_cam_obj, q.T_cam_obj)
     assert est.corners_uv.shape == (8, 2) and "total" in est.timings_ms
     with pytest.raises(PerceptionError, match="set_ground_truth"):
-        oracle.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+        oracle.estimate(_query(q), record)
 
 
-def test_estimators_reject_bad_queries(mug):
+def test_estimators_reject_what_is_not_a_query(mug):
     asset, record, queries = mug
     q = queries[0]
-    det = detection_from_mask(q.mask)
-    matching = make_estimator("matching")
-    with pytest.raises(InvalidInputError, match="uint8"):
-        matching.estimate(q.rgb.astype(np.float32), q.K, det, record)
-    with pytest.raises(InvalidInputError, match="K"):
-        matching.estimate(q.rgb, np.full((3, 3), np.nan), det, record)
-    with pytest.raises(InvalidInputError, match="depth"):
-        make_estimator("matching+icp").estimate(q.rgb, q.K, det, record)
+    for name in ("matching", "oracle+icp"):
+        with pytest.raises(InvalidInputError, match="must be a perception.types.Query"):
+            make_estimator(name).estimate((q.rgb, q.K, detection_from_mask(q.mask)), record)
 
 
 def test_matching_fails_with_a_reason_instead_of_a_garbage_pose(mug):
     asset, record, queries = mug
     q = queries[0]
     blank = np.full_like(q.rgb, 128)
-    est = make_estimator("matching").estimate(blank, q.K, detection_from_mask(q.mask), record)
+    est = make_estimator("matching").estimate(
+        Query(blank, q.K, detection_from_mask(q.mask)), record
+    )
     assert not est.ok and est.T_cam_obj is None and "keypoints" in est.failure
 
 
@@ -83,7 +87,7 @@ def test_icp_refines_a_perturbed_pose_with_the_query_depth(mug):
         )
         T0 = q.T_cam_obj @ delta
         refined = Refined(make_estimator("oracle", T_cam_obj=T0))
-        est = refined.estimate(q.rgb, q.K, detection_from_mask(q.mask), record, depth=q.depth)
+        est = refined.estimate(_query(q), record)
         assert est.ok and "icp" in est.timings_ms
         before.append(add(pts, q.T_cam_obj, T0))
         after.append(add(pts, q.T_cam_obj, est.T_cam_obj))
@@ -105,7 +109,7 @@ def test_matching_reaches_90_percent_add_01d_with_16_references():
         with ObjectViewRenderer(asset, 256, 256) as r:
             for _ in range(4):
                 q = render_query(r, asset, rng, fill_range=(0.6, 0.9))
-                est = matching.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+                est = matching.estimate(_query(q), record)
                 errors.append(add(asset.model_points, q.T_cam_obj, est.T_cam_obj))
                 diameters.append(diameter(asset.model_points))
     assert add_01d(np.array(errors), np.array(diameters)) >= 0.9
@@ -149,9 +153,7 @@ def test_guided_sift_makes_near_poses_precise_and_undoes_half_turns(mug):
         # the near pose, and the same turned half about one of the box's axes: the corners of
         # a box cannot tell these apart, its texture can
         for T, out in ((T0, plain), (T0 @ turns[1 + i % 3], turned)):
-            est = Guided(make_estimator("oracle", T_cam_obj=T)).estimate(
-                q.rgb, q.K, detection_from_mask(q.mask), record
-            )
+            est = Guided(make_estimator("oracle", T_cam_obj=T)).estimate(_query(q), record)
             assert est.ok and "sift" in est.timings_ms
             out.append(add(pts, q.T_cam_obj, est.T_cam_obj) / d)
     assert min(before) > 0.1  # none within ADD-0.1d
@@ -166,7 +168,7 @@ def test_guided_sift_keeps_the_inner_pose_when_the_texture_gives_nothing(mug):
     q = queries[0]
     blank = np.full_like(q.rgb, 128)
     est = Guided(make_estimator("oracle", T_cam_obj=q.T_cam_obj)).estimate(
-        blank, q.K, detection_from_mask(q.mask), record
+        Query(blank, q.K, detection_from_mask(q.mask)), record
     )
     np.testing.assert_array_equal(est.T_cam_obj, q.T_cam_obj)  # unchanged, not a failure
 
@@ -177,7 +179,7 @@ def test_guided_sift_falls_back_to_plain_matching_where_the_inner_pose_is_far_of
     asset, record, queries = mug
     matching = make_estimator("matching")
     for q in queries:
-        plain = matching.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+        plain = matching.estimate(_query(q), record)
         if plain.ok and add(asset.model_points, q.T_cam_obj, plain.T_cam_obj) < 0.1 * diameter(
             asset.model_points
         ):
@@ -189,21 +191,17 @@ def test_guided_sift_falls_back_to_plain_matching_where_the_inner_pose_is_far_of
     outcomes = {}
     for fallback in (True, False):
         guided = Guided(make_estimator("oracle", T_cam_obj=far), unguided=False, fallback=fallback)
-        outcomes[fallback] = guided.estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+        outcomes[fallback] = guided.estimate(_query(q), record)
     np.testing.assert_allclose(outcomes[True].T_cam_obj, plain.T_cam_obj, atol=1e-9)
     np.testing.assert_array_equal(outcomes[False].T_cam_obj, far)  # the inner pose, unchanged
 
     class Fails(Estimator):  # any estimator that finds nothing, as a user might write one
-        def estimate(self, rgb, K, detection, record):
+        def estimate(self, query, record):
             return PoseEstimate.failed("found nothing")
 
-    rescued = Guided(Fails()).estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
+    rescued = Guided(Fails()).estimate(_query(q), record)
     np.testing.assert_allclose(rescued.T_cam_obj, plain.T_cam_obj, atol=1e-9)
-    assert (
-        not Guided(Fails(), fallback=False)
-        .estimate(q.rgb, q.K, detection_from_mask(q.mask), record)
-        .ok
-    )
+    assert not Guided(Fails(), fallback=False).estimate(_query(q), record).ok
 
 
 def test_refinements_chain_by_name():
@@ -214,8 +212,7 @@ def test_refinements_chain_by_name():
     assert split_refinements("matching") == ("matching", ())
     est = make_estimator("matching+sift+icp")
     assert isinstance(est, Refined) and isinstance(est.inner, Guided)
-    assert est.name == "matching+sift+icp" and est.needs_depth
-    assert not make_estimator("oracle+sift").needs_depth
+    assert est.name == "matching+sift+icp"
     assert make_estimator("oracle+sift").feature_key == "matching"  # shares its features
     with pytest.raises(UnknownEstimatorError) as info:
         make_estimator("nothing+sift")
@@ -229,12 +226,6 @@ def estimators():
     return {n: make_estimator(n) for n in ("oracle", "matching", "boxdreamer", "boxdreamer+sift")}
 
 
-def _bad_K(q):
-    K = q.K.copy()
-    K[2, 2] = 0.0
-    return K
-
-
 @pytest.mark.parametrize(
     ("query", "match"),
     [
@@ -243,10 +234,9 @@ def _bad_K(q):
         (lambda q, d, r: (q.K, Detection([-1e9, -1e9, 1e9, 1e9]), r), "more than 4x"),
         (lambda q, d, r: (q.K, d, None), "must be an ObjectRecord"),
         (lambda q, d, r: (q.K, d, "mug.npz"), "must be an ObjectRecord"),
-        (lambda q, d, r: (_bad_K(q), d, r), "pinhole intrinsics"),
     ],
 )
-def test_estimators_refuse_degenerate_boxes_records_and_intrinsics(mug, estimators, query, match):
+def test_estimators_refuse_degenerate_boxes_and_records(mug, estimators, query, match):
     asset, record, queries = mug
     q = queries[0]
     K, det, rec = query(q, detection_from_mask(q.mask), record)
@@ -255,7 +245,7 @@ def test_estimators_refuse_degenerate_boxes_records_and_intrinsics(mug, estimato
         if est_T is not None:
             est_T(q.T_cam_obj)
         with pytest.raises(InvalidInputError, match=match):
-            est.estimate(q.rgb, K, det, rec)
+            est.estimate(Query(q.rgb, K, det, q.depth), rec)
 
 
 def test_a_one_pixel_detection_from_a_mask_is_still_a_query(mug, estimators):
@@ -266,7 +256,7 @@ def test_a_one_pixel_detection_from_a_mask_is_still_a_query(mug, estimators):
     one[v, u] = True  # all but one pixel of the target hidden: a 1 x 1 px box
     det = detection_from_mask(one)
     for name in ("matching", "boxdreamer"):
-        est = estimators[name].estimate(q.rgb, q.K, det, record)
+        est = estimators[name].estimate(_query(q, det), record)
         assert est.ok or est.failure  # an answer, not an exception
 
 
@@ -304,10 +294,36 @@ def test_make_estimator_refuses_unknown_settings_and_names_that_are_no_string(
     assert listed in str(info.value)  # names the valid settings or estimators
 
 
+@pytest.mark.parametrize("name", ["oracle+icp", "matching+sift+icp"])
+def test_icp_without_depth_fails_with_a_reason_instead_of_raising(mug, name):
+    asset, record, queries = mug
+    q = queries[0]
+    est = make_estimator(name, T_cam_obj=q.T_cam_obj) if name == "oracle+icp" else None
+    est = est or make_estimator(name)
+    no_depth = est.estimate(_query(q, depth=False), record)
+    assert not no_depth.ok and no_depth.T_cam_obj is None
+    assert "needs depth" in no_depth.failure and "none" in no_depth.failure
+    assert "total" in no_depth.timings_ms
+    # zeros are valid input (no reading anywhere), and so is depth seen only off the target
+    zeros = Query(q.rgb, q.K, detection_from_mask(q.mask), np.zeros_like(q.depth))
+    off_target = Query(q.rgb, q.K, detection_from_mask(q.mask), np.where(q.mask, 0.0, 1.0))
+    for query in (zeros, off_target):
+        out = est.estimate(query, record)
+        assert not out.ok and "needs depth" in out.failure and "no valid reading" in out.failure
+
+
+def test_icp_needs_a_detection_mask_to_select_the_depth(mug):
+    asset, record, queries = mug
+    q = queries[0]
+    box_only = Detection(detection_from_mask(q.mask).box_xyxy)
+    with pytest.raises(InvalidInputError, match="needs a detection mask"):
+        make_estimator("oracle+icp", T_cam_obj=q.T_cam_obj).estimate(_query(q, box_only), record)
+
+
 def test_icp_with_a_damaged_reference_cloud_says_register_again(mug):
     asset, record, queries = mug
     q = queries[0]
     damaged = record.with_features("icp", {"points": record.features["icp"]["points"]})
     est = make_estimator("oracle+icp", T_cam_obj=q.T_cam_obj)
     with pytest.raises(RecordError, match="damaged ICP reference cloud"):
-        est.estimate(q.rgb, q.K, detection_from_mask(q.mask), damaged, depth=q.depth)
+        est.estimate(_query(q), damaged)

@@ -9,7 +9,7 @@ from perception.estimators import make_estimator
 from perception.exceptions import RecordError
 from perception.record import FORMAT_VERSION, ObjectRecord
 from perception.references import register
-from perception.types import Detection
+from perception.types import Detection, Query
 from scenes.procedural import make_object
 
 
@@ -108,5 +108,5 @@ def test_estimating_with_missing_or_damaged_features_says_register_again(
             est = make_estimator(name)
             if name.startswith("oracle"):
                 est.set_ground_truth(record.T_cam_obj[0])
-            est.estimate(rgb, K, Detection([30.0, 30.0, 90.0, 90.0]), loaded)
+            est.estimate(Query(rgb, K, Detection([30.0, 30.0, 90.0, 90.0])), loaded)
         assert "features=('matching',)" in str(info.value)

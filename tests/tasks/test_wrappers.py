@@ -54,3 +54,30 @@ def test_registration_record_is_kept_for_the_target(wrapped):
 def test_wrapper_refuses_a_non_boxgrasp_env():
     with pytest.raises(ConfigError, match="boxgrasp"):
         PoseEstimateObservation(gym.make("CartPole-v1"))
+
+
+def test_perception_view_is_the_targets_query_with_depth(wrapped):
+    from perception.types import Query
+
+    wrapped.reset(seed=0)
+    env = wrapped.unwrapped
+    view = env.perception_view()
+    assert isinstance(view.query, Query) and view.query.image_size == (96, 96)
+    mask = view.query.detection.mask
+    assert mask.any() and (view.query.depth[mask] > 0).all()
+    rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
+    a, b = (env.perception_view(r, box_jitter=0.1).query for r in (rng_a, rng_b))
+    np.testing.assert_array_equal(a.detection.box_xyxy, b.detection.box_xyxy)
+    assert not np.array_equal(a.detection.box_xyxy, view.query.detection.box_xyxy)
+
+
+def test_a_depth_refined_estimator_gets_the_depth_through_the_wrapper():
+    env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
+    env = PoseEstimateObservation(env, estimator="oracle+icp")
+    try:
+        obs, info = env.reset(seed=0)
+        assert info["pose_estimate"]["ok"], info["pose_estimate"]["failure"]
+        assert "icp" in env.last_estimate.timings_ms  # it ran on the query's depth
+        assert info["pose_estimate"]["trans_err_cm"] < 0.5
+    finally:
+        env.close()

@@ -1,0 +1,88 @@
+"""query_from_camera: the query of a simulated camera, checked against the sim's own images."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.detection import detection_from_mask, mask_box
+from perception.sim_query import query_from_camera, render_frame
+from perception.types import Query
+from scenes.builder import CameraConfig, SceneConfig, build_scene
+from sim.scene_render import SceneRenderer
+from sim.simulation import Simulation
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A small scene with the arm, rendered at 160 x 120, and its visible objects."""
+    config = SceneConfig(n_objects=3, camera=CameraConfig(width=160, height=120))
+    sim = Simulation(build_scene(config, np.random.default_rng(3)))
+    with SceneRenderer(sim) as renderer:
+        seg = renderer.segmentation("scene")
+        visible = [n for n in sim.objects if (seg == sim.object_id(n)).sum() >= 20]
+        assert visible, "the test scene shows no object"
+        yield sim, renderer, seg, visible
+
+
+def test_the_query_is_the_cameras_images_with_the_targets_detection_and_depth(scene):
+    sim, renderer, seg, visible = scene
+    rgb, depth = renderer.rgb("scene"), renderer.depth("scene")
+    for name in visible:
+        q = query_from_camera(sim, renderer, "scene", name, None)
+        assert isinstance(q, Query)
+        mask = seg == sim.object_id(name)
+        np.testing.assert_array_equal(q.detection.mask, mask)
+        np.testing.assert_array_equal(q.detection.box_xyxy, mask_box(mask))
+        np.testing.assert_array_equal(q.rgb, rgb)
+        np.testing.assert_array_equal(q.depth, depth)
+        np.testing.assert_array_equal(q.K, renderer.K("scene"))
+        assert (q.depth[mask] > 0).all()  # the target's surface is hit at every pixel of it
+        assert q.image_size == (160, 120)
+        assert query_from_camera(sim, renderer, "scene", name, None, with_depth=False).depth is None
+
+
+def test_box_noise_draws_from_the_rng_as_detection_from_mask_does(scene):
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    mask = seg == sim.object_id(name)
+    rng_a, rng_b = np.random.default_rng(7), np.random.default_rng(7)
+    for _ in range(2):  # the same stream, query after query
+        q = query_from_camera(sim, renderer, "scene", name, rng_a, detection_noise=0.1)
+        det = detection_from_mask(mask, rng_b, box_jitter=0.1)
+        np.testing.assert_array_equal(q.detection.box_xyxy, det.box_xyxy)
+        np.testing.assert_array_equal(q.detection.mask, mask)  # the mask stays exact
+    assert rng_a.random() == rng_b.random()
+    assert not np.array_equal(q.detection.box_xyxy, mask_box(mask))
+
+
+def test_one_frame_serves_several_targets(scene):
+    sim, renderer, seg, visible = scene
+    frame = render_frame(renderer, "scene")
+    for name in visible:
+        shared = query_from_camera(sim, renderer, "scene", name, None, frame=frame)
+        fresh = query_from_camera(sim, renderer, "scene", name, None)
+        assert shared.rgb is frame.rgb
+        for a, b in ((shared.rgb, fresh.rgb), (shared.depth, fresh.depth)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(shared.detection.box_xyxy, fresh.detection.box_xyxy)
+    assert query_from_camera(sim, renderer, "scene", name, None, frame=frame, with_depth=False)
+    no_depth = render_frame(renderer, "scene", with_depth=False)
+    assert no_depth.depth is None
+    assert query_from_camera(sim, renderer, "scene", name, None, frame=no_depth).depth is None
+
+
+def test_a_hidden_target_has_no_query_and_draws_nothing(scene):
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    qpos = sim.model.jnt_qposadr[sim.model.body_jntadr[sim.body_id(name)]]
+    saved = sim.data.qpos.copy()
+    try:
+        sim.data.qpos[qpos : qpos + 3] += (0.0, 0.0, -5.0)  # under the table, out of sight
+        sim.forward()
+        rng = np.random.default_rng(1)
+        assert query_from_camera(sim, renderer, "scene", name, rng, detection_noise=0.1) is None
+        assert rng.random() == np.random.default_rng(1).random()
+    finally:
+        sim.data.qpos[:] = saved
+        sim.forward()
