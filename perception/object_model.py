@@ -144,12 +144,18 @@ class ObjectModel:
             raise RecordError(f"object model is damaged ({exc})") from exc
 
 
-_ARRAY_KEYS = ("points", "normals", "colors", "voxel_m", "grid_origin", "grid_cell_m", "grid_nearest")
+_ARRAY_KEYS = (
+    "points",
+    "normals",
+    "colors",
+    "voxel_m",
+    "grid_origin",
+    "grid_cell_m",
+    "grid_nearest",
+)
 
 
-def _view_surface(
-    view: ReferenceView, erode_px: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _view_surface(view: ReferenceView, erode_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-frame points [M, 3], unit normals [M, 3] facing the camera and colours [M, 3]
     of a view's masked depth. A pixel's normal is the cross product of its neighbours'
     differences (central, 1 px), kept where all four neighbours are inside the eroded mask."""

@@ -31,9 +31,16 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
+from perception.estimators.base import (
+    Estimator,
+    Refinement,
+    check_query,
+    implausible_pose,
+    stopwatch,
+)
 from perception.exceptions import InvalidInputError, RecordError
 from perception.geometry import project
 from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
@@ -41,7 +48,7 @@ from perception.record import ObjectRecord
 from perception.registration import ReferenceView
 from perception.types import PoseEstimate, Query
 
-__all__ = ["RGBDEstimator", "SearchConfig", "rotation_grid", "icosphere"]
+__all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
 
 
 @dataclass(frozen=True)
@@ -54,8 +61,10 @@ class SearchConfig:
     fine_exact_iterations of them against the KD-tree (the others against the grid); min_separation_deg: their least
     rotation apart; fine_points: observed points of the fine stage; trim: share of the
     observed points the fit is averaged over (the best-fitting ones); free_space_tol_m: how far
-    model surface may stand in front of the observed depth before it counts; free_space_weight_m:
-    the cost of a free-space share of 1, in metres of fit; tie_ratio, tie_m: fine poses with a
+    model surface may stand in front of the observed depth on the mask before it counts,
+    silhouette_tol_m: the same off the mask; free_space_weight_m:
+    the cost of a free-space share of 1, in metres of fit; free_space_push: pull model
+    surface out of free space in the ICP steps (after the first coarse round); tie_ratio, tie_m: fine poses with a
     cost within max(tie_ratio x best, best + tie_m) are tied and broken by colour;
     coarse_tie_ratio: the same for coarse survivors, whose colour order also feeds the fine stage.
     """
@@ -71,6 +80,8 @@ class SearchConfig:
     trim: float = 0.8
     free_space_tol_m: float = 0.01
     free_space_weight_m: float = 0.05
+    free_space_push: bool = True
+    silhouette_tol_m: float = 0.003
     model_samples: int = 200
     tie_ratio: float = 1.25
     coarse_tie_ratio: float = 1.5
@@ -90,11 +101,21 @@ class SearchConfig:
         }
         for key, (value, lo, hi) in ints.items():
             if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise InvalidInputError(f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}")
-        for key in ("min_separation_deg", "free_space_tol_m", "free_space_weight_m", "tie_m"):
+                raise InvalidInputError(
+                    f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}"
+                )
+        for key in (
+            "min_separation_deg",
+            "free_space_tol_m",
+            "silhouette_tol_m",
+            "free_space_weight_m",
+            "tie_m",
+        ):
             value = getattr(self, key)
             if not (np.isfinite(value) and value >= 0):
-                raise InvalidInputError(f"SearchConfig.{key} must be finite and >= 0, got {value!r}")
+                raise InvalidInputError(
+                    f"SearchConfig.{key} must be finite and >= 0, got {value!r}"
+                )
         if not 0.1 <= self.trim <= 1.0 or not min(self.tie_ratio, self.coarse_tie_ratio) >= 1.0:
             raise InvalidInputError(
                 f"SearchConfig.trim must be in [0.1, 1] and tie_ratio >= 1, got {self.trim}, "
@@ -206,6 +227,8 @@ class _Observation:
     u0: int
     v0: int
     K: np.ndarray
+    mask_window: np.ndarray  # [h, w] bool: the detection mask on the window
+    allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
 
 
 def _observe(query: Query, record: ObjectRecord, erode_px: int) -> _Observation | str:
@@ -236,7 +259,12 @@ def _observe(query: Query, record: ObjectRecord, erode_px: int) -> _Observation 
     win = np.where(win > 0, win, np.float32(np.inf))
     # A 5 x 5 minimum: the silhouette's own edge pixels must not count against the true pose.
     win = cv2.erode(win, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    return _Observation(points, colors, win, u0, v0, K)
+    mask_win = mask[v0:v1, u0:u1]
+    # Where the target may be: on its mask, where nothing was read, or behind something that
+    # stands in front of it (an occluder).
+    allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
+    _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
+    return _Observation(points, colors, win, u0, v0, K, mask_win, np.stack([au, av]))
 
 
 def _subsample(n_total: int, n: int) -> np.ndarray:
@@ -278,7 +306,9 @@ class RGBDEstimator(Estimator):
         self.config = config or SearchConfig()
         if not isinstance(self.config, SearchConfig):
             raise InvalidInputError(f"config must be a SearchConfig, got {type(config).__name__}")
-        self._rotations, self._viewpoint = rotation_grid(self.config.subdivisions, self.config.inplane)
+        self._rotations, self._viewpoint = rotation_grid(
+            self.config.subdivisions, self.config.inplane
+        )
         self._views = icosphere(self.config.subdivisions)
         self._prepared: _Prepared | None = None
 
@@ -311,20 +341,38 @@ class RGBDEstimator(Estimator):
 
     def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """The pose of the query's target (see the module docstring)."""
+        return self.search(query, record)
+
+    def search(
+        self,
+        query: Query,
+        record: ObjectRecord,
+        seeds: np.ndarray | None = None,
+        *,
+        grid: bool = True,
+        timings: dict[str, float] | None = None,
+    ) -> PoseEstimate:
+        """The search from the rotation grid (unless grid=False) and from `seeds`: poses
+        T_cam_obj [S, 4, 4] (e.g. another estimator's), each entered with its own
+        translation and with the facing-surface one. `timings` (stage -> ms) are added to."""
         check_query(query, record)
-        timings: dict[str, float] = {}
+        timings = dict(timings or {})
+        t_before = timings.get("total", 0.0)
+        timings["total"] = 0.0
         with stopwatch(timings, "total"):
             if query.depth is None:
-                return PoseEstimate.failed("rgbd needs depth: the query has none (RGB-only camera)")
+                return _failed(
+                    "rgbd needs depth: the query has none (RGB-only camera)", timings, t_before
+                )
             if query.detection.mask is None:
-                return PoseEstimate.failed("rgbd needs a detection mask to select the depth")
+                return _failed("rgbd needs a detection mask to select the depth", timings, t_before)
             with stopwatch(timings, "prepare"):
                 state = self._state(record)
                 obs = _observe(query, record, self.config.mask_erosion_px)
             if isinstance(obs, str):
-                return PoseEstimate.failed(obs, timings)
+                return _failed(obs, timings, t_before)
             with stopwatch(timings, "hypotheses"):
-                A, b = self._hypotheses(obs, state)
+                A, b = self._hypotheses(obs, state, seeds, grid)
             with stopwatch(timings, "coarse"):
                 A, b, cost = self._coarse(obs, state, A, b)
             with stopwatch(timings, "fine"):
@@ -332,22 +380,67 @@ class RGBDEstimator(Estimator):
                 A, b, cost, fit, free = self._fine(obs, state, A, b)
             with stopwatch(timings, "scoring"):
                 best, margin = self._choose(obs, record, A, b, cost)
-        T = _to_T_cam_obj(A[best], b[best])
+        timings["total"] += t_before
+        return self._result(
+            query, record, state, A[best], b[best], fit[best], free[best], margin, timings
+        )
+
+    def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
+        """The pose of the query's target refined from a previous pose T_prev [4, 4] (the
+        fine stage alone: for a target that moved little since T_prev). Its confidence drops
+        as the fit worsens (a lost track); the caller falls back to `estimate` then."""
+        check_query(query, record)
+        T_prev = np.asarray(T_prev, dtype=np.float64)
+        if T_prev.shape != (4, 4) or not np.isfinite(T_prev).all():
+            raise InvalidInputError(f"T_prev must be a finite [4, 4] pose, got {T_prev.shape}")
+        timings: dict[str, float] = {}
+        with stopwatch(timings, "total"):
+            if query.depth is None or query.detection.mask is None:
+                what = "depth" if query.depth is None else "a detection mask"
+                return PoseEstimate.failed(f"rgbd tracking needs {what}", timings)
+            state = self._state(record)
+            obs = _observe(query, record, self.config.mask_erosion_px)
+            if isinstance(obs, str):
+                return PoseEstimate.failed(obs, timings)
+            with stopwatch(timings, "fine"):
+                A = T_prev[:3, :3].T[None]
+                b = (-T_prev[:3, :3].T @ T_prev[:3, 3])[None]
+                A, b, _, fit, free = self._fine(obs, state, A, b)
+        return self._result(query, record, state, A[0], b[0], fit[0], free[0], 1.0, timings)
+
+    def _result(self, query, record, state, A, b, fit, free, margin, timings) -> PoseEstimate:  # noqa: ANN001
+        T = _to_T_cam_obj(A, b)
         why = implausible_pose(T, query.K, query.detection, record)
         if why is not None:
             return PoseEstimate.failed(why, timings)
-        fit_q = float(np.exp(-fit[best] / (2.0 * state.model.voxel_m)))
-        confidence = fit_q * (1.0 - float(free[best])) * margin
+        fit_q = float(np.exp(-float(fit) / (2.0 * state.model.voxel_m)))
+        confidence = fit_q * (1.0 - float(free)) * margin
         corners = project(query.K, T, record.box.corners())
         return PoseEstimate(T, float(np.clip(confidence, 0.0, 1.0)), corners, timings)
 
-    def _hypotheses(self, obs: _Observation, state: _Prepared) -> tuple[np.ndarray, np.ndarray]:
-        """T_obj_cam of every grid rotation as (A [H, 3, 3], b [H, 3]): x_obj = A x_cam + b."""
+    def _hypotheses(
+        self, obs: _Observation, state: _Prepared, seeds: np.ndarray | None, grid: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """T_obj_cam of the hypotheses as (A [H, 3, 3], b [H, 3]): x_obj = A x_cam + b. Grid
+        rotations get the translation that puts their facing surface's centroid on the
+        observed points' centroid; seeds come with theirs and with that one."""
         centre = obs.points.mean(axis=0)
-        R_ray = _rotation_to(centre / np.linalg.norm(centre))
-        R = R_ray @ self._rotations  # R_cam_obj [H, 3, 3]
-        c = state.facing_centroids[self._viewpoint]  # [H, 3]
-        t = centre - np.einsum("hij,hj->hi", R, c)
+        Rs, ts = [], []
+        if grid:
+            R = _rotation_to(centre / np.linalg.norm(centre)) @ self._rotations  # R_cam_obj
+            Rs.append(R)
+            ts.append(centre - np.einsum("hij,hj->hi", R, state.facing_centroids[self._viewpoint]))
+        if seeds is not None and len(seeds):
+            S = np.asarray(seeds, dtype=np.float64).reshape(-1, 4, 4)
+            R = S[:, :3, :3]
+            # The seed's own direction to the camera picks its facing surface.
+            toward = -np.einsum("hji,hj->hi", R, S[:, :3, 3])
+            toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-12)
+            facing = state.normals @ toward.T > 0.3  # [N, S]
+            c = (facing.T.astype(np.float64) @ state.points) / np.maximum(facing.sum(0), 1)[:, None]
+            Rs += [R, R]
+            ts += [S[:, :3, 3], centre - np.einsum("hij,hj->hi", R, c)]
+        R, t = np.concatenate(Rs), np.concatenate(ts)
         A = R.transpose(0, 2, 1)
         return A, -np.einsum("hij,hj->hi", A, t)
 
@@ -359,19 +452,34 @@ class RGBDEstimator(Estimator):
         cfg = self.config
         diag = state.record.box.diagonal
         cost = np.zeros(len(A))
-        for n_keep, n_points, steps in cfg.rounds:
+        for round_index, (n_keep, n_points, steps) in enumerate(cfg.rounds):
+            push = obs if cfg.free_space_push and round_index > 0 else None
             if len(A) > n_keep:
                 order = np.argsort(cost, kind="stable")[:n_keep]
                 A, b = A[order], b[order]
             q = obs.points[_subsample(len(obs.points), n_points)]
             thr = max(0.1 * diag, 4 * state.model.voxel_m)
             for _ in range(steps):
-                A, b = _gauss_newton(A, b, q, state, thr, grid=True)
+                A, b = _gauss_newton(
+                    A,
+                    b,
+                    q,
+                    state,
+                    thr,
+                    grid=True,
+                    obs=push,
+                    free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+                )
             cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
         return A, b, cost
 
     def _select(
-        self, obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, cost: np.ndarray
+        self,
+        obs: _Observation,
+        record: ObjectRecord,
+        A: np.ndarray,
+        b: np.ndarray,
+        cost: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The poses the fine stage refines: `keep` distinct coarse survivors, taken in turn
         from the geometric order and, among those geometrically tied with the best, from the
@@ -403,7 +511,10 @@ class RGBDEstimator(Estimator):
         schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
         for i, thr in enumerate(schedule):
             exact = i >= len(schedule) - cfg.fine_exact_iterations
-            A, b = _gauss_newton(A, b, q, state, thr, grid=not exact)
+            A, b = _gauss_newton(
+                A, b, q, state, thr, grid=not exact,
+                obs=obs if cfg.free_space_push else None, free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+            )  # fmt: skip
         cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
         return A, b, cost, fit, free
 
@@ -428,11 +539,16 @@ class RGBDEstimator(Estimator):
         dist = np.minimum(dist, cap)
         k = max(1, int(cfg.trim * dist.shape[1]))
         fit = np.partition(dist, k - 1, axis=1)[:, :k].mean(axis=1)
-        free = _free_space(obs, state, A, b, cfg.free_space_tol_m)
+        free = _free_space(obs, state, A, b, cfg.free_space_tol_m, cfg.silhouette_tol_m)
         return fit + cfg.free_space_weight_m * free, fit, free
 
     def _choose(
-        self, obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, cost: np.ndarray
+        self,
+        obs: _Observation,
+        record: ObjectRecord,
+        A: np.ndarray,
+        b: np.ndarray,
+        cost: np.ndarray,
     ) -> tuple[int, float]:
         """The winner among the fine poses, and its margin in [0, 1] over the best pose that
         is not the same (at least min_separation_deg away): geometric ties are broken by
@@ -451,6 +567,51 @@ class RGBDEstimator(Estimator):
         rival = float(cost[others].min())
         margin = np.clip((rival - cost[best]) / max(rival, 1e-9), 0.0, 1.0)
         return best, float(0.5 + 0.5 * margin)
+
+
+def _failed(reason: str, timings: dict[str, float], t_before: float) -> PoseEstimate:
+    timings["total"] = timings.get("total", 0.0) + t_before
+    return PoseEstimate.failed(reason, timings)
+
+
+class Seeded(Refinement):
+    """ "NAME+rgbd": NAME's pose and its box half turns (which 8 corners cannot tell apart)
+    seed the `rgbd` search beside its rotation grid (grid=False: the seeds alone, a faster
+    search that stands or falls with NAME). Where NAME fails, the grid alone answers."""
+
+    feature_key = FEATURE_KEY
+
+    def __init__(
+        self, inner: Estimator, *, grid: bool = True, config: SearchConfig | None = None
+    ) -> None:
+        self.inner = inner
+        self.name = f"{inner.name}+rgbd"
+        self.grid = grid
+        self.search = RGBDEstimator(config)
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """The fused object model, as `rgbd` caches it (the inner estimator's features are
+        cached under its own key)."""
+        return self.search.prepare(views, record)
+
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """The search seeded by the inner estimate (see the class docstring)."""
+        check_query(query, record)
+        first = self.inner.estimate(query, record)
+        timings = {f"{self.inner.name}/{k}": v for k, v in first.timings_ms.items() if k != "total"}
+        timings["total"] = first.timings_ms.get("total", 0.0)
+        if not first.ok:
+            return self.search.search(query, record, timings=timings)
+        T = np.asarray(first.T_cam_obj, dtype=np.float64)
+        A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
+        At, bt = _half_turns(A, b, record.box.center)
+        seeds = np.stack(
+            [
+                _to_T_cam_obj(a, c)
+                for a, c in zip(np.concatenate([A, At]), np.concatenate([b, bt]), strict=True)
+            ]
+        )
+        return self.search.search(query, record, seeds, grid=self.grid, timings=timings)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -483,17 +644,33 @@ def _nearest(
 
 
 def _gauss_newton(
-    A: np.ndarray, b: np.ndarray, q: np.ndarray, state: _Prepared, thr: float, *, grid: bool
+    A: np.ndarray,
+    b: np.ndarray,
+    q: np.ndarray,
+    state: _Prepared,
+    thr: float,
+    *,
+    grid: bool,
+    obs: _Observation | None = None,
+    free_space_tol: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each observed
-    point with its nearest model point closer than thr. A hypothesis with fewer than 6 pairs,
-    or a singular system, is given no step."""
+    """One damped point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each
+    observed point q [M, 3] with its nearest model point closer than thr. With `obs`, model
+    samples in free space are paired too, each with where it may stand (`_free_space_pairs`).
+    A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = _apply(A, b, q)
     idx, p, dist = _nearest(x, state, grid)
     n = state.normals_planes[:, idx]  # [3, H, M]
     d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
     w = (dist < thr).astype(np.float64)
+    if obs is not None:
+        xf, pf, wf = _free_space_pairs(obs, state, A, b, *free_space_tol)
+        df = xf - pf
+        rf = np.sqrt((df * df).sum(axis=0))
+        nf = df / np.maximum(rf, 1e-12)
+        x, n = np.concatenate([x, xf], axis=2), np.concatenate([n, nf], axis=2)
+        r, w = np.concatenate([r, rf], axis=1), np.concatenate([w, wf], axis=1)
     # d r / d (omega, tau) with x' = x + omega x x + tau: rows (x x n, n), [H, 6, M].
     J = np.stack(
         [x[1] * n[2] - x[2] * n[1], x[2] * n[0] - x[0] * n[2], x[0] * n[1] - x[1] * n[0],
@@ -503,7 +680,10 @@ def _gauss_newton(
     Jw = J * w[:, None, :]
     H = Jw @ J.transpose(0, 2, 1)
     g = (Jw @ r[:, :, None])[..., 0]
-    H += 1e-9 * np.eye(6)
+    # Levenberg-Marquardt damping: a direction the points leave free (a plane seen alone
+    # slides) takes no step instead of drifting on noise.
+    diag = np.einsum("hii->hi", H)
+    H[:, np.arange(6), np.arange(6)] += _DAMPING * diag + 1e-12
     ok = w.sum(axis=1) >= 6
     step = np.zeros((len(A), 6))
     try:
@@ -518,11 +698,15 @@ def _gauss_newton(
     return dR @ A, (dR @ b[:, :, None])[..., 0] + step[:, 3:]
 
 
-def _free_space(
-    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float
-) -> np.ndarray:
-    """Share [H] of the camera-facing model samples that each pose puts more than tol in
-    front of the observed (min-filtered) depth; samples off the window give no evidence."""
+_DAMPING = 1e-2
+
+
+def _project_samples(
+    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The model samples under each pose: camera points p [3, H, S], facing [H, S], window
+    pixel (u, v) [H, S], inside-window [H, S], and the observed depth there [H, S] (inf: none
+    or off the window)."""
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
     p = _apply(R, t, state.points[state.sample])  # camera frame [3, H, S]
@@ -536,8 +720,71 @@ def _free_space(
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
     seen = np.full(z.shape, np.inf, dtype=np.float64)
     seen[inside] = obs.window[v[inside], u[inside]]
-    violates = facing & (z < seen - tol)
-    return violates.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
+    return p, facing, u, v, inside, seen
+
+
+def _violations(
+    obs: _Observation,
+    p: np.ndarray,
+    facing: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    seen: np.ndarray,
+    tol: float,
+    tol_out: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(in free space [H, S], on the mask [H, S]) of projected model samples: facing the
+    camera and more than tol (on the detection mask: the target's own surface, whose depth the
+    pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
+    in front of what lies behind) in front of the observed depth."""
+    h, w = obs.window.shape
+    in_mask = obs.mask_window[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    bad = facing & (p[2] < seen - np.where(in_mask, tol, tol_out))
+    return bad, in_mask
+
+
+def _free_space_pairs(
+    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each camera-facing model sample in free space: where it may stand, as object-frame
+    planes (targets [3, H, S], model points [3, H, S], weight [H, S] 1 for a violation). Inside
+    the mask that is back along its ray, at the observed depth; outside, the nearest pixel
+    where the target may be seen or hidden (`_Observation.allowed_uv`), at the same depth."""
+    p, facing, u, v, inside, seen = _project_samples(obs, state, A, b)
+    bad, in_mask = _violations(obs, p, facing, u, v, seen, tol, tol_out)
+    uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
+    target = p.copy()
+    back = bad & in_mask
+    scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
+    target *= scale[None]
+    side = bad & ~in_mask
+    tu = obs.allowed_uv[0][vc, uc] + obs.u0
+    tv = obs.allowed_uv[1][vc, uc] + obs.v0
+    K = obs.K
+    z = p[2]
+    target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])
+    target[1] = np.where(side, (tv - K[1, 2]) * z / K[1, 1], target[1])
+    target_obj = _apply_planes(A, b, target)
+    model = state.points_planes[:, state.sample][:, None, :].repeat(len(A), axis=1)
+    return target_obj, model, bad.astype(np.float64)
+
+
+def _apply_planes(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Planes x [3, H, S] mapped by each (A, b) [H] (row h by pose h)."""
+    return np.stack(
+        [A[:, i, 0, None] * x[0] + A[:, i, 1, None] * x[1] + A[:, i, 2, None] * x[2]
+         + b[:, i, None] for i in range(3)]
+    )  # fmt: skip
+
+
+def _free_space(
+    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+) -> np.ndarray:
+    """Share [H] of the camera-facing model samples that each pose puts more than tol in
+    front of the observed (min-filtered) depth; samples off the window give no evidence."""
+    p, facing, u, v, _, seen = _project_samples(obs, state, A, b)
+    bad, _ = _violations(obs, p, facing, u, v, seen, tol, tol_out)
+    return bad.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
 
 
 def _distinct(
@@ -555,9 +802,7 @@ def _distinct(
     return A[chosen], b[chosen]
 
 
-def _half_turns(
-    A: np.ndarray, b: np.ndarray, centre: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def _half_turns(A: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The poses (A, b) [P] turned by half a turn about each box axis through the box centre
     [3] (object frame): [3 P] poses, the geometric twins 8 corners or a symmetric-looking
     depth cannot tell apart. With S the half turn, T_obj_cam' = S T_obj_cam."""
@@ -623,4 +868,3 @@ def _colour_agreement(
 
 def _voxel_of(record: ObjectRecord) -> float:
     return float(record.features[FEATURE_KEY]["voxel_m"])
-

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from perception.box import Box3D
+from perception.exceptions import InvalidInputError, RecordError
+from perception.object_model import ObjectModel, fuse_object_model, model_voxel_m
+from perception.references import render_references
+from scenes.procedural import TEST_SEEDS, make_object
+
+
+@pytest.fixture(scope="module")
+def box_views():
+    asset = make_object("box", TEST_SEEDS[0])
+    views = render_references(asset, 5, np.random.default_rng(0))
+    return asset, views
+
+
+def test_fused_points_lie_on_the_mesh_surface_with_outward_normals(box_views):
+    asset, views = box_views
+    box = Box3D(asset.box_min, asset.box_max)
+    model = fuse_object_model(views, box)
+    # On the surface: a box's points are as far from the surface as from its nearest face.
+    p = model.points.astype(np.float64)
+    outside = np.maximum(np.maximum(box.min - p, p - box.max), 0.0)
+    inside = np.minimum(p - box.min, box.max - p).min(axis=1)
+    d = np.where(outside.max(axis=1) > 0, np.linalg.norm(outside, axis=1), inside)
+    assert np.median(d) < 0.5 * model.voxel_m and np.percentile(d, 95) < 1.5 * model.voxel_m
+    # Outward: a box's normals point away from its centre, along one of its axes.
+    out = np.einsum("ij,ij->i", model.normals, model.points - box.center)
+    assert (out > 0).mean() > 0.97
+    np.testing.assert_allclose(np.linalg.norm(model.normals, axis=1), 1.0, atol=1e-5)
+    assert model.voxel_m == pytest.approx(model_voxel_m(box))
+
+
+def test_the_grid_finds_the_nearest_point_up_to_its_cell(box_views):
+    asset, views = box_views
+    model = fuse_object_model(views, Box3D(asset.box_min, asset.box_max))
+    rng = np.random.default_rng(1)
+    probes = model.points[rng.integers(len(model), size=500)] + rng.normal(0, 0.004, (500, 3))
+    exact, _ = cKDTree(model.points).query(probes)
+    by_grid = np.linalg.norm(probes - model.points[model.nearest_index(probes)], axis=1)
+    assert (by_grid >= exact - 1e-7).all()
+    assert (by_grid - exact).max() < model.grid_cell_m  # at worst the cell's half-diagonal
+    planes = model.nearest_index_planes(probes.T.reshape(3, 5, 100))
+    np.testing.assert_array_equal(planes.ravel(), model.nearest_index(probes))
+
+
+def test_model_round_trips_through_arrays_and_refuses_damage(box_views):
+    asset, views = box_views
+    model = fuse_object_model(views, Box3D(asset.box_min, asset.box_max))
+    again = ObjectModel.from_arrays(model.to_arrays())
+    np.testing.assert_array_equal(again.points, model.points)
+    np.testing.assert_array_equal(again.grid_nearest, model.grid_nearest)
+    arrays = model.to_arrays()
+    with pytest.raises(RecordError, match="missing"):
+        ObjectModel.from_arrays({k: v for k, v in arrays.items() if k != "normals"})
+    with pytest.raises(RecordError, match="normals"):
+        ObjectModel.from_arrays({**arrays, "normals": arrays["normals"][:-1]})
+    bad_grid = arrays["grid_nearest"].copy()
+    bad_grid.flat[0] = len(model) + 5
+    with pytest.raises(RecordError, match="grid_nearest"):
+        ObjectModel.from_arrays({**arrays, "grid_nearest": bad_grid})
+
+
+def test_fusion_without_depth_says_how_to_register(box_views):
+    asset, views = box_views
+    import dataclasses
+
+    empty = [dataclasses.replace(v, depth=np.zeros_like(v.depth)) for v in views]
+    with pytest.raises(InvalidInputError, match="register with depth"):
+        fuse_object_model(empty, Box3D(asset.box_min, asset.box_max))

@@ -1,0 +1,159 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from perception.detection import detection_from_mask
+from perception.estimators.oracle import OracleEstimator
+from perception.estimators.rgbd import RGBDEstimator, SearchConfig, Seeded, icosphere, rotation_grid
+from perception.exceptions import InvalidInputError, RecordError
+from perception.geometry import make_T
+from perception.metrics import add, adds, diameter, rotation_error_deg
+from perception.record import ObjectRecord
+from perception.references import render_query, render_references
+from perception.registration import build_record
+from perception.types import Detection, Query
+from scenes.procedural import TEST_SEEDS, make_object
+from sim.object_view import ObjectViewRenderer
+
+
+def _registered(asset, seed=0):
+    rng = np.random.default_rng(seed)
+    views = render_references(asset, 5, rng)
+    record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    return record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+
+
+def _queries(asset, n, seed=1):
+    with ObjectViewRenderer(asset, 320, 240) as r:
+        return [render_query(r, asset, np.random.default_rng([seed, i])) for i in range(n)]
+
+
+def _query(view, *, depth="view"):
+    d = view.depth if isinstance(depth, str) else depth
+    return Query(view.rgb, view.K, detection_from_mask(view.mask), d)
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    return RGBDEstimator()
+
+
+@pytest.fixture(scope="module")
+def lblock():
+    asset = make_object("lblock", TEST_SEEDS[2])
+    return asset, _registered(asset), _queries(asset, 3)
+
+
+def test_rotation_grid_is_rotations_that_cover_the_sphere_of_rotations():
+    R, viewpoint = rotation_grid(1, 12)
+    assert R.shape == (504, 3, 3) and viewpoint.shape == (504,)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    # Each rotation sees the object from its viewpoint: row 3 of R_cam_obj is -viewpoint.
+    np.testing.assert_allclose(R[:, 2], -icosphere(1)[viewpoint], atol=1e-9)
+    # Every rotation lies within the coarse stage's basin (~25 deg) of a grid rotation.
+    probe = Rotation.random(300, random_state=0).as_matrix()
+    cos = (np.einsum("pij,gij->pg", probe, R) - 1.0) / 2.0
+    nearest = np.degrees(np.arccos(np.clip(cos.max(axis=1), -1, 1)))
+    assert nearest.max() < 25.0
+
+
+def test_recovers_an_asymmetric_object_within_3_mm_and_3_degrees(estimator, lblock):
+    asset, record, views = lblock
+    for view in views:
+        est = estimator.estimate(_query(view), record)
+        assert est.ok, est.failure
+        assert add(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.003
+        assert rotation_error_deg(view.T_cam_obj, est.T_cam_obj) < 3.0
+        assert 0.0 < est.confidence <= 1.0
+        assert {"hypotheses", "coarse", "fine", "scoring", "total"} <= set(est.timings_ms)
+
+
+def test_recovers_a_symmetric_object_within_adds_a_tenth_of_its_diameter(estimator):
+    asset = make_object("cylinder", TEST_SEEDS[1])
+    record = _registered(asset)
+    d = diameter(asset.model_points)
+    for view in _queries(asset, 2):
+        est = estimator.estimate(_query(view), record)
+        assert est.ok and adds(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.1 * d
+
+
+def test_same_inputs_give_the_same_estimate(lblock):
+    asset, record, views = lblock
+    a = RGBDEstimator().estimate(_query(views[0]), record)
+    b = RGBDEstimator().estimate(_query(views[0]), record)
+    np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
+    assert a.confidence == b.confidence
+
+
+def test_a_saved_and_loaded_record_gives_the_same_estimate(estimator, lblock, tmp_path):
+    asset, record, views = lblock
+    loaded = ObjectRecord.load(record.save(tmp_path / "lblock"))
+    a = estimator.estimate(_query(views[1]), record)
+    b = RGBDEstimator().estimate(_query(views[1]), loaded)
+    np.testing.assert_allclose(a.T_cam_obj, b.T_cam_obj, atol=1e-9)
+
+
+def test_seeded_search_converges_from_a_pose_90_degrees_off(lblock):
+    asset, record, views = lblock
+    view = views[2]
+    off = make_T(Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).as_matrix(), [0.0, 0.0, 0.0])
+    T_seed = view.T_cam_obj @ off
+    T_seed[:3, 3] += [0.02, -0.01, 0.03]
+    est = Seeded(OracleEstimator(T_seed)).estimate(_query(view), record)
+    assert est.ok and rotation_error_deg(view.T_cam_obj, est.T_cam_obj) < 3.0
+    assert "oracle/total" not in est.timings_ms and est.timings_ms["total"] > 0
+    # The seeds alone (no grid) converge from near the truth, and give the seed's half turn
+    # a chance: from 20 degrees off a half turn away, the twin is found.
+    near = view.T_cam_obj @ make_T(Rotation.from_rotvec([0.2, 0.2, 0.1]).as_matrix(), [0, 0, 0])
+    twin = near @ make_T(np.diag([-1.0, -1.0, 1.0]), 2 * np.diag([1, 1, 0]) @ record.box.center)
+    for seed in (near, twin):
+        est = Seeded(OracleEstimator(seed), grid=False).estimate(_query(view), record)
+        assert est.ok and rotation_error_deg(view.T_cam_obj, est.T_cam_obj) < 3.0
+
+
+def test_without_usable_depth_the_estimate_fails_with_a_reason(estimator, lblock):
+    asset, record, views = lblock
+    view = views[0]
+    est = estimator.estimate(_query(view, depth=None), record)
+    assert not est.ok and "needs depth" in est.failure
+    est = estimator.estimate(_query(view, depth=np.zeros_like(view.depth)), record)
+    assert not est.ok and "no depth inside the detection mask" in est.failure
+    no_mask = Detection(detection_from_mask(view.mask).box_xyxy)
+    est = estimator.estimate(Query(view.rgb, view.K, no_mask, view.depth), record)
+    assert not est.ok and "mask" in est.failure
+    with pytest.raises(InvalidInputError, match="NaN everywhere"):
+        _query(view, depth=np.full_like(view.depth, np.nan))
+    with pytest.raises(InvalidInputError, match="matching the image"):
+        _query(view, depth=view.depth[:-1])
+    with pytest.raises(InvalidInputError, match="negative"):
+        _query(view, depth=-view.depth)
+
+
+def test_a_record_without_the_model_says_how_to_register(estimator, lblock):
+    asset, record, views = lblock
+    bare = ObjectRecord(**{**record.__dict__, "features": {}})
+    with pytest.raises(RecordError, match="rgbd"):
+        estimator.estimate(_query(views[0]), bare)
+
+
+def test_tracking_follows_a_target_moved_between_frames(estimator, lblock):
+    asset, record, views = lblock
+    view = views[0]
+    # The previous frame's pose: 4 degrees and 6 mm from where the target is now.
+    move = make_T(Rotation.from_rotvec([0.0, 0.0, np.radians(4.0)]).as_matrix(), [0.006, 0, 0])
+    T_prev = view.T_cam_obj @ move
+    est = estimator.track(_query(view), record, T_prev)
+    assert est.ok and est.confidence > 0.3
+    assert add(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.003
+    with pytest.raises(InvalidInputError, match="T_prev"):
+        estimator.track(_query(view), record, np.full((4, 4), np.nan))
+
+
+def test_search_config_refuses_nonsense():
+    with pytest.raises(InvalidInputError, match="inplane"):
+        SearchConfig(inplane=0)
+    with pytest.raises(InvalidInputError, match="free_space_tol_m"):
+        SearchConfig(free_space_tol_m=float("nan"))
+    with pytest.raises(InvalidInputError, match="rounds"):
+        SearchConfig(rounds=())
