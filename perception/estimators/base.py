@@ -60,13 +60,15 @@ _REGISTRY = {
     "oracle": "perception.estimators.oracle:OracleEstimator",
     "matching": "perception.estimators.matching:MatchingEstimator",
     "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
+    "rgbd": "perception.estimators.rgbd:RGBDEstimator",
 }
 # suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+icp"
 # aligns the query depth (a query without depth fails), "+sift" matches SIFT keypoints
-# guided by the pose.
+# guided by the pose, "+rgbd" seeds the RGB-D hypothesis search with the pose.
 REFINEMENTS = {
     "+icp": "perception.estimators.icp:Refined",
     "+sift": "perception.estimators.guided:Guided",
+    "+rgbd": "perception.estimators.rgbd:Seeded",
 }
 
 
@@ -194,12 +196,18 @@ def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
 
 def registration_features(names: Sequence[str]) -> tuple[str, ...]:
     """What registration must cache for the estimators `names`: each base estimator's own
-    features, the matching features where any refines with guided SIFT ("+sift"), and the
-    ICP reference cloud (one, shared by every "+icp" estimator, named by the first of them)."""
+    features, the matching features where any refines with guided SIFT ("+sift"), the fused
+    object model where any seeds the RGB-D search ("+rgbd"), and the ICP reference cloud (one,
+    shared by every "+icp" estimator, named by the first of them)."""
     out: list[str] = []
     for name in names:
         base, suffixes = split_refinements(name)
-        for need in (base, "matching" if "+sift" in suffixes else "oracle"):
+        needs = (
+            base,
+            "matching" if "+sift" in suffixes else "oracle",
+            "rgbd" if "+rgbd" in suffixes else "oracle",
+        )
+        for need in needs:
             if need != "oracle" and need not in out:
                 out.append(need)
     refined = [name for name in names if name.endswith("+icp")]
