@@ -21,6 +21,13 @@ Given the registration's surface points as well (`record_points`: the masked ref
 back-projected with the registered poses), `plan` fits each candidate to them as the oracle
 does to the mesh; this rescues concave shapes whose box centre is empty (an L-block).
 
+Given the object's symmetries as well (`record_symmetries`: the transforms T_obj_obj' that map
+its registered surface onto itself, `perception.symmetry.object_symmetries`), `plan` lays the
+candidates out on the box at every equivalent pose T_world_obj @ S_k and pools them (a grasp
+laid out from two of them counts once), so a pose that is right only up to the symmetry (a
+capsule turned about its axis: its box's axes then point elsewhere) plans as the true one
+does. With the identity alone the plan is exactly the single-frame one.
+
 `OracleGraspPlanner` is the upper bound: the true pose and the true mesh points. It centres
 the pads on the mesh slice they would close on, sizes the opening from it, drops grasps whose
 pads would close on nothing, and checks clearance against the target's own collision geometry.
@@ -40,7 +47,8 @@ import numpy as np
 
 from perception.box import Box3D
 from perception.record import ObjectRecord
-from perception.registration import backproject
+from perception.registration import ReferenceView, backproject
+from perception.symmetry import object_symmetries
 from scenes.asset import ObjectAsset
 from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids
 from sim.arm import ArmController
@@ -56,6 +64,7 @@ __all__ = [
     "grasp_candidates",
     "surface_points",
     "record_points",
+    "record_symmetries",
     "PAD_HALF_WIDTH",
     "PAD_HALF_LENGTH",
     "HAND_BACK_OFFSET",
@@ -343,6 +352,7 @@ class GraspPlanner:
         box: Box3D,
         target: str | None = None,
         points_obj: np.ndarray | None = None,
+        symmetries: np.ndarray | None = None,
     ) -> list[GraspCandidate]:
         """Feasible grasps on `box` at T_world_obj [4, 4], best first (at most max_results).
 
@@ -351,18 +361,22 @@ class GraspPlanner:
         from registration (`record_points`); with them every candidate is fitted as the
         oracle's are to the mesh (pads centred on the slice between them, opening sized to it,
         grasps that would close on nothing dropped); without, the box stands for the object.
+        symmetries [S, 4, 4]: the object's symmetries T_obj_obj', identity first
+        (`record_symmetries`); the candidates of every T_world_obj @ S_k are pooled, those
+        laid out twice kept once (the first), and scored together; None: the identity alone.
         Raises PlanningError, saying why, when none is feasible. `last_timings` holds the wall
         seconds of the call ("total", "ik", "collision").
         """
         ignore = () if target is None else (target,)
+        frames = _frames(T_world_obj, symmetries, box)
         if points_obj is None:
-            candidates, rejected = grasp_candidates(T_world_obj, box, self.config)
+            candidates, rejected = _pooled_candidates(frames, box, self.config)
             return self._feasible(candidates, rejected, ignore)
         pts = np.asarray(points_obj, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
             raise PlanningError(f"points_obj must be finite [M>0, 3] points, got {pts.shape}")
         T = np.asarray(T_world_obj, dtype=np.float64)
-        candidates, rejected = grasp_candidates(T, box, self.config, max_width_m=np.inf)
+        candidates, rejected = _pooled_candidates(frames, box, self.config, max_width_m=np.inf)
         return self._feasible(
             _fitted(candidates, pts @ T[:3, :3].T + T[:3, 3], self.config, rejected),
             rejected,
@@ -479,6 +493,75 @@ class OracleGraspPlanner(GraspPlanner):
         return self._feasible(_fitted(candidates, points, self.config, rejected), rejected, ())
 
 
+def _frames(T_world_obj: np.ndarray, symmetries: np.ndarray | None, box: Box3D) -> list[np.ndarray]:
+    """The poses [4, 4] equivalent to T_world_obj under `symmetries` (None: it alone) that lay
+    out different candidates: S_k is skipped when an earlier kept S_a differs from it by a half
+    turn of the box about one of its axes, which maps the candidate layout onto itself."""
+    if symmetries is None:
+        return [T_world_obj]
+    S = np.asarray(symmetries, dtype=np.float64)
+    if S.ndim != 3 or S.shape[1:] != (4, 4) or len(S) == 0 or not np.isfinite(S).all():
+        raise PlanningError(f"symmetries must be finite [S>=1, 4, 4], got shape {S.shape}")
+    if np.abs(S[0] - np.eye(4)).max() > 1e-9:
+        raise PlanningError("symmetries must start with the identity (object_symmetries does)")
+    R = S[:, :3, :3]
+    if (
+        np.abs(np.einsum("sji,sjk->sik", R, R) - np.eye(3)).max() > 1e-6
+        or (np.linalg.det(R) < 0).any()
+    ):
+        raise PlanningError("symmetries must be rigid transforms (rotations, no reflections)")
+    T = np.asarray(T_world_obj, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise PlanningError(f"T_world_obj must be a finite [4, 4] pose, got shape {T.shape}")
+    box_turns = np.stack([np.eye(4)] + [_half_turn(a, box.center) for a in range(3)])
+    kept: list[np.ndarray] = []
+    for s in S:
+        if not any(
+            (np.abs(np.linalg.inv(k) @ s - box_turns).max(axis=(1, 2)) < 1e-6).any() for k in kept
+        ):
+            kept.append(s)
+    return [T @ s for s in kept]
+
+
+def _half_turn(axis: int, centre: np.ndarray) -> np.ndarray:
+    """The half turn [4, 4] about box axis `axis` (0, 1, 2) through centre [3]."""
+    H = np.diag([-1.0, -1.0, -1.0, 1.0])
+    H[axis, axis] = 1.0
+    H[:3, 3] = centre - H[:3, :3] @ centre
+    return H
+
+
+def _pooled_candidates(
+    frames: list[np.ndarray], box: Box3D, config: PlannerConfig, max_width_m: float | None = None
+) -> tuple[list[GraspCandidate], Counter]:
+    """`grasp_candidates` of every frame, pooled in frame order; a candidate of a later frame
+    that one of an earlier frame already lays out (same grasp pose and opening) is dropped.
+    One frame: exactly its candidates (duplicates within a frame are kept, as they always
+    were)."""
+    candidates, rejected = grasp_candidates(frames[0], box, config, max_width_m=max_width_m)
+    if len(frames) == 1:
+        return candidates, rejected
+    seen = {_grasp_key(c) for c in candidates}
+    for T in frames[1:]:
+        more, why = grasp_candidates(T, box, config, max_width_m=max_width_m)
+        rejected.update(why)
+        fresh = [c for c in more if _grasp_key(c) not in seen]
+        seen.update(_grasp_key(c) for c in fresh)
+        candidates += fresh
+    return candidates, rejected
+
+
+def _grasp_key(c: GraspCandidate) -> bytes:
+    """Identifies a grasp laid out twice: its pose to 0.1 mm and 1e-4 of a rotation entry,
+    and its opening to 0.1 mm."""
+    T = c.T_world_grasp
+    return (
+        np.round(np.concatenate([T[:3, 3] * 1e4, T[:3, :3].ravel() * 1e4, [c.opening_m * 1e4]]))
+        .astype(np.int64)
+        .tobytes()
+    )
+
+
 def _fitted(
     candidates: list[GraspCandidate], points_world: np.ndarray, config: PlannerConfig, rejected
 ) -> list[GraspCandidate]:
@@ -510,6 +593,43 @@ def record_points(record: ObjectRecord, max_points: int = 6000) -> np.ndarray:
     pts = np.concatenate(clouds)
     step = max(1, int(np.ceil(len(pts) / max_points)))
     return pts[::step]
+
+
+def record_symmetries(record: ObjectRecord, **kwargs) -> np.ndarray:
+    """The symmetries T_obj_obj' [S, 4, 4] of a registered object, identity first: those of
+    `perception.symmetry.object_symmetries` on its back-projected reference depth
+    (`record_points`, all of it) tested against its reference views (free space); the
+    identity alone for an RGB-only registration. kwargs go to `object_symmetries`.
+    Computed once per record object (kept while it lives, like `surface_points`)."""
+    key = (id(record), tuple(sorted(kwargs.items())))
+    cached = _SYMMETRY_CACHE.get(key)
+    if cached is not None and cached[0] is record:
+        return cached[1]
+    points = record_points(record, max_points=_SYMMETRY_POINTS)
+    if len(points) == 0:
+        out = np.eye(4)[None]
+    else:
+        views = [
+            ReferenceView(rgb, depth, mask, K, T)
+            for rgb, depth, mask, K, T in zip(
+                record.crops,
+                record.depths,
+                record.masks,
+                record.K_crops,
+                record.T_cam_obj,
+                strict=True,
+            )
+        ]
+        out = object_symmetries(points, record.box, views=views, **kwargs)
+    out.setflags(write=False)
+    if len(_SYMMETRY_CACHE) > 64:
+        _SYMMETRY_CACHE.clear()
+    _SYMMETRY_CACHE[key] = (record, out)
+    return out
+
+
+_SYMMETRY_POINTS = 100_000  # all of 5 to 10 views of 128 x 128 crops
+_SYMMETRY_CACHE: dict[tuple, tuple[ObjectRecord, np.ndarray]] = {}
 
 
 def _fit_to_points(

@@ -80,8 +80,9 @@ def attempt_grasp(
     trace: bool = False,
 ) -> GraspOutcome:
     """Plan a grasp of `target` from T_world_obj_est [4, 4] and what registration knows of it
-    (`record`: its box, and its surface points from the reference depth where there is
-    depth; `tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
+    (`record`: its box, and its surface points and symmetries from the reference depth where
+    there is depth, so a pose right up to the object's symmetry plans as the true one;
+    `tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
     (`tasks.grasp_execution.execute_grasp`) from the scene's settled state (`sim` is reset).
 
     With `perturb_m` > 0 or `reestimate`, the arm first goes to the pre-grasp pose; there the
@@ -160,7 +161,7 @@ def _attempt(
 ) -> GraspOutcome:
     from tasks.exceptions import PlanningError
     from tasks.grasp_execution import execute_grasp
-    from tasks.grasp_planner import record_points
+    from tasks.grasp_planner import record_points, record_symmetries
 
     timings = {"plan": 0.0, "execute": 0.0}
     info: dict = {}
@@ -168,12 +169,17 @@ def _attempt(
     # The registration's surface points shape the grasp where it has depth (RGB-only: the box).
     points = record_points(record)
     points = points if len(points) else None
+    # Planned over every pose the object's symmetry makes equivalent (once per record).
+    symmetries = None if points is None else record_symmetries(record)
     timings["plan"] += time.perf_counter() - t
 
     def plan(T_world_obj: np.ndarray):
         t = time.perf_counter()
         try:
-            return planner.plan(T_world_obj, record.box, target, points_obj=points)[0], None
+            best = planner.plan(
+                T_world_obj, record.box, target, points_obj=points, symmetries=symmetries
+            )[0]
+            return best, None
         except PlanningError as exc:
             return None, str(exc)
         finally:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from perception.box import Box3D
 from perception.references import register
+from perception.symmetry import rotation_about
 from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from scenes.panda import GRIPPER_MAX_OPENING
 from sim.arm import ArmController
@@ -22,6 +24,7 @@ from tasks.grasp_planner import (
     PlannerConfig,
     grasp_candidates,
     record_points,
+    record_symmetries,
 )
 
 
@@ -160,3 +163,86 @@ def test_registered_points_let_the_box_planner_grasp_an_l_block():
     best = GraspPlanner(sim, arm).plan(sim.T_world_obj(name), record.box, name, points)[0]
     outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
     assert outcome.success, outcome.summary()
+
+
+@pytest.fixture(scope="module")
+def capsule_scene():
+    """A settled scene of one capsule lying on its side, with its registration (5 views)."""
+    config = SceneConfig(
+        n_objects=1, objects=ProceduralObjects(split="test", families=("capsule",))
+    )
+    sim = Simulation(build_scene(config, np.random.default_rng(0)))
+    name = sim.objects[0]
+    record = register(sim.asset(name), 5, np.random.default_rng(0), features=())
+    return sim, ArmController(sim.model, sim.data), name, record
+
+
+def _plan_summary(grasps) -> list:
+    return [(g.T_world_grasp.tobytes(), g.opening_m, g.score, g.q_grasp.tobytes()) for g in grasps]
+
+
+def test_a_capsule_pose_turned_about_its_axis_still_grasps_over_its_symmetries(capsule_scene):
+    """An ADD-S-correct pose turned 45 degrees about the capsule's axis tilts its box 45
+    degrees: in that frame alone every layout approaches from below or closes too steeply.
+    Planned over the spins registration finds, it grasps as from the true pose."""
+    sim, arm, name, record = capsule_scene
+    symmetries = record_symmetries(record)
+    assert len(symmetries) == 24  # 12 spins about x, each also end over end
+    T_est = sim.T_world_obj(name) @ rotation_about([1, 0, 0], math.radians(45), record.box.center)
+    points = record_points(record)
+    planner = GraspPlanner(sim, arm)
+    with pytest.raises(PlanningError):
+        planner.plan(T_est, record.box, name, points)
+    best = planner.plan(T_est, record.box, name, points, symmetries=symmetries)[0]
+    sim.reset()
+    arm.sync()
+    outcome = execute_grasp(sim, arm, best.T_world_grasp, best.opening_m, name)
+    assert outcome.success, outcome.summary()
+
+
+def test_the_identity_alone_plans_exactly_as_no_symmetries(capsule_scene):
+    sim, arm, name, record = capsule_scene
+    points = record_points(record)
+    T = sim.T_world_obj(name)
+    for pts in (None, points):
+        plain = GraspPlanner(sim, arm).plan(T, record.box, name, pts)
+        same = GraspPlanner(sim, arm).plan(T, record.box, name, pts, symmetries=np.eye(4)[None])
+        assert _plan_summary(same) == _plan_summary(plain)
+
+
+def test_a_box_s_own_half_turns_lay_out_no_new_grasps(single_scene):
+    """The candidates on a box are the same set under its half turns: planning over them
+    gives the single frame's plan."""
+    sim, arm = single_scene
+    name = sim.objects[0]
+    asset = sim.asset(name)
+    box = Box3D(asset.box_min, asset.box_max)
+    turns = np.stack(
+        [np.eye(4)] + [rotation_about(np.eye(3)[a], math.pi, box.center) for a in range(3)]
+    )
+    T = sim.T_world_obj(name)
+    plain = GraspPlanner(sim, arm).plan(T, box, name)
+    pooled = GraspPlanner(sim, arm).plan(T, box, name, symmetries=turns)
+    assert _plan_summary(pooled) == _plan_summary(plain)
+
+
+def test_record_symmetries_are_kept_per_record_and_rgb_only_gives_the_identity(capsule_scene):
+    _, _, name, record = capsule_scene
+    assert record_symmetries(record) is record_symmetries(record)
+    rgb_only = dataclasses.replace(record, depths=np.zeros_like(record.depths))
+    np.testing.assert_array_equal(record_symmetries(rgb_only), np.eye(4)[None])
+
+
+@pytest.mark.parametrize(
+    ("symmetries", "match"),
+    [
+        (np.eye(4), "S>=1, 4, 4"),
+        (np.stack([rotation_about([0, 0, 1], 1.0, np.zeros(3))]), "start with the identity"),
+        (np.stack([np.eye(4), np.diag([1.0, 1.0, -1.0, 1.0])]), "reflections"),
+    ],
+)
+def test_malformed_symmetries_are_refused(single_scene, symmetries, match):
+    sim, arm = single_scene
+    box = Box3D([-0.02, -0.02, -0.05], [0.02, 0.02, 0.05])
+    with pytest.raises(PlanningError, match=match):
+        GraspPlanner(sim, arm).plan(sim.T_world_obj(sim.objects[0]), box, symmetries=symmetries)

@@ -9,7 +9,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import tasks  # noqa: F401  (registers the envs)
+from perception.references import register
+from perception.symmetry import rotation_about
+from scenes.builder import ProceduralObjects, SceneConfig, build_scene
+from sim.simulation import Simulation
 from tasks.envs.grasp_pose import grasp_action, grasp_from_action
+from tasks.evaluation.grasping import attempt_grasp
 from tasks.grasp_planner import OracleGraspPlanner
 
 
@@ -57,3 +62,20 @@ def test_grasp_action_round_trips_the_pose(env):
         T2, opening = grasp_from_action(a)
         np.testing.assert_allclose(T2, T, atol=1e-5)
         assert opening == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("turn_deg", [45.0, 75.0])
+def test_the_evaluation_grasps_a_capsule_from_a_pose_right_up_to_its_spin(turn_deg):
+    """attempt_grasp (what `boxgrasp eval` runs) plans over the symmetries the registration
+    admits: the true pose turned about the capsule's axis grasps as the true pose does."""
+    config = SceneConfig(
+        n_objects=1, objects=ProceduralObjects(split="test", families=("capsule",))
+    )
+    sim = Simulation(build_scene(config, np.random.default_rng(1)))
+    name = sim.objects[0]
+    record = register(sim.asset(name), 5, np.random.default_rng(1), features=())
+    turn = rotation_about([1, 0, 0], np.radians(turn_deg), record.box.center)
+    outcome = attempt_grasp(
+        sim, name, sim.T_world_obj(name) @ turn, record, np.random.default_rng(0)
+    )
+    assert outcome.success, outcome.failure

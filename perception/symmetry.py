@@ -1,0 +1,249 @@
+"""The rigid symmetries of a registered object, found from its reference surface points.
+
+`object_symmetries(points_obj, box)` returns the transforms S = T_obj_obj' [S, 4, 4] under
+which the object maps onto itself, identity first: a pose T_world_obj and every
+T_world_obj @ S put the object's surface in the same place, so a pose estimate that is right
+only up to S (ADD-S-correct, as for a can turned about its axis) is as good as the true one
+for grasping (`tasks.grasp_planner` plans over all of them).
+
+Which transforms are tried: those that matter to a parallel-jaw grasp laid out on the box,
+all about axes of the box (object frame) through the box centre:
+- a half turn about each box axis;
+- where the two other extents are nearly equal (within `equal_extents_rel` of the larger),
+  quarter turns about that axis, and turns in steps of `spin_step_deg` (a shape of
+  revolution: a can, a capsule, a bowl);
+- then products of those accepted (a capsule's end-over-end flip after a spin), until no new
+  one appears or `max_symmetries` are found (a sphere's group is not finite).
+An axis of symmetry that is not a box axis is not found.
+
+How each is tested: the reference points are partial (a few views, concavities half seen),
+so a transformed point that lands where no point was seen is no evidence either way. A
+sample of the points is mapped by S (and by S^-1: both directions); each mapped point is
+*matched* when a reference point lies within `tol_m` of it (KD-tree), and *contradicted*
+when the reference views saw empty space there: it projects outside every object pixel of a
+view's mask within `edge_px`, or in front of the observed depth by more than 2 `tol_m` there
+(the views carve free space, as a visual hull does). S is accepted when matched / (matched +
+contradicted) >= `min_agreement` both ways, and enough of the points are decided. Without
+views only the match counts (the share of mapped points matched must reach `min_agreement`
+of them): right for complete surfaces (a fused model), weaker for a few partial views.
+
+On procedural objects registered from 5 views, true symmetries agree at 1.00 and false ones
+(a mug turned end over end, the most alike) at most 0.91, which the 0.97 default separates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+from scipy.ndimage import minimum_filter
+from scipy.spatial import cKDTree
+
+from perception.box import Box3D
+from perception.exceptions import InvalidInputError
+
+__all__ = ["DepthView", "object_symmetries", "rotation_about"]
+
+
+class DepthView(Protocol):
+    """What the test reads of a reference view (`perception.registration.ReferenceView` and
+    `sim.object_view.ObjectView` have it): depth [H, W] metres (0 = none), mask [H, W] bool,
+    K [3, 3], T_cam_obj [4, 4] (object frame to camera, OpenCV axes)."""
+
+    depth: np.ndarray
+    mask: np.ndarray
+    K: np.ndarray
+    T_cam_obj: np.ndarray
+
+
+def rotation_about(axis: np.ndarray, angle_rad: float, centre: np.ndarray) -> np.ndarray:
+    """The rigid transform [4, 4] turning by angle_rad about the line through centre [3]
+    along axis [3] (any length > 0), right-handed."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    R = np.eye(3) + s * K + (1.0 - c) * (K @ K)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(centre, dtype=np.float64) - R @ centre
+    return T
+
+
+def object_symmetries(
+    points_obj: np.ndarray,
+    box: Box3D,
+    *,
+    views: Sequence[DepthView] | None = None,
+    tol_m: float | None = None,
+    spin_step_deg: float = 30.0,
+    equal_extents_rel: float = 0.05,
+    min_agreement: float = 0.97,
+    min_decided: float = 0.5,
+    edge_px: int = 2,
+    max_test_points: int = 2000,
+    max_symmetries: int = 48,
+) -> np.ndarray:
+    """The symmetries T_obj_obj' [S, 4, 4] of the object, identity first (module docstring).
+
+    points_obj [N, 3]: its surface points, object frame, metres (`record_points` of a
+    registration, or a fused model). box: its box, object frame; the candidates turn about its
+    axes through its centre. views: the reference views the points came from (poses in the
+    object frame); with them, points mapped into unseen space do not count against a
+    candidate. tol_m: match distance (default 1.5 % of the box diagonal, at least 0.1 mm).
+    spin_step_deg: step of the turns tried about an axis of revolution (a divisor of 360).
+    equal_extents_rel: two extents are "nearly equal" within this share of the larger.
+    min_agreement: matched share of the decided points (both directions) to accept.
+    min_decided: with views, the share of mapped points that must be matched or contradicted
+    (else undecided: rejected). edge_px: silhouette margin of the free-space test (pixels).
+    max_test_points: mapped points per test (an even thinning of the points).
+    max_symmetries: at most this many are returned.
+
+    Deterministic: the same inputs give the same transforms in the same order. Raises
+    InvalidInputError for points that are not finite [N>=1, 3] or settings out of range.
+    """
+    pts = np.asarray(points_obj, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
+        raise InvalidInputError(f"points_obj must be finite [N>=1, 3] points, got {pts.shape}")
+    if not isinstance(box, Box3D):
+        raise InvalidInputError(f"box must be a Box3D, got {type(box).__name__}")
+    n_steps = 360.0 / spin_step_deg if spin_step_deg > 0 else math.nan
+    if not (math.isfinite(n_steps) and abs(n_steps - round(n_steps)) < 1e-9 and n_steps >= 2):
+        raise InvalidInputError(f"spin_step_deg must divide 360 (<= 180), got {spin_step_deg}")
+    if not 0.0 < min_agreement <= 1.0 or not 0.0 < min_decided <= 1.0:
+        raise InvalidInputError(
+            f"min_agreement and min_decided must be in (0, 1], got {min_agreement}, {min_decided}"
+        )
+    if max_test_points < 1 or max_symmetries < 1 or edge_px < 0:
+        raise InvalidInputError(
+            f"max_test_points and max_symmetries must be >= 1 and edge_px >= 0, got "
+            f"{max_test_points}, {max_symmetries}, {edge_px}"
+        )
+    tol = max(0.015 * box.diagonal, 1e-4) if tol_m is None else float(tol_m)
+    if not (math.isfinite(tol) and tol > 0):
+        raise InvalidInputError(f"tol_m must be finite and positive, got {tol_m}")
+    test = _Test(pts, views, tol, edge_px, max_test_points, min_agreement, min_decided)
+
+    accepted = [np.eye(4)]
+    tried = [np.eye(4)]
+    generators = []
+    for S in _candidates(box, round(n_steps), equal_extents_rel):
+        if _known(S, tried):
+            continue
+        tried.append(S)
+        if test(S):
+            accepted.append(S)
+            generators.append(S)
+            if len(accepted) >= max_symmetries:
+                return np.stack(accepted)
+    # Close under products: each new one is tested as well (tolerances add up).
+    i = 1
+    while i < len(accepted):
+        for G in generators:
+            S = accepted[i] @ G
+            if _known(S, tried):
+                continue
+            tried.append(S)
+            if test(S):
+                accepted.append(S)
+                if len(accepted) >= max_symmetries:
+                    return np.stack(accepted)
+        i += 1
+    return np.stack(accepted)
+
+
+def _candidates(box: Box3D, n_steps: int, equal_rel: float) -> list[np.ndarray]:
+    """Half turns about x, y, z; then, per axis whose cross-section is square (nearly),
+    quarter turns and the turns in steps of 360 / n_steps degrees, ascending."""
+    c, e = box.center, box.extents
+    out = [rotation_about(np.eye(3)[a], math.pi, c) for a in range(3)]
+    for a in range(3):
+        u, v = (e[b] for b in range(3) if b != a)
+        if abs(u - v) > equal_rel * max(u, v, 1e-12):
+            continue
+        angles = {0.5 * math.pi, 1.5 * math.pi}
+        angles |= {2.0 * math.pi * k / n_steps for k in range(1, n_steps)}
+        out += [rotation_about(np.eye(3)[a], t, c) for t in sorted(angles)]
+    return out
+
+
+def _known(S: np.ndarray, seen: list[np.ndarray]) -> bool:
+    """Whether S equals one of `seen` (all turn about the same centre: rotations decide)."""
+    R = np.stack([T[:3, :3] for T in seen])
+    return bool((np.abs(R - S[:3, :3]).max(axis=(1, 2)) < 1e-6).any())
+
+
+class _Test:
+    """Whether a candidate maps the points onto themselves (module docstring)."""
+
+    def __init__(
+        self,
+        pts: np.ndarray,
+        views: Sequence[DepthView] | None,
+        tol: float,
+        edge_px: int,
+        max_points: int,
+        min_agreement: float,
+        min_decided: float,
+    ) -> None:
+        self.tree = cKDTree(pts)
+        self.sample = pts[:: max(1, math.ceil(len(pts) / max_points))]
+        self.tol, self.min_agreement, self.min_decided = tol, min_agreement, min_decided
+        self.views = [] if views is None else [_free_space(v, edge_px) for v in views]
+
+    def __call__(self, S: np.ndarray) -> bool:
+        return all(self._agrees(T) for T in (S, np.linalg.inv(S)))
+
+    def _agrees(self, T: np.ndarray) -> bool:
+        q = self.sample @ T[:3, :3].T + T[:3, 3]
+        d, _ = self.tree.query(q, distance_upper_bound=2.0 * self.tol)
+        matched = d <= self.tol
+        if not self.views:
+            return float(matched.mean()) >= self.min_agreement
+        rest = q[~matched]
+        contradicted = np.zeros(len(rest), dtype=bool)
+        for K, T_cam_obj, free_to in self.views:
+            contradicted |= _in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
+        n_matched, n_contradicted = int(matched.sum()), int(contradicted.sum())
+        decided = n_matched + n_contradicted
+        if decided == 0 or decided < self.min_decided * len(q):
+            return False
+        return n_matched / decided >= self.min_agreement
+
+
+def _free_space(view: DepthView, edge_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, T_cam_obj, free_to [H, W]): along each pixel's ray the view saw empty space up to
+    free_to metres (inf off the object, the depth on it, 0 where its depth is missing),
+    the least over the pixel's (2 edge_px + 1) square so that silhouette edges are spared."""
+    depth = np.asarray(view.depth, dtype=np.float64)
+    mask = np.asarray(view.mask, dtype=bool)
+    K, T = np.asarray(view.K, dtype=np.float64), np.asarray(view.T_cam_obj, dtype=np.float64)
+    if depth.ndim != 2 or mask.shape != depth.shape or K.shape != (3, 3) or T.shape != (4, 4):
+        raise InvalidInputError(
+            f"a view needs depth and mask [H, W], K [3, 3] and T_cam_obj [4, 4], got "
+            f"{depth.shape}, {mask.shape}, {K.shape}, {T.shape}"
+        )
+    free_to = np.where(mask, np.where(np.isfinite(depth) & (depth > 0), depth, 0.0), np.inf)
+    if edge_px > 0:
+        free_to = minimum_filter(free_to, size=2 * edge_px + 1, mode="nearest")
+    return K, T, free_to
+
+
+def _in_free_space(
+    xyz: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, free_to: np.ndarray, margin: float
+) -> np.ndarray:
+    """[N] bool: points xyz [N, 3] (object frame) that the view saw as empty by `margin` m.
+    Points off its image or behind its camera are not seen."""
+    cam = xyz @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    z = cam[:, 2]
+    out = np.zeros(len(xyz), dtype=bool)
+    front = z > 1e-6
+    u = np.round(K[0, 0] * cam[front, 0] / z[front] + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * cam[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+    h, w = free_to.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx = np.flatnonzero(front)[inside]
+    out[idx] = z[idx] < free_to[v[inside], u[inside]] - margin
+    return out

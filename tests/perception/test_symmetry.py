@@ -1,0 +1,164 @@
+"""Object symmetries from registered reference views: spins of shapes of revolution, half
+turns of boxes, the identity alone for asymmetric shapes; each found one maps the true mesh
+onto itself."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from perception.box import Box3D
+from perception.exceptions import InvalidInputError
+from perception.references import register
+from perception.registration import ReferenceView, backproject
+from perception.symmetry import object_symmetries, rotation_about
+from scenes.procedural import make_object
+
+# (family, test-split seed): extents in the comments (cm).
+OBJECTS = {
+    "capsule": ("capsule", 1000002),  # 7.9 x 4.8 x 4.8, axis x
+    "cylinder": ("cylinder", 1000001),  # 6.2 x 6.2 x 12.2, axis z
+    "box": ("box", 1000002),  # 4.9 x 12.0 x 7.5: three different extents
+    "lblock": ("lblock", 1000002),
+    "mug": ("mug", 1000002),
+}
+
+
+def _views(record) -> list[ReferenceView]:
+    return [
+        ReferenceView(c, d, m, K, T)
+        for c, d, m, K, T in zip(
+            record.crops, record.depths, record.masks, record.K_crops, record.T_cam_obj, strict=True
+        )
+    ]
+
+
+def _points(record) -> np.ndarray:
+    """The reference depth back-projected into the object frame (as record_points does)."""
+    clouds = []
+    for depth, mask, K, T in zip(
+        record.depths, record.masks, record.K_crops, record.T_cam_obj, strict=True
+    ):
+        T_obj_cam = np.linalg.inv(T)
+        clouds.append(backproject(depth, K, mask) @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3])
+    return np.concatenate(clouds)
+
+
+@pytest.fixture(scope="module")
+def found():
+    """name -> (asset, record, symmetries found from 5 reference views)."""
+    out = {}
+    for name, (family, seed) in OBJECTS.items():
+        asset = make_object(family, seed)
+        record = register(asset, 5, np.random.default_rng(0), features=())
+        S = object_symmetries(_points(record), record.box, views=_views(record))
+        out[name] = (asset, record, S)
+    return out
+
+
+def _rotvecs(S: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(S[:, :3, :3]).as_rotvec()
+
+
+def test_every_found_symmetry_is_rigid_turns_about_the_box_centre_and_identity_comes_first(
+    found,
+):
+    for _, record, S in found.values():
+        assert S.ndim == 3 and S.shape[1:] == (4, 4)
+        np.testing.assert_array_equal(S[0], np.eye(4))
+        R = S[:, :3, :3]
+        np.testing.assert_allclose(
+            np.einsum("sji,sjk->sik", R, R), np.tile(np.eye(3), (len(S), 1, 1)), atol=1e-9
+        )
+        c = record.box.center
+        np.testing.assert_allclose(
+            S[:, :3, :3] @ c + S[:, :3, 3], np.tile(c, (len(S), 1)), atol=1e-9
+        )
+
+
+def test_every_found_symmetry_maps_the_true_mesh_onto_itself(found):
+    for asset, _, S in found.values():
+        vertices = asset.model_points
+        tree = cKDTree(vertices)
+        for T in S:
+            d, _ = tree.query(vertices @ T[:3, :3].T + T[:3, 3])
+            assert d.max() < 1e-3, (asset.name, np.degrees(np.linalg.norm(_rotvecs(T[None])[0])))
+
+
+@pytest.mark.parametrize(("name", "axis"), [("capsule", 0), ("cylinder", 2)])
+def test_a_shape_of_revolution_gets_its_spins_in_30_degree_steps_and_its_flips(found, name, axis):
+    _, _, S = found[name]
+    rv = _rotvecs(S)
+    angle = np.degrees(np.linalg.norm(rv, axis=1))
+    about_axis = np.abs(rv[:, axis]) >= np.linalg.norm(rv, axis=1) - 1e-9
+    # Signed spins about the axis: all twelve 30-degree steps.
+    spins = np.round(np.degrees(rv[about_axis, axis])) % 360
+    assert set(spins.astype(int)) == set(range(0, 360, 30))
+    # And end over end: the dihedral group of the 12 spins, 24 in all.
+    assert len(S) == 24
+    np.testing.assert_allclose(angle[~about_axis], 180.0, atol=1e-6)
+    assert (~about_axis).sum() == 12
+
+
+def test_a_box_with_three_different_extents_gets_its_three_half_turns(found):
+    _, record, S = found["box"]
+    assert len(np.unique(np.round(record.box.extents, 3))) == 3
+    assert len(S) == 4
+    rv = _rotvecs(S[1:])
+    np.testing.assert_allclose(np.linalg.norm(rv, axis=1), math.pi, atol=1e-9)
+    assert sorted(int(np.argmax(np.abs(v))) for v in rv) == [0, 1, 2]
+
+
+@pytest.mark.parametrize("name", ["lblock", "mug"])
+def test_an_asymmetric_object_gets_only_the_identity(found, name):
+    _, _, S = found[name]
+    np.testing.assert_array_equal(S, np.eye(4)[None])
+
+
+def test_the_same_inputs_give_the_same_symmetries(found):
+    _, record, S = found["capsule"]
+    again = object_symmetries(_points(record), record.box, views=_views(record))
+    np.testing.assert_array_equal(again, S)
+
+
+def test_without_views_a_complete_surface_is_enough():
+    """The mesh vertices cover the whole surface: no views are needed to tell."""
+    cylinder = make_object("cylinder", 1000001)
+    box = Box3D(cylinder.box_min, cylinder.box_max)
+    assert len(object_symmetries(cylinder.model_points, box)) == 24
+    lblock = make_object("lblock", 1000002)
+    box = Box3D(lblock.box_min, lblock.box_max)
+    assert len(object_symmetries(lblock.model_points, box)) == 1
+
+
+def test_rotation_about_fixes_its_axis_and_inverts_with_the_opposite_angle():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        axis, centre, angle = rng.normal(size=3), rng.normal(size=3), rng.uniform(-4, 4)
+        T = rotation_about(axis, angle, centre)
+        on_axis = centre + rng.normal() * axis
+        np.testing.assert_allclose(T[:3, :3] @ on_axis + T[:3, 3], on_axis, atol=1e-12)
+        np.testing.assert_allclose(T @ rotation_about(axis, -angle, centre), np.eye(4), atol=1e-12)
+        assert np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())) == (
+            pytest.approx(np.degrees(abs((angle + math.pi) % (2 * math.pi) - math.pi)))
+        )
+
+
+@pytest.mark.parametrize(
+    ("points", "kwargs", "match"),
+    [
+        (np.full((5, 3), np.nan), {}, "finite"),
+        (np.zeros((5, 2)), {}, "finite"),
+        (np.zeros((5, 3)), {"spin_step_deg": 7.0}, "divide 360"),
+        (np.zeros((5, 3)), {"tol_m": -1.0}, "tol_m"),
+        (np.zeros((5, 3)), {"min_agreement": 1.5}, "min_agreement"),
+    ],
+)
+def test_bad_input_is_refused(points, kwargs, match):
+    box = Box3D([-0.01] * 3, [0.01] * 3)
+    with pytest.raises(InvalidInputError, match=match):
+        object_symmetries(points, box, **kwargs)
