@@ -41,6 +41,7 @@ from perception.estimators.base import (
     implausible_pose,
     stopwatch,
 )
+from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import InvalidInputError, RecordError
 from perception.geometry import project
 from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
@@ -49,6 +50,9 @@ from perception.registration import ReferenceView
 from perception.types import PoseEstimate, Query
 
 __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
+
+
+APPEARANCE = ("keypoints", "colour", "none")
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,8 @@ class SearchConfig:
     coarse_tie_ratio: float = 1.5
     tie_m: float = 0.0005
     mask_erosion_px: int = 1
+    appearance: str = "colour"
+    keypoint_px: float = 6.0
 
     def __post_init__(self) -> None:
         ints = {
@@ -120,6 +126,10 @@ class SearchConfig:
             raise InvalidInputError(
                 f"SearchConfig.trim must be in [0.1, 1] and tie_ratio >= 1, got {self.trim}, "
                 f"{self.tie_ratio}"
+            )
+        if self.appearance not in APPEARANCE:
+            raise InvalidInputError(
+                f"SearchConfig.appearance must be one of {APPEARANCE}, got {self.appearance!r}"
             )
         if not self.rounds or any(len(r) != 3 or min(r) < 1 for r in self.rounds):
             raise InvalidInputError(
@@ -252,7 +262,8 @@ def _observe(query: Query, record: ObjectRecord, erode_px: int) -> _Observation 
     colors = query.rgb[v, u].astype(np.float64)
     h, w = depth.shape
     x0, y0, x1, y1 = query.detection.box_xyxy
-    mu, mv = 0.5 * (x1 - x0) + 10, 0.5 * (y1 - y0) + 10
+    # Wide enough for the whole object where the detection shows only part of it.
+    mu = mv = max(x1 - x0, y1 - y0) + 10
     u0, v0 = int(max(0, np.floor(x0 - mu))), int(max(0, np.floor(y0 - mv)))
     u1, v1 = int(min(w, np.ceil(x1 + mu) + 1)), int(min(h, np.ceil(y1 + mv) + 1))
     win = depth[v0:v1, u0:u1].astype(np.float32)
@@ -311,10 +322,16 @@ class RGBDEstimator(Estimator):
         )
         self._views = icosphere(self.config.subdivisions)
         self._prepared: _Prepared | None = None
+        self._matcher = MatchingEstimator()
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
-        """The fused object model (`perception.object_model`), cached under "rgbd"."""
-        return fuse_object_model(views, record.box).to_arrays()
+        """The fused object model (`perception.object_model`), cached under "rgbd", with the
+        references' SIFT features (prefixed "kp_") where appearance is "keypoints"."""
+        arrays = fuse_object_model(views, record.box).to_arrays()
+        if self.config.appearance == "keypoints":
+            feats = self._matcher.prepare(views, record)
+            arrays.update({_KP + k: v for k, v in feats.items()})
+        return arrays
 
     def _state(self, record: ObjectRecord) -> _Prepared:
         if self._prepared is not None and self._prepared.record is record:
@@ -376,10 +393,11 @@ class RGBDEstimator(Estimator):
             with stopwatch(timings, "coarse"):
                 A, b, cost = self._coarse(obs, state, A, b)
             with stopwatch(timings, "fine"):
-                A, b = self._select(obs, record, A, b, cost)
+                appearance = self._appearance(query, obs, state)
+                A, b = self._select(record, A, b, cost, appearance)
                 A, b, cost, fit, free = self._fine(obs, state, A, b)
             with stopwatch(timings, "scoring"):
-                best, margin = self._choose(obs, record, A, b, cost)
+                best, margin = self._choose(A, b, cost, appearance)
         timings["total"] += t_before
         return self._result(
             query, record, state, A[best], b[best], fit[best], free[best], margin, timings
@@ -473,28 +491,43 @@ class RGBDEstimator(Estimator):
             cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
         return A, b, cost
 
+    def _appearance(self, query: Query, obs: _Observation, state: _Prepared):  # noqa: ANN202
+        """A scorer of how well poses (A, b) [H] explain the query's appearance ([H], higher
+        is better), and the least score difference that counts; None for appearance "none".
+
+        "keypoints": SIFT matches of the query to the references (the `matching` estimator's
+        features and ratio test, computed once per query) that each pose carries to within
+        keypoint_px of their query keypoint: votes that survive lighting and shading, and that
+        an object without texture simply does not cast. "colour": `_colour_agreement`."""
+        cfg = self.config
+        if cfg.appearance == "none":
+            return None
+        if cfg.appearance == "colour":
+            return (lambda A, b: _colour_agreement(obs, state.record, A, b)), 0.0
+        uv, xyz, K_crop = _keypoint_matches(self._matcher, query, state.record)
+        return (lambda A, b: _keypoint_votes(uv, xyz, K_crop, A, b, cfg.keypoint_px)), 3.0
+
     def _select(
         self,
-        obs: _Observation,
         record: ObjectRecord,
         A: np.ndarray,
         b: np.ndarray,
         cost: np.ndarray,
+        appearance,  # noqa: ANN001
     ) -> tuple[np.ndarray, np.ndarray]:
         """The poses the fine stage refines: `keep` distinct coarse survivors, taken in turn
         from the geometric order and, among those geometrically tied with the best, from the
-        colour order (a pose that fits the depth as well as the best and looks right must not
-        be crowded out by its mirror images); and the box half turns of the first two."""
+        appearance order (a pose that fits the depth as well as the best and looks right must
+        not be crowded out by its mirror images); and the box half turns of the first two."""
         cfg = self.config
         by_cost = np.argsort(cost, kind="stable")
         limit = max(cfg.coarse_tie_ratio * cost[by_cost[0]], cost[by_cost[0]] + cfg.tie_m)
         tied = by_cost[cost[by_cost] <= limit]
         order = by_cost
-        if len(tied) > 1:
-            agreement = _colour_agreement(obs, record, A[tied], b[tied])
-            by_colour = tied[np.argsort(-agreement, kind="stable")]
-            turns = np.stack([tied, by_colour], axis=1).ravel()
-            order = np.concatenate([turns, by_cost])
+        if len(tied) > 1 and appearance is not None:
+            score = appearance[0](A[tied], b[tied])
+            by_look = tied[np.argsort(-score, kind="stable")]
+            order = np.concatenate([np.stack([tied, by_look], axis=1).ravel(), by_cost])
         A, b = _distinct(A, b, order, cfg.keep, cfg.min_separation_deg)
         At, bt = _half_turns(A[:2], b[:2], record.box.center)
         return np.concatenate([A, At]), np.concatenate([b, bt])
@@ -543,23 +576,22 @@ class RGBDEstimator(Estimator):
         return fit + cfg.free_space_weight_m * free, fit, free
 
     def _choose(
-        self,
-        obs: _Observation,
-        record: ObjectRecord,
-        A: np.ndarray,
-        b: np.ndarray,
-        cost: np.ndarray,
+        self, A: np.ndarray, b: np.ndarray, cost: np.ndarray, appearance  # noqa: ANN001
     ) -> tuple[int, float]:
         """The winner among the fine poses, and its margin in [0, 1] over the best pose that
-        is not the same (at least min_separation_deg away): geometric ties are broken by
-        colour agreement with the references."""
+        is not the same (at least min_separation_deg away): among poses geometrically tied
+        with the cheapest, the one appearance prefers, where it prefers one by more than its
+        least difference that counts (else the cheapest)."""
         cfg = self.config
         best = int(np.argmin(cost))
         limit = max(cfg.tie_ratio * cost[best], cost[best] + cfg.tie_m)
         tied = np.flatnonzero(cost <= limit)
-        if len(tied) > 1:
-            agreement = _colour_agreement(obs, record, A[tied], b[tied])
-            best = int(tied[np.argmax(agreement)])
+        if len(tied) > 1 and appearance is not None:
+            scorer, least = appearance
+            score = scorer(A[tied], b[tied])
+            top = int(np.argmax(score))
+            if score[top] > score[list(tied).index(best)] + least:
+                best = int(tied[top])
         R = A.transpose(0, 2, 1)
         others = _angle_deg(R, R[best][None]) >= cfg.min_separation_deg
         if not others.any():
@@ -567,6 +599,45 @@ class RGBDEstimator(Estimator):
         rival = float(cost[others].min())
         margin = np.clip((rival - cost[best]) / max(rival, 1e-9), 0.0, 1.0)
         return best, float(0.5 + 0.5 * margin)
+
+
+_KP = "kp_"  # prefix of the reference SIFT features in the record's "rgbd" features
+
+
+def _keypoint_matches(
+    matcher: MatchingEstimator, query: Query, record: ObjectRecord
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The query's SIFT matches to the references: query keypoints uv [K, 2] (crop pixels),
+    their reference points xyz [K, 3] (object frame) and the crop's intrinsics K_crop."""
+    arrays = record.features[FEATURE_KEY]
+    feats = {k[len(_KP) :]: v for k, v in arrays.items() if k.startswith(_KP)}
+    if not feats:
+        raise RecordError(
+            f"record {record.name!r} has no reference keypoints for rgbd's appearance check; "
+            "register it again with features=(..., 'rgbd')"
+        )
+    feats = matcher.reference_features(record.with_features(matcher.feature_key, feats))
+    uv_q, desc_q, K_crop = matcher.query_keypoints(query)
+    if len(uv_q) == 0 or len(feats["descriptors"]) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3)), K_crop
+    qi, ri = matcher.match(desc_q, feats)
+    return uv_q[qi], feats["xyz"][ri].astype(np.float64), K_crop
+
+
+def _keypoint_votes(
+    uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, A: np.ndarray, b: np.ndarray, px: float
+) -> np.ndarray:
+    """Votes [H]: the matches (query uv [K, 2], reference points xyz [K, 3]) that each pose
+    (A, b) [H] projects to within px of their keypoint (intrinsics K [3, 3])."""
+    if len(uv) == 0:
+        return np.zeros(len(A))
+    R = A.transpose(0, 2, 1)
+    t = -(R @ b[:, :, None])[..., 0]
+    p = _apply(R, t, xyz)  # camera frame [3, H, K]
+    z = np.maximum(p[2], 1e-6)
+    du = K[0, 0] * p[0] / z + K[0, 2] - uv[:, 0]
+    dv = K[1, 1] * p[1] / z + K[1, 2] - uv[:, 1]
+    return ((du * du + dv * dv < px * px) & (p[2] > 0)).sum(axis=1).astype(np.float64)
 
 
 def _failed(reason: str, timings: dict[str, float], t_before: float) -> PoseEstimate:
@@ -680,10 +751,16 @@ def _gauss_newton(
     Jw = J * w[:, None, :]
     H = Jw @ J.transpose(0, 2, 1)
     g = (Jw @ r[:, :, None])[..., 0]
-    # Levenberg-Marquardt damping: a direction the points leave free (a plane seen alone
-    # slides) takes no step instead of drifting on noise.
+    # Levenberg damping, per block (rotation and translation have different units): a
+    # direction the points leave free (a wedge's faces do not fix its slide along its edge)
+    # takes a small step instead of one driven by noise over a vanishing curvature.
     diag = np.einsum("hii->hi", H)
-    H[:, np.arange(6), np.arange(6)] += _DAMPING * diag + 1e-12
+    lam = _DAMPING * np.concatenate(
+        [diag[:, :3].mean(axis=1, keepdims=True).repeat(3, 1),
+         diag[:, 3:].mean(axis=1, keepdims=True).repeat(3, 1)],
+        axis=1,
+    )  # fmt: skip
+    H[:, np.arange(6), np.arange(6)] += lam + 1e-12
     ok = w.sum(axis=1) >= 6
     step = np.zeros((len(A), 6))
     try:
@@ -698,7 +775,7 @@ def _gauss_newton(
     return dR @ A, (dR @ b[:, :, None])[..., 0] + step[:, 3:]
 
 
-_DAMPING = 1e-2
+_DAMPING = 1e-3
 
 
 def _project_samples(
@@ -739,7 +816,7 @@ def _violations(
     in front of what lies behind) in front of the observed depth."""
     h, w = obs.window.shape
     in_mask = obs.mask_window[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
-    bad = facing & (p[2] < seen - np.where(in_mask, tol, tol_out))
+    bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
     return bad, in_mask
 
 
@@ -823,21 +900,30 @@ def _to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _colour_agreement(
-    obs: _Observation, record: ObjectRecord, A: np.ndarray, b: np.ndarray, n_points: int = 400
+    obs: _Observation,
+    record: ObjectRecord,
+    A: np.ndarray,
+    b: np.ndarray,
+    n_points: int = 400,
 ) -> np.ndarray:
-    """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance: the
-    correlation between the observed points' colours and the colours the reference crops show
-    where the pose carries those points, over the points some reference sees (its depth within
-    2 voxels of the point's; the mean where several do); per channel, averaged, and scaled by
-    the share of points seen (a pose that puts the observation where no reference looked
-    earns nothing)."""
+    """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance.
+
+    The pose carries the observed points into the reference crops; a point some reference
+    sees (its depth within 2 voxels of the point's) takes that reference's colour (the mean
+    where several do). The agreement is the correlation of the observed and the reference
+    colours over the seen points, per channel (a gain and offset of light between the
+    references and the scene cancel), averaged, and scaled by the share of points seen (a
+    pose that puts the observation where no reference looked earns nothing). Shading is part
+    of what correlates, so on an object without texture the agreement is weak evidence.
+    """
     sel = _subsample(len(obs.points), n_points)
     x = _apply(A, b, obs.points[sel])  # object frame [3, H, M]
+    H, M = x.shape[1:]
     col = obs.colors[sel]  # [M, 3]
     s = record.crop_size
     tol = 2.0 * _voxel_of(record)
-    total = np.zeros((3,) + x.shape[1:])
-    count = np.zeros(x.shape[1:])
+    total = np.zeros((3, H, M))
+    count = np.zeros((H, M))
     for j in range(record.n_views):
         T = record.T_cam_obj[j]
         p = _apply(T[None, :3, :3], T[None, :3, 3], x.reshape(3, -1).T)[:, 0].reshape(x.shape)
@@ -855,15 +941,15 @@ def _colour_agreement(
     seen = count > 0
     n_seen = seen.sum(axis=1)
     ref = total / np.maximum(count, 1)  # [3, H, M]
-    w = seen.astype(np.float64)
     obs_c = np.broadcast_to(col.T[:, None, :], ref.shape)
+    w = seen.astype(np.float64)
     mean_r = (ref * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
     mean_o = (obs_c * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
     dr, do = (ref - mean_r) * w, (obs_c - mean_o) * w
     num = (dr * do).sum(axis=2)
     den = np.sqrt((dr * dr).sum(axis=2) * (do * do).sum(axis=2))
     corr = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).mean(axis=0)
-    return np.where(n_seen >= 10, corr * n_seen / len(sel), -1.0)
+    return np.where(n_seen >= 10, corr * n_seen / M, -1.0)
 
 
 def _voxel_of(record: ObjectRecord) -> float:
