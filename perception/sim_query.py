@@ -8,9 +8,10 @@ camera's intrinsics K, or None when no pixel of the target is visible. The evalu
 episode (and its closed-loop re-estimates), the env wrapper `PoseEstimateObservation`
 (through `SceneEnv.perception_view`) and the scene benchmarks all build their queries here.
 
-Randomness: every draw that degrades the query (today the box jitter) comes from `rng`, in
-a fixed order, and nothing is drawn for a target that is not visible; so the same rng state
-gives the same query. With no noise asked for, `rng` may be None.
+Randomness: every draw that degrades the query (box jitter, then mask noise, then depth
+noise) comes from `rng`, in that order, and nothing is drawn for a target that is not
+visible; so the same rng state gives the same query. With no noise asked for, `rng` may be
+None.
 
 Several targets seen in one frame: render it once with `render_frame` and pass it as
 `frame=` to each target's `query_from_camera`; the queries share its arrays.
@@ -25,6 +26,7 @@ import numpy as np
 from perception.detection import detection_from_mask
 from perception.exceptions import InvalidInputError
 from perception.types import Query
+from sim.depth_noise import DepthNoise, degrade_depth
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 
@@ -67,6 +69,8 @@ def query_from_camera(
     detection_noise: float = 0.0,
     with_depth: bool = True,
     frame: CameraFrame | None = None,
+    depth_noise: DepthNoise | None = None,
+    mask_noise_px: float = 0.0,
 ) -> Query | None:
     """The query of object `target` seen by `camera` of `sim` now; None when no pixel of it
     is visible.
@@ -74,16 +78,28 @@ def query_from_camera(
     renderer: a SceneRenderer of `sim` (its image size is the query's). rng: the stream the
     query's noise is drawn from (None only without noise). detection_noise: standard
     deviation of each detection box edge, a fraction of the box's width or height (the
-    mask stays exact). with_depth: give the query the rendered depth (metres), else None,
-    as an RGB-only camera would. frame: `render_frame(renderer, camera)` of this instant,
-    to reuse for several targets (default: render now).
+    mask's own error is `mask_noise_px`). with_depth: give the query the rendered depth
+    (metres), else None, as an RGB-only camera would. frame: `render_frame(renderer,
+    camera)` of this instant, to reuse for several targets (default: render now).
+    depth_noise: degrade the query's depth as a real sensor would
+    (`sim.depth_noise.degrade_depth`; None: the exact render). mask_noise_px: the detection
+    mask's boundary errs by this many pixels on average (`perception.detection.noisy_mask`).
+    Draws from `rng`: the box jitter, then the mask's noise, then the depth's; no noise asked
+    for draws nothing. A shared `frame` is never changed: a degraded depth is a new array.
     """
     if renderer.sim is not sim:
         raise InvalidInputError("renderer must be a SceneRenderer of this sim (renderer.sim)")
     if frame is None:
         frame = render_frame(renderer, camera, with_depth=with_depth)
     mask = frame.segmentation == sim.object_id(target)
-    detection = detection_from_mask(mask, rng, box_jitter=detection_noise)
+    detection = detection_from_mask(
+        mask, rng, box_jitter=detection_noise, mask_noise_px=mask_noise_px
+    )
     if detection is None:
         return None
-    return Query(frame.rgb, frame.K, detection, frame.depth if with_depth else None)
+    depth = frame.depth if with_depth else None
+    if depth is not None and depth_noise is not None and not depth_noise.is_off:
+        if rng is None:
+            raise InvalidInputError("depth_noise needs an rng (np.random.Generator)")
+        depth = degrade_depth(depth, frame.K, rng, depth_noise)
+    return Query(frame.rgb, frame.K, detection, depth)

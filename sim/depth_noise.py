@@ -51,7 +51,7 @@ import numpy as np
 
 from sim.exceptions import InvalidValueError
 
-__all__ = ["DepthNoise", "degrade_depth"]
+__all__ = ["DepthNoise", "degrade_depth", "as_depth_noise"]
 
 _MAX_LATERAL_SHIFT_PX = 2  # a lateral offset is clipped to this many pixels
 _MAX_SCALED_DROPOUT = 0.5
@@ -159,6 +159,16 @@ class DepthNoise:
             * (theta**2 / (0.5 * np.pi - theta) ** 2)
         )
         return self.axial_const_m + self.axial_quad_per_m * z**2 + angle
+
+
+def as_depth_noise(value: float | DepthNoise | None) -> DepthNoise | None:
+    """The DepthNoise an option names: a number is a scale for `DepthNoise.scaled`, a
+    DepthNoise is itself; None when it degrades nothing (None, 0, or an all-off DepthNoise).
+    Raises InvalidValueError for anything else (a negative or non-finite scale, ...)."""
+    if value is None:
+        return None
+    noise = value if isinstance(value, DepthNoise) else DepthNoise.scaled(value)
+    return None if noise.is_off else noise
 
 
 def degrade_depth(

@@ -21,6 +21,8 @@ from perception.geometry import invert
 from perception.record import ObjectRecord
 from perception.references import register
 from perception.types import PoseEstimate
+from sim.depth_noise import DepthNoise, as_depth_noise
+from sim.exceptions import InvalidValueError
 from tasks.envs.scene_env import SceneEnv
 from tasks.exceptions import ConfigError
 
@@ -38,17 +40,32 @@ class PoseEstimateObservation(gym.Wrapper):
     the estimate failed or the target was not in view). Estimated on reset and then every
     `every` steps from the scene camera's current query (`SceneEnv.perception_view`: RGB,
     depth and the target's detection from the segmentation, with optional `box_jitter`
-    standing for a detector); in between, and after a failed estimate, the last good
-    estimate is repeated (its confidence kept as it was, or 0 before the first good one).
+    standing for a detector's box, `mask_noise` for its mask and `depth_noise` for a real
+    depth sensor); in between, and after a failed estimate, the last good estimate is
+    repeated (its confidence kept as it was, or 0 before the first good one).
     `info["pose_estimate"]` holds that step's PoseEstimate-facts (when one was made): ok,
     failure, confidence, translation and rotation error against the truth (cm, degrees); the
     PoseEstimate itself (with its timings) is `last_estimate`.
 
-    estimator: a name for `make_estimator` ("oracle", "matching", "boxdreamer", with "+icp"
-    or "+sift") or an Estimator. n_views: reference views for registration; register_kwargs go to
-    `perception.references.register`. The oracle gets the ground truth through
-    `set_ground_truth` before each query. Randomness (reference viewpoints, box jitter) comes
-    from a generator seeded by `reset(seed=...)`, independent of the env's own.
+    | argument        | default  | meaning                                                     |
+    | --------------- | -------- | ----------------------------------------------------------- |
+    | estimator       | "oracle" | a name for `make_estimator` ("oracle", "matching",          |
+    |                 |          | "boxdreamer", with "+icp" or "+sift") or an Estimator       |
+    | every           | 1        | estimate every this many steps                              |
+    | n_views         | 5        | reference views for registration                            |
+    | box_jitter      | 0.0      | std of each detection box edge, a fraction of the box size  |
+    | register_kwargs | None     | keyword arguments of `perception.references.register`       |
+    | depth_noise     | 0.0      | the query's depth as a real sensor's: a scale of            |
+    |                 |          | `sim.depth_noise.DepthNoise.scaled` (0: exact, 1: RealSense |
+    |                 |          | D435-like at 640x480) or a DepthNoise                       |
+    | mask_noise      | 0.0      | mean error of the detection mask's boundary, pixels         |
+    |                 |          | (`perception.detection.noisy_mask`; bleeds onto touching    |
+    |                 |          | objects)                                                    |
+
+    The oracle gets the ground truth through `set_ground_truth` before each query.
+    Randomness (reference viewpoints, box jitter, mask and depth noise) comes from a
+    generator seeded by `reset(seed=...)`, independent of the env's own; without noise the
+    queries draw nothing from it.
     Each estimate is `estimator.estimate(query, record)`.
     """
 
@@ -60,6 +77,8 @@ class PoseEstimateObservation(gym.Wrapper):
         n_views: int = 5,
         box_jitter: float = 0.0,
         register_kwargs: dict[str, Any] | None = None,
+        depth_noise: float | DepthNoise = 0.0,
+        mask_noise: float = 0.0,
     ) -> None:
         super().__init__(env)
         if not isinstance(env.unwrapped, SceneEnv):
@@ -74,6 +93,13 @@ class PoseEstimateObservation(gym.Wrapper):
             raise ConfigError(f"n_views must be an int >= 1, got {n_views!r}")
         self.estimator = make_estimator(estimator) if isinstance(estimator, str) else estimator
         self.every, self.n_views, self.box_jitter = every, n_views, float(box_jitter)
+        try:
+            self.depth_noise = as_depth_noise(depth_noise)
+        except InvalidValueError as exc:
+            raise ConfigError(f"depth_noise: {exc}") from exc
+        if not (isinstance(mask_noise, (int, float)) and 0 <= mask_noise < float("inf")):
+            raise ConfigError(f"mask_noise must be a finite number >= 0 (px), got {mask_noise!r}")
+        self.mask_noise = float(mask_noise)
         self.register_kwargs = dict(register_kwargs or {})
         self.register_kwargs.setdefault("features", (self.estimator.name,))
         low = np.array([-_POS_BOUND] * 3 + [-1.0] * 4 + [0.0], np.float32)
@@ -125,7 +151,13 @@ class PoseEstimateObservation(gym.Wrapper):
 
     def _estimate(self) -> dict[str, Any]:
         env: SceneEnv = self.env.unwrapped
-        view = env.perception_view(self._rng if self.box_jitter else None, self.box_jitter)
+        noisy = self.box_jitter or self.mask_noise or self.depth_noise is not None
+        view = env.perception_view(
+            self._rng if noisy else None,
+            self.box_jitter,
+            depth_noise=self.depth_noise,
+            mask_noise=self.mask_noise,
+        )
         if view.query is None:
             est = PoseEstimate.failed("target not in view")
         else:

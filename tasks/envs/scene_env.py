@@ -37,6 +37,7 @@ from scenes.exceptions import SceneError
 from scenes.panda import ARM_JOINT_LIMITS, GRIPPER_MAX_OPENING
 from scenes.presets import PRESETS
 from sim.arm import ArmController
+from sim.depth_noise import DepthNoise, as_depth_noise
 from sim.motions import ControllerConfig
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
@@ -333,17 +334,26 @@ class SceneEnv(gym.Env):
         }
 
     def perception_view(
-        self, rng: np.random.Generator | None = None, box_jitter: float = 0.0
+        self,
+        rng: np.random.Generator | None = None,
+        box_jitter: float = 0.0,
+        *,
+        depth_noise: float | DepthNoise = 0.0,
+        mask_noise: float = 0.0,
     ) -> PerceptionView:
         """The target's query from the scene camera now (`perception.sim_query.
         query_from_camera`: RGB, depth and the detection from the segmentation, its box
         jittered by `box_jitter` x its size, drawn from `rng`), with the camera pose and the
-        truth."""
+        truth. depth_noise: the depth as a real sensor's, a scale of
+        `sim.depth_noise.DepthNoise.scaled` (0: exact, 1: RealSense D435-like) or a
+        DepthNoise; mask_noise: pixels the detection mask's boundary errs by on average
+        (both drawn from `rng` after the box jitter)."""
         if self.sim is None:
             raise ResetNeeded("call reset() before perception_view()")
         query = query_from_camera(
-            self.sim, self._renderer, "scene", self.target, rng, detection_noise=box_jitter
-        )
+            self.sim, self._renderer, "scene", self.target, rng, detection_noise=box_jitter,
+            depth_noise=as_depth_noise(depth_noise), mask_noise_px=mask_noise,
+        )  # fmt: skip
         return PerceptionView(
             query=query,
             T_world_cam=self.sim.T_world_cam("scene"),

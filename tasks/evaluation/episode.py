@@ -3,7 +3,8 @@
 An episode builds a scene (the target occluded to the requested visible fraction), renders the
 scene camera (RGB, segmentation and depth), registers each target from `n_refs` rendered
 reference views (once per object asset), makes its query (`perception.sim_query.
-query_from_camera`: the detection from the segmentation, with noise, and the depth),
+query_from_camera`: the detection from the segmentation, with noise, and the depth, degraded
+as a real sensor's when `config.depth_noise` asks),
 estimates its pose with each estimator (`estimate(query, record)`), scores the estimate
 against the ground truth with the asset's model points, and, with grasping on, grasps the
 target from each estimate starting from the same settled state.
@@ -40,6 +41,7 @@ from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
 from scenes.exceptions import PlacementError
+from sim.depth_noise import as_depth_noise
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from sim.visibility import pixel_counts
@@ -129,7 +131,7 @@ def run_episode(
             visible, alone = counts[name]
             query = query_from_camera(
                 sim, renderer, camera, name, phase_rng(seed, _DETECT, ti),
-                detection_noise=config.detection_noise, frame=frame,
+                detection_noise=config.detection_noise, frame=frame, **_sensor_noise(config),
             )  # fmt: skip
             detect_ms = 1e3 * (time.perf_counter() - t)
             T_gt = sim.T_cam_obj(camera, name)
@@ -470,6 +472,15 @@ def _grasp(
     )
 
 
+def _sensor_noise(config: EvalConfig) -> dict:
+    """The query's sensor-noise keywords of `config` (drawn after the box jitter, from the
+    same stream: off, they draw nothing and leave every record as it was)."""
+    return {
+        "depth_noise": as_depth_noise(config.depth_noise),
+        "mask_noise_px": config.mask_noise,
+    }
+
+
 def _reestimator(
     sim: Simulation,
     renderer: SceneRenderer,
@@ -486,8 +497,9 @@ def _reestimator(
 
     def reestimate() -> np.ndarray | None:
         query = query_from_camera(
-            sim, renderer, camera, target, rng, detection_noise=config.detection_noise
-        )
+            sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
+            **_sensor_noise(config),
+        )  # fmt: skip
         T_gt = sim.T_cam_obj(camera, target)
         T, _, failure = _estimate(estimator, query, record, T_gt)
         if T is None or failure is not None:

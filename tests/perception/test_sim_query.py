@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from perception.detection import detection_from_mask, mask_box
+from perception.exceptions import InvalidInputError
 from perception.sim_query import query_from_camera, render_frame
 from perception.types import Query
 from scenes.builder import CameraConfig, SceneConfig, build_scene
@@ -86,3 +87,45 @@ def test_a_hidden_target_has_no_query_and_draws_nothing(scene):
     finally:
         sim.data.qpos[:] = saved
         sim.forward()
+
+
+def test_mask_and_depth_noise_draw_after_the_box_from_the_same_rng(scene):
+    from sim.depth_noise import DepthNoise, degrade_depth
+
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    mask = seg == sim.object_id(name)
+    frame = render_frame(renderer, "scene")
+    exact_depth = frame.depth.copy()
+    noise = DepthNoise()
+    rng_a, rng_b = np.random.default_rng(8), np.random.default_rng(8)
+    q = query_from_camera(
+        sim, renderer, "scene", name, rng_a, detection_noise=0.1, frame=frame,
+        depth_noise=noise, mask_noise_px=2.0,
+    )  # fmt: skip
+    det = detection_from_mask(mask, rng_b, box_jitter=0.1, mask_noise_px=2.0)
+    depth = degrade_depth(exact_depth, frame.K, rng_b, noise)
+    np.testing.assert_array_equal(q.detection.box_xyxy, det.box_xyxy)
+    np.testing.assert_array_equal(q.detection.mask, det.mask)
+    np.testing.assert_array_equal(q.depth, depth)
+    assert rng_a.random() == rng_b.random()
+    np.testing.assert_array_equal(frame.depth, exact_depth)  # the shared frame is untouched
+    assert not np.array_equal(q.depth, exact_depth)
+
+
+def test_no_sensor_noise_draws_nothing_and_changes_nothing(scene):
+    from sim.depth_noise import DepthNoise
+
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    rng = np.random.default_rng(9)
+    state = rng.bit_generator.state
+    q = query_from_camera(
+        sim, renderer, "scene", name, rng, depth_noise=DepthNoise.off(), mask_noise_px=0.0
+    )
+    plain = query_from_camera(sim, renderer, "scene", name, None)
+    assert rng.bit_generator.state == state
+    np.testing.assert_array_equal(q.depth, plain.depth)
+    np.testing.assert_array_equal(q.detection.mask, plain.detection.mask)
+    with pytest.raises(InvalidInputError, match="rng"):
+        query_from_camera(sim, renderer, "scene", name, None, depth_noise=DepthNoise())

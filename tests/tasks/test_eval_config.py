@@ -63,3 +63,23 @@ def test_a_run_folder_from_before_the_noise_options_resumes(tmp_path, capsys):
     assert main(_tiny(out, "--depth-noise", "1")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "depth_noise" in err[0] and "another configuration" in err[0]
+
+
+def test_the_noise_sweeps_run_and_reach_the_episode(tmp_path, capsys):
+    from tasks.evaluation.episode import run_episode
+    from tasks.evaluation.episode_log import read_records
+
+    out = tmp_path / "depth"
+    stress = ["stress", "depth-noise", "--estimator", "oracle+icp", *_tiny(out)[3:]]
+    assert main(stress) == 0
+    report = (out / "report.md").read_text()
+    for value in SWEEPS["depth-noise"].values:
+        assert f"| {value} |" in report
+    rows = {v: read_records(out / str(v) / "episodes.jsonl")[0] for v in (0.0, 1.0)}
+    # The same scene and seed: only the depth the refinement reads differs.
+    assert rows[0.0]["T_cam_obj_gt"] == rows[1.0]["T_cam_obj_gt"]
+    assert rows[0.0]["T_cam_obj_est"] != rows[1.0]["T_cam_obj_est"]
+    exact = EvalConfig.from_dict(json.loads((out / "0.0" / "config.json").read_text()))
+    masked = run_episode(exact.with_(mask_noise=4.0), 0).records[0]
+    assert masked["T_cam_obj_gt"] == rows[0.0]["T_cam_obj_gt"]
+    assert masked["T_cam_obj_est"] != rows[0.0]["T_cam_obj_est"]

@@ -81,3 +81,30 @@ def test_a_depth_refined_estimator_gets_the_depth_through_the_wrapper():
         assert info["pose_estimate"]["trans_err_cm"] < 0.5
     finally:
         env.close()
+
+
+def test_perception_view_degrades_depth_and_mask_when_asked(wrapped):
+    wrapped.reset(seed=0)
+    env = wrapped.unwrapped
+    exact = env.perception_view().query
+    noisy = env.perception_view(np.random.default_rng(5), depth_noise=2.0, mask_noise=2.0).query
+    assert not np.array_equal(noisy.depth, exact.depth)
+    assert (noisy.depth[exact.depth == 0] == 0).all()  # no reading stays no reading
+    assert not np.array_equal(noisy.detection.mask, exact.detection.mask)
+    np.testing.assert_array_equal(noisy.detection.box_xyxy, exact.detection.box_xyxy)
+    same = env.perception_view(np.random.default_rng(5), depth_noise=2.0, mask_noise=2.0).query
+    np.testing.assert_array_equal(same.depth, noisy.depth)
+
+
+def test_the_wrapper_passes_sensor_noise_and_refuses_bad_values():
+    env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
+    for bad in ({"depth_noise": -1.0}, {"mask_noise": float("nan")}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            PoseEstimateObservation(env, **bad)
+    wrapped = PoseEstimateObservation(env, estimator="oracle+icp", depth_noise=1.0, mask_noise=1.0)
+    try:
+        obs, info = wrapped.reset(seed=0)
+        assert obs in wrapped.observation_space
+        assert info["pose_estimate"]["ok"], info["pose_estimate"]["failure"]
+    finally:
+        wrapped.close()
