@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.depth_noise import DepthNoise, degrade_depth
+from sim.depth_noise import DepthNoise, as_depth_noise, degrade_depth
 from sim.exceptions import InvalidValueError
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -199,3 +199,13 @@ def test_bad_noise_parameters_are_refused(fields):
 def test_a_bad_scale_is_refused(s):
     with pytest.raises(InvalidValueError, match="scale"):
         DepthNoise.scaled(s)
+
+
+def test_an_option_is_a_scale_or_a_depth_noise_and_off_is_none():
+    assert as_depth_noise(None) is None and as_depth_noise(0.0) is None
+    assert as_depth_noise(DepthNoise.off()) is None
+    assert as_depth_noise(1) == DepthNoise() and as_depth_noise(2.0) == DepthNoise.scaled(2.0)
+    custom = DepthNoise(dropout=0.1)
+    assert as_depth_noise(custom) is custom
+    with pytest.raises(InvalidValueError, match="scale"):
+        as_depth_noise(-1.0)
