@@ -1,0 +1,181 @@
+"""The RGB-D estimator on the evaluation's scenes: accuracy and time per query by stage.
+
+    python benchmarks/bench_rgbd.py                                  # 30 scenes, visible >= 0.9
+    python benchmarks/bench_rgbd.py --visible 0.1 0.5 --seed 22      # heavy occlusion
+    python benchmarks/bench_rgbd.py --variants rgbd,rgbd-none,boxdreamer+rgbd,boxdreamer+rgbd-seeds
+
+Scenes as `boxgrasp eval` builds them (same config fields, same episode seeds; 640 x 480,
+detection from the segmentation with the default box noise): the target of each scene is
+registered from 5 rendered RGB-D views and every variant estimates its pose from the same
+query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
+(its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
+by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
+and any registered estimator name (e.g. `boxdreamer+icp`, `matching`). Prints ADD(S)-0.1d,
+the median rotation error, median and 90th percentile milliseconds and the median of each
+stage; and the registration time with the object model. Writes benchmarks/results/rgbd.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _cli import BadArgument, Parser, at_least, user_errors
+
+from perception.estimators import make_estimator
+from perception.estimators.base import registration_features
+from perception.estimators.rgbd import RGBDEstimator, SearchConfig, Seeded
+from perception.metrics import add, add_01d, add_or_adds, adds, diameter, rotation_error_deg
+from perception.references import render_references
+from perception.registration import build_record
+from perception.sim_query import query_from_camera
+from scenes.builder import build_scene
+from scenes.exceptions import PlacementError
+from sim.depth_noise import DepthNoise
+from sim.scene_render import SceneRenderer
+from sim.simulation import Simulation
+from sim.visibility import pixel_counts
+from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
+from tasks.evaluation.episode import scene_config
+
+RESULTS = Path(__file__).parent / "results"
+
+VARIANTS = {
+    "rgbd": lambda: make_estimator("rgbd"),
+    "rgbd-none": lambda: RGBDEstimator(SearchConfig(appearance="none")),
+    "rgbd-keypoints": lambda: RGBDEstimator(SearchConfig(appearance="keypoints")),
+    "boxdreamer+rgbd": lambda: make_estimator("boxdreamer+rgbd"),
+    "boxdreamer+rgbd-seeds": lambda: Seeded(make_estimator("boxdreamer"), grid=False),
+}
+
+
+def _make(name: str):  # noqa: ANN202
+    return VARIANTS[name]() if name in VARIANTS else make_estimator(name)
+
+
+def _scene(cfg: EvalConfig, seed: int):  # noqa: ANN202
+    """The episode's scene, as `boxgrasp eval` draws it (streams 0, 1, 2 of its seed)."""
+    for attempt in range(3):
+        try:
+            return build_scene(scene_config(cfg), phase_rng(seed, 0, attempt))
+        except PlacementError:
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = Parser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--variants", default="rgbd,rgbd-none")
+    p.add_argument("--objects", default="procedural", help="procedural, or a folder of objects")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=21)
+    p.add_argument("--visible", type=float, nargs=2, default=(0.9, 1.0), metavar=("MIN", "MAX"))
+    p.add_argument("--depth-noise", type=float, default=0.0, help="DepthNoise.scaled(S); 0: off")
+    p.add_argument("--mask-noise", type=float, default=0.0, help="mask boundary error, px")
+    p.add_argument("--out", type=Path, default=RESULTS / "rgbd.json")
+    args = p.parse_args(argv)
+    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    at_least(1, episodes=args.episodes)
+    at_least(0, seed=args.seed)
+    if not names:
+        raise BadArgument("--variants is empty; e.g. rgbd,rgbd-none,boxdreamer+rgbd")
+    if not (args.depth_noise >= 0 and args.mask_noise >= 0):
+        raise BadArgument("--depth-noise and --mask-noise must be >= 0")
+    if args.out.exists() and args.out.is_dir():
+        raise BadArgument(f"--out {args.out} is a folder; give a .json file")
+    estimators = {n: _make(n) for n in names}
+    torch.set_num_threads(1)
+    cfg = EvalConfig(
+        objects=args.objects, estimators=("oracle",), episodes=args.episodes, seed=args.seed,
+        visible=tuple(args.visible), grasp=False,
+        depth_noise=args.depth_noise, mask_noise=args.mask_noise,
+    )  # fmt: skip
+    noise = DepthNoise.scaled(args.depth_noise) if args.depth_noise > 0 else None
+    registered = [n.split("-")[0] for n in names]  # a variant's estimator: "rgbd-none" -> rgbd
+    register_features = tuple(f for f in registration_features(registered) if f != "rgbd")
+    model_maker = RGBDEstimator(SearchConfig(appearance="keypoints"))  # a superset of features
+    rows = {n: {"ms": [], "stages": {}, "err": [], "rot": []} for n in names}
+    register_s, visible_fractions = [], []
+    for i in range(args.episodes):
+        seed = episode_seed(cfg.seed, i)
+        scene = _scene(cfg, seed)
+        sim = Simulation(scene)
+        target = scene.target
+        asset = scene.assets[target]
+        with SceneRenderer(sim, *cfg.image_size) as renderer:
+            query = query_from_camera(
+                sim, renderer, scene.camera, target, phase_rng(seed, 2, 0),
+                detection_noise=cfg.detection_noise, depth_noise=noise,
+                mask_noise_px=cfg.mask_noise,
+            )  # fmt: skip
+            T_gt = sim.T_cam_obj(scene.camera, target)
+            visible, alone = pixel_counts(sim, renderer, scene.camera, [target])[target]
+        visible_fractions.append(visible / max(alone, 1))
+        rng = phase_rng(seed, 1, 0)
+        t = time.perf_counter()
+        views = render_references(asset, 5, rng, size=cfg.ref_size)
+        record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+        record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+        register_s.append(time.perf_counter() - t)
+        # What the other variants need besides (not timed: not part of rgbd's registration).
+        record = record.with_features("rgbd", model_maker.prepare(views, record))
+        for f in register_features:
+            est = make_estimator(f)
+            record = record.with_features(est.feature_key, est.prepare(views, record))
+        pts, d = asset.model_points, diameter(asset.model_points)
+        for n, est in estimators.items():
+            if hasattr(est, "set_ground_truth"):
+                est.set_ground_truth(T_gt)
+            t = time.perf_counter()
+            out = None if query is None else est.estimate(query, record)
+            row = rows[n]
+            row["ms"].append(1e3 * (time.perf_counter() - t))
+            T = None if out is None or not out.ok else out.T_cam_obj
+            for stage, ms in ({} if out is None else out.timings_ms).items():
+                row["stages"].setdefault(stage, []).append(ms)
+            row["err"].append((add(pts, T_gt, T), adds(pts, T_gt, T), d, asset.symmetric))
+            row["rot"].append(rotation_error_deg(T_gt, T))
+        print(f"scene {i + 1}/{args.episodes}: {asset.name}, visible {visible_fractions[-1]:.2f}")
+    result = {
+        "command": "python benchmarks/bench_rgbd.py " + " ".join(argv or []),
+        "load_average": list(os.getloadavg()),
+        "scenes": args.episodes,
+        "visible_fraction_median": float(np.median(visible_fractions)),
+        "register_with_model_s_median": float(np.median(register_s)),
+        "variants": {},
+    }
+    print(f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}  stages")
+    for n, row in rows.items():
+        err = np.array(row["err"], dtype=float)
+        score = add_01d(add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool)), err[:, 2])
+        stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
+        summary = {
+            "ADD(S)-0.1d": float(score),
+            "rot_err_deg_median": float(np.median(row["rot"])),
+            "median_ms": float(np.median(row["ms"])),
+            "p90_ms": float(np.percentile(row["ms"], 90)),
+            "stage_median_ms": stages,
+        }
+        result["variants"][n] = summary
+        stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+        print(
+            f"{n:<24}{100 * score:>11.1f}%{summary['rot_err_deg_median']:>9.2f}"
+            f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}  {stage_text}"
+        )
+    print(f"registration with the object model (5 views, render included): "
+          f"{result['register_with_model_s_median']:.2f} s median")  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".partial")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(args.out)
+    print(f"wrote {args.out} (load average {result['load_average'][0]:.1f})")
+
+
+if __name__ == "__main__":
+    with user_errors():
+        main()
