@@ -78,9 +78,9 @@ class SearchConfig:
     rounds: tuple[tuple[int, int, int], ...] = ((504, 64, 3), (96, 256, 4))
     keep: int = 8
     min_separation_deg: float = 10.0
-    fine_points: int = 800
+    fine_points: int = 500
     fine_iterations: int = 10
-    fine_exact_iterations: int = 3
+    fine_exact_iterations: int = 2
     trim: float = 0.8
     free_space_tol_m: float = 0.01
     free_space_weight_m: float = 0.05
@@ -567,8 +567,8 @@ class RGBDEstimator(Estimator):
         front of the observed depth; cost = fit + free_space_weight_m x free."""
         cfg = self.config
         x = _apply(A, b, q)
-        _, _, dist = _nearest(x, state, grid)
         cap = 0.25 * state.record.box.diagonal
+        _, _, dist = _nearest(x, state, grid, bound=cap)
         dist = np.minimum(dist, cap)
         k = max(1, int(cfg.trim * dist.shape[1]))
         fit = np.partition(dist, k - 1, axis=1)[:, :k].mean(axis=1)
@@ -700,15 +700,21 @@ def _apply(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def _nearest(
-    x: np.ndarray, state: _Prepared, grid: bool
+    x: np.ndarray, state: _Prepared, grid: bool, bound: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(index [H, M], nearest model point planes [3, H, M], distance [H, M]) of each point of
-    x [3, H, M]: from the model's grid, or exact from its KD-tree."""
+    x [3, H, M]: from the model's grid, or exact from its KD-tree, which stops looking beyond
+    `bound` (such points get distance inf, and some model point as their index)."""
     if grid:
         idx = state.model.nearest_index_planes(x)
     else:
-        _, idx = state.tree.query(np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1), k=1)
-        idx = idx.reshape(x.shape[1:])
+        flat = np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1)
+        dist, idx = state.tree.query(flat, k=1, distance_upper_bound=bound)
+        far = ~np.isfinite(dist)
+        idx[far] = 0
+        p = state.points_planes[:, idx].reshape(x.shape)
+        dist = dist.reshape(x.shape[1:])
+        return idx.reshape(x.shape[1:]), p, dist
     p = state.points_planes[:, idx]
     d = x - p
     return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
@@ -730,7 +736,7 @@ def _gauss_newton(
     samples in free space are paired too, each with where it may stand (`_free_space_pairs`).
     A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = _apply(A, b, q)
-    idx, p, dist = _nearest(x, state, grid)
+    idx, p, dist = _nearest(x, state, grid, bound=thr)
     n = state.normals_planes[:, idx]  # [3, H, M]
     d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
