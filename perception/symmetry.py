@@ -27,8 +27,11 @@ contradicted) >= `min_agreement` both ways, and enough of the points are decided
 views only the match counts (the share of mapped points matched must reach `min_agreement`
 of them): right for complete surfaces (a fused model), weaker for a few partial views.
 
-On procedural objects registered from 5 views, true symmetries agree at 1.00 and false ones
-(a mug turned end over end, the most alike) at most 0.91, which the 0.97 default separates.
+On 80 procedural test objects (8 of each family) registered from 5 views, every true
+candidate agreed at 1.00 and every false one at most 0.93 (a mug turned end over end, a
+stadium bar a quarter turn), which the 0.97 default separates. The views must agree with each
+other: registered with pose noise (0.5 degrees, 0.5 mm) most symmetries are no longer found
+(the identity alone is the safe answer), and its box is off by millimetres anyway.
 """
 
 from __future__ import annotations
