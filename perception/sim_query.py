@@ -7,6 +7,8 @@ segmentation, makes its detection from them with box jitter standing for a real 
 camera's intrinsics K, or None when no pixel of the target is visible. The evaluation
 episode (and its closed-loop re-estimates), the env wrapper `PoseEstimateObservation`
 (through `SceneEnv.perception_view`) and the scene benchmarks all build their queries here.
+Like `perception.references`, this thin layer imports `sim`; the estimators do not, and take
+a Query from any camera.
 
 Randomness: every draw that degrades the query (box jitter, then mask noise, then depth
 noise) comes from `rng`, in that order, and nothing is drawn for a target that is not
