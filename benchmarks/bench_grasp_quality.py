@@ -31,11 +31,12 @@ import numpy as np
 from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.estimators import make_estimator
+from perception.estimators.base import registration_features
 from perception.geometry import invert
 from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError
-from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points
+from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points, record_symmetries
 
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
 ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
@@ -102,9 +103,10 @@ def run_scene(
     env.reset(options={"keep_scene": True, "target": target})
     view = env.perception_view()
     t = time.perf_counter()
-    record = register(asset, n_views, rng, features=tuple(e.name for e in estimators.values()))
+    record = register(asset, n_views, rng, features=registration_features(tuple(estimators)))
     register_s = time.perf_counter() - t
     points = record_points(record)
+    symmetries = record_symmetries(record)  # as the evaluation's grasps plan
     for name, est in estimators.items():
         base_est = {**base, "register_s": register_s}
         if view.query is None:
@@ -133,6 +135,7 @@ def run_scene(
                     record.box,
                     target=target,
                     points_obj=points if p == "points" else None,
+                    symmetries=symmetries,
                 )
             except PlanningError as exc:
                 out.append({**rec, "success": False, "planning_error": str(exc)})

@@ -1,9 +1,10 @@
 """`boxgrasp demo`: the whole system on one cluttered scene, in one command, with no download.
 
 Builds a cluttered scene of built-in procedural objects (test split), registers every object
-from 5 rendered reference views, estimates each one's pose with the shipped `boxdreamer`
-checkpoint (when `perception/checkpoints/small.safetensors` exists) and with `matching` (and
-`oracle`, the ground truth, as the upper bound), grasps each object from each estimate with the
+from 5 rendered RGB-D reference views, estimates each one's pose with `rgbd` (the model-free
+RGB-D hypothesis search: the poses that grasp), with the shipped `boxdreamer` checkpoint (when
+`perception/checkpoints/small.safetensors` exists: the corner network, RGB only, for what it
+is) and with `oracle` (the ground truth, the upper bound), grasps each object from each estimate with the
 Panda (every grasp from the same settled scene), prints a table of pose error and grasp
 success per object, and writes report.md, episodes.jsonl, overlays (true box green, estimate
 blue) and a GIF of one grasp to --out.
@@ -42,8 +43,7 @@ def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | N
     file to log the episode to, or None)."""
     from tasks.evaluation.config import EvalConfig
 
-    estimators = ["boxdreamer"] if CHECKPOINT.is_file() else []
-    estimators += ["matching", "oracle"]
+    estimators = ["rgbd", *(["boxdreamer"] if CHECKPOINT.is_file() else []), "oracle"]
     return EvalConfig(
         objects="procedural",
         estimators=tuple(estimators),
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     if not CHECKPOINT.is_file():
         print(
             f"note: no boxdreamer checkpoint at {CHECKPOINT.relative_to(CHECKPOINT.parents[2])}; "
-            "skipping boxdreamer (estimating with matching and the oracle)"
+            "skipping boxdreamer (estimating with rgbd and the oracle)"
         )
     config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun)
     per_target = 1 + (len(config.estimators) if grasp else 0)

@@ -13,7 +13,7 @@ def test_demo_prints_a_per_object_table_and_writes_its_outputs(tmp_path, capsys)
     assert main(["demo", "--out", str(out), "--objects", "2"]) == 0
     stdout = capsys.readouterr().out
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    estimators = ["boxdreamer"] * CHECKPOINT.is_file() + ["matching", "oracle"]
+    estimators = ["rgbd", *["boxdreamer"] * CHECKPOINT.is_file(), "oracle"]
     targets = sorted({r["target"] for r in rows})
     assert len(targets) == 2
     assert sorted((r["target"], r["estimator"]) for r in rows) == sorted(
