@@ -522,7 +522,7 @@ class RGBDEstimator(Estimator):
         cfg = self.config
         by_cost = np.argsort(cost, kind="stable")
         limit = max(cfg.coarse_tie_ratio * cost[by_cost[0]], cost[by_cost[0]] + cfg.tie_m)
-        tied = by_cost[cost[by_cost] <= limit]
+        tied = by_cost[cost[by_cost] <= limit][: 4 * cfg.keep]
         order = by_cost
         if len(tied) > 1 and appearance is not None:
             score = appearance[0](A[tied], b[tied])
