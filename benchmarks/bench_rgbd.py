@@ -53,6 +53,10 @@ VARIANTS = {
 }
 
 
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
 def _make(name: str):  # noqa: ANN202
     return VARIANTS[name]() if name in VARIANTS else make_estimator(name)
 
@@ -100,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     register_features = tuple(f for f in registration_features(registered) if f != "rgbd")
     model_maker = RGBDEstimator(SearchConfig(appearance="keypoints"))  # a superset of features
     rows = {n: {"ms": [], "stages": {}, "err": [], "rot": []} for n in names}
-    register_s, visible_fractions = [], []
+    register_s, visible_fractions, scenes = [], [], []
     for i in range(args.episodes):
         seed = episode_seed(cfg.seed, i)
         scene = _scene(cfg, seed)
@@ -140,14 +144,27 @@ def main(argv: list[str] | None = None) -> None:
                 row["stages"].setdefault(stage, []).append(ms)
             row["err"].append((add(pts, T_gt, T), adds(pts, T_gt, T), d, asset.symmetric))
             row["rot"].append(rotation_error_deg(T_gt, T))
+        scene_row = {
+            "object": asset.name,
+            "visible": visible_fractions[-1],
+            "symmetric": asset.symmetric,
+        }
+        for n, row in rows.items():
+            e_add, e_adds, _, sym = row["err"][-1]
+            scene_row[n] = {
+                "err_d": _finite((e_adds if sym else e_add) / d),
+                "rot": _finite(row["rot"][-1]),
+            }
+        scenes.append(scene_row)
         print(f"scene {i + 1}/{args.episodes}: {asset.name}, visible {visible_fractions[-1]:.2f}")
     result = {
         "command": "python benchmarks/bench_rgbd.py " + " ".join(argv or []),
         "load_average": list(os.getloadavg()),
-        "scenes": args.episodes,
+        "n_scenes": args.episodes,
         "visible_fraction_median": float(np.median(visible_fractions)),
         "register_with_model_s_median": float(np.median(register_s)),
         "variants": {},
+        "scenes": scenes,
     }
     print(f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}  stages")
     for n, row in rows.items():
