@@ -42,6 +42,10 @@ CASES = [
     ("bench_grasp_quality.py --planners box --estimators ''", "--estimators", None),
     ("bench_refinements.py --objects 0", "--objects", None),
     ("bench_refinements.py --seed -1", "--seed", None),
+    ("bench_pointcloud.py --objects 0", "--objects", "pointcloud.json"),
+    ("bench_pointcloud.py --libraries bogus", "'bogus'", "pointcloud.json"),
+    ("bench_pointcloud.py --extra-path /nonexistent", "--extra-path", "pointcloud.json"),
+    ("bench_pointcloud.py --rot-deg 15 5", "--rot-deg", "pointcloud.json"),
 ]
 
 
