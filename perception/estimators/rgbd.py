@@ -76,7 +76,7 @@ class SearchConfig:
     subdivisions: int = 1
     inplane: int = 12
     rounds: tuple[tuple[int, int, int], ...] = ((504, 64, 3), (96, 256, 4))
-    keep: int = 8
+    keep: int = 12
     min_separation_deg: float = 10.0
     fine_points: int = 500
     fine_iterations: int = 10
