@@ -57,6 +57,10 @@ def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+def _median(x: np.ndarray) -> float | None:
+    return float(np.median(x)) if len(x) else None
+
+
 def _make(name: str):  # noqa: ANN202
     return VARIANTS[name]() if name in VARIANTS else make_estimator(name)
 
@@ -103,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     registered = [n.split("-")[0] for n in names]  # a variant's estimator: "rgbd-none" -> rgbd
     register_features = tuple(f for f in registration_features(registered) if f != "rgbd")
     model_maker = RGBDEstimator(SearchConfig(appearance="keypoints"))  # a superset of features
-    rows = {n: {"ms": [], "stages": {}, "err": [], "rot": []} for n in names}
+    rows = {n: {"ms": [], "stages": {}, "err": [], "rot": [], "conf": []} for n in names}
     register_s, visible_fractions, scenes = [], [], []
     for i in range(args.episodes):
         seed = episode_seed(cfg.seed, i)
@@ -144,6 +148,7 @@ def main(argv: list[str] | None = None) -> None:
                 row["stages"].setdefault(stage, []).append(ms)
             row["err"].append((add(pts, T_gt, T), adds(pts, T_gt, T), d, asset.symmetric))
             row["rot"].append(rotation_error_deg(T_gt, T))
+            row["conf"].append(0.0 if out is None else float(out.confidence))
         scene_row = {
             "object": asset.name,
             "visible": visible_fractions[-1],
@@ -169,7 +174,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}  stages")
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
-        score = add_01d(add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool)), err[:, 2])
+        e = add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool))
+        score = add_01d(e, err[:, 2])
+        hit = e < 0.1 * err[:, 2]
         stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
         summary = {
             "ADD(S)-0.1d": float(score),
@@ -177,6 +184,9 @@ def main(argv: list[str] | None = None) -> None:
             "median_ms": float(np.median(row["ms"])),
             "p90_ms": float(np.percentile(row["ms"], 90)),
             "stage_median_ms": stages,
+            # Does the confidence mean something: its median over right and wrong poses.
+            "confidence_median_right": _median(np.array(row["conf"])[hit]),
+            "confidence_median_wrong": _median(np.array(row["conf"])[~hit]),
         }
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
