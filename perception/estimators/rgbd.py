@@ -57,20 +57,24 @@ APPEARANCE = ("keypoints", "colour", "none")
 
 @dataclass(frozen=True)
 class SearchConfig:
-    """Settings of the hypothesis search (lengths in metres unless said).
+    """Settings of the hypothesis search (lengths in metres, angles in degrees).
 
-    subdivisions: icosphere subdivisions of the viewpoints (1: 42, 2: 162); inplane: in-plane
-    angles per viewpoint; rounds: (hypotheses kept, query points, Gauss-Newton steps) of each
-    coarse round; keep: poses given to the fine stage; fine_iterations: its ICP steps, the last
-    fine_exact_iterations of them against the KD-tree (the others against the grid); min_separation_deg: their least
-    rotation apart; fine_points: observed points of the fine stage; trim: share of the
-    observed points the fit is averaged over (the best-fitting ones); free_space_tol_m: how far
-    model surface may stand in front of the observed depth on the mask before it counts,
-    silhouette_tol_m: the same off the mask; free_space_weight_m:
-    the cost of a free-space share of 1, in metres of fit; free_space_push: pull model
-    surface out of free space in the ICP steps (after the first coarse round); tie_ratio, tie_m: fine poses with a
-    cost within max(tie_ratio x best, best + tie_m) are tied and broken by colour;
-    coarse_tie_ratio: the same for coarse survivors, whose colour order also feeds the fine stage.
+    Hypotheses: `subdivisions` of the icosphere of viewpoints (1: 42, 2: 162) x `inplane`
+    angles about the optical axis.
+    Coarse: `rounds` of (hypotheses kept, observed points, Gauss-Newton steps), successive
+    halving against the model's nearest-point grid; `free_space_push` pulls model surface out
+    of free space in the steps after the first round.
+    Fine: `keep` poses at least `min_separation_deg` apart (and the box half turns of the
+    best two), `fine_iterations` ICP steps on `fine_points` observed points, the last
+    `fine_exact_iterations` against the KD-tree.
+    Cost: the mean distance of the best-fitting `trim` share of the observed points to the
+    model, plus `free_space_weight_m` x the share of `model_samples` camera-facing model points
+    standing in front of the observed depth by more than `free_space_tol_m` on the detection
+    mask, or `silhouette_tol_m` off it.
+    Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
+    survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
+    reference crops), "keypoints" (SIFT matches gated by each pose, `keypoint_px`) or "none".
+    The query's mask is eroded by `mask_erosion_px` before its depth is read.
     """
 
     subdivisions: int = 1
@@ -145,29 +149,31 @@ def icosphere(subdivisions: int) -> np.ndarray:
     """Unit vectors [V, 3] at the vertices of a subdivided icosahedron (12, 42, 162, 642)."""
     phi = (1.0 + 5.0**0.5) / 2.0
     v = [(-1, phi, 0), (1, phi, 0), (-1, -phi, 0), (1, -phi, 0), (0, -1, phi), (0, 1, phi),
-         (0, -1, -phi), (0, 1, -phi), (phi, 0, -1), (phi, 0, 1), (-phi, 0, -1), (-phi, 0, 1)]  # fmt: skip
+         (0, -1, -phi), (0, 1, -phi), (phi, 0, -1), (phi, 0, 1), (-phi, 0, -1),
+         (-phi, 0, 1)]  # fmt: skip
     f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
          (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
          (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]  # fmt: skip
     verts = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in v]
     faces = list(f)
     for _ in range(subdivisions):
-        cache: dict[tuple[int, int], int] = {}
-
-        def mid(a: int, b: int) -> int:
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                m = verts[a] + verts[b]
-                verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
+        midpoints: dict[tuple[int, int], int] = {}
         new = []
         for a, b, c in faces:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            ab, bc, ca = (_midpoint(verts, midpoints, i, j) for i, j in ((a, b), (b, c), (c, a)))
             new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
         faces = new
     return np.stack(verts)
+
+
+def _midpoint(verts: list, midpoints: dict, a: int, b: int) -> int:
+    """Index of the unit midpoint of edge (a, b), appended to verts the first time."""
+    key = (min(a, b), max(a, b))
+    if key not in midpoints:
+        m = verts[a] + verts[b]
+        verts.append(m / np.linalg.norm(m))
+        midpoints[key] = len(verts) - 1
+    return midpoints[key]
 
 
 def _frame_looking_along(v: np.ndarray) -> np.ndarray:
@@ -426,7 +432,20 @@ class RGBDEstimator(Estimator):
                 A, b, _, fit, free = self._fine(obs, state, A, b)
         return self._result(query, record, state, A[0], b[0], fit[0], free[0], 1.0, timings)
 
-    def _result(self, query, record, state, A, b, fit, free, margin, timings) -> PoseEstimate:  # noqa: ANN001
+    def _result(
+        self,
+        query: Query,
+        record: ObjectRecord,
+        state: _Prepared,
+        A: np.ndarray,
+        b: np.ndarray,
+        fit: float,
+        free: float,
+        margin: float,
+        timings: dict[str, float],
+    ) -> PoseEstimate:
+        """The estimate of the chosen pose (A, b): failed where it is implausible; its
+        confidence is exp(-fit / 2 voxels) x (1 - free-space share) x margin."""
         T = _to_T_cam_obj(A, b)
         why = implausible_pose(T, query.K, query.detection, record)
         if why is not None:
@@ -545,8 +564,8 @@ class RGBDEstimator(Estimator):
         for i, thr in enumerate(schedule):
             exact = i >= len(schedule) - cfg.fine_exact_iterations
             A, b = _gauss_newton(
-                A, b, q, state, thr, grid=not exact,
-                obs=obs if cfg.free_space_push else None, free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+                A, b, q, state, thr, grid=not exact, obs=obs if cfg.free_space_push else None,
+                free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
             )  # fmt: skip
         cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
         return A, b, cost, fit, free
@@ -576,7 +595,11 @@ class RGBDEstimator(Estimator):
         return fit + cfg.free_space_weight_m * free, fit, free
 
     def _choose(
-        self, A: np.ndarray, b: np.ndarray, cost: np.ndarray, appearance  # noqa: ANN001
+        self,
+        A: np.ndarray,
+        b: np.ndarray,
+        cost: np.ndarray,
+        appearance,  # noqa: ANN001
     ) -> tuple[int, float]:
         """The winner among the fine poses, and its margin in [0, 1] over the best pose that
         is not the same (at least min_separation_deg away): among poses geometrically tied

@@ -47,7 +47,8 @@ def lblock():
 def test_rotation_grid_is_rotations_that_cover_the_sphere_of_rotations():
     R, viewpoint = rotation_grid(1, 12)
     assert R.shape == (504, 3, 3) and viewpoint.shape == (504,)
-    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), eye, atol=1e-9)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
     # Each rotation sees the object from its viewpoint: row 3 of R_cam_obj is -viewpoint.
     np.testing.assert_allclose(R[:, 2], -icosphere(1)[viewpoint], atol=1e-9)
