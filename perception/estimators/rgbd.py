@@ -53,6 +53,9 @@ __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icospher
 
 
 APPEARANCE = ("keypoints", "colour", "none")
+# A tracked pose with a lower confidence is a lost track (a fit of about 3 voxels, or a fit
+# of 1 voxel with a third of the model in free space).
+TRACK_MIN_CONFIDENCE = 0.5
 
 
 @dataclass(frozen=True)
@@ -409,28 +412,40 @@ class RGBDEstimator(Estimator):
             query, record, state, A[best], b[best], fit[best], free[best], margin, timings
         )
 
-    def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
-        """The pose of the query's target refined from a previous pose T_prev [4, 4] (the
-        fine stage alone: for a target that moved little since T_prev). Its confidence drops
-        as the fit worsens (a lost track); the caller falls back to `estimate` then."""
+    def track(
+        self,
+        query: Query,
+        record: ObjectRecord,
+        T_prev: np.ndarray,
+        *,
+        min_confidence: float = TRACK_MIN_CONFIDENCE,
+    ) -> PoseEstimate:
+        """The pose of the query's target refined from its previous pose T_prev [4, 4]: the
+        fine stage alone, seeded by T_prev (for a target that moved a few centimetres or
+        degrees since). Where that fit is poor (confidence under min_confidence: the target
+        moved too far, or T_prev was wrong), the track is lost and the global search answers,
+        seeded by T_prev too; its stages are then in timings_ms beside "track"."""
         check_query(query, record)
         T_prev = np.asarray(T_prev, dtype=np.float64)
         if T_prev.shape != (4, 4) or not np.isfinite(T_prev).all():
             raise InvalidInputError(f"T_prev must be a finite [4, 4] pose, got {T_prev.shape}")
         timings: dict[str, float] = {}
-        with stopwatch(timings, "total"):
+        with stopwatch(timings, "track"):
             if query.depth is None or query.detection.mask is None:
                 what = "depth" if query.depth is None else "a detection mask"
-                return PoseEstimate.failed(f"rgbd tracking needs {what}", timings)
+                return PoseEstimate.failed(f"rgbd tracking needs {what}", {"total": 0.0})
             state = self._state(record)
             obs = _observe(query, record, self.config.mask_erosion_px)
             if isinstance(obs, str):
-                return PoseEstimate.failed(obs, timings)
-            with stopwatch(timings, "fine"):
-                A = T_prev[:3, :3].T[None]
-                b = (-T_prev[:3, :3].T @ T_prev[:3, 3])[None]
-                A, b, _, fit, free = self._fine(obs, state, A, b)
-        return self._result(query, record, state, A[0], b[0], fit[0], free[0], 1.0, timings)
+                return PoseEstimate.failed(obs, {"total": 0.0})
+            A = T_prev[:3, :3].T[None]
+            b = (-T_prev[:3, :3].T @ T_prev[:3, 3])[None]
+            A, b, _, fit, free = self._fine(obs, state, A, b)
+        timings["total"] = timings["track"]
+        tracked = self._result(query, record, state, A[0], b[0], fit[0], free[0], 1.0, timings)
+        if tracked.ok and tracked.confidence >= min_confidence:
+            return tracked
+        return self.search(query, record, T_prev[None], timings=timings)
 
     def _result(
         self,
@@ -687,6 +702,11 @@ class Seeded(Refinement):
         """The fused object model, as `rgbd` caches it (the inner estimator's features are
         cached under its own key)."""
         return self.search.prepare(views, record)
+
+    def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
+        """`RGBDEstimator.track`: the previous pose seeds the fine stage (the inner estimator
+        is not run)."""
+        return self.search.track(query, record, T_prev)
 
     def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """The search seeded by the inner estimate (see the class docstring)."""

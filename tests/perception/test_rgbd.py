@@ -145,10 +145,23 @@ def test_tracking_follows_a_target_moved_between_frames(estimator, lblock):
     move = make_T(Rotation.from_rotvec([0.0, 0.0, np.radians(4.0)]).as_matrix(), [0.006, 0, 0])
     T_prev = view.T_cam_obj @ move
     est = estimator.track(_query(view), record, T_prev)
-    assert est.ok and est.confidence > 0.3
+    assert est.ok and est.confidence > 0.5 and "coarse" not in est.timings_ms  # no search
     assert add(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.003
     with pytest.raises(InvalidInputError, match="T_prev"):
         estimator.track(_query(view), record, np.full((4, 4), np.nan))
+
+
+def test_a_lost_track_drops_its_confidence_and_falls_back_to_the_search(estimator, lblock):
+    asset, record, views = lblock
+    view = views[1]
+    # The previous pose is a half turn and 4 cm away: the fine stage cannot recover it.
+    T_prev = view.T_cam_obj @ make_T(np.diag([-1.0, 1.0, -1.0]), [0.04, 0.0, 0.0])
+    fine_only = estimator.track(_query(view), record, T_prev, min_confidence=0.0)
+    assert fine_only.confidence < 0.5
+    est = estimator.track(_query(view), record, T_prev)
+    assert est.ok and {"track", "coarse", "fine"} <= set(est.timings_ms)
+    assert add(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.003
+    assert est.timings_ms["total"] >= est.timings_ms["track"] + est.timings_ms["coarse"]
 
 
 def test_search_config_refuses_nonsense():
