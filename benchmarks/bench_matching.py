@@ -22,7 +22,6 @@ import numpy as np
 from _cli import Parser, at_least, user_errors
 
 from perception.detection import detection_from_mask
-from perception.estimators.icp import Refined
 from perception.estimators.matching import MatchingConfig, MatchingEstimator
 from perception.metrics import add, add_01d, add_or_adds, adds, diameter
 from perception.references import register, render_query, render_references
@@ -59,12 +58,9 @@ def make_dataset(
 def evaluate(estimator, dataset: list[dict]) -> dict:
     """ADD-0.1d, ADD(-S)-0.1d, failure rate and median time per query of `estimator`."""
     add_e, adds_e, diam, sym, ms, size_px, failed = [], [], [], [], [], [], 0
-    base = estimator.inner if isinstance(estimator, Refined) else estimator
     for item in dataset:
-        feats = base.prepare(item["views"], item["record"])
-        record = item["record"].with_features(base.name, feats)
-        if isinstance(estimator, Refined):
-            record = record.with_features("icp", estimator.prepare(item["views"], record))
+        feats = estimator.prepare(item["views"], item["record"])
+        record = item["record"].with_features(estimator.feature_key, feats)
         pts = item["asset"].model_points
         d = diameter(pts)
         for q in item["queries"]:
@@ -145,17 +141,13 @@ def main() -> None:
         t = time.perf_counter()
         data = make_dataset(list(TEST_SEEDS[: args.objects]), n_views, args.queries, seed=2)
         setup_s = time.perf_counter() - t
-        for name, est in (
-            ("matching", MatchingEstimator()),
-            ("matching+icp", Refined(MatchingEstimator())),
-        ):
-            r = evaluate(est, data)
-            results[f"{name}/{n_views}"] = r
-            print(
-                f"{name:14s} {n_views:2d} refs: ADD-0.1d {r['add_01d']:.3f}  ADD(S)-0.1d "
-                f"{r['add_s_01d']:.3f}  fail {r['failure_rate']:.3f}  {r['median_ms']:.1f} ms "
-                f"median per query  ({r['n_queries']} queries, setup {setup_s:.0f} s)"
-            )
+        r = evaluate(MatchingEstimator(), data)
+        results[f"matching/{n_views}"] = r
+        print(
+            f"matching {n_views:2d} refs: ADD-0.1d {r['add_01d']:.3f}  ADD(S)-0.1d "
+            f"{r['add_s_01d']:.3f}  fail {r['failure_rate']:.3f}  {r['median_ms']:.1f} ms "
+            f"median per query  ({r['n_queries']} queries, setup {setup_s:.0f} s)"
+        )
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "matching.json").write_text(json.dumps(results, indent=1))
 

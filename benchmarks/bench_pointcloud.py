@@ -1,19 +1,22 @@
-"""Point-cloud libraries (Open3D, small_gicp) against the project's numpy/scipy code, same data.
+"""Point-cloud libraries (Open3D, small_gicp) against numpy/scipy code, on the same data.
 
     .venv/bin/pip install --target /tmp/pclibs open3d-cpu small_gicp   # not into .venv
     apt-get install libusb-1.0-0                                        # Open3D loads it
     python benchmarks/bench_pointcloud.py --extra-path /tmp/pclibs
     python benchmarks/bench_pointcloud.py --extra-path /tmp/pclibs --objects 10 --queries 3
 
+The numpy/scipy side is this file's reference implementation (`voxel_downsample`,
+`pca_normals`, `reference_cloud`, `icp_point_to_plane`): the numpy/scipy implementation the
+project used for +icp until it was replaced by rgbd (`perception.estimators.rgbd`).
+
 Unseen procedural objects (test seeds, one family after another), each seen in 5 rendered
 RGB-D reference views; the fused cloud is each view's depth inside its eroded mask in the
-object frame (as `perception.estimators.icp.reference_cloud` fuses it), and the reference
-cloud is that cloud voxel-downsampled (voxel = box diagonal / --voxel-divisor) with PCA
-normals. Queries are the object alone at a random pose (`render_query`, 256 x 256), their
-depth back-projected inside the mask eroded by 2 px and thinned to at most 3,000 points (as
-`Refined` does). Every library gets the same arrays; each operation is timed on one thread
-(OMP, BLAS and each library's own thread count set to 1; small_gicp also with 2 threads) and
-checked against numpy/scipy:
+object frame, and the reference cloud is that cloud voxel-downsampled (voxel = box diagonal
+/ --voxel-divisor) with PCA normals. Queries are the object alone at a random pose
+(`render_query`, 256 x 256), their depth back-projected inside the mask eroded by 2 px and
+thinned to at most 3,000 points (as +icp did). Every library gets the same arrays; each
+operation is timed on one thread (OMP, BLAS and each library's own thread count set to 1;
+small_gicp also with 2 threads) and checked against numpy/scipy:
 
 - voxel: downsampling the fused cloud (point counts; Open3D anchors its grid half a voxel
   lower, numpy and small_gicp at the origin);
@@ -62,12 +65,6 @@ from _cli import BadArgument, Parser, at_least, user_errors
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from perception.estimators.icp import (
-    _normals,
-    _voxel_downsample,
-    icp_point_to_plane,
-    reference_cloud,
-)
 from perception.geometry import invert
 from perception.metrics import add, add_or_adds, adds, diameter, rotation_error_deg
 from perception.references import render_query, render_references
@@ -78,8 +75,8 @@ from sim.object_view import ObjectViewRenderer
 RESULTS = Path(__file__).parent / "results"
 LIBRARIES = ("open3d", "small_gicp")
 NP = "numpy/scipy"
-MAX_QUERY_POINTS = 3000  # as Refined thins the query depth
-K_NORMALS = 12  # as perception.estimators.icp._normals
+MAX_QUERY_POINTS = 3000  # as +icp thinned the query depth
+K_NORMALS = 12  # as +icp's reference normals
 # small_gicp's default stop (0.1 degree, 1 mm) ends before numpy's (step < 1e-6): tighter.
 SG_EPS = {"rotation_epsilon": 1e-4, "translation_epsilon": 1e-5}
 
@@ -109,13 +106,84 @@ def load_libraries(names: list[str], extra: list[Path]) -> dict[str, Any]:
 
 def fused_cloud(views) -> np.ndarray:
     """Object-frame points [N, 3] of every view's depth inside its eroded mask, as
-    `reference_cloud` fuses them before downsampling."""
+    `reference_cloud` downsamples them."""
     pts = []
     for v in views:
         inner = cv2.erode(v.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         T = invert(v.T_cam_obj)
         pts.append(backproject(v.depth, v.K, inner) @ T[:3, :3].T + T[:3, 3])
     return np.concatenate(pts)
+
+
+# -- The numpy/scipy reference implementation (the project's +icp code, before rgbd) --------
+
+
+def voxel_downsample(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """The first point [K, 3] (in input order) of each occupied voxel of side `voxel` (m),
+    the grid anchored at the origin."""
+    keys = np.floor(xyz / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]  # 1-D: fast unique
+    _, idx = np.unique(flat, return_index=True)
+    return xyz[np.sort(idx)]
+
+
+def pca_normals(xyz: np.ndarray, k: int = K_NORMALS) -> np.ndarray:
+    """Unit normals [N, 3] by PCA of the k nearest neighbours (sign arbitrary)."""
+    _, nn = cKDTree(xyz).query(xyz, k=min(k, len(xyz)))
+    nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return vecs[:, :, 0]
+
+
+def reference_cloud(fused: np.ndarray, voxel_m: float) -> dict[str, np.ndarray]:
+    """The reference cloud of the fused points [N, 3] (object frame): points [K, 3] and
+    normals [K, 3] float32 (as +icp stored them in the record), voxel-downsampled to
+    `voxel_m`."""
+    xyz = voxel_downsample(fused, voxel_m)
+    return {"points": xyz.astype(np.float32), "normals": pca_normals(xyz).astype(np.float32)}
+
+
+def icp_point_to_plane(
+    src_cam: np.ndarray,
+    dst_obj: np.ndarray,
+    dst_normals: np.ndarray,
+    T_cam_obj: np.ndarray,
+    *,
+    iterations: int = 30,
+    max_dist_m: float = 0.02,
+    min_dist_m: float = 0.002,
+    tree: cKDTree | None = None,
+) -> tuple[np.ndarray, float, int]:
+    """Refine T_cam_obj [4, 4] so that camera-frame points src_cam [M, 3] lie on the object
+    surface dst_obj [N, 3] (with normals [N, 3]): point-to-plane ICP (Chen and Medioni 1992).
+    Pairs farther than a threshold that shrinks from max_dist_m towards min_dist_m (3 x the
+    median distance) are ignored. Returns (T_cam_obj, RMS point-to-plane distance in metres
+    of the final pairs, number of pairs)."""
+    tree = cKDTree(dst_obj) if tree is None else tree
+    T_obj_cam = invert(T_cam_obj)
+    thr, rms, n_pairs = max_dist_m, np.inf, 0
+    for _ in range(iterations):
+        p = src_cam @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
+        d, j = tree.query(p, k=1, distance_upper_bound=thr)
+        ok = np.isfinite(d)
+        n_pairs = int(ok.sum())
+        if n_pairs < 6:
+            return invert(T_obj_cam), np.inf, n_pairs
+        p, q, n = p[ok], dst_obj[j[ok]], dst_normals[j[ok]]
+        r = ((p - q) * n).sum(axis=1)
+        rms = float(np.sqrt(np.mean(r**2)))
+        A = np.concatenate([np.cross(p, n), n], axis=1)  # d r / d (omega, t)
+        x = np.linalg.lstsq(A, -r, rcond=None)[0]
+        dT = np.eye(4)
+        dT[:3, :3] = cv2.Rodrigues(x[:3])[0]
+        dT[:3, 3] = x[3:]
+        T_obj_cam = dT @ T_obj_cam
+        thr = float(np.clip(3.0 * np.median(d[ok]), min_dist_m, thr))
+        if np.linalg.norm(x) < 1e-6:
+            break
+    return invert(T_obj_cam), rms, n_pairs
 
 
 def query_points(view) -> np.ndarray:
@@ -210,7 +278,7 @@ def bench_object(b: Bench, libs: dict[str, Any], k: int, family: str, s: int, ar
         queries = [render_query(r, asset, rng) for _ in range(args.queries)]
 
     # Voxel downsampling of the fused cloud (registration time).
-    n_np = len(b.time("voxel", NP, lambda: _voxel_downsample(raw, voxel)))
+    n_np = len(b.time("voxel", NP, lambda: voxel_downsample(raw, voxel)))
     b.note("voxel", NP, points=n_np, ratio=1.0)
     if o3d is not None:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw))
@@ -222,9 +290,9 @@ def bench_object(b: Bench, libs: dict[str, Any], k: int, family: str, s: int, ar
             b.note("voxel", lab, points=n, ratio=n / n_np)
 
     # Normals of the reference cloud (the same points for all).
-    cloud = reference_cloud(views, voxel)
+    cloud = reference_cloud(raw, voxel)
     model = cloud["points"].astype(np.float64)
-    normals = b.time("normals", NP, lambda: _normals(model, K_NORMALS))
+    normals = b.time("normals", NP, lambda: pca_normals(model, K_NORMALS))
     b.note("normals", NP, median_deg=0.0, p99_deg=0.0)
     if o3d is not None:
 
@@ -364,7 +432,7 @@ def bench_object(b: Bench, libs: dict[str, Any], k: int, family: str, s: int, ar
 
     # The batched lookups of a hypothesis search: H rotations x P points, a few iterations.
     h_voxel = float(np.clip(diag / 40.0, 0.002, 0.01))
-    h_model = _voxel_downsample(raw, h_voxel)
+    h_model = voxel_downsample(raw, h_voxel)
     h_tree = cKDTree(h_model)
     src = query_points(queries[0])
     src = src[rng.choice(len(src), min(args.hyp_points, len(src)), replace=False)]

@@ -35,7 +35,7 @@ def main() -> None:
             timings, err_mm, err_rel = [], [], []
             for k, asset in enumerate(assets):
                 for rep in range(args.repeats):
-                    features = ("matching", "matching+icp") if box_source == "depth" else ()
+                    features = ("matching", "rgbd") if box_source == "depth" else ()
                     rec = register(
                         asset, n_views, np.random.default_rng([k, rep]), box_source=box_source,
                         features=features,

@@ -10,7 +10,7 @@ registered from 5 rendered RGB-D views and every variant estimates its pose from
 query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
 (its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
 by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
-and any registered estimator name (e.g. `boxdreamer+icp`, `matching`). Prints ADD(S)-0.1d,
+and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d,
 the median rotation error, median and 90th percentile milliseconds and the median of each
 stage; and the registration time with the object model. Writes benchmarks/results/rgbd.json.
 """

@@ -50,7 +50,8 @@ class PoseEstimateObservation(gym.Wrapper):
     | argument        | default  | meaning                                                     |
     | --------------- | -------- | ----------------------------------------------------------- |
     | estimator       | "oracle" | a name for `make_estimator` ("oracle", "matching",          |
-    |                 |          | "boxdreamer", with "+icp" or "+sift") or an Estimator       |
+    |                 |          | "boxdreamer", "rgbd", with "+sift" or "+rgbd") or an        |
+    |                 |          | Estimator                                                   |
     | every           | 1        | estimate every this many steps                              |
     | n_views         | 5        | reference views for registration                            |
     | box_jitter      | 0.0      | std of each detection box edge, a fraction of the box size  |

@@ -62,11 +62,10 @@ _REGISTRY = {
     "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
     "rgbd": "perception.estimators.rgbd:RGBDEstimator",
 }
-# suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+icp"
-# aligns the query depth (a query without depth fails), "+sift" matches SIFT keypoints
-# guided by the pose, "+rgbd" seeds the RGB-D hypothesis search with the pose.
+# suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+sift"
+# matches SIFT keypoints guided by the pose, "+rgbd" seeds the RGB-D hypothesis search with
+# the pose (a query without depth fails).
 REFINEMENTS = {
-    "+icp": "perception.estimators.icp:Refined",
     "+sift": "perception.estimators.guided:Guided",
     "+rgbd": "perception.estimators.rgbd:Seeded",
 }
@@ -94,9 +93,9 @@ class Estimator(ABC):
 
 
 class Refinement(Estimator):
-    """An estimator that runs `self.inner` and refines its pose (the "+icp" and "+sift"
+    """An estimator that runs `self.inner` and refines its pose (the "+sift" and "+rgbd"
     suffixes). Attributes it does not have are the inner estimator's (e.g. the oracle's
-    `set_ground_truth`, so "oracle+icp" is driven like "oracle")."""
+    `set_ground_truth`, so "oracle+rgbd" is driven like "oracle")."""
 
     inner: Estimator
 
@@ -184,7 +183,7 @@ def estimator_names() -> tuple[str, ...]:
 
 def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
     """A name's base estimator and its refinement suffixes, innermost first:
-    "boxdreamer+sift+icp" -> ("boxdreamer", ("+sift", "+icp"))."""
+    "boxdreamer+sift+rgbd" -> ("boxdreamer", ("+sift", "+rgbd"))."""
     suffixes: list[str] = []
     while True:
         suffix = next((s for s in REFINEMENTS if name.endswith(s) and len(name) > len(s)), None)
@@ -196,9 +195,8 @@ def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
 
 def registration_features(names: Sequence[str]) -> tuple[str, ...]:
     """What registration must cache for the estimators `names`: each base estimator's own
-    features, the matching features where any refines with guided SIFT ("+sift"), the fused
-    object model where any seeds the RGB-D search ("+rgbd"), and the ICP reference cloud (one,
-    shared by every "+icp" estimator, named by the first of them)."""
+    features, the matching features where any refines with guided SIFT ("+sift"), and the
+    fused object model where any seeds the RGB-D search ("+rgbd"), each once."""
     out: list[str] = []
     for name in names:
         base, suffixes = split_refinements(name)
@@ -210,8 +208,7 @@ def registration_features(names: Sequence[str]) -> tuple[str, ...]:
         for need in needs:
             if need != "oracle" and need not in out:
                 out.append(need)
-    refined = [name for name in names if name.endswith("+icp")]
-    return (*out, *refined[:1])
+    return tuple(out)
 
 
 def valid_names() -> list[str]:
@@ -221,9 +218,9 @@ def valid_names() -> list[str]:
 
 def make_estimator(name: str, **kwargs: object) -> Estimator:
     """The estimator called `name`, built with `kwargs` (given to the base estimator).
-    "NAME+icp" wraps NAME in the depth refinement `perception.estimators.icp.Refined`,
-    "NAME+sift" in the pose-guided SIFT matching `perception.estimators.guided.Guided`; they
-    chain ("boxdreamer+sift+icp"). Unknown names raise UnknownEstimatorError listing the
+    "NAME+sift" wraps NAME in the pose-guided SIFT matching `perception.estimators.guided.
+    Guided`, "NAME+rgbd" in the seeded RGB-D search `perception.estimators.rgbd.Seeded`; they
+    chain ("boxdreamer+sift+rgbd"). Unknown names raise UnknownEstimatorError listing the
     valid ones."""
     if not isinstance(name, str):
         raise InvalidInputError(

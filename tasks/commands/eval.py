@@ -34,8 +34,9 @@ def add_arguments(
         "--estimator",
         default="matching",
         metavar="NAME[,NAME...]",
-        help="boxdreamer, matching, oracle (each also NAME+icp: depth ICP, NAME+sift: "
-        "SIFT matching guided by NAME's pose), comma-separated",
+        help="boxdreamer, matching, oracle, rgbd (RGB-D hypothesis search; each also "
+        "NAME+rgbd: the search seeded by NAME's pose, NAME+sift: SIFT matching guided by "
+        "NAME's pose), comma-separated",
     )
     parser.add_argument("--refs", type=int, default=5, help="reference views per object (5)")
     parser.add_argument(

@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     asset = load_asset(args.object)
     t_load = time.perf_counter()
-    # Matching features need depth; an RGB-only registration caches none.
-    features = ("matching", "matching+icp") if args.box != "rgb" else ()
+    # Matching features and rgbd's fused model need depth; an RGB-only registration caches none.
+    features = ("matching", "rgbd") if args.box != "rgb" else ()
     record = register(
         asset,
         args.views,

@@ -312,7 +312,7 @@ def _build_scene(config: EvalConfig, seed: int) -> Scene:
 @functools.lru_cache(maxsize=16)
 def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
     """One estimator per name (and checkpoint) per process: a network loads its weights once.
-    checkpoint: the weights of "boxdreamer" (and its refinements, "boxdreamer+icp"...); None:
+    checkpoint: the weights of "boxdreamer" (and its refinements, "boxdreamer+rgbd"...); None:
     the shipped file."""
     if split_refinements(name)[0] == "boxdreamer" and checkpoint is not None:
         return make_estimator(name, checkpoint=checkpoint)

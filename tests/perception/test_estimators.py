@@ -5,11 +5,9 @@ from scipy.spatial.transform import Rotation
 from perception.detection import detection_from_mask
 from perception.estimators import estimator_names, make_estimator
 from perception.estimators.base import Estimator, implausible_pose
-from perception.estimators.icp import Refined
 from perception.exceptions import (
     InvalidInputError,
     PerceptionError,
-    RecordError,
     UnknownEstimatorError,
 )
 from perception.geometry import make_T
@@ -31,13 +29,13 @@ def test_unknown_estimator_lists_the_valid_names():
     with pytest.raises(UnknownEstimatorError, match="matching") as info:
         make_estimator("sift")
     assert set(estimator_names()) <= set(info.value.valid)
-    assert "matching+icp" in info.value.valid
+    assert "matching+rgbd" in info.value.valid
 
 
 @pytest.fixture(scope="module")
 def mug():
     asset = make_object("mug", TEST_SEEDS[3])
-    record = register(asset, 16, np.random.default_rng(0), features=("matching", "matching+icp"))
+    record = register(asset, 16, np.random.default_rng(0), features=("matching", "rgbd"))
     with ObjectViewRenderer(asset, 256, 256) as r:
         queries = [render_query(r, asset, np.random.default_rng([1, i])) for i in range(4)]
     return asset, record, queries
@@ -58,7 +56,7 @@ def test_oracle_returns_ground_truth_once_per_query(mug):
 def test_estimators_reject_what_is_not_a_query(mug):
     asset, record, queries = mug
     q = queries[0]
-    for name in ("matching", "oracle+icp"):
+    for name in ("matching", "oracle+rgbd"):
         with pytest.raises(InvalidInputError, match="must be a perception.types.Query"):
             make_estimator(name).estimate((q.rgb, q.K, detection_from_mask(q.mask)), record)
 
@@ -71,29 +69,6 @@ def test_matching_fails_with_a_reason_instead_of_a_garbage_pose(mug):
         Query(blank, q.K, detection_from_mask(q.mask)), record
     )
     assert not est.ok and est.T_cam_obj is None and "keypoints" in est.failure
-
-
-def test_icp_refines_a_perturbed_pose_with_the_query_depth(mug):
-    asset, record, queries = mug
-    pts = asset.model_points
-    before, after = [], []
-    for i, q in enumerate(queries):
-        # 3 degrees about the object's own origin and 6 mm: a typical RGB estimate's error.
-        rng = np.random.default_rng(i)
-        axis = rng.normal(size=3)
-        delta = make_T(
-            Rotation.from_rotvec(np.radians(3.0) * axis / np.linalg.norm(axis)).as_matrix(),
-            0.006 * rng.normal(size=3) / np.sqrt(3),
-        )
-        T0 = q.T_cam_obj @ delta
-        refined = Refined(make_estimator("oracle", T_cam_obj=T0))
-        est = refined.estimate(_query(q), record)
-        assert est.ok and "icp" in est.timings_ms
-        before.append(add(pts, q.T_cam_obj, T0))
-        after.append(add(pts, q.T_cam_obj, est.T_cam_obj))
-    # Most converge to the true pose; none ends worse than it started.
-    assert np.median(after) < 0.1 * np.median(before)
-    assert (np.array(after) < np.array(before)).all()
 
 
 def test_matching_reaches_90_percent_add_01d_with_16_references():
@@ -207,12 +182,13 @@ def test_guided_sift_falls_back_to_plain_matching_where_the_inner_pose_is_far_of
 def test_refinements_chain_by_name():
     from perception.estimators.base import split_refinements
     from perception.estimators.guided import Guided
+    from perception.estimators.rgbd import Seeded
 
-    assert split_refinements("boxdreamer+sift+icp") == ("boxdreamer", ("+sift", "+icp"))
+    assert split_refinements("boxdreamer+sift+rgbd") == ("boxdreamer", ("+sift", "+rgbd"))
     assert split_refinements("matching") == ("matching", ())
-    est = make_estimator("matching+sift+icp")
-    assert isinstance(est, Refined) and isinstance(est.inner, Guided)
-    assert est.name == "matching+sift+icp"
+    est = make_estimator("matching+sift+rgbd")
+    assert isinstance(est, Seeded) and isinstance(est.inner, Guided)
+    assert est.name == "matching+sift+rgbd"
     assert make_estimator("oracle+sift").feature_key == "matching"  # shares its features
     with pytest.raises(UnknownEstimatorError) as info:
         make_estimator("nothing+sift")
@@ -281,7 +257,7 @@ def test_true_poses_are_plausible_however_little_is_seen_and_far_poses_are_not(m
     [
         ("matching", {"foo": 1}, "unknown MatchingConfig setting", "ratio"),
         ("oracle", {"foo": 1}, "does not take", "T_cam_obj"),
-        ("boxdreamer+icp", {"foo": 1}, "does not take", "n_refs"),
+        ("boxdreamer+rgbd", {"foo": 1}, "does not take", "n_refs"),
         (123, {}, "must be a str", "boxdreamer+sift"),
         (None, {}, "must be a str", "boxdreamer+sift"),
     ],
@@ -294,36 +270,25 @@ def test_make_estimator_refuses_unknown_settings_and_names_that_are_no_string(
     assert listed in str(info.value)  # names the valid settings or estimators
 
 
-@pytest.mark.parametrize("name", ["oracle+icp", "matching+sift+icp"])
-def test_icp_without_depth_fails_with_a_reason_instead_of_raising(mug, name):
+@pytest.mark.parametrize("name", ["oracle+rgbd", "matching+sift+rgbd"])
+def test_seeded_search_without_usable_depth_fails_with_a_reason_instead_of_raising(mug, name):
     asset, record, queries = mug
     q = queries[0]
-    est = make_estimator(name, T_cam_obj=q.T_cam_obj) if name == "oracle+icp" else None
-    est = est or make_estimator(name)
-    no_depth = est.estimate(_query(q, depth=False), record)
-    assert not no_depth.ok and no_depth.T_cam_obj is None
-    assert "needs depth" in no_depth.failure and "none" in no_depth.failure
-    assert "total" in no_depth.timings_ms
+    est = make_estimator(name)
+    det = detection_from_mask(q.mask)
     # zeros are valid input (no reading anywhere), and so is depth seen only off the target
-    zeros = Query(q.rgb, q.K, detection_from_mask(q.mask), np.zeros_like(q.depth))
-    off_target = Query(q.rgb, q.K, detection_from_mask(q.mask), np.where(q.mask, 0.0, 1.0))
-    for query in (zeros, off_target):
+    no_depth = Query(q.rgb, q.K, det)
+    zeros = Query(q.rgb, q.K, det, np.zeros_like(q.depth))
+    off_target = Query(q.rgb, q.K, det, np.where(q.mask, 0.0, 1.0))
+    box_only = Query(q.rgb, q.K, Detection(det.box_xyxy), q.depth)
+    for query, says in (
+        (no_depth, "needs depth"),
+        (zeros, "no depth inside the detection mask"),
+        (off_target, "no depth inside the detection mask"),
+        (box_only, "needs a detection mask"),
+    ):
+        if name == "oracle+rgbd":
+            est.set_ground_truth(q.T_cam_obj)  # the seed: one per query
         out = est.estimate(query, record)
-        assert not out.ok and "needs depth" in out.failure and "no valid reading" in out.failure
-
-
-def test_icp_needs_a_detection_mask_to_select_the_depth(mug):
-    asset, record, queries = mug
-    q = queries[0]
-    box_only = Detection(detection_from_mask(q.mask).box_xyxy)
-    with pytest.raises(InvalidInputError, match="needs a detection mask"):
-        make_estimator("oracle+icp", T_cam_obj=q.T_cam_obj).estimate(_query(q, box_only), record)
-
-
-def test_icp_with_a_damaged_reference_cloud_says_register_again(mug):
-    asset, record, queries = mug
-    q = queries[0]
-    damaged = record.with_features("icp", {"points": record.features["icp"]["points"]})
-    est = make_estimator("oracle+icp", T_cam_obj=q.T_cam_obj)
-    with pytest.raises(RecordError, match="damaged ICP reference cloud"):
-        est.estimate(_query(q), damaged)
+        assert not out.ok and out.T_cam_obj is None and says in out.failure
+        assert "total" in out.timings_ms

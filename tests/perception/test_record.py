@@ -18,7 +18,7 @@ def record():
     asset = make_object("mug", 1_000_003)
     return register(
         asset, 4, np.random.default_rng(0), crop_size=64, render_size=128,
-        features=("matching", "matching+icp"),
+        features=("matching", "rgbd"),
     )  # fmt: skip
 
 
@@ -26,7 +26,7 @@ def test_record_holds_views_heatmaps_and_features_but_not_the_diameter(record):
     assert record.n_views == 4 and record.crop_size == 64
     assert record.heatmaps.shape == (4, 8, 64, 64)
     np.testing.assert_allclose(record.heatmaps.max(axis=(-2, -1)), 1.0)
-    assert {"matching", "icp"} <= set(record.features)
+    assert {"matching", "rgbd"} <= set(record.features)
     assert "diameter" not in json.dumps(record.meta)
     assert record.meta["timings_ms"]["total"] > 0
 

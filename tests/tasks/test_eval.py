@@ -199,26 +199,27 @@ def test_an_episode_rerun_alone_gives_the_same_records(serial):
     )
 
 
-def test_depth_refined_estimators_get_their_reference_cloud_at_registration(tmp_path):
+def test_seeded_rgbd_estimators_get_the_object_model_at_registration(tmp_path):
     config = EvalConfig(
-        **{**TINY, "estimators": ("oracle+icp", "matching+icp"), "grasp": False, "overlays": 0},
+        **{**TINY, "estimators": ("oracle+rgbd", "matching+rgbd"), "grasp": False, "overlays": 0},
         out=str(tmp_path),
     )
     records = list(run_episode(config, 0).records)
-    assert {r["estimator"] for r in records} == {"oracle+icp", "matching+icp"}
+    assert {r["estimator"] for r in records} == {"oracle+rgbd", "matching+rgbd"}
     for r in records:
-        assert "reference cloud" not in (r["failure"] or ""), r["failure"]
-    oracle = [r for r in records if r["estimator"] == "oracle+icp"]
-    assert oracle and all(r["adds_or_add_01d"] for r in oracle)  # ICP keeps a true pose true
+        assert not r.get("error"), r
+        assert "object model" not in (r["failure"] or ""), r["failure"]
+    oracle = [r for r in records if r["estimator"] == "oracle+rgbd"]
+    assert oracle and all(r["adds_or_add_01d"] for r in oracle)  # a true seed stays true
 
 
 def test_sift_refined_estimators_get_the_matching_features_at_registration(tmp_path):
+    names = ("oracle+sift", "oracle+sift+rgbd")
     config = EvalConfig(
-        **{**TINY, "estimators": ("oracle+sift", "oracle+sift+icp"), "grasp": False, "overlays": 0},
-        out=str(tmp_path),
+        **{**TINY, "estimators": names, "grasp": False, "overlays": 0}, out=str(tmp_path)
     )
     records = list(run_episode(config, 0).records)
-    assert {r["estimator"] for r in records} == {"oracle+sift", "oracle+sift+icp"}
+    assert {r["estimator"] for r in records} == set(names)
     for r in records:
         assert r["failure"] is None and not r.get("error"), r
         assert r["adds_or_add_01d"]  # a true pose refined stays within ADD(S)-0.1d

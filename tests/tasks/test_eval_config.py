@@ -70,13 +70,13 @@ def test_the_noise_sweeps_run_and_reach_the_episode(tmp_path, capsys):
     from tasks.evaluation.episode_log import read_records
 
     out = tmp_path / "depth"
-    stress = ["stress", "depth-noise", "--estimator", "oracle+icp", *_tiny(out)[3:]]
+    stress = ["stress", "depth-noise", "--estimator", "oracle+rgbd", *_tiny(out)[3:]]
     assert main(stress) == 0
     report = (out / "report.md").read_text()
     for value in SWEEPS["depth-noise"].values:
         assert f"| {value} |" in report
     rows = {v: read_records(out / str(v) / "episodes.jsonl")[0] for v in (0.0, 1.0)}
-    # The same scene and seed: only the depth the refinement reads differs.
+    # The same scene and seed: only the depth the seeded search reads differs.
     assert rows[0.0]["T_cam_obj_gt"] == rows[1.0]["T_cam_obj_gt"]
     assert rows[0.0]["T_cam_obj_est"] != rows[1.0]["T_cam_obj_est"]
     exact = EvalConfig.from_dict(json.loads((out / "0.0" / "config.json").read_text()))

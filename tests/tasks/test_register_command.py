@@ -11,7 +11,7 @@ def test_register_command_writes_a_record_and_prints_the_time(tmp_path, capsys):
     out = capsys.readouterr().out
     assert code == 0 and "time:" in out and " s " in out
     record = ObjectRecord.load(tmp_path / "box_1000001.npz")
-    assert record.n_views == 3 and {"matching", "icp"} <= set(record.features)
+    assert record.n_views == 3 and {"matching", "rgbd"} <= set(record.features)
     assert np.isfinite(record.box.extents).all()
 
 

@@ -71,13 +71,13 @@ def test_perception_view_is_the_targets_query_with_depth(wrapped):
     assert not np.array_equal(a.detection.box_xyxy, view.query.detection.box_xyxy)
 
 
-def test_a_depth_refined_estimator_gets_the_depth_through_the_wrapper():
+def test_a_depth_estimator_gets_the_depth_through_the_wrapper():
     env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
-    env = PoseEstimateObservation(env, estimator="oracle+icp")
+    env = PoseEstimateObservation(env, estimator="oracle+rgbd")
     try:
         obs, info = env.reset(seed=0)
         assert info["pose_estimate"]["ok"], info["pose_estimate"]["failure"]
-        assert "icp" in env.last_estimate.timings_ms  # it ran on the query's depth
+        assert "fine" in env.last_estimate.timings_ms  # the search ran on the query's depth
         assert info["pose_estimate"]["trans_err_cm"] < 0.5
     finally:
         env.close()
@@ -101,7 +101,7 @@ def test_the_wrapper_passes_sensor_noise_and_refuses_bad_values():
     for bad in ({"depth_noise": -1.0}, {"mask_noise": float("nan")}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             PoseEstimateObservation(env, **bad)
-    wrapped = PoseEstimateObservation(env, estimator="oracle+icp", depth_noise=1.0, mask_noise=1.0)
+    wrapped = PoseEstimateObservation(env, estimator="oracle+rgbd", depth_noise=1.0, mask_noise=1.0)
     try:
         obs, info = wrapped.reset(seed=0)
         assert obs in wrapped.observation_space
