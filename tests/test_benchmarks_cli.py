@@ -46,6 +46,7 @@ CASES = [
     ("bench_pointcloud.py --libraries bogus", "'bogus'", "pointcloud.json"),
     ("bench_pointcloud.py --extra-path /nonexistent", "--extra-path", "pointcloud.json"),
     ("bench_pointcloud.py --rot-deg 15 5", "--rot-deg", "pointcloud.json"),
+    ("bench_symmetric_grasps.py --scenes 0", "--scenes", None),
 ]
 
 
