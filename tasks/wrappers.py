@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from perception.estimators import Estimator, make_estimator
+from perception.estimators.base import registration_features
 from perception.geometry import invert
 from perception.record import ObjectRecord
 from perception.references import register
@@ -53,6 +54,8 @@ class PoseEstimateObservation(gym.Wrapper):
     |                 |          | "boxdreamer", "rgbd", with "+sift" or "+rgbd") or an        |
     |                 |          | Estimator                                                   |
     | every           | 1        | estimate every this many steps                              |
+    | track           | True     | after a good estimate, track it (`Estimator.track` from the |
+    |                 |          | last pose: rgbd refines it in ~20 ms instead of searching)  |
     | n_views         | 5        | reference views for registration                            |
     | box_jitter      | 0.0      | std of each detection box edge, a fraction of the box size  |
     | register_kwargs | None     | keyword arguments of `perception.references.register`       |
@@ -67,7 +70,8 @@ class PoseEstimateObservation(gym.Wrapper):
     Randomness (reference viewpoints, box jitter, mask and depth noise) comes from a
     generator seeded by `reset(seed=...)`, independent of the env's own; without noise the
     queries draw nothing from it.
-    Each estimate is `estimator.estimate(query, record)`.
+    Each estimate is `estimator.estimate(query, record)`, or with `track` and a previous good
+    estimate `estimator.track(query, record, T_prev)` (estimators without a tracker estimate).
     """
 
     def __init__(
@@ -80,6 +84,7 @@ class PoseEstimateObservation(gym.Wrapper):
         register_kwargs: dict[str, Any] | None = None,
         depth_noise: float | DepthNoise = 0.0,
         mask_noise: float = 0.0,
+        track: bool = True,
     ) -> None:
         super().__init__(env)
         if not isinstance(env.unwrapped, SceneEnv):
@@ -94,6 +99,7 @@ class PoseEstimateObservation(gym.Wrapper):
             raise ConfigError(f"n_views must be an int >= 1, got {n_views!r}")
         self.estimator = make_estimator(estimator) if isinstance(estimator, str) else estimator
         self.every, self.n_views, self.box_jitter = every, n_views, float(box_jitter)
+        self.track = bool(track)
         try:
             self.depth_noise = as_depth_noise(depth_noise)
         except InvalidValueError as exc:
@@ -102,7 +108,7 @@ class PoseEstimateObservation(gym.Wrapper):
             raise ConfigError(f"mask_noise must be a finite number >= 0 (px), got {mask_noise!r}")
         self.mask_noise = float(mask_noise)
         self.register_kwargs = dict(register_kwargs or {})
-        self.register_kwargs.setdefault("features", (self.estimator.name,))
+        self.register_kwargs.setdefault("features", registration_features((self.estimator.name,)))
         low = np.array([-_POS_BOUND] * 3 + [-1.0] * 4 + [0.0], np.float32)
         high = np.array([_POS_BOUND] * 3 + [1.0] * 4 + [1.0], np.float32)
         self.observation_space = spaces.Dict(
@@ -164,7 +170,11 @@ class PoseEstimateObservation(gym.Wrapper):
         else:
             if hasattr(self.estimator, "set_ground_truth"):
                 self.estimator.set_ground_truth(view.T_cam_target)
-            est = self.estimator.estimate(view.query, self.record)
+            if self.track and self._T_world_obj is not None:
+                T_prev = invert(view.T_world_cam) @ self._T_world_obj
+                est = self.estimator.track(view.query, self.record, T_prev)
+            else:
+                est = self.estimator.estimate(view.query, self.record)
         facts: dict[str, Any] = {
             "ok": est.ok,
             "failure": est.failure or "",

@@ -91,6 +91,13 @@ class Estimator(ABC):
     def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """Pose of the query's detected object in its camera (see the module docstring)."""
 
+    def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
+        """The pose of the query's target given its pose in the previous frame, T_prev [4, 4]
+        (T_cam_obj in this query's camera): an estimator with a tracker refines T_prev
+        (`rgbd`: its fine stage, falling back to its search when the track is lost); this
+        default estimates from scratch."""
+        return self.estimate(query, record)
+
 
 class Refinement(Estimator):
     """An estimator that runs `self.inner` and refines its pose (the "+sift" and "+rgbd"

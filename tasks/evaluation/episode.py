@@ -34,6 +34,7 @@ from perception.estimators.base import (
     split_refinements,
 )
 from perception.exceptions import PerceptionError
+from perception.geometry import invert
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
 from perception.sim_query import query_from_camera, render_frame
@@ -367,16 +368,23 @@ def noisy_box(box: Box3D, sigma: float, rng: np.random.Generator) -> Box3D:
 
 
 def _estimate(
-    estimator: Estimator, query: Query | None, record: ObjectRecord, T_gt: np.ndarray
+    estimator: Estimator,
+    query: Query | None,
+    record: ObjectRecord,
+    T_gt: np.ndarray,
+    T_prev: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, float, str | None]:
     """(T_cam_obj or None, confidence, failure reason or None) of one query (None: the
-    target is not visible)."""
+    target is not visible); tracked from T_prev (T_cam_obj [4, 4]) when given."""
     if query is None:
         return None, 0.0, "target not visible (empty detection)"
     if hasattr(estimator, "set_ground_truth"):
         estimator.set_ground_truth(T_gt)
     try:
-        est = estimator.estimate(query, record)
+        if T_prev is None:
+            est = estimator.estimate(query, record)
+        else:
+            est = estimator.track(query, record, T_prev)
     except PerceptionError as exc:
         return None, 0.0, f"{type(exc).__name__}: {exc}"
     if not est.ok:
@@ -457,7 +465,9 @@ def _grasp(
     rng = phase_rng(seed, _GRASP, ti, ei)
     reestimate = None
     if config.closed_loop:
-        reestimate = _reestimator(sim, renderer, target, estimator, record, config, rng)
+        reestimate = _reestimator(
+            sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est
+        )
     return attempt_grasp(
         sim,
         target,
@@ -489,11 +499,14 @@ def _reestimator(
     record: ObjectRecord,
     config: EvalConfig,
     rng: np.random.Generator,
+    T_world_obj: np.ndarray,
 ) -> Callable[[], np.ndarray | None]:
     """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
     `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
-    or the estimator fails)."""
+    or the estimator fails), tracked from the last one (`Estimator.track`; the first from
+    T_world_obj, the open-loop estimate)."""
     camera = "panda/wrist" if config.closed_loop_camera == "wrist" else sim.scene.camera
+    last = [np.asarray(T_world_obj, dtype=np.float64)]
 
     def reestimate() -> np.ndarray | None:
         query = query_from_camera(
@@ -501,9 +514,12 @@ def _reestimator(
             **_sensor_noise(config),
         )  # fmt: skip
         T_gt = sim.T_cam_obj(camera, target)
-        T, _, failure = _estimate(estimator, query, record, T_gt)
+        T_world_cam = sim.T_world_cam(camera)
+        T_prev = invert(T_world_cam) @ last[0]
+        T, _, failure = _estimate(estimator, query, record, T_gt, T_prev)
         if T is None or failure is not None:
             return None
-        return sim.T_world_cam(camera) @ T
+        last[0] = T_world_cam @ T
+        return last[0]
 
     return reestimate

@@ -108,3 +108,24 @@ def test_the_wrapper_passes_sensor_noise_and_refuses_bad_values():
         assert info["pose_estimate"]["ok"], info["pose_estimate"]["failure"]
     finally:
         wrapped.close()
+
+
+def test_rgbd_tracks_the_target_every_step_close_to_the_truth():
+    env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=320, height=240, max_steps=8)
+    env = PoseEstimateObservation(env, estimator="rgbd")
+    try:
+        _, info = env.reset(seed=3)
+        first = info["pose_estimate"]
+        assert first["ok"] and "coarse" in env.last_estimate.timings_ms  # searched
+        for _ in range(3):
+            _, _, _, _, info = env.step(np.zeros(7, np.float32))
+            facts = info["pose_estimate"]
+            assert facts["ok"] and "coarse" not in env.last_estimate.timings_ms  # tracked
+            assert facts["trans_err_cm"] < 1.0
+        # Without tracking every step searches again.
+        untracked = PoseEstimateObservation(env.env, estimator="rgbd", track=False)
+        untracked.reset(seed=3)
+        untracked.step(np.zeros(7, np.float32))
+        assert "coarse" in untracked.last_estimate.timings_ms
+    finally:
+        env.close()
