@@ -29,9 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
 from perception.estimators.base import (
@@ -45,8 +43,22 @@ from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import InvalidInputError, RecordError
 from perception.geometry import project
 from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
+from perception.pose_search import (
+    Observation,
+    Prepared,
+    apply_poses,
+    distinct_poses,
+    free_space_share,
+    gauss_newton_step,
+    half_turns,
+    nearest_points,
+    observe,
+    subsample,
+    to_T_cam_obj,
+)
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
+from perception.rotations import angle_deg, icosphere, rotation_grid, rotation_to
 from perception.types import PoseEstimate, Query
 
 __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
@@ -145,173 +157,7 @@ class SearchConfig:
 
 
 # ---------------------------------------------------------------------------------------------
-# Rotations
-
-
-def icosphere(subdivisions: int) -> np.ndarray:
-    """Unit vectors [V, 3] at the vertices of a subdivided icosahedron (12, 42, 162, 642)."""
-    phi = (1.0 + 5.0**0.5) / 2.0
-    v = [(-1, phi, 0), (1, phi, 0), (-1, -phi, 0), (1, -phi, 0), (0, -1, phi), (0, 1, phi),
-         (0, -1, -phi), (0, 1, -phi), (phi, 0, -1), (phi, 0, 1), (-phi, 0, -1),
-         (-phi, 0, 1)]  # fmt: skip
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]  # fmt: skip
-    verts = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in v]
-    faces = list(f)
-    for _ in range(subdivisions):
-        midpoints: dict[tuple[int, int], int] = {}
-        new = []
-        for a, b, c in faces:
-            ab, bc, ca = (_midpoint(verts, midpoints, i, j) for i, j in ((a, b), (b, c), (c, a)))
-            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        faces = new
-    return np.stack(verts)
-
-
-def _midpoint(verts: list, midpoints: dict, a: int, b: int) -> int:
-    """Index of the unit midpoint of edge (a, b), appended to verts the first time."""
-    key = (min(a, b), max(a, b))
-    if key not in midpoints:
-        m = verts[a] + verts[b]
-        verts.append(m / np.linalg.norm(m))
-        midpoints[key] = len(verts) - 1
-    return midpoints[key]
-
-
-def _frame_looking_along(v: np.ndarray) -> np.ndarray:
-    """R_cam_obj [V, 3, 3] of cameras whose direction to the object is -v [V, 3] (object
-    frame), i.e. the object seen from direction v: row 3 of R is -v."""
-    z = -v
-    a = np.where(np.abs(z[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-    x = np.cross(a, z)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
-
-
-def rotation_grid(subdivisions: int = 1, inplane: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    """(R [V * inplane, 3, 3], viewpoint index [V * inplane]): rotations R_cam_obj of an object
-    seen along the optical axis from each icosphere viewpoint, turned about that axis by
-    `inplane` equal steps."""
-    views = icosphere(subdivisions)
-    R0 = _frame_looking_along(views)
-    ang = 2.0 * np.pi * np.arange(inplane) / inplane
-    c, s = np.cos(ang), np.sin(ang)
-    Rz = np.zeros((inplane, 3, 3))
-    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-    R = np.einsum("aij,vjk->vaik", Rz, R0).reshape(-1, 3, 3)
-    return R, np.repeat(np.arange(len(views)), inplane)
-
-
-def _rotation_to(direction: np.ndarray) -> np.ndarray:
-    """The rotation [3, 3] taking the optical axis (0, 0, 1) onto the unit `direction`."""
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, direction)
-    s, c = np.linalg.norm(axis), float(direction @ z)
-    if s < 1e-9:
-        return np.eye(3)
-    return cv2.Rodrigues(axis / s * np.arctan2(s, c))[0]
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices [H, 3, 3] of axis-angle vectors w [H, 3]."""
-    theta = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(theta, 1e-12)[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
-    return np.eye(3) + s * Kx + c * (Kx @ Kx)
-
-
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Geodesic angles (degrees) between rotations Ra [..., 3, 3] and Rb [..., 3, 3]."""
-    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-
-# ---------------------------------------------------------------------------------------------
-# The observation
-
-
-@dataclass(frozen=True, eq=False)
-class _Observation:
-    """The query's masked depth: camera points [M, 3] with their colours [M, 3] float, and
-    the min-filtered depth [h, w] (inf: no reading) of a window at (u0, v0) for free space."""
-
-    points: np.ndarray
-    colors: np.ndarray
-    window: np.ndarray
-    u0: int
-    v0: int
-    K: np.ndarray
-    mask_window: np.ndarray  # [h, w] bool: the detection mask on the window
-    allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
-
-
-def _observe(query: Query, record: ObjectRecord, erode_px: int) -> _Observation | str:
-    """The observation of the query's target, or why there is none."""
-    mask = query.detection.mask
-    depth = query.depth
-    valid = mask & (depth > 0)
-    if erode_px > 0:
-        k = 2 * erode_px + 1
-        eroded = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        if eroded.sum() >= 10:
-            valid = eroded
-    v, u = np.nonzero(valid)
-    if len(u) < 10:
-        return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
-    z = depth[v, u].astype(np.float64)
-    near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
-    u, v, z = u[near], v[near], z[near]
-    K = query.K
-    points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    colors = query.rgb[v, u].astype(np.float64)
-    h, w = depth.shape
-    x0, y0, x1, y1 = query.detection.box_xyxy
-    # Wide enough for the whole object where the detection shows only part of it.
-    mu = mv = max(x1 - x0, y1 - y0) + 10
-    u0, v0 = int(max(0, np.floor(x0 - mu))), int(max(0, np.floor(y0 - mv)))
-    u1, v1 = int(min(w, np.ceil(x1 + mu) + 1)), int(min(h, np.ceil(y1 + mv) + 1))
-    win = depth[v0:v1, u0:u1].astype(np.float32)
-    win = np.where(win > 0, win, np.float32(np.inf))
-    # A 5 x 5 minimum: the silhouette's own edge pixels must not count against the true pose.
-    win = cv2.erode(win, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    mask_win = mask[v0:v1, u0:u1]
-    # Where the target may be: on its mask, where nothing was read, or behind something that
-    # stands in front of it (an occluder).
-    allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
-    _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
-    return _Observation(points, colors, win, u0, v0, K, mask_win, np.stack([au, av]))
-
-
-def _subsample(n_total: int, n: int) -> np.ndarray:
-    """n (or all) indices spread evenly over range(n_total): deterministic."""
-    if n_total <= n:
-        return np.arange(n_total)
-    return np.linspace(0, n_total - 1, n).round().astype(np.intp)
-
-
-# ---------------------------------------------------------------------------------------------
 # The search
-
-
-@dataclass
-class _Prepared:
-    """Per-record state: the model, its KD-tree, a farthest-spread sample for free space, and
-    the facing-surface centroid of each grid viewpoint."""
-
-    record: ObjectRecord
-    model: ObjectModel
-    tree: cKDTree
-    points: np.ndarray
-    normals: np.ndarray
-    sample: np.ndarray
-    facing_centroids: np.ndarray
-    points_planes: np.ndarray  # [3, N]: points.T, contiguous
-    normals_planes: np.ndarray
 
 
 class RGBDEstimator(Estimator):
@@ -330,7 +176,7 @@ class RGBDEstimator(Estimator):
             self.config.subdivisions, self.config.inplane
         )
         self._views = icosphere(self.config.subdivisions)
-        self._prepared: _Prepared | None = None
+        self._prepared: Prepared | None = None
         self._matcher = MatchingEstimator()
 
     def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
@@ -342,7 +188,7 @@ class RGBDEstimator(Estimator):
             arrays.update({_KP + k: v for k, v in feats.items()})
         return arrays
 
-    def _state(self, record: ObjectRecord) -> _Prepared:
+    def _state(self, record: ObjectRecord) -> Prepared:
         if self._prepared is not None and self._prepared.record is record:
             return self._prepared
         arrays = record.features.get(FEATURE_KEY)
@@ -353,11 +199,11 @@ class RGBDEstimator(Estimator):
             )
         model = ObjectModel.from_arrays(arrays)
         pts, nrm = model.points.astype(np.float64), model.normals.astype(np.float64)
-        sample = _subsample(len(pts), self.config.model_samples)
+        sample = subsample(len(pts), self.config.model_samples)
         facing = nrm @ self._views.T > 0.3  # [N, V]
         counts = np.maximum(facing.sum(axis=0), 1)
         centroids = (facing.T.astype(np.float64) @ pts) / counts[:, None]
-        self._prepared = _Prepared(
+        self._prepared = Prepared(
             record, model, cKDTree(pts), pts, nrm, sample, centroids,
             np.ascontiguousarray(pts.T), np.ascontiguousarray(nrm.T),
         )  # fmt: skip
@@ -394,7 +240,7 @@ class RGBDEstimator(Estimator):
                 return _failed("rgbd needs a detection mask to select the depth", timings, t_before)
             with stopwatch(timings, "prepare"):
                 state = self._state(record)
-                obs = _observe(query, record, self.config.mask_erosion_px)
+                obs = observe(query, record, self.config.mask_erosion_px)
             if isinstance(obs, str):
                 return _failed(obs, timings, t_before)
             with stopwatch(timings, "hypotheses"):
@@ -435,7 +281,7 @@ class RGBDEstimator(Estimator):
                 what = "depth" if query.depth is None else "a detection mask"
                 return PoseEstimate.failed(f"rgbd tracking needs {what}", {"total": 0.0})
             state = self._state(record)
-            obs = _observe(query, record, self.config.mask_erosion_px)
+            obs = observe(query, record, self.config.mask_erosion_px)
             if isinstance(obs, str):
                 return PoseEstimate.failed(obs, {"total": 0.0})
             A = T_prev[:3, :3].T[None]
@@ -451,7 +297,7 @@ class RGBDEstimator(Estimator):
         self,
         query: Query,
         record: ObjectRecord,
-        state: _Prepared,
+        state: Prepared,
         A: np.ndarray,
         b: np.ndarray,
         fit: float,
@@ -461,7 +307,7 @@ class RGBDEstimator(Estimator):
     ) -> PoseEstimate:
         """The estimate of the chosen pose (A, b): failed where it is implausible; its
         confidence is exp(-fit / 2 voxels) x (1 - free-space share) x margin."""
-        T = _to_T_cam_obj(A, b)
+        T = to_T_cam_obj(A, b)
         why = implausible_pose(T, query.K, query.detection, record)
         if why is not None:
             return PoseEstimate.failed(why, timings)
@@ -471,7 +317,7 @@ class RGBDEstimator(Estimator):
         return PoseEstimate(T, float(np.clip(confidence, 0.0, 1.0)), corners, timings)
 
     def _hypotheses(
-        self, obs: _Observation, state: _Prepared, seeds: np.ndarray | None, grid: bool
+        self, obs: Observation, state: Prepared, seeds: np.ndarray | None, grid: bool
     ) -> tuple[np.ndarray, np.ndarray]:
         """T_obj_cam of the hypotheses as (A [H, 3, 3], b [H, 3]): x_obj = A x_cam + b. Grid
         rotations get the translation that puts their facing surface's centroid on the
@@ -479,7 +325,7 @@ class RGBDEstimator(Estimator):
         centre = obs.points.mean(axis=0)
         Rs, ts = [], []
         if grid:
-            R = _rotation_to(centre / np.linalg.norm(centre)) @ self._rotations  # R_cam_obj
+            R = rotation_to(centre / np.linalg.norm(centre)) @ self._rotations  # R_cam_obj
             Rs.append(R)
             ts.append(centre - np.einsum("hij,hj->hi", R, state.facing_centroids[self._viewpoint]))
         if seeds is not None and len(seeds):
@@ -497,7 +343,7 @@ class RGBDEstimator(Estimator):
         return A, -np.einsum("hij,hj->hi", A, t)
 
     def _coarse(
-        self, obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
+        self, obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Successive halving: each round keeps its best hypotheses and refines them with
         more points. Returns the survivors and their costs."""
@@ -509,10 +355,10 @@ class RGBDEstimator(Estimator):
             if len(A) > n_keep:
                 order = np.argsort(cost, kind="stable")[:n_keep]
                 A, b = A[order], b[order]
-            q = obs.points[_subsample(len(obs.points), n_points)]
+            q = obs.points[subsample(len(obs.points), n_points)]
             thr = max(0.1 * diag, 4 * state.model.voxel_m)
             for _ in range(steps):
-                A, b = _gauss_newton(
+                A, b = gauss_newton_step(
                     A,
                     b,
                     q,
@@ -525,7 +371,7 @@ class RGBDEstimator(Estimator):
             cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
         return A, b, cost
 
-    def _appearance(self, query: Query, obs: _Observation, state: _Prepared):  # noqa: ANN202
+    def _appearance(self, query: Query, obs: Observation, state: Prepared):  # noqa: ANN202
         """A scorer of how well poses (A, b) [H] explain the query's appearance ([H], higher
         is better), and the least score difference that counts; None for appearance "none".
 
@@ -562,23 +408,23 @@ class RGBDEstimator(Estimator):
             score = appearance[0](A[tied], b[tied])
             by_look = tied[np.argsort(-score, kind="stable")]
             order = np.concatenate([np.stack([tied, by_look], axis=1).ravel(), by_cost])
-        A, b = _distinct(A, b, order, cfg.keep, cfg.min_separation_deg)
-        At, bt = _half_turns(A[:2], b[:2], record.box.center)
+        A, b = distinct_poses(A, b, order, cfg.keep, cfg.min_separation_deg)
+        At, bt = half_turns(A[:2], b[:2], record.box.center)
         return np.concatenate([A, At]), np.concatenate([b, bt])
 
     def _fine(
-        self, obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
+        self, obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Trimmed point-to-plane ICP of each kept pose against the exact nearest points,
         the correspondence distance shrinking from max(0.1 d, 4 voxels) to half a voxel."""
         cfg = self.config
-        q = obs.points[_subsample(len(obs.points), cfg.fine_points)]
+        q = obs.points[subsample(len(obs.points), cfg.fine_points)]
         voxel = state.model.voxel_m
         hi = max(0.1 * state.record.box.diagonal, 4 * voxel)
         schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
         for i, thr in enumerate(schedule):
             exact = i >= len(schedule) - cfg.fine_exact_iterations
-            A, b = _gauss_newton(
+            A, b = gauss_newton_step(
                 A, b, q, state, thr, grid=not exact, obs=obs if cfg.free_space_push else None,
                 free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
             )  # fmt: skip
@@ -587,8 +433,8 @@ class RGBDEstimator(Estimator):
 
     def _cost(
         self,
-        obs: _Observation,
-        state: _Prepared,
+        obs: Observation,
+        state: Prepared,
         A: np.ndarray,
         b: np.ndarray,
         q: np.ndarray,
@@ -600,13 +446,13 @@ class RGBDEstimator(Estimator):
         the share of camera-facing model samples that stand more than free_space_tol_m in
         front of the observed depth; cost = fit + free_space_weight_m x free."""
         cfg = self.config
-        x = _apply(A, b, q)
+        x = apply_poses(A, b, q)
         cap = 0.25 * state.record.box.diagonal
-        _, _, dist = _nearest(x, state, grid, bound=cap)
+        _, _, dist = nearest_points(x, state, grid, bound=cap)
         dist = np.minimum(dist, cap)
         k = max(1, int(cfg.trim * dist.shape[1]))
         fit = np.partition(dist, k - 1, axis=1)[:, :k].mean(axis=1)
-        free = _free_space(obs, state, A, b, cfg.free_space_tol_m, cfg.silhouette_tol_m)
+        free = free_space_share(obs, state, A, b, cfg.free_space_tol_m, cfg.silhouette_tol_m)
         return fit + cfg.free_space_weight_m * free, fit, free
 
     def _choose(
@@ -631,7 +477,7 @@ class RGBDEstimator(Estimator):
             if score[top] > score[list(tied).index(best)] + least:
                 best = int(tied[top])
         R = A.transpose(0, 2, 1)
-        others = _angle_deg(R, R[best][None]) >= cfg.min_separation_deg
+        others = angle_deg(R, R[best][None]) >= cfg.min_separation_deg
         if not others.any():
             return best, 1.0
         rival = float(cost[others].min())
@@ -671,7 +517,7 @@ def _keypoint_votes(
         return np.zeros(len(A))
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
-    p = _apply(R, t, xyz)  # camera frame [3, H, K]
+    p = apply_poses(R, t, xyz)  # camera frame [3, H, K]
     z = np.maximum(p[2], 1e-6)
     du = K[0, 0] * p[0] / z + K[0, 2] - uv[:, 0]
     dv = K[1, 1] * p[1] / z + K[1, 2] - uv[:, 1]
@@ -718,238 +564,18 @@ class Seeded(Refinement):
             return self.search.search(query, record, timings=timings)
         T = np.asarray(first.T_cam_obj, dtype=np.float64)
         A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
-        At, bt = _half_turns(A, b, record.box.center)
+        At, bt = half_turns(A, b, record.box.center)
         seeds = np.stack(
             [
-                _to_T_cam_obj(a, c)
+                to_T_cam_obj(a, c)
                 for a, c in zip(np.concatenate([A, At]), np.concatenate([b, bt]), strict=True)
             ]
         )
         return self.search.search(query, record, seeds, grid=self.grid, timings=timings)
 
 
-# ---------------------------------------------------------------------------------------------
-# Vectorised pieces
-
-
-def _apply(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] under each
-    (A, b). Planes of [H, M], not [H, M, 3]: the small products then run as wide array
-    operations instead of einsum's 3-vectors (about 5x faster here)."""
-    return (
-        A[:, :, 0, None] * q[:, 0] + A[:, :, 1, None] * q[:, 1] + A[:, :, 2, None] * q[:, 2]
-        + b[:, :, None]
-    ).transpose(1, 0, 2)  # fmt: skip
-
-
-def _nearest(
-    x: np.ndarray, state: _Prepared, grid: bool, bound: float = np.inf
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(index [H, M], nearest model point planes [3, H, M], distance [H, M]) of each point of
-    x [3, H, M]: from the model's grid, or exact from its KD-tree, which stops looking beyond
-    `bound` (such points get distance inf, and some model point as their index)."""
-    if grid:
-        idx = state.model.nearest_index_planes(x)
-    else:
-        flat = np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1)
-        dist, idx = state.tree.query(flat, k=1, distance_upper_bound=bound)
-        far = ~np.isfinite(dist)
-        idx[far] = 0
-        p = state.points_planes[:, idx].reshape(x.shape)
-        dist = dist.reshape(x.shape[1:])
-        return idx.reshape(x.shape[1:]), p, dist
-    p = state.points_planes[:, idx]
-    d = x - p
-    return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-
-
-def _gauss_newton(
-    A: np.ndarray,
-    b: np.ndarray,
-    q: np.ndarray,
-    state: _Prepared,
-    thr: float,
-    *,
-    grid: bool,
-    obs: _Observation | None = None,
-    free_space_tol: tuple[float, float] = (0.0, 0.0),
-) -> tuple[np.ndarray, np.ndarray]:
-    """One damped point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each
-    observed point q [M, 3] with its nearest model point closer than thr. With `obs`, model
-    samples in free space are paired too, each with where it may stand (`_free_space_pairs`).
-    A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
-    x = _apply(A, b, q)
-    idx, p, dist = _nearest(x, state, grid, bound=thr)
-    n = state.normals_planes[:, idx]  # [3, H, M]
-    d = x - p
-    r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
-    w = (dist < thr).astype(np.float64)
-    if obs is not None:
-        xf, pf, wf = _free_space_pairs(obs, state, A, b, *free_space_tol)
-        df = xf - pf
-        rf = np.sqrt((df * df).sum(axis=0))
-        nf = df / np.maximum(rf, 1e-12)
-        x, n = np.concatenate([x, xf], axis=2), np.concatenate([n, nf], axis=2)
-        r, w = np.concatenate([r, rf], axis=1), np.concatenate([w, wf], axis=1)
-    # d r / d (omega, tau) with x' = x + omega x x + tau: rows (x x n, n), [H, 6, M].
-    J = np.stack(
-        [x[1] * n[2] - x[2] * n[1], x[2] * n[0] - x[0] * n[2], x[0] * n[1] - x[1] * n[0],
-         n[0], n[1], n[2]],
-        axis=1,
-    )  # fmt: skip
-    Jw = J * w[:, None, :]
-    H = Jw @ J.transpose(0, 2, 1)
-    g = (Jw @ r[:, :, None])[..., 0]
-    # Levenberg damping, per block (rotation and translation have different units): a
-    # direction the points leave free (a wedge's faces do not fix its slide along its edge)
-    # takes a small step instead of one driven by noise over a vanishing curvature.
-    diag = np.einsum("hii->hi", H)
-    lam = _DAMPING * np.concatenate(
-        [diag[:, :3].mean(axis=1, keepdims=True).repeat(3, 1),
-         diag[:, 3:].mean(axis=1, keepdims=True).repeat(3, 1)],
-        axis=1,
-    )  # fmt: skip
-    H[:, np.arange(6), np.arange(6)] += lam + 1e-12
-    ok = w.sum(axis=1) >= 6
-    step = np.zeros((len(A), 6))
-    try:
-        step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        for i in np.flatnonzero(ok):
-            try:
-                step[i] = -np.linalg.solve(H[i], g[i])
-            except np.linalg.LinAlgError:
-                pass
-    dR = _rodrigues(step[:, :3])
-    return dR @ A, (dR @ b[:, :, None])[..., 0] + step[:, 3:]
-
-
-_DAMPING = 1e-3
-
-
-def _project_samples(
-    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The model samples under each pose: camera points p [3, H, S], facing [H, S], window
-    pixel (u, v) [H, S], inside-window [H, S], and the observed depth there [H, S] (inf: none
-    or off the window)."""
-    R = A.transpose(0, 2, 1)
-    t = -(R @ b[:, :, None])[..., 0]
-    p = _apply(R, t, state.points[state.sample])  # camera frame [3, H, S]
-    n = _apply(R, np.zeros_like(t), state.normals[state.sample])
-    facing = (p * n).sum(axis=0) < 0.0
-    z = np.maximum(p[2], 1e-6)
-    K = obs.K
-    u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
-    v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
-    h, w = obs.window.shape
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
-    seen = np.full(z.shape, np.inf, dtype=np.float64)
-    seen[inside] = obs.window[v[inside], u[inside]]
-    return p, facing, u, v, inside, seen
-
-
-def _violations(
-    obs: _Observation,
-    p: np.ndarray,
-    facing: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    seen: np.ndarray,
-    tol: float,
-    tol_out: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(in free space [H, S], on the mask [H, S]) of projected model samples: facing the
-    camera and more than tol (on the detection mask: the target's own surface, whose depth the
-    pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
-    in front of what lies behind) in front of the observed depth."""
-    h, w = obs.window.shape
-    in_mask = obs.mask_window[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
-    bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
-    return bad, in_mask
-
-
-def _free_space_pairs(
-    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each camera-facing model sample in free space: where it may stand, as object-frame
-    planes (targets [3, H, S], model points [3, H, S], weight [H, S] 1 for a violation). Inside
-    the mask that is back along its ray, at the observed depth; outside, the nearest pixel
-    where the target may be seen or hidden (`_Observation.allowed_uv`), at the same depth."""
-    p, facing, u, v, inside, seen = _project_samples(obs, state, A, b)
-    bad, in_mask = _violations(obs, p, facing, u, v, seen, tol, tol_out)
-    uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
-    target = p.copy()
-    back = bad & in_mask
-    scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
-    target *= scale[None]
-    side = bad & ~in_mask
-    tu = obs.allowed_uv[0][vc, uc] + obs.u0
-    tv = obs.allowed_uv[1][vc, uc] + obs.v0
-    K = obs.K
-    z = p[2]
-    target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])
-    target[1] = np.where(side, (tv - K[1, 2]) * z / K[1, 1], target[1])
-    target_obj = _apply_planes(A, b, target)
-    model = state.points_planes[:, state.sample][:, None, :].repeat(len(A), axis=1)
-    return target_obj, model, bad.astype(np.float64)
-
-
-def _apply_planes(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Planes x [3, H, S] mapped by each (A, b) [H] (row h by pose h)."""
-    return np.stack(
-        [A[:, i, 0, None] * x[0] + A[:, i, 1, None] * x[1] + A[:, i, 2, None] * x[2]
-         + b[:, i, None] for i in range(3)]
-    )  # fmt: skip
-
-
-def _free_space(
-    obs: _Observation, state: _Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
-) -> np.ndarray:
-    """Share [H] of the camera-facing model samples that each pose puts more than tol in
-    front of the observed (min-filtered) depth; samples off the window give no evidence."""
-    p, facing, u, v, _, seen = _project_samples(obs, state, A, b)
-    bad, _ = _violations(obs, p, facing, u, v, seen, tol, tol_out)
-    return bad.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
-
-
-def _distinct(
-    A: np.ndarray, b: np.ndarray, order: np.ndarray, keep: int, min_deg: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The first `keep` poses of `order` (indices, repeats allowed) each at least min_deg in
-    rotation from those taken before it."""
-    R = A.transpose(0, 2, 1)
-    chosen: list[int] = []
-    for i in order:
-        if i not in chosen and all(_angle_deg(R[i], R[j]) >= min_deg for j in chosen):
-            chosen.append(int(i))
-            if len(chosen) == keep:
-                break
-    return A[chosen], b[chosen]
-
-
-def _half_turns(A: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The poses (A, b) [P] turned by half a turn about each box axis through the box centre
-    [3] (object frame): [3 P] poses, the geometric twins 8 corners or a symmetric-looking
-    depth cannot tell apart. With S the half turn, T_obj_cam' = S T_obj_cam."""
-    out_A, out_b = [], []
-    for axis in range(3):
-        S = -np.eye(3)
-        S[axis, axis] = 1.0
-        out_A.append(S @ A)
-        out_b.append((b - centre) @ S.T + centre)
-    return np.concatenate(out_A), np.concatenate(out_b)
-
-
-def _to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = A.T
-    T[:3, 3] = -A.T @ b
-    return T
-
-
 def _colour_agreement(
-    obs: _Observation,
+    obs: Observation,
     record: ObjectRecord,
     A: np.ndarray,
     b: np.ndarray,
@@ -965,8 +591,8 @@ def _colour_agreement(
     pose that puts the observation where no reference looked earns nothing). Shading is part
     of what correlates, so on an object without texture the agreement is weak evidence.
     """
-    sel = _subsample(len(obs.points), n_points)
-    x = _apply(A, b, obs.points[sel])  # object frame [3, H, M]
+    sel = subsample(len(obs.points), n_points)
+    x = apply_poses(A, b, obs.points[sel])  # object frame [3, H, M]
     H, M = x.shape[1:]
     col = obs.colors[sel]  # [M, 3]
     s = record.crop_size
@@ -975,7 +601,7 @@ def _colour_agreement(
     count = np.zeros((H, M))
     for j in range(record.n_views):
         T = record.T_cam_obj[j]
-        p = _apply(T[None, :3, :3], T[None, :3, 3], x.reshape(3, -1).T)[:, 0].reshape(x.shape)
+        p = apply_poses(T[None, :3, :3], T[None, :3, 3], x.reshape(3, -1).T)[:, 0].reshape(x.shape)
         K = record.K_crops[j]
         z = np.maximum(p[2], 1e-6)
         u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp)

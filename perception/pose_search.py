@@ -1,0 +1,329 @@
+"""The batched pieces of a pose-hypothesis search against an RGB-D observation.
+
+Poses travel as (A [H, 3, 3], b [H, 3]): T_obj_cam of H hypotheses at once (x_obj = A x_cam +
+b), and point sets as planes [3, H, M] (x, y, z arrays), so that the small products run as
+wide array operations. `perception.estimators.rgbd` composes these into its search.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+from scipy.spatial import cKDTree
+
+from perception.object_model import ObjectModel
+from perception.record import ObjectRecord
+from perception.rotations import angle_deg, rodrigues
+from perception.types import Query
+
+__all__ = [
+    "Observation",
+    "Prepared",
+    "observe",
+    "subsample",
+    "apply_poses",
+    "nearest_points",
+    "gauss_newton_step",
+    "project_samples",
+    "free_space_violations",
+    "free_space_pairs",
+    "apply_planes",
+    "free_space_share",
+    "distinct_poses",
+    "half_turns",
+    "to_T_cam_obj",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """The query's masked depth: camera points [M, 3] with their colours [M, 3] float, and
+    the min-filtered depth [h, w] (inf: no reading) of a window at (u0, v0) for free space."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    window: np.ndarray
+    u0: int
+    v0: int
+    K: np.ndarray
+    mask_window: np.ndarray  # [h, w] bool: the detection mask on the window
+    allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
+
+
+def observe(query: Query, record: ObjectRecord, erode_px: int) -> Observation | str:
+    """The observation of the query's target, or why there is none."""
+    mask = query.detection.mask
+    depth = query.depth
+    valid = mask & (depth > 0)
+    if erode_px > 0:
+        k = 2 * erode_px + 1
+        eroded = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        if eroded.sum() >= 10:
+            valid = eroded
+    v, u = np.nonzero(valid)
+    if len(u) < 10:
+        return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
+    z = depth[v, u].astype(np.float64)
+    near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
+    u, v, z = u[near], v[near], z[near]
+    K = query.K
+    points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    colors = query.rgb[v, u].astype(np.float64)
+    h, w = depth.shape
+    x0, y0, x1, y1 = query.detection.box_xyxy
+    # Wide enough for the whole object where the detection shows only part of it.
+    mu = mv = max(x1 - x0, y1 - y0) + 10
+    u0, v0 = int(max(0, np.floor(x0 - mu))), int(max(0, np.floor(y0 - mv)))
+    u1, v1 = int(min(w, np.ceil(x1 + mu) + 1)), int(min(h, np.ceil(y1 + mv) + 1))
+    win = depth[v0:v1, u0:u1].astype(np.float32)
+    win = np.where(win > 0, win, np.float32(np.inf))
+    # A 5 x 5 minimum: the silhouette's own edge pixels must not count against the true pose.
+    win = cv2.erode(win, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    mask_win = mask[v0:v1, u0:u1]
+    # Where the target may be: on its mask, where nothing was read, or behind something that
+    # stands in front of it (an occluder).
+    allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
+    _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
+    return Observation(points, colors, win, u0, v0, K, mask_win, np.stack([au, av]))
+
+
+def subsample(n_total: int, n: int) -> np.ndarray:
+    """n (or all) indices spread evenly over range(n_total): deterministic."""
+    if n_total <= n:
+        return np.arange(n_total)
+    return np.linspace(0, n_total - 1, n).round().astype(np.intp)
+
+
+@dataclass
+class Prepared:
+    """Per-record state: the model, its KD-tree, a farthest-spread sample for free space, and
+    the facing-surface centroid of each grid viewpoint."""
+
+    record: ObjectRecord
+    model: ObjectModel
+    tree: cKDTree
+    points: np.ndarray
+    normals: np.ndarray
+    sample: np.ndarray
+    facing_centroids: np.ndarray
+    points_planes: np.ndarray  # [3, N]: points.T, contiguous
+    normals_planes: np.ndarray
+
+
+def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] under each
+    (A, b). Planes of [H, M], not [H, M, 3]: the small products then run as wide array
+    operations instead of einsum's 3-vectors (about 5x faster here)."""
+    return (
+        A[:, :, 0, None] * q[:, 0] + A[:, :, 1, None] * q[:, 1] + A[:, :, 2, None] * q[:, 2]
+        + b[:, :, None]
+    ).transpose(1, 0, 2)  # fmt: skip
+
+
+def nearest_points(
+    x: np.ndarray, state: Prepared, grid: bool, bound: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(index [H, M], nearest model point planes [3, H, M], distance [H, M]) of each point of
+    x [3, H, M]: from the model's grid, or exact from its KD-tree, which stops looking beyond
+    `bound` (such points get distance inf, and some model point as their index)."""
+    if grid:
+        idx = state.model.nearest_index_planes(x)
+    else:
+        flat = np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1)
+        dist, idx = state.tree.query(flat, k=1, distance_upper_bound=bound)
+        far = ~np.isfinite(dist)
+        idx[far] = 0
+        p = state.points_planes[:, idx].reshape(x.shape)
+        dist = dist.reshape(x.shape[1:])
+        return idx.reshape(x.shape[1:]), p, dist
+    p = state.points_planes[:, idx]
+    d = x - p
+    return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+def gauss_newton_step(
+    A: np.ndarray,
+    b: np.ndarray,
+    q: np.ndarray,
+    state: Prepared,
+    thr: float,
+    *,
+    grid: bool,
+    obs: Observation | None = None,
+    free_space_tol: tuple[float, float] = (0.0, 0.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """One damped point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each
+    observed point q [M, 3] with its nearest model point closer than thr. With `obs`, model
+    samples in free space are paired too, each with where it may stand (`free_space_pairs`).
+    A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
+    x = apply_poses(A, b, q)
+    idx, p, dist = nearest_points(x, state, grid, bound=thr)
+    n = state.normals_planes[:, idx]  # [3, H, M]
+    d = x - p
+    r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
+    w = (dist < thr).astype(np.float64)
+    if obs is not None:
+        xf, pf, wf = free_space_pairs(obs, state, A, b, *free_space_tol)
+        df = xf - pf
+        rf = np.sqrt((df * df).sum(axis=0))
+        nf = df / np.maximum(rf, 1e-12)
+        x, n = np.concatenate([x, xf], axis=2), np.concatenate([n, nf], axis=2)
+        r, w = np.concatenate([r, rf], axis=1), np.concatenate([w, wf], axis=1)
+    # d r / d (omega, tau) with x' = x + omega x x + tau: rows (x x n, n), [H, 6, M].
+    J = np.stack(
+        [x[1] * n[2] - x[2] * n[1], x[2] * n[0] - x[0] * n[2], x[0] * n[1] - x[1] * n[0],
+         n[0], n[1], n[2]],
+        axis=1,
+    )  # fmt: skip
+    Jw = J * w[:, None, :]
+    H = Jw @ J.transpose(0, 2, 1)
+    g = (Jw @ r[:, :, None])[..., 0]
+    # Levenberg damping, per block (rotation and translation have different units): a
+    # direction the points leave free (a wedge's faces do not fix its slide along its edge)
+    # takes a small step instead of one driven by noise over a vanishing curvature.
+    diag = np.einsum("hii->hi", H)
+    lam = DAMPING * np.concatenate(
+        [diag[:, :3].mean(axis=1, keepdims=True).repeat(3, 1),
+         diag[:, 3:].mean(axis=1, keepdims=True).repeat(3, 1)],
+        axis=1,
+    )  # fmt: skip
+    H[:, np.arange(6), np.arange(6)] += lam + 1e-12
+    ok = w.sum(axis=1) >= 6
+    step = np.zeros((len(A), 6))
+    try:
+        step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        for i in np.flatnonzero(ok):
+            try:
+                step[i] = -np.linalg.solve(H[i], g[i])
+            except np.linalg.LinAlgError:
+                pass
+    dR = rodrigues(step[:, :3])
+    return dR @ A, (dR @ b[:, :, None])[..., 0] + step[:, 3:]
+
+
+DAMPING = 1e-3
+
+
+def project_samples(
+    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The model samples under each pose: camera points p [3, H, S], facing [H, S], window
+    pixel (u, v) [H, S], inside-window [H, S], and the observed depth there [H, S] (inf: none
+    or off the window)."""
+    R = A.transpose(0, 2, 1)
+    t = -(R @ b[:, :, None])[..., 0]
+    p = apply_poses(R, t, state.points[state.sample])  # camera frame [3, H, S]
+    n = apply_poses(R, np.zeros_like(t), state.normals[state.sample])
+    facing = (p * n).sum(axis=0) < 0.0
+    z = np.maximum(p[2], 1e-6)
+    K = obs.K
+    u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
+    v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
+    h, w = obs.window.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
+    seen = np.full(z.shape, np.inf, dtype=np.float64)
+    seen[inside] = obs.window[v[inside], u[inside]]
+    return p, facing, u, v, inside, seen
+
+
+def free_space_violations(
+    obs: Observation,
+    p: np.ndarray,
+    facing: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    seen: np.ndarray,
+    tol: float,
+    tol_out: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(in free space [H, S], on the mask [H, S]) of projected model samples: facing the
+    camera and more than tol (on the detection mask: the target's own surface, whose depth the
+    pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
+    in front of what lies behind) in front of the observed depth."""
+    h, w = obs.window.shape
+    in_mask = obs.mask_window[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
+    return bad, in_mask
+
+
+def free_space_pairs(
+    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each camera-facing model sample in free space: where it may stand, as object-frame
+    planes (targets [3, H, S], model points [3, H, S], weight [H, S] 1 for a violation). Inside
+    the mask that is back along its ray, at the observed depth; outside, the nearest pixel
+    where the target may be seen or hidden (`Observation.allowed_uv`), at the same depth."""
+    p, facing, u, v, inside, seen = project_samples(obs, state, A, b)
+    bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
+    uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
+    target = p.copy()
+    back = bad & in_mask
+    scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
+    target *= scale[None]
+    side = bad & ~in_mask
+    tu = obs.allowed_uv[0][vc, uc] + obs.u0
+    tv = obs.allowed_uv[1][vc, uc] + obs.v0
+    K = obs.K
+    z = p[2]
+    target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])
+    target[1] = np.where(side, (tv - K[1, 2]) * z / K[1, 1], target[1])
+    target_obj = apply_planes(A, b, target)
+    model = state.points_planes[:, state.sample][:, None, :].repeat(len(A), axis=1)
+    return target_obj, model, bad.astype(np.float64)
+
+
+def apply_planes(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Planes x [3, H, S] mapped by each (A, b) [H] (row h by pose h)."""
+    return np.stack(
+        [A[:, i, 0, None] * x[0] + A[:, i, 1, None] * x[1] + A[:, i, 2, None] * x[2]
+         + b[:, i, None] for i in range(3)]
+    )  # fmt: skip
+
+
+def free_space_share(
+    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+) -> np.ndarray:
+    """Share [H] of the camera-facing model samples that each pose puts more than tol in
+    front of the observed (min-filtered) depth; samples off the window give no evidence."""
+    p, facing, u, v, _, seen = project_samples(obs, state, A, b)
+    bad, _ = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
+    return bad.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
+
+
+def distinct_poses(
+    A: np.ndarray, b: np.ndarray, order: np.ndarray, keep: int, min_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The first `keep` poses of `order` (indices, repeats allowed) each at least min_deg in
+    rotation from those taken before it."""
+    R = A.transpose(0, 2, 1)
+    chosen: list[int] = []
+    for i in order:
+        if i not in chosen and all(angle_deg(R[i], R[j]) >= min_deg for j in chosen):
+            chosen.append(int(i))
+            if len(chosen) == keep:
+                break
+    return A[chosen], b[chosen]
+
+
+def half_turns(A: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The poses (A, b) [P] turned by half a turn about each box axis through the box centre
+    [3] (object frame): [3 P] poses, the geometric twins 8 corners or a symmetric-looking
+    depth cannot tell apart. With S the half turn, T_obj_cam' = S T_obj_cam."""
+    out_A, out_b = [], []
+    for axis in range(3):
+        S = -np.eye(3)
+        S[axis, axis] = 1.0
+        out_A.append(S @ A)
+        out_b.append((b - centre) @ S.T + centre)
+    return np.concatenate(out_A), np.concatenate(out_b)
+
+
+def to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = A.T
+    T[:3, 3] = -A.T @ b
+    return T
