@@ -195,7 +195,7 @@ class RGBDEstimator(Estimator):
         if arrays is None:
             raise RecordError(
                 f"record {record.name!r} has no object model; register it with "
-                f"features=(..., 'rgbd') (boxgrasp register --features rgbd)"
+                "features=(..., 'rgbd') (`boxgrasp register` caches it unless --box rgb)"
             )
         model = ObjectModel.from_arrays(arrays)
         pts, nrm = model.points.astype(np.float64), model.normals.astype(np.float64)

@@ -4,10 +4,10 @@ Builds a cluttered scene of built-in procedural objects (test split), registers 
 from 5 rendered RGB-D reference views, estimates each one's pose with `rgbd` (the model-free
 RGB-D hypothesis search: the poses that grasp), with the shipped `boxdreamer` checkpoint (when
 `perception/checkpoints/small.safetensors` exists: the corner network, RGB only, for what it
-is) and with `oracle` (the ground truth, the upper bound), grasps each object from each estimate with the
-Panda (every grasp from the same settled scene), prints a table of pose error and grasp
-success per object, and writes report.md, episodes.jsonl, overlays (true box green, estimate
-blue) and a GIF of one grasp to --out.
+is) and with `oracle` (the ground truth, the upper bound), grasps each object from each
+estimate with the Panda (every grasp from the same settled scene), prints a table of pose
+error and grasp success per object, and writes report.md, episodes.jsonl, overlays (true box
+green, estimate blue) and a GIF of one grasp to --out.
 """
 
 from __future__ import annotations
