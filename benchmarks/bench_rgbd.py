@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -163,7 +164,9 @@ def main(argv: list[str] | None = None) -> None:
         scenes.append(scene_row)
         print(f"scene {i + 1}/{args.episodes}: {asset.name}, visible {visible_fractions[-1]:.2f}")
     result = {
-        "command": "python benchmarks/bench_rgbd.py " + " ".join(argv or []),
+        "command": " ".join(
+            ["python benchmarks/bench_rgbd.py", *(sys.argv[1:] if argv is None else argv)]
+        ),
         "load_average": list(os.getloadavg()),
         "n_scenes": args.episodes,
         "visible_fraction_median": float(np.median(visible_fractions)),
