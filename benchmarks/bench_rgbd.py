@@ -184,6 +184,8 @@ def main(argv: list[str] | None = None) -> None:
         summary = {
             "ADD(S)-0.1d": float(score),
             "rot_err_deg_median": float(np.median(row["rot"])),
+            # What the 3 degree goal means: non-symmetric objects (ADD) only.
+            "rot_err_deg_median_asymmetric": _median(np.array(row["rot"])[~err[:, 3].astype(bool)]),
             "median_ms": float(np.median(row["ms"])),
             "p90_ms": float(np.percentile(row["ms"], 90)),
             "stage_median_ms": stages,
