@@ -88,7 +88,8 @@ class SearchConfig:
     mask, or `silhouette_tol_m` off it.
     Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
-    reference crops), "keypoints" (SIFT matches gated by each pose, `keypoint_px`) or "none".
+    reference crops; it must beat the geometric best's by `colour_margin` to overrule it),
+    "keypoints" (SIFT matches gated by each pose, `keypoint_px`) or "none".
     The query's mask is eroded by `mask_erosion_px` before its depth is read.
     """
 
@@ -111,6 +112,7 @@ class SearchConfig:
     tie_m: float = 0.0005
     mask_erosion_px: int = 1
     appearance: str = "colour"
+    colour_margin: float = 0.05
     keypoint_px: float = 6.0
 
     def __post_init__(self) -> None:
@@ -130,6 +132,7 @@ class SearchConfig:
                     f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}"
                 )
         for key in (
+            "colour_margin",
             "min_separation_deg",
             "free_space_tol_m",
             "silhouette_tol_m",
@@ -383,7 +386,7 @@ class RGBDEstimator(Estimator):
         if cfg.appearance == "none":
             return None
         if cfg.appearance == "colour":
-            return (lambda A, b: _colour_agreement(obs, state.record, A, b)), 0.0
+            return (lambda A, b: _colour_agreement(obs, state.record, A, b)), cfg.colour_margin
         uv, xyz, K_crop = _keypoint_matches(self._matcher, query, state.record)
         return (lambda A, b: _keypoint_votes(uv, xyz, K_crop, A, b, cfg.keypoint_px)), 3.0
 
