@@ -47,6 +47,11 @@ CASES = [
     ("bench_pointcloud.py --extra-path /nonexistent", "--extra-path", "pointcloud.json"),
     ("bench_pointcloud.py --rot-deg 15 5", "--rot-deg", "pointcloud.json"),
     ("bench_symmetric_grasps.py --scenes 0", "--scenes", None),
+    ("bench_rgbd.py --episodes 0", "--episodes", "rgbd.json"),
+    ("bench_rgbd.py --variants bogus", "'bogus'", "rgbd.json"),
+    ("bench_rgbd.py --depth-noise -1", "--depth-noise", "rgbd.json"),
+    ("bench_tracking.py --rot-deg 200", "--rot-deg", "tracking.json"),
+    ("bench_tracking.py --episodes 0", "--episodes", "tracking.json"),
 ]
 
 
