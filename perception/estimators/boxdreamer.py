@@ -31,13 +31,13 @@ import numpy as np
 import torch
 
 from perception.corner_net import (
-    PRECISIONS,
     CornerNet,
     CornerNetConfig,
     ReferenceCache,
     autocast,
     load_weights,
     nearest_references,
+    resolve_precision,
     select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
@@ -159,11 +159,13 @@ class BoxDreamerEstimator(Estimator):
     n_refs: references fed to the network (K); attention: "cross" (default: query tokens
     attend to the cached reference tokens) or "full" (self-attention over all tokens, the
     published form and the training mode; None: the checkpoint's); threads: torch threads
-    (None: leave torch's setting); precision "fp32" (default) or "bf16" (the training
-    precision); passes: 1 (references by similarity only) or 2 (then again around the first
-    pose's viewpoint); near_deg: the neighbourhood of views fed (see the module docstring).
+    (None: leave torch's setting); precision "auto" (default: `default_precision()`, fp32
+    unless the CPU has native bf16), "fp32" or "bf16" (the training precision); passes: 1
+    (references by similarity only) or 2 (then again around the first pose's viewpoint);
+    near_deg: the neighbourhood of views fed (see the module docstring).
     The defaults are the fastest of the four attention x precision variants on a CPU, and as
-    accurate as the others (model card, "Speed").
+    accurate as the others (model card, "Speed"; measured on CPUs without native bf16, where
+    "auto" is fp32; bf16 autocast is about ten times slower there).
     """
 
     name = "boxdreamer"
@@ -175,12 +177,11 @@ class BoxDreamerEstimator(Estimator):
         attention: str | None = "cross",
         threads: int | None = None,
         model: CornerNet | None = None,
-        precision: str = "fp32",
+        precision: str = "auto",
         passes: int = 2,
         near_deg: float = 60.0,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        precision = resolve_precision(precision)  # InvalidInputError naming the choices
         if passes not in (1, 2):
             raise InvalidInputError(f"passes must be 1 or 2, got {passes!r}")
         if not 0.0 < near_deg <= 180.0:  # also refuses NaN

@@ -2,7 +2,7 @@
 
     python -m perception.training.evaluate --checkpoint perception/checkpoints/small.safetensors
         --cache runs/small_v2/cache [--refs 1,2,3,5,8,16] [--attention cross,full]
-        [--precision fp32|bf16] [--database 5]
+        [--precision fp32|bf16|auto] [--database 5]
 
 Queries are the validation samples of the test split of generator seeds (`ObjectSamples`):
 random viewpoints, pasted occluders, truncation, masking, jittered detection boxes. For each
@@ -30,10 +30,12 @@ import torch
 
 from perception.corner_net import (
     ATTENTION_MODES,
+    PRECISION_CHOICES,
     PRECISIONS,
     CornerNet,
     autocast,
     nearest_references,
+    resolve_precision,
     select_references,
 )
 from perception.estimators.boxdreamer import decode_pose
@@ -363,11 +365,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--precision",
         default="fp32",
-        choices=PRECISIONS,
-        help="fp32 (the estimator's default) or bf16 autocast (the training precision)",
+        choices=PRECISION_CHOICES,
+        help="fp32 (default, the estimator's on a CPU without native bf16), bf16 autocast (the "
+        "training precision) or auto (the machine's `default_precision`, as the estimator)",
     )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
+    args.precision = resolve_precision(args.precision)  # "auto" -> this machine's
     try:
         attentions, refs = _options(args)
         torch.set_num_threads(args.threads)

@@ -6,6 +6,14 @@ Run it with `boxgrasp train --config small --steps N --out DIR [--resume]`. File
 loaded with weights_only=True), `progress.json` (step, wall time), `best.safetensors` (best
 validation ADD(S)-0.1d), `log.csv`, `val.csv`, `curve.png`, and `cache/` with the generated
 samples (train objects are made by worker processes while training runs).
+
+Precision (`TrainConfig.precision`, `--precision`): "auto" (default) trains under bf16
+autocast where the machine has native bf16 and in fp32 elsewhere (`default_precision`: bf16
+autocast is ten times slower on a CPU without it); "bf16" / "fp32" force one. The precision
+the run trains (and validates) in is written to config.json ("train": "precision") and
+printed at the start. `resume` keeps the run's recorded precision unless one is asked for
+("bf16" / "fp32"), so a resumed run continues as it began, also on another machine; a run
+recorded before precision was chosen trained in bf16 and resumes in bf16.
 """
 
 from __future__ import annotations
@@ -15,16 +23,19 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from perception.corner_net import (
+    PRECISIONS,
     CornerNet,
     CornerNetConfig,
     autocast,
+    default_precision,
+    default_precision_reason,
     load_weights,
     read_checkpoint,
     save_weights,
@@ -66,6 +77,8 @@ class TrainConfig:
     min_objects: int = 24
     seed: int = 0
     threads: int = 2
+    # "auto": bf16 autocast where native, else fp32 (`default_precision`); "bf16"; "fp32"
+    precision: str = "auto"
     losses: LossWeights = field(default_factory=LossWeights)
     synthetic: dict = field(default_factory=dict)
 
@@ -95,16 +108,18 @@ def validate(
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
     database: int | None = None,
+    precision: str = "bf16",
 ) -> dict[str, float]:
     """Accuracy on validation objects (see `perception.training.evaluate.evaluate_queries`):
     add01d (ADD(S)-0.1d), proj2d5 (Proj2D@5px in the full render), corner_px (median corner
     error in the crop, true corners clamped into it), n, and add01d by visibility. One pass
     of session 3's reference choice (the n_refs most similar views), as every training curve
     so far was measured; database: choose from that many farthest-point views only (the
-    sparse setting of registration)."""
+    sparse setting of registration); precision: "bf16" autocast or "fp32" (the trainer passes
+    the run's)."""
     rows = evaluate_queries(
         model, objects, n_refs, attention, device, image_K, passes=1, database=database,
-        near_deg=180.0,
+        near_deg=180.0, precision=precision,
     )  # fmt: skip
     hits = np.array([r["add01d"] for r in rows])
     vis = np.array([r["visible"] for r in rows])
@@ -180,7 +195,8 @@ def _plot(out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(out / "log.csv")))
+    with open(out / "log.csv") as f:
+        rows = list(csv.DictReader(f))
     if not rows:
         return
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
@@ -198,7 +214,8 @@ def _plot(out: Path) -> None:
         ax.set_xlabel("step")
         ax.legend()
     if (out / "val.csv").exists():
-        vrows = list(csv.DictReader(open(out / "val.csv")))
+        with open(out / "val.csv") as f:
+            vrows = list(csv.DictReader(f))
         if vrows:
             vs = [float(r["step"]) for r in vrows]
             for key in ("add01d", "proj2d5", "add01d_vis_ge_0.9", "add01d_vis_lt_0.5"):
@@ -232,6 +249,35 @@ def _val_objects(out: Path, cfg: TrainConfig, synthetic: dict) -> list:
     return pool.objects[: cfg.val_objects]
 
 
+def _recorded_precision(out: Path) -> tuple[str, str]:
+    """(precision, why) of the run in folder `out`, from its config.json; "bf16" for a run
+    that recorded none (bf16 autocast was the only precision before it was chosen)."""
+    try:
+        recorded = json.loads((out / "config.json").read_text())["train"].get("precision")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        recorded = None
+    if recorded in PRECISIONS:
+        return recorded, "auto: kept from the resumed run; --precision changes it"
+    return (
+        "bf16",
+        "auto: the resumed run recorded none, so bf16 as it trained; --precision changes it",
+    )
+
+
+def run_precision(cfg: TrainConfig, out: Path, resume: bool, device: torch.device) -> tuple:
+    """(precision, why) a run trains in: the asked "bf16" / "fp32"; for "auto" the resumed
+    run's recorded one, or for a new run `default_precision(device)`."""
+    if cfg.precision in PRECISIONS:
+        return cfg.precision, "asked"
+    if cfg.precision != "auto":
+        raise PerceptionError(
+            f"precision must be one of auto, {', '.join(PRECISIONS)}, got {cfg.precision!r}"
+        )
+    if resume:
+        return _recorded_precision(out)
+    return default_precision(device), f"auto: {default_precision_reason(device)}"
+
+
 def train(
     net_cfg: CornerNetConfig,
     cfg: TrainConfig,
@@ -255,6 +301,7 @@ def train(
     out = Path(out)
     torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    precision, why = run_precision(cfg, out, resume and (out / "last.safetensors").exists(), device)
     synthetic = dict(cfg.synthetic)
     synthetic.setdefault("image_size", net_cfg.image_size)
     synthetic.setdefault("patch_size", net_cfg.patch_size)
@@ -286,8 +333,13 @@ def train(
         _load_optimizer(opt, out)
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves no folder behind
     (out / "config.json").write_text(
-        json.dumps({"net": asdict(net_cfg), "train": asdict(cfg)}, indent=1, default=str)
+        json.dumps(
+            {"net": asdict(net_cfg), "train": asdict(replace(cfg, precision=precision))},
+            indent=1,
+            default=str,
+        )
     )
+    log(f"precision: {precision} ({why})")
     val_objs = _val_objects(out, cfg, synthetic)
     from perception.training.synthetic import SyntheticConfig
     from sim.camera import intrinsics_from_fovy
@@ -323,8 +375,9 @@ def train(
         )
     best = -1.0
     if (out / "val.csv").exists():
-        for r in csv.DictReader(open(out / "val.csv")):
-            best = max(best, float(r["add01d"]))
+        with open(out / "val.csv") as f:
+            for r in csv.DictReader(f):
+                best = max(best, float(r["add01d"]))
     s = net_cfg.image_size
     last_ckpt = time.time()
     t_start = time.time() - state["wall_s"]
@@ -351,7 +404,7 @@ def train(
         mode = "cross" if rng.random() < cfg.cross_prob else "full"
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        with autocast(device):
+        with autocast(device, precision):
             o = model(batch["query"], batch["refs"], batch["ref_heatmaps"], attention=mode)
         terms = corner_losses(o, batch["query_uv"], batch["corr"], cfg.losses)
         opt.zero_grad(set_to_none=True)
@@ -390,8 +443,22 @@ def train(
         state.update(step=step, wall_s=time.time() - t_start)
         out_of_time = deadline is not None and time.time() > deadline
         if step % cfg.val_every == 0 or step == cfg.steps or out_of_time:
-            result = validate(model, val_objs, attention="full", device=device, image_K=image_K)
-            cross = validate(model, val_objs, attention="cross", device=device, image_K=image_K)
+            result = validate(
+                model,
+                val_objs,
+                attention="full",
+                device=device,
+                image_K=image_K,
+                precision=precision,
+            )
+            cross = validate(
+                model,
+                val_objs,
+                attention="cross",
+                device=device,
+                image_K=image_K,
+                precision=precision,
+            )
             result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
             sparse = validate(
                 model,
@@ -400,6 +467,7 @@ def train(
                 device=device,
                 image_K=image_K,
                 database=5,  # all five fed, as registration gives them
+                precision=precision,
             )
             result.update({f"sparse_{k}": v for k, v in sparse.items() if k != "n"})
             new_val = not (out / "val.csv").exists()

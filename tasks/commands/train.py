@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="data generation processes")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--precision",
+        default="auto",
+        help="auto (default: bf16 autocast where the machine has native bf16, else fp32, which "
+        "is ten times faster on a CPU without it; --resume keeps the run's), bf16 or fp32",
+    )
     parser.add_argument("--init", type=Path, default=None, help="start from these weights")
     parser.add_argument(
         "--sparse-refs",
@@ -73,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Build the configs from the arguments and train; prints the last validation."""
-    from perception.corner_net import CONFIGS
+    from perception.corner_net import CONFIGS, PRECISION_CHOICES
     from perception.training.losses import LossWeights
     from perception.training.trainer import TrainConfig, train
 
@@ -107,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
     ):
         if value < low:
             raise ConfigError(f"{flag} must be at least {low}, got {value}")
+    if args.precision not in PRECISION_CHOICES:
+        raise ConfigError(
+            f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {args.precision!r}"
+        )
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} is a file, not a folder; choose another --out")
     cfg = replace(
@@ -124,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         losses=replace(LossWeights(), correspondence=nce, spread=args.spread_weight),
         sparse_ref_prob=args.sparse_refs,
         vary_refs=args.vary_refs,
+        precision=args.precision,
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())

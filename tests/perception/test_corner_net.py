@@ -431,3 +431,48 @@ def test_checkpoint_with_unreadable_config_metadata_is_damaged(
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path), meta)
     with pytest.raises(CheckpointError, match=says):
         load_weights(path)
+
+
+def _cpu_has_native_bf16() -> bool | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+    except OSError:
+        return None
+    flags = [line for line in text.splitlines() if line.startswith("flags")]
+    if not flags:
+        return None
+    return bool({"avx512_bf16", "amx_bf16"} & set(flags[0].partition(":")[2].split()))
+
+
+def test_the_default_precision_is_stable_and_follows_the_cpu_flags() -> None:
+    """bf16 autocast only where the CPU has native bf16 (ten times slower without it)."""
+    from perception.corner_net import (
+        PRECISIONS,
+        default_precision,
+        default_precision_reason,
+        resolve_precision,
+    )
+
+    first = default_precision()
+    assert first in PRECISIONS
+    assert all(default_precision(d) == first for d in ("cpu", torch.device("cpu")))
+    assert default_precision_reason() == default_precision_reason("cpu")
+    native = _cpu_has_native_bf16()
+    if native is None:
+        pytest.skip("no x86 flags in /proc/cpuinfo: the probe decides")
+    assert (first == "bf16") == native, default_precision_reason()
+    assert resolve_precision("auto") == first
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    with pytest.raises(InvalidInputError, match="auto, bf16, fp32.*fp16"):
+        resolve_precision("fp16")
+
+
+def test_the_estimator_runs_in_the_default_precision_unless_told() -> None:
+    from perception.corner_net import default_precision
+    from perception.estimators.boxdreamer import BoxDreamerEstimator
+
+    assert BoxDreamerEstimator().precision == default_precision()
+    assert BoxDreamerEstimator(precision="bf16").precision == "bf16"
+    with pytest.raises(InvalidInputError, match="fp16"):
+        BoxDreamerEstimator(precision="fp16")

@@ -373,3 +373,38 @@ def test_resuming_a_damaged_run_raises_checkpoint_error(tmp_path, progress, opti
     with pytest.raises(CheckpointError, match=f"{says}: delete the run folder"):
         train(TINY, cfg, tmp_path, resume=True)
     assert not (tmp_path / "config.json").exists()
+
+
+def test_the_run_records_and_prints_its_precision_and_resume_keeps_it(tmp_path) -> None:
+    """ "auto" resolves to the machine's `default_precision` (config.json and the log say
+    which); a resumed run keeps its recorded precision unless another is asked for."""
+    import json
+
+    from perception.corner_net import default_precision
+    from perception.exceptions import PerceptionError
+
+    run = tmp_path / "r"
+    generate_objects(run / "cache", "train", 0, 1, 1, 0, SYN)
+    generate_objects(run / "cache", "test", 0, 1, 1, 1, SYN)
+    cfg = TrainConfig(
+        steps=3, batch_size=2, warmup=1, val_every=1000, val_objects=1, train_objects=1,
+        min_objects=1, threads=1, synthetic=SYN,
+    )  # fmt: skip
+    recorded = lambda: json.loads((run / "config.json").read_text())["train"]["precision"]  # noqa: E731
+    lines: list[str] = []
+    train(TINY, cfg, run, log=lines.append, until_step=1)
+    auto = default_precision()
+    assert recorded() == auto
+    assert f"precision: {auto} (auto: " in "\n".join(lines)
+    other = "bf16" if auto == "fp32" else "fp32"
+    asked = dataclasses.replace(cfg, precision=other)
+    lines.clear()
+    train(TINY, asked, run, resume=True, log=lines.append, until_step=2)
+    assert recorded() == other and f"precision: {other} (asked)" in lines
+    lines.clear()
+    train(TINY, cfg, run, resume=True, log=lines.append)  # "auto": the run's, not the machine's
+    assert recorded() == other
+    assert any(line.startswith(f"precision: {other} (auto: kept") for line in lines)
+    with pytest.raises(PerceptionError, match="fp16"):
+        train(TINY, dataclasses.replace(cfg, precision="fp16"), tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()

@@ -46,6 +46,7 @@ def test_unknown_config_lists_the_valid_names(tmp_path, capsys):
         ("--sparse-refs", "nan", "--sparse-refs"),
         ("--seed", "-1", "--seed"),
         ("--train-objects", "0", "--train-objects"),
+        ("--precision", "fp16", "--precision"),
     ],
 )
 def test_out_of_range_values_are_refused(tmp_path, capsys, flag, value, named):
