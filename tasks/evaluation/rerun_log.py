@@ -15,11 +15,14 @@ Entity paths (all in the world frame, z up, metres):
   `sim_time` timeline; `.../hand_path`: the whole path as `LineStrips3D`.
 - `metrics/{estimator}/rot_err_deg`, `.../trans_err_cm`: `Scalars` per episode.
 Timelines: `episode` (the episode index) and `sim_time` (seconds of simulated time, from the
-settled scene; every grasp attempt starts again at 0). Each episode first clears `world`.
+settled scene; every grasp attempt starts again at 0). Each episode first clears every entity
+an episode before it logged under `world` and it does not (a flat `Clear` of each at its time,
+in whatever order the episodes arrive).
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 from dataclasses import dataclass, field
 
@@ -174,13 +177,22 @@ class RerunLog:
         except Exception as exc:  # rerun raises its own error types for an unwritable file
             raise ConfigError(f"--rerun {self.path}: cannot write it ({exc})") from exc
         self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._episodes: list[int] = []  # the episodes logged, sorted
+        # entity under world/ -> episode -> True where that episode logged it, False: cleared it
+        self._events: dict[str, dict[int, bool]] = {}
+        self._now: set[str] = set()  # the entities the episode being logged logged
+
+    def _log(self, path: str, *archetypes: object) -> None:
+        """Log `archetypes` to `path`, an entity of the episode being logged."""
+        self._now.add(path)
+        self._rec.log(path, *archetypes)
 
     def log_episode(self, index: int, trace: EpisodeTrace, records: tuple[dict, ...] = ()) -> None:
         """Log episode `index`: its trace, and the errors of its `records` as scalars."""
         rr, rec = self._rr, self._rec
         rec.set_time("episode", sequence=int(index))
         rec.set_time("sim_time", duration=0.0)
-        rec.log("world", rr.Clear(recursive=True))
+        self._now = set()
         self._camera(trace)
         for target in trace.targets:
             self._target(trace, target)
@@ -193,6 +205,32 @@ class RerunLog:
                 if est.grasp is not None and len(est.grasp.time_s):
                     self._grasp(target.name, est.estimator, est.grasp)
         rec.set_time("sim_time", duration=0.0)
+        self._clear_others(int(index))
+
+    def _clear_others(self, k: int) -> None:
+        """Flat clears in place of one recursive clear of `world` at each episode (rerun
+        deprecates those): at episode k's time every entity still shown there that k did not
+        log, and at the next episode's time (episodes may arrive out of order) each one k
+        logged that the next did not."""
+        rr, rec = self._rr, self._rec
+        if k not in self._episodes:
+            bisect.insort(self._episodes, k)
+        i = self._episodes.index(k)
+        later = self._episodes[i + 1] if i + 1 < len(self._episodes) else None
+        for path in self._now:
+            self._events.setdefault(path, {})[k] = True
+        for path, events in sorted(self._events.items()):
+            earlier = [e for e in events if e < k]
+            due = []
+            if k not in events and earlier and events[max(earlier)]:
+                due.append(k)  # shown since an earlier episode, not logged by k
+            if later is not None and events.get(k) and later not in events:
+                due.append(later)  # logged by k, not by the next episode
+            for when in due:
+                rec.set_time("episode", sequence=when)
+                rec.log(path, rr.Clear(recursive=False))
+                events[when] = False
+        rec.set_time("episode", sequence=k)
 
     def close(self) -> None:
         """Flush everything to the file and end the recording."""
@@ -206,20 +244,20 @@ class RerunLog:
         self.close()
 
     def _camera(self, trace: EpisodeTrace) -> None:
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         h, w = trace.rgb.shape[:2]
         T = trace.T_world_cam
-        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        rec.log(
+        self._log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        self._log(
             "world/camera",
             rr.Pinhole(
                 image_from_camera=trace.K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF
             ),
         )
-        rec.log("world/camera/image", rr.Image(trace.rgb))
+        self._log("world/camera/image", rr.Image(trace.rgb))
 
     def _target(self, trace: EpisodeTrace, target: TargetTrace) -> None:
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         T_cam_world = np.linalg.inv(trace.T_world_cam)
         shown = [("true", target.T_world_obj, target.box, TRUE_RGB)]
         shown += [
@@ -229,7 +267,7 @@ class RerunLog:
         ]
         for label, T_world_obj, box, rgb in shown:
             centre, half, xyzw = _world_box(T_world_obj, box)
-            rec.log(
+            self._log(
                 f"world/targets/{target.name}/{label}",
                 rr.Boxes3D(
                     centers=[centre],
@@ -243,7 +281,7 @@ class RerunLog:
             if (T_cam_obj[:3, :3] @ box.corners().T + T_cam_obj[:3, 3:])[2].min() <= 1e-6:
                 continue  # a corner behind the camera: its projection means nothing
             uv = project(trace.K, T_cam_obj, box.corners())
-            rec.log(
+            self._log(
                 f"world/camera/image/boxes/{target.name}/{label}",
                 rr.LineStrips2D([uv[[a, b]] for a, b in _EDGES], colors=[rgb]),
             )
@@ -251,11 +289,11 @@ class RerunLog:
     def _grasp(self, target: str, estimator: str, g: GraspTrace) -> None:
         rr, rec = self._rr, self._rec
         base = f"world/grasps/{target}/{estimator}"
-        rec.log(f"{base}/hand_path", rr.LineStrips3D([g.hand_xyz], colors=[ESTIMATE_RGB]))
+        self._log(f"{base}/hand_path", rr.LineStrips3D([g.hand_xyz], colors=[ESTIMATE_RGB]))
         for t, hand, obj in zip(g.time_s, g.hand_xyz, g.object_xyz, strict=True):
             rec.set_time("sim_time", duration=float(t))
-            rec.log(f"{base}/hand", rr.Points3D([hand], colors=[ESTIMATE_RGB], radii=[0.012]))
-            rec.log(f"{base}/object", rr.Points3D([obj], colors=[TRUE_RGB], radii=[0.01]))
+            self._log(f"{base}/hand", rr.Points3D([hand], colors=[ESTIMATE_RGB], radii=[0.012]))
+            self._log(f"{base}/object", rr.Points3D([obj], colors=[TRUE_RGB], radii=[0.01]))
 
 
 def _world_box(T_world_obj: np.ndarray, box: Box3D) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -31,8 +31,6 @@ from perception.training.synthetic import (
     sample_training_object,
 )
 
-pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
-
 
 @pytest.fixture(scope="module")
 def unseen():
@@ -71,6 +69,11 @@ def _corner_errors(net: CornerNet, objects: list) -> tuple[np.ndarray, np.ndarra
         np.linalg.norm(pred - truth, axis=2).mean(1),
         np.linalg.norm(layout - truth, axis=2).mean(1),
     )
+
+
+def test_the_checkpoint_is_shipped() -> None:
+    """The weights are part of the project (the estimator's default): missing is a failure."""
+    assert DEFAULT_CHECKPOINT.is_file(), f"the shipped checkpoint {DEFAULT_CHECKPOINT} is missing"
 
 
 def test_shipped_checkpoint_is_the_small_config_and_loads() -> None:

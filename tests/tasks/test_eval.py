@@ -78,11 +78,49 @@ def test_jsonl_has_one_valid_line_per_episode_target_and_estimator(serial):
         if r["failure"] is not None:
             assert not r["grasp_success"] and r["grasp_failure"] == "no pose estimate"
         assert (r["add_m"] is None) == (r["failure"] is not None)
-        assert r["timings"]["estimate_ms"] >= 0.0
     pairs = {(r["episode"], r["target"], r["estimator"]) for r in rows}
     assert len(pairs) == len(rows)
     oracle = [r for r in rows if r["estimator"] == "oracle"]
     assert all(r["add_m"] < 1e-9 and r["adds_or_add_01d"] for r in oracle)
+
+
+def test_timings_are_positive_and_the_episode_holds_its_parts(serial):
+    """Every record carries each timing, finite; its detector and estimator took time; the
+    reference renders are part of the registration; and an episode's wall time (the same on
+    each of its records, as are its scene and render times) is at least the sum of what it
+    did: scene, render, each object's registration once, each target's detection once, and
+    every estimate and grasp attempt."""
+    config, records, _, _ = serial
+    assert all(r["error"] is None for r in records)  # no crashed episode: every estimator ran
+    keys = {
+        "scene_s", "render_s", "register_s", "register_render_s", "detect_ms", "estimate_ms",
+        "grasp_plan_s", "grasp_exec_s", "episode_s",
+    }  # fmt: skip
+    for r in records:
+        t = r["timings"]
+        assert set(t) == keys
+        assert all(np.isfinite(v) and v >= 0.0 for v in t.values()), t
+        assert min(t["scene_s"], t["render_s"], t["detect_ms"], t["estimate_ms"]) > 0.0, t
+        assert 0.0 < t["register_render_s"] <= t["register_s"], t
+    for episode in range(config.episodes):
+        rows = [r for r in records if r["episode"] == episode]
+        assert rows and len(rows) == rows[0]["n_records"]
+        shared = {
+            tuple(r["timings"][k] for k in ("episode_s", "scene_s", "render_s")) for r in rows
+        }
+        assert len(shared) == 1, shared
+        episode_s, scene_s, render_s = shared.pop()
+        register_s = {r["object"]: r["timings"]["register_s"] for r in rows}  # once per object
+        detect_s = {r["target"]: 1e-3 * r["timings"]["detect_ms"] for r in rows}  # per target
+        per_record_s = sum(
+            1e-3 * r["timings"]["estimate_ms"] + r["timings"]["grasp_plan_s"]
+            + r["timings"]["grasp_exec_s"]
+            for r in rows
+        )  # fmt: skip
+        parts = (
+            scene_s + render_s + sum(register_s.values()) + sum(detect_s.values()) + per_record_s
+        )
+        assert episode_s >= parts, (episode, episode_s, parts)
 
 
 def _recompute(rows: list[dict]) -> dict:

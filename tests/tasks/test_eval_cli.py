@@ -3,8 +3,6 @@ before any episode runs."""
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
 from tasks.cli import main
@@ -80,8 +78,7 @@ def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys):
     blocker.write_text("not a folder")
     assert main(_eval(blocker)) == 2
     assert "choose another --out" in _one_error_line(capsys)
-    assert main(_eval(blocker / "sub")) == 2
-    assert "choose another --out" in _one_error_line(capsys)
+    assert blocker.read_text() == "not a folder"
 
 
 def test_an_unreadable_episode_log_is_refused(tmp_path, capsys):
@@ -101,16 +98,16 @@ def test_an_output_folder_with_a_foreign_config_is_refused(tmp_path, capsys, tex
     assert (out / "config.json").read_text() == text and not (out / "episodes.jsonl").exists()
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes any folder")
-def test_an_output_folder_without_permissions_is_refused(tmp_path, capsys):
-    out = tmp_path / "locked"
-    out.mkdir()
-    out.chmod(0o000)
-    try:
-        assert main(_eval(out)) == 2
-    finally:
-        out.chmod(0o755)
-    assert "choose another --out" in _one_error_line(capsys)
+def test_an_output_folder_that_cannot_be_made_is_refused(tmp_path, capsys):
+    """mkdir fails for any user, root included, under a regular file: one line, exit 2, and
+    nothing written anywhere."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    out = blocker / "a" / "b"
+    assert main(_eval(out)) == 2
+    line = _one_error_line(capsys)
+    assert str(out) in line and "choose another --out" in line
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "not a folder"
 
 
 def test_unknown_stress_sweep_is_refused(tmp_path, capsys):
