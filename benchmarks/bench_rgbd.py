@@ -77,6 +77,41 @@ def _scene(cfg: EvalConfig, seed: int):  # noqa: ANN202
     raise AssertionError("unreachable")
 
 
+def evaluation_query(cfg: EvalConfig, index: int, depth_noise: DepthNoise | None = None):  # noqa: ANN201
+    """Episode `index` of `cfg` as `boxgrasp eval` draws it: (asset, query or None, T_cam_obj of
+    the target, its visible fraction, the episode seed)."""
+    seed = episode_seed(cfg.seed, index)
+    scene = _scene(cfg, seed)
+    sim = Simulation(scene)
+    target = scene.target
+    with SceneRenderer(sim, *cfg.image_size) as renderer:
+        query = query_from_camera(
+            sim, renderer, scene.camera, target, phase_rng(seed, 2, 0),
+            detection_noise=cfg.detection_noise, depth_noise=depth_noise,
+            mask_noise_px=cfg.mask_noise,
+        )  # fmt: skip
+        T_gt = sim.T_cam_obj(scene.camera, target)
+        visible, alone = pixel_counts(sim, renderer, scene.camera, [target])[target]
+    return scene.assets[target], query, T_gt, visible / max(alone, 1), seed
+
+
+def reference_views(cfg: EvalConfig, asset, seed: int):  # noqa: ANN001, ANN201
+    """(views, record without features) of the episode's registration, as the evaluation
+    draws it (stream 1 of the episode seed)."""
+    rng = phase_rng(seed, 1, 0)
+    views = render_references(asset, cfg.n_refs, rng, size=cfg.ref_size)
+    return views, build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+
+
+def write_result(out: Path, result: dict) -> None:
+    """Write `result` as JSON to `out` through a temporary file, and say so."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(out)
+    print(f"wrote {out} (load average {result['load_average'][0]:.1f})")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--variants", default="rgbd,rgbd-none")
@@ -100,39 +135,30 @@ def main(argv: list[str] | None = None) -> None:
     estimators = {n: _make(n) for n in names}
     torch.set_num_threads(1)
     cfg = EvalConfig(
-        objects=args.objects, estimators=("oracle",), episodes=args.episodes, seed=args.seed,
-        visible=tuple(args.visible), grasp=False,
+        objects=args.objects, estimators=("oracle",), n_refs=5, episodes=args.episodes,
+        seed=args.seed, visible=tuple(args.visible), grasp=False,
         depth_noise=args.depth_noise, mask_noise=args.mask_noise,
     )  # fmt: skip
     noise = DepthNoise.scaled(args.depth_noise) if args.depth_noise > 0 else None
     registered = [n.split("-")[0] for n in names]  # a variant's estimator: "rgbd-none" -> rgbd
     register_features = tuple(f for f in registration_features(registered) if f != "rgbd")
-    model_maker = RGBDEstimator(SearchConfig(appearance="keypoints"))  # a superset of features
+    # The SIFT features of rgbd's keypoint tie-break, where that variant is asked for.
+    keypoints = (
+        RGBDEstimator(SearchConfig(appearance="keypoints")) if "rgbd-keypoints" in names else None
+    )
     rows = {n: {"ms": [], "stages": {}, "err": [], "rot": [], "conf": []} for n in names}
     register_s, visible_fractions, scenes = [], [], []
     for i in range(args.episodes):
-        seed = episode_seed(cfg.seed, i)
-        scene = _scene(cfg, seed)
-        sim = Simulation(scene)
-        target = scene.target
-        asset = scene.assets[target]
-        with SceneRenderer(sim, *cfg.image_size) as renderer:
-            query = query_from_camera(
-                sim, renderer, scene.camera, target, phase_rng(seed, 2, 0),
-                detection_noise=cfg.detection_noise, depth_noise=noise,
-                mask_noise_px=cfg.mask_noise,
-            )  # fmt: skip
-            T_gt = sim.T_cam_obj(scene.camera, target)
-            visible, alone = pixel_counts(sim, renderer, scene.camera, [target])[target]
-        visible_fractions.append(visible / max(alone, 1))
-        rng = phase_rng(seed, 1, 0)
+        asset, query, T_gt, visible, seed = evaluation_query(cfg, i, noise)
+        visible_fractions.append(visible)
         t = time.perf_counter()
-        views = render_references(asset, 5, rng, size=cfg.ref_size)
-        record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+        views, record = reference_views(cfg, asset, seed)
         record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
         register_s.append(time.perf_counter() - t)
         # What the other variants need besides (not timed: not part of rgbd's registration).
-        record = record.with_features("rgbd", model_maker.prepare(views, record))
+        if keypoints:
+            with_sift = RGBDEstimator(SearchConfig(appearance="keypoints"))
+            record = record.with_features("rgbd", with_sift.prepare(views, record))
         for f in register_features:
             est = make_estimator(f)
             record = record.with_features(est.feature_key, est.prepare(views, record))
@@ -201,11 +227,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     print(f"registration with the object model (5 views, render included): "
           f"{result['register_with_model_s_median']:.2f} s median")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".partial")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(args.out)
-    print(f"wrote {args.out} (load average {result['load_average'][0]:.1f})")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

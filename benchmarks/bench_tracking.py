@@ -13,25 +13,19 @@ the tracked poses; writes benchmarks/results/tracking.json.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 from _cli import BadArgument, Parser, at_least, user_errors
-from bench_rgbd import _scene
+from bench_rgbd import evaluation_query, reference_views, write_result
 
 from perception.estimators.rgbd import RGBDEstimator
 from perception.geometry import make_T
 from perception.metrics import add, add_or_adds, adds, diameter
-from perception.references import render_references
-from perception.registration import build_record
 from perception.rotations import rodrigues
-from perception.sim_query import query_from_camera
-from sim.scene_render import SceneRenderer
-from sim.simulation import Simulation
-from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
+from tasks.evaluation.config import EvalConfig
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -57,21 +51,10 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     ms, held, hits = [], [], []
     for i in range(args.episodes):
-        seed = episode_seed(cfg.seed, i)
-        scene = _scene(cfg, seed)
-        sim = Simulation(scene)
-        target, asset = scene.target, scene.assets[scene.target]
-        with SceneRenderer(sim, *cfg.image_size) as renderer:
-            query = query_from_camera(
-                sim, renderer, scene.camera, target, phase_rng(seed, 2, 0),
-                detection_noise=cfg.detection_noise,
-            )  # fmt: skip
-            T_gt = sim.T_cam_obj(scene.camera, target)
+        asset, query, T_gt, _, seed = evaluation_query(cfg, i)
         if query is None:
             continue
-        reg_rng = phase_rng(seed, 1, 0)
-        views = render_references(asset, 5, reg_rng, size=cfg.ref_size)
-        record = build_record(views, reg_rng, name=asset.name, symmetric=asset.symmetric)
+        views, record = reference_views(cfg, asset, seed)
         record = record.with_features("rgbd", est.prepare(views, record))
         axis = rng.normal(size=3)
         axis *= np.radians(args.rot_deg) / np.linalg.norm(axis)
@@ -111,11 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{len(ms):>7}{result['median_ms']:>10.1f}{result['p90_ms']:>8.1f}"
         f"{100 * result['held_rate']:>6.0f}%{held_text:>9}{100 * result['ADD(S)-0.1d']:>11.1f}%"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".partial")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(args.out)
-    print(f"wrote {args.out} (load average {result['load_average'][0]:.1f})")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -272,7 +272,9 @@ def free_space_pairs(
     target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])
     target[1] = np.where(side, (tv - K[1, 2]) * z / K[1, 1], target[1])
     target_obj = apply_planes(A, b, target)
-    model = state.points_planes[:, state.sample][:, None, :].repeat(len(A), axis=1)
+    model = np.broadcast_to(
+        state.points_planes[:, state.sample][:, None, :], (3, len(A), len(state.sample))
+    )
     return target_obj, model, bad.astype(np.float64)
 
 

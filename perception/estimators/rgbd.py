@@ -386,7 +386,9 @@ class RGBDEstimator(Estimator):
         if cfg.appearance == "none":
             return None
         if cfg.appearance == "colour":
-            return (lambda A, b: _colour_agreement(obs, state.record, A, b)), cfg.colour_margin
+            return (
+                lambda A, b: _colour_agreement(obs, state.record, A, b, 2.0 * state.model.voxel_m)
+            ), cfg.colour_margin
         uv, xyz, K_crop = _keypoint_matches(self._matcher, query, state.record)
         return (lambda A, b: _keypoint_votes(uv, xyz, K_crop, A, b, cfg.keypoint_px)), 3.0
 
@@ -582,14 +584,15 @@ def _colour_agreement(
     record: ObjectRecord,
     A: np.ndarray,
     b: np.ndarray,
+    tol: float,
     n_points: int = 400,
 ) -> np.ndarray:
     """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance.
 
     The pose carries the observed points into the reference crops; a point some reference
-    sees (its depth within 2 voxels of the point's) takes that reference's colour (the mean
-    where several do). The agreement is the correlation of the observed and the reference
-    colours over the seen points, per channel (a gain and offset of light between the
+    sees (its depth within tol metres of the point's: 2 model voxels) takes that reference's
+    colour (the mean where several do). The agreement is the correlation of the observed and
+    the reference colours over the seen points, per channel (a gain and offset of light between the
     references and the scene cancel), averaged, and scaled by the share of points seen (a
     pose that puts the observation where no reference looked earns nothing). Shading is part
     of what correlates, so on an object without texture the agreement is weak evidence.
@@ -599,7 +602,6 @@ def _colour_agreement(
     H, M = x.shape[1:]
     col = obs.colors[sel]  # [M, 3]
     s = record.crop_size
-    tol = 2.0 * _voxel_of(record)
     total = np.zeros((3, H, M))
     count = np.zeros((H, M))
     for j in range(record.n_views):
@@ -628,7 +630,3 @@ def _colour_agreement(
     den = np.sqrt((dr * dr).sum(axis=2) * (do * do).sum(axis=2))
     corr = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).mean(axis=0)
     return np.where(n_seen >= 10, corr * n_seen / M, -1.0)
-
-
-def _voxel_of(record: ObjectRecord) -> float:
-    return float(record.features[FEATURE_KEY]["voxel_m"])
