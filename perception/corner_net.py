@@ -218,8 +218,6 @@ CONFIGS: dict[str, CornerNetConfig] = {
         name="tiny", image_size=64, patch_size=16, dim=64, depth=2, heads=2, desc_dim=32
     ),
     "small": CornerNetConfig(retrieval_dim=64),
-    # `small` with a deeper encoder (ConvNeXt blocks at 12 x 12 and on the token grid)
-    "small_mix": CornerNetConfig(name="small_mix", retrieval_dim=64, mix_blocks=(0, 1, 2)),
     "base": CornerNetConfig(
         name="base",
         image_size=128,

@@ -34,7 +34,6 @@ from perception.corner_net import (
     PRECISIONS,
     CornerNet,
     autocast,
-    nearest_references,
     resolve_precision,
     select_references,
 )
@@ -59,11 +58,8 @@ __all__ = [
     "samples_reference_cache",
     "sparse_database",
     "summarise",
-    "REF_CHOICES",
     "PRECISIONS",
 ]
-
-REF_CHOICES = ("similarity", "nearest", "foreign")
 
 
 def samples_reference_cache(  # noqa: ANN201
@@ -119,7 +115,6 @@ def evaluate_queries(
     attention: str | None = None,
     device: torch.device | None = None,
     image_K: np.ndarray | None = None,
-    ref_choice: str = "similarity",
     passes: int = 2,
     database: int | None = None,
     near_deg: float = 60.0,
@@ -131,18 +126,11 @@ def evaluate_queries(
     clamped into the crop), corner_set_px (the same under the best one-to-one assignment of
     predicted to true corners: how well the 8 points are placed regardless of which corner is
     which), rot_err_deg, trans_err_cm. Runs under bf16 autocast, the training precision, or in
-    fp32 (precision "fp32", the estimator's default). ref_choice "similarity" (pooled
-    descriptors, as the estimator), "nearest" (the database views nearest to the true viewing
-    direction: an oracle choice, for diagnosis) or "foreign" (the most similar views of the
-    *next* object in `objects`, with that object's box: a control that shows how much the
-    network's answer depends on the right references). With "similarity" the references are
-    chosen and decoded exactly as the estimator does
-    (`perception.estimators.boxdreamer.decode_pose`, with passes and near_deg); the other
-    choices are fixed controls (their n_refs views, one pass). database: choose from only this
-    many of the object's views, farthest-point sampled by viewing direction (`sparse_database`),
-    as registration gives a sparse set (None: all)."""
-    if ref_choice not in REF_CHOICES:
-        raise ValueError(f"ref_choice must be one of {REF_CHOICES}, got {ref_choice!r}")
+    fp32 (precision "fp32", the estimator's default). The references are chosen by the pooled
+    descriptors' similarity and decoded exactly as the estimator does
+    (`perception.estimators.boxdreamer.decode_pose`, with passes and near_deg). database:
+    choose from only this many of the object's views, farthest-point sampled by viewing
+    direction (`sparse_database`), as registration gives a sparse set (None: all)."""
     if passes not in (1, 2):
         raise ValueError(f"passes must be 1 or 2, got {passes!r}")
     if precision not in PRECISIONS:
@@ -154,23 +142,18 @@ def evaluate_queries(
     rows = []
     for n, o in enumerate(objects):
         corners = o.corners_obj[0]
-        r = objects[(n + 1) % len(objects)] if ref_choice == "foreign" else o
-        db = np.arange(len(r.ref_T)) if database is None else sparse_database(r, database, n)
-        cache = samples_reference_cache(model, r, device, precision).select(db)
-        ref_T = r.ref_T[db]
+        db = np.arange(len(o.ref_T)) if database is None else sparse_database(o, database, n)
+        cache = samples_reference_cache(model, o, device, precision).select(db)
+        ref_T = o.ref_T[db]
         with autocast(device, precision):
             feats, desc = model.encode(torch.from_numpy(o.query_rgb).to(device))
             pooled = model.view_embedding(feats, desc, torch.from_numpy(o.query_mask).to(device))
             for i in range(len(feats)):
-                if ref_choice == "nearest":  # a fixed control: the oracle's views, one pass
-                    ranked = nearest_references(ref_T, o.query_T[i], corners.mean(0), n_refs)
-                else:
-                    ranked = select_references(cache.pooled, pooled[i], len(cache.pooled))
-                estimator = ref_choice == "similarity"  # the others are fixed controls
+                ranked = select_references(cache.pooled, pooled[i], len(cache.pooled))
                 _, uv, res = decode_pose(
                     model, feats[i : i + 1], desc[i : i + 1], cache, ref_T, ranked, corners,
-                    o.query_K[i], n_refs=n_refs, near_deg=near_deg if estimator else 180.0,
-                    passes=passes if estimator else 1, attention=attention,
+                    o.query_K[i], n_refs=n_refs, near_deg=near_deg, passes=passes,
+                    attention=attention,
                 )  # fmt: skip
                 truth = np.clip(o.query_uv[i], 0, s - 1)
                 T_est = res.T_cam_obj if res.ok else None
@@ -286,16 +269,14 @@ def _evaluate(
                 k,
                 attention,
                 image_K=image_K,
-                ref_choice=args.ref_choice,
                 passes=args.passes,
                 database=args.database,
                 near_deg=args.near_deg,
                 precision=args.precision,
             )
             summary = summarise(rows)
-            choice = args.ref_choice
-            if choice == "similarity":  # the only choice with a second pass
-                choice += f", {args.passes} pass{'es' if args.passes > 1 else ''}"
+            # the variant's key as the JSONs of every earlier evaluation name it
+            choice = f"similarity, {args.passes} pass{'es' if args.passes > 1 else ''}"
             if args.database is not None:
                 choice += f", of {args.database} farthest-point views"
             if args.precision != "bf16":  # keys of bf16 runs as before --precision existed
@@ -341,7 +322,6 @@ def main(argv: list[str] | None = None) -> int:
         help="comma list of full, cross (default cross, the estimator's)",
     )
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--ref-choice", default="similarity", choices=REF_CHOICES)
     ap.add_argument(
         "--passes",
         type=int,
