@@ -23,7 +23,7 @@ from tasks.exceptions import TaskError
 
 __all__ = ["main"]
 
-COMMANDS = ("demo", "render", "register", "train", "eval", "stress")
+COMMANDS = ("demo", "render", "register", "train", "eval", "stress", "repair")
 
 _USER_ERRORS = (SceneError, SimError, PerceptionError, TaskError, FileNotFoundError)
 
@@ -59,6 +59,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(modules[args.command].run(args) or 0)
     except _USER_ERRORS as exc:
         sys.stderr.write(f"boxgrasp {args.command}: error: {exc}\n")
+        return 2
+    except OSError as exc:  # a full disk or a read-only folder the command did not foresee
+        where = f": {exc.filename}" if exc.filename else ""
+        sys.stderr.write(f"boxgrasp {args.command}: error: {exc.strerror or exc}{where}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"boxgrasp {args.command}: interrupted\n")

@@ -17,3 +17,12 @@ class InvalidActionError(TaskError, ValueError):
 
 class PlanningError(TaskError):
     """No feasible grasp could be planned."""
+
+
+class RunFolderInUseError(TaskError):
+    """Another live run holds the lock of the run folder (`tasks.evaluation.run_folder`)."""
+
+
+class OutputWriteError(TaskError):
+    """The run's output could not be written (a full disk, a read-only filesystem); what was
+    written before is intact."""

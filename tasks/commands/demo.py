@@ -89,12 +89,8 @@ def _table(records: list[dict], estimators: tuple[str, ...]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print the per-object table."""
-    from tqdm import tqdm
-
-    from tasks.commands.eval import print_summary
-    from tasks.evaluation.backends import SerialBackend
     from tasks.evaluation.grasping import grasp_unavailable
-    from tasks.evaluation.runner import load_run, run_eval
+    from tasks.run_folder import RunFolderLock
 
     grasp = not args.no_grasp
     if grasp and (why := grasp_unavailable()) is not None:
@@ -105,6 +101,17 @@ def run(args: argparse.Namespace) -> int:
             f"note: no boxdreamer checkpoint at {CHECKPOINT.relative_to(CHECKPOINT.parents[2])}; "
             "skipping boxdreamer (estimating with rgbd and the oracle)"
         )
+    with RunFolderLock(args.out):  # before the progress bar: a refusal is one line
+        return _run(args, grasp)
+
+
+def _run(args: argparse.Namespace, grasp: bool) -> int:
+    from tqdm import tqdm
+
+    from tasks.commands.eval import print_summary
+    from tasks.evaluation.backends import SerialBackend
+    from tasks.evaluation.runner import load_run, run_eval
+
     config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun)
     per_target = 1 + (len(config.estimators) if grasp else 0)
     bar = tqdm(total=2 + args.objects * per_target, unit="step", desc="demo", dynamic_ncols=True)

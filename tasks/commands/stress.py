@@ -40,10 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run every value of the sweep, then print where the combined report is."""
     from tasks.evaluation.stress import run_stress
+    from tasks.run_folder import RunFolderLock
 
     out = args.out if args.out is not None else f"stress-{args.sweep}"
     base = eval_command.config_from_args(args, out=str(out))
     eval_command.check_checkpoint(base)
-    report = run_stress(args.sweep, base, out, progress=not args.quiet)
+    with RunFolderLock(out):  # the sweep's folder; each value's run locks its own as well
+        report = run_stress(args.sweep, base, out, progress=not args.quiet)
     print(f"wrote {report}")
     return 0

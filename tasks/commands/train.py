@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from tasks.exceptions import ConfigError
+from tasks.run_folder import RunFolderLock
 
 NAME = "train"
 HELP = "train the BoxDreamer corner network on rendered procedural objects (resumable)"
@@ -138,13 +139,14 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())
-    train(
-        CONFIGS[args.config],
-        cfg,
-        args.out,
-        resume=args.resume,
-        init=args.init,
-        max_minutes=args.max_minutes,
-    )
+    with RunFolderLock(args.out):  # one run per folder: a second one refuses here
+        train(
+            CONFIGS[args.config],
+            cfg,
+            args.out,
+            resume=args.resume,
+            init=args.init,
+            max_minutes=args.max_minutes,
+        )
     print(f"wrote {args.out / 'last.safetensors'} (the last validation is above)")
     return 0

@@ -10,6 +10,11 @@
   parent as each episode returns (`tasks.evaluation.rerun_log`), whatever the backend.
 Running the same command again skips the finished episodes. A run whose every episode
 failed has no result: it raises TaskError with the first error and writes no summary.
+
+One run at a time per folder: the run holds the folder's lock (`tasks.run_folder`), and a
+second one refuses at once and writes nothing. A write that fails (a full disk, a read-only
+filesystem) is one OutputWriteError; the episodes recorded before stay valid and the same
+command resumes once the disk has room.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +34,8 @@ from tasks.evaluation.config import EvalConfig, check_estimators
 from tasks.evaluation.episode import EpisodeResult, error_records, object_source
 from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog, read_records
 from tasks.evaluation.summary import summarize, write_summary
-from tasks.exceptions import ConfigError, TaskError
+from tasks.exceptions import ConfigError, OutputWriteError, TaskError
+from tasks.run_folder import RunFolderLock
 
 __all__ = [
     "RunResult",
@@ -40,6 +47,8 @@ __all__ = [
     "ERRORS_FILE",
     "OVERLAY_DIR",
     "VIDEO_FILE",
+    "REPORT_FILE",
+    "output_error",
 ]
 
 CONFIG_FILE = "config.json"
@@ -47,6 +56,7 @@ SUMMARY_FILE = "summary.json"
 ERRORS_FILE = "errors.jsonl"
 OVERLAY_DIR = "overlays"
 VIDEO_FILE = "grasp.gif"
+REPORT_FILE = "report.md"
 _ATTEMPTS = 2  # an episode that fails is retried once
 
 
@@ -95,15 +105,8 @@ def check_run(config: EvalConfig) -> None:
 
 
 def _prepare_out(config: EvalConfig) -> Path:
+    """Check the locked output folder and write config.json into it."""
     out = config.out_dir
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} is a file, not a folder; choose another --out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(
-            f"cannot create the output folder {out} ({exc}); choose another --out"
-        ) from exc
     if not os.access(out, os.R_OK | os.W_OK | os.X_OK):
         raise ConfigError(
             f"the output folder {out} is not readable and writable; choose another --out"
@@ -152,11 +155,38 @@ def run_eval(
     """Run (or resume) the evaluation `config` describes; see the module docstring.
 
     backend: where episodes run (default `make_backend(config)`; closed when done).
+    Holds the folder's `RunFolderLock` throughout: a second run on the same folder raises
+    RunFolderInUseError and writes nothing there. A write that fails (a full disk, a read-only
+    filesystem) raises OutputWriteError; the episodes recorded before stay valid.
     """
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
     check_run(config)
+    with RunFolderLock(config.out_dir) as lock:
+        if lock.taken_over and progress:
+            print(f"note: took over {config.out_dir} from a run that ended without releasing it "
+                  f"({lock.taken_over})", file=sys.stderr)  # fmt: skip
+        try:
+            return _run_locked(config, progress, report, backend, t0)
+        except OSError as exc:
+            raise output_error(config.out_dir, exc) from exc
+
+
+def output_error(out: Path, exc: OSError) -> OutputWriteError:
+    """The one-line error of a write into run folder `out` that failed (a full disk, a
+    read-only filesystem): what failed, and that what was written before is intact."""
+    where = f" {exc.filename}" if exc.filename else ""
+    return OutputWriteError(
+        f"cannot write{where} ({exc.strerror or exc}); the episodes recorded before in "
+        f"{out / EPISODES_FILE} are intact: free space or make {out} writable, then run the "
+        "same command to resume"
+    )
+
+
+def _run_locked(
+    config: EvalConfig, progress: bool, report: bool, backend: Backend | None, t0: float
+) -> RunResult:
+    from tqdm import tqdm
+
     out = _prepare_out(config)
     n_errors, first_error = 0, ""
     rerun_log = None
@@ -222,11 +252,20 @@ def _save_episode(out: Path, config: EvalConfig, result: EpisodeResult, log: Epi
     if result.overlays:
         (out / OVERLAY_DIR).mkdir(exist_ok=True)
         for name, img in result.overlays.items():
-            cv2.imwrite(str(out / OVERLAY_DIR / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            # encoded here and written by Python, so that a full disk raises (cv2.imwrite
+            # returns False); a cut overlay is rewritten when its unfinished episode reruns
+            ok, png = cv2.imencode(
+                Path(name).suffix or ".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            )
+            if not ok:
+                raise TaskError(f"cannot encode overlay {name}")
+            (out / OVERLAY_DIR / name).write_bytes(png.tobytes())
     if result.video and not (out / VIDEO_FILE).exists():
         from tasks.evaluation.video import write_gif
 
-        write_gif(result.video, out / VIDEO_FILE)
+        tmp = out / f".tmp-{VIDEO_FILE}"  # renamed into place: a cut GIF is never taken as one
+        write_gif(result.video, tmp)
+        os.replace(tmp, out / VIDEO_FILE)
     log.append(result.records)  # last: an episode is done only once all of it is on disk
 
 
@@ -255,9 +294,14 @@ def write_outputs(out: Path, config: EvalConfig, *, report: bool = True) -> dict
     """summary.json (and report.md with its plots) from the run folder's records."""
     _, records = load_run(out)
     summary = summarize(records, config.to_dict(), config.estimators)
-    write_summary(summary, out / SUMMARY_FILE)
+    write_summary(summary, out / SUMMARY_FILE)  # atomic: the old summary or the new one
     if report:
         from tasks.evaluation.report import write_report
 
-        write_report(out)
+        try:
+            write_report(out)
+        except OSError:
+            with contextlib.suppress(OSError):  # a cut report must not look like a whole one
+                (out / REPORT_FILE).unlink()
+            raise
     return summary
