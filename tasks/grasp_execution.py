@@ -1,7 +1,11 @@
 """Executing a parallel-jaw grasp with the Panda and judging it by DESIGN.md's rule.
 
 `execute_grasp` runs open -> pre-grasp -> approach -> close -> lift -> hold on the real
-physics through `sim.arm.ArmController` and returns a `GraspOutcome`:
+physics through `sim.arm.ArmController` and returns a `GraspOutcome`. Closed loop, a
+`waypoint` callback is asked at the pre-grasp pose and at `approach_checks` points along the
+approach whether the grasp still holds; when it gives a new one, the hand backs out along the
+approach and starts over from the new grasp's pre-grasp pose (at most `max_corrections`
+times). The judgement:
 
 - success: the target was lifted at least `success_lift_m` (10 cm) above its resting height
   and is still held between both fingers (both pads touch it, or part of it lies between the
@@ -14,6 +18,7 @@ physics through `sim.arm.ArmController` and returns a `GraspOutcome`:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -44,6 +49,8 @@ class ExecutionConfig:
     the grasp pose (pads slide onto the object instead of stopping just short of it when the
     pose is a little off; 0 to stop exactly there). lift_m: lift height; success_lift_m: how
     high the object must end up above its resting height; hold_s: holding time before judging.
+    approach_checks: waypoints along the approach (evenly spaced, besides the pre-grasp pose)
+    where a `waypoint` callback is asked; max_corrections: new grasps it may give in all.
     """
 
     pregrasp_m: float = 0.10
@@ -51,6 +58,8 @@ class ExecutionConfig:
     lift_m: float = 0.15
     success_lift_m: float = 0.10
     hold_s: float = 1.0
+    approach_checks: int = 1
+    max_corrections: int = 3
 
     def __post_init__(self) -> None:
         values = {
@@ -66,6 +75,10 @@ class ExecutionConfig:
             raise ConfigError(
                 f"lift_m {self.lift_m} must be at least success_lift_m {self.success_lift_m}"
             )
+        counts = {"approach_checks": self.approach_checks, "max_corrections": self.max_corrections}
+        bad = {k: v for k, v in counts.items() if not (isinstance(v, int) and v >= 0)}
+        if bad:
+            raise ConfigError(f"ExecutionConfig counts must be integers >= 0, got {bad}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,8 +89,10 @@ class GraspOutcome:
     resting height at the end (m); both_pads: both pads touch the target at the end;
     between_pads: part of the target lies between the pads at the end; touched: other objects
     the arm touched at any time; failed_phase: the motion that ended the attempt early (None
-    when every phase ran); motions: phase name -> MotionResult, in order; timings_s: wall
-    seconds ("ik", "physics", "total").
+    when every phase ran); motions: phase name -> MotionResult, in order (the last of each
+    kind where corrections repeated one; a correction's back-out is "retreat"); corrections:
+    new grasps taken from the `waypoint` callback; timings_s: wall seconds ("ik", "physics",
+    "total").
     """
 
     success: bool
@@ -88,6 +103,7 @@ class GraspOutcome:
     failed_phase: str | None
     motions: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
     timings_s: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    corrections: int = 0
 
     @property
     def held(self) -> bool:
@@ -110,6 +126,7 @@ class GraspOutcome:
             "touched_others": list(self.touched),
             "failed_phase": self.failed_phase,
             "motions": {k: _motion_summary(m) for k, m in self.motions.items()},
+            "corrections": self.corrections,
             "timings_s": dict(self.timings_s),
         }
 
@@ -156,6 +173,12 @@ class ContactLog:
             self.touched.add(self._names[int(i)])
 
 
+#: Closed loop's callback: asked at the pre-grasp pose (`stage` "pregrasp", approached_m 0)
+#: and at each check along the approach ("approach", metres approached so far), it returns a
+#: new grasp (T_world_grasp [4, 4], opening_m) to go to instead, or None to go on.
+Waypoint = Callable[[str, float], tuple[np.ndarray, float] | None]
+
+
 def execute_grasp(
     sim: Simulation,
     arm: ArmController,
@@ -163,50 +186,40 @@ def execute_grasp(
     opening_m: float,
     target: str,
     config: ExecutionConfig | None = None,
+    *,
+    waypoint: Waypoint | None = None,
 ) -> GraspOutcome:
     """Attempt to grasp `target` at T_world_grasp [4, 4] (grasp-site pose, z approach, x
     closing) with the gripper opened to `opening_m` (0..0.08 m) on approach.
 
     Starts from the current state (call `sim.reset()` and `arm.sync()` before for a fresh
     attempt). An unreachable pose or an unexpected contact ends the attempt at that phase.
+    waypoint: closed loop's correction callback (`Waypoint`, see the module docstring).
     """
     config = ExecutionConfig() if config is None else config
     T = check_transform(T_world_grasp, "grasp pose T_world_grasp")
-    if not (np.isfinite(opening_m) and 0.0 <= opening_m <= GRIPPER_MAX_OPENING):
-        raise ConfigError(
-            f"gripper opening must be in [0, {GRIPPER_MAX_OPENING}] m, got {opening_m}"
-        )
+    _check_opening(opening_m)
     sim.object_id(target)  # name check
     t0 = time.perf_counter()
     rest_z = float(sim.T_world_obj(target)[2, 3])
-    approach = T[:3, 2]
-    T_pre = T.copy()
-    T_pre[:3, 3] -= config.pregrasp_m * approach
     log = ContactLog(sim, exclude=target)
     previous_tick = arm.on_tick
     arm.on_tick = log if previous_tick is None else _chain(previous_tick, log)
     motions: dict[str, MotionResult] = {}
-    failed: str | None = None
+    corrections = 0
     try:
-        phases = (
-            ("open", lambda: arm.open_gripper(opening_m)),
-            ("pregrasp", lambda: arm.move_to(T_pre)),
-            (
-                "approach",
-                lambda: arm.approach(
-                    approach, config.pregrasp_m + config.overshoot_m, allowed=(target,)
-                ),
-            ),
-            ("close", lambda: arm.close_gripper()),
-            ("lift", lambda: arm.lift(config.lift_m, allowed=(target,))),
-            ("hold", lambda: arm.hold(config.hold_s)),
-        )
-        for name, run in phases:
-            result = run()
-            motions[name] = result
-            if not _phase_ok(name, result):
-                failed = name
-                break
+        failed = _reach(arm, T, opening_m, target, config, waypoint, motions)
+        if isinstance(failed, int):
+            corrections, failed = failed, None
+            for name, motion in (
+                ("close", lambda: arm.close_gripper()),
+                ("lift", lambda: arm.lift(config.lift_m, allowed=(target,))),
+                ("hold", lambda: arm.hold(config.hold_s)),
+            ):
+                motions[name] = motion()
+                if not _phase_ok(name, motions[name]):
+                    failed = name
+                    break
     finally:
         arm.on_tick = previous_tick
     lift = float(sim.T_world_obj(target)[2, 3]) - rest_z
@@ -227,7 +240,65 @@ def execute_grasp(
         failed_phase=failed,
         motions=MappingProxyType(motions),
         timings_s=MappingProxyType(timings),
+        corrections=corrections,
     )
+
+
+def _reach(
+    arm: ArmController,
+    T: np.ndarray,
+    opening_m: float,
+    target: str,
+    config: ExecutionConfig,
+    waypoint: Waypoint | None,
+    motions: dict[str, MotionResult],
+) -> int | str:
+    """Open, go to the pre-grasp pose and approach the grasp T, taking the new grasps
+    `waypoint` gives on the way (each motion into `motions`); returns the number of
+    corrections taken, or the name of the phase that failed."""
+    # Evenly spaced checks along the pre-grasp distance (one straight leg when nobody asks);
+    # the overshoot goes with the last leg.
+    n_legs = 1 if waypoint is None else config.approach_checks + 1
+    legs = [config.pregrasp_m / n_legs] * n_legs
+    legs[-1] += config.overshoot_m
+    corrections = 0
+    while True:
+        approach = T[:3, 2]
+        T_pre = T.copy()
+        T_pre[:3, 3] -= config.pregrasp_m * approach
+        motions["open"] = arm.open_gripper(opening_m)
+        motions["pregrasp"] = arm.move_to(T_pre)
+        if not _phase_ok("pregrasp", motions["pregrasp"]):
+            return "pregrasp"
+        done, new = 0.0, None
+        for i, leg in enumerate(legs):
+            if waypoint is not None and corrections < config.max_corrections:
+                new = waypoint("pregrasp" if i == 0 else "approach", done)
+                if new is not None:
+                    break
+            motions["approach"] = arm.approach(approach, leg, allowed=(target,))
+            if not _phase_ok("approach", motions["approach"]):
+                return "approach"
+            done += leg
+            if motions["approach"].status == "stalled":
+                break  # pushed against the target: close here
+        if new is None:
+            return corrections
+        corrections += 1
+        T = check_transform(new[0], "corrected grasp pose T_world_grasp")
+        opening_m = _check_opening(new[1])
+        if done > 0:
+            motions["retreat"] = arm.approach(-approach, done, allowed=(target,))
+            if not _phase_ok("retreat", motions["retreat"]):
+                return "retreat"
+
+
+def _check_opening(opening_m: float) -> float:
+    if not (np.isfinite(opening_m) and 0.0 <= opening_m <= GRIPPER_MAX_OPENING):
+        raise ConfigError(
+            f"gripper opening must be in [0, {GRIPPER_MAX_OPENING}] m, got {opening_m}"
+        )
+    return float(opening_m)
 
 
 def _phase_ok(name: str, result: MotionResult) -> bool:
@@ -236,7 +307,7 @@ def _phase_ok(name: str, result: MotionResult) -> bool:
         return False
     if name == "pregrasp":
         return result.arrived
-    if name == "approach":
+    if name in ("approach", "retreat"):
         return result.status in ("arrived", "stalled")  # stalled: pushed against the target
     if name == "close":
         return result.status == "stalled"  # closed fully on nothing: missed

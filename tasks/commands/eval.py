@@ -82,20 +82,33 @@ def add_arguments(
     )
     parser.add_argument("--no-grasp", action="store_true", help="evaluate poses only")
     parser.add_argument(
-        "--closed-loop", action="store_true", help="re-estimate the pose during the approach"
+        "--closed-loop",
+        action="store_true",
+        help="track the pose at the pre-grasp pose and half way along the approach, and plan "
+        "the grasp again where it moved",
     )
     parser.add_argument(
         "--closed-loop-camera",
-        choices=("wrist", "scene"),
+        choices=("wrist", "scene", "best"),
         default="wrist",
-        help="camera closed loop re-estimates from (wrist)",
+        help="camera closed loop re-estimates from; best: the one that sees more of the "
+        "target (wrist)",
     )
     parser.add_argument(
         "--perturb",
         type=float,
         default=0.0,
         metavar="D",
-        help="push the object by up to D metres during the approach (0)",
+        help="push the object D metres, in a random direction, when the hand reaches the "
+        "pre-grasp pose (0)",
+    )
+    parser.add_argument(
+        "--slide-speed",
+        type=float,
+        default=0.0,
+        metavar="V",
+        help="from the pre-grasp pose on, slide the object along the table at V m/s until the "
+        "hand touches it (0)",
     )
     parser.add_argument(
         "--targets",
@@ -187,6 +200,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         closed_loop=args.closed_loop,
         closed_loop_camera=args.closed_loop_camera,
         perturb=args.perturb,
+        slide_speed=args.slide_speed,
         targets=args.targets,
         image_size=tuple(args.image_size),
         ref_size=args.ref_size,

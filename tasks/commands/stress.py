@@ -19,20 +19,28 @@ __all__ = ["NAME", "HELP", "add_arguments", "run"]
 NAME = "stress"
 HELP = (
     "sweep one stress factor (visibility, refs, detection-noise, depth-noise, mask-noise, "
-    "lighting, texture, box-noise)"
+    "lighting, texture, box-noise; perturb and slide, open against closed loop)"
 )
 
 # The names of tasks.evaluation.stress.SWEEPS (a test keeps them equal), here so that parsing
 # the command line does not import the evaluation.
 _SWEEPS = (
     "visibility", "refs", "detection-noise", "depth-noise", "mask-noise", "lighting", "texture",
-    "box-noise",
+    "perturb", "slide", "box-noise",
 )  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The sweep name, then the options of `boxgrasp eval` (--out defaults to stress-NAME)."""
     parser.add_argument("sweep", metavar="NAME", choices=_SWEEPS, help=", ".join(_SWEEPS))
+    parser.add_argument(
+        "--values",
+        type=float,
+        nargs="+",
+        metavar="V",
+        help="run only these of a numeric sweep's values (default: all; the report covers "
+        "every value the folder holds)",
+    )
     eval_command.add_arguments(parser, out_required=False, rerun=False)
     parser.set_defaults(episodes=10)
 
@@ -46,6 +54,6 @@ def run(args: argparse.Namespace) -> int:
     base = eval_command.config_from_args(args, out=str(out))
     eval_command.check_checkpoint(base)
     with RunFolderLock(out):  # the sweep's folder; each value's run locks its own as well
-        report = run_stress(args.sweep, base, out, progress=not args.quiet)
+        report = run_stress(args.sweep, base, out, values=args.values, progress=not args.quiet)
     print(f"wrote {report}")
     return 0

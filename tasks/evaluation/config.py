@@ -37,7 +37,9 @@ __all__ = [
 ]
 
 BACKENDS = ("local", "ray")
-CAMERAS = ("wrist", "scene")  # cameras closed loop can re-estimate from
+# Cameras closed loop can re-estimate from ("best": of the two, the one that sees more of the
+# target, its mask clear of the image border).
+CAMERAS = ("wrist", "scene", "best")
 TARGETS = ("target", "all")  # the scene's one target, or every object on the table
 BOX_SOURCES = ("depth", "rgb", "true")
 
@@ -75,9 +77,12 @@ class EvalConfig:
     D435-like camera at 640x480, 2 twice its noise and dropout). mask_noise: mean distance in
     pixels by which the detection mask's boundary errs (`perception.detection.noisy_mask`; 0:
     the exact mask of the segmentation). grasp: grasp each target from each estimate.
-    closed_loop: re-estimate at the pre-grasp pose, during the approach, from
-    closed_loop_camera ("wrist" or "scene"); perturb: push the object by up to this many
-    metres during the approach. targets: "target" (the scene's target) or "all" objects.
+    closed_loop: re-estimate (track) the pose at the pre-grasp pose and half way along the
+    approach, from closed_loop_camera ("wrist", "scene" or "best"), and plan again where it
+    moved; perturb: push the object this many metres (random direction) when the hand reaches
+    the pre-grasp pose; slide_speed: from then on, slide it along the table at this many m/s
+    until the hand touches it (`tasks.evaluation.grasping.attempt_grasp`). targets: "target"
+    (the scene's target) or "all" objects.
     image_size: scene camera (width, height) pixels. ref_size: reference render size (pixels).
     box_source: how registration recovers the box ("depth", "rgb", "true"). box_noise: standard
     deviation of each registered box bound, as a fraction of the box's extent on that axis.
@@ -102,6 +107,7 @@ class EvalConfig:
     closed_loop: bool = False
     closed_loop_camera: str = "wrist"
     perturb: float = 0.0
+    slide_speed: float = 0.0
     targets: str = "target"
     image_size: tuple[int, int] = (640, 480)
     ref_size: int = 256
@@ -144,9 +150,12 @@ class EvalConfig:
         _finite_range("depth_noise", self.depth_noise, 0.0, MAX_DEPTH_NOISE)
         _finite_range("mask_noise", self.mask_noise, 0.0, MAX_MASK_NOISE_PX)
         _finite_range("perturb", self.perturb, 0.0, 0.2)
+        _finite_range("slide_speed", self.slide_speed, 0.0, 0.2)
         _finite_range("box_noise", self.box_noise, 0.0, 1.0)
         if self.perturb > 0 and not self.grasp:
             raise ConfigError("perturb pushes the object during the grasp approach: it needs grasp")
+        if self.slide_speed > 0 and not self.grasp:
+            raise ConfigError("slide_speed moves the object during the grasp approach: needs grasp")
         if self.closed_loop and not self.grasp:
             raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
         _choice("targets", self.targets, TARGETS)

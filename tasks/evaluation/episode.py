@@ -463,12 +463,13 @@ def _grasp(
         return GraspOutcome(False, "no pose estimate")
     seed, ti, ei = stream
     rng = phase_rng(seed, _GRASP, ti, ei)
-    reestimate = None
+    reestimate, log = None, []
     if config.closed_loop:
         reestimate = _reestimator(
-            sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est
-        )
-    return attempt_grasp(
+            sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est,
+            log,
+        )  # fmt: skip
+    outcome = attempt_grasp(
         sim,
         target,
         T_world_cam @ T_cam_obj_est,
@@ -476,10 +477,17 @@ def _grasp(
         rng,
         reestimate=reestimate,
         perturb_m=config.perturb,
+        slide_speed=config.slide_speed,
         renderer=renderer,
         record_frames=record_frames,
         trace=config.rerun is not None,
     )
+    # What the grasp was put through, so records group by it without their run's config.
+    outcome.info["loop"] = f"closed-{config.closed_loop_camera}" if config.closed_loop else "open"
+    outcome.info.update(push_m=config.perturb, slide_speed=config.slide_speed)
+    if log:
+        outcome.info["reestimate_log"] = log
+    return outcome
 
 
 def _sensor_noise(config: EvalConfig) -> dict:
@@ -500,26 +508,55 @@ def _reestimator(
     config: EvalConfig,
     rng: np.random.Generator,
     T_world_obj: np.ndarray,
+    log: list[dict],
 ) -> Callable[[], np.ndarray | None]:
     """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
     `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
     or the estimator fails), tracked from the last one (`Estimator.track`; the first from
-    T_world_obj, the open-loop estimate)."""
-    camera = "panda/wrist" if config.closed_loop_camera == "wrist" else sim.scene.camera
+    T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
+    used, its ADD(S) error against the truth of that instant (null without a pose) and its
+    milliseconds."""
+    cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
+    cameras["best"] = cameras["wrist"] + cameras["scene"]
     last = [np.asarray(T_world_obj, dtype=np.float64)]
+    asset = sim.asset(target)
 
     def reestimate() -> np.ndarray | None:
-        query = query_from_camera(
-            sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
-            **_sensor_noise(config),
-        )  # fmt: skip
+        t = time.perf_counter()
+        views = [
+            (camera, query_from_camera(
+                sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
+                **_sensor_noise(config),
+            ))
+            for camera in cameras[config.closed_loop_camera]
+        ]  # fmt: skip
+        camera, query = max(views, key=lambda v: _view_quality(v[1]))
         T_gt = sim.T_cam_obj(camera, target)
         T_world_cam = sim.T_world_cam(camera)
         T_prev = invert(T_world_cam) @ last[0]
         T, _, failure = _estimate(estimator, query, record, T_gt, T_prev)
-        if T is None or failure is not None:
+        ok = T is not None and failure is None
+        error = adds if asset.symmetric else add
+        log.append(
+            {
+                "camera": "scene" if camera == sim.scene.camera else "wrist",
+                "add_or_adds_m": _finite(error(asset.model_points, T_gt, T)) if ok else None,
+                "ms": 1000.0 * (time.perf_counter() - t),
+            }
+        )
+        if not ok:
             return None
         last[0] = T_world_cam @ T
         return last[0]
 
     return reestimate
+
+
+def _view_quality(query: Query | None) -> float:
+    """How well a query shows its target: visible pixels, halved where the mask touches the
+    image border (the object is cut off); -1 for no view."""
+    if query is None:
+        return -1.0
+    mask = query.detection.mask
+    border = mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+    return float(mask.sum()) * (0.5 if border else 1.0)

@@ -31,9 +31,10 @@ class GraspOutcome:
     """One grasp attempt.
 
     success: lifted at least 10 cm and still held between both fingers after 1 s (DESIGN.md).
-    failure: why it failed (None on success); timings_s: "plan", "execute" seconds;
-    info: JSON-able details (lift height, touched others, re-estimates); frames: RGB frames of
-    the attempt when asked for.
+    failure: why it failed (None on success); timings_s: "plan", "execute" (and closed loop's
+    "reestimate") seconds; info: JSON-able details (lift height, touched others, the push
+    and slide distances, closed loop's re-estimates, re-plans and corrections); frames: RGB
+    frames of the attempt when asked for.
     """
 
     success: bool
@@ -74,6 +75,7 @@ def attempt_grasp(
     *,
     reestimate: Callable[[], np.ndarray | None] | None = None,
     perturb_m: float = 0.0,
+    slide_speed: float = 0.0,
     renderer: SceneRenderer | None = None,
     record_frames: bool = False,
     frame_every: int = 5,
@@ -85,11 +87,14 @@ def attempt_grasp(
     `tasks.grasp_planner.GraspPlanner`, best candidate), and execute it
     (`tasks.grasp_execution.execute_grasp`) from the scene's settled state (`sim` is reset).
 
-    With `perturb_m` > 0 or `reestimate`, the arm first goes to the pre-grasp pose; there the
-    object is pushed (moved in the table plane by up to perturb_m metres, direction and size
-    from `rng`, then settled), and `reestimate()` (closed loop) gives a new T_world_obj
-    estimate from which the grasp is planned again before the approach; None keeps the old
-    one. renderer: renders a scene-camera frame every `frame_every` control ticks when
+    Stressors, both starting when the hand first reaches the pre-grasp pose: `perturb_m` > 0
+    pushes the object that far in the table plane (direction from `rng`, then settled);
+    `slide_speed` > 0 (m/s) slides it along the table (direction from `rng`) until the arm
+    first touches it. Closed loop (`reestimate`, which gives a new T_world_obj estimate or None
+    when it has none): the pose is re-estimated at the pre-grasp pose and half way along the
+    approach, and where it moved (more than `MOVED_M` or `MOVED_DEG`) the grasp is planned
+    again and the hand backs out to the new pre-grasp pose (`ExecutionConfig.max_corrections`
+    at most). renderer: renders a scene-camera frame every `frame_every` control ticks when
     record_frames. trace: sample the grasp site and the target at about 20 Hz of simulated time
     into `GraspOutcome.trace` (a `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
     """
@@ -115,20 +120,21 @@ def attempt_grasp(
                 frames.append(frame_renderer.rgb(camera))
             ticks[0] += 1
 
-        arm.on_tick = record_frame
+        _add_tick(arm, record_frame)
         frames.append(frame_renderer.rgb(camera))
     tracer = None
     if trace:
         from tasks.evaluation.rerun_log import GraspTracer
 
         tracer = GraspTracer(sim, target)
-        if arm.on_tick is None:
-            arm.on_tick = tracer
-        else:
-            arm.on_tick = _both(arm.on_tick, tracer)
+        _add_tick(arm, tracer)
+    slide = None
+    if slide_speed > 0:
+        slide = TargetSlide(sim, target, slide_speed, rng.uniform(-np.pi, np.pi))
+        _add_tick(arm, slide)
     try:
         outcome = _attempt(
-            sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m
+            sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m, slide
         )
         if frame_renderer is not None:
             frames.append(frame_renderer.rgb(sim.scene.camera))
@@ -140,12 +146,76 @@ def attempt_grasp(
     )
 
 
-def _both(first: Callable, second: Callable) -> Callable:
-    def tick(model, data) -> None:
-        first(model, data)
-        second(model, data)
+#: Closed loop plans again when a re-estimate moved the object more than this (metres) or
+#: turned it more than this (degrees) from the pose the current grasp was planned from.
+MOVED_M = 0.005
+MOVED_DEG = 5.0
 
-    return tick
+
+def _add_tick(arm, tick: Callable) -> None:
+    """Chain `tick` after the arm's on_tick callback (if any)."""
+    first = arm.on_tick
+    if first is None:
+        arm.on_tick = tick
+        return
+
+    def both(model, data) -> None:
+        first(model, data)
+        tick(model, data)
+
+    arm.on_tick = both
+
+
+class TargetSlide:
+    """An on_tick callback that, once started, slides `target` along the table at `speed`
+    (m/s) in the direction `angle` (radians in the table plane, world frame), as on a moving
+    belt, until any arm geom first touches it; `distance_m` is how far it went."""
+
+    def __init__(self, sim: Simulation, target: str, speed: float, angle: float) -> None:
+        from scenes.panda import panda_geom_ids
+
+        model = sim.model
+        body = sim.body_id(target)
+        joint = model.body_jntadr[body]
+        self._qadr, self._dof = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
+        self._own = model.geom_bodyid == body
+        self._arm = np.zeros(model.ngeom, dtype=bool)
+        self._arm[panda_geom_ids(model)] = True
+        self._velocity = speed * np.array([np.cos(angle), np.sin(angle)])
+        self._dt = sim.model.opt.timestep
+        self._start: np.ndarray | None = None
+        self._data = sim.data
+        self.running = False
+        self.distance_m = 0.0
+
+    def start(self) -> None:
+        self._start = self._data.qpos[self._qadr : self._qadr + 2].copy()
+        self._time = self._data.time
+        self.running = True
+
+    def __call__(self, model, data) -> None:
+        if not self.running:
+            return
+        g = data.contact.geom[: data.ncon]
+        if (
+            (self._own[g[:, 0]] & self._arm[g[:, 1]]) | (self._own[g[:, 1]] & self._arm[g[:, 0]])
+        ).any():
+            self.running = False  # the hand has it: the belt stops
+        else:
+            # Where the belt has carried it by now, whatever friction did within the tick.
+            xy = self._start + (data.time - self._time) * self._velocity
+            data.qpos[self._qadr : self._qadr + 2] = xy
+            data.qvel[self._dof : self._dof + 2] = self._velocity
+        self.distance_m = float(
+            np.linalg.norm(data.qpos[self._qadr : self._qadr + 2] - self._start)
+        )
+
+
+def _moved(T_a: np.ndarray, T_b: np.ndarray) -> bool:
+    """Whether two T_world_obj [4, 4] differ by more than MOVED_M or MOVED_DEG."""
+    dt = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+    cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+    return dt > MOVED_M or float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))) > MOVED_DEG
 
 
 def _attempt(
@@ -158,6 +228,7 @@ def _attempt(
     rng: np.random.Generator,
     reestimate: Callable[[], np.ndarray | None] | None,
     perturb_m: float,
+    slide: TargetSlide | None,
 ) -> GraspOutcome:
     from tasks.exceptions import PlanningError
     from tasks.grasp_execution import execute_grasp
@@ -189,35 +260,54 @@ def _attempt(
     if grasp is None:
         return GraspOutcome(False, f"planning: {why}", timings, info)
     info["grasp"] = {"approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m}
-    if perturb_m > 0 or reestimate is not None:
+    planned_from = [np.asarray(T_world_obj_est, dtype=np.float64)]
+    started = [False]
+    if reestimate is not None:
+        info.update(reestimates=0, replans=0)
+
+    def waypoint(stage: str, approached_m: float):
+        """Stressors start at the first pre-grasp; closed loop re-estimates and re-plans."""
+        if not started[0]:
+            started[0] = True
+            if perturb_m > 0:
+                info["perturbation_m"] = push_object(sim, target, perturb_m, rng)
+                arm.sync()
+            if slide is not None:
+                slide.start()
+        if reestimate is None:
+            return None
         t = time.perf_counter()
-        arm.open_gripper(grasp.opening_m)
-        moved = arm.move_to(grasp.T_world_pregrasp)
-        timings["execute"] += time.perf_counter() - t
-        if not moved.arrived:
-            info["pregrasp"] = moved.status
-        if perturb_m > 0:
-            info["perturbation_m"] = push_object(sim, target, perturb_m, rng)
-            arm.sync()
-        if reestimate is not None:
-            T_new = reestimate()
-            info["reestimated"] = T_new is not None
-            if T_new is not None:
-                replanned, why = plan(T_new)
-                if replanned is None:
-                    info["replan_failed"] = why
-                else:
-                    grasp = replanned
+        T_new = reestimate()
+        timings["reestimate"] = timings.get("reestimate", 0.0) + time.perf_counter() - t
+        info["reestimates"] += 1
+        if T_new is None or not _moved(planned_from[0], T_new):
+            return None
+        replanned, why = plan(T_new)
+        if replanned is None:
+            info["replan_failed"] = why
+            return None
+        planned_from[0] = T_new
+        info["replans"] += 1
+        return replanned.T_world_grasp, replanned.opening_m
+
+    closed = reestimate is not None or perturb_m > 0 or slide is not None
     t = time.perf_counter()
-    outcome = execute_grasp(sim, arm, grasp.T_world_grasp, grasp.opening_m, target)
-    timings["execute"] += time.perf_counter() - t
+    outcome = execute_grasp(
+        sim, arm, grasp.T_world_grasp, grasp.opening_m, target,
+        waypoint=waypoint if closed else None,
+    )  # fmt: skip
+    # Executing, not estimating: the re-estimates' wall time is their own.
+    timings["execute"] += time.perf_counter() - t - timings.get("reestimate", 0.0)
     timings["ik"] = float(outcome.timings_s.get("ik", 0.0))
     timings["physics"] = float(outcome.timings_s.get("physics", 0.0))
+    if slide is not None:
+        info["slide_m"] = slide.distance_m
     info.update(
         lift_m=float(outcome.lift_m),
         held=bool(outcome.held),
         touched_others=list(outcome.touched),
         failed_phase=outcome.failed_phase,
+        corrections=outcome.corrections,
     )
     failure = None
     if not outcome.success:
@@ -232,11 +322,12 @@ def _attempt(
 
 
 def push_object(
-    sim: Simulation, target: str, max_m: float, rng: np.random.Generator, tries: int = 8
+    sim: Simulation, target: str, distance_m: float, rng: np.random.Generator, tries: int = 16
 ) -> float:
-    """Move `target` in the table plane by a random offset of length up to `max_m` (metres)
-    into a spot where it does not penetrate anything, settle the scene for up to 0.5 s, and
-    return the distance its centre actually moved. A push that finds no free spot is 0."""
+    """Push `target` `distance_m` metres in the table plane, in a random direction where it
+    lands without penetrating anything (up to `tries` directions from `rng`), settle the scene
+    for up to 0.5 s, and return the distance its centre actually moved. A push that finds no
+    free spot is 0."""
     import mujoco
 
     model, data = sim.model, sim.data
@@ -247,8 +338,7 @@ def push_object(
     own = model.geom_bodyid == body
     for _ in range(tries):
         angle = rng.uniform(-np.pi, np.pi)
-        dist = max_m * np.sqrt(rng.uniform(0.0, 1.0))
-        data.qpos[adr : adr + 2] = start[:2] + dist * np.array([np.cos(angle), np.sin(angle)])
+        data.qpos[adr : adr + 2] = start[:2] + distance_m * np.array([np.cos(angle), np.sin(angle)])
         mujoco.mj_forward(model, data)
         g = data.contact.geom[: data.ncon]
         mine = own[g[:, 0]] | own[g[:, 1]]
