@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 from _cli import BadArgument, Parser, at_least, user_errors
 
+from geometry import invert
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
-from perception.geometry import invert
 from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError

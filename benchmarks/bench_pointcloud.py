@@ -65,7 +65,7 @@ from _cli import BadArgument, Parser, at_least, user_errors
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from perception.geometry import invert
+from geometry import invert
 from perception.metrics import add, add_or_adds, adds, diameter, rotation_error_deg
 from perception.references import render_query, render_references
 from perception.registration import backproject

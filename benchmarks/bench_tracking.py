@@ -21,10 +21,9 @@ import numpy as np
 from _cli import BadArgument, Parser, at_least, user_errors
 from bench_rgbd import evaluation_query, reference_views, write_result
 
+from geometry import make_T, rodrigues
 from perception.estimators.rgbd import RGBDEstimator
-from perception.geometry import make_T
 from perception.metrics import add, add_or_adds, adds, diameter
-from perception.rotations import rodrigues
 from tasks.evaluation.config import EvalConfig
 
 RESULTS = Path(__file__).parent / "results"

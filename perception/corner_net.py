@@ -33,9 +33,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geometry import viewing_directions
 from perception.exceptions import CheckpointError, InvalidInputError
 from perception.files import new_file_mode
-from perception.geometry import viewing_directions
 from perception.heatmap_torch import soft_argmax
 
 __all__ = [

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from geometry import check_intrinsics
 from perception.exceptions import InvalidInputError
-from perception.geometry import check_intrinsics
 
 __all__ = [
     "Crop",
@@ -111,7 +111,7 @@ def square_crop(box_xyxy: np.ndarray, size: int, scale: float = CROP_SCALE) -> C
 
 def crop_intrinsics(K: np.ndarray, crop: Crop) -> np.ndarray:
     """Intrinsics [3, 3] of the crop: fx' = s fx, cx' = s (cx - x0) (and the same for y)."""
-    K = check_intrinsics(K)
+    K = check_intrinsics(K, InvalidInputError)
     A = np.vstack([crop.affine, [0.0, 0.0, 1.0]])
     return A @ K
 

@@ -13,8 +13,8 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 from scipy.spatial.distance import pdist
 
+from geometry import check_intrinsics, rotation_angle_deg
 from perception.exceptions import InvalidInputError
-from perception.geometry import check_intrinsics
 
 __all__ = [
     "add",
@@ -125,7 +125,7 @@ def proj2d(
     points behind it under T_gt (their projection is undefined); T_gt with every point behind
     the camera raises InvalidInputError (poses use OpenCV axes: z forward)."""
     pts = _points(pts)
-    K = check_intrinsics(K)
+    K = check_intrinsics(K, InvalidInputError)
     T_gt, T_est, failed = _poses(T_gt, T_est)
 
     def uv(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -163,9 +163,7 @@ def rotation_error_deg(R_gt: np.ndarray, R_est: np.ndarray | None) -> np.ndarray
     failed = ~np.isfinite(R_est).all(axis=(-2, -1))
     R_est = np.where(failed[..., None, None], np.eye(3), R_est)
     _check_rotations(R_est, "R_est")
-    cos = (np.einsum("...ij,...ij->...", R_gt, R_est) - 1.0) / 2.0
-    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return np.where(failed, np.inf, angle)
+    return np.where(failed, np.inf, rotation_angle_deg(R_gt, R_est))
 
 
 def translation_error_cm(t_gt: np.ndarray, t_est: np.ndarray | None) -> np.ndarray:

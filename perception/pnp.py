@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from geometry import check_intrinsics, make_T
 from perception.exceptions import InvalidInputError
-from perception.geometry import check_intrinsics, make_T
 
 __all__ = ["PnPResult", "solve_pnp", "solve_pnp_ransac", "MIN_DEPTH_M"]
 
@@ -53,7 +53,7 @@ def _check_inputs(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, min_points: in
         raise InvalidInputError(f"xyz must be [N, 3] object points, got {xyz.shape}")
     if uv.shape != (len(xyz), 2):
         raise InvalidInputError(f"uv must be [{len(xyz)}, 2] pixels to match xyz, got {uv.shape}")
-    K = check_intrinsics(K)
+    K = check_intrinsics(K, InvalidInputError)
     for name, a in (("xyz", xyz), ("uv", uv)):
         if not np.isfinite(a).all():
             raise InvalidInputError(f"{name} holds NaN or inf; drop those correspondences first")

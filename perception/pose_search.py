@@ -14,9 +14,9 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
+from geometry import rodrigues, rotation_angle_deg
 from perception.object_model import ObjectModel
 from perception.record import ObjectRecord
-from perception.rotations import angle_deg, rodrigues
 from perception.types import Query
 
 __all__ = [
@@ -304,7 +304,7 @@ def distinct_poses(
     R = A.transpose(0, 2, 1)
     chosen: list[int] = []
     for i in order:
-        if i not in chosen and all(angle_deg(R[i], R[j]) >= min_deg for j in chosen):
+        if i not in chosen and all(rotation_angle_deg(R[i], R[j]) >= min_deg for j in chosen):
             chosen.append(int(i))
             if len(chosen) == keep:
                 break

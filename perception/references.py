@@ -10,8 +10,8 @@ import time
 import cv2
 import numpy as np
 
+from geometry import invert, look_at
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, look_at
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView, build_record, camera_distance, reference_poses
 from scenes.asset import ObjectAsset

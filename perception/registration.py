@@ -17,11 +17,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from geometry import farthest_point_indices, invert, look_at, project
 from perception.box import Box3D
 from perception.crop import crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
 from perception.exceptions import InvalidInputError
-from perception.geometry import farthest_point_indices, invert, look_at, project
 from perception.heatmap import corner_heatmaps
 from perception.record import ObjectRecord
 

@@ -1,12 +1,15 @@
-"""Rotation maths for pose search: icosphere viewpoints, rotation grids, batched
-axis-angle, geodesic angles. Pure numpy; rotations are [..., 3, 3] matrices."""
+"""Rotation grids for pose search: icosphere viewpoints and the rotations that look along
+them. Pure numpy; rotations are [..., 3, 3] matrices. Axis-angle and the geodesic angle are
+`geometry.rotations`' (`angle_deg` stays importable here for `perception/estimators/rgbd.py`)."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-__all__ = ["icosphere", "rotation_grid", "rotation_to", "rodrigues", "angle_deg"]
+from geometry.rotations import rotation_angle_deg as angle_deg
+
+__all__ = ["icosphere", "rotation_grid", "rotation_to", "angle_deg"]
 
 
 def icosphere(subdivisions: int) -> np.ndarray:
@@ -73,20 +76,3 @@ def rotation_to(direction: np.ndarray) -> np.ndarray:
     if s < 1e-9:
         return np.eye(3)
     return cv2.Rodrigues(axis / s * np.arctan2(s, c))[0]
-
-
-def rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices [H, 3, 3] of axis-angle vectors w [H, 3]."""
-    theta = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(theta, 1e-12)[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
-    return np.eye(3) + s * Kx + c * (Kx @ Kx)
-
-
-def angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Geodesic angles (degrees) between rotations Ra [..., 3, 3] and Rb [..., 3, 3]."""
-    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))

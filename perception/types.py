@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from geometry import check_intrinsics
 from perception.exceptions import InvalidInputError
-from perception.geometry import check_intrinsics
 
 __all__ = ["Detection", "PoseEstimate", "Query"]
 
@@ -63,7 +63,7 @@ class Query:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
         object.__setattr__(self, "rgb", rgb)
-        object.__setattr__(self, "K", check_intrinsics(self.K))
+        object.__setattr__(self, "K", check_intrinsics(self.K, InvalidInputError))
         if not isinstance(self.detection, Detection):
             raise InvalidInputError(
                 f"detection must be a Detection, got {type(self.detection).__name__}"

@@ -24,7 +24,16 @@ import mujoco
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from perception.geometry import look_at
+from geometry import (
+    check_number,
+    check_vector,
+    is_int,
+    is_number,
+    look_at,
+    matrix_from_quat,
+    opencv_to_mujoco,
+    quat_from_matrix,
+)
 from scenes.asset import VISUAL_GROUP, ObjectAsset, add_object
 from scenes.exceptions import AssetError, PlacementError, SceneError
 from scenes.occlusion import reach_visible_fraction
@@ -291,11 +300,11 @@ _MIN_CAMERA_DISTANCE = 0.01  # metres between eye and target, after the largest 
 
 
 def _check_config(config: SceneConfig) -> None:
-    if not _is_int(config.n_objects) or config.n_objects < 0:
+    if not is_int(config.n_objects) or config.n_objects < 0:
         raise SceneError(f"n_objects must be a non-negative integer, got {config.n_objects!r}")
-    if not _is_int(config.max_occluders) or config.max_occluders < 0:
+    if not is_int(config.max_occluders) or config.max_occluders < 0:
         raise SceneError(f"max_occluders must be an integer >= 0, got {config.max_occluders!r}")
-    if not _is_int(config.max_attempts) or config.max_attempts < 1:
+    if not is_int(config.max_attempts) or config.max_attempts < 1:
         raise SceneError(f"max_attempts must be an integer >= 1, got {config.max_attempts!r}")
     _check_camera(config.camera)
     _check_lights(config.lights)
@@ -308,31 +317,63 @@ def _check_config(config: SceneConfig) -> None:
             )
         if config.n_objects < 1:
             raise SceneError("target_visible needs a target: n_objects must be at least 1")
-    tx, ty = _finite_vector(config.table_size, 2, "table_size")
+    tx, ty = check_vector(config.table_size, 2, "table_size", SceneError)
     if tx < 1.0 or ty < 2 * max(abs(WORKSPACE[1][0]), abs(WORKSPACE[1][1])) + 0.1:
         raise SceneError(
             f"table_size {config.table_size} does not cover the workspace x {WORKSPACE[0]} "
             f"y {WORKSPACE[1]}; use at least (1.0, 0.6)"
         )
-    _check_number(config.lying_prob, "lying_prob", 0.0, 1.0, "a probability")
-    _check_number(config.drop_height, "drop_height", 0.0, math.inf, "a height above the table (m)")
-    _check_number(config.settle_time, "settle_time", 0.0, math.inf, "a time (s)", open_low=True)
-    _check_number(config.settle_tol, "settle_tol", 0.0, math.inf, "a speed (m/s)", open_low=True)
+    check_number(config.lying_prob, "lying_prob", 0.0, 1.0, what="a probability", error=SceneError)
+    check_number(
+        config.drop_height,
+        "drop_height",
+        0.0,
+        math.inf,
+        what="a height above the table (m)",
+        error=SceneError,
+    )
+    check_number(
+        config.settle_time,
+        "settle_time",
+        0.0,
+        math.inf,
+        low_open=True,
+        what="a time (s)",
+        error=SceneError,
+    )
+    check_number(
+        config.settle_tol,
+        "settle_tol",
+        0.0,
+        math.inf,
+        low_open=True,
+        what="a speed (m/s)",
+        error=SceneError,
+    )
 
 
 def _check_camera(cam: CameraConfig) -> None:
     lo, hi = IMAGE_SIDE_RANGE
     sides = (cam.width, cam.height)
-    fovy_ok = _is_number(cam.fovy_deg) and 1.0 < cam.fovy_deg < 170.0
-    if not all(_is_int(v) and lo <= v <= hi for v in sides) or not fovy_ok:
+    fovy_ok = is_number(cam.fovy_deg) and 1.0 < cam.fovy_deg < 170.0
+    if not all(is_int(v) and lo <= v <= hi for v in sides) or not fovy_ok:
         raise SceneError(
             f"camera must have an integer width and height of {lo}..{hi} pixels and a fovy in "
             f"(1, 170) degrees, got {cam.width}x{cam.height} fovy {cam.fovy_deg}"
         )
-    eye = _finite_vector(cam.eye, 3, "camera.eye")
-    target = _finite_vector(cam.target, 3, "camera.target")
-    _check_number(cam.eye_jitter, "camera.eye_jitter", 0.0, math.inf, "a distance (m)")
-    _check_number(cam.target_jitter, "camera.target_jitter", 0.0, math.inf, "a distance (m)")
+    eye = check_vector(cam.eye, 3, "camera.eye", SceneError)
+    target = check_vector(cam.target, 3, "camera.target", SceneError)
+    check_number(
+        cam.eye_jitter, "camera.eye_jitter", 0.0, math.inf, what="a distance (m)", error=SceneError
+    )
+    check_number(
+        cam.target_jitter,
+        "camera.target_jitter",
+        0.0,
+        math.inf,
+        what="a distance (m)",
+        error=SceneError,
+    )
     reach = math.sqrt(3.0) * (cam.eye_jitter + cam.target_jitter)
     if np.linalg.norm(eye - target) <= reach + _MIN_CAMERA_DISTANCE:
         raise SceneError(
@@ -344,53 +385,17 @@ def _check_camera(cam: CameraConfig) -> None:
 
 def _check_lights(lights: LightConfig) -> None:
     lo, hi = lights.count
-    if not (_is_int(lo) and _is_int(hi) and 0 <= lo <= hi):
+    if not (is_int(lo) and is_int(hi) and 0 <= lo <= hi):
         raise SceneError(f"lights.count must be a range 0 <= min <= max, got {(lo, hi)}")
     for name, pair, rule, low, high in (
         ("intensity", lights.intensity, "0 <= min <= max", 0.0, math.inf),
         ("elevation_deg", lights.elevation_deg, "0 <= min <= max <= 90", 0.0, 90.0),
         ("azimuth_deg", lights.azimuth_deg, "min <= max", -math.inf, math.inf),
     ):
-        a, b = _finite_vector(pair, 2, f"lights.{name}")
+        a, b = check_vector(pair, 2, f"lights.{name}", SceneError)
         if not low <= a <= b <= high:
             raise SceneError(f"lights.{name} must be a range (min, max) with {rule}, got {pair}")
-    _check_number(lights.ambient, "lights.ambient", 0.0, 1.0, "a grey level")
-
-
-def _finite_vector(value: object, n: int, name: str) -> np.ndarray:
-    """value as a float [n] array; SceneError when it is not n finite numbers."""
-    try:
-        v = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        v = np.full(0, np.nan)
-    if v.shape != (n,) or not np.isfinite(v).all():
-        raise SceneError(f"{name} must be {n} finite numbers, got {value!r}")
-    return v
-
-
-def _check_number(
-    value: object, name: str, low: float, high: float, what: str, open_low: bool = False
-) -> None:
-    """SceneError unless value is a finite number in [low, high] (above low with open_low)."""
-    if high < math.inf:
-        rule = f"in [{low}, {high}]"
-    else:
-        rule = f"> {low}" if open_low else f">= {low}"
-    if (
-        not _is_number(value)
-        or not math.isfinite(value)
-        or not low <= value <= high
-        or (open_low and value == low)
-    ):
-        raise SceneError(f"{name} must be {what}, a finite number {rule}; got {value!r}")
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    check_number(lights.ambient, "lights.ambient", 0.0, 1.0, what="a grey level", error=SceneError)
 
 
 def _asset_drawer(
@@ -514,9 +519,7 @@ def _base_stage(config: SceneConfig, rng: np.random.Generator) -> _Stage:
     eye = np.asarray(cam.eye, dtype=np.float64) + rng.uniform(-1, 1, 3) * cam.eye_jitter
     target = np.asarray(cam.target, dtype=np.float64) + rng.uniform(-1, 1, 3) * cam.target_jitter
     T_world_cam = look_at(eye, target)
-    xmat_mj = T_world_cam[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenCV axes -> MuJoCo axes
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, xmat_mj.ravel())
+    quat = quat_from_matrix(opencv_to_mujoco(T_world_cam[:3, :3]))
     spec.worldbody.add_camera(
         name=SCENE_CAMERA, pos=eye.tolist(), quat=quat.tolist(), fovy=cam.fovy_deg
     )
@@ -632,7 +635,7 @@ def _rest_poses(asset: ObjectAsset) -> list[_RestPose]:
         poses = []
         for i, q in enumerate(tips):
             quat = np.array(q, dtype=np.float64)
-            rotated = points @ _quat_to_mat(quat).T
+            rotated = points @ matrix_from_quat(quat).T
             if i == 0 or _is_stable(rotated):
                 hull = _hull2d(rotated[:, :2])
                 graspable = grasp_width(hull) <= GRASP_WIDTH_MAX
@@ -718,12 +721,6 @@ def _on_table(hull: np.ndarray, table_size: tuple[float, float], margin: float =
         and np.all(hull[:, 0] < -0.3 + sx - margin)
         and np.all(np.abs(hull[:, 1]) < sy / 2 - margin)
     )
-
-
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, np.asarray(quat, dtype=np.float64))
-    return R.reshape(3, 3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -881,7 +878,7 @@ class Layout:
         for p in self.placements:
             b = self.body_id(p.name)
             pos, quat = self.data.xpos[b].copy(), self.data.xquat[b].copy()
-            R = _quat_to_mat(quat)
+            R = matrix_from_quat(quat)
             hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
             out.append(Placement(p.name, p.asset, pos, quat, hull))
         return out

@@ -41,6 +41,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from geometry import quat_from_matrix
 from scenes.exceptions import AssetError
 
 __all__ = [
@@ -404,8 +405,7 @@ def _add_wrist_camera(hand: mujoco.MjsBody, prefix: str) -> None:
     x_cam = np.array([0.0, 1.0, 0.0])  # image right = hand +y
     z_cam = -forward  # MuJoCo cameras look down their -z
     y_cam = np.cross(z_cam, x_cam)
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.column_stack([x_cam, y_cam, z_cam]).ravel())
+    quat = quat_from_matrix(np.column_stack([x_cam, y_cam, z_cam]))
     hand.add_camera(name=f"{prefix}wrist", pos=eye.tolist(), quat=quat.tolist(), fovy=60.0)
 
 

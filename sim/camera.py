@@ -1,10 +1,9 @@
-"""Camera model of MuJoCo cameras: intrinsics and the one MuJoCo-to-OpenCV axis conversion.
-
-Pure geometry (projection, look-at, inverses) lives in `perception.geometry`, which knows
-nothing of MuJoCo.
+"""Camera model of MuJoCo cameras: intrinsics from a field of view and back.
 
 Camera frame is OpenCV: x right, y down, z forward. MuJoCo cameras look down their -z with
-y up; `mujoco_to_opencv` is the only place that conversion happens.
+y up; that conversion is written once, in `geometry.camera` (`mujoco_to_opencv`,
+`T_world_cam_from_mujoco`, re-exported here for the callers of `sim.camera`), beside the
+rest of the pure geometry (projection, look-at, inverses).
 """
 
 from __future__ import annotations
@@ -14,6 +13,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
+from geometry.camera import T_world_cam_from_mujoco, mujoco_to_opencv
 from sim.exceptions import InvalidValueError
 
 __all__ = [
@@ -22,9 +22,6 @@ __all__ = [
     "mujoco_to_opencv",
     "T_world_cam_from_mujoco",
 ]
-
-# Rotation taking OpenCV camera axes to MuJoCo camera axes (and back: it is its own inverse).
-_R_MJ_CV = np.diag([1.0, -1.0, -1.0])
 
 
 def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
@@ -65,16 +62,3 @@ def fovy_from_intrinsics(K: np.ndarray, height: int) -> float:
 def _check_side(value: int, name: str) -> None:
     if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
         raise InvalidValueError(f"image {name} must be an integer >= 1 (pixels), got {value!r}")
-
-
-def mujoco_to_opencv(R_world_mjcam: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] of a MuJoCo camera (looks down -z, y up) to an OpenCV camera frame."""
-    return np.asarray(R_world_mjcam, dtype=np.float64) @ _R_MJ_CV
-
-
-def T_world_cam_from_mujoco(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
-    """T_world_cam [4, 4] (OpenCV axes) from MuJoCo's `data.cam_xpos`, `data.cam_xmat` rows."""
-    T = np.eye(4)
-    T[:3, :3] = mujoco_to_opencv(np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3))
-    T[:3, 3] = cam_xpos
-    return T

@@ -49,6 +49,7 @@ from numbers import Integral, Real
 import cv2
 import numpy as np
 
+from geometry import check_intrinsics, check_number
 from sim.exceptions import InvalidValueError
 
 __all__ = ["DepthNoise", "degrade_depth", "as_depth_noise"]
@@ -183,7 +184,7 @@ def degrade_depth(
     non-DepthNoise `noise`.
     """
     z = _check_depth(depth)
-    K = _check_K(K)
+    K = check_intrinsics(K, InvalidValueError)
     if not isinstance(rng, np.random.Generator):
         raise InvalidValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if not isinstance(noise, DepthNoise):
@@ -324,18 +325,6 @@ def _check_depth(depth: np.ndarray) -> np.ndarray:
     return z
 
 
-def _check_K(K: np.ndarray) -> np.ndarray:
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidValueError(f"K must be a 3x3 array of numbers: {exc}") from exc
-    if K.shape != (3, 3) or not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise InvalidValueError(
-            f"K must be finite 3x3 pinhole intrinsics with fx, fy > 0, got {K.tolist()}"
-        )
-    return K
-
-
 def _check_number(
     name: str,
     value: float,
@@ -345,14 +334,7 @@ def _check_number(
     low_open: bool = False,
     high_open: bool = False,
 ) -> None:
-    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > lo if low_open else value >= lo) and (
-            value < hi if high_open else value <= hi
-        )
-    if not ok:
-        lo_s = f"({lo}" if low_open else f"[{lo}"
-        hi_s = f"{hi})" if high_open or math.isinf(hi) else f"{hi}]"
-        raise InvalidValueError(
-            f"DepthNoise.{name} must be a finite number in {lo_s}, {hi_s}, got {value!r}"
-        )
+    check_number(
+        value, f"DepthNoise.{name}", lo, hi, low_open=low_open, high_open=high_open,
+        error=InvalidValueError,
+    )  # fmt: skip

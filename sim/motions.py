@@ -11,6 +11,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+import geometry
 from sim.exceptions import ControlError, SimError
 
 __all__ = [
@@ -152,34 +153,13 @@ def check_transform(
     T: np.ndarray, what: str = "target pose", error: type[SimError] = ControlError
 ) -> np.ndarray:
     """T as a float [4, 4] rigid transform; `error` (ControlError by default) when it is not
-    finite or not rigid."""
-    try:
-        T = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise error(f"{what} must be a 4x4 array of numbers: {exc}") from exc
-    if T.shape != (4, 4):
-        raise error(f"{what} must be a 4x4 homogeneous transform, got shape {T.shape}")
-    if not np.isfinite(T).all():
-        raise error(f"{what} contains NaN or inf: {T.tolist()}; pass a finite pose")
-    R = T[:3, :3]
-    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
-    if ortho > 1e-5 or np.linalg.det(R) < 0 or not np.allclose(T[3], (0, 0, 0, 1)):
-        raise error(
-            f"{what} must be rigid (orthonormal rotation, det +1, last row 0 0 0 1); "
-            f"rotation is off by {ortho:.2e}; orthonormalise it (e.g. via a quaternion)"
-        )
-    return T
+    finite or not rigid (`geometry.check_transform`)."""
+    return geometry.check_transform(T, what, error)
 
 
 def check_vector(v: np.ndarray, n: int, what: str) -> np.ndarray:
-    """v as a finite float [n] array; ControlError otherwise."""
-    try:
-        v = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ControlError(f"{what} must be {n} numbers: {exc}") from exc
-    if v.shape != (n,) or not np.isfinite(v).all():
-        raise ControlError(f"{what} must be {n} finite numbers, got {v.tolist()}")
-    return v
+    """v as a finite float [n] array; ControlError otherwise (`geometry.check_vector`)."""
+    return geometry.check_vector(v, n, what, ControlError)
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> PoseError:

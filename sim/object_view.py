@@ -9,10 +9,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from geometry import check_transform, opencv_to_mujoco, quat_from_matrix
 from scenes.asset import ObjectAsset, add_object
-from sim.camera import intrinsics_from_fovy, mujoco_to_opencv
+from sim.camera import intrinsics_from_fovy
 from sim.exceptions import InvalidValueError, SimError
-from sim.motions import check_transform
 from sim.render import make_renderer
 
 __all__ = ["ObjectView", "ObjectViewRenderer"]
@@ -96,10 +96,8 @@ class ObjectViewRenderer:
         T_cam_obj = check_transform(T_cam_obj, "T_cam_obj", error=InvalidValueError)
         R_obj_cam = T_cam_obj[:3, :3].T
         t_obj_cam = -R_obj_cam @ T_cam_obj[:3, 3]
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, mujoco_to_opencv(R_obj_cam).ravel())
         self.model.cam_pos[0] = t_obj_cam
-        self.model.cam_quat[0] = quat
+        self.model.cam_quat[0] = quat_from_matrix(opencv_to_mujoco(R_obj_cam))
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         self._renderer.update_scene(self.data, camera=0)

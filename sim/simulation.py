@@ -13,10 +13,10 @@ from numbers import Integral, Real
 import mujoco
 import numpy as np
 
-from perception.geometry import invert
+from geometry import T_world_cam_from_mujoco, invert
 from scenes.asset import VISUAL_GROUP, ObjectAsset
 from scenes.builder import Scene, settle
-from sim.camera import T_world_cam_from_mujoco, intrinsics_from_fovy
+from sim.camera import intrinsics_from_fovy
 from sim.exceptions import InvalidName, InvalidValueError
 
 __all__ = ["Simulation"]

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import torch
 
+from geometry import project
 from perception.corner_net import (
     CornerNet,
     CornerNetConfig,
@@ -43,7 +44,6 @@ from perception.corner_net import (
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
 from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
 from perception.exceptions import CheckpointError, InvalidInputError, RecordError
-from perception.geometry import project
 from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
 from perception.record import ObjectRecord

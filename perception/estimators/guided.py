@@ -30,6 +30,7 @@ import dataclasses
 
 import numpy as np
 
+from geometry import invert, make_T, project
 from perception.estimators.base import (
     Estimator,
     Refinement,
@@ -39,7 +40,6 @@ from perception.estimators.base import (
 )
 from perception.estimators.matching import _PNP_METHODS, MatchingEstimator
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, make_T, project
 from perception.metrics import rotation_error_deg
 from perception.pnp import solve_pnp_ransac
 from perception.record import ObjectRecord

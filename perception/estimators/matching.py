@@ -19,11 +19,11 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from geometry import invert, project
 from perception.crop import crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
 from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
 from perception.exceptions import InvalidInputError, PerceptionError, RecordError
-from perception.geometry import invert, project
 from perception.pnp import PnPResult, solve_pnp_ransac
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from geometry import project
 from perception.estimators.base import Estimator, check_query, stopwatch
 from perception.exceptions import InvalidInputError, PerceptionError
-from perception.geometry import project
 from perception.record import ObjectRecord
 from perception.types import PoseEstimate, Query
 

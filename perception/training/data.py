@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry import farthest_point_indices, project, viewing_directions
 from perception.exceptions import InvalidInputError, PerceptionError
-from perception.geometry import farthest_point_indices, project, viewing_directions
 
 __all__ = [
     "check_counts",

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geometry import farthest_point_indices, project, viewing_directions
 from perception.corner_net import (
     ATTENTION_MODES,
     PRECISION_CHOICES,
@@ -39,7 +40,6 @@ from perception.corner_net import (
 )
 from perception.estimators.boxdreamer import decode_pose
 from perception.exceptions import InvalidInputError, PerceptionError
-from perception.geometry import farthest_point_indices, project, viewing_directions
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import (
     VISIBILITY_BINS,

@@ -23,12 +23,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from geometry import invert, look_at, project
 from perception.box import Box3D
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
 from perception.estimators.boxdreamer import zoom_crops
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, look_at, project
 from perception.metrics import diameter
 from perception.references import random_background
 from perception.registration import reference_poses

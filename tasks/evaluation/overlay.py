@@ -6,8 +6,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from geometry import project
 from perception.box import Box3D
-from perception.geometry import project
 
 __all__ = ["GREEN", "BLUE", "RED", "draw_box", "box_overlay"]
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from geometry import project, quat_from_matrix
 from perception.box import CORNER_SIGNS, Box3D
-from perception.geometry import project
 from tasks.exceptions import ConfigError
 
 __all__ = [
@@ -92,10 +92,7 @@ class GraspTracer:
         if t + 1e-9 < self._next:
             return
         self._next = t + self._period_s
-        import mujoco
-
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, data.site_xmat[self._site])
+        quat = quat_from_matrix(data.site_xmat[self._site])
         self._rows.append(
             np.concatenate([[t], data.site_xpos[self._site], quat, data.xpos[self._body]])
         )
@@ -299,10 +296,7 @@ class RerunLog:
 def _world_box(T_world_obj: np.ndarray, box: Box3D) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centre [3] in the world, half sizes [3], orientation as an xyzw quaternion [4]) of the
     object-frame `box` posed by T_world_obj [4, 4]."""
-    import mujoco
-
     R = np.asarray(T_world_obj[:3, :3], dtype=np.float64)
     centre = R @ (0.5 * (box.min + box.max)) + T_world_obj[:3, 3]
-    wxyz = np.empty(4)
-    mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(R).reshape(-1))
+    wxyz = quat_from_matrix(R)
     return centre, 0.5 * (box.max - box.min), wxyz[[1, 2, 3, 0]]

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry import finite_or_none
 from perception.metrics import (
     VISIBILITY_BINS,
     add_01d,
@@ -68,10 +69,6 @@ def errors(rows: Sequence[dict], key: str) -> np.ndarray:
     return np.array([np.inf if r[key] is None else float(r[key]) for r in rows], np.float64)
 
 
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
-
-
 def _pose_errors(rows: Sequence[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """ADD, ADD-S and ADD(S) errors [N] (m, inf for a failure) and diameters [N] of rows."""
     e_add, e_adds = errors(rows, "add_m"), errors(rows, "adds_m")
@@ -93,8 +90,8 @@ def metrics(rows: Sequence[dict]) -> dict:
     out["Proj2D@5px"] = proj2d_5px(errors(rows, "proj2d_px"))
     out["ADD-AUC"] = auc(e_add, AUC_MAX_M)
     out["ADD-S-AUC"] = auc(e_adds, AUC_MAX_M)
-    out["rot_err_deg_median"] = _finite_or_none(np.median(errors(rows, "rot_err_deg")))
-    out["trans_err_cm_median"] = _finite_or_none(np.median(errors(rows, "trans_err_cm")))
+    out["rot_err_deg_median"] = finite_or_none(np.median(errors(rows, "rot_err_deg")))
+    out["trans_err_cm_median"] = finite_or_none(np.median(errors(rows, "trans_err_cm")))
     grasps = [r["grasp_success"] for r in rows if r.get("grasp_success") is not None]
     out["grasp_success"] = float(np.mean(grasps)) if grasps else None
     return out

@@ -153,7 +153,7 @@ def test_reference_choice_takes_the_most_similar_pooled_descriptors() -> None:
 
 
 def test_nearest_references_rank_views_by_viewing_direction_not_roll() -> None:
-    from perception.geometry import invert, look_at
+    from geometry import invert, look_at
 
     center = np.array([0.02, -0.01, 0.03])  # the box centre need not be the object origin
     rng = np.random.default_rng(0)
@@ -346,8 +346,8 @@ def test_damaged_cached_reference_features_say_register_again(registered, damage
 
 
 def test_zooming_reference_crops_keeps_the_projection_of_the_box(registered) -> None:
+    from geometry import project
     from perception.estimators.boxdreamer import network_references
-    from perception.geometry import project
 
     _, record, _ = registered
     crops, masks, Ks, uv = network_references(

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
+from geometry import invert, look_at, project
 from perception.box import Box3D
 from perception.crop import Crop, crop_image, crop_intrinsics, square_crop
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, look_at, project
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 

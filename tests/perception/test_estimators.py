@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from geometry import make_T
 from perception.detection import detection_from_mask
 from perception.estimators import estimator_names, make_estimator
 from perception.estimators.base import Estimator, implausible_pose
@@ -10,7 +11,6 @@ from perception.exceptions import (
     PerceptionError,
     UnknownEstimatorError,
 )
-from perception.geometry import make_T
 from perception.metrics import add, add_01d, diameter
 from perception.references import register, render_query
 from perception.types import Detection, PoseEstimate, Query

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from geometry import make_T
 from perception import metrics
 from perception.exceptions import InvalidInputError
-from perception.geometry import make_T
 
 
 def _random_T(rng, n=None):

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from geometry import invert, look_at, project
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError
-from perception.geometry import invert, look_at, project
 from perception.metrics import add, rotation_error_deg
 from perception.pnp import solve_pnp, solve_pnp_ransac
 

@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from geometry import project
 from perception.exceptions import InvalidInputError
-from perception.geometry import project
 from perception.metrics import rotation_error_deg
 from perception.references import register, render_references
 from perception.registration import (

@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from geometry import make_T
 from perception.detection import detection_from_mask
 from perception.estimators.oracle import OracleEstimator
 from perception.estimators.rgbd import RGBDEstimator, SearchConfig, Seeded, icosphere, rotation_grid
 from perception.exceptions import InvalidInputError, RecordError
-from perception.geometry import make_T
 from perception.metrics import add, adds, diameter, rotation_error_deg
 from perception.record import ObjectRecord
 from perception.references import render_query, render_references

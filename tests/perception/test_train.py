@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from geometry import project
 from perception.corner_net import CONFIGS, load_weights
-from perception.geometry import project
 from perception.training.data import ObjectPool, generate_objects
 from perception.training.losses import correspondence_nce
 from perception.training.synthetic import (
@@ -77,8 +77,8 @@ def test_sparse_references_are_projected_and_keep_only_known_correspondences(sam
 
 
 def test_neighbourhood_references_are_the_views_nearest_the_viewpoint_estimate(samples) -> None:
+    from geometry import farthest_point_indices, viewing_directions
     from perception.corner_net import nearest_references
-    from perception.geometry import farthest_point_indices, viewing_directions
     from perception.training.data import neighbourhood_references
 
     rng = np.random.default_rng(4)
@@ -115,7 +115,7 @@ def test_pool_batches_feed_the_asked_number_of_references(tmp_path) -> None:
 
 
 def test_farthest_point_sampling_takes_one_point_of_each_far_cluster() -> None:
-    from perception.geometry import farthest_point_indices
+    from geometry import farthest_point_indices
 
     rng = np.random.default_rng(0)
     centres = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])

@@ -11,10 +11,10 @@ import pytest
 import trimesh
 from PIL import Image
 
+from geometry import opencv_to_mujoco, quat_from_matrix
 from scenes.asset import add_object
 from scenes.exceptions import AssetError
 from scenes.importer import DEFAULT_DENSITY, load_object, load_objects
-from sim.camera import mujoco_to_opencv
 from sim.object_view import ObjectViewRenderer
 from sim.render import make_renderer
 
@@ -70,8 +70,7 @@ def render_model_xml(xml: Path, T_obj_cam: np.ndarray, size: int) -> tuple[np.nd
     T_world_body[:3, :3] = data.xmat[body].reshape(3, 3)
     T_world_body[:3, 3] = data.xpos[body]
     T_world_cam = T_world_body @ T_obj_cam
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, mujoco_to_opencv(T_world_cam[:3, :3]).ravel())
+    quat = quat_from_matrix(opencv_to_mujoco(T_world_cam[:3, :3]))
     spec.worldbody.add_camera(
         name="probe", pos=T_world_cam[:3, 3].tolist(), quat=quat.tolist(), fovy=30.0
     )

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.geometry import invert, project
+from geometry import invert, project
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from sim.object_view import ObjectViewRenderer
 from sim.scene_render import SceneRenderer

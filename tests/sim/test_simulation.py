@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from perception.geometry import invert
+from geometry import invert
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from scenes.procedural import make_object
 from sim.camera import fovy_from_intrinsics, intrinsics_from_fovy

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from perception.geometry import project
+from geometry import project
 from tasks.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
