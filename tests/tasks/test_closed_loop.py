@@ -1,0 +1,156 @@
+"""Closed loop during the approach, on real physics: the push and the slide that stress a
+grasp, the corrections `execute_grasp` takes from its waypoint callback, `attempt_grasp`
+re-planning from re-estimates, and the perturb sweep's records and report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from perception.references import register
+from scenes.builder import ProceduralObjects, SceneConfig, build_scene
+from sim.arm import ArmController
+from sim.simulation import Simulation
+from tasks.evaluation.config import EvalConfig
+from tasks.evaluation.grasping import TargetSlide, attempt_grasp, push_object
+from tasks.evaluation.stress import run_stress
+from tasks.exceptions import ConfigError
+from tasks.grasp_execution import ExecutionConfig, execute_grasp
+from tasks.grasp_planner import OracleGraspPlanner
+
+
+def one_object(family: str, seed: int = 1) -> tuple[Simulation, str]:
+    config = SceneConfig(n_objects=1, objects=ProceduralObjects(split="test", families=(family,)))
+    sim = Simulation(build_scene(config, np.random.default_rng(seed)))
+    return sim, sim.objects[0]
+
+
+def xy(sim: Simulation, name: str) -> np.ndarray:
+    return sim.T_world_obj(name)[:2, 3].copy()
+
+
+def test_a_push_moves_the_object_the_distance_asked_in_the_table_plane():
+    sim, name = one_object("box")
+    for distance in (0.01, 0.03, 0.05):
+        sim.reset()
+        before = sim.T_world_obj(name)
+        moved = push_object(sim, name, distance, np.random.default_rng(0))
+        after = sim.T_world_obj(name)
+        assert moved == pytest.approx(distance, abs=0.003)
+        assert np.linalg.norm(after[:2, 3] - before[:2, 3]) == pytest.approx(moved)
+        assert after[2, 3] == pytest.approx(before[2, 3], abs=0.005)  # still on the table
+
+
+def test_a_slide_carries_the_object_at_its_speed_until_the_hand_touches_it():
+    sim, name = one_object("box")
+    sim.reset()
+    arm = ArmController(sim.model, sim.data)
+    slide = TargetSlide(sim, name, 0.02, angle=0.5 * np.pi)
+    arm.on_tick = slide
+    start = xy(sim, name)
+    arm.hold(0.5)
+    assert np.linalg.norm(xy(sim, name) - start) < 1e-3  # not started: it rests
+    slide.start()
+    arm.hold(1.0)
+    step = xy(sim, name) - start
+    assert step[1] == pytest.approx(0.02, abs=0.002) and abs(step[0]) < 0.002
+    assert slide.distance_m == pytest.approx(np.linalg.norm(step), abs=5e-4)
+    # Touch it: the belt stops for good.
+    grasp = OracleGraspPlanner(sim, arm).plan_object(name)[0]
+    out = execute_grasp(sim, arm, grasp.T_world_grasp, grasp.opening_m, name)
+    assert not slide.running
+    assert out.motions["close"].status == "stalled"  # closed on it, not on air
+
+
+def test_execute_grasp_takes_a_correction_at_a_waypoint_and_backs_out_first():
+    sim, name = one_object("box")
+    sim.reset()
+    arm = ArmController(sim.model, sim.data)
+    good = OracleGraspPlanner(sim, arm).plan_object(name)[0]
+    wrong = good.T_world_grasp.copy()
+    wrong[:3, 3] += 0.04 * wrong[:3, 0]  # 4 cm along the closing axis: one pad on top
+    asked: list[tuple[str, float]] = []
+
+    def waypoint(stage: str, approached_m: float):
+        asked.append((stage, round(approached_m, 6)))
+        if stage == "approach" and len(asked) == 2:
+            return good.T_world_grasp, good.opening_m
+        return None
+
+    out = execute_grasp(sim, arm, wrong, good.opening_m, name, waypoint=waypoint)
+    assert asked[:2] == [("pregrasp", 0.0), ("approach", 0.05)]  # pre-grasp, then half way
+    assert asked[2:] == [("pregrasp", 0.0), ("approach", 0.05)]  # again, from the new grasp
+    assert out.corrections == 1 and "retreat" in out.motions
+    assert out.success, out.summary()
+
+
+def test_corrections_stop_at_the_limit_and_bad_settings_are_refused():
+    sim, name = one_object("box")
+    sim.reset()
+    arm = ArmController(sim.model, sim.data)
+    good = OracleGraspPlanner(sim, arm).plan_object(name)[0]
+    calls = []
+
+    def always(stage: str, approached_m: float):
+        calls.append(stage)
+        return good.T_world_grasp, good.opening_m
+
+    config = ExecutionConfig(max_corrections=2)
+    out = execute_grasp(sim, arm, good.T_world_grasp, good.opening_m, name, config, waypoint=always)
+    assert out.corrections == 2 and len(calls) == 2
+    assert out.success
+    with pytest.raises(ConfigError, match="integers >= 0"):
+        ExecutionConfig(approach_checks=-1)
+    with pytest.raises(ConfigError, match="opening"):
+        execute_grasp(
+            sim, arm, good.T_world_grasp, good.opening_m, name,
+            waypoint=lambda stage, d: (good.T_world_grasp, 0.5),
+        )  # fmt: skip
+
+
+def test_closed_loop_plans_again_after_a_push_and_open_loop_cannot():
+    sim, name = one_object("box", seed=3)
+    record = register(sim.asset(name), 5, np.random.default_rng(1), features=())
+    T0 = sim.T_world_obj(name)
+    seen: list[np.ndarray] = []
+
+    def truth() -> np.ndarray:  # a perfect tracker: the pose where the object is now
+        seen.append(sim.T_world_obj(name))
+        return seen[-1]
+
+    closed = attempt_grasp(
+        sim, name, T0, record, np.random.default_rng(4), reestimate=truth, perturb_m=0.04
+    )
+    opened = attempt_grasp(sim, name, T0, record, np.random.default_rng(4), perturb_m=0.04)
+    for outcome in (closed, opened):
+        assert outcome.info["perturbation_m"] == pytest.approx(0.04, abs=0.003)
+    # The first re-estimate sees the object pushed 4 cm: it plans again and grasps.
+    assert np.linalg.norm(seen[0][:2, 3] - T0[:2, 3]) == pytest.approx(0.04, abs=0.003)
+    assert closed.info["replans"] >= 1 and closed.info["reestimates"] >= 2
+    assert closed.success, closed.failure
+    assert not opened.success  # 4 cm off, the fingers close beside it or on top of it
+    assert "reestimates" not in opened.info
+
+
+def test_the_perturb_sweep_runs_each_push_in_every_loop_mode_on_the_same_episodes(tmp_path):
+    base = EvalConfig(estimators=("oracle",), episodes=1, seed=5, clutter=2, overlays=0)
+    base = base.with_(video=False, image_size=(160, 120))
+    report = run_stress("perturb", base, tmp_path, values=(0.03,), progress=False)
+    result = json.loads((tmp_path / "stress.json").read_text())
+    assert set(result["runs"]["3cm"]) == {"open", "closed-wrist", "closed-scene"}
+    objects = set()
+    for mode in ("open", "closed-wrist", "closed-scene"):
+        lines = (tmp_path / "3cm" / mode / "episodes.jsonl").read_text().splitlines()
+        (rec,) = [json.loads(line) for line in lines]
+        assert rec["grasp_info"]["loop"] == mode and rec["grasp_info"]["push_m"] == 0.03
+        objects.add(rec["object"])
+        if mode != "open":
+            log = rec["grasp_info"]["reestimate_log"]
+            assert log and all(entry["camera"] == mode.split("-")[1] for entry in log)
+    assert len(objects) == 1  # the same scene in every mode
+    assert "closed-wrist - open" in result["paired"]["3cm"]
+    assert "| 3cm | closed-wrist |" in report.read_text()
+    with pytest.raises(ConfigError, match="not one of them"):
+        run_stress("perturb", base, tmp_path / "x", values=(0.04,), progress=False)
