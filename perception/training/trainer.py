@@ -7,6 +7,13 @@ loaded with weights_only=True), `progress.json` (step, wall time), `best.safeten
 validation ADD(S)-0.1d), `log.csv`, `val.csv`, `curve.png`, and `cache/` with the generated
 samples (train objects are made by worker processes while training runs).
 
+Kills: the three checkpoint files change together or not at all (`_save_checkpoint`), every
+`ckpt_minutes` and every `ckpt_every` steps; a resumed run starts from the last whole
+checkpoint, drops the log and validation rows written after it, and, since each step draws
+its batch from an RNG seeded by (seed, step), trains the same weights as a run never killed
+(bit for bit on the same machine and thread count, once the objects are in the cache: a kill
+while they are generated changes the later objects, as the occluder pool carries over).
+
 Precision (`TrainConfig.precision`, `--precision`): "auto" (default) trains under bf16
 autocast where the machine has native bf16 and in fp32 elsewhere (`default_precision`: bf16
 autocast is ten times slower on a CPU without it); "bf16" / "fp32" force one. The precision
@@ -21,6 +28,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -72,6 +80,7 @@ class TrainConfig:
     val_every: int = 500
     val_objects: int = 48
     ckpt_minutes: float = 4.0
+    ckpt_every: int = 0  # also checkpoint every this many steps (0: by time alone)
     train_objects: int = 4000
     workers: int = 1
     min_objects: int = 24
@@ -181,12 +190,83 @@ def _load_optimizer(opt: torch.optim.Optimizer, out: Path) -> None:
         raise _damaged(path, "damaged") from None
 
 
+CHECKPOINT_FILES = ("last.safetensors", "last_optim.pt", "progress.json")
+_COMMIT = "checkpoint.commit"  # present: the .tmp files are a whole checkpoint, to rename in
+
+
 def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, state: dict) -> None:
-    save_weights(model, out / "last.safetensors.tmp")
-    torch.save(opt.state_dict(), out / "last_optim.pt.tmp")
-    (out / "last.safetensors.tmp").replace(out / "last.safetensors")
-    (out / "last_optim.pt.tmp").replace(out / "last_optim.pt")
-    (out / "progress.json").write_text(json.dumps(state, indent=1))
+    """Write a checkpoint so that a kill or a full disk at any moment leaves the previous
+    checkpoint or this one, never a mix of the two: the three files are written to .tmp files
+    and synced, a commit marker then says they are whole, and they are renamed into place
+    (`_finish_checkpoint`, which a resumed run repeats when a kill cut the renames short)."""
+    tmp = {name: out / f"{name}.tmp" for name in CHECKPOINT_FILES}
+    try:
+        save_weights(model, tmp["last.safetensors"])
+        torch.save(opt.state_dict(), tmp["last_optim.pt"])
+        tmp["progress.json"].write_text(json.dumps(state, indent=1))
+        for path in tmp.values():
+            _fsync(path)
+        _write_atomic(out / _COMMIT, str(state["step"]))
+    except OSError as exc:
+        for path in tmp.values():
+            path.unlink(missing_ok=True)
+        raise CheckpointError(
+            f"cannot write the checkpoint of step {state['step']} in {out} "
+            f"({exc.strerror or exc}); the last whole checkpoint there is intact: free space "
+            "and run the same command with --resume"
+        ) from exc
+    _finish_checkpoint(out)
+
+
+def _finish_checkpoint(out: Path) -> None:
+    """Rename a committed checkpoint's .tmp files into place and drop the marker; without a
+    marker, delete the .tmp files of a checkpoint cut short (the previous one stands)."""
+    if (out / _COMMIT).exists():
+        for name in CHECKPOINT_FILES:
+            if (out / f"{name}.tmp").exists():
+                os.replace(out / f"{name}.tmp", out / name)
+        (out / _COMMIT).unlink()
+    else:
+        for name in CHECKPOINT_FILES:
+            (out / f"{name}.tmp").unlink(missing_ok=True)
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` whole or not at all (a synced temporary file renamed in)."""
+    tmp = path.with_name(f"{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _trim_csv(path: Path, step: int) -> None:
+    """Drop the rows of `path` after `step` (written after the checkpoint a resumed run
+    starts from, so they would be written again) and a cut last line."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    if not lines:
+        return
+    keep = [lines[0]]
+    for line in lines[1:]:
+        if not line.endswith("\n"):
+            break
+        try:
+            row_step = int(line.split(",", 1)[0])
+        except ValueError:
+            break
+        if row_step > step:
+            break
+        keep.append(line)
+    if len(keep) < len(lines):
+        _write_atomic(path, "".join(keep))
 
 
 def _plot(out: Path) -> None:
@@ -299,6 +379,8 @@ def train(
     deadline = None if max_minutes is None else time.time() + 60.0 * max_minutes
 
     out = Path(out)
+    if out.is_dir():
+        _finish_checkpoint(out)  # a kill may have cut the last checkpoint's renames short
     torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     precision, why = run_precision(cfg, out, resume and (out / "last.safetensors").exists(), device)
@@ -332,13 +414,11 @@ def train(
     if resume:
         _load_optimizer(opt, out)
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves no folder behind
-    (out / "config.json").write_text(
-        json.dumps(
-            {"net": asdict(net_cfg), "train": asdict(replace(cfg, precision=precision))},
-            indent=1,
-            default=str,
-        )
-    )
+    run_config = {"net": asdict(net_cfg), "train": asdict(replace(cfg, precision=precision))}
+    _write_atomic(out / "config.json", json.dumps(run_config, indent=1, default=str))
+    if resume:  # rows logged after the checkpoint are logged again from it
+        _trim_csv(out / "log.csv", state["step"])
+        _trim_csv(out / "val.csv", state["step"])
     log(f"precision: {precision} ({why})")
     val_objs = _val_objects(out, cfg, synthetic)
     from perception.training.synthetic import SyntheticConfig
@@ -479,10 +559,13 @@ def train(
             log(f"step {step}: val {json.dumps({k: round(v, 4) for k, v in result.items()})}")
             if result["add01d"] >= best:
                 best = result["add01d"]
-                save_weights(model, out / "best.safetensors")
+                save_weights(model, out / "best.safetensors.tmp")
+                os.replace(out / "best.safetensors.tmp", out / "best.safetensors")
             log_f.flush()
             _plot(out)
-        if time.time() - last_ckpt > 60 * cfg.ckpt_minutes or step == stop or out_of_time:
+        due = time.time() - last_ckpt > 60 * cfg.ckpt_minutes
+        due = due or (cfg.ckpt_every > 0 and step % cfg.ckpt_every == 0)
+        if due or step == stop or out_of_time:
             log_f.flush()
             _save_checkpoint(out, model, opt, state)
             _plot(out)

@@ -65,6 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wall-clock budget: validate, checkpoint and stop when it is spent (resumable)",
     )
     parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="also checkpoint every this many steps (default 0: every 4 minutes)",
+    )
+    parser.add_argument(
         "--spread-weight",
         type=float,
         default=0.0,
@@ -111,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         ("--threads", args.threads, 1),
         ("--train-objects", args.train_objects, 1),
         ("--seed", args.seed, 0),
+        ("--checkpoint-every", args.checkpoint_every, 0),
     ):
         if value < low:
             raise ConfigError(f"{flag} must be at least {low}, got {value}")
@@ -136,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         sparse_ref_prob=args.sparse_refs,
         vary_refs=args.vary_refs,
         precision=args.precision,
+        ckpt_every=args.checkpoint_every,
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())

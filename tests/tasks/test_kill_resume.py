@@ -1,0 +1,118 @@
+"""An eval killed at random moments and resumed each time ends as a run never killed.
+
+The harness starts `boxgrasp eval` (2 workers) in its own process group and, at random
+moments drawn over what is left of the run, SIGKILLs the whole group or sends it SIGINT (as
+Ctrl-C does), then starts the same command again. The last moments fall where only the
+summary and the report are left to write. At the end the records equal an uninterrupted run's
+key for key (timings aside), and the summary and report are those of the records.
+
+BOXGRASP_KILLS sets the number of kills (default 4; issue 22 asks for 20:
+`BOXGRASP_KILLS=20 python -m pytest -q tests/tasks/test_kill_resume.py`), BOXGRASP_KILL_SEED
+the seed of the moments (0).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tasks.evaluation.report import load, report_markdown
+from tasks.evaluation.runner import load_run
+from tasks.evaluation.summary import summarize
+
+KILLS = int(os.environ.get("BOXGRASP_KILLS", "4"))
+SEED = int(os.environ.get("BOXGRASP_KILL_SEED", "0"))
+EPISODES = 5
+
+
+def _command(out: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "tasks.cli", "eval", "--estimator", "oracle,matching",
+        "--episodes", str(EPISODES), "--seed", "11", "--clutter", "3", "--image-size", "320",
+        "240", "--ref-size", "128", "--no-grasp", "--overlays", "1", "--workers", "2",
+        "--quiet", "--out", str(out),
+    ]  # fmt: skip
+
+
+def _comparable(records: list[dict]) -> list[dict]:
+    rows = [{k: v for k, v in r.items() if k != "timings"} for r in records]
+    return sorted(rows, key=lambda r: (r["episode"], r["target"] or "", r["estimator"]))
+
+
+def _run(out: Path) -> float:
+    """Run the command to its end; its wall time in seconds."""
+    t0 = time.monotonic()
+    done = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    return time.monotonic() - t0
+
+
+def _live_members(pgid: int) -> list[int]:
+    """Pids of the process group that are still running (zombies excluded)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def _done_episodes(out: Path) -> int:
+    from tasks.evaluation.episode_log import read_records
+
+    return len({r["episode"] for r in read_records(out / "episodes.jsonl")})
+
+
+def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
+    reference = tmp_path / "reference"
+    t_full = _run(reference)
+    t_tail = _run(reference)  # a resume with nothing left: start, summary and report
+    t_episode = max(t_full - t_tail, 0.0) / EPISODES
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(SEED)
+    landed = []  # (signal, episodes done when it landed)
+    for k in range(KILLS):
+        left = EPISODES - (_done_episodes(out) if out.exists() else 0)
+        moment = rng.uniform(0.1, t_tail + left * t_episode)
+        sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
+        proc = subprocess.Popen(
+            _command(out),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,  # its own process group, as a shell job
+        )
+        try:
+            proc.wait(timeout=moment)
+            assert proc.returncode == 0, proc.stderr.read()  # it ended before the moment
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, sig)
+            proc.communicate(timeout=120)
+            landed.append((sig.name, left))
+        deadline = time.monotonic() + 60
+        while _live_members(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _live_members(proc.pid), f"{sig.name} left processes of the run behind"
+    _run(out)
+    print(f"{len(landed)} of {KILLS} kills landed (signal, episodes left): {landed}")
+    assert len(landed) >= KILLS // 2, f"only {len(landed)} of {KILLS} kills landed: {landed}"
+
+    config, records = load_run(out)
+    _, expected = load_run(reference)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == len(records) == len(expected)  # none lost, none twice, no cut line
+    assert _comparable(records) == _comparable(expected)
+    summary = json.loads((out / "summary.json").read_text())
+    recomputed = summarize(records, config.to_dict(), config.estimators)
+    assert summary == json.loads(json.dumps(recomputed))  # the summary of these records
+    assert (out / "report.md").read_text() == report_markdown(load(out), out)

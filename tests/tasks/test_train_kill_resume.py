@@ -1,0 +1,111 @@
+"""`boxgrasp train` killed at random moments and resumed gives the weights of a run never
+killed: the same bits (tolerance 0), on one machine with the same thread count, fp32.
+
+The harness runs the command in its own process group and, at random moments over what is left
+of the run, SIGKILLs the group or sends it SIGINT, then runs it again with --resume (once a
+checkpoint exists), until it ends. The objects are in the cache before the first start (copied
+from the uninterrupted run): a kill while they are generated changes the later objects, see
+`perception.training.trainer`. BOXGRASP_KILLS sets the number of kills (default 4),
+BOXGRASP_KILL_SEED the seed of the moments (0).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.corner_net import load_weights
+
+KILLS = int(os.environ.get("BOXGRASP_KILLS", "4"))
+SEED = int(os.environ.get("BOXGRASP_KILL_SEED", "0"))
+STEPS = 30
+
+
+def _command(out: Path, resume: bool) -> list[str]:
+    return [
+        sys.executable, "-m", "tasks.cli", "train", "--config", "tiny", "--steps", str(STEPS),
+        "--train-objects", "2", "--val-objects", "1", "--val-every", "12", "--batch-size", "2",
+        "--warmup", "4", "--threads", "1", "--precision", "fp32", "--checkpoint-every", "3",
+        "--out", str(out), *(["--resume"] if resume else []),
+    ]  # fmt: skip
+
+
+def _has_checkpoint(out: Path) -> bool:
+    return (out / "last.safetensors").exists() or (out / "checkpoint.commit").exists()
+
+
+def _run(out: Path) -> float:
+    t0 = time.monotonic()
+    done = subprocess.run(
+        _command(out, _has_checkpoint(out)), capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    return time.monotonic() - t0
+
+
+def _step(out: Path) -> int:
+    import json
+
+    try:
+        return json.loads((out / "progress.json").read_text())["step"]
+    except (OSError, ValueError):
+        return 0
+
+
+def _rows(path: Path, drop: tuple[str, ...]) -> list[dict]:
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_killed(tmp_path):
+    reference = tmp_path / "reference"
+    _run(reference)
+    t_start = _run(reference)  # a resume with nothing left: start-up alone
+    log = _rows(reference / "log.csv", ())
+    t_step = float(log[-1]["wall_s"]) / STEPS
+    out = tmp_path / "killed"
+    shutil.copytree(reference / "cache", out / "cache")
+    rng = np.random.default_rng(SEED)
+    landed = []
+    for k in range(KILLS):
+        # from late in the start-up (imports, the cache) to the end of what is left
+        moment = rng.uniform(0.8 * t_start, t_start + (STEPS - _step(out)) * t_step)
+        sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
+        proc = subprocess.Popen(
+            _command(out, _has_checkpoint(out)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            proc.wait(timeout=moment)
+            assert proc.returncode == 0, proc.stderr.read()
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, sig)
+            proc.communicate(timeout=120)
+            landed.append((sig.name, _step(out)))
+    _run(out)
+    print(f"start-up {t_start:.1f} s, {t_step:.2f} s a step")
+    print(f"{len(landed)} of {KILLS} kills landed (signal, checkpointed step after it): {landed}")
+    assert len(landed) >= KILLS // 2, f"only {len(landed)} of {KILLS} kills landed"
+
+    ref = load_weights(reference / "last.safetensors").state_dict()
+    got = load_weights(out / "last.safetensors").state_dict()
+    assert ref.keys() == got.keys()
+    for name in ref:
+        assert torch.equal(ref[name], got[name]), name  # tolerance 0: the same bits
+    timings = ("wall_s", "samples_per_s")
+    assert [int(r["step"]) for r in _rows(out / "log.csv", ())] == list(range(1, STEPS + 1))
+    assert _rows(out / "log.csv", timings) == _rows(reference / "log.csv", timings)
+    assert _rows(out / "val.csv", timings) == _rows(reference / "val.csv", timings)
+    assert not list(out.glob("*.tmp")) and not (out / "checkpoint.commit").exists()
