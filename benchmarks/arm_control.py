@@ -84,7 +84,8 @@ def top_down_grasp(data: mujoco.MjData, body: str, box_min, box_max) -> np.ndarr
 
 
 def pick(arm: ArmController, data: mujoco.MjData, body: str, T: np.ndarray) -> dict:
-    """Pre-grasp, approach, close, lift 15 cm, hold 1 s; success as DESIGN.md defines it."""
+    """Pre-grasp, approach, close, lift 15 cm, hold 1 s; success as docs/architecture.md
+    defines it."""
     rest_z = data.body(body).xpos[2]
     T_pre = T.copy()
     T_pre[2, 3] += 0.10

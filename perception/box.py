@@ -1,6 +1,6 @@
 """The object's 3D bounding box and its 8 corners: the one place of the corner order.
 
-Corner order (x, y, z signs; - = min, + = max), as DESIGN.md fixes it:
+Corner order (x, y, z signs; - = min, + = max), as docs/architecture.md fixes it:
 0 (-,-,-), 1 (-,+,-), 2 (+,+,-), 3 (+,-,-), 4 (-,-,+), 5 (-,+,+), 6 (+,+,+), 7 (+,-,+).
 Heatmap channel i is corner i.
 """
@@ -55,7 +55,7 @@ class Box3D:
         return cls(xyz.min(axis=0), xyz.max(axis=0))
 
     def corners(self) -> np.ndarray:
-        """The 8 corners [8, 3] in the DESIGN.md order (see the module docstring)."""
+        """The 8 corners [8, 3] in the docs/architecture.md order (see the module docstring)."""
         bounds = np.stack([self.min, self.max])  # [2, 3]
         return bounds[CORNER_SIGNS, np.arange(3)]
 

@@ -1,6 +1,6 @@
 """The corner network: BoxDreamer's box-corner "dreaming" transformer, at CPU scale.
 
-Reading guide (Yu et al., ICCV 2025, Sec. 3.2; DESIGN.md "The corner network"):
+Reading guide (Yu et al., ICCV 2025, Sec. 3.2; docs/architecture.md "The corner network"):
 
     views [B, V, 3, S, S] --ConvEncoder--> patch features [B, V, P, D] (+ descriptors [.., C])
     reference tokens = features + Linear(patchified 8-channel corner heatmap) + 2D sin-cos pos

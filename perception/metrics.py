@@ -306,7 +306,8 @@ def bootstrap_interval(
     return float(lo), float(hi)
 
 
-# Visible-fraction bins of the evaluation protocol (DESIGN.md): [lo, hi), the last one closed.
+# Visible-fraction bins of the evaluation protocol (docs/architecture.md): [lo, hi), the last
+# one closed.
 VISIBILITY_BINS: tuple[tuple[str, float, float], ...] = (
     ("0.0-0.3", 0.0, 0.3),
     ("0.3-0.5", 0.3, 0.5),

@@ -9,11 +9,12 @@ random viewpoints, pasted occluders, truncation, masking, jittered detection box
 query the references are chosen and decoded as the estimator does (a neighbourhood of views
 around the most similar one, then around the first pose: `decode_pose`), by default in the
 estimator's attention and precision (cross, fp32); the soft-argmax corners go through PnP
-with the crop intrinsics. Prints tables by visible-fraction bin (DESIGN.md) and writes JSON
-beside the checkpoint unless --json says where: a summary per variant, each ADD(S)-0.1d with
-a 95 % bootstrap interval over objects (an object's queries are not independent), and under
-"queries" every query's row, which `python -m perception.training.compare A.json B.json`
-pairs to compare two checkpoints on the same queries. The JSON is written only once every
+with the crop intrinsics. Prints tables by visible-fraction bin (docs/architecture.md) and
+writes JSON beside the checkpoint unless --json says where: a summary per variant, each
+ADD(S)-0.1d with a 95 % bootstrap interval over objects (an object's queries are not
+independent), and under "queries" every query's row, which `python -m
+perception.training.compare A.json B.json` pairs to compare two checkpoints on the same
+queries. The JSON is written only once every
 variant is evaluated; bad input (a missing or damaged checkpoint, a cache without test
 samples, an option out of range) is one line on stderr and exit code 2, and writes nothing.
 """

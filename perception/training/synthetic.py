@@ -134,7 +134,7 @@ def random_rotation(rng: np.random.Generator, max_angle: float = np.pi) -> np.nd
 
 def rotated_box_corners(points: np.ndarray, R: np.ndarray | None) -> np.ndarray:
     """Corners [8, 3] (object frame) of the box of `points` [N, 3] in the frame rotated by R
-    (None: the axis-aligned box), in the DESIGN.md order of that frame."""
+    (None: the axis-aligned box), in the docs/architecture.md order of that frame."""
     if R is None:
         return Box3D.from_points(points).corners()
     return Box3D.from_points(points @ R.T).corners() @ R

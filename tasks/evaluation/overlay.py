@@ -15,7 +15,8 @@ GREEN = (40, 220, 60)
 BLUE = (40, 110, 255)
 RED = (230, 40, 40)
 
-# Box edges as corner index pairs (DESIGN.md corner order): bottom ring, top ring, pillars.
+# Box edges as corner index pairs (docs/architecture.md corner order): bottom ring, top ring,
+# pillars.
 _EDGES = (
     (0, 1), (1, 2), (2, 3), (3, 0),
     (4, 5), (5, 6), (6, 7), (7, 4),

@@ -1,4 +1,4 @@
-"""Grasp success is judged by DESIGN.md's rule, through GraspPose-v0 (a small sample; the
+"""Grasp success is judged by docs/architecture.md's rule, through GraspPose-v0 (a small sample; the
 measured rates are in benchmarks/bench_grasp_quality.py)."""
 
 from __future__ import annotations
