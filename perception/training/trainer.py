@@ -207,12 +207,13 @@ def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, st
         for path in tmp.values():
             _fsync(path)
         _write_atomic(out / _COMMIT, str(state["step"]))
-    except OSError as exc:
+    except Exception as exc:  # a full disk is OSError here, SafetensorError or RuntimeError there
         for path in tmp.values():
             path.unlink(missing_ok=True)
+        why = getattr(exc, "strerror", None) or str(exc).strip().splitlines()[0]
         raise CheckpointError(
-            f"cannot write the checkpoint of step {state['step']} in {out} "
-            f"({exc.strerror or exc}); the last whole checkpoint there is intact: free space "
+            f"cannot write the checkpoint of step {state['step']} in {out} ({why}); the last "
+            "whole checkpoint there is intact: free space "
             "and run the same command with --resume"
         ) from exc
     _finish_checkpoint(out)
@@ -472,109 +473,111 @@ def train(
     result: dict = {}
     step = state["step"]
     stop = cfg.steps if until_step is None else min(until_step, cfg.steps)
-    while step < stop:
-        rng = np.random.default_rng([cfg.seed, step])
-        if step % 50 == 0:
-            pool.refresh()
-        min_vis = next((v for until, v in cfg.curriculum if step < until), 0.0)
-        k = int(rng.integers(1, cfg.n_refs + 1)) if cfg.vary_refs else None
-        batch = make_batch_tensors(
-            pool.batch(rng, cfg.batch_size, min_vis, cfg.sparse_ref_prob, k), s, device
-        )
-        mode = "cross" if rng.random() < cfg.cross_prob else "full"
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
-        with autocast(device, precision):
-            o = model(batch["query"], batch["refs"], batch["ref_heatmaps"], attention=mode)
-        terms = corner_losses(o, batch["query_uv"], batch["corr"], cfg.losses)
-        opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        step += 1
-        rate_n += cfg.batch_size
-        state["samples"] += cfg.batch_size
-        rate = rate_n / max(time.time() - rate_t, 1e-6)
-        if rate_n >= 20 * cfg.batch_size:
-            rate_t, rate_n = time.time(), 0
-        vals = {k: float(v.detach()) for k, v in terms.items()}
-        log_w.writerow(
-            [
-                step,
-                f"{lr_at(step - 1, cfg):.3g}",
-                f"{vals['total']:.5f}",
-                f"{vals['heatmap']:.5f}",
-                f"{vals['corners']:.5f}",
-                f"{vals.get('correspondence', float('nan')):.4f}",
-                mode,
-                len(pool.objects),
-                f"{rate:.1f}",
-                f"{time.time() - t_start:.0f}",
-            ]
-        )
-        bar.set_postfix(
-            loss=f"{vals['total']:.4f}",
-            c=f"{vals['corners'] * s:.1f}px",
-            nce=f"{vals.get('correspondence', 0):.2f}",
-            sps=f"{rate:.1f}",
-            obj=len(pool.objects),
-        )
-        bar.update(1)
-        state.update(step=step, wall_s=time.time() - t_start)
-        out_of_time = deadline is not None and time.time() > deadline
-        if step % cfg.val_every == 0 or step == cfg.steps or out_of_time:
-            result = validate(
-                model,
-                val_objs,
-                attention="full",
-                device=device,
-                image_K=image_K,
-                precision=precision,
+    try:
+        while step < stop:
+            rng = np.random.default_rng([cfg.seed, step])
+            if step % 50 == 0:
+                pool.refresh()
+            min_vis = next((v for until, v in cfg.curriculum if step < until), 0.0)
+            k = int(rng.integers(1, cfg.n_refs + 1)) if cfg.vary_refs else None
+            batch = make_batch_tensors(
+                pool.batch(rng, cfg.batch_size, min_vis, cfg.sparse_ref_prob, k), s, device
             )
-            cross = validate(
-                model,
-                val_objs,
-                attention="cross",
-                device=device,
-                image_K=image_K,
-                precision=precision,
+            mode = "cross" if rng.random() < cfg.cross_prob else "full"
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            with autocast(device, precision):
+                o = model(batch["query"], batch["refs"], batch["ref_heatmaps"], attention=mode)
+            terms = corner_losses(o, batch["query_uv"], batch["corr"], cfg.losses)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            rate_n += cfg.batch_size
+            state["samples"] += cfg.batch_size
+            rate = rate_n / max(time.time() - rate_t, 1e-6)
+            if rate_n >= 20 * cfg.batch_size:
+                rate_t, rate_n = time.time(), 0
+            vals = {k: float(v.detach()) for k, v in terms.items()}
+            log_w.writerow(
+                [
+                    step,
+                    f"{lr_at(step - 1, cfg):.3g}",
+                    f"{vals['total']:.5f}",
+                    f"{vals['heatmap']:.5f}",
+                    f"{vals['corners']:.5f}",
+                    f"{vals.get('correspondence', float('nan')):.4f}",
+                    mode,
+                    len(pool.objects),
+                    f"{rate:.1f}",
+                    f"{time.time() - t_start:.0f}",
+                ]
             )
-            result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
-            sparse = validate(
-                model,
-                val_objs,
-                attention="full",
-                device=device,
-                image_K=image_K,
-                database=5,  # all five fed, as registration gives them
-                precision=precision,
+            bar.set_postfix(
+                loss=f"{vals['total']:.4f}",
+                c=f"{vals['corners'] * s:.1f}px",
+                nce=f"{vals.get('correspondence', 0):.2f}",
+                sps=f"{rate:.1f}",
+                obj=len(pool.objects),
             )
-            result.update({f"sparse_{k}": v for k, v in sparse.items() if k != "n"})
-            new_val = not (out / "val.csv").exists()
-            with open(out / "val.csv", "a", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=["step", "wall_s", *result])
-                if new_val:
-                    w.writeheader()
-                w.writerow({"step": step, "wall_s": round(state["wall_s"]), **result})
-            log(f"step {step}: val {json.dumps({k: round(v, 4) for k, v in result.items()})}")
-            if result["add01d"] >= best:
-                best = result["add01d"]
-                save_weights(model, out / "best.safetensors.tmp")
-                os.replace(out / "best.safetensors.tmp", out / "best.safetensors")
-            log_f.flush()
-            _plot(out)
-        due = time.time() - last_ckpt > 60 * cfg.ckpt_minutes
-        due = due or (cfg.ckpt_every > 0 and step % cfg.ckpt_every == 0)
-        if due or step == stop or out_of_time:
-            log_f.flush()
-            _save_checkpoint(out, model, opt, state)
-            _plot(out)
-            last_ckpt = time.time()
-        if out_of_time and step < stop:
-            log(f"stopped at step {step} of {cfg.steps}: {max_minutes} minutes spent")
-            break
-    bar.close()
-    log_f.close()
-    for p in workers:
-        p.terminate()
+            bar.update(1)
+            state.update(step=step, wall_s=time.time() - t_start)
+            out_of_time = deadline is not None and time.time() > deadline
+            if step % cfg.val_every == 0 or step == cfg.steps or out_of_time:
+                result = validate(
+                    model,
+                    val_objs,
+                    attention="full",
+                    device=device,
+                    image_K=image_K,
+                    precision=precision,
+                )
+                cross = validate(
+                    model,
+                    val_objs,
+                    attention="cross",
+                    device=device,
+                    image_K=image_K,
+                    precision=precision,
+                )
+                result.update({f"cross_{k}": v for k, v in cross.items() if k != "n"})
+                sparse = validate(
+                    model,
+                    val_objs,
+                    attention="full",
+                    device=device,
+                    image_K=image_K,
+                    database=5,  # all five fed, as registration gives them
+                    precision=precision,
+                )
+                result.update({f"sparse_{k}": v for k, v in sparse.items() if k != "n"})
+                new_val = not (out / "val.csv").exists()
+                with open(out / "val.csv", "a", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=["step", "wall_s", *result])
+                    if new_val:
+                        w.writeheader()
+                    w.writerow({"step": step, "wall_s": round(state["wall_s"]), **result})
+                log(f"step {step}: val {json.dumps({k: round(v, 4) for k, v in result.items()})}")
+                if result["add01d"] >= best:
+                    best = result["add01d"]
+                    save_weights(model, out / "best.safetensors.tmp")
+                    os.replace(out / "best.safetensors.tmp", out / "best.safetensors")
+                log_f.flush()
+                _plot(out)
+            due = time.time() - last_ckpt > 60 * cfg.ckpt_minutes
+            due = due or (cfg.ckpt_every > 0 and step % cfg.ckpt_every == 0)
+            if due or step == stop or out_of_time:
+                log_f.flush()
+                _save_checkpoint(out, model, opt, state)
+                _plot(out)
+                last_ckpt = time.time()
+            if out_of_time and step < stop:
+                log(f"stopped at step {step} of {cfg.steps}: {max_minutes} minutes spent")
+                break
+    finally:  # also on an error: the bar's line ends before the message
+        bar.close()
+        log_f.close()
+        for p in workers:
+            p.terminate()
     return result

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -85,6 +87,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@contextlib.contextmanager
+def _write_errors(out: Path):  # noqa: ANN202
+    """A failed write into the run folder (a full disk, a read-only filesystem) as one line
+    that says which checkpoint is left and how to go on."""
+    try:
+        yield
+    except OSError as exc:
+        try:
+            step = f"step {json.loads((out / 'progress.json').read_text())['step']}"
+        except (OSError, ValueError, KeyError, TypeError):
+            step = "none yet"
+        where = f": {exc.filename}" if exc.filename else ""
+        raise ConfigError(
+            f"cannot write into {out} ({exc.strerror or exc}{where}); the last whole checkpoint "
+            f"({step}) is intact: free space and run the same command with --resume"
+        ) from exc
+
+
 def run(args: argparse.Namespace) -> int:
     """Build the configs from the arguments and train; prints the last validation."""
     from perception.corner_net import CONFIGS, PRECISION_CHOICES
@@ -148,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())
-    with RunFolderLock(args.out):  # one run per folder: a second one refuses here
+    with RunFolderLock(args.out), _write_errors(args.out):  # a second run refuses here
         train(
             CONFIGS[args.config],
             cfg,

@@ -7,8 +7,9 @@ Every backend runs the same `tasks.evaluation.worker.execute` and has the same i
 The local pool is built on plain spawned processes and pipes rather than
 `concurrent.futures`: a worker that dies (a segfault in a native library, the OOM killer)
 breaks a `ProcessPoolExecutor` and every episode in flight with it, while here only the
-episode that worker was running is lost; it is reported as an error outcome and the worker is
-replaced.
+episode that worker was running is lost; it is reported as an error outcome (naming the
+worker's pid and exit code) and the worker is replaced. The runner retries it once, and the
+pool gives a retry to another worker process than the one it failed on.
 """
 
 from __future__ import annotations
@@ -119,6 +120,7 @@ class PoolBackend(Backend):
         self._ctx = mp.get_context("spawn")
         self._workers = [_Worker(self._ctx, run) for _ in range(workers)]
         self._queue: collections.deque[int] = collections.deque()
+        self._ran_on: dict[int, int] = {}  # episode: pid of the worker that last ran it
         self._closed = False
 
     def submit(self, index: int) -> None:
@@ -132,8 +134,14 @@ class PoolBackend(Backend):
     def _dispatch(self) -> None:
         for w in self._workers:
             if w.index is None and self._queue:
-                index = self._queue.popleft()
+                # a retry goes to another worker process than the one it failed on, if any
+                index = next(
+                    (i for i in self._queue if self._ran_on.get(i) != w.process.pid),
+                    self._queue[0],
+                )
+                self._queue.remove(index)
                 w.index = index
+                self._ran_on[index] = w.process.pid
                 w.conn.send((self.config, index))
 
     def next_done(self) -> tuple[int, Outcome]:
@@ -159,7 +167,8 @@ class PoolBackend(Backend):
         except (EOFError, OSError):
             w.process.join(timeout=5)
             code = w.process.exitcode
-            outcome = ("error", f"WorkerCrashed: worker process died (exit code {code})")
+            pid = w.process.pid
+            outcome = ("error", f"WorkerCrashed: worker process {pid} died (exit code {code})")
             self._replace(w)
         self._dispatch()
         return index, outcome
@@ -183,10 +192,13 @@ class PoolBackend(Backend):
 class RayBackend(Backend):
     """Episodes as Ray tasks (one CPU each) on the running Ray instance, or a local one.
 
-    Uses `ray.init()` when Ray is not initialised, so RAY_ADDRESS points it at a cluster.
+    Uses `ray.init()` when Ray is not initialised, so RAY_ADDRESS points it at a cluster. Ray
+    does not retry a task itself (max_retries=0): a task whose worker died is an error outcome,
+    which the runner retries once as a new task, and Ray gives a new task a live worker.
+    run: as PoolBackend's (default `tasks.evaluation.worker.execute`).
     """
 
-    def __init__(self, config: EvalConfig):
+    def __init__(self, config: EvalConfig, run: Callable | None = None):
         try:
             import ray
         except ModuleNotFoundError as exc:
@@ -204,11 +216,12 @@ class RayBackend(Backend):
             num_cpus=1, max_retries=0, runtime_env={"env_vars": env}
         )
         self.config = config
+        self._run = run
         self._config_ref = ray.put(config)
         self._refs: dict = {}
 
     def submit(self, index: int) -> None:
-        self._refs[self._task.remote(self._config_ref, index)] = index
+        self._refs[self._task.remote(self._config_ref, index, self._run)] = index
 
     @property
     def pending(self) -> int:

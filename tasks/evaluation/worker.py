@@ -40,10 +40,10 @@ def execute(config, index: int) -> Outcome:
         return ("error", format_exception(exc))
 
 
-def ray_execute(config, index: int) -> Outcome:
-    """`execute` as a Ray task runs it: thread limits first."""
+def ray_execute(config, index: int, run: Callable[[object, int], Outcome] | None = None) -> Outcome:
+    """`run(config, index)` (default `execute`) as a Ray task runs it: thread limits first."""
     limit_threads()
-    return execute(config, index)
+    return (run or execute)(config, index)
 
 
 def worker_main(conn: Connection, run: Callable[[object, int], Outcome] | None = None) -> None:

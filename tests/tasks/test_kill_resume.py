@@ -23,19 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
+from tasks.evaluation.episode_log import EPISODES_FILE, read_records
 from tasks.evaluation.report import load, report_markdown
 from tasks.evaluation.runner import load_run
 from tasks.evaluation.summary import summarize
 
 KILLS = int(os.environ.get("BOXGRASP_KILLS", "4"))
 SEED = int(os.environ.get("BOXGRASP_KILL_SEED", "0"))
-EPISODES = 5
+N_EPISODES = max(5, KILLS // 2 + 2)  # room for kills among the episodes, then the outputs
 
 
 def _command(out: Path) -> list[str]:
     return [
         sys.executable, "-m", "tasks.cli", "eval", "--estimator", "oracle,matching",
-        "--episodes", str(EPISODES), "--seed", "11", "--clutter", "3", "--image-size", "320",
+        "--episodes", str(N_EPISODES), "--seed", "11", "--clutter", "3", "--image-size", "320",
         "240", "--ref-size", "128", "--no-grasp", "--overlays", "1", "--workers", "2",
         "--quiet", "--out", str(out),
     ]  # fmt: skip
@@ -68,23 +69,33 @@ def _live_members(pgid: int) -> list[int]:
 
 
 def _done_episodes(out: Path) -> int:
-    from tasks.evaluation.episode_log import read_records
+    return len({r["episode"] for r in read_records(out / EPISODES_FILE)})
 
-    return len({r["episode"] for r in read_records(out / "episodes.jsonl")})
+
+def _wait_for(proc: subprocess.Popen, condition, timeout: float = 120) -> None:
+    """Poll `condition()` until it holds or `proc` ends."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and not condition() and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
     reference = tmp_path / "reference"
     t_full = _run(reference)
-    t_tail = _run(reference)  # a resume with nothing left: start, summary and report
-    t_episode = max(t_full - t_tail, 0.0) / EPISODES
+    # the outputs' share: from the last record to the report
+    t_write = (reference / "report.md").stat().st_mtime - (
+        reference / EPISODES_FILE
+    ).stat().st_mtime
+    t_write = max(t_write, 0.3)
+    t_tail = _run(reference)  # a resume with nothing left: start-up, summary and report
+    t_episode = max(t_full - t_tail, 0.0) / N_EPISODES
     out = tmp_path / "killed"
     rng = np.random.default_rng(SEED)
-    landed = []  # (signal, episodes done when it landed)
+    landed = []  # (signal, where aimed, episodes left before, after)
     for k in range(KILLS):
-        left = EPISODES - (_done_episodes(out) if out.exists() else 0)
-        moment = rng.uniform(0.1, t_tail + left * t_episode)
+        left = N_EPISODES - _done_episodes(out)
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
+        aim = ("anywhere", "after a record", "outputs")[k % 3]
         proc = subprocess.Popen(
             _command(out),
             stdout=subprocess.DEVNULL,
@@ -92,19 +103,32 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
             text=True,
             start_new_session=True,  # its own process group, as a shell job
         )
+        if aim == "anywhere":
+            moment = rng.uniform(0.1, t_tail + left * t_episode)
+        elif aim == "after a record" and left > 0:
+            _wait_for(proc, lambda n=left: N_EPISODES - _done_episodes(out) < n)
+            moment = rng.uniform(0.0, t_episode)  # in the next episode or its record
+        elif left > 0:
+            _wait_for(proc, lambda: _done_episodes(out) == N_EPISODES)
+            moment = rng.uniform(0.0, t_write)  # while the summary and report are written
+        else:
+            moment = rng.uniform(max(t_tail - 2 * t_write, 0.1), t_tail)
         try:
             proc.wait(timeout=moment)
             assert proc.returncode == 0, proc.stderr.read()  # it ended before the moment
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, sig)
             proc.communicate(timeout=120)
-            landed.append((sig.name, left))
+            cut = sorted(p.name for p in out.rglob("*tmp*"))  # files a kill left half written
+            landed.append((sig.name, aim, left, N_EPISODES - _done_episodes(out), cut))
         deadline = time.monotonic() + 60
         while _live_members(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not _live_members(proc.pid), f"{sig.name} left processes of the run behind"
     _run(out)
-    print(f"{len(landed)} of {KILLS} kills landed (signal, episodes left): {landed}")
+    print(f"{len(landed)} of {KILLS} kills landed (signal, aimed at, episodes left before")
+    print("and after, temporary files left):")
+    print("\n".join(map(str, landed)))
     assert len(landed) >= KILLS // 2, f"only {len(landed)} of {KILLS} kills landed: {landed}"
 
     config, records = load_run(out)
