@@ -19,7 +19,15 @@ from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from tasks.exceptions import ConfigError
 
-__all__ = ["GraspOutcome", "attempt_grasp", "grasp_unavailable", "require_grasping"]
+__all__ = [
+    "GraspOutcome",
+    "TargetSlide",
+    "attempt_grasp",
+    "grasp_unavailable",
+    "pose_moved",
+    "push_object",
+    "require_grasping",
+]
 
 VIDEO_WIDTH = 320  # width of recorded grasp frames (pixels)
 # Modules the grasp path needs (the grasp planner and executor of the grasping issue).
@@ -211,11 +219,21 @@ class TargetSlide:
         )
 
 
-def _moved(T_a: np.ndarray, T_b: np.ndarray) -> bool:
-    """Whether two T_world_obj [4, 4] differ by more than MOVED_M or MOVED_DEG."""
-    dt = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
-    cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
-    return dt > MOVED_M or float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))) > MOVED_DEG
+def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None = None) -> bool:
+    """Whether two T_world_obj [4, 4] differ by more than MOVED_M of translation or a turn:
+    more than MOVED_DEG, or, given the object's surface points_obj [N, 3], a mean distance
+    of more than MOVED_M / 2 from each point under T_b to the nearest under T_a (ADD-S): a
+    spin about a symmetry axis, which changes no grasp, is then no move."""
+    if float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) > MOVED_M:
+        return True
+    if points_obj is None:
+        cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+        return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))) > MOVED_DEG
+    from scipy.spatial import cKDTree
+
+    a = points_obj @ T_a[:3, :3].T + T_a[:3, 3]
+    b = points_obj @ T_b[:3, :3].T + T_b[:3, 3]
+    return float(cKDTree(a).query(b)[0].mean()) > 0.5 * MOVED_M
 
 
 def _attempt(
@@ -280,7 +298,7 @@ def _attempt(
         T_new = reestimate()
         timings["reestimate"] = timings.get("reestimate", 0.0) + time.perf_counter() - t
         info["reestimates"] += 1
-        if T_new is None or not _moved(planned_from[0], T_new):
+        if T_new is None or not pose_moved(planned_from[0], T_new):
             return None
         replanned, why = plan(T_new)
         if replanned is None:
