@@ -530,7 +530,7 @@ def _reestimator(
             ))
             for camera in cameras[config.closed_loop_camera]
         ]  # fmt: skip
-        camera, query = max(views, key=lambda v: _view_quality(v[1]))
+        camera, query = max(views, key=lambda v: view_quality(v[1]))
         T_gt = sim.T_cam_obj(camera, target)
         T_world_cam = sim.T_world_cam(camera)
         T_prev = invert(T_world_cam) @ last[0]
@@ -552,7 +552,7 @@ def _reestimator(
     return reestimate
 
 
-def _view_quality(query: Query | None) -> float:
+def view_quality(query: Query | None) -> float:
     """How well a query shows its target: visible pixels, halved where the mask touches the
     image border (the object is cut off); -1 for no view."""
     if query is None:
