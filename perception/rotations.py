@@ -1,15 +1,13 @@
 """Rotation grids for pose search: icosphere viewpoints and the rotations that look along
 them. Pure numpy; rotations are [..., 3, 3] matrices. Axis-angle and the geodesic angle are
-`geometry.rotations`' (`angle_deg` stays importable here for `perception/estimators/rgbd.py`)."""
+`geometry.rotations`'."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from geometry.rotations import rotation_angle_deg as angle_deg
-
-__all__ = ["icosphere", "rotation_grid", "rotation_to", "angle_deg"]
+__all__ = ["icosphere", "rotation_grid", "rotation_to"]
 
 
 def icosphere(subdivisions: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Executing a parallel-jaw grasp with the Panda and judging it by DESIGN.md's rule.
+"""Executing a parallel-jaw grasp with the Panda, judged by the rule of docs/architecture.md.
 
 `execute_grasp` runs open -> pre-grasp -> approach -> close -> lift -> hold on the real
 physics through `sim.arm.ArmController` and returns a `GraspOutcome`. Closed loop, a

@@ -12,13 +12,12 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from geometry import invert, quat_from_matrix, rotation_angle_deg
 from perception.estimators import Estimator, make_estimator
 from perception.estimators.base import registration_features
-from perception.geometry import invert
 from perception.record import ObjectRecord
 from perception.references import register
 from perception.types import PoseEstimate
@@ -184,15 +183,14 @@ class PoseEstimateObservation(gym.Wrapper):
         if est.ok:
             T_world_obj = view.T_world_cam @ est.T_cam_obj
             self._T_world_obj = T_world_obj
-            q = np.empty(4)
-            mujoco.mju_mat2Quat(q, np.ascontiguousarray(T_world_obj[:3, :3]).ravel())
+            q = quat_from_matrix(T_world_obj[:3, :3])
             pos = np.clip(T_world_obj[:3, 3], -_POS_BOUND, _POS_BOUND)
             self._pose = np.concatenate([pos, q, [np.clip(est.confidence, 0, 1)]]).astype(
                 np.float32
             )
-            T_err = invert(view.T_cam_target) @ est.T_cam_obj
-            cos = np.clip((np.trace(T_err[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-            facts["rot_err_deg"] = float(np.degrees(np.arccos(cos)))
+            facts["rot_err_deg"] = float(
+                rotation_angle_deg(view.T_cam_target[:3, :3], est.T_cam_obj[:3, :3])
+            )
             facts["trans_err_cm"] = float(
                 100 * np.linalg.norm(est.T_cam_obj[:3, 3] - view.T_cam_target[:3, 3])
             )

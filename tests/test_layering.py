@@ -17,15 +17,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FLOORS = ("geometry", "scenes", "sim", "perception", "tasks")
 
-# `perception/geometry.py` re-exports from `geometry` only for these modules, which others
-# were changing when the package moved (issue 20). Point them at `geometry` and delete both
-# the re-export module and this list; nothing new may be added to it.
-STILL_ON_PERCEPTION_GEOMETRY = {
-    "tasks/evaluation/episode.py",
-    "tasks/wrappers.py",
-    "perception/estimators/rgbd.py",
-}
-
 
 def _modules() -> list[Path]:
     return sorted(p for pkg in FLOORS for p in (ROOT / pkg).rglob("*.py"))
@@ -70,28 +61,6 @@ def test_no_module_imports_from_a_floor_above_its_own(path: Path) -> None:
     )
 
 
-@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(ROOT)))
-def test_geometry_is_imported_from_the_geometry_package(path: Path) -> None:
-    rel = str(path.relative_to(ROOT))
-    if rel in STILL_ON_PERCEPTION_GEOMETRY or rel == "perception/geometry.py":
-        return
-    old = [
-        f"line {line}"
-        for line, name in _imported(path)
-        if name == "perception.geometry" or name.startswith("perception.geometry.")
-    ]
-    assert not old, f"{rel} imports perception.geometry ({old}); import from geometry instead"
-
-
-def test_the_allow_list_holds_only_modules_that_still_need_it() -> None:
-    for rel in sorted(STILL_ON_PERCEPTION_GEOMETRY):
-        names = [name for _, name in _imported(ROOT / rel)]
-        assert "perception.geometry" in names, (
-            f"{rel} no longer imports perception.geometry: take it off the allow-list "
-            "(and delete perception/geometry.py once the list is empty)"
-        )
-
-
 def test_the_parser_sees_function_local_and_relative_imports(tmp_path: Path) -> None:
     pkg = tmp_path / "scenes"
     pkg.mkdir()
@@ -104,3 +73,83 @@ def test_the_parser_sees_function_local_and_relative_imports(tmp_path: Path) -> 
     finally:
         ROOT = saved
     assert "tasks.cli" in names and "scenes.builder" in names
+
+
+# Import circles that are still to be cut (issue 20, part 4), each as its sorted modules.
+# Nothing new may be added; take a circle off once it is cut.
+KNOWN_CIRCLES = {
+    ("perception/estimators/base.py", "perception/registration.py"),
+    ("tasks/evaluation/report.py", "tasks/evaluation/runner.py"),
+}
+
+
+def _module_of(name: str) -> str | None:
+    """The project file (relative path) that dotted `name` is, or is a name inside; None if none."""
+    parts = name.split(".")
+    for n in range(len(parts), 0, -1):
+        base = ROOT.joinpath(*parts[:n])
+        for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+            if candidate.is_file():
+                return str(candidate.relative_to(ROOT))
+    return None
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it names in an import (a package's own __init__ aside)."""
+    graph = {}
+    for path in _modules():
+        rel = str(path.relative_to(ROOT))
+        targets = {_module_of(name) for _, name in _imported(path)}
+        graph[rel] = {t for t in targets if t is not None and t != rel}
+    return graph
+
+
+def _circles(graph: dict[str, set[str]]) -> list[tuple[str, ...]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(tuple(sorted(component)))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_circles_among_modules() -> None:
+    circles = set(_circles(_import_graph()))
+    new = sorted(circles - KNOWN_CIRCLES)
+    assert not new, (
+        f"modules that import each other (function-local imports included): {new}; move what "
+        "both need into a third module that both import"
+    )
+    cut = sorted(KNOWN_CIRCLES - circles)
+    assert not cut, f"these circles are cut now: take them off KNOWN_CIRCLES: {cut}"
+
+
+def test_the_circle_finder_finds_a_circle_and_only_it() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert _circles(graph) == [("a", "b", "c")]

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from geometry import project, rotation_angle_deg
 from perception.estimators.base import (
     Estimator,
     Refinement,
@@ -41,7 +42,6 @@ from perception.estimators.base import (
 )
 from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import InvalidInputError, RecordError
-from perception.geometry import project
 from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
 from perception.pose_search import (
     Observation,
@@ -58,7 +58,7 @@ from perception.pose_search import (
 )
 from perception.record import ObjectRecord
 from perception.registration import ReferenceView
-from perception.rotations import angle_deg, icosphere, rotation_grid, rotation_to
+from perception.rotations import icosphere, rotation_grid, rotation_to
 from perception.types import PoseEstimate, Query
 
 __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
@@ -482,7 +482,7 @@ class RGBDEstimator(Estimator):
             if score[top] > score[list(tied).index(best)] + least:
                 best = int(tied[top])
         R = A.transpose(0, 2, 1)
-        others = angle_deg(R, R[best][None]) >= cfg.min_separation_deg
+        others = rotation_angle_deg(R, R[best][None]) >= cfg.min_separation_deg
         if not others.any():
             return best, 1.0
         rival = float(cost[others].min())

@@ -89,17 +89,17 @@ class GraspPoseEnv(SceneEnv):
 
     ## Reward, termination, info
 
-    Reward 1.0 on success, else 0.0. Success (DESIGN.md): the target ends at least 10 cm above
-    its resting height and still between both fingers (both pads touch it, or part of it lies
-    between the pads) after 1 s of holding. `terminated` is True after the attempt; step again
-    only after reset (ResetNeeded otherwise). `info` (reset and step): `target_name`,
+    Reward 1.0 on success, else 0.0. Success (docs/architecture.md): the target ends at least 10
+    cm above its resting height and still between both fingers (both pads touch it, or part of
+    it lies between the pads) after 1 s of holding. `terminated` is True after the attempt; step
+    again only after reset (ResetNeeded otherwise). `info` (reset and step): `target_name`,
     `object_names`, `T_world_target` [4, 4], `T_world_objects` [max_objects, 4, 4] and
-    `visible_fractions` [max_objects] (by segmentation id - 1, zero-padded; fractions measured at
-    reset), `target_visible_fraction`, `T_world_cam` [4, 4] (OpenCV axes), `K` [3, 3]; after
+    `visible_fractions` [max_objects] (by segmentation id - 1, zero-padded; fractions measured
+    at reset), `target_visible_fraction`, `T_world_cam` [4, 4] (OpenCV axes), `K` [3, 3]; after
     the step also `success`, `grasp` (lift_m, both_pads, between_pads, held, touched_others,
-    failed_phase, each motion's status and errors) and `action_clipped`. Wall times of the
-    step (IK, physics, rendering) are in `env.unwrapped.last_timings`, not in `info`, so that
-    `info` is the same for the same seed.
+    failed_phase, each motion's status and errors) and `action_clipped`. Wall times of the step
+    (IK, physics, rendering) are in `env.unwrapped.last_timings`, not in `info`, so that `info`
+    is the same for the same seed.
 
     ## Arguments
 

@@ -70,15 +70,15 @@ class PickEnv(SceneEnv):
 
     ## Reward, termination, info
 
-    Dense, three named terms in `info["reward_terms"]` that add up to the reward:
-    `reach` = 1 - tanh(3 d) (d: grasp site to the target's box centre, m), `grasp` = 1 while
-    both pads touch the target, `lift` = 2 min(h / 0.10, 1) while it is held (h: height above
-    its resting height). `info["success"]` (sparse): the target has been at least 10 cm above
-    its resting height and between both fingers for the last 1 s (20 steps), DESIGN.md's rule;
-    the episode then terminates (unless terminate_on_success=False). `truncated` after
-    max_steps steps. `info` also holds the ground truth of `GraspPose-v0` (target and object
-    poses, visible fractions at reset, camera pose and intrinsics), `lift_m`, `held`,
-    `touched_others` (other objects an arm geom touches at the end of the step),
+    Dense, three named terms in `info["reward_terms"]` that add up to the reward: `reach` = 1 -
+    tanh(3 d) (d: grasp site to the target's box centre, m), `grasp` = 1 while both pads touch
+    the target, `lift` = 2 min(h / 0.10, 1) while it is held (h: height above its resting
+    height). `info["success"]` (sparse): the target has been at least 10 cm above its resting
+    height and between both fingers for the last 1 s (20 steps), the rule of
+    docs/architecture.md; the episode then terminates (unless terminate_on_success=False).
+    `truncated` after max_steps steps. `info` also holds the ground truth of `GraspPose-v0`
+    (target and object poses, visible fractions at reset, camera pose and intrinsics), `lift_m`,
+    `held`, `touched_others` (other objects an arm geom touches at the end of the step),
     `motion_status` (the step's `MotionResult.status`: "timeout" is the normal case, the period
     ended with the hand still moving) and `action_clipped`.
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry import invert
 from perception.box import Box3D
 from perception.estimators.base import (
     Estimator,
@@ -34,7 +35,6 @@ from perception.estimators.base import (
     split_refinements,
 )
 from perception.exceptions import PerceptionError
-from perception.geometry import invert
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
 from perception.sim_query import query_from_camera, render_frame

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from geometry import rotation_angle_deg
 from perception.record import ObjectRecord
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
@@ -38,7 +39,8 @@ _GRASP_MODULES = ("tasks.grasp_planner", "tasks.grasp_execution")
 class GraspOutcome:
     """One grasp attempt.
 
-    success: lifted at least 10 cm and still held between both fingers after 1 s (DESIGN.md).
+    success: lifted at least 10 cm and still held between both fingers after 1 s (the rule of
+    docs/architecture.md).
     failure: why it failed (None on success); timings_s: "plan", "execute" (and closed loop's
     "reestimate") seconds; info: JSON-able details (lift height, touched others, the push
     and slide distances, closed loop's re-estimates, re-plans and corrections); frames: RGB
@@ -227,8 +229,7 @@ def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None =
     if float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) > MOVED_M:
         return True
     if points_obj is None:
-        cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
-        return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))) > MOVED_DEG
+        return float(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3])) > MOVED_DEG
     from scipy.spatial import cKDTree
 
     a = points_obj @ T_a[:3, :3].T + T_a[:3, 3]
