@@ -15,16 +15,14 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
 from scenes.asset import ObjectAsset
+from scenes.config import SceneConfig, check_fits_table
 from scenes.exceptions import PlacementError, SceneError
-
-if TYPE_CHECKING:  # the builder imports this module
-    from scenes.builder import Layout, Placement, SceneConfig
+from scenes.layout import Layout, Placement, object_name
 
 __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
 
@@ -96,8 +94,6 @@ def reach_visible_fraction(
     fraction measured at full size. An occluder that hides too much is taken away again.
     Raises PlacementError saying what it reached.
     """
-    from scenes.builder import Layout, Placement, check_fits_table, object_name
-
     lo, hi = config.target_visible
     pool = [draw() for _ in range(_POOL_PER_OCCLUDER * config.max_occluders)]
     for asset in pool:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from types import MappingProxyType
 
-from scenes.builder import SceneConfig
+from scenes.config import SceneConfig
 from scenes.exceptions import UnknownNameError
 
 __all__ = ["SINGLE", "CLUTTER", "HEAVY_OCCLUSION", "PRESETS", "get_preset"]

@@ -15,7 +15,8 @@ import numpy as np
 
 from geometry import T_world_cam_from_mujoco, invert
 from scenes.asset import VISUAL_GROUP, ObjectAsset
-from scenes.builder import Scene, settle
+from scenes.builder import Scene
+from scenes.layout import settle
 from sim.camera import intrinsics_from_fovy
 from sim.exceptions import InvalidName, InvalidValueError
 

@@ -19,9 +19,9 @@ from scenes.builder import (
     SceneConfig,
     build_scene,
     grasp_width,
-    polygons_overlap,
 )
 from scenes.exceptions import AssetError, SceneError, UnknownNameError
+from scenes.layout import polygons_overlap
 from scenes.mjcf_io import save_scene
 from scenes.presets import CLUTTER, HEAVY_OCCLUSION, PRESETS, SINGLE, get_preset
 from scenes.procedural import make_object

@@ -1,0 +1,466 @@
+"""Object layout: rest poses, footprints, drop poses, and settling them into a checked layout.
+
+Objects are dropped from a small height with a random yaw (upright, or lying on a face where
+that is stable and graspable), on footprints sampled without overlap in the workspace and
+clear of the robot (`sample_placement`). A `Layout` is a stage plus objects, compiled, with
+its MjData; `settled_layout` samples, drops and settles layouts until one ends with nothing
+interpenetrating, off the table or still moving. `scenes.occlusion` works on a `Layout` too.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import weakref
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+from geometry import matrix_from_quat
+from scenes.asset import VISUAL_GROUP, ObjectAsset, add_object
+from scenes.config import WORKSPACE, SceneConfig
+from scenes.exceptions import PlacementError
+from scenes.panda import set_panda_state
+from scenes.stage import FLOOR_Z, Stage
+
+__all__ = [
+    "Placement",
+    "Layout",
+    "settled_layout",
+    "sample_layout",
+    "sample_placement",
+    "object_name",
+    "grasp_width",
+    "polygons_overlap",
+    "settle",
+    "GRASP_WIDTH_MAX",
+]
+
+_ROBOT_KEEPOUT = 0.2  # radius around the Panda's base that no object may cover (metres)
+_FOOTPRINT_GAP = 0.004  # clearance between footprints when sampled (metres)
+# Widest horizontal extent the Panda's 8 cm gripper closes across with room to spare (metres).
+GRASP_WIDTH_MAX = 0.07
+
+
+@dataclass(frozen=True, eq=False)
+class Placement:
+    """One object's drop pose: body position [3] and quaternion [4] (w, x, y, z), world frame.
+
+    hull: its footprint, a convex polygon [M, 2] (world xy, counter-clockwise).
+    """
+
+    name: str
+    asset: ObjectAsset
+    pos: np.ndarray
+    quat: np.ndarray
+    hull: np.ndarray
+
+
+def sample_layout(
+    assets: Sequence[ObjectAsset], config: SceneConfig, rng: np.random.Generator
+) -> list[Placement] | None:
+    """Non-overlapping drop poses for `assets`, or None when they do not fit."""
+    placed: list[Placement] = []
+    for i, asset in enumerate(assets):
+        p = sample_placement(
+            asset, object_name(i, asset), placed, config, rng, region=WORKSPACE, tries=200
+        )
+        if p is None:
+            return None
+        placed.append(p)
+    return placed
+
+
+def object_name(index: int, asset: ObjectAsset) -> str:
+    """Body name of the scene's object number `index`: `obj{index}_{asset name}`."""
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", asset.name).strip("-") or "object"
+    return f"obj{index}_{slug}"
+
+
+def sample_placement(
+    asset: ObjectAsset,
+    name: str,
+    placed: Sequence[Placement],
+    config: SceneConfig,
+    rng: np.random.Generator,
+    region: tuple[tuple[float, float], tuple[float, float]] = WORKSPACE,
+    tries: int = 200,
+    centre: Callable[[np.random.Generator], np.ndarray] | None = None,
+    upright: bool = False,
+) -> Placement | None:
+    """A drop pose for `asset` whose footprint overlaps none of `placed`, or None.
+
+    Orientation: a random yaw, tipped onto a stable side with probability `config.lying_prob`
+    (never when `upright`). Only rest poses the gripper can grasp are drawn (`grasp_width` under
+    GRASP_WIDTH_MAX); an object that is graspable only lying always lies (unless `upright`), one
+    graspable in no pose stands upright. The centre is drawn uniformly in `region` (x range,
+    y range) unless `centre(rng)` gives it; the footprint must lie on the table, clear of the robot.
+    """
+    poses = _rest_poses(asset)
+    lying = [q for q in poses[1:] if q.graspable]
+    always_lying = not poses[0].graspable and bool(lying)
+    circles = [_circle(q.hull) for q in placed]
+    for _ in range(tries):
+        yaw = rng.uniform(-math.pi, math.pi)
+        tip = poses[0]
+        if not upright and lying and (always_lying or rng.random() < config.lying_prob):
+            tip = lying[int(rng.integers(len(lying)))]
+        c, s = math.cos(yaw), math.sin(yaw)
+        xy = (
+            centre(rng)
+            if centre is not None
+            else np.array([rng.uniform(*region[0]), rng.uniform(*region[1])])
+        )
+        hull = tip.hull @ np.array([[c, s], [-s, c]]) + xy
+        if not _on_table(hull, config.table_size):
+            continue
+        if config.with_robot and np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT:
+            continue
+        centre_xy, radius = _circle(hull)
+        if any(
+            np.linalg.norm(centre_xy - cq) < radius + rq + _FOOTPRINT_GAP
+            and polygons_overlap(hull, q.hull, _FOOTPRINT_GAP)
+            for q, (cq, rq) in zip(placed, circles, strict=True)
+        ):
+            continue
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(
+            quat, np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), tip.quat
+        )
+        pos = np.array([*xy, config.drop_height - tip.z_min])
+        return Placement(name=name, asset=asset, pos=pos, quat=quat, hull=hull)
+    return None
+
+
+@dataclass(frozen=True, eq=False)
+class _RestPose:
+    """An orientation an object can rest in (before yaw): quat [4], footprint hull [M, 2]
+    about the body origin, the height of its lowest point below the origin, and whether the
+    gripper can grasp it there (`grasp_width` <= GRASP_WIDTH_MAX)."""
+
+    quat: np.ndarray
+    hull: np.ndarray
+    z_min: float
+    graspable: bool
+
+
+_REST_POSES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _rest_poses(asset: ObjectAsset) -> list[_RestPose]:
+    """Upright first, then the 90-degree tips onto a side that are stable (cached per asset)."""
+    if asset not in _REST_POSES:
+        points = np.concatenate([asset.model_points, *map(np.asarray, asset.collision)])
+        s = math.sqrt(0.5)
+        tips = [(1.0, 0, 0, 0), (s, s, 0, 0), (s, -s, 0, 0), (s, 0, s, 0), (s, 0, -s, 0)]
+        poses = []
+        for i, q in enumerate(tips):
+            quat = np.array(q, dtype=np.float64)
+            rotated = points @ matrix_from_quat(quat).T
+            if i == 0 or _is_stable(rotated):
+                hull = _hull2d(rotated[:, :2])
+                graspable = grasp_width(hull) <= GRASP_WIDTH_MAX
+                poses.append(_RestPose(quat, hull, float(rotated[:, 2].min()), graspable))
+        _REST_POSES[asset] = poses
+    return _REST_POSES[asset]
+
+
+def grasp_width(xy: np.ndarray) -> float:
+    """Narrowest horizontal extent (metres) of a resting object with points (or footprint) xy
+    [N, 2], world frame: the least width of their convex hull over all directions.
+
+    This is what a parallel gripper must close across. From above the fingers close along a
+    horizontal direction of the gripper's choosing (its yaw), so the narrowest one counts; from
+    the side they close across a horizontal direction too (the same widths), or across the
+    height, which would need a finger under the object, through the table. So the height alone
+    never makes an object graspable, and a low object qualifies exactly when it is narrow.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    try:
+        ring = xy[ConvexHull(xy).vertices]
+    except (QhullError, ValueError):  # collinear or too few points: a segment
+        d = xy - xy.mean(axis=0)
+        return float(0.0 if len(xy) < 2 else np.ptp(d @ np.linalg.svd(d)[2][-1]))
+    edges = np.roll(ring, -1, axis=0) - ring
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    proj = ring @ normals.T  # [M points, M directions]
+    return float(np.min(proj.max(axis=0) - proj.min(axis=0)))  # rotating calipers
+
+
+def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
+    """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
+    centre = hull.mean(axis=0)
+    return centre, float(np.max(np.linalg.norm(hull - centre, axis=1)))
+
+
+def _is_stable(points: np.ndarray, band: float = 0.002) -> bool:
+    """Whether the object resting on its lowest points has a broad support under its centre.
+
+    A face resting flat qualifies; a cylinder on its side (a line of support) does not. The
+    centre of the box stands in for the centre of mass.
+    """
+    low = points[points[:, 2] < points[:, 2].min() + band][:, :2]
+    try:
+        support = ConvexHull(low)
+        footprint = ConvexHull(points[:, :2])
+    except (QhullError, ValueError):
+        return False
+    if support.volume < 0.3 * footprint.volume:  # 2D hull "volume" is its area
+        return False
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))[:2]
+    eqs = support.equations
+    return bool(np.all(eqs[:, :2] @ centre + eqs[:, 2] <= -0.002))
+
+
+def _hull2d(xy: np.ndarray) -> np.ndarray:
+    hull = ConvexHull(xy)
+    return xy[hull.vertices]  # counter-clockwise for 2D input
+
+
+def polygons_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
+    """Whether convex polygons a [N, 2] and b [M, 2] come closer than `gap` (separating axes).
+
+    Conservative near corners (the gap is measured along edge normals only).
+    """
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any(
+            (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
+        ):
+            return False
+    return True
+
+
+def _on_table(hull: np.ndarray, table_size: tuple[float, float], margin: float = 0.02) -> bool:
+    sx, sy = table_size
+    return bool(
+        np.all(hull[:, 0] > -0.3 + margin)
+        and np.all(hull[:, 0] < -0.3 + sx - margin)
+        and np.all(np.abs(hull[:, 1]) < sy / 2 - margin)
+    )
+
+
+@dataclass(eq=False)
+class Layout:
+    """A stage plus objects, compiled, with its MjData: what settling and occluding work on.
+
+    placements: the scene's objects, in order. parked: bodies compiled into the model but not
+    (yet) part of the scene, resting on the floor out of every camera's view (occluder
+    candidates). Internal to `scenes` (the builder and `scenes.occlusion`).
+    """
+
+    stage: Stage
+    placements: list[Placement]
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    config: SceneConfig
+    parked: list[Placement] = field(default_factory=list)
+
+    @classmethod
+    def create(
+        cls,
+        stage: Stage,
+        placements: Sequence[Placement],
+        config: SceneConfig,
+        parked: Sequence[ObjectAsset] = (),
+        parked_names: Sequence[str] = (),
+    ) -> Layout:
+        """Compile `placements` at their poses (and `parked` assets off stage), arm at home."""
+        spec = stage.spec.copy()
+        for p in placements:
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
+        parked_p = [
+            _parking(asset, name, k)
+            for k, (asset, name) in enumerate(zip(parked, parked_names, strict=True))
+        ]
+        for p in parked_p:
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        world = cls(stage, list(placements), model, data, config, parked_p)
+        if stage.robot:
+            set_panda_state(model, data)
+        mujoco.mj_forward(model, data)
+        return world
+
+    def without_parked(self) -> Layout:
+        """A fresh layout of the scene's objects at their resting poses, nothing parked."""
+        return Layout.create(self.stage, self.resting_placements(), self.config)
+
+    def body_id(self, name: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+
+    @property
+    def eye(self) -> np.ndarray:
+        """World position [3] of the scene camera."""
+        return self.stage.eye
+
+    @property
+    def camera(self) -> str:
+        """Name of the scene camera."""
+        return self.stage.camera
+
+    def draw_placement(
+        self,
+        asset: ObjectAsset,
+        name: str,
+        rng: np.random.Generator,
+        centre: Callable[[np.random.Generator], np.ndarray],
+        tries: int = 20,
+        placed: Sequence[Placement] | None = None,
+    ) -> Placement | None:
+        """An upright pose for `asset` centred by `centre(rng)`, clear of `placed` (default:
+        the scene's objects where they are now)."""
+        return sample_placement(
+            asset,
+            name,
+            self.resting_placements() if placed is None else placed,
+            self.config,
+            rng,
+            tries=tries,
+            centre=centre,
+            upright=True,
+        )
+
+    def pose_body(self, p: Placement, on_table: bool) -> None:
+        """Put body `p.name` at rest at p's pose (lowered by the drop height when on_table);
+        kinematics only when on_table (for a quick look), a full mj_forward otherwise."""
+        b = self.body_id(p.name)
+        jnt = self.model.body_jntadr[b]
+        adr, dof = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
+        pos = np.array(p.pos, dtype=np.float64)
+        if on_table:
+            pos[2] -= self.config.drop_height
+        self.data.qpos[adr : adr + 3] = pos
+        self.data.qpos[adr + 3 : adr + 7] = p.quat
+        self.data.qvel[dof : dof + 6] = 0.0
+        if on_table:
+            mujoco.mj_kinematics(self.model, self.data)
+        else:
+            mujoco.mj_forward(self.model, self.data)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, list[Placement]]:
+        """State to come back to with `restore`: (qpos, qvel, placements)."""
+        return self.data.qpos.copy(), self.data.qvel.copy(), list(self.placements)
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray, list[Placement]]) -> None:
+        """Return to a `snapshot` (positions, velocities and the scene's object list)."""
+        self.data.qpos[:], self.data.qvel[:] = snap[0], snap[1]
+        self.placements = list(snap[2])
+        mujoco.mj_forward(self.model, self.data)
+
+    def object_speeds(self) -> np.ndarray:
+        """Surface speed bound (m/s) of each object: |v| + |w| * radius."""
+        speeds = []
+        for p in self.placements:
+            b = self.body_id(p.name)
+            dof = self.model.jnt_dofadr[self.model.body_jntadr[b]]
+            v = self.data.qvel[dof : dof + 3]
+            w = self.data.qvel[dof + 3 : dof + 6]
+            radius = float(np.linalg.norm(p.asset.extents)) / 2
+            speeds.append(np.linalg.norm(v) + np.linalg.norm(w) * radius)
+        return np.array(speeds)
+
+    def settle(self, max_time: float, tol: float) -> float:
+        """Step until every object moves slower than `tol` (m/s) for 0.1 s; returns the time."""
+        return settle(self.model, self.data, self.object_speeds, max_time, tol)
+
+    def problem(self, tol: float) -> str | None:
+        """What is wrong with the settled layout (None: nothing)."""
+        if len(self.placements) and self.object_speeds().max() > tol:
+            return "objects still moving when settling ran out of time"
+        for p in self.placements:
+            b = self.body_id(p.name)
+            pos, R = self.data.xpos[b], self.data.xmat[b].reshape(3, 3)
+            z = (p.asset.model_points @ R.T + pos)[:, 2]
+            if z.min() < -0.005:
+                return f"{p.name} fell below the table top"
+            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            if not _on_table(hull, self.config.table_size, margin=0.0):
+                return f"{p.name} left the table"
+        obj_bodies = {self.body_id(p.name) for p in self.placements}
+        for c in self.data.contact[: self.data.ncon]:
+            bodies = {self.model.geom_bodyid[c.geom[0]], self.model.geom_bodyid[c.geom[1]]}
+            if bodies & obj_bodies and c.dist < -0.003:
+                return f"interpenetration of {c.dist * 1000:.1f} mm"
+        return None
+
+    def resting_placements(self) -> list[Placement]:
+        """The scene's objects at their current poses (hulls updated)."""
+        out = []
+        for p in self.placements:
+            b = self.body_id(p.name)
+            pos, quat = self.data.xpos[b].copy(), self.data.xquat[b].copy()
+            R = matrix_from_quat(quat)
+            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            out.append(Placement(p.name, p.asset, pos, quat, hull))
+        return out
+
+    def object_geoms(self, name: str) -> np.ndarray:
+        """Ids of the visual geoms of body `name`."""
+        b = self.body_id(name)
+        return np.flatnonzero(
+            (self.model.geom_bodyid == b) & (self.model.geom_group == VISUAL_GROUP)
+        )
+
+
+def _parking(asset: ObjectAsset, name: str, k: int) -> Placement:
+    """A resting pose on the floor behind the robot, out of the cameras' view, slot k."""
+    rest = _rest_poses(asset)[0]
+    xy = np.array([-1.2 - 0.3 * (k % 5), -1.2 - 0.3 * (k // 5)])
+    pos = np.array([*xy, FLOOR_Z - rest.z_min])
+    return Placement(name, asset, pos, rest.quat.copy(), rest.hull + xy)
+
+
+def settle(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    speeds: Callable[[], np.ndarray],
+    max_time: float,
+    tol: float,
+    hold_time: float = 0.1,
+) -> float:
+    """Step physics until max(speeds()) < tol (m/s) for `hold_time` s, or `max_time` s passed.
+
+    Returns the simulated time spent (seconds).
+    """
+    dt = model.opt.timestep
+    chunk = max(1, int(round(0.02 / dt)))
+    t, calm = 0.0, 0.0
+    while t < max_time:
+        mujoco.mj_step(model, data, nstep=chunk)
+        t += chunk * dt
+        s = speeds()
+        calm = calm + chunk * dt if (len(s) == 0 or s.max() < tol) else 0.0
+        if calm >= hold_time:
+            break
+    return t
+
+
+def settled_layout(
+    stage: Stage, assets: Sequence[ObjectAsset], config: SceneConfig, rng: np.random.Generator
+) -> tuple[Layout, int, float]:
+    """Sample, drop and settle layouts until one passes the checks: (layout, attempts, time)."""
+    problem = "no layout without overlap"
+    for attempt in range(1, config.max_attempts + 1):
+        placements = sample_layout(assets, config, rng)
+        if placements is None:
+            problem = "no layout without overlap"
+            continue
+        world = Layout.create(stage, placements, config)
+        settle_s = world.settle(config.settle_time, config.settle_tol)
+        problem = world.problem(config.settle_tol)
+        if problem is None:
+            return world, attempt, settle_s
+    raise PlacementError(
+        f"could not place {len(assets)} objects in the workspace x {WORKSPACE[0]} "
+        f"y {WORKSPACE[1]} in {config.max_attempts} attempts (last: {problem}); use fewer or "
+        "smaller objects"
+    )
