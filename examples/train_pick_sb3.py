@@ -4,9 +4,21 @@ Run: python examples/train_pick_sb3.py [--algo sac] [--steps 3000] [--estimator 
 
 Pick-v0 in obs_mode "state" (joint angles, gripper, hand pose, target id) wrapped in
 `PoseEstimateObservation`, which adds the target's pose as estimated from the scene camera
-every `--every` steps (the oracle by default; "matching" works too, slower and noisier). A
-short run shows the learning curve, not a solved task: episode return and success against
-environment steps, written to pick_learning_curve.png (and .json).
+every `--every` steps (the oracle by default). A short run shows the learning curve, not a
+solved task: episode return and success against environment steps, written to
+pick_learning_curve.png (and .json).
+
+Training on estimated poses: `--estimator rgbd --every 1 --image-size 320` gives the policy
+what a robot with a depth camera would see. The wrapper registers each target from 5
+rendered RGB-D references at reset (about 0.6 s, cached per object), estimates its pose
+globally once, then tracks it every step from the last estimate (`Estimator.track`: rgbd's
+fine stage, about 20 ms; it falls back to the global search when the track is lost, e.g.
+the hand hides the object), so the observation's pose carries the tracker's real errors and
+lags; `--no-track` searches from scratch every step instead. The scene render is the larger
+cost per step: `benchmarks/bench_pick_policy.py` measures the wrapped env's steps/s against
+the bare env's on the same episodes, and how a scripted policy (`tasks.policies.ScriptedPick`)
+picks from rgbd's tracked poses against the truth; train on the oracle's poses for speed and
+evaluate on rgbd's by changing `--estimator` alone (the observation space is the same).
 """
 
 from __future__ import annotations
@@ -66,7 +78,9 @@ def make_env(args: argparse.Namespace) -> gym.Env:
         width=args.image_size,
         height=args.image_size,
     )
-    env = PoseEstimateObservation(env, estimator=args.estimator, every=args.every)
+    env = PoseEstimateObservation(
+        env, estimator=args.estimator, every=args.every, track=not args.no_track
+    )
     return Monitor(env, info_keywords=("success",))
 
 
@@ -79,6 +93,9 @@ def main() -> int:
     p.add_argument("--estimator", default="oracle")
     p.add_argument("--every", type=int, default=10, help="estimate the pose every k steps")
     p.add_argument("--image-size", type=int, default=128, help="scene camera for estimation")
+    p.add_argument(
+        "--no-track", action="store_true", help="estimate from scratch every time, not tracked"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("pick_learning_curve.png"))
     args = p.parse_args()
