@@ -1,15 +1,13 @@
 """Arm control of the Panda: mink differential IK whose solution the joint servos track.
 
 `ArmController` owns the physics loop of a motion. Each control tick it moves a Cartesian
-reference along a straight line, solves one differential-IK step on its own kinematic copy of
-the arm (a separate `mink.Configuration`: FrameTask on the grasp site, PostureTask toward the
-home pose, configuration, velocity and hand-vs-table collision-avoidance limits, solver daqp),
-writes the integrated joint angles to the position actuators, and steps the real physics
-(`mj_step`) for the tick. Contacts are checked every tick: an arm geom touching a geom the
-caller did not allow stops the motion, and the result says so.
-
-The kinematic copy is the arm alone (plus copies of the avoid geoms), built with the same
-`scenes.panda.add_panda`, so its cost does not grow with the number of objects in the scene.
+reference along a straight line, solves one differential-IK step (`sim.ik.ik_step`) on its
+own kinematic copy of the arm (`sim.ik.arm_kinematics`: FrameTask on the grasp site,
+PostureTask toward the home pose, configuration, velocity and hand-vs-table
+collision-avoidance limits, solver daqp), writes the integrated joint angles to the position
+actuators, and steps the real physics (`mj_step`) for the tick. Contacts are checked every
+tick: an arm geom touching a geom the caller did not allow stops the motion, and the result
+says so. `solve_ik` answers with `sim.ik.solve_ik` on a scratch configuration.
 """
 
 from __future__ import annotations
@@ -21,16 +19,10 @@ from collections.abc import Callable, Iterable
 import mink
 import mujoco
 import numpy as np
-from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
-from mink.limits.limit import Constraint
 
-from scenes.panda import (
-    GRIPPER_MAX_OPENING,
-    HOME_QPOS,
-    add_panda,
-    panda_geom_ids,
-)
+from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids
 from sim.exceptions import ControlError, InvalidName
+from sim.ik import arm_kinematics, avoid_geom_id, ik_step, site_pose, solve_ik
 from sim.motions import (
     ControllerConfig,
     IKSolution,
@@ -49,19 +41,9 @@ __all__ = ["ArmController", "MotionResult", "ControllerConfig", "IKSolution", "P
 
 TickCallback = Callable[[mujoco.MjModel, mujoco.MjData], None]
 
-_SOLVER = "daqp"  # quadprog is GPL: never used
-_HAND_PARTS = (
-    "hand_collision",
-    "link7_collision",
-    "finger_left_collision",
-    "finger_right_collision",
-    "pad_left",
-    "pad_right",
-)
 _TRACKING_STALL_RAD = 0.005  # commanded minus measured joint angle that counts as blocked
 _STILL_RAD_S = 0.02  # joint speed norm under which the arm counts as standing still
 _STILL_M_S = 0.004  # opening speed under which the fingers count as standing still
-_IK_MAX_STEP_RAD = 0.3  # largest joint change per solve_ik iteration
 
 
 class ArmController:
@@ -98,45 +80,18 @@ class ArmController:
         self._ids = _PandaIds(model, prefix)
         self._avoid = tuple(avoid_geoms)
         for name in self._avoid:
-            _geom_id(model, name)
+            avoid_geom_id(model, name)
         self._arm_geom = np.zeros(model.ngeom, dtype=bool)
         self._arm_geom[panda_geom_ids(model, prefix)] = True
 
-        self.ik_model = _build_ik_model(model, data, prefix, self._avoid)
+        self.kinematics = arm_kinematics(model, data, prefix, self._avoid, config)
+        self.ik_model = self.kinematics.model
         self._cfg = mink.Configuration(self.ik_model)
         self._scratch = mink.Configuration(self.ik_model)
-        self._frame_task = mink.FrameTask(
-            f"{prefix}grasp",
-            "site",
-            position_cost=config.position_cost,
-            orientation_cost=config.orientation_cost,
-            lm_damping=1e-3,
-        )
-        self._posture_task = mink.PostureTask(self.ik_model, cost=config.posture_cost)
-        posture = np.concatenate([HOME_QPOS, [GRIPPER_MAX_OPENING / 2] * 2])
-        self._posture_task.set_target(posture)
-        joints = [f"{prefix}joint{i}" for i in range(1, 8)]
-        self._config_limit = mink.ConfigurationLimit(self.ik_model)
-        limits: list[mink.Limit] = [
-            self._config_limit,
-            mink.VelocityLimit(
-                self.ik_model, dict(zip(joints, config.joint_speed_limits, strict=True))
-            ),
-        ]
-        self._collision_limit = None
-        if self._avoid:
-            self._collision_limit = _ClearanceLimit(
-                self.ik_model,
-                [f"{prefix}{part}" for part in _HAND_PARTS],
-                list(self._avoid),
-                gain=config.collision_gain,
-                clearance_m=config.clearance_m,
-                detection_m=config.collision_detection_m,
-            )
-            limits.append(self._collision_limit)
-        self._limits = limits
-        self._ik_lo = self.ik_model.jnt_range[:, 0].copy()
-        self._ik_hi = self.ik_model.jnt_range[:, 1].copy()
+        self._frame_task = self.kinematics.frame_task
+        self._posture_task = self.kinematics.posture_task
+        self._limits = self.kinematics.limits
+        self._ik_lo, self._ik_hi = self.kinematics.q_lo, self.kinematics.q_hi
         self._gripper_cmd = float(data.ctrl[self._ids.gripper_act])
         self._ik_wall = 0.0
         self._physics_wall = 0.0
@@ -170,11 +125,11 @@ class ArmController:
 
     def grasp_pose(self) -> np.ndarray:
         """Measured T_world_grasp [4, 4] of the grasp site (frame: see scenes.panda)."""
-        return _site_pose(self.data, self._ids.grasp_site)
+        return site_pose(self.data, self._ids.grasp_site)
 
     def commanded_grasp_pose(self) -> np.ndarray:
         """T_world_grasp [4, 4] of the IK's commanded configuration."""
-        return _site_pose(self._cfg.data, self._ids.ik_grasp_site)
+        return site_pose(self._cfg.data, self.kinematics.site)
 
     def held_bodies(self) -> tuple[str, ...]:
         """Names of root bodies touched by both pads now (objects between the fingers)."""
@@ -198,47 +153,26 @@ class ArmController:
     ) -> IKSolution:
         """Joint angles [7] that put the grasp site at T_world_grasp [4, 4], without physics.
 
-        Iterates damped IK steps on a scratch copy of the arm (the simulation is untouched),
-        from q_init [7] (default: the commanded angles), inside the joint limits and, with
-        `avoid_collisions`, keeping the hand off the avoid geoms. ok when the remaining error
-        is within the controller's tolerances. `allow_flip`: as in `move_to`, relative to the
-        hand orientation at q_init.
+        Iterates damped IK steps (`sim.ik.solve_ik`) on a scratch copy of the arm (the
+        simulation is untouched), from q_init [7] (default: the commanded angles), inside the
+        joint limits and, with `avoid_collisions`, keeping the hand off the avoid geoms. ok
+        when the remaining error is within the controller's tolerances. `allow_flip`: as in
+        `move_to`, relative to the hand orientation at q_init.
         """
         T = check_transform(T_world_grasp, "IK target T_world_grasp")
         q0 = self._cfg.q.copy()
         if q_init is not None:
             q0[:7] = check_vector(q_init, 7, "q_init")
         self._scratch.update(np.clip(q0, self._ik_lo, self._ik_hi))
-        if allow_flip:
-            T = closer_flip(_site_pose(self._scratch.data, self._ids.ik_grasp_site), T)
-        self._frame_task.set_target(mink.SE3.from_matrix(T))
-        # No velocity limit: these are whole steps toward the target, not a trajectory.
-        limits = [self._config_limit]
-        if avoid_collisions and self._collision_limit is not None:
-            limits.append(self._collision_limit)
-        err = self._err_to(self._scratch, T)
-        for _ in range(max_iters):
-            if err.pos_m < self.config.pos_tol_m / 4 and err.rot_rad < self.config.rot_tol_rad / 4:
-                break
-            # The posture task picks the branch of solutions near home; close to the target it
-            # would leave a residual (its pull against the frame task), so it is dropped there.
-            near = err.pos_m < 0.01 and err.rot_rad < 0.1
-            tasks = [self._frame_task] if near else [self._frame_task, self._posture_task]
-            try:
-                v = mink.solve_ik(
-                    self._scratch, tasks, 1.0, _SOLVER, self.config.ik_damping, limits=limits
-                )
-            except mink.NoSolutionFound:
-                break
-            # Trust region: a full Gauss-Newton step far from the target can throw the arm
-            # into a distant branch of solutions; cap the largest joint step instead.
-            largest = float(np.max(np.abs(v[:7])))
-            if largest > _IK_MAX_STEP_RAD:
-                v *= _IK_MAX_STEP_RAD / largest
-            self._scratch.integrate_inplace(v, 1.0)
-            err = self._err_to(self._scratch, T)
-        ok = err.pos_m < self.config.pos_tol_m and err.rot_rad < self.config.rot_tol_rad
-        return IKSolution(self._scratch.q[:7].copy(), bool(ok), err)
+        return solve_ik(
+            self._scratch,
+            self.kinematics,
+            T,
+            self.config,
+            max_iters=max_iters,
+            avoid_collisions=avoid_collisions,
+            allow_flip=allow_flip,
+        )
 
     # ---------------------------------------------------------------- motions
 
@@ -303,7 +237,7 @@ class ArmController:
         speeds = np.asarray(self.config.joint_speed_limits) * 0.5
         duration = max(float(np.max(np.abs(q_goal - q_start) / speeds)) * 1.5, 0.2)
         self._scratch.update(np.concatenate([q_goal, self._cfg.q[7:]]))
-        T_home = _site_pose(self._scratch.data, self._ids.ik_grasp_site)
+        T_home = site_pose(self._scratch.data, self.kinematics.site)
         allowed_mask = self._allowed_mask(allowed)
         deadline = _deadline(duration + self.config.settle_s, timeout_s)
         ticks, t, unexpected, status = 0, 0.0, (), "timeout"
@@ -477,9 +411,7 @@ class ArmController:
         t0 = time.perf_counter()
         dt = self.config.control_dt
         try:
-            v = mink.solve_ik(
-                self._cfg, tasks, dt, _SOLVER, self.config.ik_damping, limits=self._limits
-            )
+            v = ik_step(self._cfg, tasks, dt, self.config.ik_damping, self._limits)
         except mink.NoSolutionFound:
             v = np.zeros(self.ik_model.nv)  # hold still: the result will report it
         q = self._cfg.integrate(v, dt)
@@ -575,9 +507,6 @@ class ArmController:
         q = np.concatenate([self.data.qpos[self._ids.arm_qadr], self._finger_q()])
         return np.clip(q, self._ik_lo, self._ik_hi)
 
-    def _err_to(self, configuration: mink.Configuration, T: np.ndarray) -> PoseError:
-        return pose_error(_site_pose(configuration.data, self._ids.ik_grasp_site), T)
-
     def _result(
         self,
         status: MotionStatus,
@@ -602,55 +531,6 @@ class ArmController:
         )
         self._ik_wall = self._physics_wall = 0.0
         return result
-
-
-class _ClearanceLimit(mink.CollisionAvoidanceLimit):
-    """mink's collision avoidance between two geom groups, with the bound on the IK step.
-
-    mink 1.3 bounds the approach per step by gain * (d - d_min) / dt although its QP variable
-    is the step dq, not a velocity (with dt = 0.01 s the hand overshoots the clearance by a
-    whole step), and once inside d_min it only forbids approaching further, so the hand creeps
-    on. Here each step may close at most `gain` of the gap above the clearance, and a hand
-    inside the clearance is pushed back out by `gain` of the violation (as dm_robotics' LSQP
-    controller, which mink's limit adapts, does in velocity form).
-    """
-
-    def __init__(
-        self,
-        model: mujoco.MjModel,
-        group_a: list[str],
-        group_b: list[str],
-        gain: float,
-        clearance_m: float,
-        detection_m: float,
-    ) -> None:
-        super().__init__(
-            model,
-            [(group_a, group_b)],
-            gain=gain,
-            minimum_distance_from_collisions=clearance_m,
-            collision_detection_distance=detection_m,
-            broadphase=False,
-        )
-
-    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
-        del dt  # the bound is on the step itself
-        model, data = self.model, configuration.data
-        G = np.zeros((self.max_num_contacts, model.nv))
-        h = np.full(self.max_num_contacts, np.inf)
-        for row, (g1, g2) in enumerate(self.geom_id_pairs):
-            dist = mujoco.mj_geomDistance(
-                model, data, g1, g2, self.collision_detection_distance, self._fromto
-            )
-            if dist >= self.collision_detection_distance - 1e-12:
-                continue
-            jac_row = compute_contact_normal_jacobian(
-                model, data, g1, g2, self._fromto, self._normal, self._jac1, self._jac2
-            )
-            # The fromto normal flips when the geoms overlap; keep it pointing apart.
-            G[row] = (-1.0 if dist >= 0 else 1.0) * jac_row
-            h[row] = self.gain * (dist - self.minimum_distance_from_collisions)
-        return Constraint(G=G, h=h)
 
 
 class _PandaIds:
@@ -683,7 +563,6 @@ class _PandaIds:
         self.gripper_act = lookup(A, "actuator", f"{prefix}gripper")
         self.opening_tendon = lookup(mujoco.mjtObj.mjOBJ_TENDON, "tendon", f"{prefix}opening")
         self.grasp_site = lookup(mujoco.mjtObj.mjOBJ_SITE, "site", f"{prefix}grasp")
-        self.ik_grasp_site = 0  # the IK copy has exactly one site
         G = mujoco.mjtObj.mjOBJ_GEOM
         self.pad_left = lookup(G, "geom", f"{prefix}pad_left")
         self.pad_right = lookup(G, "geom", f"{prefix}pad_right")
@@ -702,64 +581,9 @@ def _deadline(default_s: float, timeout_s: float | None) -> float:
     return limit
 
 
-def _geom_id(model: mujoco.MjModel, name: str) -> int:
-    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
-    if g < 0:
-        valid = [model.geom(i).name for i in range(model.ngeom) if model.geom(i).name]
-        raise InvalidName("avoid geom", name, valid)
-    return g
-
-
 def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
     inside = np.zeros(model.nbody, dtype=bool)
     inside[root] = True
     for b in range(root + 1, model.nbody):
         inside[b] = inside[model.body_parentid[b]]
     return np.flatnonzero(inside)
-
-
-def _site_pose(data: mujoco.MjData, site: int) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = data.site_xmat[site].reshape(3, 3)
-    T[:3, 3] = data.site_xpos[site]
-    return T
-
-
-def _build_ik_model(
-    model: mujoco.MjModel, data: mujoco.MjData, prefix: str, avoid: tuple[str, ...]
-) -> mujoco.MjModel:
-    """The arm alone at its base pose in the scene, plus static copies of the avoid geoms."""
-    scratch = mujoco.MjData(model)
-    scratch.qpos[:] = data.qpos
-    mujoco.mj_kinematics(model, scratch)
-    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{prefix}link0")
-    spec = mujoco.MjSpec()
-    add_panda(spec, scratch.xpos[base], scratch.xquat[base], prefix=prefix, visual=False)
-    for name in avoid:
-        g = _geom_id(model, name)
-        if model.body_weldid[model.geom_bodyid[g]] != 0:
-            raise ControlError(f"avoid geom {name!r} moves; only static geoms (a table) work")
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, scratch.geom_xmat[g])
-        kw = {}
-        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
-            m = model.geom_dataid[g]
-            adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
-            mesh = spec.add_mesh(name=f"{name}/mesh")
-            mesh.uservert = model.mesh_vert[adr : adr + n].ravel().tolist()
-            kw["meshname"] = mesh.name
-        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_HFIELD:
-            raise ControlError(f"avoid geom {name!r} is a height field, which is not supported")
-        spec.worldbody.add_geom(
-            name=name,
-            type=mujoco.mjtGeom(model.geom_type[g]),
-            size=model.geom_size[g].tolist(),
-            pos=scratch.geom_xpos[g].tolist(),
-            quat=quat.tolist(),
-            contype=1,
-            conaffinity=1,
-            **kw,
-        )
-    ik_model = spec.compile()
-    assert ik_model.nq == 9 and ik_model.nsite == 1, "IK copy must be the bare arm"
-    return ik_model

@@ -141,7 +141,7 @@ class PoseError:
 
 
 class IKSolution(NamedTuple):
-    """Result of `ArmController.solve_ik`: joint angles q [7] (rad), whether the target was
+    """Result of `sim.ik.solve_ik`: joint angles q [7] (rad), whether the target was
     reached within tolerance inside the joint limits, and the remaining error."""
 
     q: np.ndarray
