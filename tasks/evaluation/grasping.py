@@ -99,14 +99,15 @@ def attempt_grasp(
 
     Stressors, both starting when the hand first reaches the pre-grasp pose: `perturb_m` > 0
     pushes the object that far in the table plane (direction from `rng`, then settled);
-    `slide_speed` > 0 (m/s) slides it along the table (direction from `rng`) until the arm
-    first touches it. Closed loop (`reestimate`, which gives a new T_world_obj estimate or None
-    when it has none): the pose is re-estimated at the pre-grasp pose and half way along the
-    approach, and where it moved (more than `MOVED_M` or `MOVED_DEG`) the grasp is planned
-    again and the hand backs out to the new pre-grasp pose (`ExecutionConfig.max_corrections`
-    at most). renderer: renders a scene-camera frame every `frame_every` control ticks when
-    record_frames. trace: sample the grasp site and the target at about 20 Hz of simulated time
-    into `GraspOutcome.trace` (a `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
+    `slide_speed` > 0 (m/s) slides it along the table (direction from `rng`) until the arm first
+    touches it. Closed loop (`reestimate`, which gives a new T_world_obj estimate or None when
+    it has none): the pose is re-estimated at the pre-grasp pose and half way along the
+    approach, and where it moved (`pose_moved`: more than `MOVED_M`, or turned other than about
+    a symmetry axis) the grasp is planned again and the hand backs out to the new pre-grasp pose
+    (`ExecutionConfig.max_corrections` at most). renderer: renders a scene-camera frame every
+    `frame_every` control ticks when record_frames. trace: sample the grasp site and the target
+    at about 20 Hz of simulated time into `GraspOutcome.trace` (a
+    `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
     """
     require_grasping()
     from sim.arm import ArmController
@@ -261,6 +262,8 @@ def _attempt(
     points = points if len(points) else None
     # Planned over every pose the object's symmetry makes equivalent (once per record).
     symmetries = None if points is None else record_symmetries(record)
+    # A few hundred of them tell a move from a spin about a symmetry axis (`pose_moved`).
+    moved_points = None if points is None else points[:: max(1, len(points) // 300)]
     timings["plan"] += time.perf_counter() - t
 
     def plan(T_world_obj: np.ndarray):
@@ -299,7 +302,7 @@ def _attempt(
         T_new = reestimate()
         timings["reestimate"] = timings.get("reestimate", 0.0) + time.perf_counter() - t
         info["reestimates"] += 1
-        if T_new is None or not pose_moved(planned_from[0], T_new):
+        if T_new is None or not pose_moved(planned_from[0], T_new, moved_points):
             return None
         replanned, why = plan(T_new)
         if replanned is None:
