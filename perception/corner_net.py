@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +33,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from geometry import viewing_directions
+
+# read_checkpoint stays in __all__ for perception/training/trainer.py, which imports it from
+# here (others were changing it when checkpoint I/O moved, issue 20): point it at
+# perception.checkpoint and take read_checkpoint off __all__.
+from perception.checkpoint import (
+    check_config_matches,
+    check_state_matches,
+    config_from_meta,
+    read_checkpoint,
+    write_checkpoint,
+)
 from perception.exceptions import CheckpointError, InvalidInputError
-from perception.files import new_file_mode
 from perception.heatmap_torch import soft_argmax
 
 __all__ = [
@@ -648,72 +657,9 @@ def pool_descriptors(
 
 
 def save_weights(model: CornerNet, path: str | Path) -> None:
-    """Write the model's weights and its config (as metadata) to a safetensors file."""
-    from safetensors.torch import save_file
-
-    meta = {k: str(v) for k, v in asdict(model.cfg).items()}
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    save_file(state, str(path), metadata=meta)
-    os.chmod(path, new_file_mode())  # safetensors writes 0600; give what open() would
-
-
-def _meta_value(raw: str, default: object) -> object:
-    """A config field as `save_weights` writes it, read as the type of its default; raises
-    ValueError when raw is not one (or is a NaN or infinite float)."""
-    if isinstance(default, bool):
-        if raw not in ("True", "False"):
-            raise ValueError(raw)
-        return raw == "True"
-    if isinstance(default, tuple):
-        return tuple(int(x) for x in raw.strip("()").split(",") if x.strip())
-    value = type(default)(raw)
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(raw)
-    return value
-
-
-def _config_from_meta(meta: dict[str, str], path: Path) -> CornerNetConfig:
-    """The config stored in the metadata of checkpoint `path`; CheckpointError when a field
-    does not parse or the fields do not make a valid config."""
-    base = CornerNetConfig()
-    kwargs = {}
-    for key, default in asdict(base).items():
-        if key not in meta:
-            continue
-        try:
-            kwargs[key] = _meta_value(meta[key], default)
-        except ValueError:
-            raise CheckpointError(
-                f"checkpoint {path} is damaged: its config field {key} is {meta[key]!r}, "
-                f"not a {type(default).__name__}"
-            ) from None
-    try:
-        return replace(base, **kwargs)
-    except InvalidInputError as exc:
-        raise CheckpointError(f"checkpoint {path} stores an impossible config: {exc}") from None
-
-
-def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """The tensors and metadata of a safetensors checkpoint. Raises CheckpointError when the
-    file is missing, is not safetensors, or holds a NaN or infinite value."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} not found; train one with `boxgrasp train`")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
-    except Exception as exc:  # safetensors raises its own error types for damaged files
-        raise CheckpointError(f"checkpoint {path} is damaged or not safetensors: {exc}") from exc
-    bad = [k for k, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
-    if bad:
-        raise CheckpointError(
-            f"checkpoint {path} holds NaN or infinite weights ({len(bad)} tensors, first "
-            f"{bad[0]}): it is damaged or its training diverged; use an earlier checkpoint"
-        )
-    return state, meta
+    """Write the model's weights and its config (as metadata) to a safetensors file
+    (`perception.checkpoint.write_checkpoint`)."""
+    write_checkpoint(model.state_dict(), model.cfg, path)
 
 
 def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> CornerNet:
@@ -721,38 +667,19 @@ def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> Corner
 
     cfg None: the config stored in the file. Raises CheckpointError when the file is missing,
     damaged (not safetensors, non-finite weights, unreadable config), or when its tensors do
-    not match `cfg` (naming the first mismatches).
+    not match `cfg` (naming the first mismatches); `perception.checkpoint` does the checks.
     """
     path = Path(path)
     state, meta = read_checkpoint(path)
-    stored = _config_from_meta(meta, path) if meta else None
+    stored = config_from_meta(meta, CornerNetConfig(), path) if meta else None
     cfg = cfg or stored
     if cfg is None:
         raise CheckpointError(f"checkpoint {path} stores no config; pass cfg explicitly")
-    if stored is not None and stored != replace(cfg, attention=stored.attention):
-        diffs = [
-            f"{k}: file {v!r} vs config {getattr(cfg, k)!r}"
-            for k, v in asdict(stored).items()
-            if k != "attention" and getattr(cfg, k) != v
-        ]
-        raise CheckpointError(f"checkpoint {path} was trained with another config: {diffs}")
+    if stored is not None:
+        # The attention mode is how the decoder runs, not what its weights are.
+        check_config_matches(stored, cfg, path, free=("attention",))
     model = CornerNet(cfg)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    shape = [k for k in expected if k in state and expected[k].shape != state[k].shape]
-    if missing or unexpected or shape:
-        details = []
-        if missing:
-            details.append(f"missing {missing[:3]}")
-        if unexpected:
-            details.append(f"unexpected {unexpected[:3]}")
-        if shape:
-            k = shape[0]
-            details.append(
-                f"shape of {k}: file {tuple(state[k].shape)} vs config {tuple(expected[k].shape)}"
-            )
-        raise CheckpointError(f"checkpoint {path} does not match config {cfg.name!r}: {details}")
+    check_state_matches(model.state_dict(), state, path, cfg.name)
     model.load_state_dict(state)
     return model
 
