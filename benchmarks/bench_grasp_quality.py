@@ -113,8 +113,6 @@ def run_scene(
             failed = {**base_est, "success": False, "estimate_error": "target not in view"}
             out.extend({**failed, "method": f"{p}+{name}"} for p in box_planners)
             continue
-        if hasattr(est, "set_ground_truth"):
-            est.set_ground_truth(view.T_cam_target)
         t = time.perf_counter()
         pe = est.estimate(view.query, record)
         base_est["estimate_s"] = time.perf_counter() - t

@@ -63,10 +63,8 @@ def main(argv: list[str] | None = None) -> None:
         with ObjectViewRenderer(asset, 256, 256) as r:
             queries = [render_query(r, asset, rng) for _ in range(args.queries)]
         for q in queries:
-            query = Query(q.rgb, q.K, detection_from_mask(q.mask), q.depth)
+            query = Query(q.rgb, q.K, detection_from_mask(q.mask), q.depth, truth=q.T_cam_obj)
             for n, est in estimators.items():
-                if hasattr(est, "set_ground_truth"):  # the oracle (and its refinements)
-                    est.set_ground_truth(q.T_cam_obj)
                 t = time.perf_counter()
                 out = est.estimate(query, record)
                 row = rows[n]

@@ -164,8 +164,6 @@ def main(argv: list[str] | None = None) -> None:
             record = record.with_features(est.feature_key, est.prepare(views, record))
         pts, d = asset.model_points, diameter(asset.model_points)
         for n, est in estimators.items():
-            if hasattr(est, "set_ground_truth"):
-                est.set_ground_truth(T_gt)
             t = time.perf_counter()
             out = None if query is None else est.estimate(query, record)
             row = rows[n]

@@ -105,8 +105,6 @@ def main(argv: list[str] | None = None) -> None:
         for camera, (query, T_gt) in views.items():
             row[camera] = {"pixels": 0 if query is None else int(query.detection.mask.sum())}
             for n, est in estimators.items():
-                if hasattr(est, "set_ground_truth"):
-                    est.set_ground_truth(T_gt)
                 out = None if query is None else est.estimate(query, record)
                 T = None if out is None or not out.ok else out.T_cam_obj
                 K = None if query is None else query.K

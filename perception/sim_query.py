@@ -88,6 +88,7 @@ def query_from_camera(
     mask's boundary errs by this many pixels on average (`perception.detection.noisy_mask`).
     Draws from `rng`: the box jitter, then the mask's noise, then the depth's; no noise asked
     for draws nothing. A shared `frame` is never changed: a degraded depth is a new array.
+    The query's `truth` is the target's true pose in the camera, for the oracle.
     """
     if renderer.sim is not sim:
         raise InvalidInputError("renderer must be a SceneRenderer of this sim (renderer.sim)")
@@ -104,4 +105,4 @@ def query_from_camera(
         if rng is None:
             raise InvalidInputError("depth_noise needs an rng (np.random.Generator)")
         depth = degrade_depth(depth, frame.K, rng, depth_noise)
-    return Query(frame.rgb, frame.K, detection, depth)
+    return Query(frame.rgb, frame.K, detection, depth, truth=sim.T_cam_obj(camera, target))

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geometry import check_intrinsics
+from geometry import check_intrinsics, check_transform
 from perception.exceptions import InvalidInputError
 
 __all__ = ["Detection", "PoseEstimate", "Query"]
@@ -46,6 +46,9 @@ class Query:
     rgb [H, W, 3] uint8; K [3, 3] pinhole intrinsics (pixels); detection: the target's box
     (and mask, where the detector gives one) in this image; depth [H, W] float32 metres along
     the optical axis, 0 or NaN where the sensor has no reading, or None for an RGB-only camera.
+    truth [4, 4]: the target's true T_cam_obj where the query comes from a simulation
+    (`perception.sim_query.query_from_camera`), for the oracle alone; no other estimator reads
+    it. None for a real camera.
 
     Construction checks shapes and types and raises InvalidInputError: depth must match the
     image, hold no negative or infinite value and at least one valid reading (an all-NaN map
@@ -57,6 +60,7 @@ class Query:
     K: np.ndarray
     detection: Detection
     depth: np.ndarray | None = None
+    truth: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         rgb = np.asarray(self.rgb)
@@ -75,6 +79,9 @@ class Query:
             )
         if self.depth is not None:
             object.__setattr__(self, "depth", _check_depth(self.depth, rgb.shape[:2]))
+        if self.truth is not None:
+            truth = check_transform(self.truth, "query truth (true T_cam_obj)", InvalidInputError)
+            object.__setattr__(self, "truth", truth)
 
     @property
     def image_size(self) -> tuple[int, int]:

@@ -65,7 +65,7 @@ class PoseEstimateObservation(gym.Wrapper):
     |                 |          | (`perception.detection.noisy_mask`; bleeds onto touching    |
     |                 |          | objects)                                                    |
 
-    The oracle gets the ground truth through `set_ground_truth` before each query.
+    The oracle reads the ground truth the query carries (`perception.types.Query.truth`).
     Randomness (reference viewpoints, box jitter, mask and depth noise) comes from a
     generator seeded by `reset(seed=...)`, independent of the env's own; without noise the
     queries draw nothing from it.
@@ -167,8 +167,6 @@ class PoseEstimateObservation(gym.Wrapper):
         if view.query is None:
             est = PoseEstimate.failed("target not in view")
         else:
-            if hasattr(self.estimator, "set_ground_truth"):
-                self.estimator.set_ground_truth(view.T_cam_target)
             if self.track and self._T_world_obj is not None:
                 T_prev = invert(view.T_world_cam) @ self._T_world_obj
                 est = self.estimator.track(view.query, self.record, T_prev)

@@ -102,7 +102,7 @@ class Estimator(ABC):
 class Refinement(Estimator):
     """An estimator that runs `self.inner` and refines its pose (the "+sift" and "+rgbd"
     suffixes). Attributes it does not have are the inner estimator's (e.g. the oracle's
-    `set_ground_truth`, so "oracle+rgbd" is driven like "oracle")."""
+    `set_ground_truth`, so "oracle+rgbd" takes a pose as "oracle" does)."""
 
     inner: Estimator
 

@@ -3,9 +3,10 @@
 `estimate(query, record)` as every estimator (`perception.estimators.base`); the image is
 not looked at beyond the query's checks.
 
-It needs ground truth from outside the image, so it says so in its interface: pass the pose
-at construction or with `set_ground_truth` before each query. Each pose answers one query,
-so a stale pose is never returned for the next one.
+It needs ground truth from outside the image, and takes it explicitly: the query's `truth`
+(every simulated query carries it: `perception.sim_query.query_from_camera`), or a pose
+given at construction or with `set_ground_truth` before a query, which answers that one
+query and then is gone, so a stale pose is never returned for the next one.
 """
 
 from __future__ import annotations
@@ -39,15 +40,16 @@ class OracleEstimator(Estimator):
         self._T = T.copy()
 
     def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
-        """The ground-truth pose set for this query (consumed)."""
+        """The ground-truth pose given for this query (consumed), else the query's truth."""
         timings: dict[str, float] = {}
         with stopwatch(timings, "total"):
             check_query(query, record)
-            if self._T is None:
+            T, self._T = (query.truth if self._T is None else self._T), None
+            if T is None:
                 raise PerceptionError(
-                    "oracle has no ground truth for this query: call set_ground_truth(T_cam_obj) "
-                    "before each estimate"
+                    "oracle has no ground truth for this query: build it with "
+                    "perception.sim_query.query_from_camera (or Query(truth=T_cam_obj)), or "
+                    "call set_ground_truth(T_cam_obj) before the estimate"
                 )
-            T, self._T = self._T, None
             corners = project(query.K, T, record.box.corners())
         return PoseEstimate(T, 1.0, corners, timings)

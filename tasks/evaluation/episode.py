@@ -141,7 +141,7 @@ def run_episode(
             estimate_traces: list = []
             for estimator_name, estimator in estimators.items():
                 t = time.perf_counter()
-                T_est, confidence, failure = _estimate(estimator, query, record, T_gt)
+                T_est, confidence, failure = _estimate(estimator, query, record)
                 estimate_ms = 1e3 * (time.perf_counter() - t)
                 row = _score(pts, diam, asset.symmetric, K, T_gt, T_est)
                 row.update(
@@ -371,15 +371,12 @@ def _estimate(
     estimator: Estimator,
     query: Query | None,
     record: ObjectRecord,
-    T_gt: np.ndarray,
     T_prev: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, float, str | None]:
     """(T_cam_obj or None, confidence, failure reason or None) of one query (None: the
     target is not visible); tracked from T_prev (T_cam_obj [4, 4]) when given."""
     if query is None:
         return None, 0.0, "target not visible (empty detection)"
-    if hasattr(estimator, "set_ground_truth"):
-        estimator.set_ground_truth(T_gt)
     try:
         if T_prev is None:
             est = estimator.estimate(query, record)
@@ -534,7 +531,7 @@ def _reestimator(
         T_gt = sim.T_cam_obj(camera, target)
         T_world_cam = sim.T_world_cam(camera)
         T_prev = invert(T_world_cam) @ last[0]
-        T, _, failure = _estimate(estimator, query, record, T_gt, T_prev)
+        T, _, failure = _estimate(estimator, query, record, T_prev)
         ok = T is not None and failure is None
         error = adds if asset.symmetric else add
         log.append(

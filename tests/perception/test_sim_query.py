@@ -129,3 +129,24 @@ def test_no_sensor_noise_draws_nothing_and_changes_nothing(scene):
     np.testing.assert_array_equal(q.detection.mask, plain.detection.mask)
     with pytest.raises(InvalidInputError, match="rng"):
         query_from_camera(sim, renderer, "scene", name, None, depth_noise=DepthNoise())
+
+
+def test_a_simulated_query_carries_its_truth_and_the_oracle_answers_from_it(scene):
+    from perception.estimators import make_estimator
+    from perception.exceptions import PerceptionError
+    from perception.references import register
+
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    q = query_from_camera(sim, renderer, "scene", name, None)
+    np.testing.assert_array_equal(q.truth, sim.T_cam_obj("scene", name))
+    record = register(sim.asset(name), 2, np.random.default_rng(0), features=())
+    oracle = make_estimator("oracle")
+    est = oracle.estimate(q, record)  # no set_ground_truth: the query says it
+    np.testing.assert_array_equal(est.T_cam_obj, q.truth)
+    # A real camera's query has no truth: the oracle says how to give it one.
+    real = Query(q.rgb, q.K, q.detection, q.depth)
+    with pytest.raises(PerceptionError, match="no ground truth"):
+        oracle.estimate(real, record)
+    with pytest.raises(InvalidInputError, match="query truth"):
+        Query(q.rgb, q.K, q.detection, q.depth, truth=np.full((4, 4), np.nan))
