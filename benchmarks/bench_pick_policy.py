@@ -48,11 +48,14 @@ def run_episode(env: gym.Env, policy: ScriptedPick, seed: int, record_for) -> di
         obs, _, terminated, truncated, info = env.step(action)
         step_s += time.perf_counter() - t
         steps += 1
+        # The pose the policy sees: this step's estimate, or the last good one it holds.
         T_est = getattr(env, "estimated_T_world_obj", lambda: None)()
         if T_est is not None:
-            facts = info["pose_estimate"]  # this step's estimate (every step by default)
             T_true = info["T_world_target"]
-            errors.append((error(asset.model_points, T_true, T_est), facts["trans_err_cm"]))
+            errors.append(
+                (error(asset.model_points, T_true, T_est),
+                 100 * np.linalg.norm(T_true[:3, 3] - T_est[:3, 3]))
+            )  # fmt: skip
         if terminated or truncated:
             break
     out = {
