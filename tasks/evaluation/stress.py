@@ -378,11 +378,18 @@ def _write_mode_report(sweep: Sweep, out: Path) -> Path:
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out / "stress.json")
     base_config = next(iter(runs[first].values())).config
+    counts = sorted({run.config.episodes for by_mode in runs.values() for run in by_mode.values()})
+    episodes = (
+        f"{counts[0]} episodes each"
+        if len(counts) == 1
+        else f"{' or '.join(map(str, counts))} episodes a run (a shorter run's are the first "
+        "of a longer one's: same seed)"
+    )
     lines = [
         f"# boxgrasp stress: {sweep.name}",
         "",
         f"Sweep of `{sweep.field}` ({sweep.describe}) over {', '.join(runs)}, each in "
-        f"{', '.join(modes)} loop on the same episodes; {base_config.episodes} episodes each, "
+        f"{', '.join(modes)} loop on the same episodes; {episodes}, "
         f"seed {base_config.seed}, objects `{base_config.objects}`, {base_config.clutter} "
         "objects per scene. Grasp success with its 95 % bootstrap interval over episodes; "
         f"kept: the share of the {first} success of the same mode; closed - open: the paired "
