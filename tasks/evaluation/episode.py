@@ -37,7 +37,7 @@ from perception.estimators.base import (
 from perception.exceptions import PerceptionError
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
-from perception.sim_query import query_from_camera, render_frame
+from perception.sim_query import CameraFrame, query_from_camera, render_frame
 from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
@@ -91,6 +91,12 @@ def run_episode(
 ) -> EpisodeResult:
     """Episode `index` of `config` (its seed from `episode_seed(config.seed, index)`).
 
+    The phases, each a function returning a frozen value: the scene seen by its camera
+    (`_see`: `SceneView`), each target's registration and query (`_query`: `TargetQuery`),
+    each estimator's answer (`_estimate_phase`: `Estimate`), its score (`_score`, the
+    record's error fields) and, with grasping on, the grasp from it (`_grasp`:
+    `tasks.evaluation.grasping.GraspOutcome`).
+
     on_step: called with a short description after each step (progress display only).
     Estimator failures become records with a `failure` reason and infinite errors; anything
     else that goes wrong raises (the runner records it as an episode error).
@@ -105,111 +111,55 @@ def run_episode(
     sim = Simulation(scene)
     estimators = {name: _estimator(name, config.checkpoint) for name in config.estimators}
     with SceneRenderer(sim, *config.image_size) as renderer:
-        t = time.perf_counter()
-        camera = scene.camera
-        frame = render_frame(renderer, camera)
-        rgb, K = frame.rgb, frame.K
-        T_world_cam = sim.T_world_cam(camera)
-        targets = [scene.target] if config.targets == "target" else list(scene.objects)
-        counts = pixel_counts(sim, renderer, camera, targets)
-        render_s = time.perf_counter() - t
+        view = _see(config, sim, renderer, scene_s)
         step("scene rendered")
-
         records: list[dict] = []
         overlays: dict[str, np.ndarray] = {}
         video: tuple[np.ndarray, ...] = ()
         registered: dict[str, tuple[ObjectRecord, float]] = {}
         traced: list = []  # rerun_log.TargetTrace per target, when config.rerun
-        for ti, name in enumerate(targets):
-            asset = scene.assets[name]
-            if asset.name not in registered:
-                t = time.perf_counter()
-                rec = _register(asset, config, seed, ti)
-                registered[asset.name] = (rec, time.perf_counter() - t)
-            record, register_s = registered[asset.name]
+        for ti, name in enumerate(view.targets):
+            target = _query(config, view, renderer, seed, ti, name, registered)
             step(f"registered {name}")
-            t = time.perf_counter()
-            visible, alone = counts[name]
-            query = query_from_camera(
-                sim, renderer, camera, name, phase_rng(seed, _DETECT, ti),
-                detection_noise=config.detection_noise, frame=frame, **_sensor_noise(config),
-            )  # fmt: skip
-            detect_ms = 1e3 * (time.perf_counter() - t)
-            T_gt = sim.T_cam_obj(camera, name)
-            pts = asset.model_points
-            diam = _diameter(asset)
             estimate_traces: list = []
-            for estimator_name, estimator in estimators.items():
-                t = time.perf_counter()
-                T_est, confidence, failure = _estimate(estimator, query, record)
-                estimate_ms = 1e3 * (time.perf_counter() - t)
-                row = _score(pts, diam, asset.symmetric, K, T_gt, T_est)
-                row.update(
-                    episode=index,
-                    seed=seed,
-                    target=name,
-                    object=asset.name,
-                    estimator=estimator_name,
-                    n_refs=config.n_refs,
-                    visible_fraction=visible / alone if alone else 0.0,
-                    confidence=float(confidence),
-                    failure=failure,
-                    error=None,
-                    T_cam_obj_gt=T_gt.tolist(),
-                    T_cam_obj_est=None if T_est is None else T_est.tolist(),
-                    grasp_success=None,
-                    grasp_failure=None,
-                    grasp_info=None,
-                )
-                timings = {
-                    "scene_s": scene_s,
-                    "render_s": render_s,
-                    "register_s": register_s,
-                    "register_render_s": 1e-3
-                    * record.meta.get("timings_ms", {}).get("render", 0.0),
-                    "detect_ms": detect_ms,
-                    "estimate_ms": estimate_ms,
-                }
+            for ei, (estimator_name, estimator) in enumerate(estimators.items()):
+                est = _estimate_phase(estimator_name, estimator, target)
+                row = _row(config, index, seed, view, target, est)
+                grasp_trace = None
                 if config.grasp:
                     want_frames = config.video and index == 0 and not video
                     outcome = _grasp(
-                        config, sim, renderer, name, T_world_cam, T_est, record, estimator,
-                        (seed, ti, config.estimators.index(estimator_name)), want_frames,
+                        config, sim, renderer, name, view.T_world_cam, est.T_cam_obj,
+                        target.record, estimator, (seed, ti, ei), want_frames,
                     )  # fmt: skip
                     row["grasp_success"] = bool(outcome.success)
                     row["grasp_failure"] = outcome.failure
                     row["grasp_info"] = outcome.info
-                    timings["grasp_plan_s"] = outcome.timings_s.get("plan", 0.0)
-                    timings["grasp_exec_s"] = outcome.timings_s.get("execute", 0.0)
+                    row["timings"]["grasp_plan_s"] = outcome.timings_s.get("plan", 0.0)
+                    row["timings"]["grasp_exec_s"] = outcome.timings_s.get("execute", 0.0)
                     if want_frames and outcome.frames:
                         video = outcome.frames
+                    grasp_trace = outcome.trace
                     step(f"grasped {name} ({estimator_name})")
                 if config.rerun is not None:
                     estimate_traces.append(
                         _estimate_trace(
-                            estimator_name, T_world_cam, T_est, record,
-                            outcome.trace if config.grasp else None,
+                            estimator_name, view.T_world_cam, est.T_cam_obj, target.record,
+                            grasp_trace,
                         )
                     )  # fmt: skip
-                row["timings"] = timings
                 records.append(row)
                 if index < config.overlays:
-                    label = f"{estimator_name}: " + (
-                        f"{row['rot_err_deg']:.1f} deg, {row['trans_err_cm']:.1f} cm"
-                        if T_est is not None
-                        else "failed"
+                    overlays[f"ep{index:04d}_{name}_{estimator_name}.png"] = _overlay(
+                        view, target, est, row
                     )
-                    overlays[f"ep{index:04d}_{name}_{estimator_name}.png"] = box_overlay(
-                        rgb, K, T_gt, Box3D(asset.box_min, asset.box_max), T_est, record.box,
-                        label=label,
-                    )  # fmt: skip
             if config.rerun is not None:
                 from tasks.evaluation.rerun_log import TargetTrace
 
                 traced.append(
                     TargetTrace(
-                        name, asset.name, T_world_cam @ T_gt,
-                        Box3D(asset.box_min, asset.box_max), tuple(estimate_traces),
+                        name, target.asset.name, view.T_world_cam @ target.T_gt,
+                        Box3D(target.asset.box_min, target.asset.box_max), tuple(estimate_traces),
                     )
                 )  # fmt: skip
     episode_s = time.perf_counter() - t_start
@@ -220,8 +170,157 @@ def run_episode(
     if config.rerun is not None:
         from tasks.evaluation.rerun_log import EpisodeTrace
 
-        trace = EpisodeTrace(rgb, K, T_world_cam, tuple(traced))
+        trace = EpisodeTrace(view.frame.rgb, view.frame.K, view.T_world_cam, tuple(traced))
     return EpisodeResult(index, seed, tuple(records), overlays, video, trace)
+
+
+@dataclass(frozen=True, eq=False)
+class SceneView:
+    """Phase 1: the episode's scene, simulated and seen by its camera.
+
+    frame: the camera's RGB, segmentation, depth and K; targets: the objects to evaluate;
+    counts: each target's (visible, alone) pixel counts; scene_s, render_s: seconds spent.
+    """
+
+    scene: Scene
+    sim: Simulation
+    camera: str
+    frame: CameraFrame
+    T_world_cam: np.ndarray
+    targets: tuple[str, ...]
+    counts: dict[str, tuple[int, int]]
+    scene_s: float
+    render_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class TargetQuery:
+    """Phase 2: one target, registered from its references and detected in the frame.
+
+    query: None when no pixel of it is visible; T_gt: its true T_cam_obj; register_s: the
+    registration's seconds (of the first target of this asset: records are reused)."""
+
+    index: int
+    name: str
+    asset: ObjectAsset
+    record: ObjectRecord
+    register_s: float
+    query: Query | None
+    detect_ms: float
+    T_gt: np.ndarray
+    visible_fraction: float
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """Phase 3: one estimator's answer to a target's query (T_cam_obj None on failure)."""
+
+    estimator: str
+    T_cam_obj: np.ndarray | None
+    confidence: float
+    failure: str | None
+    ms: float
+
+
+def _see(config: EvalConfig, sim: Simulation, renderer: SceneRenderer, scene_s: float) -> SceneView:
+    """Render the scene camera and count the targets' pixels."""
+    t = time.perf_counter()
+    scene = sim.scene
+    frame = render_frame(renderer, scene.camera)
+    targets = (scene.target,) if config.targets == "target" else tuple(scene.objects)
+    counts = pixel_counts(sim, renderer, scene.camera, list(targets))
+    return SceneView(
+        scene, sim, scene.camera, frame, sim.T_world_cam(scene.camera), targets, counts,
+        scene_s, time.perf_counter() - t,
+    )  # fmt: skip
+
+
+def _query(
+    config: EvalConfig,
+    view: SceneView,
+    renderer: SceneRenderer,
+    seed: int,
+    ti: int,
+    name: str,
+    registered: dict[str, tuple[ObjectRecord, float]],
+) -> TargetQuery:
+    """Target `name` (the ti-th): its record (registered once per asset, kept in
+    `registered`) and its query in the view's frame."""
+    asset = view.scene.assets[name]
+    if asset.name not in registered:
+        t = time.perf_counter()
+        rec = _register(asset, config, seed, ti)
+        registered[asset.name] = (rec, time.perf_counter() - t)
+    record, register_s = registered[asset.name]
+    t = time.perf_counter()
+    visible, alone = view.counts[name]
+    query = query_from_camera(
+        view.sim, renderer, view.camera, name, phase_rng(seed, _DETECT, ti),
+        detection_noise=config.detection_noise, frame=view.frame, **_sensor_noise(config),
+    )  # fmt: skip
+    detect_ms = 1e3 * (time.perf_counter() - t)
+    return TargetQuery(
+        ti, name, asset, record, register_s, query, detect_ms,
+        view.sim.T_cam_obj(view.camera, name), visible / alone if alone else 0.0,
+    )  # fmt: skip
+
+
+def _estimate_phase(name: str, estimator: Estimator, target: TargetQuery) -> Estimate:
+    """Estimator `name`'s answer to the target's query, timed."""
+    t = time.perf_counter()
+    T_est, confidence, failure = _estimate(estimator, target.query, target.record)
+    return Estimate(name, T_est, confidence, failure, 1e3 * (time.perf_counter() - t))
+
+
+def _row(
+    config: EvalConfig, index: int, seed: int, view: SceneView, target: TargetQuery, est: Estimate
+) -> dict:
+    """The record of one estimate: its score, what it was of, and the timings so far."""
+    asset = target.asset
+    row = _score(
+        asset.model_points, _diameter(asset), asset.symmetric, view.frame.K, target.T_gt,
+        est.T_cam_obj,
+    )  # fmt: skip
+    row.update(
+        episode=index,
+        seed=seed,
+        target=target.name,
+        object=asset.name,
+        estimator=est.estimator,
+        n_refs=config.n_refs,
+        visible_fraction=target.visible_fraction,
+        confidence=float(est.confidence),
+        failure=est.failure,
+        error=None,
+        T_cam_obj_gt=target.T_gt.tolist(),
+        T_cam_obj_est=None if est.T_cam_obj is None else est.T_cam_obj.tolist(),
+        grasp_success=None,
+        grasp_failure=None,
+        grasp_info=None,
+    )
+    row["timings"] = {
+        "scene_s": view.scene_s,
+        "render_s": view.render_s,
+        "register_s": target.register_s,
+        "register_render_s": 1e-3 * target.record.meta.get("timings_ms", {}).get("render", 0.0),
+        "detect_ms": target.detect_ms,
+        "estimate_ms": est.ms,
+    }
+    return row
+
+
+def _overlay(view: SceneView, target: TargetQuery, est: Estimate, row: dict) -> np.ndarray:
+    """The estimate's box (blue) over the true one (green) on the scene image."""
+    label = f"{est.estimator}: " + (
+        f"{row['rot_err_deg']:.1f} deg, {row['trans_err_cm']:.1f} cm"
+        if est.T_cam_obj is not None
+        else "failed"
+    )
+    asset = target.asset
+    return box_overlay(
+        view.frame.rgb, view.frame.K, target.T_gt, Box3D(asset.box_min, asset.box_max),
+        est.T_cam_obj, target.record.box, label=label,
+    )  # fmt: skip
 
 
 def _estimate_trace(estimator_name, T_world_cam, T_est, record, grasp_trace):
