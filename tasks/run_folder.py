@@ -135,7 +135,9 @@ class RunFolderLock:
 
 
 def _holder_line() -> str:
-    command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "python"
+    name = Path(sys.argv[0]).name if sys.argv else "python"
+    name = "boxgrasp" if name == "cli.py" else name  # python -m tasks.cli
+    command = " ".join([name, *sys.argv[1:]])
     return json.dumps(
         {
             "pid": os.getpid(),

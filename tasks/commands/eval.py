@@ -248,11 +248,14 @@ def print_summary(summary: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run or resume the evaluation; print the summary and where the outputs are."""
-    from tasks.evaluation.runner import run_eval
+    from tasks.run_folder import RunFolderLock
 
     config = config_from_args(args)
-    check_checkpoint(config)
-    result = run_eval(config, progress=not args.quiet)
+    with RunFolderLock(config.out_dir):  # first: a folder in use is refused at once
+        from tasks.evaluation.runner import run_eval
+
+        check_checkpoint(config)
+        result = run_eval(config, progress=not args.quiet)
     if result.skipped:
         print(f"resumed: {result.skipped} episodes were already done, ran {result.ran}")
     if result.errors:

@@ -47,13 +47,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run every value of the sweep, then print where the combined report is."""
-    from tasks.evaluation.stress import run_stress
     from tasks.run_folder import RunFolderLock
 
     out = args.out if args.out is not None else f"stress-{args.sweep}"
     base = eval_command.config_from_args(args, out=str(out))
-    eval_command.check_checkpoint(base)
-    with RunFolderLock(out):  # the sweep's folder; each value's run locks its own as well
+    with RunFolderLock(out):  # first: the sweep's folder (each value's run locks its own too)
+        from tasks.evaluation.stress import run_stress
+
+        eval_command.check_checkpoint(base)
         report = run_stress(args.sweep, base, out, values=args.values, progress=not args.quiet)
     print(f"wrote {report}")
     return 0

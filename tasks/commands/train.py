@@ -107,6 +107,11 @@ def _write_errors(out: Path):  # noqa: ANN202
 
 def run(args: argparse.Namespace) -> int:
     """Build the configs from the arguments and train; prints the last validation."""
+    with RunFolderLock(args.out):  # first: a folder in use is refused at once
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from perception.corner_net import CONFIGS, PRECISION_CHOICES
     from perception.training.losses import LossWeights
     from perception.training.trainer import TrainConfig, train
@@ -168,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.curriculum:
         cfg = replace(cfg, curriculum=())
-    with RunFolderLock(args.out), _write_errors(args.out):  # a second run refuses here
+    with _write_errors(args.out):
         train(
             CONFIGS[args.config],
             cfg,

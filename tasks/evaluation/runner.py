@@ -160,8 +160,8 @@ def run_eval(
     filesystem) raises OutputWriteError; the episodes recorded before stay valid.
     """
     t0 = time.perf_counter()
-    check_run(config)
-    with RunFolderLock(config.out_dir) as lock:
+    with RunFolderLock(config.out_dir) as lock:  # first: a folder in use is refused at once
+        check_run(config)
         if lock.taken_over and progress:
             print(f"note: took over {config.out_dir} from a run that ended without releasing it "
                   f"({lock.taken_over})", file=sys.stderr)  # fmt: skip

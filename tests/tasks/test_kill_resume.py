@@ -72,6 +72,19 @@ def _done_episodes(out: Path) -> int:
     return len({r["episode"] for r in read_records(out / EPISODES_FILE)})
 
 
+def _stage(out: Path, since: float) -> str:
+    """How far a run started at `since` (time.time()) had got with its outputs when killed."""
+    if _done_episodes(out) < N_EPISODES:
+        return "episodes"
+
+    def written(name: str) -> bool:
+        return (out / name).exists() and (out / name).stat().st_mtime >= since
+
+    if not written("summary.json"):
+        return "before the summary"
+    return "report written" if written("report.md") else "summary written, report not"
+
+
 def _wait_for(proc: subprocess.Popen, condition, timeout: float = 120) -> None:
     """Poll `condition()` until it holds or `proc` ends."""
     deadline = time.monotonic() + timeout
@@ -95,7 +108,11 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
     for k in range(KILLS):
         left = N_EPISODES - _done_episodes(out)
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
-        aim = ("anywhere", "after a record", "outputs")[k % 3]
+        # while episodes are left, anywhere or just after a record (the last one's is followed
+        # by the summary and report); then in the start-up or the outputs of a run with none
+        aims = ("anywhere", "after a record") if left > 0 else ("anywhere", "outputs")
+        aim = aims[(k // 2) % 2]
+        started = time.time()
         proc = subprocess.Popen(
             _command(out),
             stdout=subprocess.DEVNULL,
@@ -103,15 +120,12 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
             text=True,
             start_new_session=True,  # its own process group, as a shell job
         )
-        if aim == "anywhere":
-            moment = rng.uniform(0.1, t_tail + left * t_episode)
-        elif aim == "after a record" and left > 0:
+        if aim == "anywhere":  # in the start-up or the next two episodes
+            moment = rng.uniform(0.1, t_tail + min(left, 2) * t_episode)
+        elif aim == "after a record":
             _wait_for(proc, lambda n=left: N_EPISODES - _done_episodes(out) < n)
-            moment = rng.uniform(0.0, t_episode)  # in the next episode or its record
-        elif left > 0:
-            _wait_for(proc, lambda: _done_episodes(out) == N_EPISODES)
-            moment = rng.uniform(0.0, t_write)  # while the summary and report are written
-        else:
+            moment = rng.uniform(0.0, 0.5 * t_episode)  # in the next episode or its record
+        else:  # while the summary and report are written
             moment = rng.uniform(max(t_tail - 2 * t_write, 0.1), t_tail)
         try:
             proc.wait(timeout=moment)
@@ -119,15 +133,16 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, sig)
             proc.communicate(timeout=120)
-            cut = sorted(p.name for p in out.rglob("*tmp*"))  # files a kill left half written
-            landed.append((sig.name, aim, left, N_EPISODES - _done_episodes(out), cut))
+            landed.append(
+                (sig.name, aim, left, N_EPISODES - _done_episodes(out), _stage(out, started))
+            )
         deadline = time.monotonic() + 60
         while _live_members(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not _live_members(proc.pid), f"{sig.name} left processes of the run behind"
     _run(out)
     print(f"{len(landed)} of {KILLS} kills landed (signal, aimed at, episodes left before")
-    print("and after, temporary files left):")
+    print("and after, what the outputs were at the kill):")
     print("\n".join(map(str, landed)))
     assert len(landed) >= KILLS // 2, f"only {len(landed)} of {KILLS} kills landed: {landed}"
 

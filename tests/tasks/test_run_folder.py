@@ -61,13 +61,16 @@ def test_a_second_eval_on_a_folder_in_use_refuses_and_the_first_finishes(tmp_pat
     while not (out / "config.json").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
     before = (out / "config.json").stat().st_mtime_ns
+    t0 = time.monotonic()
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    refused_s = time.monotonic() - t0
     still_running = first.poll() is None
     _, first_err = first.communicate(timeout=300)
     assert still_running, "the first run ended before the second started: nothing was tested"
     assert second.returncode == 2
     err = second.stderr.strip().splitlines()
     assert len(err) == 1 and "in use by another run" in err[0] and f"pid {first.pid}" in err[0]
+    assert refused_s < 10, f"refused after {refused_s:.1f} s, not at once"  # ~1.3 s at load 9
     assert first.returncode == 0, first_err
     assert (out / "config.json").stat().st_mtime_ns == before  # the second wrote nothing
     records = read_records(out / "episodes.jsonl")
