@@ -11,9 +11,17 @@ import cv2
 import numpy as np
 
 from geometry import invert, look_at
+from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView, build_record, camera_distance, reference_poses
+from perception.registration import (
+    ReferenceView,
+    box_from_depth,
+    box_from_silhouettes,
+    build_record,
+    camera_distance,
+    reference_poses,
+)
 from scenes.asset import ObjectAsset
 from scenes.textures import label_texture
 from sim.camera import fovy_from_intrinsics
@@ -22,6 +30,7 @@ from sim.object_view import ObjectViewRenderer
 __all__ = [
     "render_references",
     "register",
+    "noisy_box",
     "render_query",
     "random_background",
     "BACKGROUNDS",
@@ -102,14 +111,19 @@ def register(
     hemisphere: bool = False,
     pose_noise: tuple[float, float] = (0.0, 0.0),
     features: tuple[str, ...] = ("matching",),
+    box_noise: float = 0.0,
+    box_rng: np.random.Generator | None = None,
 ) -> ObjectRecord:
     """Register `asset` from n_views rendered reference views: the record estimators use.
 
     box_source: "depth" (masked depth, BoxDreamer's way), "rgb" (silhouette carving, no
     depth), or "true" (the mesh's box: an upper bound). pose_noise: (rotation degrees,
     translation metres) standard deviations added to the reference poses the registration
-    believes. features: estimators whose reference features are cached in the record. The
-    record's meta holds the time of each step ("timings_ms").
+    believes. features: estimators whose reference features are cached in the record.
+    box_noise: standard deviation of each bound of that box, a fraction of its extent on that
+    axis (`noisy_box`), drawn from `box_rng` (a stream of its own, so the views do not change
+    with it); 0: the box as found. The record's meta holds the time of each step
+    ("timings_ms").
     """
     t0 = time.perf_counter()
     views = render_references(
@@ -123,17 +137,30 @@ def register(
     )
     t_render = time.perf_counter()
     true_box = (asset.box_min, asset.box_max) if box_source == "true" else None
+    meta = {"source": asset.source, "render_size": render_size, "fovy_deg": fovy_deg}
+    source = box_source
+    if box_noise:
+        if not (np.isfinite(box_noise) and box_noise > 0) or box_rng is None:
+            raise InvalidInputError(
+                f"box_noise must be a finite fraction > 0 with a box_rng, got {box_noise!r} "
+                f"and {'no' if box_rng is None else 'a'} box_rng"
+            )
+        found = {"depth": box_from_depth, "rgb": box_from_silhouettes}
+        box = found[box_source](views) if box_source in found else Box3D(*true_box)
+        noisy = noisy_box(box, box_noise, box_rng)
+        true_box, source = (noisy.min, noisy.max), "true"  # the noisy box, taken as given
+        meta.update(box_noise=box_noise, box_from=box_source)
     record = build_record(
         views,
         rng,
         name=asset.name,
         symmetric=asset.symmetric,
-        box_source=box_source,
+        box_source=source,
         crop_size=crop_size,
         pose_noise=pose_noise,
         features=features,
         true_box=true_box,
-        meta={"source": asset.source, "render_size": render_size, "fovy_deg": fovy_deg},
+        meta=meta,
     )
     timings = dict(record.meta["timings_ms"])
     timings["render"] = 1e3 * (t_render - t0)
@@ -165,3 +192,14 @@ def render_query(
     bg = random_background(rng, renderer.height, renderer.width, background)
     v = renderer.render(T_cam_obj, bg)
     return ReferenceView(v.rgb, v.depth, v.mask, v.K, v.T_cam_obj)
+
+
+def noisy_box(box: Box3D, sigma: float, rng: np.random.Generator) -> Box3D:
+    """`box` with each of its 6 bounds moved by N(0, sigma * extent on that axis) (metres);
+    the result keeps at least 10 % of each extent."""
+    ext = box.extents
+    lo = box.min + rng.normal(0.0, sigma, 3) * ext
+    hi = box.max + rng.normal(0.0, sigma, 3) * ext
+    mid = 0.5 * (lo + hi)
+    half = np.maximum(0.5 * (hi - lo), 0.05 * ext)
+    return Box3D(mid - half, mid + half)

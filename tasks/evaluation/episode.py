@@ -420,50 +420,20 @@ def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
 
 
 def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):
-    """The asset's ObjectRecord from n_refs rendered references (box noise applied)."""
-    from perception.references import register, render_references
-    from perception.registration import box_from_depth, box_from_silhouettes, build_record
+    """The asset's ObjectRecord from n_refs rendered references (box noise applied, from
+    its own stream)."""
+    from perception.references import register
 
-    rng = phase_rng(seed, _REGISTER, target_index)
-    features = registration_features(config.estimators)
-    if config.box_noise == 0.0:
-        return register(
-            asset,
-            config.n_refs,
-            rng,
-            box_source=config.box_source,
-            render_size=config.ref_size,
-            features=features,
-        )
-    views = render_references(asset, config.n_refs, rng, size=config.ref_size)
-    if config.box_source == "depth":
-        box = box_from_depth(views)
-    elif config.box_source == "rgb":
-        box = box_from_silhouettes(views)
-    else:
-        box = Box3D(asset.box_min, asset.box_max)
-    noisy = noisy_box(box, config.box_noise, phase_rng(seed, _BOX_NOISE, target_index))
-    return build_record(
-        views,
-        rng,
-        name=asset.name,
-        symmetric=asset.symmetric,
-        box_source="true",
-        true_box=(noisy.min, noisy.max),
-        features=features,
-        meta={"source": asset.source, "box_noise": config.box_noise, "box_from": config.box_source},
+    return register(
+        asset,
+        config.n_refs,
+        phase_rng(seed, _REGISTER, target_index),
+        box_source=config.box_source,
+        render_size=config.ref_size,
+        features=registration_features(config.estimators),
+        box_noise=config.box_noise,
+        box_rng=phase_rng(seed, _BOX_NOISE, target_index) if config.box_noise else None,
     )
-
-
-def noisy_box(box: Box3D, sigma: float, rng: np.random.Generator) -> Box3D:
-    """`box` with each of its 6 bounds moved by N(0, sigma * extent on that axis) (metres);
-    the result keeps at least 10 % of each extent."""
-    ext = box.extents
-    lo = box.min + rng.normal(0.0, sigma, 3) * ext
-    hi = box.max + rng.normal(0.0, sigma, 3) * ext
-    mid = 0.5 * (lo + hi)
-    half = np.maximum(0.5 * (hi - lo), 0.05 * ext)
-    return Box3D(mid - half, mid + half)
 
 
 def _estimate(

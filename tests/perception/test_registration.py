@@ -115,3 +115,29 @@ def test_pose_noise_has_the_requested_size_and_degrades_the_box_gracefully(objec
 def test_register_refuses_a_fractional_view_count_or_a_seed_for_an_rng(n_views, rng, match):
     with pytest.raises(InvalidInputError, match=match):
         register(make_object("box", 1_000_001), n_views, rng)
+
+
+def test_box_noise_moves_the_registered_box_from_its_own_stream_and_nothing_else():
+    asset = make_object(FAMILIES[0], TEST_SEEDS[0])
+    exact = register(asset, 3, np.random.default_rng(5), features=())
+    noisy = [
+        register(
+            asset, 3, np.random.default_rng(5), features=(), box_noise=0.1,
+            box_rng=np.random.default_rng(9),
+        )
+        for _ in range(2)
+    ]  # fmt: skip
+    np.testing.assert_array_equal(noisy[0].box.min, noisy[1].box.min)  # seeded
+    moved = np.abs(noisy[0].box.min - exact.box.min).max()
+    assert 1e-4 < moved < 0.5 * exact.box.extents.max()
+    # The views and their crops are the noiseless registration's: only the box moved.
+    np.testing.assert_array_equal(noisy[0].crops, exact.crops)
+    np.testing.assert_array_equal(noisy[0].T_cam_obj, exact.T_cam_obj)
+    assert noisy[0].meta["box_noise"] == 0.1 and noisy[0].meta["box_from"] == "depth"
+    with pytest.raises(InvalidInputError, match="box_rng"):
+        register(asset, 3, np.random.default_rng(5), features=(), box_noise=0.1)
+    with pytest.raises(InvalidInputError, match="box_noise"):
+        register(
+            asset, 3, np.random.default_rng(5), features=(), box_noise=float("nan"),
+            box_rng=np.random.default_rng(9),
+        )  # fmt: skip
