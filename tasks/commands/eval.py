@@ -2,7 +2,8 @@
 
 Writes `config.json`, `episodes.jsonl` (one line per episode, target and estimator, appended
 as each episode finishes), `summary.json`, `report.md` with `plots/`, `overlays/` and a grasp
-video into --out. The same command run again resumes where it stopped.
+video into --out. The same command run again resumes where it stopped; a second command on
+a folder in use is refused at once (the folder's lock, `tasks.run_folder`).
 """
 
 from __future__ import annotations
