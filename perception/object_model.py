@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError, RecordError
-from perception.registration import ReferenceView
+from perception.types import ReferenceView
 
 __all__ = ["ObjectModel", "fuse_object_model", "model_voxel_m", "FEATURE_KEY"]
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from geometry import invert, look_at
 from perception.box import Box3D
+from perception.estimators.base import make_estimator
 from perception.exceptions import InvalidInputError
 from perception.record import ObjectRecord
 from perception.registration import (
@@ -158,7 +159,7 @@ def register(
         box_source=source,
         crop_size=crop_size,
         pose_noise=pose_noise,
-        features=features,
+        features=tuple(make_estimator(name) for name in features),
         true_box=true_box,
         meta=meta,
     )

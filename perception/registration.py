@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -24,9 +24,9 @@ from perception.detection import mask_box
 from perception.exceptions import InvalidInputError
 from perception.heatmap import corner_heatmaps
 from perception.record import ObjectRecord
+from perception.types import FeatureSource, ReferenceView
 
 __all__ = [
-    "ReferenceView",
     "fps_directions",
     "camera_distance",
     "reference_poses",
@@ -37,22 +37,6 @@ __all__ = [
     "build_record",
     "BOX_SOURCES",
 ]
-
-
-@dataclass(frozen=True, eq=False)
-class ReferenceView:
-    """A reference image of the object alone with its known pose.
-
-    rgb [H, W, 3] uint8, depth [H, W] float32 metres (0 = none; all zeros for RGB-only),
-    mask [H, W] bool, K [3, 3], T_cam_obj [4, 4]. `sim.object_view.ObjectView` has the same
-    fields, so a rendered view can be passed as it is.
-    """
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    mask: np.ndarray
-    K: np.ndarray
-    T_cam_obj: np.ndarray
 
 
 def fps_directions(
@@ -285,7 +269,7 @@ def build_record(
     box_source: str = "depth",
     crop_size: int = 128,
     pose_noise: tuple[float, float] = (0.0, 0.0),
-    features: tuple[str, ...] = (),
+    features: Sequence[FeatureSource] = (),
     true_box: tuple[np.ndarray, np.ndarray] | None = None,
     meta: dict | None = None,
 ) -> ObjectRecord:
@@ -293,12 +277,11 @@ def build_record(
 
     box_source: "depth", "rgb" (silhouettes only; depth is not kept) or "true" (then
     `true_box` = (min, max) is used). pose_noise: (rotation deg, translation m) standard
-    deviations added to the view poses first, as a reconstruction would err. features: names
-    of estimators (see `perception.estimators.make_estimator`) whose `prepare` results are
-    cached. meta["timings_ms"] gets the time of each step.
+    deviations added to the view poses first, as a reconstruction would err. features: the
+    estimators (`perception.types.FeatureSource`, e.g. from `make_estimator`) whose `prepare`
+    results are cached, given the views as this registration sees them (poses with their
+    noise, no depth for an RGB-only box). meta["timings_ms"] gets the time of each step.
     """
-    from perception.estimators.base import make_estimator
-
     if box_source not in BOX_SOURCES:
         raise InvalidInputError(f"box_source must be one of {BOX_SOURCES}, got {box_source!r}")
     t0 = time.perf_counter()
@@ -347,9 +330,8 @@ def build_record(
     )
     t_crops = time.perf_counter()
     timings = {"box": 1e3 * (t_box - t0), "crops": 1e3 * (t_crops - t_box)}
-    for est_name in features:
+    for estimator in features:
         t = time.perf_counter()
-        estimator = make_estimator(est_name)
         record = record.with_features(estimator.feature_key, estimator.prepare(views, record))
-        timings[f"features/{est_name}"] = 1e3 * (time.perf_counter() - t)
+        timings[f"features/{estimator.name}"] = 1e3 * (time.perf_counter() - t)
     return dataclasses.replace(record, meta={**record.meta, "timings_ms": timings})

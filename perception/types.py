@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -10,6 +11,22 @@ from geometry import check_intrinsics, check_transform
 from perception.exceptions import InvalidInputError
 
 __all__ = ["Detection", "PoseEstimate", "Query"]
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceView:
+    """A reference image of the object alone with its known pose.
+
+    rgb [H, W, 3] uint8, depth [H, W] float32 metres (0 = none; all zeros for RGB-only),
+    mask [H, W] bool, K [3, 3], T_cam_obj [4, 4]. `sim.object_view.ObjectView` has the same
+    fields, so a rendered view can be passed as it is.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    K: np.ndarray
+    T_cam_obj: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,3 +165,15 @@ class PoseEstimate:
     ) -> PoseEstimate:
         """A failed estimate with `reason` (and whatever timings and corners it got to)."""
         return cls(None, 0.0, corners_uv, dict(timings_ms or {}), reason)
+
+
+class FeatureSource(Protocol):
+    """What registration caches features from (`perception.registration.build_record`): an
+    estimator's `feature_key`, `name` and `prepare(views, record)` (`Estimator` has them)."""
+
+    name: str
+
+    @property
+    def feature_key(self) -> str: ...
+
+    def prepare(self, views: list[ReferenceView], record: Any) -> dict: ...

@@ -78,7 +78,6 @@ def test_the_parser_sees_function_local_and_relative_imports(tmp_path: Path) -> 
 # Import circles that are still to be cut (issue 20, part 4), each as its sorted modules.
 # Nothing new may be added; take a circle off once it is cut.
 KNOWN_CIRCLES = {
-    ("perception/estimators/base.py", "perception/registration.py"),
     ("tasks/evaluation/report.py", "tasks/evaluation/runner.py"),
 }
 

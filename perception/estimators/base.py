@@ -25,8 +25,7 @@ import numpy as np
 
 from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView
-from perception.types import Detection, PoseEstimate, Query
+from perception.types import Detection, PoseEstimate, Query, ReferenceView
 
 __all__ = [
     "Estimator",

@@ -47,8 +47,7 @@ from perception.exceptions import CheckpointError, InvalidInputError, RecordErro
 from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView
-from perception.types import PoseEstimate, Query
+from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = [
     "BoxDreamerEstimator",

@@ -43,8 +43,7 @@ from perception.exceptions import InvalidInputError
 from perception.metrics import rotation_error_deg
 from perception.pnp import solve_pnp_ransac
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView
-from perception.types import PoseEstimate, Query
+from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = ["Guided", "guided_matches", "box_half_turns"]
 

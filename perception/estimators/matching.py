@@ -26,8 +26,7 @@ from perception.estimators.base import Estimator, check_query, implausible_pose,
 from perception.exceptions import InvalidInputError, PerceptionError, RecordError
 from perception.pnp import PnPResult, solve_pnp_ransac
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView
-from perception.types import PoseEstimate, Query
+from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = ["MatchingConfig", "MatchingEstimator"]
 

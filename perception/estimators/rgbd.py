@@ -57,9 +57,8 @@ from perception.pose_search import (
     to_T_cam_obj,
 )
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView
 from perception.rotations import icosphere, rotation_grid, rotation_to
-from perception.types import PoseEstimate, Query
+from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
 

@@ -14,8 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from perception.record import ObjectRecord
-from perception.registration import ReferenceView, backproject
+from perception.registration import backproject
 from perception.symmetry import object_symmetries
+from perception.types import ReferenceView
 from scenes.asset import ObjectAsset
 from scenes.panda import GRIPPER_MAX_OPENING
 from tasks.grasp_planner.candidates import (

@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 from perception.references import register
-from perception.registration import ReferenceView, backproject
+from perception.registration import backproject
 from perception.symmetry import object_symmetries, rotation_about
+from perception.types import ReferenceView
 from scenes.procedural import make_object
 
 # (family, test-split seed): extents in the comments (cm).
