@@ -37,6 +37,7 @@ __all__ = [
     "GraspOutcome",
     "ContactLog",
     "execute_grasp",
+    "chain_ticks",
     "held_between_pads",
 ]
 
@@ -204,7 +205,7 @@ def execute_grasp(
     rest_z = float(sim.T_world_obj(target)[2, 3])
     log = ContactLog(sim, exclude=target)
     previous_tick = arm.on_tick
-    arm.on_tick = log if previous_tick is None else _chain(previous_tick, log)
+    arm.on_tick = log if previous_tick is None else chain_ticks(previous_tick, log)
     motions: dict[str, MotionResult] = {}
     corrections = 0
     try:
@@ -314,7 +315,9 @@ def _phase_ok(name: str, result: MotionResult) -> bool:
     return True
 
 
-def _chain(first, second):
+def chain_ticks(first: Callable, second: Callable) -> Callable:
+    """An `ArmController.on_tick` callback that calls `first`, then `second`."""
+
     def both(model: mujoco.MjModel, data: mujoco.MjData) -> None:
         first(model, data)
         second(model, data)

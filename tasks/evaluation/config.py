@@ -12,13 +12,13 @@ change any record; `result_fields()` is the rest, which a resumed run must match
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
 
+from geometry import check_number, is_int
 from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from tasks.exceptions import ConfigError
@@ -146,12 +146,12 @@ class EvalConfig:
                     f"visible must be MIN MAX with 0 <= MIN < MAX <= 1, got {self.visible}"
                 )
         _positive_int("clutter", self.clutter, hint="a scene needs at least one object")
-        _finite_range("detection_noise", self.detection_noise, 0.0, 1.0)
-        _finite_range("depth_noise", self.depth_noise, 0.0, MAX_DEPTH_NOISE)
-        _finite_range("mask_noise", self.mask_noise, 0.0, MAX_MASK_NOISE_PX)
-        _finite_range("perturb", self.perturb, 0.0, 0.2)
-        _finite_range("slide_speed", self.slide_speed, 0.0, 0.2)
-        _finite_range("box_noise", self.box_noise, 0.0, 1.0)
+        check_number(self.detection_noise, "detection_noise", 0.0, 1.0, error=ConfigError)
+        check_number(self.depth_noise, "depth_noise", 0.0, MAX_DEPTH_NOISE, error=ConfigError)
+        check_number(self.mask_noise, "mask_noise", 0.0, MAX_MASK_NOISE_PX, error=ConfigError)
+        check_number(self.perturb, "perturb", 0.0, 0.2, error=ConfigError)
+        check_number(self.slide_speed, "slide_speed", 0.0, 0.2, error=ConfigError)
+        check_number(self.box_noise, "box_noise", 0.0, 1.0, error=ConfigError)
         if self.perturb > 0 and not self.grasp:
             raise ConfigError("perturb pushes the object during the grasp approach: it needs grasp")
         if self.slide_speed > 0 and not self.grasp:
@@ -250,14 +250,9 @@ def check_estimators(names: tuple[str, ...]) -> None:
 
 
 def _positive_int(name: str, value: object, hint: str = "") -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+    if not is_int(value) or value < 1:
         extra = f" ({hint})" if hint else ""
         raise ConfigError(f"{name} must be a positive integer, got {value!r}{extra}")
-
-
-def _finite_range(name: str, value: float, lo: float, hi: float) -> None:
-    if not isinstance(value, (int, float)) or not math.isfinite(value) or not lo <= value <= hi:
-        raise ConfigError(f"{name} must be a number in [{lo}, {hi}], got {value!r}")
 
 
 def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry import invert
+from geometry import finite_or_none, invert
 from perception.box import Box3D
 from perception.estimators.base import (
     Estimator,
@@ -467,11 +467,6 @@ def _diameter_of(name: str, points: bytes) -> float:
     return diameter(np.frombuffer(points, dtype=np.float64).reshape(-1, 3))
 
 
-def _finite(x: float) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
 def _score(
     pts: np.ndarray | None,
     diam: float | None,
@@ -492,11 +487,11 @@ def _score(
     thr = np.inf if diam is None else 0.1 * diam
     e_adds_or_add = e_adds if symmetric else e_add
     return {
-        "add_m": _finite(e_add),
-        "adds_m": _finite(e_adds),
-        "proj2d_px": _finite(e_proj),
-        "rot_err_deg": _finite(e_rot),
-        "trans_err_cm": _finite(e_trans),
+        "add_m": finite_or_none(e_add),
+        "adds_m": finite_or_none(e_adds),
+        "proj2d_px": finite_or_none(e_proj),
+        "rot_err_deg": finite_or_none(e_rot),
+        "trans_err_cm": finite_or_none(e_trans),
         "diameter_m": diam,
         "symmetric": bool(symmetric),
         "add_01d": bool(e_add < thr),
@@ -606,7 +601,7 @@ def _reestimator(
         log.append(
             {
                 "camera": "scene" if camera == sim.scene.camera else "wrist",
-                "add_or_adds_m": _finite(error(asset.model_points, T_gt, T)) if ok else None,
+                "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
                 "ms": 1000.0 * (time.perf_counter() - t),
             }
         )

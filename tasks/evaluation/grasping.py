@@ -165,16 +165,9 @@ MOVED_DEG = 5.0
 
 def _add_tick(arm, tick: Callable) -> None:
     """Chain `tick` after the arm's on_tick callback (if any)."""
-    first = arm.on_tick
-    if first is None:
-        arm.on_tick = tick
-        return
+    from tasks.grasp_execution import chain_ticks
 
-    def both(model, data) -> None:
-        first(model, data)
-        tick(model, data)
-
-    arm.on_tick = both
+    arm.on_tick = tick if arm.on_tick is None else chain_ticks(arm.on_tick, tick)
 
 
 class TargetSlide:
