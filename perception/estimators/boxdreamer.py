@@ -154,15 +154,14 @@ def decode_pose(
 class BoxDreamerEstimator(Estimator):
     """Corner-network pose estimator (see the module docstring).
 
-    checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`);
-    n_refs: references fed to the network (K); attention: "cross" (default: query tokens
-    attend to the cached reference tokens) or "full" (self-attention over all tokens, the
-    published form and the training mode; None: the checkpoint's); threads: torch threads
-    (None: leave torch's setting); precision "auto" (default: `default_precision()`, fp32
-    unless the CPU has native bf16), "fp32" or "bf16" (the training precision); passes: 1
-    (references by similarity only) or 2 (then again around the first pose's viewpoint);
-    near_deg: the neighbourhood of views fed (see the module docstring).
-    The defaults are the fastest of the four attention x precision variants on a CPU, and as
+    checkpoint: a safetensors file from `boxgrasp train` (default: the shipped `small`); n_refs:
+    references fed to the network (K); attention: "cross" (default: query tokens attend to the
+    cached reference tokens) or "full" (self-attention over all tokens, the published form and
+    the training mode; None: the checkpoint's); precision "auto" (default:
+    `default_precision()`, fp32 unless the CPU has native bf16), "fp32" or "bf16" (the training
+    precision); passes: 1 (references by similarity only) or 2 (then again around the first
+    pose's viewpoint); near_deg: the neighbourhood of views fed (see the module docstring). The
+    defaults are the fastest of the four attention x precision variants on a CPU, and as
     accurate as the others (model card, "Speed"; measured on CPUs without native bf16, where
     "auto" is fp32; bf16 autocast is about ten times slower there).
     """
@@ -174,7 +173,6 @@ class BoxDreamerEstimator(Estimator):
         checkpoint: str | Path | None = None,
         n_refs: int = 5,
         attention: str | None = "cross",
-        threads: int | None = None,
         model: CornerNet | None = None,
         precision: str = "auto",
         passes: int = 2,
@@ -189,8 +187,6 @@ class BoxDreamerEstimator(Estimator):
         self.precision = precision
         if n_refs < 1:
             raise InvalidInputError(f"n_refs must be >= 1, got {n_refs}")
-        if threads is not None:
-            torch.set_num_threads(threads)
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         if model is None:
             if not path.is_file():
