@@ -75,13 +75,6 @@ def test_the_parser_sees_function_local_and_relative_imports(tmp_path: Path) -> 
     assert "tasks.cli" in names and "scenes.builder" in names
 
 
-# Import circles that are still to be cut (issue 20, part 4), each as its sorted modules.
-# Nothing new may be added; take a circle off once it is cut.
-KNOWN_CIRCLES = {
-    ("tasks/evaluation/report.py", "tasks/evaluation/runner.py"),
-}
-
-
 def _module_of(name: str) -> str | None:
     """The project file (relative path) that dotted `name` is, or is a name inside; None if none."""
     parts = name.split(".")
@@ -139,14 +132,11 @@ def _circles(graph: dict[str, set[str]]) -> list[tuple[str, ...]]:
 
 
 def test_no_import_circles_among_modules() -> None:
-    circles = set(_circles(_import_graph()))
-    new = sorted(circles - KNOWN_CIRCLES)
-    assert not new, (
-        f"modules that import each other (function-local imports included): {new}; move what "
-        "both need into a third module that both import"
+    circles = sorted(_circles(_import_graph()))
+    assert not circles, (
+        f"modules that import each other (function-local imports included): {circles}; move "
+        "what both need into a third module that both import"
     )
-    cut = sorted(KNOWN_CIRCLES - circles)
-    assert not cut, f"these circles are cut now: take them off KNOWN_CIRCLES: {cut}"
 
 
 def test_the_circle_finder_finds_a_circle_and_only_it() -> None:

@@ -110,7 +110,8 @@ def _run(args: argparse.Namespace, grasp: bool) -> int:
 
     from tasks.commands.eval import print_summary
     from tasks.evaluation.backends import SerialBackend
-    from tasks.evaluation.runner import load_run, run_eval
+    from tasks.evaluation.run_files import load_run
+    from tasks.evaluation.runner import run_eval
 
     config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun)
     per_target = 1 + (len(config.estimators) if grasp else 0)

@@ -50,7 +50,7 @@ class Run:
 
 def load(out: str | os.PathLike, label: str = "") -> Run:
     """The Run of the eval output folder `out`."""
-    from tasks.evaluation.runner import load_run
+    from tasks.evaluation.run_files import load_run
 
     config, records = load_run(out)
     return Run(label, Path(out), config, records)

@@ -32,31 +32,22 @@ import cv2
 from tasks.evaluation.backends import Backend, make_backend
 from tasks.evaluation.config import EvalConfig, check_estimators
 from tasks.evaluation.episode import EpisodeResult, error_records, object_source
-from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog, read_records
+from tasks.evaluation.episode_log import EPISODES_FILE, EpisodeLog
+from tasks.evaluation.run_files import (
+    CONFIG_FILE,
+    ERRORS_FILE,
+    OVERLAY_DIR,
+    REPORT_FILE,
+    SUMMARY_FILE,
+    VIDEO_FILE,
+    load_run,
+)
 from tasks.evaluation.summary import summarize, write_summary
 from tasks.exceptions import ConfigError, OutputWriteError, TaskError
 from tasks.run_folder import RunFolderLock
 
-__all__ = [
-    "RunResult",
-    "run_eval",
-    "check_run",
-    "load_run",
-    "CONFIG_FILE",
-    "SUMMARY_FILE",
-    "ERRORS_FILE",
-    "OVERLAY_DIR",
-    "VIDEO_FILE",
-    "REPORT_FILE",
-    "output_error",
-]
+__all__ = ["RunResult", "run_eval", "check_run", "output_error"]
 
-CONFIG_FILE = "config.json"
-SUMMARY_FILE = "summary.json"
-ERRORS_FILE = "errors.jsonl"
-OVERLAY_DIR = "overlays"
-VIDEO_FILE = "grasp.gif"
-REPORT_FILE = "report.md"
 _ATTEMPTS = 2  # an episode that fails is retried once
 
 
@@ -273,21 +264,6 @@ def _log_error(out: Path, index: int, attempt: int, error: str) -> None:
     line = {"episode": index, "attempt": attempt, "error": error, "time": time.time()}
     with open(out / ERRORS_FILE, "a") as f:
         f.write(json.dumps(line) + "\n")
-
-
-def load_run(out: str | os.PathLike) -> tuple[EvalConfig, list[dict]]:
-    """The configuration and the records (episodes below config.episodes) of a run folder."""
-    out = Path(out)
-    cfg_path = out / CONFIG_FILE
-    if not cfg_path.is_file():
-        raise ConfigError(f"{out} holds no {CONFIG_FILE}: not an eval output folder")
-    try:
-        config = EvalConfig.from_dict(json.loads(cfg_path.read_text()))
-    except (OSError, ValueError, TypeError) as exc:
-        raise ConfigError(f"{cfg_path} is unreadable ({exc})") from exc
-    records = [r for r in read_records(out / EPISODES_FILE) if r["episode"] < config.episodes]
-    records.sort(key=lambda r: (r["episode"], config.estimators.index(r["estimator"])))
-    return config, records
 
 
 def write_outputs(out: Path, config: EvalConfig, *, report: bool = True) -> dict:

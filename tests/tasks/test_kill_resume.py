@@ -25,7 +25,7 @@ import numpy as np
 
 from tasks.evaluation.episode_log import EPISODES_FILE, read_records
 from tasks.evaluation.report import load, report_markdown
-from tasks.evaluation.runner import load_run
+from tasks.evaluation.run_files import load_run
 from tasks.evaluation.summary import summarize
 
 KILLS = int(os.environ.get("BOXGRASP_KILLS", "4"))
