@@ -89,13 +89,9 @@ def _table(records: list[dict], estimators: tuple[str, ...]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print the per-object table."""
-    from tasks.evaluation.grasping import grasp_unavailable
     from tasks.run_folder import RunFolderLock
 
     grasp = not args.no_grasp
-    if grasp and (why := grasp_unavailable()) is not None:
-        print(f"note: grasping is not available ({why}); the demo runs with grasping off")
-        grasp = False
     if not CHECKPOINT.is_file():
         print(
             f"note: no boxdreamer checkpoint at {CHECKPOINT.relative_to(CHECKPOINT.parents[2])}; "

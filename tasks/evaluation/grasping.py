@@ -1,13 +1,12 @@
 """The one place evaluation meets grasping: `attempt_grasp` plans and executes a grasp of one
-object from an estimated pose, and `grasp_unavailable` says why it cannot (when the grasping
-code is missing). The grasping modules are imported here, lazily, so `--no-grasp` runs never
+object from an estimated pose, open or closed loop, under the stressors that act during it (a
+push, a slide). The grasping modules are imported here, lazily, so `--no-grasp` runs never
 import them.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,21 +17,16 @@ from geometry import rotation_angle_deg
 from perception.record import ObjectRecord
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
-from tasks.exceptions import ConfigError
 
 __all__ = [
     "GraspOutcome",
     "TargetSlide",
     "attempt_grasp",
-    "grasp_unavailable",
     "pose_moved",
     "push_object",
-    "require_grasping",
 ]
 
 VIDEO_WIDTH = 320  # width of recorded grasp frames (pixels)
-# Modules the grasp path needs (the grasp planner and executor of the grasping issue).
-_GRASP_MODULES = ("tasks.grasp_planner", "tasks.grasp_execution")
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,27 +47,6 @@ class GraspOutcome:
     info: dict = field(default_factory=dict)
     frames: tuple[np.ndarray, ...] = ()
     trace: object | None = None  # a rerun_log.GraspTrace when asked for (attempt_grasp trace=)
-
-
-def grasp_unavailable() -> str | None:
-    """Why grasping cannot run here (a module missing), or None when it can."""
-    for name in _GRASP_MODULES:
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            return f"{name} does not exist yet"
-    return None
-
-
-def require_grasping() -> None:
-    """Raise ConfigError (suggesting --no-grasp) when grasping cannot run."""
-    reason = grasp_unavailable()
-    if reason is not None:
-        raise ConfigError(
-            f"grasping is not available ({reason}); run with --no-grasp to evaluate poses only"
-        )
 
 
 def attempt_grasp(
@@ -109,7 +82,6 @@ def attempt_grasp(
     at about 20 Hz of simulated time into `GraspOutcome.trace` (a
     `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
     """
-    require_grasping()
     from sim.arm import ArmController
     from tasks.grasp_planner import GraspPlanner
 

@@ -77,10 +77,6 @@ def check_run(config: EvalConfig) -> None:
                 "objects (subfolders with a model.xml, or mesh files)"
             )
     object_source(config)  # loads the folder once: bad objects fail here, not per episode
-    if config.grasp:
-        from tasks.evaluation.grasping import require_grasping
-
-        require_grasping()
     if config.rerun is not None:
         from tasks.evaluation.rerun_log import check_rerun_path, require_rerun
 
