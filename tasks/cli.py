@@ -39,12 +39,7 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict]:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     modules = {}
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"tasks.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"tasks.commands.{name}":
-                raise
-            continue  # a command not built yet
+        module = importlib.import_module(f"tasks.commands.{name}")
         p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         modules[module.NAME] = module
