@@ -31,9 +31,10 @@ def _percentiles(xs: list[float]) -> dict[str, float]:
 
 
 def main() -> None:
-    from perception.corner_net import CONFIGS, CornerNet, autocast, load_weights
+    from perception.corner_net import CONFIGS, CornerNet, load_weights
     from perception.detection import mask_box
     from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT, BoxDreamerEstimator
+    from perception.precision import autocast
     from perception.references import register, render_query
     from perception.types import Detection, Query
     from scenes.procedural import make_object

@@ -35,10 +35,8 @@ from perception.corner_net import (
     CornerNet,
     CornerNetConfig,
     ReferenceCache,
-    autocast,
     load_weights,
     nearest_references,
-    resolve_precision,
     select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
@@ -46,6 +44,7 @@ from perception.estimators.base import Estimator, check_query, implausible_pose,
 from perception.exceptions import CheckpointError, InvalidInputError, RecordError
 from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
+from perception.precision import autocast, resolve_precision
 from perception.record import ObjectRecord
 from perception.types import PoseEstimate, Query, ReferenceView
 

@@ -30,15 +30,7 @@ import numpy as np
 import torch
 
 from geometry import farthest_point_indices, project, viewing_directions
-from perception.corner_net import (
-    ATTENTION_MODES,
-    PRECISION_CHOICES,
-    PRECISIONS,
-    CornerNet,
-    autocast,
-    resolve_precision,
-    select_references,
-)
+from perception.corner_net import ATTENTION_MODES, CornerNet, select_references
 from perception.estimators.boxdreamer import decode_pose
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.heatmap_torch import heatmap_target
@@ -53,6 +45,7 @@ from perception.metrics import (
     translation_error_cm,
     visibility_bin,
 )
+from perception.precision import PRECISION_CHOICES, PRECISIONS, autocast, resolve_precision
 
 __all__ = [
     "evaluate_queries",

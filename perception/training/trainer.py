@@ -38,12 +38,8 @@ import numpy as np
 import torch
 
 from perception.corner_net import (
-    PRECISIONS,
     CornerNet,
     CornerNetConfig,
-    autocast,
-    default_precision,
-    default_precision_reason,
     load_weights,
     read_checkpoint,
     save_weights,
@@ -51,6 +47,7 @@ from perception.corner_net import (
 from perception.exceptions import CheckpointError, PerceptionError
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import proj2d_5px
+from perception.precision import PRECISIONS, autocast, default_precision, default_precision_reason
 from perception.training.data import ObjectPool, generate_objects, start_workers
 from perception.training.evaluate import evaluate_queries
 from perception.training.losses import LossWeights, corner_losses

@@ -18,9 +18,7 @@ HELP = "train the BoxDreamer corner network on rendered procedural objects (resu
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `boxgrasp train`."""
-    parser.add_argument(
-        "--config", default="small", help="network config: tiny, small, small_mix, base"
-    )
+    parser.add_argument("--config", default="small", help="network config: tiny, small, base")
     parser.add_argument("--steps", type=int, default=20000, help="total optimiser steps")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -112,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from perception.corner_net import CONFIGS, PRECISION_CHOICES
+    from perception.corner_net import CONFIGS
+    from perception.precision import PRECISION_CHOICES
     from perception.training.losses import LossWeights
     from perception.training.trainer import TrainConfig, train
 

@@ -447,7 +447,7 @@ def _cpu_has_native_bf16() -> bool | None:
 
 def test_the_default_precision_is_stable_and_follows_the_cpu_flags() -> None:
     """bf16 autocast only where the CPU has native bf16 (ten times slower without it)."""
-    from perception.corner_net import (
+    from perception.precision import (
         PRECISIONS,
         default_precision,
         default_precision_reason,
@@ -469,8 +469,8 @@ def test_the_default_precision_is_stable_and_follows_the_cpu_flags() -> None:
 
 
 def test_the_estimator_runs_in_the_default_precision_unless_told() -> None:
-    from perception.corner_net import default_precision
     from perception.estimators.boxdreamer import BoxDreamerEstimator
+    from perception.precision import default_precision
 
     assert BoxDreamerEstimator().precision == default_precision()
     assert BoxDreamerEstimator(precision="bf16").precision == "bf16"

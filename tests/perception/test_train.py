@@ -380,8 +380,8 @@ def test_the_run_records_and_prints_its_precision_and_resume_keeps_it(tmp_path) 
     which); a resumed run keeps its recorded precision unless another is asked for."""
     import json
 
-    from perception.corner_net import default_precision
     from perception.exceptions import PerceptionError
+    from perception.precision import default_precision
 
     run = tmp_path / "r"
     generate_objects(run / "cache", "train", 0, 1, 1, 0, SYN)
