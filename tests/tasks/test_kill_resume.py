@@ -127,9 +127,9 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
             moment = rng.uniform(0.0, 0.5 * t_episode)  # in the next episode or its record
         else:  # while the summary and report are written
             moment = rng.uniform(max(t_tail - 2 * t_write, 0.1), t_tail)
-        try:
-            proc.wait(timeout=moment)
-            assert proc.returncode == 0, proc.stderr.read()  # it ended before the moment
+        try:  # communicate, not wait: it reads the pipe and closes it however the run ends
+            _, err = proc.communicate(timeout=moment)
+            assert proc.returncode == 0, err  # it ended before the moment
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, sig)
             proc.communicate(timeout=120)

@@ -126,7 +126,7 @@ def test_every_writing_command_refuses_a_folder_in_use_and_writes_nothing(
         assert _snapshot(out) == before
     finally:
         holder.kill()
-        holder.wait()
+        holder.communicate()  # reaps it and closes its pipe
 
 
 def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
@@ -138,7 +138,7 @@ def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
     with pytest.raises(RunFolderInUseError, match=f"pid {holder.pid}"):
         RunFolderLock(out).acquire()
     holder.send_signal(signal.SIGKILL)
-    holder.wait()
+    holder.communicate()  # reaps it and closes its pipe
     assert (out / LOCK_FILE).exists()  # the file stays behind, the lock does not
     with RunFolderLock(out) as lock:
         assert lock.taken_over is not None and f"pid {holder.pid}" in lock.taken_over

@@ -80,20 +80,20 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
         # from late in the start-up (imports, the cache) to the end of what is left
         moment = rng.uniform(0.8 * t_start, t_start + (STEPS - _step(out)) * t_step)
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
-        proc = subprocess.Popen(
+        with subprocess.Popen(
             _command(out, _has_checkpoint(out)),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
             start_new_session=True,
-        )
-        try:
-            proc.wait(timeout=moment)
-            assert proc.returncode == 0, proc.stderr.read()
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, sig)
-            proc.communicate(timeout=120)
-            landed.append((sig.name, _step(out)))
+        ) as proc:  # the pipe is closed however it ends
+            try:
+                _, err = proc.communicate(timeout=moment)
+                assert proc.returncode == 0, err
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, sig)
+                proc.communicate(timeout=120)
+                landed.append((sig.name, _step(out)))
     _run(out)
     print(f"start-up {t_start:.1f} s, {t_step:.2f} s a step")
     print(f"{len(landed)} of {KILLS} kills landed (signal, checkpointed step after it): {landed}")
