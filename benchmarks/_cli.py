@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -71,3 +73,22 @@ def at_least(minimum: int, **options: int) -> None:
     for name, value in options.items():
         if value < minimum:
             raise BadArgument(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+
+
+def write_run(
+    path: Path, summary: dict, records: list[dict], args: argparse.Namespace, t_start: float
+) -> None:
+    """A benchmark run's JSON at `path`, written through a temporary file: the command, its
+    arguments, the load average, the seconds since `t_start`, the summary and the records."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    payload = {
+        "command": " ".join(sys.argv),
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "load_average": os.getloadavg(),
+        "elapsed_s": time.perf_counter() - t_start,
+        "summary": summary,
+        "records": records,
+    }
+    tmp.write_text(json.dumps(payload, indent=1, default=str))
+    tmp.replace(path)

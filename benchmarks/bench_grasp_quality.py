@@ -20,15 +20,13 @@ A planning failure counts as a failed grasp, as does a failed estimate.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from _cli import BadArgument, Parser, at_least, user_errors
+from _cli import BadArgument, Parser, at_least, user_errors, write_run
 
 from geometry import invert
 from perception.estimators import make_estimator
@@ -260,18 +258,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _write(path: Path, records: list[dict], args, t_start: float) -> dict:
     summary = summarise(records)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    payload = {
-        "command": " ".join(sys.argv),
-        "args": {k: str(v) for k, v in vars(args).items()},
-        "load_average": os.getloadavg(),
-        "elapsed_s": time.perf_counter() - t_start,
-        "summary": summary,
-        "records": records,
-    }
-    tmp.write_text(json.dumps(payload, indent=1, default=str))
-    tmp.replace(path)
+    write_run(path, summary, records, args, t_start)
     return summary
 
 

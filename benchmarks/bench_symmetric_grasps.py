@@ -31,14 +31,12 @@ A planning failure counts as a failed grasp.
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from _cli import Parser, at_least, user_errors
+from _cli import Parser, at_least, user_errors, write_run
 
 from perception.references import register
 from perception.symmetry import rotation_about
@@ -190,28 +188,13 @@ def main(argv: list[str] | None = None) -> int:
             )
             sys.stdout.flush()
     summary = summarise(records)
-    _write(args.out, summary, records, args, t_start)
+    write_run(args.out, summary, records, args, t_start)
     print(f"\n{'set':20s} {'n':>3s} {'unturned':>9s} {'turned before':>14s} {'turned after':>13s}")
     for name, s in summary.items():
         cells = [f"{s[k]['successes']}/{s['n']}" for k in ATTEMPTS]
         print(f"{name:20s} {s['n']:3d} {cells[0]:>9s} {cells[1]:>14s} {cells[2]:>13s}")
     print(f"wrote {args.out} ({time.perf_counter() - t_start:.0f} s)")
     return 0
-
-
-def _write(path: Path, summary: dict, records: list[dict], args, t_start: float) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    payload = {
-        "command": " ".join(sys.argv),
-        "args": {k: str(v) for k, v in vars(args).items()},
-        "load_average": os.getloadavg(),
-        "elapsed_s": time.perf_counter() - t_start,
-        "summary": summary,
-        "records": records,
-    }
-    tmp.write_text(json.dumps(payload, indent=1, default=str))
-    tmp.replace(path)
 
 
 if __name__ == "__main__":
