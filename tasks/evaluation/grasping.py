@@ -76,7 +76,8 @@ def attempt_grasp(
     touches it. Closed loop (`reestimate`, which gives a new T_world_obj estimate or None when
     it has none): the pose is re-estimated at the pre-grasp pose and half way along the
     approach, and where it moved (`pose_moved`: more than `MOVED_M`, or turned other than about
-    a symmetry axis) the grasp is planned again and the hand backs out to the new pre-grasp pose
+    a symmetry axis) the grasp is planned again, for where a target seen moving will be when the
+    fingers close, and the hand backs out to the new pre-grasp pose
     (`ExecutionConfig.max_corrections` at most). renderer: renders a scene-camera frame every
     `frame_every` control ticks when record_frames. trace: sample the grasp site and the target
     at about 20 Hz of simulated time into `GraspOutcome.trace` (a
@@ -203,6 +204,41 @@ def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None =
     return float(cKDTree(a).query(b)[0].mean()) > 0.5 * MOVED_M
 
 
+# A target seen moving is planned for where it will be when the fingers close: its velocity
+# in the table plane from the last two re-estimates (below MOVING_M_S it stands still: tracking
+# jitter), times the simulated seconds to the closing. Those were measured on the evaluation's
+# grasps: an approach leg (half the pre-grasp distance) about LEG_S, a back-out and the move to
+# a new pre-grasp pose about BACKOUT_S (half that from the pre-grasp pose, with nothing to back
+# out of).
+LEG_S = 0.45
+BACKOUT_S = 0.7
+MOVING_M_S = 0.005
+
+
+def _leads(stage: str) -> tuple[float, float]:
+    """Seconds from this waypoint to the fingers closing: going on, and after a re-plan."""
+    on = 2 * LEG_S if stage == "pregrasp" else LEG_S
+    return on, 2 * LEG_S + (BACKOUT_S if stage != "pregrasp" else 0.5 * BACKOUT_S)
+
+
+def _velocity(seen: list, now: float, T: np.ndarray) -> np.ndarray | None:
+    """The target's velocity [2] (m/s, table plane) since the last re-estimate in `seen`
+    ((simulated time, T_world_obj) pairs), or None when it stands still or nothing is known."""
+    if not seen or now - seen[-1][0] < 0.05:
+        return None
+    v = (T[:2, 3] - seen[-1][1][:2, 3]) / (now - seen[-1][0])
+    return v if float(np.linalg.norm(v)) > MOVING_M_S else None
+
+
+def _ahead(T: np.ndarray, velocity: np.ndarray | None, seconds: float) -> np.ndarray:
+    """T_world_obj moved on by `velocity` for `seconds` (T itself without a velocity)."""
+    if velocity is None:
+        return T
+    out = T.copy()
+    out[:2, 3] += velocity * seconds
+    return out
+
+
 def _attempt(
     sim: Simulation,
     arm,
@@ -248,6 +284,7 @@ def _attempt(
         return GraspOutcome(False, f"planning: {why}", timings, info)
     info["grasp"] = {"approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m}
     planned_from = [np.asarray(T_world_obj_est, dtype=np.float64)]
+    seen: list[tuple[float, np.ndarray]] = []  # (simulated time, T_world_obj) re-estimated
     started = [False]
     if reestimate is not None:
         info.update(reestimates=0, replans=0)
@@ -267,13 +304,19 @@ def _attempt(
         T_new = reestimate()
         timings["reestimate"] = timings.get("reestimate", 0.0) + time.perf_counter() - t
         info["reestimates"] += 1
-        if T_new is None or not pose_moved(planned_from[0], T_new, moved_points):
+        if T_new is None:
             return None
-        replanned, why = plan(T_new)
+        ahead, replan_ahead = _leads(stage)
+        velocity = _velocity(seen, float(sim.data.time), T_new)
+        seen.append((float(sim.data.time), T_new))
+        if not pose_moved(planned_from[0], _ahead(T_new, velocity, ahead), moved_points):
+            return None
+        T_plan = _ahead(T_new, velocity, replan_ahead)
+        replanned, why = plan(T_plan)
         if replanned is None:
             info["replan_failed"] = why
             return None
-        planned_from[0] = T_new
+        planned_from[0] = T_plan
         info["replans"] += 1
         return replanned.T_world_grasp, replanned.opening_m
 
