@@ -79,10 +79,6 @@ class ScriptedPick:
         self._planner = GraspPlanner(u.sim, u.arm)
         points = record_points(record)
         self._points = points if len(points) else None
-        # A few hundred of them tell a move from tracking jitter (`pose_moved`).
-        self._moved_points = (
-            None if self._points is None else self._points[:: max(1, len(points) // 300)]
-        )
         self._symmetries = None if self._points is None else record_symmetries(record)
         self._phase, self._steps = 0, 0
         self._grasp = None
@@ -138,7 +134,7 @@ class ScriptedPick:
             return (
                 float(np.linalg.norm(T_obj[:3, 3] - self._planned_from[:3, 3])) > DESCEND_REPLAN_M
             )
-        return pose_moved(self._planned_from, T_obj, self._moved_points)
+        return pose_moved(self._planned_from, T_obj, self._points)
 
     def _plan(self, T_obj: np.ndarray) -> None:
         try:

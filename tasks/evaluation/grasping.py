@@ -199,6 +199,7 @@ def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None =
         return float(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3])) > MOVED_DEG
     from scipy.spatial import cKDTree
 
+    points_obj = points_obj[:: max(1, len(points_obj) // 300)]  # a few hundred are enough
     a = points_obj @ T_a[:3, :3].T + T_a[:3, 3]
     b = points_obj @ T_b[:3, :3].T + T_b[:3, 3]
     return float(cKDTree(a).query(b)[0].mean()) > 0.5 * MOVED_M
@@ -263,8 +264,6 @@ def _attempt(
     points = points if len(points) else None
     # Planned over every pose the object's symmetry makes equivalent (once per record).
     symmetries = None if points is None else record_symmetries(record)
-    # A few hundred of them tell a move from a spin about a symmetry axis (`pose_moved`).
-    moved_points = None if points is None else points[:: max(1, len(points) // 300)]
     timings["plan"] += time.perf_counter() - t
 
     def plan(T_world_obj: np.ndarray):
@@ -309,7 +308,7 @@ def _attempt(
         ahead, replan_ahead = _leads(stage)
         velocity = _velocity(seen, float(sim.data.time), T_new)
         seen.append((float(sim.data.time), T_new))
-        if not pose_moved(planned_from[0], _ahead(T_new, velocity, ahead), moved_points):
+        if not pose_moved(planned_from[0], _ahead(T_new, velocity, ahead), points):
             return None
         T_plan = _ahead(T_new, velocity, replan_ahead)
         replanned, why = plan(T_plan)

@@ -77,7 +77,7 @@ def _fmt(v: object, kind: str = "frac") -> str:
     return f"{float(v):.2f}"
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
@@ -108,7 +108,7 @@ def _metric_cells(m: dict) -> list[str]:
 
 def metrics_table(rows: Sequence[tuple[str, dict]], first: str = "estimator") -> str:
     """A markdown table of (label, metrics) rows with every metric as a column."""
-    return _table(
+    return markdown_table(
         [first, *(_HEADERS[k] for k in METRIC_KEYS)], [[lbl, *_metric_cells(m)] for lbl, m in rows]
     )
 
@@ -126,7 +126,7 @@ def refs_table(runs: Sequence[Run], key: str = _MAIN) -> str:
             ]
             cells.append(_fmt(metrics(recs)[key]) if recs else "-")
         rows.append([name, *cells])
-    return _table([f"{key} % / references", *map(str, refs)], rows)
+    return markdown_table([f"{key} % / references", *map(str, refs)], rows)
 
 
 def object_table(records: Sequence[dict], estimators: Sequence[str]) -> str:
@@ -146,7 +146,7 @@ def object_table(records: Sequence[dict], estimators: Sequence[str]) -> str:
             ])  # fmt: skip
     header = ["object", "estimator", "ADD(S)-0.1d %", "rot err median (deg)",
               "trans err median (cm)", "grasp success %", "queries"]  # fmt: skip
-    return _table(header, rows)
+    return markdown_table(header, rows)
 
 
 def visibility_table(summary: dict) -> str:
@@ -159,7 +159,7 @@ def visibility_table(summary: dict) -> str:
             m = summary["estimators"][name]["by_visibility"][b]
             cells.append(f"{_fmt(m[_MAIN])} ({m['n_queries']})")
         rows.append([b, *cells])
-    return _table(["visible fraction", *(f"{n}: {_MAIN} % (queries)" for n in names)], rows)
+    return markdown_table(["visible fraction", *(f"{n}: {_MAIN} % (queries)" for n in names)], rows)
 
 
 def paired_table(summary: dict) -> str:
@@ -177,7 +177,7 @@ def paired_table(summary: dict) -> str:
             ]
             rows.append([pair, b, *cells, str(d["n_queries"])])
     header = ["pair", "visible fraction", *(f"{k} points [95 % interval]" for k in PAIRED_KEYS)]
-    return _table([*header, "shared queries"], rows)
+    return markdown_table([*header, "shared queries"], rows)
 
 
 def _bin_labels(edges: Sequence[float]) -> list[str]:
@@ -212,7 +212,7 @@ def grasp_error_table(records: Sequence[dict]) -> str:
         labels = _bin_labels(edges)
         cells = [f"{100.0 * s / n:.0f} ({n})" if n else "- (0)" for s, n in counts]
         parts.append(
-            _table(
+            markdown_table(
                 [f"{key.replace('_', ' ')} ({unit})", *labels],
                 [["grasp success % (attempts)", *cells]],
             )
@@ -378,7 +378,7 @@ def report_markdown(run: Run, out: Path) -> str:
         refs_table([run]),
         "## Timing",
         "",
-        _table(
+        markdown_table(
             ["estimator", "estimate ms median", "estimate ms p90", "register s median"],
             [
                 [

@@ -322,7 +322,7 @@ def _difference(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict | None:
 
 def _write_mode_report(sweep: Sweep, out: Path) -> Path:
     """report.md, stress.json and the plot of a sweep run in loop modes (module docstring)."""
-    from tasks.evaluation.report import PLOTS_DIR, load
+    from tasks.evaluation.report import PLOTS_DIR, load, markdown_table
 
     modes = [m for m, _ in sweep.modes]
     runs: dict[str, dict[str, object]] = {}  # label -> mode -> Run
@@ -410,7 +410,7 @@ def _write_mode_report(sweep: Sweep, out: Path) -> Path:
                      "-" if diff is None else _points_ci(diff["difference"], diff["ci95"]),
                      str(rate["n"])]
                 )  # fmt: skip
-        lines += [f"## {e}", "", _markdown_table(
+        lines += [f"## {e}", "", markdown_table(
             [sweep.field, "mode", "grasp success [95 %]", "kept", "closed - open [95 %]", "n"],
             rows,
         ), ""]  # fmt: skip
@@ -434,11 +434,6 @@ def _pct_ci(v: float | None, ci: list | None) -> str:
 
 def _points_ci(v: float, ci: list) -> str:
     return f"{100 * v:+.1f} [{100 * ci[0]:+.0f}, {100 * ci[1]:+.0f}]"
-
-
-def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 def _plot_modes(sweep, values, runs, modes, estimators, result, folder: Path) -> Path:
