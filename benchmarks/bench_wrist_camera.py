@@ -32,8 +32,8 @@ from perception.sim_query import query_from_camera
 from sim.arm import ArmController
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
+from tasks.evaluation.closed_loop import view_quality
 from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
-from tasks.evaluation.episode import view_quality
 from tasks.exceptions import PlanningError
 from tasks.grasp_planner import OracleGraspPlanner
 

@@ -83,6 +83,7 @@ class ArmController:
             avoid_geom_id(model, name)
         self._arm_geom = np.zeros(model.ngeom, dtype=bool)
         self._arm_geom[panda_geom_ids(model, prefix)] = True
+        self._arm_geom.flags.writeable = False
 
         self.kinematics = arm_kinematics(model, data, prefix, self._avoid, config)
         self.ik_model = self.kinematics.model
@@ -103,6 +104,12 @@ class ArmController:
     def steps_per_tick(self) -> int:
         """Physics steps (`mj_step`) per control tick."""
         return self._n_sub
+
+    @property
+    def arm_geoms(self) -> np.ndarray:
+        """Mask [ngeom] (bool, read-only) of the Panda's geoms, found once per controller: the
+        planner, the contact log and the slide of a grasp take it from here."""
+        return self._arm_geom
 
     def sync(self) -> None:
         """Take the commanded joint angles from the measured ones (after an external reset)."""

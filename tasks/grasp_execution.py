@@ -25,7 +25,7 @@ from types import MappingProxyType
 import mujoco
 import numpy as np
 
-from scenes.panda import GRIPPER_MAX_OPENING, panda_geom_ids
+from scenes.panda import GRIPPER_MAX_OPENING
 from sim.arm import ArmController
 from sim.motions import MotionResult, check_transform
 from sim.simulation import Simulation
@@ -146,12 +146,12 @@ def _motion_summary(m: MotionResult) -> dict:
 
 class ContactLog:
     """Per-tick record of the scene objects other than `exclude` that an arm geom touches
-    (an `ArmController.on_tick` callback); `touched` holds their names, `clear()` forgets."""
+    (an `ArmController.on_tick` callback); `touched` holds their names, `clear()` forgets.
+    arm_geoms: the mask [ngeom] of the arm's geoms (`ArmController.arm_geoms`)."""
 
-    def __init__(self, sim: Simulation, exclude: str) -> None:
+    def __init__(self, sim: Simulation, arm_geoms: np.ndarray, exclude: str) -> None:
         model = sim.model
-        self._arm = np.zeros(model.ngeom, dtype=bool)
-        self._arm[panda_geom_ids(model)] = True
+        self._arm = arm_geoms
         self._object = np.full(model.ngeom, -1, dtype=np.int64)
         for i, name in enumerate(sim.objects):
             if name != exclude:
@@ -203,7 +203,7 @@ def execute_grasp(
     sim.object_id(target)  # name check
     t0 = time.perf_counter()
     rest_z = float(sim.T_world_obj(target)[2, 3])
-    log = ContactLog(sim, exclude=target)
+    log = ContactLog(sim, arm.arm_geoms, exclude=target)
     previous_tick = arm.on_tick
     arm.on_tick = log if previous_tick is None else chain_ticks(previous_tick, log)
     motions: dict[str, MotionResult] = {}

@@ -6,7 +6,7 @@ Pick-v0's delta actions: to the pre-grasp pose 8 cm back along the approach, dow
 grasp, closes, and lifts 20 cm. The pose comes from the observation's `target_pose_est`
 (`tasks.wrappers.PoseEstimateObservation`, an estimator tracking the target every step) or,
 for the baseline it is measured against, from the truth in `info`. Until the gripper closes,
-a pose that moved more than 5 mm or 5 degrees (`tasks.evaluation.grasping.pose_moved`) from
+a pose that moved more than 5 mm or 5 degrees (`tasks.evaluation.closed_loop.pose_moved`) from
 the one the grasp was planned from is planned again (closed loop at 20 Hz), and a hand
 already on its way down goes back to the new pre-grasp pose.
 
@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from perception.record import ObjectRecord
 from sim.motions import closer_flip, pose_error
 from tasks.envs.pick import MAX_DELTA_POS_M, MAX_DELTA_ROT_RAD, PickEnv
-from tasks.evaluation.grasping import pose_moved
+from tasks.evaluation.closed_loop import pose_moved
 from tasks.exceptions import ConfigError, PlanningError
 from tasks.grasp_planner import GraspPlanner, record_points, record_symmetries
 from tasks.wrappers import POSE_KEY

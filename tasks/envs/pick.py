@@ -174,7 +174,7 @@ class PickEnv(SceneEnv):
         self._held_s = 0.0
         self._allowed = (*self.sim.objects, "table")
         self._gripper_act = self.sim.actuator_id("panda/gripper")
-        self._touches = ContactLog(self.sim, exclude=self.target)
+        self._touches = ContactLog(self.sim, self.arm.arm_geoms, exclude=self.target)
         return self._observation(), self._truth()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict]:

@@ -21,6 +21,7 @@ import numpy as np
 from geometry import check_number, is_int
 from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
+from sim.depth_noise import as_depth_noise
 from tasks.exceptions import ConfigError
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "VISIBILITY_BINS",
     "episode_seed",
     "phase_rng",
+    "sensor_noise",
     "check_estimators",
 ]
 
@@ -237,6 +239,15 @@ def episode_seed(run_seed: int, index: int) -> int:
 def phase_rng(seed: int, *stream: int) -> np.random.Generator:
     """A generator for one phase of an episode: stream (phase, target index, ...) of `seed`."""
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=tuple(stream)))
+
+
+def sensor_noise(config: EvalConfig) -> dict:
+    """The query's sensor-noise keywords of `config` (drawn after the box jitter, from the
+    same stream: off, they draw nothing and leave every record as it was)."""
+    return {
+        "depth_noise": as_depth_noise(config.depth_noise),
+        "mask_noise_px": config.mask_noise,
+    }
 
 
 def check_estimators(names: tuple[str, ...]) -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry import finite_or_none, invert
+from geometry import finite_or_none
 from perception.box import Box3D
 from perception.estimators.base import (
     Estimator,
@@ -34,7 +34,6 @@ from perception.estimators.base import (
     registration_features,
     split_refinements,
 )
-from perception.exceptions import PerceptionError
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
 from perception.sim_query import CameraFrame, query_from_camera, render_frame
@@ -42,11 +41,11 @@ from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
 from scenes.exceptions import PlacementError
-from sim.depth_noise import as_depth_noise
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from sim.visibility import pixel_counts
-from tasks.evaluation.config import LIGHTING, EvalConfig, episode_seed, phase_rng
+from tasks.evaluation.config import LIGHTING, EvalConfig, episode_seed, phase_rng, sensor_noise
+from tasks.evaluation.estimation import Estimate, estimate_pose
 from tasks.evaluation.overlay import box_overlay
 from tasks.exceptions import ConfigError
 
@@ -211,17 +210,6 @@ class TargetQuery:
     visible_fraction: float
 
 
-@dataclass(frozen=True, eq=False)
-class Estimate:
-    """Phase 3: one estimator's answer to a target's query (T_cam_obj None on failure)."""
-
-    estimator: str
-    T_cam_obj: np.ndarray | None
-    confidence: float
-    failure: str | None
-    ms: float
-
-
 def _see(config: EvalConfig, sim: Simulation, renderer: SceneRenderer, scene_s: float) -> SceneView:
     """Render the scene camera and count the targets' pixels."""
     t = time.perf_counter()
@@ -256,7 +244,7 @@ def _query(
     visible, alone = view.counts[name]
     query = query_from_camera(
         view.sim, renderer, view.camera, name, phase_rng(seed, _DETECT, ti),
-        detection_noise=config.detection_noise, frame=view.frame, **_sensor_noise(config),
+        detection_noise=config.detection_noise, frame=view.frame, **sensor_noise(config),
     )  # fmt: skip
     detect_ms = 1e3 * (time.perf_counter() - t)
     return TargetQuery(
@@ -268,7 +256,7 @@ def _query(
 def _estimate_phase(name: str, estimator: Estimator, target: TargetQuery) -> Estimate:
     """Estimator `name`'s answer to the target's query, timed."""
     t = time.perf_counter()
-    T_est, confidence, failure = _estimate(estimator, target.query, target.record)
+    T_est, confidence, failure = estimate_pose(estimator, target.query, target.record)
     return Estimate(name, T_est, confidence, failure, 1e3 * (time.perf_counter() - t))
 
 
@@ -436,28 +424,6 @@ def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: i
     )
 
 
-def _estimate(
-    estimator: Estimator,
-    query: Query | None,
-    record: ObjectRecord,
-    T_prev: np.ndarray | None = None,
-) -> tuple[np.ndarray | None, float, str | None]:
-    """(T_cam_obj or None, confidence, failure reason or None) of one query (None: the
-    target is not visible); tracked from T_prev (T_cam_obj [4, 4]) when given."""
-    if query is None:
-        return None, 0.0, "target not visible (empty detection)"
-    try:
-        if T_prev is None:
-            est = estimator.estimate(query, record)
-        else:
-            est = estimator.track(query, record, T_prev)
-    except PerceptionError as exc:
-        return None, 0.0, f"{type(exc).__name__}: {exc}"
-    if not est.ok:
-        return None, 0.0, est.failure
-    return np.asarray(est.T_cam_obj, dtype=np.float64), float(est.confidence), None
-
-
 def _diameter(asset: ObjectAsset) -> float:
     return _diameter_of(asset.name, asset.model_points.tobytes())
 
@@ -518,6 +484,7 @@ def _grasp(
     record_frames: bool,
 ):
     """Grasp `target` from the estimate, starting from the scene's settled state."""
+    from tasks.evaluation.closed_loop import reestimator
     from tasks.evaluation.grasping import GraspOutcome, attempt_grasp
 
     if T_cam_obj_est is None:
@@ -526,7 +493,7 @@ def _grasp(
     rng = phase_rng(seed, _GRASP, ti, ei)
     reestimate, log = None, []
     if config.closed_loop:
-        reestimate = _reestimator(
+        reestimate = reestimator(
             sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est,
             log,
         )  # fmt: skip
@@ -549,75 +516,3 @@ def _grasp(
     if log:
         outcome.info["reestimate_log"] = log
     return outcome
-
-
-def _sensor_noise(config: EvalConfig) -> dict:
-    """The query's sensor-noise keywords of `config` (drawn after the box jitter, from the
-    same stream: off, they draw nothing and leave every record as it was)."""
-    return {
-        "depth_noise": as_depth_noise(config.depth_noise),
-        "mask_noise_px": config.mask_noise,
-    }
-
-
-def _reestimator(
-    sim: Simulation,
-    renderer: SceneRenderer,
-    target: str,
-    estimator: Estimator,
-    record: ObjectRecord,
-    config: EvalConfig,
-    rng: np.random.Generator,
-    T_world_obj: np.ndarray,
-    log: list[dict],
-) -> Callable[[], np.ndarray | None]:
-    """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
-    `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
-    or the estimator fails), tracked from the last one (`Estimator.track`; the first from
-    T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
-    used, its ADD(S) error against the truth of that instant (null without a pose) and its
-    milliseconds."""
-    cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
-    cameras["best"] = cameras["wrist"] + cameras["scene"]
-    last = [np.asarray(T_world_obj, dtype=np.float64)]
-    asset = sim.asset(target)
-
-    def reestimate() -> np.ndarray | None:
-        t = time.perf_counter()
-        views = [
-            (camera, query_from_camera(
-                sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
-                **_sensor_noise(config),
-            ))
-            for camera in cameras[config.closed_loop_camera]
-        ]  # fmt: skip
-        camera, query = max(views, key=lambda v: view_quality(v[1]))
-        T_gt = sim.T_cam_obj(camera, target)
-        T_world_cam = sim.T_world_cam(camera)
-        T_prev = invert(T_world_cam) @ last[0]
-        T, _, failure = _estimate(estimator, query, record, T_prev)
-        ok = T is not None and failure is None
-        error = adds if asset.symmetric else add
-        log.append(
-            {
-                "camera": "scene" if camera == sim.scene.camera else "wrist",
-                "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
-                "ms": 1000.0 * (time.perf_counter() - t),
-            }
-        )
-        if not ok:
-            return None
-        last[0] = T_world_cam @ T
-        return last[0]
-
-    return reestimate
-
-
-def view_quality(query: Query | None) -> float:
-    """How well a query shows its target: visible pixels, halved where the mask touches the
-    image border (the object is cut off); -1 for no view."""
-    if query is None:
-        return -1.0
-    mask = query.detection.mask
-    border = mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
-    return float(mask.sum()) * (0.5 if border else 1.0)

@@ -13,16 +13,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geometry import rotation_angle_deg
 from perception.record import ObjectRecord
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
+from tasks.evaluation.closed_loop import TargetWatch
 
 __all__ = [
     "GraspOutcome",
     "TargetSlide",
     "attempt_grasp",
-    "pose_moved",
     "push_object",
 ]
 
@@ -75,12 +74,12 @@ def attempt_grasp(
     `slide_speed` > 0 (m/s) slides it along the table (direction from `rng`) until the arm first
     touches it. Closed loop (`reestimate`, which gives a new T_world_obj estimate or None when
     it has none): the pose is re-estimated at the pre-grasp pose and half way along the
-    approach, and where it moved (`pose_moved`: more than `MOVED_M`, or turned other than about
-    a symmetry axis) the grasp is planned again, for where a target seen moving will be when the
-    fingers close, and the hand backs out to the new pre-grasp pose
-    (`ExecutionConfig.max_corrections` at most). renderer: renders a scene-camera frame every
-    `frame_every` control ticks when record_frames. trace: sample the grasp site and the target
-    at about 20 Hz of simulated time into `GraspOutcome.trace` (a
+    approach, and where it moved (`tasks.evaluation.closed_loop.TargetWatch`: more than
+    `MOVED_M`, or turned other than about a symmetry axis) the grasp is planned again, for
+    where a target seen moving will be when the fingers close, and the hand backs out to the
+    new pre-grasp pose (`ExecutionConfig.max_corrections` at most). renderer: renders a
+    scene-camera frame every `frame_every` control ticks when record_frames. trace: sample the
+    grasp site and the target at about 20 Hz of simulated time into `GraspOutcome.trace` (a
     `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
     """
     from sim.arm import ArmController
@@ -114,7 +113,7 @@ def attempt_grasp(
         _add_tick(arm, tracer)
     slide = None
     if slide_speed > 0:
-        slide = TargetSlide(sim, target, slide_speed, rng.uniform(-np.pi, np.pi))
+        slide = TargetSlide(sim, target, slide_speed, rng.uniform(-np.pi, np.pi), arm.arm_geoms)
         _add_tick(arm, slide)
     try:
         outcome = _attempt(
@@ -130,12 +129,6 @@ def attempt_grasp(
     )
 
 
-#: Closed loop plans again when a re-estimate moved the object more than this (metres) or
-#: turned it more than this (degrees) from the pose the current grasp was planned from.
-MOVED_M = 0.005
-MOVED_DEG = 5.0
-
-
 def _add_tick(arm, tick: Callable) -> None:
     """Chain `tick` after the arm's on_tick callback (if any)."""
     from tasks.grasp_execution import chain_ticks
@@ -146,18 +139,18 @@ def _add_tick(arm, tick: Callable) -> None:
 class TargetSlide:
     """An on_tick callback that, once started, slides `target` along the table at `speed`
     (m/s) in the direction `angle` (radians in the table plane, world frame), as on a moving
-    belt, until any arm geom first touches it; `distance_m` is how far it went."""
+    belt, until any arm geom (arm_geoms: their mask [ngeom], `ArmController.arm_geoms`) first
+    touches it; `distance_m` is how far it went."""
 
-    def __init__(self, sim: Simulation, target: str, speed: float, angle: float) -> None:
-        from scenes.panda import panda_geom_ids
-
+    def __init__(
+        self, sim: Simulation, target: str, speed: float, angle: float, arm_geoms: np.ndarray
+    ) -> None:
         model = sim.model
         body = sim.body_id(target)
         joint = model.body_jntadr[body]
         self._qadr, self._dof = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
         self._own = model.geom_bodyid == body
-        self._arm = np.zeros(model.ngeom, dtype=bool)
-        self._arm[panda_geom_ids(model)] = True
+        self._arm = arm_geoms
         self._velocity = speed * np.array([np.cos(angle), np.sin(angle)])
         self._dt = sim.model.opt.timestep
         self._start: np.ndarray | None = None
@@ -186,58 +179,6 @@ class TargetSlide:
         self.distance_m = float(
             np.linalg.norm(data.qpos[self._qadr : self._qadr + 2] - self._start)
         )
-
-
-def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None = None) -> bool:
-    """Whether two T_world_obj [4, 4] differ by more than MOVED_M of translation or a turn:
-    more than MOVED_DEG, or, given the object's surface points_obj [N, 3], a mean distance
-    of more than MOVED_M / 2 from each point under T_b to the nearest under T_a (ADD-S): a
-    spin about a symmetry axis, which changes no grasp, is then no move."""
-    if float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) > MOVED_M:
-        return True
-    if points_obj is None:
-        return float(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3])) > MOVED_DEG
-    from scipy.spatial import cKDTree
-
-    points_obj = points_obj[:: max(1, len(points_obj) // 300)]  # a few hundred are enough
-    a = points_obj @ T_a[:3, :3].T + T_a[:3, 3]
-    b = points_obj @ T_b[:3, :3].T + T_b[:3, 3]
-    return float(cKDTree(a).query(b)[0].mean()) > 0.5 * MOVED_M
-
-
-# A target seen moving is planned for where it will be when the fingers close: its velocity
-# in the table plane from the last two re-estimates (below MOVING_M_S it stands still: tracking
-# jitter), times the simulated seconds to the closing. Those were measured on the evaluation's
-# grasps: an approach leg (half the pre-grasp distance) about LEG_S, a back-out and the move to
-# a new pre-grasp pose about BACKOUT_S (half that from the pre-grasp pose, with nothing to back
-# out of).
-LEG_S = 0.45
-BACKOUT_S = 0.7
-MOVING_M_S = 0.005
-
-
-def _leads(stage: str) -> tuple[float, float]:
-    """Seconds from this waypoint to the fingers closing: going on, and after a re-plan."""
-    on = 2 * LEG_S if stage == "pregrasp" else LEG_S
-    return on, 2 * LEG_S + (BACKOUT_S if stage != "pregrasp" else 0.5 * BACKOUT_S)
-
-
-def _velocity(seen: list, now: float, T: np.ndarray) -> np.ndarray | None:
-    """The target's velocity [2] (m/s, table plane) since the last re-estimate in `seen`
-    ((simulated time, T_world_obj) pairs), or None when it stands still or nothing is known."""
-    if not seen or now - seen[-1][0] < 0.05:
-        return None
-    v = (T[:2, 3] - seen[-1][1][:2, 3]) / (now - seen[-1][0])
-    return v if float(np.linalg.norm(v)) > MOVING_M_S else None
-
-
-def _ahead(T: np.ndarray, velocity: np.ndarray | None, seconds: float) -> np.ndarray:
-    """T_world_obj moved on by `velocity` for `seconds` (T itself without a velocity)."""
-    if velocity is None:
-        return T
-    out = T.copy()
-    out[:2, 3] += velocity * seconds
-    return out
 
 
 def _attempt(
@@ -282,8 +223,7 @@ def _attempt(
     if grasp is None:
         return GraspOutcome(False, f"planning: {why}", timings, info)
     info["grasp"] = {"approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m}
-    planned_from = [np.asarray(T_world_obj_est, dtype=np.float64)]
-    seen: list[tuple[float, np.ndarray]] = []  # (simulated time, T_world_obj) re-estimated
+    watch = TargetWatch(T_world_obj_est, points)
     started = [False]
     if reestimate is not None:
         info.update(reestimates=0, replans=0)
@@ -305,17 +245,14 @@ def _attempt(
         info["reestimates"] += 1
         if T_new is None:
             return None
-        ahead, replan_ahead = _leads(stage)
-        velocity = _velocity(seen, float(sim.data.time), T_new)
-        seen.append((float(sim.data.time), T_new))
-        if not pose_moved(planned_from[0], _ahead(T_new, velocity, ahead), points):
+        T_plan = watch.replan_pose(stage, float(sim.data.time), T_new)
+        if T_plan is None:
             return None
-        T_plan = _ahead(T_new, velocity, replan_ahead)
         replanned, why = plan(T_plan)
         if replanned is None:
             info["replan_failed"] = why
             return None
-        planned_from[0] = T_plan
+        watch.planned_from = T_plan
         info["replans"] += 1
         return replanned.T_world_grasp, replanned.opening_m
 

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from perception.box import Box3D
-from scenes.panda import HOME_QPOS, panda_geom_ids
+from scenes.panda import HOME_QPOS
 from sim.arm import ArmController
 from sim.simulation import Simulation
 from tasks.exceptions import PlanningError
@@ -57,8 +57,7 @@ class GraspPlanner:
         self.config = PlannerConfig() if config is None else config
         model = sim.model
         self._scratch = mujoco.MjData(model)
-        self._arm_geom = np.zeros(model.ngeom, dtype=bool)
-        self._arm_geom[panda_geom_ids(model)] = True
+        self._arm_geom = arm.arm_geoms
         self._arm_qadr = np.array(
             [model.jnt_qposadr[sim.joint_id(f"panda/joint{i}")] for i in range(1, 8)]
         )

@@ -47,7 +47,7 @@ def test_a_slide_carries_the_object_at_its_speed_until_the_hand_touches_it():
     sim, name = one_object("box")
     sim.reset()
     arm = ArmController(sim.model, sim.data)
-    slide = TargetSlide(sim, name, 0.02, angle=0.5 * np.pi)
+    slide = TargetSlide(sim, name, 0.02, 0.5 * np.pi, arm.arm_geoms)
     arm.on_tick = slide
     start = xy(sim, name)
     arm.hold(0.5)

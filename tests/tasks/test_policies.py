@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import tasks  # noqa: F401  (registers the envs)
-from tasks.evaluation.grasping import pose_moved
+from tasks.evaluation.closed_loop import pose_moved
 from tasks.exceptions import ConfigError
 from tasks.policies import ScriptedPick
 from tasks.wrappers import PoseEstimateObservation

@@ -1,0 +1,177 @@
+"""Closed loop during a grasp: the target re-estimated on the way in, and when to plan again.
+
+`reestimator` gives `tasks.evaluation.grasping.attempt_grasp` its `reestimate`: a new
+T_world_obj from the current view of the closed-loop camera, tracked from the last one.
+`TargetWatch` keeps one grasp's re-estimates and says when one moved off the pose the grasp
+was planned from (`pose_moved`: a spin about a symmetry axis is no move) and which pose to plan
+from then: a target seen moving is planned for where it will be when the fingers close.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from geometry import finite_or_none, invert, rotation_angle_deg
+from perception.estimators.base import Estimator
+from perception.metrics import add, adds
+from perception.record import ObjectRecord
+from perception.sim_query import query_from_camera
+from perception.types import Query
+from sim.scene_render import SceneRenderer
+from sim.simulation import Simulation
+from tasks.evaluation.config import EvalConfig, sensor_noise
+from tasks.evaluation.estimation import estimate_pose
+
+__all__ = [
+    "MOVED_DEG",
+    "MOVED_M",
+    "TargetWatch",
+    "pose_moved",
+    "reestimator",
+    "view_quality",
+]
+
+#: Closed loop plans again when a re-estimate moved the object more than this (metres) or
+#: turned it more than this (degrees) from the pose the current grasp was planned from.
+MOVED_M = 0.005
+MOVED_DEG = 5.0
+
+# A target seen moving is planned for where it will be when the fingers close: its velocity
+# in the table plane from the last two re-estimates (below MOVING_M_S it stands still: tracking
+# jitter), times the simulated seconds to the closing. Those were measured on the evaluation's
+# grasps: an approach leg (half the pre-grasp distance) about LEG_S, a back-out and the move to
+# a new pre-grasp pose about BACKOUT_S (half that from the pre-grasp pose, with nothing to back
+# out of).
+LEG_S = 0.45
+BACKOUT_S = 0.7
+MOVING_M_S = 0.005
+
+
+def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None = None) -> bool:
+    """Whether two T_world_obj [4, 4] differ by more than MOVED_M of translation or a turn:
+    more than MOVED_DEG, or, given the object's surface points_obj [N, 3], a mean distance
+    of more than MOVED_M / 2 from each point under T_b to the nearest under T_a (ADD-S): a
+    spin about a symmetry axis, which changes no grasp, is then no move."""
+    if float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) > MOVED_M:
+        return True
+    if points_obj is None:
+        return float(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3])) > MOVED_DEG
+    from scipy.spatial import cKDTree
+
+    points_obj = points_obj[:: max(1, len(points_obj) // 300)]  # a few hundred are enough
+    a = points_obj @ T_a[:3, :3].T + T_a[:3, 3]
+    b = points_obj @ T_b[:3, :3].T + T_b[:3, 3]
+    return float(cKDTree(a).query(b)[0].mean()) > 0.5 * MOVED_M
+
+
+class TargetWatch:
+    """One grasp's closed loop memory: the T_world_obj [4, 4] its grasp was planned from
+    (`planned_from`) and the re-estimates seen so far, with the simulated time of each.
+
+    points_obj: the object's surface points [N, 3] for `pose_moved` (None: its box only).
+    """
+
+    def __init__(self, T_planned_from: np.ndarray, points_obj: np.ndarray | None = None) -> None:
+        self.planned_from = np.asarray(T_planned_from, dtype=np.float64)
+        self._points = points_obj
+        self._seen: list[tuple[float, np.ndarray]] = []  # (simulated time, T_world_obj)
+
+    def replan_pose(self, stage: str, now: float, T_new: np.ndarray) -> np.ndarray | None:
+        """The T_world_obj to plan again from, after re-estimate T_new at simulated time `now`
+        at waypoint `stage` ("pregrasp" or on the approach); None while the target, moved on
+        by its velocity to the fingers' closing, is where the grasp was planned for."""
+        ahead, replan_ahead = _leads(stage)
+        velocity = self._velocity(now, T_new)
+        self._seen.append((now, T_new))
+        if not pose_moved(self.planned_from, _ahead(T_new, velocity, ahead), self._points):
+            return None
+        return _ahead(T_new, velocity, replan_ahead)
+
+    def _velocity(self, now: float, T: np.ndarray) -> np.ndarray | None:
+        """The target's velocity [2] (m/s, table plane) since the last re-estimate, or None
+        when it stands still or nothing is known."""
+        if not self._seen or now - self._seen[-1][0] < 0.05:
+            return None
+        v = (T[:2, 3] - self._seen[-1][1][:2, 3]) / (now - self._seen[-1][0])
+        return v if float(np.linalg.norm(v)) > MOVING_M_S else None
+
+
+def _leads(stage: str) -> tuple[float, float]:
+    """Seconds from this waypoint to the fingers closing: going on, and after a re-plan."""
+    on = 2 * LEG_S if stage == "pregrasp" else LEG_S
+    return on, 2 * LEG_S + (BACKOUT_S if stage != "pregrasp" else 0.5 * BACKOUT_S)
+
+
+def _ahead(T: np.ndarray, velocity: np.ndarray | None, seconds: float) -> np.ndarray:
+    """T_world_obj moved on by `velocity` for `seconds` (T itself without a velocity)."""
+    if velocity is None:
+        return T
+    out = T.copy()
+    out[:2, 3] += velocity * seconds
+    return out
+
+
+def reestimator(
+    sim: Simulation,
+    renderer: SceneRenderer,
+    target: str,
+    estimator: Estimator,
+    record: ObjectRecord,
+    config: EvalConfig,
+    rng: np.random.Generator,
+    T_world_obj: np.ndarray,
+    log: list[dict],
+) -> Callable[[], np.ndarray | None]:
+    """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
+    `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
+    or the estimator fails), tracked from the last one (`Estimator.track`; the first from
+    T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
+    used, its ADD(S) error against the truth of that instant (null without a pose) and its
+    milliseconds."""
+    cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
+    cameras["best"] = cameras["wrist"] + cameras["scene"]
+    last = [np.asarray(T_world_obj, dtype=np.float64)]
+    asset = sim.asset(target)
+
+    def reestimate() -> np.ndarray | None:
+        t = time.perf_counter()
+        views = [
+            (camera, query_from_camera(
+                sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
+                **sensor_noise(config),
+            ))
+            for camera in cameras[config.closed_loop_camera]
+        ]  # fmt: skip
+        camera, query = max(views, key=lambda v: view_quality(v[1]))
+        T_gt = sim.T_cam_obj(camera, target)
+        T_world_cam = sim.T_world_cam(camera)
+        T_prev = invert(T_world_cam) @ last[0]
+        T, _, failure = estimate_pose(estimator, query, record, T_prev)
+        ok = T is not None and failure is None
+        error = adds if asset.symmetric else add
+        log.append(
+            {
+                "camera": "scene" if camera == sim.scene.camera else "wrist",
+                "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
+                "ms": 1000.0 * (time.perf_counter() - t),
+            }
+        )
+        if not ok:
+            return None
+        last[0] = T_world_cam @ T
+        return last[0]
+
+    return reestimate
+
+
+def view_quality(query: Query | None) -> float:
+    """How well a query shows its target: visible pixels, halved where the mask touches the
+    image border (the object is cut off); -1 for no view."""
+    if query is None:
+        return -1.0
+    mask = query.detection.mask
+    border = mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+    return float(mask.sum()) * (0.5 if border else 1.0)
