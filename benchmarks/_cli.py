@@ -30,6 +30,7 @@ from typing import NoReturn
 # MuJoCo picks its GL backend when first imported (below): headless EGL unless the user chose one.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from geometry import check_int
 from perception.exceptions import PerceptionError
 from scenes.exceptions import SceneError
 from sim.exceptions import SimError
@@ -69,10 +70,9 @@ def user_errors() -> Iterator[None]:
 
 def at_least(minimum: int, **options: int) -> None:
     """Raise BadArgument naming the first option (keyword `grasp_scenes`: --grasp-scenes)
-    whose value is below `minimum`."""
+    whose value is not an integer >= `minimum` (`geometry.check_int`)."""
     for name, value in options.items():
-        if value < minimum:
-            raise BadArgument(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+        check_int(value, f"--{name.replace('_', '-')}", minimum, error=BadArgument)
 
 
 def write_run(

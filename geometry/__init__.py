@@ -18,6 +18,7 @@ from geometry.camera import (
     project,
 )
 from geometry.checks import (
+    check_int,
     check_intrinsics,
     check_number,
     check_transform,
@@ -41,6 +42,7 @@ __all__ = [
     "GeometryError",
     "R_MJCAM_CVCAM",
     "T_world_cam_from_mujoco",
+    "check_int",
     "check_intrinsics",
     "check_number",
     "check_transform",

@@ -18,6 +18,7 @@ from geometry.exceptions import GeometryError
 __all__ = [
     "is_int",
     "is_number",
+    "check_int",
     "check_number",
     "check_vector",
     "check_transform",
@@ -65,6 +66,29 @@ def check_number(
         desc = f"{what}, " if what else ""
         raise error(f"{name} must be {desc}a finite number{rule}; got {value!r}")
     return float(value)
+
+
+def check_int(
+    value: object,
+    name: str,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    hint: str = "",
+    error: type[Exception] = GeometryError,
+) -> int:
+    """value as an int; `error` unless it is an integer (Python or numpy, not a bool) from low
+    to high, both included. hint: said after the value ("a scene needs at least one object")."""
+    if not (is_int(value) and low <= value <= high):
+        if high < math.inf:
+            rule = f" in {low}..{high}"
+        elif low > -math.inf:
+            rule = f" >= {low}"
+        else:
+            rule = ""
+        extra = f" ({hint})" if hint else ""
+        raise error(f"{name} must be an integer{rule}, got {value!r}{extra}")
+    return int(value)
 
 
 def check_vector(

@@ -9,11 +9,12 @@ rest of the pure geometry (projection, look-at, inverses).
 from __future__ import annotations
 
 import math
-from numbers import Integral, Real
+from numbers import Real
 
 import numpy as np
 
 from geometry.camera import T_world_cam_from_mujoco, mujoco_to_opencv
+from geometry.checks import check_int
 from sim.exceptions import InvalidValueError
 
 __all__ = [
@@ -30,8 +31,8 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
     The centre of the top-left pixel is (0, 0), so the principal point is ((W-1)/2, (H-1)/2).
     Raises InvalidValueError unless 0 < fovy_deg < 180 and width, height are integers >= 1.
     """
-    _check_side(width, "width")
-    _check_side(height, "height")
+    check_int(width, "image width", 1, hint="pixels", error=InvalidValueError)
+    check_int(height, "image height", 1, hint="pixels", error=InvalidValueError)
     if isinstance(fovy_deg, bool) or not isinstance(fovy_deg, Real) or not 0 < fovy_deg < 180:
         raise InvalidValueError(
             f"fovy_deg must be a vertical field of view in (0, 180) degrees, got {fovy_deg!r}"
@@ -46,7 +47,7 @@ def fovy_from_intrinsics(K: np.ndarray, height: int) -> float:
     Raises InvalidValueError for a K that is not a finite [3, 3] with focal length fy > 0, or
     a height that is not an integer >= 1.
     """
-    _check_side(height, "height")
+    check_int(height, "image height", 1, hint="pixels", error=InvalidValueError)
     try:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -57,8 +58,3 @@ def fovy_from_intrinsics(K: np.ndarray, height: int) -> float:
             f"{K.tolist()}"
         )
     return math.degrees(2.0 * math.atan(0.5 * height / float(K[1, 1])))
-
-
-def _check_side(value: int, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
-        raise InvalidValueError(f"image {name} must be an integer >= 1 (pixels), got {value!r}")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry import farthest_point_indices, project, viewing_directions
+from geometry import check_int, farthest_point_indices, project, viewing_directions
 from perception.exceptions import InvalidInputError, PerceptionError
 
 __all__ = [
@@ -242,8 +242,9 @@ def _reference_targets(o, q: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def check_counts(**counts: int | None) -> None:
-    """Raise InvalidInputError naming every command-line count below 1 (None: not given);
-    keyword objects_per_step stands for --objects-per-step. The training command lines share it."""
-    low = [f"--{k.replace('_', '-')} {v}" for k, v in counts.items() if v is not None and v < 1]
-    if low:
-        raise InvalidInputError(f"{', '.join(low)}: must be at least 1")
+    """Raise InvalidInputError naming the first command-line count that is not an integer >= 1
+    (None: not given; `geometry.check_int`); keyword objects_per_step stands for
+    --objects-per-step. The training command lines share it."""
+    for name, value in counts.items():
+        if value is not None:
+            check_int(value, f"--{name.replace('_', '-')}", 1, error=InvalidInputError)

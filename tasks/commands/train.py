@@ -9,6 +9,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+from geometry import check_int
 from tasks.exceptions import ConfigError
 from tasks.run_folder import RunFolderLock
 
@@ -144,8 +145,7 @@ def _run(args: argparse.Namespace) -> int:
         ("--seed", args.seed, 0),
         ("--checkpoint-every", args.checkpoint_every, 0),
     ):
-        if value < low:
-            raise ConfigError(f"{flag} must be at least {low}, got {value}")
+        check_int(value, flag, low, error=ConfigError)
     if args.precision not in PRECISION_CHOICES:
         raise ConfigError(
             f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {args.precision!r}"

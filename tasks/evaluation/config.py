@@ -18,7 +18,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from geometry import check_number, is_int
+from geometry import check_int, check_number
 from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from sim.depth_noise import as_depth_noise
@@ -138,16 +138,18 @@ class EvalConfig:
             raise ConfigError("estimators: give at least one estimator name")
         if len(set(self.estimators)) != len(self.estimators):
             raise ConfigError(f"estimators: names repeat in {list(self.estimators)}")
-        _positive_int("n_refs", self.n_refs)
-        _positive_int("episodes", self.episodes, hint="an eval needs at least one episode")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        check_int(self.n_refs, "n_refs", 1, error=ConfigError)
+        one_episode = "an eval needs at least one episode"
+        check_int(self.episodes, "episodes", 1, hint=one_episode, error=ConfigError)
+        check_int(self.seed, "seed", 0, error=ConfigError)
         if self.visible is not None:
             if len(self.visible) != 2 or not 0.0 <= self.visible[0] < self.visible[1] <= 1.0:
                 raise ConfigError(
                     f"visible must be MIN MAX with 0 <= MIN < MAX <= 1, got {self.visible}"
                 )
-        _positive_int("clutter", self.clutter, hint="a scene needs at least one object")
+        check_int(
+            self.clutter, "clutter", 1, hint="a scene needs at least one object", error=ConfigError
+        )
         check_number(self.detection_noise, "detection_noise", 0.0, 1.0, error=ConfigError)
         check_number(self.depth_noise, "depth_noise", 0.0, MAX_DEPTH_NOISE, error=ConfigError)
         check_number(self.mask_noise, "mask_noise", 0.0, MAX_MASK_NOISE_PX, error=ConfigError)
@@ -172,9 +174,8 @@ class EvalConfig:
             )
         if not 32 <= self.ref_size <= 1024:
             raise ConfigError(f"ref_size must be in 32..1024 pixels, got {self.ref_size}")
-        _positive_int("workers", self.workers)
-        if not isinstance(self.overlays, int) or self.overlays < 0:
-            raise ConfigError(f"overlays must be a non-negative integer, got {self.overlays!r}")
+        check_int(self.workers, "workers", 1, error=ConfigError)
+        check_int(self.overlays, "overlays", 0, error=ConfigError)
         if self.checkpoint is not None and not Path(self.checkpoint).is_file():
             raise ConfigError(
                 f"checkpoint: no file at {self.checkpoint}; give a .safetensors file written by "
@@ -258,12 +259,6 @@ def check_estimators(names: tuple[str, ...]) -> None:
     for name in names:
         if split_refinements(name)[0] not in estimator_names():
             raise UnknownEstimatorError(name, valid_names())
-
-
-def _positive_int(name: str, value: object, hint: str = "") -> None:
-    if not is_int(value) or value < 1:
-        extra = f" ({hint})" if hint else ""
-        raise ConfigError(f"{name} must be a positive integer, got {value!r}{extra}")
 
 
 def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:
