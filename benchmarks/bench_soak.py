@@ -40,56 +40,12 @@ from pathlib import Path
 import gymnasium as gym
 import mujoco
 from _cli import Parser, at_least, user_errors
+from _proc import children, group_members, open_fds, rss_mb, threads
 
 import tasks  # noqa: F401  (registers the envs; imported before the first count of fds)
 
 RESULTS = Path(__file__).parent / "results" / "bench_soak.json"
 REPO = Path(__file__).resolve().parents[1]
-
-
-def rss_mb(pid: int) -> float | None:
-    """Resident memory of process `pid` in MB (None when it is gone)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
-
-
-def threads(pid: int | str = "self") -> int:
-    """Native threads of process `pid`."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("Threads:"):
-            return int(line.split()[1])
-    return 0
-
-
-def open_fds(pid: int | str = "self") -> int:
-    """Open file descriptors of process `pid`."""
-    return len(os.listdir(f"/proc/{pid}/fd"))
-
-
-def children(pid: int) -> list[int]:
-    """Child pids of `pid` (the eval's workers, Python's resource tracker if any)."""
-    try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-
-
-def group_members(pgid: int) -> list[int]:
-    """Live (not zombie) processes of process group `pgid`."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            pids.append(int(stat.parent.name))
-    return pids
 
 
 def recorded_episodes(log: Path) -> int:

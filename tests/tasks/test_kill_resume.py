@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _proc import group_members  # benchmarks/_proc.py (tests/conftest.py puts it on the path)
 
 from tasks.evaluation.episode_log import EPISODES_FILE, read_records
 from tasks.evaluation.report import load, report_markdown
@@ -53,19 +54,6 @@ def _run(out: Path) -> float:
     done = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     return time.monotonic() - t0
-
-
-def _live_members(pgid: int) -> list[int]:
-    """Pids of the process group that are still running (zombies excluded)."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            pids.append(int(stat.parent.name))
-    return pids
 
 
 def _done_episodes(out: Path) -> int:
@@ -137,9 +125,9 @@ def test_an_eval_killed_at_random_moments_ends_as_a_run_never_killed(tmp_path):
                 (sig.name, aim, left, N_EPISODES - _done_episodes(out), _stage(out, started))
             )
         deadline = time.monotonic() + 60
-        while _live_members(proc.pid) and time.monotonic() < deadline:
+        while group_members(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _live_members(proc.pid), f"{sig.name} left processes of the run behind"
+        assert not group_members(proc.pid), f"{sig.name} left processes of the run behind"
     _run(out)
     print(f"{len(landed)} of {KILLS} kills landed (signal, aimed at, episodes left before")
     print("and after, what the outputs were at the kill):")

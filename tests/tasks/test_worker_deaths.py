@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _proc import children  # benchmarks/_proc.py (tests/conftest.py puts it on the path)
 
 from tasks.cli import main
 from tasks.evaluation.config import EvalConfig
@@ -35,12 +36,8 @@ def _comparable(records: list[dict]) -> list[dict]:
 
 def _pool_workers(pid: int) -> list[int]:
     """Pids of the spawned pool workers of process `pid`."""
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except OSError:
-        return []
     workers = []
-    for child in map(int, children):
+    for child in children(pid):
         try:
             cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
         except OSError:
