@@ -99,10 +99,10 @@ def test_command_line_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("extra", "says"),
     [
-        (["--steps", "0"], "--steps 0"),
-        (["--steps", "-3"], "--steps -3"),
-        (["--objects", "0"], "--objects 0"),
-        (["--threads", "0"], "--threads 0"),
+        (["--steps", "0"], "--steps must be an integer >= 1, got 0"),
+        (["--steps", "-3"], "--steps must be an integer >= 1, got -3"),
+        (["--objects", "0"], "--objects must be an integer >= 1, got 0"),
+        (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
         (["--config", "huge"], "unknown config 'huge'"),
         ([], "no train_*.npz samples in"),  # the cache is named
     ],

@@ -78,7 +78,7 @@ def test_sparse_references_are_projected_and_keep_only_known_correspondences(sam
 
 def test_neighbourhood_references_are_the_views_nearest_the_viewpoint_estimate(samples) -> None:
     from geometry import farthest_point_indices, viewing_directions
-    from perception.corner_net import nearest_references
+    from perception.reference_choice import nearest_references
     from perception.training.data import neighbourhood_references
 
     rng = np.random.default_rng(4)
@@ -315,13 +315,13 @@ def shipped_copy(tmp_path):
     ("extra", "says"),
     [
         ([], "no test_*.npz samples in"),
-        (["--objects", "0"], "--objects 0"),
+        (["--objects", "0"], "--objects must be an integer >= 1, got 0"),
         (["--refs", "0"], "--refs"),
         (["--refs", "abc"], "--refs"),
         (["--attention", "bogus"], "bogus"),
         (["--near-deg", "nan"], "--near-deg"),
-        (["--database", "0"], "--database 0"),
-        (["--threads", "0"], "--threads 0"),
+        (["--database", "0"], "--database must be an integer >= 1, got 0"),
+        (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
     ],
 )
 def test_evaluation_with_bad_input_exits_2_and_writes_no_json(
