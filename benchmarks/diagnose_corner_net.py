@@ -26,8 +26,9 @@ import torch
 from _cli import BadArgument, Parser, at_least, user_errors
 
 from perception.box import CORNER_SIGNS
-from perception.corner_net import SOFT_ARGMAX_TEMPERATURE, load_weights, select_references
+from perception.corner_net import SOFT_ARGMAX_TEMPERATURE, load_weights
 from perception.heatmap_torch import soft_argmax
+from perception.reference_choice import select_references
 from perception.training.data import ObjectPool
 from perception.training.evaluate import _set_error, samples_reference_cache
 

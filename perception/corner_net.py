@@ -25,16 +25,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geometry import viewing_directions
-
-# read_checkpoint stays in __all__ for perception/training/trainer.py, which imports it from
-# here (others were changing it when checkpoint I/O moved, issue 20): point it at
-# perception.checkpoint and take read_checkpoint off __all__.
 from perception.checkpoint import (
     check_config_matches,
     check_state_matches,
@@ -51,15 +45,12 @@ __all__ = [
     "CornerNetOutput",
     "ReferenceCache",
     "CONFIGS",
-    "select_references",
-    "nearest_references",
     "pool_descriptors",
     "mask_weights",
     "RetrievalHead",
     "SOFT_ARGMAX_TEMPERATURE",
     "save_weights",
     "load_weights",
-    "read_checkpoint",
 ]
 
 N_CORNERS = 8
@@ -586,31 +577,3 @@ def load_weights(path: str | Path, cfg: CornerNetConfig | None = None) -> Corner
     check_state_matches(model.state_dict(), state, path, cfg.name)
     model.load_state_dict(state)
     return model
-
-
-def select_references(ref_pooled: torch.Tensor, query_pooled: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices [k] of the references most similar to the query: cosine similarity of masked,
-    mean-pooled descriptors, ref_pooled [M, C] and query_pooled [C] (unit vectors), best
-    first. k larger than M takes all M."""
-    sim = ref_pooled.float() @ query_pooled.float()
-    return torch.argsort(sim, descending=True)[: min(k, len(sim))]
-
-
-def nearest_references(
-    ref_T_cam_obj: np.ndarray,
-    T_cam_obj: np.ndarray,
-    center: np.ndarray,
-    k: int,
-    max_angle_deg: float | None = None,
-) -> torch.Tensor:
-    """Indices of the references whose viewing direction (about the box `center` [3], object
-    frame) is nearest to that of the pose T_cam_obj [4, 4], nearest first, at most k:
-    ref_T_cam_obj [M, 4, 4]. max_angle_deg: keep only views within this angle of it (but
-    always the nearest one). The second pass of the estimator feeds these, the choice the
-    network is mostly trained with, once a first pose exists."""
-    dirs = viewing_directions(ref_T_cam_obj, center)
-    cos = dirs @ viewing_directions(T_cam_obj, center)[0]
-    order = np.argsort(-cos, kind="stable")[: min(k, len(dirs))]
-    if max_angle_deg is not None:
-        order = order[: max(1, int((cos[order] >= np.cos(np.radians(max_angle_deg))).sum()))]
-    return torch.as_tensor(order.astype(np.int64))

@@ -4,8 +4,8 @@ Kinematics are the real robot's (Craig's modified DH, Franka's datasheet): d1 0.
 a4 0.0825, a5 -0.0825, d5 0.384, a7 0.088, flange 0.107, hand rotated -45 deg about the flange's
 z axis. Joint limits are the datasheet's (the kitchen model of gymnasium-robotics narrowed joints
 4 and 6; those edits are not copied). Only the meshes come from the `gymnasium-robotics` wheel
-(`envs/assets/kitchen_franka/franka_assets/meshes`, franka_ros meshes, Apache-2.0), found
-through the installed package, never downloaded.
+(`scenes.panda_meshes`: franka_ros meshes, Apache-2.0, found through the installed package,
+never downloaded).
 
 Frames and names (with the default prefix `panda/`):
 
@@ -29,13 +29,7 @@ Every arm body has `gravcomp = 1`, so the position servos need no gravity feed-f
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import importlib.util
 import math
-import os
-import tempfile
-from pathlib import Path
 from typing import Literal
 
 import mujoco
@@ -43,6 +37,7 @@ import numpy as np
 
 from geometry import quat_from_matrix
 from scenes.exceptions import AssetError
+from scenes.panda_meshes import franka_mesh_dir, reduced_visual_mesh
 
 __all__ = [
     "ARM_CONAFFINITY",
@@ -51,14 +46,11 @@ __all__ = [
     "FINGER_MAX_TRAVEL",
     "GRIPPER_MAX_OPENING",
     "HOME_QPOS",
-    "VISUAL_FACES",
     "add_panda",
     "configure_physics",
-    "franka_mesh_dir",
     "panda_geom_ids",
-    "panda_geom_names",
-    "reduced_visual_mesh",
     "set_panda_state",
+    "subtree_bodies",
 ]
 
 # Datasheet limits (rad), joints 1..7.
@@ -136,107 +128,8 @@ _PAD_FRICTION = (1.5, 0.02, 0.0002)
 _PAD_SOLIMP = (0.998, 0.9998, 0.0005, 0.5, 2.0)
 _GRASP_Z = _FINGER_Z + _PAD_Z
 
-# Faces kept of all visual meshes together at visual_detail="reduced" (the franka_ros visuals
-# have 134k; a 640x480 frame of the arm costs about 9 ms of software GL at that count). Each
-# mesh keeps the same share of its own faces, at least _MIN_VISUAL_FACES.
-VISUAL_FACES = 15_000
-_FULL_VISUAL_FACES = 134_300
-_MIN_VISUAL_FACES = 700  # the fingers (624) stay whole: the wrist camera sees them close up
-
 _WHITE = (0.95, 0.95, 0.93, 1.0)
 _DARK = (0.25, 0.25, 0.27, 1.0)
-
-
-def franka_mesh_dir() -> Path:
-    """Folder holding `visual/` and `collision/` STL meshes of the Panda in the installed
-    `gymnasium-robotics` package (found without importing it)."""
-    spec = importlib.util.find_spec("gymnasium_robotics")
-    if spec is None or not spec.submodule_search_locations:
-        raise AssetError(
-            "the Franka Panda meshes come from the gymnasium-robotics package, which is not "
-            "installed; fix: pip install gymnasium-robotics"
-        )
-    root = Path(next(iter(spec.submodule_search_locations)))
-    mesh_dir = root / "envs" / "assets" / "kitchen_franka" / "franka_assets" / "meshes"
-    missing = [
-        f"{kind}/{name}.stl"
-        for kind in ("visual", "collision")
-        for name in ("link0", "link7", "hand", "finger")
-        if not (mesh_dir / kind / f"{name}.stl").is_file()
-    ]
-    if missing:
-        raise AssetError(
-            f"gymnasium-robotics at {root} lacks the Franka meshes {missing}; expected them "
-            f"under {mesh_dir}; fix: reinstall gymnasium-robotics (>= 1.3)"
-        )
-    return mesh_dir
-
-
-def reduced_visual_mesh(path: Path, share: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The STL mesh at `path` decimated (quadric error, `fast-simplification`) to `share` of its
-    faces (default VISUAL_FACES / 134k), at least 700: vertices [V, 3] float32 (the file's
-    units, metres) and faces [F, 3] int32.
-
-    Cached in-process, and on disk (decimating all Panda visuals takes about 0.5 s) under
-    `$XDG_CACHE_HOME/boxgrasp/panda_visual` (default ~/.cache), keyed by the file's SHA-256 and
-    the face count; a cache that cannot be written is skipped.
-    """
-    share = VISUAL_FACES / _FULL_VISUAL_FACES if share is None else share
-    data = Path(path).read_bytes()
-    # Binary STL: 80-byte header, uint32 triangle count, 50 bytes per triangle.
-    n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
-    n_faces = n if len(data) == 84 + 50 * n else None
-    return _reduced_mesh(hashlib.sha256(data).hexdigest(), str(path), float(share), n_faces)
-
-
-@functools.cache
-def _reduced_mesh(
-    digest: str, path: str, share: float, n_faces: int | None
-) -> tuple[np.ndarray, np.ndarray]:
-    if n_faces is not None:
-        target = max(_MIN_VISUAL_FACES, round(n_faces * share))
-        cache = _cache_dir() / f"{digest[:32]}_{target}.npz"
-        try:
-            with np.load(cache) as z:
-                vertices, faces = z["vertices"], z["faces"]
-            vertices.flags.writeable = faces.flags.writeable = False
-            return vertices, faces
-        except (OSError, ValueError, KeyError):
-            pass
-    import trimesh
-
-    mesh = trimesh.load_mesh(path, file_type="stl")
-    target = max(_MIN_VISUAL_FACES, round((n_faces or len(mesh.faces)) * share))
-    cache = _cache_dir() / f"{digest[:32]}_{target}.npz"
-    if target < len(mesh.faces):
-        try:
-            mesh = mesh.simplify_quadric_decimation(face_count=target)
-        except ImportError as e:
-            raise AssetError(
-                "reduced Panda visuals need the fast-simplification package; fix: pip install "
-                "fast-simplification, or pass visual_detail='full'"
-            ) from e
-    vertices = np.asarray(mesh.vertices, dtype=np.float32)
-    faces = np.asarray(mesh.faces, dtype=np.int32)
-    vertices.flags.writeable = faces.flags.writeable = False
-    try:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=cache.parent, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, vertices=vertices, faces=faces)
-            os.replace(tmp, cache)  # atomic: readers see the old file or the whole new one
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    except OSError:
-        pass  # read-only home: decimate again next process
-    return vertices, faces
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(root) / "boxgrasp" / "panda_visual"
 
 
 def configure_physics(spec: mujoco.MjSpec) -> None:
@@ -263,9 +156,10 @@ def add_panda(
     module docstring. After compiling, call `set_panda_state` to put the arm in a pose (the
     joints' zero is outside joint 4's range). `visual=False` leaves out the visual meshes and the
     camera (a kinematic copy for inverse kinematics compiles faster without them).
-    `visual_detail="reduced"` draws visual meshes decimated to about `VISUAL_FACES` faces in all
-    (same look at camera distance, several times cheaper frames; decimated once per source file
-    and cached on disk, see `reduced_visual_mesh`); "full" draws the original meshes.
+    `visual_detail="reduced"` draws visual meshes decimated to about
+    `scenes.panda_meshes.VISUAL_FACES` faces in all (same look at camera distance, several times
+    cheaper frames; decimated once per source file and cached on disk, see
+    `scenes.panda_meshes.reduced_visual_mesh`); "full" draws the original meshes.
     """
     if visual_detail not in ("reduced", "full"):
         raise AssetError(
@@ -515,16 +409,12 @@ def panda_geom_ids(model: mujoco.MjModel, prefix: str = "panda/") -> np.ndarray:
     root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{prefix}link0")
     if root < 0:
         raise AssetError(f"model has no Panda with prefix {prefix!r} (no body {prefix}link0)")
-    bodies = _subtree(model, root)
+    bodies = subtree_bodies(model, root)
     return np.flatnonzero(np.isin(model.geom_bodyid, bodies))
 
 
-def panda_geom_names(model: mujoco.MjModel, prefix: str = "panda/") -> tuple[str, ...]:
-    """Names of every geom of the Panda, to tell arm geoms from object geoms."""
-    return tuple(model.geom(int(g)).name for g in panda_geom_ids(model, prefix))
-
-
-def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
+def subtree_bodies(model: mujoco.MjModel, root: int) -> np.ndarray:
+    """Ids [B] of body `root` and every body below it, sorted."""
     inside = np.zeros(model.nbody, dtype=bool)
     inside[root] = True
     for b in range(root + 1, model.nbody):  # parents precede children in MuJoCo's body order

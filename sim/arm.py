@@ -20,7 +20,7 @@ import mink
 import mujoco
 import numpy as np
 
-from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids
+from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids, subtree_bodies
 from sim.exceptions import ControlError, InvalidName
 from sim.ik import arm_kinematics, avoid_geom_id, ik_step, site_pose, solve_ik
 from sim.motions import (
@@ -482,7 +482,7 @@ class ArmController:
                 valid = [self.model.body(i).name for i in range(1, self.model.nbody)]
                 raise InvalidName("allowed geom or body", name, valid)
         for b in roots:
-            mask |= np.isin(self.model.geom_bodyid, _subtree(self.model, b))
+            mask |= np.isin(self.model.geom_bodyid, subtree_bodies(self.model, b))
         for g1, g2 in self._contact_pairs():
             if self._arm_geom[g1] != self._arm_geom[g2]:
                 mask[g2 if self._arm_geom[g1] else g1] = True
@@ -586,11 +586,3 @@ def _deadline(default_s: float, timeout_s: float | None) -> float:
     if not (math.isfinite(limit) and limit > 0):
         raise ControlError(f"timeout_s must be a finite number of seconds > 0, got {timeout_s!r}")
     return limit
-
-
-def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
-    inside = np.zeros(model.nbody, dtype=bool)
-    inside[root] = True
-    for b in range(root + 1, model.nbody):
-        inside[b] = inside[model.body_parentid[b]]
-    return np.flatnonzero(inside)

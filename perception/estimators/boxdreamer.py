@@ -36,8 +36,6 @@ from perception.corner_net import (
     CornerNetConfig,
     ReferenceCache,
     load_weights,
-    nearest_references,
-    select_references,
 )
 from perception.crop import CROP_SCALE, crop_image, crop_intrinsics, square_crop
 from perception.estimators.base import Estimator, check_query, implausible_pose, stopwatch
@@ -46,6 +44,7 @@ from perception.heatmap_torch import heatmap_target
 from perception.pnp import PnPResult, solve_pnp
 from perception.precision import autocast, resolve_precision
 from perception.record import ObjectRecord
+from perception.reference_choice import nearest_references, select_references
 from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = [

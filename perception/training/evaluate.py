@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from geometry import farthest_point_indices, project, viewing_directions
-from perception.corner_net import ATTENTION_MODES, CornerNet, select_references
+from perception.corner_net import ATTENTION_MODES, CornerNet
 from perception.estimators.boxdreamer import decode_pose
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.heatmap_torch import heatmap_target
@@ -46,6 +46,7 @@ from perception.metrics import (
     visibility_bin,
 )
 from perception.precision import PRECISION_CHOICES, PRECISIONS, autocast, resolve_precision
+from perception.reference_choice import select_references
 
 __all__ = [
     "evaluate_queries",

@@ -7,12 +7,13 @@ loaded with weights_only=True), `progress.json` (step, wall time), `best.safeten
 validation ADD(S)-0.1d), `log.csv`, `val.csv`, `curve.png`, and `cache/` with the generated
 samples (train objects are made by worker processes while training runs).
 
-Kills: the three checkpoint files change together or not at all (`_save_checkpoint`), every
-`ckpt_minutes` and every `ckpt_every` steps; a resumed run starts from the last whole
-checkpoint, drops the log and validation rows written after it, and, since each step draws
-its batch from an RNG seeded by (seed, step), trains the same weights as a run never killed
-(bit for bit on the same machine and thread count, once the objects are in the cache: a kill
-while they are generated changes the later objects, as the occluder pool carries over).
+Kills: the three checkpoint files change together or not at all (`save_checkpoint` of
+`perception.training.run_state`), every `ckpt_minutes` and every `ckpt_every` steps; a resumed
+run starts from the last whole checkpoint, drops the log and validation rows written after
+it, and, since each step draws its batch from an RNG seeded by (seed, step), trains the same
+weights as a run never killed (bit for bit on the same machine and thread count, once the
+objects are in the cache: a kill while they are generated changes the later objects, as the
+occluder pool carries over).
 
 Precision (`TrainConfig.precision`, `--precision`): "auto" (default) trains under bf16
 autocast where the machine has native bf16 and in fp32 elsewhere (`default_precision`: bf16
@@ -37,13 +38,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.corner_net import (
-    CornerNet,
-    CornerNetConfig,
-    load_weights,
-    read_checkpoint,
-    save_weights,
-)
+from perception.checkpoint import read_checkpoint
+from perception.corner_net import CornerNet, CornerNetConfig, load_weights, save_weights
 from perception.exceptions import CheckpointError, PerceptionError
 from perception.heatmap_torch import heatmap_target
 from perception.metrics import proj2d_5px
@@ -51,6 +47,14 @@ from perception.precision import PRECISIONS, autocast, default_precision, defaul
 from perception.training.data import ObjectPool, generate_objects, start_workers
 from perception.training.evaluate import evaluate_queries
 from perception.training.losses import LossWeights, corner_losses
+from perception.training.run_state import (
+    finish_checkpoint,
+    load_optimizer,
+    load_progress,
+    save_checkpoint,
+    trim_csv,
+    write_atomic,
+)
 
 __all__ = ["TrainConfig", "train", "validate", "make_batch_tensors"]
 
@@ -150,121 +154,6 @@ def _init_from(model: CornerNet, path: Path) -> None:
     if not same:
         raise CheckpointError(f"no tensor of checkpoint {path} fits config {model.cfg.name!r}")
     model.load_state_dict(same, strict=False)
-
-
-def _damaged(path: Path, why: str) -> CheckpointError:
-    return CheckpointError(
-        f"{path} is {why}: delete the run folder, or start without --resume in another --out"
-    )
-
-
-def _load_progress(out: Path) -> dict:
-    """progress.json of run folder `out`: step, wall_s, samples."""
-    path = out / "progress.json"
-    try:
-        state = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise _damaged(path, "missing") from None
-    except (OSError, ValueError):  # ValueError: not JSON, or not text
-        raise _damaged(path, "damaged") from None
-    number = (int, float)
-    if not (
-        isinstance(state, dict)
-        and isinstance(state.get("step"), int)
-        and all(isinstance(state.get(k), number) for k in ("wall_s", "samples"))
-    ):
-        raise _damaged(path, "damaged")
-    return state
-
-
-def _load_optimizer(opt: torch.optim.Optimizer, out: Path) -> None:
-    path = out / "last_optim.pt"
-    try:
-        opt.load_state_dict(torch.load(path, weights_only=True))
-    except FileNotFoundError:
-        raise _damaged(path, "missing") from None
-    except Exception:  # unpickling, zip and state-shape errors have no common type
-        raise _damaged(path, "damaged") from None
-
-
-CHECKPOINT_FILES = ("last.safetensors", "last_optim.pt", "progress.json")
-_COMMIT = "checkpoint.commit"  # present: the .tmp files are a whole checkpoint, to rename in
-
-
-def _save_checkpoint(out: Path, model: CornerNet, opt: torch.optim.Optimizer, state: dict) -> None:
-    """Write a checkpoint so that a kill or a full disk at any moment leaves the previous
-    checkpoint or this one, never a mix of the two: the three files are written to .tmp files
-    and synced, a commit marker then says they are whole, and they are renamed into place
-    (`_finish_checkpoint`, which a resumed run repeats when a kill cut the renames short)."""
-    tmp = {name: out / f"{name}.tmp" for name in CHECKPOINT_FILES}
-    try:
-        save_weights(model, tmp["last.safetensors"])
-        torch.save(opt.state_dict(), tmp["last_optim.pt"])
-        tmp["progress.json"].write_text(json.dumps(state, indent=1))
-        for path in tmp.values():
-            _fsync(path)
-        _write_atomic(out / _COMMIT, str(state["step"]))
-    except Exception as exc:  # a full disk is OSError here, SafetensorError or RuntimeError there
-        for path in tmp.values():
-            path.unlink(missing_ok=True)
-        why = getattr(exc, "strerror", None) or str(exc).strip().splitlines()[0]
-        raise CheckpointError(
-            f"cannot write the checkpoint of step {state['step']} in {out} ({why}); the last "
-            "whole checkpoint there is intact: free space "
-            "and run the same command with --resume"
-        ) from exc
-    _finish_checkpoint(out)
-
-
-def _finish_checkpoint(out: Path) -> None:
-    """Rename a committed checkpoint's .tmp files into place and drop the marker; without a
-    marker, delete the .tmp files of a checkpoint cut short (the previous one stands)."""
-    if (out / _COMMIT).exists():
-        for name in CHECKPOINT_FILES:
-            if (out / f"{name}.tmp").exists():
-                os.replace(out / f"{name}.tmp", out / name)
-        (out / _COMMIT).unlink()
-    else:
-        for name in CHECKPOINT_FILES:
-            (out / f"{name}.tmp").unlink(missing_ok=True)
-
-
-def _fsync(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` whole or not at all (a synced temporary file renamed in)."""
-    tmp = path.with_name(f"{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _trim_csv(path: Path, step: int) -> None:
-    """Drop the rows of `path` after `step` (written after the checkpoint a resumed run
-    starts from, so they would be written again) and a cut last line."""
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines(keepends=True)
-    if not lines:
-        return
-    keep = [lines[0]]
-    for line in lines[1:]:
-        if not line.endswith("\n"):
-            break
-        try:
-            row_step = int(line.split(",", 1)[0])
-        except ValueError:
-            break
-        if row_step > step:
-            break
-        keep.append(line)
-    if len(keep) < len(lines):
-        _write_atomic(path, "".join(keep))
 
 
 def _plot(out: Path) -> None:
@@ -378,7 +267,7 @@ def train(
 
     out = Path(out)
     if out.is_dir():
-        _finish_checkpoint(out)  # a kill may have cut the last checkpoint's renames short
+        finish_checkpoint(out)  # a kill may have cut the last checkpoint's renames short
     torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     precision, why = run_precision(cfg, out, resume and (out / "last.safetensors").exists(), device)
@@ -388,7 +277,7 @@ def train(
     synthetic.setdefault("crop_scale", net_cfg.crop_scale)
     if resume and (out / "last.safetensors").exists():
         model = load_weights(out / "last.safetensors", net_cfg).to(device)
-        state = _load_progress(out)
+        state = load_progress(out)
     elif resume:
         raise CheckpointError(f"--resume: no checkpoint in {out}; start without --resume")
     else:
@@ -410,13 +299,13 @@ def train(
         lr=cfg.lr,
     )
     if resume:
-        _load_optimizer(opt, out)
+        load_optimizer(opt, out)
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves no folder behind
     run_config = {"net": asdict(net_cfg), "train": asdict(replace(cfg, precision=precision))}
-    _write_atomic(out / "config.json", json.dumps(run_config, indent=1, default=str))
+    write_atomic(out / "config.json", json.dumps(run_config, indent=1, default=str))
     if resume:  # rows logged after the checkpoint are logged again from it
-        _trim_csv(out / "log.csv", state["step"])
-        _trim_csv(out / "val.csv", state["step"])
+        trim_csv(out / "log.csv", state["step"])
+        trim_csv(out / "val.csv", state["step"])
     log(f"precision: {precision} ({why})")
     val_objs = _val_objects(out, cfg, synthetic)
     from perception.training.synthetic import SyntheticConfig
@@ -566,7 +455,7 @@ def train(
             due = due or (cfg.ckpt_every > 0 and step % cfg.ckpt_every == 0)
             if due or step == stop or out_of_time:
                 log_f.flush()
-                _save_checkpoint(out, model, opt, state)
+                save_checkpoint(out, model, opt, state)
                 _plot(out)
                 last_ckpt = time.time()
             if out_of_time and step < stop:

@@ -18,12 +18,10 @@ from scenes.panda import (
     HOME_QPOS,
     add_panda,
     configure_physics,
-    franka_mesh_dir,
     panda_geom_ids,
-    panda_geom_names,
-    reduced_visual_mesh,
     set_panda_state,
 )
+from scenes.panda_meshes import franka_mesh_dir, reduced_visual_mesh
 
 DATASHEET_LIMITS = (
     (-2.8973, 2.8973),
@@ -194,9 +192,13 @@ def test_pads_grip_with_high_friction_and_torsional_friction(scene):
         assert pad.condim[0] in (4, 6)
 
 
-def test_panda_geom_names_cover_the_arm_only(scene):
+def _geom_names(model: mujoco.MjModel, prefix: str = "panda/") -> tuple[str, ...]:
+    return tuple(model.geom(int(g)).name for g in panda_geom_ids(model, prefix))
+
+
+def test_panda_geoms_cover_the_arm_only(scene):
     model, _ = scene
-    names = panda_geom_names(model)
+    names = _geom_names(model)
     assert "table" not in names
     assert {"panda/pad_left", "panda/pad_right", "panda/hand_collision"} <= set(names)
     assert all(n.startswith("panda/") for n in names)
@@ -207,7 +209,7 @@ def test_two_pandas_with_their_own_prefixes_coexist():
     add_panda(spec, prefix="a/")
     add_panda(spec, pos=(0.0, 1.0, 0.0), prefix="b/")
     model = spec.compile()
-    assert set(panda_geom_names(model, "a/")).isdisjoint(panda_geom_names(model, "b/"))
+    assert set(_geom_names(model, "a/")).isdisjoint(_geom_names(model, "b/"))
     with pytest.raises(AssetError, match="already has a Panda"):
         add_panda(spec, prefix="a/")
 
