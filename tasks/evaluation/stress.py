@@ -25,7 +25,7 @@ import numpy as np
 from tasks.evaluation.config import EvalConfig
 from tasks.exceptions import ConfigError
 
-__all__ = ["Sweep", "SWEEPS", "LOOP_MODES", "sweep_names", "run_stress", "write_stress_report"]
+__all__ = ["Sweep", "SWEEPS", "LOOP_MODES", "run_stress", "write_stress_report"]
 
 #: The loop modes a grasp-time sweep runs each value in: (label, EvalConfig overrides).
 LOOP_MODES: tuple[tuple[str, dict], ...] = (
@@ -126,11 +126,6 @@ SWEEPS: dict[str, Sweep] = {
         ),
     )
 }
-
-
-def sweep_names() -> tuple[str, ...]:
-    """Names of the stress sweeps."""
-    return tuple(SWEEPS)
 
 
 def _sweep(name: str) -> Sweep:

@@ -119,7 +119,7 @@ def test_unknown_stress_sweep_is_refused(tmp_path, capsys):
 
 def test_the_stress_command_offers_every_sweep():
     from tasks.commands.stress import _SWEEPS
-    from tasks.evaluation.stress import sweep_names
+    from tasks.evaluation.stress import SWEEPS
 
-    assert _SWEEPS == sweep_names()
+    assert _SWEEPS == tuple(SWEEPS)
     assert {"depth-noise", "mask-noise"} <= set(_SWEEPS)
