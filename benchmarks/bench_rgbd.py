@@ -11,8 +11,9 @@ query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd
 (its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
 by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
 and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d,
-the median rotation error, median and 90th percentile milliseconds and the median of each
-stage; and the registration time with the object model. Writes benchmarks/results/rgbd.json.
+the median rotation error, the confidence's AUROC (right poses above wrong ones), median and
+90th percentile milliseconds and the median of each stage; and the registration time with
+the object model. Writes benchmarks/results/rgbd.json.
 """
 
 from __future__ import annotations
@@ -60,6 +61,23 @@ def _finite(x: float) -> float | None:
 
 def _median(x: np.ndarray) -> float | None:
     return float(np.median(x)) if len(x) else None
+
+
+def _auroc(score: np.ndarray, hit: np.ndarray) -> float | None:
+    """The chance that a right pose has a higher confidence than a wrong one (ties count
+    half): 0.5 for a confidence that says nothing, 1 for one that ranks every right pose
+    above every wrong one; None without both."""
+    right, wrong = score[hit], score[~hit]
+    if not len(right) or not len(wrong):
+        return None
+    above = (right[:, None] > wrong[None, :]).mean() + 0.5 * (
+        right[:, None] == wrong[None, :]
+    ).mean()
+    return float(above)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def _make(name: str):  # noqa: ANN202
@@ -198,7 +216,10 @@ def main(argv: list[str] | None = None) -> None:
         "variants": {},
         "scenes": scenes,
     }
-    print(f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}  stages")
+    print(
+        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}"
+        f"{'conf AUROC':>11}  stages"
+    )
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
         e = add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool))
@@ -216,12 +237,14 @@ def main(argv: list[str] | None = None) -> None:
             # Does the confidence mean something: its median over right and wrong poses.
             "confidence_median_right": _median(np.array(row["conf"])[hit]),
             "confidence_median_wrong": _median(np.array(row["conf"])[~hit]),
+            "confidence_auroc": _auroc(np.array(row["conf"]), hit),
         }
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
             f"{n:<24}{100 * score:>11.1f}%{summary['rot_err_deg_median']:>9.2f}"
-            f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}  {stage_text}"
+            f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}"
+            f"{_fmt(summary['confidence_auroc']):>11}  {stage_text}"
         )
     print(f"registration with the object model (5 views, render included): "
           f"{result['register_with_model_s_median']:.2f} s median")  # fmt: skip

@@ -154,10 +154,14 @@ def gauss_newton_step(
     grid: bool,
     obs: Observation | None = None,
     free_space_tol: tuple[float, float] = (0.0, 0.0),
+    facing_cos: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One damped point-to-plane Gauss-Newton step of every pose (A, b) [H]: pairs of each
     observed point q [M, 3] with its nearest model point closer than thr. With `obs`, model
     samples in free space are paired too, each with where it may stand (`free_space_pairs`).
+    With `facing_cos`, a pair whose model normal turns away from the camera (cosine to the
+    direction back to the camera under facing_cos) is dropped: an observed point lies on a
+    surface that faces the camera, so its partner cannot be the far side of a thin wall.
     A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = apply_poses(A, b, q)
     idx, p, dist = nearest_points(x, state, grid, bound=thr)
@@ -165,6 +169,8 @@ def gauss_newton_step(
     d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
     w = (dist < thr).astype(np.float64)
+    if facing_cos is not None:
+        w *= facing(n, p, b) >= facing_cos
     if obs is not None:
         xf, pf, wf = free_space_pairs(obs, state, A, b, *free_space_tol)
         df = xf - pf
@@ -206,6 +212,14 @@ def gauss_newton_step(
 
 
 DAMPING = 1e-3
+
+
+def facing(n: np.ndarray, p: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cosine [H, M] between model normals n [3, H, M] at points p [3, H, M] and the
+    direction from them to the camera, which stands at b [H, 3] in the object frame."""
+    to_cam = b.T[:, :, None] - p
+    norm = np.sqrt((to_cam * to_cam).sum(axis=0))
+    return (n * to_cam).sum(axis=0) / np.maximum(norm, 1e-12)
 
 
 def project_samples(

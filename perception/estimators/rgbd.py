@@ -21,18 +21,27 @@ replaced by geometry: the object model is fused from the registered reference de
    where the points a reference sees (its depth agrees) take that reference's colour, and the
    candidate whose reference colours correlate best with the observed ones wins.
 
+Every Gauss-Newton step drops the pairs whose model normal turns away from the camera: an
+observed point lies on surface that faces the camera, so its partner cannot be the far side
+of a thin wall (a mug's or a bowl's), which otherwise pulls the pose off by a wall's width.
+
 Confidence: how well the winner fits (its surface distance against the model voxel and its
-free-space share), times its margin over the nearest different pose.
+free-space share), times its margin over its best rival, a pose that puts the object
+elsewhere (not the same up to its symmetry): the rival's relative cost gap, or where the two
+fit the depth alike, the winner's appearance lead, counted as far as the visible target has
+texture to judge by (`visible_texture`). A box's half turn that neither depth nor colour
+tells apart scores half of a pose without rivals.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geometry import project, rotation_angle_deg
+from geometry import project
 from perception.estimators.base import (
     Estimator,
     Refinement,
@@ -85,6 +94,9 @@ class SearchConfig:
     model, plus `free_space_weight_m` x the share of `model_samples` camera-facing model points
     standing in front of the observed depth by more than `free_space_tol_m` on the detection
     mask, or `silhouette_tol_m` off it.
+    Pairs: a pair of an observed point and a model point whose normal turns away from the
+    camera (cosine under `facing_cos`; None: no check) is dropped (the far side of a thin
+    wall).
     Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
     reference crops; it must beat the geometric best's by `colour_margin` to overrule it),
@@ -113,6 +125,7 @@ class SearchConfig:
     appearance: str = "colour"
     colour_margin: float = 0.05
     keypoint_px: float = 6.0
+    facing_cos: float | None = -0.2
 
     def __post_init__(self) -> None:
         ints = {
@@ -147,6 +160,10 @@ class SearchConfig:
             raise InvalidInputError(
                 f"SearchConfig.trim must be in [0.1, 1] and tie_ratio >= 1, got {self.trim}, "
                 f"{self.tie_ratio}"
+            )
+        if self.facing_cos is not None and not -1.0 <= self.facing_cos <= 1.0:
+            raise InvalidInputError(
+                f"SearchConfig.facing_cos must be None or in [-1, 1], got {self.facing_cos!r}"
             )
         if self.appearance not in APPEARANCE:
             raise InvalidInputError(
@@ -254,7 +271,7 @@ class RGBDEstimator(Estimator):
                 A, b = self._select(record, A, b, cost, appearance)
                 A, b, cost, fit, free = self._fine(obs, state, A, b)
             with stopwatch(timings, "scoring"):
-                best, margin = self._choose(A, b, cost, appearance)
+                best, margin = self._choose(state, A, b, cost, appearance)
         timings["total"] += t_before
         return self._result(
             query, record, state, A[best], b[best], fit[best], free[best], margin, timings
@@ -369,27 +386,34 @@ class RGBDEstimator(Estimator):
                     grid=True,
                     obs=push,
                     free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+                    facing_cos=cfg.facing_cos,
                 )
             cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
         return A, b, cost
 
     def _appearance(self, query: Query, obs: Observation, state: Prepared):  # noqa: ANN202
         """A scorer of how well poses (A, b) [H] explain the query's appearance ([H], higher
-        is better), and the least score difference that counts; None for appearance "none".
+        is better), the least score difference that counts, and how far a lead in it is
+        evidence (in [0, 1]); None for appearance "none".
 
         "keypoints": SIFT matches of the query to the references (the `matching` estimator's
         features and ratio test, computed once per query) that each pose carries to within
         keypoint_px of their query keypoint: votes that survive lighting and shading, and that
-        an object without texture simply does not cast. "colour": `_colour_agreement`."""
+        an object without texture simply does not cast. "colour": `_colour_agreement`, whose
+        lead is evidence as far as the visible target has texture (`visible_texture`): on a
+        plain surface it measures shading, which the references' light does not share."""
         cfg = self.config
         if cfg.appearance == "none":
             return None
         if cfg.appearance == "colour":
+            voxel = state.model.voxel_m
             return (
-                lambda A, b: _colour_agreement(obs, state.record, A, b, 2.0 * state.model.voxel_m)
-            ), cfg.colour_margin
+                lambda A, b: _colour_agreement(obs, state.record, A, b, 2.0 * voxel),
+                cfg.colour_margin,
+                visible_texture(query),
+            )
         uv, xyz, K_crop = _keypoint_matches(self._matcher, query, state.record)
-        return (lambda A, b: _keypoint_votes(uv, xyz, K_crop, A, b, cfg.keypoint_px)), 3.0
+        return (lambda A, b: _keypoint_votes(uv, xyz, K_crop, A, b, cfg.keypoint_px)), 3.0, 1.0
 
     def _select(
         self,
@@ -431,6 +455,7 @@ class RGBDEstimator(Estimator):
             A, b = gauss_newton_step(
                 A, b, q, state, thr, grid=not exact, obs=obs if cfg.free_space_push else None,
                 free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+                facing_cos=cfg.facing_cos,
             )  # fmt: skip
         cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
         return A, b, cost, fit, free
@@ -461,32 +486,88 @@ class RGBDEstimator(Estimator):
 
     def _choose(
         self,
+        state: Prepared,
         A: np.ndarray,
         b: np.ndarray,
         cost: np.ndarray,
         appearance,  # noqa: ANN001
     ) -> tuple[int, float]:
-        """The winner among the fine poses, and its margin in [0, 1] over the best pose that
-        is not the same (at least min_separation_deg away): among poses geometrically tied
-        with the cheapest, the one appearance prefers, where it prefers one by more than its
-        least difference that counts (else the cheapest)."""
+        """The winner among the fine poses, and its margin in [0.5, 1] over the best rival:
+        among poses geometrically tied with the cheapest, the one appearance prefers, where it
+        prefers one by more than its least difference that counts (else the cheapest).
+
+        A rival is a pose that puts the object somewhere else (`_elsewhere`: not the same pose
+        up to the object's symmetry); the margin is the larger of its relative cost gap and,
+        where appearance judged the tie, the winner's appearance lead over the tied rivals (one
+        full unit at `MARGIN_LEADS` x the least difference that counts). A pose with no rival
+        that fits nearly as well, or that looks clearly better than its twins, gets a margin
+        near 1; the wrong one of two twins that neither depth nor appearance tells apart, 0.5.
+        """
         cfg = self.config
         best = int(np.argmin(cost))
         limit = max(cfg.tie_ratio * cost[best], cost[best] + cfg.tie_m)
         tied = np.flatnonzero(cost <= limit)
+        score = None
         if len(tied) > 1 and appearance is not None:
-            scorer, least = appearance
+            scorer, least, evidence = appearance
             score = scorer(A[tied], b[tied])
             top = int(np.argmax(score))
             if score[top] > score[list(tied).index(best)] + least:
                 best = int(tied[top])
-        R = A.transpose(0, 2, 1)
-        others = rotation_angle_deg(R, R[best][None]) >= cfg.min_separation_deg
-        if not others.any():
+        rivals = _elsewhere(state, A, b, best)
+        if not rivals.any():
             return best, 1.0
-        rival = float(cost[others].min())
-        margin = np.clip((rival - cost[best]) / max(rival, 1e-9), 0.0, 1.0)
-        return best, float(0.5 + 0.5 * margin)
+        rival = float(cost[rivals].min())
+        margin = float(np.clip((rival - cost[best]) / max(rival, 1e-9), 0.0, 1.0))
+        tied_rivals = rivals[tied]
+        if score is not None and tied_rivals.any():
+            lead = score[list(tied).index(best)] - score[tied_rivals].max()
+            margin = max(margin, evidence * float(np.clip(lead / (MARGIN_LEADS * least), 0, 1)))
+        return best, 0.5 + 0.5 * margin
+
+
+# An appearance lead of this many least differences that count makes a margin of 1.
+MARGIN_LEADS = 5.0
+# The median |Laplacian| (grey levels) of the target's pixels at which it counts as plain /
+# fully textured: shading alone gives 0-3 on the procedural objects, printed labels 6-20.
+PLAIN_LAPLACIAN, TEXTURED_LAPLACIAN = 3.0, 8.0
+
+
+def visible_texture(query: Query) -> float:
+    """How much texture the target shows in the query, in [0, 1]: the median absolute
+    Laplacian of its grey image over its mask (eroded by 2 px, away from its outline), from 0
+    at PLAIN_LAPLACIAN to 1 at TEXTURED_LAPLACIAN."""
+    mask = cv2.erode(query.detection.mask.astype(np.uint8), np.ones((5, 5), np.uint8))
+    if not mask.any():
+        return 0.0
+    x0, y0, x1, y1 = (int(round(v)) for v in query.detection.box_xyxy)
+    h, w = mask.shape
+    u0, v0, u1, v1 = max(x0 - 2, 0), max(y0 - 2, 0), min(x1 + 3, w), min(y1 + 3, h)
+    grey = query.rgb[v0:v1, u0:u1].astype(np.float32).mean(axis=2)
+    lap = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3))[mask[v0:v1, u0:u1] > 0]
+    if len(lap) == 0:
+        return 0.0
+    level = float(np.median(lap))
+    return float(np.clip((level - PLAIN_LAPLACIAN) / (TEXTURED_LAPLACIAN - PLAIN_LAPLACIAN), 0, 1))
+
+
+def _elsewhere(state: Prepared, A: np.ndarray, b: np.ndarray, best: int) -> np.ndarray:
+    """[H] bool: the poses (A, b) that put the object somewhere else than pose `best` does,
+    a mean distance of the model samples (ADD; ADD-S for a symmetric record) over a tenth
+    of the box diagonal."""
+    x = state.points[state.sample]
+    R = A.transpose(0, 2, 1)
+    t = -(R @ b[:, :, None])[..., 0]
+    p = apply_poses(R, t, x)  # camera frame [3, H, S]
+    ref = p[:, best]  # [3, S]
+    if state.record.symmetric:
+        tree = cKDTree(ref.T)
+        flat = np.stack([p[0].ravel(), p[1].ravel(), p[2].ravel()], 1)
+        dist = tree.query(flat, k=1)[0].reshape(p.shape[1:])
+    else:
+        d = p - ref[:, None, :]
+        dist = np.sqrt((d * d).sum(axis=0))
+    return dist.mean(axis=1) > 0.1 * state.record.box.diagonal
 
 
 _KP = "kp_"  # prefix of the reference SIFT features in the record's "rgbd" features

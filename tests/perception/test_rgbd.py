@@ -1,13 +1,22 @@
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from geometry import make_T
 from perception.detection import detection_from_mask
 from perception.estimators.oracle import OracleEstimator
-from perception.estimators.rgbd import RGBDEstimator, SearchConfig, Seeded, icosphere, rotation_grid
+from perception.estimators.rgbd import (
+    RGBDEstimator,
+    SearchConfig,
+    Seeded,
+    icosphere,
+    rotation_grid,
+    visible_texture,
+)
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
+from perception.pose_search import Prepared, gauss_newton_step
 from perception.record import ObjectRecord
 from perception.references import render_query, render_references
 from perception.registration import build_record
@@ -154,11 +163,16 @@ def test_tracking_follows_a_target_moved_between_frames(estimator, lblock):
 def test_a_lost_track_drops_its_confidence_and_falls_back_to_the_search(estimator, lblock):
     asset, record, views = lblock
     view = views[1]
-    # The previous pose is a half turn and 4 cm away: the fine stage cannot recover it.
+    # The previous pose is a half turn and 4 cm away: the fine stage cannot recover it. A
+    # wall 20 cm behind the object, as a table scene always has something behind its
+    # objects: with nothing behind, no reading refutes a wrong pose whose visible side fits.
+    depth = view.depth.copy()
+    depth[depth == 0] = depth.max() + 0.2
+    query = _query(view, depth=depth)
     T_prev = view.T_cam_obj @ make_T(np.diag([-1.0, 1.0, -1.0]), [0.04, 0.0, 0.0])
-    fine_only = estimator.track(_query(view), record, T_prev, min_confidence=0.0)
+    fine_only = estimator.track(query, record, T_prev, min_confidence=0.0)
     assert fine_only.confidence < 0.5
-    est = estimator.track(_query(view), record, T_prev)
+    est = estimator.track(query, record, T_prev)
     assert est.ok and {"track", "coarse", "fine"} <= set(est.timings_ms)
     assert add(asset.model_points, view.T_cam_obj, est.T_cam_obj) < 0.003
     assert est.timings_ms["total"] >= est.timings_ms["track"] + est.timings_ms["coarse"]
@@ -171,3 +185,57 @@ def test_search_config_refuses_nonsense():
         SearchConfig(free_space_tol_m=float("nan"))
     with pytest.raises(InvalidInputError, match="rounds"):
         SearchConfig(rounds=())
+
+
+def test_confidence_separates_a_pose_without_rivals_from_an_even_tie(estimator):
+    # A textured box's half turns fit its depth as well as its pose does, but its label tells
+    # them apart: a confident answer. A plain box's half turns fit depth and colour alike, so
+    # whichever wins, the estimate says it is a coin flip. A cylinder's spins are one pose up
+    # to its symmetry: no rival at all.
+    confidence = {}
+    for family, textured in (("box", True), ("box", False), ("cylinder", True)):
+        asset = make_object(family, TEST_SEEDS[3], textured=textured)
+        record = _registered(asset)
+        confidence[family, textured] = [
+            estimator.estimate(_query(view), record).confidence for view in _queries(asset, 2)
+        ]
+    assert min(confidence["box", True]) > 0.7
+    assert max(confidence["box", False]) < 0.5
+    assert min(confidence["cylinder", True]) > 0.7
+
+
+def test_visible_texture_tells_a_printed_label_from_a_plain_surface():
+    for textured, lo, hi in ((True, 0.9, 1.0), (False, 0.0, 0.1)):
+        asset = make_object("lblock", TEST_SEEDS[2], textured=textured)
+        for view in _queries(asset, 2):
+            assert lo <= visible_texture(_query(view)) <= hi
+
+
+def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
+    # A wall 2 mm thick: two sheets whose normals point away from each other, seen from the
+    # front. The observed front surface reads 0.6 mm too deep, so half its points lie nearer
+    # the back sheet than the front one (as depth noise and a thin mug wall make them).
+    g = np.stack(np.meshgrid(np.linspace(-0.03, 0.03, 13), np.linspace(-0.03, 0.03, 13)), -1)
+    g = g.reshape(-1, 2)
+    sheet = np.ones(len(g))
+    points = np.concatenate(
+        [np.column_stack([g, -0.001 * sheet]), np.column_stack([g, 0.001 * sheet])]
+    )
+    normals = np.concatenate(
+        [np.tile([0.0, 0.0, -1.0], (len(g), 1)), np.tile([0.0, 0.0, 1.0], (len(g), 1))]
+    )
+    state = Prepared(
+        None, None, cKDTree(points), points, normals, np.arange(len(points)), None,
+        np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T),
+    )  # fmt: skip
+    # The camera 1 m in front (x_obj = x_cam + b); observed points at object z -0.4 mm
+    # (nearest the front sheet) and +0.4 mm (nearest the back one).
+    A, b = np.eye(3)[None], np.array([[0.0, 0.0, -1.0]])
+    z = np.where(np.arange(len(g)) % 2 == 0, -0.0004, 0.0004)
+    q = np.column_stack([g, 1.0 + z])
+    _, b_kept = gauss_newton_step(A, b, q, state, 0.01, grid=False, facing_cos=-0.2)
+    _, b_loose = gauss_newton_step(A, b, q, state, 0.01, grid=False)
+    # Pairs on the back sheet's outer face pull the points the other way and the step
+    # stalls; without them, the points move onto the front sheet, 0.6 mm towards the camera.
+    assert b_loose[0, 2] == pytest.approx(-1.0, abs=1e-4)
+    assert b_kept[0, 2] == pytest.approx(-1.0006, abs=3e-5)
