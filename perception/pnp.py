@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from geometry import check_intrinsics, make_T
+from geometry import check_int, check_intrinsics, make_T
 from perception.exceptions import InvalidInputError
 
 __all__ = ["PnPResult", "solve_pnp", "solve_pnp_ransac", "MIN_DEPTH_M"]
@@ -211,8 +211,7 @@ def solve_pnp_ransac(
     xyz, uv, K = _check_inputs(xyz, uv, K, min_points=4)
     if not (np.isfinite(reproj_px) and reproj_px > 0):
         raise InvalidInputError(f"reproj_px must be a finite threshold > 0 pixels, got {reproj_px}")
-    if isinstance(iterations, bool) or not float(iterations).is_integer() or iterations < 1:
-        raise InvalidInputError(f"iterations must be an integer >= 1, got {iterations!r}")
+    check_int(iterations, "iterations", 1, error=InvalidInputError)
     if not 0.0 < confidence < 1.0:  # also refuses NaN
         raise InvalidInputError(f"confidence must be in (0, 1), got {confidence}")
     if len(xyz) < min_inliers:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geometry import check_number, check_vector, is_int, is_number
+from geometry import check_int, check_number, check_vector
 from scenes import procedural
 from scenes.asset import ObjectAsset
 from scenes.exceptions import AssetError, SceneError
@@ -150,12 +150,9 @@ _MIN_CAMERA_DISTANCE = 0.01  # metres between eye and target, after the largest 
 
 
 def check_config(config: SceneConfig) -> None:
-    if not is_int(config.n_objects) or config.n_objects < 0:
-        raise SceneError(f"n_objects must be a non-negative integer, got {config.n_objects!r}")
-    if not is_int(config.max_occluders) or config.max_occluders < 0:
-        raise SceneError(f"max_occluders must be an integer >= 0, got {config.max_occluders!r}")
-    if not is_int(config.max_attempts) or config.max_attempts < 1:
-        raise SceneError(f"max_attempts must be an integer >= 1, got {config.max_attempts!r}")
+    check_int(config.n_objects, "n_objects", 0, error=SceneError)
+    check_int(config.max_occluders, "max_occluders", 0, error=SceneError)
+    check_int(config.max_attempts, "max_attempts", 1, error=SceneError)
     _check_camera(config.camera)
     _check_lights(config.lights)
     if config.target_visible is not None:
@@ -204,13 +201,18 @@ def check_config(config: SceneConfig) -> None:
 
 def _check_camera(cam: CameraConfig) -> None:
     lo, hi = IMAGE_SIDE_RANGE
-    sides = (cam.width, cam.height)
-    fovy_ok = is_number(cam.fovy_deg) and 1.0 < cam.fovy_deg < 170.0
-    if not all(is_int(v) and lo <= v <= hi for v in sides) or not fovy_ok:
-        raise SceneError(
-            f"camera must have an integer width and height of {lo}..{hi} pixels and a fovy in "
-            f"(1, 170) degrees, got {cam.width}x{cam.height} fovy {cam.fovy_deg}"
-        )
+    check_int(cam.width, "camera.width", lo, hi, hint="pixels", error=SceneError)
+    check_int(cam.height, "camera.height", lo, hi, hint="pixels", error=SceneError)
+    check_number(
+        cam.fovy_deg,
+        "camera.fovy_deg",
+        1.0,
+        170.0,
+        low_open=True,
+        high_open=True,
+        what="a vertical field of view (deg)",
+        error=SceneError,
+    )
     eye = check_vector(cam.eye, 3, "camera.eye", SceneError)
     target = check_vector(cam.target, 3, "camera.target", SceneError)
     check_number(
@@ -235,8 +237,8 @@ def _check_camera(cam: CameraConfig) -> None:
 
 def _check_lights(lights: LightConfig) -> None:
     lo, hi = lights.count
-    if not (is_int(lo) and is_int(hi) and 0 <= lo <= hi):
-        raise SceneError(f"lights.count must be a range 0 <= min <= max, got {(lo, hi)}")
+    check_int(lo, "lights.count min", 0, error=SceneError)
+    check_int(hi, "lights.count max", lo, hint="lights.count is (min, max)", error=SceneError)
     for name, pair, rule, low, high in (
         ("intensity", lights.intensity, "0 <= min <= max", 0.0, math.inf),
         ("elevation_deg", lights.elevation_deg, "0 <= min <= max <= 90", 0.0, 90.0),

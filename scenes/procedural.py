@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geometry import check_int
 from scenes.asset import ObjectAsset, VisualMesh
 from scenes.exceptions import InvalidValueError, UnknownNameError
 from scenes.mesh_parts import (
@@ -110,13 +111,14 @@ def make_object(family: str, seed: int, *, textured: bool = True) -> ObjectAsset
     """
     if family not in _BUILDERS:
         raise UnknownNameError("family", family, FAMILIES)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InvalidValueError(
-            f"seed must be an integer >= 0 (train seeds are {TRAIN_SEEDS.start}.."
-            f"{TRAIN_SEEDS.stop - 1}, test seeds {TEST_SEEDS.start}..{TEST_SEEDS.stop - 1}), "
-            f"got {seed!r}"
-        )
-    seed = int(seed)
+    seed = check_int(
+        seed,
+        "seed",
+        0,
+        hint=f"train seeds are {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}, "
+        f"test seeds {TEST_SEEDS.start}..{TEST_SEEDS.stop - 1}",
+        error=InvalidValueError,
+    )
     root = np.random.SeedSequence([zlib.crc32(family.encode()), seed])
     geom_seq, tex_seq, mass_seq = root.spawn(3)
     shape = _BUILDERS[family](np.random.default_rng(geom_seq))

@@ -7,13 +7,10 @@ they belong to, which `scenes.asset.add_object` names `{name}/visual{i}`.
 
 from __future__ import annotations
 
-import math
-from numbers import Integral, Real
-
 import mujoco
 import numpy as np
 
-from geometry import T_world_cam_from_mujoco, invert
+from geometry import T_world_cam_from_mujoco, check_int, check_number, invert, is_int
 from scenes.asset import VISUAL_GROUP, ObjectAsset
 from scenes.builder import Scene
 from scenes.layout import settle
@@ -55,8 +52,8 @@ class Simulation:
 
         seed: an integer >= 0, or None for fresh entropy; InvalidValueError otherwise.
         """
-        if seed is not None and not (_is_count(seed) and seed >= 0):
-            raise InvalidValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
+        if seed is not None:
+            check_int(seed, "seed", 0, hint="or None for fresh entropy", error=InvalidValueError)
         if self._key >= 0:
             mujoco.mj_resetDataKeyframe(self.model, self.data, self._key)
         else:
@@ -70,8 +67,7 @@ class Simulation:
         n: an integer >= 0; InvalidValueError otherwise (a duration in seconds is
         `round(seconds / sim.timestep)` steps).
         """
-        if not _is_count(n) or n < 0:
-            raise InvalidValueError(f"step count must be an integer >= 0, got {n!r}")
+        check_int(n, "step count", 0, error=InvalidValueError)
         if n:
             mujoco.mj_step(self.model, self.data, nstep=int(n))
 
@@ -81,12 +77,8 @@ class Simulation:
         Returns the simulated seconds spent (at most about `max_time`). InvalidValueError unless
         max_time is finite and >= 0 and tol finite and > 0.
         """
-        if not (_is_finite(max_time) and max_time >= 0):
-            raise InvalidValueError(
-                f"max_time must be a finite number of seconds >= 0, got {max_time!r}"
-            )
-        if not (_is_finite(tol) and tol > 0):
-            raise InvalidValueError(f"tol must be a finite speed > 0 (m/s), got {tol!r}")
+        check_number(max_time, "max_time", 0.0, what="a time (s)", error=InvalidValueError)
+        check_number(tol, "tol", 0.0, low_open=True, what="a speed (m/s)", error=InvalidValueError)
         return settle(self.model, self.data, self.object_speeds, max_time, tol)
 
     def forward(self) -> None:
@@ -158,7 +150,7 @@ class Simulation:
 
     def camera_id(self, name: str | int) -> int:
         """Id of camera `name` (a valid id passes through); InvalidName lists the valid names."""
-        if isinstance(name, (int, np.integer)) and not isinstance(name, bool):
+        if is_int(name):
             if 0 <= name < self.model.ncam:
                 return int(name)
             raise InvalidName(
@@ -224,13 +216,3 @@ class Simulation:
         w = self.scene.config.camera.width if width is None else width
         h = self.scene.config.camera.height if height is None else height
         return intrinsics_from_fovy(float(self.model.cam_fovy[c]), w, h)
-
-
-def _is_count(value: object) -> bool:
-    """Whether value is an integer (Python or numpy; a bool is not)."""
-    return isinstance(value, Integral) and not isinstance(value, bool)
-
-
-def _is_finite(value: object) -> bool:
-    """Whether value is a finite real number (Python or numpy; a bool is not)."""
-    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)

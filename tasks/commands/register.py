@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry import check_int
 from perception.references import register
 from perception.registration import BOX_SOURCES
 from scenes.asset import ObjectAsset
@@ -66,10 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Register the object and write DIR/NAME.npz; prints the time it took."""
-    if args.crop_size < 16:
-        raise ConfigError(f"--crop-size must be at least 16 px, got {args.crop_size}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
+    check_int(args.crop_size, "--crop-size", 16, hint="pixels", error=ConfigError)
+    check_int(args.seed, "--seed", 0, error=ConfigError)
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise ConfigError(f"--out {args.out} is a file, not a folder; choose another --out")
     t0 = time.perf_counter()

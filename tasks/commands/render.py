@@ -26,7 +26,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from geometry import check_int
 from scenes.builder import Scene, SceneConfig, build_scene
+from scenes.config import IMAGE_SIDE_RANGE
 from scenes.mjcf_io import save_scene
 from scenes.presets import get_preset
 from sim.scene_render import SceneRenderer
@@ -103,14 +105,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _config_from_args(args: argparse.Namespace) -> SceneConfig:
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be >= 0, got {args.seed}")
-    if args.objects is not None and args.objects < 0:
-        raise ConfigError(f"--objects must be >= 0, got {args.objects}")
+    check_int(args.seed, "--seed", 0, error=ConfigError)
+    if args.objects is not None:
+        check_int(args.objects, "--objects", 0, error=ConfigError)
     for opt in ("width", "height"):
         value = getattr(args, opt)
-        if value is not None and not 16 <= value <= 4096:
-            raise ConfigError(f"--{opt} must be in 16..4096 pixels, got {value}")
+        if value is not None:
+            check_int(value, f"--{opt}", *IMAGE_SIDE_RANGE, hint="pixels", error=ConfigError)
     config = get_preset(args.preset or "clutter")
     changes: dict = {}
     if args.objects is not None:

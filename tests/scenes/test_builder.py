@@ -189,13 +189,14 @@ def test_mesh_too_large_for_the_table_is_a_clear_asset_error():
 @pytest.mark.parametrize(
     "config, message",
     [
-        (SceneConfig(n_objects=-1), "non-negative"),
+        (SceneConfig(n_objects=-1), "n_objects must be an integer >= 0, got -1"),
         (SceneConfig(n_objects=0, target_visible=(0.2, 0.5)), "needs a target"),
         (SceneConfig(target_visible=(0.6, 0.2)), "target_visible"),
         (SceneConfig(camera=CameraConfig(width=0)), "camera"),
-        (SceneConfig(camera=CameraConfig(width=100_000)), "16..4096 pixels"),
-        (SceneConfig(camera=CameraConfig(height=64.5)), "integer width and height"),
-        (SceneConfig(camera=CameraConfig(fovy_deg=float("nan"))), "fovy"),
+        (SceneConfig(camera=CameraConfig(width=100_000)), r"camera.width .* in 16..4096"),
+        (SceneConfig(camera=CameraConfig(height=64.5)), "camera.height must be an integer"),
+        (SceneConfig(camera=CameraConfig(fovy_deg=float("nan"))), "camera.fovy_deg"),
+        (SceneConfig(lights=LightConfig(count=(3, 1))), "lights.count max"),
         (SceneConfig(camera=CameraConfig(eye=(float("nan"), 0.0, 0.5))), "camera.eye must be 3"),
         (SceneConfig(camera=CameraConfig(eye=(0.53, 0.0, 0.0))), "too close to its target"),
         (SceneConfig(camera=CameraConfig(eye_jitter=-0.1)), "eye_jitter"),

@@ -144,10 +144,10 @@ def test_shadows_option_changes_the_image_and_is_off_by_default():
     [
         (lambda sim: sim.step(1.5), "step count must be an integer >= 0"),
         (lambda sim: sim.step(-1), "step count"),
-        (lambda sim: sim.settle(float("nan")), "max_time must be a finite"),
+        (lambda sim: sim.settle(float("nan")), r"max_time must be a time \(s\), a finite"),
         (lambda sim: sim.settle(-1.0), "max_time"),
-        (lambda sim: sim.settle(1.0, tol=0.0), "tol must be a finite speed > 0"),
-        (lambda sim: sim.reset(-1), "seed must be an integer >= 0 or None"),
+        (lambda sim: sim.settle(1.0, tol=0.0), r"tol must be a speed .*> 0"),
+        (lambda sim: sim.reset(-1), r"seed must be an integer >= 0, got -1 \(or None"),
         (lambda sim: sim.reset(1.5), "seed"),
     ],
 )
