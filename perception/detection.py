@@ -1,12 +1,12 @@
-"""Detections from an instance-segmentation image, with noise that stands for a real detector.
+"""Detections from an object's mask (in an instance segmentation, `seg == id`), with noise
+that stands for a real detector.
 
-Pure numpy/cv2: the segmentation can come from the sim or from anywhere else.
+Pure numpy/cv2: the mask can come from the sim or from anywhere else.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -14,7 +14,7 @@ import numpy as np
 from perception.exceptions import InvalidInputError
 from perception.types import Detection
 
-__all__ = ["detection_from_mask", "detections_from_segmentation", "mask_box", "noisy_mask"]
+__all__ = ["detection_from_mask", "mask_box", "noisy_mask"]
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray | None:
@@ -152,40 +152,3 @@ def _finite_non_negative(value: object) -> bool:
         and math.isfinite(value)
         and value >= 0
     )
-
-
-def detections_from_segmentation(
-    segmentation: np.ndarray,
-    ids: Iterable[int],
-    rng: np.random.Generator | None = None,
-    *,
-    box_jitter: float = 0.0,
-    mask_erosion_px: int = 0,
-    min_pixels: int = 1,
-    with_mask: bool = True,
-    mask_noise_px: float = 0.0,
-) -> dict[int, Detection]:
-    """Detections {id: Detection} for each id with at least `min_pixels` pixels in an instance
-    segmentation image [H, W] (int ids). Noise as in `detection_from_mask`, drawn from `rng`
-    in the order of `ids` (each mask's noise after its own box's)."""
-    seg = np.asarray(segmentation)
-    if seg.ndim != 2 or not np.issubdtype(seg.dtype, np.integer):
-        raise InvalidInputError(
-            f"segmentation must be [H, W] integers, got {seg.shape} {seg.dtype}"
-        )
-    out = {}
-    for i in ids:
-        mask = seg == i
-        if int(mask.sum()) < max(min_pixels, 1):
-            continue
-        det = detection_from_mask(
-            mask,
-            rng,
-            box_jitter=box_jitter,
-            mask_erosion_px=mask_erosion_px,
-            with_mask=with_mask,
-            mask_noise_px=mask_noise_px,
-        )
-        if det is not None:
-            out[int(i)] = det
-    return out

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from perception.detection import detection_from_mask, detections_from_segmentation, noisy_mask
+from perception.detection import detection_from_mask, noisy_mask
 from perception.exceptions import InvalidInputError
 
 
@@ -9,10 +9,10 @@ def test_detection_box_is_the_mask_extent():
     seg = np.zeros((60, 80), np.int32)
     seg[10:20, 30:50] = 3
     seg[40:45, 5:9] = 7
-    dets = detections_from_segmentation(seg, [3, 7, 9])
-    assert sorted(dets) == [3, 7]
-    np.testing.assert_allclose(dets[3].box_xyxy, [29.5, 9.5, 49.5, 19.5])
-    assert dets[3].mask.sum() == 200
+    det = detection_from_mask(seg == 3)
+    np.testing.assert_allclose(det.box_xyxy, [29.5, 9.5, 49.5, 19.5])
+    assert det.mask.sum() == 200
+    assert detection_from_mask(seg == 9) is None  # an id with no pixels
 
 
 def test_detection_noise_is_seeded_and_bounded():
@@ -89,8 +89,8 @@ def test_mask_noise_bleeds_onto_a_touching_neighbour():
     seg[30:90, 20:80] = 1
     seg[30:90, 80:140] = 2  # touches object 1 along column 80
     bled = [
-        (detections_from_segmentation(seg, [1], np.random.default_rng(s), mask_noise_px=3.0)[1]
-         .mask & (seg == 2)).sum()
+        (detection_from_mask(seg == 1, np.random.default_rng(s), mask_noise_px=3.0).mask
+         & (seg == 2)).sum()
         for s in range(5)
     ]  # fmt: skip
     assert max(bled) > 0
