@@ -40,14 +40,18 @@ MOVED_M = 0.005
 MOVED_DEG = 5.0
 
 # A target seen moving is planned for where it will be when the fingers close: its velocity
-# in the table plane from the last two re-estimates (below MOVING_M_S it stands still: tracking
-# jitter), times the simulated seconds to the closing. Those were measured on the evaluation's
-# grasps: an approach leg (half the pre-grasp distance) about LEG_S, a back-out and the move to
-# a new pre-grasp pose about BACKOUT_S (half that from the pre-grasp pose, with nothing to back
-# out of).
+# in the table plane from the last two re-estimates (a step under JITTER_M, or a speed under
+# MOVING_M_S, is tracking jitter: it stands still), times the simulated seconds to the closing.
+# Those were measured on the evaluation's grasps: an approach leg (half the pre-grasp distance)
+# about LEG_S, a back-out and the move to a new pre-grasp pose about BACKOUT_S (half that from
+# the pre-grasp pose, with nothing to back out of).
 LEG_S = 0.45
 BACKOUT_S = 0.7
 MOVING_M_S = 0.005
+# Two re-estimates of a target at rest differ by up to a few millimetres (the wrist's, 3 cm
+# push, 100 episodes: 0.4 mm median error, 1.5 mm at the 90th percentile); over an approach leg
+# of LEG_S that alone read as 5-7 mm/s. A target sliding at 1 cm/s moves 4.5 mm in a leg.
+JITTER_M = 0.003
 
 
 def pose_moved(T_a: np.ndarray, T_b: np.ndarray, points_obj: np.ndarray | None = None) -> bool:
@@ -95,7 +99,10 @@ class TargetWatch:
         when it stands still or nothing is known."""
         if not self._seen or now - self._seen[-1][0] < 0.05:
             return None
-        v = (T[:2, 3] - self._seen[-1][1][:2, 3]) / (now - self._seen[-1][0])
+        step = T[:2, 3] - self._seen[-1][1][:2, 3]
+        if float(np.linalg.norm(step)) < JITTER_M:
+            return None
+        v = step / (now - self._seen[-1][0])
         return v if float(np.linalg.norm(v)) > MOVING_M_S else None
 
 

@@ -13,6 +13,7 @@ from perception.references import register
 from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from sim.arm import ArmController
 from sim.simulation import Simulation
+from tasks.evaluation.closed_loop import BACKOUT_S, LEG_S, TargetWatch
 from tasks.evaluation.config import EvalConfig
 from tasks.evaluation.grasping import TargetSlide, attempt_grasp, push_object
 from tasks.evaluation.stress import run_stress
@@ -154,3 +155,27 @@ def test_the_perturb_sweep_runs_each_push_in_every_loop_mode_on_the_same_episode
     assert "| 3cm | closed-wrist |" in report.read_text()
     with pytest.raises(ConfigError, match="not one of them"):
         run_stress("perturb", base, tmp_path / "x", values=(0.04,), progress=False)
+
+
+def _at(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x, 0.0, 0.05]
+    return T
+
+
+def test_a_still_target_whose_re_estimates_jitter_is_not_read_as_moving():
+    watch = TargetWatch(_at(0.5))
+    assert watch.replan_pose("pregrasp", 1.0, _at(0.5)) is None
+    # 2.8 mm between re-estimates an approach leg apart is 6.2 mm/s, above MOVING_M_S, but
+    # within what re-estimates of a target at rest scatter: no motion, no new plan.
+    assert watch.replan_pose("approach", 1.0 + LEG_S, _at(0.5028)) is None
+
+
+def test_a_sliding_target_is_planned_for_where_it_will_be_when_the_fingers_close():
+    watch = TargetWatch(_at(0.5))
+    assert watch.replan_pose("pregrasp", 1.0, _at(0.5)) is None
+    # 1 cm/s for a leg: 4.5 mm, under pose_moved's 5 mm, but by the closing a leg later it
+    # would be 9 mm off the plan: planned again, for a back-out and two legs ahead.
+    T = watch.replan_pose("approach", 1.0 + LEG_S, _at(0.5 + 0.01 * LEG_S))
+    assert T is not None
+    assert T[0, 3] == pytest.approx(0.5 + 0.01 * LEG_S + 0.01 * (2 * LEG_S + BACKOUT_S))
