@@ -53,8 +53,12 @@ class Observation:
     allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
 
 
-def observe(query: Query, record: ObjectRecord, erode_px: int) -> Observation | str:
-    """The observation of the query's target, or why there is none."""
+def observe(
+    query: Query, record: ObjectRecord, erode_px: int, smooth_above_m: float | None = None
+) -> Observation | str:
+    """The observation of the query's target, or why there is none. With smooth_above_m,
+    depth whose noise (`depth_noise_m`) is above it is averaged over each reading's 5 x 5
+    neighbours on the target before it is read."""
     mask = query.detection.mask
     depth = query.depth
     valid = mask & (depth > 0)
@@ -67,6 +71,14 @@ def observe(query: Query, record: ObjectRecord, erode_px: int) -> Observation | 
     if len(u) < 10:
         return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
     z = depth[v, u].astype(np.float64)
+    if smooth_above_m is not None:
+        rows = slice(max(v.min() - 2, 0), v.max() + 3)
+        cols = slice(max(u.min() - 2, 0), u.max() + 3)
+        crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
+        if depth_noise_m(crop, on > 0) > smooth_above_m:
+            total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
+            count = cv2.boxFilter(on, -1, (5, 5), normalize=False)
+            z = (total / np.maximum(count, 1.0))[v - rows.start, u - cols.start].astype(np.float64)
     near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
     u, v, z = u[near], v[near], z[near]
     K = query.K
@@ -88,6 +100,21 @@ def observe(query: Query, record: ObjectRecord, erode_px: int) -> Observation | 
     allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
     _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
     return Observation(points, colors, win, u0, v0, K, mask_win, np.stack([au, av]))
+
+
+def depth_noise_m(depth: np.ndarray, valid: np.ndarray) -> float:
+    """The noise of the depth over the pixels `valid` [H, W] bool, as a standard deviation
+    (metres): the median absolute difference of each reading from the mean of its four
+    neighbours (where all are valid), scaled for a Gaussian (x 1.4826 / sqrt(1.25)). Smooth
+    surfaces give nearly 0 (a plane exactly 0); the median ignores the few creases and
+    self-occlusion edges inside a mask."""
+    d = depth.astype(np.float64)
+    ok = valid[1:-1, 1:-1] & valid[:-2, 1:-1] & valid[2:, 1:-1] & valid[1:-1, :-2] & valid[1:-1, 2:]
+    if ok.sum() < 10:
+        return 0.0
+    around = 0.25 * (d[:-2, 1:-1] + d[2:, 1:-1] + d[1:-1, :-2] + d[1:-1, 2:])
+    residual = np.abs(d[1:-1, 1:-1] - around)[ok]
+    return float(1.4826 / np.sqrt(1.25) * np.median(residual))
 
 
 def subsample(n_total: int, n: int) -> np.ndarray:

@@ -114,7 +114,9 @@ class SearchConfig:
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
     reference crops; it must beat the geometric best's by `colour_margin` to overrule it),
     "keypoints" (SIFT matches gated by each pose, `keypoint_px`) or "none".
-    The query's mask is eroded by `mask_erosion_px` before its depth is read.
+    The query's mask is eroded by `mask_erosion_px` before its depth is read, and depth
+    noisier than `smooth_above_m` (a sensor's, not a render's; None: never) is averaged over
+    5 x 5 neighbours on the target.
     """
 
     subdivisions: int = 1
@@ -139,6 +141,7 @@ class SearchConfig:
     colour_margin: float = 0.05
     keypoint_px: float = 6.0
     facing_cos: float | None = -0.2
+    smooth_above_m: float | None = 0.001
 
     def __post_init__(self) -> None:
         ints = {
@@ -156,6 +159,13 @@ class SearchConfig:
                 raise InvalidInputError(
                     f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}"
                 )
+        if self.smooth_above_m is not None and not (
+            np.isfinite(self.smooth_above_m) and self.smooth_above_m >= 0
+        ):
+            raise InvalidInputError(
+                f"SearchConfig.smooth_above_m must be None or finite and >= 0, "
+                f"got {self.smooth_above_m!r}"
+            )
         for key in (
             "colour_margin",
             "min_separation_deg",
@@ -272,7 +282,8 @@ class RGBDEstimator(Estimator):
                 return _failed("rgbd needs a detection mask to select the depth", timings, t_before)
             with stopwatch(timings, "prepare"):
                 state = self._state(record)
-                obs = observe(query, record, self.config.mask_erosion_px)
+                cfg = self.config
+                obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
             if isinstance(obs, str):
                 return _failed(obs, timings, t_before)
             with stopwatch(timings, "hypotheses"):
@@ -313,7 +324,7 @@ class RGBDEstimator(Estimator):
                 what = "depth" if query.depth is None else "a detection mask"
                 return PoseEstimate.failed(f"rgbd tracking needs {what}", {"total": 0.0})
             state = self._state(record)
-            obs = observe(query, record, self.config.mask_erosion_px)
+            obs = observe(query, record, self.config.mask_erosion_px, self.config.smooth_above_m)
             if isinstance(obs, str):
                 return PoseEstimate.failed(obs, {"total": 0.0})
             A = T_prev[:3, :3].T[None]

@@ -16,7 +16,7 @@ from perception.estimators.rgbd import (
 )
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
-from perception.pose_search import Prepared, gauss_newton_step
+from perception.pose_search import Prepared, depth_noise_m, gauss_newton_step, observe
 from perception.record import ObjectRecord
 from perception.references import render_query, render_references
 from perception.registration import build_record
@@ -239,3 +239,29 @@ def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
     # stalls; without them, the points move onto the front sheet, 0.6 mm towards the camera.
     assert b_loose[0, 2] == pytest.approx(-1.0, abs=1e-4)
     assert b_kept[0, 2] == pytest.approx(-1.0006, abs=3e-5)
+
+
+def test_the_depth_noise_estimate_reads_a_sensor_s_noise_and_not_a_surface_s_slope():
+    v, u = np.mgrid[0:120, 0:160]
+    plane = 0.8 + 0.002 * u + 0.001 * v  # a slanted plane, exact
+    valid = np.ones(plane.shape, bool)
+    assert depth_noise_m(plane, valid) == pytest.approx(0.0, abs=1e-9)
+    noisy = plane + np.random.default_rng(0).normal(0.0, 0.003, plane.shape)
+    assert depth_noise_m(noisy, valid) == pytest.approx(0.003, rel=0.1)
+    assert depth_noise_m(noisy, np.zeros_like(valid)) == 0.0  # nothing to judge by
+
+
+def test_noisy_depth_is_smoothed_on_the_target_and_a_render_is_read_as_it_is(lblock):
+    asset, record, views = lblock
+    view = views[0]
+    exact = observe(_query(view), record, 1, smooth_above_m=0.001)
+    np.testing.assert_array_equal(exact.points, observe(_query(view), record, 1).points)
+    # 3 mm of sensor noise: averaged over 5 x 5 readings on the target it is some 5 x less.
+    rng = np.random.default_rng(0)
+    noisy = np.where(view.depth > 0, view.depth + rng.normal(0, 0.003, view.depth.shape), 0)
+    raw = observe(_query(view, depth=noisy), record, 1)
+    smooth = observe(_query(view, depth=noisy), record, 1, smooth_above_m=0.001)
+    assert len(raw.points) == len(smooth.points) == len(exact.points)
+    err_raw = np.abs(raw.points[:, 2] - exact.points[:, 2])
+    err_smooth = np.abs(smooth.points[:, 2] - exact.points[:, 2])
+    assert np.median(err_smooth) < 0.4 * np.median(err_raw)
