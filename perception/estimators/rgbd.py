@@ -21,6 +21,11 @@ replaced by geometry: the object model is fused from the registered reference de
    where the points a reference sees (its depth agrees) take that reference's colour, and the
    candidate whose reference colours correlate best with the observed ones wins.
 
+The observed points are the query's depth on the eroded detection mask; depth as noisy as a
+real sensor's (its noise estimated from the query, `pose_search.depth_noise_m`, over
+`smooth_above_m`) is first averaged over 5 x 5 neighbours on the target, which a render's
+exact depth never is.
+
 Every Gauss-Newton step drops the pairs whose model normal turns away from the camera: an
 observed point lies on surface that faces the camera, so its partner cannot be the far side
 of a thin wall (a mug's or a bowl's), which otherwise pulls the pose off by a wall's width.
