@@ -92,3 +92,12 @@ def write_run(
     }
     tmp.write_text(json.dumps(payload, indent=1, default=str))
     tmp.replace(path)
+
+
+def write_result(out: Path, result: dict) -> None:
+    """Write `result` as JSON to `out` through a temporary file, and say so."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(out)
+    print(f"wrote {out} (load average {result['load_average'][0]:.1f})")

@@ -21,8 +21,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from _cli import Parser, at_least, user_errors
-from bench_rgbd import write_result
+from _cli import Parser, at_least, user_errors, write_result
 
 import tasks  # noqa: F401  (registers the envs)
 from perception.estimators.base import registration_features

@@ -51,7 +51,6 @@ os.environ["MKL_NUM_THREADS"] = "1"
 
 import importlib
 import itertools
-import json
 import math
 import sys
 import time
@@ -61,7 +60,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from _cli import BadArgument, Parser, at_least, user_errors
+from _cli import BadArgument, Parser, at_least, user_errors, write_result
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -612,9 +611,7 @@ def main(argv: list[str] | None = None) -> None:
         },
         "operations": by_op,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out} (load average {result['load_average'][0]:.1f})")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

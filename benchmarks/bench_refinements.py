@@ -15,14 +15,13 @@ writes benchmarks/results/refinements.json.
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import BadArgument, Parser, at_least, user_errors
+from _cli import BadArgument, Parser, at_least, user_errors, write_result
 
 from perception.detection import detection_from_mask
 from perception.estimators import make_estimator
@@ -101,9 +100,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{n:<22}{summary['median_ms']:>10.1f}{summary['p90_ms']:>9.1f}"
             f"{100 * score:>12.1f}%{100 * summary['answered']:>9.0f}%  {stage_text}"
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out} (load average {result['load_average'][0]:.1f})")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

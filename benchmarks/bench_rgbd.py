@@ -18,7 +18,6 @@ the object model. Writes benchmarks/results/rgbd.json.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -26,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import BadArgument, Parser, at_least, user_errors
+from _cli import BadArgument, Parser, at_least, user_errors, write_result
 
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
@@ -119,15 +118,6 @@ def reference_views(cfg: EvalConfig, asset, seed: int):  # noqa: ANN001, ANN201
     rng = phase_rng(seed, 1, 0)
     views = render_references(asset, cfg.n_refs, rng, size=cfg.ref_size)
     return views, build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
-
-
-def write_result(out: Path, result: dict) -> None:
-    """Write `result` as JSON to `out` through a temporary file, and say so."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out)
-    print(f"wrote {out} (load average {result['load_average'][0]:.1f})")
 
 
 def main(argv: list[str] | None = None) -> None:

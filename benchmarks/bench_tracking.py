@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _cli import BadArgument, Parser, at_least, user_errors
-from bench_rgbd import evaluation_query, reference_views, write_result
+from _cli import BadArgument, Parser, at_least, user_errors, write_result
+from bench_rgbd import evaluation_query, reference_views
 
 from geometry import make_T, rodrigues
 from perception.estimators.rgbd import RGBDEstimator

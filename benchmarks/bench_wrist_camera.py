@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import BadArgument, Parser, at_least, user_errors
-from bench_rgbd import _scene, reference_views, write_result
+from _cli import BadArgument, Parser, at_least, user_errors, write_result
+from bench_rgbd import _scene, reference_views
 
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features

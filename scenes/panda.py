@@ -194,17 +194,7 @@ def add_panda(
     def shell(body: mujoco.MjsBody, name: str, mass: float, material: str, **frame) -> None:
         """Visual mesh plus convex collision mesh of one link part."""
         if visual:
-            body.add_geom(
-                name=f"{prefix}{name}_visual",
-                type=mujoco.mjtGeom.mjGEOM_MESH,
-                meshname=mesh(name, "visual"),
-                material=material,
-                contype=0,
-                conaffinity=0,
-                group=_VISUAL_GROUP,
-                density=0.0,
-                **frame,
-            )
+            _add_visual(body, f"{prefix}{name}_visual", mesh(name, "visual"), material, **frame)
         body.add_geom(
             name=f"{prefix}{name}_collision",
             type=mujoco.mjtGeom.mjGEOM_MESH,
@@ -290,6 +280,21 @@ def _collision_kw() -> dict:
     }
 
 
+def _add_visual(body: mujoco.MjsBody, name: str, meshname: str, material: str, **frame) -> None:
+    """A visual-only mesh geom: drawn in the visual group, no contacts, no mass."""
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname=meshname,
+        material=material,
+        contype=0,
+        conaffinity=0,
+        group=_VISUAL_GROUP,
+        density=0.0,
+        **frame,
+    )
+
+
 def _add_wrist_camera(hand: mujoco.MjsBody, prefix: str) -> None:
     # Beside the hand housing (|x| < 0.032), level with its bottom face, so the housing stays
     # out of the picture.
@@ -334,16 +339,7 @@ def _add_finger(
         damping=2.0,
     )
     if visual_mesh is not None:
-        finger.add_geom(
-            name=f"{prefix}finger_{side}_visual",
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=visual_mesh,
-            material=material,
-            contype=0,
-            conaffinity=0,
-            group=_VISUAL_GROUP,
-            density=0.0,
-        )
+        _add_visual(finger, f"{prefix}finger_{side}_visual", visual_mesh, material)
     # Finger body behind the pad, set back 2 mm from the inner face so only the pad grips.
     finger.add_geom(
         name=f"{prefix}finger_{side}_collision",

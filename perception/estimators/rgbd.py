@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geometry import project
+from geometry import check_int, check_number, project
 from perception.estimators.appearance import (
     KEYPOINT_PREFIX,
     colour_agreement,
@@ -150,27 +150,17 @@ class SearchConfig:
 
     def __post_init__(self) -> None:
         ints = {
-            "subdivisions": (self.subdivisions, 0, 3),
-            "inplane": (self.inplane, 1, 72),
-            "keep": (self.keep, 1, 64),
-            "fine_points": (self.fine_points, 10, 100_000),
-            "fine_iterations": (self.fine_iterations, 0, 100),
-            "fine_exact_iterations": (self.fine_exact_iterations, 0, 100),
-            "model_samples": (self.model_samples, 10, 10_000),
-            "mask_erosion_px": (self.mask_erosion_px, 0, 10),
+            "subdivisions": (0, 3),
+            "inplane": (1, 72),
+            "keep": (1, 64),
+            "fine_points": (10, 100_000),
+            "fine_iterations": (0, 100),
+            "fine_exact_iterations": (0, 100),
+            "model_samples": (10, 10_000),
+            "mask_erosion_px": (0, 10),
         }
-        for key, (value, lo, hi) in ints.items():
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise InvalidInputError(
-                    f"SearchConfig.{key} must be an int in {lo}..{hi}, got {value!r}"
-                )
-        if self.smooth_above_m is not None and not (
-            np.isfinite(self.smooth_above_m) and self.smooth_above_m >= 0
-        ):
-            raise InvalidInputError(
-                f"SearchConfig.smooth_above_m must be None or finite and >= 0, "
-                f"got {self.smooth_above_m!r}"
-            )
+        for key, (lo, hi) in ints.items():
+            check_int(getattr(self, key), f"SearchConfig.{key}", lo, hi, error=InvalidInputError)
         for key in (
             "colour_margin",
             "min_separation_deg",
@@ -179,20 +169,16 @@ class SearchConfig:
             "free_space_weight_m",
             "tie_m",
         ):
-            value = getattr(self, key)
-            if not (np.isfinite(value) and value >= 0):
-                raise InvalidInputError(
-                    f"SearchConfig.{key} must be finite and >= 0, got {value!r}"
-                )
-        if not 0.1 <= self.trim <= 1.0 or not min(self.tie_ratio, self.coarse_tie_ratio) >= 1.0:
-            raise InvalidInputError(
-                f"SearchConfig.trim must be in [0.1, 1] and tie_ratio >= 1, got {self.trim}, "
-                f"{self.tie_ratio}"
+            check_number(getattr(self, key), f"SearchConfig.{key}", 0, error=InvalidInputError)
+        if self.smooth_above_m is not None:
+            check_number(
+                self.smooth_above_m, "SearchConfig.smooth_above_m", 0, error=InvalidInputError
             )
-        if self.facing_cos is not None and not -1.0 <= self.facing_cos <= 1.0:
-            raise InvalidInputError(
-                f"SearchConfig.facing_cos must be None or in [-1, 1], got {self.facing_cos!r}"
-            )
+        check_number(self.trim, "SearchConfig.trim", 0.1, 1.0, error=InvalidInputError)
+        for key in ("tie_ratio", "coarse_tie_ratio"):
+            check_number(getattr(self, key), f"SearchConfig.{key}", 1.0, error=InvalidInputError)
+        if self.facing_cos is not None:
+            check_number(self.facing_cos, "SearchConfig.facing_cos", -1, 1, error=InvalidInputError)
         if self.appearance not in APPEARANCE:
             raise InvalidInputError(
                 f"SearchConfig.appearance must be one of {APPEARANCE}, got {self.appearance!r}"
