@@ -11,6 +11,7 @@ import math
 import cv2
 import numpy as np
 
+from geometry import check_number
 from perception.exceptions import InvalidInputError
 from perception.types import Detection
 
@@ -56,8 +57,7 @@ def detection_from_mask(
         raise InvalidInputError(f"mask must be [H, W] bool, got {mask.shape} {mask.dtype}")
     for name, value in (("box_jitter", box_jitter), ("mask_erosion_px", mask_erosion_px),
                         ("mask_noise_px", mask_noise_px)):  # fmt: skip
-        if not _finite_non_negative(value):
-            raise InvalidInputError(f"{name} must be a finite number >= 0, got {value!r}")
+        check_number(value, name, 0, error=InvalidInputError)
     if mask_noise_px > 0 and with_mask and rng is None:
         raise InvalidInputError("mask_noise_px > 0 needs an rng (np.random.Generator)")
     box = mask_box(mask)
@@ -103,8 +103,7 @@ def noisy_mask(mask: np.ndarray, rng: np.random.Generator, noise_px: float) -> n
     mask = np.asarray(mask)
     if mask.ndim != 2 or mask.dtype != np.bool_:
         raise InvalidInputError(f"mask must be [H, W] bool, got {mask.shape} {mask.dtype}")
-    if not _finite_non_negative(noise_px):
-        raise InvalidInputError(f"mask noise must be a finite number >= 0 px, got {noise_px!r}")
+    check_number(noise_px, "mask noise", 0, what="a distance (px)", error=InvalidInputError)
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng must be a np.random.Generator, got {type(rng).__name__}")
     extent = mask_box(mask)
@@ -143,12 +142,3 @@ def _smooth_unit_field(rng: np.random.Generator, shape: tuple[int, int], corr_px
     g = cv2.getGaussianKernel(ksize, corr_px)[:, 0]
     blurred = cv2.sepFilter2D(white, -1, g, g, borderType=cv2.BORDER_REFLECT_101)
     return np.clip(blurred / float(np.sum(g**2)), -_NOISE_CLIP, _NOISE_CLIP)
-
-
-def _finite_non_negative(value: object) -> bool:
-    return (
-        isinstance(value, (int, float, np.integer, np.floating))
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-        and value >= 0
-    )

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from geometry import farthest_point_indices, invert, look_at, project
+from geometry import check_int, check_number, farthest_point_indices, invert, look_at, project
 from perception.box import Box3D
 from perception.crop import crop_image, crop_intrinsics, square_crop
 from perception.detection import mask_box
@@ -48,8 +48,7 @@ def fps_directions(
     z >= 0); the first pick is random, each next one the candidate farthest from those
     picked. Deterministic given rng.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 64:
-        raise InvalidInputError(f"number of reference views must be an integer in 1..64, got {n!r}")
+    check_int(n, "number of reference views", 1, 64, error=InvalidInputError)
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(
             f"rng must be a np.random.Generator (e.g. np.random.default_rng(seed)), got "
@@ -64,10 +63,11 @@ def fps_directions(
 
 def camera_distance(radius_m: float, fovy_deg: float, fill: float = 0.8) -> float:
     """Distance (m) at which a sphere of `radius_m` spans `fill` of the vertical field of view."""
-    if not (radius_m > 0 and 0 < fovy_deg < 180 and 0 < fill <= 1):
-        raise InvalidInputError(
-            f"need radius > 0, 0 < fovy < 180, 0 < fill <= 1; got {radius_m}, {fovy_deg}, {fill}"
-        )
+    check_number(radius_m, "radius_m", 0, low_open=True, error=InvalidInputError)
+    check_number(
+        fovy_deg, "fovy_deg", 0, 180, low_open=True, high_open=True, error=InvalidInputError
+    )
+    check_number(fill, "fill", 0, 1, low_open=True, error=InvalidInputError)
     return radius_m / math.sin(fill * math.radians(fovy_deg) / 2.0)
 
 
@@ -228,12 +228,14 @@ def box_from_silhouettes(
 
 def _check_pose_noise(rot_deg: float, trans_m: float) -> tuple[float, float]:
     """(rot_deg, trans_m) as floats; InvalidInputError unless both are finite and >= 0."""
-    rot_deg, trans_m = float(rot_deg), float(trans_m)
-    if not (math.isfinite(rot_deg) and math.isfinite(trans_m) and min(rot_deg, trans_m) >= 0):
-        raise InvalidInputError(
-            f"pose noise must be two finite standard deviations >= 0 (degrees, metres), "
-            f"got ({rot_deg}, {trans_m})"
-        )
+    rot_deg = check_number(
+        rot_deg, "pose noise rot_deg", 0, what="a standard deviation (degrees)",
+        error=InvalidInputError,
+    )  # fmt: skip
+    trans_m = check_number(
+        trans_m, "pose noise trans_m", 0, what="a standard deviation (metres)",
+        error=InvalidInputError,
+    )  # fmt: skip
     return rot_deg, trans_m
 
 

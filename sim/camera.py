@@ -9,12 +9,11 @@ rest of the pure geometry (projection, look-at, inverses).
 from __future__ import annotations
 
 import math
-from numbers import Real
 
 import numpy as np
 
 from geometry.camera import T_world_cam_from_mujoco, mujoco_to_opencv
-from geometry.checks import check_int
+from geometry.checks import check_int, check_number
 from sim.exceptions import InvalidValueError
 
 __all__ = [
@@ -33,10 +32,10 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
     """
     check_int(width, "image width", 1, hint="pixels", error=InvalidValueError)
     check_int(height, "image height", 1, hint="pixels", error=InvalidValueError)
-    if isinstance(fovy_deg, bool) or not isinstance(fovy_deg, Real) or not 0 < fovy_deg < 180:
-        raise InvalidValueError(
-            f"fovy_deg must be a vertical field of view in (0, 180) degrees, got {fovy_deg!r}"
-        )
+    check_number(
+        fovy_deg, "fovy_deg", 0, 180, low_open=True, high_open=True,
+        what="a vertical field of view (degrees)", error=InvalidValueError,
+    )  # fmt: skip
     f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 

@@ -44,12 +44,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from numbers import Integral, Real
 
 import cv2
 import numpy as np
 
-from geometry import check_intrinsics, check_number
+from geometry import check_int, check_intrinsics, check_number
 from sim.exceptions import InvalidValueError
 
 __all__ = ["DepthNoise", "degrade_depth", "as_depth_noise"]
@@ -95,11 +94,10 @@ class DepthNoise:
         _check_number("max_angle_deg", self.max_angle_deg, 0.0, 90.0, low_open=True)
         _check_number("dropout", self.dropout, 0.0, 1.0, high_open=True)
         for name in ("edge_band_px", "dropout_blob_px"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, Integral) or not 0 <= value <= 64:
-                raise InvalidValueError(
-                    f"DepthNoise.{name} must be an integer in 0..64 pixels, got {value!r}"
-                )
+            check_int(
+                getattr(self, name), f"DepthNoise.{name}", 0, 64, hint="pixels",
+                error=InvalidValueError,
+            )  # fmt: skip
 
     @classmethod
     def off(cls) -> DepthNoise:
@@ -115,8 +113,7 @@ class DepthNoise:
         90 degrees by s times the base's margin (90 - 12 s for the defaults, at least 30
         degrees). s = 0 is no noise at all, s = 1 is `base` itself.
         """
-        if isinstance(s, bool) or not isinstance(s, Real) or not math.isfinite(s) or s < 0:
-            raise InvalidValueError(f"depth noise scale must be a finite number >= 0, got {s!r}")
+        s = check_number(s, "depth noise scale", 0, error=InvalidValueError)
         base = cls() if base is None else base
         if not isinstance(base, DepthNoise):
             raise InvalidValueError(f"base must be a DepthNoise, got {type(base).__name__}")

@@ -171,7 +171,7 @@ def test_numpy_integer_step_counts_and_seeds_are_accepted(sim):
 @pytest.mark.parametrize(
     "args, message",
     [
-        ((0.0, 64, 48), "fovy_deg must be a vertical field of view in \\(0, 180\\)"),
+        ((0.0, 64, 48), "fovy_deg must be a vertical field of view .* in \\(0, 180\\)"),
         ((180.0, 64, 48), "fovy_deg"),
         ((float("nan"), 64, 48), "fovy_deg"),
         ((45.0, 0, 0), "image width must be an integer >= 1"),
