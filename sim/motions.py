@@ -113,19 +113,11 @@ class ControllerConfig:
     stall_s: float = 0.15
 
     def __post_init__(self) -> None:
-        positive = {
-            "control_dt": self.control_dt,
-            "max_linear_speed": self.max_linear_speed,
-            "max_angular_speed": self.max_angular_speed,
-            "pos_tol_m": self.pos_tol_m,
-            "rot_tol_rad": self.rot_tol_rad,
-            "gripper_speed": self.gripper_speed,
-            "stall_s": self.stall_s,
-            "collision_gain": self.collision_gain,
-        }
-        bad = {k: v for k, v in positive.items() if not (math.isfinite(v) and v > 0)}
-        if bad:
-            raise ControlError(f"controller settings must be finite and positive, got {bad}")
+        for key in ("control_dt", "max_linear_speed", "max_angular_speed", "pos_tol_m",
+                    "rot_tol_rad", "gripper_speed", "stall_s", "collision_gain"):  # fmt: skip
+            geometry.check_number(
+                getattr(self, key), f"ControllerConfig.{key}", 0, low_open=True, error=ControlError
+            )
         if len(self.joint_speed_limits) != 7 or min(self.joint_speed_limits) <= 0:
             raise ControlError(
                 f"joint_speed_limits must be 7 positive rad/s, got {self.joint_speed_limits}"

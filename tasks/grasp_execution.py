@@ -25,6 +25,7 @@ from types import MappingProxyType
 import mujoco
 import numpy as np
 
+from geometry import check_int, check_number
 from scenes.panda import GRIPPER_MAX_OPENING
 from sim.arm import ArmController
 from sim.motions import MotionResult, check_transform
@@ -63,23 +64,14 @@ class ExecutionConfig:
     max_corrections: int = 3
 
     def __post_init__(self) -> None:
-        values = {
-            "pregrasp_m": self.pregrasp_m,
-            "lift_m": self.lift_m,
-            "success_lift_m": self.success_lift_m,
-            "hold_s": self.hold_s,
-        }
-        bad = {k: v for k, v in values.items() if not (np.isfinite(v) and v >= 0)}
-        if bad or not (np.isfinite(self.overshoot_m) and self.overshoot_m >= 0):
-            raise ConfigError(f"ExecutionConfig values must be finite and >= 0, got {bad}")
+        for key in ("pregrasp_m", "overshoot_m", "lift_m", "success_lift_m", "hold_s"):
+            check_number(getattr(self, key), f"ExecutionConfig.{key}", 0, error=ConfigError)
         if self.lift_m < self.success_lift_m:
             raise ConfigError(
                 f"lift_m {self.lift_m} must be at least success_lift_m {self.success_lift_m}"
             )
-        counts = {"approach_checks": self.approach_checks, "max_corrections": self.max_corrections}
-        bad = {k: v for k, v in counts.items() if not (isinstance(v, int) and v >= 0)}
-        if bad:
-            raise ConfigError(f"ExecutionConfig counts must be integers >= 0, got {bad}")
+        for key in ("approach_checks", "max_corrections"):
+            check_int(getattr(self, key), f"ExecutionConfig.{key}", 0, error=ConfigError)
 
 
 @dataclass(frozen=True, eq=False)

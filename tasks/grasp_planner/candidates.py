@@ -24,6 +24,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from geometry import check_int, check_number
 from perception.box import Box3D
 from scenes.panda import GRIPPER_MAX_OPENING
 from sim.motions import closer_flip
@@ -101,20 +102,12 @@ class PlannerConfig:
     )
 
     def __post_init__(self) -> None:
-        positive = {
-            "width_margin_m": self.width_margin_m,
-            "depth_m": self.depth_m,
-            "pregrasp_m": self.pregrasp_m,
-            "position_spread": self.position_spread,
-        }
-        bad = {k: v for k, v in positive.items() if not (math.isfinite(v) and v > 0)}
-        if bad:
-            raise ConfigError(f"PlannerConfig values must be finite and positive, got {bad}")
-        if self.n_positions < 1 or self.max_results < 1:
-            raise ConfigError(
-                f"n_positions and max_results must be >= 1, got {self.n_positions}, "
-                f"{self.max_results}"
+        for key in ("width_margin_m", "depth_m", "pregrasp_m", "position_spread"):
+            check_number(
+                getattr(self, key), f"PlannerConfig.{key}", 0, low_open=True, error=ConfigError
             )
+        for key in ("n_positions", "max_results"):
+            check_int(getattr(self, key), f"PlannerConfig.{key}", 1, error=ConfigError)
         if self.width_margin_m >= GRIPPER_MAX_OPENING:
             raise ConfigError(
                 f"width_margin_m {self.width_margin_m} leaves no width under the "

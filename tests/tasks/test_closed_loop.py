@@ -102,7 +102,7 @@ def test_corrections_stop_at_the_limit_and_bad_settings_are_refused():
     out = execute_grasp(sim, arm, good.T_world_grasp, good.opening_m, name, config, waypoint=always)
     assert out.corrections == 2 and len(calls) == 2
     assert out.success
-    with pytest.raises(ConfigError, match="integers >= 0"):
+    with pytest.raises(ConfigError, match="approach_checks must be an integer >= 0"):
         ExecutionConfig(approach_checks=-1)
     with pytest.raises(ConfigError, match="opening"):
         execute_grasp(
