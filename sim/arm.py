@@ -12,7 +12,6 @@ says so. `solve_ik` answers with `sim.ik.solve_ik` on a scratch configuration.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable
 
@@ -20,6 +19,7 @@ import mink
 import mujoco
 import numpy as np
 
+from geometry import check_number
 from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, panda_geom_ids, subtree_bodies
 from sim.exceptions import ControlError, InvalidName
 from sim.ik import arm_kinematics, avoid_geom_id, ik_step, site_pose, solve_ik
@@ -217,8 +217,7 @@ class ArmController:
         d = check_vector(direction, 3, "approach direction")
         if np.linalg.norm(d) < 1e-9:
             raise ControlError("approach direction must be a nonzero 3-vector, got zeros")
-        if not (math.isfinite(distance) and distance >= 0):
-            raise ControlError(f"approach distance must be finite and >= 0 m, got {distance}")
+        check_number(distance, "approach distance", 0, what="a distance (m)", error=ControlError)
         self._resync_if_diverged()
         T_goal = self.commanded_grasp_pose()
         T_goal[:3, 3] += distance * d / np.linalg.norm(d)
@@ -228,8 +227,7 @@ class ArmController:
         self, height: float, allowed: Iterable[str] = (), timeout_s: float | None = None
     ) -> MotionResult:
         """Raise the grasp site `height` metres (>= 0) straight up (world +z)."""
-        if not (math.isfinite(height) and height >= 0):
-            raise ControlError(f"lift height must be finite and >= 0 m, got {height}")
+        check_number(height, "lift height", 0, what="a distance (m)", error=ControlError)
         return self.approach(np.array([0.0, 0.0, 1.0]), height, allowed, timeout_s)
 
     def go_home(self, allowed: Iterable[str] = (), timeout_s: float | None = None) -> MotionResult:
@@ -274,8 +272,9 @@ class ArmController:
         lags: the next call starts from the commanded pose, so the lag does not accumulate)
         or "unexpected_contact"."""
         T_goal = check_transform(T_world_grasp, "servo target T_world_grasp")
-        if not (math.isfinite(duration_s) and duration_s > 0):
-            raise ControlError(f"servo duration must be finite and > 0 s, got {duration_s}")
+        check_number(
+            duration_s, "servo duration_s", 0, low_open=True, what="a time (s)", error=ControlError
+        )
         self._resync_if_diverged()
         allowed_mask = self._allowed_mask(allowed)
         T_start = self.commanded_grasp_pose()
@@ -315,16 +314,15 @@ class ArmController:
         timeout_s: float = 2.0,
     ) -> MotionResult:
         """Open the fingers to `width` metres between the pads (0..0.08)."""
-        if not (math.isfinite(width) and 0.0 <= width <= GRIPPER_MAX_OPENING):
-            raise ControlError(
-                f"gripper width must be in [0, {GRIPPER_MAX_OPENING}] m, got {width}"
-            )
+        check_number(
+            width, "gripper width", 0.0, GRIPPER_MAX_OPENING, what="an opening (m)",
+            error=ControlError,
+        )  # fmt: skip
         return self._gripper(width, allowed, timeout_s)
 
     def hold(self, duration_s: float) -> MotionResult:
         """Keep every command as it is for `duration_s` simulated seconds (contacts allowed)."""
-        if not (math.isfinite(duration_s) and duration_s >= 0):
-            raise ControlError(f"hold duration must be finite and >= 0 s, got {duration_s}")
+        check_number(duration_s, "hold duration_s", 0, what="a time (s)", error=ControlError)
         T_goal = self.commanded_grasp_pose()
         n = int(round(duration_s / self.config.control_dt))
         for _ in range(n):
@@ -579,10 +577,6 @@ def _deadline(default_s: float, timeout_s: float | None) -> float:
     """The motion's time limit (s): `timeout_s` when given, else the default."""
     if timeout_s is None:
         return default_s
-    try:
-        limit = float(timeout_s)
-    except (TypeError, ValueError):
-        limit = math.nan
-    if not (math.isfinite(limit) and limit > 0):
-        raise ControlError(f"timeout_s must be a finite number of seconds > 0, got {timeout_s!r}")
-    return limit
+    return check_number(
+        timeout_s, "timeout_s", 0, low_open=True, what="a time (s)", error=ControlError
+    )

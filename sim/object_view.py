@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from geometry import check_transform, opencv_to_mujoco, quat_from_matrix
+from geometry import check_int, check_transform, opencv_to_mujoco, quat_from_matrix
 from scenes.asset import ObjectAsset, add_object
 from sim.camera import intrinsics_from_fovy
 from sim.exceptions import InvalidValueError, SimError
@@ -55,12 +55,7 @@ class ObjectViewRenderer:
     ) -> None:
         K = intrinsics_from_fovy(fovy_deg, width, height)  # checks the size and fovy
         key_dir = None if light_dir is None else _light_direction(light_dir)
-        if (
-            isinstance(multisamples, bool)
-            or not isinstance(multisamples, (int, np.integer))
-            or multisamples < 0
-        ):
-            raise InvalidValueError(f"multisamples must be an integer >= 0, got {multisamples!r}")
+        check_int(multisamples, "multisamples", 0, error=InvalidValueError)
         spec = mujoco.MjSpec()
         spec.stat.extent = 1.0
         spec.visual.map.znear = 0.005
