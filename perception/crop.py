@@ -9,13 +9,12 @@ pixels is the pose in the full image. Pixel convention: the centre of the top-le
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from geometry import check_intrinsics
+from geometry import check_int, check_intrinsics, check_number
 from perception.exceptions import InvalidInputError
 
 __all__ = [
@@ -49,18 +48,10 @@ class Crop:
     size: int
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.x0) and math.isfinite(self.y0)):
-            raise InvalidInputError(f"crop origin must be finite, got ({self.x0}, {self.y0})")
-        if not (math.isfinite(self.scale) and self.scale > 0):
-            raise InvalidInputError(f"crop scale must be finite and > 0, got {self.scale}")
-        if (
-            isinstance(self.size, bool)
-            or not isinstance(self.size, (int, np.integer))
-            or not 1 <= self.size <= MAX_CROP_SIZE
-        ):
-            raise InvalidInputError(
-                f"crop size must be an integer in 1..{MAX_CROP_SIZE} (pixels), got {self.size!r}"
-            )
+        check_number(self.x0, "crop origin x0", what="a position (px)", error=InvalidInputError)
+        check_number(self.y0, "crop origin y0", what="a position (px)", error=InvalidInputError)
+        check_number(self.scale, "crop scale", 0, low_open=True, error=InvalidInputError)
+        check_int(self.size, "crop size", 1, MAX_CROP_SIZE, hint="pixels", error=InvalidInputError)
 
     @property
     def side(self) -> float:
@@ -96,10 +87,8 @@ def square_crop(box_xyxy: np.ndarray, size: int, scale: float = CROP_SCALE) -> C
     w, h = box[2] - box[0], box[3] - box[1]
     if w <= 0 or h <= 0:
         raise InvalidInputError(f"box_xyxy must have u_max > u_min and v_max > v_min, got {box}")
-    if int(size) != size or not 2 <= size <= MAX_CROP_SIZE:
-        raise InvalidInputError(f"crop size must be an integer in 2..{MAX_CROP_SIZE}, got {size}")
-    if not (math.isfinite(scale) and scale > 0):
-        raise InvalidInputError(f"crop scale must be finite and positive, got {scale}")
+    check_int(size, "crop size", 2, MAX_CROP_SIZE, hint="pixels", error=InvalidInputError)
+    check_number(scale, "crop scale", 0, low_open=True, error=InvalidInputError)
     side = scale * max(w, h)
     s = size / side
     cu, cv = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 from scipy.spatial.distance import pdist
 
-from geometry import check_intrinsics, rotation_angle_deg
+from geometry import check_int, check_intrinsics, check_number, rotation_angle_deg
 from perception.exceptions import InvalidInputError
 
 __all__ = [
@@ -219,8 +219,7 @@ def auc(errors_m: np.ndarray, max_m: float = 0.1) -> float:
     (a failure) contributes 0. errors_m: [N] metres; max_m finite > 0.
     """
     e = _errors(errors_m, "auc")
-    if not (np.isfinite(max_m) and max_m > 0):
-        raise InvalidInputError(f"max_m must be a finite threshold > 0 metres, got {max_m}")
+    check_number(max_m, "max_m", 0, low_open=True, what="a threshold (m)", error=InvalidInputError)
     return float(np.clip(1.0 - e / max_m, 0.0, 1.0).mean())
 
 
@@ -289,10 +288,8 @@ def bootstrap_interval(
         raise InvalidInputError("bootstrap_interval needs at least one value")
     if not np.isfinite(v).all():
         raise InvalidInputError("values hold NaN or inf: score failures as 0, not inf")
-    if not 0.0 < level < 1.0:
-        raise InvalidInputError(f"level must be in (0, 1), got {level}")
-    if reps < 1:
-        raise InvalidInputError(f"reps must be >= 1, got {reps}")
+    check_number(level, "level", 0, 1, low_open=True, high_open=True, error=InvalidInputError)
+    check_int(reps, "reps", 1, error=InvalidInputError)
     g = np.arange(len(v)) if groups is None else np.asarray(groups).reshape(-1)
     if len(g) != len(v):
         raise InvalidInputError(f"groups has {len(g)} labels for {len(v)} values")

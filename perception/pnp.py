@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from geometry import check_int, check_intrinsics, make_T
+from geometry import check_int, check_intrinsics, check_number, make_T
 from perception.exceptions import InvalidInputError
 
 __all__ = ["PnPResult", "solve_pnp", "solve_pnp_ransac", "MIN_DEPTH_M"]
@@ -209,11 +209,13 @@ def solve_pnp_ransac(
     out of range (reproj_px finite > 0, iterations >= 1, confidence in (0, 1)).
     """
     xyz, uv, K = _check_inputs(xyz, uv, K, min_points=4)
-    if not (np.isfinite(reproj_px) and reproj_px > 0):
-        raise InvalidInputError(f"reproj_px must be a finite threshold > 0 pixels, got {reproj_px}")
+    check_number(
+        reproj_px, "reproj_px", 0, low_open=True, what="a threshold (px)", error=InvalidInputError
+    )
     check_int(iterations, "iterations", 1, error=InvalidInputError)
-    if not 0.0 < confidence < 1.0:  # also refuses NaN
-        raise InvalidInputError(f"confidence must be in (0, 1), got {confidence}")
+    check_number(
+        confidence, "confidence", 0, 1, low_open=True, high_open=True, error=InvalidInputError
+    )
     if len(xyz) < min_inliers:
         return PnPResult.failed(f"{len(xyz)} correspondences, fewer than {min_inliers} needed")
     try:

@@ -10,7 +10,7 @@ import time
 import cv2
 import numpy as np
 
-from geometry import invert, look_at
+from geometry import check_number, invert, look_at
 from perception.box import Box3D
 from perception.estimators.base import make_estimator
 from perception.exceptions import InvalidInputError
@@ -141,10 +141,12 @@ def register(
     meta = {"source": asset.source, "render_size": render_size, "fovy_deg": fovy_deg}
     source = box_source
     if box_noise:
-        if not (np.isfinite(box_noise) and box_noise > 0) or box_rng is None:
+        check_number(
+            box_noise, "box_noise", 0, low_open=True, what="a fraction", error=InvalidInputError
+        )
+        if box_rng is None:
             raise InvalidInputError(
-                f"box_noise must be a finite fraction > 0 with a box_rng, got {box_noise!r} "
-                f"and {'no' if box_rng is None else 'a'} box_rng"
+                f"box_noise {box_noise!r} needs a box_rng (np.random.Generator), got none"
             )
         found = {"depth": box_from_depth, "rgb": box_from_silhouettes}
         box = found[box_source](views) if box_source in found else Box3D(*true_box)

@@ -44,6 +44,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
+from geometry import check_int, check_number
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 
@@ -115,18 +116,17 @@ def object_symmetries(
     n_steps = 360.0 / spin_step_deg if spin_step_deg > 0 else math.nan
     if not (math.isfinite(n_steps) and abs(n_steps - round(n_steps)) < 1e-9 and n_steps >= 2):
         raise InvalidInputError(f"spin_step_deg must divide 360 (<= 180), got {spin_step_deg}")
-    if not 0.0 < min_agreement <= 1.0 or not 0.0 < min_decided <= 1.0:
-        raise InvalidInputError(
-            f"min_agreement and min_decided must be in (0, 1], got {min_agreement}, {min_decided}"
+    for name, share in (("min_agreement", min_agreement), ("min_decided", min_decided)):
+        check_number(share, name, 0, 1, low_open=True, what="a share", error=InvalidInputError)
+    check_int(max_test_points, "max_test_points", 1, error=InvalidInputError)
+    check_int(max_symmetries, "max_symmetries", 1, error=InvalidInputError)
+    check_int(edge_px, "edge_px", 0, hint="pixels", error=InvalidInputError)
+    if tol_m is None:
+        tol = max(0.015 * box.diagonal, 1e-4)
+    else:
+        tol = check_number(
+            tol_m, "tol_m", 0, low_open=True, what="a distance (m)", error=InvalidInputError
         )
-    if max_test_points < 1 or max_symmetries < 1 or edge_px < 0:
-        raise InvalidInputError(
-            f"max_test_points and max_symmetries must be >= 1 and edge_px >= 0, got "
-            f"{max_test_points}, {max_symmetries}, {edge_px}"
-        )
-    tol = max(0.015 * box.diagonal, 1e-4) if tol_m is None else float(tol_m)
-    if not (math.isfinite(tol) and tol > 0):
-        raise InvalidInputError(f"tol_m must be finite and positive, got {tol_m}")
     test = _Test(pts, views, tol, edge_px, max_test_points, min_agreement, min_decided)
 
     accepted = [np.eye(4)]
