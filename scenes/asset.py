@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from geometry import check_number
 from scenes.exceptions import AssetError
 
 __all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume"]
@@ -81,8 +82,9 @@ class ObjectAsset:
             p = np.asarray(part)
             if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 or not np.isfinite(p).all():
                 raise AssetError(f"object {self.name!r}: collision part must be [V>=4, 3]")
-        if not (np.isfinite(self.mass) and self.mass > 0):
-            raise AssetError(f"object {self.name!r}: mass must be positive, got {self.mass}")
+        check_number(
+            self.mass, f"object {self.name!r}: mass (kg)", 0, low_open=True, error=AssetError
+        )
 
     @property
     def model_points(self) -> np.ndarray:

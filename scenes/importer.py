@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 import trimesh
 
+from geometry import check_number
 from scenes.asset import ObjectAsset, VisualMesh, hull_volume
 from scenes.exceptions import AssetError
 
@@ -53,8 +54,8 @@ def load_object(
     or wrongly sized object.
     """
     path = Path(path)
-    if scale is not None and not (np.isfinite(scale) and scale > 0):
-        raise AssetError(f"scale must be a positive number, got {scale}")
+    if scale is not None:
+        check_number(scale, "scale", 0, low_open=True, what="a length factor", error=AssetError)
     if not path.exists():
         raise AssetError(f"no such file or folder: {path}")
     if path.is_dir():

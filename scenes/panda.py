@@ -35,7 +35,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from geometry import quat_from_matrix
+from geometry import check_number, quat_from_matrix
 from scenes.exceptions import AssetError
 from scenes.panda_meshes import franka_mesh_dir, reduced_visual_mesh
 
@@ -437,8 +437,10 @@ def set_panda_state(
     ]
     if bad:
         raise AssetError(f"Panda qpos outside the joint limits at joints {bad}: {q.tolist()}")
-    if not (np.isfinite(opening) and 0.0 <= opening <= GRIPPER_MAX_OPENING):
-        raise AssetError(f"gripper opening must be in [0, {GRIPPER_MAX_OPENING}] m, got {opening}")
+    check_number(
+        opening, "gripper opening", 0.0, GRIPPER_MAX_OPENING, what="an opening (m)",
+        error=AssetError,
+    )  # fmt: skip
     for i in range(7):
         joint = model.joint(f"{prefix}joint{i + 1}")
         data.qpos[joint.qposadr[0]] = q[i]

@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from geometry import check_int
 from perception.detection import mask_box
 from perception.sim_query import query_from_camera
 from perception.types import Query
@@ -171,8 +172,7 @@ class SceneEnv(gym.Env):
             object_set, n_objects, preset, target_visible, width, height, "wrist" in cameras
         )
         self.controller_config = controller
-        if not (isinstance(multisamples, int) and 0 <= multisamples <= 16):
-            raise ConfigError(f"multisamples must be an int in 0..16, got {multisamples!r}")
+        check_int(multisamples, "multisamples", 0, 16, error=ConfigError)
         self.multisamples = multisamples
         cfg = self.scene_config
         self.max_objects = cfg.n_objects + (cfg.max_occluders if cfg.target_visible else 0)

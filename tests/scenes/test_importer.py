@@ -269,7 +269,7 @@ def test_tiny_object_and_bad_scale_are_refused(tmp_path):
     trimesh.creation.box(extents=(0.004, 0.004, 0.004)).export(tmp_path / "crumb.stl")
     with pytest.raises(AssetError, match="smaller than"):
         load_object(tmp_path / "crumb.stl")
-    with pytest.raises(AssetError, match="scale must be a positive"):
+    with pytest.raises(AssetError, match="scale must be a length factor, a finite number > 0"):
         load_object(tmp_path / "crumb.stl", scale=-1.0)
 
 
