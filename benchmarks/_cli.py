@@ -68,6 +68,34 @@ def user_errors() -> Iterator[None]:
         fail(str(exc))
 
 
+def add_episode_args(
+    parser: argparse.ArgumentParser,
+    *,
+    episodes: int = 30,
+    seed: int = 21,
+    visible: tuple[float, float] = (0.9, 1.0),
+) -> None:
+    """Add the seeded evaluation scenes' options: --episodes, --seed and --visible MIN MAX
+    (an `EvalConfig`'s episodes, seed and visible); `check_episode_args` checks them."""
+    parser.add_argument("--episodes", type=int, default=episodes, help=f"episodes ({episodes})")
+    parser.add_argument("--seed", type=int, default=seed, help=f"run seed ({seed})")
+    parser.add_argument(
+        "--visible",
+        type=float,
+        nargs=2,
+        default=visible,
+        metavar=("MIN", "MAX"),
+        help=f"occlude the target to a visible fraction in [MIN, MAX] ({visible[0]} {visible[1]})",
+    )
+
+
+def check_episode_args(args: argparse.Namespace) -> None:
+    """Raise BadArgument unless --episodes >= 1 and --seed >= 0 (`add_episode_args`'s options;
+    --visible is checked by `EvalConfig`)."""
+    at_least(1, episodes=args.episodes)
+    at_least(0, seed=args.seed)
+
+
 def at_least(minimum: int, **options: int) -> None:
     """Raise BadArgument naming the first option (keyword `grasp_scenes`: --grasp-scenes)
     whose value is not an integer >= `minimum` (`geometry.check_int`)."""

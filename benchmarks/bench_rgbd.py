@@ -25,7 +25,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import BadArgument, Parser, at_least, user_errors, write_result
+from _cli import (
+    BadArgument,
+    Parser,
+    add_episode_args,
+    check_episode_args,
+    user_errors,
+    write_result,
+)
 
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
@@ -124,16 +131,13 @@ def main(argv: list[str] | None = None) -> None:
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--variants", default="rgbd,rgbd-none")
     p.add_argument("--objects", default="procedural", help="procedural, or a folder of objects")
-    p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--seed", type=int, default=21)
-    p.add_argument("--visible", type=float, nargs=2, default=(0.9, 1.0), metavar=("MIN", "MAX"))
+    add_episode_args(p)
     p.add_argument("--depth-noise", type=float, default=0.0, help="DepthNoise.scaled(S); 0: off")
     p.add_argument("--mask-noise", type=float, default=0.0, help="mask boundary error, px")
     p.add_argument("--out", type=Path, default=RESULTS / "rgbd.json")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
-    at_least(1, episodes=args.episodes)
-    at_least(0, seed=args.seed)
+    check_episode_args(args)
     if not names:
         raise BadArgument("--variants is empty; e.g. rgbd,rgbd-none,boxdreamer+rgbd")
     if not (args.depth_noise >= 0 and args.mask_noise >= 0):

@@ -18,7 +18,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _cli import BadArgument, Parser, at_least, user_errors, write_result
+from _cli import (
+    BadArgument,
+    Parser,
+    add_episode_args,
+    check_episode_args,
+    user_errors,
+    write_result,
+)
 from bench_rgbd import evaluation_query, reference_views
 
 from geometry import make_T, rodrigues
@@ -31,15 +38,12 @@ RESULTS = Path(__file__).parent / "results"
 
 def main(argv: list[str] | None = None) -> None:
     p = Parser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--seed", type=int, default=21)
-    p.add_argument("--visible", type=float, nargs=2, default=(0.9, 1.0), metavar=("MIN", "MAX"))
+    add_episode_args(p)
     p.add_argument("--rot-deg", type=float, default=5.0, help="previous pose's rotation error")
     p.add_argument("--trans-cm", type=float, default=2.0, help="its translation error")
     p.add_argument("--out", type=Path, default=RESULTS / "tracking.json")
     args = p.parse_args(argv)
-    at_least(1, episodes=args.episodes)
-    at_least(0, seed=args.seed)
+    check_episode_args(args)
     if not (0 <= args.rot_deg <= 180 and 0 <= args.trans_cm < 100):
         raise BadArgument("--rot-deg must be in 0..180 and --trans-cm in 0..100")
     cfg = EvalConfig(
