@@ -14,16 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from perception.corner_net import (
-    CONFIGS,
-    CornerNet,
-    load_weights,
-    nearest_references,
-    select_references,
-)
+from perception.corner_net import CONFIGS, CornerNet, load_weights
 from perception.estimators.boxdreamer import DEFAULT_CHECKPOINT
 from perception.metrics import add, adds
 from perception.pnp import solve_pnp
+from perception.reference_choice import nearest_references, select_references
 from perception.training.evaluate import samples_reference_cache
 from perception.training.synthetic import (
     SyntheticConfig,
