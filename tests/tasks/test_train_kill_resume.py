@@ -77,8 +77,9 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
     rng = np.random.default_rng(SEED)
     landed = []
     for k in range(KILLS):
-        # from late in the start-up (imports, the cache) to the end of what is left
-        moment = rng.uniform(0.8 * t_start, t_start + (STEPS - _step(out)) * t_step)
+        # from late in the start-up (imports, the cache) to near the end of what is left
+        # (0.8 of it: a run that goes a fifth faster than the reference is still hit)
+        moment = rng.uniform(0.8 * t_start, t_start + 0.8 * (STEPS - _step(out)) * t_step)
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
         with subprocess.Popen(
             _command(out, _has_checkpoint(out)),
