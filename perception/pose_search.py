@@ -23,6 +23,8 @@ __all__ = [
     "Observation",
     "Prepared",
     "observe",
+    "depth_noise_m",
+    "facing",
     "subsample",
     "apply_poses",
     "nearest_points",

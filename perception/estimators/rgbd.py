@@ -80,14 +80,7 @@ from perception.record import ObjectRecord
 from perception.rotations import icosphere, rotation_grid, rotation_to
 from perception.types import PoseEstimate, Query, ReferenceView
 
-__all__ = [
-    "RGBDEstimator",
-    "Seeded",
-    "SearchConfig",
-    "rotation_grid",
-    "icosphere",
-    "visible_texture",
-]
+__all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icosphere"]
 
 
 APPEARANCE = ("keypoints", "colour", "none")

@@ -5,6 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from geometry import make_T
 from perception.detection import detection_from_mask
+from perception.estimators.appearance import visible_texture
 from perception.estimators.oracle import OracleEstimator
 from perception.estimators.rgbd import (
     RGBDEstimator,
@@ -12,7 +13,6 @@ from perception.estimators.rgbd import (
     Seeded,
     icosphere,
     rotation_grid,
-    visible_texture,
 )
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
