@@ -54,14 +54,16 @@ def generate_objects(
 ) -> None:
     """Worker body: render objects start, start + step, ... < stop of `split` into `cache`.
 
-    Object i uses rng seed (seed, i, split), so the data does not depend on how many workers
-    made it. Existing files are skipped (resume).
+    Object i uses rng seed (seed, i, split) and the run's occluders (`occluder_bank` of seed
+    (seed, 999, split)), so its samples do not depend on how many workers made the data, nor
+    on which objects a worker made before (a run killed while generating and resumed makes
+    the same objects). Existing files are skipped (resume).
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ["LP_NUM_THREADS"] = "1"
     from perception.training.synthetic import (
-        OccluderPool,
         SyntheticConfig,
+        occluder_bank,
         render_object_samples,
         sample_training_object,
     )
@@ -71,23 +73,14 @@ def generate_objects(
     if not todo:
         return
     cfg = SyntheticConfig(**cfg_dict)
-    occluders = OccluderPool()
-    warm = np.random.default_rng([seed, 999, start])
-    for _ in range(8):  # a few cut-outs so the first objects can be occluded too
-        asset = sample_training_object(warm, split)
-        s = render_object_samples(
-            asset,
-            dataclasses.replace(cfg, n_database=4, n_refs=min(cfg.n_refs, 4), queries_per_object=0),
-            warm,
-            occluders,
-        )
-        del s
     split_id = 0 if split == "train" else 1
+    bank = occluder_bank(cfg, np.random.default_rng([seed, 999, split_id]), split)
     for i in todo:
         path = cache / f"{split}_{i:06d}.npz"
         rng = np.random.default_rng([seed, i, split_id])
         asset = sample_training_object(rng, split)
-        samples = render_object_samples(asset, cfg, rng, occluders, augment=split == "train")
+        # A copy: the object's own cut-outs may occlude its queries, never a later object's.
+        samples = render_object_samples(asset, cfg, rng, bank.copy(), augment=split == "train")
         if samples is not None:
             save_samples(path, samples)
 

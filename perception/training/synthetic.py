@@ -44,6 +44,7 @@ __all__ = [
     "random_rotation",
     "patch_correspondences",
     "OccluderPool",
+    "occluder_bank",
     "sample_training_object",
 ]
 
@@ -192,6 +193,13 @@ class OccluderPool:
         self.items: list[tuple[np.ndarray, np.ndarray]] = []
         self.capacity = capacity
 
+    def copy(self) -> OccluderPool:
+        """A pool holding the same cut-outs (shared, never written), whose own adds leave
+        this one as it is."""
+        pool = OccluderPool(self.capacity)
+        pool.items = list(self.items)
+        return pool
+
     def add(self, rgb: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> None:
         box = mask_box(mask)
         if box is None:
@@ -251,6 +259,30 @@ class OccluderPool:
             region[sub] = patch[y0 - top : y1 - top, x0 - left : x1 - left][sub]
             occ[y0:y1, x0:x1] |= sub
         return rgb, occ
+
+
+def occluder_bank(
+    cfg: SyntheticConfig, rng: np.random.Generator, split: str, donors: int = 8, views: int = 4
+) -> OccluderPool:
+    """An `OccluderPool` of `views` renders of each of `donors` objects of `split` (random
+    viewpoints and backgrounds as the reference database's): the occluders of a run, drawn
+    from `rng` alone, so that every object's samples depend on its own seed and this bank,
+    not on which objects a worker rendered before it."""
+    pool = OccluderPool(capacity=max(donors * views, 1))
+    R = cfg.render_size
+    for _ in range(donors):
+        asset = sample_training_object(rng, split)
+        points = asset.model_points
+        centre = 0.5 * (points.min(0) + points.max(0))
+        half_diag = 0.5 * float(np.linalg.norm(points.max(0) - points.min(0)))
+        poses = reference_poses(views, rng, radius_m=half_diag, fovy_deg=cfg.fovy_deg)
+        poses[:, :3, 3] -= poses[:, :3, :3] @ centre
+        light = tuple(rng.normal(size=3) * [0.5, 0.5, 0.3] + [0, 0, -1.0])
+        with ObjectViewRenderer(asset, R, R, cfg.fovy_deg, light_dir=light) as renderer:
+            for T in poses:
+                view = renderer.render(T, random_background(rng, R, R, "random"))
+                pool.add(view.rgb, view.mask, rng)
+    return pool
 
 
 def _photometric(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:

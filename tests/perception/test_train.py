@@ -114,6 +114,20 @@ def test_pool_batches_feed_the_asked_number_of_references(tmp_path) -> None:
         assert b["corr"].shape[2] == k
 
 
+def test_an_object_is_the_same_whichever_objects_its_worker_made_before(tmp_path) -> None:
+    # Object 1 made after object 0 (one worker, never stopped) and made alone (a run killed
+    # after object 0 and resumed, or the second of two workers): the same arrays, so a killed
+    # generation resumes into the data of a run never killed.
+    after, alone = tmp_path / "after", tmp_path / "alone"
+    generate_objects(after, "train", 0, 2, 1, 0, SYN)
+    generate_objects(alone, "train", 1, 2, 1, 0, SYN)
+    with np.load(after / "train_000001.npz") as a, np.load(alone / "train_000001.npz") as b:
+        assert a.files == b.files
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert not (alone / "train_000000.npz").exists()
+
+
 def test_farthest_point_sampling_takes_one_point_of_each_far_cluster() -> None:
     from geometry import farthest_point_indices
 

@@ -3,9 +3,10 @@ killed: the same bits (tolerance 0), on one machine with the same thread count, 
 
 The harness runs the command in its own process group and, at random moments over what is left
 of the run, SIGKILLs the group or sends it SIGINT, then runs it again with --resume (once a
-checkpoint exists), until it ends. The objects are in the cache before the first start (copied
-from the uninterrupted run): a kill while they are generated changes the later objects, see
-`perception.training.trainer`. BOXGRASP_KILLS sets the number of kills (default 4),
+checkpoint exists), until it ends. The first kill lands while the objects are generated, soon
+after the first is in the cache (the worker processes die with the group; the resumed run makes
+the same objects, see `perception.training.data.generate_objects`), the others anywhere from
+late in the start-up to near the end. BOXGRASP_KILLS sets the number of kills (default 4),
 BOXGRASP_KILL_SEED the seed of the moments (0).
 """
 
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -28,6 +28,7 @@ from perception.corner_net import load_weights
 KILLS = int(os.environ.get("BOXGRASP_KILLS", "4"))
 SEED = int(os.environ.get("BOXGRASP_KILL_SEED", "0"))
 STEPS = 30
+OBJECTS = 3  # --train-objects 2 --val-objects 1
 
 
 def _command(out: Path, resume: bool) -> list[str]:
@@ -37,6 +38,28 @@ def _command(out: Path, resume: bool) -> list[str]:
         "--warmup", "4", "--threads", "1", "--precision", "fp32", "--checkpoint-every", "3",
         "--out", str(out), *(["--resume"] if resume else []),
     ]  # fmt: skip
+
+
+def _objects(out: Path) -> int:
+    return len(list((out / "cache").glob("t*_*[0-9].npz")))  # train_ and test_, not .tmp.npz
+
+
+def _run_watching_objects(out: Path) -> tuple[float, float, float]:
+    """Run from nothing: (seconds in all, when the first object was in the cache, when the
+    last was)."""
+    t0 = time.monotonic()
+    first = last = None
+    with subprocess.Popen(
+        _command(out, False), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    ) as proc:
+        while proc.poll() is None:
+            n, now = _objects(out), time.monotonic() - t0
+            first = now if first is None and n >= 1 else first
+            last = now if last is None and n >= OBJECTS else last
+            time.sleep(0.05)
+        assert proc.returncode == 0, proc.stderr.read()
+    assert first is not None and last is not None, "the run made no objects"
+    return time.monotonic() - t0, first, last
 
 
 def _has_checkpoint(out: Path) -> bool:
@@ -68,18 +91,25 @@ def _rows(path: Path, drop: tuple[str, ...]) -> list[dict]:
 
 def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_killed(tmp_path):
     reference = tmp_path / "reference"
-    _run(reference)
+    t_first, first_object, all_objects = _run_watching_objects(reference)
     t_start = _run(reference)  # a resume with nothing left: start-up alone
     log = _rows(reference / "log.csv", ())
     t_step = float(log[-1]["wall_s"]) / STEPS
     out = tmp_path / "killed"
-    shutil.copytree(reference / "cache", out / "cache")
     rng = np.random.default_rng(SEED)
-    landed = []
+    landed, while_generating = [], 0
     for k in range(KILLS):
-        # from late in the start-up (imports, the cache) to near the end of what is left
-        # (0.8 of it: a run that goes a fifth faster than the reference is still hit)
-        moment = rng.uniform(0.8 * t_start, t_start + 0.8 * (STEPS - _step(out)) * t_step)
+        # The first kill comes a random moment after the first object is in the cache (while
+        # the others are made), the others at random moments from late in the start-up
+        # (imports, the cache) to near the end of what is left (0.8 of it: a run that goes a
+        # fifth faster than the reference is still hit).
+        after_first_object = k == 0
+        moment = rng.uniform(0.0, 0.5 * (all_objects - first_object))
+        if not after_first_object:
+            left = (OBJECTS - _objects(out)) / OBJECTS * (all_objects - first_object)
+            moment = rng.uniform(
+                0.8 * t_start, t_start + 0.8 * (left + (STEPS - _step(out)) * t_step)
+            )
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
         with subprocess.Popen(
             _command(out, _has_checkpoint(out)),
@@ -88,17 +118,22 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
             text=True,
             start_new_session=True,
         ) as proc:  # the pipe is closed however it ends
+            while after_first_object and proc.poll() is None and _objects(out) == 0:
+                time.sleep(0.05)
             try:
                 _, err = proc.communicate(timeout=moment)
                 assert proc.returncode == 0, err
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, sig)
                 proc.communicate(timeout=120)
-                landed.append((sig.name, _step(out)))
+                landed.append((sig.name, _objects(out), _step(out)))
+                while_generating += 0 < _objects(out) < OBJECTS
     _run(out)
-    print(f"start-up {t_start:.1f} s, {t_step:.2f} s a step")
-    print(f"{len(landed)} of {KILLS} kills landed (signal, checkpointed step after it): {landed}")
+    print(f"run {t_first:.1f} s, objects made {first_object:.1f}-{all_objects:.1f} s")
+    print(f"resumed start-up {t_start:.1f} s, {t_step:.2f} s a step")
+    print(f"{len(landed)} of {KILLS} kills landed (signal, objects, checkpointed step): {landed}")
     assert len(landed) >= KILLS // 2, f"only {len(landed)} of {KILLS} kills landed"
+    assert while_generating >= 1, f"no kill landed while the objects were made: {landed}"
 
     ref = load_weights(reference / "last.safetensors").state_dict()
     got = load_weights(out / "last.safetensors").state_dict()
