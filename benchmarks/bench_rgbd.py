@@ -10,8 +10,9 @@ registered from 5 rendered RGB-D views and every variant estimates its pose from
 query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
 (its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
 by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
-and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d,
-the median rotation error, the confidence's AUROC (right poses above wrong ones), median and
+and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d
+(and the same up to the symmetries of the textureless objects, `true_symmetries`), the median
+rotation error, the confidence's AUROC (right poses above wrong ones), median and
 90th percentile milliseconds and the median of each stage; and the registration time with
 the object model. Writes benchmarks/results/rgbd.json.
 """
@@ -34,13 +35,23 @@ from _cli import (
     write_result,
 )
 
+from perception.box import Box3D
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
 from perception.estimators.rgbd import RGBDEstimator, SearchConfig, Seeded
-from perception.metrics import add, add_01d, add_or_adds, adds, diameter, rotation_error_deg
+from perception.metrics import (
+    add,
+    add_01d,
+    add_or_adds,
+    add_up_to,
+    adds,
+    diameter,
+    rotation_error_deg,
+)
 from perception.references import render_references
 from perception.registration import build_record
 from perception.sim_query import query_from_camera
+from perception.symmetry import object_symmetries
 from scenes.builder import build_scene
 from scenes.exceptions import PlacementError
 from sim.depth_noise import DepthNoise
@@ -119,6 +130,17 @@ def evaluation_query(cfg: EvalConfig, index: int, depth_noise: DepthNoise | None
     return scene.assets[target], query, T_gt, visible / max(alone, 1), seed
 
 
+def true_symmetries(asset) -> np.ndarray:  # noqa: ANN001
+    """The symmetries [S, 4, 4] of shape and appearance that the evaluation can know from the
+    asset: those of its mesh (`object_symmetries` on its vertices, a complete surface) where
+    it has no texture, else the identity alone (a label breaks them; an object marked
+    symmetric is scored with ADD-S anyway)."""
+    if asset.textured or asset.symmetric:
+        return np.eye(4)[None]
+    pts = asset.model_points
+    return object_symmetries(pts, Box3D(pts.min(axis=0), pts.max(axis=0)))
+
+
 def reference_views(cfg: EvalConfig, asset, seed: int):  # noqa: ANN001, ANN201
     """(views, record without features) of the episode's registration, as the evaluation
     draws it (stream 1 of the episode seed)."""
@@ -175,6 +197,7 @@ def main(argv: list[str] | None = None) -> None:
             est = make_estimator(f)
             record = record.with_features(est.feature_key, est.prepare(views, record))
         pts, d = asset.model_points, diameter(asset.model_points)
+        symmetries = true_symmetries(asset)
         for n, est in estimators.items():
             t = time.perf_counter()
             out = None if query is None else est.estimate(query, record)
@@ -183,18 +206,23 @@ def main(argv: list[str] | None = None) -> None:
             T = None if out is None or not out.ok else out.T_cam_obj
             for stage, ms in ({} if out is None else out.timings_ms).items():
                 row["stages"].setdefault(stage, []).append(ms)
-            row["err"].append((add(pts, T_gt, T), adds(pts, T_gt, T), d, asset.symmetric))
+            row["err"].append(
+                (add(pts, T_gt, T), adds(pts, T_gt, T), d, asset.symmetric,
+                 add_up_to(pts, T_gt, T, symmetries))
+            )  # fmt: skip
             row["rot"].append(rotation_error_deg(T_gt, T))
             row["conf"].append(0.0 if out is None else float(out.confidence))
         scene_row = {
             "object": asset.name,
             "visible": visible_fractions[-1],
             "symmetric": asset.symmetric,
+            "symmetries": len(symmetries),
         }
         for n, row in rows.items():
-            e_add, e_adds, _, sym = row["err"][-1]
+            e_add, e_adds, _, sym, e_up = row["err"][-1]
             scene_row[n] = {
                 "err_d": _finite((e_adds if sym else e_add) / d),
+                "err_d_up_to_symmetry": _finite((e_adds if sym else e_up) / d),
                 "rot": _finite(row["rot"][-1]),
             }
         scenes.append(scene_row)
@@ -211,17 +239,21 @@ def main(argv: list[str] | None = None) -> None:
         "scenes": scenes,
     }
     print(
-        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'rot med':>9}{'median ms':>10}{'p90 ms':>8}"
-        f"{'conf AUROC':>11}  stages"
+        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'up to sym':>10}{'rot med':>9}{'median ms':>10}"
+        f"{'p90 ms':>8}{'conf AUROC':>11}  stages"
     )
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
         e = add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool))
         score = add_01d(e, err[:, 2])
+        score_up = add_01d(add_or_adds(err[:, 4], err[:, 1], err[:, 3].astype(bool)), err[:, 2])
         hit = e < 0.1 * err[:, 2]
         stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
         summary = {
             "ADD(S)-0.1d": float(score),
+            # The same, where the true pose counts up to the textureless objects' symmetries
+            # (`true_symmetries`): a plain bar's half turns are one pose to the eye, as in BOP.
+            "ADD(S)-0.1d_up_to_symmetry": float(score_up),
             "rot_err_deg_median": float(np.median(row["rot"])),
             # What the issue's 3 degree goal means: non-symmetric objects (ADD) only.
             "rot_err_deg_median_asymmetric": _median(np.array(row["rot"])[~err[:, 3].astype(bool)]),
@@ -236,7 +268,8 @@ def main(argv: list[str] | None = None) -> None:
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
-            f"{n:<24}{100 * score:>11.1f}%{summary['rot_err_deg_median']:>9.2f}"
+            f"{n:<24}{100 * score:>11.1f}%{100 * score_up:>9.1f}%"
+            f"{summary['rot_err_deg_median']:>9.2f}"
             f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}"
             f"{_fmt(summary['confidence_auroc']):>11}  {stage_text}"
         )

@@ -19,6 +19,7 @@ from perception.exceptions import InvalidInputError
 __all__ = [
     "add",
     "adds",
+    "add_up_to",
     "proj2d",
     "rotation_error_deg",
     "translation_error_cm",
@@ -96,6 +97,22 @@ def add(pts: np.ndarray, T_gt: np.ndarray, T_est: np.ndarray | None) -> np.ndarr
     T_gt, T_est, failed = _poses(T_gt, T_est)
     d = np.linalg.norm(_apply(T_gt, pts) - _apply(T_est, pts), axis=-1).mean(axis=-1)
     return np.where(failed, np.inf, d)
+
+
+def add_up_to(
+    pts: np.ndarray, T_gt: np.ndarray, T_est: np.ndarray | None, symmetries: np.ndarray
+) -> np.ndarray:
+    """ADD [...] (metres) up to the object's discrete symmetries: the least ADD of T_est
+    against T_gt @ S over symmetries S = T_obj_obj' [S, 4, 4] (identity among them), as the
+    BOP benchmark scores a pose of an object whose shape and appearance are unchanged by S
+    (a plain box turned half a turn). With the identity alone it is ADD."""
+    S = np.asarray(symmetries, dtype=np.float64)
+    if S.ndim != 3 or S.shape[1:] != (4, 4) or len(S) == 0 or not np.isfinite(S).all():
+        raise InvalidInputError(f"symmetries must be finite [S>=1, 4, 4], got {S.shape}")
+    _check_rotations(S[:, :3, :3], "symmetries")
+    T_gt = np.asarray(T_gt, dtype=np.float64)
+    per = [add(pts, T_gt @ s, T_est) for s in S]
+    return np.min(np.stack(per), axis=0)
 
 
 def adds(

@@ -23,6 +23,7 @@ __all__ = [
     "Observation",
     "Prepared",
     "observe",
+    "support_plane",
     "depth_noise_m",
     "facing",
     "subsample",
@@ -34,6 +35,7 @@ __all__ = [
     "free_space_pairs",
     "apply_planes",
     "free_space_share",
+    "below_support",
     "distinct_poses",
     "half_turns",
     "to_T_cam_obj",
@@ -53,6 +55,8 @@ class Observation:
     K: np.ndarray
     mask_window: np.ndarray  # [h, w] bool: the detection mask on the window
     allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
+    plane: np.ndarray | None = None  # [4] (n, d): the support, n . x + d > 0 on the camera's side
+    noise_m: float = 0.0  # the depth's noise on the target (`depth_noise_m`)
 
 
 def observe(
@@ -73,11 +77,12 @@ def observe(
     if len(u) < 10:
         return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
     z = depth[v, u].astype(np.float64)
+    rows = slice(max(v.min() - 2, 0), v.max() + 3)
+    cols = slice(max(u.min() - 2, 0), u.max() + 3)
+    crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
+    noise = depth_noise_m(crop, on > 0)
     if smooth_above_m is not None:
-        rows = slice(max(v.min() - 2, 0), v.max() + 3)
-        cols = slice(max(u.min() - 2, 0), u.max() + 3)
-        crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
-        if depth_noise_m(crop, on > 0) > smooth_above_m:
+        if noise > smooth_above_m:
             total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
             count = cv2.boxFilter(on, -1, (5, 5), normalize=False)
             z = (total / np.maximum(count, 1.0))[v - rows.start, u - cols.start].astype(np.float64)
@@ -101,7 +106,63 @@ def observe(
     # stands in front of it (an occluder).
     allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
     _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
-    return Observation(points, colors, win, u0, v0, K, mask_win, np.stack([au, av]))
+    around = depth[v0:v1, u0:u1] > 0
+    around &= ~cv2.dilate(mask_win.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    plane = support_plane(
+        depth[v0:v1, u0:u1], around, K, u0, v0, points, tol=max(0.003, 2.0 * noise)
+    )
+    allowed_uv = np.stack([au, av])
+    return Observation(points, colors, win, u0, v0, K, mask_win, allowed_uv, plane, noise)
+
+
+def support_plane(
+    depth: np.ndarray,
+    around: np.ndarray,
+    K: np.ndarray,
+    u0: int,
+    v0: int,
+    target: np.ndarray,
+    *,
+    tol: float = 0.003,
+    min_share: float = 0.3,
+    behind_tol: float = 0.01,
+) -> np.ndarray | None:
+    """The plane the target stands on, from the depth around it: the plane through most of
+    the readings `around` [h, w] (a window of the depth at (u0, v0), the target's own pixels
+    left out) within tol, found by RANSAC (a fixed seed: the same depth gives the same plane)
+    and refit to its inliers, as (n, d) [4] with n . x + d > 0 on the camera's side. None
+    where no plane holds min_share of the readings, or where more than 5 % of the target's
+    points [M, 3] lie behind it by over behind_tol (a face in front of the target, not its
+    support). The space behind a support is solid: the object cannot be there."""
+    v, u = np.nonzero(around)
+    if len(u) < 50:
+        return None
+    keep = subsample(len(u), 2000)
+    u, v = u[keep] + u0, v[keep] + v0
+    z = depth[v - v0, u - u0].astype(np.float64)
+    x = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    rng = np.random.default_rng(0)
+    tri = x[rng.integers(len(x), size=(128, 3))]  # [T, 3, 3]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    ok = length > 1e-9
+    if not ok.any():
+        return None
+    n = n[ok] / length[ok, None]
+    d = -(n * tri[ok, 0]).sum(axis=1)
+    inliers = np.abs(x @ n.T + d) < tol  # [P, T]
+    best = int(np.argmax(inliers.sum(axis=0)))
+    on = inliers[:, best]
+    if on.sum() < min_share * len(x):
+        return None
+    centre = x[on].mean(axis=0)
+    normal = np.linalg.svd(x[on] - centre, full_matrices=False)[2][2]
+    offset = -float(normal @ centre)
+    if offset < 0:  # the camera, at the origin, on the positive side
+        normal, offset = -normal, -offset
+    if np.mean(target @ normal + offset < -behind_tol) > 0.05:
+        return None
+    return np.append(normal, offset)
 
 
 def depth_noise_m(depth: np.ndarray, valid: np.ndarray) -> float:
@@ -299,7 +360,8 @@ def free_space_pairs(
     """For each camera-facing model sample in free space: where it may stand, as object-frame
     planes (targets [3, H, S], model points [3, H, S], weight [H, S] 1 for a violation). Inside
     the mask that is back along its ray, at the observed depth; outside, the nearest pixel
-    where the target may be seen or hidden (`Observation.allowed_uv`), at the same depth."""
+    where the target may be seen or hidden (`Observation.allowed_uv`), at the same depth;
+    behind the support plane by more than tol_out (`below_support`), onto the plane."""
     p, facing, u, v, inside, seen = project_samples(obs, state, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
     uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
@@ -314,11 +376,16 @@ def free_space_pairs(
     z = p[2]
     target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])
     target[1] = np.where(side, (tv - K[1, 2]) * z / K[1, 1], target[1])
+    # Inside the table: up onto the support plane.
+    below, signed = below_support(obs, p, facing, tol_out)
+    below &= ~bad
+    if below.any():
+        target = np.where(below[None], p - signed[None] * obs.plane[:3, None, None], target)
     target_obj = apply_planes(A, b, target)
     model = np.broadcast_to(
         state.points_planes[:, state.sample][:, None, :], (3, len(A), len(state.sample))
     )
-    return target_obj, model, bad.astype(np.float64)
+    return target_obj, model, (bad | below).astype(np.float64)
 
 
 def apply_planes(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -333,10 +400,25 @@ def free_space_share(
     obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
 ) -> np.ndarray:
     """Share [H] of the camera-facing model samples that each pose puts more than tol in
-    front of the observed (min-filtered) depth; samples off the window give no evidence."""
+    front of the observed (min-filtered) depth, or more than tol behind the support plane
+    (inside the table); samples off the window give no evidence of the first."""
     p, facing, u, v, _, seen = project_samples(obs, state, A, b)
     bad, _ = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
+    bad |= below_support(obs, p, facing, tol_out)[0]
     return bad.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
+
+
+def below_support(
+    obs: Observation, p: np.ndarray, facing: np.ndarray, tol: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(below [H, S], signed distance [H, S]) of camera-facing model samples p [3, H, S]
+    more than tol (or 3 x the depth's noise) behind the support plane (`support_plane`:
+    inside the table); none where the observation has no plane."""
+    if obs.plane is None:
+        return np.zeros(facing.shape, bool), np.zeros(facing.shape)
+    n, d = obs.plane[:3], obs.plane[3]
+    signed = n[0] * p[0] + n[1] * p[1] + n[2] * p[2] + d
+    return facing & (signed < -max(tol, 3.0 * obs.noise_m)), signed
 
 
 def distinct_poses(

@@ -13,7 +13,9 @@ replaced by geometry: the object model is fused from the registered reference de
 3. scoring by how well a pose explains the observation: the trimmed mean distance of the
    observed points to the model surface, plus a free-space penalty for model surface that would
    stand in front of what the camera saw (behind it is allowed: clutter hides it), which is
-   also a silhouette check, since model surface outside the mask lies in front of background;
+   also a silhouette check, since model surface outside the mask lies in front of background,
+   or behind the support plane (`pose_search.support_plane`: the plane most of the depth
+   around the target lies on, the table, behind which is solid, not hidden, space);
 4. a fine stage: the best few hypotheses, at least `min_separation_deg` apart, refined by
    trimmed point-to-plane ICP against a KD-tree, coarse to fine, and scored again;
 5. a tie-break among geometrically equivalent poses (a box's half turns, a can's spin) by

@@ -190,3 +190,23 @@ def test_proj2d_is_infinite_or_an_error_where_the_truth_is_behind_the_camera():
     K[2, 2] = 0.0
     with pytest.raises(InvalidInputError, match="pinhole"):
         metrics.proj2d(pts, K, np.eye(4), np.eye(4))
+
+
+def test_add_up_to_a_symmetry_scores_a_plain_box_s_half_turn_as_the_true_pose():
+    from perception.metrics import add, add_up_to
+    from perception.symmetry import rotation_about
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (200, 3)) * [0.05, 0.03, 0.01]  # a box's points, centred
+    half = rotation_about(np.array([0.0, 0.0, 1.0]), np.pi, np.zeros(3))
+    T_gt = np.eye(4)
+    T_gt[:3, 3] = [0.1, 0.0, 0.8]
+    turned = T_gt @ half
+    group = np.stack([np.eye(4), half])
+    assert add(pts, T_gt, turned) > 0.02
+    assert add_up_to(pts, T_gt, turned, group) == pytest.approx(0.0, abs=1e-12)
+    assert add_up_to(pts, T_gt, turned, np.eye(4)[None]) == pytest.approx(add(pts, T_gt, turned))
+    assert add_up_to(pts, T_gt, None, group) == np.inf
+    for bad in (np.zeros((0, 4, 4)), np.eye(3)[None], 2 * np.eye(4)[None]):
+        with pytest.raises(InvalidInputError):
+            add_up_to(pts, T_gt, turned, bad)

@@ -16,10 +16,18 @@ from perception.estimators.rgbd import (
 )
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
-from perception.pose_search import Prepared, depth_noise_m, gauss_newton_step, observe
+from perception.pose_search import (
+    Prepared,
+    depth_noise_m,
+    free_space_share,
+    gauss_newton_step,
+    observe,
+    support_plane,
+)
 from perception.record import ObjectRecord
 from perception.references import render_query, render_references
 from perception.registration import build_record
+from perception.sim_query import query_from_camera
 from perception.types import Detection, Query
 from scenes.procedural import TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
@@ -265,3 +273,61 @@ def test_noisy_depth_is_smoothed_on_the_target_and_a_render_is_read_as_it_is(lbl
     err_raw = np.abs(raw.points[:, 2] - exact.points[:, 2])
     err_smooth = np.abs(smooth.points[:, 2] - exact.points[:, 2])
     assert np.median(err_smooth) < 0.4 * np.median(err_raw)
+
+
+def _plane_depth(n_cam: np.ndarray, d: float, K: np.ndarray, size=(160, 120)) -> np.ndarray:
+    """Depth [H, W] of the plane n . x + d = 0 seen by a pinhole camera K."""
+    v, u = np.mgrid[0 : size[1], 0 : size[0]]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+    return -d / (rays @ n_cam)
+
+
+def test_the_support_plane_is_found_in_the_depth_around_the_target_and_nowhere_else():
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    n = np.array([0.0, -0.8, -0.6])  # a table seen from above and in front, 1 m away
+    depth = _plane_depth(n, 1.0, K)
+    around = np.ones(depth.shape, bool)
+    around[40:80, 60:100] = False  # the target's own pixels
+    on_top = np.array([[0.0, 0.0, 0.9]])  # nearer the camera than the table
+    plane = support_plane(depth, around, K, 0, 0, on_top)
+    assert plane is not None
+    assert np.degrees(np.arccos(abs(plane[:3] @ n))) < 0.1 and plane[3] == pytest.approx(1.0)
+    assert plane[:3] @ on_top[0] + plane[3] > 0  # the camera's side is positive
+    # A target behind the plane: the plane is a face in front of it, not its support.
+    assert support_plane(depth, around, K, 0, 0, np.array([[0.0, 0.0, 2.0]])) is None
+    # Depth that no plane explains (a tenth at most on any one): no support.
+    rough = depth + np.random.default_rng(0).uniform(-0.05, 0.05, depth.shape)
+    assert support_plane(rough, around, K, 0, 0, on_top) is None
+    assert support_plane(depth, np.zeros_like(around), K, 0, 0, on_top) is None
+    np.testing.assert_array_equal(plane, support_plane(depth, around, K, 0, 0, on_top))
+
+
+def test_a_pose_sunk_into_the_table_is_space_the_model_may_not_fill():
+    # A rendered tabletop: the observation's support plane is the table top (the true pose
+    # rests on it), and the same pose moved 2 cm into the table puts model surface behind it.
+    from scenes.builder import CameraConfig, SceneConfig, build_scene
+    from sim.scene_render import SceneRenderer
+    from sim.simulation import Simulation
+
+    sim = Simulation(
+        build_scene(SceneConfig(n_objects=1, camera=CameraConfig()), np.random.default_rng(5))
+    )
+    target = sim.objects[0]
+    with SceneRenderer(sim) as renderer:
+        query = query_from_camera(sim, renderer, "scene", target, None)
+        asset = sim.scene.assets[target]
+    record = _registered(asset)
+    obs = observe(query, record, 1)
+    assert obs.plane is not None
+    up_cam = sim.T_world_cam("scene")[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(obs.plane[:3] @ up_cam)) < 1.0
+    estimator = RGBDEstimator()
+    state = estimator._state(record)
+    T = sim.T_cam_obj("scene", target)
+    lowest = (T[:3, :3] @ asset.model_points.T + T[:3, 3:]).T @ obs.plane[:3] + obs.plane[3]
+    assert abs(lowest.min()) < 0.003  # resting on it
+    A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
+    sunk = b + (T[:3, :3].T @ (0.02 * obs.plane[:3]))[None]  # the object 2 cm down
+    tol = (estimator.config.free_space_tol_m, estimator.config.silhouette_tol_m)
+    assert free_space_share(obs, state, A, b, *tol)[0] == 0.0
+    assert free_space_share(obs, state, A, sunk, *tol)[0] > 0.05

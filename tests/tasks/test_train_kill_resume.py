@@ -5,9 +5,9 @@ The harness runs the command in its own process group and, at random moments ove
 of the run, SIGKILLs the group or sends it SIGINT, then runs it again with --resume (once a
 checkpoint exists), until it ends. The first kill lands while the objects are generated, soon
 after the first is in the cache (the worker processes die with the group; the resumed run makes
-the same objects, see `perception.training.data.generate_objects`), the others anywhere from
-late in the start-up to near the end. BOXGRASP_KILLS sets the number of kills (default 4),
-BOXGRASP_KILL_SEED the seed of the moments (0).
+the same objects, see `perception.training.data.generate_objects`), most others just after a
+random checkpoint still ahead, the rest during the start-up. BOXGRASP_KILLS sets the number
+of kills (default 4), BOXGRASP_KILL_SEED the seed of the moments (0).
 """
 
 from __future__ import annotations
@@ -99,17 +99,21 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
     rng = np.random.default_rng(SEED)
     landed, while_generating = [], 0
     for k in range(KILLS):
-        # The first kill comes a random moment after the first object is in the cache (while
-        # the others are made), the others at random moments from late in the start-up
-        # (imports, the cache) to near the end of what is left (0.8 of it: a run that goes a
-        # fifth faster than the reference is still hit).
-        after_first_object = k == 0
-        moment = rng.uniform(0.0, 0.5 * (all_objects - first_object))
-        if not after_first_object:
-            left = (OBJECTS - _objects(out)) / OBJECTS * (all_objects - first_object)
-            moment = rng.uniform(
-                0.8 * t_start, t_start + 0.8 * (left + (STEPS - _step(out)) * t_step)
-            )
+        # Where each kill lands, chosen by what the run has done rather than by the clock (a
+        # run goes faster or slower than the reference as the machine's load changes): the
+        # first soon after the first object is in the cache, while the others are made; then
+        # most of them a moment after the run has checkpointed a random step still ahead of
+        # it (within the next checkpoint or while it writes), the rest during the start-up
+        # (imports, the cache, the checkpoint read back).
+        done, until_objects, until_step = _step(out), 0, 0
+        if k == 0:
+            until_objects = 1
+            delay = rng.uniform(0.0, 0.5 * (all_objects - first_object))
+        elif done + 6 <= STEPS and rng.random() < 0.8:
+            until_step = int(rng.integers(done + 1, STEPS - 2))
+            delay = rng.uniform(0.0, 3 * t_step)
+        else:
+            delay = rng.uniform(0.3, 0.9) * t_start
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
         with subprocess.Popen(
             _command(out, _has_checkpoint(out)),
@@ -118,10 +122,12 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
             text=True,
             start_new_session=True,
         ) as proc:  # the pipe is closed however it ends
-            while after_first_object and proc.poll() is None and _objects(out) == 0:
-                time.sleep(0.05)
+            while proc.poll() is None and (
+                _objects(out) < until_objects or _step(out) < until_step
+            ):
+                time.sleep(0.02)
             try:
-                _, err = proc.communicate(timeout=moment)
+                _, err = proc.communicate(timeout=delay)
                 assert proc.returncode == 0, err
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, sig)
