@@ -14,9 +14,9 @@ it, and, since each step draws its batch from an RNG seeded by (seed, step), tra
 weights as a run never killed (bit for bit on the same machine and thread count). A kill while
 the objects are generated loses nothing either: each object depends only on its seed and the
 run's occluder bank (`perception.training.data.generate_objects`), so the resumed workers make
-the same files. What a run sets off by itself: with more train objects than `min_objects`,
+the same files. Not repeatable, killed or not: with more train objects than `min_objects`,
 training starts before they are all made and takes in new ones every 50 steps, so which
-objects a step sees depends on how fast they were made, killed or not.
+objects a step sees depends on how fast they were made.
 
 Precision (`TrainConfig.precision`, `--precision`): "auto" (default) trains under bf16
 autocast where the machine has native bf16 and in fp32 elsewhere (`default_precision`: bf16
