@@ -81,11 +81,10 @@ def observe(
     cols = slice(max(u.min() - 2, 0), u.max() + 3)
     crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
     noise = depth_noise_m(crop, on > 0)
-    if smooth_above_m is not None:
-        if noise > smooth_above_m:
-            total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
-            count = cv2.boxFilter(on, -1, (5, 5), normalize=False)
-            z = (total / np.maximum(count, 1.0))[v - rows.start, u - cols.start].astype(np.float64)
+    if smooth_above_m is not None and noise > smooth_above_m:
+        total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
+        count = cv2.boxFilter(on, -1, (5, 5), normalize=False)
+        z = (total / np.maximum(count, 1.0))[v - rows.start, u - cols.start].astype(np.float64)
     near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
     u, v, z = u[near], v[near], z[near]
     K = query.K
@@ -400,8 +399,9 @@ def free_space_share(
     obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
 ) -> np.ndarray:
     """Share [H] of the camera-facing model samples that each pose puts more than tol in
-    front of the observed (min-filtered) depth, or more than tol behind the support plane
-    (inside the table); samples off the window give no evidence of the first."""
+    front of the observed (min-filtered) depth, or more than tol_out (or 3 x the depth's
+    noise) behind the support plane, inside the table; samples off the window give no
+    evidence of the first."""
     p, facing, u, v, _, seen = project_samples(obs, state, A, b)
     bad, _ = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
     bad |= below_support(obs, p, facing, tol_out)[0]
