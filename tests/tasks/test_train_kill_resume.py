@@ -49,15 +49,17 @@ def _run_watching_objects(out: Path) -> tuple[float, float, float]:
     last was)."""
     t0 = time.monotonic()
     first = last = None
-    with subprocess.Popen(
-        _command(out, False), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    ) as proc:
+    log = out.parent / f"{out.name}.stderr"  # a file, not a pipe: nobody reads it while polling
+    with (
+        open(log, "w") as err,
+        subprocess.Popen(_command(out, False), stdout=subprocess.DEVNULL, stderr=err) as proc,
+    ):
         while proc.poll() is None:
             n, now = _objects(out), time.monotonic() - t0
             first = now if first is None and n >= 1 else first
             last = now if last is None and n >= OBJECTS else last
             time.sleep(0.05)
-        assert proc.returncode == 0, proc.stderr.read()
+    assert proc.returncode == 0, log.read_text()
     assert first is not None and last is not None, "the run made no objects"
     return time.monotonic() - t0, first, last
 
@@ -115,23 +117,26 @@ def test_training_killed_at_random_moments_gives_the_weights_of_a_run_never_kill
         else:
             delay = rng.uniform(0.3, 0.9) * t_start
         sig = signal.SIGKILL if k % 2 == 0 else signal.SIGINT
-        with subprocess.Popen(
-            _command(out, _has_checkpoint(out)),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        ) as proc:  # the pipe is closed however it ends
+        log = tmp_path / f"run_{k}.stderr"  # a file, not a pipe: nobody reads it while waiting
+        with (
+            open(log, "w") as err,
+            subprocess.Popen(
+                _command(out, _has_checkpoint(out)),
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                start_new_session=True,
+            ) as proc,
+        ):
             while proc.poll() is None and (
                 _objects(out) < until_objects or _step(out) < until_step
             ):
                 time.sleep(0.02)
             try:
-                _, err = proc.communicate(timeout=delay)
-                assert proc.returncode == 0, err
+                proc.wait(timeout=delay)
+                assert proc.returncode == 0, log.read_text()
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, sig)
-                proc.communicate(timeout=120)
+                proc.wait(timeout=120)
                 landed.append((sig.name, _objects(out), _step(out)))
                 while_generating += 0 < _objects(out) < OBJECTS
     _run(out)
