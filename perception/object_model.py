@@ -26,22 +26,34 @@ from perception.box import Box3D
 from perception.exceptions import InvalidInputError, RecordError
 from perception.types import ReferenceView
 
-__all__ = ["ObjectModel", "fuse_object_model", "model_voxel_m", "FEATURE_KEY"]
+__all__ = ["ObjectModel", "fuse_object_model", "model_scale_m", "model_voxel_m", "FEATURE_KEY"]
 
 FEATURE_KEY = "rgbd"
-# Voxel of the fused model: the box diagonal / 40, clipped to 2-10 mm (the prototype's
-# setting: finer adds points without adding accuracy at 5 references of 256 px).
-_VOXEL_PER_DIAGONAL = 40.0
-_VOXEL_RANGE_M = (0.002, 0.010)
+# The length the fused surface is good to: the box diagonal / 40, clipped to 2-10 mm (the
+# prototype's voxel). The tolerances of the model's users go with it (`model_scale_m`).
+_SCALE_PER_DIAGONAL = 40.0
+_SCALE_RANGE_M = (0.002, 0.010)
+# The fusion voxel is finer, two thirds of that: at a fortieth of the diagonal a mug's wall
+# (3-4.5 mm) fell into one voxel with both its sides, whose normals cancelled, and the wall
+# went missing from the model (3 of the 5 misses of 100 unoccluded procedural scenes).
+_VOXEL_PER_SCALE = 2.0 / 3.0
 # The nearest-point grid covers the box padded by this share of its diagonal on each side;
 # farther points are looked up at the grid's border (their error is large anyway).
 _GRID_PAD = 0.35
 _MAX_GRID_CELLS = 96**3
 
 
+def model_scale_m(box: Box3D) -> float:
+    """The length (metres) the fused model of an object with this box is good to, which the
+    tolerances of its users go with (the hypothesis search's correspondence thresholds, its
+    colour lookups, its fit quality): set by the references' depth and resolution, not by
+    the voxel."""
+    return float(np.clip(box.diagonal / _SCALE_PER_DIAGONAL, *_SCALE_RANGE_M))
+
+
 def model_voxel_m(box: Box3D) -> float:
     """The fused model's voxel size (metres) for an object with this box."""
-    return float(np.clip(box.diagonal / _VOXEL_PER_DIAGONAL, *_VOXEL_RANGE_M))
+    return _VOXEL_PER_SCALE * model_scale_m(box)
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,6 +23,7 @@ from perception.types import Query
 
 __all__ = [
     "KEYPOINT_PREFIX",
+    "chromaticity",
     "colour_agreement",
     "keypoint_matches",
     "keypoint_votes",
@@ -80,12 +81,15 @@ def colour_agreement(
     """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance.
 
     The pose carries the observed points into the reference crops; a point some reference
-    sees (its depth within tol metres of the point's: 2 model voxels) takes that reference's
+    sees (its depth within tol metres of the point's: 2 model scales) takes that reference's
     colour (the mean where several do). The agreement is the correlation of the observed and
-    the reference colours over the seen points, per channel (a gain and offset of light between the
-    references and the scene cancel), averaged, and scaled by the share of points seen (a
-    pose that puts the observation where no reference looked earns nothing). Shading is part
-    of what correlates, so on an object without texture the agreement is weak evidence.
+    the reference chromaticities (each colour over its brightness, r / (r + g + b) per
+    channel) over the seen points, averaged over the channels, and scaled by the share of
+    points seen (a pose that puts the observation where no reference looked earns nothing).
+    Chromaticity is what the print of a label gives, and what shading does not: a face's
+    shading depends on how it faces the light, which differs between each reference and the
+    query, so brightness correlates as well with a wrong pose as with the right one (on a plain
+    scanned box, -0.84 for the true pose against 0.73 for its half turn, measured).
     """
     sel = subsample(len(obs.points), n_points)
     x = apply_poses(A, b, obs.points[sel])  # object frame [3, H, M]
@@ -110,8 +114,8 @@ def colour_agreement(
         count[hit] += 1
     seen = count > 0
     n_seen = seen.sum(axis=1)
-    ref = total / np.maximum(count, 1)  # [3, H, M]
-    obs_c = np.broadcast_to(col.T[:, None, :], ref.shape)
+    ref = chromaticity(total / np.maximum(count, 1), axis=0)  # [3, H, M]
+    obs_c = np.broadcast_to(chromaticity(col, axis=1).T[:, None, :], ref.shape)
     w = seen.astype(np.float64)
     mean_r = (ref * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
     mean_o = (obs_c * w).sum(axis=2, keepdims=True) / np.maximum(n_seen, 1)[None, :, None]
@@ -120,6 +124,13 @@ def colour_agreement(
     den = np.sqrt((dr * dr).sum(axis=2) * (do * do).sum(axis=2))
     corr = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).mean(axis=0)
     return np.where(n_seen >= 10, corr * n_seen / M, -1.0)
+
+
+def chromaticity(rgb: np.ndarray, axis: int) -> np.ndarray:
+    """Colours (channels along `axis`, 0-255) over their brightness: (c + 1) / sum(c + 1), so
+    that black stays defined."""
+    x = np.asarray(rgb, dtype=np.float64) + 1.0
+    return x / x.sum(axis=axis, keepdims=True)
 
 
 # The median |Laplacian| (grey levels) of the target's pixels at which it counts as plain /

@@ -21,7 +21,9 @@ replaced by geometry: the object model is fused from the registered reference de
 5. a tie-break among geometrically equivalent poses (a box's half turns, a can's spin) by
    appearance: each candidate pose carries the observed points into the reference views,
    where the points a reference sees (its depth agrees) take that reference's colour, and the
-   candidate whose reference colours correlate best with the observed ones wins.
+   candidate whose reference chromaticities correlate best with the observed ones wins, where
+   its lead, weighed by how much texture the target shows, is enough (shading is no
+   evidence: it changes with how each face meets the light).
 
 The observed points are the query's depth on the eroded detection mask; depth as noisy as a
 real sensor's (its noise estimated from the query, `pose_search.depth_noise_m`, over
@@ -32,7 +34,7 @@ Every Gauss-Newton step drops the pairs whose model normal turns away from the c
 observed point lies on surface that faces the camera, so its partner cannot be the far side
 of a thin wall (a mug's or a bowl's), which otherwise pulls the pose off by a wall's width.
 
-Confidence: how well the winner fits (its surface distance against the model voxel and its
+Confidence: how well the winner fits (its surface distance against the model's scale and its
 free-space share), times its margin over its best rival, a pose that puts the object
 elsewhere (not the same up to its symmetry): the rival's relative cost gap, or where the two
 fit the depth alike, the winner's appearance lead, counted as far as the visible target has
@@ -64,7 +66,7 @@ from perception.estimators.base import (
 )
 from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import InvalidInputError, RecordError
-from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
+from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model, model_scale_m
 from perception.pose_search import (
     Observation,
     Prepared,
@@ -86,8 +88,8 @@ __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icospher
 
 
 APPEARANCE = ("keypoints", "colour", "none")
-# A tracked pose with a lower confidence is a lost track (a fit of about 3 voxels, or a fit
-# of 1 voxel with a third of the model in free space).
+# A tracked pose with a lower confidence is a lost track (a fit of about 1.4 model scales
+# (`model_scale_m`), or of half a scale with a third of the model in free space).
 TRACK_MIN_CONFIDENCE = 0.5
 
 
@@ -112,7 +114,8 @@ class SearchConfig:
     wall).
     Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
-    reference crops; it must beat the geometric best's by `colour_margin` to overrule it),
+    reference crops; its lead over the geometric best's, times the target's visible texture,
+    must exceed `colour_margin` to overrule it),
     "keypoints" (SIFT matches gated by each pose, `keypoint_px`) or "none".
     The query's mask is eroded by `mask_erosion_px` before its depth is read, and depth
     noisier than `smooth_above_m` (a sensor's, not a render's; None: never) is averaged over
@@ -335,12 +338,12 @@ class RGBDEstimator(Estimator):
         timings: dict[str, float],
     ) -> PoseEstimate:
         """The estimate of the chosen pose (A, b): failed where it is implausible; its
-        confidence is exp(-fit / 2 voxels) x (1 - free-space share) x margin."""
+        confidence is exp(-fit / 2 model scales) x (1 - free-space share) x margin."""
         T = to_T_cam_obj(A, b)
         why = implausible_pose(T, query.K, query.detection, record)
         if why is not None:
             return PoseEstimate.failed(why, timings)
-        fit_q = float(np.exp(-float(fit) / (2.0 * state.model.voxel_m)))
+        fit_q = float(np.exp(-float(fit) / (2.0 * model_scale_m(record.box))))
         confidence = fit_q * (1.0 - float(free)) * margin
         corners = project(query.K, T, record.box.corners())
         return PoseEstimate(T, float(np.clip(confidence, 0.0, 1.0)), corners, timings)
@@ -385,7 +388,7 @@ class RGBDEstimator(Estimator):
                 order = np.argsort(cost, kind="stable")[:n_keep]
                 A, b = A[order], b[order]
             q = obs.points[subsample(len(obs.points), n_points)]
-            thr = max(0.1 * diag, 4 * state.model.voxel_m)
+            thr = max(0.1 * diag, 4 * model_scale_m(state.record.box))
             for _ in range(steps):
                 A, b = gauss_newton_step(
                     A,
@@ -416,9 +419,9 @@ class RGBDEstimator(Estimator):
         if cfg.appearance == "none":
             return None
         if cfg.appearance == "colour":
-            voxel = state.model.voxel_m
+            tol = 2.0 * model_scale_m(state.record.box)
             return (
-                lambda A, b: colour_agreement(obs, state.record, A, b, 2.0 * voxel),
+                lambda A, b: colour_agreement(obs, state.record, A, b, tol),
                 cfg.colour_margin,
                 visible_texture(query),
             )
@@ -454,12 +457,13 @@ class RGBDEstimator(Estimator):
         self, obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Trimmed point-to-plane ICP of each kept pose against the exact nearest points,
-        the correspondence distance shrinking from max(0.1 d, 4 voxels) to half a voxel."""
+        the correspondence distance shrinking from max(0.1 d, 4 model scales) to half a scale
+        (`model_scale_m`: thresholds go with the depth's precision, not the finer voxel)."""
         cfg = self.config
         q = obs.points[subsample(len(obs.points), cfg.fine_points)]
-        voxel = state.model.voxel_m
-        hi = max(0.1 * state.record.box.diagonal, 4 * voxel)
-        schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
+        scale = model_scale_m(state.record.box)
+        hi = max(0.1 * state.record.box.diagonal, 4 * scale)
+        schedule = np.geomspace(hi, 0.5 * scale, cfg.fine_iterations)
         for i, thr in enumerate(schedule):
             exact = i >= len(schedule) - cfg.fine_exact_iterations
             A, b = gauss_newton_step(
@@ -504,7 +508,9 @@ class RGBDEstimator(Estimator):
     ) -> tuple[int, float]:
         """The winner among the fine poses, and its margin in [0.5, 1] over the best rival:
         among poses geometrically tied with the cheapest, the one appearance prefers, where it
-        prefers one by more than its least difference that counts (else the cheapest).
+        prefers one by more than its least difference that counts, weighed by how far the
+        visible target has texture to judge by (else the cheapest: on a plain surface the
+        depth decides).
 
         A rival is a pose that puts the object somewhere else (`_elsewhere`: not the same pose
         up to the object's symmetry); the margin is the larger of its relative cost gap and,
@@ -522,7 +528,8 @@ class RGBDEstimator(Estimator):
             scorer, least, evidence = appearance
             score = scorer(A[tied], b[tied])
             top = int(np.argmax(score))
-            if score[top] > score[list(tied).index(best)] + least:
+            # A lead counts as far as the target shows texture to judge by.
+            if evidence * (score[top] - score[list(tied).index(best)]) > least:
                 best = int(tied[top])
         rivals = _elsewhere(state, A, b, best)
         if not rivals.any():

@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from geometry import make_T
 from perception.detection import detection_from_mask
-from perception.estimators.appearance import visible_texture
+from perception.estimators.appearance import colour_agreement, visible_texture
 from perception.estimators.oracle import OracleEstimator
 from perception.estimators.rgbd import (
     RGBDEstimator,
@@ -16,11 +16,13 @@ from perception.estimators.rgbd import (
 )
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
+from perception.object_model import model_scale_m
 from perception.pose_search import (
     Prepared,
     depth_noise_m,
     free_space_share,
     gauss_newton_step,
+    half_turns,
     observe,
     support_plane,
 )
@@ -217,6 +219,62 @@ def test_visible_texture_tells_a_printed_label_from_a_plain_surface():
         asset = make_object("lblock", TEST_SEEDS[2], textured=textured)
         for view in _queries(asset, 2):
             assert lo <= visible_texture(_query(view)) <= hi
+
+
+def test_colour_agreement_reads_the_print_and_not_the_shading():
+    # A box seen as rendered, and again darkened by a ramp across the image (light falling
+    # off, as shading does). Textured, the true pose agrees with the references better than
+    # each of its half turns; plain, no pose agrees much, for the colour of a plain face is
+    # its shading, and shading depends on how each face meets the light, in the references
+    # and in the query alike (brightness correlated 0.96 with a plain box's half turn); on the
+    # textured box the ramp changes no pose's agreement.
+    for textured in (True, False):
+        asset = make_object("box", TEST_SEEDS[3], textured=textured)
+        record = _registered(asset)
+        view = _queries(asset, 1)[0]
+        T = view.T_cam_obj
+        A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
+        At, bt = half_turns(A, b, record.box.center)
+        A, b = np.concatenate([A, At]), np.concatenate([b, bt])
+        tol = 2.0 * model_scale_m(record.box)
+        ramp = np.linspace(0.35, 1.0, view.rgb.shape[1])[None, :, None]
+        scores = []
+        for rgb in (view.rgb, np.rint(view.rgb * ramp).astype(np.uint8)):
+            query = Query(rgb, view.K, detection_from_mask(view.mask), view.depth)
+            scores.append(colour_agreement(observe(query, record, 1), record, A, b, tol))
+        if textured:
+            assert np.abs(scores[0] - scores[1]).max() < 0.02
+            assert scores[0][0] > scores[0][1:].max() + 0.2
+        else:
+            assert np.abs(np.concatenate(scores)).max() < 0.35
+
+
+def test_appearance_overrules_the_depth_only_as_far_as_the_target_shows_texture(lblock):
+    # Three fine poses, the first the best fit by a hair, the third the best look: the look
+    # wins where the target is textured, and the depth where it is plain.
+    asset, record, views = lblock
+    est = RGBDEstimator()
+    state = est._state(record)
+    T = views[0].T_cam_obj
+    A0, b0 = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
+    A, b = half_turns(A0, b0, record.box.center)
+    cost = np.array([1.00, 1.01, 1.02]) * 1e-3
+    look = np.array([0.1, 0.2, 0.9])
+    for evidence, winner in ((1.0, 2), (0.5, 2), (0.0, 0)):
+        appearance = (lambda A_, b_: look[: len(A_)], 0.05, evidence)
+        assert est._choose(state, A, b, cost, appearance)[0] == winner
+
+
+def test_mugs_a_model_voxel_of_a_fortieth_of_the_diagonal_lost_are_recovered(estimator):
+    # Three mugs whose poses the search missed by 0.23-0.44 of their diameter when the model's
+    # voxel was the search's scale (a fortieth of the box diagonal, over 3 mm: a voxel or
+    # two across the wall and the handle), found with the finer voxel.
+    for k, view_index in ((117, 4), (157, 4), (198, 3)):
+        asset = make_object("mug", TEST_SEEDS[k])
+        view = _queries(asset, view_index + 1)[view_index]
+        T = estimator.estimate(_query(view), _registered(asset)).T_cam_obj
+        pts = asset.model_points
+        assert add(pts, view.T_cam_obj, T) < 0.1 * diameter(pts)
 
 
 def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
