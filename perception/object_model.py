@@ -8,7 +8,8 @@ and averaged into voxels. This is the model-free object model of FoundationPose 
 CVPR 2024) without its neural field: points, normals and colours.
 
 With it goes a nearest-point grid: for every cell of a regular grid around the object, the
-index of the model point nearest its centre. It turns the nearest-neighbour query of a
+index of the model point nearest its centre (where that is within 0.3 of the box diagonal;
+farther cells hold some point, as far off). It turns the nearest-neighbour query of a
 hypothesis search's ICP into an array lookup (exact up to the cell size; the fine stage uses
 a KD-tree). Both are computed once, at registration, and stored in the `ObjectRecord` under
 `FEATURE_KEY` (see `ObjectModel.to_arrays`).
@@ -41,6 +42,9 @@ _VOXEL_PER_SCALE = 2.0 / 3.0
 # farther points are looked up at the grid's border (their error is large anyway).
 _GRID_PAD = 0.35
 _MAX_GRID_CELLS = 96**3
+# Cells within this share of the diagonal (or of 40 model scales, whichever is more) of the
+# model hold their nearest point; farther ones some point (see `_with_grid`).
+_GRID_REACH = 0.3
 
 
 def model_scale_m(box: Box3D) -> float:
@@ -247,7 +251,13 @@ def _with_grid(
     dims = np.maximum(np.ceil((hi - lo) / cell).astype(int) + 1, 1)
     axes = [lo[i] + cell * np.arange(dims[i]) for i in range(3)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    _, nearest = cKDTree(points).query(centres, k=1)
+    # A cell farther than the reach from every point holds point 0, not its nearest: the search
+    # drops pairs beyond max(0.1 d, 4 scales) and caps distances at 0.25 d, so no point looked
+    # up there is ever used (within a cell's diagonal of its centre, point 0 is as far off as
+    # the nearest is). Looking them up exactly took half the registration's time.
+    reach = _GRID_REACH * max(box.diagonal, 40.0 * model_scale_m(box)) + np.sqrt(3.0) * cell
+    dist, nearest = cKDTree(points).query(centres, k=1, distance_upper_bound=reach)
+    nearest[~np.isfinite(dist)] = 0
     return ObjectModel(
         points=points.astype(np.float32),
         normals=normals.astype(np.float32),
