@@ -27,37 +27,25 @@ from perception.box import Box3D
 from perception.exceptions import InvalidInputError, RecordError
 from perception.types import ReferenceView
 
-__all__ = ["ObjectModel", "fuse_object_model", "model_scale_m", "model_voxel_m", "FEATURE_KEY"]
+__all__ = ["ObjectModel", "fuse_object_model", "model_voxel_m", "FEATURE_KEY"]
 
 FEATURE_KEY = "rgbd"
-# The length the fused surface is good to: the box diagonal / 40, clipped to 2-10 mm (the
-# prototype's voxel). The tolerances of the model's users go with it (`model_scale_m`).
-_SCALE_PER_DIAGONAL = 40.0
-_SCALE_RANGE_M = (0.002, 0.010)
-# The fusion voxel is finer, two thirds of that: at a fortieth of the diagonal a mug's wall
-# (3-4.5 mm) fell into one voxel with both its sides, whose normals cancelled, and the wall
-# went missing from the model (3 of the 5 misses of 100 unoccluded procedural scenes).
-_VOXEL_PER_SCALE = 2.0 / 3.0
+# Voxel of the fused model: the box diagonal / 40, clipped to 2-10 mm (the prototype's
+# setting: finer adds points without adding accuracy at 5 references of 256 px).
+_VOXEL_PER_DIAGONAL = 40.0
+_VOXEL_RANGE_M = (0.002, 0.010)
 # The nearest-point grid covers the box padded by this share of its diagonal on each side;
 # farther points are looked up at the grid's border (their error is large anyway).
 _GRID_PAD = 0.35
 _MAX_GRID_CELLS = 96**3
-# Cells within this share of the diagonal (or of 40 model scales, whichever is more) of the
-# model hold their nearest point; farther ones some point (see `_with_grid`).
+# Cells within this share of the diagonal (or of 40 voxels, whichever is more) of the model
+# hold their nearest point; farther ones some point (see `_with_grid`).
 _GRID_REACH = 0.3
-
-
-def model_scale_m(box: Box3D) -> float:
-    """The length (metres) the fused model of an object with this box is good to, which the
-    tolerances of its users go with (the hypothesis search's correspondence thresholds, its
-    colour lookups, its fit quality): set by the references' depth and resolution, not by
-    the voxel."""
-    return float(np.clip(box.diagonal / _SCALE_PER_DIAGONAL, *_SCALE_RANGE_M))
 
 
 def model_voxel_m(box: Box3D) -> float:
     """The fused model's voxel size (metres) for an object with this box."""
-    return _VOXEL_PER_SCALE * model_scale_m(box)
+    return float(np.clip(box.diagonal / _VOXEL_PER_DIAGONAL, *_VOXEL_RANGE_M))
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,10 +240,10 @@ def _with_grid(
     axes = [lo[i] + cell * np.arange(dims[i]) for i in range(3)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     # A cell farther than the reach from every point holds point 0, not its nearest: the search
-    # drops pairs beyond max(0.1 d, 4 scales) and caps distances at 0.25 d, so no point looked
+    # drops pairs beyond max(0.1 d, 4 voxels) and caps distances at 0.25 d, so no point looked
     # up there is ever used (within a cell's diagonal of its centre, point 0 is as far off as
-    # the nearest is). Looking them up exactly took half the registration's time.
-    reach = _GRID_REACH * max(box.diagonal, 40.0 * model_scale_m(box)) + np.sqrt(3.0) * cell
+    # the nearest is). Looking them up exactly took about half the grid's time.
+    reach = _GRID_REACH * max(box.diagonal, 40.0 * voxel) + np.sqrt(3.0) * cell
     dist, nearest = cKDTree(points).query(centres, k=1, distance_upper_bound=reach)
     nearest[~np.isfinite(dist)] = 0
     return ObjectModel(

@@ -81,7 +81,7 @@ def colour_agreement(
     """Agreement [H] in [-1, 1] of each pose (A, b) [H] with the references' appearance.
 
     The pose carries the observed points into the reference crops; a point some reference
-    sees (its depth within tol metres of the point's: 2 model scales) takes that reference's
+    sees (its depth within tol metres of the point's: 2 model voxels) takes that reference's
     colour (the mean where several do). The agreement is the correlation of the observed and
     the reference chromaticities (each colour over its brightness, r / (r + g + b) per
     channel) over the seen points, averaged over the channels, and scaled by the share of

@@ -34,7 +34,7 @@ Every Gauss-Newton step drops the pairs whose model normal turns away from the c
 observed point lies on surface that faces the camera, so its partner cannot be the far side
 of a thin wall (a mug's or a bowl's), which otherwise pulls the pose off by a wall's width.
 
-Confidence: how well the winner fits (its surface distance against the model's scale and its
+Confidence: how well the winner fits (its surface distance against the model voxel and its
 free-space share), times its margin over its best rival, a pose that puts the object
 elsewhere (not the same up to its symmetry): the rival's relative cost gap, or where the two
 fit the depth alike, the winner's appearance lead, counted as far as the visible target has
@@ -66,7 +66,7 @@ from perception.estimators.base import (
 )
 from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import InvalidInputError, RecordError
-from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model, model_scale_m
+from perception.object_model import FEATURE_KEY, ObjectModel, fuse_object_model
 from perception.pose_search import (
     Observation,
     Prepared,
@@ -88,8 +88,8 @@ __all__ = ["RGBDEstimator", "Seeded", "SearchConfig", "rotation_grid", "icospher
 
 
 APPEARANCE = ("keypoints", "colour", "none")
-# A tracked pose with a lower confidence is a lost track (a fit of about 1.4 model scales
-# (`model_scale_m`), or of half a scale with a third of the model in free space).
+# A tracked pose with a lower confidence is a lost track (a fit of about 3 voxels, or a fit
+# of 1 voxel with a third of the model in free space).
 TRACK_MIN_CONFIDENCE = 0.5
 
 
@@ -338,12 +338,12 @@ class RGBDEstimator(Estimator):
         timings: dict[str, float],
     ) -> PoseEstimate:
         """The estimate of the chosen pose (A, b): failed where it is implausible; its
-        confidence is exp(-fit / 2 model scales) x (1 - free-space share) x margin."""
+        confidence is exp(-fit / 2 voxels) x (1 - free-space share) x margin."""
         T = to_T_cam_obj(A, b)
         why = implausible_pose(T, query.K, query.detection, record)
         if why is not None:
             return PoseEstimate.failed(why, timings)
-        fit_q = float(np.exp(-float(fit) / (2.0 * model_scale_m(record.box))))
+        fit_q = float(np.exp(-float(fit) / (2.0 * state.model.voxel_m)))
         confidence = fit_q * (1.0 - float(free)) * margin
         corners = project(query.K, T, record.box.corners())
         return PoseEstimate(T, float(np.clip(confidence, 0.0, 1.0)), corners, timings)
@@ -388,7 +388,7 @@ class RGBDEstimator(Estimator):
                 order = np.argsort(cost, kind="stable")[:n_keep]
                 A, b = A[order], b[order]
             q = obs.points[subsample(len(obs.points), n_points)]
-            thr = max(0.1 * diag, 4 * model_scale_m(state.record.box))
+            thr = max(0.1 * diag, 4 * state.model.voxel_m)
             for _ in range(steps):
                 A, b = gauss_newton_step(
                     A,
@@ -419,7 +419,7 @@ class RGBDEstimator(Estimator):
         if cfg.appearance == "none":
             return None
         if cfg.appearance == "colour":
-            tol = 2.0 * model_scale_m(state.record.box)
+            tol = 2.0 * state.model.voxel_m
             return (
                 lambda A, b: colour_agreement(obs, state.record, A, b, tol),
                 cfg.colour_margin,
@@ -457,13 +457,12 @@ class RGBDEstimator(Estimator):
         self, obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Trimmed point-to-plane ICP of each kept pose against the exact nearest points,
-        the correspondence distance shrinking from max(0.1 d, 4 model scales) to half a scale
-        (`model_scale_m`: thresholds go with the depth's precision, not the finer voxel)."""
+        the correspondence distance shrinking from max(0.1 d, 4 voxels) to half a voxel."""
         cfg = self.config
         q = obs.points[subsample(len(obs.points), cfg.fine_points)]
-        scale = model_scale_m(state.record.box)
-        hi = max(0.1 * state.record.box.diagonal, 4 * scale)
-        schedule = np.geomspace(hi, 0.5 * scale, cfg.fine_iterations)
+        voxel = state.model.voxel_m
+        hi = max(0.1 * state.record.box.diagonal, 4 * voxel)
+        schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
         for i, thr in enumerate(schedule):
             exact = i >= len(schedule) - cfg.fine_exact_iterations
             A, b = gauss_newton_step(

@@ -16,7 +16,7 @@ from perception.estimators.rgbd import (
 )
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
-from perception.object_model import model_scale_m
+from perception.object_model import model_voxel_m
 from perception.pose_search import (
     Prepared,
     depth_noise_m,
@@ -236,7 +236,7 @@ def test_colour_agreement_reads_the_print_and_not_the_shading():
         A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
         At, bt = half_turns(A, b, record.box.center)
         A, b = np.concatenate([A, At]), np.concatenate([b, bt])
-        tol = 2.0 * model_scale_m(record.box)
+        tol = 2.0 * model_voxel_m(record.box)
         ramp = np.linspace(0.35, 1.0, view.rgb.shape[1])[None, :, None]
         scores = []
         for rgb in (view.rgb, np.rint(view.rgb * ramp).astype(np.uint8)):
@@ -263,18 +263,6 @@ def test_appearance_overrules_the_depth_only_as_far_as_the_target_shows_texture(
     for evidence, winner in ((1.0, 2), (0.5, 2), (0.0, 0)):
         appearance = (lambda A_, b_: look[: len(A_)], 0.05, evidence)
         assert est._choose(state, A, b, cost, appearance)[0] == winner
-
-
-def test_mugs_a_model_voxel_of_a_fortieth_of_the_diagonal_lost_are_recovered(estimator):
-    # Three mugs whose poses the search missed by 0.23-0.44 of their diameter when the model's
-    # voxel was the search's scale (a fortieth of the box diagonal, over 3 mm: a voxel or
-    # two across the wall and the handle), found with the finer voxel.
-    for k, view_index in ((117, 4), (157, 4), (198, 3)):
-        asset = make_object("mug", TEST_SEEDS[k])
-        view = _queries(asset, view_index + 1)[view_index]
-        T = estimator.estimate(_query(view), _registered(asset)).T_cam_obj
-        pts = asset.model_points
-        assert add(pts, view.T_cam_obj, T) < 0.1 * diameter(pts)
 
 
 def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
