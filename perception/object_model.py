@@ -11,12 +11,16 @@ With it goes a nearest-point grid: for every cell of a regular grid around the o
 index of the model point nearest its centre (where that is within 0.3 of the box diagonal;
 farther cells hold some point, as far off). It turns the nearest-neighbour query of a
 hypothesis search's ICP into an array lookup (exact up to the cell size; the fine stage uses
-a KD-tree). Both are computed once, at registration, and stored in the `ObjectRecord` under
+a KD-tree). On the same grid, which cells the reference views saw as empty space (`grid_free`:
+off their masks, or in front of their depth, as a visual hull is carved), so that a search
+can tell an observed point that a pose puts where the object is known not to be from one on
+a face no reference saw. All are computed once, at registration, and stored in the `ObjectRecord` under
 `FEATURE_KEY` (see `ObjectModel.to_arrays`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -55,7 +59,8 @@ class ObjectModel:
     points [N, 3] float32 metres; normals [N, 3] float32 unit, outwards; colors [N, 3] uint8
     (mean RGB of the views that saw each voxel); voxel_m: the fusion voxel; grid_origin [3]
     (metres, the centre of cell (0, 0, 0)), grid_cell_m, grid_nearest [X, Y, Z] int32: the
-    index of the point nearest each cell centre.
+    index of the point nearest each cell centre; grid_free [X, Y, Z] bool: the cells some
+    reference saw as empty space (None for a model saved before it was kept: all count).
     """
 
     points: np.ndarray
@@ -65,6 +70,7 @@ class ObjectModel:
     grid_origin: np.ndarray
     grid_cell_m: float
     grid_nearest: np.ndarray
+    grid_free: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.points)
@@ -86,6 +92,14 @@ class ObjectModel:
             raise RecordError(f"ObjectModel needs >= 10 finite points, got {n}")
         if g.size and (g.min() < 0 or g.max() >= n):
             raise RecordError("ObjectModel.grid_nearest indexes points that do not exist")
+        free = self.grid_free
+        if free is not None and (
+            not isinstance(free, np.ndarray) or free.shape != g.shape or free.dtype != bool
+        ):
+            raise RecordError(
+                f"ObjectModel.grid_free must be {g.shape} bool like grid_nearest, got "
+                f"{getattr(free, 'shape', None)} {getattr(free, 'dtype', type(free).__name__)}"
+            )
         if not (self.voxel_m > 0 and self.grid_cell_m > 0):
             raise RecordError(
                 f"ObjectModel voxel and cell sizes must be > 0, got {self.voxel_m}, "
@@ -107,17 +121,29 @@ class ObjectModel:
 
     def nearest_index_planes(self, xyz: np.ndarray) -> np.ndarray:
         """`nearest_index` of points given as planes xyz [3, ...] (x, y, z arrays)."""
+        return self.grid_nearest.ravel()[self._flat_cells(xyz)]
+
+    def free_planes(self, xyz: np.ndarray) -> np.ndarray:
+        """Whether the reference views saw each object-frame point of planes xyz [3, ...] as
+        empty space (its grid cell's `grid_free`; points outside the grid take its nearest
+        border cell); all True for a model fused without the views' free space."""
+        if self.grid_free is None:
+            return np.ones(xyz.shape[1:], dtype=bool)
+        return self.grid_free.ravel()[self._flat_cells(xyz)]
+
+    def _flat_cells(self, xyz: np.ndarray) -> np.ndarray:
         dims = self.grid_nearest.shape
         flat = np.zeros(xyz.shape[1:], dtype=np.intp)
         for axis in range(3):
             i = np.rint((xyz[axis] - self.grid_origin[axis]) * (1.0 / self.grid_cell_m))
             np.clip(i, 0, dims[axis] - 1, out=i)
             flat = flat * dims[axis] + i.astype(np.intp)
-        return self.grid_nearest.ravel()[flat]
+        return flat
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The model as named arrays, for `ObjectRecord.features[FEATURE_KEY]`."""
-        return {
+        free = {} if self.grid_free is None else {"grid_free": self.grid_free}
+        return free | {
             "points": self.points,
             "normals": self.normals,
             "colors": self.colors,
@@ -143,6 +169,7 @@ class ObjectModel:
                 grid_origin=np.asarray(arrays["grid_origin"]),
                 grid_cell_m=float(arrays["grid_cell_m"]),
                 grid_nearest=np.asarray(arrays["grid_nearest"]),
+                grid_free=None if "grid_free" not in arrays else np.asarray(arrays["grid_free"]),
             )
         except (TypeError, ValueError) as exc:
             raise RecordError(f"object model is damaged ({exc})") from exc
@@ -226,7 +253,37 @@ def fuse_object_model(
     length = np.linalg.norm(normals, axis=1)
     keep = length > 0.3  # views disagree on the side of a thin wall: drop the voxel
     points, normals, colors = points[keep], normals[keep] / length[keep, None], colors[keep]
-    return _with_grid(points, normals, np.rint(colors).astype(np.uint8), voxel, box)
+    model = _with_grid(points, normals, np.rint(colors).astype(np.uint8), voxel, box)
+    return dataclasses.replace(model, grid_free=_seen_free(views, model, 2.0 * voxel))
+
+
+def _seen_free(
+    views: list[ReferenceView], model: ObjectModel, tol_m: float, edge_px: int = 2
+) -> np.ndarray:
+    """[X, Y, Z] bool: the grid cells whose centre some view saw as empty space, as a
+    visual hull carves it: projecting off the view's mask (dilated by edge_px, so the
+    silhouette's own edge carves nothing), or more than tol_m in front of its depth. A
+    cell no view saw past (inside the object, or behind what every view saw) is not free."""
+    dims = model.grid_nearest.shape
+    axes = [model.grid_origin[i] + model.grid_cell_m * np.arange(dims[i]) for i in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    free = np.zeros(len(centres), dtype=bool)
+    k = 2 * edge_px + 1
+    for view in views:
+        R, t = view.T_cam_obj[:3, :3], view.T_cam_obj[:3, 3]
+        p = np.einsum("ij,nj->ni", R, centres) + t
+        z = np.maximum(p[:, 2], 1e-9)
+        u = np.rint(view.K[0, 0] * p[:, 0] / z + view.K[0, 2]).astype(np.intp)
+        v = np.rint(view.K[1, 1] * p[:, 1] / z + view.K[1, 2]).astype(np.intp)
+        h, w = view.depth.shape
+        inside = (p[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        mask = view.mask & (view.depth > 0)
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        ui, vi = u[inside], v[inside]
+        seen = view.depth[vi, ui]
+        empty = ~near[vi, ui] | (mask[vi, ui] & (seen > p[inside, 2] + tol_m))
+        free[np.flatnonzero(inside)[empty]] = True
+    return free.reshape(dims)
 
 
 def _with_grid(

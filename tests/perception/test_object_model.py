@@ -52,7 +52,13 @@ def test_model_round_trips_through_arrays_and_refuses_damage(box_views):
     again = ObjectModel.from_arrays(model.to_arrays())
     np.testing.assert_array_equal(again.points, model.points)
     np.testing.assert_array_equal(again.grid_nearest, model.grid_nearest)
+    np.testing.assert_array_equal(again.grid_free, model.grid_free)
     arrays = model.to_arrays()
+    with pytest.raises(RecordError, match="grid_free"):
+        ObjectModel.from_arrays({**arrays, "grid_free": arrays["grid_free"][:-1]})
+    # A model saved before the views' free space was kept: every cell counts as seen empty.
+    old = ObjectModel.from_arrays({k: v for k, v in arrays.items() if k != "grid_free"})
+    assert old.free_planes(model.points.T).all()
     with pytest.raises(RecordError, match="missing"):
         ObjectModel.from_arrays({k: v for k, v in arrays.items() if k != "normals"})
     with pytest.raises(RecordError, match="normals"):
@@ -61,6 +67,27 @@ def test_model_round_trips_through_arrays_and_refuses_damage(box_views):
     bad_grid.flat[0] = len(model) + 5
     with pytest.raises(RecordError, match="grid_nearest"):
         ObjectModel.from_arrays({**arrays, "grid_nearest": bad_grid})
+
+
+def test_the_model_knows_what_space_its_references_saw_empty_and_what_they_never_saw():
+    # References from above only: the bottom face is never seen, so the model has no points
+    # there, and its space is not seen empty either (every view sees the top in front of it);
+    # beside the box every view looks past, and inside it none does.
+    asset = make_object("box", TEST_SEEDS[0])
+    views = render_references(asset, 5, np.random.default_rng(0), hemisphere=True)
+    box = Box3D(asset.box_min, asset.box_max)
+    model = fuse_object_model(views, box)
+    lo, hi, c = box.min, box.max, box.center
+    e = box.extents
+    middle = [np.linspace(lo[i] + e[i] / 4, hi[i] - e[i] / 4, 5) for i in range(2)]
+    bottom = np.stack(np.meshgrid(*middle), -1).reshape(-1, 2)
+    bottom = np.column_stack([bottom, np.full(len(bottom), lo[2])])
+    gap, _ = cKDTree(model.points).query(bottom)
+    assert gap.min() > 2 * model.voxel_m  # the unseen face: far from the model
+    assert not model.free_planes(bottom.T).any()
+    assert not model.free_planes(c[:, None]).any()
+    beside = c + np.array([[e[0], 0, 0], [-e[0], 0, 0], [0, e[1], 0], [0, 0, e[2]]])
+    assert model.free_planes(beside.T).all()
 
 
 def test_fusion_without_depth_says_how_to_register(box_views):

@@ -25,9 +25,10 @@ from perception.pose_search import (
     half_turns,
     observe,
     support_plane,
+    to_T_cam_obj,
 )
 from perception.record import ObjectRecord
-from perception.references import render_query, render_references
+from perception.references import random_background, render_query, render_references
 from perception.registration import build_record
 from perception.sim_query import query_from_camera
 from perception.types import Detection, Query
@@ -263,6 +264,39 @@ def test_appearance_overrules_the_depth_only_as_far_as_the_target_shows_texture(
     for evidence, winner in ((1.0, 2), (0.5, 2), (0.0, 0)):
         appearance = (lambda A_, b_: look[: len(A_)], 0.05, evidence)
         assert est._choose(state, A, b, cost, appearance)[0] == winner
+
+
+def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
+    # Seen from above, its handle in view. Turned about its axis, the body fits the depth
+    # as well and the handle's points (a twentieth of the observed ones) fall in the share
+    # the trimmed fit leaves out: without the share of observed points a pose leaves
+    # unexplained, every turn cost within 4-9 % of the true pose, a tie for appearance to
+    # break. With it, the depth alone tells them apart.
+    asset = make_object("mug", 1219265)
+    R = Rotation.from_matrix(
+        [[0.0159, -0.9999, 0.0], [-0.7108, -0.0113, -0.7033], [0.7032, 0.0112, -0.7109]]
+    ).as_matrix()
+    T = make_T(R, [-0.3033, -0.0352, 0.8523])
+    with ObjectViewRenderer(asset, 640, 480) as renderer:
+        view = renderer.render(T, random_background(np.random.default_rng(0), 480, 640, "random"))
+    record = _registered(asset)
+    est = RGBDEstimator()
+    obs = observe(_query(view), record, est.config.mask_erosion_px)
+    state = est._state(record)
+    # The body's axis: object z, the body's radius in from its far side (the handle is +x).
+    V = np.concatenate([m.vertices for m in asset.visual])
+    axis_x = V[:, 0].min() + 0.5 * (V[:, 1].max() - V[:, 1].min())
+    costs = []
+    for deg in (0, 60, 90, 120, 180, 240, 270, 300):
+        turn = make_T(Rotation.from_euler("z", deg, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+        shift = make_T(np.eye(3), [axis_x, 0.0, 0.0])
+        Tt = T @ shift @ turn @ np.linalg.inv(shift)
+        A, b = Tt[:3, :3].T[None], (-Tt[:3, :3].T @ Tt[:3, 3])[None]
+        A, b, cost, _, _ = est._fine(obs, state, A, b)
+        costs.append(cost[0])
+        if deg == 0:
+            assert add(asset.model_points, T, to_T_cam_obj(A[0], b[0])) < 0.01 * diameter(V)
+    assert min(costs[1:]) > est.config.tie_ratio * costs[0]
 
 
 def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
