@@ -14,8 +14,8 @@ hypothesis search's ICP into an array lookup (exact up to the cell size; the fin
 a KD-tree). On the same grid, which cells the reference views saw as empty space (`grid_free`:
 off their masks, or in front of their depth, as a visual hull is carved), so that a search
 can tell an observed point that a pose puts where the object is known not to be from one on
-a face no reference saw. All are computed once, at registration, and stored in the `ObjectRecord` under
-`FEATURE_KEY` (see `ObjectModel.to_arrays`).
+a face no reference saw. All are computed once, at registration, and stored in the
+`ObjectRecord` under `FEATURE_KEY` (see `ObjectModel.to_arrays`).
 """
 
 from __future__ import annotations

@@ -11,9 +11,10 @@ replaced by geometry: the object model is fused from the registered reference de
    Medioni 1992) against the model's nearest-point grid, with successive halving (the worse
    half of the hypotheses dropped between rounds, the survivors given more points);
 3. scoring by how well a pose explains the observation: the trimmed mean distance of the
-   observed points to the model surface; plus the share of them it leaves unexplained,
-   farther than two voxels from the model where the references saw empty space (the trim must
-   not hide a mug's handle; a face no reference saw is no evidence either way); plus a
+   observed points to the model surface; in the fine stage, plus the share of them it leaves
+   unexplained, farther than three voxels from the model where the references saw empty space
+   (the trim must not hide a mug's handle; a face no reference saw is no evidence either way;
+   the coarse stage's poses are too rough to judge by it); plus a
    free-space penalty for model surface that would stand in front of what the camera saw
    (behind it is allowed: clutter hides it), which is also a silhouette check, since model
    surface outside the mask lies in front of background, or behind the support plane
@@ -109,12 +110,13 @@ class SearchConfig:
     best two), `fine_iterations` ICP steps on `fine_points` observed points, the last
     `fine_exact_iterations` against the KD-tree.
     Cost: the mean distance of the best-fitting `trim` share of the observed points to the
-    model, plus `unexplained_weight` voxels x the share of observed points farther than
-    `unexplained_voxels` voxels from it in space the references saw empty
+    model, plus `free_space_weight_m` x the share of `model_samples` camera-facing model
+    points standing in front of the observed depth by more than `free_space_tol_m` on the
+    detection mask, or `silhouette_tol_m` off it; in the fine stage, plus
+    `unexplained_weight` voxels x the share of observed points farther than
+    `unexplained_voxels` voxels from the model in space the references saw empty
     (`ObjectModel.free_planes`: the trim must not let a part of the target go unexplained,
-    a mug's handle), plus `free_space_weight_m` x the share of `model_samples`
-    camera-facing model points standing in front of the observed depth by more than
-    `free_space_tol_m` on the detection mask, or `silhouette_tol_m` off it.
+    a mug's handle).
     Pairs: a pair of an observed point and a model point whose normal turns away from the
     camera (cosine under `facing_cos`; None: no check) is dropped (the far side of a thin
     wall).
@@ -137,7 +139,7 @@ class SearchConfig:
     fine_iterations: int = 10
     fine_exact_iterations: int = 2
     trim: float = 0.8
-    unexplained_voxels: float = 2.0
+    unexplained_voxels: float = 3.0
     unexplained_weight: float = 5.0
     free_space_tol_m: float = 0.01
     free_space_weight_m: float = 0.05
@@ -411,7 +413,7 @@ class RGBDEstimator(Estimator):
                     free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
                     facing_cos=cfg.facing_cos,
                 )
-            cost, _, _ = self._cost(obs, state, A, b, q, grid=True)
+            cost, _, _ = self._cost(obs, state, A, b, q, grid=True, unexplained=False)
         return A, b, cost
 
     def _appearance(self, query: Query, obs: Observation, state: Prepared):  # noqa: ANN202
@@ -492,13 +494,14 @@ class RGBDEstimator(Estimator):
         q: np.ndarray,
         *,
         grid: bool,
+        unexplained: bool = True,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cost, fit, free-space share) [H] of poses (A, b) for the observed points q [M, 3]:
         fit = the trimmed mean distance of q to the model surface (capped at d / 4), free =
         the share of camera-facing model samples that stand more than free_space_tol_m in
-        front of the observed depth; cost = fit + free_space_weight_m x free +
-        unexplained_weight voxels x the share of q farther than unexplained_voxels voxels
-        from the model in space the references saw empty."""
+        front of the observed depth; cost = fit + free_space_weight_m x free (+ where
+        `unexplained`, unexplained_weight voxels x the share of q farther than
+        unexplained_voxels voxels from the model in space the references saw empty)."""
         cfg = self.config
         x = apply_poses(A, b, q)
         cap = 0.25 * state.record.box.diagonal
@@ -506,13 +509,15 @@ class RGBDEstimator(Estimator):
         dist = np.minimum(dist, cap)
         k = max(1, int(cfg.trim * dist.shape[1]))
         fit = np.partition(dist, k - 1, axis=1)[:, :k].mean(axis=1)
-        voxel = state.model.voxel_m
-        # An observed point far from the model counts where the references saw empty space
-        # (a handle turned where there is none), not where they saw nothing (an unseen face).
-        far = dist > cfg.unexplained_voxels * voxel
-        unexplained = (far & state.model.free_planes(x)).mean(axis=1)
         free = free_space_share(obs, state, A, b, cfg.free_space_tol_m, cfg.silhouette_tol_m)
-        cost = fit + cfg.free_space_weight_m * free + cfg.unexplained_weight * voxel * unexplained
+        cost = fit + cfg.free_space_weight_m * free
+        if unexplained:
+            # An observed point far from the model counts where the references saw empty space
+            # (a handle turned where there is none), not where they saw nothing (an unseen face).
+            voxel = state.model.voxel_m
+            far = dist > cfg.unexplained_voxels * voxel
+            share = (far & state.model.free_planes(x)).mean(axis=1)
+            cost = cost + cfg.unexplained_weight * voxel * share
         return cost, fit, free
 
     def _choose(
