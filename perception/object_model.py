@@ -20,7 +20,6 @@ a face no reference saw. All are computed once, at registration, and stored in t
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError, RecordError
+from perception.symmetry import in_free_space
 from perception.types import ReferenceView
 
 __all__ = ["ObjectModel", "fuse_object_model", "model_voxel_m", "FEATURE_KEY"]
@@ -253,41 +253,33 @@ def fuse_object_model(
     length = np.linalg.norm(normals, axis=1)
     keep = length > 0.3  # views disagree on the side of a thin wall: drop the voxel
     points, normals, colors = points[keep], normals[keep] / length[keep, None], colors[keep]
-    model = _with_grid(points, normals, np.rint(colors).astype(np.uint8), voxel, box)
-    return dataclasses.replace(model, grid_free=_seen_free(views, model, 2.0 * voxel))
+    return _with_grid(points, normals, np.rint(colors).astype(np.uint8), voxel, box, views)
 
 
 def _seen_free(
-    views: list[ReferenceView], model: ObjectModel, tol_m: float, edge_px: int = 2
+    views: list[ReferenceView], centres: np.ndarray, tol_m: float, edge_px: int = 2
 ) -> np.ndarray:
-    """[X, Y, Z] bool: the grid cells whose centre some view saw as empty space, as a
-    visual hull carves it: projecting off the view's mask (dilated by edge_px, so the
-    silhouette's own edge carves nothing), or more than tol_m in front of its depth. A
-    cell no view saw past (inside the object, or behind what every view saw) is not free."""
-    dims = model.grid_nearest.shape
-    axes = [model.grid_origin[i] + model.grid_cell_m * np.arange(dims[i]) for i in range(3)]
-    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    """[N] bool: the grid cell centres [N, 3] some view saw as empty space, as a visual hull
+    carves it: projecting off the view's mask (dilated by edge_px, so the silhouette's own
+    edge carves nothing), or more than tol_m in front of its depth. A cell no view saw past
+    (inside the object, or behind what every view saw) is not free."""
     free = np.zeros(len(centres), dtype=bool)
     k = 2 * edge_px + 1
     for view in views:
-        R, t = view.T_cam_obj[:3, :3], view.T_cam_obj[:3, 3]
-        p = np.einsum("ij,nj->ni", R, centres) + t
-        z = np.maximum(p[:, 2], 1e-9)
-        u = np.rint(view.K[0, 0] * p[:, 0] / z + view.K[0, 2]).astype(np.intp)
-        v = np.rint(view.K[1, 1] * p[:, 1] / z + view.K[1, 2]).astype(np.intp)
-        h, w = view.depth.shape
-        inside = (p[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         mask = view.mask & (view.depth > 0)
         near = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        ui, vi = u[inside], v[inside]
-        seen = view.depth[vi, ui]
-        empty = ~near[vi, ui] | (mask[vi, ui] & (seen > p[inside, 2] + tol_m))
-        free[np.flatnonzero(inside)[empty]] = True
-    return free.reshape(dims)
+        free_to = np.where(mask, view.depth, np.where(near, 0.0, np.inf))
+        free |= in_free_space(centres, view.K, view.T_cam_obj, free_to, tol_m)
+    return free
 
 
 def _with_grid(
-    points: np.ndarray, normals: np.ndarray, colors: np.ndarray, voxel: float, box: Box3D
+    points: np.ndarray,
+    normals: np.ndarray,
+    colors: np.ndarray,
+    voxel: float,
+    box: Box3D,
+    views: list[ReferenceView],
 ) -> ObjectModel:
     pad = _GRID_PAD * box.diagonal
     lo = np.minimum(box.min, points.min(axis=0)) - pad
@@ -311,4 +303,5 @@ def _with_grid(
         grid_origin=lo.astype(np.float64),
         grid_cell_m=float(cell),
         grid_nearest=nearest.reshape(tuple(dims)).astype(np.int32),
+        grid_free=_seen_free(views, centres, 2.0 * voxel).reshape(tuple(dims)),
     )

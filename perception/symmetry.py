@@ -48,7 +48,7 @@ from geometry import check_int, check_number
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 
-__all__ = ["DepthView", "object_symmetries", "rotation_about"]
+__all__ = ["DepthView", "in_free_space", "object_symmetries", "rotation_about"]
 
 
 class DepthView(Protocol):
@@ -208,7 +208,7 @@ class _Test:
         rest = q[~matched]
         contradicted = np.zeros(len(rest), dtype=bool)
         for K, T_cam_obj, free_to in self.views:
-            contradicted |= _in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
+            contradicted |= in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
         n_matched, n_contradicted = int(matched.sum()), int(contradicted.sum())
         decided = n_matched + n_contradicted
         if decided == 0 or decided < self.min_decided * len(q):
@@ -234,11 +234,13 @@ def _free_space(view: DepthView, edge_px: int) -> tuple[np.ndarray, np.ndarray, 
     return K, T, free_to
 
 
-def _in_free_space(
+def in_free_space(
     xyz: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, free_to: np.ndarray, margin: float
 ) -> np.ndarray:
-    """[N] bool: points xyz [N, 3] (object frame) that the view saw as empty by `margin` m.
-    Points off its image or behind its camera are not seen."""
+    """[N] bool: points xyz [N, 3] (object frame) that a view (K, T_cam_obj) saw as empty by
+    `margin` m: nearer its camera than free_to [H, W] (metres of empty space along each
+    pixel's ray, inf where it saw past everything) less the margin. Points off its image or
+    behind its camera are not seen."""
     cam = xyz @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
     z = cam[:, 2]
     out = np.zeros(len(xyz), dtype=bool)
