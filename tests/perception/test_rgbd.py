@@ -268,8 +268,8 @@ def test_appearance_overrules_the_depth_only_as_far_as_the_target_shows_texture(
 
 def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
     # Seen from above, its handle in view. Turned about its axis, the body fits the depth
-    # as well and the handle's points (a twentieth of the observed ones) fall in the share
-    # the trimmed fit leaves out: without the share of observed points a pose leaves
+    # as well and the handle's points (about 2 % of the observed ones here) fall in the
+    # share the trimmed fit leaves out: without the share of observed points a pose leaves
     # unexplained, every turn cost within 4-9 % of the true pose, a tie for appearance to
     # break. With it, the depth alone tells them apart.
     asset = make_object("mug", 1219265)
