@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from geometry import rodrigues, rotation_angle_deg
 from perception.object_model import ObjectModel
@@ -447,6 +448,39 @@ def half_turns(A: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[np.nda
         out_A.append(S @ A)
         out_b.append((b - centre) @ S.T + centre)
     return np.concatenate(out_A), np.concatenate(out_b)
+
+
+def turns(
+    A: np.ndarray,
+    b: np.ndarray,
+    centre: np.ndarray,
+    angles_deg: np.ndarray,
+    axes: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The poses (A, b) [P] turned by each of `angles_deg` [N] about each of `axes` [X, 3]
+    (unit vectors, object frame; None: the box axes) through `centre` [3]: [X N P] poses,
+    axis-major. With S the turn, T_obj_cam' = S T_obj_cam (`half_turns` is 180 degrees about
+    the box axes)."""
+    axes = np.eye(3) if axes is None else np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    w = np.deg2rad(np.asarray(angles_deg, dtype=np.float64))
+    S = rodrigues((axes[:, None, :] * w[None, :, None]).reshape(-1, 3))  # [X N, 3, 3]
+    out_A = np.einsum("sij,pjk->spik", S, A).reshape(-1, 3, 3)
+    out_b = (np.einsum("sij,pj->spi", S, b - centre) + centre).reshape(-1, 3)
+    return out_A, out_b
+
+
+def screw_axis(
+    A: np.ndarray, b: np.ndarray, A_to: np.ndarray, b_to: np.ndarray, near: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The axis [3] (unit, object frame) and the point on it nearest `near` [3] of the turn
+    that carries pose (A, b) to (A_to, b_to): with M = A_to A^T, x_to = M (x - p) + p moves
+    the object as the two poses differ (up to a slide along the axis)."""
+    M = A_to @ A.T
+    t = b_to - M @ b
+    w = Rotation.from_matrix(M).as_rotvec()
+    axis = w / max(float(np.linalg.norm(w)), 1e-12)
+    offset = np.linalg.lstsq(np.eye(3) - M, t - (np.eye(3) - M) @ near, rcond=None)[0]
+    return axis, near + offset - axis * float(axis @ offset)
 
 
 def to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:

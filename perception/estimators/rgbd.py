@@ -27,7 +27,10 @@ replaced by geometry: the object model is fused from the registered reference de
    where the points a reference sees (its depth agrees) take that reference's colour, and the
    candidate whose reference chromaticities correlate best with the observed ones wins, where
    its lead, weighed by how much texture the target shows, is enough (shading is no
-   evidence: it changes with how each face meets the light).
+   evidence: it changes with how each face meets the light). Where the depth leaves a turn
+   free (a fine pose tied with the winner is turned from it by less than 90 degrees: a mug
+   with its handle hidden), the winner's neighbours along that turn are refined and judged
+   too, since the grid samples the turn only some 30 degrees apart.
 
 The observed points are the query's depth on the eroded detection mask; depth as noisy as a
 real sensor's (its noise estimated from the query, `pose_search.depth_noise_m`, over
@@ -53,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geometry import check_int, check_number, project
+from geometry import check_int, check_number, project, rotation_angle_deg
 from perception.estimators.appearance import (
     KEYPOINT_PREFIX,
     colour_agreement,
@@ -81,8 +84,10 @@ from perception.pose_search import (
     half_turns,
     nearest_points,
     observe,
+    screw_axis,
     subsample,
     to_T_cam_obj,
+    turns,
 )
 from perception.record import ObjectRecord
 from perception.rotations import icosphere, rotation_grid, rotation_to
@@ -120,6 +125,10 @@ class SearchConfig:
     Pairs: a pair of an observed point and a model point whose normal turns away from the
     camera (cosine under `facing_cos`; None: no check) is dropped (the far side of a thin
     wall).
+    Polish: where a fine pose tied with the winner is turned from it by `min_separation_deg`
+    to 90 degrees (a turn the depth leaves free), the winner turned along that turn by each of
+    `polish_deg` is refined and joins the fine poses, for up to `polish_rounds` rounds while
+    the winner changes.
     Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
     reference crops; its lead over the geometric best's, times the target's visible texture,
@@ -149,6 +158,8 @@ class SearchConfig:
     tie_ratio: float = 1.25
     coarse_tie_ratio: float = 1.5
     tie_m: float = 0.0005
+    polish_deg: tuple[float, ...] = (-20.0, -10.0, 10.0, 20.0)
+    polish_rounds: int = 2
     mask_erosion_px: int = 1
     appearance: str = "colour"
     colour_margin: float = 0.05
@@ -166,6 +177,7 @@ class SearchConfig:
             "fine_exact_iterations": (0, 100),
             "model_samples": (10, 10_000),
             "mask_erosion_px": (0, 10),
+            "polish_rounds": (0, 10),
         }
         for key, (lo, hi) in ints.items():
             check_int(getattr(self, key), f"SearchConfig.{key}", lo, hi, error=InvalidInputError)
@@ -193,6 +205,12 @@ class SearchConfig:
             raise InvalidInputError(
                 f"SearchConfig.appearance must be one of {APPEARANCE}, got {self.appearance!r}"
             )
+        if not isinstance(self.polish_deg, tuple):
+            raise InvalidInputError(
+                f"SearchConfig.polish_deg must be a tuple of angles, got {self.polish_deg!r}"
+            )
+        for angle in self.polish_deg:
+            check_number(angle, "SearchConfig.polish_deg", -180, 180, error=InvalidInputError)
         if not self.rounds or any(len(r) != 3 or min(r) < 1 for r in self.rounds):
             raise InvalidInputError(
                 f"SearchConfig.rounds must be (kept, points, steps) triples >= 1, got {self.rounds}"
@@ -295,6 +313,7 @@ class RGBDEstimator(Estimator):
                 appearance = self._appearance(query, obs, state)
                 A, b = self._select(record, A, b, cost, appearance)
                 A, b, cost, fit, free = self._fine(obs, state, A, b)
+                A, b, cost, fit, free = self._polish(obs, state, A, b, cost, fit, free, appearance)
             with stopwatch(timings, "scoring"):
                 best, margin = self._choose(state, A, b, cost, appearance)
         timings["total"] += t_before
@@ -484,6 +503,50 @@ class RGBDEstimator(Estimator):
             )  # fmt: skip
         cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
         return A, b, cost, fit, free
+
+    def _polish(
+        self,
+        obs: Observation,
+        state: Prepared,
+        A: np.ndarray,
+        b: np.ndarray,
+        cost: np.ndarray,
+        fit: np.ndarray,
+        free: np.ndarray,
+        appearance,  # noqa: ANN001
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The fine poses, and where the depth leaves a turn free, the winner turned along it.
+
+        A mug seen with its handle hidden fits the depth alike at any turn about its axis
+        over a range; the grid samples that turn some 30 degrees apart and ICP does not move
+        along it, so the pose that looks right may be missing from the fine poses. A fine pose
+        tied with the winner and turned from it by `min_separation_deg` to 90 degrees shows
+        such a turn: the winner turned about its axis by each of `polish_deg`, refined like
+        the fine poses, joins them for appearance to judge. Not for a symmetric record (its
+        turns are one pose) nor without appearance (nothing would judge)."""
+        cfg = self.config
+        if appearance is None or not cfg.polish_deg or state.record.symmetric:
+            return A, b, cost, fit, free
+        poses = (A, b, cost, fit, free)
+        best, _ = self._choose(state, A, b, cost, appearance)
+        for _ in range(cfg.polish_rounds):
+            A, b, cost = poses[:3]
+            limit = max(cfg.tie_ratio * cost[best], cost[best] + cfg.tie_m)
+            R = A.transpose(0, 2, 1)
+            angle = np.array([rotation_angle_deg(R[best], Ri) for Ri in R])
+            turned = (cost <= limit) & (angle >= cfg.min_separation_deg) & (angle < 90.0)
+            if not turned.any():
+                break
+            to = int(np.flatnonzero(turned)[np.argmin(angle[turned])])
+            axis, pivot = screw_axis(A[best], b[best], A[to], b[to], state.record.box.center)
+            At, bt = turns(A[[best]], b[[best]], pivot, np.array(cfg.polish_deg), axis[None])
+            new = self._fine(obs, state, At, bt)
+            poses = tuple(np.concatenate(pair) for pair in zip(poses, new, strict=True))
+            was = best
+            best, _ = self._choose(state, *poses[:3], appearance)
+            if best == was:
+                break
+        return poses
 
     def _cost(
         self,

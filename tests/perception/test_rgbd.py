@@ -24,8 +24,10 @@ from perception.pose_search import (
     gauss_newton_step,
     half_turns,
     observe,
+    screw_axis,
     support_plane,
     to_T_cam_obj,
+    turns,
 )
 from perception.record import ObjectRecord
 from perception.references import random_background, render_query, render_references
@@ -196,6 +198,10 @@ def test_search_config_refuses_nonsense():
         SearchConfig(free_space_tol_m=float("nan"))
     with pytest.raises(InvalidInputError, match="rounds"):
         SearchConfig(rounds=())
+    with pytest.raises(InvalidInputError, match="polish_deg"):
+        SearchConfig(polish_deg=(10.0, float("inf")))
+    with pytest.raises(InvalidInputError, match="polish_deg"):
+        SearchConfig(polish_deg=10.0)
 
 
 def test_confidence_separates_a_pose_without_rivals_from_an_even_tie(estimator):
@@ -297,6 +303,50 @@ def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
         if deg == 0:
             assert add(asset.model_points, T, to_T_cam_obj(A[0], b[0])) < 0.01 * diameter(V)
     assert min(costs[1:]) > est.config.tie_ratio * costs[0]
+
+
+def test_a_turn_about_any_axis_is_found_again_from_the_two_poses_it_joins():
+    rng = np.random.default_rng(3)
+    R0 = Rotation.random(random_state=4).as_matrix()
+    A, b = R0[None], rng.normal(0, 0.1, (1, 3))
+    axis = np.array([0.36, 0.48, 0.8])
+    pivot = np.array([0.01, -0.02, 0.03])
+    At, bt = turns(A, b, pivot, np.array([-25.0, 40.0]), axis[None])
+    for k, deg in enumerate((-25.0, 40.0)):
+        found, on_axis = screw_axis(A[0], b[0], At[k], bt[k], np.zeros(3))
+        assert abs(abs(found @ axis) - 1.0) < 1e-9  # the same axis, either way round
+        assert np.linalg.norm(np.cross(on_axis - pivot, axis)) < 1e-9  # a point on it
+        assert rotation_error_deg(to_T_cam_obj(A[0], b[0]), to_T_cam_obj(At[k], bt[k])) == (
+            pytest.approx(abs(deg))
+        )
+    # Half a turn about the box axes is the special case the fine stage adds for boxes.
+    centre = np.array([0.0, 0.01, -0.02])
+    At, bt = turns(A, b, centre, np.array([180.0]))
+    Ah, bh = half_turns(A, b, centre)
+    assert np.allclose(At, Ah) and np.allclose(bt, bh)
+
+
+def test_where_the_depth_leaves_a_turn_free_the_search_turns_the_winner_along_it():
+    # A printed mug seen with its handle hidden behind its body: the depth fits alike over a
+    # range of turns about its axis, the grid samples them some 30 degrees apart, and ICP does
+    # not move along them. Without the winner's neighbours along the turn (polish_deg=()),
+    # the search settled 23 degrees off, 0.11 d (measured); with them, appearance finds the
+    # turn that shows the print as the query does.
+    asset = make_object("mug", TEST_SEEDS[6])
+    record = _registered(asset)
+    with ObjectViewRenderer(asset, 640, 480) as renderer:
+        view = render_query(renderer, asset, np.random.default_rng([1, 4]), fill_range=(0.12, 0.2))
+    d = diameter(asset.model_points)
+    errors = {}
+    for polish in ((), SearchConfig().polish_deg):
+        out = RGBDEstimator(SearchConfig(polish_deg=polish)).estimate(_query(view), record)
+        errors[polish] = (
+            add(asset.model_points, view.T_cam_obj, out.T_cam_obj) / d,
+            rotation_error_deg(view.T_cam_obj, out.T_cam_obj),
+        )
+    assert errors[()][0] > 0.1
+    assert errors[SearchConfig().polish_deg][0] < 0.05
+    assert errors[SearchConfig().polish_deg][1] < 8.0
 
 
 def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
