@@ -127,8 +127,9 @@ class SearchConfig:
     wall).
     Polish: where a fine pose tied with the winner is turned from it by `min_separation_deg`
     to 90 degrees (a turn the depth leaves free), the winner turned along that turn by each of
-    `polish_deg` is refined and joins the fine poses, for up to `polish_rounds` rounds while
-    the winner changes.
+    `polish_deg` is refined, and joins the fine poses where appearance then prefers a new
+    winner to the old by more than it must to overrule the depth; up to `polish_rounds`
+    rounds.
     Ties: poses whose cost is within max(`tie_ratio` x best, best + `tie_m`) (coarse
     survivors: `coarse_tie_ratio`) are told apart by `appearance`: "colour" (agreement with the
     reference crops; its lead over the geometric best's, times the target's visible texture,
@@ -521,13 +522,18 @@ class RGBDEstimator(Estimator):
         over a range; the grid samples that turn some 30 degrees apart and ICP does not move
         along it, so the pose that looks right may be missing from the fine poses. A fine pose
         tied with the winner and turned from it by `min_separation_deg` to 90 degrees shows
-        such a turn: the winner turned about its axis by each of `polish_deg`, refined like
-        the fine poses, joins them for appearance to judge. Not for a symmetric record (its
-        turns are one pose) nor without appearance (nothing would judge)."""
+        such a turn: the winner turned about its axis by each of `polish_deg` is refined like
+        the fine poses, and they join the fine poses where the winner among them all is one
+        appearance prefers to the old winner by more than its least difference that counts
+        (weighed by the visible texture, as when it overrules the depth): the turn is for
+        appearance to judge, and a new winner by a hair is the best of more draws, not the
+        turn found. Up to `polish_rounds` rounds, each from the new winner. Not for a
+        symmetric record (its turns are one pose) nor without appearance."""
         cfg = self.config
-        if appearance is None or not cfg.polish_deg or state.record.symmetric:
-            return A, b, cost, fit, free
         poses = (A, b, cost, fit, free)
+        if appearance is None or not cfg.polish_deg or state.record.symmetric:
+            return poses
+        scorer, least, evidence = appearance
         best, _ = self._choose(state, A, b, cost, appearance)
         for _ in range(cfg.polish_rounds):
             A, b, cost = poses[:3]
@@ -541,11 +547,12 @@ class RGBDEstimator(Estimator):
             axis, pivot = screw_axis(A[best], b[best], A[to], b[to], state.record.box.center)
             At, bt = turns(A[[best]], b[[best]], pivot, np.array(cfg.polish_deg), axis[None])
             new = self._fine(obs, state, At, bt)
-            poses = tuple(np.concatenate(pair) for pair in zip(poses, new, strict=True))
-            was = best
-            best, _ = self._choose(state, *poses[:3], appearance)
-            if best == was:
+            grown = tuple(np.concatenate(pair) for pair in zip(poses, new, strict=True))
+            winner, _ = self._choose(state, *grown[:3], appearance)
+            look = scorer(grown[0][[winner, best]], grown[1][[winner, best]])
+            if winner == best or evidence * (look[0] - look[1]) <= least:
                 break
+            poses, best = grown, winner
         return poses
 
     def _cost(
