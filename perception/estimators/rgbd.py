@@ -314,9 +314,9 @@ class RGBDEstimator(Estimator):
                 appearance = self._appearance(query, obs, state)
                 A, b = self._select(record, A, b, cost, appearance)
                 A, b, cost, fit, free = self._fine(obs, state, A, b)
-                A, b, cost, fit, free = self._polish(obs, state, A, b, cost, fit, free, appearance)
             with stopwatch(timings, "scoring"):
-                best, margin = self._choose(state, A, b, cost, appearance)
+                poses, best, margin = self._decide(obs, state, (A, b, cost, fit, free), appearance)
+                A, b, cost, fit, free = poses
         timings["total"] += t_before
         return self._result(
             query, record, state, A[best], b[best], fit[best], free[best], margin, timings
@@ -505,18 +505,15 @@ class RGBDEstimator(Estimator):
         cost, fit, free = self._cost(obs, state, A, b, q, grid=False)
         return A, b, cost, fit, free
 
-    def _polish(
+    def _decide(
         self,
         obs: Observation,
         state: Prepared,
-        A: np.ndarray,
-        b: np.ndarray,
-        cost: np.ndarray,
-        fit: np.ndarray,
-        free: np.ndarray,
+        poses: tuple[np.ndarray, ...],
         appearance,  # noqa: ANN001
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The fine poses, and where the depth leaves a turn free, the winner turned along it.
+    ) -> tuple[tuple[np.ndarray, ...], int, float]:
+        """The fine poses (A, b, cost, fit, free), the winner among them and its margin
+        (`_choose`), once the turns the depth leaves free have been tried.
 
         A mug seen with its handle hidden fits the depth alike at any turn about its axis
         over a range; the grid samples that turn some 30 degrees apart and ICP does not move
@@ -530,11 +527,10 @@ class RGBDEstimator(Estimator):
         turn found. Up to `polish_rounds` rounds, each from the new winner. Not for a
         symmetric record (its turns are one pose) nor without appearance."""
         cfg = self.config
-        poses = (A, b, cost, fit, free)
+        best, margin = self._choose(state, *poses[:3], appearance)
         if appearance is None or not cfg.polish_deg or state.record.symmetric:
-            return poses
+            return poses, best, margin
         scorer, least, evidence = appearance
-        best, _ = self._choose(state, A, b, cost, appearance)
         for _ in range(cfg.polish_rounds):
             A, b, cost = poses[:3]
             limit = max(cfg.tie_ratio * cost[best], cost[best] + cfg.tie_m)
@@ -548,12 +544,12 @@ class RGBDEstimator(Estimator):
             At, bt = turns(A[[best]], b[[best]], pivot, np.array(cfg.polish_deg), axis[None])
             new = self._fine(obs, state, At, bt)
             grown = tuple(np.concatenate(pair) for pair in zip(poses, new, strict=True))
-            winner, _ = self._choose(state, *grown[:3], appearance)
+            winner, winner_margin = self._choose(state, *grown[:3], appearance)
             look = scorer(grown[0][[winner, best]], grown[1][[winner, best]])
             if winner == best or evidence * (look[0] - look[1]) <= least:
                 break
-            poses, best = grown, winner
-        return poses
+            poses, best, margin = grown, winner, winner_margin
+        return poses, best, margin
 
     def _cost(
         self,
