@@ -262,13 +262,14 @@ def _seen_free(
     """[N] bool: the grid cell centres [N, 3] some view saw as empty space, as a visual hull
     carves it: projecting off the view's mask (dilated by edge_px, so the silhouette's own
     edge carves nothing), or more than tol_m in front of its depth. A cell no view saw past
-    (inside the object, or behind what every view saw) is not free."""
+    (inside the object, or behind what every view saw, or behind a hole in its depth on the
+    mask) is not free."""
     free = np.zeros(len(centres), dtype=bool)
     k = 2 * edge_px + 1
     for view in views:
-        mask = view.mask & (view.depth > 0)
-        near = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        free_to = np.where(mask, view.depth, np.where(near, 0.0, np.inf))
+        seen = view.mask & (view.depth > 0)
+        near = cv2.dilate(view.mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        free_to = np.where(seen, view.depth, np.where(near, 0.0, np.inf))
         free |= in_free_space(centres, view.K, view.T_cam_obj, free_to, tol_m)
     return free
 

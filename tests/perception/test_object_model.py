@@ -90,6 +90,25 @@ def test_the_model_knows_what_space_its_references_saw_empty_and_what_they_never
     assert model.free_planes(beside.T).all()
 
 
+def test_a_hole_in_a_reference_s_depth_on_its_mask_carves_nothing():
+    # A sensor's depth misses pixels on the object; the mask still says the object is there,
+    # so the ray behind such a hole is not empty space.
+    import dataclasses
+
+    asset = make_object("box", TEST_SEEDS[0])
+    views = render_references(asset, 5, np.random.default_rng(0), hemisphere=True)
+    centre = Box3D(asset.box_min, asset.box_max).center
+    holed = []
+    for v in views:
+        p = v.T_cam_obj[:3, :3] @ centre + v.T_cam_obj[:3, 3]
+        u, w = (v.K @ (p / p[2]))[:2].round().astype(int)
+        depth = v.depth.copy()
+        depth[w - 10 : w + 11, u - 10 : u + 11] = 0.0  # wider than the 2 px edge ring
+        holed.append(dataclasses.replace(v, depth=depth))
+    model = fuse_object_model(holed, Box3D(asset.box_min, asset.box_max))
+    assert not model.free_planes(centre[:, None]).any()
+
+
 def test_fusion_without_depth_says_how_to_register(box_views):
     asset, views = box_views
     import dataclasses
