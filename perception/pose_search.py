@@ -2,35 +2,33 @@
 
 Poses travel as (A [H, 3, 3], b [H, 3]): T_obj_cam of H hypotheses at once (x_obj = A x_cam +
 b), and point sets as planes [3, H, M] (x, y, z arrays), so that the small products run as
-wide array operations. `perception.estimators.rgbd` composes these into its search.
+wide array operations. The object model is read through a `ModelIndex`, the observation
+through a `perception.observation.Observation`: damped point-to-plane Gauss-Newton steps
+(`gauss_newton_step`), the free-space test (`free_space_share`, `free_space_pairs`), and the
+sets of poses the search builds (`distinct_poses`, `half_turns`, `turned_poses`,
+`turn_between`). `perception.estimators.rgbd_search` composes these into its stages.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from geometry import rodrigues, rotation_angle_deg
 from perception.object_model import ObjectModel
+from perception.observation import Observation, subsample
 from perception.record import ObjectRecord
-from perception.types import Query
 
 __all__ = [
-    "Observation",
-    "Prepared",
-    "observe",
-    "support_plane",
-    "depth_noise_m",
-    "facing",
+    "ModelIndex",
     "subsample",
     "apply_poses",
     "nearest_points",
     "gauss_newton_step",
+    "facing",
     "project_samples",
     "free_space_violations",
     "free_space_pairs",
@@ -39,158 +37,18 @@ __all__ = [
     "below_support",
     "distinct_poses",
     "half_turns",
+    "turned_poses",
+    "turn_between",
     "to_T_cam_obj",
 ]
 
 
-@dataclass(frozen=True, eq=False)
-class Observation:
-    """The query's masked depth: camera points [M, 3] with their colours [M, 3] float, and
-    the min-filtered depth [h, w] (inf: no reading) of a window at (u0, v0) for free space."""
-
-    points: np.ndarray
-    colors: np.ndarray
-    window: np.ndarray
-    u0: int
-    v0: int
-    K: np.ndarray
-    mask_window: np.ndarray  # [h, w] bool: the detection mask on the window
-    allowed_uv: np.ndarray  # [2, h, w]: (u, v) window pixel nearest each where the target may be
-    plane: np.ndarray | None = None  # [4] (n, d): the support, n . x + d > 0 on the camera's side
-    noise_m: float = 0.0  # the depth's noise on the target (`depth_noise_m`)
-
-
-def observe(
-    query: Query, record: ObjectRecord, erode_px: int, smooth_above_m: float | None = None
-) -> Observation | str:
-    """The observation of the query's target, or why there is none. With smooth_above_m,
-    depth whose noise (`depth_noise_m`) is above it is averaged over each reading's 5 x 5
-    neighbours on the target before it is read."""
-    mask = query.detection.mask
-    depth = query.depth
-    valid = mask & (depth > 0)
-    if erode_px > 0:
-        k = 2 * erode_px + 1
-        eroded = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-        if eroded.sum() >= 10:
-            valid = eroded
-    v, u = np.nonzero(valid)
-    if len(u) < 10:
-        return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
-    z = depth[v, u].astype(np.float64)
-    rows = slice(max(v.min() - 2, 0), v.max() + 3)
-    cols = slice(max(u.min() - 2, 0), u.max() + 3)
-    crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
-    noise = depth_noise_m(crop, on > 0)
-    if smooth_above_m is not None and noise > smooth_above_m:
-        total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
-        count = cv2.boxFilter(on, -1, (5, 5), normalize=False)
-        z = (total / np.maximum(count, 1.0))[v - rows.start, u - cols.start].astype(np.float64)
-    near = np.abs(z - np.median(z)) <= record.box.diagonal  # drop stray pixels behind or before
-    u, v, z = u[near], v[near], z[near]
-    K = query.K
-    points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    colors = query.rgb[v, u].astype(np.float64)
-    h, w = depth.shape
-    x0, y0, x1, y1 = query.detection.box_xyxy
-    # Wide enough for the whole object where the detection shows only part of it.
-    mu = mv = max(x1 - x0, y1 - y0) + 10
-    u0, v0 = int(max(0, np.floor(x0 - mu))), int(max(0, np.floor(y0 - mv)))
-    u1, v1 = int(min(w, np.ceil(x1 + mu) + 1)), int(min(h, np.ceil(y1 + mv) + 1))
-    win = depth[v0:v1, u0:u1].astype(np.float32)
-    win = np.where(win > 0, win, np.float32(np.inf))
-    # A 5 x 5 minimum: the silhouette's own edge pixels must not count against the true pose.
-    win = cv2.erode(win, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    mask_win = mask[v0:v1, u0:u1]
-    # Where the target may be: on its mask, where nothing was read, or behind something that
-    # stands in front of it (an occluder).
-    allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
-    _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
-    around = depth[v0:v1, u0:u1] > 0
-    around &= ~cv2.dilate(mask_win.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
-    plane = support_plane(
-        depth[v0:v1, u0:u1], around, K, u0, v0, points, tol=max(0.003, 2.0 * noise)
-    )
-    allowed_uv = np.stack([au, av])
-    return Observation(points, colors, win, u0, v0, K, mask_win, allowed_uv, plane, noise)
-
-
-def support_plane(
-    depth: np.ndarray,
-    around: np.ndarray,
-    K: np.ndarray,
-    u0: int,
-    v0: int,
-    target: np.ndarray,
-    *,
-    tol: float = 0.003,
-    min_share: float = 0.3,
-    behind_tol: float = 0.01,
-) -> np.ndarray | None:
-    """The plane the target stands on, from the depth around it: the plane through most of
-    the readings `around` [h, w] (a window of the depth at (u0, v0), the target's own pixels
-    left out) within tol, found by RANSAC (a fixed seed: the same depth gives the same plane)
-    and refit to its inliers, as (n, d) [4] with n . x + d > 0 on the camera's side. None
-    where no plane holds min_share of the readings, or where more than 5 % of the target's
-    points [M, 3] lie behind it by over behind_tol (a face in front of the target, not its
-    support). The space behind a support is solid: the object cannot be there."""
-    v, u = np.nonzero(around)
-    if len(u) < 50:
-        return None
-    keep = subsample(len(u), 2000)
-    u, v = u[keep] + u0, v[keep] + v0
-    z = depth[v - v0, u - u0].astype(np.float64)
-    x = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    rng = np.random.default_rng(0)
-    tri = x[rng.integers(len(x), size=(128, 3))]  # [T, 3, 3]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1)
-    ok = length > 1e-9
-    if not ok.any():
-        return None
-    n = n[ok] / length[ok, None]
-    d = -(n * tri[ok, 0]).sum(axis=1)
-    inliers = np.abs(x @ n.T + d) < tol  # [P, T]
-    best = int(np.argmax(inliers.sum(axis=0)))
-    on = inliers[:, best]
-    if on.sum() < min_share * len(x):
-        return None
-    centre = x[on].mean(axis=0)
-    normal = np.linalg.svd(x[on] - centre, full_matrices=False)[2][2]
-    offset = -float(normal @ centre)
-    if offset < 0:  # the camera, at the origin, on the positive side
-        normal, offset = -normal, -offset
-    if np.mean(target @ normal + offset < -behind_tol) > 0.05:
-        return None
-    return np.append(normal, offset)
-
-
-def depth_noise_m(depth: np.ndarray, valid: np.ndarray) -> float:
-    """The noise of the depth over the pixels `valid` [H, W] bool, as a standard deviation
-    (metres): the median absolute difference of each reading from the mean of its four
-    neighbours (where all are valid), scaled for a Gaussian (x 1.4826 / sqrt(1.25)). Smooth
-    surfaces give nearly 0 (a plane exactly 0); the median ignores the few creases and
-    self-occlusion edges inside a mask."""
-    d = depth.astype(np.float64)
-    ok = valid[1:-1, 1:-1] & valid[:-2, 1:-1] & valid[2:, 1:-1] & valid[1:-1, :-2] & valid[1:-1, 2:]
-    if ok.sum() < 10:
-        return 0.0
-    around = 0.25 * (d[:-2, 1:-1] + d[2:, 1:-1] + d[1:-1, :-2] + d[1:-1, 2:])
-    residual = np.abs(d[1:-1, 1:-1] - around)[ok]
-    return float(1.4826 / np.sqrt(1.25) * np.median(residual))
-
-
-def subsample(n_total: int, n: int) -> np.ndarray:
-    """n (or all) indices spread evenly over range(n_total): deterministic."""
-    if n_total <= n:
-        return np.arange(n_total)
-    return np.linspace(0, n_total - 1, n).round().astype(np.intp)
-
-
 @dataclass
-class Prepared:
-    """Per-record state: the model, its KD-tree, a farthest-spread sample for free space, and
-    the facing-surface centroid of each grid viewpoint."""
+class ModelIndex:
+    """A record's object model indexed for the search: its points and normals (float64, and
+    as contiguous planes [3, N]), their KD-tree, the indices of the evenly spread sample the
+    free-space test projects, and the centroid of the surface facing each grid viewpoint
+    [V, 3] (`perception.estimators.rgbd_search.model_index` builds it once per record)."""
 
     record: ObjectRecord
     model: ObjectModel
@@ -214,22 +72,22 @@ def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def nearest_points(
-    x: np.ndarray, state: Prepared, grid: bool, bound: float = np.inf
+    x: np.ndarray, index: ModelIndex, grid: bool, bound: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(index [H, M], nearest model point planes [3, H, M], distance [H, M]) of each point of
     x [3, H, M]: from the model's grid, or exact from its KD-tree, which stops looking beyond
     `bound` (such points get distance inf, and some model point as their index)."""
     if grid:
-        idx = state.model.nearest_index_planes(x)
+        idx = index.model.nearest_index_planes(x)
     else:
         flat = np.stack([x[0].ravel(), x[1].ravel(), x[2].ravel()], 1)
-        dist, idx = state.tree.query(flat, k=1, distance_upper_bound=bound)
+        dist, idx = index.tree.query(flat, k=1, distance_upper_bound=bound)
         far = ~np.isfinite(dist)
         idx[far] = 0
-        p = state.points_planes[:, idx].reshape(x.shape)
+        p = index.points_planes[:, idx].reshape(x.shape)
         dist = dist.reshape(x.shape[1:])
         return idx.reshape(x.shape[1:]), p, dist
-    p = state.points_planes[:, idx]
+    p = index.points_planes[:, idx]
     d = x - p
     return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
@@ -238,7 +96,7 @@ def gauss_newton_step(
     A: np.ndarray,
     b: np.ndarray,
     q: np.ndarray,
-    state: Prepared,
+    index: ModelIndex,
     thr: float,
     *,
     grid: bool,
@@ -254,15 +112,15 @@ def gauss_newton_step(
     surface that faces the camera, so its partner cannot be the far side of a thin wall.
     A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = apply_poses(A, b, q)
-    idx, p, dist = nearest_points(x, state, grid, bound=thr)
-    n = state.normals_planes[:, idx]  # [3, H, M]
+    idx, p, dist = nearest_points(x, index, grid, bound=thr)
+    n = index.normals_planes[:, idx]  # [3, H, M]
     d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
     w = (dist < thr).astype(np.float64)
     if facing_cos is not None:
         w *= facing(n, p, b) >= facing_cos
     if obs is not None:
-        xf, pf, wf = free_space_pairs(obs, state, A, b, *free_space_tol)
+        xf, pf, wf = free_space_pairs(obs, index, A, b, *free_space_tol)
         df = xf - pf
         rf = np.sqrt((df * df).sum(axis=0))
         nf = df / np.maximum(rf, 1e-12)
@@ -313,15 +171,15 @@ def facing(n: np.ndarray, p: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def project_samples(
-    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray
+    obs: Observation, index: ModelIndex, A: np.ndarray, b: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The model samples under each pose: camera points p [3, H, S], facing [H, S], window
     pixel (u, v) [H, S], inside-window [H, S], and the observed depth there [H, S] (inf: none
     or off the window)."""
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
-    p = apply_poses(R, t, state.points[state.sample])  # camera frame [3, H, S]
-    n = apply_poses(R, np.zeros_like(t), state.normals[state.sample])
+    p = apply_poses(R, t, index.points[index.sample])  # camera frame [3, H, S]
+    n = apply_poses(R, np.zeros_like(t), index.normals[index.sample])
     facing = (p * n).sum(axis=0) < 0.0
     z = np.maximum(p[2], 1e-6)
     K = obs.K
@@ -355,14 +213,14 @@ def free_space_violations(
 
 
 def free_space_pairs(
-    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+    obs: Observation, index: ModelIndex, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each camera-facing model sample in free space: where it may stand, as object-frame
     planes (targets [3, H, S], model points [3, H, S], weight [H, S] 1 for a violation). Inside
     the mask that is back along its ray, at the observed depth; outside, the nearest pixel
     where the target may be seen or hidden (`Observation.allowed_uv`), at the same depth;
     behind the support plane by more than tol_out (`below_support`), onto the plane."""
-    p, facing, u, v, inside, seen = project_samples(obs, state, A, b)
+    p, facing, u, v, inside, seen = project_samples(obs, index, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
     uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
     target = p.copy()
@@ -383,7 +241,7 @@ def free_space_pairs(
         target = np.where(below[None], p - signed[None] * obs.plane[:3, None, None], target)
     target_obj = apply_planes(A, b, target)
     model = np.broadcast_to(
-        state.points_planes[:, state.sample][:, None, :], (3, len(A), len(state.sample))
+        index.points_planes[:, index.sample][:, None, :], (3, len(A), len(index.sample))
     )
     return target_obj, model, (bad | below).astype(np.float64)
 
@@ -397,13 +255,13 @@ def apply_planes(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def free_space_share(
-    obs: Observation, state: Prepared, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
+    obs: Observation, index: ModelIndex, A: np.ndarray, b: np.ndarray, tol: float, tol_out: float
 ) -> np.ndarray:
     """Share [H] of the camera-facing model samples that each pose puts more than tol in
     front of the observed (min-filtered) depth, or more than tol_out (or 3 x the depth's
     noise) behind the support plane, inside the table; samples off the window give no
     evidence of the first."""
-    p, facing, u, v, _, seen = project_samples(obs, state, A, b)
+    p, facing, u, v, _, seen = project_samples(obs, index, A, b)
     bad, _ = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
     bad |= below_support(obs, p, facing, tol_out)[0]
     return bad.sum(axis=1) / np.maximum(facing.sum(axis=1), 1)
@@ -450,7 +308,7 @@ def half_turns(A: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[np.nda
     return np.concatenate(out_A), np.concatenate(out_b)
 
 
-def turns(
+def turned_poses(
     A: np.ndarray,
     b: np.ndarray,
     centre: np.ndarray,
@@ -469,12 +327,13 @@ def turns(
     return out_A, out_b
 
 
-def screw_axis(
+def turn_between(
     A: np.ndarray, b: np.ndarray, A_to: np.ndarray, b_to: np.ndarray, near: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """The axis [3] (unit, object frame) and the point on it nearest `near` [3] of the turn
     that carries pose (A, b) to (A_to, b_to): with M = A_to A^T, x_to = M (x - p) + p moves
-    the object as the two poses differ (up to a slide along the axis)."""
+    the object as the two poses differ (up to a slide along the axis). The search's free
+    turns (`rgbd_search.try_free_turns`) read a turn the depth leaves free off this."""
     M = A_to @ A.T
     t = b_to - M @ b
     w = Rotation.from_matrix(M).as_rotvec()
@@ -484,6 +343,7 @@ def screw_axis(
 
 
 def to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The pose T_cam_obj [4, 4] of one (A [3, 3], b [3]), i.e. of T_obj_cam."""
     T = np.eye(4)
     T[:3, :3] = A.T
     T[:3, 3] = -A.T @ b

@@ -17,7 +17,8 @@ import numpy as np
 from perception.estimators.matching import MatchingEstimator
 from perception.exceptions import RecordError
 from perception.object_model import FEATURE_KEY
-from perception.pose_search import Observation, apply_poses, subsample
+from perception.observation import Observation, subsample
+from perception.pose_search import apply_poses
 from perception.record import ObjectRecord
 from perception.types import Query
 

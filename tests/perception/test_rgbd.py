@@ -14,20 +14,19 @@ from perception.estimators.rgbd import (
     icosphere,
     rotation_grid,
 )
+from perception.estimators.rgbd_search import Appearance, choose_winner, fine_stage
 from perception.exceptions import InvalidInputError, RecordError
 from perception.metrics import add, adds, diameter, rotation_error_deg
 from perception.object_model import model_voxel_m
+from perception.observation import depth_noise_m, observe, support_plane
 from perception.pose_search import (
-    Prepared,
-    depth_noise_m,
+    ModelIndex,
     free_space_share,
     gauss_newton_step,
     half_turns,
-    observe,
-    screw_axis,
-    support_plane,
     to_T_cam_obj,
-    turns,
+    turn_between,
+    turned_poses,
 )
 from perception.record import ObjectRecord
 from perception.references import random_background, render_query, render_references
@@ -198,10 +197,10 @@ def test_search_config_refuses_nonsense():
         SearchConfig(free_space_tol_m=float("nan"))
     with pytest.raises(InvalidInputError, match="rounds"):
         SearchConfig(rounds=())
-    with pytest.raises(InvalidInputError, match="polish_deg"):
-        SearchConfig(polish_deg=(10.0, float("inf")))
-    with pytest.raises(InvalidInputError, match="polish_deg"):
-        SearchConfig(polish_deg=10.0)
+    with pytest.raises(InvalidInputError, match="free_turn_deg"):
+        SearchConfig(free_turn_deg=(10.0, float("inf")))
+    with pytest.raises(InvalidInputError, match="free_turn_deg"):
+        SearchConfig(free_turn_deg=10.0)
 
 
 def test_confidence_separates_a_pose_without_rivals_from_an_even_tie(estimator):
@@ -261,15 +260,15 @@ def test_appearance_overrules_the_depth_only_as_far_as_the_target_shows_texture(
     # wins where the target is textured, and the depth where it is plain.
     asset, record, views = lblock
     est = RGBDEstimator()
-    state = est._state(record)
+    index = est.model_index(record)
     T = views[0].T_cam_obj
     A0, b0 = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
     A, b = half_turns(A0, b0, record.box.center)
     cost = np.array([1.00, 1.01, 1.02]) * 1e-3
     look = np.array([0.1, 0.2, 0.9])
     for evidence, winner in ((1.0, 2), (0.5, 2), (0.0, 0)):
-        appearance = (lambda A_, b_: look[: len(A_)], 0.05, evidence)
-        assert est._choose(state, A, b, cost, appearance)[0] == winner
+        appearance = Appearance(lambda A_, b_: look[: len(A_)], 0.05, evidence)
+        assert choose_winner(index, A, b, cost, appearance, est.config)[0] == winner
 
 
 def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
@@ -288,7 +287,7 @@ def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
     record = _registered(asset)
     est = RGBDEstimator()
     obs = observe(_query(view), record, est.config.mask_erosion_px)
-    state = est._state(record)
+    index = est.model_index(record)
     # The body's axis: object z, the body's radius in from its far side (the handle is +x).
     V = np.concatenate([m.vertices for m in asset.visual])
     axis_x = V[:, 0].min() + 0.5 * (V[:, 1].max() - V[:, 1].min())
@@ -298,10 +297,12 @@ def test_a_mug_turned_to_hide_its_handle_is_no_tie_with_the_true_pose():
         shift = make_T(np.eye(3), [axis_x, 0.0, 0.0])
         Tt = T @ shift @ turn @ np.linalg.inv(shift)
         A, b = Tt[:3, :3].T[None], (-Tt[:3, :3].T @ Tt[:3, 3])[None]
-        A, b, cost, _, _ = est._fine(obs, state, A, b)
-        costs.append(cost[0])
+        fine = fine_stage(obs, index, A, b, est.config)
+        costs.append(fine.cost[0])
         if deg == 0:
-            assert add(asset.model_points, T, to_T_cam_obj(A[0], b[0])) < 0.01 * diameter(V)
+            assert add(asset.model_points, T, to_T_cam_obj(fine.A[0], fine.b[0])) < 0.01 * diameter(
+                V
+            )
     assert min(costs[1:]) > est.config.tie_ratio * costs[0]
 
 
@@ -311,9 +312,9 @@ def test_a_turn_about_any_axis_is_found_again_from_the_two_poses_it_joins():
     A, b = R0[None], rng.normal(0, 0.1, (1, 3))
     axis = np.array([0.36, 0.48, 0.8])
     pivot = np.array([0.01, -0.02, 0.03])
-    At, bt = turns(A, b, pivot, np.array([-25.0, 40.0]), axis[None])
+    At, bt = turned_poses(A, b, pivot, np.array([-25.0, 40.0]), axis[None])
     for k, deg in enumerate((-25.0, 40.0)):
-        found, on_axis = screw_axis(A[0], b[0], At[k], bt[k], np.zeros(3))
+        found, on_axis = turn_between(A[0], b[0], At[k], bt[k], np.zeros(3))
         assert abs(abs(found @ axis) - 1.0) < 1e-9  # the same axis, either way round
         assert np.linalg.norm(np.cross(on_axis - pivot, axis)) < 1e-9  # a point on it
         assert rotation_error_deg(to_T_cam_obj(A[0], b[0]), to_T_cam_obj(At[k], bt[k])) == (
@@ -321,7 +322,7 @@ def test_a_turn_about_any_axis_is_found_again_from_the_two_poses_it_joins():
         )
     # Half a turn about the box axes is the special case the fine stage adds for boxes.
     centre = np.array([0.0, 0.01, -0.02])
-    At, bt = turns(A, b, centre, np.array([180.0]))
+    At, bt = turned_poses(A, b, centre, np.array([180.0]))
     Ah, bh = half_turns(A, b, centre)
     assert np.allclose(At, Ah) and np.allclose(bt, bh)
 
@@ -329,7 +330,7 @@ def test_a_turn_about_any_axis_is_found_again_from_the_two_poses_it_joins():
 def test_where_the_depth_leaves_a_turn_free_the_search_turns_the_winner_along_it():
     # A printed mug seen with its handle hidden behind its body: the depth fits alike over a
     # range of turns about its axis, the grid samples them some 30 degrees apart, and ICP does
-    # not move along them. Without the winner's neighbours along the turn (polish_deg=()),
+    # not move along them. Without the free turns (free_turn_deg=()),
     # the search settled 23 degrees off, 0.11 d (measured); with them, appearance finds the
     # turn that shows the print as the query does.
     asset = make_object("mug", TEST_SEEDS[6])
@@ -338,15 +339,15 @@ def test_where_the_depth_leaves_a_turn_free_the_search_turns_the_winner_along_it
         view = render_query(renderer, asset, np.random.default_rng([1, 4]), fill_range=(0.12, 0.2))
     d = diameter(asset.model_points)
     errors = {}
-    for polish in ((), SearchConfig().polish_deg):
-        out = RGBDEstimator(SearchConfig(polish_deg=polish)).estimate(_query(view), record)
-        errors[polish] = (
+    for turns in ((), SearchConfig().free_turn_deg):
+        out = RGBDEstimator(SearchConfig(free_turn_deg=turns)).estimate(_query(view), record)
+        errors[turns] = (
             add(asset.model_points, view.T_cam_obj, out.T_cam_obj) / d,
             rotation_error_deg(view.T_cam_obj, out.T_cam_obj),
         )
     assert errors[()][0] > 0.1
-    assert errors[SearchConfig().polish_deg][0] < 0.05
-    assert errors[SearchConfig().polish_deg][1] < 8.0
+    assert errors[SearchConfig().free_turn_deg][0] < 0.05
+    assert errors[SearchConfig().free_turn_deg][1] < 8.0
 
 
 def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
@@ -362,7 +363,7 @@ def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
     normals = np.concatenate(
         [np.tile([0.0, 0.0, -1.0], (len(g), 1)), np.tile([0.0, 0.0, 1.0], (len(g), 1))]
     )
-    state = Prepared(
+    index = ModelIndex(
         None, None, cKDTree(points), points, normals, np.arange(len(points)), None,
         np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T),
     )  # fmt: skip
@@ -371,8 +372,8 @@ def test_the_fine_stage_does_not_pair_points_with_the_far_side_of_a_thin_wall():
     A, b = np.eye(3)[None], np.array([[0.0, 0.0, -1.0]])
     z = np.where(np.arange(len(g)) % 2 == 0, -0.0004, 0.0004)
     q = np.column_stack([g, 1.0 + z])
-    _, b_kept = gauss_newton_step(A, b, q, state, 0.01, grid=False, facing_cos=-0.2)
-    _, b_loose = gauss_newton_step(A, b, q, state, 0.01, grid=False)
+    _, b_kept = gauss_newton_step(A, b, q, index, 0.01, grid=False, facing_cos=-0.2)
+    _, b_loose = gauss_newton_step(A, b, q, index, 0.01, grid=False)
     # Pairs on the back sheet's outer face pull the points the other way and the step
     # stalls; without them, the points move onto the front sheet, 0.6 mm towards the camera.
     assert b_loose[0, 2] == pytest.approx(-1.0, abs=1e-4)
@@ -452,12 +453,12 @@ def test_a_pose_sunk_into_the_table_is_space_the_model_may_not_fill():
     up_cam = sim.T_world_cam("scene")[:3, :3].T @ np.array([0.0, 0.0, 1.0])
     assert np.degrees(np.arccos(obs.plane[:3] @ up_cam)) < 1.0
     estimator = RGBDEstimator()
-    state = estimator._state(record)
+    index = estimator.model_index(record)
     T = sim.T_cam_obj("scene", target)
     lowest = (T[:3, :3] @ asset.model_points.T + T[:3, 3:]).T @ obs.plane[:3] + obs.plane[3]
     assert abs(lowest.min()) < 0.003  # resting on it
     A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
     sunk = b + (T[:3, :3].T @ (0.02 * obs.plane[:3]))[None]  # the object 2 cm down
     tol = (estimator.config.free_space_tol_m, estimator.config.silhouette_tol_m)
-    assert free_space_share(obs, state, A, b, *tol)[0] == 0.0
-    assert free_space_share(obs, state, A, sunk, *tol)[0] > 0.05
+    assert free_space_share(obs, index, A, b, *tol)[0] == 0.0
+    assert free_space_share(obs, index, A, sunk, *tol)[0] > 0.05
