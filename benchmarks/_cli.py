@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import json
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -112,6 +113,7 @@ def write_run(
     tmp = path.with_suffix(".tmp")
     payload = {
         "command": " ".join(sys.argv),
+        "commit": commit(),
         "args": {k: str(v) for k, v in vars(args).items()},
         "load_average": os.getloadavg(),
         "elapsed_s": time.perf_counter() - t_start,
@@ -122,8 +124,23 @@ def write_run(
     tmp.replace(path)
 
 
+def commit() -> str | None:
+    """The repository's commit (with "-dirty" where the tree has changes), or None outside git:
+    what a committed result was measured with."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=10"],
+            cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10, check=True,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
 def write_result(out: Path, result: dict) -> None:
-    """Write `result` as JSON to `out` through a temporary file, and say so."""
+    """Write `result` as JSON to `out` through a temporary file, with the commit it was
+    measured at, and say so."""
+    result = {**result, "commit": commit()}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(json.dumps(result, indent=1))

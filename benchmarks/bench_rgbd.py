@@ -10,11 +10,11 @@ registered from 5 rendered RGB-D views and every variant estimates its pose from
 query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
 (its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
 by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
-and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d
-(and the same up to the symmetries of the textureless objects, `true_symmetries`), the median
-rotation error, the confidence's AUROC (right poses above wrong ones), median and
-90th percentile milliseconds and the median of each stage; and the registration time with
-the object model. Writes benchmarks/results/rgbd.json.
+and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d,
+plain ADD-0.1d (no symmetry forgiven), ADD(S)-0.1d up to the symmetries of the textureless
+objects (`true_symmetries`), the median rotation error, the confidence's AUROC (right poses
+above wrong ones), median and 90th percentile milliseconds and the median of each stage; and
+the registration time with the object model. Writes benchmarks/results/rgbd.json.
 """
 
 from __future__ import annotations
@@ -222,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
             e_add, e_adds, _, sym, e_up = row["err"][-1]
             scene_row[n] = {
                 "err_d": _finite((e_adds if sym else e_add) / d),
+                "add_err_d": _finite(e_add / d),
                 "err_d_up_to_symmetry": _finite((e_adds if sym else e_up) / d),
                 "rot": _finite(row["rot"][-1]),
             }
@@ -239,8 +240,8 @@ def main(argv: list[str] | None = None) -> None:
         "scenes": scenes,
     }
     print(
-        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'up to sym':>10}{'rot med':>9}{'median ms':>10}"
-        f"{'p90 ms':>8}{'conf AUROC':>11}  stages"
+        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'ADD-0.1d':>9}{'up to sym':>10}{'rot med':>9}"
+        f"{'median ms':>10}{'p90 ms':>8}{'conf AUROC':>11}  stages"
     )
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
@@ -251,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
         stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
         summary = {
             "ADD(S)-0.1d": float(score),
+            # Plain ADD, no symmetry forgiven: what the symmetric scoring of ADD(S) forgives.
+            "ADD-0.1d": float(add_01d(err[:, 0], err[:, 2])),
             # The same, where the true pose counts up to the textureless objects' symmetries
             # (`true_symmetries`): a plain bar's half turns are one pose to the eye, as in BOP.
             "ADD(S)-0.1d_up_to_symmetry": float(score_up),
@@ -268,7 +271,7 @@ def main(argv: list[str] | None = None) -> None:
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
-            f"{n:<24}{100 * score:>11.1f}%{100 * score_up:>9.1f}%"
+            f"{n:<24}{100 * score:>11.1f}%{100 * summary['ADD-0.1d']:>8.1f}%{100 * score_up:>9.1f}%"
             f"{summary['rot_err_deg_median']:>9.2f}"
             f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}"
             f"{_fmt(summary['confidence_auroc']):>11}  {stage_text}"

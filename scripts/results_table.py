@@ -1,0 +1,150 @@
+"""The README's results table, made from the committed benchmark results.
+
+    python scripts/results_table.py            # rewrite the table in README.md
+    python scripts/results_table.py --check    # exit 1 if README.md's table is not current
+
+Every row reads one JSON file that a benchmark wrote under `benchmarks/results/` and takes the
+command from it, so that a number in the README is always one a benchmark measured, with the
+command that measured it. The table lies between the markers `<!-- results:begin -->` and
+`<!-- results:end -->` of README.md. A row whose file is missing or damaged is an error (exit
+2, one line), not a row left out. The test suite runs `--check`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+class ResultsError(Exception):
+    """A results file is missing or holds what the table cannot read."""
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100.0 * x:.1f} %"
+
+
+def _num(x: float | None, unit: str = "", digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}{unit}"
+
+
+def _rgbd(d: dict) -> str:
+    v = d["variants"]["rgbd"]
+    parts = [f"**{_pct(v['ADD(S)-0.1d'])}** ADD(S)-0.1d"]
+    if "ADD-0.1d" in v:
+        parts.append(f"{_pct(v['ADD-0.1d'])} ADD-0.1d")
+    parts.append(f"{_pct(v['ADD(S)-0.1d_up_to_symmetry'])} up to symmetry")
+    parts.append(f"confidence AUROC {_num(v['confidence_auroc'])}")
+    return ", ".join(parts) + f" ({d['n_scenes']} scenes)"
+
+
+def _rgbd_time(d: dict) -> str:
+    v = d["variants"]["rgbd"]
+    stages = ", ".join(f"{k} {ms:.0f}" for k, ms in v["stage_median_ms"].items())
+    return (
+        f"{v['median_ms']:.0f} ms median, {v['p90_ms']:.0f} ms p90 per query ({stages} ms); "
+        f"registration {d['register_with_model_s_median']:.2f} s"
+        f" (load {d['load_average'][0]:.1f})"
+    )
+
+
+@dataclass(frozen=True)
+class Row:
+    what: str
+    file: str
+    cell: Callable[[dict], str]
+
+
+ROWS = (
+    Row("`rgbd` pose, procedural objects, visible >= 0.9", "rgbd_procedural.json", _rgbd),
+    Row("`rgbd` pose, procedural, visible 0.1-0.5, clutter 6", "rgbd_procedural_heavy.json", _rgbd),
+    Row("`rgbd` pose, 18 real objects (objects_dev), visible >= 0.9", "rgbd_real.json", _rgbd),
+    Row("`rgbd` pose, real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
+    Row(
+        "fresh seeds, never tuned on: procedural, visible >= 0.9",
+        "rgbd_fresh_procedural.json",
+        _rgbd,
+    ),
+    Row("fresh seeds: procedural, visible 0.1-0.5", "rgbd_fresh_procedural_heavy.json", _rgbd),
+    Row("fresh seeds: real objects, visible >= 0.9", "rgbd_fresh_real.json", _rgbd),
+    Row("fresh seeds: real objects, visible 0.1-0.5", "rgbd_fresh_real_heavy.json", _rgbd),
+    Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd_time),
+)
+
+
+def _load(name: str) -> dict:
+    path = RESULTS / name
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ResultsError(f"{path} is missing; run the benchmark that writes it") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ResultsError(
+            f"{path} is not readable JSON ({exc}); run its benchmark again"
+        ) from None
+
+
+def table() -> str:
+    """The markdown table of ROWS."""
+    lines = ["| what | measured | command |", "| --- | --- | --- |"]
+    for row in ROWS:
+        data = _load(row.file)
+        try:
+            cell, command = row.cell(data), data["command"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ResultsError(f"{RESULTS / row.file} lacks {exc} for {row.what!r}") from None
+        lines.append(f"| {row.what} | {cell} | `{command}` |")
+    return "\n".join(lines)
+
+
+def render(readme: str) -> str:
+    """`readme` with the table between its markers made anew."""
+    if (
+        readme.count(BEGIN) != 1
+        or readme.count(END) != 1
+        or readme.index(BEGIN) > readme.index(END)
+    ):
+        raise ResultsError(f"README.md must hold {BEGIN} once, then {END} once")
+    head, rest = readme.split(BEGIN)
+    _, tail = rest.split(END)
+    return f"{head}{BEGIN}\n{table()}\n{END}{tail}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--check", action="store_true", help="exit 1 if README.md is not current")
+    args = p.parse_args(argv)
+    try:
+        old = README.read_text()
+        new = render(old)
+    except (ResultsError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        if new != old:
+            print(
+                "error: README.md's results table is not the one benchmarks/results/ makes; "
+                "run python scripts/results_table.py",
+                file=sys.stderr,
+            )
+            return 1
+        return 0
+    if new != old:
+        tmp = README.with_suffix(".md.partial")
+        tmp.write_text(new)
+        tmp.replace(README)
+        print(f"wrote the results table into {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
