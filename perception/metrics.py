@@ -2,9 +2,12 @@
 error: pass T_est = None, or a pose holding NaN, and the error is inf.
 
 ADD and ADD-S: Hinterstoisser et al., ACCV 2012. ADD-S uses the closest model point, for
-symmetric objects. Proj2D: Brachmann et al., CVPR 2016. AUC over 0 to 10 cm: Xiang et al.
-(PoseCNN), RSS 2018. Model points are the mesh vertices; the diameter is their maximum
-pairwise distance, not the box diagonal.
+symmetric objects. MSSD and MSPD: Hodan et al., "BOP Challenge 2020 on 6D Object
+Localization", ECCVW 2020 (defined for the BOP Challenge 2019), over an object's symmetry
+transformations as `perception.bop.models.symmetry_transforms` samples them. Proj2D:
+Brachmann et al., CVPR 2016. AUC over 0 to 10 cm: Xiang et al. (PoseCNN), RSS 2018.
+Model points are the mesh vertices; the diameter is their maximum pairwise distance, not the
+box diagonal.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ __all__ = [
     "add",
     "adds",
     "add_up_to",
+    "mssd",
+    "mspd",
     "proj2d",
     "rotation_error_deg",
     "translation_error_cm",
@@ -113,6 +118,79 @@ def add_up_to(
     T_gt = np.asarray(T_gt, dtype=np.float64)
     per = [add(pts, T_gt @ s, T_est) for s in S]
     return np.min(np.stack(per), axis=0)
+
+
+def _symmetries(symmetries: np.ndarray | None) -> np.ndarray:
+    """Symmetry transforms [S, 4, 4] checked (None: the identity alone)."""
+    if symmetries is None:
+        return np.eye(4)[None]
+    S = np.asarray(symmetries, dtype=np.float64)
+    if S.ndim != 3 or S.shape[1:] != (4, 4) or len(S) == 0 or not np.isfinite(S).all():
+        raise InvalidInputError(f"symmetries must be finite [S>=1, 4, 4], got {S.shape}")
+    _check_rotations(S[:, :3, :3], "symmetries")
+    return S
+
+
+def _max_over_points_min_over_symmetries(
+    pts: np.ndarray,
+    T_gt: np.ndarray,
+    T_est: np.ndarray,
+    S: np.ndarray,
+    to_image,  # noqa: ANN001 (points [..., N, 3] in the camera -> [..., N, k])
+) -> np.ndarray:
+    """min over S of max over points of |to_image(T_est p) - to_image(T_gt S p)|, [...]."""
+    est = to_image(_apply(T_est, pts))[..., None, :, :]  # [..., 1, N, k]
+    best = np.full(T_gt.shape[:-2], np.inf)
+    for i in range(0, len(S), 64):  # chunks bound the memory of [..., 64, N, k]
+        T_sym = T_gt[..., None, :, :] @ S[i : i + 64]  # [..., s, 4, 4]
+        gt = to_image(_apply(T_sym, pts))
+        e = np.linalg.norm(est - gt, axis=-1).max(axis=-1)
+        best = np.minimum(best, e.min(axis=-1))
+    return best
+
+
+def mssd(
+    pts: np.ndarray,
+    T_gt: np.ndarray,
+    T_est: np.ndarray | None,
+    symmetries: np.ndarray | None = None,
+) -> np.ndarray:
+    """MSSD [...] (metres): the Maximum Symmetry-aware Surface Distance, the least over the
+    symmetries S = T_obj_obj' [S, 4, 4] (identity among them; None: the identity alone) of
+    the largest distance between a model point pts [N, 3] under T_est and under T_gt @ S.
+    BOP scores it in mm against 0.05..0.5 of the diameter (2019) or 2..20 mm (2024).
+    T_gt, T_est: [..., 4, 4] (broadcast); None or NaN in T_est gives inf."""
+    pts = _points(pts)
+    S = _symmetries(symmetries)
+    T_gt, T_est, failed = _poses(T_gt, T_est)
+    e = _max_over_points_min_over_symmetries(pts, T_gt, T_est, S, lambda p: p)
+    return np.where(failed, np.inf, e)
+
+
+def mspd(
+    pts: np.ndarray,
+    K: np.ndarray,
+    T_gt: np.ndarray,
+    T_est: np.ndarray | None,
+    symmetries: np.ndarray | None = None,
+) -> np.ndarray:
+    """MSPD [...] (pixels): the Maximum Symmetry-aware Projection Distance, as `mssd` with
+    the model points projected by K [3, 3] (distances in the image). BOP normalises it to a
+    640-pixel-wide image (`perception.bop.scores`) and scores it against 5..50 px. As in
+    bop_toolkit, points behind the camera are projected as they come (no special case)."""
+    pts = _points(pts)
+    K = check_intrinsics(K, InvalidInputError)
+    S = _symmetries(symmetries)
+    T_gt, T_est, failed = _poses(T_gt, T_est)
+
+    def uv(p: np.ndarray) -> np.ndarray:
+        q = p @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return q[..., :2] / q[..., 2:3]
+
+    with np.errstate(invalid="ignore"):
+        e = _max_over_points_min_over_symmetries(pts, T_gt, T_est, S, uv)
+    return np.where(failed | np.isnan(e), np.inf, e)
 
 
 def adds(
