@@ -1,0 +1,124 @@
+"""eval_bop on a dataset exported from episodes: the oracle's poses come back exact, results
+files written and replayed give the same records, a results file for another dataset is
+refused, a detections JSON stands for the masks, and a model stands in for onboarding."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from perception.bop.dataset import BopDataset
+from perception.bop.formats import BopFormatError, read_results, write_detections, write_results
+from perception.detection import detection_from_mask
+from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
+from tasks.bop.export import export_bop
+from tasks.evaluation.config import EvalConfig
+from tasks.exceptions import ConfigError
+
+CONFIG = EvalConfig(
+    estimators=("oracle",), episodes=2, clutter=3, image_size=(320, 240), n_refs=3,
+    ref_size=128, grasp=False, seed=11,
+)  # fmt: skip
+KW = {"n_refs": 3, "ref_size": 128}
+
+
+@pytest.fixture(scope="module")
+def ds_path(tmp_path_factory):
+    out = tmp_path_factory.mktemp("evalbop") / "set"
+    export_bop(CONFIG, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def rgbd_rows(ds_path):
+    return eval_bop(ds_path, ["oracle", "rgbd"], **KW)
+
+
+def test_the_oracle_s_poses_score_zero_and_full_recall(rgbd_rows):
+    oracle = [r for r in rgbd_rows if r["estimator"] == "oracle"]
+    assert len(oracle) == CONFIG.episodes
+    for r in oracle:
+        assert r["adds_m"] < 1e-9 and r["mssd_m"] < 1e-9 and r["mspd_px"] < 1e-6
+    s = summarize(rgbd_rows)["oracle"]["all"]
+    assert s["AR_MSSD"] == s["AR_MSPD"] == s["AR_MSSD_bop24"] == 1.0
+    assert s["adds_or_add_01d"] == 1.0
+
+
+def test_results_written_and_replayed_give_the_same_records(ds_path, rgbd_rows, tmp_path):
+    ds = BopDataset(ds_path)
+    paths = write_bop_results(rgbd_rows, tmp_path, ds.name)
+    assert sorted(p.name for p in paths) == sorted(
+        [f"oracle_{ds.name}-test.csv", f"rgbd_{ds.name}-test.csv"]
+    )
+    rgbd_csv = tmp_path / f"rgbd_{ds.name}-test.csv"
+    replay = eval_bop(ds_path, [f"bop:{rgbd_csv}"], **KW)
+    live = [r for r in rgbd_rows if r["estimator"] == "rgbd"]
+    assert len(replay) == len(live)
+    for a, b in zip(live, replay, strict=True):
+        assert a["adds_or_add_01d"] == b["adds_or_add_01d"]
+        for k in ("add_m", "adds_m", "mssd_m", "mspd_px"):
+            assert a[k] == pytest.approx(b[k], abs=1e-9), k
+
+
+def _oracle_csv(ds_path, rows, tmp_path, name=None):
+    ds = BopDataset(ds_path)
+    oracle = [r for r in rows if r["estimator"] == "oracle"]
+    p = tmp_path / (name or f"mine_{ds.name}-test.csv")
+    write_results(p, [{"scene_id": r["scene_id"], "im_id": 0, "obj_id": r["obj_id"],
+                       "score": 1.0, "T_cam_obj": r["T_cam_obj_est"]} for r in oracle])  # fmt: skip
+    return p
+
+
+def test_a_missing_row_is_a_failed_estimate_with_its_reason(ds_path, rgbd_rows, tmp_path):
+    p = _oracle_csv(ds_path, rgbd_rows, tmp_path)
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join(lines[:-1]) + "\n")  # drop the last target's row
+    rows = eval_bop(ds_path, [f"bop:{p}"], **KW)
+    assert rows[0]["mssd_m"] < 1e-6
+    assert rows[-1]["T_cam_obj_est"] is None and "no row" in rows[-1]["failure"]
+    assert rows[-1]["mssd_m"] is None and not rows[-1]["adds_or_add_01d"]
+
+
+def test_a_results_file_for_another_dataset_is_refused(ds_path, rgbd_rows, tmp_path):
+    p = _oracle_csv(ds_path, rgbd_rows, tmp_path)
+    good = read_results(p)
+    extra = {"scene_id": 7, "im_id": 0, "obj_id": good[0].obj_id, "score": 1.0,
+             "T_cam_obj": good[0].T_cam_obj}  # fmt: skip
+    unknown = {**extra, "scene_id": 0, "obj_id": 99999}
+    for row, message in ((extra, "scene 7"), (unknown, "obj_id 99999")):
+        q = tmp_path / f"x_{BopDataset(ds_path).name}-test.csv"
+        base = [{"scene_id": r.scene_id, "im_id": r.im_id, "obj_id": r.obj_id, "score": 1.0,
+                 "T_cam_obj": r.T_cam_obj} for r in good]  # fmt: skip
+        write_results(q, [*base, row])
+        with pytest.raises(BopFormatError, match=message):
+            eval_bop(ds_path, [f"bop:{q}"], **KW)
+    other = _oracle_csv(ds_path, rgbd_rows, tmp_path, name="mine_bg00000000-test.csv")
+    with pytest.raises(ConfigError, match="another dataset"):
+        eval_bop(ds_path, [f"bop:{other}"], **KW)
+
+
+def test_detections_json_of_the_masks_gives_the_same_records(ds_path, rgbd_rows, tmp_path):
+    ds = BopDataset(ds_path)
+    dets = []
+    for s, i, o in ds.targets():
+        inst = next(x for x in ds.image(s, i).instances if x.obj_id == o)
+        d = detection_from_mask(inst.mask_visib)
+        dets.append({"scene_id": s, "im_id": i, "obj_id": o, "score": 0.9,
+                     "box_xyxy": d.box_xyxy, "mask": d.mask})  # fmt: skip
+    p = write_detections(tmp_path / f"cnos_{ds.name}-test.json", dets)
+    rows = eval_bop(ds_path, ["rgbd"], detections=p, **KW)
+    live = [r for r in rgbd_rows if r["estimator"] == "rgbd"]
+    for a, b in zip(live, rows, strict=True):
+        assert np.allclose(a["T_cam_obj_est"], b["T_cam_obj_est"], atol=1e-9)
+    none = eval_bop(ds_path, ["oracle"], detections=write_detections(tmp_path / "e.json", []), **KW)
+    assert all("not visible" in r["failure"] for r in none)
+
+
+def test_without_onboarding_the_object_is_registered_from_its_model(ds_path, tmp_path):
+    bare = tmp_path / "bare"
+    shutil.copytree(ds_path, bare)
+    shutil.rmtree(bare / "onboarding_static")
+    rows = eval_bop(bare, ["oracle"], max_targets=1, **KW)
+    assert len(rows) == 1 and rows[0]["mssd_m"] < 1e-9
