@@ -11,6 +11,10 @@ class InvalidInputError(PerceptionError, ValueError):
     """An array has the wrong shape, dtype, or holds NaN/inf."""
 
 
+class DepthRequiredError(InvalidInputError):
+    """A frame has no depth and what was asked of it needs depth (an RGB-D detector)."""
+
+
 class RecordError(PerceptionError):
     """An ObjectRecord file is missing, corrupt, or of another format version."""
 

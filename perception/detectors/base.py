@@ -65,7 +65,12 @@ class Detector(ABC):
         """
 
 
-_REGISTRY: dict[str, str] = {}
+_REGISTRY: dict[str, str] = {
+    # The simulator's segmentation with stand-in noise (it reads a sim_query.SimFrame).
+    "truth": "perception.sim_query:TruthDetector",
+    # Found in the RGB-D frame from the target's ObjectRecord alone.
+    "rgbd": "perception.detectors.rgbd:RGBDDetector",
+}
 
 
 def register_detector(name: str, entry: str) -> None:

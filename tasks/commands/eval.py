@@ -81,6 +81,17 @@ def add_arguments(
         help="move the detection mask's boundary in and out by PX pixels on average, bleeding "
         "onto touching neighbours, as a real detector's mask errs (0: the exact mask)",
     )
+    from tasks.evaluation.config import DEFAULT_DETECTOR
+
+    parser.add_argument(
+        "--detector",
+        default=DEFAULT_DETECTOR,
+        metavar="truth|rgbd|MODULE:CLASS",
+        help="what finds the target in each query and closed-loop re-estimate: truth (the "
+        "simulator's segmentation, with --detection-noise and --mask-noise: the ablation), "
+        "rgbd (from the target's references alone) or a perception.detectors.Detector "
+        f"subclass as pkg.module:Class, importable in every worker ({DEFAULT_DETECTOR})",
+    )
     parser.add_argument("--no-grasp", action="store_true", help="evaluate poses only")
     parser.add_argument(
         "--closed-loop",
@@ -197,6 +208,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         detection_noise=args.detection_noise,
         depth_noise=args.depth_noise,
         mask_noise=args.mask_noise,
+        detector=args.detector,
         grasp=not args.no_grasp,
         closed_loop=args.closed_loop,
         closed_loop_camera=args.closed_loop_camera,

@@ -15,10 +15,11 @@ from collections.abc import Callable
 import numpy as np
 
 from geometry import finite_or_none, invert, rotation_angle_deg
+from perception.detectors import Detector
 from perception.estimators.base import Estimator
 from perception.metrics import add, adds
 from perception.record import ObjectRecord
-from perception.sim_query import query_from_camera
+from perception.sim_query import CameraQuery, camera_query, detection_facts, detector_for
 from perception.types import Query
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
@@ -131,13 +132,21 @@ def reestimator(
     rng: np.random.Generator,
     T_world_obj: np.ndarray,
     log: list[dict],
+    detector: Detector | None = None,
 ) -> Callable[[], np.ndarray | None]:
     """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
-    `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
-    or the estimator fails), tracked from the last one (`Estimator.track`; the first from
-    T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
-    used, its ADD(S) error against the truth of that instant (null without a pose) and its
+    `config.closed_loop_camera` (None when the target is not detected, e.g. hidden by the
+    arm, or the estimator fails), tracked from the last one (`Estimator.track`; the first
+    from T_world_obj, the open-loop estimate). Each camera's frame is searched by `detector`
+    (default: the run's, `config.detector`) with the last pose,
+    in that camera, as its prior; of several cameras ("best"), the one whose detection shows
+    the target best (`view_quality`: what the detector returned, never the true mask).
+    Each re-estimate appends to `log` the camera it used, its detection's facts against the
+    truth (`perception.sim_query.detection_facts`), its ADD(S) error against the truth of
+    that instant (null without a pose), its failure (null on success) and its
     milliseconds."""
+    if detector is None:
+        detector = detector_for(config.detector, config.detection_noise, config.mask_noise)
     cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
     cameras["best"] = cameras["wrist"] + cameras["scene"]
     last = [np.asarray(T_world_obj, dtype=np.float64)]
@@ -146,24 +155,27 @@ def reestimator(
     def reestimate() -> np.ndarray | None:
         t = time.perf_counter()
         views = [
-            (camera, query_from_camera(
-                sim, renderer, camera, target, rng, detection_noise=config.detection_noise,
-                **sensor_noise(config),
+            (camera, camera_query(
+                sim, renderer, camera, target, rng, detector=detector, record=record,
+                prior=invert(sim.T_world_cam(camera)) @ last[0], **sensor_noise(config),
             ))
             for camera in cameras[config.closed_loop_camera]
         ]  # fmt: skip
-        camera, query = max(views, key=lambda v: view_quality(v[1]))
+        camera, cq = max(views, key=lambda v: view_quality(v[1]))
         T_gt = sim.T_cam_obj(camera, target)
         T_world_cam = sim.T_world_cam(camera)
         T_prev = invert(T_world_cam) @ last[0]
-        T, _, failure = estimate_pose(estimator, query, record, T_prev)
+        T, _, failure = estimate_pose(estimator, cq.query, record, T_prev)
+        ms = 1000.0 * (time.perf_counter() - t)
         ok = T is not None and failure is None
         error = adds if asset.symmetric else add
         log.append(
             {
                 "camera": "scene" if camera == sim.scene.camera else "wrist",
                 "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
-                "ms": 1000.0 * (time.perf_counter() - t),
+                "ms": ms,
+                "failure": failure,
+                "detection": detection_facts(cq, sim, target),
             }
         )
         if not ok:
@@ -174,11 +186,19 @@ def reestimator(
     return reestimate
 
 
-def view_quality(query: Query | None) -> float:
-    """How well a query shows its target: visible pixels, halved where the mask touches the
-    image border (the object is cut off); -1 for no view."""
+def view_quality(view: CameraQuery | Query | None) -> float:
+    """How well a camera's query shows its target, from what its detector returned alone:
+    the detection's score times its mask's pixels (its box's area without a mask), halved
+    where it touches the image border (the object is cut off); -1 for no detection."""
+    query = view.query if isinstance(view, CameraQuery) else view
     if query is None:
         return -1.0
-    mask = query.detection.mask
+    det = query.detection
+    mask = det.mask
+    if mask is None:
+        h, w = query.rgb.shape[:2]
+        u0, v0, u1, v1 = det.box_xyxy
+        border = u0 <= 0.0 or v0 <= 0.0 or u1 >= w or v1 >= h
+        return float(det.score) * float((u1 - u0) * (v1 - v0)) * (0.5 if border else 1.0)
     border = mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
-    return float(mask.sum()) * (0.5 if border else 1.0)
+    return float(det.score) * float(mask.sum()) * (0.5 if border else 1.0)

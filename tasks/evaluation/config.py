@@ -36,9 +36,17 @@ __all__ = [
     "phase_rng",
     "sensor_noise",
     "check_estimators",
+    "DEFAULT_DETECTOR",
+    "check_detector",
 ]
 
 BACKENDS = ("local", "ray")
+#: The detector every query is made with unless a run names one (`eval --detector`, `stress`,
+#: `demo`, the env wrapper): "truth", the simulator's segmentation (the ablation), or "rgbd",
+#: found from the target's references alone. The one place to flip it.
+DEFAULT_DETECTOR = "truth"
+# Fields a run folder written before they existed ran with (not their current default).
+_LEGACY = {"detector": "truth"}
 # Cameras closed loop can re-estimate from ("best": of the two, the one that sees more of the
 # target, its mask clear of the image border).
 CAMERAS = ("wrist", "scene", "best")
@@ -93,6 +101,10 @@ class EvalConfig:
     folder. overlays: episodes whose overlay images are kept. video: record one grasp.
     rerun: a .rrd file to log every episode run now to (`tasks.evaluation.rerun_log`), or None.
     checkpoint: the corner-network weights "boxdreamer" loads (None: the shipped file).
+    detector: what finds the target in every query and closed-loop re-estimate, a name of
+    `perception.detectors.make_detector` ("truth": the segmentation, with detection_noise and
+    mask_noise, which no other detector takes; "rgbd"; or "pkg.module:Class", importable in
+    every worker); default `DEFAULT_DETECTOR`.
     """
 
     objects: str = "procedural"
@@ -124,6 +136,7 @@ class EvalConfig:
     video: bool = True
     rerun: str | None = None
     checkpoint: str | None = None
+    detector: str = DEFAULT_DETECTOR
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -183,6 +196,7 @@ class EvalConfig:
             )
         if self.textured is not None and not isinstance(self.textured, bool):
             raise ConfigError(f"textured must be None, True or False, got {self.textured!r}")
+        check_detector(self.detector, self.detection_noise, self.mask_noise)
 
     def to_dict(self) -> dict:
         """JSON-able dict of every field (tuples as lists)."""
@@ -197,7 +211,8 @@ class EvalConfig:
         """A stored `to_dict` `d` with every field it lacks at its default: fields added
         after a run folder was written default to what that run did (no depth or mask noise,
         ...), so the folder still resumes. Other keys are kept as they are."""
-        return {**{f.name: _jsonable(f.default) for f in dataclasses.fields(cls)}, **d}
+        defaults = {f.name: _jsonable(f.default) for f in dataclasses.fields(cls)}
+        return {**defaults, **_LEGACY, **d}
 
     @classmethod
     def from_dict(cls, d: dict) -> EvalConfig:
@@ -209,7 +224,7 @@ class EvalConfig:
             raise ConfigError(
                 f"unknown EvalConfig fields {sorted(unknown)}; valid: {sorted(names)}"
             )
-        kw = dict(d)
+        kw = {**{k: v for k, v in _LEGACY.items() if k not in d}, **d}
         for key in ("estimators", "image_size"):
             if key in kw:
                 kw[key] = tuple(kw[key])
@@ -243,12 +258,11 @@ def phase_rng(seed: int, *stream: int) -> np.random.Generator:
 
 
 def sensor_noise(config: EvalConfig) -> dict:
-    """The query's sensor-noise keywords of `config` (drawn after the box jitter, from the
-    same stream: off, they draw nothing and leave every record as it was)."""
-    return {
-        "depth_noise": as_depth_noise(config.depth_noise),
-        "mask_noise_px": config.mask_noise,
-    }
+    """The query's sensor-noise keywords of `config`: the depth's (drawn after the truth
+    detector's box jitter and mask noise, from the same stream: off, it draws nothing and
+    leaves every record as it was). The mask's noise is the truth detector's
+    (`tasks.evaluation.episode.episode_detector`)."""
+    return {"depth_noise": as_depth_noise(config.depth_noise)}
 
 
 def check_estimators(names: tuple[str, ...]) -> None:
@@ -259,6 +273,20 @@ def check_estimators(names: tuple[str, ...]) -> None:
     for name in names:
         if split_refinements(name)[0] not in estimator_names():
             raise UnknownEstimatorError(name, valid_names())
+
+
+def check_detector(name: str, detection_noise: float = 0.0, mask_noise: float = 0.0) -> None:
+    """Raise ConfigError unless `name` makes a detector here (a registered name or an
+    importable "pkg.module:Class") that takes the noise asked for (only "truth" takes any)."""
+    from perception.exceptions import PerceptionError
+    from perception.sim_query import detector_for
+
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"detector must be a name, got {name!r}")
+    try:
+        detector_for(name, detection_noise, mask_noise)
+    except PerceptionError as exc:
+        raise ConfigError(f"detector: {exc}") from exc
 
 
 def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:

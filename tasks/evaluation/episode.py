@@ -3,8 +3,9 @@
 An episode builds a scene (the target occluded to the requested visible fraction), renders the
 scene camera (RGB, segmentation and depth), registers each target from `n_refs` rendered
 reference views (once per object asset), makes its query (`perception.sim_query.
-query_from_camera`: the detection from the segmentation, with noise, and the depth, degraded
-as a real sensor's when `config.depth_noise` asks),
+camera_query`: the detection by `config.detector`, the truth segmentation with noise or one
+found from the record, and the depth, degraded as a real sensor's when `config.depth_noise`
+asks; the record's `detection` scores it against the segmentation),
 estimates its pose with each estimator (`estimate(query, record)`), scores the estimate
 against the ground truth with the asset's model points, and, with grasping on, grasps the
 target from each estimate starting from the same settled state.
@@ -28,6 +29,7 @@ import numpy as np
 
 from geometry import finite_or_none
 from perception.box import Box3D
+from perception.detectors import Detector
 from perception.estimators.base import (
     Estimator,
     make_estimator,
@@ -36,7 +38,13 @@ from perception.estimators.base import (
 )
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
-from perception.sim_query import CameraFrame, query_from_camera, render_frame
+from perception.sim_query import (
+    CameraFrame,
+    camera_query,
+    detection_facts,
+    detector_for,
+    render_frame,
+)
 from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, ProceduralObjects, Scene, SceneConfig, build_scene
@@ -59,7 +67,7 @@ __all__ = [
 ]
 
 RECORD_KEYS = (
-    "episode", "seed", "target", "object", "estimator", "n_refs", "visible_fraction",
+    "episode", "seed", "target", "object", "estimator", "n_refs", "visible_fraction", "detection",
     "add_m", "adds_m", "proj2d_px", "rot_err_deg", "trans_err_cm", "diameter_m", "symmetric",
     "add_01d", "adds_01d", "adds_or_add_01d", "proj2d_5px", "confidence", "grasp_success",
     "grasp_failure", "grasp_info", "failure", "error", "n_records", "T_cam_obj_gt", "T_cam_obj_est",
@@ -196,7 +204,8 @@ class SceneView:
 class TargetQuery:
     """Phase 2: one target, registered from its references and detected in the frame.
 
-    query: None when no pixel of it is visible; T_gt: its true T_cam_obj; register_s: the
+    query: None when the detector found nothing; detection: its facts against the truth
+    (`perception.sim_query.detection_facts`); T_gt: its true T_cam_obj; register_s: the
     registration's seconds (of the first target of this asset: records are reused)."""
 
     index: int
@@ -208,6 +217,7 @@ class TargetQuery:
     detect_ms: float
     T_gt: np.ndarray
     visible_fraction: float
+    detection: dict = field(default_factory=dict)
 
 
 def _see(config: EvalConfig, sim: Simulation, renderer: SceneRenderer, scene_s: float) -> SceneView:
@@ -242,15 +252,28 @@ def _query(
     record, register_s = registered[asset.name]
     t = time.perf_counter()
     visible, alone = view.counts[name]
-    query = query_from_camera(
+    cq = camera_query(
         view.sim, renderer, view.camera, name, phase_rng(seed, _DETECT, ti),
-        detection_noise=config.detection_noise, frame=view.frame, **sensor_noise(config),
+        detector=episode_detector(config), record=record, frame=view.frame,
+        **sensor_noise(config),
     )  # fmt: skip
     detect_ms = 1e3 * (time.perf_counter() - t)
     return TargetQuery(
-        ti, name, asset, record, register_s, query, detect_ms,
+        ti, name, asset, record, register_s, cq.query, detect_ms,
         view.sim.T_cam_obj(view.camera, name), visible / alone if alone else 0.0,
+        detection_facts(cq, view.sim, name),
     )  # fmt: skip
+
+
+def episode_detector(config: EvalConfig) -> Detector:
+    """The run's detector (`config.detector`, the truth detector with the config's noise),
+    one per process."""
+    return _detector(config.detector, config.detection_noise, config.mask_noise)
+
+
+@functools.lru_cache(maxsize=8)
+def _detector(name: str, detection_noise: float, mask_noise: float) -> Detector:
+    return detector_for(name, detection_noise, mask_noise)
 
 
 def _estimate_phase(name: str, estimator: Estimator, target: TargetQuery) -> Estimate:
@@ -277,6 +300,7 @@ def _row(
         estimator=est.estimator,
         n_refs=config.n_refs,
         visible_fraction=target.visible_fraction,
+        detection=dict(target.detection),
         confidence=float(est.confidence),
         failure=est.failure,
         error=None,
@@ -328,7 +352,7 @@ def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
         row = _score(None, None, False, None, None, None)
         row.update(
             episode=index, seed=seed, target=None, object=None, estimator=name,
-            n_refs=config.n_refs, visible_fraction=None, confidence=0.0,
+            n_refs=config.n_refs, visible_fraction=None, detection=None, confidence=0.0,
             failure=f"episode error: {error.splitlines()[0] if error else 'unknown'}",
             error=error, T_cam_obj_gt=None, T_cam_obj_est=None,
             grasp_success=False if config.grasp else None, grasp_failure=None, grasp_info=None,
@@ -495,7 +519,7 @@ def _grasp(
     if config.closed_loop:
         reestimate = reestimator(
             sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est,
-            log,
+            log, episode_detector(config),
         )  # fmt: skip
     outcome = attempt_grasp(
         sim,

@@ -17,7 +17,11 @@ from perception.exceptions import PerceptionError
 from perception.record import ObjectRecord
 from perception.types import Query
 
-__all__ = ["Estimate", "estimate_pose"]
+__all__ = ["Estimate", "estimate_pose", "NOT_DETECTED"]
+
+#: The failure of an estimate whose query has no detection (the detector found nothing): a
+#: miss like any other failure, never skipped.
+NOT_DETECTED = "not detected"
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,9 +42,9 @@ def estimate_pose(
     T_prev: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, float, str | None]:
     """(T_cam_obj or None, confidence, failure reason or None) of one query (None: the
-    target is not visible); tracked from T_prev (T_cam_obj [4, 4]) when given."""
+    detector found nothing: NOT_DETECTED); tracked from T_prev (T_cam_obj [4, 4]) when given."""
     if query is None:
-        return None, 0.0, "target not visible (empty detection)"
+        return None, 0.0, NOT_DETECTED
     try:
         if T_prev is None:
             est = estimator.estimate(query, record)
