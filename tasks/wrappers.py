@@ -16,14 +16,18 @@ import numpy as np
 from gymnasium import spaces
 
 from geometry import invert, quat_from_matrix, rotation_angle_deg
+from perception.detectors import Detector
 from perception.estimators import Estimator, make_estimator
 from perception.estimators.base import registration_features
+from perception.exceptions import PerceptionError
 from perception.record import ObjectRecord
 from perception.references import register
+from perception.sim_query import detector_for
 from perception.types import PoseEstimate
 from sim.depth_noise import DepthNoise, as_depth_noise
 from sim.exceptions import InvalidValueError
 from tasks.envs.scene_env import SceneEnv
+from tasks.evaluation.config import DEFAULT_DETECTOR
 from tasks.exceptions import ConfigError
 
 __all__ = ["PoseEstimateObservation", "POSE_KEY"]
@@ -39,13 +43,14 @@ class PoseEstimateObservation(gym.Wrapper):
     its orientation as a quaternion (w, x, y, z) (4), and the estimator's confidence (1, 0 when
     the estimate failed or the target was not in view). Estimated on reset and then every
     `every` steps from the scene camera's current query (`SceneEnv.perception_view`: RGB,
-    depth and the target's detection from the segmentation, with optional `box_jitter`
-    standing for a detector's box, `mask_noise` for its mask and `depth_noise` for a real
-    depth sensor); in between, and after a failed estimate, the last good estimate is
-    repeated (its confidence kept as it was, or 0 before the first good one).
-    `info["pose_estimate"]` holds that step's PoseEstimate-facts (when one was made): ok,
-    failure, confidence, translation and rotation error against the truth (cm, degrees); the
-    PoseEstimate itself (with its timings) is `last_estimate`.
+    depth and the target's detection by `detector`, searched near the last good estimate,
+    and `depth_noise` for a real depth sensor); in between, and after a failed estimate, the
+    last good estimate is repeated (its confidence kept as it was, or 0 before the first good
+    one). `info["pose_estimate"]` holds that step's PoseEstimate-facts (when one was made):
+    ok, failure, confidence, translation and rotation error against the truth (cm, degrees),
+    and detection: the detection's facts against the truth (`perception.sim_query.
+    detection_facts`: box, score, IoU with the target's visible mask, the object it overlaps
+    most); the PoseEstimate itself (with its timings) is `last_estimate`.
 
     | argument        | default  | meaning                                                     |
     | --------------- | -------- | ----------------------------------------------------------- |
@@ -56,14 +61,19 @@ class PoseEstimateObservation(gym.Wrapper):
     | track           | True     | after a good estimate, track it (`Estimator.track` from the |
     |                 |          | last pose: rgbd refines it in ~20 ms instead of searching)  |
     | n_views         | 5        | reference views for registration                            |
+    | detector        | "truth"  | what finds the target: a name for `make_detector` ("truth": |
+    |                 |          | the segmentation, the ablation; "rgbd": from the record     |
+    |                 |          | alone; "pkg.module:Class") or a Detector                    |
+    |                 |          | (`tasks.evaluation.config.DEFAULT_DETECTOR`)                |
     | box_jitter      | 0.0      | std of each detection box edge, a fraction of the box size  |
+    |                 |          | (the truth detector's alone)                                |
     | register_kwargs | None     | keyword arguments of `perception.references.register`       |
     | depth_noise     | 0.0      | the query's depth as a real sensor's: a scale of            |
     |                 |          | `sim.depth_noise.DepthNoise.scaled` (0: exact, 1: RealSense |
     |                 |          | D435-like at 640x480) or a DepthNoise                       |
     | mask_noise      | 0.0      | mean error of the detection mask's boundary, pixels         |
     |                 |          | (`perception.detection.noisy_mask`; bleeds onto touching    |
-    |                 |          | objects)                                                    |
+    |                 |          | objects; the truth detector's alone)                        |
 
     The oracle reads the ground truth the query carries (`perception.types.Query.truth`).
     Randomness (reference viewpoints, box jitter, mask and depth noise) comes from a
@@ -84,6 +94,7 @@ class PoseEstimateObservation(gym.Wrapper):
         depth_noise: float | DepthNoise = 0.0,
         mask_noise: float = 0.0,
         track: bool = True,
+        detector: str | Detector = DEFAULT_DETECTOR,
     ) -> None:
         super().__init__(env)
         if not isinstance(env.unwrapped, SceneEnv):
@@ -106,6 +117,18 @@ class PoseEstimateObservation(gym.Wrapper):
         if not (isinstance(mask_noise, (int, float)) and 0 <= mask_noise < float("inf")):
             raise ConfigError(f"mask_noise must be a finite number >= 0 (px), got {mask_noise!r}")
         self.mask_noise = float(mask_noise)
+        if isinstance(detector, Detector):
+            if self.box_jitter or self.mask_noise:
+                raise ConfigError(
+                    "box_jitter and mask_noise are the truth detector's stand-in noise; a "
+                    f"Detector given ({detector.name!r}) carries its own (set them to 0)"
+                )
+            self.detector = detector
+        else:
+            try:
+                self.detector = detector_for(detector, self.box_jitter, self.mask_noise)
+            except PerceptionError as exc:
+                raise ConfigError(f"detector: {exc}") from exc
         self.register_kwargs = dict(register_kwargs or {})
         self.register_kwargs.setdefault("features", registration_features((self.estimator.name,)))
         low = np.array([-_POS_BOUND] * 3 + [-1.0] * 4 + [0.0], np.float32)
@@ -158,14 +181,18 @@ class PoseEstimateObservation(gym.Wrapper):
     def _estimate(self) -> dict[str, Any]:
         env: SceneEnv = self.env.unwrapped
         noisy = self.box_jitter or self.mask_noise or self.depth_noise is not None
+        prior = None
+        if self._T_world_obj is not None:
+            prior = invert(env.sim.T_world_cam("scene")) @ self._T_world_obj
         view = env.perception_view(
             self._rng if noisy else None,
-            self.box_jitter,
             depth_noise=self.depth_noise,
-            mask_noise=self.mask_noise,
+            detector=self.detector,
+            record=self.record,
+            prior=prior,
         )
         if view.query is None:
-            est = PoseEstimate.failed("target not in view")
+            est = PoseEstimate.failed("target not detected")
         else:
             if self.track and self._T_world_obj is not None:
                 T_prev = invert(view.T_world_cam) @ self._T_world_obj
@@ -176,6 +203,7 @@ class PoseEstimateObservation(gym.Wrapper):
             "ok": est.ok,
             "failure": est.failure or "",
             "confidence": float(est.confidence),
+            "detection": view.detection,
         }
         self.last_estimate = est
         if est.ok:

@@ -33,15 +33,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="scene seed (0)")
     parser.add_argument("--objects", type=int, default=5, help="objects on the table (5)")
     parser.add_argument("--no-grasp", action="store_true", help="estimate poses only")
+    from tasks.evaluation.config import DEFAULT_DETECTOR
+
+    parser.add_argument(
+        "--detector",
+        default=DEFAULT_DETECTOR,
+        metavar="truth|rgbd|MODULE:CLASS",
+        help="what finds each object in the scene image: truth (the simulator's segmentation, "
+        "the ablation), rgbd (from the object's references alone) or a "
+        f"perception.detectors.Detector subclass as pkg.module:Class ({DEFAULT_DETECTOR})",
+    )
     from tasks.commands.eval import add_rerun_argument
 
     add_rerun_argument(parser, backends=False)
 
 
-def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | None = None):
+def demo_config(
+    out: str,
+    seed: int,
+    n_objects: int,
+    grasp: bool,
+    rerun: str | None = None,
+    detector: str | None = None,
+):
     """The demo's EvalConfig: one scene, every object a target, 5 references (rerun: a .rrd
-    file to log the episode to, or None)."""
-    from tasks.evaluation.config import EvalConfig
+    file to log the episode to, or None; detector: what finds each object, a
+    `perception.detectors.make_detector` name, None: `DEFAULT_DETECTOR`)."""
+    from tasks.evaluation.config import DEFAULT_DETECTOR, EvalConfig
 
     estimators = ["rgbd", *(["boxdreamer"] if CHECKPOINT.is_file() else []), "oracle"]
     return EvalConfig(
@@ -56,6 +74,7 @@ def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | N
         out=out,
         overlays=1,
         rerun=rerun,
+        detector=DEFAULT_DETECTOR if detector is None else detector,
     )
 
 
@@ -92,16 +111,17 @@ def run(args: argparse.Namespace) -> int:
     from tasks.run_folder import RunFolderLock
 
     grasp = not args.no_grasp
+    config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun, args.detector)
     if not CHECKPOINT.is_file():
         print(
             f"note: no boxdreamer checkpoint at {CHECKPOINT.relative_to(CHECKPOINT.parents[2])}; "
             "skipping boxdreamer (estimating with rgbd and the oracle)"
         )
     with RunFolderLock(args.out):  # before the progress bar: a refusal is one line
-        return _run(args, grasp)
+        return _run(args, config)
 
 
-def _run(args: argparse.Namespace, grasp: bool) -> int:
+def _run(args: argparse.Namespace, config) -> int:  # noqa: ANN001 (EvalConfig)
     from tqdm import tqdm
 
     from tasks.commands.eval import print_summary
@@ -109,8 +129,7 @@ def _run(args: argparse.Namespace, grasp: bool) -> int:
     from tasks.evaluation.run_files import load_run
     from tasks.evaluation.runner import run_eval
 
-    config = demo_config(str(args.out), args.seed, args.objects, grasp, args.rerun)
-    per_target = 1 + (len(config.estimators) if grasp else 0)
+    per_target = 1 + (len(config.estimators) if config.grasp else 0)
     bar = tqdm(total=2 + args.objects * per_target, unit="step", desc="demo", dynamic_ncols=True)
 
     def on_step(msg: str) -> None:

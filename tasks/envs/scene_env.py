@@ -23,7 +23,9 @@ from gymnasium import spaces
 
 from geometry import check_int
 from perception.detection import mask_box
-from perception.sim_query import query_from_camera
+from perception.detectors import Detector
+from perception.record import ObjectRecord
+from perception.sim_query import camera_query, detection_facts
 from perception.types import Query
 from scenes.builder import (
     IMAGE_SIDE_RANGE,
@@ -79,14 +81,18 @@ class ResetNeeded(TaskError):
 class PerceptionView:
     """What a pose estimator gets from the scene camera now, plus the truth to score it.
 
-    query: the target's `perception.types.Query` (RGB, K, its detection from the
-    segmentation, depth in metres), None when no pixel of it is in view; T_world_cam [4, 4]
-    (OpenCV axes); T_cam_target [4, 4]: ground truth, for the oracle and for scoring only.
+    query: the target's `perception.types.Query` (RGB, K, its detector's best detection,
+    depth in metres), None when the detector found nothing (the truth detector: no pixel of
+    it is in view); T_world_cam [4, 4] (OpenCV axes); T_cam_target [4, 4]: ground truth, for
+    the oracle and for scoring only; detection: the detection's facts against the truth
+    (`perception.sim_query.detection_facts`: detector, box, score, IoU with the target's
+    visible mask, the object it overlaps most), for scoring only.
     """
 
     query: Query | None
     T_world_cam: np.ndarray
     T_cam_target: np.ndarray
+    detection: dict | None = None
 
 
 def check_action(action: Any, space: spaces.Box) -> tuple[np.ndarray, bool]:
@@ -340,24 +346,33 @@ class SceneEnv(gym.Env):
         *,
         depth_noise: float | DepthNoise = 0.0,
         mask_noise: float = 0.0,
+        detector: Detector | None = None,
+        record: ObjectRecord | None = None,
+        prior: np.ndarray | None = None,
     ) -> PerceptionView:
         """The target's query from the scene camera now (`perception.sim_query.
-        query_from_camera`: RGB, depth and the detection from the segmentation, its box
-        jittered by `box_jitter` x its size, drawn from `rng`), with the camera pose and the
-        truth. depth_noise: the depth as a real sensor's, a scale of
+        camera_query`: RGB, depth and `detector`'s best detection), with the camera pose, the
+        truth and the detection's facts. detector: what finds the target (None: the truth
+        detector, the segmentation with its box jittered by `box_jitter` x its size and its
+        mask's boundary moved by `mask_noise` pixels on average, drawn from `rng`; a detector
+        given carries its own errors, and these two must be 0). record: the target's
+        ObjectRecord, which a detector searches for. prior: T_cam_obj [4, 4] in the scene
+        camera where the caller believes the target is (the last estimate), for the detector.
+        depth_noise: the depth as a real sensor's, a scale of
         `sim.depth_noise.DepthNoise.scaled` (0: exact, 1: RealSense D435-like) or a
-        DepthNoise; mask_noise: pixels the detection mask's boundary errs by on average
-        (both drawn from `rng` after the box jitter)."""
+        DepthNoise (drawn from `rng` after the box jitter and mask noise)."""
         if self.sim is None:
             raise ResetNeeded("call reset() before perception_view()")
-        query = query_from_camera(
-            self.sim, self._renderer, "scene", self.target, rng, detection_noise=box_jitter,
+        cq = camera_query(
+            self.sim, self._renderer, "scene", self.target, rng, detector=detector,
+            record=record, prior=prior, detection_noise=box_jitter,
             depth_noise=as_depth_noise(depth_noise), mask_noise_px=mask_noise,
         )  # fmt: skip
         return PerceptionView(
-            query=query,
+            query=cq.query,
             T_world_cam=self.sim.T_world_cam("scene"),
             T_cam_target=self.sim.T_cam_obj("scene", self.target),
+            detection=detection_facts(cq, self.sim, self.target),
         )
 
     @property

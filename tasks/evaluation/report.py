@@ -340,8 +340,9 @@ def _config_line(config: EvalConfig) -> str:
     return (
         f"objects `{config.objects}`, estimators {', '.join(f'`{e}`' for e in config.estimators)}, "
         f"{config.n_refs} references, {config.episodes} episodes (seed {config.seed}), "
-        f"{config.clutter} objects per scene, target visibility {vis}, detection noise "
-        f"{config.detection_noise:g}, box source `{config.box_source}` "
+        f"{config.clutter} objects per scene, target visibility {vis}, detector "
+        f"`{config.detector}`, detection noise {config.detection_noise:g}, "
+        f"box source `{config.box_source}` "
         f"(noise {config.box_noise:g}), "
         f"lighting `{config.lighting}`, images {config.image_size[0]}x{config.image_size[1]}, "
         f"grasp {'on' if config.grasp else 'off'}"

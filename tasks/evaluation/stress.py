@@ -128,6 +128,10 @@ SWEEPS: dict[str, Sweep] = {
 }
 
 
+# The fields only the truth detector takes (its box jitter and mask noise).
+_TRUTH_NOISE = ("detection_noise", "mask_noise")
+
+
 def _sweep(name: str) -> Sweep:
     if name not in SWEEPS:
         raise ConfigError(f"unknown stress sweep {name!r}; valid: {', '.join(SWEEPS)}")
@@ -167,6 +171,11 @@ def _runs(
         raise ConfigError(
             f"{sweep.name} sweeps {sweep.field} over {', '.join(map(str, sweep.values))}; "
             f"{', '.join(map(str, unknown))} is not one of them"
+        )
+    if sweep.field in _TRUTH_NOISE and base.detector != "truth":
+        raise ConfigError(
+            f"the {sweep.name} sweep varies the truth detector's stand-in noise; run it with "
+            f"--detector truth (got --detector {base.detector})"
         )
     runs = []
     for value in values:
@@ -219,7 +228,8 @@ def write_stress_report(name: str, out: str | os.PathLike) -> Path:
         "",
         f"Sweep of `{sweep.field}` ({sweep.describe}) over {', '.join(r.label for _, r in runs)}; "
         f"{base.episodes} episodes each, seed {base.seed}, objects `{base.objects}`, "
-        f"{base.clutter} objects per scene, grasp {'on' if base.grasp else 'off'}. "
+        f"{base.clutter} objects per scene, detector `{base.detector}`, "
+        f"grasp {'on' if base.grasp else 'off'}. "
         "Each value's own report is in its folder.",
         "",
     ]
@@ -386,7 +396,8 @@ def _write_mode_report(sweep: Sweep, out: Path) -> Path:
         f"Sweep of `{sweep.field}` ({sweep.describe}) over {', '.join(runs)}, each in "
         f"{', '.join(modes)} loop on the same episodes; {episodes}, "
         f"seed {base_config.seed}, objects `{base_config.objects}`, {base_config.clutter} "
-        "objects per scene. Grasp success with its 95 % bootstrap interval over episodes; "
+        f"objects per scene, detector `{base_config.detector}`. Grasp success with its 95 % "
+        "bootstrap interval over episodes; "
         f"kept: the share of the {first} success of the same mode; closed - open: the paired "
         "difference on the same queries. Each run's own report is in its folder.",
         "",

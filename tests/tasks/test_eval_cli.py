@@ -123,3 +123,26 @@ def test_the_stress_command_offers_every_sweep():
 
     assert _SWEEPS == tuple(SWEEPS)
     assert {"depth-noise", "mask-noise"} <= set(_SWEEPS)
+
+
+def test_an_unknown_detector_is_refused_with_the_valid_names(tmp_path, capsys):
+    for command in (_eval(tmp_path / "o"), ["demo", "--out", str(tmp_path / "d")]):
+        assert main([*command, "--detector", "nope"]) == 2
+        line = _one_error_line(capsys)
+        assert "unknown detector 'nope'" in line and "truth" in line and "rgbd" in line
+    assert main([*_eval(tmp_path / "o"), "--detector", "no.such.module:Det"]) == 2
+    assert "not available" in _one_error_line(capsys)
+    assert main([*_eval(tmp_path / "o"), "--detector", "perception.types:Query"]) == 2
+    assert "not a perception.detectors.Detector" in _one_error_line(capsys)
+    assert not (tmp_path / "o").exists() and not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("flag", ["--detection-noise", "--mask-noise"])
+def test_truth_noise_with_another_detector_is_refused(tmp_path, capsys, flag):
+    other = "perception.sim_query:TruthDetector"  # any detector but the one named "truth"
+    assert main([*_eval(tmp_path / "o"), "--detector", other, flag, "0.1"]) == 2
+    assert "truth detector alone" in _one_error_line(capsys)
+    sweep = flag.lstrip("-")
+    stress = ["stress", sweep, "--quiet", "--out", str(tmp_path / "s"), "--detector", other]
+    assert main(stress) == 2
+    assert "--detector truth" in _one_error_line(capsys)

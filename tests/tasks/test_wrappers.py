@@ -129,3 +129,42 @@ def test_rgbd_tracks_the_target_every_step_close_to_the_truth():
         assert "coarse" in untracked.last_estimate.timings_ms
     finally:
         env.close()
+
+
+def test_the_wrapper_records_its_detector_s_facts_and_refuses_noise_for_another(wrapped):
+    obs, info = wrapped.reset(seed=0)
+    facts = info["pose_estimate"]["detection"]
+    assert facts["detector"] == "truth" and facts["found"] and facts["score"] == 1.0
+    assert facts["iou"] == 1.0 and facts["overlaps"] == wrapped.unwrapped.target
+    env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
+    try:
+        with pytest.raises(ConfigError, match="unknown detector 'nope'"):
+            PoseEstimateObservation(env, detector="nope")
+        with pytest.raises(ConfigError, match="truth detector alone"):
+            PoseEstimateObservation(
+                env, detector="perception.sim_query:TruthDetector", box_jitter=0.1
+            )
+    finally:
+        env.close()
+
+
+def test_the_wrapper_s_detector_finding_nothing_is_a_failed_estimate():
+    from perception.detectors import Detector
+
+    class Blind(Detector):
+        name = "blind"
+
+        def detect(self, frame, record, *, prior=None):
+            return []
+
+    env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
+    wrapped = PoseEstimateObservation(env, detector=Blind())
+    try:
+        obs, info = wrapped.reset(seed=0)
+        assert not info["pose_estimate"]["ok"]
+        assert info["pose_estimate"]["failure"] == "target not detected"
+        assert info["pose_estimate"]["detection"]["found"] is False
+        assert info["pose_estimate"]["detection"]["target_px"] > 0  # it was in view
+        assert obs[POSE_KEY][7] == 0.0
+    finally:
+        wrapped.close()
