@@ -56,9 +56,6 @@ __all__ = [
     "query_from_camera",
 ]
 
-#: A detection is of the target when its IoU with the target's visible mask is at least this.
-DETECTED_IOU = 0.5
-
 
 @dataclass(frozen=True, eq=False)
 class CameraFrame:

@@ -17,6 +17,7 @@ from perception.record import ObjectRecord
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from tasks.evaluation.closed_loop import TargetWatch
+from tasks.evaluation.detection_summary import WRONG_OBJECT
 
 __all__ = [
     "GraspOutcome",
@@ -26,6 +27,9 @@ __all__ = [
 ]
 
 VIDEO_WIDTH = 320  # width of recorded grasp frames (pixels)
+# A failed grasp that raised another object this high (m) lifted it instead of its target: a
+# detection of the neighbour grasped as the target.
+LIFTED_OTHER_M = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,10 +38,11 @@ class GraspOutcome:
 
     success: lifted at least 10 cm and still held between both fingers after 1 s (the rule of
     docs/architecture.md).
-    failure: why it failed (None on success); timings_s: "plan", "execute" (and closed loop's
-    "reestimate") seconds; info: JSON-able details (lift height, touched others, the push
-    and slide distances, closed loop's re-estimates, re-plans and corrections); frames: RGB
-    frames of the attempt when asked for.
+    failure: why it failed (None on success; `WRONG_OBJECT`, "wrong object", where it
+    lifted another object instead, named in info["lifted_others"]); timings_s: "plan",
+    "execute" (and closed loop's "reestimate") seconds; info: JSON-able details (lift
+    height, touched others, the push and slide distances, closed loop's re-estimates,
+    re-plans and corrections); frames: RGB frames of the attempt when asked for.
     """
 
     success: bool
@@ -257,6 +262,7 @@ def _attempt(
         return replanned.T_world_grasp, replanned.opening_m
 
     closed = reestimate is not None or perturb_m > 0 or slide is not None
+    rest_z = {n: float(sim.T_world_obj(n)[2, 3]) for n in sim.objects if n != target}
     t = time.perf_counter()
     outcome = execute_grasp(
         sim, arm, grasp.T_world_grasp, grasp.opening_m, target,
@@ -275,9 +281,14 @@ def _attempt(
         failed_phase=outcome.failed_phase,
         corrections=outcome.corrections,
     )
+    lifted = [n for n, z in rest_z.items() if sim.T_world_obj(n)[2, 3] - z >= LIFTED_OTHER_M]
+    if lifted:
+        info["lifted_others"] = lifted
     failure = None
     if not outcome.success:
-        if outcome.failed_phase is not None:
+        if lifted:
+            failure = WRONG_OBJECT
+        elif outcome.failed_phase is not None:
             status = outcome.motions[outcome.failed_phase].status
             failure = f"{outcome.failed_phase}: {status}"
         elif not outcome.held:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig
+from tasks.evaluation.detection_summary import detection_markdown
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, errors, metrics, summarize
 
 __all__ = [
@@ -377,6 +378,9 @@ def report_markdown(run: Run, out: Path) -> str:
         "",
         metrics_table([(n, e["metrics"]) for n, e in summary["estimators"].items()]),
         refs_table([run]),
+        "## Detection",
+        "",
+        *detection_markdown(summary["detection"]),
         "## Timing",
         "",
         markdown_table(

@@ -1,7 +1,8 @@
 """`summary.json` from the records of `episodes.jsonl`: a pure function of the records.
 
 Schema: `{"config": {...}, "estimators": {NAME: {"metrics": M, "by_visibility": {BIN: M},
-"timing": {...}}}, "paired": {"A - B": {"all": D, BIN: D}}}`. M has the keys of
+"timing": {...}}}, "paired": {"A - B": {"all": D, BIN: D}}, "detection": {...}}` (the
+detector's recall and false detections: `tasks.evaluation.detection_summary`). M has the keys of
 `METRIC_KEYS` (fractions in [0, 1], errors in degrees and centimetres, `n_queries` a count); a
 value that cannot be computed (no queries, no grasp, or an infinite median) is null. A failed
 estimate counts as a miss with infinite error, never skipped; so does a crashed episode (it is
@@ -34,6 +35,7 @@ from perception.metrics import (
     proj2d_5px,
     visibility_bin,
 )
+from tasks.evaluation.detection_summary import detection_summary
 
 __all__ = [
     "METRIC_KEYS",
@@ -163,6 +165,7 @@ def summarize(records: Iterable[dict], config: dict, estimators: Sequence[str]) 
                     [r for r in mine_a if visibility_bin(r["visible_fraction"]) == name], mine_b
                 )
             out["paired"][f"{a} - {b}"] = comparison
+    out["detection"] = detection_summary(rows)
     return out
 
 

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from perception.detection import detection_from_mask, mask_box
-from perception.exceptions import InvalidInputError
-from perception.sim_query import query_from_camera, render_frame
+from perception.detectors import Detector, Frame, detector_names, make_detector
+from perception.exceptions import DepthRequiredError, InvalidInputError
+from perception.sim_query import (
+    TruthDetector,
+    camera_query,
+    detection_facts,
+    detector_for,
+    query_from_camera,
+    render_frame,
+)
 from perception.types import Query
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from sim.scene_render import SceneRenderer
@@ -150,3 +158,78 @@ def test_a_simulated_query_carries_its_truth_and_the_oracle_answers_from_it(scen
         oracle.estimate(real, record)
     with pytest.raises(InvalidInputError, match="query truth"):
         Query(q.rgb, q.K, q.detection, q.depth, truth=np.full((4, 4), np.nan))
+
+
+class _Neighbour(Detector):
+    """A real detector that answers another object's visible pixels (a neighbour taken for
+    the target), and the depth it was given, to check what camera_query passes it."""
+
+    name = "neighbour"
+    needs_depth = True
+
+    def __init__(self, other_id: int) -> None:
+        self.other_id, self.seen = other_id, []
+
+    def detect(self, frame, record, *, prior=None):
+        self.seen.append((frame.depth, prior))
+        return [detection_from_mask(frame.segmentation == self.other_id, None)]
+
+
+def test_the_truth_detector_by_name_is_the_default_query_bit_for_bit(scene):
+    from sim.depth_noise import DepthNoise
+
+    sim, renderer, seg, visible = scene
+    name = visible[0]
+    kw = dict(depth_noise=DepthNoise())
+    default = camera_query(
+        sim, renderer, "scene", name, np.random.default_rng(3), detection_noise=0.1,
+        mask_noise_px=2.0, **kw,
+    )  # fmt: skip
+    named = camera_query(
+        sim, renderer, "scene", name, np.random.default_rng(3),
+        detector=detector_for("truth", 0.1, 2.0), **kw,
+    )  # fmt: skip
+    np.testing.assert_array_equal(default.query.detection.box_xyxy, named.query.detection.box_xyxy)
+    np.testing.assert_array_equal(default.query.detection.mask, named.query.detection.mask)
+    np.testing.assert_array_equal(default.query.depth, named.query.depth)
+    assert default.detector == named.detector == "truth"
+    assert named.detections == (named.query.detection,) and named.detection.score == 1.0
+    facts = detection_facts(named, sim, name)
+    assert facts["overlaps"] == name and 0.5 < facts["iou"] < 1.0  # the noise moved the mask
+    exact = detection_facts(camera_query(sim, renderer, "scene", name, None), sim, name)
+    assert exact["iou"] == 1.0 and exact["target_px"] == int((seg == sim.object_id(name)).sum())
+    with pytest.raises(InvalidInputError, match="truth detector alone"):
+        detector_for("perception.sim_query:TruthDetector", 0.1)
+    with pytest.raises(InvalidInputError, match="has its own"):
+        camera_query(
+            sim, renderer, "scene", name, None, detector=detector_for("truth"), mask_noise_px=1
+        )
+
+
+def test_a_detection_of_a_neighbour_is_recorded_as_such(scene):
+    sim, renderer, seg, visible = scene
+    if len(visible) < 2:
+        pytest.skip("the test scene shows one object")
+    target, other = visible[:2]
+    neighbour = _Neighbour(sim.object_id(other))
+    prior = np.eye(4)
+    cq = camera_query(sim, renderer, "scene", target, None, detector=neighbour, prior=prior)
+    assert cq.query is not None and cq.detector == "neighbour"
+    np.testing.assert_array_equal(cq.query.detection.mask, seg == sim.object_id(other))
+    depth, given_prior = neighbour.seen[-1]
+    np.testing.assert_array_equal(depth, renderer.depth("scene"))
+    assert given_prior is prior
+    facts = detection_facts(cq, sim, target)
+    assert facts["found"] and facts["overlaps"] == other and facts["iou"] == 0.0
+    assert facts["score"] == 1.0 and len(facts["box"]) == 4
+    with pytest.raises(DepthRequiredError, match="needs depth"):
+        camera_query(sim, renderer, "scene", target, None, detector=neighbour, with_depth=False)
+    assert issubclass(DepthRequiredError, InvalidInputError)
+
+
+def test_a_truth_detector_needs_the_simulator_s_frame(scene):
+    sim, renderer, seg, visible = scene
+    frame = render_frame(renderer, "scene")
+    with pytest.raises(InvalidInputError, match="SimFrame"):
+        TruthDetector().detect(Frame(frame.rgb, frame.K, frame.depth), None)
+    assert make_detector("truth").name == "truth" and "rgbd" in detector_names()

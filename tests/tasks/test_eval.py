@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from perception.detectors import Detector
 from tasks.evaluation.backends import PoolBackend
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig, episode_seed
 from tasks.evaluation.episode import run_episode
@@ -227,6 +228,60 @@ def test_report_builds_with_tables_plots_and_overlays(serial):
     assert len(overlays) == len(config.estimators)
     for name in config.estimators:
         assert f"| {name} |" in text
+
+
+def test_every_record_carries_its_detection_s_facts_and_the_summary_its_recall(serial):
+    """The truth detector (the default) finds the target's visible mask itself: IoU 1 with it,
+    score 1, overlapping the target most; recall 1, no false detection; the report says so."""
+    config, records, summary, out = serial
+    assert config.detector == "truth" and summary["config"]["detector"] == "truth"
+    for r in records:
+        facts = r["detection"]
+        assert facts["detector"] == "truth" and facts["found"] and facts["n"] == 1
+        assert facts["score"] == 1.0 and facts["iou"] == 1.0 and facts["overlaps"] == r["target"]
+        u0, v0, u1, v1 = facts["box"]
+        assert u1 > u0 and v1 > v0 and facts["target_px"] > 0
+    det = summary["detection"]
+    assert det["detector"] == "truth" and det["n_frames"] == config.episodes
+    assert det["recall"] == 1.0 and det["false_detection_rate"] == 0.0
+    assert det["not_found_rate"] == 0.0 and det["mean_iou"] == 1.0
+    assert sum(b["n"] for b in det["by_visibility"].values()) == config.episodes
+    assert set(det["wrong_object_grasps"]) == set(config.estimators)
+    assert "## Detection" in (out / "report.md").read_text()
+
+
+class Blind(Detector):
+    """A detector that never finds anything (a real one, for the plumbing)."""
+
+    name = "blind"
+
+    def detect(self, frame, record, *, prior=None):
+        return []
+
+
+def test_a_detector_named_module_class_feeds_every_query(serial, tmp_path):
+    """Any Detector by "pkg.module:Class": the truth detector by its class gives the serial
+    run's estimates bit for bit; one that finds nothing gives "not detected" misses, recall 0."""
+    config, records, _, _ = serial
+    first = [r for r in records if r["episode"] == 0]
+    by_class = EvalConfig(
+        **{**TINY, "episodes": 1, "grasp": False, "overlays": 0},
+        detector="perception.sim_query:TruthDetector", out=str(tmp_path / "class"),
+    )  # fmt: skip
+    run_eval(by_class, progress=False)
+    again = read_records(tmp_path / "class" / "episodes.jsonl")
+    assert len(again) == len(first)
+    for a, b in zip(_comparable(again), _comparable(first), strict=True):
+        assert a["T_cam_obj_est"] == b["T_cam_obj_est"] and a["add_m"] == b["add_m"]
+        assert a["detection"] == {**b["detection"], "detector": "truth"}  # the class's name
+    blind = by_class.with_(detector=f"{__name__}:Blind", out=str(tmp_path / "blind"))
+    summary = run_eval(blind, progress=False).summary
+    rows = read_records(tmp_path / "blind" / "episodes.jsonl")
+    assert all(r["failure"] == "not detected" and r["add_m"] is None for r in rows)
+    assert all(r["detection"]["found"] is False and r["detection"]["iou"] is None for r in rows)
+    assert summary["detection"]["recall"] == 0.0 and summary["detection"]["not_found_rate"] == 1.0
+    assert summary["detection"]["false_detection_rate"] == 0.0
+    assert summary["config"]["detector"] == f"{__name__}:Blind"
 
 
 def test_an_episode_rerun_alone_gives_the_same_records(serial):
