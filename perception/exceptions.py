@@ -28,3 +28,8 @@ class UnknownEstimatorError(PerceptionError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0])
+
+
+class DepthRequiredError(InvalidInputError):
+    """A component that needs depth got a frame without it (an RGB-only camera, or a depth
+    map without a single reading)."""

@@ -65,7 +65,9 @@ class Detector(ABC):
         """
 
 
-_REGISTRY: dict[str, str] = {}
+_REGISTRY: dict[str, str] = {
+    "rgbd": "perception.detectors.rgbd:RGBDDetector",
+}
 
 
 def register_detector(name: str, entry: str) -> None:

@@ -1,0 +1,374 @@
+"""`rgbd`: a model-free detector of a registered object in an RGB-D frame.
+
+From the object's record alone (its reference views and the object model fused from their
+depth, `perception.object_model`), on a CPU, in four steps:
+
+1. segments (`perception.detectors.segments`): the support plane removed, the rest of the
+   depth cut into pieces at depth jumps;
+2. appearance: each piece scored by how typical of the target its pixels' colours are, a
+   chromaticity histogram of the references' masked pixels read per pixel (a colour the
+   target shows often scores 1, one it never shows 0); shading changes brightness between
+   the references' light and the scene's, not chromaticity;
+3. shape: the best pieces by appearance (`candidates` of them) are each fitted with a short
+   `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) seeded on the
+   piece; the fitted model is drawn into the frame and the detection's mask is the pixels
+   whose observed depth the model explains (within `explain_m`). An occluder in front of the
+   target and a neighbour beside it are not explained, so they stay out of the mask, and
+   the two pieces of a target cut by an occluder are both explained: one detection;
+4. decision: a fit's score multiplies the mask's colour score, the share of the model's
+   unoccluded surface that the depth confirms (a model that sticks out where the camera sees
+   past it is the wrong object, or the right one in the wrong pose) and the share of the
+   fitted piece the model explains (a larger object of the target's family is not
+   explained by its smaller model). Detections below `min_score` are dropped: an empty list
+   means not found, never a guess.
+
+With a prior (the caller's T_cam_obj), pieces within the prior's projected box, grown by
+half its size, are preferred and its pose seeds each fit.
+
+Failures, by input:
+- RGB-only frame (depth None) or a depth map without one reading: `DepthRequiredError`
+  (`needs_depth` is True: the detector has no colour-only fallback);
+- a NaN-only depth map: `Frame` itself refuses it (`InvalidInputError`: no depth is None);
+- a record without a fused model: `RecordError`, as the `rgbd` estimator raises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from geometry import check_int, check_number
+from perception.detection import mask_box
+from perception.detectors.base import Detector, Frame
+from perception.detectors.segments import Segments, segment_frame
+from perception.estimators.base import stopwatch
+from perception.estimators.rgbd import RGBDEstimator, SearchConfig
+from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
+from perception.object_model import FEATURE_KEY, ObjectModel
+from perception.record import ObjectRecord
+from perception.types import Detection, Query
+
+__all__ = ["DetectorConfig", "RGBDDetector", "colour_table"]
+
+# The short fit: 12 viewpoints x 6 in-plane turns, two coarse rounds, a brief fine stage.
+FIT_SEARCH = SearchConfig(
+    subdivisions=0,
+    inplane=6,
+    rounds=((72, 64, 3), (12, 200, 3)),
+    keep=3,
+    fine_points=300,
+    fine_iterations=5,
+    fine_exact_iterations=1,
+    appearance="none",
+    polish_deg=(),
+)
+
+_BINS = 16  # chromaticity bins per axis
+_LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Settings of the `rgbd` detector.
+
+    Attributes:
+        candidates: pieces fitted, the best by appearance.
+        min_area_px: the smallest piece that is a candidate.
+        min_colour: the least colour score (mean per-pixel score) of a candidate piece.
+        explain_m: a pixel's depth is explained by the fitted model within this distance
+            (or 3 model voxels, whichever is more).
+        min_score: a detection below this score is dropped (not found).
+        plausible_colour: a pixel whose 5 x 5 neighbourhood's mean colour score is below
+            this is in a colour the target does not show: out of its fit and its mask.
+        ring_px: width of the ring around a fitted model's outline where the seen surface
+            must not go on (see `_explained`).
+        search: the fit's hypothesis search.
+    """
+
+    candidates: int = 4
+    min_area_px: int = 20
+    min_colour: float = 0.2
+    explain_m: float = 0.006
+    min_score: float = 0.3
+    plausible_colour: float = 0.05
+    ring_px: int = 3
+    search: SearchConfig = FIT_SEARCH
+
+    def __post_init__(self) -> None:
+        check_int(self.candidates, "DetectorConfig.candidates", 1, 64, error=InvalidInputError)
+        check_int(self.min_area_px, "DetectorConfig.min_area_px", 1, error=InvalidInputError)
+        check_int(self.ring_px, "DetectorConfig.ring_px", 1, 20, error=InvalidInputError)
+        for key in ("min_colour", "min_score", "plausible_colour"):
+            check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
+        check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
+        if not isinstance(self.search, SearchConfig):
+            raise InvalidInputError("DetectorConfig.search must be a SearchConfig")
+
+
+def colour_table(record: ObjectRecord) -> np.ndarray:
+    """[32768] float32 in [0, 1]: how typical of the target each colour is, indexed by the
+    colour's 5-bit levels (r >> 3) << 10 | (g >> 3) << 5 | b >> 3. The references' masked
+    pixels fill a 16 x 16 chromaticity histogram (r / sum, g / sum, each channel + 8 so that
+    dark pixels tend to grey), blurred by one bin; a colour scores its bin's count over the
+    90th percentile of the occupied bins' counts, capped at 1."""
+    pixels = record.crops[record.masks].reshape(-1, 3)
+    hist = np.bincount(_chroma_bins(pixels), minlength=_BINS * _BINS).astype(np.float32)
+    hist = cv2.GaussianBlur(hist.reshape(_BINS, _BINS), (5, 5), 1.0).ravel()
+    occupied = hist[hist > 1e-3 * hist.max()]
+    scale = np.percentile(occupied, 90) if len(occupied) else 1.0
+    levels = (np.arange(_LEVELS, dtype=np.int64) * 8 + 4).astype(np.uint8)
+    r, g, b = np.meshgrid(levels, levels, levels, indexing="ij")
+    grid = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)
+    return np.minimum(hist[_chroma_bins(grid)] / max(scale, 1e-9), 1.0).astype(np.float32)
+
+
+def _chroma_bins(rgb: np.ndarray) -> np.ndarray:
+    """Chromaticity bin [M] of colours rgb [M, 3] uint8."""
+    c = rgb.astype(np.float32) + 8.0
+    s = c.sum(axis=1)
+    r = np.minimum((c[:, 0] / s * (_BINS / 0.75)).astype(np.int64), _BINS - 1)
+    g = np.minimum((c[:, 1] / s * (_BINS / 0.75)).astype(np.int64), _BINS - 1)
+    return r * _BINS + g
+
+
+def _colour_index(rgb: np.ndarray) -> np.ndarray:
+    """The lookup index [H, W] of each pixel of rgb [H, W, 3] uint8 (see `colour_table`)."""
+    q = (rgb >> 3).astype(np.int32)
+    return (q[..., 0] << 10) | (q[..., 1] << 5) | q[..., 2]
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    mask: np.ndarray  # [H, W] bool
+    score: float
+    T_cam_obj: np.ndarray
+
+
+class RGBDDetector(Detector):
+    """Finds the registered object in an RGB-D frame (see the module docstring)."""
+
+    name = "rgbd"
+    needs_depth = True
+
+    def __init__(self, config: DetectorConfig | None = None) -> None:
+        self.config = config or DetectorConfig()
+        if not isinstance(self.config, DetectorConfig):
+            raise InvalidInputError(f"config must be a DetectorConfig, got {type(config).__name__}")
+        self._fitter = RGBDEstimator(self.config.search)
+        self._cached: tuple[ObjectRecord, np.ndarray, ObjectModel] | None = None
+        self.timings_ms: dict[str, float] = {}
+
+    def _state(self, record: ObjectRecord) -> tuple[np.ndarray, ObjectModel]:
+        if self._cached is not None and self._cached[0] is record:
+            return self._cached[1], self._cached[2]
+        if not isinstance(record, ObjectRecord):
+            raise InvalidInputError(f"record must be an ObjectRecord, got {type(record).__name__}")
+        arrays = record.features.get(FEATURE_KEY)
+        if arrays is None:
+            raise RecordError(
+                f"record {record.name!r} has no object model, which the rgbd detector needs; "
+                "register it with features=(..., 'rgbd') (`boxgrasp register` caches it "
+                "unless --box rgb)"
+            )
+        model = ObjectModel.from_arrays(arrays)
+        self._cached = (record, colour_table(record), model)
+        return self._cached[1], model
+
+    def detect(
+        self, frame: Frame, record: ObjectRecord, *, prior: np.ndarray | None = None
+    ) -> list[Detection]:
+        """The target's detections in `frame`, best first; [] when it is not in view. The
+        stages' milliseconds of the last call are in `timings_ms`."""
+        if not isinstance(frame, Frame):
+            raise InvalidInputError(f"frame must be a Frame, got {type(frame).__name__}")
+        if frame.depth is None or not (frame.depth > 0).any():
+            what = (
+                "has no depth (an RGB-only camera)"
+                if frame.depth is None
+                else ("has a depth map without a single reading")
+            )
+            raise DepthRequiredError(
+                f"the rgbd detector needs depth: the frame {what}; give the frame a depth map "
+                "or use a detector that works on RGB alone"
+            )
+        if prior is not None:
+            prior = np.asarray(prior, dtype=np.float64)
+            if prior.shape != (4, 4) or not np.isfinite(prior).all():
+                raise InvalidInputError(
+                    f"prior must be a finite [4, 4] T_cam_obj, got {prior!r:.60}"
+                )
+        timings: dict[str, float] = {}
+        with stopwatch(timings, "total"):
+            table, model = self._state(record)
+            with stopwatch(timings, "segments"):
+                seg = segment_frame(frame.depth, frame.K)
+            with stopwatch(timings, "appearance"):
+                colour = table[_colour_index(frame.rgb)]
+                # A colour the target shows (its 5 x 5 neighbourhood's mean: a texture's
+                # rare pixel is not cut out of it).
+                plausible = cv2.blur(colour, (5, 5)) >= self.config.plausible_colour
+                picks = self._candidates(seg, colour, frame, record, prior)
+            fits: list[_Fit] = []
+            with stopwatch(timings, "fit"):
+                for label in picks:
+                    fit = self._fit(frame, record, model, seg, colour, plausible, label, prior)
+                    if fit is not None:
+                        fits.append(fit)
+            detections = self._decide(fits)
+        self.timings_ms = timings
+        return detections
+
+    # -- the steps ---------------------------------------------------------------------------
+
+    def _candidates(
+        self,
+        seg: Segments,
+        colour: np.ndarray,
+        frame: Frame,
+        record: ObjectRecord,
+        prior: np.ndarray | None,
+    ) -> list[int]:
+        """Labels of the pieces to fit: at least min_area_px and min_colour, the best
+        `candidates` by colour score (with a prior, those near its projection first)."""
+        cfg = self.config
+        flat = seg.labels.ravel()
+        sums = np.bincount(flat, weights=colour.ravel(), minlength=seg.count + 1)
+        score = sums / np.maximum(seg.areas, 1)
+        ok = (seg.areas >= cfg.min_area_px) & (score >= cfg.min_colour)
+        ok[0] = False
+        labels = np.flatnonzero(ok)
+        rank = score[labels].copy()
+        if prior is not None and len(labels):
+            near = self._near_prior(seg, labels, frame, record, prior)
+            rank = rank + near  # the pieces near the prior first
+        order = labels[np.argsort(-rank, kind="stable")]
+        return [int(i) for i in order[: cfg.candidates]]
+
+    @staticmethod
+    def _near_prior(
+        seg: Segments, labels: np.ndarray, frame: Frame, record: ObjectRecord, prior: np.ndarray
+    ) -> np.ndarray:
+        """[len(labels)] 1.0 for the pieces with a pixel in the prior's projected box grown
+        by half its size, else 0."""
+        corners = record.box.corners()
+        p = corners @ prior[:3, :3].T + prior[:3, 3]
+        if (p[:, 2] <= 0).any():
+            return np.zeros(len(labels))
+        uv = p[:, :2] / p[:, 2:] * [frame.K[0, 0], frame.K[1, 1]] + frame.K[:2, 2]
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        grow = 0.5 * (hi - lo)
+        h, w = seg.labels.shape
+        u0, v0 = np.clip(np.floor(lo - grow), 0, [w, h]).astype(int)
+        u1, v1 = np.clip(np.ceil(hi + grow) + 1, 0, [w, h]).astype(int)
+        inside = np.unique(seg.labels[v0:v1, u0:u1])
+        return np.isin(labels, inside).astype(np.float64)
+
+    def _fit(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        label: int,
+        prior: np.ndarray | None,
+    ) -> _Fit | None:
+        """The model fitted to the pixels of piece `label` in a colour the target shows, its
+        explained mask and its score (None where the fit fails)."""
+        piece = (seg.labels == label) & plausible
+        if piece.sum() < self.config.min_area_px:
+            return None
+        box = mask_box(piece)
+        query = Query(frame.rgb, frame.K, Detection(box, piece), frame.depth)
+        seeds = None if prior is None else prior[None]
+        est = self._fitter.search(query, record, seeds)
+        if not est.ok:
+            return None
+        T = np.asarray(est.T_cam_obj, dtype=np.float64)
+        mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
+        if mask.sum() < self.config.min_area_px:
+            return None
+        colour_score = float(colour[mask].mean())
+        piece_explained = float((mask & piece).sum() / max(piece.sum(), 1))
+        score = colour_score * confirmed * np.sqrt(piece_explained) * (1.0 - leak) ** 2
+        return _Fit(mask, float(np.clip(score, 0.0, 1.0)), T)
+
+    def _explained(
+        self,
+        frame: Frame,
+        model: ObjectModel,
+        seg: Segments,
+        plausible: np.ndarray,
+        T: np.ndarray,
+    ) -> tuple[np.ndarray, float, float]:
+        """(mask [H, W] bool of the readings the model at pose T explains, the share of the
+        model's unoccluded drawn pixels the depth confirms, the share of the readings in a
+        ring `ring_px` wide around the drawn silhouette that continue its surface). The
+        model's camera-facing points are drawn as discs a voxel wide into a depth buffer; a
+        pixel is explained where its reading lies within the tolerance of the buffer, off the
+        support plane, in a colour the target shows; a drawn pixel is unoccluded where the
+        reading is not in front of the buffer by more than it. A ring pixel continues the
+        surface where its reading, off the plane and in the target's colours, lies within
+        the tolerance of the nearest drawn depth: the object seen goes on past the model's
+        outline, so it is a larger one (of the target's family) or the model sits wrong on
+        it; the target's own outline meets the table, a jump or another colour."""
+        K = frame.K
+        depth = frame.depth
+        h, w = depth.shape
+        p = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        n = model.normals.astype(np.float64) @ T[:3, :3].T
+        front = ((p * n).sum(axis=1) < 0) & (p[:, 2] > 1e-3)
+        p = p[front]
+        if len(p) < 10:
+            return np.zeros((h, w), bool), 0.0, 0.0
+        u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.intp)
+        v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.intp)
+        radius = int(np.clip(np.ceil(0.75 * model.voxel_m * K[0, 0] / np.median(p[:, 2])), 1, 6))
+        reach = radius + self.config.ring_px
+        u0, v0 = max(u.min() - reach, 0), max(v.min() - reach, 0)
+        u1, v1 = min(u.max() + reach + 1, w), min(v.max() + reach + 1, h)
+        if u1 <= u0 or v1 <= v0:
+            return np.zeros((h, w), bool), 0.0, 0.0
+        inside = (u >= u0) & (u < u1) & (v >= v0) & (v < v1)
+        buf = np.full((v1 - v0, u1 - u0), np.inf, dtype=np.float32)
+        np.minimum.at(buf, (v[inside] - v0, u[inside] - u0), p[inside, 2].astype(np.float32))
+        k = 2 * radius + 1
+        buf = cv2.erode(buf, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        drawn = np.isfinite(buf)
+        tol = max(self.config.explain_m, 3.0 * model.voxel_m, 4.0 * seg.noise_m)
+        z = depth[v0:v1, u0:u1]
+        read = z > 0
+        off_plane = ~seg.on_plane[v0:v1, u0:u1]
+        colour_ok = plausible[v0:v1, u0:u1]
+        explained = drawn & read & (np.abs(z - buf) <= tol) & off_plane & colour_ok
+        seen_past = drawn & read & (z > buf + tol)  # the camera sees behind the model
+        r = self.config.ring_px
+        ring_k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
+        nearest = cv2.erode(buf, ring_k)  # the least drawn depth within r pixels
+        ring = np.isfinite(nearest) & ~drawn & read
+        continues = ring & off_plane & colour_ok & (np.abs(z - nearest) <= 2.0 * tol)
+        mask = np.zeros((h, w), bool)
+        mask[v0:v1, u0:u1] = explained
+        n_exp, n_past = int(explained.sum()), int(seen_past.sum())
+        leak = int(continues.sum()) / max(int(ring.sum()), 1)
+        return mask, n_exp / max(n_exp + n_past, 1), leak
+
+    def _decide(self, fits: list[_Fit]) -> list[Detection]:
+        """Detections of the fits scoring at least min_score, best first, a fit dropped
+        where its mask mostly repeats a better one's (IoU over 0.5)."""
+        kept: list[_Fit] = []
+        for fit in sorted(fits, key=lambda f: -f.score):
+            if fit.score < self.config.min_score:
+                break
+            if any(_iou(fit.mask, k.mask) > 0.5 for k in kept):
+                continue
+            kept.append(fit)
+        return [Detection(mask_box(f.mask), f.mask, f.score) for f in kept]
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    inter = np.count_nonzero(a & b)
+    return inter / max(np.count_nonzero(a | b), 1)

@@ -1,0 +1,196 @@
+"""The `rgbd` detector on real MuJoCo renders of a tabletop scene arranged per test."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from perception.detectors import Frame, detector_names, make_detector
+from perception.detectors.rgbd import RGBDDetector
+from perception.estimators.rgbd import RGBDEstimator
+from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
+from perception.references import render_references
+from perception.registration import build_record
+from perception.sim_query import render_frame
+from scenes.asset import ObjectAsset
+from scenes.builder import CameraConfig, SceneConfig, build_scene
+from scenes.procedural import TEST_SEEDS, make_object
+from sim.scene_render import SceneRenderer
+from sim.simulation import Simulation
+
+
+def _recoloured(asset: ObjectAsset, name: str, rgba) -> ObjectAsset:
+    visual = tuple(dataclasses.replace(v, rgba=rgba) for v in asset.visual)
+    return dataclasses.replace(asset, name=name, visual=visual)
+
+
+def _scaled(asset: ObjectAsset, name: str, s: float) -> ObjectAsset:
+    visual = tuple(dataclasses.replace(v, vertices=v.vertices * s) for v in asset.visual)
+    collision = tuple(c * s for c in asset.collision)
+    return dataclasses.replace(asset, name=name, visual=visual, collision=collision)
+
+
+class _Table:
+    """A scene of the target box, a box of its size in another colour, a box of its family
+    1.5 times its size in its colour, and a thin pole; `arrange` puts some of them where a
+    test wants them (upright, at (x, y) on the table) and parks the rest under the table."""
+
+    def __init__(self) -> None:
+        box = make_object("box", TEST_SEEDS[3], textured=False)
+        self.target = _recoloured(box, "target", (0.8, 0.2, 0.15, 1.0))
+        self.other_colour = _recoloured(box, "blue", (0.15, 0.3, 0.8, 1.0))
+        self.bigger = _scaled(self.target, "bigger", 1.5)
+        pole = make_object("cylinder", TEST_SEEDS[4], textured=False)
+        pole = dataclasses.replace(pole, name="pole")
+        verts = pole.visual[0].vertices * np.array([0.35, 0.35, 1.6])
+        self.pole = dataclasses.replace(
+            pole,
+            visual=(dataclasses.replace(pole.visual[0], vertices=verts, rgba=(0.5, 0.5, 0.5, 1)),),
+            collision=tuple(c * np.array([0.35, 0.35, 1.6]) for c in pole.collision),
+        )
+        assets = [self.target, self.other_colour, self.bigger, self.pole]
+        config = SceneConfig(n_objects=4, objects=assets, camera=CameraConfig(), lying_prob=0.0)
+        scene = build_scene(config, np.random.default_rng(3))
+        self.sim = Simulation(scene)
+        self.renderer = SceneRenderer(self.sim, 640, 480)
+        self.camera = scene.camera
+
+    def name(self, asset: ObjectAsset) -> str:
+        return next(n for n, a in self.sim.scene.assets.items() if a.name == asset.name)
+
+    def arrange(self, where: dict) -> tuple[Frame, dict]:
+        """Render with `where` {asset: (x, y) or (x, y, z)} placed; (frame, {asset name: its
+        visible mask})."""
+        sim = self.sim
+        sim.reset()
+        for name, asset in sim.scene.assets.items():
+            adr = sim.model.jnt_qposadr[sim.model.body_jntadr[sim.body_id(name)]]
+            xyz = where.get(asset.name)
+            if xyz is None:
+                sim.data.qpos[adr : adr + 3] = (0.0, 0.0, -5.0 - adr)
+                continue
+            z = xyz[2] if len(xyz) > 2 else -asset.box_min[2] + 0.0005
+            sim.data.qpos[adr : adr + 3] = (xyz[0], xyz[1], z)
+            sim.data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
+        sim.forward()
+        f = render_frame(self.renderer, self.camera)
+        masks = {a.name: f.segmentation == sim.object_id(n) for n, a in sim.scene.assets.items()}
+        return Frame(f.rgb, f.K, f.depth), masks
+
+    def between(self, asset: ObjectAsset, xy, share: float) -> tuple[float, float, float]:
+        """A point `share` of the way from `asset`'s centre at `xy` to the camera."""
+        eye = self.sim.T_world_cam(self.camera)[:3, 3]
+        centre = np.array([xy[0], xy[1], -asset.box_min[2]])
+        p = centre + share * (eye - centre)
+        return float(p[0]), float(p[1]), float(p[2])
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+@pytest.fixture(scope="module")
+def table():
+    t = _Table()
+    yield t
+    t.renderer.close()
+
+
+@pytest.fixture(scope="module")
+def record(table):
+    rng = np.random.default_rng(0)
+    views = render_references(table.target, 5, rng)
+    record = build_record(views, rng, name="target", symmetric=False)
+    return record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return make_detector("rgbd")
+
+
+XY = (0.5, 0.0)
+
+
+def test_rgbd_is_registered():
+    assert "rgbd" in detector_names()
+    assert isinstance(make_detector("rgbd"), RGBDDetector)
+
+
+def test_finds_the_target_alone_with_its_visible_mask(table, record, detector):
+    frame, masks = table.arrange({"target": XY})
+    dets = detector.detect(frame, record)
+    assert dets and _iou(dets[0].mask, masks["target"]) > 0.8
+    assert 0.0 < dets[0].score <= 1.0
+    assert {"segments", "appearance", "fit", "total"} <= set(detector.timings_ms)
+
+
+def test_a_target_hidden_entirely_is_not_found(table, record, detector):
+    frame, masks = table.arrange({"blue": XY})
+    assert not masks["target"].any()
+    assert detector.detect(frame, record) == []
+
+
+def test_a_touching_neighbour_of_its_size_in_another_colour_is_not_taken(table, record, detector):
+    side = table.target.extents[1] + 0.001
+    frame, masks = table.arrange({"target": XY, "blue": (XY[0], XY[1] + side)})
+    dets = detector.detect(frame, record)
+    assert dets and _iou(dets[0].mask, masks["target"]) > 0.8
+    assert (dets[0].mask & masks["blue"]).sum() < 0.05 * masks["blue"].sum()
+    assert all((d.mask & masks["blue"]).sum() < 0.5 * d.mask.sum() for d in dets)
+
+
+def test_one_of_its_family_of_another_size_is_not_taken(table, record, detector):
+    frame, masks = table.arrange({"bigger": XY})
+    assert detector.detect(frame, record) == []
+
+
+def test_a_target_split_by_an_occluder_is_one_detection_covering_both_parts(
+    table, record, detector
+):
+    import cv2
+
+    frame, masks = table.arrange({"target": XY, "pole": table.between(table.target, XY, 0.4)})
+    n, parts = cv2.connectedComponents(masks["target"].astype(np.uint8))
+    sizes = np.bincount(parts.ravel())[1:]
+    assert (sizes > 200).sum() == 2, "the pole must cut the target in two"
+    dets = detector.detect(frame, record)
+    assert len(dets) >= 1
+    best = dets[0]
+    for label in np.flatnonzero(sizes > 200) + 1:
+        part = parts == label
+        assert (best.mask & part).sum() > 0.7 * part.sum()
+    assert (best.mask & masks["pole"]).sum() < 0.05 * masks["pole"].sum()
+
+
+def test_the_same_inputs_give_the_same_detections(table, record):
+    frame, _ = table.arrange({"target": XY, "blue": (0.45, 0.15)})
+    a = RGBDDetector().detect(frame, record)
+    b = RGBDDetector().detect(frame, record)
+    assert len(a) == len(b) >= 1
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.mask, y.mask)
+        np.testing.assert_array_equal(x.box_xyxy, y.box_xyxy)
+        assert x.score == y.score
+
+
+def test_without_depth_it_fails_saying_depth_is_needed(table, record, detector):
+    frame, _ = table.arrange({"target": XY})
+    with pytest.raises(DepthRequiredError, match="needs depth"):
+        detector.detect(Frame(frame.rgb, frame.K, None), record)
+    with pytest.raises(DepthRequiredError, match="without a single reading"):
+        detector.detect(Frame(frame.rgb, frame.K, np.zeros_like(frame.depth)), record)
+    assert issubclass(DepthRequiredError, InvalidInputError)
+
+
+def test_a_nan_only_depth_is_refused_by_the_frame(table):
+    frame, _ = table.arrange({"target": XY})
+    with pytest.raises(InvalidInputError, match="NaN everywhere"):
+        Frame(frame.rgb, frame.K, np.full(frame.depth.shape, np.nan, np.float32))
+
+
+def test_a_record_without_an_object_model_is_a_record_error(table, record, detector):
+    frame, _ = table.arrange({"target": XY})
+    bare = dataclasses.replace(record, features={})
+    with pytest.raises(RecordError, match="no object model"):
+        detector.detect(frame, bare)
