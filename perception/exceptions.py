@@ -12,7 +12,8 @@ class InvalidInputError(PerceptionError, ValueError):
 
 
 class DepthRequiredError(InvalidInputError):
-    """A frame has no depth and what was asked of it needs depth (an RGB-D detector)."""
+    """A component that needs depth got a frame without it (an RGB-only camera, or a depth
+    map without a single reading): an RGB-D detector."""
 
 
 class RecordError(PerceptionError):
