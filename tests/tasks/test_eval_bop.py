@@ -15,6 +15,7 @@ from perception.detection import detection_from_mask
 from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
 from tasks.bop.export import export_bop
 from tasks.evaluation.config import EvalConfig
+from tasks.evaluation.estimation import NOT_DETECTED
 from tasks.exceptions import ConfigError
 
 CONFIG = EvalConfig(
@@ -113,7 +114,7 @@ def test_detections_json_of_the_masks_gives_the_same_records(ds_path, rgbd_rows,
     for a, b in zip(live, rows, strict=True):
         assert np.allclose(a["T_cam_obj_est"], b["T_cam_obj_est"], atol=1e-9)
     none = eval_bop(ds_path, ["oracle"], detections=write_detections(tmp_path / "e.json", []), **KW)
-    assert all("not visible" in r["failure"] for r in none)
+    assert all(r["failure"] == NOT_DETECTED for r in none)
 
 
 def test_without_onboarding_the_object_is_registered_from_its_model(ds_path, tmp_path):
