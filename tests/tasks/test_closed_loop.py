@@ -4,12 +4,15 @@ re-planning from re-estimates, and the perturb sweep's records and report."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
+from perception.detectors import Detector
 from perception.references import register
+from perception.sim_query import TruthDetector, camera_query
 from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from sim.arm import ArmController
 from sim.simulation import Simulation
@@ -179,3 +182,57 @@ def test_a_sliding_target_is_planned_for_where_it_will_be_when_the_fingers_close
     T = watch.replan_pose("approach", 1.0 + LEG_S, _at(0.5 + 0.01 * LEG_S))
     assert T is not None
     assert T[0, 3] == pytest.approx(0.5 + 0.01 * LEG_S + 0.01 * (2 * LEG_S + BACKOUT_S))
+
+
+class _PrefersSmall(Detector):
+    """The truth detector scored 1 / pixels^2, its priors kept: a real detector whose
+    confidence makes the view with fewer target pixels the better one (score x pixels)."""
+
+    name = "prefers-small"
+
+    def __init__(self) -> None:
+        self.truth, self.priors = TruthDetector(), []
+
+    def detect(self, frame, record, *, prior=None):
+        self.priors.append(prior)
+        return [
+            dataclasses.replace(d, score=1.0 / float(d.mask.sum()) ** 2)
+            for d in self.truth.detect(frame, record)
+        ]
+
+
+def test_re_detection_takes_the_last_pose_as_prior_and_the_camera_its_detections_show_best():
+    from perception.estimators import make_estimator
+    from sim.scene_render import SceneRenderer
+    from tasks.evaluation.closed_loop import reestimator, view_quality
+
+    sim, name = one_object("box", seed=3)
+    record = register(sim.asset(name), 5, np.random.default_rng(1), features=())
+    config = EvalConfig(estimators=("oracle",), closed_loop=True, closed_loop_camera="best")
+    T_est = sim.T_world_obj(name) @ _at(0.01)  # the open-loop estimate, 1 cm off
+    with SceneRenderer(sim, 160, 120) as renderer:
+        cams = ("panda/wrist", sim.scene.camera)
+        by_mask = {c: view_quality(camera_query(sim, renderer, c, name, None)) for c in cams}
+        detector = _PrefersSmall()
+        by_detector = {
+            c: view_quality(camera_query(sim, renderer, c, name, None, detector=detector))
+            for c in cams
+        }
+        assert min(by_mask.values()) > 0  # both cameras see it
+        chosen = max(by_detector, key=by_detector.get)
+        assert chosen != max(by_mask, key=by_mask.get)  # the detections decide, not the mask
+        detector.priors.clear()
+        log: list[dict] = []
+        oracle = make_estimator("oracle")
+        again = reestimator(sim, renderer, name, oracle, record, config, None, T_est, log, detector)
+        T_new = again()
+        assert T_new is not None
+        assert log[0]["camera"] == ("scene" if chosen == sim.scene.camera else "wrist")
+        assert log[0]["detection"]["detector"] == "prefers-small"
+        assert log[0]["detection"]["iou"] == 1.0 and log[0]["failure"] is None
+        for prior, c in zip(detector.priors, cams, strict=True):  # the last pose in each camera
+            np.testing.assert_allclose(prior, np.linalg.inv(sim.T_world_cam(c)) @ T_est)
+        again()
+        np.testing.assert_allclose(
+            detector.priors[-1], np.linalg.inv(sim.T_world_cam(cams[1])) @ T_new, atol=1e-9
+        )
