@@ -249,6 +249,13 @@ def print_summary(summary: dict) -> None:
             else:
                 cells.append(f"{100 * v:.1f}%")
         print(f"{name:<14}" + "".join(f"{c:>20}" for c in cells))
+    det = summary.get("detection")
+    if det and det["n_frames"]:
+        recall = "-" if det["recall"] is None else f"{100 * det['recall']:.1f}%"
+        print(
+            f"detector {det['detector']}: recall {recall} (IoU >= 0.5, {det['n_frames']} "
+            f"frames), false detections {100 * det['false_detection_rate']:.1f}%"
+        )
     for pair, by in summary["paired"].items():
         d = by["all"]["ADD(S)-0.1d"]
         if d is not None:

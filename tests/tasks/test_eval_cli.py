@@ -146,3 +146,17 @@ def test_truth_noise_with_another_detector_is_refused(tmp_path, capsys, flag):
     stress = ["stress", sweep, "--quiet", "--out", str(tmp_path / "s"), "--detector", other]
     assert main(stress) == 2
     assert "--detector truth" in _one_error_line(capsys)
+
+
+def test_eval_records_its_detector_in_the_config_and_prints_its_recall(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "o"
+    small = ["--image-size", "160", "120", "--ref-size", "64", "--overlays", "0"]
+    assert main([*_eval(out), *small, "--detector", "truth", "--mask-noise", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "detector truth: recall 100.0% (IoU >= 0.5, 1 frames)" in printed
+    config = json.loads((out / "config.json").read_text())
+    assert config["detector"] == "truth" and config["mask_noise"] == 1.0
+    (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert record["detection"]["detector"] == "truth" and record["detection"]["iou"] > 0.5
