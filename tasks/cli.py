@@ -24,6 +24,7 @@ from tasks.exceptions import TaskError
 __all__ = ["main"]
 
 COMMANDS = ("demo", "render", "register", "train", "eval", "stress", "repair")
+COMMANDS += ("export_bop", "eval_bop")  # the BOP format both ways (tasks.bop)
 
 _USER_ERRORS = (SceneError, SimError, PerceptionError, TaskError, FileNotFoundError)
 

@@ -1,0 +1,113 @@
+"""`boxgrasp eval-bop DATASET_DIR`: estimators on a BOP dataset's test images, pose only
+(`tasks.bop.eval_bop`): ADD(S)-0.1d, MSSD, MSPD and AR per estimator (and object), with
+timing. `--estimator bop:FILE.csv` grades a results file computed elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "print_table"]
+
+NAME = "eval-bop"
+HELP = "evaluate pose estimators (or a BOP results file) on a BOP dataset's test images"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The dataset, estimators, detections, registration and output options."""
+    parser.add_argument("dataset", type=Path, metavar="DATASET_DIR", help="a BOP dataset folder")
+    parser.add_argument(
+        "--estimator",
+        default="rgbd",
+        metavar="NAME[,NAME...]",
+        help="estimator names as for `boxgrasp eval`, or bop:RESULTS.csv to grade a BOP "
+        "results file (comma-separated)",
+    )
+    parser.add_argument("--split", default="test", help="the folder of test images (test)")
+    parser.add_argument(
+        "--targets", default="bop19", choices=("bop19", "bop24"),
+        help="which test_targets_*.json lists the targets (bop19)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--detections", default=None, metavar="FILE.json",
+        help="BOP 2D detections (e.g. CNOS's) instead of the dataset's mask_visib",
+    )  # fmt: skip
+    parser.add_argument(
+        "--refs", type=int, default=5,
+        help="model renders per object where the dataset has no onboarding views (5)",
+    )  # fmt: skip
+    parser.add_argument("--ref-size", type=int, default=256, help="render size of those (256)")
+    parser.add_argument("--box-source", default="depth", choices=("depth", "rgb", "true"))
+    parser.add_argument("--max-targets", type=int, default=None, help="the first N targets only")
+    parser.add_argument(
+        "--bop-results", default=None, metavar="DIR",
+        help="write each estimator's estimates as DIR/METHOD_DATASET-test.csv",
+    )  # fmt: skip
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="write records.jsonl and summary.json here"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def print_table(summary: dict) -> None:
+    """One line per estimator: n, ADD(S)-0.1d, AR_MSSD, AR_MSPD, their mean, BOP24 MSSD."""
+    keys = ("n", "adds_or_add_01d", "AR_MSSD", "AR_MSPD", "AR_MSSD_MSPD", "AR_MSSD_bop24",
+            "median_ms")  # fmt: skip
+    heads = ("n", "ADD(S)-0.1d", "AR_MSSD", "AR_MSPD", "AR(MSSD,MSPD)", "AR_MSSD_24", "ms")
+    print(f"{'estimator':<24}" + "".join(f"{h:>14}" for h in heads))
+    for name, s in summary.items():
+        a = s["all"]
+        cells = []
+        for k in keys:
+            v = a[k]
+            if v is None or (isinstance(v, float) and v != v):
+                cells.append("-")
+            elif k == "n":
+                cells.append(str(v))
+            elif k == "median_ms":
+                cells.append(f"{v:.1f}")
+            else:
+                cells.append(f"{v:.3f}")
+        print(f"{name[:24]:<24}" + "".join(f"{c:>14}" for c in cells))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate; print the table; write what was asked."""
+    from perception.bop.dataset import BopDataset
+    from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
+    from tasks.evaluation.config import check_estimators
+    from tasks.exceptions import ConfigError
+
+    names = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    if not names:
+        raise ConfigError("--estimator: give at least one estimator name")
+    check_estimators(tuple(n for n in names if not n.startswith("bop:")))
+    if args.max_targets is not None and args.max_targets < 1:
+        raise ConfigError(f"--max-targets must be at least 1, got {args.max_targets}")
+    step = None if args.quiet else (lambda m: print(m, flush=True))
+    rows = eval_bop(
+        args.dataset, names, split=args.split, targets=args.targets, detections=args.detections,
+        n_refs=args.refs, ref_size=args.ref_size, box_source=args.box_source,
+        max_targets=args.max_targets, on_step=step,
+    )  # fmt: skip
+    summary = summarize(rows)
+    print_table(summary)
+    if args.bop_results is not None:
+        name = BopDataset(args.dataset, args.split).name
+        for p in write_bop_results(rows, args.bop_results, name, args.split):
+            print(f"wrote {p}")
+    if args.out is not None:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for fname, text in (
+            ("records.jsonl", "".join(json.dumps(r) + "\n" for r in rows)),
+            ("summary.json", json.dumps(summary, indent=1) + "\n"),
+        ):
+            tmp = out / (fname + ".tmp")
+            tmp.write_text(text)
+            os.replace(tmp, out / fname)
+        print(f"wrote {out}/records.jsonl, summary.json")
+    return 0

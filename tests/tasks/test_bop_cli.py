@@ -1,0 +1,63 @@
+"""`boxgrasp export-bop` and `boxgrasp eval-bop` end to end, and their bad input: one line on
+stderr and exit code 2."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from tasks.cli import main
+
+SCENE = ["--episodes", "2", "--clutter", "3", "--image-size", "320", "240", "--refs", "3",
+         "--ref-size", "128", "--seed", "3", "--quiet"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "set"
+    assert main(["export-bop", *SCENE, "--out", str(out)]) == 0
+    return out
+
+
+def test_export_then_eval_bop_then_replay(dataset, tmp_path, capsys):
+    capsys.readouterr()
+    res = tmp_path / "res"
+    rc = main(["eval-bop", str(dataset), "--estimator", "oracle", "--refs", "3", "--ref-size",
+               "128", "--bop-results", str(res), "--out", str(tmp_path / "o"),
+               "--quiet"])  # fmt: skip
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "AR_MSSD" in out and "oracle" in out
+    (csv,) = res.glob("oracle_*-test.csv")
+    assert (tmp_path / "o" / "summary.json").is_file()
+    rc = main(["eval-bop", str(dataset), "--estimator", f"bop:{csv}", "--quiet"])
+    assert rc == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("bop:"))
+    assert line.split()[2] == "1.000"  # ADD(S)-0.1d of the replayed oracle
+
+
+def _one_line_exit_2(capsys, argv) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err
+    return err
+
+
+def test_bad_input_is_one_line_and_exit_2(dataset, tmp_path, capsys):
+    err = _one_line_exit_2(capsys, ["eval-bop", str(tmp_path / "none"), "--estimator", "oracle"])
+    assert "no such dataset folder" in err
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset, bad)
+    (bad / "test/000000/scene_gt.json").write_text("{")
+    err = _one_line_exit_2(capsys, ["eval-bop", str(bad), "--estimator", "oracle", "--quiet"])
+    assert "scene_gt.json: not valid JSON" in err
+    csv = tmp_path / "x.csv"
+    csv.write_text("scene_id,im_id,obj_id,score,R,t\n")
+    err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--estimator", f"bop:{csv}"])
+    assert "header" in err
+    err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--estimator", "nosuch"])
+    assert "unknown estimator" in err
+    err = _one_line_exit_2(capsys, ["export-bop", *SCENE, "--out", str(dataset)])
+    assert "exists" in err
