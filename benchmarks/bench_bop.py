@@ -1,0 +1,128 @@
+"""BOP both ways, measured: export time, eval-bop's scores, and agreement with the sim's eval.
+
+    python benchmarks/bench_bop.py [--episodes 10] [--clutter 5] [--estimators rgbd]
+                                   [--export-scenes 0]
+
+1. The eval's first --episodes scenes (--seed, --clutter, --visible; 640x480, 5 references)
+   exported as a BOP dataset (`boxgrasp export-bop`), timed.
+2. `eval_bop` on it with the oracle and --estimators: ADD(S)-0.1d, AR_MSSD, AR_MSPD, their
+   mean and BOP 2024's MSSD AR, median ms per estimate (a table).
+3. The sim's own evaluation of the same episodes (`run_episode`, no grasp): ADD(S)-0.1d per
+   estimator and the share of targets whose ADD(S)-0.1d flag agrees with eval-bop's (the
+   export's depth PNG rounds depth to 0.05 mm, which an estimator may feel).
+4. Each estimator's estimates written as a BOP results file and replayed (`bop:FILE`): the
+   largest pose difference and whether every record's flag is the same.
+5. With --export-scenes M, the export of M more scenes (onboarding included), timed alone.
+
+Writes benchmarks/results/bench_bop.json.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _cli import Parser, at_least, user_errors, write_run
+
+from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
+from tasks.bop.export import export_bop
+from tasks.evaluation.config import EvalConfig, check_estimators
+from tasks.evaluation.episode import run_episode
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def main() -> None:
+    parser = Parser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--clutter", type=int, default=5)
+    parser.add_argument("--visible", type=float, nargs=2, default=None, metavar=("MIN", "MAX"))
+    parser.add_argument("--estimators", default="rgbd")
+    parser.add_argument("--export-scenes", type=int, default=0)
+    args = parser.parse_args()
+    at_least(1, episodes=args.episodes, clutter=args.clutter)
+    at_least(0, seed=args.seed, export_scenes=args.export_scenes)
+    names = tuple(n.strip() for n in args.estimators.split(",") if n.strip())
+    check_estimators(names)
+    t_start = time.perf_counter()
+    all_names = ("oracle", *[n for n in names if n != "oracle"])
+    config = EvalConfig(
+        estimators=all_names, episodes=args.episodes, seed=args.seed, clutter=args.clutter,
+        visible=None if args.visible is None else tuple(args.visible), grasp=False, overlays=0,
+    )  # fmt: skip
+    summary: dict = {}
+    with tempfile.TemporaryDirectory(prefix="bench_bop_") as tmp:
+        root = Path(tmp) / "set"
+        ex = export_bop(config, root)
+        summary["export"] = {"scenes": ex["scenes"], "seconds": ex["seconds"],
+                             "s_per_scene": ex["seconds"] / ex["scenes"]}  # fmt: skip
+        print(f"export: {ex['scenes']} scenes in {ex['seconds']:.1f} s")
+        t = time.perf_counter()
+        rows = eval_bop(root, all_names)
+        summary["eval_bop_s"] = time.perf_counter() - t
+        scores = summarize(rows)
+        summary["eval_bop"] = {n: s["all"] for n, s in scores.items()}
+        t = time.perf_counter()
+        sim = [r for i in range(config.episodes) for r in run_episode(config, i).records]
+        summary["eval_sim_s"] = time.perf_counter() - t
+        agree = {}
+        for n in all_names:
+            a = [r for r in rows if r["estimator"] == n]
+            b = [r for r in sim if r["estimator"] == n]
+            flags_bop = [r["adds_or_add_01d"] for r in a]
+            flags_sim = [r["adds_or_add_01d"] for r in b]
+            agree[n] = {
+                "n": len(a),
+                "adds_or_add_01d_bop": float(np.mean(flags_bop)),
+                "adds_or_add_01d_sim": float(np.mean(flags_sim)),
+                "flags_agree": float(np.mean([x == y for x, y in zip(flags_bop, flags_sim,
+                                                                     strict=True)])),
+            }  # fmt: skip
+        summary["bop_vs_sim"] = agree
+        replay = {}
+        for p, n in zip(write_bop_results(rows, Path(tmp) / "res", ex["dataset"]), all_names,
+                        strict=True):  # fmt: skip
+            back = eval_bop(root, [f"bop:{p}"])
+            live = [r for r in rows if r["estimator"] == n]
+            d = [
+                np.abs(np.subtract(x["T_cam_obj_est"], y["T_cam_obj_est"])).max()
+                for x, y in zip(live, back, strict=True)
+                if x["T_cam_obj_est"] is not None and y["T_cam_obj_est"] is not None
+            ]
+            replay[n] = {
+                "max_pose_diff": float(max(d)) if d else None,
+                "same_flags": all(
+                    x["adds_or_add_01d"] == y["adds_or_add_01d"]
+                    for x, y in zip(live, back, strict=True)
+                ),  # fmt: skip
+            }
+        summary["replay"] = replay
+        if args.export_scenes:
+            big = config.with_(episodes=args.export_scenes, seed=args.seed + 1)
+            ex2 = export_bop(big, Path(tmp) / "big")
+            summary["export_big"] = {"scenes": ex2["scenes"], "seconds": ex2["seconds"]}
+            print(f"export: {ex2['scenes']} scenes (5 refs each) in {ex2['seconds']:.1f} s")
+    heads = ("estimator", "n", "ADD(S).1d bop", "ADD(S).1d sim", "agree", "AR_MSSD", "AR_MSPD",
+             "AR(2)", "AR_MSSD24", "ms")  # fmt: skip
+    print("".join(f"{h:>14}" for h in heads))
+    for n in all_names:
+        s, g = summary["eval_bop"][n], agree[n]
+        cells = (n, g["n"], g["adds_or_add_01d_bop"], g["adds_or_add_01d_sim"], g["flags_agree"],
+                 s["AR_MSSD"], s["AR_MSPD"], s["AR_MSSD_MSPD"], s["AR_MSSD_bop24"],
+                 s["median_ms"])  # fmt: skip
+        print("".join(f"{c:>14.3f}" if isinstance(c, float) else f"{c!s:>14}" for c in cells))
+    for n, r in replay.items():
+        print(
+            f"replay {n}: max |T - T_replayed| {r['max_pose_diff']}, same flags {r['same_flags']}"
+        )
+    out = RESULTS / "bench_bop.json"
+    write_run(out, summary, [], args, t_start)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    with user_errors():
+        main()
