@@ -47,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write each estimator's estimates as DIR/METHOD_DATASET-test.csv",
     )  # fmt: skip
     parser.add_argument(
+        "--from-run", default=None, metavar="RUN_DIR",
+        help="instead of estimating: write a `boxgrasp eval` run's estimates on the scenes "
+        "this dataset was exported from as BOP results (into --bop-results) and grade them",
+    )  # fmt: skip
+    parser.add_argument(
         "--out", default=None, metavar="DIR", help="write records.jsonl and summary.json here"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -82,6 +87,16 @@ def run(args: argparse.Namespace) -> int:
     from tasks.exceptions import ConfigError
 
     names = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    if args.from_run is not None:
+        from tasks.bop.results_out import run_to_bop_results
+
+        if args.bop_results is None:
+            raise ConfigError("--from-run writes BOP results: give --bop-results DIR")
+        files = run_to_bop_results(args.from_run, args.dataset, args.bop_results)
+        for p in files:
+            print(f"wrote {p}")
+        names = tuple(f"bop:{p}" for p in files)
+        args.bop_results = None  # written already
     if not names:
         raise ConfigError("--estimator: give at least one estimator name")
     check_estimators(tuple(n for n in names if not n.startswith("bop:")))

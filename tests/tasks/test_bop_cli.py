@@ -3,6 +3,7 @@ stderr and exit code 2."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import pytest
@@ -61,3 +62,25 @@ def test_bad_input_is_one_line_and_exit_2(dataset, tmp_path, capsys):
     assert "unknown estimator" in err
     err = _one_line_exit_2(capsys, ["export-bop", *SCENE, "--out", str(dataset)])
     assert "exists" in err
+
+
+def test_an_eval_run_s_estimates_become_bop_results_and_are_graded(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["eval", *SCENE, "--estimator", "oracle", "--no-grasp", "--overlays", "0",
+                 "--out", str(run)]) == 0  # fmt: skip
+    res = tmp_path / "res"
+    capsys.readouterr()
+    rc = main(["eval-bop", str(dataset), "--from-run", str(run), "--bop-results", str(res),
+               "--quiet"])  # fmt: skip
+    assert rc == 0
+    out = capsys.readouterr().out
+    (csv,) = res.glob("oracle_bg*-test.csv")
+    line = next(x for x in out.splitlines() if x.startswith("bop:"))
+    assert line.split()[1:4] == ["2", "1.000", "1.000"]  # n, ADD(S)-0.1d, AR_MSSD
+    other = tmp_path / "other"  # the same run, claimed for other scenes (another seed)
+    shutil.copytree(run, other)
+    cfg = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "seed": 4}))
+    err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--from-run", str(other),
+                                    "--bop-results", str(res)])  # fmt: skip
+    assert "export the run's scene options" in err
