@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -48,7 +49,16 @@ from geometry import check_int, check_number
 from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 
-__all__ = ["DepthView", "in_free_space", "object_symmetries", "rotation_about"]
+__all__ = [
+    "DepthView",
+    "Symmetry",
+    "colour_agreement",
+    "in_free_space",
+    "infer_symmetry",
+    "object_symmetries",
+    "rotation_about",
+    "symmetry_axis",
+]
 
 
 class DepthView(Protocol):
@@ -252,3 +262,221 @@ def in_free_space(
     idx = np.flatnonzero(front)[inside]
     out[idx] = z[idx] < free_to[v[inside], u[inside]] - margin
     return out
+
+
+# --- what a registration infers: the shape's symmetries, and which of them the colour keeps ---
+
+
+class RecordViews(Protocol):
+    """What `infer_symmetry` reads of a registration (`perception.record.ObjectRecord` has
+    it): box, crops [N, S, S, 3] uint8, masks [N, S, S] bool, depths [N, S, S] metres (0 =
+    none), K_crops [N, 3, 3], T_cam_obj [N, 4, 4]."""
+
+    box: Box3D
+    crops: np.ndarray
+    masks: np.ndarray
+    depths: np.ndarray
+    K_crops: np.ndarray
+    T_cam_obj: np.ndarray
+
+
+# All the points of 5 to 10 views of 128 x 128 crops.
+SHAPE_POINTS = 100_000
+# A surface point whose colour is compared: chromaticity within this (L1 of r, g, b shares)...
+CHROMA_TOL = 0.06
+# ... plus this over the darker one's r + g + b (0-765).
+CHROMA_DARK = 6.0
+# A turn keeps the look where its pairs agree nearly as often as the same point's two views do.
+LOOK_SLACK = 0.15
+
+
+@dataclass(frozen=True, eq=False)
+class Symmetry:
+    """The symmetries a registration inferred for an object (`infer_symmetry`), object frame.
+
+    turns [S, 4, 4]: the rigid transforms T_obj_obj' that map the object's *shape* onto
+    itself (`object_symmetries` of the reference depth), identity first; looks_same [S] bool:
+    which of them also keep its look (the reference colour finds itself again: a plain box's
+    half turn, not a printed one's), True for the identity. source: how they were found
+    ("references": from the reference depth and colour; "inferred on load": the same, for a
+    record file written before records held them; "none": no depth to tell, the identity).
+    A pose right up to a shape turn is as good for a grasp (`tasks.grasp_planner` plans over
+    `turns`); one right up to a look-same turn cannot be told from the truth by any camera.
+    """
+
+    turns: np.ndarray
+    looks_same: np.ndarray
+    source: str = "references"
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.turns, dtype=np.float64)
+        look = np.asarray(self.looks_same, dtype=bool)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0 or not np.isfinite(T).all():
+            raise InvalidInputError(f"Symmetry.turns must be finite [S>=1, 4, 4], got {T.shape}")
+        if np.abs(T[0] - np.eye(4)).max() > 1e-9:
+            raise InvalidInputError("Symmetry.turns must start with the identity")
+        if look.shape != (len(T),) or not look[0]:
+            raise InvalidInputError(
+                f"Symmetry.looks_same must be [{len(T)}] bool, True for the identity, got "
+                f"{look.shape}"
+            )
+        T.setflags(write=False)
+        look.setflags(write=False)
+        object.__setattr__(self, "turns", T)
+        object.__setattr__(self, "looks_same", look)
+
+    @classmethod
+    def identity(cls, source: str = "none") -> Symmetry:
+        """No symmetry but the identity (an object whose shape nothing maps onto itself, or a
+        registration without depth to tell)."""
+        return cls(np.eye(4)[None], np.ones(1, dtype=bool), source)
+
+    def axis(self, box: Box3D, *, looks: bool = False) -> np.ndarray | None:
+        """The box axis [3] (object frame, unit) of a continuous symmetry (`symmetry_axis`) of
+        the shape, or with looks=True of the look as well; None if there is none."""
+        return symmetry_axis(self.turns[self.looks_same] if looks else self.turns, box)
+
+    def discrete(self, *, looks: bool = False) -> np.ndarray:
+        """The turns [S', 4, 4], identity first, of the shape (looks=True: that keep the
+        look too)."""
+        return self.turns[self.looks_same] if looks else self.turns
+
+
+def infer_symmetry(record: RecordViews, *, max_pairs: int = 1500, **kwargs) -> Symmetry:
+    """The symmetries of a registered object: those of the shape the reference depth shows
+    (`object_symmetries` on all the back-projected reference depth, tested against the views'
+    free space; identity first), and which of them the reference colour keeps
+    (`colour_agreement`: a printed box's half turn maps its shape onto itself but its label
+    elsewhere; a turn keeps the look where its share is within `LOOK_SLACK` of the identity's
+    across views). The identity alone for a registration without depth. kwargs go to
+    `object_symmetries`. Deterministic: the same record gives the same Symmetry."""
+    points = _record_points(record, SHAPE_POINTS)
+    if len(points) == 0:
+        return Symmetry.identity("none")
+    views = [
+        _View(depth, mask, K, T)
+        for depth, mask, K, T in zip(
+            record.depths, record.masks, record.K_crops, record.T_cam_obj, strict=True
+        )
+    ]
+    shape = object_symmetries(points, record.box, views=views, **kwargs)
+    if len(shape) == 1:
+        return Symmetry(shape, np.ones(1, dtype=bool))
+    same, base = colour_agreement(record, shape, max_pairs=max_pairs)
+    looks = same >= base - LOOK_SLACK
+    looks[0] = True
+    return Symmetry(shape, looks)
+
+
+def colour_agreement(
+    record: RecordViews, transforms: np.ndarray, *, max_pairs: int = 1500
+) -> tuple[np.ndarray, float]:
+    """(share [S], base): for each transform S [S, 4, 4], the share of reference surface
+    pixels whose colour the turn finds again: a masked pixel of view i with depth, at object
+    point X, is compared with the pixel of each view j that sees S X on its surface (its depth
+    within 1.5 % of the box diagonal of S X's, off the silhouette edge), agreeing when their
+    chromaticities lie within `CHROMA_TOL` (+ `CHROMA_DARK` over the darker's r + g + b:
+    brightness is not compared, since shading differs between views).
+    base: the same share for the identity across two different views (the same point seen
+    twice: what rendering, shading and resampling leave of agreement). At most max_pairs
+    pixels per view, evenly thinned."""
+    n = len(record.crops)
+    tol = max(0.015 * record.box.diagonal, 1e-4)
+    samples, targets = [], []
+    for i in range(n):
+        depth = np.asarray(record.depths[i], dtype=np.float64)
+        mask = np.asarray(record.masks[i], dtype=bool)
+        inner = _eroded(mask) & (depth > 0)
+        v, u = np.nonzero(inner)
+        step = max(1, math.ceil(len(v) / max_pairs))
+        v, u = v[::step], u[::step]
+        K, T = np.asarray(record.K_crops[i]), np.asarray(record.T_cam_obj[i])
+        z = depth[v, u]
+        cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+        T_obj_cam = np.linalg.inv(T)
+        X = cam @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
+        samples.append((X, record.crops[i][v, u].astype(np.float64)))
+        targets.append((K, T, depth, inner, record.crops[i].astype(np.float64)))
+
+    def share(S: np.ndarray, same_view: bool) -> float:
+        agree = total = 0
+        for i, (X, colour) in enumerate(samples):
+            Y = X @ S[:3, :3].T + S[:3, 3]
+            for j, (K, T, depth, inner, rgb) in enumerate(targets):
+                if j == i and not same_view:
+                    continue
+                cam = Y @ T[:3, :3].T + T[:3, 3]
+                z = cam[:, 2]
+                ok = z > 1e-6
+                u = np.round(K[0, 0] * cam[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
+                v = np.round(K[1, 1] * cam[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
+                h, w = depth.shape
+                ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+                u, v = np.where(ok, u, 0), np.where(ok, v, 0)
+                ok &= inner[v, u] & (np.abs(depth[v, u] - z) < tol)
+                if not ok.any():
+                    continue
+                agree += int(_same_colour(colour[ok], rgb[v[ok], u[ok]]).sum())
+                total += int(ok.sum())
+        return agree / total if total else 0.0
+
+    base = share(np.eye(4), same_view=False)
+    return np.array([share(S, same_view=True) for S in transforms]), base
+
+
+def _same_colour(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[M] bool: colours a, b [M, 3] (0-255) alike in chromaticity and brightness."""
+    sa, sb = a.sum(axis=1) + 3.0, b.sum(axis=1) + 3.0
+    chroma = np.abs((a + 1.0) / sa[:, None] - (b + 1.0) / sb[:, None]).sum(axis=1)
+    # 8-bit steps weigh more in a dark colour's shares.
+    return chroma <= CHROMA_TOL + CHROMA_DARK / np.minimum(sa, sb)
+
+
+def _eroded(mask: np.ndarray) -> np.ndarray:
+    """The mask less its one-pixel rim (where the colour blends with the background)."""
+    from scipy.ndimage import binary_erosion
+
+    return binary_erosion(mask, iterations=1)
+
+
+class _View:
+    """A reference view as `object_symmetries` reads it (`DepthView`)."""
+
+    def __init__(self, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, T: np.ndarray):
+        self.depth, self.mask, self.K, self.T_cam_obj = depth, mask, K, T
+
+
+def _record_points(record: RecordViews, max_points: int) -> np.ndarray:
+    """Object-frame points [M, 3] of the masked reference depth, evenly thinned."""
+    clouds = []
+    for depth, mask, K, T in zip(
+        record.depths, record.masks, record.K_crops, record.T_cam_obj, strict=True
+    ):
+        valid = (np.asarray(depth) > 0) & np.asarray(mask, dtype=bool)
+        v, u = np.nonzero(valid)
+        if not len(v):
+            continue
+        z = np.asarray(depth)[v, u].astype(np.float64)
+        cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+        T_obj_cam = np.linalg.inv(T)
+        clouds.append(cam @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3])
+    if not clouds:
+        return np.zeros((0, 3))
+    pts = np.concatenate(clouds)
+    return pts[:: max(1, math.ceil(len(pts) / max_points))]
+
+
+def symmetry_axis(
+    symmetries: np.ndarray, box: Box3D, spin_step_deg: float = 30.0
+) -> np.ndarray | None:
+    """The box axis [3] (object frame, unit) about which every turn in steps of spin_step_deg
+    is among `symmetries` (a continuous symmetry, as `object_symmetries` samples one), or
+    None."""
+    S = np.asarray(symmetries, dtype=np.float64)
+    n = round(360.0 / spin_step_deg)
+    for a in range(3):
+        axis = np.eye(3)[a]
+        turns = [rotation_about(axis, 2.0 * math.pi * k / n, box.center) for k in range(1, n)]
+        if all(_known(T, list(S)) for T in turns):
+            return axis
+    return None

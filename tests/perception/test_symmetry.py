@@ -4,6 +4,7 @@ onto itself."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,7 +16,7 @@ from perception.box import Box3D
 from perception.exceptions import InvalidInputError
 from perception.references import register
 from perception.registration import backproject
-from perception.symmetry import object_symmetries, rotation_about
+from perception.symmetry import Symmetry, infer_symmetry, object_symmetries, rotation_about
 from perception.types import ReferenceView
 from scenes.procedural import make_object
 
@@ -163,3 +164,84 @@ def test_bad_input_is_refused(points, kwargs, match):
     box = Box3D([-0.01] * 3, [0.01] * 3)
     with pytest.raises(InvalidInputError, match=match):
         object_symmetries(points, box, **kwargs)
+
+
+# --- what registration infers: the shape's turns, and which of them keep the look ---
+
+INFERRED = {
+    "plain box": ("box", 1000002, False),
+    "printed box": ("box", 1000002, True),
+    "plain can": ("cylinder", 1000001, False),
+    "printed can": ("cylinder", 1000001, True),
+    "mug": ("mug", 1000002, False),
+}
+
+
+@pytest.fixture(scope="module")
+def inferred():
+    """name -> (record, Symmetry inferred from 5 reference views)."""
+    out = {}
+    for name, (family, seed, textured) in INFERRED.items():
+        asset = make_object(family, seed, textured=textured)
+        record = register(asset, 5, np.random.default_rng(0), features=())
+        out[name] = (record, infer_symmetry(record))
+    return out
+
+
+def test_a_plain_box_registers_with_its_three_half_turns_and_no_axis(inferred):
+    record, sym = inferred["plain box"]
+    assert len(sym.turns) == 4 and sym.looks_same.all()
+    assert sym.axis(record.box) is None
+    angles = np.degrees(np.linalg.norm(_rotvecs(sym.turns[1:]), axis=1))
+    np.testing.assert_allclose(angles, 180.0, atol=1e-6)
+
+
+def test_a_printed_box_s_half_turns_are_its_shape_s_but_not_its_look_s(inferred):
+    record, sym = inferred["printed box"]
+    assert len(sym.turns) == 4
+    np.testing.assert_array_equal(sym.looks_same, [True, False, False, False])
+    assert len(sym.discrete(looks=True)) == 1
+
+
+def test_a_can_registers_with_an_axis_and_a_printed_one_s_look_has_none(inferred):
+    record, sym = inferred["plain can"]
+    np.testing.assert_allclose(sym.axis(record.box), [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(sym.axis(record.box, looks=True), [0.0, 0.0, 1.0])
+    record, sym = inferred["printed can"]
+    np.testing.assert_allclose(sym.axis(record.box), [0.0, 0.0, 1.0])
+    assert sym.axis(record.box, looks=True) is None
+
+
+def test_a_mug_with_its_handle_registers_with_neither_turns_nor_an_axis(inferred):
+    record, sym = inferred["mug"]
+    np.testing.assert_array_equal(sym.turns, np.eye(4)[None])
+    assert sym.axis(record.box) is None
+
+
+def test_inferring_twice_gives_the_same_symmetry(inferred):
+    for record, sym in inferred.values():
+        again = infer_symmetry(record)
+        np.testing.assert_array_equal(again.turns, sym.turns)
+        np.testing.assert_array_equal(again.looks_same, sym.looks_same)
+
+
+def test_a_registration_without_depth_infers_the_identity(inferred):
+    record, _ = inferred["plain can"]
+    flat = dataclasses.replace(record, depths=np.zeros_like(record.depths))
+    sym = infer_symmetry(flat)
+    assert sym.source == "none"
+    np.testing.assert_array_equal(sym.turns, np.eye(4)[None])
+
+
+@pytest.mark.parametrize(
+    ("turns", "looks", "match"),
+    [
+        (np.zeros((1, 4, 4)), [True], "identity"),
+        (np.eye(4)[None], [False], "looks_same"),
+        (np.eye(4)[None], [True, True], "looks_same"),
+        (np.eye(3)[None], [True], r"\[S>=1, 4, 4\]"),
+    ],
+)
+def test_a_malformed_symmetry_is_refused(turns, looks, match):
+    with pytest.raises(InvalidInputError, match=match):
+        Symmetry(turns, np.array(looks))
