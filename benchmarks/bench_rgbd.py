@@ -146,7 +146,7 @@ def reference_views(cfg: EvalConfig, asset, seed: int):  # noqa: ANN001, ANN201
     draws it (stream 1 of the episode seed)."""
     rng = phase_rng(seed, 1, 0)
     views = render_references(asset, cfg.n_refs, rng, size=cfg.ref_size)
-    return views, build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    return views, build_record(views, rng, name=asset.name)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,12 +1,15 @@
 """`ObjectRecord`: everything an estimator knows about a registered object, and its file form.
 
 A record holds the object's box (object frame), the reference crops with their intrinsics,
-poses, masks and depth, the reference corner heatmaps, and per-estimator cached features. It
-does not hold the object's diameter or mesh: estimators must not know them.
+poses, masks and depth, the reference corner heatmaps, the symmetries registration inferred
+from them (`perception.symmetry.Symmetry`), and per-estimator cached features. It does not
+hold the object's diameter, mesh or the asset's symmetry flag: estimators must not know them.
 
 On disk a record is one `.npz` (no pickle) with a `format_version`; metadata is JSON stored as
 a string array. Writes go to a temporary file that is renamed into place, so a crash never
-leaves half a record.
+leaves half a record. A file written before records held their symmetries (no
+`symmetry_turns`) loads with them inferred from its views then (`infer_symmetry`, source
+"inferred on load"); the asset flag such a file carries in its metadata is not read.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from perception.box import Box3D
-from perception.exceptions import RecordError
+from perception.exceptions import InvalidInputError, RecordError
 from perception.files import new_file_mode
+from perception.symmetry import Symmetry, infer_symmetry
 
 __all__ = ["ObjectRecord", "FORMAT_VERSION"]
 
@@ -39,8 +43,10 @@ class ObjectRecord:
     intrinsics); T_cam_obj [N, 4, 4] (the registered reference poses, noisy if registration
     was); masks [N, S, S] bool; depths [N, S, S] float32 metres (zeros for RGB-only
     registration); heatmaps [N, 8, S, S] float32 in (0, 1] (corners of `box` in each crop);
-    features: estimator name -> {array name -> array}; symmetric: the object's symmetry flag;
-    meta: JSON-able extra facts (source, box_source, timings).
+    features: estimator name -> {array name -> array}; symmetry: the symmetries inferred from
+    the references (`perception.registration.build_record` infers them; the default, the
+    identity with source "not inferred", is for records built by hand); meta: JSON-able extra
+    facts (source, box_source, timings).
     """
 
     name: str
@@ -52,7 +58,7 @@ class ObjectRecord:
     depths: np.ndarray
     heatmaps: np.ndarray
     features: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
-    symmetric: bool = False
+    symmetry: Symmetry = field(default_factory=lambda: Symmetry.identity("not inferred"))
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -96,7 +102,7 @@ class ObjectRecord:
         meta = {
             "format_version": FORMAT_VERSION,
             "name": self.name,
-            "symmetric": bool(self.symmetric),
+            "symmetry_source": self.symmetry.source,
             "meta": self.meta,
         }
         arrays = {
@@ -110,6 +116,8 @@ class ObjectRecord:
             "masks": self.masks,
             "depths": self.depths,
             "heatmaps": self.heatmaps.astype(np.float16),  # smooth maps: half precision is plenty
+            "symmetry_turns": self.symmetry.turns,
+            "symmetry_looks_same": self.symmetry.looks_same,
         }
         for est, feats in self.features.items():
             for key, a in feats.items():
@@ -163,7 +171,7 @@ class ObjectRecord:
                 if key.startswith(_FEATURE_PREFIX):
                     est, name = key[len(_FEATURE_PREFIX) :].split("/", 1)
                     features.setdefault(est, {})[name] = a
-            return cls(
+            record = cls(
                 name=meta["name"],
                 box=Box3D(data["box_min"], data["box_max"]),
                 crops=data["crops"],
@@ -173,8 +181,17 @@ class ObjectRecord:
                 depths=data["depths"],
                 heatmaps=data["heatmaps"].astype(np.float32),
                 features=features,
-                symmetric=bool(meta["symmetric"]),
                 meta=meta.get("meta", {}),
             )
-        except (KeyError, ValueError, json.JSONDecodeError) as exc:
+            if "symmetry_turns" in data:
+                symmetry = Symmetry(
+                    data["symmetry_turns"],
+                    data["symmetry_looks_same"],
+                    str(meta.get("symmetry_source", "references")),
+                )
+            else:
+                found = infer_symmetry(record)
+                symmetry = dataclasses.replace(found, source=f"inferred on load ({found.source})")
+        except (KeyError, ValueError, json.JSONDecodeError, InvalidInputError) as exc:
             raise RecordError(f"{path} is a damaged object record ({exc!r})") from exc
+        return dataclasses.replace(record, symmetry=symmetry)

@@ -157,7 +157,6 @@ def register(
         views,
         rng,
         name=asset.name,
-        symmetric=asset.symmetric,
         box_source=source,
         crop_size=crop_size,
         pose_noise=pose_noise,

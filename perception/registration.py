@@ -24,6 +24,7 @@ from perception.detection import mask_box
 from perception.exceptions import InvalidInputError
 from perception.heatmap import corner_heatmaps
 from perception.record import ObjectRecord
+from perception.symmetry import infer_symmetry
 from perception.types import FeatureSource, ReferenceView
 
 __all__ = [
@@ -267,7 +268,6 @@ def build_record(
     rng: np.random.Generator,
     *,
     name: str,
-    symmetric: bool = False,
     box_source: str = "depth",
     crop_size: int = 128,
     pose_noise: tuple[float, float] = (0.0, 0.0),
@@ -282,7 +282,9 @@ def build_record(
     deviations added to the view poses first, as a reconstruction would err. features: the
     estimators (`perception.types.FeatureSource`, e.g. from `make_estimator`) whose `prepare`
     results are cached, given the views as this registration sees them (poses with their
-    noise, no depth for an RGB-only box). meta["timings_ms"] gets the time of each step.
+    noise, no depth for an RGB-only box). The record's symmetries are inferred from its
+    reference depth and colour (`perception.symmetry.infer_symmetry`; the identity without
+    depth). meta["timings_ms"] gets the time of each step.
     """
     if box_source not in BOX_SOURCES:
         raise InvalidInputError(f"box_source must be one of {BOX_SOURCES}, got {box_source!r}")
@@ -322,7 +324,6 @@ def build_record(
         masks=np.stack(masks),
         depths=np.stack(depths),
         heatmaps=np.stack(heat),
-        symmetric=bool(symmetric),
         meta={
             **(meta or {}),
             "box_source": box_source,
@@ -331,7 +332,13 @@ def build_record(
         },
     )
     t_crops = time.perf_counter()
-    timings = {"box": 1e3 * (t_box - t0), "crops": 1e3 * (t_crops - t_box)}
+    record = dataclasses.replace(record, symmetry=infer_symmetry(record))
+    t_sym = time.perf_counter()
+    timings = {
+        "box": 1e3 * (t_box - t0),
+        "crops": 1e3 * (t_crops - t_box),
+        "symmetry": 1e3 * (t_sym - t_crops),
+    }
     for estimator in features:
         t = time.perf_counter()
         record = record.with_features(estimator.feature_key, estimator.prepare(views, record))

@@ -298,8 +298,9 @@ class Symmetry:
     itself (`object_symmetries` of the reference depth), identity first; looks_same [S] bool:
     which of them also keep its look (the reference colour finds itself again: a plain box's
     half turn, not a printed one's), True for the identity. source: how they were found
-    ("references": from the reference depth and colour; "inferred on load": the same, for a
-    record file written before records held them; "none": no depth to tell, the identity).
+    ("references": from the reference depth and colour; "no depth": a registration without
+    depth, the identity; "inferred on load (...)": one of those, for a record file written
+    before records held them; "not inferred": the default of a record built by hand).
     A pose right up to a shape turn is as good for a grasp (`tasks.grasp_planner` plans over
     `turns`); one right up to a look-same turn cannot be told from the truth by any camera.
     """
@@ -326,7 +327,7 @@ class Symmetry:
         object.__setattr__(self, "looks_same", look)
 
     @classmethod
-    def identity(cls, source: str = "none") -> Symmetry:
+    def identity(cls, source: str = "no depth") -> Symmetry:
         """No symmetry but the identity (an object whose shape nothing maps onto itself, or a
         registration without depth to tell)."""
         return cls(np.eye(4)[None], np.ones(1, dtype=bool), source)
@@ -352,7 +353,7 @@ def infer_symmetry(record: RecordViews, *, max_pairs: int = 1500, **kwargs) -> S
     `object_symmetries`. Deterministic: the same record gives the same Symmetry."""
     points = _record_points(record, SHAPE_POINTS)
     if len(points) == 0:
-        return Symmetry.identity("none")
+        return Symmetry.identity("no depth")
     views = [
         _View(depth, mask, K, T)
         for depth, mask, K, T in zip(

@@ -525,10 +525,11 @@ class RGBDEstimator(Estimator):
         (weighed by the visible texture, as when it overrules the depth): the turn is for
         appearance to judge, and a new winner by a hair is the best of more draws, not the
         turn found. Up to `polish_rounds` rounds, each from the new winner. Not for a
-        symmetric record (its turns are one pose) nor without appearance."""
+        record whose shape has an axis (`_spins`: its turns are one pose) nor without
+        appearance."""
         cfg = self.config
         best, margin = self._choose(state, *poses[:3], appearance)
-        if appearance is None or not cfg.polish_deg or state.record.symmetric:
+        if appearance is None or not cfg.polish_deg or _spins(state.record):
             return poses, best, margin
         scorer, least, evidence = appearance
         for _ in range(cfg.polish_rounds):
@@ -637,14 +638,14 @@ MARGIN_LEADS = 5.0
 
 def _elsewhere(state: Prepared, A: np.ndarray, b: np.ndarray, best: int) -> np.ndarray:
     """[H] bool: the poses (A, b) that put the object somewhere else than pose `best` does,
-    a mean distance of the model samples (ADD; ADD-S for a symmetric record) over a tenth
-    of the box diagonal."""
+    a mean distance of the model samples (ADD; ADD-S where the record's shape has an axis,
+    `_spins`) over a tenth of the box diagonal."""
     x = state.points[state.sample]
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
     p = apply_poses(R, t, x)  # camera frame [3, H, S]
     ref = p[:, best]  # [3, S]
-    if state.record.symmetric:
+    if _spins(state.record):
         tree = cKDTree(ref.T)
         flat = np.stack([p[0].ravel(), p[1].ravel(), p[2].ravel()], 1)
         dist = tree.query(flat, k=1)[0].reshape(p.shape[1:])
@@ -652,6 +653,13 @@ def _elsewhere(state: Prepared, A: np.ndarray, b: np.ndarray, best: int) -> np.n
         d = p - ref[:, None, :]
         dist = np.sqrt((d * d).sum(axis=0))
     return dist.mean(axis=1) > 0.1 * state.record.box.diagonal
+
+
+def _spins(record: ObjectRecord) -> bool:
+    """Whether the shape registration inferred has a continuous axis (a can, a bowl): its
+    turns about it are one pose to the depth and to a grasp (`perception.symmetry.Symmetry`;
+    the record's inference, never the asset's flag)."""
+    return record.symmetry.axis(record.box) is not None
 
 
 def _failed(reason: str, timings: dict[str, float], t_before: float) -> PoseEstimate:

@@ -6,7 +6,8 @@ the points; `fit_candidates` does it to a list. The points are the registration'
 (`record_points`: the masked reference depth back-projected with the registered poses) for
 the planner, the true mesh's (`surface_points`) for the oracle; this rescues concave shapes
 whose box centre is empty (an L-block). `record_symmetries` gives a registered object's
-symmetries (`perception.symmetry.object_symmetries`) for `symmetric_frames`.
+symmetries (those its registration inferred, `perception.symmetry.infer_symmetry`) for
+`symmetric_frames`.
 """
 
 from __future__ import annotations
@@ -15,8 +16,6 @@ import numpy as np
 
 from perception.record import ObjectRecord
 from perception.registration import backproject
-from perception.symmetry import object_symmetries
-from perception.types import ReferenceView
 from scenes.asset import ObjectAsset
 from scenes.panda import GRIPPER_MAX_OPENING
 from tasks.grasp_planner.candidates import (
@@ -58,41 +57,13 @@ def record_points(record: ObjectRecord, max_points: int = 6000) -> np.ndarray:
     return pts[::step]
 
 
-def record_symmetries(record: ObjectRecord, **kwargs) -> np.ndarray:
-    """The symmetries T_obj_obj' [S, 4, 4] of a registered object, identity first: those of
-    `perception.symmetry.object_symmetries` on its back-projected reference depth
-    (`record_points`, all of it) tested against its reference views (free space); the
-    identity alone for an RGB-only registration. kwargs go to `object_symmetries`.
-    Computed once per record object (kept while it lives, like `surface_points`)."""
-    key = (id(record), tuple(sorted(kwargs.items())))
-    cached = _SYMMETRY_CACHE.get(key)
-    if cached is not None and cached[0] is record:
-        return cached[1]
-    points = record_points(record, max_points=_SYMMETRY_POINTS)
-    if len(points) == 0:
-        out = np.eye(4)[None]
-    else:
-        views = [
-            ReferenceView(rgb, depth, mask, K, T)
-            for rgb, depth, mask, K, T in zip(
-                record.crops,
-                record.depths,
-                record.masks,
-                record.K_crops,
-                record.T_cam_obj,
-                strict=True,
-            )
-        ]
-        out = object_symmetries(points, record.box, views=views, **kwargs)
-    out.setflags(write=False)
-    if len(_SYMMETRY_CACHE) > 64:
-        _SYMMETRY_CACHE.clear()
-    _SYMMETRY_CACHE[key] = (record, out)
-    return out
-
-
-_SYMMETRY_POINTS = 100_000  # all of 5 to 10 views of 128 x 128 crops
-_SYMMETRY_CACHE: dict[tuple, tuple[ObjectRecord, np.ndarray]] = {}
+def record_symmetries(record: ObjectRecord) -> np.ndarray:
+    """The symmetries T_obj_obj' [S, 4, 4] of a registered object's shape, identity first:
+    those its registration inferred from the reference depth and colour and stored in the
+    record (`record.symmetry.turns`, `perception.symmetry.infer_symmetry`; the identity alone
+    for an RGB-only registration). The shape's, not only the look's: a grasp does not see the
+    label. Never the asset's symmetry flag, which is only for scoring."""
+    return record.symmetry.turns
 
 
 def fit_candidates(

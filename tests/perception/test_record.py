@@ -35,7 +35,10 @@ def test_record_save_load_round_trips(record, tmp_path):
     path = record.save(tmp_path / "rec")
     assert path.suffix == ".npz" and list(tmp_path.iterdir()) == [path]  # no temp file left
     back = ObjectRecord.load(path)
-    assert back.name == record.name and back.symmetric == record.symmetric
+    assert back.name == record.name
+    np.testing.assert_array_equal(back.symmetry.turns, record.symmetry.turns)
+    np.testing.assert_array_equal(back.symmetry.looks_same, record.symmetry.looks_same)
+    assert back.symmetry.source == record.symmetry.source == "references"
     np.testing.assert_array_equal(back.box.min, record.box.min)
     for key in ("crops", "K_crops", "T_cam_obj", "masks", "depths"):
         np.testing.assert_array_equal(getattr(back, key), getattr(record, key))
@@ -44,6 +47,35 @@ def test_record_save_load_round_trips(record, tmp_path):
         for k, a in feats.items():
             np.testing.assert_array_equal(back.features[est][k], a)
     assert back.meta == json.loads(json.dumps(record.meta))
+
+
+@pytest.fixture(scope="module")
+def can_record():
+    asset = make_object("cylinder", 1_000_001, textured=False)
+    return register(asset, 5, np.random.default_rng(0), crop_size=96, render_size=192, features=())
+
+
+def test_a_record_holds_the_symmetry_its_registration_inferred_not_the_asset_flag(can_record):
+    assert can_record.symmetry.source == "references"
+    np.testing.assert_allclose(can_record.symmetry.axis(can_record.box), [0.0, 0.0, 1.0])
+    assert "symmetric" not in json.dumps(can_record.meta)
+    assert can_record.meta["timings_ms"]["symmetry"] > 0
+
+
+def test_a_record_file_without_symmetries_loads_with_them_inferred(can_record, tmp_path):
+    """A file from before records held their symmetries (and with the asset flag, here
+    contradicting the shape, in its metadata as such files had it)."""
+    path = can_record.save(tmp_path / "new")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("symmetry_")}
+    meta = json.loads(str(arrays["meta_json"]))
+    del meta["symmetry_source"]
+    arrays["meta_json"] = np.array(json.dumps({**meta, "symmetric": False}))
+    np.savez(tmp_path / "old.npz", **arrays)
+    back = ObjectRecord.load(tmp_path / "old.npz")
+    assert back.symmetry.source == "inferred on load (references)"
+    np.testing.assert_array_equal(back.symmetry.turns, can_record.symmetry.turns)
+    np.testing.assert_array_equal(back.symmetry.looks_same, can_record.symmetry.looks_same)
 
 
 def test_loading_another_version_or_a_corrupt_file_is_a_clear_error(record, tmp_path):

@@ -41,7 +41,7 @@ from sim.object_view import ObjectViewRenderer
 def _registered(asset, seed=0):
     rng = np.random.default_rng(seed)
     views = render_references(asset, 5, rng)
-    record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    record = build_record(views, rng, name=asset.name)
     return record.with_features("rgbd", RGBDEstimator().prepare(views, record))
 
 

@@ -229,7 +229,7 @@ def test_a_registration_without_depth_infers_the_identity(inferred):
     record, _ = inferred["plain can"]
     flat = dataclasses.replace(record, depths=np.zeros_like(record.depths))
     sym = infer_symmetry(flat)
-    assert sym.source == "none"
+    assert sym.source == "no depth"
     np.testing.assert_array_equal(sym.turns, np.eye(4)[None])
 
 

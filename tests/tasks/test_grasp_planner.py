@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from perception.box import Box3D
 from perception.references import register
-from perception.symmetry import rotation_about
+from perception.symmetry import infer_symmetry, rotation_about
 from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from scenes.panda import GRIPPER_MAX_OPENING
 from sim.arm import ArmController
@@ -226,10 +226,11 @@ def test_a_box_s_own_half_turns_lay_out_no_new_grasps(single_scene):
     assert _plan_summary(pooled) == _plan_summary(plain)
 
 
-def test_record_symmetries_are_kept_per_record_and_rgb_only_gives_the_identity(capsule_scene):
+def test_record_symmetries_are_the_registration_s_and_rgb_only_gives_the_identity(capsule_scene):
     _, _, name, record = capsule_scene
-    assert record_symmetries(record) is record_symmetries(record)
-    rgb_only = dataclasses.replace(record, depths=np.zeros_like(record.depths))
+    assert record_symmetries(record) is record.symmetry.turns
+    no_depth = dataclasses.replace(record, depths=np.zeros_like(record.depths))
+    rgb_only = dataclasses.replace(no_depth, symmetry=infer_symmetry(no_depth))
     np.testing.assert_array_equal(record_symmetries(rgb_only), np.eye(4)[None])
 
 
