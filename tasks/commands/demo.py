@@ -62,7 +62,7 @@ def demo_config(out: str, seed: int, n_objects: int, grasp: bool, rerun: str | N
 def _table(records: list[dict], estimators: tuple[str, ...]) -> str:
     head = (
         f"{'object':<24} {'visible':>7}  {'estimator':<11} {'rot err':>9} {'trans err':>9} "
-        f"{'ADD(S)<0.1d':>11}  grasp"
+        f"{'ADD(S)<0.1d':>11} {'ADD<0.1d':>8}  grasp"
     )
     lines = [head, "-" * len(head)]
     targets = sorted({r["target"] for r in records if r["target"] is not None})
@@ -83,7 +83,8 @@ def _table(records: list[dict], estimators: tuple[str, ...]) -> str:
             else:
                 grasp = "success" if r["grasp_success"] else f"fail ({r['grasp_failure']})"
             ok = "yes" if r["adds_or_add_01d"] else "no"
-            lines.append(f"{lead}  {name:<11} {err} {ok:>11}  {grasp}")
+            plain = "yes" if r["add_01d"] else "no"
+            lines.append(f"{lead}  {name:<11} {err} {ok:>11} {plain:>8}  {grasp}")
     return "\n".join(lines)
 
 

@@ -221,8 +221,8 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
 
 def print_summary(summary: dict) -> None:
     """A short table of the main metrics per estimator on stdout."""
-    keys = ("ADD(S)-0.1d", "Proj2D@5px", "ADD-AUC", "rot_err_deg_median", "trans_err_cm_median",
-            "grasp_success", "n_queries")  # fmt: skip
+    keys = ("ADD(S)-0.1d", "ADD-0.1d", "Proj2D@5px", "ADD-AUC", "rot_err_deg_median",
+            "trans_err_cm_median", "grasp_success", "n_queries")  # fmt: skip
     print(f"{'estimator':<14}" + "".join(f"{k:>20}" for k in keys))
     for name, est in summary["estimators"].items():
         cells = []
@@ -238,13 +238,14 @@ def print_summary(summary: dict) -> None:
                 cells.append(f"{100 * v:.1f}%")
         print(f"{name:<14}" + "".join(f"{c:>20}" for c in cells))
     for pair, by in summary["paired"].items():
-        d = by["all"]["ADD(S)-0.1d"]
-        if d is not None:
-            lo, hi = (100 * x for x in d["ci95"])
-            print(
-                f"{pair}: ADD(S)-0.1d {100 * d['difference']:+.1f} points "
-                f"(95 % interval over episodes {lo:+.1f} to {hi:+.1f})"
-            )
+        for key in ("ADD(S)-0.1d", "ADD-0.1d"):
+            d = by["all"].get(key)
+            if d is not None:
+                lo, hi = (100 * x for x in d["ci95"])
+                print(
+                    f"{pair}: {key} {100 * d['difference']:+.1f} points "
+                    f"(95 % interval over episodes {lo:+.1f} to {hi:+.1f})"
+                )
 
 
 def run(args: argparse.Namespace) -> int:

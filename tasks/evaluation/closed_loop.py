@@ -136,8 +136,8 @@ def reestimator(
     `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
     or the estimator fails), tracked from the last one (`Estimator.track`; the first from
     T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
-    used, its ADD(S) error against the truth of that instant (null without a pose) and its
-    milliseconds."""
+    used, its ADD(S) and plain ADD errors against the truth of that instant (null without a
+    pose) and its milliseconds."""
     cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
     cameras["best"] = cameras["wrist"] + cameras["scene"]
     last = [np.asarray(T_world_obj, dtype=np.float64)]
@@ -163,6 +163,7 @@ def reestimator(
             {
                 "camera": "scene" if camera == sim.scene.camera else "wrist",
                 "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
+                "add_m": finite_or_none(add(asset.model_points, T_gt, T)) if ok else None,
                 "ms": 1000.0 * (time.perf_counter() - t),
             }
         )

@@ -114,7 +114,9 @@ def metrics_table(rows: Sequence[tuple[str, dict]], first: str = "estimator") ->
 
 
 def refs_table(runs: Sequence[Run], key: str = _MAIN) -> str:
-    """Estimators x number of references: `key` (percent) of each, as the paper tabulates."""
+    """Estimators x number of references: `key` (percent) of each, as the paper tabulates;
+    for ADD(S)-0.1d, plain ADD-0.1d beside it ("ADD(S) / ADD": what the symmetric scoring
+    forgives)."""
     refs = sorted({r.config.n_refs for r in runs})
     names = _estimators(runs)
     rows = []
@@ -124,13 +126,22 @@ def refs_table(runs: Sequence[Run], key: str = _MAIN) -> str:
             recs = [
                 x for r in runs if r.config.n_refs == n for x in r.records if x["estimator"] == name
             ]
-            cells.append(_fmt(metrics(recs)[key]) if recs else "-")
+            cells.append(_with_plain(metrics(recs), key) if recs else "-")
         rows.append([name, *cells])
-    return markdown_table([f"{key} % / references", *map(str, refs)], rows)
+    label = f"{key} / ADD-0.1d" if key == _MAIN else key
+    return markdown_table([f"{label} % / references", *map(str, refs)], rows)
+
+
+def _with_plain(m: dict, key: str = _MAIN) -> str:
+    """`key` of metrics m in percent, and for ADD(S)-0.1d plain ADD-0.1d beside it."""
+    if key != _MAIN:
+        return _fmt(m[key])
+    return f"{_fmt(m[_MAIN])} / {_fmt(m['ADD-0.1d'])}"
 
 
 def object_table(records: Sequence[dict], estimators: Sequence[str]) -> str:
-    """Per object asset and estimator: ADD(S)-0.1d, median errors, grasp success, queries."""
+    """Per object asset and estimator: ADD(S)-0.1d, ADD-0.1d, median errors, grasp success,
+    queries."""
     objects = sorted({r["object"] for r in records if r["object"] is not None})
     rows = []
     for obj in objects:
@@ -140,26 +151,28 @@ def object_table(records: Sequence[dict], estimators: Sequence[str]) -> str:
                 continue
             m = metrics(recs)
             rows.append([
-                obj, name, _fmt(m[_MAIN]), _fmt(m["rot_err_deg_median"], "num"),
+                obj, name, _fmt(m[_MAIN]), _fmt(m["ADD-0.1d"]),
+                _fmt(m["rot_err_deg_median"], "num"),
                 _fmt(m["trans_err_cm_median"], "num"), _fmt(m["grasp_success"]),
                 str(m["n_queries"]),
             ])  # fmt: skip
-    header = ["object", "estimator", "ADD(S)-0.1d %", "rot err median (deg)",
+    header = ["object", "estimator", "ADD(S)-0.1d %", "ADD-0.1d %", "rot err median (deg)",
               "trans err median (cm)", "grasp success %", "queries"]  # fmt: skip
     return markdown_table(header, rows)
 
 
 def visibility_table(summary: dict) -> str:
-    """Visibility bin x estimator: ADD(S)-0.1d % (queries)."""
+    """Visibility bin x estimator: ADD(S)-0.1d % / ADD-0.1d % (queries)."""
     names = list(summary["estimators"])
     rows = []
     for b, _, _ in VISIBILITY_BINS:
         cells = []
         for name in names:
             m = summary["estimators"][name]["by_visibility"][b]
-            cells.append(f"{_fmt(m[_MAIN])} ({m['n_queries']})")
+            cells.append(f"{_with_plain(m)} ({m['n_queries']})")
         rows.append([b, *cells])
-    return markdown_table(["visible fraction", *(f"{n}: {_MAIN} % (queries)" for n in names)], rows)
+    header = ["visible fraction", *(f"{n}: {_MAIN} / ADD-0.1d % (queries)" for n in names)]
+    return markdown_table(header, rows)
 
 
 def paired_table(summary: dict) -> str:
@@ -368,7 +381,8 @@ def report_markdown(run: Run, out: Path) -> str:
             else ""
         )
         + ". Failed estimates count as misses (infinite error), never skipped. "
-        "ADD(S) uses ADD-S for objects flagged symmetric; thresholds are 10 % of the object's "
+        "ADD(S) uses ADD-S for objects flagged symmetric (the asset's flag, used only to "
+        "score), plain ADD for every object beside it; thresholds are 10 % of the object's "
         "diameter (the largest distance between mesh vertices) and 5 px for Proj2D; AUCs "
         "integrate accuracy over 0-10 cm.",
         "",

@@ -60,7 +60,7 @@ METRIC_KEYS = (
     "n_queries",
 )
 TIMING_KEYS = ("estimate_ms_median", "estimate_ms_p90", "register_s_median")
-PAIRED_KEYS = ("ADD(S)-0.1d", "ADD-S-AUC")
+PAIRED_KEYS = ("ADD(S)-0.1d", "ADD-0.1d", "ADD-S-AUC")
 AUC_MAX_M = 0.1  # the AUCs integrate accuracy over 0-10 cm
 
 
@@ -99,9 +99,10 @@ def metrics(rows: Sequence[dict]) -> dict:
 
 def _scores(rows: Sequence[dict]) -> dict[str, np.ndarray]:
     """Per-query scores [N] whose means are the `PAIRED_KEYS` metrics of `rows`."""
-    _, e_adds, e_either, diam = _pose_errors(rows)
+    e_add, e_adds, e_either, diam = _pose_errors(rows)
     return {
         "ADD(S)-0.1d": (e_either < 0.1 * diam).astype(np.float64),
+        "ADD-0.1d": (e_add < 0.1 * diam).astype(np.float64),
         "ADD-S-AUC": np.clip(1.0 - e_adds / AUC_MAX_M, 0.0, 1.0),
     }
 

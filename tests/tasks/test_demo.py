@@ -23,6 +23,7 @@ def test_demo_prints_a_per_object_table_and_writes_its_outputs(tmp_path, capsys)
         assert t in stdout
     assert all(isinstance(r["grasp_success"], bool) for r in rows)
     assert "rot err" in stdout and "grasp" in stdout
+    assert "ADD(S)<0.1d" in stdout and "ADD<0.1d" in stdout
     if not CHECKPOINT.is_file():
         assert "skipping boxdreamer" in stdout
     report = (out / "report.md").read_text()

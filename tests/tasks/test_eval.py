@@ -227,6 +227,10 @@ def test_report_builds_with_tables_plots_and_overlays(serial):
     assert len(overlays) == len(config.estimators)
     for name in config.estimators:
         assert f"| {name} |" in text
+    # Plain ADD beside ADD(S) wherever ADD(S) is tabulated: what the symmetric scoring forgives.
+    assert "ADD(S)-0.1d / ADD-0.1d % (queries)" in text
+    assert "ADD(S)-0.1d / ADD-0.1d % / references" in text
+    assert "| ADD(S)-0.1d % | ADD-0.1d % |" in text  # the per-object table
 
 
 def test_an_episode_rerun_alone_gives_the_same_records(serial):
