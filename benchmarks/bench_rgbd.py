@@ -5,16 +5,17 @@
     python benchmarks/bench_rgbd.py --variants rgbd,rgbd-none,boxdreamer+rgbd,boxdreamer+rgbd-seeds
 
 Scenes as `boxgrasp eval` builds them (same config fields, same episode seeds; 640 x 480,
-detection from the segmentation with the default box noise): the target of each scene is
-registered from 5 rendered RGB-D views and every variant estimates its pose from the same
-query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
-(its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
-by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
-and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d
-(and the same up to the symmetries of the textureless objects, `true_symmetries`), the median
-rotation error, the confidence's AUROC (right poses above wrong ones), median and
-90th percentile milliseconds and the median of each stage; and the registration time with
-the object model. Writes benchmarks/results/rgbd.json.
+detection from the segmentation with the evaluation's default box noise, which is 0): the
+target of each scene is registered from 5 rendered RGB-D views and every variant estimates
+its pose from the same query, on one thread. Variants: `rgbd` (the default search),
+`rgbd-none` / `rgbd-keypoints` (its appearance tie-break off / by SIFT votes instead of
+colour), `boxdreamer+rgbd` (seeded by the corner network, with the grid),
+`boxdreamer+rgbd-seeds` (the seeds alone, no grid), and any registered estimator name (e.g.
+`boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d, plain ADD-0.1d beside it, the same up to
+the symmetries of the objects whose look is uniform (`true_symmetries`), the median rotation
+error, the confidence's AUROC (right poses above wrong ones), median and 90th percentile
+milliseconds and the median of each stage; and the registration time with the object model.
+Writes benchmarks/results/rgbd.json.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from sim.simulation import Simulation
 from sim.visibility import pixel_counts
 from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
 from tasks.evaluation.episode import scene_config
+from tasks.grasp_planner import surface_points
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -132,12 +134,15 @@ def evaluation_query(cfg: EvalConfig, index: int, depth_noise: DepthNoise | None
 
 def true_symmetries(asset) -> np.ndarray:  # noqa: ANN001
     """The symmetries [S, 4, 4] of shape and appearance that the evaluation can know from the
-    asset: those of its mesh (`object_symmetries` on its vertices, a complete surface) where
-    it has no texture, else the identity alone (a label breaks them; an object marked
-    symmetric is scored with ADD-S anyway)."""
-    if asset.textured or asset.symmetric:
+    asset: those of its mesh (`object_symmetries` on 20000 points spread over its surface by
+    area, `surface_points`, a complete surface: an imported mesh's vertices alone are too
+    unevenly spread for a turn to land them on each other) where
+    its look is uniform (`ObjectAsset.uniform_look`: no texture, or a MuJoCo texuniform
+    pattern, which a turn leaves looking the same), else the identity alone (a label breaks
+    them; an object marked symmetric is scored with ADD-S anyway)."""
+    if not asset.uniform_look or asset.symmetric:
         return np.eye(4)[None]
-    pts = asset.model_points
+    pts = surface_points(asset, 20000)
     return object_symmetries(pts, Box3D(pts.min(axis=0), pts.max(axis=0)))
 
 
@@ -217,11 +222,15 @@ def main(argv: list[str] | None = None) -> None:
             "visible": visible_fractions[-1],
             "symmetric": asset.symmetric,
             "symmetries": len(symmetries),
+            # What the estimator was told: the registration's inferred symmetry.
+            "inferred_axis": record.symmetry.axis(record.box) is not None,
+            "inferred_turns": len(record.symmetry.turns),
         }
         for n, row in rows.items():
             e_add, e_adds, _, sym, e_up = row["err"][-1]
             scene_row[n] = {
                 "err_d": _finite((e_adds if sym else e_add) / d),
+                "err_d_add": _finite(e_add / d),
                 "err_d_up_to_symmetry": _finite((e_adds if sym else e_up) / d),
                 "rot": _finite(row["rot"][-1]),
             }
@@ -239,18 +248,21 @@ def main(argv: list[str] | None = None) -> None:
         "scenes": scenes,
     }
     print(
-        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'up to sym':>10}{'rot med':>9}{'median ms':>10}"
-        f"{'p90 ms':>8}{'conf AUROC':>11}  stages"
+        f"{'variant':<24}{'ADD(S)-0.1d':>12}{'ADD-0.1d':>9}{'up to sym':>10}{'rot med':>9}"
+        f"{'median ms':>10}{'p90 ms':>8}{'conf AUROC':>11}  stages"
     )
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
         e = add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool))
         score = add_01d(e, err[:, 2])
+        score_add = add_01d(err[:, 0], err[:, 2])
         score_up = add_01d(add_or_adds(err[:, 4], err[:, 1], err[:, 3].astype(bool)), err[:, 2])
         hit = e < 0.1 * err[:, 2]
         stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
         summary = {
             "ADD(S)-0.1d": float(score),
+            # Plain ADD, no symmetry: what the symmetric scoring forgives.
+            "ADD-0.1d": float(score_add),
             # The same, where the true pose counts up to the textureless objects' symmetries
             # (`true_symmetries`): a plain bar's half turns are one pose to the eye, as in BOP.
             "ADD(S)-0.1d_up_to_symmetry": float(score_up),
@@ -268,7 +280,7 @@ def main(argv: list[str] | None = None) -> None:
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
-            f"{n:<24}{100 * score:>11.1f}%{100 * score_up:>9.1f}%"
+            f"{n:<24}{100 * score:>11.1f}%{100 * score_add:>8.1f}%{100 * score_up:>9.1f}%"
             f"{summary['rot_err_deg_median']:>9.2f}"
             f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}"
             f"{_fmt(summary['confidence_auroc']):>11}  {stage_text}"

@@ -87,6 +87,14 @@ class ObjectAsset:
         )
 
     @property
+    def uniform_look(self) -> bool:
+        """Whether its look is uniform, so that a turn of its shape's symmetry looks the same:
+        no texture (flat colours), or only textures its materials lay on uniformly (MuJoCo
+        `texuniform`, a pattern repeated over the surface rather than a label placed once;
+        `meta["texuniform"]`, set by the importer). Truth about the asset, for scoring."""
+        return not self.textured or bool(self.meta.get("texuniform", False))
+
+    @property
     def model_points(self) -> np.ndarray:
         """Vertices of the visual meshes [N, 3] (metres, object frame): the metrics' points."""
         return np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])

@@ -133,7 +133,7 @@ def _load_mujoco(xml: Path) -> ObjectAsset:
     subtree = _subtree(model, body)
     R_wb, p_wb = data.xmat[body].reshape(3, 3), data.xpos[body]
 
-    visual, collision, notes = [], [], []
+    visual, collision, notes, uniform = [], [], [], []
     for g in range(model.ngeom):
         if model.geom_bodyid[g] not in subtree:
             continue
@@ -142,6 +142,8 @@ def _load_mujoco(xml: Path) -> ObjectAsset:
         rgba = _geom_rgba(model, g)
         if model.geom_group[g] in _VISUAL_GROUPS and rgba[3] > 0:
             visual.append(_visual_from_geom(model, g, R, t, rgba, notes))
+            if visual[-1].texture is not None:
+                uniform.append(bool(model.mat_texuniform[model.geom_matid[g]]))
         if model.geom_contype[g] or model.geom_conaffinity[g]:
             collision.append(_points_from_geom(model, g) @ R.T + t)
     if not visual:
@@ -168,7 +170,13 @@ def _load_mujoco(xml: Path) -> ObjectAsset:
         symmetric=str(source.get("category", "")).lower() in SYMMETRIC_CATEGORIES,
         textured=textured,
         source=str(xml.parent),
-        meta={"category": source.get("category"), "notes": notes},
+        # Every texture laid on uniformly (MuJoCo's texuniform: a pattern repeated over the
+        # surface, not a label): the look of `ObjectAsset.uniform_look`.
+        meta={
+            "category": source.get("category"),
+            "texuniform": bool(uniform) and all(uniform),
+            "notes": notes,
+        },
     )
 
 

@@ -157,6 +157,15 @@ def test_cans_are_symmetric_and_boxes_are_not():
     assert not load_object(DEV / "ycb_003_cracker_box").symmetric
 
 
+@needs_dev
+def test_a_texuniform_pattern_or_a_flat_colour_is_a_uniform_look_and_a_label_is_not():
+    assert load_object(DEV / "robosuite_lemon").uniform_look  # texuniform="true"
+    assert load_object(DEV / "robosuite_can").uniform_look
+    assert load_object(DEV / "gso_honey_dipper").uniform_look  # no texture: flat colour
+    assert not load_object(DEV / "robosuite_cereal").uniform_look  # texuniform="false"
+    assert not load_object(DEV / "ycb_005_tomato_soup_can").uniform_look  # a label
+
+
 # --- MuJoCo models written here ---------------------------------------------------------------
 
 PRIMITIVES_XML = """
