@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
             e_add, e_adds, _, sym, e_up = row["err"][-1]
             scene_row[n] = {
                 "err_d": _finite((e_adds if sym else e_add) / d),
-                "err_d_add": _finite(e_add / d),
+                "add_err_d": _finite(e_add / d),
                 "err_d_up_to_symmetry": _finite((e_adds if sym else e_up) / d),
                 "rot": _finite(row["rot"][-1]),
             }
@@ -255,15 +255,14 @@ def main(argv: list[str] | None = None) -> None:
         err = np.array(row["err"], dtype=float)
         e = add_or_adds(err[:, 0], err[:, 1], err[:, 3].astype(bool))
         score = add_01d(e, err[:, 2])
-        score_add = add_01d(err[:, 0], err[:, 2])
         score_up = add_01d(add_or_adds(err[:, 4], err[:, 1], err[:, 3].astype(bool)), err[:, 2])
         hit = e < 0.1 * err[:, 2]
         stages = {k: float(np.median(v)) for k, v in row["stages"].items() if k != "total"}
         summary = {
             "ADD(S)-0.1d": float(score),
-            # Plain ADD, no symmetry: what the symmetric scoring forgives.
-            "ADD-0.1d": float(score_add),
-            # The same, where the true pose counts up to the textureless objects' symmetries
+            # Plain ADD, no symmetry forgiven: what the symmetric scoring of ADD(S) forgives.
+            "ADD-0.1d": float(add_01d(err[:, 0], err[:, 2])),
+            # The same, where the true pose counts up to the uniform-look objects' symmetries
             # (`true_symmetries`): a plain bar's half turns are one pose to the eye, as in BOP.
             "ADD(S)-0.1d_up_to_symmetry": float(score_up),
             "rot_err_deg_median": float(np.median(row["rot"])),
@@ -280,7 +279,7 @@ def main(argv: list[str] | None = None) -> None:
         result["variants"][n] = summary
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
-            f"{n:<24}{100 * score:>11.1f}%{100 * score_add:>8.1f}%{100 * score_up:>9.1f}%"
+            f"{n:<24}{100 * score:>11.1f}%{100 * summary['ADD-0.1d']:>8.1f}%{100 * score_up:>9.1f}%"
             f"{summary['rot_err_deg_median']:>9.2f}"
             f"{summary['median_ms']:>10.1f}{summary['p90_ms']:>8.1f}"
             f"{_fmt(summary['confidence_auroc']):>11}  {stage_text}"

@@ -11,6 +11,11 @@ class InvalidInputError(PerceptionError, ValueError):
     """An array has the wrong shape, dtype, or holds NaN/inf."""
 
 
+class DepthRequiredError(InvalidInputError):
+    """A component that needs depth got a frame without it (an RGB-only camera, or a depth
+    map without a single reading): an RGB-D detector."""
+
+
 class RecordError(PerceptionError):
     """An ObjectRecord file is missing, corrupt, or of another format version."""
 

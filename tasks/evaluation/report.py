@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig
+from tasks.evaluation.detection_summary import detection_markdown
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, errors, metrics, summarize
 
 __all__ = [
@@ -353,8 +354,9 @@ def _config_line(config: EvalConfig) -> str:
     return (
         f"objects `{config.objects}`, estimators {', '.join(f'`{e}`' for e in config.estimators)}, "
         f"{config.n_refs} references, {config.episodes} episodes (seed {config.seed}), "
-        f"{config.clutter} objects per scene, target visibility {vis}, detection noise "
-        f"{config.detection_noise:g}, box source `{config.box_source}` "
+        f"{config.clutter} objects per scene, target visibility {vis}, detector "
+        f"`{config.detector}`, detection noise {config.detection_noise:g}, "
+        f"box source `{config.box_source}` "
         f"(noise {config.box_noise:g}), "
         f"lighting `{config.lighting}`, images {config.image_size[0]}x{config.image_size[1]}, "
         f"grasp {'on' if config.grasp else 'off'}"
@@ -390,6 +392,9 @@ def report_markdown(run: Run, out: Path) -> str:
         "",
         metrics_table([(n, e["metrics"]) for n, e in summary["estimators"].items()]),
         refs_table([run]),
+        "## Detection",
+        "",
+        *detection_markdown(summary["detection"]),
         "## Timing",
         "",
         markdown_table(
