@@ -5,16 +5,17 @@
     python benchmarks/bench_rgbd.py --variants rgbd,rgbd-none,boxdreamer+rgbd,boxdreamer+rgbd-seeds
 
 Scenes as `boxgrasp eval` builds them (same config fields, same episode seeds; 640 x 480,
-detection from the segmentation with the default box noise): the target of each scene is
-registered from 5 rendered RGB-D views and every variant estimates its pose from the same
-query, on one thread. Variants: `rgbd` (the default search), `rgbd-none` / `rgbd-keypoints`
-(its appearance tie-break off / by SIFT votes instead of colour), `boxdreamer+rgbd` (seeded
-by the corner network, with the grid), `boxdreamer+rgbd-seeds` (the seeds alone, no grid),
-and any registered estimator name (e.g. `boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d,
-plain ADD-0.1d (no symmetry forgiven), ADD(S)-0.1d up to the symmetries of the textureless
-objects (`true_symmetries`), the median rotation error, the confidence's AUROC (right poses
-above wrong ones), median and 90th percentile milliseconds and the median of each stage; and
-the registration time with the object model. Writes benchmarks/results/rgbd.json.
+detection from the segmentation with the evaluation's default box noise, which is 0): the
+target of each scene is registered from 5 rendered RGB-D views and every variant estimates
+its pose from the same query, on one thread. Variants: `rgbd` (the default search),
+`rgbd-none` / `rgbd-keypoints` (its appearance tie-break off / by SIFT votes instead of
+colour), `boxdreamer+rgbd` (seeded by the corner network, with the grid),
+`boxdreamer+rgbd-seeds` (the seeds alone, no grid), and any registered estimator name (e.g.
+`boxdreamer+sift`, `matching`). Prints ADD(S)-0.1d, plain ADD-0.1d beside it, the same up to
+the symmetries of the objects whose look is uniform (`true_symmetries`), the median rotation
+error, the confidence's AUROC (right poses above wrong ones), median and 90th percentile
+milliseconds and the median of each stage; and the registration time with the object model.
+Writes benchmarks/results/rgbd.json.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from sim.simulation import Simulation
 from sim.visibility import pixel_counts
 from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
 from tasks.evaluation.episode import scene_config
+from tasks.grasp_planner import surface_points
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -132,12 +134,15 @@ def evaluation_query(cfg: EvalConfig, index: int, depth_noise: DepthNoise | None
 
 def true_symmetries(asset) -> np.ndarray:  # noqa: ANN001
     """The symmetries [S, 4, 4] of shape and appearance that the evaluation can know from the
-    asset: those of its mesh (`object_symmetries` on its vertices, a complete surface) where
-    it has no texture, else the identity alone (a label breaks them; an object marked
-    symmetric is scored with ADD-S anyway)."""
-    if asset.textured or asset.symmetric:
+    asset: those of its mesh (`object_symmetries` on 20000 points spread over its surface by
+    area, `surface_points`, a complete surface: an imported mesh's vertices alone are too
+    unevenly spread for a turn to land them on each other) where
+    its look is uniform (`ObjectAsset.uniform_look`: no texture, or a MuJoCo texuniform
+    pattern, which a turn leaves looking the same), else the identity alone (a label breaks
+    them; an object marked symmetric is scored with ADD-S anyway)."""
+    if not asset.uniform_look or asset.symmetric:
         return np.eye(4)[None]
-    pts = asset.model_points
+    pts = surface_points(asset, 20000)
     return object_symmetries(pts, Box3D(pts.min(axis=0), pts.max(axis=0)))
 
 
@@ -146,7 +151,7 @@ def reference_views(cfg: EvalConfig, asset, seed: int):  # noqa: ANN001, ANN201
     draws it (stream 1 of the episode seed)."""
     rng = phase_rng(seed, 1, 0)
     views = render_references(asset, cfg.n_refs, rng, size=cfg.ref_size)
-    return views, build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    return views, build_record(views, rng, name=asset.name)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -217,6 +222,9 @@ def main(argv: list[str] | None = None) -> None:
             "visible": visible_fractions[-1],
             "symmetric": asset.symmetric,
             "symmetries": len(symmetries),
+            # What the estimator was told: the registration's inferred symmetry.
+            "inferred_axis": record.symmetry.axis(record.box) is not None,
+            "inferred_turns": len(record.symmetry.turns),
         }
         for n, row in rows.items():
             e_add, e_adds, _, sym, e_up = row["err"][-1]
@@ -254,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
             "ADD(S)-0.1d": float(score),
             # Plain ADD, no symmetry forgiven: what the symmetric scoring of ADD(S) forgives.
             "ADD-0.1d": float(add_01d(err[:, 0], err[:, 2])),
-            # The same, where the true pose counts up to the textureless objects' symmetries
+            # The same, where the true pose counts up to the uniform-look objects' symmetries
             # (`true_symmetries`): a plain bar's half turns are one pose to the eye, as in BOP.
             "ADD(S)-0.1d_up_to_symmetry": float(score_up),
             "rot_err_deg_median": float(np.median(row["rot"])),

@@ -55,6 +55,7 @@ __all__ = [
     "fine_stage",
     "pose_cost",
     "choose_winner",
+    "spins",
     "try_free_turns",
     "elsewhere",
     "MARGIN_LEADS",
@@ -442,11 +443,11 @@ def try_free_turns(
     appearance prefers to the old winner by more than its least difference that counts
     (weighed by the visible texture, as when it overrules the depth): the turn is for
     appearance to judge, and a new winner by a hair is the best of more draws, not the turn
-    found. Up to `free_turn_rounds` rounds, each from the new winner. Not for a symmetric
-    record (its turns are one pose) nor without appearance."""
+    found. Up to `free_turn_rounds` rounds, each from the new winner. Not for a record whose
+    shape has an axis (`spins`: its turns are one pose) nor without appearance."""
     cfg = config
     best, margin = choose_winner(index, poses.A, poses.b, poses.cost, appearance, cfg)
-    if appearance is None or not cfg.free_turn_deg or index.record.symmetric:
+    if appearance is None or not cfg.free_turn_deg or spins(index.record):
         return poses, best, margin
     for _ in range(cfg.free_turn_rounds):
         A, b, cost = poses.A, poses.b, poses.cost
@@ -516,16 +517,23 @@ def choose_winner(
     return best, 0.5 + 0.5 * margin
 
 
+def spins(record: ObjectRecord) -> bool:
+    """Whether the shape registration inferred has a continuous axis (a can, a bowl): its
+    turns about it are one pose to the depth and to a grasp (`perception.symmetry.Symmetry`;
+    the record's inference, never the asset's flag, which is only for scoring)."""
+    return record.symmetry.axis(record.box) is not None
+
+
 def elsewhere(index: ModelIndex, A: np.ndarray, b: np.ndarray, best: int) -> np.ndarray:
     """[H] bool: the poses (A, b) that put the object somewhere else than pose `best` does,
-    a mean distance of the model samples (ADD; ADD-S for a symmetric record) over a tenth of
-    the box diagonal."""
+    a mean distance of the model samples (ADD; ADD-S where the record's shape has an axis,
+    `spins`) over a tenth of the box diagonal."""
     x = index.points[index.sample]
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
     p = apply_poses(R, t, x)  # camera frame [3, H, S]
     ref = p[:, best]  # [3, S]
-    if index.record.symmetric:
+    if spins(index.record):
         tree = cKDTree(ref.T)
         flat = np.stack([p[0].ravel(), p[1].ravel(), p[2].ravel()], 1)
         dist = tree.query(flat, k=1)[0].reshape(p.shape[1:])

@@ -92,7 +92,7 @@ def _register(
     names = [n for n in estimators if not n.startswith(REPLAY_PREFIX)]
     true_box = (obj.points.min(axis=0), obj.points.max(axis=0))
     return build_record(
-        views, rng, name=obj.name, symmetric=obj.symmetric, box_source=box_source,
+        views, rng, name=obj.name, box_source=box_source,
         features=tuple(make_estimator(n) for n in registration_features(names)),
         true_box=true_box if box_source == "true" else None,
         meta={"source": f"bop:{ds.name}:{obj_id}", "from": source},

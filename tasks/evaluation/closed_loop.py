@@ -142,8 +142,8 @@ def reestimator(
     in that camera, as its prior; of several cameras ("best"), the one whose detection shows
     the target best (`view_quality`: what the detector returned, never the true mask).
     Each re-estimate appends to `log` the camera it used, its detection's facts against the
-    truth (`perception.sim_query.detection_facts`), its ADD(S) error against the truth of
-    that instant (null without a pose), its failure (null on success) and its
+    truth (`perception.sim_query.detection_facts`), its ADD(S) and plain ADD errors
+    against the truth of that instant (null without a pose), its failure (null on success) and its
     milliseconds."""
     if detector is None:
         detector = detector_for(config.detector, config.detection_noise, config.mask_noise)
@@ -173,6 +173,7 @@ def reestimator(
             {
                 "camera": "scene" if camera == sim.scene.camera else "wrist",
                 "add_or_adds_m": finite_or_none(error(asset.model_points, T_gt, T)) if ok else None,
+                "add_m": finite_or_none(add(asset.model_points, T_gt, T)) if ok else None,
                 "ms": ms,
                 "failure": failure,
                 "detection": detection_facts(cq, sim, target),

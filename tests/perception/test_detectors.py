@@ -100,7 +100,7 @@ def table():
 def record(table):
     rng = np.random.default_rng(0)
     views = render_references(table.target, 5, rng)
-    record = build_record(views, rng, name="target", symmetric=False)
+    record = build_record(views, rng, name="target")
     return record.with_features("rgbd", RGBDEstimator().prepare(views, record))
 
 
