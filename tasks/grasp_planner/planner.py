@@ -6,11 +6,15 @@ them to the registration's surface points when it has them (`tasks.grasp_planner
 scores them by alignment with gravity, alignment with the box axes (rolls and tilts come
 last), centring, width margin and joint-limit margin, and keeps only those that are reachable
 (inverse kinematics of the pre-grasp and grasp poses within the joint limits,
-`ArmController.solve_ik`, which never touches the simulation) and clear (the open hand at the
-pre-grasp, half-way and grasp poses touches neither the table nor any other object: MuJoCo's
-collision detection on a scratch copy of the scene's `MjData` with the arm set to the IK
-solution). The estimated object's own geometry is unknown to the planner, so contacts with
-the target body are ignored there; the opening clears its *box* by construction.
+`ArmController.solve_ik`, which never touches the simulation) and clear: the arm's collision
+geoms at the pre-grasp, half-way and grasp poses, the hand open, hold none of the obstacles
+the cameras saw (`tasks.grasp_planner.occupancy`: voxels from the depth, the target's and the
+arm's own points removed, unseen space by its stated rule) when `plan` is given an
+`occupancy`; without one, the `truth` ablation: they touch neither the table nor any other
+object in MuJoCo's collision detection on a scratch copy of the scene's `MjData` with the arm
+set to the IK solution. The estimated object's own geometry is unknown to the planner, so
+contacts with the target body are ignored there; the opening clears its *box* by
+construction.
 
 `OracleGraspPlanner` is the upper bound: the true pose and the true mesh points. It centres
 the pads on the mesh slice they would close on, sizes the opening from it, drops grasps whose
@@ -36,6 +40,13 @@ from tasks.grasp_planner.candidates import (
     grasp_candidates,
     pooled_candidates,
     symmetric_frames,
+)
+from tasks.grasp_planner.occupancy import (
+    ArmShape,
+    DepthView,
+    Occupancy,
+    OccupancyConfig,
+    build_occupancy,
 )
 from tasks.grasp_planner.points import fit_candidates, surface_points
 
@@ -67,6 +78,7 @@ class GraspPlanner:
         lo, hi = (np.array(v) for v in zip(*_arm_limits(model, self._arm_qadr), strict=True))
         self._q_lo, self._q_hi = lo, hi
         self.last_timings: dict[str, float] = {}
+        self._arm_shape: ArmShape | None = None
 
     def plan(
         self,
@@ -75,6 +87,7 @@ class GraspPlanner:
         target: str | None = None,
         points_obj: np.ndarray | None = None,
         symmetries: np.ndarray | None = None,
+        occupancy: Occupancy | None = None,
     ) -> list[GraspCandidate]:
         """Feasible grasps on `box` at T_world_obj [4, 4], best first (at most max_results).
 
@@ -86,14 +99,19 @@ class GraspPlanner:
         symmetries [S, 4, 4]: the object's symmetries T_obj_obj', identity first
         (`record_symmetries`); the candidates of every T_world_obj @ S_k are pooled, those
         laid out twice kept once (the first), and scored together; None: the identity alone.
+        occupancy: the obstacles as the cameras saw them (`build_occupancy`, or
+        `self.occupancy(views, box)`); the open hand is tested against it alone and the
+        simulation's state is not read. None: against the scene's true geometry (the `truth`
+        ablation), `target` ignored there.
         Raises PlanningError, saying why, when none is feasible. `last_timings` holds the wall
-        seconds of the call ("total", "ik", "collision").
+        seconds of the call ("total", "ik", "collision") and "n_checked", the candidates whose
+        clearance was tested.
         """
         ignore = () if target is None else (target,)
         frames = symmetric_frames(T_world_obj, symmetries, box)
         if points_obj is None:
             candidates, rejected = pooled_candidates(frames, box, self.config)
-            return self._feasible(candidates, rejected, ignore)
+            return self._feasible(candidates, rejected, ignore, occupancy)
         pts = np.asarray(points_obj, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
             raise PlanningError(f"points_obj must be finite [M>0, 3] points, got {pts.shape}")
@@ -103,16 +121,38 @@ class GraspPlanner:
             fit_candidates(candidates, pts @ T[:3, :3].T + T[:3, 3], self.config, rejected),
             rejected,
             ignore,
+            occupancy,
         )
 
+    @property
+    def arm_shape(self) -> ArmShape:
+        """The arm's collision geometry and kinematics (from the model, built once)."""
+        if self._arm_shape is None:
+            self._arm_shape = ArmShape(self.sim.model)
+        return self._arm_shape
+
+    def occupancy(
+        self,
+        views: list[DepthView] | tuple[DepthView, ...],
+        box: Box3D,
+        config: OccupancyConfig | None = None,
+    ) -> Occupancy:
+        """The obstacles seen in `views` (`build_occupancy` with this arm's geometry)."""
+        return build_occupancy(views, box, self.arm_shape, config)
+
     def _feasible(
-        self, candidates: list[GraspCandidate], rejected: Counter, ignore: tuple[str, ...]
+        self,
+        candidates: list[GraspCandidate],
+        rejected: Counter,
+        ignore: tuple[str, ...],
+        occupancy: Occupancy | None = None,
     ) -> list[GraspCandidate]:
         t0 = time.perf_counter()
-        timings = {"ik": 0.0, "collision": 0.0}
+        timings = {"ik": 0.0, "collision": 0.0, "n_checked": 0}
         ignore_geom = np.zeros(self.sim.model.ngeom, dtype=bool)
-        for name in ignore:
-            ignore_geom[self.sim.model.geom_bodyid == self.sim.body_id(name)] = True
+        if occupancy is None:
+            for name in ignore:
+                ignore_geom[self.sim.model.geom_bodyid == self.sim.body_id(name)] = True
         weights = dict(self.config.weights)
         # Best-first on the geometric terms, so the IK and collision checks stop early.
         prior = [sum(weights.get(k, 0.0) * v for k, v in c.terms.items()) for c in candidates]
@@ -129,8 +169,12 @@ class GraspPlanner:
                 continue
             if self.config.check_clearance:
                 t = time.perf_counter()
-                hit = self._collision(c, pre.q, grasp.q, ignore_geom)
+                if occupancy is None:
+                    hit = self._collision(c, pre.q, grasp.q, ignore_geom)
+                else:
+                    hit = self._seen_collision(c, pre.q, grasp.q, occupancy)
                 timings["collision"] += time.perf_counter() - t
+                timings["n_checked"] += 1
                 if hit is not None:
                     rejected[f"open hand hits {hit}"] += 1
                     continue
@@ -192,6 +236,18 @@ class GraspPlanner:
                 g = int(other[np.flatnonzero(hits)[0]])
                 body = model.body(int(model.body_rootid[model.geom_bodyid[g]])).name
                 return body if body and body != "world" else (model.geom(g).name or f"geom {g}")
+        return None
+
+    def _seen_collision(
+        self, c: GraspCandidate, q_pre: np.ndarray, q_grasp: np.ndarray, occupancy: Occupancy
+    ) -> str | None:
+        """What the open hand's collision geometry hits in `occupancy` at the pre-grasp,
+        half-way or grasp configuration (as `_collision`), or None."""
+        shape = self.arm_shape
+        for q in (q_pre, 0.5 * (q_pre + q_grasp), q_grasp):
+            hit = shape.first_hit(occupancy, q, c.opening_m)
+            if hit is not None:
+                return hit
         return None
 
     def _joint_margin(self, q: np.ndarray) -> float:

@@ -1,0 +1,393 @@
+"""Obstacles as the cameras saw them: an occupancy of the workspace built from depth images,
+and the clearance test of the Panda's collision geometry against it.
+
+`build_occupancy` turns one or more `DepthView`s (a depth image in metres, its intrinsics K,
+the camera's pose T_world_cam, the target's *estimated* pose and box in that frame, and the
+arm's measured joint angles then) into an `Occupancy`: the centres of occupied voxels in a
+`scipy.spatial.cKDTree`, plus the support plane. Nothing here reads a simulation's state;
+the arm's geometry (`ArmShape`) is the robot's own model (its collision geoms and kinematics).
+
+The rule, per view (`OccupancyConfig` holds every number):
+
+1. Every `pixel_stride`-th valid pixel (depth > 0, finite, under `max_range_m`) is
+   back-projected into the world; only those within `workspace_m` (horizontal distance) of
+   the target's estimated centre are kept.
+2. The support plane (a table known to be horizontal, the robot standing on it) is the mode
+   of the kept points' heights (`table_bin_m` bins, refined by the median within
+   `table_tol_m` of it). Points within `table_tol_m` above it are the table: dropped from the
+   cloud, and everything below the plane is occupied (a half-space, tested analytically).
+3. Points inside the target's estimated box grown by `target_margin_m` are the target's own
+   (explained by its pose): dropped. Points inside the arm's collision geoms at the view's
+   joint angles, grown by `arm_margin_m`, are the arm's own: dropped.
+4. The rest are obstacle surfaces, voxelised at `voxel_m`. Unseen space (the shadow behind
+   a surface) is occupied for `shadow_m` behind each occupied surface voxel along the camera
+   ray, and free beyond (a neighbour deeper than that along the ray is only partly known;
+   the measurements in docs/experiments/obstacles.md chose the length). The target's own
+   shadow is not extended (its volume is the target's). Shadow voxels that fall inside the
+   grown target box, the arm's grown geometry or below the table are dropped.
+5. Views are united (each with its own target estimate and arm angles): a closed-loop
+   re-plan adds the frame it re-estimated from to the first view. Free space seen by one view
+   does not clear what another saw occupied.
+
+The clearance test (`ArmShape.first_hit`) puts the arm at a configuration by forward
+kinematics of the robot's model, and reports the first collision geom that holds an
+occupied voxel centre (each geom a convex polytope: a box's six planes, a mesh's convex hull,
+as MuJoCo collides meshes) or reaches below the support plane. Each geom is first bounded by
+a sphere and the KD-tree asked only for the voxels in it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.spatial import ConvexHull, cKDTree
+
+from perception.box import Box3D
+from tasks.exceptions import ConfigError, PlanningError
+
+__all__ = [
+    "ArmShape",
+    "DepthView",
+    "Occupancy",
+    "OccupancyConfig",
+    "build_occupancy",
+]
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """How a depth view becomes an occupancy (metres).
+
+    Attributes:
+        voxel_m: voxel edge of the occupancy grid.
+        shadow_m: unseen space behind each observed surface voxel counted as occupied, along
+            the camera ray.
+        target_margin_m: the target's estimated box is grown by this before its points are
+            removed (pose error, the box's own slack).
+        arm_margin_m: the arm's collision geoms are grown by this before its points are
+            removed.
+        workspace_m: points farther than this from the target's estimated centre, in the
+            table plane, are ignored.
+        max_range_m: depth readings beyond this are ignored.
+        pixel_stride: every n-th pixel in each image direction is used.
+        table_bin_m: bin width of the height histogram that finds the support plane.
+        table_tol_m: points this close above the support plane are the table.
+    """
+
+    voxel_m: float = 0.004
+    shadow_m: float = 0.05
+    target_margin_m: float = 0.01
+    arm_margin_m: float = 0.02
+    workspace_m: float = 0.4
+    max_range_m: float = 3.0
+    pixel_stride: int = 2
+    table_bin_m: float = 0.002
+    table_tol_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        for key in ("voxel_m", "workspace_m", "max_range_m", "table_bin_m"):
+            v = getattr(self, key)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"OccupancyConfig.{key} must be a finite number > 0, got {v!r}")
+        for key in ("shadow_m", "target_margin_m", "arm_margin_m", "table_tol_m"):
+            v = getattr(self, key)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise ConfigError(f"OccupancyConfig.{key} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.pixel_stride, int) and self.pixel_stride >= 1):
+            raise ConfigError(
+                f"OccupancyConfig.pixel_stride must be an int >= 1, got {self.pixel_stride!r}"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class DepthView:
+    """One depth image and what the robot knew when it was taken.
+
+    depth [H, W] metres along the optical axis (0 or NaN: no reading); K [3, 3] intrinsics;
+    T_world_cam [4, 4] (OpenCV camera frame); T_world_obj [4, 4]: the target's pose as
+    estimated from this view; q_arm [7]: the arm's measured joint angles (rad) then;
+    opening_m: the gripper's measured opening (metres) then.
+    """
+
+    depth: np.ndarray
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    T_world_obj: np.ndarray
+    q_arm: np.ndarray
+    opening_m: float
+
+
+class ArmShape:
+    """The Panda's collision geometry and kinematics, from the robot's model.
+
+    model: a compiled model holding the Panda (prefix `panda/`); only its arm joints, bodies
+    and collision geoms are used, on a scratch `MjData` of its own (object states in it stay
+    at the model's defaults and are never read). The base link (fixed on the table) is left
+    out of the test.
+    """
+
+    def __init__(self, model: mujoco.MjModel, prefix: str = "panda/") -> None:
+        from scenes.panda import panda_geom_ids
+
+        self.model = model
+        self._data = mujoco.MjData(model)
+        ids = panda_geom_ids(model, prefix)
+        base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{prefix}link0")
+        collide = (model.geom_contype[ids] != 0) | (model.geom_conaffinity[ids] != 0)
+        self.all_geoms = ids[collide]
+        self.geoms = self.all_geoms[model.geom_bodyid[self.all_geoms] != base]
+        self._arm_qadr = np.array(
+            [
+                model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]
+                for name in (f"{prefix}joint{i}" for i in range(1, 8))
+            ]
+        )
+        self._finger_qadr = np.array(
+            [
+                model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]
+                for name in (f"{prefix}finger_left", f"{prefix}finger_right")
+            ]
+        )
+        # Each geom a convex polytope in its own frame: planes A x + b <= 0, vertices V, and
+        # the 26-DOP around it (planes too, fewer) that prefilters the points a hull tests.
+        self._planes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._dops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._verts: dict[int, np.ndarray] = {}
+        for g in self.all_geoms:
+            A, b, V = _polytope(model, int(g))
+            self._planes[int(g)] = (A, b)
+            self._verts[int(g)] = V
+            self._dops[int(g)] = (_DOP, -np.max(V @ _DOP.T, axis=0))
+        self._radius = {g: float(np.linalg.norm(V, axis=1).max()) for g, V in self._verts.items()}
+        self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
+
+    def geom_poses(
+        self, q_arm: np.ndarray, opening_m: float, geoms: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """World positions [G, 3] and rotations [G, 3, 3] of `geoms` (default: the tested
+        ones) with the arm at q_arm [7] (rad) and the gripper open by opening_m (metres)."""
+        d = self._data
+        d.qpos[self._arm_qadr] = q_arm
+        d.qpos[self._finger_qadr] = opening_m / 2
+        mujoco.mj_kinematics(self.model, d)
+        g = self.geoms if geoms is None else geoms
+        return d.geom_xpos[g].copy(), d.geom_xmat[g].reshape(-1, 3, 3).copy()
+
+    def inside(
+        self, points: np.ndarray, q_arm: np.ndarray, opening_m: float, margin_m: float = 0.0
+    ) -> np.ndarray:
+        """Mask [N]: points [N, 3] (world) inside any arm collision geom (base included)
+        grown by margin_m, the arm at q_arm [7] with opening_m."""
+        out = np.zeros(len(points), dtype=bool)
+        if len(points) == 0:
+            return out
+        pos, rot = self.geom_poses(q_arm, opening_m, self.all_geoms)
+        for g, p, R in zip(self.all_geoms, pos, rot, strict=True):
+            near = np.flatnonzero(
+                np.sum((points - p) ** 2, axis=1) <= (self._radius[int(g)] + margin_m) ** 2
+            )
+            if len(near):
+                local = (points[near] - p) @ R
+                out[near[_inside(local, self._dops[int(g)], self._planes[int(g)], margin_m)]] = True
+        return out
+
+    def first_hit(self, occupancy: Occupancy, q_arm: np.ndarray, opening_m: float) -> str | None:
+        """Name of the first tested collision geom, at q_arm [7] with opening_m, that holds an
+        occupied voxel centre ("... in seen obstacle") or reaches below the support plane
+        ("... below table"), or None."""
+        pos, rot = self.geom_poses(q_arm, opening_m)
+        for g, p, R in zip(self.geoms, pos, rot, strict=True):
+            gi = int(g)
+            if occupancy.table_z is not None:
+                low = float(np.min(self._verts[gi] @ R[2] + p[2]))
+                if low < occupancy.table_z:
+                    return f"table (by {self._names[gi]})"
+        if occupancy.tree is None:
+            return None
+        radii = np.array([self._radius[int(g)] for g in self.geoms])
+        lists = occupancy.tree.query_ball_point(pos, radii)
+        for g, p, R, idx in zip(self.geoms, pos, rot, lists, strict=True):
+            if not idx:
+                continue
+            local = (occupancy.points[idx] - p) @ R
+            if _inside(local, self._dops[int(g)], self._planes[int(g)], 0.0).any():
+                return f"seen obstacle (by {self._names[int(g)]})"
+        return None
+
+
+@dataclass(frozen=True, eq=False)
+class Occupancy:
+    """Occupied space as seen: voxel centres [N, 3] (world, metres) in `tree` (None when
+    empty), the support plane's height `table_z` (None: no plane found; below it is
+    occupied), the voxel edge `voxel_m`, and how many voxels came from surfaces
+    (`n_surface`) and from the shadow rule (`n_shadow`)."""
+
+    points: np.ndarray
+    tree: cKDTree | None
+    table_z: float | None
+    voxel_m: float
+    n_surface: int
+    n_shadow: int
+
+    def occupied(self, xyz: np.ndarray) -> np.ndarray:
+        """Mask [N]: world points xyz [N, 3] in an occupied voxel, or below the plane."""
+        xyz = np.atleast_2d(np.asarray(xyz, dtype=np.float64))
+        out = np.zeros(len(xyz), dtype=bool)
+        if self.tree is not None:
+            centre = (np.floor(xyz / self.voxel_m) + 0.5) * self.voxel_m
+            d, _ = self.tree.query(centre)
+            out = d < 1e-3 * self.voxel_m
+        if self.table_z is not None:
+            out |= xyz[:, 2] < self.table_z
+        return out
+
+
+def build_occupancy(
+    views: list[DepthView] | tuple[DepthView, ...],
+    box: Box3D,
+    arm: ArmShape,
+    config: OccupancyConfig | None = None,
+) -> Occupancy:
+    """The occupancy (module docstring's rule) of `views` united; box: the target's box in
+    its object frame (each view removes it at its own T_world_obj). Raises PlanningError when
+    no view holds a valid depth reading."""
+    cfg = OccupancyConfig() if config is None else config
+    vox = cfg.voxel_m
+    surface_keys, shadow_keys, tables = [], [], []
+    kept: list[tuple[DepthView, np.ndarray, np.ndarray]] = []
+    for view in views:
+        xyz, origin = _back_project(view, cfg)
+        if len(xyz) == 0:
+            continue
+        kept.append((view, xyz, origin))
+        tables.append(_support_height(xyz[:, 2], cfg))
+    if not kept:
+        raise PlanningError("no depth view with a valid reading to build the obstacles from")
+    table_z = float(np.median(tables))
+    for view, xyz, origin in kept:
+        obstacle = xyz[:, 2] >= table_z + cfg.table_tol_m
+        xyz = xyz[obstacle]
+        xyz = xyz[~_in_box(xyz, view.T_world_obj, box, cfg.target_margin_m)]
+        xyz = xyz[~arm.inside(xyz, view.q_arm, view.opening_m, cfg.arm_margin_m)]
+        keys = _pack(xyz, vox)
+        surface_keys.append(keys)
+        if cfg.shadow_m > 0 and len(keys):
+            centres = _unpack(keys, vox)
+            ray = centres - origin
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            steps = np.arange(1, int(np.ceil(cfg.shadow_m / vox)) + 1) * vox
+            behind = (centres[:, None, :] + steps[None, :, None] * ray[:, None, :]).reshape(-1, 3)
+            behind = behind[behind[:, 2] >= table_z]
+            behind = behind[~_in_box(behind, view.T_world_obj, box, cfg.target_margin_m)]
+            behind = behind[~arm.inside(behind, view.q_arm, view.opening_m, cfg.arm_margin_m)]
+            shadow_keys.append(_pack(behind, vox))
+    surface = np.unique(np.concatenate(surface_keys))
+    every = np.unique(np.concatenate([surface, *shadow_keys]))
+    points = _unpack(every, vox)
+    return Occupancy(
+        points=points,
+        tree=cKDTree(points) if len(points) else None,
+        table_z=table_z,
+        voxel_m=vox,
+        n_surface=len(surface),
+        n_shadow=len(every) - len(surface),
+    )
+
+
+_KEY_BITS = 20  # voxel indices in [-2^19, 2^19): +-2 km at 4 mm
+
+
+def _pack(xyz: np.ndarray, vox: float) -> np.ndarray:
+    """Sorted unique int64 keys [M] of the voxels holding points xyz [N, 3]."""
+    ijk = np.floor(xyz / vox).astype(np.int64) + (1 << (_KEY_BITS - 1))
+    return np.unique((ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2])
+
+
+def _unpack(keys: np.ndarray, vox: float) -> np.ndarray:
+    """Voxel centres [M, 3] (metres) of int64 keys [M] (`_pack`)."""
+    mask = (1 << _KEY_BITS) - 1
+    ijk = np.stack([keys >> (2 * _KEY_BITS), (keys >> _KEY_BITS) & mask, keys & mask], axis=1)
+    return (ijk - (1 << (_KEY_BITS - 1)) + 0.5) * vox
+
+
+def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 3] of the view's valid pixels within the workspace, and the camera
+    centre [3]."""
+    depth = np.asarray(view.depth, dtype=np.float64)
+    K = np.asarray(view.K, dtype=np.float64)
+    T = np.asarray(view.T_world_cam, dtype=np.float64)
+    s = cfg.pixel_stride
+    v, u = np.mgrid[0 : depth.shape[0] : s, 0 : depth.shape[1] : s]
+    z = depth[::s, ::s]
+    ok = np.isfinite(z) & (z > 0) & (z < cfg.max_range_m)
+    z, u, v = z[ok], u[ok], v[ok]
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    xyz = cam @ T[:3, :3].T + T[:3, 3]
+    centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
+    near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
+    return xyz[near], T[:3, 3].copy()
+
+
+def _support_height(z: np.ndarray, cfg: OccupancyConfig) -> float:
+    """Height of the dominant horizontal surface: the mode of the heights, refined."""
+    lo = float(z.min())
+    bins = np.floor((z - lo) / cfg.table_bin_m).astype(np.int64)
+    mode = lo + (np.bincount(bins).argmax() + 0.5) * cfg.table_bin_m
+    near = z[np.abs(z - mode) <= max(cfg.table_tol_m, cfg.table_bin_m)]
+    return float(np.median(near))
+
+
+def _in_box(xyz: np.ndarray, T_world_obj: np.ndarray, box: Box3D, margin_m: float) -> np.ndarray:
+    """Mask [N]: world points inside the object's box at T_world_obj grown by margin_m."""
+    T = np.asarray(T_world_obj, dtype=np.float64)
+    local = (xyz - T[:3, 3]) @ T[:3, :3]
+    lo = np.asarray(box.min, dtype=np.float64) - margin_m
+    hi = np.asarray(box.max, dtype=np.float64) + margin_m
+    return np.all((local >= lo) & (local <= hi), axis=1)
+
+
+# The 26 directions of a k-DOP: the cube's faces, edges and corners, unit length.
+_DOP = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], dtype=np.float64) - 1.0
+_DOP /= np.linalg.norm(_DOP, axis=1, keepdims=True)
+
+
+def _inside(
+    local: np.ndarray,
+    dop: tuple[np.ndarray, np.ndarray],
+    planes: tuple[np.ndarray, np.ndarray],
+    margin_m: float,
+) -> np.ndarray:
+    """Mask [N]: geom-frame points [N, 3] inside the polytope `planes` grown by margin_m
+    (tested on those inside its bounding `dop` grown the same)."""
+    A, b = dop
+    cand = np.flatnonzero(np.all(local @ A.T + b <= margin_m, axis=1))
+    out = np.zeros(len(local), dtype=bool)
+    if len(cand):
+        A, b = planes
+        out[cand[np.all(local[cand] @ A.T + b <= margin_m, axis=1)]] = True
+    return out
+
+
+def _polytope(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Planes (A [F, 3] unit normals, b [F]; inside: A x + b <= 0) and vertices [V, 3] of
+    geom g's convex shape in its own frame (a box, or a mesh's convex hull)."""
+    kind = model.geom_type[g]
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        h = model.geom_size[g].astype(np.float64)
+        A = np.vstack([np.eye(3), -np.eye(3)])
+        b = -np.concatenate([h, h])
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        return A, b, signs * h
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        m = model.geom_dataid[g]
+        adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
+        V = model.mesh_vert[adr : adr + n].astype(np.float64)
+        hull = ConvexHull(V)
+        eq = np.unique(np.round(hull.equations, 6), axis=0)
+        return eq[:, :3], eq[:, 3], V[hull.vertices]
+    raise PlanningError(
+        f"arm geom {model.geom(g).name!r} has type {int(kind)}; the occupancy test knows "
+        "boxes and meshes"
+    )
