@@ -16,6 +16,15 @@ starts from the same settled scene (`reset(options={"keep_scene": True})`). Meth
   reference depth back-projected), to which the candidates are fitted.
 
 A planning failure counts as a failed grasp, as does a failed estimate.
+
+Obstacles (`--obstacles`, a comma list): `truth` (the default, `DEFAULT_OBSTACLES`) checks the
+open hand against the scene's true geometry; `depth` against the occupancy built from the
+scene camera's depth, the estimated pose's box and the arm's measured joints
+(`tasks.grasp_planner.occupancy`); given both, each `box+EST`/`points+EST` method runs once
+per source, the depth one named `...@depth`. Every failure gets a `failure_cause`:
+"estimate", "unreachable" (no feasible grasp for the IK), "no clear grasp" (every reachable
+one blocked), "hit a neighbour" (the arm touched another object and the grasp failed),
+"motion" (a motion ended the attempt early) or "slipped" (not held after lifting).
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -35,11 +45,15 @@ from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError
 from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points, record_symmetries
+from tasks.grasp_planner.occupancy import DepthView
 
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
 ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
 TRANS_BINS_CM = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, math.inf)
 PLANNERS = ("oracle", "box", "points")
+OBSTACLES = ("truth", "depth")
+CLEAR_MS = "clearance_ms_per_candidate"
+DEFAULT_OBSTACLES = "truth"  # the lead flips this to "depth" after measuring
 
 
 def _attempt(env: GraspPoseEnv, candidate) -> dict:
@@ -69,8 +83,9 @@ def run_scene(
     rng,
     n_views: int = 5,
     planners: tuple[str, ...] = PLANNERS,
+    obstacles: tuple[str, ...] = (DEFAULT_OBSTACLES,),
 ) -> list[dict]:
-    """Every method on the scene of `seed`: one record per method."""
+    """Every method on the scene of `seed`: one record per method (and obstacle source)."""
     t0 = time.perf_counter()
     env.reset(seed=seed)
     target = env.target
@@ -96,10 +111,21 @@ def run_scene(
             rec["planning_error"] = str(exc)
         out.append(rec)
     box_planners = [p for p in planners if p in ("box", "points")]
-    if not estimators or not box_planners:
-        return out
+    if estimators and box_planners:
+        out.extend(_estimated(env, kind, base, estimators, rng, n_views, box_planners, obstacles))
+    for rec in out:
+        rec["failure_cause"] = failure_cause(rec)
+    return out
+
+
+def _estimated(env, kind, base, estimators, rng, n_views, box_planners, obstacles) -> list[dict]:
+    """The `box+EST` and `points+EST` records of the scene `env` holds (see `run_scene`)."""
+    out: list[dict] = []
+    target, asset = base["target"], env.target_asset
     env.reset(options={"keep_scene": True, "target": target})
     view = env.perception_view()
+    # The arm's proprioception when the frame was taken (the depth path's only robot state).
+    q_arm, opening = env.arm.arm_qpos(), env.arm.opening()
     t = time.perf_counter()
     record = register(asset, n_views, rng, features=registration_features(tuple(estimators)))
     register_s = time.perf_counter() - t
@@ -121,25 +147,59 @@ def run_scene(
         rot, trans = _pose_errors(pe.T_cam_obj, view.T_cam_target)
         base_est.update(rot_err_deg=rot, trans_err_cm=trans)
         T_world_obj = view.T_world_cam @ pe.T_cam_obj
-        for p in box_planners:
-            rec = {**base_est, "method": f"{p}+{name}"}
-            planner = GraspPlanner(env.sim, env.arm)
+        planner = GraspPlanner(env.sim, env.arm)
+        occupancy, build_s = None, None
+        if "depth" in obstacles:
             t = time.perf_counter()
-            try:
-                cands = planner.plan(
-                    T_world_obj,
-                    record.box,
-                    target=target,
-                    points_obj=points if p == "points" else None,
-                    symmetries=symmetries,
-                )
-            except PlanningError as exc:
-                out.append({**rec, "success": False, "planning_error": str(exc)})
-                continue
-            rec["planning_s"] = time.perf_counter() - t
-            rec.update(_attempt(env, cands[0]))
-            out.append(rec)
+            seen = DepthView(
+                view.query.depth, view.query.K, view.T_world_cam, T_world_obj, q_arm, opening
+            )
+            occupancy = planner.occupancy([seen], record.box)
+            build_s = time.perf_counter() - t
+        for p in box_planners:
+            for source in obstacles:
+                suffix = "" if source == "truth" and len(obstacles) == 1 else f"@{source}"
+                rec = {**base_est, "method": f"{p}+{name}{suffix}", "obstacles": source}
+                if source == "depth":
+                    rec["occupancy_build_s"] = build_s
+                    rec["occupancy_voxels"] = len(occupancy.points)
+                t = time.perf_counter()
+                try:
+                    cands = planner.plan(
+                        T_world_obj,
+                        record.box,
+                        target=target,
+                        points_obj=points if p == "points" else None,
+                        symmetries=symmetries,
+                        occupancy=occupancy if source == "depth" else None,
+                    )
+                except PlanningError as exc:
+                    cands, rec["planning_error"] = None, str(exc)
+                rec["planning_s"] = time.perf_counter() - t
+                lt = planner.last_timings
+                if lt.get("n_checked"):
+                    rec["clearance_ms_per_candidate"] = 1e3 * lt["collision"] / lt["n_checked"]
+                if cands is None:
+                    rec["success"] = False
+                else:
+                    rec.update(_attempt(env, cands[0]))
+                out.append(rec)
     return out
+
+
+def failure_cause(rec: dict) -> str | None:
+    """Why an attempt failed (module docstring's causes), None on success."""
+    if rec["success"]:
+        return None
+    if "estimate_error" in rec:
+        return "estimate"
+    if "planning_error" in rec:
+        return "no clear grasp" if "open hand hits" in rec["planning_error"] else "unreachable"
+    if rec.get("touched_others"):
+        return "hit a neighbour"
+    if rec.get("failed_phase"):
+        return "motion"
+    return "slipped"
 
 
 def _bins(records: list[dict], key: str, edges: tuple) -> list[dict]:
@@ -180,6 +240,19 @@ def summarise(records: list[dict]) -> dict:
                     if attempted
                     else None
                 ),
+                "failure_causes": dict(
+                    Counter(r["failure_cause"] for r in sel if r.get("failure_cause"))
+                ),
+                "clearance_ms_per_candidate_median": float(
+                    np.median(
+                        [
+                            r["clearance_ms_per_candidate"]
+                            for r in sel
+                            if "clearance_ms_per_candidate" in r
+                        ]
+                        or [np.nan]
+                    )
+                ),
                 "planning_s_median": float(
                     np.median([r["planning_s"] for r in sel if "planning_s" in r] or [np.nan])
                 ),
@@ -199,6 +272,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--estimators", default="oracle,matching", help="comma list; '' for none")
     p.add_argument("--views", type=int, default=5, help="reference views for registration")
     p.add_argument("--planners", default=",".join(PLANNERS), help="comma list of planners")
+    p.add_argument(
+        "--obstacles",
+        default=DEFAULT_OBSTACLES,
+        help=f"comma list of {', '.join(OBSTACLES)}: what the clearance check tests against",
+    )
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--seed0", type=int, default=0, help="first scene seed")
@@ -213,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     if not planners or not set(planners) <= set(PLANNERS):
         raise BadArgument(
             f"--planners {args.planners!r}: give a comma list of {', '.join(PLANNERS)}"
+        )
+    obstacles = tuple(filter(None, args.obstacles.split(",")))
+    if not obstacles or not set(obstacles) <= set(OBSTACLES):
+        raise BadArgument(
+            f"--obstacles {args.obstacles!r}: give a comma list of {', '.join(OBSTACLES)}"
         )
     names = tuple(filter(None, args.estimators.split(",")))
     if not names and "oracle" not in planners:
@@ -235,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for i in range(n_scenes):
                 seed = args.seed0 + i
-                recs = run_scene(env, kind, seed, estimators, rng, args.views, planners)
+                recs = run_scene(env, kind, seed, estimators, rng, args.views, planners, obstacles)
                 records.extend(recs)
                 line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
                 print(f"[{kind} {i + 1}/{n_scenes}] seed {seed} {recs[0]['target']}: {line}")
