@@ -20,9 +20,9 @@ The rule, per view (`OccupancyConfig` holds every number):
    (explained by its pose): dropped. Points inside the arm's collision geoms at the view's
    joint angles, grown by `arm_margin_m`, are the arm's own: dropped.
 4. The rest are obstacle surfaces, voxelised at `voxel_m`. Unseen space (the shadow behind
-   a surface) is occupied for `shadow_m` behind each occupied surface voxel along the camera
-   ray, and free beyond (a neighbour deeper than that along the ray is only partly known;
-   the measurements in docs/experiments/obstacles.md chose the length). The target's own
+   a surface) is occupied for `shadow_m` behind each observed surface point along its camera
+   ray (sampled every half voxel), and free beyond (a neighbour deeper than that along the
+   ray is only partly known; docs/experiments/obstacles.md measures the length). The target's own
    shadow is not extended (its volume is the target's). Shadow voxels that fall inside the
    grown target box, the arm's grown geometry or below the table are dropped.
 5. Views are united (each with its own target estimate and arm angles): a closed-loop
@@ -62,8 +62,8 @@ class OccupancyConfig:
 
     Attributes:
         voxel_m: voxel edge of the occupancy grid.
-        shadow_m: unseen space behind each observed surface voxel counted as occupied, along
-            the camera ray.
+        shadow_m: unseen space behind each observed surface point counted as occupied, along
+            its camera ray.
         target_margin_m: the target's estimated box is grown by this before its points are
             removed (pose error, the box's own slack).
         arm_margin_m: the arm's collision geoms are grown by this before its points are
@@ -274,11 +274,12 @@ def build_occupancy(
         keys = _pack(xyz, vox)
         surface_keys.append(keys)
         if cfg.shadow_m > 0 and len(keys):
-            centres = _unpack(keys, vox)
-            ray = centres - origin
+            ray = xyz - origin
             ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-            steps = np.arange(1, int(np.ceil(cfg.shadow_m / vox)) + 1) * vox
-            behind = (centres[:, None, :] + steps[None, :, None] * ray[:, None, :]).reshape(-1, 3)
+            n_steps = int(np.ceil(cfg.shadow_m / (0.5 * vox)))
+            steps = np.linspace(cfg.shadow_m / n_steps, cfg.shadow_m, n_steps)
+            behind = (xyz[:, None, :] + steps[None, :, None] * ray[:, None, :]).reshape(-1, 3)
+            behind = _unpack(_pack(behind, vox), vox)  # voxel centres, once each
             behind = behind[behind[:, 2] >= table_z]
             behind = behind[~_in_box(behind, view.T_world_obj, box, cfg.target_margin_m)]
             behind = behind[~arm.inside(behind, view.q_arm, view.opening_m, cfg.arm_margin_m)]
