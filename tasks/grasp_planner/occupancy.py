@@ -3,8 +3,8 @@ and the clearance test of the Panda's collision geometry against it.
 
 `build_occupancy` turns one or more `DepthView`s (a depth image in metres, its intrinsics K,
 the camera's pose T_world_cam, the target's *estimated* pose and box in that frame, and the
-arm's measured joint angles then) into an `Occupancy`: the centres of occupied voxels in a
-`scipy.spatial.cKDTree`, plus the support plane. Nothing here reads a simulation's state;
+arm's measured joint angles then) into an `Occupancy`: a boolean voxel grid (`voxel_m`, 4 mm
+by default) plus the support plane. Nothing here reads a simulation's state;
 the arm's geometry (`ArmShape`) is the robot's own model (its collision geoms and kinematics).
 
 The rule, per view (`OccupancyConfig` holds every number):
@@ -21,7 +21,7 @@ The rule, per view (`OccupancyConfig` holds every number):
    joint angles, grown by `arm_margin_m`, are the arm's own: dropped.
 4. The rest are obstacle surfaces, voxelised at `voxel_m`. Unseen space (the shadow behind
    a surface) is occupied for `shadow_m` behind each observed surface point along its camera
-   ray (sampled every half voxel), and free beyond (a neighbour deeper than that along the
+   ray (sampled every 3/4 voxel), and free beyond (a neighbour deeper than that along the
    ray is only partly known; docs/experiments/obstacles.md measures the length). The target's own
    shadow is not extended (its volume is the target's). Shadow voxels that fall inside the
    grown target box, the arm's grown geometry or below the table are dropped.
@@ -32,8 +32,8 @@ The rule, per view (`OccupancyConfig` holds every number):
 The clearance test (`ArmShape.first_hit`) puts the arm at a configuration by forward
 kinematics of the robot's model, and reports the first collision geom that holds an
 occupied voxel centre (each geom a convex polytope: a box's six planes, a mesh's convex hull,
-as MuJoCo collides meshes) or reaches below the support plane. Each geom is first bounded by
-a sphere and the KD-tree asked only for the voxels in it.
+as MuJoCo collides meshes) or reaches below the support plane. Only the occupied voxels in
+each geom's world bounding box are tested, those inside its 26-DOP first.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull
 
 from perception.box import Box3D
 from tasks.exceptions import ConfigError, PlanningError
@@ -195,53 +195,58 @@ class ArmShape:
 
     def first_hit(self, occupancy: Occupancy, q_arm: np.ndarray, opening_m: float) -> str | None:
         """Name of the first tested collision geom, at q_arm [7] with opening_m, that holds an
-        occupied voxel centre ("... in seen obstacle") or reaches below the support plane
-        ("... below table"), or None."""
+        occupied voxel centre ("seen obstacle (by ...)") or reaches below the support plane
+        ("table (by ...)"), or None."""
         pos, rot = self.geom_poses(q_arm, opening_m)
-        for g, p, R in zip(self.geoms, pos, rot, strict=True):
+        world = [
+            self._verts[int(g)] @ R.T + p for g, p, R in zip(self.geoms, pos, rot, strict=True)
+        ]
+        for g, w in zip(self.geoms, world, strict=True):
+            if float(w[:, 2].min()) < occupancy.table_z:
+                return f"table (by {self._names[int(g)]})"
+        for g, p, R, w in zip(self.geoms, pos, rot, world, strict=True):
             gi = int(g)
-            if occupancy.table_z is not None:
-                low = float(np.min(self._verts[gi] @ R[2] + p[2]))
-                if low < occupancy.table_z:
-                    return f"table (by {self._names[gi]})"
-        if occupancy.tree is None:
-            return None
-        radii = np.array([self._radius[int(g)] for g in self.geoms])
-        lists = occupancy.tree.query_ball_point(pos, radii)
-        for g, p, R, idx in zip(self.geoms, pos, rot, lists, strict=True):
-            if not idx:
-                continue
-            local = (occupancy.points[idx] - p) @ R
-            if _inside(local, self._dops[int(g)], self._planes[int(g)], 0.0).any():
-                return f"seen obstacle (by {self._names[int(g)]})"
+            cells = occupancy.cells_in(w.min(axis=0), w.max(axis=0))
+            if len(cells) and _inside((cells - p) @ R, self._dops[gi], self._planes[gi], 0.0).any():
+                return f"seen obstacle (by {self._names[gi]})"
         return None
 
 
 @dataclass(frozen=True, eq=False)
 class Occupancy:
-    """Occupied space as seen: voxel centres [N, 3] (world, metres) in `tree` (None when
-    empty), the support plane's height `table_z` (None: no plane found; below it is
-    occupied), the voxel edge `voxel_m`, and how many voxels came from surfaces
-    (`n_surface`) and from the shadow rule (`n_shadow`)."""
+    """Occupied space as seen, a voxel grid: `grid` [X, Y, Z] bool, voxel (i, j, k) spanning
+    `origin` + (i, j, k) * voxel_m to one voxel_m more (world, metres); `points` [N, 3] the
+    centres of its occupied voxels; the support plane's height `table_z` (below it is
+    occupied); how many voxels came from surfaces (`n_surface`) and from the shadow rule
+    (`n_shadow`)."""
 
-    points: np.ndarray
-    tree: cKDTree | None
-    table_z: float | None
+    grid: np.ndarray
+    origin: np.ndarray
     voxel_m: float
+    table_z: float
+    points: np.ndarray
     n_surface: int
     n_shadow: int
 
     def occupied(self, xyz: np.ndarray) -> np.ndarray:
         """Mask [N]: world points xyz [N, 3] in an occupied voxel, or below the plane."""
         xyz = np.atleast_2d(np.asarray(xyz, dtype=np.float64))
+        ijk = np.floor((xyz - self.origin) / self.voxel_m).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < self.grid.shape), axis=1)
         out = np.zeros(len(xyz), dtype=bool)
-        if self.tree is not None:
-            centre = (np.floor(xyz / self.voxel_m) + 0.5) * self.voxel_m
-            d, _ = self.tree.query(centre)
-            out = d < 1e-3 * self.voxel_m
-        if self.table_z is not None:
-            out |= xyz[:, 2] < self.table_z
-        return out
+        out[ok] = self.grid[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]]
+        return out | (xyz[:, 2] < self.table_z)
+
+    def cells_in(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Centres [M, 3] of the occupied voxels that meet the world box lo..hi [3]."""
+        a = np.maximum(np.floor((lo - self.origin) / self.voxel_m).astype(np.int64), 0)
+        b = np.minimum(
+            np.floor((hi - self.origin) / self.voxel_m).astype(np.int64) + 1, self.grid.shape
+        )
+        if np.any(b <= a):
+            return np.empty((0, 3))
+        ijk = np.argwhere(self.grid[a[0] : b[0], a[1] : b[1], a[2] : b[2]]) + a
+        return self.origin + (ijk + 0.5) * self.voxel_m
 
 
 def build_occupancy(
@@ -276,7 +281,7 @@ def build_occupancy(
         if cfg.shadow_m > 0 and len(keys):
             ray = xyz - origin
             ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-            n_steps = int(np.ceil(cfg.shadow_m / (0.5 * vox)))
+            n_steps = int(np.ceil(cfg.shadow_m / (0.75 * vox)))
             steps = np.linspace(cfg.shadow_m / n_steps, cfg.shadow_m, n_steps)
             behind = (xyz[:, None, :] + steps[None, :, None] * ray[:, None, :]).reshape(-1, 3)
             behind = _unpack(_pack(behind, vox), vox)  # voxel centres, once each
@@ -287,11 +292,18 @@ def build_occupancy(
     surface = np.unique(np.concatenate(surface_keys))
     every = np.unique(np.concatenate([surface, *shadow_keys]))
     points = _unpack(every, vox)
+    if len(points) == 0:
+        return Occupancy(np.zeros((1, 1, 1), dtype=bool), np.zeros(3), vox, table_z, points, 0, 0)
+    ijk = np.floor(points / vox).astype(np.int64)
+    lo = ijk.min(axis=0)
+    grid = np.zeros(ijk.max(axis=0) - lo + 1, dtype=bool)
+    grid[tuple((ijk - lo).T)] = True
     return Occupancy(
-        points=points,
-        tree=cKDTree(points) if len(points) else None,
-        table_z=table_z,
+        grid=grid,
+        origin=lo * vox,
         voxel_m=vox,
+        table_z=table_z,
+        points=points,
         n_surface=len(surface),
         n_shadow=len(every) - len(surface),
     )

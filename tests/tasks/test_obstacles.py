@@ -75,7 +75,7 @@ def test_occupancy_holds_every_visible_neighbour_surface_within_5_mm(seen):
         xyz = _visible_neighbour_points(sim, view, seg, record, occupancy, name)
         if len(xyz) == 0:
             continue
-        d, _ = occupancy.tree.query(xyz)
+        d, _ = cKDTree(occupancy.points).query(xyz)
         assert d.max() <= 0.005, f"{name}: a visible surface point {d.max() * 1e3:.1f} mm off"
         checked += len(xyz)
     assert checked > 1000  # the scene shows its neighbours
