@@ -22,9 +22,22 @@ class CheckpointError(PerceptionError):
 class UnknownEstimatorError(PerceptionError, KeyError):
     """An estimator name is not registered."""
 
-    def __init__(self, name: str, valid: list[str] | tuple[str, ...]) -> None:
+    def __init__(self, name: str, valid: list[str] | tuple[str, ...], hint: str = "") -> None:
         self.name, self.valid = name, tuple(valid)
-        super().__init__(f"unknown estimator {name!r}; valid: {', '.join(sorted(self.valid))}")
+        more = f"; {hint}" if hint else ""
+        super().__init__(
+            f"unknown estimator {name!r}; valid: {', '.join(sorted(self.valid))}{more}"
+        )
 
     def __str__(self) -> str:
         return str(self.args[0])
+
+
+class PluginError(PerceptionError):
+    """A plug-in ("pkg.module:Class", an entry point) cannot be imported, is not of the
+    expected base class, or its constructor refused its settings."""
+
+
+class RemoteEstimatorError(PerceptionError):
+    """A served estimator (`ws://HOST:PORT`) is unreachable, too slow, closed the connection,
+    answered something that is not the protocol, or speaks another protocol version."""

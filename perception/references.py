@@ -23,6 +23,7 @@ from perception.registration import (
     camera_distance,
     reference_poses,
 )
+from perception.types import FeatureSource
 from scenes.asset import ObjectAsset
 from scenes.textures import label_texture
 from sim.camera import fovy_from_intrinsics
@@ -111,7 +112,7 @@ def register(
     background: str = "random",
     hemisphere: bool = False,
     pose_noise: tuple[float, float] = (0.0, 0.0),
-    features: tuple[str, ...] = ("matching",),
+    features: tuple[str | FeatureSource, ...] = ("matching",),
     box_noise: float = 0.0,
     box_rng: np.random.Generator | None = None,
 ) -> ObjectRecord:
@@ -120,7 +121,8 @@ def register(
     box_source: "depth" (masked depth, BoxDreamer's way), "rgb" (silhouette carving, no
     depth), or "true" (the mesh's box: an upper bound). pose_noise: (rotation degrees,
     translation metres) standard deviations added to the reference poses the registration
-    believes. features: estimators whose reference features are cached in the record.
+    believes. features: estimators (names, or estimators already built) whose reference
+    features are cached in the record.
     box_noise: standard deviation of each bound of that box, a fraction of its extent on that
     axis (`noisy_box`), drawn from `box_rng` (a stream of its own, so the views do not change
     with it); 0: the box as found. The record's meta holds the time of each step
@@ -161,7 +163,7 @@ def register(
         box_source=source,
         crop_size=crop_size,
         pose_noise=pose_noise,
-        features=tuple(make_estimator(name) for name in features),
+        features=tuple(make_estimator(f) if isinstance(f, str) else f for f in features),
         true_box=true_box,
         meta=meta,
     )

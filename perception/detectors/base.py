@@ -12,14 +12,14 @@ used (so spawned and Ray workers resolve them too).
 
 from __future__ import annotations
 
-import importlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
 from geometry import check_intrinsics
-from perception.exceptions import InvalidInputError, PerceptionError
+from perception.exceptions import InvalidInputError
+from perception.plugins import ENTRY_FORMAT, build, is_entry, load_entry
 from perception.record import ObjectRecord
 from perception.types import Detection, _check_depth
 
@@ -70,7 +70,7 @@ _REGISTRY: dict[str, str] = {}
 
 def register_detector(name: str, entry: str) -> None:
     """Make `make_detector(name)` build the class at `entry` ("pkg.module:Class")."""
-    if not isinstance(name, str) or not name or not isinstance(entry, str) or ":" not in entry:
+    if not isinstance(name, str) or not name or not is_entry(entry):
         raise InvalidInputError(
             f"register_detector needs a name and a 'pkg.module:Class' entry, got {name!r}, "
             f"{entry!r}"
@@ -84,20 +84,16 @@ def detector_names() -> tuple[str, ...]:
 
 
 def make_detector(name: str, **kwargs: object) -> Detector:
-    """The detector called `name` (a registered name or "pkg.module:Class"), built with
-    `kwargs`; an unknown name raises InvalidInputError listing the valid ones."""
+    """The detector called `name` (a registered name or "pkg.module:Class", resolved by
+    `perception.plugins` as estimators are), built with `kwargs`; an unknown name raises
+    InvalidInputError listing the valid ones, a plug-in that cannot be imported, is no
+    Detector or whose constructor raises a PluginError."""
     entry = _REGISTRY.get(name) if isinstance(name, str) else None
-    if entry is None and isinstance(name, str) and ":" in name:
+    if entry is None and is_entry(name):
         entry = name
     if entry is None:
         raise InvalidInputError(
-            f"unknown detector {name!r}; valid: {', '.join(sorted(_REGISTRY)) or 'none'}"
+            f"unknown detector {name!r}; valid: {', '.join(sorted(_REGISTRY)) or 'none'}, or "
+            f"{ENTRY_FORMAT} (a Detector subclass on PYTHONPATH)"
         )
-    module_name, cls_name = entry.split(":", 1)
-    try:
-        cls = getattr(importlib.import_module(module_name), cls_name)
-    except (ModuleNotFoundError, AttributeError) as exc:
-        raise PerceptionError(f"detector {name!r} is not available ({exc})") from exc
-    if not (isinstance(cls, type) and issubclass(cls, Detector)):
-        raise InvalidInputError(f"{entry} is not a perception.detectors.Detector subclass")
-    return cls(**kwargs)
+    return build(load_entry(entry, Detector, "detector"), name, kwargs, "detector")

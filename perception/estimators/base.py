@@ -14,8 +14,8 @@ shares features with others).
 
 from __future__ import annotations
 
-import importlib
-import inspect
+import json
+import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
@@ -23,7 +23,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from perception.exceptions import InvalidInputError, PerceptionError, UnknownEstimatorError
+from perception.exceptions import InvalidInputError, PluginError, UnknownEstimatorError
+from perception.plugins import ENTRY_FORMAT, build, entry_points, is_entry, load_entry
 from perception.record import ObjectRecord
 from perception.types import Detection, PoseEstimate, Query, ReferenceView
 
@@ -32,6 +33,11 @@ __all__ = [
     "Refinement",
     "make_estimator",
     "estimator_names",
+    "register_estimator",
+    "register_prefix",
+    "resolve_estimator",
+    "ENTRY_POINT_GROUP",
+    "PREFIXES",
     "split_refinements",
     "registration_features",
     "valid_names",
@@ -55,12 +61,28 @@ MAX_BOX_IMAGES = 4.0
 MAX_DEPTH_FACTOR = 10.0
 
 # name -> "module:Class"; imported on demand so that numpy-only users never import torch.
-_REGISTRY = {
+_BUILTINS = {
     "oracle": "perception.estimators.oracle:OracleEstimator",
     "matching": "perception.estimators.matching:MatchingEstimator",
     "boxdreamer": "perception.estimators.boxdreamer:BoxDreamerEstimator",
     "rgbd": "perception.estimators.rgbd:RGBDEstimator",
 }
+_REGISTRY = dict(_BUILTINS)  # and what `register_estimator` adds in this process
+# Installed packages declare estimators here: [project.entry-points."boxgrasp.estimators"].
+ENTRY_POINT_GROUP = "boxgrasp.estimators"
+# Where `register_estimator` leaves its names for the processes this one spawns (JSON).
+REGISTRY_ENV = "BOXGRASP_ESTIMATORS"
+# URL-like name schemes: a name starting with a prefix is built by the class at its entry,
+# given the whole name ("ws://127.0.0.1:8000") and the settings. Another scheme ("bop:") is
+# one more line here, or `register_prefix`.
+PREFIXES = {
+    "ws://": "perception.remote.client:RemoteEstimator",
+    "wss://": "perception.remote.client:RemoteEstimator",
+}
+_NAME_HINT = (
+    f"or {ENTRY_FORMAT} (a class on PYTHONPATH), ws://HOST:PORT (a served estimator: "
+    "`boxgrasp serve`), or an installed package's name (entry-point group boxgrasp.estimators)"
+)
 # suffix -> "module:Class" of a refinement wrapping the estimator named before it: "+sift"
 # matches SIFT keypoints guided by the pose, "+rgbd" seeds the RGB-D hypothesis search with
 # the pose (a query without depth fails).
@@ -183,8 +205,68 @@ def stopwatch(timings_ms: dict[str, float], key: str) -> Iterator[None]:
 
 
 def estimator_names() -> tuple[str, ...]:
-    """Registered estimator names (each also exists with refinements: `REFINEMENTS`)."""
-    return tuple(_REGISTRY)
+    """Every estimator name: the built-ins, those `register_estimator` added (in this process
+    or the one that spawned it) and those installed packages declare in the entry-point group
+    `boxgrasp.estimators`. Each also exists with refinements (`REFINEMENTS`); besides these,
+    "pkg.module:Class" and the `PREFIXES` ("ws://HOST:PORT") name estimators too."""
+    return tuple(_registry())
+
+
+def register_estimator(name: str, entry: str) -> None:
+    """Make `make_estimator(name)` build the class at `entry` ("pkg.module:Class"), as
+    Gymnasium's `register` does for envs. The class is imported when an estimator is made,
+    in whichever process makes it; the registration reaches the processes this one spawns
+    later (local `--workers`, a local Ray started after it) through the environment variable
+    BOXGRASP_ESTIMATORS. On a Ray cluster give the "pkg.module:Class" string itself, or
+    install the package with an entry point. InvalidInputError for a name that is taken by a
+    built-in, ends in a refinement suffix or starts with a prefix, or an entry not of the form
+    "pkg.module:Class"."""
+    if not isinstance(name, str) or not name.strip() or name != name.strip():
+        raise InvalidInputError(f"register_estimator needs a non-empty name, got {name!r}")
+    if name in _BUILTINS:
+        raise InvalidInputError(f"estimator {name!r} is built in; register under another name")
+    if split_refinements(name)[1] or name.startswith(tuple(PREFIXES)) or "," in name:
+        raise InvalidInputError(
+            f"estimator name {name!r} must not contain ',' or end in a refinement suffix "
+            f"({', '.join(REFINEMENTS)}) or start with a prefix ({', '.join(PREFIXES)})"
+        )
+    if not is_entry(entry):
+        raise InvalidInputError(
+            f"register_estimator({name!r}, ...) needs a {ENTRY_FORMAT!r} string, got {entry!r}"
+        )
+    _REGISTRY[name] = entry
+    mine = {k: v for k, v in _REGISTRY.items() if k not in _BUILTINS}
+    os.environ[REGISTRY_ENV] = json.dumps({**_inherited(), **mine}, sort_keys=True)
+
+
+def register_prefix(prefix: str, entry: str) -> None:
+    """Make every name that starts with `prefix` (e.g. "ws://", "bop:") an estimator: the class
+    (or factory) at `entry` ("pkg.module:Class") is called with the whole name as its first
+    argument and the estimator's settings as keywords. Put the line beside `PREFIXES` for a
+    built-in scheme; this function is for a plug-in's."""
+    if not isinstance(prefix, str) or not prefix or not is_entry(entry):
+        raise InvalidInputError(
+            f"register_prefix needs a prefix and a {ENTRY_FORMAT!r} entry, got {prefix!r}, "
+            f"{entry!r}"
+        )
+    PREFIXES[prefix] = entry
+
+
+def resolve_estimator(name: str) -> tuple[str, bool]:
+    """Where the base estimator `name` (no refinement suffix) comes from: ("pkg.module:Class",
+    takes_name), takes_name True for a prefix scheme, whose class gets the name as its first
+    argument. Looked up in this order: the registry (built-ins, `register_estimator`, the
+    entry points), the prefixes, then `name` itself as "pkg.module:Class".
+    UnknownEstimatorError (listing the valid names) when none applies."""
+    registry = _registry()
+    if name in registry:
+        return registry[name], False
+    for prefix, entry in PREFIXES.items():
+        if name.startswith(prefix):
+            return entry, True
+    if is_entry(name):
+        return name, False
+    raise UnknownEstimatorError(name, valid_names(), hint=_NAME_HINT)
 
 
 def split_refinements(name: str) -> tuple[str, tuple[str, ...]]:
@@ -219,38 +301,58 @@ def registration_features(names: Sequence[str]) -> tuple[str, ...]:
 
 def valid_names() -> list[str]:
     """Every base name and each with one refinement suffix (what an error lists)."""
-    return [*_REGISTRY, *(n + s for s in REFINEMENTS for n in _REGISTRY)]
+    names = _registry()
+    return [*names, *(n + s for s in REFINEMENTS for n in names)]
 
 
 def make_estimator(name: str, **kwargs: object) -> Estimator:
     """The estimator called `name`, built with `kwargs` (given to the base estimator).
-    "NAME+sift" wraps NAME in the pose-guided SIFT matching `perception.estimators.guided.
-    Guided`, "NAME+rgbd" in the seeded RGB-D search `perception.estimators.rgbd.Seeded`; they
-    chain ("boxdreamer+sift+rgbd"). Unknown names raise UnknownEstimatorError listing the
-    valid ones."""
+
+    `name` is a registered name (`estimator_names`), "pkg.module:Class" (imported now: a
+    subclass of Estimator), or a prefixed name (`PREFIXES`: "ws://HOST:PORT" is a served
+    estimator). "NAME+sift" wraps NAME in the pose-guided SIFT matching
+    `perception.estimators.guided.Guided`, "NAME+rgbd" in the seeded RGB-D search
+    `perception.estimators.rgbd.Seeded`; they chain ("boxdreamer+sift+rgbd"). Unknown names
+    raise UnknownEstimatorError listing the valid ones; a plug-in that cannot be imported, is
+    no Estimator or whose constructor raises is a PluginError; settings it does not take,
+    InvalidInputError."""
     if not isinstance(name, str):
         raise InvalidInputError(
             f"estimator name must be a str, got {type(name).__name__} {name!r}; valid: "
             f"{', '.join(sorted(valid_names()))}"
         )
     base, suffixes = split_refinements(name)
-    if base not in _REGISTRY:
-        raise UnknownEstimatorError(name, valid_names())
     if suffixes:
-        module_name, cls_name = REFINEMENTS[suffixes[-1]].split(":")
-        wrapper = getattr(importlib.import_module(module_name), cls_name)
+        wrapper = load_entry(REFINEMENTS[suffixes[-1]], Estimator, "refinement")
         return wrapper(make_estimator(name[: -len(suffixes[-1])], **kwargs))
-    module_name, cls_name = _REGISTRY[name].split(":")
+    entry, takes_name = resolve_estimator(base)
+    cls = load_entry(entry, Estimator, "estimator")
+    estimator = build(cls, name, kwargs, "estimator", (name,) if takes_name else ())
+    if not isinstance(estimator, Estimator):
+        raise PluginError(f"estimator {name!r}: {entry} made a {type(estimator).__name__}")
+    if type(estimator).name == Estimator.name and "name" not in vars(estimator):
+        estimator.name = name  # a plug-in that names itself not: records and features use this
+    return estimator
+
+
+def _inherited() -> dict[str, str]:
+    """The registrations of the process that spawned this one (BOXGRASP_ESTIMATORS)."""
+    text = os.environ.get(REGISTRY_ENV, "")
     try:
-        cls = getattr(importlib.import_module(module_name), cls_name)
-    except (ModuleNotFoundError, AttributeError) as exc:
-        raise PerceptionError(f"estimator {name!r} is not available ({exc})") from exc
-    try:
-        inspect.signature(cls).bind(**kwargs)
-    except TypeError as exc:
-        accepted = [p for p in inspect.signature(cls).parameters if p not in ("self", "args")]
-        raise InvalidInputError(
-            f"estimator {name!r} does not take {sorted(kwargs)} ({exc}); it takes: "
-            f"{', '.join(accepted)}"
-        ) from exc
-    return cls(**kwargs)
+        found = json.loads(text) if text else {}
+    except ValueError:
+        return {}
+    if not isinstance(found, dict):
+        return {}
+    return {k: v for k, v in found.items() if isinstance(k, str) and is_entry(v)}
+
+
+def _registry() -> dict[str, str]:
+    """name -> "pkg.module:Class": entry points, then inherited registrations, then this
+    process's (built-ins last: an installed package cannot shadow one)."""
+    return {
+        **entry_points(ENTRY_POINT_GROUP),
+        **_inherited(),
+        **{k: v for k, v in _REGISTRY.items() if k not in _BUILTINS},
+        **_BUILTINS,
+    }

@@ -37,14 +37,27 @@ def add_arguments(
         metavar="NAME[,NAME...]",
         help="boxdreamer, matching, oracle, rgbd (RGB-D hypothesis search; each also "
         "NAME+rgbd: the search seeded by NAME's pose, NAME+sift: SIFT matching guided by "
-        "NAME's pose), comma-separated",
+        f"NAME's pose){_plugin_names()}, pkg.module:Class (your Estimator subclass, imported "
+        "where it runs), ws://HOST:PORT (an estimator served by `boxgrasp serve`), "
+        "comma-separated",
+    )
+    parser.add_argument(
+        "--estimator-arg",
+        action="append",
+        default=[],
+        metavar="NAME.KEY=VALUE",
+        help="a setting given to estimator NAME's constructor as KEY=VALUE (VALUE read as "
+        "JSON where it parses: 3, 0.5, true, [1, 2], else a string); repeatable, recorded "
+        "in config.json. E.g. boxdreamer.checkpoint=run/best.safetensors, "
+        "ws://127.0.0.1:8765.timeout_s=5",
     )
     parser.add_argument("--refs", type=int, default=5, help="reference views per object (5)")
     parser.add_argument(
         "--checkpoint",
         type=Path,
         default=None,
-        help="corner-network weights for boxdreamer (default: the shipped checkpoint)",
+        help="corner-network weights for boxdreamer (default: the shipped checkpoint); the "
+        "same as --estimator-arg boxdreamer.checkpoint=PATH",
     )
     parser.add_argument("--episodes", type=int, default=20, help="episodes (20)")
     parser.add_argument("--seed", type=int, default=0, help="run seed (0)")
@@ -180,12 +193,48 @@ def check_checkpoint(config) -> None:  # noqa: ANN001 (EvalConfig)
         load_weights(config.checkpoint)
 
 
+def parse_estimator_args(items: list[str]) -> dict[str, dict[str, object]]:
+    """{name: {key: value}} of `--estimator-arg NAME.KEY=VALUE` strings: NAME is all before
+    the last "." of the part before "=" (so "pkg.mod:Cls.k=1" and "ws://h:1.timeout_s=5"
+    work), VALUE is JSON where it parses, else the string. ConfigError for a malformed one."""
+    import json
+
+    from tasks.exceptions import ConfigError
+
+    out: dict[str, dict[str, object]] = {}
+    for item in items:
+        head, eq, text = item.partition("=")
+        name, dot, key = head.rpartition(".")
+        if not (eq and dot and name and key.isidentifier()):
+            raise ConfigError(
+                f"--estimator-arg {item!r}: give NAME.KEY=VALUE, e.g. "
+                "boxdreamer.checkpoint=best.safetensors"
+            )
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        out.setdefault(name, {})[key] = value
+    return out
+
+
+def _plugin_names() -> str:
+    """ ", NAME, ..." of the estimators installed packages declare (entry-point group
+    boxgrasp.estimators), for --help."""
+    from perception.estimators.base import ENTRY_POINT_GROUP
+    from perception.plugins import entry_points
+
+    names = sorted(entry_points(ENTRY_POINT_GROUP))
+    return f", installed: {', '.join(names)}" if names else ""
+
+
 def config_from_args(args: argparse.Namespace, **overrides: object):
     """The EvalConfig of parsed `args` (ConfigError for invalid values)."""
     from tasks.evaluation.config import EvalConfig
 
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
     kw = dict(
+        estimator_args=parse_estimator_args(getattr(args, "estimator_arg", [])),
         objects=args.objects,
         estimators=estimators,
         n_refs=args.refs,

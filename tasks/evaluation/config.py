@@ -12,7 +12,7 @@ change any record; `result_fields()` is the rest, which a resumed run must match
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
@@ -93,6 +93,9 @@ class EvalConfig:
     folder. overlays: episodes whose overlay images are kept. video: record one grasp.
     rerun: a .rrd file to log every episode run now to (`tasks.evaluation.rerun_log`), or None.
     checkpoint: the corner-network weights "boxdreamer" loads (None: the shipped file).
+    estimator_args: base estimator name -> {keyword: JSON value} given to its constructor
+    (`--estimator-arg NAME.KEY=VALUE`); a setting for "boxdreamer" reaches "boxdreamer+rgbd"
+    too. Recorded in config.json: a resumed run must have the same.
     """
 
     objects: str = "procedural"
@@ -124,6 +127,7 @@ class EvalConfig:
     video: bool = True
     rerun: str | None = None
     checkpoint: str | None = None
+    estimator_args: dict[str, dict[str, object]] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -181,6 +185,7 @@ class EvalConfig:
                 f"checkpoint: no file at {self.checkpoint}; give a .safetensors file written by "
                 "`boxgrasp train`, or leave it out for the shipped weights"
             )
+        _check_estimator_args(self.estimator_args, self.estimators)
         if self.textured is not None and not isinstance(self.textured, bool):
             raise ConfigError(f"textured must be None, True or False, got {self.textured!r}")
 
@@ -197,7 +202,7 @@ class EvalConfig:
         """A stored `to_dict` `d` with every field it lacks at its default: fields added
         after a run folder was written default to what that run did (no depth or mask noise,
         ...), so the folder still resumes. Other keys are kept as they are."""
-        return {**{f.name: _jsonable(f.default) for f in dataclasses.fields(cls)}, **d}
+        return {**{f.name: _jsonable(_default(f)) for f in dataclasses.fields(cls)}, **d}
 
     @classmethod
     def from_dict(cls, d: dict) -> EvalConfig:
@@ -251,14 +256,45 @@ def sensor_noise(config: EvalConfig) -> dict:
     }
 
 
-def check_estimators(names: tuple[str, ...]) -> None:
-    """Raise UnknownEstimatorError (listing the valid names) for a name no estimator has."""
-    from perception.estimators.base import estimator_names, split_refinements, valid_names
-    from perception.exceptions import UnknownEstimatorError
+def check_estimators(names: tuple[str, ...], args: dict | None = None) -> None:
+    """Raise UnknownEstimatorError (listing the valid names) for a name no estimator has; a
+    plug-in ("pkg.module:Class", a registered or installed name, "ws://...") is also built
+    once here with its `args` (EvalConfig.estimator_args), so that one that cannot be
+    imported, is no Estimator or whose constructor raises is one PluginError line before any
+    episode runs. The built-ins are not built (that would load their weights here)."""
+    from perception.estimators.base import (
+        _BUILTINS,
+        make_estimator,
+        resolve_estimator,
+        split_refinements,
+    )
 
     for name in names:
-        if split_refinements(name)[0] not in estimator_names():
-            raise UnknownEstimatorError(name, valid_names())
+        base = split_refinements(name)[0]
+        resolve_estimator(base)
+        if base not in _BUILTINS:
+            make_estimator(base, **(args or {}).get(base, {}))
+
+
+def _check_estimator_args(args: object, estimators: tuple[str, ...]) -> None:
+    """ConfigError unless `args` is {base name of one of `estimators`: {keyword: value}}."""
+    from perception.estimators.base import split_refinements
+
+    if not isinstance(args, dict):
+        raise ConfigError(f"estimator_args must be a dict, got {type(args).__name__}")
+    bases = {split_refinements(e)[0] for e in estimators}
+    for name, kw in args.items():
+        if name not in bases:
+            raise ConfigError(
+                f"estimator_args: {name!r} is none of the estimators' base names "
+                f"{sorted(bases)} (settings go to the base estimator: NAME.KEY=VALUE)"
+            )
+        if not isinstance(kw, dict) or not all(k.isidentifier() for k in kw):
+            raise ConfigError(f"estimator_args[{name!r}] must map keywords to values, got {kw!r}")
+
+
+def _default(f: dataclasses.Field) -> object:
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
 
 
 def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:
@@ -267,6 +303,8 @@ def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:
 
 
 def _jsonable(v: object) -> object:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
     if isinstance(v, tuple):
         return [_jsonable(x) for x in v]
     if isinstance(v, np.integer):

@@ -18,6 +18,8 @@ on the estimators, nor the references on the scene's other objects.
 from __future__ import annotations
 
 import functools
+import json
+import re
 import time
 import traceback
 from collections.abc import Callable
@@ -108,7 +110,7 @@ def run_episode(
     scene_s = time.perf_counter() - t
     step("scene built")
     sim = Simulation(scene)
-    estimators = {name: _estimator(name, config.checkpoint) for name in config.estimators}
+    estimators = {name: _estimator_of(config, name) for name in config.estimators}
     with SceneRenderer(sim, *config.image_size) as renderer:
         view = _see(config, sim, renderer, scene_s)
         step("scene rendered")
@@ -149,9 +151,8 @@ def run_episode(
                     )  # fmt: skip
                 records.append(row)
                 if index < config.overlays:
-                    overlays[f"ep{index:04d}_{name}_{estimator_name}.png"] = _overlay(
-                        view, target, est, row
-                    )
+                    file_name = re.sub(r"[^\w.+-]", "_", f"ep{index:04d}_{name}_{estimator_name}")
+                    overlays[f"{file_name}.png"] = _overlay(view, target, est, row)
             if config.rerun is not None:
                 from tasks.evaluation.rerun_log import TargetTrace
 
@@ -397,14 +398,21 @@ def _build_scene(config: EvalConfig, seed: int) -> Scene:
 # Registration, estimation, scoring
 
 
+def _estimator_of(config: EvalConfig, name: str) -> Estimator:
+    """The estimator `name` of `config`, built with its settings (`config.estimator_args` of
+    its base name; `config.checkpoint` for "boxdreamer" and its refinements)."""
+    base = split_refinements(name)[0]
+    kwargs = dict(config.estimator_args.get(base, {}))
+    if base == "boxdreamer" and config.checkpoint is not None:
+        kwargs.setdefault("checkpoint", config.checkpoint)
+    return _estimator(name, json.dumps(kwargs, sort_keys=True))
+
+
 @functools.lru_cache(maxsize=16)
-def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
-    """One estimator per name (and checkpoint) per process: a network loads its weights once.
-    checkpoint: the weights of "boxdreamer" (and its refinements, "boxdreamer+rgbd"...); None:
-    the shipped file."""
-    if split_refinements(name)[0] == "boxdreamer" and checkpoint is not None:
-        return make_estimator(name, checkpoint=checkpoint)
-    return make_estimator(name)
+def _estimator(name: str, kwargs_json: str = "{}") -> Estimator:
+    """One estimator per name and settings (JSON of its keywords) per process: a network
+    loads its weights once."""
+    return make_estimator(name, **json.loads(kwargs_json))
 
 
 def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):
@@ -418,7 +426,7 @@ def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: i
         phase_rng(seed, _REGISTER, target_index),
         box_source=config.box_source,
         render_size=config.ref_size,
-        features=registration_features(config.estimators),
+        features=tuple(_estimator_of(config, n) for n in registration_features(config.estimators)),
         box_noise=config.box_noise,
         box_rng=phase_rng(seed, _BOX_NOISE, target_index) if config.box_noise else None,
     )

@@ -68,7 +68,7 @@ class RunResult:
 def check_run(config: EvalConfig) -> None:
     """Everything that can be checked before the first episode (raises the project's errors):
     estimator names, the object folder, grasping, the Rerun file and Ray availability."""
-    check_estimators(config.estimators)
+    check_estimators(config.estimators, config.estimator_args)
     if config.objects != "procedural":
         path = Path(config.objects)
         if not path.is_dir():
