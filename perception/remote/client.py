@@ -1,0 +1,382 @@
+"""`RemoteEstimator`: an estimator served from another process, as an Estimator here.
+
+`make_estimator("ws://127.0.0.1:8765")` (or `--estimator ws://HOST:PORT`) builds one; it
+connects on first use, not when built. Registration (`prepare`) only keeps the reference
+views in the record's features (under `feature_key`), so that a record carries what any
+server needs: the first estimate of an object on a server sends its registration ("register",
+once per object and server, again after the server restarted), then each query travels
+alone. docs/remote_estimator.md specifies the protocol (`perception.remote.protocol`).
+
+Every way the remote call can fail (no server, a timeout, a connection closed mid-call, an
+answer that is not the protocol, another protocol version, the served estimator raising) is
+a `RemoteEstimatorError` naming the server and what happened; the evaluation records it as
+the estimate's failure and goes on. After a transport fault the connection is dropped and
+the next call connects again, so a server that comes back is used again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+import weakref
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from perception.estimators.base import Estimator, check_query
+from perception.exceptions import InvalidInputError, RemoteEstimatorError
+from perception.record import ObjectRecord
+from perception.remote.protocol import (
+    MAX_MESSAGE_BYTES,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    pack,
+    unpack,
+)
+from perception.types import PoseEstimate, Query, ReferenceView
+
+__all__ = ["RemoteEstimator"]
+
+_VIEW_FIELDS = ("rgb", "depth", "mask", "K", "T_cam_obj")
+_RECORD_FIELDS = ("crops", "K_crops", "T_cam_obj", "masks", "depths")
+
+
+class RemoteEstimator(Estimator):
+    """The estimator served at `url` ("ws://HOST:PORT", e.g. by `boxgrasp serve`).
+
+    timeout_s: seconds an estimate or track may take, transfer included (30);
+    register_timeout_s: seconds a registration may take (60); connect_timeout_s: seconds to
+    connect and get the server's handshake (5). InvalidInputError for a malformed url or
+    timeout; nothing is contacted until the first estimate (or `handshake()`).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float = 30.0,
+        register_timeout_s: float = 60.0,
+        connect_timeout_s: float = 5.0,
+    ) -> None:
+        parts = urlsplit(url) if isinstance(url, str) else None
+        try:
+            port = parts.port if parts is not None else None
+        except ValueError:
+            port = None
+        if parts is None or parts.scheme not in ("ws", "wss") or not parts.hostname or not port:
+            raise InvalidInputError(
+                f"a remote estimator needs a url ws://HOST:PORT (as `boxgrasp serve` prints), "
+                f"got {url!r}"
+            )
+        for key, value in (
+            ("timeout_s", timeout_s),
+            ("register_timeout_s", register_timeout_s),
+            ("connect_timeout_s", connect_timeout_s),
+        ):
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise InvalidInputError(f"{url} {key} must be seconds > 0, got {value!r}")
+        self.name = url
+        self.url = url
+        self.timeout_s = float(timeout_s)
+        self.register_timeout_s = float(register_timeout_s)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self._reset()
+
+    def _reset(self) -> None:
+        self._ws = None
+        self._hello: dict | None = None
+        self._registered: set[tuple[str, str]] = set()  # (server_id, key)
+        self._keys: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._next_id = 0
+
+    def __getstate__(self) -> dict:  # a connection does not travel to another process
+        return {k: v for k, v in vars(self).items() if not k.startswith("_")}
+
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        self._reset()
+
+    @property
+    def feature_key(self) -> str:
+        """record.features key of the reference views kept for this server (no "/")."""
+        return "remote_" + hashlib.sha1(self.url.encode()).hexdigest()[:12]
+
+    def prepare(self, views: list[ReferenceView], record: ObjectRecord) -> dict[str, np.ndarray]:
+        """The reference views as arrays "{i}_rgb", "{i}_depth", "{i}_mask", "{i}_K",
+        "{i}_T_cam_obj" (no network: the server gets them with the first estimate)."""
+        out: dict[str, np.ndarray] = {}
+        for i, v in enumerate(views):
+            for f in _VIEW_FIELDS:
+                out[f"{i}_{f}"] = np.asarray(getattr(v, f))
+        return out
+
+    def handshake(self) -> dict:
+        """The server's handshake (name, protocol, capabilities, settings), connecting if
+        needed; RemoteEstimatorError when it cannot be had."""
+        self._connection()
+        assert self._hello is not None
+        return dict(self._hello)
+
+    def close(self) -> None:
+        """Close the connection (the next call connects again)."""
+        ws, self._ws, self._hello = self._ws, None, None
+        if ws is not None:
+            try:
+                ws.close()
+            except Exception:  # noqa: BLE001 (closing a broken connection)
+                pass
+
+    def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
+        """The served estimator's estimate of the query (see the module docstring)."""
+        check_query(query, record)
+        return self._call("estimate", query, record, None)
+
+    def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
+        """The served estimator's track from T_prev [4, 4] where it tracks; else estimate."""
+        check_query(query, record)
+        return self._call("track", query, record, np.asarray(T_prev, dtype=np.float64))
+
+    # -- the calls ---------------------------------------------------------------------------
+
+    def _call(
+        self, kind: str, query: Query, record: ObjectRecord, T_prev: np.ndarray | None
+    ) -> PoseEstimate:
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        self._connection()
+        assert self._hello is not None
+        if kind == "track" and not self._hello.get("can_track"):
+            kind, T_prev = "estimate", None
+        key = self._key(record)
+        message = {"type": kind, "key": key, "query": _query(query)}
+        if T_prev is not None:
+            message["T_prev"] = T_prev
+        for attempt in range(2):  # a server that lost the object (LRU) gets it again, once
+            if (self._hello["server_id"], key) not in self._registered:
+                timings["register"] = self._register(key, record)
+            reply = self._request(message, self.timeout_s)
+            if reply["type"] == "error" and reply.get("code") == "unknown_object":
+                self._registered.discard((self._hello["server_id"], key))
+                if attempt == 0:
+                    continue
+            break
+        self._check_reply(reply, "result", kind)
+        est = self._estimate(reply.get("result"))
+        timings = {**est.timings_ms, **timings}
+        timings["server_total"] = float(est.timings_ms.get("total", 0.0))
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return PoseEstimate(est.T_cam_obj, est.confidence, est.corners_uv, timings, est.failure)
+
+    def _connection(self):  # noqa: ANN202
+        if self._ws is not None:
+            return self._ws
+        from websockets.sync.client import connect
+
+        try:
+            ws = connect(
+                self.url,
+                open_timeout=self.connect_timeout_s,
+                close_timeout=1.0,
+                compression=None,
+                max_size=MAX_MESSAGE_BYTES,
+            )
+            ws.__enter__()  # the connection held open across calls (websockets >= 17.1 asks)
+        except Exception as exc:  # refused, unreachable, timed out, not a WebSocket server
+            raise RemoteEstimatorError(
+                f"cannot connect to {self.url} ({type(exc).__name__}: {exc}); is an estimator "
+                "served there (`boxgrasp serve NAME --port P`)?"
+            ) from exc
+        self._ws = ws
+        try:
+            hello = self._receive(self.connect_timeout_s, "the handshake")
+        except RemoteEstimatorError:
+            self.close()
+            raise
+        version = hello.get("protocol")
+        if hello.get("type") != "hello" or not isinstance(hello.get("server_id"), str):
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} did not open with the handshake of the boxgrasp remote-estimator "
+                f"protocol (got a {hello.get('type')!r} message)"
+            )
+        if version != PROTOCOL_VERSION:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} speaks remote-estimator protocol {version!r}, this boxgrasp speaks "
+                f"{PROTOCOL_VERSION}; serve it with a matching boxgrasp (or protocol.py)"
+            )
+        self._hello = hello
+        return ws
+
+    def _receive(self, timeout_s: float, what: str) -> dict:
+        from websockets.exceptions import ConnectionClosed
+
+        assert self._ws is not None
+        try:
+            frame = self._ws.recv(timeout=timeout_s)
+        except TimeoutError as exc:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} did not answer {what} within {timeout_s:g} s (a timeout: raise "
+                f"it with --estimator-arg {self.url}.timeout_s=S)"
+            ) from exc
+        except ConnectionClosed as exc:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} closed the connection during {what} ({exc}); the server stopped "
+                "or crashed"
+            ) from exc
+        try:
+            return unpack(frame)
+        except ProtocolError as exc:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} answered {what} with something that is not the protocol: {exc}"
+            ) from exc
+
+    def _request(self, message: dict, timeout_s: float) -> dict:
+        from websockets.exceptions import ConnectionClosed
+
+        assert self._ws is not None
+        self._next_id += 1
+        message = {**message, "id": self._next_id}
+        what = f"a {message['type']} request"
+        try:
+            self._ws.send(pack(message))
+        except (ConnectionClosed, OSError) as exc:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} closed the connection before {what} ({exc}); the server stopped "
+                "or crashed"
+            ) from exc
+        reply = self._receive(timeout_s, what)
+        if reply.get("id") != self._next_id:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} answered {what} (id {self._next_id}) with id {reply.get('id')!r}"
+            )
+        return reply
+
+    def _check_reply(self, reply: dict, expected: str, kind: str) -> None:
+        if reply["type"] == "error":
+            code, text = reply.get("code"), reply.get("message")
+            if code != "estimator_error":
+                self.close()
+            raise RemoteEstimatorError(f"{self.url} refused the {kind} request ({code}: {text})")
+        if reply["type"] != expected:
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} answered a {kind} request with a {reply['type']!r} message, not "
+                f"{expected!r}"
+            )
+
+    def _register(self, key: str, record: ObjectRecord) -> float:
+        t = time.perf_counter()
+        reply = self._request(
+            {"type": "register", "key": key, "registration": self._registration(record)},
+            self.register_timeout_s,
+        )
+        self._check_reply(reply, "ok", "register")
+        assert self._hello is not None
+        self._registered.add((self._hello["server_id"], key))
+        return 1e3 * (time.perf_counter() - t)
+
+    def _views(self, record: ObjectRecord) -> list[dict]:
+        """The reference views kept by `prepare`; without them, the record's crops (views
+        too, with the crop intrinsics)."""
+        feats = record.features.get(self.feature_key)
+        if feats:
+            n = len({k.split("_", 1)[0] for k in feats})
+            return [{f: feats[f"{i}_{f}"] for f in _VIEW_FIELDS} for i in range(n)]
+        return [
+            {"rgb": c, "depth": d, "mask": m, "K": K, "T_cam_obj": T}
+            for c, d, m, K, T in zip(
+                record.crops, record.depths, record.masks, record.K_crops, record.T_cam_obj,
+                strict=True,
+            )
+        ]  # fmt: skip
+
+    def _registration(self, record: ObjectRecord) -> dict:
+        reg = {
+            "name": record.name,
+            "symmetric": bool(record.symmetric),
+            "box_min": np.asarray(record.box.min, dtype=np.float64),
+            "box_max": np.asarray(record.box.max, dtype=np.float64),
+            "views": self._views(record),
+            "record": {f: getattr(record, f) for f in _RECORD_FIELDS},
+        }
+        model = record.features.get("rgbd")
+        if model is not None and "points" in model:
+            reg["model_points"] = np.asarray(model["points"], dtype=np.float32)
+        return reg
+
+    def _key(self, record: ObjectRecord) -> str:
+        """A digest of what the registration sends (cached per record object)."""
+        key = self._keys.get(record)
+        if key is None:
+            h = hashlib.sha1()
+            h.update(record.name.encode())
+            h.update(np.asarray(record.box.min, np.float64).tobytes())
+            h.update(np.asarray(record.box.max, np.float64).tobytes())
+            for view in self._views(record):
+                for f in _VIEW_FIELDS:
+                    a = np.ascontiguousarray(view[f])
+                    h.update(f"{f}{a.dtype.str}{a.shape}".encode())
+                    h.update(a.tobytes())
+            for f in _RECORD_FIELDS:
+                h.update(np.ascontiguousarray(getattr(record, f)).tobytes())
+            key = h.hexdigest()
+            self._keys[record] = key
+        return key
+
+    def _estimate(self, result: object) -> PoseEstimate:
+        """The PoseEstimate of a result map; RemoteEstimatorError for a malformed one."""
+
+        def bad(why: str) -> RemoteEstimatorError:
+            self.close()
+            return RemoteEstimatorError(f"{self.url} answered a malformed result: {why}")
+
+        if not isinstance(result, dict):
+            raise bad(f"a {type(result).__name__}, not a map")
+        failure = result.get("failure")
+        T = result.get("T_cam_obj")
+        conf = result.get("confidence", 0.0)
+        corners = result.get("corners_uv")
+        timings = result.get("timings_ms", {})
+        if failure is not None and not isinstance(failure, str):
+            raise bad(f"failure must be None or a string, got {type(failure).__name__}")
+        if failure is None and not (
+            isinstance(T, np.ndarray) and T.shape == (4, 4) and T.dtype.kind == "f"
+            and np.isfinite(T).all()
+        ):  # fmt: skip
+            raise bad("a success needs T_cam_obj, a finite [4, 4] float array")
+        if isinstance(conf, bool) or not isinstance(conf, (int, float)) or not 0 <= conf <= 1:
+            raise bad(f"confidence must be a number in [0, 1], got {conf!r}")
+        if corners is not None and not (
+            isinstance(corners, np.ndarray) and corners.shape == (8, 2)
+        ):
+            raise bad("corners_uv must be None or an [8, 2] array")
+        if not isinstance(timings, dict) or not all(
+            isinstance(k, str) and isinstance(v, (int, float)) for k, v in timings.items()
+        ):
+            raise bad("timings_ms must map stage names to milliseconds")
+        if failure is not None:
+            return PoseEstimate.failed(failure, {k: float(v) for k, v in timings.items()})
+        return PoseEstimate(
+            T.astype(np.float64), float(conf),
+            None if corners is None else corners.astype(np.float64),
+            {k: float(v) for k, v in timings.items()},
+        )  # fmt: skip
+
+
+def _query(query: Query) -> dict:
+    """The wire form of a query: no truth travels (the oracle is not served)."""
+    det = query.detection
+    return {
+        "rgb": query.rgb,
+        "K": np.asarray(query.K, dtype=np.float64),
+        "depth": query.depth,
+        "box_xyxy": det.box_xyxy,
+        "mask": det.mask,
+        "score": float(det.score),
+    }

@@ -1,0 +1,274 @@
+"""The boxgrasp remote-estimator protocol: messages, numpy arrays on the wire, and `serve`.
+
+This file imports nothing of boxgrasp: numpy, msgpack and websockets (>= 12, the sync API)
+alone, on Python 3.8 or later, so that it can be copied into the environment of another
+estimator (FoundationPose's, MegaPose's) and serve it there. docs/remote_estimator.md is the
+specification; the summary:
+
+- Transport: one WebSocket connection per client, binary frames, each one msgpack map.
+  No compression (the payload is images: deflate costs more than it saves on loopback).
+- Arrays travel as maps {"__nd__": True, "dtype": "<f4", "shape": [480, 640], "data": bytes}
+  (C order, the dtype a numpy `dtype.str` of a plain numeric or bool type); never pickle.
+- On connect the server sends its handshake: {"type": "hello", "protocol": PROTOCOL_VERSION,
+  "name", "server_id", "needs_depth", "can_track", "settings"}. A client that speaks another
+  version closes the connection.
+- Requests carry an "id" (an int the reply echoes) and a "type":
+  "register" {"key", "registration"} -> {"type": "ok", "id", "ms"};
+  "estimate" {"key", "query"} and "track" {"key", "query", "T_prev"} ->
+  {"type": "result", "id", "result": {"T_cam_obj", "confidence", "corners_uv",
+  "timings_ms", "failure"}};
+  any request can be answered {"type": "error", "id", "code", "message"}, code one of
+  ERROR_CODES ("unknown_object": register `key` first).
+- A bad message is answered with an error and never ends the server.
+
+`serve(estimator, host, port)` serves any object with the methods of `ServedEstimator`.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import traceback
+import uuid
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "ERROR_CODES",
+    "ProtocolError",
+    "ServedEstimator",
+    "pack",
+    "unpack",
+    "encode",
+    "decode",
+    "serve",
+    "make_server",
+    "MAX_MESSAGE_BYTES",
+]
+
+PROTOCOL_VERSION = 1
+ERROR_CODES = ("bad_request", "unknown_object", "estimator_error", "unsupported")
+# The largest message either side accepts: a 1920 x 1440 RGB-D query is 22 MB.
+MAX_MESSAGE_BYTES = 256 * 2**20
+# dtypes allowed on the wire (kind letters of numpy: bool, signed, unsigned, float).
+_KINDS = "biuf"
+_ND = "__nd__"
+
+
+class ProtocolError(Exception):
+    """A message that is not the protocol: not msgpack, not a map, a malformed array, a
+    missing or mistyped field, another protocol version."""
+
+
+def encode(obj: object) -> object:
+    """`obj` with every numpy array (and numpy scalar) replaced by its wire form, recursively
+    through dicts, lists and tuples."""
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in _KINDS:
+            raise ProtocolError(f"arrays of dtype {obj.dtype} cannot travel (numbers or bool only)")
+        a = np.ascontiguousarray(obj)
+        return {_ND: True, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: encode(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [encode(v) for v in obj]
+    return obj
+
+
+def decode(obj: object) -> object:
+    """Inverse of `encode`: wire arrays back to numpy arrays (writable copies); ProtocolError
+    for a malformed one (unknown dtype, shape and byte count that disagree)."""
+    if isinstance(obj, dict):
+        if obj.get(_ND) is True:
+            return _array(obj)
+        return {k: decode(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [decode(v) for v in obj]
+    return obj
+
+
+def _array(d: dict) -> np.ndarray:
+    try:
+        dtype = np.dtype(d["dtype"])
+        shape = tuple(int(n) for n in d["shape"])
+        data = d["data"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ProtocolError(f"malformed array ({exc!r}): needs dtype, shape and data") from exc
+    if dtype.kind not in _KINDS or not isinstance(data, bytes) or any(n < 0 for n in shape):
+        raise ProtocolError(f"malformed array: dtype {dtype}, shape {shape}")
+    n = 1
+    for s in shape:
+        n *= s
+    if n * dtype.itemsize != len(data):
+        raise ProtocolError(
+            f"malformed array: shape {shape} of {dtype} needs {n * dtype.itemsize} bytes, got "
+            f"{len(data)}"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def pack(message: dict) -> bytes:
+    """One message (a dict, arrays inside) as the bytes of one binary frame."""
+    return msgpack.packb(encode(message), use_bin_type=True)
+
+
+def unpack(frame: object) -> dict:
+    """The message of one frame; ProtocolError unless it is msgpack bytes holding a map with
+    a string "type"."""
+    if not isinstance(frame, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f"expected a binary frame, got {type(frame).__name__}")
+    try:
+        message = msgpack.unpackb(bytes(frame), raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several types for bad input
+        raise ProtocolError(f"not msgpack ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
+        raise ProtocolError(f"expected a map with a 'type', got {type(message).__name__}")
+    return decode(message)
+
+
+class ServedEstimator:
+    """What `serve` needs of an estimator (subclass it, or give any object with these).
+
+    name: shown in the handshake. needs_depth, can_track: capabilities. settings: a dict of
+    JSON-able values (what it was built with).
+
+    register(key, registration): keep what estimation needs of the object called `key`.
+    registration holds "views": a list of {"rgb" [H, W, 3] uint8, "depth" [H, W] float32
+    metres (0: none), "mask" [H, W] bool, "K" [3, 3], "T_cam_obj" [4, 4]} (the reference
+    views and their known poses, OpenCV camera frame), "box_min", "box_max" [3] (object
+    frame, metres), "symmetric" (bool), "name", and "model_points" [M, 3] float32 (object
+    frame) where the client has a fused model; docs/remote_estimator.md lists the rest.
+
+    estimate(key, query) -> result; track(key, query, T_prev) -> result. query holds "rgb"
+    [H, W, 3] uint8, "K" [3, 3], "depth" [H, W] float32 or None, "box_xyxy" [4] (pixels),
+    "mask" [H, W] bool or None, "score". result: {"T_cam_obj": [4, 4] or None, "confidence":
+    float in [0, 1], "corners_uv": [8, 2] or None, "timings_ms": {stage: ms},
+    "failure": None or a reason}. A KeyError for an unknown key is answered "unknown_object".
+    """
+
+    name = "estimator"
+    needs_depth = False
+    can_track = False
+    settings: dict = {}
+
+    def register(self, key: str, registration: dict) -> None:
+        raise NotImplementedError
+
+    def estimate(self, key: str, query: dict) -> dict:
+        raise NotImplementedError
+
+    def track(self, key: str, query: dict, T_prev: np.ndarray) -> dict:
+        return self.estimate(key, query)
+
+
+class _Handler:
+    """One served estimator: the handshake and the answer to each frame (thread-safe: calls
+    into the estimator run one at a time)."""
+
+    def __init__(self, estimator: object, log) -> None:  # noqa: ANN001
+        self.estimator = estimator
+        self.log = log
+        self.lock = threading.Lock()
+        self.hello = {
+            "type": "hello",
+            "protocol": PROTOCOL_VERSION,
+            "name": str(getattr(estimator, "name", type(estimator).__name__)),
+            "server_id": uuid.uuid4().hex,
+            "needs_depth": bool(getattr(estimator, "needs_depth", False)),
+            "can_track": bool(getattr(estimator, "can_track", False)),
+            "settings": dict(getattr(estimator, "settings", {}) or {}),
+        }
+
+    def answer(self, frame: object) -> bytes:
+        rid = None
+        try:
+            message = unpack(frame)
+            rid = message.get("id")
+            return pack(self._dispatch(message, rid))
+        except ProtocolError as exc:
+            return pack(_error(rid, "bad_request", str(exc)))
+        except Exception as exc:  # the estimator's own failure: reported, the server goes on
+            last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+            self.log(f"estimator raised: {last}")
+            return pack(_error(rid, "estimator_error", last))
+
+    def _dispatch(self, message: dict, rid: object) -> dict:
+        kind = message["type"]
+        if kind not in ("register", "estimate", "track"):
+            return _error(rid, "unsupported", f"unknown message type {kind!r}")
+        key = message.get("key")
+        if not isinstance(key, str):
+            raise ProtocolError(f"{kind} needs a string 'key', got {type(key).__name__}")
+        with self.lock:
+            t = time.perf_counter()
+            if kind == "register":
+                registration = message.get("registration")
+                if not isinstance(registration, dict):
+                    raise ProtocolError("register needs a 'registration' map")
+                self.estimator.register(key, registration)
+                return {"type": "ok", "id": rid, "ms": 1e3 * (time.perf_counter() - t)}
+            query = message.get("query")
+            if not isinstance(query, dict):
+                raise ProtocolError(f"{kind} needs a 'query' map")
+            try:
+                if kind == "track":
+                    T_prev = message.get("T_prev")
+                    if not isinstance(T_prev, np.ndarray) or T_prev.shape != (4, 4):
+                        raise ProtocolError("track needs 'T_prev', a [4, 4] array")
+                    result = self.estimator.track(key, query, T_prev)
+                else:
+                    result = self.estimator.estimate(key, query)
+            except KeyError as exc:
+                if exc.args and exc.args[0] == key:
+                    return _error(rid, "unknown_object", f"no object registered as {key!r}")
+                raise
+            return {"type": "result", "id": rid, "result": result}
+
+
+def _error(rid: object, code: str, message: str) -> dict:
+    return {"type": "error", "id": rid, "code": code, "message": message}
+
+
+def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None):  # noqa: ANN001, ANN201
+    """A websockets sync server serving `estimator` (see `ServedEstimator`) on host:port,
+    not started: call its `serve_forever()` (and `shutdown()` from another thread). port 0
+    picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken."""
+    from websockets.sync.server import serve as ws_serve
+
+    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    handler = _Handler(estimator, log)
+
+    from websockets.exceptions import ConnectionClosed
+
+    def connection(ws) -> None:  # noqa: ANN001
+        try:
+            ws.send(pack(handler.hello))
+            for frame in ws:
+                ws.send(handler.answer(frame))
+        except ConnectionClosed:  # a client that left without closing: nothing to answer
+            pass
+
+    return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
+
+
+def serve(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None) -> None:  # noqa: ANN001
+    """Serve `estimator` (see `ServedEstimator`) on ws://host:port until interrupted. It binds
+    to 127.0.0.1 (this machine only) unless `host` says otherwise ("0.0.0.0": every
+    interface), and says where it listens on stderr (or through `log`)."""
+    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    with make_server(estimator, host, port, log) as server:
+        bound = server.socket.getsockname()
+        who = "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "the network"
+        log(
+            f"serving {getattr(estimator, 'name', 'estimator')} on ws://{bound[0]}:{bound[1]} "
+            f"(protocol {PROTOCOL_VERSION}; bound to {host}: {who})"
+        )
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
