@@ -41,3 +41,8 @@ class PluginError(PerceptionError):
 class RemoteEstimatorError(PerceptionError):
     """A served estimator (`ws://HOST:PORT`) is unreachable, too slow, closed the connection,
     answered something that is not the protocol, or speaks another protocol version."""
+
+
+class EstimatorCheckError(PerceptionError):
+    """`perception.check.check_estimator` found an estimator breaking its contract (the
+    message lists each problem)."""

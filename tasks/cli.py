@@ -23,7 +23,7 @@ from tasks.exceptions import TaskError
 
 __all__ = ["main"]
 
-COMMANDS = ("demo", "render", "register", "train", "eval", "stress", "repair", "serve")
+COMMANDS = ("demo", "render", "register", "train", "eval", "stress", "repair", "serve", "check")
 
 _USER_ERRORS = (SceneError, SimError, PerceptionError, TaskError, FileNotFoundError)
 

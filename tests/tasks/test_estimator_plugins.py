@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -149,3 +150,20 @@ def test_a_bad_estimator_arg_is_one_line_and_exit_2(plugin_dir, tmp_path, capsys
     assert len(err) == 1, err
     for w in words:
         assert w in err[0], (w, err[0])
+
+
+def test_the_example_estimator_passes_the_check_and_is_evaluated(tmp_path, capsys, monkeypatch):
+    examples = str(Path(__file__).resolve().parents[2] / "examples")
+    monkeypatch.syspath_prepend(examples)
+    assert main(["check", "my_estimator:CentroidEstimator", "--queries", "1"]) == 0
+    assert "the contract holds" in capsys.readouterr().out
+    args = ["--estimator", "my_estimator:CentroidEstimator", "--episodes", "1"]
+    assert main([*_eval(tmp_path), *args]) == 0
+    _, records = load_run(tmp_path)
+    assert len(records) == 1 and records[0]["failure"] is None
+
+
+def test_check_names_a_broken_plugin_s_fault_and_exits_1(plugin_dir, capsys):
+    assert main(["check", "user_plugin_33:Centroid", "--queries", "1"]) == 1
+    out = capsys.readouterr().out
+    assert "a tuple instead of a Query raised AttributeError" in out
