@@ -35,6 +35,8 @@ __all__ = [
     "add_or_adds",
     "proj2d_5px",
     "bootstrap_interval",
+    "interval_or_none",
+    "MIN_INTERVAL_CLUSTERS",
     "VISIBILITY_BINS",
     "visibility_bin",
 ]
@@ -396,6 +398,23 @@ def bootstrap_interval(
     tail = 100.0 * (1.0 - level) / 2.0
     lo, hi = np.percentile(means, [tail, 100.0 - tail])
     return float(lo), float(hi)
+
+
+# The fewest clusters (episodes) a bootstrap interval is given for: with fewer, resampling
+# them gives an interval that says nothing (one episode: [d, d] whatever d is).
+MIN_INTERVAL_CLUSTERS = 10
+
+
+def interval_or_none(
+    values: np.ndarray, groups: np.ndarray | None = None, **kwargs: object
+) -> tuple[float, float] | None:
+    """`bootstrap_interval(values, groups, **kwargs)`, or None where there are fewer than
+    MIN_INTERVAL_CLUSTERS clusters (distinct groups; values without groups: values): too few
+    for an interval, which a report says instead of printing one."""
+    n = len(np.unique(np.asarray(groups).reshape(-1))) if groups is not None else np.size(values)
+    if n < MIN_INTERVAL_CLUSTERS:
+        return None
+    return bootstrap_interval(values, groups, **kwargs)
 
 
 # Visible-fraction bins of the evaluation protocol (docs/architecture.md): [lo, hi), the last

@@ -308,7 +308,14 @@ def print_summary(summary: dict) -> None:
     for pair, by in summary["paired"].items():
         for key in ("ADD(S)-0.1d", "ADD-0.1d"):
             d = by["all"].get(key)
-            if d is not None:
+            if d is None:
+                continue
+            if d["ci95"] is None:
+                print(
+                    f"{pair}: {key} {100 * d['difference']:+.1f} points ({by['all']['n_queries']}"
+                    f" shared queries: too few episodes for a 95 % interval)"
+                )
+            else:
                 lo, hi = (100 * x for x in d["ci95"])
                 print(
                     f"{pair}: {key} {100 * d['difference']:+.1f} points "

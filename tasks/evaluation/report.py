@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.metrics import MIN_INTERVAL_CLUSTERS
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig
 from tasks.evaluation.detection_summary import detection_markdown
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, errors, metrics, summarize
@@ -184,14 +185,18 @@ def paired_table(summary: dict) -> str:
         for b, d in by.items():
             if not d["n_queries"]:
                 continue
-            cells = [
-                f"{100 * d[k]['difference']:+.1f} [{100 * d[k]['ci95'][0]:+.1f}, "
-                f"{100 * d[k]['ci95'][1]:+.1f}]"
-                for k in PAIRED_KEYS
-            ]
+            cells = [_difference_ci(d[k]["difference"], d[k]["ci95"]) for k in PAIRED_KEYS]
             rows.append([pair, b, *cells, str(d["n_queries"])])
     header = ["pair", "visible fraction", *(f"{k} points [95 % interval]" for k in PAIRED_KEYS)]
     return markdown_table([*header, "shared queries"], rows)
+
+
+def _difference_ci(difference: float, ci: list | None) -> str:
+    """A paired difference in points with its 95 % interval, or the word that there are too
+    few episodes for one (`perception.metrics.MIN_INTERVAL_CLUSTERS`)."""
+    if ci is None:
+        return f"{100 * difference:+.1f} (under {MIN_INTERVAL_CLUSTERS} episodes: no interval)"
+    return f"{100 * difference:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
 
 
 def _bin_labels(edges: Sequence[float]) -> list[str]:

@@ -304,25 +304,29 @@ def _grasp_successes(records: Sequence[dict]) -> dict[tuple, bool]:
 
 def _rate(successes: dict[tuple, bool]) -> dict:
     """Grasp success of `successes` with its 95 % bootstrap interval over episodes."""
-    from perception.metrics import bootstrap_interval
+    from perception.metrics import interval_or_none
 
     if not successes:
         return {"grasp_success": None, "ci95": None, "n": 0}
     v = np.array(list(successes.values()), dtype=np.float64)
-    lo, hi = bootstrap_interval(v, np.array([k[0] for k in successes]))
-    return {"grasp_success": float(v.mean()), "ci95": [lo, hi], "n": len(v)}
+    ci = interval_or_none(v, np.array([k[0] for k in successes]))
+    return {"grasp_success": float(v.mean()), "ci95": None if ci is None else list(ci), "n": len(v)}
 
 
 def _difference(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict | None:
     """Paired grasp-success difference a - b over the queries both ran, with its interval."""
-    from perception.metrics import bootstrap_interval
+    from perception.metrics import interval_or_none
 
     keys = [k for k in a if k in b]
     if not keys:
         return None
     diff = np.array([float(a[k]) - float(b[k]) for k in keys])
-    lo, hi = bootstrap_interval(diff, np.array([k[0] for k in keys]))
-    return {"difference": float(diff.mean()), "ci95": [lo, hi], "n": len(keys)}
+    ci = interval_or_none(diff, np.array([k[0] for k in keys]))
+    return {
+        "difference": float(diff.mean()),
+        "ci95": None if ci is None else list(ci),
+        "n": len(keys),
+    }
 
 
 def _write_mode_report(sweep: Sweep, out: Path) -> Path:
@@ -435,10 +439,14 @@ def _write_mode_report(sweep: Sweep, out: Path) -> Path:
 def _pct_ci(v: float | None, ci: list | None) -> str:
     if v is None:
         return "-"
+    if ci is None:
+        return f"{100 * v:.1f} % (too few episodes for an interval)"
     return f"{100 * v:.1f} % [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
 
 
-def _points_ci(v: float, ci: list) -> str:
+def _points_ci(v: float, ci: list | None) -> str:
+    if ci is None:
+        return f"{100 * v:+.1f} (too few episodes for an interval)"
     return f"{100 * v:+.1f} [{100 * ci[0]:+.0f}, {100 * ci[1]:+.0f}]"
 
 
@@ -466,8 +474,9 @@ def _plot_modes(sweep, values, runs, modes, estimators, result, folder: Path) ->
                 continue
             xs = np.array([p[0] for p in pts])
             ys = np.array([100 * p[1]["grasp_success"] for p in pts])
-            lo = np.array([100 * p[1]["ci95"][0] for p in pts])
-            hi = np.array([100 * p[1]["ci95"][1] for p in pts])
+            # No error bar where there were too few episodes for an interval.
+            lo = np.array([100 * (p[1]["ci95"] or [p[1]["grasp_success"]] * 2)[0] for p in pts])
+            hi = np.array([100 * (p[1]["ci95"] or [p[1]["grasp_success"]] * 2)[1] for p in pts])
             ax.errorbar(
                 xs, ys, yerr=[ys - lo, hi - ys], fmt=styles[j % len(styles)],
                 color=COLORS[i % len(COLORS)], capsize=3, label=f"{e}, {mode}",

@@ -31,7 +31,7 @@ from perception.metrics import (
     add_01d,
     add_or_adds,
     auc,
-    bootstrap_interval,
+    interval_or_none,
     proj2d_5px,
     visibility_bin,
 )
@@ -121,8 +121,8 @@ def paired(rows_a: Sequence[dict], rows_b: Sequence[dict]) -> dict:
     episodes = np.array([a["episode"] for a, _ in pairs])
     for key in PAIRED_KEYS:
         diff = sa[key] - sb[key]
-        lo, hi = bootstrap_interval(diff, episodes)
-        out[key] = {"difference": float(diff.mean()), "ci95": [lo, hi]}
+        ci = interval_or_none(diff, episodes)
+        out[key] = {"difference": float(diff.mean()), "ci95": None if ci is None else list(ci)}
     return out
 
 

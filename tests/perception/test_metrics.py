@@ -106,6 +106,18 @@ def test_bootstrap_interval_covers_the_true_rate_about_as_often_as_its_level():
     assert 0.88 <= np.mean(covered) <= 0.99
 
 
+def test_an_interval_needs_enough_episodes():
+    # One episode's difference of +1 resamples to [+1, +1]: an interval that says nothing.
+    n = metrics.MIN_INTERVAL_CLUSTERS
+    assert metrics.interval_or_none(np.ones(3), np.zeros(3)) is None
+    few = np.repeat(np.arange(n - 1), 2)
+    assert metrics.interval_or_none(np.ones(len(few)), few) is None
+    rng = np.random.default_rng(4)
+    values, groups = rng.random(4 * n), np.repeat(np.arange(n), 4)
+    assert metrics.interval_or_none(values, groups) == metrics.bootstrap_interval(values, groups)
+    assert metrics.interval_or_none(values) == metrics.bootstrap_interval(values)
+
+
 def test_bootstrap_interval_resamples_whole_clusters():
     # 10 objects whose queries all succeed or all fail: 500 values, but only 10 independent ones.
     per_object = np.random.default_rng(4).random(10) < 0.5

@@ -194,8 +194,7 @@ def test_paired_differences_are_the_metric_differences_on_shared_queries(serial)
     for key in PAIRED_KEYS:
         d = both["all"][key]
         assert d["difference"] == pytest.approx(oracle["metrics"][key] - matching["metrics"][key])
-        lo, hi = d["ci95"]
-        assert lo <= d["difference"] <= hi
+        assert d["ci95"] is None  # 2 episodes: too few for an interval (MIN_INTERVAL_CLUSTERS)
     for b, _, _ in VISIBILITY_BINS:
         assert both[b]["n_queries"] == oracle["by_visibility"][b]["n_queries"]
     # swapping the two negates the difference and mirrors its interval
@@ -203,7 +202,7 @@ def test_paired_differences_are_the_metric_differences_on_shared_queries(serial)
     there, back = paired(mine["oracle"], mine["matching"]), paired(mine["matching"], mine["oracle"])
     for key in PAIRED_KEYS:
         assert back[key]["difference"] == pytest.approx(-there[key]["difference"])
-        assert back[key]["ci95"] == pytest.approx([-x for x in there[key]["ci95"][::-1]])
+        assert back[key]["ci95"] is None and there[key]["ci95"] is None
     assert paired(mine["oracle"], [])["n_queries"] == 0
 
 
