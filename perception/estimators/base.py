@@ -112,6 +112,13 @@ class Estimator(ABC):
     def estimate(self, query: Query, record: ObjectRecord) -> PoseEstimate:
         """Pose of the query's detected object in its camera (see the module docstring)."""
 
+    def load(self, record: ObjectRecord) -> None:
+        """Do the per-object work of a first estimate of `record` now (default none; the
+        corner network encodes the record's references). The evaluation calls it when it
+        registers an object, inside the registration's time, so that an estimate's time is
+        the steady state's and not a first use's."""
+        return None
+
     def track(self, query: Query, record: ObjectRecord, T_prev: np.ndarray) -> PoseEstimate:
         """The pose of the query's target given its pose in the previous frame, T_prev [4, 4]
         (T_cam_obj in this query's camera): an estimator with a tracker refines T_prev
@@ -131,6 +138,10 @@ class Refinement(Estimator):
         if name == "inner":  # not set yet (unpickling, or __init__ not run)
             raise AttributeError(name)
         return getattr(self.inner, name)
+
+    def load(self, record: ObjectRecord) -> None:
+        """The inner estimator's per-object work (see `Estimator.load`)."""
+        self.inner.load(record)
 
 
 def check_query(query: Query, record: ObjectRecord) -> Query:

@@ -220,6 +220,10 @@ class BoxDreamerEstimator(Estimator):
         out["checkpoint_id"] = np.array(self.checkpoint_id)
         return out
 
+    def load(self, record: ObjectRecord) -> None:
+        """Encode the record's references now (`reference_cache`), not in its first estimate."""
+        self.reference_cache(record)
+
     def reference_cache(self, record: ObjectRecord) -> ReferenceCache:
         """The record's reference cache: from `record.features` when it was made with this
         checkpoint, else computed now (and remembered for this record object)."""

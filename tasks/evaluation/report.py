@@ -402,6 +402,11 @@ def report_markdown(run: Run, out: Path) -> str:
         *detection_markdown(summary["detection"]),
         "## Timing",
         "",
+        "One thread per worker. An estimate's time is the steady state's: what an estimator "
+        "does once per object (the corner network's encoding of the references, `Estimator."
+        "load`) is in the registration's time, with rendering the references and fusing the "
+        "object model.",
+        "",
         markdown_table(
             ["estimator", "estimate ms median", "estimate ms p90", "register s median"],
             [

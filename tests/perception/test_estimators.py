@@ -292,3 +292,18 @@ def test_seeded_search_without_usable_depth_fails_with_a_reason_instead_of_raisi
         out = est.estimate(query, record)
         assert not out.ok and out.T_cam_obj is None and says in out.failure
         assert "total" in out.timings_ms
+
+
+def test_load_does_a_first_estimate_s_per_object_work_once(mug):
+    # The corner network encodes the references in `load`, so the estimate that follows finds
+    # them encoded (its "references" stage a lookup) and gives the pose it gives without.
+    _, record, views = mug
+    query = _query(views[0])
+    cold = make_estimator("boxdreamer").estimate(query, record)
+    warm = make_estimator("boxdreamer+sift")
+    warm.load(record)  # a refinement passes it on to its inner estimator
+    cache = warm.inner.reference_cache(record)
+    assert warm.inner.reference_cache(record) is cache
+    est = warm.inner.estimate(query, record)
+    assert np.allclose(est.T_cam_obj, cold.T_cam_obj, atol=1e-6)
+    make_estimator("oracle").load(record)  # the default does nothing, and raises nothing
