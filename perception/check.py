@@ -121,7 +121,7 @@ def _inputs(estimator: Estimator, n: int, seed: int, report: CheckReport):  # no
     rng = np.random.default_rng(seed)
     asset = make_object("lblock", TEST_SEEDS[seed % len(TEST_SEEDS)])
     views = render_references(asset, 5, rng)
-    record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    record = build_record(views, rng, name=asset.name)
     # The fused model (for "+rgbd" refinements and any estimator that reads it) as an eval
     # registration caches it, then the estimator's own features.
     record = record.with_features("rgbd", make_estimator("rgbd").prepare(views, record))

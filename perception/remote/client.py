@@ -299,7 +299,9 @@ class RemoteEstimator(Estimator):
     def _registration(self, record: ObjectRecord) -> dict:
         reg = {
             "name": record.name,
-            "symmetric": bool(record.symmetric),
+            # The symmetries the registration inferred (`perception.symmetry.Symmetry`).
+            "symmetry_turns": np.asarray(record.symmetry.turns, dtype=np.float64),
+            "symmetry_looks_same": np.asarray(record.symmetry.looks_same, dtype=bool),
             "box_min": np.asarray(record.box.min, dtype=np.float64),
             "box_max": np.asarray(record.box.max, dtype=np.float64),
             "views": self._views(record),

@@ -141,8 +141,10 @@ class ServedEstimator:
     registration holds "views": a list of {"rgb" [H, W, 3] uint8, "depth" [H, W] float32
     metres (0: none), "mask" [H, W] bool, "K" [3, 3], "T_cam_obj" [4, 4]} (the reference
     views and their known poses, OpenCV camera frame), "box_min", "box_max" [3] (object
-    frame, metres), "symmetric" (bool), "name", and "model_points" [M, 3] float32 (object
-    frame) where the client has a fused model; docs/remote_estimator.md lists the rest.
+    frame, metres), "symmetry_turns" [S, 4, 4] float64 and "symmetry_looks_same" [S] bool
+    (the symmetries the registration inferred, `perception.symmetry.Symmetry`), "name", and
+    "model_points" [M, 3] float32 (object frame) where the client has a fused model;
+    docs/remote_estimator.md lists the rest.
 
     estimate(key, query) -> result; track(key, query, T_prev) -> result. query holds "rgb"
     [H, W, 3] uint8, "K" [3, 3], "depth" [H, W] float32 or None, "box_xyxy" [4] (pixels),

@@ -25,6 +25,7 @@ from perception.exceptions import InvalidInputError, PerceptionError
 from perception.heatmap import corner_heatmaps
 from perception.record import ObjectRecord
 from perception.remote.protocol import ProtocolError, ServedEstimator
+from perception.symmetry import Symmetry
 from perception.types import Detection, PoseEstimate, Query, ReferenceView
 
 __all__ = ["Served", "MAX_OBJECTS"]
@@ -135,7 +136,11 @@ def _record(reg: dict) -> tuple[list[ReferenceView], ObjectRecord]:
             masks=_get(rec, "masks", "record", np.bool_, 3),
             depths=_get(rec, "depths", "record", np.float32, 3),
             heatmaps=heatmaps,
-            symmetric=bool(reg.get("symmetric", False)),
+            symmetry=Symmetry(
+                _get(reg, "symmetry_turns", "registration", np.float64, 3),
+                _get(reg, "symmetry_looks_same", "registration", np.bool_, 1),
+                "from the client",
+            ),
             meta=json.loads(str(reg.get("meta_json", "{}"))),
         )
     except (PerceptionError, ValueError, TypeError, KeyError, AttributeError) as exc:
