@@ -249,8 +249,8 @@ def _query(
     if asset.name not in registered:
         t = time.perf_counter()
         rec = _register(asset, config, seed, ti)
-        for name in config.estimators:  # each estimator's per-object set-up, timed here
-            _estimator_of(config, name).load(rec)
+        for estimator in config.estimators:  # each one's per-object set-up, timed here
+            _estimator_of(config, estimator).load(rec)
         registered[asset.name] = (rec, time.perf_counter() - t)
     record, register_s = registered[asset.name]
     t = time.perf_counter()
