@@ -57,6 +57,50 @@ def _rgbd_time(d: dict) -> str:
     )
 
 
+def _detection(d: dict) -> str:
+    s = d["summary"]
+    bins = ", ".join(
+        f"{_pct(b['recall_iou50'])} at visible {name}" for name, b in s["bins"].items()
+    )
+    poses = [
+        f"{_pct(b['ADD(S)-0.1d_rgbd_detection'])} from its detections against "
+        f"{_pct(b['ADD(S)-0.1d_truth_mask'])} from the true mask (visible {name})"
+        for name, b in s["bins"].items()
+        if "ADD(S)-0.1d_rgbd_detection" in b
+    ]
+    return (
+        f"recall at IoU 0.5: {bins}; false detections with the target out of view "
+        f"{_pct(s['false_detection_rate'])}; `rgbd` ADD(S)-0.1d {'; '.join(poses)}; "
+        f"{s['cpu_ms_median']:.0f} ms CPU per frame median ({s['n']} scenes)"
+    )
+
+
+def _grasp(d: dict) -> str:
+    s = d["summary"]
+    parts = []
+    for kind in ("single", "clutter"):
+        oracle = s.get(f"{kind}/oracle_planner")
+        depth = s.get(f"{kind}/points+rgbd@depth")
+        truth = s.get(f"{kind}/points+rgbd@truth")
+        if not (oracle and depth and truth):
+            continue
+        parts.append(
+            f"{kind}: **{_pct(depth['success_rate'])}** with obstacles from the depth, "
+            f"{_pct(truth['success_rate'])} with the true meshes, oracle "
+            f"{_pct(oracle['success_rate'])} ({depth['n']} scenes)"
+        )
+    return "; ".join(parts)
+
+
+def _symmetry(d: dict) -> str:
+    s = d["summary"]
+    return ", ".join(
+        f"{_pct(s[k]['agreement'])} of {s[k]['objects']} {label}"
+        for k, label in (("procedural", "procedural objects"), ("objects", "real objects"))
+        if k in s
+    )
+
+
 @dataclass(frozen=True)
 class Row:
     what: str

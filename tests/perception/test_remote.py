@@ -89,7 +89,7 @@ def scene():
     asset = make_object("lblock", TEST_SEEDS[2])
     rng = np.random.default_rng(0)
     views = render_references(asset, 5, rng)
-    record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    record = build_record(views, rng, name=asset.name)
     record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
     with ObjectViewRenderer(asset, 320, 240) as r:
         vs = [render_query(r, asset, np.random.default_rng([1, i])) for i in range(2)]

@@ -131,7 +131,7 @@ def test_an_unknown_detector_is_refused_with_the_valid_names(tmp_path, capsys):
         line = _one_error_line(capsys)
         assert "unknown detector 'nope'" in line and "truth" in line and "rgbd" in line
     assert main([*_eval(tmp_path / "o"), "--detector", "no.such.module:Det"]) == 2
-    assert "not available" in _one_error_line(capsys)
+    assert "cannot import module" in _one_error_line(capsys)
     assert main([*_eval(tmp_path / "o"), "--detector", "perception.types:Query"]) == 2
     assert "not a perception.detectors.Detector" in _one_error_line(capsys)
     assert not (tmp_path / "o").exists() and not (tmp_path / "d").exists()
