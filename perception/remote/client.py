@@ -30,6 +30,7 @@ from perception.record import ObjectRecord
 from perception.remote.protocol import (
     MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
+    RECV_BUFSIZE,
     ProtocolError,
     pack,
     unpack,
@@ -88,6 +89,7 @@ class RemoteEstimator(Estimator):
         self._registered: set[tuple[str, str]] = set()  # (server_id, key)
         self._keys: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._next_id = 0
+        self.last_register_ms = float("nan")  # the server's time in the last registration
 
     def __getstate__(self) -> dict:  # a connection does not travel to another process
         return {k: v for k, v in vars(self).items() if not k.startswith("_")}
@@ -116,6 +118,12 @@ class RemoteEstimator(Estimator):
         self._connection()
         assert self._hello is not None
         return dict(self._hello)
+
+    def register(self, record: ObjectRecord) -> float:
+        """Send `record`'s registration now (estimate does it on first use): the round trip
+        in milliseconds; the server's own share is then `last_register_ms`."""
+        self._connection()
+        return self._register(self._key(record), record)
 
     def close(self) -> None:
         """Close the connection (the next call connects again)."""
@@ -164,6 +172,9 @@ class RemoteEstimator(Estimator):
         est = self._estimate(reply.get("result"))
         timings = {**est.timings_ms, **timings}
         timings["server_total"] = float(est.timings_ms.get("total", 0.0))
+        ms = reply.get("ms")
+        if isinstance(ms, (int, float)):
+            timings["server_handler"] = float(ms)  # + decoding the query, building a Query
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return PoseEstimate(est.T_cam_obj, est.confidence, est.corners_uv, timings, est.failure)
 
@@ -181,6 +192,7 @@ class RemoteEstimator(Estimator):
                 max_size=MAX_MESSAGE_BYTES,
             )
             ws.__enter__()  # the connection held open across calls (websockets >= 17.1 asks)
+            ws.recv_bufsize = RECV_BUFSIZE
         except Exception as exc:  # refused, unreachable, timed out, not a WebSocket server
             raise RemoteEstimatorError(
                 f"cannot connect to {self.url} ({type(exc).__name__}: {exc}); is an estimator "
@@ -271,12 +283,16 @@ class RemoteEstimator(Estimator):
             )
 
     def _register(self, key: str, record: ObjectRecord) -> float:
+        """Send the registration of `record` as `key`; the round trip in ms (the server's
+        own share in `self.last_register_ms`)."""
         t = time.perf_counter()
         reply = self._request(
             {"type": "register", "key": key, "registration": self._registration(record)},
             self.register_timeout_s,
         )
         self._check_reply(reply, "ok", "register")
+        ms = reply.get("ms")
+        self.last_register_ms = float(ms) if isinstance(ms, (int, float)) else float("nan")
         assert self._hello is not None
         self._registered.add((self._hello["server_id"], key))
         return 1e3 * (time.perf_counter() - t)

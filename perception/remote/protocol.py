@@ -15,8 +15,9 @@ specification; the summary:
 - Requests carry an "id" (an int the reply echoes) and a "type":
   "register" {"key", "registration"} -> {"type": "ok", "id", "ms"};
   "estimate" {"key", "query"} and "track" {"key", "query", "T_prev"} ->
-  {"type": "result", "id", "result": {"T_cam_obj", "confidence", "corners_uv",
-  "timings_ms", "failure"}};
+  {"type": "result", "id", "ms", "result": {"T_cam_obj", "confidence", "corners_uv",
+  "timings_ms", "failure"}}; "ms": the server's milliseconds from the frame's arrival to
+  the reply (decoding and the estimator; not the reply's encoding);
   any request can be answered {"type": "error", "id", "code", "message"}, code one of
   ERROR_CODES ("unknown_object": register `key` first).
 - A bad message is answered with an error and never ends the server.
@@ -53,6 +54,9 @@ PROTOCOL_VERSION = 1
 ERROR_CODES = ("bad_request", "unknown_object", "estimator_error", "unsupported")
 # The largest message either side accepts: a 1920 x 1440 RGB-D query is 22 MB.
 MAX_MESSAGE_BYTES = 256 * 2**20
+# Bytes read from the socket at a time: websockets' 64 KiB reassembles a 2 MB query from 36
+# reads, costing more than the data's copy.
+RECV_BUFSIZE = 2**20
 # dtypes allowed on the wire (kind letters of numpy: bool, signed, unsigned, float).
 _KINDS = "biuf"
 _ND = "__nd__"
@@ -186,10 +190,13 @@ class _Handler:
 
     def answer(self, frame: object) -> bytes:
         rid = None
+        t = time.perf_counter()
         try:
             message = unpack(frame)
             rid = message.get("id")
-            return pack(self._dispatch(message, rid))
+            reply = self._dispatch(message, rid)
+            reply["ms"] = 1e3 * (time.perf_counter() - t)  # decode + estimator (no encode)
+            return pack(reply)
         except ProtocolError as exc:
             return pack(_error(rid, "bad_request", str(exc)))
         except Exception as exc:  # the estimator's own failure: reported, the server goes on
@@ -205,13 +212,12 @@ class _Handler:
         if not isinstance(key, str):
             raise ProtocolError(f"{kind} needs a string 'key', got {type(key).__name__}")
         with self.lock:
-            t = time.perf_counter()
             if kind == "register":
                 registration = message.get("registration")
                 if not isinstance(registration, dict):
                     raise ProtocolError("register needs a 'registration' map")
                 self.estimator.register(key, registration)
-                return {"type": "ok", "id": rid, "ms": 1e3 * (time.perf_counter() - t)}
+                return {"type": "ok", "id": rid}
             query = message.get("query")
             if not isinstance(query, dict):
                 raise ProtocolError(f"{kind} needs a 'query' map")
@@ -246,6 +252,7 @@ def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, lo
     from websockets.exceptions import ConnectionClosed
 
     def connection(ws) -> None:  # noqa: ANN001
+        ws.recv_bufsize = RECV_BUFSIZE
         try:
             ws.send(pack(handler.hello))
             for frame in ws:
