@@ -252,7 +252,7 @@ class RemoteEstimator(Estimator):
         assert self._ws is not None
         self._next_id += 1
         message = {**message, "id": self._next_id}
-        what = f"a {message['type']} request"
+        what = f"the {message['type']} request"
         try:
             self._ws.send(pack(message))
         except (ConnectionClosed, OSError) as exc:

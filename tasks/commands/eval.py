@@ -233,12 +233,18 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
     from tasks.evaluation.config import EvalConfig
 
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    estimator_args = parse_estimator_args(getattr(args, "estimator_arg", []))
+    checkpoint = None if args.checkpoint is None else str(args.checkpoint)
+    if "checkpoint" in estimator_args.get("boxdreamer", {}):  # the same as --checkpoint
+        checkpoint = str(estimator_args["boxdreamer"].pop("checkpoint"))
+        if not estimator_args["boxdreamer"]:
+            del estimator_args["boxdreamer"]
     kw = dict(
-        estimator_args=parse_estimator_args(getattr(args, "estimator_arg", [])),
+        estimator_args=estimator_args,
         objects=args.objects,
         estimators=estimators,
         n_refs=args.refs,
-        checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+        checkpoint=checkpoint,
         episodes=args.episodes,
         seed=args.seed,
         visible=None if args.visible is None else tuple(args.visible),

@@ -167,3 +167,11 @@ def test_check_names_a_broken_plugin_s_fault_and_exits_1(plugin_dir, capsys):
     assert main(["check", "user_plugin_33:Centroid", "--queries", "1"]) == 1
     out = capsys.readouterr().out
     assert "a tuple instead of a Query raised AttributeError" in out
+
+
+def test_a_boxdreamer_checkpoint_setting_is_the_checkpoint_option(tmp_path, capsys):
+    missing = tmp_path / "none.safetensors"
+    args = ["--estimator", "boxdreamer", "--estimator-arg", f"boxdreamer.checkpoint={missing}"]
+    assert main(_eval(tmp_path / "o", *args)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint: no file at" in err[0] and str(missing) in err[0]
