@@ -3,6 +3,7 @@ entry-point group `boxgrasp.estimators` of installed packages."""
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import subprocess
@@ -23,6 +24,7 @@ from perception.estimators.base import (
 )
 from perception.exceptions import InvalidInputError, PluginError, UnknownEstimatorError
 from perception.plugins import _entry_points
+from tasks.commands.eval import add_arguments as add_eval_arguments
 
 MODULE = textwrap.dedent(
     """
@@ -76,6 +78,9 @@ def test_a_module_class_name_builds_the_class_with_its_settings(plugin):
 def test_an_installed_package_s_entry_point_is_a_name(plugin):
     assert "fixed33" in estimator_names()
     assert make_estimator("fixed33", z=2.0).z == 2.0
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    assert "installed: fixed33" in " ".join(parser.format_help().split())
     with pytest.raises(UnknownEstimatorError, match="fixed33"):
         make_estimator("fixed34")
 
