@@ -56,6 +56,10 @@ CASES = [
     ("bench_soak.py --warmup 1", "--warmup", "bench_soak.json"),
     ("bench_soak.py --sample-s 0", "--sample-s", "bench_soak.json"),
     ("bench_soak.py --seed -1", "--seed", "bench_soak.json"),
+    ("bench_remote.py --rounds 0", "--rounds", None),
+    ("bench_remote.py --estimator bogus", "'bogus'", None),
+    ("bench_remote_faults.py --kills 5 2", "--kills", None),
+    ("bench_remote_faults.py --down 0", "--down", None),
 ]
 
 
