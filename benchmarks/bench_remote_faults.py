@@ -52,9 +52,16 @@ def _serve(port: int) -> subprocess.Popen:
 
 
 def _episodes_done(path: Path) -> int:
+    """Episodes in the run's episodes.jsonl (whole lines only: the run may be writing one)."""
     if not path.is_file():
         return 0
-    return len({json.loads(line)["episode"] for line in path.read_text().splitlines() if line})
+    done = set()
+    for line in path.read_text().split("\n")[:-1]:  # the last piece is not yet a whole line
+        try:
+            done.add(json.loads(line)["episode"])
+        except (ValueError, KeyError, TypeError):
+            pass
+    return len(done)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -87,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         plan = [(k, "kill") for k in args.kills] + [(k + args.down, "start") for k in args.kills]
         plan.sort()
         try:
-            while run.poll() is None:
+            while run.poll() is None:  # (a crash here kills the run too: finally below)
                 done = _episodes_done(out / "episodes.jsonl")
                 while plan and done >= plan[0][0]:
                     _, action = plan.pop(0)
@@ -102,6 +109,9 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"after {done} episodes: server {action}", flush=True)
                 time.sleep(0.2)
         finally:
+            if run.poll() is None:
+                run.kill()
+                run.wait()
             if server is not None:
                 server.kill()
                 server.wait()

@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tasks.cli import main
 from tasks.evaluation.run_files import load_run
 
@@ -22,19 +24,25 @@ def _eval(out, estimators: str, *extra: str) -> list[str]:
             "--overlays", "1", "--out", str(out), *extra]  # fmt: skip
 
 
-def test_rgbd_served_gives_the_records_of_rgbd_in_process(tmp_path):
+@pytest.fixture(scope="module")
+def rgbd_url():
     proc = subprocess.Popen(
         [sys.executable, "-m", "tasks.cli", "serve", "rgbd", "--port", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
     try:
-        url = proc.stdout.readline().split(" on ", 1)[1].split()[0]
-        assert main(_eval(tmp_path, f"rgbd,{url}", "--estimator-arg", f"{url}.timeout_s=60")) == 0
+        yield proc.stdout.readline().split(" on ", 1)[1].split()[0]
     finally:
         proc.kill()
         proc.wait()
         proc.stdout.close()
+
+
+def test_rgbd_served_gives_the_records_of_rgbd_in_process(tmp_path, rgbd_url):
+    url = rgbd_url
+    args = ["--estimator-arg", f"{url}.timeout_s=60", "--workers", "2"]
+    assert main(_eval(tmp_path, f"rgbd,{url}", *args)) == 0
     _, records = load_run(tmp_path)
     by = {(r["episode"], r["estimator"]): r for r in records}
     assert len(by) == 4
@@ -47,6 +55,12 @@ def test_rgbd_served_gives_the_records_of_rgbd_in_process(tmp_path):
         url: {"timeout_s": 60}
     }
     assert any(p.name.endswith(".png") for p in (tmp_path / "overlays").iterdir())
+
+
+def test_a_served_estimator_passes_the_check(rgbd_url, capsys):
+    assert main(["check", rgbd_url, "--queries", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "the contract holds" in out and "tracks from a previous pose" in out
 
 
 def test_a_server_that_is_down_is_each_estimate_s_failure_and_the_run_goes_on(tmp_path):
