@@ -2,6 +2,7 @@
 
     python benchmarks/bench_remote.py                 # 10 evaluation scenes, 640 x 480, rgbd
     python benchmarks/bench_remote.py --episodes 30 --rounds 3 --estimator rgbd
+    python benchmarks/bench_remote.py --estimator my_estimator:CentroidEstimator --rounds 30
 
 Serves --estimator with `boxgrasp serve` in its own process on 127.0.0.1 and builds the same
 estimator here. On each evaluation scene (the queries and registrations `boxgrasp eval`
@@ -40,13 +41,14 @@ from tasks.evaluation.config import EvalConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
+EXAMPLES = ROOT / "examples"  # --estimator my_estimator:CentroidEstimator: the transport alone
 
 
 def _serve(name: str) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "tasks.cli", "serve", name, "--port", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-        env={**os.environ, "PYTHONPATH": f"{ROOT}:{os.environ.get('PYTHONPATH', '')}"},
+        env={**os.environ, "PYTHONPATH": f"{ROOT}:{os.environ.get('PYTHONPATH', '')}:{EXAMPLES}"},
     )  # fmt: skip
     line = proc.stdout.readline()
     if not line.startswith("serving "):
@@ -71,6 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     at_least(1, rounds=args.rounds)
     if args.out.is_dir():
         raise BadArgument(f"--out {args.out} is a folder; give a .json file")
+    sys.path.append(str(EXAMPLES))
     local = make_estimator(args.estimator)  # an unknown name fails here, before the server
     cfg = EvalConfig(
         estimators=(args.estimator,), episodes=args.episodes, seed=args.seed,
