@@ -3,6 +3,7 @@
     python benchmarks/bench_remote.py                 # 10 evaluation scenes, 640 x 480, rgbd
     python benchmarks/bench_remote.py --episodes 30 --rounds 3 --estimator rgbd
     python benchmarks/bench_remote.py --estimator my_estimator:CentroidEstimator --rounds 30
+    python benchmarks/bench_remote.py --transport tcp     # the same messages on plain TCP
 
 Serves --estimator with `boxgrasp serve` in its own process on 127.0.0.1 and builds the same
 estimator here. On each evaluation scene (the queries and registrations `boxgrasp eval`
@@ -44,9 +45,10 @@ RESULTS = Path(__file__).parent / "results"
 EXAMPLES = ROOT / "examples"  # --estimator my_estimator:CentroidEstimator: the transport alone
 
 
-def _serve(name: str) -> tuple[subprocess.Popen, str]:
+def _serve(name: str, transport: str) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tasks.cli", "serve", name, "--port", "0"],
+        [sys.executable, "-m", "tasks.cli", "serve", name, "--port", "0", "--transport",
+         transport],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         env={**os.environ, "PYTHONPATH": f"{ROOT}:{os.environ.get('PYTHONPATH', '')}:{EXAMPLES}"},
     )  # fmt: skip
@@ -67,6 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--estimator", default="rgbd", help="the estimator served and local (rgbd)")
     add_episode_args(p, episodes=10)
     p.add_argument("--rounds", type=int, default=3, help="estimates per scene and side (3)")
+    p.add_argument("--transport", choices=("ws", "tcp"), default="ws", help="(ws)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_remote.json")
     args = p.parse_args(argv)
     check_episode_args(args)
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
         visible=tuple(args.visible), grasp=False,
     )  # fmt: skip
     t_start = time.perf_counter()
-    proc, url = _serve(args.estimator)
+    proc, url = _serve(args.estimator, args.transport)
     rows, equal = [], 0
     try:
         remote = RemoteEstimator(url, timeout_s=120.0, register_timeout_s=120.0)
@@ -173,6 +176,7 @@ def main(argv: list[str] | None = None) -> None:
         "load_average": os.getloadavg(),
         "elapsed_s": time.perf_counter() - t_start,
         "estimator": args.estimator,
+        "transport": args.transport,
         "summary": summary,
         "rows": rows,
     }

@@ -78,6 +78,7 @@ REGISTRY_ENV = "BOXGRASP_ESTIMATORS"
 PREFIXES = {
     "ws://": "perception.remote.client:RemoteEstimator",
     "wss://": "perception.remote.client:RemoteEstimator",
+    "tcp://": "perception.remote.client:RemoteEstimator",  # the same protocol on plain TCP
 }
 _NAME_HINT = (
     f"or {ENTRY_FORMAT} (a class on PYTHONPATH), ws://HOST:PORT (a served estimator: "

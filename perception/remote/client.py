@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import socket
 import time
 import weakref
 from urllib.parse import urlsplit
@@ -33,12 +34,15 @@ from perception.remote.protocol import (
     RECV_BUFSIZE,
     ProtocolError,
     pack,
+    recv_message,
+    send_message,
     unpack,
 )
 from perception.types import PoseEstimate, Query, ReferenceView
 
 __all__ = ["RemoteEstimator"]
 
+SCHEMES = ("ws", "wss", "tcp")  # WebSocket (TLS), or the "tcp" transport of protocol.py
 _VIEW_FIELDS = ("rgb", "depth", "mask", "K", "T_cam_obj")
 _RECORD_FIELDS = ("crops", "K_crops", "T_cam_obj", "masks", "depths")
 
@@ -64,10 +68,10 @@ class RemoteEstimator(Estimator):
             port = parts.port if parts is not None else None
         except ValueError:
             port = None
-        if parts is None or parts.scheme not in ("ws", "wss") or not parts.hostname or not port:
+        if parts is None or parts.scheme not in SCHEMES or not parts.hostname or not port:
             raise InvalidInputError(
-                f"a remote estimator needs a url ws://HOST:PORT (as `boxgrasp serve` prints), "
-                f"got {url!r}"
+                f"a remote estimator needs a url ws://HOST:PORT or tcp://HOST:PORT (as "
+                f"`boxgrasp serve` prints), got {url!r}"
             )
         for key, value in (
             ("timeout_s", timeout_s),
@@ -181,23 +185,14 @@ class RemoteEstimator(Estimator):
     def _connection(self):  # noqa: ANN202
         if self._ws is not None:
             return self._ws
-        from websockets.sync.client import connect
-
         try:
-            ws = connect(
-                self.url,
-                open_timeout=self.connect_timeout_s,
-                close_timeout=1.0,
-                compression=None,
-                max_size=MAX_MESSAGE_BYTES,
-            )
-            ws.__enter__()  # the connection held open across calls (websockets >= 17.1 asks)
-            ws.recv_bufsize = RECV_BUFSIZE
+            link = _TcpLink(self) if self.url.startswith("tcp://") else _WsLink(self)
         except Exception as exc:  # refused, unreachable, timed out, not a WebSocket server
             raise RemoteEstimatorError(
                 f"cannot connect to {self.url} ({type(exc).__name__}: {exc}); is an estimator "
                 "served there (`boxgrasp serve NAME --port P`)?"
             ) from exc
+        ws = link
         self._ws = ws
         try:
             hello = self._receive(self.connect_timeout_s, "the handshake")
@@ -221,8 +216,6 @@ class RemoteEstimator(Estimator):
         return ws
 
     def _receive(self, timeout_s: float, what: str) -> dict:
-        from websockets.exceptions import ConnectionClosed
-
         assert self._ws is not None
         try:
             frame = self._ws.recv(timeout=timeout_s)
@@ -232,11 +225,16 @@ class RemoteEstimator(Estimator):
                 f"{self.url} did not answer {what} within {timeout_s:g} s (a timeout: raise "
                 f"it with --estimator-arg {self.url}.timeout_s=S)"
             ) from exc
-        except ConnectionClosed as exc:
+        except _Closed as exc:
             self.close()
             raise RemoteEstimatorError(
                 f"{self.url} closed the connection during {what} ({exc}); the server stopped "
                 "or crashed"
+            ) from exc
+        except ProtocolError as exc:  # a tcp length no message has
+            self.close()
+            raise RemoteEstimatorError(
+                f"{self.url} answered {what} with something that is not the protocol: {exc}"
             ) from exc
         try:
             return unpack(frame)
@@ -247,15 +245,13 @@ class RemoteEstimator(Estimator):
             ) from exc
 
     def _request(self, message: dict, timeout_s: float) -> dict:
-        from websockets.exceptions import ConnectionClosed
-
         assert self._ws is not None
         self._next_id += 1
         message = {**message, "id": self._next_id}
         what = f"the {message['type']} request"
         try:
             self._ws.send(pack(message))
-        except (ConnectionClosed, OSError) as exc:
+        except _Closed as exc:
             self.close()
             raise RemoteEstimatorError(
                 f"{self.url} closed the connection before {what} ({exc}); the server stopped "
@@ -383,6 +379,75 @@ class RemoteEstimator(Estimator):
             None if corners is None else corners.astype(np.float64),
             {k: float(v) for k, v in timings.items()},
         )  # fmt: skip
+
+
+class _Closed(Exception):
+    """The connection is gone (the peer closed or reset it)."""
+
+
+class _WsLink:
+    """A WebSocket connection (websockets' sync client): send and receive whole messages."""
+
+    def __init__(self, owner: RemoteEstimator) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(
+            owner.url,
+            open_timeout=owner.connect_timeout_s,
+            close_timeout=1.0,
+            compression=None,
+            max_size=MAX_MESSAGE_BYTES,
+        )
+        self.ws.__enter__()  # held open across calls (websockets >= 17.1 asks for this)
+        self.ws.recv_bufsize = RECV_BUFSIZE
+
+    def send(self, payload: bytes) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self.ws.send(payload)
+        except (ConnectionClosed, OSError) as exc:
+            raise _Closed(str(exc)) from exc
+
+    def recv(self, timeout: float) -> object:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            return self.ws.recv(timeout=timeout)
+        except ConnectionClosed as exc:
+            raise _Closed(str(exc)) from exc
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+class _TcpLink:
+    """A "tcp" transport connection: length-prefixed msgpack messages on a TCP socket."""
+
+    def __init__(self, owner: RemoteEstimator) -> None:
+        parts = urlsplit(owner.url)
+        self.sock = socket.create_connection(
+            (parts.hostname, parts.port), timeout=owner.connect_timeout_s
+        )
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def send(self, payload: bytes) -> None:
+        try:
+            send_message(self.sock, payload)
+        except OSError as exc:
+            raise _Closed(str(exc)) from exc
+
+    def recv(self, timeout: float) -> object:
+        self.sock.settimeout(timeout)
+        try:
+            return recv_message(self.sock)
+        except TimeoutError:
+            raise
+        except OSError as exc:  # ConnectionError: closed or reset
+            raise _Closed(str(exc)) from exc
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 def _query(query: Query) -> dict:

@@ -27,6 +27,8 @@ specification; the summary:
 
 from __future__ import annotations
 
+import socket
+import struct
 import sys
 import threading
 import time
@@ -47,6 +49,9 @@ __all__ = [
     "decode",
     "serve",
     "make_server",
+    "send_message",
+    "recv_message",
+    "TRANSPORTS",
     "MAX_MESSAGE_BYTES",
 ]
 
@@ -127,7 +132,7 @@ def unpack(frame: object) -> dict:
     if not isinstance(frame, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"expected a binary frame, got {type(frame).__name__}")
     try:
-        message = msgpack.unpackb(bytes(frame), raw=False, strict_map_key=False)
+        message = msgpack.unpackb(frame, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types for bad input
         raise ProtocolError(f"not msgpack ({type(exc).__name__}: {exc})") from exc
     if not isinstance(message, dict) or not isinstance(message.get("type"), str):
@@ -240,16 +245,27 @@ def _error(rid: object, code: str, message: str) -> dict:
     return {"type": "error", "id": rid, "code": code, "message": message}
 
 
-def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None):  # noqa: ANN001, ANN201
-    """A websockets sync server serving `estimator` (see `ServedEstimator`) on host:port,
-    not started: call its `serve_forever()` (and `shutdown()` from another thread). port 0
+def make_server(  # noqa: ANN201
+    estimator: object,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    log=None,  # noqa: ANN001
+    transport: str = "ws",
+):
+    """A server serving `estimator` (see `ServedEstimator`) on host:port, not started: call
+    its `serve_forever()` (and `shutdown()` from another thread). transport: "ws"
+    (WebSocket, binary frames) or "tcp" (each message an 8-byte big-endian length, then
+    its msgpack bytes: the same messages without WebSocket's framing and masking). port 0
     picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken."""
-    from websockets.sync.server import serve as ws_serve
-
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {TRANSPORTS}, got {transport!r}")
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     handler = _Handler(estimator, log)
+    if transport == "tcp":
+        return _tcp_server(handler, host, port)
 
     from websockets.exceptions import ConnectionClosed
+    from websockets.sync.server import serve as ws_serve
 
     def connection(ws) -> None:  # noqa: ANN001
         ws.recv_bufsize = RECV_BUFSIZE
@@ -263,17 +279,85 @@ def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, lo
     return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
 
 
-def serve(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None) -> None:  # noqa: ANN001
-    """Serve `estimator` (see `ServedEstimator`) on ws://host:port until interrupted. It binds
-    to 127.0.0.1 (this machine only) unless `host` says otherwise ("0.0.0.0": every
-    interface), and says where it listens on stderr (or through `log`)."""
+TRANSPORTS = ("ws", "tcp")
+_HEADER = struct.Struct("!Q")
+
+
+def send_message(sock: socket.socket, payload: bytes) -> None:
+    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it."""
+    sock.sendall(_HEADER.pack(len(payload)))
+    sock.sendall(payload)
+
+
+def recv_message(sock: socket.socket) -> bytearray:
+    """The next message of a "tcp" transport socket; ConnectionError when the peer closed
+    it, ProtocolError for a length over MAX_MESSAGE_BYTES (socket timeouts pass as
+    socket.timeout)."""
+    n = _HEADER.unpack(bytes(_recv_exact(sock, _HEADER.size)))[0]
+    if n > MAX_MESSAGE_BYTES:
+        raise ProtocolError(
+            f"a message of {n} bytes announced, over the limit of {MAX_MESSAGE_BYTES} (this "
+            "is not a boxgrasp tcp peer, or it sends what it should not)"
+        )
+    return _recv_exact(sock, n)
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytearray:
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = sock.recv_into(view[got:], min(n - got, RECV_BUFSIZE))
+        if k == 0:
+            raise ConnectionError("the peer closed the connection")
+        got += k
+    return buf
+
+
+def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
+    import socketserver
+
+    class Connection(socketserver.BaseRequestHandler):
+        def handle(self) -> None:
+            sock = self.request
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
+                send_message(sock, pack(handler.hello))
+                while True:
+                    try:
+                        frame = recv_message(sock)
+                    except ProtocolError as exc:  # a length no message has: answer, hang up
+                        send_message(sock, pack(_error(None, "bad_request", str(exc))))
+                        return
+                    send_message(sock, handler.answer(frame))
+            except OSError:  # the client left (closed, reset): nothing to answer
+                return
+
+    class Server(socketserver.ThreadingTCPServer):
+        allow_reuse_address = True
+        daemon_threads = True
+
+    return Server((host, port), Connection)
+
+
+def serve(
+    estimator: object,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    log=None,  # noqa: ANN001
+    transport: str = "ws",
+) -> None:
+    """Serve `estimator` (see `ServedEstimator`) on ws://host:port (transport "ws") or
+    tcp://host:port ("tcp") until interrupted. It binds to 127.0.0.1 (this machine only)
+    unless `host` says otherwise ("0.0.0.0": every interface), and says where it listens on
+    stderr (or through `log`)."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
-    with make_server(estimator, host, port, log) as server:
+    with make_server(estimator, host, port, log, transport) as server:
         bound = server.socket.getsockname()
         who = "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "the network"
         log(
-            f"serving {getattr(estimator, 'name', 'estimator')} on ws://{bound[0]}:{bound[1]} "
-            f"(protocol {PROTOCOL_VERSION}; bound to {host}: {who})"
+            f"serving {getattr(estimator, 'name', 'estimator')} on {transport}://{bound[0]}:"
+            f"{bound[1]} (protocol {PROTOCOL_VERSION}; bound to {host}: {who})"
         )
         try:
             server.serve_forever()

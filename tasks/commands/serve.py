@@ -33,6 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--port", type=int, default=8765, help="port (8765; 0: a free one)")
     parser.add_argument(
+        "--transport",
+        choices=("ws", "tcp"),
+        default="ws",
+        help="ws: WebSocket, binary frames (ws://HOST:PORT); tcp: the same messages "
+        "length-prefixed on plain TCP (tcp://HOST:PORT), cheaper for large images (ws)",
+    )
+    parser.add_argument(
         "--estimator-arg",
         action="append",
         default=[],
@@ -68,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         print(text, file=sys.stderr, flush=True)
 
     try:
-        server = make_server(served, args.host, args.port, log)
+        server = make_server(served, args.host, args.port, log, args.transport)
     except OSError as exc:
         raise ConfigError(
             f"cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); is the port "
@@ -82,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
             else ("every machine that reaches this port")
         )
         print(
-            f"serving {name} on ws://{host}:{port} (protocol {PROTOCOL_VERSION}; bound to "
+            f"serving {name} on {args.transport}://{host}:{port} (protocol {PROTOCOL_VERSION}; "
+            "bound to "
             f"{args.host}: {where}); Ctrl-C stops",
             flush=True,
         )

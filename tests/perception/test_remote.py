@@ -26,7 +26,16 @@ from perception.estimators.rgbd import RGBDEstimator
 from perception.exceptions import InvalidInputError, RemoteEstimatorError
 from perception.references import render_query, render_references
 from perception.registration import build_record
-from perception.remote.protocol import PROTOCOL_VERSION, ProtocolError, decode, encode, pack, unpack
+from perception.remote.protocol import (
+    PROTOCOL_VERSION,
+    ProtocolError,
+    decode,
+    encode,
+    pack,
+    recv_message,
+    send_message,
+    unpack,
+)
 from perception.types import Query
 from scenes.procedural import TEST_SEEDS, make_object
 from sim.object_view import ObjectViewRenderer
@@ -107,10 +116,12 @@ def slow(plugin_path):
         yield url, proc
 
 
-def test_rgbd_over_the_wire_gives_the_in_process_poses_bit_for_bit(scene):
+@pytest.mark.parametrize("transport", ["ws", "tcp"])
+def test_rgbd_over_the_wire_gives_the_in_process_poses_bit_for_bit(scene, transport):
     views, record, queries = scene
     local = RGBDEstimator()
-    with served("rgbd") as (url, _):
+    with served("rgbd", "--transport", transport) as (url, _):
+        assert url.startswith(f"{transport}://")
         remote = make_estimator(url)
         rec = _with_remote(remote, views, record)
         hello = remote.handshake()
@@ -125,14 +136,15 @@ def test_rgbd_over_the_wire_gives_the_in_process_poses_bit_for_bit(scene):
         assert np.array_equal(a.T_cam_obj, b.T_cam_obj)
 
 
-def test_a_server_that_is_not_there_is_one_error_at_once(scene):
+@pytest.mark.parametrize("scheme", ["ws", "tcp"])
+def test_a_server_that_is_not_there_is_one_error_at_once(scene, scheme):
     views, record, queries = scene
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # free once closed: nothing listens there
-    remote = make_estimator(f"ws://127.0.0.1:{port}", connect_timeout_s=2)
+    remote = make_estimator(f"{scheme}://127.0.0.1:{port}", connect_timeout_s=2)
     t = time.perf_counter()
-    with pytest.raises(RemoteEstimatorError, match=r"cannot connect to ws://127\.0\.0\.1.*serve"):
+    with pytest.raises(RemoteEstimatorError, match=r"cannot connect to \w+://127\.0\.0\.1.*serve"):
         remote.estimate(queries[0], _with_remote(remote, views, record))
     assert time.perf_counter() - t < 2.0
 
@@ -154,19 +166,26 @@ def test_a_slow_server_times_out_and_is_used_again_after(scene, slow, plugin_pat
         assert est.ok and est.T_cam_obj[2, 3] == 0.5 and est.timings_ms["total"] >= 1400
 
 
-def test_a_server_killed_mid_call_is_an_error_and_used_again_when_it_is_back(scene, plugin_path):
+@pytest.mark.parametrize("transport", ["ws", "tcp"])
+def test_a_server_killed_mid_call_is_an_error_and_used_again_when_it_is_back(
+    scene, plugin_path, transport
+):
     views, record, queries = scene
-    arg = ("--estimator-arg", "slow_33:Slow.delay_s=1.0")
+    arg = ("--estimator-arg", "slow_33:Slow.delay_s=1.0", "--transport", transport)
     with served("slow_33:Slow", *arg, path=plugin_path) as (url, proc):
         remote = make_estimator(url, timeout_s=10)
         rec = _with_remote(remote, views, record)
         threading.Timer(0.5, proc.kill).start()
         with pytest.raises(RemoteEstimatorError, match="closed the connection.*stopped or crash"):
             remote.estimate(queries[0], rec)
-        with pytest.raises(RemoteEstimatorError, match="cannot connect"):
-            remote.estimate(queries[0], rec)  # down
+        proc.wait()
+        with pytest.raises(RemoteEstimatorError, match="cannot connect|closed the connection"):
+            remote.estimate(queries[0], rec)  # down (a dying listener may accept, then reset)
     port = url.rsplit(":", 1)[1]
-    with served("slow_33:Slow", port=int(port), path=plugin_path) as (url2, _):
+    with served("slow_33:Slow", "--transport", transport, port=int(port), path=plugin_path) as (
+        url2,
+        _,
+    ):
         assert url2 == url
         est = remote.estimate(queries[0], rec)
         assert est.ok and "register" in est.timings_ms  # the new server got the object again
@@ -282,9 +301,9 @@ def test_arrays_travel_with_dtype_shape_and_bytes_and_nothing_else():
         decode({"__nd__": True, "dtype": "|O", "shape": [1], "data": b"12345678"})
 
 
-@pytest.mark.parametrize("url", ["http://a:1", "ws://nohost", "ws://:80", 7, "ws://a:x"])
+@pytest.mark.parametrize("url", ["http://a:1", "ws://nohost", "ws://:80", 7, "ws://a:x", "tcp://b"])
 def test_a_malformed_url_is_refused(url):
-    with pytest.raises(InvalidInputError, match="ws://HOST:PORT"):
+    with pytest.raises(InvalidInputError, match="ws://HOST:PORT or tcp://HOST:PORT"):
         make_estimator("ws://x:1").__class__(url)
 
 
@@ -342,3 +361,20 @@ def test_the_protocol_module_runs_without_boxgrasp(scene, tmp_path):
         proc.wait()
         proc.stdout.close()
         proc.stdin.close()
+
+
+def test_the_tcp_transport_answers_bad_messages_and_a_bad_length_and_goes_on(scene, plugin_path):
+    views, record, queries = scene
+    with served("slow_33:Slow", "--transport", "tcp", path=plugin_path) as (url, proc):
+        port = int(url.rsplit(":", 1)[1])
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            assert unpack(recv_message(sock))["type"] == "hello"
+            send_message(sock, b"\xc1garbage")
+            assert unpack(recv_message(sock))["code"] == "bad_request"
+            sock.sendall((2**62).to_bytes(8, "big"))  # a length no message has
+            reply = unpack(recv_message(sock))
+            assert reply["code"] == "bad_request" and "over the limit" in reply["message"]
+            assert sock.recv(1) == b""  # and the server hung up
+        remote = make_estimator(url)
+        assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
+        assert proc.poll() is None
