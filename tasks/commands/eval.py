@@ -38,7 +38,8 @@ def add_arguments(
         help="boxdreamer, matching, oracle, rgbd (RGB-D hypothesis search; each also "
         "NAME+rgbd: the search seeded by NAME's pose, NAME+sift: SIFT matching guided by "
         f"NAME's pose){_plugin_names()}, pkg.module:Class (your Estimator subclass, imported "
-        "where it runs), ws://HOST:PORT (an estimator served by `boxgrasp serve`), "
+        "where it runs), ws://HOST:PORT or tcp://HOST:PORT (an estimator served by "
+        "`boxgrasp serve`), "
         "comma-separated",
     )
     parser.add_argument(
