@@ -43,7 +43,10 @@ class Served(ServedEstimator):
         self.settings = dict(settings or {})
         self.can_track = type(estimator).track is not Estimator.track
         base = split_refinements(name)[0]
-        self.needs_depth = base == "rgbd" or name.endswith("+rgbd")
+        # An estimator may say so itself (a `needs_depth` attribute); rgbd and "+rgbd" do.
+        self.needs_depth = bool(
+            getattr(estimator, "needs_depth", base == "rgbd" or name.endswith("+rgbd"))
+        )
         # What registration caches for this estimator: its own features (this instance) and
         # those of the estimators its refinements need ("+rgbd": the fused model).
         self._features = [
