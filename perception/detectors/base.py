@@ -91,6 +91,9 @@ def make_detector(name: str, **kwargs: object) -> Detector:
     entry = _REGISTRY.get(name) if isinstance(name, str) else None
     if entry is None and is_entry(name):
         entry = name
+    if entry is None and isinstance(name, str) and name.startswith(("ws://", "wss://", "tcp://")):
+        remote = load_entry("perception.remote.detector:RemoteDetector", Detector, "detector")
+        return build(remote, name, kwargs, "detector", (name,))  # served: `boxgrasp serve`
     if entry is None:
         raise InvalidInputError(
             f"unknown detector {name!r}; valid: {', '.join(sorted(_REGISTRY)) or 'none'}, or "

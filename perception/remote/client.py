@@ -159,10 +159,27 @@ class RemoteEstimator(Estimator):
         assert self._hello is not None
         if kind == "track" and not self._hello.get("can_track"):
             kind, T_prev = "estimate", None
-        key = self._key(record)
-        message = {"type": kind, "key": key, "query": _query(query)}
+        message = {"type": kind, "query": _query(query)}
         if T_prev is not None:
             message["T_prev"] = T_prev
+        reply = self._ask(message, record, "result", timings)
+        est = self._estimate(reply.get("result"))
+        timings = {**est.timings_ms, **timings}
+        timings["server_total"] = float(est.timings_ms.get("total", 0.0))
+        ms = reply.get("ms")
+        if isinstance(ms, (int, float)):
+            timings["server_handler"] = float(ms)  # + decoding the query, building a Query
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return PoseEstimate(est.T_cam_obj, est.confidence, est.corners_uv, timings, est.failure)
+
+    def _ask(self, message: dict, record: ObjectRecord, expected: str, timings: dict) -> dict:
+        """The checked reply (of type `expected`) to `message` about `record`'s object,
+        registering it first with a server that does not have it (its time in
+        timings["register"]); RemoteEstimatorError for every fault."""
+        self._connection()
+        assert self._hello is not None
+        key = self._key(record)
+        message = {**message, "key": key}
         for attempt in range(2):  # a server that lost the object (LRU) gets it again, once
             if (self._hello["server_id"], key) not in self._registered:
                 timings["register"] = self._register(key, record)
@@ -172,15 +189,8 @@ class RemoteEstimator(Estimator):
                 if attempt == 0:
                     continue
             break
-        self._check_reply(reply, "result", kind)
-        est = self._estimate(reply.get("result"))
-        timings = {**est.timings_ms, **timings}
-        timings["server_total"] = float(est.timings_ms.get("total", 0.0))
-        ms = reply.get("ms")
-        if isinstance(ms, (int, float)):
-            timings["server_handler"] = float(ms)  # + decoding the query, building a Query
-        timings["total"] = 1e3 * (time.perf_counter() - t0)
-        return PoseEstimate(est.T_cam_obj, est.confidence, est.corners_uv, timings, est.failure)
+        self._check_reply(reply, expected, message["type"])
+        return reply
 
     def _connection(self):  # noqa: ANN202
         if self._ws is not None:

@@ -20,6 +20,8 @@ specification; the summary:
   {"type": "result", "id", "ms", "result": {"T_cam_obj", "confidence", "corners_uv",
   "timings_ms", "failure"}}; "ms": the server's milliseconds from the frame's arrival to
   the reply (decoding and the estimator; not the reply's encoding);
+  "detect" {"key", "query" (rgb, K, depth), "prior": [4, 4] or nil} -> {"type": "detections",
+  "id", "ms", "detections": [{"box_xyxy", "mask", "score"}, ...]} (a served detector);
   any request can be answered {"type": "error", "id", "code", "message"}, code one of
   ERROR_CODES ("unknown_object": register `key` first).
 - A bad message is answered with an error and never ends the server.
@@ -192,6 +194,7 @@ class _Handler:
             "server_id": uuid.uuid4().hex,
             "needs_depth": bool(getattr(estimator, "needs_depth", False)),
             "can_track": bool(getattr(estimator, "can_track", False)),
+            "can_detect": callable(getattr(estimator, "detect", None)),
             "settings": dict(getattr(estimator, "settings", {}) or {}),
         }
 
@@ -213,8 +216,10 @@ class _Handler:
 
     def _dispatch(self, message: dict, rid: object) -> dict:
         kind = message["type"]
-        if kind not in ("register", "estimate", "track"):
+        if kind not in ("register", "estimate", "track", "detect"):
             return _error(rid, "unsupported", f"unknown message type {kind!r}")
+        if kind == "detect" and not callable(getattr(self.estimator, "detect", None)):
+            return _error(rid, "unsupported", f"{self.hello['name']} serves no detector")
         key = message.get("key")
         if not isinstance(key, str):
             raise ProtocolError(f"{kind} needs a string 'key', got {type(key).__name__}")
@@ -229,6 +234,14 @@ class _Handler:
             if not isinstance(query, dict):
                 raise ProtocolError(f"{kind} needs a 'query' map")
             try:
+                if kind == "detect":
+                    prior = message.get("prior")
+                    if prior is not None and not (
+                        isinstance(prior, np.ndarray) and prior.shape == (4, 4)
+                    ):
+                        raise ProtocolError("detect's 'prior' must be nil or a [4, 4] array")
+                    found = self.estimator.detect(key, query, prior)
+                    return {"type": "detections", "id": rid, "detections": list(found)}
                 if kind == "track":
                     T_prev = message.get("T_prev")
                     if not isinstance(T_prev, np.ndarray) or T_prev.shape != (4, 4):

@@ -27,7 +27,7 @@ from perception.record import ObjectRecord
 from perception.remote.protocol import ProtocolError, ServedEstimator
 from perception.types import Detection, PoseEstimate, Query, ReferenceView
 
-__all__ = ["Served", "MAX_OBJECTS"]
+__all__ = ["Served", "ServedDetector", "MAX_OBJECTS"]
 
 MAX_OBJECTS = 64  # registrations kept (least recently used dropped: the client registers again)
 
@@ -78,6 +78,52 @@ class Served(ServedEstimator):
     def track(self, key: str, query: dict, T_prev: np.ndarray) -> dict:
         record = self._record(key)
         return _result(self.estimator.track(_query(query), record, T_prev.astype(np.float64)))
+
+
+class ServedDetector(ServedEstimator):
+    """The detector `detector` (called `name`) behind the protocol's "register" and
+    "detect"; estimate and track are refused (it is no estimator)."""
+
+    def __init__(self, detector: object, name: str, settings: dict | None = None) -> None:
+        self.detector = detector
+        self.name = name
+        self.settings = dict(settings or {})
+        self.needs_depth = bool(getattr(detector, "needs_depth", False))
+        self._records: OrderedDict[str, ObjectRecord] = OrderedDict()
+
+    def register(self, key: str, registration: dict) -> None:
+        self._records[key] = _record(registration)[1]
+        self._records.move_to_end(key)
+        while len(self._records) > MAX_OBJECTS:
+            self._records.popitem(last=False)
+
+    def detect(self, key: str, query: dict, prior: np.ndarray | None) -> list[dict]:
+        from perception.detectors.base import Frame
+
+        record = self._records.get(key)
+        if record is None:
+            raise KeyError(key)
+        depth = query.get("depth")
+        try:
+            frame = Frame(
+                _get(query, "rgb", "frame", np.uint8, 3),
+                _get(query, "K", "frame", np.float64, 2),
+                None if depth is None else _get(query, "depth", "frame", np.float32, 2),
+            )
+        except InvalidInputError as exc:
+            raise ProtocolError(f"frame does not make a Frame ({exc})") from exc
+        found = self.detector.detect(frame, record, prior=prior)
+        return [
+            {
+                "box_xyxy": np.asarray(d.box_xyxy, np.float64),
+                "mask": d.mask,
+                "score": float(d.score),
+            }
+            for d in found
+        ]
+
+    def estimate(self, key: str, query: dict) -> dict:
+        raise ProtocolError(f"{self.name} is a detector: send detect, not estimate")
 
 
 def _get(d: dict, key: str, what: str, dtype: type | None = None, ndim: int | None = None):  # noqa: ANN202

@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--port", type=int, default=8765, help="port (8765; 0: a free one)")
     parser.add_argument(
+        "--detector",
+        action="store_true",
+        help="NAME is a detector (perception.detectors: pkg.module:Class or a registered "
+        "name), for --detector ws://HOST:PORT",
+    )
+    parser.add_argument(
         "--transport",
         choices=("ws", "tcp"),
         default="ws",
@@ -69,7 +75,13 @@ def run(args: argparse.Namespace) -> int:
             f"--estimator-arg names {other}; this serves {base!r} (give {base}.KEY=VALUE)"
         )
     kwargs = settings.get(base, {})
-    served = Served(make_estimator(name, **kwargs), name, kwargs)
+    if args.detector:
+        from perception.detectors.base import make_detector
+        from perception.remote.served import ServedDetector
+
+        served = ServedDetector(make_detector(name, **kwargs), name, kwargs)
+    else:
+        served = Served(make_estimator(name, **kwargs), name, kwargs)
 
     def log(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
