@@ -7,6 +7,8 @@ specification; the summary:
 
 - Transport: one WebSocket connection per client, binary frames, each one msgpack map.
   No compression (the payload is images: deflate costs more than it saves on loopback).
+  Or "tcp": the same messages on a TCP connection, each an 8-byte big-endian length and
+  its msgpack bytes (`send_message`, `recv_message`; no websockets needed).
 - Arrays travel as maps {"__nd__": True, "dtype": "<f4", "shape": [480, 640], "data": bytes}
   (C order, the dtype a numpy `dtype.str` of a plain numeric or bool type); never pickle.
 - On connect the server sends its handshake: {"type": "hello", "protocol": PROTOCOL_VERSION,
@@ -15,8 +17,11 @@ specification; the summary:
 - Requests carry an "id" (an int the reply echoes) and a "type":
   "register" {"key", "registration"} -> {"type": "ok", "id", "ms"};
   "estimate" {"key", "query"} and "track" {"key", "query", "T_prev"} ->
-  {"type": "result", "id", "result": {"T_cam_obj", "confidence", "corners_uv",
-  "timings_ms", "failure"}};
+  {"type": "result", "id", "ms", "result": {"T_cam_obj", "confidence", "corners_uv",
+  "timings_ms", "failure"}}; "ms": the server's milliseconds from the frame's arrival to
+  the reply (decoding and the estimator; not the reply's encoding);
+  "detect" {"key", "query" (rgb, K, depth), "prior": [4, 4] or nil} -> {"type": "detections",
+  "id", "ms", "detections": [{"box_xyxy", "mask", "score"}, ...]} (a served detector);
   any request can be answered {"type": "error", "id", "code", "message"}, code one of
   ERROR_CODES ("unknown_object": register `key` first).
 - A bad message is answered with an error and never ends the server.
@@ -26,6 +31,8 @@ specification; the summary:
 
 from __future__ import annotations
 
+import socket
+import struct
 import sys
 import threading
 import time
@@ -46,6 +53,9 @@ __all__ = [
     "decode",
     "serve",
     "make_server",
+    "send_message",
+    "recv_message",
+    "TRANSPORTS",
     "MAX_MESSAGE_BYTES",
 ]
 
@@ -53,6 +63,9 @@ PROTOCOL_VERSION = 1
 ERROR_CODES = ("bad_request", "unknown_object", "estimator_error", "unsupported")
 # The largest message either side accepts: a 1920 x 1440 RGB-D query is 22 MB.
 MAX_MESSAGE_BYTES = 256 * 2**20
+# Bytes read from the socket at a time: websockets' 64 KiB reassembles a 2 MB query from 36
+# reads, costing more than the data's copy.
+RECV_BUFSIZE = 2**20
 # dtypes allowed on the wire (kind letters of numpy: bool, signed, unsigned, float).
 _KINDS = "biuf"
 _ND = "__nd__"
@@ -123,7 +136,7 @@ def unpack(frame: object) -> dict:
     if not isinstance(frame, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"expected a binary frame, got {type(frame).__name__}")
     try:
-        message = msgpack.unpackb(bytes(frame), raw=False, strict_map_key=False)
+        message = msgpack.unpackb(frame, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types for bad input
         raise ProtocolError(f"not msgpack ({type(exc).__name__}: {exc})") from exc
     if not isinstance(message, dict) or not isinstance(message.get("type"), str):
@@ -183,15 +196,19 @@ class _Handler:
             "server_id": uuid.uuid4().hex,
             "needs_depth": bool(getattr(estimator, "needs_depth", False)),
             "can_track": bool(getattr(estimator, "can_track", False)),
+            "can_detect": callable(getattr(estimator, "detect", None)),
             "settings": dict(getattr(estimator, "settings", {}) or {}),
         }
 
     def answer(self, frame: object) -> bytes:
         rid = None
+        t = time.perf_counter()
         try:
             message = unpack(frame)
             rid = message.get("id")
-            return pack(self._dispatch(message, rid))
+            reply = self._dispatch(message, rid)
+            reply["ms"] = 1e3 * (time.perf_counter() - t)  # decode + estimator (no encode)
+            return pack(reply)
         except ProtocolError as exc:
             return pack(_error(rid, "bad_request", str(exc)))
         except Exception as exc:  # the estimator's own failure: reported, the server goes on
@@ -201,23 +218,32 @@ class _Handler:
 
     def _dispatch(self, message: dict, rid: object) -> dict:
         kind = message["type"]
-        if kind not in ("register", "estimate", "track"):
+        if kind not in ("register", "estimate", "track", "detect"):
             return _error(rid, "unsupported", f"unknown message type {kind!r}")
+        if kind == "detect" and not callable(getattr(self.estimator, "detect", None)):
+            return _error(rid, "unsupported", f"{self.hello['name']} serves no detector")
         key = message.get("key")
         if not isinstance(key, str):
             raise ProtocolError(f"{kind} needs a string 'key', got {type(key).__name__}")
         with self.lock:
-            t = time.perf_counter()
             if kind == "register":
                 registration = message.get("registration")
                 if not isinstance(registration, dict):
                     raise ProtocolError("register needs a 'registration' map")
                 self.estimator.register(key, registration)
-                return {"type": "ok", "id": rid, "ms": 1e3 * (time.perf_counter() - t)}
+                return {"type": "ok", "id": rid}
             query = message.get("query")
             if not isinstance(query, dict):
                 raise ProtocolError(f"{kind} needs a 'query' map")
             try:
+                if kind == "detect":
+                    prior = message.get("prior")
+                    if prior is not None and not (
+                        isinstance(prior, np.ndarray) and prior.shape == (4, 4)
+                    ):
+                        raise ProtocolError("detect's 'prior' must be nil or a [4, 4] array")
+                    found = self.estimator.detect(key, query, prior)
+                    return {"type": "detections", "id": rid, "detections": list(found)}
                 if kind == "track":
                     T_prev = message.get("T_prev")
                     if not isinstance(T_prev, np.ndarray) or T_prev.shape != (4, 4):
@@ -236,18 +262,30 @@ def _error(rid: object, code: str, message: str) -> dict:
     return {"type": "error", "id": rid, "code": code, "message": message}
 
 
-def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None):  # noqa: ANN001, ANN201
-    """A websockets sync server serving `estimator` (see `ServedEstimator`) on host:port,
-    not started: call its `serve_forever()` (and `shutdown()` from another thread). port 0
+def make_server(  # noqa: ANN201
+    estimator: object,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    log=None,  # noqa: ANN001
+    transport: str = "ws",
+):
+    """A server serving `estimator` (see `ServedEstimator`) on host:port, not started: call
+    its `serve_forever()` (and `shutdown()` from another thread). transport: "ws"
+    (WebSocket, binary frames) or "tcp" (each message an 8-byte big-endian length, then
+    its msgpack bytes: the same messages without WebSocket's framing and masking). port 0
     picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken."""
-    from websockets.sync.server import serve as ws_serve
-
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {TRANSPORTS}, got {transport!r}")
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     handler = _Handler(estimator, log)
+    if transport == "tcp":
+        return _tcp_server(handler, host, port)
 
     from websockets.exceptions import ConnectionClosed
+    from websockets.sync.server import serve as ws_serve
 
     def connection(ws) -> None:  # noqa: ANN001
+        ws.recv_bufsize = RECV_BUFSIZE
         try:
             ws.send(pack(handler.hello))
             for frame in ws:
@@ -258,17 +296,85 @@ def make_server(estimator: object, host: str = "127.0.0.1", port: int = 8765, lo
     return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
 
 
-def serve(estimator: object, host: str = "127.0.0.1", port: int = 8765, log=None) -> None:  # noqa: ANN001
-    """Serve `estimator` (see `ServedEstimator`) on ws://host:port until interrupted. It binds
-    to 127.0.0.1 (this machine only) unless `host` says otherwise ("0.0.0.0": every
-    interface), and says where it listens on stderr (or through `log`)."""
+TRANSPORTS = ("ws", "tcp")
+_HEADER = struct.Struct("!Q")
+
+
+def send_message(sock: socket.socket, payload: bytes) -> None:
+    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it."""
+    sock.sendall(_HEADER.pack(len(payload)))
+    sock.sendall(payload)
+
+
+def recv_message(sock: socket.socket) -> bytearray:
+    """The next message of a "tcp" transport socket; ConnectionError when the peer closed
+    it, ProtocolError for a length over MAX_MESSAGE_BYTES (socket timeouts pass as
+    socket.timeout)."""
+    n = _HEADER.unpack(bytes(_recv_exact(sock, _HEADER.size)))[0]
+    if n > MAX_MESSAGE_BYTES:
+        raise ProtocolError(
+            f"a message of {n} bytes announced, over the limit of {MAX_MESSAGE_BYTES} (this "
+            "is not a boxgrasp tcp peer, or it sends what it should not)"
+        )
+    return _recv_exact(sock, n)
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytearray:
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = sock.recv_into(view[got:], min(n - got, RECV_BUFSIZE))
+        if k == 0:
+            raise ConnectionError("the peer closed the connection")
+        got += k
+    return buf
+
+
+def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
+    import socketserver
+
+    class Connection(socketserver.BaseRequestHandler):
+        def handle(self) -> None:
+            sock = self.request
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
+                send_message(sock, pack(handler.hello))
+                while True:
+                    try:
+                        frame = recv_message(sock)
+                    except ProtocolError as exc:  # a length no message has: answer, hang up
+                        send_message(sock, pack(_error(None, "bad_request", str(exc))))
+                        return
+                    send_message(sock, handler.answer(frame))
+            except OSError:  # the client left (closed, reset): nothing to answer
+                return
+
+    class Server(socketserver.ThreadingTCPServer):
+        allow_reuse_address = True
+        daemon_threads = True
+
+    return Server((host, port), Connection)
+
+
+def serve(
+    estimator: object,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    log=None,  # noqa: ANN001
+    transport: str = "ws",
+) -> None:
+    """Serve `estimator` (see `ServedEstimator`) on ws://host:port (transport "ws") or
+    tcp://host:port ("tcp") until interrupted. It binds to 127.0.0.1 (this machine only)
+    unless `host` says otherwise ("0.0.0.0": every interface), and says where it listens on
+    stderr (or through `log`)."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
-    with make_server(estimator, host, port, log) as server:
+    with make_server(estimator, host, port, log, transport) as server:
         bound = server.socket.getsockname()
         who = "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "the network"
         log(
-            f"serving {getattr(estimator, 'name', 'estimator')} on ws://{bound[0]}:{bound[1]} "
-            f"(protocol {PROTOCOL_VERSION}; bound to {host}: {who})"
+            f"serving {getattr(estimator, 'name', 'estimator')} on {transport}://{bound[0]}:"
+            f"{bound[1]} (protocol {PROTOCOL_VERSION}; bound to {host}: {who})"
         )
         try:
             server.serve_forever()

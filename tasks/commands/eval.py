@@ -38,7 +38,8 @@ def add_arguments(
         help="boxdreamer, matching, oracle, rgbd (RGB-D hypothesis search; each also "
         "NAME+rgbd: the search seeded by NAME's pose, NAME+sift: SIFT matching guided by "
         f"NAME's pose){_plugin_names()}, pkg.module:Class (your Estimator subclass, imported "
-        "where it runs), ws://HOST:PORT (an estimator served by `boxgrasp serve`), "
+        "where it runs), ws://HOST:PORT or tcp://HOST:PORT (an estimator served by "
+        "`boxgrasp serve`), "
         "comma-separated",
     )
     parser.add_argument(
@@ -244,12 +245,18 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
     from tasks.evaluation.config import EvalConfig
 
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    estimator_args = parse_estimator_args(getattr(args, "estimator_arg", []))
+    checkpoint = None if args.checkpoint is None else str(args.checkpoint)
+    if "checkpoint" in estimator_args.get("boxdreamer", {}):  # the same as --checkpoint
+        checkpoint = str(estimator_args["boxdreamer"].pop("checkpoint"))
+        if not estimator_args["boxdreamer"]:
+            del estimator_args["boxdreamer"]
     kw = dict(
-        estimator_args=parse_estimator_args(getattr(args, "estimator_arg", [])),
+        estimator_args=estimator_args,
         objects=args.objects,
         estimators=estimators,
         n_refs=args.refs,
-        checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+        checkpoint=checkpoint,
         episodes=args.episodes,
         seed=args.seed,
         visible=None if args.visible is None else tuple(args.visible),
