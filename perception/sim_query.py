@@ -15,15 +15,17 @@ and take a Query or a Frame from any camera.
 answer, the labelled ablation: the target's pixels in the instance segmentation, with box
 jitter and mask noise standing for a real detector's errors
 (`perception.detection.detection_from_mask`). It reads a `SimFrame`, the frame with its
-segmentation, which only a simulated camera has. `detection_facts` scores a detection
-against the segmentation for the evaluation's records: its IoU with the target's visible
-mask, and which object it overlaps most (a detection of a neighbour is recorded as such).
+segmentation, which only a simulated camera has; any other detector (one without
+`reads_truth`) gets a plain `perception.detectors.Frame`: RGB, K and depth alone.
+`detection_facts` scores a detection against the segmentation for the evaluation's records:
+its IoU with the target's visible mask, and which object it overlaps most (a detection of a
+neighbour is recorded as such).
 
 Randomness: with the truth detector, every draw that degrades the query (box jitter, then
 mask noise, then depth noise) comes from `rng`, in that order, and nothing is drawn for a
-target that is not visible; so the same rng state gives the same query. Any other detector
-draws nothing and searches the depth as the query will have it (degraded first). With no
-noise asked for, `rng` may be None.
+target that is not visible; so the same rng state gives the same query. With any other
+detector the depth's noise is drawn first (the detector searches the depth the query will
+have) and the detector is given no rng. With no noise asked for, `rng` may be None.
 
 Several targets seen in one frame: render it once with `render_frame` and pass it as
 `frame=` to each target's `query_from_camera`; the queries share its arrays.
@@ -89,10 +91,15 @@ class TruthDetector(Detector):
     box's width or height) and its mask's boundary moved by `mask_noise_px` on average, both
     drawn from the frame's rng (`perception.detection.detection_from_mask`). [] when no pixel
     of the target is visible. It needs a `SimFrame` (a real camera has no segmentation); the
-    record and prior are not read."""
+    record and prior are not read.
+
+    reads_truth: `camera_query` gives a detector the SimFrame only where this is True (the
+    truth detector, and ablations built on it); every other detector gets a plain Frame, as
+    from a real camera, so that no truth reaches it."""
 
     name = "truth"
     needs_depth = False
+    reads_truth = True
 
     def __init__(self, detection_noise: float = 0.0, mask_noise_px: float = 0.0) -> None:
         self.detection_noise = float(detection_noise)
@@ -207,11 +214,14 @@ def camera_query(
     noisy = depth is not None and depth_noise is not None and not depth_noise.is_off
     if noisy and not truth:  # a real detector sees the depth the query will have
         depth = _degraded(depth, frame.K, rng, depth_noise)
-    sim_frame = SimFrame(
-        frame.rgb, frame.K, depth, segmentation=frame.segmentation,
-        target_id=sim.object_id(target), rng=rng if truth else None,
-    )  # fmt: skip
-    detections = tuple(detector.detect(sim_frame, record, prior=prior))
+    if truth or getattr(detector, "reads_truth", False):
+        seen = SimFrame(
+            frame.rgb, frame.K, depth, segmentation=frame.segmentation,
+            target_id=sim.object_id(target), rng=rng if truth else None,
+        )  # fmt: skip
+    else:  # no truth in the loop: a real detector gets what a real camera gives
+        seen = Frame(frame.rgb, frame.K, depth)
+    detections = tuple(detector.detect(seen, record, prior=prior))
     for d in detections:
         if not isinstance(d, Detection):
             raise InvalidInputError(

@@ -27,7 +27,7 @@ from perception.types import PoseEstimate
 from sim.depth_noise import DepthNoise, as_depth_noise
 from sim.exceptions import InvalidValueError
 from tasks.envs.scene_env import SceneEnv
-from tasks.evaluation.config import DEFAULT_DETECTOR
+from tasks.evaluation.config import DEFAULT_DETECTOR, detector_features
 from tasks.exceptions import ConfigError
 
 __all__ = ["PoseEstimateObservation", "POSE_KEY"]
@@ -130,7 +130,10 @@ class PoseEstimateObservation(gym.Wrapper):
             except PerceptionError as exc:
                 raise ConfigError(f"detector: {exc}") from exc
         self.register_kwargs = dict(register_kwargs or {})
-        self.register_kwargs.setdefault("features", registration_features((self.estimator.name,)))
+        self.register_kwargs.setdefault(
+            "features",
+            registration_features((self.estimator.name, *detector_features(self.detector))),
+        )
         low = np.array([-_POS_BOUND] * 3 + [-1.0] * 4 + [0.0], np.float32)
         high = np.array([_POS_BOUND] * 3 + [1.0] * 4 + [1.0], np.float32)
         self.observation_space = spaces.Dict(

@@ -38,6 +38,7 @@ __all__ = [
     "check_estimators",
     "DEFAULT_DETECTOR",
     "check_detector",
+    "detector_features",
 ]
 
 BACKENDS = ("local", "ray")
@@ -287,6 +288,15 @@ def check_detector(name: str, detection_noise: float = 0.0, mask_noise: float = 
         detector_for(name, detection_noise, mask_noise)
     except PerceptionError as exc:
         raise ConfigError(f"detector: {exc}") from exc
+
+
+def detector_features(detector) -> tuple[str, ...]:  # noqa: ANN001 (a Detector)
+    """The estimators whose registration features `detector` reads from the record: its own
+    `features` where it says, else none for a detector that reads the simulator's truth and
+    the fused object model (`"rgbd"`) for any other (a model-free detector searches with
+    the target's references and model)."""
+    default = () if getattr(detector, "reads_truth", False) else ("rgbd",)
+    return tuple(getattr(detector, "features", default))
 
 
 def _choice(name: str, value: str, valid: tuple[str, ...]) -> None:

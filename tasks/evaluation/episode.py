@@ -52,7 +52,14 @@ from scenes.exceptions import PlacementError
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from sim.visibility import pixel_counts
-from tasks.evaluation.config import LIGHTING, EvalConfig, episode_seed, phase_rng, sensor_noise
+from tasks.evaluation.config import (
+    LIGHTING,
+    EvalConfig,
+    detector_features,
+    episode_seed,
+    phase_rng,
+    sensor_noise,
+)
 from tasks.evaluation.estimation import Estimate, estimate_pose
 from tasks.evaluation.overlay import box_overlay
 from tasks.exceptions import ConfigError
@@ -442,7 +449,9 @@ def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: i
         phase_rng(seed, _REGISTER, target_index),
         box_source=config.box_source,
         render_size=config.ref_size,
-        features=registration_features(config.estimators),
+        features=registration_features(
+            config.estimators + detector_features(episode_detector(config))
+        ),
         box_noise=config.box_noise,
         box_rng=phase_rng(seed, _BOX_NOISE, target_index) if config.box_noise else None,
     )

@@ -166,6 +166,7 @@ class _Neighbour(Detector):
 
     name = "neighbour"
     needs_depth = True
+    reads_truth = True  # it answers from the segmentation
 
     def __init__(self, other_id: int) -> None:
         self.other_id, self.seen = other_id, []
@@ -225,6 +226,31 @@ def test_a_detection_of_a_neighbour_is_recorded_as_such(scene):
     with pytest.raises(DepthRequiredError, match="needs depth"):
         camera_query(sim, renderer, "scene", target, None, detector=neighbour, with_depth=False)
     assert issubclass(DepthRequiredError, InvalidInputError)
+
+
+class _Looks(Detector):
+    """A real detector that keeps the frames it was given and finds nothing."""
+
+    name = "looks"
+
+    def __init__(self) -> None:
+        self.frames = []
+
+    def detect(self, frame, record, *, prior=None):
+        self.frames.append(frame)
+        return []
+
+
+def test_a_detector_that_does_not_read_the_truth_gets_a_plain_frame(scene):
+    sim, renderer, seg, visible = scene
+    looks = _Looks()
+    cq = camera_query(sim, renderer, "scene", visible[0], None, detector=looks)
+    assert cq.query is None and cq.detections == () and cq.detection is None
+    (frame,) = looks.frames
+    assert type(frame) is Frame and not hasattr(frame, "segmentation")
+    np.testing.assert_array_equal(frame.rgb, renderer.rgb("scene"))
+    facts = detection_facts(cq, sim, visible[0])
+    assert not facts["found"] and facts["iou"] is None and facts["target_px"] > 0
 
 
 def test_a_truth_detector_needs_the_simulator_s_frame(scene):

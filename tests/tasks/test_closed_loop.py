@@ -189,6 +189,7 @@ class _PrefersSmall(Detector):
     confidence makes the view with fewer target pixels the better one (score x pixels)."""
 
     name = "prefers-small"
+    reads_truth = True  # it answers from the segmentation
 
     def __init__(self) -> None:
         self.truth, self.priors = TruthDetector(), []

@@ -136,6 +136,7 @@ def test_the_wrapper_records_its_detector_s_facts_and_refuses_noise_for_another(
     facts = info["pose_estimate"]["detection"]
     assert facts["detector"] == "truth" and facts["found"] and facts["score"] == 1.0
     assert facts["iou"] == 1.0 and facts["overlaps"] == wrapped.unwrapped.target
+    assert "rgbd" not in wrapped.record.features  # the oracle and truth need no model
     env = gym.make("tasks:boxgrasp/Pick-v0", obs_mode="state", width=96, height=96, max_steps=6)
     try:
         with pytest.raises(ConfigError, match="unknown detector 'nope'"):
@@ -166,5 +167,7 @@ def test_the_wrapper_s_detector_finding_nothing_is_a_failed_estimate():
         assert info["pose_estimate"]["detection"]["found"] is False
         assert info["pose_estimate"]["detection"]["target_px"] > 0  # it was in view
         assert obs[POSE_KEY][7] == 0.0
+        # A detector that does not read the truth gets the fused model to search with.
+        assert "rgbd" in wrapped.record.features
     finally:
         wrapped.close()
