@@ -83,3 +83,34 @@ def test_the_noise_sweeps_run_and_reach_the_episode(tmp_path, capsys):
     masked = run_episode(exact.with_(mask_noise=4.0), 0).records[0]
     assert masked["T_cam_obj_gt"] == rows[0.0]["T_cam_obj_gt"]
     assert masked["T_cam_obj_est"] != rows[0.0]["T_cam_obj_est"]
+
+
+def test_a_config_written_before_the_detector_option_ran_the_truth_detector():
+    """Folders from before `detector` ran the segmentation: they load as "truth" whatever
+    DEFAULT_DETECTOR says now; a bad name or noise for another detector is refused."""
+    old = EvalConfig(seed=3).to_dict()
+    del old["detector"]
+    assert EvalConfig.from_dict(old).detector == "truth"
+    assert EvalConfig.with_defaults(old)["detector"] == "truth"
+    other = "perception.sim_query:TruthDetector"
+    assert EvalConfig.from_dict({**old, "detector": other}).detector == other
+    with pytest.raises(ConfigError, match="unknown detector 'nope'; valid: rgbd, truth"):
+        EvalConfig(detector="nope")
+    for noise in ({"detection_noise": 0.1}, {"mask_noise": 1.0}):
+        with pytest.raises(ConfigError, match="truth detector alone"):
+            EvalConfig(detector=other, **noise)
+        assert EvalConfig(**noise).detector == "truth"
+
+
+def test_a_run_folder_from_before_the_detector_option_resumes(tmp_path, capsys):
+    out = tmp_path / "old"
+    assert main(_tiny(out)) == 0
+    stored = json.loads((out / "config.json").read_text())
+    del stored["detector"]  # as an older version wrote it
+    (out / "config.json").write_text(json.dumps(stored))
+    capsys.readouterr()
+    assert main(_tiny(out, "--detector", "truth")) == 0
+    assert "resumed: 1 episodes were already done, ran 0" in capsys.readouterr().out
+    assert main(_tiny(out, "--detector", "perception.sim_query:TruthDetector")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "detector" in err[0] and "another configuration" in err[0]
