@@ -1,7 +1,9 @@
 """`boxgrasp demo`: the whole system on one cluttered scene, in one command, with no download.
 
 Builds a cluttered scene of built-in procedural objects (test split), registers every object
-from 5 rendered RGB-D reference views, estimates each one's pose with `rgbd` (the model-free
+from 5 rendered RGB-D reference views, finds each one in the scene image with --detector
+(`truth`: the simulator's segmentation, the ablation; `rgbd`: from its references alone),
+estimates each one's pose with `rgbd` (the model-free
 RGB-D hypothesis search: the poses that grasp), with the shipped `boxdreamer` checkpoint (when
 `perception/checkpoints/small.safetensors` exists: the corner network, RGB only, for what it
 is) and with `oracle` (the ground truth, the upper bound), grasps each object from each
