@@ -9,6 +9,7 @@ from then: a target seen moving is planned for where it will be when the fingers
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -29,12 +30,18 @@ from tasks.evaluation.estimation import estimate_pose
 __all__ = [
     "MOVED_DEG",
     "MOVED_M",
+    "GATE_IOU",
     "TargetWatch",
+    "gated",
     "pose_moved",
     "reestimator",
     "view_quality",
 ]
 
+#: A real detector's re-detection counts only where its box overlaps the target's box
+#: projected at the last pose by at least this IoU (`gated`): a 3 cm push seen from the wrist
+#: keeps about half; a neighbour or the gripper's fingers beside the target keep little.
+GATE_IOU = 0.1
 #: Closed loop plans again when a re-estimate moved the object more than this (metres) or
 #: turned it more than this (degrees) from the pose the current grasp was planned from.
 MOVED_M = 0.005
@@ -141,8 +148,11 @@ def reestimator(
     (default: the run's, `config.detector`) with the last pose,
     in that camera, as its prior; of several cameras ("best"), the one whose detection shows
     the target best (`view_quality`: what the detector returned, never the true mask).
-    Each re-estimate appends to `log` the camera it used, its detection's facts against the
-    truth (`perception.sim_query.detection_facts`), its ADD(S) error against the truth of
+    A detector that does not read the truth has its detections gated by the track
+    (`gated`: only the one that agrees best with the last pose counts). Each re-estimate
+    appends to `log` the camera it used, its detection's facts against the truth
+    (`perception.sim_query.detection_facts`), gated_out (whether the detector's best
+    detection was left out as far from the track), its ADD(S) error against the truth of
     that instant (null without a pose), its failure (null on success) and its
     milliseconds."""
     if detector is None:
@@ -152,16 +162,19 @@ def reestimator(
     last = [np.asarray(T_world_obj, dtype=np.float64)]
     asset = sim.asset(target)
 
+    gate = not getattr(detector, "reads_truth", False)
+
     def reestimate() -> np.ndarray | None:
         t = time.perf_counter()
-        views = [
-            (camera, camera_query(
+        views = []
+        for camera in cameras[config.closed_loop_camera]:
+            prior = invert(sim.T_world_cam(camera)) @ last[0]
+            cq = camera_query(
                 sim, renderer, camera, target, rng, detector=detector, record=record,
-                prior=invert(sim.T_world_cam(camera)) @ last[0], **sensor_noise(config),
-            ))
-            for camera in cameras[config.closed_loop_camera]
-        ]  # fmt: skip
-        camera, cq = max(views, key=lambda v: view_quality(v[1]))
+                prior=prior, **sensor_noise(config),
+            )  # fmt: skip
+            views.append((camera, gated(cq, record, prior) if gate else cq, cq))
+        camera, cq, raw = max(views, key=lambda v: view_quality(v[1]))
         T_gt = sim.T_cam_obj(camera, target)
         T_world_cam = sim.T_world_cam(camera)
         T_prev = invert(T_world_cam) @ last[0]
@@ -176,6 +189,7 @@ def reestimator(
                 "ms": ms,
                 "failure": failure,
                 "detection": detection_facts(cq, sim, target),
+                "gated_out": raw.detection is not None and raw.detection is not cq.detection,
             }
         )
         if not ok:
@@ -184,6 +198,44 @@ def reestimator(
         return last[0]
 
     return reestimate
+
+
+def gated(cq: CameraQuery, record: ObjectRecord, prior: np.ndarray) -> CameraQuery:
+    """`cq` with its query made from the detection that agrees best with the track: of its
+    detections, the one whose box overlaps most (IoU, at least `GATE_IOU`) the box of
+    `record.box` projected at `prior` (T_cam_obj [4, 4], the last pose in this camera) and
+    clipped to the image; none agreeing: no query ("not detected"). A detection away from
+    where the target was a moment ago is of something else (a neighbour, the gripper's own
+    fingers in the wrist view); the truth detector's are of the target by construction and
+    are not gated. With the box behind the camera nothing is gated."""
+    if cq.query is None:
+        return cq
+    corners = record.box.corners() @ prior[:3, :3].T + prior[:3, 3]  # [8, 3] camera frame
+    if (corners[:, 2] <= 1e-6).any():
+        return cq
+    K = cq.query.K
+    uv = corners[:, :2] / corners[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+    h, w = cq.query.rgb.shape[:2]
+    track = np.concatenate([np.clip(uv.min(0), 0, (w, h)), np.clip(uv.max(0), 0, (w, h))])
+    overlap = [_box_iou(d.box_xyxy, track) for d in cq.detections]
+    best = int(np.argmax(overlap))
+    if overlap[best] < GATE_IOU:
+        return dataclasses.replace(cq, query=None, detections=())
+    if best == 0:
+        return cq
+    det = cq.detections[best]
+    rest = tuple(d for i, d in enumerate(cq.detections) if i != best)
+    query = dataclasses.replace(cq.query, detection=det)
+    return dataclasses.replace(cq, query=query, detections=(det, *rest))
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two boxes [4] (u_min, v_min, u_max, v_max)."""
+    du = min(a[2], b[2]) - max(a[0], b[0])
+    dv = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(du, 0.0) * max(dv, 0.0)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
 
 
 def view_quality(view: CameraQuery | Query | None) -> float:

@@ -237,3 +237,33 @@ def test_re_detection_takes_the_last_pose_as_prior_and_the_camera_its_detections
         np.testing.assert_allclose(
             detector.priors[-1], np.linalg.inv(sim.T_world_cam(cams[1])) @ T_new, atol=1e-9
         )
+
+
+def test_a_real_detector_s_re_detection_counts_only_near_the_track():
+    """`gated`: of the detections, the one whose box overlaps most the target's box projected
+    at the last pose counts; one away from it (a neighbour, the fingers) does not."""
+    from perception.types import Detection
+    from sim.scene_render import SceneRenderer
+    from tasks.evaluation.closed_loop import gated
+
+    sim, name = one_object("box", seed=3)
+    record = register(sim.asset(name), 2, np.random.default_rng(1), features=())
+    camera = sim.scene.camera
+    with SceneRenderer(sim, 160, 120) as renderer:
+        cq = camera_query(sim, renderer, camera, name, None)
+    true = cq.detection
+    u0, v0, u1, v1 = true.box_xyxy
+    far = Detection(np.array([0.0, 0.0, 4.0, 4.0]) if u0 > 20 else np.array([150, 110, 160, 120.0]))
+    both = dataclasses.replace(
+        cq, query=dataclasses.replace(cq.query, detection=far), detections=(far, true)
+    )
+    T = sim.T_cam_obj(camera, name)
+    kept = gated(both, record, T)
+    assert kept.query.detection is true and kept.detections == (true, far)
+    assert gated(cq, record, T) is cq  # the best is near: nothing changes
+    away = T.copy()
+    away[0, 3] += 0.4  # 40 cm along the camera's x axis
+    lost = gated(both, record, away)  # the track 40 cm to the side: neither is near it
+    assert lost.query is None and lost.detections == ()
+    only_far = dataclasses.replace(both, detections=(far,))
+    assert gated(only_far, record, T).query is None
