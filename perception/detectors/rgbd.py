@@ -42,7 +42,7 @@ import numpy as np
 from geometry import check_int, check_number
 from perception.detection import mask_box
 from perception.detectors.base import Detector, Frame
-from perception.detectors.segments import Segments, segment_frame
+from perception.detectors.segments import Segments, back_project, segment_frame
 from perception.estimators.base import stopwatch
 from perception.estimators.rgbd import RGBDEstimator, SearchConfig
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
@@ -50,7 +50,7 @@ from perception.object_model import FEATURE_KEY, ObjectModel
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 
-__all__ = ["DetectorConfig", "RGBDDetector", "colour_table"]
+__all__ = ["DetectorConfig", "RGBDDetector", "colour_table", "appearance", "fit_score", "plainness"]
 
 # The short fit: 12 viewpoints x 6 in-plane turns, two coarse rounds, a brief fine stage.
 FIT_SEARCH = SearchConfig(
@@ -66,6 +66,23 @@ FIT_SEARCH = SearchConfig(
 )
 
 _BINS = 16  # chromaticity bins per axis
+
+
+def _turn_matrices(step_deg: float = 30.0) -> np.ndarray:
+    """[R, 3, 3]: the identity and the turns about each box axis by multiples of step_deg."""
+    out = [np.eye(3)]
+    for axis in range(3):
+        for k in range(1, int(round(360 / step_deg))):
+            w = np.deg2rad(k * step_deg)
+            c, s = np.cos(w), np.sin(w)
+            i, j = [a for a in range(3) if a != axis]
+            S = np.eye(3)
+            S[i, i], S[i, j], S[j, i], S[j, j] = c, -s, s, c
+            out.append(S)
+    return np.stack(out)
+
+
+_TURNS = _turn_matrices()
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
 
 
@@ -124,6 +141,19 @@ def colour_table(record: ObjectRecord) -> np.ndarray:
     return np.minimum(hist[_chroma_bins(grid)] / max(scale, 1e-9), 1.0).astype(np.float32)
 
 
+def plainness(record: ObjectRecord, pairs: int = 4000) -> float:
+    """How plain the target is, in [0, 1]: the chance that two of its references' masked
+    pixels (a fixed sample of pairs) have chromaticities within 0.1 (L1) of each other; 1 for
+    an object of one colour, about 0.1-0.3 for a printed one."""
+    pixels = record.crops[record.masks].reshape(-1, 3).astype(np.float64) + 8.0
+    if len(pixels) < 2:
+        return 1.0
+    c = pixels / pixels.sum(axis=1, keepdims=True)
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(len(c), size=(2, pairs))
+    return float((np.abs(c[i] - c[j]).sum(axis=1) < 0.1).mean())
+
+
 def _chroma_bins(rgb: np.ndarray) -> np.ndarray:
     """Chromaticity bin [M] of colours rgb [M, 3] uint8."""
     c = rgb.astype(np.float32) + 8.0
@@ -139,11 +169,12 @@ def _colour_index(rgb: np.ndarray) -> np.ndarray:
     return (q[..., 0] << 10) | (q[..., 1] << 5) | q[..., 2]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class _Fit:
     mask: np.ndarray  # [H, W] bool
     score: float
     T_cam_obj: np.ndarray
+    features: dict[str, float]
 
 
 class RGBDDetector(Detector):
@@ -157,12 +188,14 @@ class RGBDDetector(Detector):
         if not isinstance(self.config, DetectorConfig):
             raise InvalidInputError(f"config must be a DetectorConfig, got {type(config).__name__}")
         self._fitter = RGBDEstimator(self.config.search)
-        self._cached: tuple[ObjectRecord, np.ndarray, ObjectModel] | None = None
+        self._cached: tuple[ObjectRecord, np.ndarray, ObjectModel, float] | None = None
         self.timings_ms: dict[str, float] = {}
+        self.last_fits: list[_Fit] = []  # the last call's fits, for diagnostics
 
-    def _state(self, record: ObjectRecord) -> tuple[np.ndarray, ObjectModel]:
+    def _state(self, record: ObjectRecord) -> tuple[np.ndarray, ObjectModel, float]:
+        """(colour table, object model, plainness) of `record`, cached for the last one."""
         if self._cached is not None and self._cached[0] is record:
-            return self._cached[1], self._cached[2]
+            return self._cached[1:]
         if not isinstance(record, ObjectRecord):
             raise InvalidInputError(f"record must be an ObjectRecord, got {type(record).__name__}")
         arrays = record.features.get(FEATURE_KEY)
@@ -173,8 +206,8 @@ class RGBDDetector(Detector):
                 "unless --box rgb)"
             )
         model = ObjectModel.from_arrays(arrays)
-        self._cached = (record, colour_table(record), model)
-        return self._cached[1], model
+        self._cached = (record, colour_table(record), model, plainness(record))
+        return self._cached[1:]
 
     def detect(
         self, frame: Frame, record: ObjectRecord, *, prior: np.ndarray | None = None
@@ -201,7 +234,7 @@ class RGBDDetector(Detector):
                 )
         timings: dict[str, float] = {}
         with stopwatch(timings, "total"):
-            table, model = self._state(record)
+            table, model, plain = self._state(record)
             with stopwatch(timings, "segments"):
                 seg = segment_frame(frame.depth, frame.K)
             with stopwatch(timings, "appearance"):
@@ -215,8 +248,11 @@ class RGBDDetector(Detector):
                 for label in picks:
                     fit = self._fit(frame, record, model, seg, colour, plausible, label, prior)
                     if fit is not None:
+                        fit.features["plain"] = plain
+                        fit.score = fit_score(fit.features)
                         fits.append(fit)
             detections = self._decide(fits)
+        self.last_fits = fits
         self.timings_ms = timings
         return detections
 
@@ -293,8 +329,78 @@ class RGBDDetector(Detector):
             return None
         colour_score = float(colour[mask].mean())
         piece_explained = float((mask & piece).sum() / max(piece.sum(), 1))
-        score = colour_score * confirmed * np.sqrt(piece_explained) * (1.0 - leak) ** 2
-        return _Fit(mask, float(np.clip(score, 0.0, 1.0)), T)
+        agree, chance, seen = self._agreement(frame, record, model, mask, T)
+        features = {
+            "colour": colour_score,
+            "confirmed": confirmed,
+            "piece_explained": piece_explained,
+            "leak": leak,
+            "agree": agree,
+            "chance": chance,
+            "seen": seen,
+            "confidence": float(est.confidence),
+            "area": float(mask.sum()),
+        }
+        return _Fit(mask, 0.0, T, features)  # scored in `detect`, with the plainness
+
+    def _agreement(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        mask: np.ndarray,
+        T: np.ndarray,
+        n_points: int = 400,
+    ) -> tuple[float, float, float]:
+        """(agreement, chance, seen) of the mask's colours with the references' at the fitted
+        pose T: the share of up to `n_points` mask pixels whose chromaticity lies within 0.1
+        (L1) of the references' mean colour at the same point of the object, counted over
+        the points some reference sees (at least half of them), at the best of the pose's
+        turns about the box axes by multiples of 30 degrees (the short fit leaves a can's spin
+        and a box's half turns to chance); chance: the same with the reference colours paired
+        with the points at random (what a region in the target's dominant colour earns
+        whatever the pose); seen: the share of points some reference sees at that turn."""
+        v, u = np.nonzero(mask)
+        if len(u) > n_points:
+            sel = np.linspace(0, len(u) - 1, n_points).astype(np.intp)
+            u, v = u[sel], v[sel]
+        p = back_project(u, v, frame.depth[v, u], frame.K)
+        c = record.box.center
+        x = (p - T[:3, 3]) @ T[:3, :3] - c  # object frame, about the box centre [M, 3]
+        x = np.einsum("rij,mj->rmi", _TURNS, x) + c  # [R, M, 3]
+        R, M = x.shape[:2]
+        total = np.zeros((R, M, 3))
+        count = np.zeros((R, M))
+        s = record.crop_size
+        tol = max(3.0 * model.voxel_m, 0.01)
+        for j in range(record.n_views):
+            Tj = record.T_cam_obj[j]
+            q = x @ Tj[:3, :3].T + Tj[:3, 3]
+            K = record.K_crops[j]
+            z = np.maximum(q[..., 2], 1e-6)
+            uu = np.rint(K[0, 0] * q[..., 0] / z + K[0, 2]).astype(np.intp)
+            vv = np.rint(K[1, 1] * q[..., 1] / z + K[1, 2]).astype(np.intp)
+            ok = (uu >= 0) & (uu < s) & (vv >= 0) & (vv < s)
+            uo, vo = uu[ok], vv[ok]
+            good = record.masks[j][vo, uo] & (np.abs(record.depths[j][vo, uo] - z[ok]) < tol)
+            hit = np.zeros_like(ok)
+            hit[ok] = good
+            total[hit] += record.crops[j][vo[good], uo[good]]
+            count[hit] += 1
+        seen = count > 0
+        ref = total / np.maximum(count, 1)[..., None] + 8.0
+        ref = ref / ref.sum(-1, keepdims=True)
+        obs = frame.rgb[v, u].astype(np.float64) + 8.0
+        obs = obs / obs.sum(-1, keepdims=True)
+        n_seen = seen.sum(axis=1)
+        agree = ((np.abs(ref - obs).sum(-1) < 0.1) & seen).sum(axis=1) / np.maximum(n_seen, 0.5 * M)
+        best = int(np.argmax(agree))
+        if n_seen[best] < 10:
+            return 0.0, 0.0, float(n_seen[best] / M)
+        ref_b = ref[best][seen[best]]
+        shuffled = np.roll(ref_b, len(ref_b) // 2, axis=0)
+        chance = float((np.abs(shuffled - obs[seen[best]]).sum(-1) < 0.1).mean())
+        return float(agree[best]), chance, float(n_seen[best] / M)
 
     def _explained(
         self,
@@ -367,6 +473,25 @@ class RGBDDetector(Detector):
                 continue
             kept.append(fit)
         return [Detection(mask_box(f.mask), f.mask, f.score) for f in kept]
+
+
+def appearance(f: dict[str, float]) -> float:
+    """How much the fit's colours say it is the target, in [0, 1], from its features
+    (`RGBDDetector._fit`): for a plain target (plainness p near 1) the agreement itself,
+    for a printed one the agreement above chance, (agree - chance) / (1 - chance), which a
+    region in the print's dominant colour does not earn; weighed by p in between."""
+    p = f["plain"]
+    above = max(f["agree"] - f["chance"], 0.0) / max(1.0 - f["chance"], 1e-3)
+    return p * f["agree"] + (1.0 - p) * above
+
+
+def fit_score(f: dict[str, float]) -> float:
+    """A fit's score in [0, 1] from its features (`RGBDDetector._fit`): the share of the
+    model the depth confirms x the square root of the share of its piece it explains x
+    (1 - the share of its outline the surface goes on past)^2 x the square root of its
+    `appearance`."""
+    geometry = f["confirmed"] * np.sqrt(f["piece_explained"]) * (1.0 - f["leak"]) ** 2
+    return float(np.clip(geometry * np.sqrt(appearance(f)), 0.0, 1.0))
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
