@@ -13,9 +13,11 @@ detection has IoU >= 0.5 with it, by the target's visible fraction (>= 0.9, 0.5-
 0.1-0.5, below 0.1); mean IoU of the best detection (0 where none). False detections: the
 same scene with the target moved out of view (under the table), where any detection is
 false. Time: milliseconds per frame, median and 90th percentile, and each stage's median
-(`timings_ms`). End to end: ADD(S)-0.1d of `rgbd` poses from the best detection against
-from the truth mask (the eval's `truth` detection with no noise), same scenes, by bin; a
-frame without a detection counts as a wrong pose. Writes benchmarks/results/bench_detection.json.
+(`timings_ms`), wall clock; and the detector's CPU time on its thread (what the wall clock
+reads on an idle core, where a shared machine's load inflates the wall clock). End to
+end: ADD(S)-0.1d of `rgbd` poses from the best detection against from the truth mask (the
+eval's `truth` detection with no noise), same scenes, by bin; a frame without a detection
+counts as a wrong pose. Writes benchmarks/results/bench_detection.json.
 """
 
 from __future__ import annotations
@@ -83,9 +85,10 @@ def _scene_row(cfg: EvalConfig, index: int, detector, estimator, with_pose: bool
         row["visible"] = visible / max(alone, 1)
         truth = f.segmentation == sim.object_id(target)
         frame = Frame(f.rgb, f.K, f.depth)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         dets = detector.detect(frame, record)
         row["ms"] = 1e3 * (time.perf_counter() - t)
+        row["cpu_ms"] = 1e3 * (time.thread_time() - c)
         row["stages_ms"] = dict(detector.timings_ms)
         row["detections"] = len(dets)
         best = dets[0] if dets else None
@@ -145,6 +148,9 @@ def summarise(rows: list[dict]) -> dict:
     ms = np.array([r["ms"] for r in rows])
     out["ms_median"], out["ms_p90"] = float(np.median(ms)), float(np.percentile(ms, 90))
     out["ms_absent_median"] = float(np.median([r["ms_absent"] for r in rows]))
+    # The detector's own CPU time (this thread): what the wall clock reads on an idle core.
+    cpu = np.array([r["cpu_ms"] for r in rows])
+    out["cpu_ms_median"], out["cpu_ms_p90"] = float(np.median(cpu)), float(np.percentile(cpu, 90))
     stages = {k for r in rows for k in r["stages_ms"]}
     out["stage_median_ms"] = {
         k: float(np.median([r["stages_ms"].get(k, 0.0) for r in rows])) for k in sorted(stages)
@@ -218,7 +224,8 @@ def main(argv: list[str] | None = None) -> None:
         f"all {summary['n']} scenes: recall {100 * summary['recall_iou50']:.1f}%, false "
         f"detections with the target out of view {100 * summary['false_detection_rate']:.1f}% "
         f"of frames; ms per frame median {summary['ms_median']:.1f}, p90 "
-        f"{summary['ms_p90']:.1f} (target absent {summary['ms_absent_median']:.1f}); "
+        f"{summary['ms_p90']:.1f} (target absent {summary['ms_absent_median']:.1f}), CPU "
+        f"median {summary['cpu_ms_median']:.1f}, p90 {summary['cpu_ms_p90']:.1f}; "
         f"stages: {stages}"
     )
     write_result(args.out, result)
