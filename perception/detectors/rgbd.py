@@ -104,7 +104,7 @@ class DetectorConfig:
         search: the fit's hypothesis search.
     """
 
-    candidates: int = 4
+    candidates: int = 3
     min_area_px: int = 20
     min_colour: float = 0.2
     explain_m: float = 0.006
