@@ -48,8 +48,10 @@ class _Table:
             visual=(dataclasses.replace(pole.visual[0], vertices=verts, rgba=(0.5, 0.5, 0.5, 1)),),
             collision=tuple(c * np.array([0.35, 0.35, 1.6]) for c in pole.collision),
         )
-        assets = [self.target, self.other_colour, self.bigger, self.pole]
-        config = SceneConfig(n_objects=4, objects=assets, camera=CameraConfig(), lying_prob=0.0)
+        can = make_object("cylinder", TEST_SEEDS[5], textured=False)
+        self.same_colour = _recoloured(can, "redcan", self.target.visual[0].rgba)
+        assets = [self.target, self.other_colour, self.bigger, self.pole, self.same_colour]
+        config = SceneConfig(n_objects=5, objects=assets, camera=CameraConfig(), lying_prob=0.0)
         scene = build_scene(config, np.random.default_rng(3))
         self.sim = Simulation(scene)
         self.renderer = SceneRenderer(self.sim, 640, 480)
@@ -138,6 +140,22 @@ def test_a_touching_neighbour_of_its_size_in_another_colour_is_not_taken(table, 
     assert dets and _iou(dets[0].mask, masks["target"]) > 0.8
     assert (dets[0].mask & masks["blue"]).sum() < 0.05 * masks["blue"].sum()
     assert all((d.mask & masks["blue"]).sum() < 0.5 * d.mask.sum() for d in dets)
+
+
+def test_a_touching_neighbour_in_its_own_colour_is_kept_out_of_its_mask(table, record, detector):
+    gap = 0.5 * table.target.extents[1] + 0.5 * table.same_colour.extents[1] + 0.001
+    frame, masks = table.arrange({"target": XY, "redcan": (XY[0], XY[1] + gap)})
+    dets = detector.detect(frame, record)
+    assert dets and _iou(dets[0].mask, masks["target"]) > 0.8
+    assert (dets[0].mask & masks["redcan"]).sum() < 0.05 * masks["redcan"].sum()
+
+
+def test_beside_a_larger_one_of_its_family_touching_it_the_target_is_found(table, record, detector):
+    gap = 0.5 * table.target.extents[1] + 0.5 * table.bigger.extents[1] + 0.001
+    frame, masks = table.arrange({"target": XY, "bigger": (XY[0], XY[1] - gap)})
+    dets = detector.detect(frame, record)
+    assert dets and _iou(dets[0].mask, masks["target"]) > 0.8
+    assert (dets[0].mask & masks["bigger"]).sum() < 0.05 * masks["bigger"].sum()
 
 
 def test_one_of_its_family_of_another_size_is_not_taken(table, record, detector):
