@@ -18,7 +18,8 @@ starts from the same settled scene (`reset(options={"keep_scene": True})`). Meth
 A planning failure counts as a failed grasp, as does a failed estimate.
 
 Obstacles (`--obstacles`, a comma list): `truth` (the default, `DEFAULT_OBSTACLES`) checks the
-open hand against the scene's true geometry; `depth` against the occupancy built from the
+open hand against the scene's true geometry
+(`tasks.obstacles`); `depth` against the occupancy built from the
 scene camera's depth, the estimated pose's box and the arm's measured joints
 (`tasks.grasp_planner.occupancy`); given both, each `box+EST`/`points+EST` method runs once
 per source, the depth one named `...@depth`. Every failure gets a `failure_cause`:
@@ -46,14 +47,13 @@ from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError
 from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points, record_symmetries
 from tasks.grasp_planner.occupancy import DepthView
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
 ROT_BINS_DEG = (0.0, 2.0, 5.0, 10.0, 20.0, 45.0, 180.0)
 TRANS_BINS_CM = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, math.inf)
 PLANNERS = ("oracle", "box", "points")
-OBSTACLES = ("truth", "depth")
 CLEAR_MS = "clearance_ms_per_candidate"
-DEFAULT_OBSTACLES = "truth"  # the lead flips this to "depth" after measuring
 
 
 def _attempt(env: GraspPoseEnv, candidate) -> dict:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
+
 __all__ = [
     "NAME", "HELP", "add_arguments", "add_rerun_argument", "run", "config_from_args",
     "print_summary",
@@ -94,6 +96,13 @@ def add_arguments(
         default="wrist",
         help="camera closed loop re-estimates from; best: the one that sees more of the "
         "target (wrist)",
+    )
+    parser.add_argument(
+        "--obstacles",
+        choices=OBSTACLES,
+        default=DEFAULT_OBSTACLES,
+        help="what the grasp's clearance check tests against: depth (what the cameras saw) or "
+        f"truth (the true scene, an ablation) ({DEFAULT_OBSTACLES})",
     )
     parser.add_argument(
         "--perturb",
@@ -214,6 +223,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         out=str(args.out) if args.out is not None else "eval-out",
         overlays=args.overlays,
         rerun=getattr(args, "rerun", None),
+        obstacles=args.obstacles,
     )
     kw.update(overrides)
     return EvalConfig(**kw)

@@ -131,13 +131,16 @@ def reestimator(
     rng: np.random.Generator,
     T_world_obj: np.ndarray,
     log: list[dict],
+    frames: list | None = None,
 ) -> Callable[[], np.ndarray | None]:
     """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
     `config.closed_loop_camera` (None when the target is not seen, e.g. hidden by the arm,
     or the estimator fails), tracked from the last one (`Estimator.track`; the first from
     T_world_obj, the open-loop estimate). Each re-estimate appends to `log` the camera it
     used, its ADD(S) error against the truth of that instant (null without a pose) and its
-    milliseconds."""
+    milliseconds. frames: where given, each successful re-estimate appends the frame it came
+    from, (depth [H, W] m or None, K [3, 3], T_world_cam [4, 4], the new T_world_obj [4, 4]),
+    for the depth obstacles of a re-plan."""
     cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
     cameras["best"] = cameras["wrist"] + cameras["scene"]
     last = [np.asarray(T_world_obj, dtype=np.float64)]
@@ -169,6 +172,8 @@ def reestimator(
         if not ok:
             return None
         last[0] = T_world_cam @ T
+        if frames is not None and query.depth is not None:
+            frames.append((query.depth, query.K, T_world_cam, last[0]))
         return last[0]
 
     return reestimate

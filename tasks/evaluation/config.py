@@ -23,6 +23,7 @@ from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from sim.depth_noise import as_depth_noise
 from tasks.exceptions import ConfigError
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 
 __all__ = [
     "EvalConfig",
@@ -93,6 +94,8 @@ class EvalConfig:
     folder. overlays: episodes whose overlay images are kept. video: record one grasp.
     rerun: a .rrd file to log every episode run now to (`tasks.evaluation.rerun_log`), or None.
     checkpoint: the corner-network weights "boxdreamer" loads (None: the shipped file).
+    obstacles: what the grasp's clearance check tests against (`tasks.obstacles`: "depth",
+    the scene camera's depth and closed loop's re-estimate frames; "truth", the true scene).
     """
 
     objects: str = "procedural"
@@ -124,6 +127,7 @@ class EvalConfig:
     video: bool = True
     rerun: str | None = None
     checkpoint: str | None = None
+    obstacles: str = DEFAULT_OBSTACLES
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -164,6 +168,7 @@ class EvalConfig:
             raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
         _choice("targets", self.targets, TARGETS)
         _choice("closed_loop_camera", self.closed_loop_camera, CAMERAS)
+        _choice("obstacles", self.obstacles, OBSTACLES)
         _choice("box_source", self.box_source, BOX_SOURCES)
         _choice("lighting", self.lighting, tuple(LIGHTING))
         _choice("backend", self.backend, BACKENDS)

@@ -130,6 +130,7 @@ def run_episode(
                     outcome = _grasp(
                         config, sim, renderer, name, view.T_world_cam, est.T_cam_obj,
                         target.record, estimator, (seed, ti, ei), want_frames,
+                        _depth_of(view, target),
                     )  # fmt: skip
                     row["grasp_success"] = bool(outcome.success)
                     row["grasp_failure"] = outcome.failure
@@ -311,6 +312,14 @@ def _overlay(view: SceneView, target: TargetQuery, est: Estimate, row: dict) -> 
     )  # fmt: skip
 
 
+def _depth_of(view: SceneView, target: TargetQuery) -> np.ndarray | None:
+    """The scene camera's depth for the obstacles: the query's (degraded as configured), or
+    the frame's where the query has none (an RGB-only estimator's)."""
+    if target.query is not None and target.query.depth is not None:
+        return target.query.depth
+    return view.frame.depth
+
+
 def _estimate_trace(estimator_name, T_world_cam, T_est, record, grasp_trace):
     """A rerun_log.EstimateTrace: the estimate in the world frame, the registered box."""
     from tasks.evaluation.rerun_log import EstimateTrace
@@ -482,8 +491,11 @@ def _grasp(
     estimator: Estimator,
     stream: tuple[int, int, int],
     record_frames: bool,
+    depth: np.ndarray | None = None,
 ):
-    """Grasp `target` from the estimate, starting from the scene's settled state."""
+    """Grasp `target` from the estimate, starting from the scene's settled state; with
+    `config.obstacles` "depth", the clearance check tests what `depth` (the scene camera's,
+    the frame the estimate came from) showed."""
     from tasks.evaluation.closed_loop import reestimator
     from tasks.evaluation.grasping import GraspOutcome, attempt_grasp
 
@@ -492,10 +504,13 @@ def _grasp(
     seed, ti, ei = stream
     rng = phase_rng(seed, _GRASP, ti, ei)
     reestimate, log = None, []
+    seen = frames = None
+    if config.obstacles == "depth":
+        seen, frames = (depth, renderer.K(sim.scene.camera), T_world_cam), []
     if config.closed_loop:
         reestimate = reestimator(
             sim, renderer, target, estimator, record, config, rng, T_world_cam @ T_cam_obj_est,
-            log,
+            log, frames,
         )  # fmt: skip
     outcome = attempt_grasp(
         sim,
@@ -509,10 +524,14 @@ def _grasp(
         renderer=renderer,
         record_frames=record_frames,
         trace=config.rerun is not None,
+        seen=seen,
+        reestimate_frames=frames,
     )
     # What the grasp was put through, so records group by it without their run's config.
     outcome.info["loop"] = f"closed-{config.closed_loop_camera}" if config.closed_loop else "open"
-    outcome.info.update(push_m=config.perturb, slide_speed=config.slide_speed)
+    outcome.info.update(
+        push_m=config.perturb, slide_speed=config.slide_speed, obstacles=config.obstacles
+    )
     if log:
         outcome.info["reestimate_log"] = log
     return outcome

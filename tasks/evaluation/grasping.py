@@ -62,6 +62,8 @@ def attempt_grasp(
     record_frames: bool = False,
     frame_every: int = 5,
     trace: bool = False,
+    seen: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    reestimate_frames: list | None = None,
 ) -> GraspOutcome:
     """Plan a grasp of `target` from T_world_obj_est [4, 4] and what registration knows of it
     (`record`: its box, and its surface points and symmetries from the reference depth where
@@ -81,6 +83,14 @@ def attempt_grasp(
     scene-camera frame every `frame_every` control ticks when record_frames. trace: sample the
     grasp site and the target at about 20 Hz of simulated time into `GraspOutcome.trace` (a
     `tasks.evaluation.rerun_log.GraspTrace`, for --rerun).
+
+    Obstacles: `seen` = (depth [H, W] metres, K [3, 3], T_world_cam [4, 4]), the frame
+    T_world_obj_est was estimated from, makes the clearance check test the hand against what
+    that depth showed (`tasks.grasp_planner.occupancy`; the arm's joint angles then are the
+    settled scene's); None: against the true scene (the `truth` ablation). Closed loop's
+    re-plans add the frame each re-estimate came from: `reestimate` appends (depth, K,
+    T_world_cam, T_world_obj) of it to `reestimate_frames` (`closed_loop.reestimator`'s
+    `frames`), and the re-plan's occupancy unites the first frame with the latest.
     """
     from sim.arm import ArmController
     from tasks.grasp_planner import GraspPlanner
@@ -116,9 +126,17 @@ def attempt_grasp(
         slide = TargetSlide(sim, target, slide_speed, rng.uniform(-np.pi, np.pi), arm.arm_geoms)
         _add_tick(arm, slide)
     try:
+        views = None
+        if seen is not None:
+            from tasks.grasp_planner.occupancy import DepthView
+
+            depth, K, T_world_cam = seen
+            q, opening = arm.arm_qpos(), arm.opening()
+            views = [DepthView(depth, K, T_world_cam, T_world_obj_est, q, opening)]
         outcome = _attempt(
-            sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m, slide
-        )
+            sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m, slide,
+            views, reestimate_frames,
+        )  # fmt: skip
         if frame_renderer is not None:
             frames.append(frame_renderer.rgb(sim.scene.camera))
     finally:
@@ -192,6 +210,8 @@ def _attempt(
     reestimate: Callable[[], np.ndarray | None] | None,
     perturb_m: float,
     slide: TargetSlide | None,
+    views: list | None = None,
+    reestimate_frames: list | None = None,
 ) -> GraspOutcome:
     from tasks.exceptions import PlanningError
     from tasks.grasp_execution import execute_grasp
@@ -210,9 +230,15 @@ def _attempt(
     def plan(T_world_obj: np.ndarray):
         t = time.perf_counter()
         try:
+            occupancy = None
+            if views is not None:
+                # The first frame and the latest re-estimate's (each with its own estimate).
+                latest = views[1:][-1:]
+                occupancy = planner.occupancy(views[:1] + latest, record.box)
             best = planner.plan(
-                T_world_obj, record.box, target, points_obj=points, symmetries=symmetries
-            )[0]
+                T_world_obj, record.box, target, points_obj=points, symmetries=symmetries,
+                occupancy=occupancy,
+            )[0]  # fmt: skip
             return best, None
         except PlanningError as exc:
             return None, str(exc)
@@ -245,6 +271,13 @@ def _attempt(
         info["reestimates"] += 1
         if T_new is None:
             return None
+        if views is not None and reestimate_frames:
+            from tasks.grasp_planner.occupancy import DepthView
+
+            depth, K, T_world_cam, T_seen = reestimate_frames[-1]
+            # The arm's joint angles now: the frame was taken at this instant.
+            views.append(DepthView(depth, K, T_world_cam, T_seen, arm.arm_qpos(), arm.opening()))
+            reestimate_frames.clear()
         T_plan = watch.replan_pose(stage, float(sim.data.time), T_new)
         if T_plan is None:
             return None
