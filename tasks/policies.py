@@ -34,6 +34,8 @@ from tasks.envs.pick import MAX_DELTA_POS_M, MAX_DELTA_ROT_RAD, PickEnv
 from tasks.evaluation.closed_loop import pose_moved
 from tasks.exceptions import ConfigError, PlanningError
 from tasks.grasp_planner import GraspPlanner, record_points, record_symmetries
+from tasks.grasp_planner.occupancy import DepthView
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 from tasks.wrappers import POSE_KEY
 
 __all__ = ["ScriptedPick", "toward"]
@@ -62,11 +64,21 @@ class ScriptedPick:
     observation's `target_pose_est`; needs `PoseEstimateObservation`) or "truth"
     (`info["T_world_target"]`). Call `reset(record)` after each env reset, then
     `policy(obs, info)` for each step's action. `replans` counts the plans after the first;
-    `failure` says why it gave up (no pose yet, no feasible grasp), or is None."""
+    `failure` says why it gave up (no pose yet, no feasible grasp), or is None.
 
-    def __init__(self, env: gym.Env, pose: str = "estimate") -> None:
+    obstacles (`tasks.obstacles`): "depth" plans each grasp clear of what the scene camera's
+    depth shows at that step (`tasks.grasp_planner.occupancy`, the target removed at the pose
+    planned from, the arm at its measured joints; where the target is out of view, the last
+    such frame); "truth" against the true scene (the ablation)."""
+
+    def __init__(
+        self, env: gym.Env, pose: str = "estimate", obstacles: str = DEFAULT_OBSTACLES
+    ) -> None:
         if pose not in ("estimate", "truth"):
             raise ConfigError(f"pose must be 'estimate' or 'truth', got {pose!r}")
+        if obstacles not in OBSTACLES:
+            raise ConfigError(f"obstacles must be one of {', '.join(OBSTACLES)}, got {obstacles!r}")
+        self.obstacles = obstacles
         if not isinstance(env.unwrapped, PickEnv):
             raise ConfigError(f"ScriptedPick drives Pick-v0, got {type(env.unwrapped).__name__}")
         self.env, self.pose = env, pose
@@ -85,6 +97,7 @@ class ScriptedPick:
         self._planned_from: np.ndarray | None = None
         self.replans = 0
         self.failure: str | None = None
+        self._seen: DepthView | None = None
 
     def target_pose(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray | None:
         """T_world_obj [4, 4] the policy reads this step (None: no estimate yet)."""
@@ -136,6 +149,21 @@ class ScriptedPick:
             )
         return pose_moved(self._planned_from, T_obj, self._points)
 
+    def _occupancy(self, T_obj: np.ndarray):
+        """The obstacles the scene camera shows now (None for the truth ablation)."""
+        if self.obstacles == "truth":
+            return None
+        u: PickEnv = self.env.unwrapped
+        view = u.perception_view()
+        if view.query is not None and view.query.depth is not None:
+            q = view.query
+            self._seen = DepthView(
+                q.depth, q.K, view.T_world_cam, T_obj, u.arm.arm_qpos(), u.arm.opening()
+            )
+        if self._seen is None:
+            raise PlanningError("no depth frame of the target yet to see the obstacles in")
+        return self._planner.occupancy([self._seen], self.record.box)
+
     def _plan(self, T_obj: np.ndarray) -> None:
         try:
             grasp = self._planner.plan(
@@ -144,6 +172,7 @@ class ScriptedPick:
                 self.env.unwrapped.target,
                 points_obj=self._points,
                 symmetries=self._symmetries,
+                occupancy=self._occupancy(T_obj),
             )[0]
         except PlanningError as exc:
             self.failure = f"planning: {exc}"

@@ -45,6 +45,15 @@ def test_the_policy_picks_the_target_from_the_pose_it_reads(wrapped, pose):
     assert policy.failure is None
 
 
+def test_the_policy_picks_clear_of_the_obstacles_its_camera_saw(wrapped):
+    policy = ScriptedPick(wrapped, pose="estimate", obstacles="depth")
+    info = pick(wrapped, policy, seed=1, push_at=10)
+    assert info["success"], policy.failure
+    assert policy.replans >= 1  # the re-plan after the push saw the scene again
+    with pytest.raises(ConfigError, match="obstacles"):
+        ScriptedPick(wrapped, obstacles="guess")
+
+
 def test_a_push_before_the_descent_is_planned_again_and_picked(wrapped):
     policy = ScriptedPick(wrapped, pose="estimate")
     info = pick(wrapped, policy, seed=1, push_at=10)
