@@ -10,7 +10,9 @@ env wrapped in `PoseEstimateObservation` (the estimator tracking the target ever
 the scene camera). Both register the target the same way (5 rendered references). Prints
 success of each, the ratio, the tracked pose's error and steps/s of `env.step` alone (the
 policy's planning not counted) for the bare and the wrapped env; writes
-benchmarks/results/pick_policy.json.
+benchmarks/results/pick_policy.json. `--obstacles` (`tasks.obstacles`) is what the
+estimated-pose policy's grasps are planned clear of; the true-pose baseline always plans
+against the true scene.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import tasks  # noqa: F401  (registers the envs)
 from perception.estimators.base import registration_features
 from perception.metrics import add, adds, diameter
 from perception.references import register
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 from tasks.policies import ScriptedPick
 from tasks.wrappers import PoseEstimateObservation
 
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--estimator", default="rgbd")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     p.add_argument("--every", type=int, default=1, help="estimate every this many steps")
+    p.add_argument("--obstacles", choices=OBSTACLES, default=DEFAULT_OBSTACLES)
     p.add_argument("--out", type=Path, default=RESULTS / "pick_policy.json")
     args = p.parse_args(argv)
     at_least(1, episodes=args.episodes, every=args.every)
@@ -97,10 +101,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     try:
         for seed in range(args.seed, args.seed + args.episodes):
-            truth = run_episode(bare, ScriptedPick(bare, "truth"), seed, bare_record)
-            est = run_episode(
-                wrapped, ScriptedPick(wrapped, "estimate"), seed, lambda e, _: e.record
-            )
+            truth = run_episode(bare, ScriptedPick(bare, "truth", "truth"), seed, bare_record)
+            policy = ScriptedPick(wrapped, "estimate", args.obstacles)
+            est = run_episode(wrapped, policy, seed, lambda e, _: e.record)
             rows.append({"seed": seed, "truth": truth, "estimate": est})
             print(
                 f"seed {seed:3d}  {truth['target']:28s} truth {int(truth['success'])}  "
