@@ -99,8 +99,8 @@ def add_arguments(
     )
     parser.add_argument(
         "--obstacles",
-        choices=OBSTACLES,
         default=DEFAULT_OBSTACLES,
+        metavar="|".join(OBSTACLES),
         help="what the grasp's clearance check tests against: depth (what the cameras saw) or "
         f"truth (the true scene, an ablation) ({DEFAULT_OBSTACLES})",
     )

@@ -14,9 +14,12 @@ from scenes.builder import ProceduralObjects, SceneConfig, build_scene
 from sim.arm import ArmController
 from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
+from tasks.cli import main
+from tasks.evaluation.config import EvalConfig
 from tasks.exceptions import ConfigError, PlanningError
 from tasks.grasp_planner import GraspPlanner, record_points, record_symmetries
 from tasks.grasp_planner.occupancy import DepthView, OccupancyConfig, _in_box
+from tasks.obstacles import DEFAULT_OBSTACLES
 
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])  # grasp-site z (approach) pointing down
 
@@ -219,3 +222,14 @@ def test_no_valid_depth_is_a_planning_error(seen):
     )
     with pytest.raises(PlanningError, match="no depth view"):
         planner.occupancy([empty], record.box)
+
+
+def test_an_unknown_obstacle_source_is_refused_by_config_and_cli(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="obstacles"):
+        EvalConfig(obstacles="lidar")
+    argv = ["eval", "--estimator", "oracle", "--episodes", "1", "--quiet",
+            "--out", str(tmp_path / "o"), "--obstacles", "lidar"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "obstacles" in err[-1] and "depth" in err[-1]
+    assert EvalConfig().obstacles == DEFAULT_OBSTACLES
