@@ -345,6 +345,7 @@ def _config_line(config: EvalConfig) -> str:
         f"(noise {config.box_noise:g}), "
         f"lighting `{config.lighting}`, images {config.image_size[0]}x{config.image_size[1]}, "
         f"grasp {'on' if config.grasp else 'off'}"
+        + (f" (obstacles `{config.obstacles}`)" if config.grasp else "")
         + (", closed loop" if config.closed_loop else "")
         + (f", perturbation up to {config.perturb:g} m" if config.perturb else "")
     )
