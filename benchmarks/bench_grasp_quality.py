@@ -46,7 +46,7 @@ from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
 from tasks.exceptions import PlanningError
 from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points, record_symmetries
-from tasks.grasp_planner.occupancy import DepthView
+from tasks.grasp_planner.occupancy import DepthView, OccupancyConfig
 from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 
 RESULTS = Path(__file__).parent / "results" / "grasp_quality.json"
@@ -84,6 +84,7 @@ def run_scene(
     n_views: int = 5,
     planners: tuple[str, ...] = PLANNERS,
     obstacles: tuple[str, ...] = (DEFAULT_OBSTACLES,),
+    occupancy_config: OccupancyConfig | None = None,
 ) -> list[dict]:
     """Every method on the scene of `seed`: one record per method (and obstacle source)."""
     t0 = time.perf_counter()
@@ -112,13 +113,20 @@ def run_scene(
         out.append(rec)
     box_planners = [p for p in planners if p in ("box", "points")]
     if estimators and box_planners:
-        out.extend(_estimated(env, kind, base, estimators, rng, n_views, box_planners, obstacles))
+        out.extend(
+            _estimated(
+                env, kind, base, estimators, rng, n_views, box_planners, obstacles,
+                occupancy_config,
+            )
+        )  # fmt: skip
     for rec in out:
         rec["failure_cause"] = failure_cause(rec)
     return out
 
 
-def _estimated(env, kind, base, estimators, rng, n_views, box_planners, obstacles) -> list[dict]:
+def _estimated(
+    env, kind, base, estimators, rng, n_views, box_planners, obstacles, occupancy_config
+) -> list[dict]:
     """The `box+EST` and `points+EST` records of the scene `env` holds (see `run_scene`)."""
     out: list[dict] = []
     target, asset = base["target"], env.target_asset
@@ -154,7 +162,7 @@ def _estimated(env, kind, base, estimators, rng, n_views, box_planners, obstacle
             seen = DepthView(
                 view.query.depth, view.query.K, view.T_world_cam, T_world_obj, q_arm, opening
             )
-            occupancy = planner.occupancy([seen], record.box)
+            occupancy = planner.occupancy([seen], record.box, occupancy_config)
             build_s = time.perf_counter() - t
         for p in box_planners:
             for source in obstacles:
@@ -277,6 +285,12 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_OBSTACLES,
         help=f"comma list of {', '.join(OBSTACLES)}: what the clearance check tests against",
     )
+    p.add_argument(
+        "--shadow-m",
+        type=float,
+        default=OccupancyConfig().shadow_m,
+        help="depth obstacles: unseen space occupied this far behind each seen surface (m)",
+    )
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--seed0", type=int, default=0, help="first scene seed")
@@ -318,7 +332,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for i in range(n_scenes):
                 seed = args.seed0 + i
-                recs = run_scene(env, kind, seed, estimators, rng, args.views, planners, obstacles)
+                recs = run_scene(
+                    env, kind, seed, estimators, rng, args.views, planners, obstacles,
+                    OccupancyConfig(shadow_m=args.shadow_m),
+                )  # fmt: skip
                 records.extend(recs)
                 line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
                 print(f"[{kind} {i + 1}/{n_scenes}] seed {seed} {recs[0]['target']}: {line}")
