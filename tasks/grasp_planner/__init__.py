@@ -7,8 +7,12 @@ Three modules, one concept each:
   (`symmetric_frames`, `pooled_candidates`); pure.
 - `points`: fitting candidates to surface points (`fit_to_points`), the registration's points
   and symmetries (`record_points`, `record_symmetries`), a mesh's (`surface_points`).
-- `planner`: feasibility in a scene (reachability by IK, clearance of the open hand):
-  `GraspPlanner`, `OracleGraspPlanner`.
+- `occupancy`: the obstacles as the cameras saw them (`DepthView`, `build_occupancy`,
+  `Occupancy`, `OccupancyConfig`) and the arm's collision geometry tested against them
+  (`ArmShape`).
+- `planner`: feasibility in a scene (reachability by IK, clearance of the open hand, against
+  an `Occupancy` or, as the `truth` ablation, the true scene): `GraspPlanner`,
+  `OracleGraspPlanner`.
 
 Given the registration's surface points, `GraspPlanner.plan` fits each candidate to them as the
 oracle does to the mesh; given the object's symmetries (`record_symmetries`), it lays the
@@ -25,6 +29,13 @@ from tasks.grasp_planner.candidates import (
     PlannerConfig,
     grasp_candidates,
 )
+from tasks.grasp_planner.occupancy import (
+    ArmShape,
+    DepthView,
+    Occupancy,
+    OccupancyConfig,
+    build_occupancy,
+)
 from tasks.grasp_planner.planner import GraspPlanner, OracleGraspPlanner
 from tasks.grasp_planner.points import record_points, record_symmetries, surface_points
 
@@ -40,4 +51,9 @@ __all__ = [
     "PAD_HALF_WIDTH",
     "PAD_HALF_LENGTH",
     "HAND_BACK_OFFSET",
+    "ArmShape",
+    "DepthView",
+    "Occupancy",
+    "OccupancyConfig",
+    "build_occupancy",
 ]
