@@ -153,15 +153,20 @@ class ArmShape:
         # Each geom a convex polytope in its own frame: planes A x + b <= 0, vertices V, and
         # the 26-DOP around it (planes too, fewer) that prefilters the points a hull tests.
         self._planes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._dops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._chunks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._verts: dict[int, np.ndarray] = {}
         for g in self.all_geoms:
             A, b, V = _polytope(model, int(g))
             self._planes[int(g)] = (A, b)
             self._verts[int(g)] = V
-            self._dops[int(g)] = (_DOP, -np.max(V @ _DOP.T, axis=0))
+            self._chunks[int(g)] = _plane_chunks(V, A, b)
         self._radius = {g: float(np.linalg.norm(V, axis=1).max()) for g, V in self._verts.items()}
         self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
+        # The tested geoms' vertices stacked [V, 3], each row's geom index, each geom's first.
+        sizes = [len(self._verts[int(g)]) for g in self.geoms]
+        self._stack = np.concatenate([self._verts[int(g)] for g in self.geoms])
+        self._owner = np.repeat(np.arange(len(self.geoms)), sizes)
+        self._starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
 
     def geom_poses(
         self, q_arm: np.ndarray, opening_m: float, geoms: np.ndarray | None = None
@@ -190,24 +195,32 @@ class ArmShape:
             )
             if len(near):
                 local = (points[near] - p) @ R
-                out[near[_inside(local, self._dops[int(g)], self._planes[int(g)], margin_m)]] = True
+                out[near[_inside(local, self._chunks[int(g)], margin_m)]] = True
         return out
 
     def first_hit(self, occupancy: Occupancy, q_arm: np.ndarray, opening_m: float) -> str | None:
-        """Name of the first tested collision geom, at q_arm [7] with opening_m, that holds an
+        """Name of the first tested collision geom, with the arm at q_arm [7] (or at each of
+        several configurations [C, 7]) and the gripper open by opening_m, that holds an
         occupied voxel centre ("seen obstacle (by ...)") or reaches below the support plane
         ("table (by ...)"), or None."""
-        pos, rot = self.geom_poses(q_arm, opening_m)
-        world = [
-            self._verts[int(g)] @ R.T + p for g, p, R in zip(self.geoms, pos, rot, strict=True)
-        ]
-        for g, w in zip(self.geoms, world, strict=True):
-            if float(w[:, 2].min()) < occupancy.table_z:
-                return f"table (by {self._names[int(g)]})"
-        for g, p, R, w in zip(self.geoms, pos, rot, world, strict=True):
-            gi = int(g)
-            cells = occupancy.cells_in(w.min(axis=0), w.max(axis=0))
-            if len(cells) and _inside((cells - p) @ R, self._dops[gi], self._planes[gi], 0.0).any():
+        qs = np.atleast_2d(np.asarray(q_arm, dtype=np.float64))
+        n_geoms = len(self.geoms)
+        poses = [self.geom_poses(q, opening_m) for q in qs]
+        pos = np.concatenate([p for p, _ in poses])  # [C * G, 3]
+        rot = np.concatenate([R for _, R in poses])
+        own = (self._owner[None, :] + n_geoms * np.arange(len(qs))[:, None]).ravel()
+        world = np.einsum("vij,vj->vi", rot[own], np.tile(self._stack, (len(qs), 1))) + pos[own]
+        starts = (self._starts[None, :] + len(self._stack) * np.arange(len(qs))[:, None]).ravel()
+        lo = np.minimum.reduceat(world, starts, axis=0)
+        hi = np.maximum.reduceat(world, starts, axis=0)
+        below = np.flatnonzero(lo[:, 2] < occupancy.table_z)
+        if len(below):
+            return f"table (by {self._names[int(self.geoms[below[0] % n_geoms])]})"
+        # Only geoms whose bounding box holds an occupied voxel are tested voxel by voxel.
+        for i in np.flatnonzero(occupancy.count_in(lo, hi)):
+            gi = int(self.geoms[i % n_geoms])
+            local = (occupancy.cells_in(lo[i], hi[i]) - pos[i]) @ rot[i]
+            if _inside(local, self._chunks[gi], 0.0).any():
                 return f"seen obstacle (by {self._names[gi]})"
         return None
 
@@ -227,6 +240,25 @@ class Occupancy:
     points: np.ndarray
     n_surface: int
     n_shadow: int
+    counts: np.ndarray
+
+    def count_in(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Occupied voxels [B] that meet each world box lo[b]..hi[b] ([B, 3] each)."""
+        shape = np.array(self.grid.shape)
+        a = np.clip(np.floor((lo - self.origin) / self.voxel_m).astype(np.int64), 0, shape)
+        b = np.clip(np.floor((hi - self.origin) / self.voxel_m).astype(np.int64) + 1, 0, shape)
+        b = np.maximum(a, b)
+        S = self.counts
+        return (
+            S[b[:, 0], b[:, 1], b[:, 2]]
+            - S[a[:, 0], b[:, 1], b[:, 2]]
+            - S[b[:, 0], a[:, 1], b[:, 2]]
+            - S[b[:, 0], b[:, 1], a[:, 2]]
+            + S[a[:, 0], a[:, 1], b[:, 2]]
+            + S[a[:, 0], b[:, 1], a[:, 2]]
+            + S[b[:, 0], a[:, 1], a[:, 2]]
+            - S[a[:, 0], a[:, 1], a[:, 2]]
+        )
 
     def occupied(self, xyz: np.ndarray) -> np.ndarray:
         """Mask [N]: world points xyz [N, 3] in an occupied voxel, or below the plane."""
@@ -293,12 +325,16 @@ def build_occupancy(
     every = np.unique(np.concatenate([surface, *shadow_keys]))
     points = _unpack(every, vox)
     if len(points) == 0:
-        return Occupancy(np.zeros((1, 1, 1), dtype=bool), np.zeros(3), vox, table_z, points, 0, 0)
-    ijk = np.floor(points / vox).astype(np.int64)
-    lo = ijk.min(axis=0)
-    grid = np.zeros(ijk.max(axis=0) - lo + 1, dtype=bool)
-    grid[tuple((ijk - lo).T)] = True
+        grid, lo = np.zeros((1, 1, 1), dtype=bool), np.zeros(3, dtype=np.int64)
+    else:
+        ijk = np.floor(points / vox).astype(np.int64)
+        lo = ijk.min(axis=0)
+        grid = np.zeros(ijk.max(axis=0) - lo + 1, dtype=bool)
+        grid[tuple((ijk - lo).T)] = True
+    counts = np.zeros(np.array(grid.shape) + 1, dtype=np.int32)
+    counts[1:, 1:, 1:] = grid.cumsum(0, dtype=np.int32).cumsum(1).cumsum(2)
     return Occupancy(
+        counts=counts,
         grid=grid,
         origin=lo * vox,
         voxel_m=vox,
@@ -362,25 +398,39 @@ def _in_box(xyz: np.ndarray, T_world_obj: np.ndarray, box: Box3D, margin_m: floa
 
 
 # The 26 directions of a k-DOP: the cube's faces, edges and corners, unit length.
-_DOP = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], dtype=np.float64) - 1.0
+_DOP = np.array(
+    sorted(
+        (np.array(d, dtype=np.float64) - 1.0 for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)),
+        key=lambda v: int(np.count_nonzero(v)),
+    )
+)
 _DOP /= np.linalg.norm(_DOP, axis=1, keepdims=True)
 
 
 def _inside(
-    local: np.ndarray,
-    dop: tuple[np.ndarray, np.ndarray],
-    planes: tuple[np.ndarray, np.ndarray],
-    margin_m: float,
+    local: np.ndarray, chunks: list[tuple[np.ndarray, np.ndarray]], margin_m: float
 ) -> np.ndarray:
-    """Mask [N]: geom-frame points [N, 3] inside the polytope `planes` grown by margin_m
-    (tested on those inside its bounding `dop` grown the same)."""
-    A, b = dop
-    cand = np.flatnonzero(np.all(local @ A.T + b <= margin_m, axis=1))
+    """Mask [N]: geom-frame points [N, 3] inside the polytope whose planes (A x + b <= 0) come
+    in `chunks`, grown by margin_m; each chunk tests only the points the earlier ones kept."""
+    keep = np.arange(len(local))
+    for A, b in chunks:
+        keep = keep[np.all(local[keep] @ A.T + b <= margin_m, axis=1)]
+        if len(keep) == 0:
+            break
     out = np.zeros(len(local), dtype=bool)
-    if len(cand):
-        A, b = planes
-        out[cand[np.all(local[cand] @ A.T + b <= margin_m, axis=1)]] = True
+    out[keep] = True
     return out
+
+
+def _plane_chunks(
+    V: np.ndarray, A: np.ndarray, b: np.ndarray, size: int = 32
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The planes a point test goes through, cheapest rejections first: the 26-DOP around
+    vertices V [K, 3] (its 6 faces, then the other 20), then the polytope's own planes A, b in
+    chunks of `size`."""
+    d = -np.max(V @ _DOP.T, axis=0)
+    out = [(_DOP[:6], d[:6]), (_DOP[6:], d[6:])]
+    return out + [(A[i : i + size], b[i : i + size]) for i in range(0, len(A), size)]
 
 
 def _polytope(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -243,12 +243,8 @@ class GraspPlanner:
     ) -> str | None:
         """What the open hand's collision geometry hits in `occupancy` at the pre-grasp,
         half-way or grasp configuration (as `_collision`), or None."""
-        shape = self.arm_shape
-        for q in (q_pre, 0.5 * (q_pre + q_grasp), q_grasp):
-            hit = shape.first_hit(occupancy, q, c.opening_m)
-            if hit is not None:
-                return hit
-        return None
+        qs = np.stack([q_pre, 0.5 * (q_pre + q_grasp), q_grasp])
+        return self.arm_shape.first_hit(occupancy, qs, c.opening_m)
 
     def _joint_margin(self, q: np.ndarray) -> float:
         """Smallest distance to a joint limit relative to the half range, in [0, 1]."""
