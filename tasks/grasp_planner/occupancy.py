@@ -160,7 +160,6 @@ class ArmShape:
             self._planes[int(g)] = (A, b)
             self._verts[int(g)] = V
             self._chunks[int(g)] = _plane_chunks(V, A, b)
-        self._radius = {g: float(np.linalg.norm(V, axis=1).max()) for g, V in self._verts.items()}
         self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
         # The tested geoms' vertices stacked [V, 3], each row's geom index, each geom's first.
         sizes = [len(self._verts[int(g)]) for g in self.geoms]
@@ -190,9 +189,9 @@ class ArmShape:
             return out
         pos, rot = self.geom_poses(q_arm, opening_m, self.all_geoms)
         for g, p, R in zip(self.all_geoms, pos, rot, strict=True):
-            near = np.flatnonzero(
-                np.sum((points - p) ** 2, axis=1) <= (self._radius[int(g)] + margin_m) ** 2
-            )
+            world = self._verts[int(g)] @ R.T + p
+            lo, hi = world.min(axis=0) - margin_m, world.max(axis=0) + margin_m
+            near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
             if len(near):
                 local = (points[near] - p) @ R
                 out[near[_inside(local, self._chunks[int(g)], margin_m)]] = True
@@ -373,7 +372,7 @@ def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np
     ok = np.isfinite(z) & (z > 0) & (z < cfg.max_range_m)
     z, u, v = z[ok], u[ok], v[ok]
     cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    xyz = cam @ T[:3, :3].T + T[:3, 3]
+    xyz = cam @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
     centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
     near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
     return xyz[near], T[:3, 3].copy()
