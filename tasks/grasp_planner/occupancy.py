@@ -150,14 +150,12 @@ class ArmShape:
                 for name in (f"{prefix}finger_left", f"{prefix}finger_right")
             ]
         )
-        # Each geom a convex polytope in its own frame: planes A x + b <= 0, vertices V, and
-        # the 26-DOP around it (planes too, fewer) that prefilters the points a hull tests.
-        self._planes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Each geom a convex polytope in its own frame: vertices V and planes A x + b <= 0,
+        # tested in chunks behind the 26-DOP around it (`_plane_chunks`).
         self._chunks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._verts: dict[int, np.ndarray] = {}
         for g in self.all_geoms:
             A, b, V = _polytope(model, int(g))
-            self._planes[int(g)] = (A, b)
             self._verts[int(g)] = V
             self._chunks[int(g)] = _plane_chunks(V, A, b)
         self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
@@ -230,7 +228,8 @@ class Occupancy:
     `origin` + (i, j, k) * voxel_m to one voxel_m more (world, metres); `points` [N, 3] the
     centres of its occupied voxels; the support plane's height `table_z` (below it is
     occupied); how many voxels came from surfaces (`n_surface`) and from the shadow rule
-    (`n_shadow`)."""
+    (`n_shadow`); `counts` [X+1, Y+1, Z+1] int32 the grid's summed-volume table (occupied
+    voxels below each index on all three axes), for `count_in`."""
 
     grid: np.ndarray
     origin: np.ndarray
