@@ -243,7 +243,8 @@ class GraspPlanner:
     ) -> str | None:
         """What the open hand's collision geometry hits in `occupancy` at the pre-grasp,
         half-way or grasp configuration (as `_collision`), or None."""
-        qs = np.stack([q_pre, 0.5 * (q_pre + q_grasp), q_grasp])
+        # The grasp first: where a candidate hits anything, it is mostly there.
+        qs = np.stack([q_grasp, 0.5 * (q_pre + q_grasp), q_pre])
         return self.arm_shape.first_hit(occupancy, qs, c.opening_m)
 
     def _joint_margin(self, q: np.ndarray) -> float:
