@@ -140,6 +140,7 @@ def reestimator(
     T_world_obj: np.ndarray,
     log: list[dict],
     detector: Detector | None = None,
+    frames: list | None = None,
 ) -> Callable[[], np.ndarray | None]:
     """Closed loop: a new T_world_obj estimate [4, 4] from the current view of
     `config.closed_loop_camera` (None when the target is not detected, e.g. hidden by the
@@ -154,7 +155,9 @@ def reestimator(
     (`perception.sim_query.detection_facts`), gated_out (whether the detector's best
     detection was left out as far from the track), its ADD(S) and plain ADD errors against
     the truth of that instant (null without a pose), its failure (null on success) and its
-    milliseconds."""
+    milliseconds. frames: where given, each successful re-estimate appends the frame it came
+    from, (depth [H, W] m or None, K [3, 3], T_world_cam [4, 4], the new T_world_obj [4, 4]),
+    for the depth obstacles of a re-plan."""
     if detector is None:
         detector = detector_for(config.detector, config.detection_noise, config.mask_noise)
     cameras = {"wrist": ("panda/wrist",), "scene": (sim.scene.camera,)}
@@ -196,6 +199,8 @@ def reestimator(
         if not ok:
             return None
         last[0] = T_world_cam @ T
+        if frames is not None and cq.query.depth is not None:
+            frames.append((cq.query.depth, cq.query.K, T_world_cam, last[0]))
         return last[0]
 
     return reestimate

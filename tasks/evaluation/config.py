@@ -23,6 +23,7 @@ from perception.metrics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from sim.depth_noise import as_depth_noise
 from tasks.exceptions import ConfigError
+from tasks.obstacles import DEFAULT_OBSTACLES, OBSTACLES
 
 __all__ = [
     "EvalConfig",
@@ -109,6 +110,8 @@ class EvalConfig:
     estimator_args: base estimator name -> {keyword: JSON value} given to its constructor
     (`--estimator-arg NAME.KEY=VALUE`); a setting for "boxdreamer" reaches "boxdreamer+rgbd"
     too. Recorded in config.json: a resumed run must have the same.
+    obstacles: what the grasp's clearance check tests against (`tasks.obstacles`: "depth",
+    the scene camera's depth and closed loop's re-estimate frames; "truth", the true scene).
     """
 
     objects: str = "procedural"
@@ -142,6 +145,7 @@ class EvalConfig:
     checkpoint: str | None = None
     detector: str = DEFAULT_DETECTOR
     estimator_args: dict[str, dict[str, object]] = field(default_factory=dict, hash=False)
+    obstacles: str = DEFAULT_OBSTACLES
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -182,6 +186,7 @@ class EvalConfig:
             raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
         _choice("targets", self.targets, TARGETS)
         _choice("closed_loop_camera", self.closed_loop_camera, CAMERAS)
+        _choice("obstacles", self.obstacles, OBSTACLES)
         _choice("box_source", self.box_source, BOX_SOURCES)
         _choice("lighting", self.lighting, tuple(LIGHTING))
         _choice("backend", self.backend, BACKENDS)
