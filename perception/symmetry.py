@@ -29,7 +29,10 @@ of them): right for complete surfaces (a fused model), weaker for a few partial 
 
 On 80 procedural test objects (8 of each family) registered from 5 views, every true
 candidate agreed at 1.00 and every false one at most 0.93 (a mug turned end over end, a
-stadium bar a quarter turn), which the 0.97 default separates. The views must agree with each
+stadium bar a quarter turn), which the 0.96 default separates; a scanned can that is not
+quite round (YCB's tomato soup) agrees at 0.963 for its 60-degree spins, which 0.97 missed
+(benchmarks/bench_symmetry.py: 118 of 118 objects then agree with the asset's flag, 117 at
+0.97; docs/experiments/symmetry.md). The views must agree with each
 other: registered with pose noise (0.5 degrees, 0.5 mm) most symmetries are no longer found
 (the identity alone is the safe answer), and its box is off by millimetres anyway.
 """
@@ -94,7 +97,7 @@ def object_symmetries(
     tol_m: float | None = None,
     spin_step_deg: float = 30.0,
     equal_extents_rel: float = 0.05,
-    min_agreement: float = 0.97,
+    min_agreement: float = 0.96,
     min_decided: float = 0.5,
     edge_px: int = 2,
     max_test_points: int = 2000,
