@@ -210,14 +210,17 @@ def perturbed(T: np.ndarray, centre: np.ndarray, rng, rot_deg, trans_m) -> np.nd
 
 
 def pose_errors(T_gt, T, pts, d, sym) -> dict[str, float]:
-    """Rotation (degrees) and translation (mm) error, ADD(S) (mm) and whether it is < 0.1 d."""
-    e = float(add_or_adds(add(pts, T_gt, T), adds(pts, T_gt, T), sym))
+    """Rotation (degrees) and translation (mm) error, ADD(S) (mm) and whether it is < 0.1 d,
+    and whether plain ADD (no symmetry forgiven) is."""
+    e_add = float(add(pts, T_gt, T))
+    e = float(add_or_adds(e_add, adds(pts, T_gt, T), sym))
     return {
         # A symmetric object's spin is not observable: no rotation error for it (NaN).
         "rot_deg": math.nan if sym else float(rotation_error_deg(T_gt[:3, :3], T[:3, :3])),
         "trans_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3])),
         "adds_mm": 1e3 * e,
         "ok": float(e < 0.1 * d),
+        "add_ok": float(e_add < 0.1 * d),
     }
 
 
@@ -472,7 +475,8 @@ def _icp_text(a: dict[str, list[float]]) -> str:
     rot_text = "-" if rot is None else f"{rot:.2f}"
     return (
         f"ADD(S) {np.median(a['adds_mm']):.2f} mm (p90 {np.percentile(a['adds_mm'], 90):.1f}),"
-        f" <0.1d {100 * np.mean(a['ok']):.0f} %; rot {rot_text} deg, trans"
+        f" <0.1d {100 * np.mean(a['ok']):.0f} % (ADD {100 * np.mean(a['add_ok']):.0f} %);"
+        f" rot {rot_text} deg, trans"
         f" {np.median(a['trans_mm']):.2f} mm"
     )
 

@@ -80,7 +80,10 @@ def main(argv: list[str] | None = None) -> None:
         "threads": args.threads,
         "estimators": {},
     }
-    header = f"{'estimator':<22}{'median ms':>10}{'p90 ms':>9}{'ADD(S)-0.1d':>13}{'answered':>10}"
+    header = (
+        f"{'estimator':<22}{'median ms':>10}{'p90 ms':>9}{'ADD(S)-0.1d':>13}{'ADD-0.1d':>9}"
+        f"{'answered':>10}"
+    )
     print(header + "  stages")
     for n, row in rows.items():
         err = np.array(row["err"], dtype=float)
@@ -91,6 +94,7 @@ def main(argv: list[str] | None = None) -> None:
             "p90_ms": float(np.percentile(row["ms"], 90)),
             "stage_median_ms": stages,
             "ADD(S)-0.1d": score,
+            "ADD-0.1d": add_01d(err[:, 0], err[:, 2]),  # plain ADD, no symmetry forgiven
             "answered": row["ok"] / len(row["ms"]),
             "n_queries": len(row["ms"]),
         }
@@ -98,7 +102,8 @@ def main(argv: list[str] | None = None) -> None:
         stage_text = ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
         print(
             f"{n:<22}{summary['median_ms']:>10.1f}{summary['p90_ms']:>9.1f}"
-            f"{100 * score:>12.1f}%{100 * summary['answered']:>9.0f}%  {stage_text}"
+            f"{100 * score:>12.1f}%{100 * summary['ADD-0.1d']:>8.1f}%"
+            f"{100 * summary['answered']:>9.0f}%  {stage_text}"
         )
     write_result(args.out, result)
 

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     est = RGBDEstimator()
     rng = np.random.default_rng(args.seed)
-    ms, held, hits = [], [], []
+    ms, held, hits, plain_hits = [], [], [], []
     for i in range(args.episodes):
         asset, query, T_gt, _, seed = evaluation_query(cfg, i)
         if query is None:
@@ -72,8 +72,10 @@ def main(argv: list[str] | None = None) -> None:
         held.append("coarse" not in out.timings_ms)
         pts, d = asset.model_points, diameter(asset.model_points)
         T = out.T_cam_obj if out.ok else None
-        e = add_or_adds(add(pts, T_gt, T), adds(pts, T_gt, T), asset.symmetric)
+        e_add = add(pts, T_gt, T)
+        e = add_or_adds(e_add, adds(pts, T_gt, T), asset.symmetric)
         hits.append(bool(e < 0.1 * d))
+        plain_hits.append(bool(e_add < 0.1 * d))
     if not ms:
         raise BadArgument("no scene had its target in view; try another --seed")
     held_ms = [m for m, h in zip(ms, held, strict=True) if h]
@@ -88,14 +90,18 @@ def main(argv: list[str] | None = None) -> None:
         "held_median_ms": float(np.median(held_ms)) if held_ms else None,
         "held_rate": float(np.mean(held)),
         "ADD(S)-0.1d": float(np.mean(hits)),
+        # Plain ADD, no symmetry forgiven.
+        "ADD-0.1d": float(np.mean(plain_hits)),
     }
     print(
         f"{'tracks':>7}{'median ms':>10}{'p90 ms':>8}{'held':>7}{'held ms':>9}{'ADD(S)-0.1d':>12}"
+        f"{'ADD-0.1d':>9}"
     )
     held_text = "-" if result["held_median_ms"] is None else f"{result['held_median_ms']:.1f}"
     print(
         f"{len(ms):>7}{result['median_ms']:>10.1f}{result['p90_ms']:>8.1f}"
         f"{100 * result['held_rate']:>6.0f}%{held_text:>9}{100 * result['ADD(S)-0.1d']:>11.1f}%"
+        f"{100 * result['ADD-0.1d']:>8.1f}%"
     )
     write_result(args.out, result)
 

@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> None:
                 K = None if query is None else query.K
                 row[camera][n] = {
                     "ok_01d": bool(error(pts, T_gt, T) < 0.1 * d),
+                    "add_01d": bool(add(pts, T_gt, T) < 0.1 * d),
                     "proj_5px": bool(K is not None and proj2d(pts, K, T_gt, T) < 5.0),
                     "rot_err_deg": _finite(rotation_error_deg(T_gt, T)),
                 }
@@ -121,14 +122,15 @@ def main(argv: list[str] | None = None) -> None:
     if not rows:
         raise BadArgument("no scene had a reachable pre-grasp pose; try another --seed")
     summary = summarize(rows, names)
-    print(f"\n{'estimator':12s} {'camera':7s} {'ADD(S)-0.1d':>12s} {'Proj2D@5px':>11s} "
-          f"{'rot med':>8s} {'pixels':>7s}")  # fmt: skip
+    print(f"\n{'estimator':12s} {'camera':7s} {'ADD(S)-0.1d':>12s} {'ADD-0.1d':>9s} "
+          f"{'Proj2D@5px':>11s} {'rot med':>8s} {'pixels':>7s}")  # fmt: skip
     for n in names:
         for c in CAMERAS:
             s = summary[n][c]
             rot = "-" if s["rot_err_deg_median"] is None else f"{s['rot_err_deg_median']:.1f}"
             print(
-                f"{n:12s} {c:7s} {100 * s['ADD(S)-0.1d']:11.1f}% {100 * s['Proj2D@5px']:10.1f}% "
+                f"{n:12s} {c:7s} {100 * s['ADD(S)-0.1d']:11.1f}% {100 * s['ADD-0.1d']:8.1f}% "
+                f"{100 * s['Proj2D@5px']:10.1f}% "
                 f"{rot:>8s} {summary['pixels_median'][c]:7.0f}"
             )
     print(f"best camera picks the wrist in {100 * summary['best_is_wrist']:.0f} % of scenes")
@@ -145,7 +147,8 @@ def _finite(x: float) -> float | None:
 
 
 def summarize(rows: list[dict], names: list[str]) -> dict:
-    """Per estimator and camera: ADD(S)-0.1d, Proj2D@5px, median rotation error; pixels."""
+    """Per estimator and camera: ADD(S)-0.1d, ADD-0.1d, Proj2D@5px, median rotation error;
+    pixels."""
     out: dict = {"n_scenes": len(rows)}
     for n in names:
         out[n] = {}
@@ -154,6 +157,8 @@ def summarize(rows: list[dict], names: list[str]) -> dict:
             rot = [x["rot_err_deg"] for x in r if x["rot_err_deg"] is not None]
             out[n][c] = {
                 "ADD(S)-0.1d": float(np.mean([x["ok_01d"] for x in r])),
+                # Plain ADD, no symmetry forgiven.
+                "ADD-0.1d": float(np.mean([x["add_01d"] for x in r])),
                 "Proj2D@5px": float(np.mean([x["proj_5px"] for x in r])),
                 "rot_err_deg_median": float(np.median(rot)) if rot else None,
             }

@@ -52,6 +52,8 @@ CASES = [
     ("bench_rgbd.py --depth-noise -1", "--depth-noise", "rgbd.json"),
     ("bench_tracking.py --rot-deg 200", "--rot-deg", "tracking.json"),
     ("bench_tracking.py --episodes 0", "--episodes", "tracking.json"),
+    ("bench_symmetry.py --per-family -1", "--per-family", None),
+    ("bench_symmetry.py --objects /nonexistent", "--objects", None),
     ("bench_soak.py --workers 0", "--workers", "bench_soak.json"),
     ("bench_soak.py --warmup 1", "--warmup", "bench_soak.json"),
     ("bench_soak.py --sample-s 0", "--sample-s", "bench_soak.json"),
