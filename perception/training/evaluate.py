@@ -165,6 +165,7 @@ def evaluate_queries(
                         "query": i,
                         "visible": float(o.visible[i]),
                         "add01d": bool(e < 0.1 * o.diameter),
+                        "plain_add01d": bool(e_add < 0.1 * o.diameter),
                         "adds_or_add_m": e,
                         "adds_m": e_adds,
                         "proj2d_px": float(proj2d(o.points, K_img, T_gt, T_est)),
@@ -189,10 +190,10 @@ def _nanmedian(xs: list[float]) -> float | None:
 
 def summarise(rows: list[dict]) -> dict:
     """ADD(S)-0.1d with its 95 % bootstrap interval (over objects where the rows name them,
-    else over queries), Proj2D@5px, ADD-S-AUC, median rotation / translation error, median
-    corner error, and the median spread of the predicted corners and PnP depth as multiples
-    of the truth's (below 1 and above 1: the box shrinks and is placed too far), for all
-    queries and per visible-fraction bin."""
+    else over queries), plain ADD-0.1d, Proj2D@5px, ADD-S-AUC, median rotation / translation
+    error, median corner error, and the median spread of the predicted corners and PnP depth
+    as multiples of the truth's (below 1 and above 1: the box shrinks and is placed too far),
+    for all queries and per visible-fraction bin."""
 
     def stats(rs: list[dict]) -> dict:
         if not rs:
@@ -205,6 +206,8 @@ def summarise(rows: list[dict]) -> dict:
             "ADD(S)-0.1d_ci95": list(
                 bootstrap_interval(hits, None if None in groups else np.array(groups))
             ),
+            # Plain ADD, no symmetry forgiven (rows from before it was kept: as ADD(S)).
+            "ADD-0.1d": float(np.mean([r.get("plain_add01d", r["add01d"]) for r in rs])),
             "Proj2D@5px": float(np.mean([r["proj2d_px"] < 5.0 for r in rs])),
             "ADD-S-AUC": auc(np.array([r["adds_m"] for r in rs])),
             "rot_err_deg_median": float(np.median([r["rot_err_deg"] for r in rs])),
@@ -283,7 +286,8 @@ def _evaluate(
             )
             print(
                 f"{'visible':>12} {'n':>5} {'ADD(S)-0.1d':>12} {'95 % interval':>14} "
-                f"{'Proj2D@5px':>11} {'ADD-S-AUC':>10} {'rot deg':>8} {'trans cm':>9} "
+                f"{'ADD-0.1d':>9} {'Proj2D@5px':>11} {'ADD-S-AUC':>10} {'rot deg':>8} "
+                f"{'trans cm':>9} "
                 f"{'corner px':>10} {'as set':>7} "
                 f"{'spread':>7} {'depth':>6}"
             )
@@ -293,7 +297,8 @@ def _evaluate(
                 print(
                     f"{name:>12} {st['n']:5d} {100 * st['ADD(S)-0.1d']:11.1f}% "
                     f"{_percent_interval(st['ADD(S)-0.1d_ci95']):>14} "
-                    f"{100 * st['Proj2D@5px']:10.1f}% {100 * st['ADD-S-AUC']:9.1f}% "
+                    f"{100 * st['ADD-0.1d']:8.1f}% {100 * st['Proj2D@5px']:10.1f}% "
+                    f"{100 * st['ADD-S-AUC']:9.1f}% "
                     f"{st['rot_err_deg_median']:8.1f} {st['trans_err_cm_median']:9.2f} "
                     f"{st['corner_px_median']:10.1f} {st['corner_set_px_median']:7.1f} "
                     f"{st['spread_ratio_median']:7.2f} {st['depth_ratio_median'] or np.nan:6.2f}"
