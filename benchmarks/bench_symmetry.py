@@ -2,6 +2,7 @@
 
     python benchmarks/bench_symmetry.py                          # 5 seeds a family, objects_dev
     python benchmarks/bench_symmetry.py --per-family 8 --objects none
+    python benchmarks/bench_symmetry.py --per-family 0 --registrations 3   # objects_dev 3 times
 
 Each object is registered as the evaluation registers it (5 rendered RGB-D views, 256 px,
 crops of 128) and `perception.symmetry.infer_symmetry` runs on the record (as
@@ -68,13 +69,17 @@ def main(argv: list[str] | None = None) -> None:
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--per-family", type=int, default=5, help="test-split seeds per family (5)")
     p.add_argument("--objects", default=str(DEV), help="a folder of objects, or none")
-    p.add_argument("--seed", type=int, default=0, help="registration seed (0)")
+    p.add_argument("--seed", type=int, default=0, help="first registration seed (0)")
+    p.add_argument(
+        "--registrations", type=int, default=1, help="registrations per object, seeds on (1)"
+    )
     p.add_argument(
         "--min-agreement", type=float, default=None, help="object_symmetries' (its default)"
     )
     p.add_argument("--out", type=Path, default=RESULTS / "bench_symmetry.json")
     args = p.parse_args(argv)
     at_least(0, per_family=args.per_family, seed=args.seed)
+    at_least(1, registrations=args.registrations)
     folder = None if args.objects == "none" else Path(args.objects)
     if folder is not None and not folder.is_dir():
         raise BadArgument(f"--objects: no folder {folder} (give a folder of objects, or none)")
@@ -96,15 +101,17 @@ def main(argv: list[str] | None = None) -> None:
     print(head)
     for group, asset in work:
         kwargs = {} if args.min_agreement is None else {"min_agreement": args.min_agreement}
-        row = {"set": group, **measure(asset, args.seed, **kwargs)}
-        rows.append(row)
-        print(
-            f"{group:<22} {row['name'][:44]:<44} {'y' if row['textured'] else 'n':>3} "
-            f"{'y' if row['asset_symmetric'] else 'n':>4} {_axis_name(row['axis']):>4} "
-            f"{_axis_name(row['look_axis']):>4} {row['turns']:>5} {row['looks_same']:>4} "
-            f"{row['mesh_turns']:>4} {'' if row['agrees'] else 'NO':>3} {row['infer_ms']:>6.0f}",
-            flush=True,
-        )
+        for k in range(args.registrations):
+            row = {"set": group, "seed": args.seed + k, **measure(asset, args.seed + k, **kwargs)}
+            rows.append(row)
+            print(
+                f"{group:<22} {row['name'][:44]:<44} {'y' if row['textured'] else 'n':>3} "
+                f"{'y' if row['asset_symmetric'] else 'n':>4} {_axis_name(row['axis']):>4} "
+                f"{_axis_name(row['look_axis']):>4} {row['turns']:>5} {row['looks_same']:>4} "
+                f"{row['mesh_turns']:>4} {'' if row['agrees'] else 'NO':>3} "
+                f"{row['infer_ms']:>6.0f}",
+                flush=True,
+            )
     summary = {}
     for name, keep in (
         ("procedural", lambda r: r["set"].startswith("procedural/")),
