@@ -7,7 +7,13 @@ puts an object into a scene.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import os
+import tempfile
+import weakref
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -15,7 +21,7 @@ import numpy as np
 from geometry import check_number
 from scenes.exceptions import AssetError
 
-__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume"]
+__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume", "mesh_cache_dir"]
 
 # Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
 # Google Scanned Objects / YCB conversions).
@@ -86,25 +92,34 @@ class ObjectAsset:
             self.mass, f"object {self.name!r}: mass (kg)", 0, low_open=True, error=AssetError
         )
 
-    @property
+    # Computed once per asset (an asset is immutable) and returned read-only: scene building
+    # asks for them thousands of times per scene.
+    @functools.cached_property
     def model_points(self) -> np.ndarray:
         """Vertices of the visual meshes [N, 3] (metres, object frame): the metrics' points."""
-        return np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])
+        return _read_only(
+            np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])
+        )
 
-    @property
+    @functools.cached_property
     def box_min(self) -> np.ndarray:
         """Minimum corner [3] of the axis-aligned box of the visual mesh, object frame."""
-        return self.model_points.min(axis=0)
+        return _read_only(self.model_points.min(axis=0))
 
-    @property
+    @functools.cached_property
     def box_max(self) -> np.ndarray:
         """Maximum corner [3] of the axis-aligned box of the visual mesh, object frame."""
-        return self.model_points.max(axis=0)
+        return _read_only(self.model_points.max(axis=0))
 
-    @property
+    @functools.cached_property
     def extents(self) -> np.ndarray:
         """Side lengths [3] of the axis-aligned box, metres."""
-        return self.box_max - self.box_min
+        return _read_only(self.box_max - self.box_min)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def add_object(
@@ -156,12 +171,14 @@ def add_object(
             group=VISUAL_GROUP,
             density=0.0,
         )
-    volumes = []
+    files = _collision_files(asset)
     for i, part in enumerate(asset.collision):
         mesh = spec.add_mesh(name=f"{name}/collision{i}")
-        mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
-        volumes.append(hull_volume(np.asarray(part)))
-    density = asset.mass / max(sum(volumes), 1e-9)
+        if files is None:
+            mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
+        else:
+            mesh.file = files[i]
+    density = asset.mass / max(_hull_volume_sum(asset), 1e-9)
     for i in range(len(asset.collision)):
         body.add_geom(
             name=f"{name}/collision{i}",
@@ -191,3 +208,66 @@ def hull_volume(points: np.ndarray) -> float:
         return float(ConvexHull(points).volume)
     except Exception as exc:  # qhull raises its own error type for flat input
         raise AssetError(f"geometry is flat or degenerate (no volume): {exc}") from exc
+
+
+# Per-asset results of `add_object`'s costly steps, kept while the asset lives (a worker keeps
+# its folder's assets for the whole run; procedural assets come and go with their scenes).
+_VOLUMES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_FILES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _hull_volume_sum(asset: ObjectAsset) -> float:
+    """Sum of the hull volumes (m^3) of the asset's collision parts, once per asset."""
+    if asset not in _VOLUMES:
+        _VOLUMES[asset] = sum(hull_volume(np.asarray(part)) for part in asset.collision)
+    return _VOLUMES[asset]
+
+
+def mesh_cache_dir() -> Path:
+    """Folder of the collision meshes written for MuJoCo's mesh cache:
+    `$XDG_CACHE_HOME/boxgrasp/meshes` (default ~/.cache). Files are named by the SHA-256 of
+    their content, so a stale one cannot be read: a changed mesh is a new file."""
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "boxgrasp" / "meshes"
+
+
+def _collision_files(asset: ObjectAsset) -> tuple[str, ...] | None:
+    """The asset's collision parts as MuJoCo .msh files, or None to pass them inline.
+
+    Why files: MuJoCo caches a mesh loaded from a file (its convex hull included, keyed by the
+    path and the file's modification time; 500 MB by default, `mujoco.mj_setCacheCapacity`),
+    so the second compile of an imported object skips the hull computation, most of a scene
+    compile. The compiled model is the same as from inline vertices (MuJoCo stores both as
+    float32). Procedural assets stay inline (cheap hulls, and a new asset per scene would
+    fill the folder). Checked for existence at every call: a removed file is written again.
+    """
+    if asset.source.startswith("procedural:"):
+        return None
+    files = _FILES.get(asset)
+    if files is not None and all(os.path.exists(f) for f in files):
+        return files
+    try:
+        files = tuple(_write_msh(np.asarray(part, dtype=np.float32)) for part in asset.collision)
+    except OSError:
+        return None  # read-only home: compile from inline vertices
+    _FILES[asset] = files
+    return files
+
+
+def _write_msh(vertices: np.ndarray) -> str:
+    """Write vertices [V, 3] float32 as a vertex-only MuJoCo .msh file (content-addressed)."""
+    data = np.array([len(vertices), 0, 0, 0], dtype=np.int32).tobytes()
+    data += np.ascontiguousarray(vertices, dtype="<f4").tobytes()
+    folder = mesh_cache_dir()
+    path = folder / f"{hashlib.sha256(data).hexdigest()[:32]}.msh"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees no half-written file
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return str(path)

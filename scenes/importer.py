@@ -18,11 +18,19 @@ mesh volume (the hull's volume when the mesh is not closed).
 
 Units are checked, not guessed silently: an object whose largest extent is over 1 m or under
 1 cm is refused with a message suggesting the `scale` that fixes it.
+
+Loaded objects are kept in-process (`load_object` gives the same `ObjectAsset` again), at most
+`CACHE_SIZE` of them, least recently used dropped first, keyed by the path, the scale, the name
+and the path, modification time and size of every file the object is read from (an object
+folder's files, or a mesh file and the files beside it): a changed file is loaded anew.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import stat
+from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,7 +42,7 @@ from geometry import check_number
 from scenes.asset import ObjectAsset, VisualMesh, hull_volume
 from scenes.exceptions import AssetError
 
-__all__ = ["MESH_SUFFIXES", "DEFAULT_DENSITY", "load_object", "load_objects"]
+__all__ = ["MESH_SUFFIXES", "DEFAULT_DENSITY", "CACHE_SIZE", "load_object", "load_objects"]
 
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl")
 DEFAULT_DENSITY = 500.0  # kg/m^3, for bare meshes
@@ -42,6 +50,10 @@ MAX_EXTENT = 1.0  # metres
 MIN_EXTENT = 0.01
 SYMMETRIC_CATEGORIES = frozenset({"can", "bowl", "cup", "ball"})
 _VISUAL_GROUPS = (0, 1, 2)  # drawn by MuJoCo's default visualisation options
+# Objects kept loaded per process. A scanned object with a 1024^2 texture holds about 10 MB,
+# so the cache stays under about 1 GB; an eval over one folder of 18 objects keeps all of them.
+CACHE_SIZE = 64
+_CACHE: OrderedDict[tuple, ObjectAsset] = OrderedDict()
 
 
 def load_object(
@@ -58,6 +70,34 @@ def load_object(
         check_number(scale, "scale", 0, low_open=True, what="a length factor", error=AssetError)
     if not path.exists():
         raise AssetError(f"no such file or folder: {path}")
+    key = (str(path.resolve()), scale, name, _fingerprint(path))
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    asset = _load_uncached(path, scale, name)
+    _CACHE[key] = asset
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return asset
+
+
+def _fingerprint(path: Path) -> tuple[tuple[str, int, int], ...]:
+    """(path, mtime_ns, size) of every file an object at `path` may be read from: all files
+    under an object folder (or beside its model.xml), or a mesh file's folder's files."""
+    root = path if path.is_dir() else path.parent
+    files = root.rglob("*") if path.is_dir() or path.suffix.lower() == ".xml" else root.iterdir()
+    out = []
+    for f in files:
+        try:
+            st = os.stat(f)
+        except OSError:
+            continue
+        if not stat.S_ISDIR(st.st_mode):
+            out.append((str(f), st.st_mtime_ns, st.st_size))
+    return tuple(sorted(out))
+
+
+def _load_uncached(path: Path, scale: float | None, name: str | None) -> ObjectAsset:
     if path.is_dir():
         xml = path / "model.xml"
         if not xml.is_file():

@@ -386,8 +386,8 @@ def object_source(config: EvalConfig) -> ProceduralObjects | tuple[ObjectAsset, 
     return assets
 
 
-@functools.lru_cache(maxsize=4)
 def _load_folder(folder: str) -> tuple[ObjectAsset, ...]:
+    # Not cached here: `load_objects` keeps each object loaded and loads a changed file anew.
     from scenes.importer import load_objects
 
     return tuple(load_objects(folder))
