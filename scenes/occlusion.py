@@ -23,6 +23,7 @@ from scenes.asset import ObjectAsset
 from scenes.config import SceneConfig, check_fits_table
 from scenes.exceptions import PlacementError, SceneError
 from scenes.layout import Layout, Placement, object_name
+from scenes.render_context import Renderer
 
 __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
 
@@ -87,7 +88,8 @@ def reach_visible_fraction(
 
     world: the builder's settled layout; draw: the scene's object source. A pool of occluder
     assets is drawn from the source and compiled into one model, parked out of view, so the
-    search needs one compile and two renderers. The target is drawn among the objects at least
+    search needs one compile and one upload (`scenes.render_context`: the low-resolution
+    probe is a view of the full-size one). The target is drawn among the objects at least
     as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
     tallest unused pool assets are tried at poses on the ground projection of the line of
     sight (kinematically, scored at low resolution); the best is dropped and settled and the
@@ -102,7 +104,7 @@ def reach_visible_fraction(
     stage = world.stage
     search = Layout.create(stage, world.resting_placements(), config, pool, names)
     start = search.snapshot()
-    with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH) as fast:
+    with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH, of=full) as fast:
         fractions = {p.name: full.fraction(search, p.name) for p in search.placements}
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
         if not eligible:
@@ -244,15 +246,20 @@ def _line_of_sight_sampler(
 
 
 class _Probe:
-    """A segmentation renderer on a world's model at the scene camera's resolution."""
+    """A segmentation renderer on a world's model at the scene camera's resolution, or a
+    view of another probe's renderer at a lower one (one upload of the model for both)."""
 
-    def __init__(self, world: Layout, max_width: int | None = None) -> None:
-        os.environ.setdefault("MUJOCO_GL", "egl")
+    def __init__(self, world: Layout, max_width: int | None = None, of: _Probe | None = None):
         cam = world.config.camera
         scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
         width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
+        self._owner = of is None
+        if of is not None:
+            self.renderer = of.renderer.view(height, width)
+            return
+        os.environ.setdefault("MUJOCO_GL", "egl")
         try:
-            self.renderer = mujoco.Renderer(world.model, height=height, width=width)
+            self.renderer = Renderer(world.model, height=height, width=width)
         except Exception as exc:
             raise SceneError(
                 f"occluder placement needs offscreen rendering, which failed "
@@ -264,7 +271,8 @@ class _Probe:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.renderer.close()
+        if self._owner:
+            self.renderer.close()
 
     def visible_pixels(self, world: Layout, name: str, objects_only: bool = False) -> int:
         """Pixels of `name` seen in the scene; objects_only leaves out the table, the floor and

@@ -1,0 +1,111 @@
+"""Offscreen renderers on a GL context kept for the thread, and views sharing one upload.
+
+Creating a `mujoco.Renderer` makes a new GL context (about 0.05-0.2 s with EGL on a CPU
+rasteriser) and uploads the model's meshes and textures into a new `MjrContext` (0.3-1 s for
+a scene of scanned objects). `Renderer` keeps one GL context per thread, per process, and
+size (`_CONTEXTS_PER_THREAD` at most), so only the upload is paid per model; `Renderer.view`
+renders the same model at another size from the same upload (what a separate renderer of
+that size draws: MuJoCo always draws into the model's offscreen buffer with a viewport of the
+requested size). The images are those of a plain `mujoco.Renderer`, byte for byte.
+
+A GL context must not cross a fork: create renderers in the process that uses them (the
+evaluation's pools and the data workers use the spawn start method); a forked child gets a
+new context because the cache is keyed by the process id.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
+
+import mujoco
+
+__all__ = ["Renderer"]
+
+_CONTEXTS_PER_THREAD = 4
+_LOCAL = threading.local()
+_MAX_GEOM = 10000  # as mujoco.Renderer's default
+
+
+def _gl_context(width: int, height: int):
+    """The calling thread's kept GL context for (width, height), made on first use."""
+    from mujoco import gl_context
+
+    if gl_context.GLContext is None:  # a backend without contexts (e.g. Filament)
+        return None
+    key = (os.getpid(), width, height)
+    contexts = getattr(_LOCAL, "contexts", None)
+    if contexts is None or getattr(_LOCAL, "pid", None) != os.getpid():
+        contexts = _LOCAL.contexts = OrderedDict()
+        _LOCAL.pid = os.getpid()
+    if key in contexts:
+        contexts.move_to_end(key)
+        return contexts[key]
+    gl = gl_context.GLContext(width, height)
+    contexts[key] = gl
+    while len(contexts) > _CONTEXTS_PER_THREAD:
+        contexts.popitem(last=False)  # freed when the last renderer on it is gone
+    return gl
+
+
+class Renderer(mujoco.Renderer):
+    """A `mujoco.Renderer` on the thread's kept GL context; `close()` frees its upload only.
+
+    Same arguments and images as `mujoco.Renderer(model, height, width)`. Raises ValueError
+    for a size over the model's offscreen buffer, as mujoco.Renderer does.
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, height: int = 240, width: int = 320, *, _parent=None
+    ) -> None:
+        self._gl_context = None
+        self._mjr_context = None
+        self._parent = _parent
+        glob = model.vis.global_
+        if not (0 < width <= glob.offwidth and 0 < height <= glob.offheight):
+            raise ValueError(
+                f"image {width}x{height} is not within the model's offscreen buffer "
+                f"{glob.offwidth}x{glob.offheight}; raise <visual><global offwidth/offheight>"
+            )
+        self._width, self._height, self._model = width, height, model
+        self._scene_option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._depth_rendering = False
+        self._segmentation_rendering = False
+        if _parent is not None:
+            # update_scene fills the scene before every render: the view may share it.
+            self._scene = _parent._scene
+            self._gl_context, self._mjr_context = _parent._gl_context, _parent._mjr_context
+            return
+        self._scene = mujoco.MjvScene(model=model, maxgeom=_MAX_GEOM)
+        self._gl_context = _gl_context(width, height)
+        if self._gl_context is not None:
+            self._gl_context.make_current()
+        self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+        self._mjr_context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+
+    def view(self, height: int, width: int) -> Renderer:
+        """A renderer of the same model at height x width sharing this one's upload and scene;
+        valid while this one is open, closing it frees nothing."""
+        return Renderer(self._model, height, width, _parent=self)
+
+    def render(self, *, out=None):
+        """As `mujoco.Renderer.render`, after binding this renderer's offscreen buffer (other
+        renderers on the same GL context bind theirs)."""
+        if self._mjr_context is not None:
+            if self._gl_context is not None:
+                self._gl_context.make_current()
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+        return super().render(out=out)
+
+    def close(self) -> None:
+        """Free the model's upload (a view frees nothing); the GL context is kept."""
+        if self._parent is None and self._mjr_context is not None:
+            if self._gl_context is not None:
+                self._gl_context.make_current()
+            self._mjr_context.free()
+        self._mjr_context = None
+        self._gl_context = None
+        self._parent = None
