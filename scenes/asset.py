@@ -21,7 +21,7 @@ import numpy as np
 from geometry import check_number
 from scenes.exceptions import AssetError
 
-__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume", "mesh_cache_dir"]
+__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume", "mesh_cache_dir", "read_msh"]
 
 # Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
 # Google Scanned Objects / YCB conversions).
@@ -141,14 +141,19 @@ def add_object(
     )
     if free:
         body.add_freejoint(name=f"{name}/free")
+    files = _mesh_files(asset)
     for i, vm in enumerate(asset.visual):
         mesh = spec.add_mesh(name=f"{name}/visual{i}")
-        mesh.uservert = np.asarray(vm.vertices, dtype=np.float64).ravel().tolist()
-        mesh.userface = np.asarray(vm.faces, dtype=np.int32).ravel().tolist()
+        if files is not None:
+            mesh.file = files[0][i]
+        else:
+            mesh.uservert = np.asarray(vm.vertices, dtype=np.float64).ravel().tolist()
+            mesh.userface = np.asarray(vm.faces, dtype=np.int32).ravel().tolist()
+            if vm.texture is not None:
+                mesh.usertexcoord = _texcoords(vm).ravel().tolist()
         material = spec.add_material(name=f"{name}/mat{i}")
         material.specular, material.shininess = 0.2, 0.2
         if vm.texture is not None:
-            mesh.usertexcoord = _flip_v(np.asarray(vm.uv, dtype=np.float32)).ravel().tolist()
             tex = spec.add_texture(
                 name=f"{name}/tex{i}",
                 type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -171,13 +176,12 @@ def add_object(
             group=VISUAL_GROUP,
             density=0.0,
         )
-    files = _collision_files(asset)
     for i, part in enumerate(asset.collision):
         mesh = spec.add_mesh(name=f"{name}/collision{i}")
         if files is None:
             mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
         else:
-            mesh.file = files[i]
+            mesh.file = files[1][i]
     density = asset.mass / max(_hull_volume_sum(asset), 1e-9)
     for i in range(len(asset.collision)):
         body.add_geom(
@@ -191,6 +195,11 @@ def add_object(
             rgba=[0.5, 0.5, 0.5, 0.0],
         )
     return body
+
+
+def _texcoords(vm: VisualMesh) -> np.ndarray:
+    """MuJoCo texcoords [V, 2] float32 of a textured visual mesh."""
+    return _flip_v(np.asarray(vm.uv, dtype=np.float32))
 
 
 def _flip_v(uv: np.ndarray) -> np.ndarray:
@@ -224,50 +233,78 @@ def _hull_volume_sum(asset: ObjectAsset) -> float:
 
 
 def mesh_cache_dir() -> Path:
-    """Folder of the collision meshes written for MuJoCo's mesh cache:
-    `$XDG_CACHE_HOME/boxgrasp/meshes` (default ~/.cache). Files are named by the SHA-256 of
-    their content, so a stale one cannot be read: a changed mesh is a new file."""
+    """Folder of the meshes written for MuJoCo's mesh cache: `$XDG_CACHE_HOME/boxgrasp/meshes`
+    (default ~/.cache). Files are named by the SHA-256 of their content, so a stale one cannot
+    be read: a changed mesh is a new file. One file per distinct mesh of an imported object."""
     root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(root) / "boxgrasp" / "meshes"
 
 
-def _collision_files(asset: ObjectAsset) -> tuple[str, ...] | None:
-    """The asset's collision parts as MuJoCo .msh files, or None to pass them inline.
+def _mesh_files(asset: ObjectAsset) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
+    """The asset's (visual, collision) meshes as MuJoCo .msh files, or None to pass them inline.
 
-    Why files: MuJoCo caches a mesh loaded from a file (its convex hull included, keyed by the
-    path and the file's modification time; 500 MB by default, `mujoco.mj_setCacheCapacity`),
-    so the second compile of an imported object skips the hull computation, most of a scene
-    compile. The compiled model is the same as from inline vertices (MuJoCo stores both as
-    float32). Procedural assets stay inline (cheap hulls, and a new asset per scene would
-    fill the folder). Checked for existence at every call: a removed file is written again.
+    Why files: MuJoCo caches a mesh loaded from a file after processing it (normals, bounding
+    volumes, the convex hull of a collision part), keyed by the path and the file's
+    modification time, within a bounded cache (500 MB by default,
+    `mujoco.mj_setCacheCapacity`), so the next compile of an imported object skips that work,
+    most of a scene compile. The compiled model is the same as from inline arrays (MuJoCo
+    holds both as float32: tests/scenes/test_asset_cache.py). Procedural assets stay inline
+    (cheap, and a new asset per scene would fill the folder). Checked for existence at every
+    call: a removed file is written again; an unwritable folder means inline arrays.
     """
     if asset.source.startswith("procedural:"):
         return None
     files = _FILES.get(asset)
-    if files is not None and all(os.path.exists(f) for f in files):
+    if files is not None and all(os.path.exists(f) for group in files for f in group):
         return files
     try:
-        files = tuple(_write_msh(np.asarray(part, dtype=np.float32)) for part in asset.collision)
+        visual = tuple(
+            _write_msh(vm.vertices, None if vm.texture is None else _texcoords(vm), vm.faces)
+            for vm in asset.visual
+        )
+        collision = tuple(_write_msh(part) for part in asset.collision)
     except OSError:
-        return None  # read-only home: compile from inline vertices
-    _FILES[asset] = files
+        return None
+    _FILES[asset] = files = (visual, collision)
     return files
 
 
-def _write_msh(vertices: np.ndarray) -> str:
-    """Write vertices [V, 3] float32 as a vertex-only MuJoCo .msh file (content-addressed)."""
-    data = np.array([len(vertices), 0, 0, 0], dtype=np.int32).tobytes()
-    data += np.ascontiguousarray(vertices, dtype="<f4").tobytes()
+def _write_msh(
+    vertices: np.ndarray, texcoords: np.ndarray | None = None, faces: np.ndarray | None = None
+) -> str:
+    """Write a MuJoCo .msh file (int32 counts of vertices, normals, texcoords and faces, then
+    float32 vertices [V, 3], texcoords [V, 2], int32 faces [F, 3]), content-addressed."""
+    v = np.ascontiguousarray(vertices, dtype="<f4")
+    t = np.zeros((0, 2), "<f4") if texcoords is None else np.ascontiguousarray(texcoords, "<f4")
+    f = np.zeros((0, 3), "<i4") if faces is None else np.ascontiguousarray(faces, dtype="<i4")
+    data = np.array([len(v), 0, len(t), len(f)], dtype="<i4").tobytes()
+    data += v.tobytes() + t.tobytes() + f.tobytes()
     folder = mesh_cache_dir()
     path = folder / f"{hashlib.sha256(data).hexdigest()[:32]}.msh"
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
         try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
+            with os.fdopen(fd, "wb") as out:
+                out.write(data)
             os.replace(tmp, path)  # atomic: a concurrent reader sees no half-written file
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     return str(path)
+
+
+def read_msh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices [V, 3] float32, texcoords [T, 2] float32 and faces [F, 3] int32 of a .msh file
+    without normals (as `add_object` writes them)."""
+    raw = Path(path).read_bytes()
+    nv, nn, nt, nf = np.frombuffer(raw[:16], dtype="<i4")
+    if nn:
+        raise AssetError(f"{path}: a .msh file with normals is not one add_object wrote")
+    at = 16
+    v = np.frombuffer(raw, "<f4", 3 * nv, at).reshape(-1, 3)
+    at += 12 * nv
+    t = np.frombuffer(raw, "<f4", 2 * nt, at).reshape(-1, 2)
+    at += 8 * nt
+    f = np.frombuffer(raw, "<i4", 3 * nf, at).reshape(-1, 3)
+    return v, t, f

@@ -2,11 +2,11 @@
 
 `MjSpec.to_xml` cannot write in-memory textures ("no support for buffer textures"), so each
 one is written as a PNG into an `assets/` folder beside the XML and referenced by file on a
-copy of the spec. Meshes built from vertex arrays are written inline, and so are the collision
-meshes `scenes.asset` keeps as files in its mesh cache (a saved scene must not depend on a
-cache folder). The settled object
-poses are in the bodies' pos/quat and in the keyframe `initial` (which also holds the arm's
-home pose and servo targets): `mj_resetDataKeyframe(model, data, 0)` restores the scene.
+copy of the spec. Meshes built from vertex arrays are written inline, and so are the meshes
+`scenes.asset` keeps as files in its mesh cache (a saved scene must not depend on a cache
+folder). The settled object poses are in the bodies' pos/quat and in the keyframe `initial`
+(which also holds the arm's home pose and servo targets): `mj_resetDataKeyframe(model, data,
+0)` restores the scene.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scenes.asset import mesh_cache_dir
+from scenes.asset import mesh_cache_dir, read_msh
 from scenes.builder import Scene
 from scenes.exceptions import SceneError
 
@@ -59,8 +59,10 @@ def save_scene(scene: Scene, path: str | Path, copy_files: bool = False) -> Path
     cache = mesh_cache_dir().resolve()
     for mesh in spec.meshes:
         if mesh.file and Path(mesh.file).resolve().parent == cache:
-            raw = Path(mesh.file).read_bytes()
-            mesh.uservert = np.frombuffer(raw[16:], dtype="<f4").astype(np.float64).tolist()
+            v, t, f = read_msh(mesh.file)
+            mesh.uservert = v.astype(np.float64).ravel().tolist()
+            mesh.usertexcoord = t.ravel().tolist()
+            mesh.userface = f.ravel().tolist()
             mesh.file = ""
     if copy_files:
         for i, item in enumerate([*spec.meshes, *spec.textures]):

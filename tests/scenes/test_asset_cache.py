@@ -52,11 +52,13 @@ def _compiled(assets) -> mujoco.MjModel:
 
 def test_file_collision_meshes_compile_to_the_model_inline_vertices_give(cache_home):
     procedural = [make_object(f, 3) for f in ("mug", "bottle", "lblock")]
+    procedural.append(make_object("box", 3, textured=False))
     imported = [dataclasses.replace(a, source=f"/objects/{a.name}") for a in procedural]
     inline = _compiled(procedural)
     from_files = _compiled(imported)
     again = _compiled(imported)  # served from MuJoCo's mesh cache this time
-    assert len(list(mesh_cache_dir().glob("*.msh"))) == sum(len(a.collision) for a in imported)
+    n_meshes = sum(len(a.visual) + len(a.collision) for a in imported)
+    assert len(list(mesh_cache_dir().glob("*.msh"))) == n_meshes
     assert not any(mesh_cache_dir().glob("*.tmp"))
     assert _model_bytes(from_files) == _model_bytes(inline)
     assert _model_bytes(again) == _model_bytes(inline)
