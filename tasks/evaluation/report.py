@@ -395,6 +395,7 @@ def report_markdown(run: Run, out: Path) -> str:
                 for n, e in summary["estimators"].items()
             ],
         ),  # fmt: skip
+        *_stage_lines(summary.get("stages")),
         "## By visibility",
         "",
         visibility_table(summary),
@@ -439,3 +440,20 @@ def report_markdown(run: Run, out: Path) -> str:
     if (out / "grasp.gif").exists():
         lines += ["## One grasp", "", "![a grasp](grasp.gif)", ""]
     return "\n".join(lines)
+
+
+def _stage_lines(stages: dict | None) -> list[str]:
+    """The time per episode by stage (`summary.stage_times`) as a table, or nothing."""
+    if not stages or not stages.get("n_episodes"):
+        return []
+    rows = [
+        [name, _fmt(v["median_s"], "num"), _fmt(v["total_s"], "num"), _fmt(v["share"])]
+        for name, v in stages.items()
+        if name != "n_episodes"
+    ]
+    return [
+        f"Time per episode by stage, seconds, over {stages['n_episodes']} episodes (estimates "
+        "and grasps summed over the estimators; other: what the stages leave out).",
+        "",
+        markdown_table(["stage", "median s", "total s", "share %"], rows),
+    ]

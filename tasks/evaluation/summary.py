@@ -1,8 +1,9 @@
 """`summary.json` from the records of `episodes.jsonl`: a pure function of the records.
 
 Schema: `{"config": {...}, "estimators": {NAME: {"metrics": M, "by_visibility": {BIN: M},
-"timing": {...}}}, "paired": {"A - B": {"all": D, BIN: D}}, "detection": {...}}` (the
-detector's recall and false detections: `tasks.evaluation.detection_summary`). M has the keys of
+"timing": {...}}}, "paired": {"A - B": {"all": D, BIN: D}}, "detection": {...}, "stages":
+S}` (the detector's recall and false detections: `tasks.evaluation.detection_summary`; S the
+time per episode by stage, `stage_times`). M has the keys of
 `METRIC_KEYS` (fractions in [0, 1], errors in degrees and centimetres, `n_queries` a count); a
 value that cannot be computed (no queries, no grasp, or an infinite median) is null. A failed
 estimate counts as a miss with infinite error, never skipped; so does a crashed episode (it is
@@ -138,6 +139,60 @@ def _timing(rows: Sequence[dict]) -> dict:
     }
 
 
+#: Stages of an episode, in order, with the record timing each is read from.
+STAGES = (
+    ("scene", "scene_s"),
+    ("render", "render_s"),
+    ("register", "register_s"),
+    ("detect", "detect_ms"),
+    ("estimate", "estimate_ms"),
+    ("grasp_plan", "grasp_plan_s"),
+    ("grasp_exec", "grasp_exec_s"),
+)
+
+# Stages a record repeats: once per episode (None), or once per the record field named.
+_ONCE = {"scene": None, "render": None, "register": "object", "detect": "target"}
+
+
+def stage_times(records: Sequence[dict]) -> dict:
+    """Seconds per episode by stage: `{"n_episodes": n, STAGE: {"median_s", "total_s",
+    "share"}}` for each of `STAGES`, then "other" (the episode's time the stages leave out)
+    and "episode". Per episode: the scene and its render once, a registration once per
+    object, a detection once per target, estimates and grasps summed over the estimators;
+    share: the stage's total over the episodes' total. Episodes without timings (crashed)
+    are left out; with none, every value is null."""
+    per: dict[int, dict[str, float]] = {}
+    seen: set[tuple] = set()
+    for r in records:
+        t = r.get("timings") or {}
+        if "episode_s" not in t:
+            continue
+        e = per.setdefault(r["episode"], {"episode": t["episode_s"]})
+        for stage, key in STAGES:
+            if key not in t:
+                continue
+            if stage in _ONCE:  # repeated in the episode's records: count it once
+                tag = (r["episode"], stage, _ONCE[stage] and r[_ONCE[stage]])
+                if tag in seen:
+                    continue
+                seen.add(tag)
+            e[stage] = e.get(stage, 0.0) + (t[key] / 1e3 if key.endswith("_ms") else t[key])
+    names = [s for s, _ in STAGES] + ["other", "episode"]
+    for e in per.values():
+        e["other"] = max(0.0, e["episode"] - sum(e.get(s, 0.0) for s, _ in STAGES))
+    total_episode = sum(e["episode"] for e in per.values())
+    out: dict = {"n_episodes": len(per)}
+    for name in names:
+        values = [e.get(name, 0.0) for e in per.values()]
+        total = float(sum(values))
+        out[name] = {
+            "median_s": float(np.median(values)) if values else None,
+            "total_s": total if values else None,
+            "share": total / total_episode if values and total_episode > 0 else None,
+        }
+    return out
+
+
 def summarize(records: Iterable[dict], config: dict, estimators: Sequence[str]) -> dict:
     """The summary of `records` for `estimators` (in that order); `config` is stored as is."""
     rows = list(records)
@@ -166,6 +221,7 @@ def summarize(records: Iterable[dict], config: dict, estimators: Sequence[str]) 
                 )
             out["paired"][f"{a} - {b}"] = comparison
     out["detection"] = detection_summary(rows)
+    out["stages"] = stage_times(rows)
     return out
 
 

@@ -1,0 +1,58 @@
+"""With the per-process caches (objects, meshes, GL contexts) an episode's records do not
+depend on what the process ran before: the same episodes in two orders, after scenes of
+another object set, and in a fresh spawned process give the same records, byte for byte
+(timings aside)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+
+import pytest
+import trimesh
+
+from tasks.evaluation.config import EvalConfig
+from tasks.evaluation.episode import run_episode
+
+
+def _write_objects(folder, sizes) -> None:
+    """Bare mesh objects (one folder each), textured by vertex position, sizes in metres."""
+    for i, size in enumerate(sizes):
+        (folder / f"o{i}").mkdir(parents=True)
+        mesh = trimesh.creation.box(size) if i % 2 == 0 else trimesh.creation.cylinder(*size[:2])
+        mesh.export(folder / f"o{i}" / "mesh.obj")
+
+
+@pytest.fixture(scope="module")
+def configs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("objects")
+    _write_objects(root / "a", [(0.05, 0.04, 0.08), (0.03, 0.09), (0.06, 0.05, 0.05)])
+    _write_objects(root / "b", [(0.04, 0.04, 0.1), (0.025, 0.06)])
+    common = dict(
+        estimators=("oracle",), grasp=False, clutter=3, image_size=(160, 120), ref_size=64,
+        n_refs=4, seed=3, visible=(0.3, 0.8),
+    )  # fmt: skip
+    return tuple(EvalConfig(objects=str(root / k), **common) for k in ("a", "b"))
+
+
+def _bytes(result) -> bytes:
+    rows = [{k: v for k, v in r.items() if k != "timings"} for r in result.records]
+    return json.dumps(rows, sort_keys=True).encode()
+
+
+def _fresh(config: EvalConfig, index: int) -> bytes:
+    return _bytes(run_episode(config, index))
+
+
+def test_records_do_not_depend_on_the_order_nor_on_earlier_scenes(configs):
+    a, b = configs
+    forward = [_bytes(run_episode(a, i)) for i in (0, 1)]
+    run_episode(b, 0)  # another object set, cached meshes and contexts in between
+    run_episode(a.with_(objects="procedural"), 0)
+    backward = [_bytes(run_episode(a, i)) for i in (1, 0)][::-1]
+    assert forward == backward
+    assert forward[0] != forward[1]
+    with mp.get_context("spawn").Pool(1) as pool:
+        fresh = pool.starmap(_fresh, [(b, 0), (a, 1)])
+    assert fresh[1] == forward[1]  # a fresh worker gives what the warm one gave
+    assert fresh[0] == _bytes(run_episode(b, 0))
