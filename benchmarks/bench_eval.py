@@ -5,12 +5,26 @@ planning, grasp execution).
 Run: python benchmarks/bench_eval.py [--episodes N] [--estimators oracle,matching]
 Prints a table and writes benchmarks/results/bench_eval.json. Runs on a shared machine: the
 load average before each run is recorded beside it.
+
+Scene times (issue 35), side by side with other source trees in one run:
+    python benchmarks/bench_eval.py --scenes OBJECTS_DIR --trees .,/path/to/other/checkout
+runs each case (real objects at visible 0.1-0.5 with clutter 6, real objects at visible
+0.9-1.0, procedural; `--no-grasp`, estimator rgbd, 1 worker) once per tree, the trees taking
+turns case by case so they share the machine's load, each in its own process with that tree
+first on PYTHONPATH. Per case and tree: median scene time (all episodes, and without the
+first, which loads and compiles the objects' meshes), the other stages' medians, episodes
+per minute, and a digest of the records without timings (equal digests: the trees gave the
+same records). Writes benchmarks/results/bench_eval_scenes.json.
 """
 
 from __future__ import annotations
 
+import argparse
+import hashlib
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +37,13 @@ from tasks.evaluation.episode_log import read_records
 from tasks.evaluation.runner import check_run, run_eval
 
 RESULTS = Path(__file__).parent / "results" / "bench_eval.json"
+SCENE_RESULTS = Path(__file__).parent / "results" / "bench_eval_scenes.json"
+# Scene-time cases: name -> EvalConfig fields (objects filled in from --scenes).
+SCENE_CASES = {
+    "real visible 0.1-0.5 clutter 6": dict(visible=(0.1, 0.5), clutter=6, real=True),
+    "real visible 0.9-1.0 clutter 5": dict(visible=(0.9, 1.0), clutter=5, real=True),
+    "procedural clutter 5": dict(clutter=5, real=False),
+}
 PHASES = (
     ("scene_s", "scene build (s)"),
     ("render_s", "scene render + visibility (s)"),
@@ -92,12 +113,98 @@ def bench(base: EvalConfig) -> list[dict]:
     return rows
 
 
+def scene_case(fields: dict) -> dict:
+    """Run one scene-time case in this process (its tree first on the path): timings by stage
+    of every episode, the run's wall time and a digest of its records without timings."""
+    fields = dict(fields)
+    with tempfile.TemporaryDirectory() as tmp:
+        config = EvalConfig(**fields, out=tmp, overlays=0, video=False)
+        load = os.getloadavg()[0]
+        t = time.perf_counter()
+        result = run_eval(config, progress=False, report=False)
+        wall = time.perf_counter() - t
+        records = read_records(Path(tmp) / "episodes.jsonl")
+    rows = sorted(records, key=lambda r: (r["episode"], r["target"] or "", r["estimator"]))
+    plain = [{k: v for k, v in r.items() if k != "timings"} for r in rows]
+    digest = hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()[:16]
+    per_episode = {r["episode"]: r["timings"] for r in rows if r.get("timings")}
+    return {
+        "episodes": config.episodes,
+        "errors": result.errors,
+        "wall_s": wall,
+        "episodes_per_min": 60.0 * config.episodes / wall,
+        "load_before": load,
+        "records_digest": digest,
+        "timings": [per_episode[e] for e in sorted(per_episode)],
+    }
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
+def bench_scenes(objects: str, trees: list[str], episodes: int, seed: int) -> dict:
+    """Every case of `SCENE_CASES` on every tree, the trees alternating case by case."""
+    cases = {}
+    for name, case in SCENE_CASES.items():
+        fields = {k: v for k, v in case.items() if k != "real"}
+        fields.update(
+            objects=str(Path(objects).resolve()) if case["real"] else "procedural",
+            estimators=["rgbd"], grasp=False, workers=1, episodes=episodes, seed=seed,
+        )  # fmt: skip
+        cases[name] = {}
+        for tree in trees:
+            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()))
+            env["PYTHONDONTWRITEBYTECODE"] = "1"  # leave the other checkout as it is
+            out = subprocess.run(
+                [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(fields)],
+                env=env, capture_output=True, text=True, check=False,
+            )  # fmt: skip
+            if out.returncode != 0:
+                raise SystemExit(f"{name} on {tree} failed:\n{out.stderr[-3000:]}")
+            run = json.loads(out.stdout.strip().splitlines()[-1])
+            scene = [t["scene_s"] for t in run["timings"]]
+            run["median_s"] = {
+                "scene_s": _median(scene),
+                "scene_s_warm": _median(scene[1:]),
+                "render_s": _median([t["render_s"] for t in run["timings"]]),
+                "register_s": _median([t["register_s"] for t in run["timings"]]),
+                "detect_s": _median([t["detect_ms"] / 1e3 for t in run["timings"]]),
+                "estimate_s": _median([t["estimate_ms"] / 1e3 for t in run["timings"]]),
+                "episode_s": _median([t["episode_s"] for t in run["timings"]]),
+            }
+            cases[name][tree] = run
+            m = run["median_s"]
+            print(
+                f"{name:32} {tree:14} scene {m['scene_s']:6.2f} s (warm {m['scene_s_warm']:6.2f})"
+                f"  estimate {m['estimate_s']:5.2f} s  episode {m['episode_s']:6.2f} s  "
+                f"{run['episodes_per_min']:5.1f}/min  load {run['load_before']:.1f}  "
+                f"records {run['records_digest']}",
+                flush=True,
+            )
+    return {"objects": str(objects), "episodes": episodes, "seed": seed, "cases": cases}
+
+
 def main() -> None:
     parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--estimators", default="oracle,matching")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenes", metavar="OBJECTS", help="scene times on this object folder")
+    parser.add_argument("--trees", default=".", help="source trees for --scenes, comma-separated")
+    parser.add_argument("--child", help=argparse.SUPPRESS)  # one --scenes case, JSON out
     args = parser.parse_args()
+    if args.child:
+        print(json.dumps(scene_case(json.loads(args.child))))
+        return
+    if args.scenes:
+        if not Path(args.scenes).is_dir():
+            parser.error(f"--scenes: not a folder: {args.scenes}")
+        result = bench_scenes(args.scenes, args.trees.split(","), args.episodes, args.seed)
+        SCENE_RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        SCENE_RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"\nwrote {SCENE_RESULTS}")
+        return
     estimators = tuple(args.estimators.split(","))
     base = EvalConfig(
         estimators=estimators, episodes=args.episodes, seed=args.seed, overlays=0, video=False

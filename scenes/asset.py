@@ -129,8 +129,12 @@ def add_object(
     pos: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
     quat: np.ndarray | tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
     free: bool = True,
+    textures: bool = True,
 ) -> mujoco.MjsBody:
     """Add `asset` to `spec` as a body called `name` (a free body unless `free=False`).
+
+    textures=False leaves the texture images out: the same bodies, geoms, meshes and ids, for
+    a model that is only stepped and segmented (its renderer then uploads no images).
 
     quat is MuJoCo order (w, x, y, z). Visual geoms are in group 2 without contacts; collision
     geoms are in group 3, invisible in renders. Returns the new body. Geom names are
@@ -153,7 +157,9 @@ def add_object(
                 mesh.usertexcoord = _texcoords(vm).ravel().tolist()
         material = spec.add_material(name=f"{name}/mat{i}")
         material.specular, material.shininess = 0.2, 0.2
-        if vm.texture is not None:
+        if vm.texture is not None and not textures:
+            material.rgba = [1.0, 1.0, 1.0, 1.0]
+        elif vm.texture is not None:
             tex = spec.add_texture(
                 name=f"{name}/tex{i}",
                 type=mujoco.mjtTexture.mjTEXTURE_2D,

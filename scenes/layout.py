@@ -272,16 +272,19 @@ class Layout:
         parked: Sequence[ObjectAsset] = (),
         parked_names: Sequence[str] = (),
     ) -> Layout:
-        """Compile `placements` at their poses (and `parked` assets off stage), arm at home."""
+        """Compile `placements` at their poses (and `parked` assets off stage), arm at home.
+
+        Without the objects' texture images: a layout is stepped and segmented, never shown
+        (physics and segmentation do not see textures; the scene's final model has them)."""
         spec = stage.spec.copy()
         for p in placements:
-            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         parked_p = [
             _parking(asset, name, k)
             for k, (asset, name) in enumerate(zip(parked, parked_names, strict=True))
         ]
         for p in parked_p:
-            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         model = spec.compile()
         data = mujoco.MjData(model)
         world = cls(stage, list(placements), model, data, config, parked_p)

@@ -127,3 +127,23 @@ def test_cached_asset_arrays_are_read_only():
         asset.model_points[0, 0] = 1.0
     with pytest.raises(ValueError):
         asset.extents[0] = 1.0
+
+
+def test_a_model_without_textures_steps_as_the_textured_one():
+    asset = make_object("box", 8)  # textured
+    assert any(vm.texture is not None for vm in asset.visual)
+    config = SceneConfig(n_objects=1, with_robot=False, camera=CameraConfig(width=64, height=48))
+    stage = build_stage(config, np.random.default_rng(0))
+    models = []
+    for textures in (True, False):
+        spec = stage.spec.copy()
+        add_object(spec, asset, "obj0", pos=(0.5, 0.0, 0.05), textures=textures)
+        models.append(spec.compile())
+    textured, plain = models
+    assert plain.ntex < textured.ntex
+    for name in ("body_mass", "body_inertia", "geom_size", "geom_group", "mesh_vert"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(textured, name))
+    datas = [mujoco.MjData(m) for m in models]
+    for m, d in zip(models, datas, strict=True):
+        mujoco.mj_step(m, d, nstep=200)
+    np.testing.assert_array_equal(datas[0].qpos, datas[1].qpos)
