@@ -56,7 +56,7 @@ from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from tasks.bop.ids import dataset_name, object_ids
 from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng, sensor_noise
-from tasks.evaluation.episode import _DETECT, _REGISTER  # the eval's phase streams
+from tasks.evaluation.episode import _DETECT, registration_rngs  # the eval's phase streams
 from tasks.exceptions import ConfigError
 
 __all__ = ["export_bop", "DEPTH_SCALE_MM", "ExportSummary", "bbox_xywh", "camera_json"]
@@ -248,12 +248,12 @@ def _onboard(
     config, root: Path, asset, obj_id: int, seed: int, ti: int, depth_scale: float
 ) -> None:  # noqa: ANN001
     """The target's reference views, as the eval's registration renders them, into
-    onboarding_static/obj_ID_up/ (kept from the first episode that onboards it)."""
+    onboarding_static/obj_ID_up/ (the same in every episode: `registration_rngs`)."""
     folder = root / "onboarding_static" / f"obj_{obj_id:06d}_up"
     if folder.exists():
         return
     views = render_references(
-        asset, config.n_refs, phase_rng(seed, _REGISTER, ti), size=config.ref_size
+        asset, config.n_refs, registration_rngs(config, asset)[0], size=config.ref_size
     )
     cams, gts = {}, {}
     for k, v in enumerate(views):

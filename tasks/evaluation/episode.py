@@ -2,10 +2,11 @@
 
 An episode builds a scene (the target occluded to the requested visible fraction), renders the
 scene camera (RGB, segmentation and depth), registers each target from `n_refs` rendered
-reference views (once per object asset), makes its query (`perception.sim_query.
-camera_query`: the detection by `config.detector`, the truth segmentation with noise or one
-found from the record, and the depth, degraded as a real sensor's when `config.depth_noise`
-asks; the record's `detection` scores it against the segmentation),
+reference views (once per object and configuration per process: `registration`), makes its
+query (`perception.sim_query.camera_query`: the detection by `config.detector`, the truth
+segmentation with noise or one found from the record, and the depth, degraded as a real
+sensor's when `config.depth_noise` asks; the record's `detection` scores it against the
+segmentation),
 estimates its pose with each estimator (`estimate(query, record)`), scores the estimate
 against the ground truth with the asset's model points, and, with grasping on, grasps the
 target from each estimate starting from the same settled state.
@@ -19,8 +20,11 @@ on the estimators, nor the references on the scene's other objects.
 from __future__ import annotations
 
 import functools
+import hashlib
 import time
 import traceback
+import weakref
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,6 +68,9 @@ __all__ = [
     "error_records",
     "scene_config",
     "object_source",
+    "registration",
+    "registration_rngs",
+    "RECORD_CACHE_SIZE",
 ]
 
 RECORD_KEYS = (
@@ -74,8 +81,11 @@ RECORD_KEYS = (
     "timings",
 )  # fmt: skip
 
+# Object records kept per process (`registration`): one per object and configuration. A
+# record holds its reference crops, heatmaps, features and fused points: a few MB.
+RECORD_CACHE_SIZE = 32
 _SCENE_ATTEMPTS = 3  # scenes drawn (from streams 0, 1, 2 of the seed) before the episode fails
-# Phase streams of the episode seed.
+# Phase streams of the episode seed (registration draws from the run seed: `registration_rngs`).
 _SCENE, _REGISTER, _DETECT, _BOX_NOISE, _GRASP = range(5)
 
 
@@ -206,7 +216,8 @@ class TargetQuery:
 
     query: None when the detector found nothing; detection: its facts against the truth
     (`perception.sim_query.detection_facts`); T_gt: its true T_cam_obj; register_s: the
-    registration's seconds (of the first target of this asset: records are reused)."""
+    seconds its record took in this episode (about 0 when this process registered the
+    object before: `registration`)."""
 
     index: int
     name: str
@@ -242,12 +253,12 @@ def _query(
     name: str,
     registered: dict[str, tuple[ObjectRecord, float]],
 ) -> TargetQuery:
-    """Target `name` (the ti-th): its record (registered once per asset, kept in
-    `registered`) and its query in the view's frame."""
+    """Target `name` (the ti-th): its record (`registration`, kept in `registered` for the
+    episode's other targets of the asset) and its query in the view's frame."""
     asset = view.scene.assets[name]
     if asset.name not in registered:
         t = time.perf_counter()
-        rec = _register(asset, config, seed, ti)
+        rec = registration(asset, config)
         registered[asset.name] = (rec, time.perf_counter() - t)
     record, register_s = registered[asset.name]
     t = time.perf_counter()
@@ -431,21 +442,66 @@ def _estimator(name: str, checkpoint: str | None = None) -> Estimator:
     return make_estimator(name)
 
 
-def _register(asset: ObjectAsset, config: EvalConfig, seed: int, target_index: int):
-    """The asset's ObjectRecord from n_refs rendered references (box noise applied, from
-    its own stream)."""
+def registration(asset: ObjectAsset, config: EvalConfig) -> ObjectRecord:
+    """The asset's ObjectRecord from `config.n_refs` rendered references (box noise applied),
+    registered once per process and kept (`RECORD_CACHE_SIZE` records, least recently used
+    dropped first).
+
+    Its references are drawn from the run seed and the object (`registration_rngs`), not from
+    the episode, so a record is the same whichever episode or worker makes it, and is kept
+    under every input it depends on: the object's content, the run seed, n_refs, box_source,
+    box_noise, ref_size, the features the estimators need and the checkpoint.
+    """
+    key = (
+        _fingerprint(asset), config.seed, config.n_refs, config.box_source, config.box_noise,
+        config.ref_size, registration_features(config.estimators), config.checkpoint,
+    )  # fmt: skip
+    if key in _RECORDS:
+        _RECORDS.move_to_end(key)
+        return _RECORDS[key]
     from perception.references import register
 
-    return register(
+    rng, box_rng = registration_rngs(config, asset)
+    record = register(
         asset,
         config.n_refs,
-        phase_rng(seed, _REGISTER, target_index),
+        rng,
         box_source=config.box_source,
         render_size=config.ref_size,
         features=registration_features(config.estimators),
         box_noise=config.box_noise,
-        box_rng=phase_rng(seed, _BOX_NOISE, target_index) if config.box_noise else None,
+        box_rng=box_rng if config.box_noise else None,
     )
+    _RECORDS[key] = record
+    while len(_RECORDS) > RECORD_CACHE_SIZE:
+        _RECORDS.popitem(last=False)
+    return record
+
+
+def registration_rngs(
+    config: EvalConfig, asset: ObjectAsset
+) -> tuple[np.random.Generator, np.random.Generator]:
+    """The streams an object's registration draws from in a run: (reference views, box
+    noise), from the run seed and the object's content (never the episode)."""
+    stream = int(_fingerprint(asset)[:8], 16)
+    return phase_rng(config.seed, _REGISTER, stream), phase_rng(config.seed, _BOX_NOISE, stream)
+
+
+_RECORDS: OrderedDict[tuple, ObjectRecord] = OrderedDict()
+_FINGERPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _fingerprint(asset: ObjectAsset) -> str:
+    """SHA-256 (hex) of everything of the asset a registration sees: name, meshes, textures,
+    colours, symmetry (once per asset object)."""
+    if asset not in _FINGERPRINTS:
+        h = hashlib.sha256(f"{asset.name}|{asset.symmetric}|{asset.mass!r}".encode())
+        for vm in asset.visual:
+            for a in (vm.vertices, vm.faces, vm.uv, vm.texture):
+                h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+            h.update(repr(tuple(vm.rgba)).encode())
+        _FINGERPRINTS[asset] = h.hexdigest()
+    return _FINGERPRINTS[asset]
 
 
 def _diameter(asset: ObjectAsset) -> float:

@@ -110,8 +110,7 @@ def test_gt_poses_project_onto_their_masks_pixel_by_pixel(exported):
 
 def test_onboarding_views_are_the_eval_s_references(exported):
     from perception.references import render_references
-    from tasks.evaluation.config import phase_rng
-    from tasks.evaluation.episode import _REGISTER
+    from tasks.evaluation.episode import registration_rngs
 
     out = exported[0]
     ds = BopDataset(out)
@@ -119,10 +118,10 @@ def test_onboarding_views_are_the_eval_s_references(exported):
     views = ds.onboarding_views(t[2])
     assert views is not None and len(views) == CONFIG.n_refs
     scene = _build_scene(CONFIG, episode_seed(CONFIG.seed, 0))
+    asset = scene.assets[scene.target]
     ref = render_references(
-        scene.assets[scene.target], CONFIG.n_refs, phase_rng(episode_seed(CONFIG.seed, 0),
-        _REGISTER, 0), size=CONFIG.ref_size,
-    )  # fmt: skip
+        asset, CONFIG.n_refs, registration_rngs(CONFIG, asset)[0], size=CONFIG.ref_size
+    )
     for v, r in zip(views, ref, strict=True):
         assert (v.rgb == r.rgb).all() and (v.mask == r.mask).all()
         assert np.abs(v.T_cam_obj - r.T_cam_obj).max() < 1e-6

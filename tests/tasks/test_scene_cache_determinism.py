@@ -1,10 +1,11 @@
 """With the per-process caches (objects, meshes, GL contexts) an episode's records do not
 depend on what the process ran before: the same episodes in two orders, after scenes of
 another object set, and in a fresh spawned process give the same records, byte for byte
-(timings aside)."""
+(timings aside); an object is registered once per configuration."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 
@@ -12,7 +13,7 @@ import pytest
 import trimesh
 
 from tasks.evaluation.config import EvalConfig
-from tasks.evaluation.episode import run_episode
+from tasks.evaluation.episode import object_source, registration, run_episode
 
 
 def _write_objects(folder, sizes) -> None:
@@ -56,3 +57,25 @@ def test_records_do_not_depend_on_the_order_nor_on_earlier_scenes(configs):
         fresh = pool.starmap(_fresh, [(b, 0), (a, 1)])
     assert fresh[1] == forward[1]  # a fresh worker gives what the warm one gave
     assert fresh[0] == _bytes(run_episode(b, 0))
+
+
+def test_an_object_is_registered_once_per_configuration(configs):
+    a = configs[0]
+    asset = object_source(a)[0]
+    first = registration(asset, a)
+    assert registration(asset, a) is first
+    again = dataclasses.replace(asset, meta={"copy": True})  # another object, the same content
+    assert registration(again, a) is first
+    changes = [
+        dict(n_refs=3), dict(ref_size=48), dict(estimators=("oracle", "matching")),
+        dict(box_source="true"), dict(seed=4), dict(box_noise=0.1),
+    ]  # fmt: skip
+    for change in changes:
+        assert registration(asset, a.with_(**change)) is not first, change
+    shifted = dataclasses.replace(asset, visual=(_moved(asset.visual[0]),))
+    assert registration(shifted, a) is not first  # other geometry, registered anew
+    assert registration(asset, a) is first
+
+
+def _moved(vm):
+    return dataclasses.replace(vm, vertices=vm.vertices + 0.001)
