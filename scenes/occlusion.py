@@ -105,7 +105,12 @@ def reach_visible_fraction(
     search = Layout.create(stage, world.resting_placements(), config, pool, names)
     start = search.snapshot()
     with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH, of=full) as fast:
-        fractions = {p.name: full.fraction(search, p.name) for p in search.placements}
+        names_now = [p.name for p in search.placements]
+        seen = full.visible_counts(search, names_now)  # one render of the scene for all
+        fractions = {
+            n: seen[n] / alone if (alone := full.alone_pixels(search, n)) else 0.0
+            for n in names_now
+        }
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
         if not eligible:
             raise PlacementError(
@@ -187,11 +192,16 @@ def _occlude(
             unused = unused[_ASSETS_PER_TRY:]
             continue
         alone = max(fast.alone_pixels(world, target), 1)
+        # A target pixel is seen among the objects with the candidate iff it is seen among
+        # them without it (one render per try) and with the candidate alone in front (two
+        # objects per candidate render): the count of the render of all, in fewer triangles.
+        target_geoms = world.object_geoms(target)
+        others = fast.target_mask(world, target, _objects(world, world.placements))
         scores = []
         for p in candidates:
             world.pose_body(p, on_table=True)
-            world.placements.append(p)
-            scores.append(fast.visible_pixels(world, target, objects_only=True) / alone)
+            pair = np.concatenate([target_geoms, world.object_geoms(p.name)])
+            scores.append(int((others & fast.target_mask(world, target, pair)).sum()) / alone)
             world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
@@ -215,6 +225,11 @@ def _occlude(
         v = v_new
         used.append(chosen.name)
     return used, v
+
+
+def _objects(world: Layout, placements: list[Placement]) -> np.ndarray:
+    """Visual geom ids of `placements`."""
+    return np.concatenate([world.object_geoms(p.name) for p in placements])
 
 
 def _line_of_sight_sampler(
@@ -274,14 +289,21 @@ class _Probe:
         if self._owner:
             self.renderer.close()
 
-    def visible_pixels(self, world: Layout, name: str, objects_only: bool = False) -> int:
-        """Pixels of `name` seen in the scene; objects_only leaves out the table, the floor and
-        the robot (an approximation for scoring candidates: its many triangles cost time)."""
-        only = None
-        if objects_only:
-            only = np.concatenate([world.object_geoms(p.name) for p in world.placements])
+    def visible_pixels(self, world: Layout, name: str) -> int:
+        """Pixels of `name` seen in the scene."""
+        return self.visible_counts(world, [name])[name]
+
+    def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
+        """Pixels of each of `names` seen in the scene, from one render."""
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera)
+        return {n: int(np.isin(ids, world.object_geoms(n)).sum()) for n in names}
+
+    def target_mask(self, world: Layout, name: str, only: np.ndarray) -> np.ndarray:
+        """Pixels [H, W] bool where `name` is seen when only the geoms `only` are drawn (the
+        table, the floor and the robot left out: an approximation for scoring candidates,
+        their many triangles cost time)."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
-        return int(np.isin(ids, world.object_geoms(name)).sum())
+        return np.isin(ids, world.object_geoms(name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
         geoms = world.object_geoms(name)
