@@ -12,6 +12,7 @@ import `sim`.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,7 +90,8 @@ def reach_visible_fraction(
     world: the builder's settled layout; draw: the scene's object source. A pool of occluder
     assets is drawn from the source and compiled into one model, parked out of view, so the
     search needs one compile and one upload (`scenes.render_context`: the low-resolution
-    probe is a view of the full-size one). The target is drawn among the objects at least
+    probe is a view of the full-size one); a range up to 1 compiles the pool only when a
+    target needs an occluder. The target is drawn among the objects at least
     as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
     tallest unused pool assets are tried at poses on the ground projection of the line of
     sight (kinematically, scored at low resolution); the best is dropped and settled and the
@@ -102,13 +104,22 @@ def reach_visible_fraction(
         check_fits_table(asset, config)
     names = [f"occluder{k}" for k in range(len(pool))]
     stage = world.stage
-    search = Layout.create(stage, world.resting_placements(), config, pool, names)
-    start = search.snapshot()
-    with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH, of=full) as fast:
-        names_now = [p.name for p in search.placements]
-        seen = full.visible_counts(search, names_now)  # one render of the scene for all
+    resting = world.resting_placements()
+    # A range reaching 1 often needs no occluder: measure on the objects alone and compile the
+    # pool only when a target needs one (the parked bodies are out of view, so both models
+    # give the same pixels). Otherwise the pool comes in the first compile.
+    search: Layout | None = None
+    if hi < 1.0:
+        search = Layout.create(stage, resting, config, pool, names)
+    seen_in = search or Layout.create(stage, resting, config)
+    with contextlib.ExitStack() as stack:
+        full = stack.enter_context(_Probe(seen_in))
+        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full))
+        start = seen_in.snapshot()
+        names_now = [p.name for p in seen_in.placements]
+        seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
         fractions = {
-            n: seen[n] / alone if (alone := full.alone_pixels(search, n)) else 0.0
+            n: seen[n] / alone if (alone := full.alone_pixels(seen_in, n)) else 0.0
             for n in names_now
         }
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
@@ -120,10 +131,15 @@ def reach_visible_fraction(
         failures = []
         for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
             target = eligible[int(k)]
-            search.restore(start)
+            if search is None and not lo <= fractions[target] <= hi:
+                search = Layout.create(stage, resting, config, pool, names)
+                full = stack.enter_context(_Probe(search))
+                fast = stack.enter_context(_Probe(search, max_width=_SCORE_WIDTH, of=full))
+                seen_in, start = search, search.snapshot()
+            seen_in.restore(start)
             try:
                 used, v = _occlude(
-                    search, target, fractions[target], search.parked, full, fast, rng
+                    seen_in, target, fractions[target], seen_in.parked, full, fast, rng
                 )
             except _Unreached as exc:
                 failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
@@ -138,7 +154,7 @@ def reach_visible_fraction(
     # Rebuild without the parked bodies; occluders get the scene's object names.
     n_base = len(world.placements)
     final = []
-    for p in search.resting_placements():
+    for p in seen_in.resting_placements():
         if p.name in used:
             p = Placement(
                 object_name(n_base + used.index(p.name), p.asset), p.asset, p.pos, p.quat, p.hull

@@ -65,11 +65,18 @@ def reduced_visual_mesh(path: Path, share: float | None = None) -> tuple[np.ndar
     the face count; a cache that cannot be written is skipped.
     """
     share = VISUAL_FACES / _FULL_VISUAL_FACES if share is None else share
+    st = os.stat(path)  # every scene's stage asks: read and hash the file once per version
+    digest, n_faces = _file_digest(str(path), st.st_mtime_ns, st.st_size)
+    return _reduced_mesh(digest, str(path), float(share), n_faces)
+
+
+@functools.lru_cache(maxsize=64)
+def _file_digest(path: str, mtime_ns: int, size: int) -> tuple[str, int | None]:
+    """SHA-256 of the file and its binary-STL face count (None when it is not binary STL)."""
     data = Path(path).read_bytes()
     # Binary STL: 80-byte header, uint32 triangle count, 50 bytes per triangle.
     n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
-    n_faces = n if len(data) == 84 + 50 * n else None
-    return _reduced_mesh(hashlib.sha256(data).hexdigest(), str(path), float(share), n_faces)
+    return hashlib.sha256(data).hexdigest(), (n if len(data) == 84 + 50 * n else None)
 
 
 @functools.cache
