@@ -9,7 +9,8 @@ load average before each run is recorded beside it.
 Scene times (issue 35), side by side with other source trees in one run:
     python benchmarks/bench_eval.py --scenes OBJECTS_DIR --trees .,/path/to/other/checkout
 runs each case (real objects at visible 0.1-0.5 with clutter 6, real objects at visible
-0.9-1.0, procedural; `--no-grasp`, estimator rgbd, 1 worker) once per tree, the trees taking
+0.9-1.0, procedural: `--no-grasp`, estimator rgbd, 1 worker; procedural with grasps, oracle
+and rgbd, 2 workers) once per tree, the trees taking
 turns case by case so they share the machine's load, each in its own process with that tree
 first on PYTHONPATH. Per case and tree: median scene time (all episodes, and without the
 first, which loads and compiles the objects' meshes), the other stages' medians, episodes
@@ -43,6 +44,9 @@ SCENE_CASES = {
     "real visible 0.1-0.5 clutter 6": dict(visible=(0.1, 0.5), clutter=6, real=True),
     "real visible 0.9-1.0 clutter 5": dict(visible=(0.9, 1.0), clutter=5, real=True),
     "procedural clutter 5": dict(clutter=5, real=False),
+    "procedural, grasps, oracle + rgbd, 2 workers": dict(
+        clutter=5, real=False, grasp=True, estimators=["oracle", "rgbd"], workers=2
+    ),
 }
 PHASES = (
     ("scene_s", "scene build (s)"),
@@ -128,6 +132,7 @@ def scene_case(fields: dict) -> dict:
     plain = [{k: v for k, v in r.items() if k != "timings"} for r in rows]
     digest = hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()[:16]
     per_episode = {r["episode"]: r["timings"] for r in rows if r.get("timings")}
+    rgbd = [r["timings"]["estimate_ms"] / 1e3 for r in rows if r["estimator"] == "rgbd"]
     return {
         "episodes": config.episodes,
         "errors": result.errors,
@@ -135,6 +140,7 @@ def scene_case(fields: dict) -> dict:
         "episodes_per_min": 60.0 * config.episodes / wall,
         "load_before": load,
         "records_digest": digest,
+        "rgbd_estimate_s": rgbd,
         "timings": [per_episode[e] for e in sorted(per_episode)],
     }
 
@@ -147,10 +153,11 @@ def bench_scenes(objects: str, trees: list[str], episodes: int, seed: int) -> di
     """Every case of `SCENE_CASES` on every tree, the trees alternating case by case."""
     cases = {}
     for name, case in SCENE_CASES.items():
-        fields = {k: v for k, v in case.items() if k != "real"}
+        fields = dict(estimators=["rgbd"], grasp=False, workers=1)
+        fields.update({k: v for k, v in case.items() if k != "real"})
         fields.update(
             objects=str(Path(objects).resolve()) if case["real"] else "procedural",
-            estimators=["rgbd"], grasp=False, workers=1, episodes=episodes, seed=seed,
+            episodes=episodes, seed=seed,
         )  # fmt: skip
         cases[name] = {}
         for tree in trees:
@@ -171,13 +178,14 @@ def bench_scenes(objects: str, trees: list[str], episodes: int, seed: int) -> di
                 "register_s": _median([t["register_s"] for t in run["timings"]]),
                 "detect_s": _median([t["detect_ms"] / 1e3 for t in run["timings"]]),
                 "estimate_s": _median([t["estimate_ms"] / 1e3 for t in run["timings"]]),
+                "estimate_s_rgbd": _median(run["rgbd_estimate_s"]),
                 "episode_s": _median([t["episode_s"] for t in run["timings"]]),
             }
             cases[name][tree] = run
             m = run["median_s"]
             print(
                 f"{name:32} {tree:14} scene {m['scene_s']:6.2f} s (warm {m['scene_s_warm']:6.2f})"
-                f"  estimate {m['estimate_s']:5.2f} s  episode {m['episode_s']:6.2f} s  "
+                f"  rgbd estimate {m['estimate_s_rgbd']:5.2f} s  episode {m['episode_s']:6.2f} s  "
                 f"{run['episodes_per_min']:5.1f}/min  load {run['load_before']:.1f}  "
                 f"records {run['records_digest']}",
                 flush=True,
