@@ -50,8 +50,9 @@ MAX_EXTENT = 1.0  # metres
 MIN_EXTENT = 0.01
 SYMMETRIC_CATEGORIES = frozenset({"can", "bowl", "cup", "ball"})
 _VISUAL_GROUPS = (0, 1, 2)  # drawn by MuJoCo's default visualisation options
-# Objects kept loaded per process. A scanned object with a 1024^2 texture holds about 10 MB,
-# so the cache stays under about 1 GB; an eval over one folder of 18 objects keeps all of them.
+# Objects kept loaded per process. A scanned object with a 1024^2 texture holds about 3.5 MB
+# (the 18 objects of a dev folder 25 MB), so the cache stays near 220 MB at most; an eval over
+# one folder keeps all of its objects.
 CACHE_SIZE = 64
 _CACHE: OrderedDict[tuple, ObjectAsset] = OrderedDict()
 
