@@ -149,10 +149,15 @@ def _median(values: list[float]) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def bench_scenes(objects: str, trees: list[str], episodes: int, seed: int) -> dict:
-    """Every case of `SCENE_CASES` on every tree, the trees alternating case by case."""
+def bench_scenes(
+    objects: str, trees: list[str], episodes: int, seed: int, only: str | None = None
+) -> dict:
+    """Every case of `SCENE_CASES` (those whose name holds `only`, when given) on every tree,
+    the trees alternating case by case."""
     cases = {}
     for name, case in SCENE_CASES.items():
+        if only and only not in name:
+            continue
         fields = dict(estimators=["rgbd"], grasp=False, workers=1)
         fields.update({k: v for k, v in case.items() if k != "real"})
         fields.update(
@@ -200,6 +205,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenes", metavar="OBJECTS", help="scene times on this object folder")
     parser.add_argument("--trees", default=".", help="source trees for --scenes, comma-separated")
+    parser.add_argument("--cases", help="only the --scenes cases whose name holds this")
     parser.add_argument("--child", help=argparse.SUPPRESS)  # one --scenes case, JSON out
     args = parser.parse_args()
     if args.child:
@@ -208,7 +214,8 @@ def main() -> None:
     if args.scenes:
         if not Path(args.scenes).is_dir():
             parser.error(f"--scenes: not a folder: {args.scenes}")
-        result = bench_scenes(args.scenes, args.trees.split(","), args.episodes, args.seed)
+        trees = args.trees.split(",")
+        result = bench_scenes(args.scenes, trees, args.episodes, args.seed, args.cases)
         SCENE_RESULTS.parent.mkdir(parents=True, exist_ok=True)
         SCENE_RESULTS.write_text(json.dumps(result, indent=2) + "\n")
         print(f"\nwrote {SCENE_RESULTS}")

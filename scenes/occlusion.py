@@ -289,6 +289,9 @@ class _Probe:
             self.renderer = of.renderer.view(height, width)
             return
         os.environ.setdefault("MUJOCO_GL", "egl")
+        # Segmentation draws without multisampling, so the layout's model (never shown) needs
+        # no multisampled buffer: same ids, half the upload and render time on a CPU rasteriser.
+        world.model.vis.quality.offsamples = 0
         try:
             self.renderer = Renderer(world.model, height=height, width=width)
         except Exception as exc:
