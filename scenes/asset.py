@@ -7,7 +7,13 @@ puts an object into a scene.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import os
+import tempfile
+import weakref
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -15,7 +21,7 @@ import numpy as np
 from geometry import check_number
 from scenes.exceptions import AssetError
 
-__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume"]
+__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume", "mesh_cache_dir", "read_msh"]
 
 # Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
 # Google Scanned Objects / YCB conversions).
@@ -94,25 +100,34 @@ class ObjectAsset:
         `meta["texuniform"]`, set by the importer). Truth about the asset, for scoring."""
         return not self.textured or bool(self.meta.get("texuniform", False))
 
-    @property
+    # Computed once per asset (an asset is immutable) and returned read-only: scene building
+    # asks for them thousands of times per scene.
+    @functools.cached_property
     def model_points(self) -> np.ndarray:
         """Vertices of the visual meshes [N, 3] (metres, object frame): the metrics' points."""
-        return np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])
+        return _read_only(
+            np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in self.visual])
+        )
 
-    @property
+    @functools.cached_property
     def box_min(self) -> np.ndarray:
         """Minimum corner [3] of the axis-aligned box of the visual mesh, object frame."""
-        return self.model_points.min(axis=0)
+        return _read_only(self.model_points.min(axis=0))
 
-    @property
+    @functools.cached_property
     def box_max(self) -> np.ndarray:
         """Maximum corner [3] of the axis-aligned box of the visual mesh, object frame."""
-        return self.model_points.max(axis=0)
+        return _read_only(self.model_points.max(axis=0))
 
-    @property
+    @functools.cached_property
     def extents(self) -> np.ndarray:
         """Side lengths [3] of the axis-aligned box, metres."""
-        return self.box_max - self.box_min
+        return _read_only(self.box_max - self.box_min)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def add_object(
@@ -122,8 +137,12 @@ def add_object(
     pos: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
     quat: np.ndarray | tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
     free: bool = True,
+    textures: bool = True,
 ) -> mujoco.MjsBody:
     """Add `asset` to `spec` as a body called `name` (a free body unless `free=False`).
+
+    textures=False leaves the texture images out: the same bodies, geoms, meshes and ids, for
+    a model that is only stepped and segmented (its renderer then uploads no images).
 
     quat is MuJoCo order (w, x, y, z). Visual geoms are in group 2 without contacts; collision
     geoms are in group 3, invisible in renders. Returns the new body. Geom names are
@@ -134,14 +153,21 @@ def add_object(
     )
     if free:
         body.add_freejoint(name=f"{name}/free")
+    files = _mesh_files(asset)
     for i, vm in enumerate(asset.visual):
         mesh = spec.add_mesh(name=f"{name}/visual{i}")
-        mesh.uservert = np.asarray(vm.vertices, dtype=np.float64).ravel().tolist()
-        mesh.userface = np.asarray(vm.faces, dtype=np.int32).ravel().tolist()
+        if files is not None:
+            mesh.file = files[0][i]
+        else:
+            mesh.uservert = np.asarray(vm.vertices, dtype=np.float64).ravel().tolist()
+            mesh.userface = np.asarray(vm.faces, dtype=np.int32).ravel().tolist()
+            if vm.texture is not None:
+                mesh.usertexcoord = _texcoords(vm).ravel().tolist()
         material = spec.add_material(name=f"{name}/mat{i}")
         material.specular, material.shininess = 0.2, 0.2
-        if vm.texture is not None:
-            mesh.usertexcoord = _flip_v(np.asarray(vm.uv, dtype=np.float32)).ravel().tolist()
+        if vm.texture is not None and not textures:
+            material.rgba = [1.0, 1.0, 1.0, 1.0]
+        elif vm.texture is not None:
             tex = spec.add_texture(
                 name=f"{name}/tex{i}",
                 type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -164,12 +190,13 @@ def add_object(
             group=VISUAL_GROUP,
             density=0.0,
         )
-    volumes = []
     for i, part in enumerate(asset.collision):
         mesh = spec.add_mesh(name=f"{name}/collision{i}")
-        mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
-        volumes.append(hull_volume(np.asarray(part)))
-    density = asset.mass / max(sum(volumes), 1e-9)
+        if files is None:
+            mesh.uservert = np.asarray(part, dtype=np.float64).ravel().tolist()
+        else:
+            mesh.file = files[1][i]
+    density = asset.mass / max(_hull_volume_sum(asset), 1e-9)
     for i in range(len(asset.collision)):
         body.add_geom(
             name=f"{name}/collision{i}",
@@ -182,6 +209,11 @@ def add_object(
             rgba=[0.5, 0.5, 0.5, 0.0],
         )
     return body
+
+
+def _texcoords(vm: VisualMesh) -> np.ndarray:
+    """MuJoCo texcoords [V, 2] float32 of a textured visual mesh."""
+    return _flip_v(np.asarray(vm.uv, dtype=np.float32))
 
 
 def _flip_v(uv: np.ndarray) -> np.ndarray:
@@ -199,3 +231,94 @@ def hull_volume(points: np.ndarray) -> float:
         return float(ConvexHull(points).volume)
     except Exception as exc:  # qhull raises its own error type for flat input
         raise AssetError(f"geometry is flat or degenerate (no volume): {exc}") from exc
+
+
+# Per-asset results of `add_object`'s costly steps, kept while the asset lives (a worker keeps
+# its folder's assets for the whole run; procedural assets come and go with their scenes).
+_VOLUMES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_FILES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _hull_volume_sum(asset: ObjectAsset) -> float:
+    """Sum of the hull volumes (m^3) of the asset's collision parts, once per asset."""
+    if asset not in _VOLUMES:
+        _VOLUMES[asset] = sum(hull_volume(np.asarray(part)) for part in asset.collision)
+    return _VOLUMES[asset]
+
+
+def mesh_cache_dir() -> Path:
+    """Folder of the meshes written for MuJoCo's mesh cache: `$XDG_CACHE_HOME/boxgrasp/meshes`
+    (default ~/.cache). Files are named by the SHA-256 of their content, so a stale one cannot
+    be read: a changed mesh is a new file. One file per distinct mesh of an imported object."""
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "boxgrasp" / "meshes"
+
+
+def _mesh_files(asset: ObjectAsset) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
+    """The asset's (visual, collision) meshes as MuJoCo .msh files, or None to pass them inline.
+
+    Why files: MuJoCo caches a mesh loaded from a file after processing it (normals, bounding
+    volumes, the convex hull of a collision part), keyed by the path and the file's
+    modification time, within a bounded cache (500 MB by default,
+    `mujoco.mj_setCacheCapacity`), so the next compile of an imported object skips that work,
+    most of a scene compile. The compiled model is the same as from inline arrays (MuJoCo
+    holds both as float32: tests/scenes/test_asset_cache.py). Procedural assets stay inline
+    (cheap, and a new asset per scene would fill the folder). Checked for existence at every
+    call: a removed file is written again; an unwritable folder means inline arrays.
+    """
+    if asset.source.startswith("procedural:"):
+        return None
+    files = _FILES.get(asset)
+    if files is not None and all(os.path.exists(f) for group in files for f in group):
+        return files
+    try:
+        visual = tuple(
+            _write_msh(vm.vertices, None if vm.texture is None else _texcoords(vm), vm.faces)
+            for vm in asset.visual
+        )
+        collision = tuple(_write_msh(part) for part in asset.collision)
+    except OSError:
+        return None
+    _FILES[asset] = files = (visual, collision)
+    return files
+
+
+def _write_msh(
+    vertices: np.ndarray, texcoords: np.ndarray | None = None, faces: np.ndarray | None = None
+) -> str:
+    """Write a MuJoCo .msh file (int32 counts of vertices, normals, texcoords and faces, then
+    float32 vertices [V, 3], texcoords [V, 2], int32 faces [F, 3]), content-addressed."""
+    v = np.ascontiguousarray(vertices, dtype="<f4")
+    t = np.zeros((0, 2), "<f4") if texcoords is None else np.ascontiguousarray(texcoords, "<f4")
+    f = np.zeros((0, 3), "<i4") if faces is None else np.ascontiguousarray(faces, dtype="<i4")
+    data = np.array([len(v), 0, len(t), len(f)], dtype="<i4").tobytes()
+    data += v.tobytes() + t.tobytes() + f.tobytes()
+    folder = mesh_cache_dir()
+    path = folder / f"{hashlib.sha256(data).hexdigest()[:32]}.msh"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as out:
+                out.write(data)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees no half-written file
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return str(path)
+
+
+def read_msh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices [V, 3] float32, texcoords [T, 2] float32 and faces [F, 3] int32 of a .msh file
+    without normals (as `add_object` writes them)."""
+    raw = Path(path).read_bytes()
+    nv, nn, nt, nf = np.frombuffer(raw[:16], dtype="<i4")
+    if nn:
+        raise AssetError(f"{path}: a .msh file with normals is not one add_object wrote")
+    at = 16
+    v = np.frombuffer(raw, "<f4", 3 * nv, at).reshape(-1, 3)
+    at += 12 * nv
+    t = np.frombuffer(raw, "<f4", 2 * nt, at).reshape(-1, 2)
+    at += 8 * nt
+    f = np.frombuffer(raw, "<i4", 3 * nf, at).reshape(-1, 3)
+    return v, t, f

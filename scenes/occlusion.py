@@ -12,6 +12,7 @@ import `sim`.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from scenes.asset import ObjectAsset
 from scenes.config import SceneConfig, check_fits_table
 from scenes.exceptions import PlacementError, SceneError
 from scenes.layout import Layout, Placement, object_name
+from scenes.render_context import Renderer
 
 __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
 
@@ -87,7 +89,9 @@ def reach_visible_fraction(
 
     world: the builder's settled layout; draw: the scene's object source. A pool of occluder
     assets is drawn from the source and compiled into one model, parked out of view, so the
-    search needs one compile and two renderers. The target is drawn among the objects at least
+    search needs one compile and one upload (`scenes.render_context`: the low-resolution
+    probe is a view of the full-size one); a range up to 1 compiles the pool only when a
+    target needs an occluder. The target is drawn among the objects at least
     as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
     tallest unused pool assets are tried at poses on the ground projection of the line of
     sight (kinematically, scored at low resolution); the best is dropped and settled and the
@@ -100,10 +104,24 @@ def reach_visible_fraction(
         check_fits_table(asset, config)
     names = [f"occluder{k}" for k in range(len(pool))]
     stage = world.stage
-    search = Layout.create(stage, world.resting_placements(), config, pool, names)
-    start = search.snapshot()
-    with _Probe(search) as full, _Probe(search, max_width=_SCORE_WIDTH) as fast:
-        fractions = {p.name: full.fraction(search, p.name) for p in search.placements}
+    resting = world.resting_placements()
+    # A range reaching 1 often needs no occluder: measure on the objects alone and compile the
+    # pool only when a target needs one (the parked bodies are out of view, so both models
+    # give the same pixels). Otherwise the pool comes in the first compile.
+    search: Layout | None = None
+    if hi < 1.0:
+        search = Layout.create(stage, resting, config, pool, names)
+    seen_in = search or Layout.create(stage, resting, config)
+    with contextlib.ExitStack() as stack:
+        full = stack.enter_context(_Probe(seen_in))
+        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full))
+        start = seen_in.snapshot()
+        names_now = [p.name for p in seen_in.placements]
+        seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
+        fractions = {
+            n: seen[n] / alone if (alone := full.alone_pixels(seen_in, n)) else 0.0
+            for n in names_now
+        }
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
         if not eligible:
             raise PlacementError(
@@ -113,10 +131,15 @@ def reach_visible_fraction(
         failures = []
         for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
             target = eligible[int(k)]
-            search.restore(start)
+            if search is None and not lo <= fractions[target] <= hi:
+                search = Layout.create(stage, resting, config, pool, names)
+                full = stack.enter_context(_Probe(search))
+                fast = stack.enter_context(_Probe(search, max_width=_SCORE_WIDTH, of=full))
+                seen_in, start = search, search.snapshot()
+            seen_in.restore(start)
             try:
                 used, v = _occlude(
-                    search, target, fractions[target], search.parked, full, fast, rng
+                    seen_in, target, fractions[target], seen_in.parked, full, fast, rng
                 )
             except _Unreached as exc:
                 failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
@@ -131,7 +154,7 @@ def reach_visible_fraction(
     # Rebuild without the parked bodies; occluders get the scene's object names.
     n_base = len(world.placements)
     final = []
-    for p in search.resting_placements():
+    for p in seen_in.resting_placements():
         if p.name in used:
             p = Placement(
                 object_name(n_base + used.index(p.name), p.asset), p.asset, p.pos, p.quat, p.hull
@@ -185,11 +208,16 @@ def _occlude(
             unused = unused[_ASSETS_PER_TRY:]
             continue
         alone = max(fast.alone_pixels(world, target), 1)
+        # A target pixel is seen among the objects with the candidate iff it is seen among
+        # them without it (one render per try) and with the candidate alone in front (two
+        # objects per candidate render): the count of the render of all, in fewer triangles.
+        target_geoms = world.object_geoms(target)
+        others = fast.target_mask(world, target, _objects(world, world.placements))
         scores = []
         for p in candidates:
             world.pose_body(p, on_table=True)
-            world.placements.append(p)
-            scores.append(fast.visible_pixels(world, target, objects_only=True) / alone)
+            pair = np.concatenate([target_geoms, world.object_geoms(p.name)])
+            scores.append(int((others & fast.target_mask(world, target, pair)).sum()) / alone)
             world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
@@ -213,6 +241,11 @@ def _occlude(
         v = v_new
         used.append(chosen.name)
     return used, v
+
+
+def _objects(world: Layout, placements: list[Placement]) -> np.ndarray:
+    """Visual geom ids of `placements`."""
+    return np.concatenate([world.object_geoms(p.name) for p in placements])
 
 
 def _line_of_sight_sampler(
@@ -244,15 +277,23 @@ def _line_of_sight_sampler(
 
 
 class _Probe:
-    """A segmentation renderer on a world's model at the scene camera's resolution."""
+    """A segmentation renderer on a world's model at the scene camera's resolution, or a
+    view of another probe's renderer at a lower one (one upload of the model for both)."""
 
-    def __init__(self, world: Layout, max_width: int | None = None) -> None:
-        os.environ.setdefault("MUJOCO_GL", "egl")
+    def __init__(self, world: Layout, max_width: int | None = None, of: _Probe | None = None):
         cam = world.config.camera
         scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
         width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
+        self._owner = of is None
+        if of is not None:
+            self.renderer = of.renderer.view(height, width)
+            return
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        # Segmentation draws without multisampling, so the layout's model (never shown) needs
+        # no multisampled buffer: same ids, half the upload and render time on a CPU rasteriser.
+        world.model.vis.quality.offsamples = 0
         try:
-            self.renderer = mujoco.Renderer(world.model, height=height, width=width)
+            self.renderer = Renderer(world.model, height=height, width=width)
         except Exception as exc:
             raise SceneError(
                 f"occluder placement needs offscreen rendering, which failed "
@@ -264,16 +305,24 @@ class _Probe:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.renderer.close()
+        if self._owner:
+            self.renderer.close()
 
-    def visible_pixels(self, world: Layout, name: str, objects_only: bool = False) -> int:
-        """Pixels of `name` seen in the scene; objects_only leaves out the table, the floor and
-        the robot (an approximation for scoring candidates: its many triangles cost time)."""
-        only = None
-        if objects_only:
-            only = np.concatenate([world.object_geoms(p.name) for p in world.placements])
+    def visible_pixels(self, world: Layout, name: str) -> int:
+        """Pixels of `name` seen in the scene."""
+        return self.visible_counts(world, [name])[name]
+
+    def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
+        """Pixels of each of `names` seen in the scene, from one render."""
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera)
+        return {n: int(np.isin(ids, world.object_geoms(n)).sum()) for n in names}
+
+    def target_mask(self, world: Layout, name: str, only: np.ndarray) -> np.ndarray:
+        """Pixels [H, W] bool where `name` is seen when only the geoms `only` are drawn (the
+        table, the floor and the robot left out: an approximation for scoring candidates,
+        their many triangles cost time)."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
-        return int(np.isin(ids, world.object_geoms(name)).sum())
+        return np.isin(ids, world.object_geoms(name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
         geoms = world.object_geoms(name)
