@@ -24,7 +24,7 @@ from tasks.bop.ids import dataset_name
 from tasks.evaluation.config import EvalConfig
 from tasks.exceptions import ConfigError
 
-__all__ = ["run_to_bop_results"]
+__all__ = ["run_to_bop_results", "records_to_rows"]
 
 _POSE_TOL = 1e-6
 
@@ -46,16 +46,32 @@ def run_to_bop_results(
             f"{run_dir} evaluated scenes {dataset_name(config)!r}, but {ds.root} is dataset "
             f"{ds.name!r}: export the run's scene options with `boxgrasp export-bop`"
         )
-    records = [r for r in read_records(run_dir / EPISODES_FILE) if r.get("target") is not None]
+    records = read_records(run_dir / EPISODES_FILE)
+    per_method = records_to_rows(records, ds, where=str(run_dir))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return [
+        bf.write_results(out_dir / f"{method_name(m)}_{ds.name}-test.csv", rows)
+        for m, rows in per_method.items()
+    ]
+
+
+def records_to_rows(
+    records: list[dict], ds: BopDataset, where: str = "the run"
+) -> dict[str, list[dict]]:
+    """{estimator: rows for `perception.bop.formats.write_results`} of an eval's records on
+    the scenes of `ds` (module docstring; failed estimates give no row)."""
     per_method: dict[str, list[dict]] = {}
     for r in records:
+        if r.get("target") is None:
+            continue
         s = int(r["episode"])
         T_gt = np.asarray(r["T_cam_obj_gt"], np.float64)
         im = ds.image(s, 0, masks=False)
         hits = [x for x in im.instances if np.abs(x.T_cam_obj - T_gt).max() < _POSE_TOL]
         if len(hits) != 1:
             raise ConfigError(
-                f"{run_dir}: episode {s} target {r['target']} matches {len(hits)} instances of "
+                f"{where}: episode {s} target {r['target']} matches {len(hits)} instances of "
                 f"{ds.root}/test/{s:06d}: the run and the dataset are of other scenes"
             )
         rows = per_method.setdefault(r["estimator"], [])
@@ -66,9 +82,4 @@ def run_to_bop_results(
             "scene_id": s, "im_id": 0, "obj_id": hits[0].obj_id, "score": r["confidence"],
             "T_cam_obj": r["T_cam_obj_est"], "time": -1.0 if ms is None else 1e-3 * ms,
         })  # fmt: skip
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return [
-        bf.write_results(out_dir / f"{method_name(m)}_{ds.name}-test.csv", rows)
-        for m, rows in per_method.items()
-    ]
+    return per_method

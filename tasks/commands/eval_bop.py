@@ -47,6 +47,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write each estimator's estimates as DIR/METHOD_DATASET-test.csv",
     )  # fmt: skip
     parser.add_argument(
+        "--grasp", action="store_true",
+        help="grade bop:RESULTS.csv poses by grasping on the scenes of a `boxgrasp export-bop` "
+        "dataset (rebuilt from its dataset_info.json; open loop)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--grasp-stream", type=int, default=0, metavar="K",
+        help="grasp with the random draws of the eval's K-th estimator (0)",
+    )  # fmt: skip
+    parser.add_argument(
         "--from-run", default=None, metavar="RUN_DIR",
         help="instead of estimating: write a `boxgrasp eval` run's estimates on the scenes "
         "this dataset was exported from as BOP results (into --bop-results) and grade them",
@@ -79,6 +88,41 @@ def print_table(summary: dict) -> None:
         print(f"{name[:24]:<24}" + "".join(f"{c:>14}" for c in cells))
 
 
+def _write(out: Path, files: dict[str, str]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    for fname, text in files.items():
+        tmp = out / (fname + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, out / fname)
+    print(f"wrote {', '.join(str(out / f) for f in files)}")
+
+
+def _run_grasp(args: argparse.Namespace, names: tuple[str, ...]) -> int:
+    """--grasp: each bop:FILE's poses grasped on the exported scenes (tasks.bop.grasp_replay)."""
+    from tasks.bop.grasp_replay import grasp_replay
+    from tasks.exceptions import ConfigError
+
+    bad = [n for n in names if not n.startswith("bop:")]
+    if bad:
+        raise ConfigError(f"--grasp grades results files (bop:FILE.csv), not estimators {bad}")
+    step = None if args.quiet else (lambda m: print(m, flush=True))
+    records = []
+    for name in names:
+        rows = grasp_replay(
+            args.dataset, name[4:], grasp_stream=args.grasp_stream, label=name, on_step=step
+        )
+        ok = [r["adds_or_add_01d"] for r in rows]
+        grasped = [bool(r["grasp_success"]) for r in rows]
+        print(
+            f"{name}: {len(rows)} targets, ADD(S)-0.1d {sum(ok) / len(rows):.3f}, "
+            f"grasp success {sum(grasped) / len(rows):.3f}"
+        )
+        records.extend(rows)
+    if args.out is not None:
+        _write(Path(args.out), {"episodes.jsonl": "".join(json.dumps(r) + "\n" for r in records)})
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Evaluate; print the table; write what was asked."""
     from perception.bop.dataset import BopDataset
@@ -100,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
     if not names:
         raise ConfigError("--estimator: give at least one estimator name")
     check_estimators(tuple(n for n in names if not n.startswith("bop:")))
+    if args.grasp:
+        return _run_grasp(args, names)
     if args.max_targets is not None and args.max_targets < 1:
         raise ConfigError(f"--max-targets must be at least 1, got {args.max_targets}")
     step = None if args.quiet else (lambda m: print(m, flush=True))
@@ -115,14 +161,8 @@ def run(args: argparse.Namespace) -> int:
         for p in write_bop_results(rows, args.bop_results, name, args.split):
             print(f"wrote {p}")
     if args.out is not None:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        for fname, text in (
-            ("records.jsonl", "".join(json.dumps(r) + "\n" for r in rows)),
-            ("summary.json", json.dumps(summary, indent=1) + "\n"),
-        ):
-            tmp = out / (fname + ".tmp")
-            tmp.write_text(text)
-            os.replace(tmp, out / fname)
-        print(f"wrote {out}/records.jsonl, summary.json")
+        _write(Path(args.out), {
+            "records.jsonl": "".join(json.dumps(r) + "\n" for r in rows),
+            "summary.json": json.dumps(summary, indent=1) + "\n",
+        })  # fmt: skip
     return 0

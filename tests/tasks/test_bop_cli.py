@@ -62,6 +62,8 @@ def test_bad_input_is_one_line_and_exit_2(dataset, tmp_path, capsys):
     assert "unknown estimator" in err
     err = _one_line_exit_2(capsys, ["export-bop", *SCENE, "--out", str(dataset)])
     assert "exists" in err
+    err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--estimator", "oracle", "--grasp"])
+    assert "grades results files" in err
 
 
 def test_an_eval_run_s_estimates_become_bop_results_and_are_graded(dataset, tmp_path, capsys):
