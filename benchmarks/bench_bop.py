@@ -13,6 +13,10 @@
 4. Each estimator's estimates written as a BOP results file and replayed (`bop:FILE`): the
    largest pose difference and whether every record's flag is the same.
 5. With --export-scenes M, the export of M more scenes (onboarding included), timed alone.
+6. With --grasp-episodes G: G episodes evaluated live with grasping (oracle and
+   --estimators), their estimates written as BOP results files and replayed by grasping on
+   the exported scenes (`eval-bop --grasp`): pose difference, same grasp outcome and same
+   ADD(S)-0.1d flag per record, grasp success live and replayed.
 
 Writes benchmarks/results/bench_bop.json.
 """
@@ -26,8 +30,12 @@ from pathlib import Path
 import numpy as np
 from _cli import Parser, at_least, user_errors, write_run
 
-from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
+from perception.bop.dataset import BopDataset
+from perception.bop.formats import write_results
+from tasks.bop.eval_bop import eval_bop, method_name, summarize, write_bop_results
 from tasks.bop.export import export_bop
+from tasks.bop.grasp_replay import grasp_replay
+from tasks.bop.results_out import records_to_rows
 from tasks.evaluation.config import EvalConfig, check_estimators
 from tasks.evaluation.episode import run_episode
 
@@ -42,9 +50,11 @@ def main() -> None:
     parser.add_argument("--visible", type=float, nargs=2, default=None, metavar=("MIN", "MAX"))
     parser.add_argument("--estimators", default="rgbd")
     parser.add_argument("--export-scenes", type=int, default=0)
+    parser.add_argument("--grasp-episodes", type=int, default=0)
     args = parser.parse_args()
     at_least(1, episodes=args.episodes, clutter=args.clutter)
-    at_least(0, seed=args.seed, export_scenes=args.export_scenes)
+    at_least(0, seed=args.seed, export_scenes=args.export_scenes,
+             grasp_episodes=args.grasp_episodes)  # fmt: skip
     names = tuple(n.strip() for n in args.estimators.split(",") if n.strip())
     check_estimators(names)
     t_start = time.perf_counter()
@@ -105,6 +115,8 @@ def main() -> None:
             ex2 = export_bop(big, Path(tmp) / "big")
             summary["export_big"] = {"scenes": ex2["scenes"], "seconds": ex2["seconds"]}
             print(f"export: {ex2['scenes']} scenes (5 refs each) in {ex2['seconds']:.1f} s")
+        if args.grasp_episodes:
+            summary["grasp_replay"] = _grasp_part(config, args.grasp_episodes, Path(tmp))
     heads = ("estimator", "n", "ADD(S).1d bop", "ADD(S).1d sim", "agree", "AR_MSSD", "AR_MSPD",
              "AR(2)", "AR_MSSD24", "ms")  # fmt: skip
     print("".join(f"{h:>14}" for h in heads))
@@ -115,12 +127,51 @@ def main() -> None:
                  s["median_ms"])  # fmt: skip
         print("".join(f"{c:>14.3f}" if isinstance(c, float) else f"{c!s:>14}" for c in cells))
     for n, r in replay.items():
-        print(
-            f"replay {n}: max |T - T_replayed| {r['max_pose_diff']}, same flags {r['same_flags']}"
-        )
+        print(f"replay {n}: max pose difference {r['max_pose_diff']}, same flags {r['same_flags']}")
     out = RESULTS / "bench_bop.json"
     write_run(out, summary, [], args, t_start)
     print(f"wrote {out}")
+
+
+def _grasp_part(config: EvalConfig, n: int, tmp: Path) -> dict:
+    """Step 6 of the module docstring."""
+    gcfg = config.with_(episodes=n, grasp=True, video=False)
+    root = tmp / "gset"
+    export_bop(gcfg.with_(grasp=False), root, onboarding=False)
+    ds = BopDataset(root)
+    t = time.perf_counter()
+    live = [r for i in range(n) for r in run_episode(gcfg, i).records]
+    live_s = time.perf_counter() - t
+    rows = records_to_rows(live, ds)
+    out = {"episodes": n, "live_s": live_s}
+    for k, name in enumerate(gcfg.estimators):
+        csv = write_results(tmp / f"{method_name(name)}_{ds.name}-test.csv", rows.get(name, []))
+        t = time.perf_counter()
+        back = grasp_replay(root, csv, grasp_stream=k)
+        mine = [r for r in live if r["estimator"] == name]
+        d = [
+            np.abs(np.subtract(a["T_cam_obj_est"], b["T_cam_obj_est"])).max()
+            for a, b in zip(mine, back, strict=True)
+            if a["T_cam_obj_est"] is not None and b["T_cam_obj_est"] is not None
+        ]
+        out[name] = {
+            "n": len(mine),
+            "replay_s": time.perf_counter() - t,
+            "max_pose_diff": float(max(d)) if d else None,
+            "same_grasp": sum(a["grasp_success"] == b["grasp_success"]
+                              for a, b in zip(mine, back, strict=True)),
+            "same_adds_flag": sum(a["adds_or_add_01d"] == b["adds_or_add_01d"]
+                                  for a, b in zip(mine, back, strict=True)),
+            "grasp_success_live": float(np.mean([bool(a["grasp_success"]) for a in mine])),
+            "grasp_success_replay": float(np.mean([bool(b["grasp_success"]) for b in back])),
+        }  # fmt: skip
+        g = out[name]
+        print(
+            f"grasp replay {name}: {g['n']} targets, same grasp {g['same_grasp']}, same "
+            f"ADD(S) flag {g['same_adds_flag']}, success live {g['grasp_success_live']:.3f} "
+            f"replayed {g['grasp_success_replay']:.3f}, max pose difference {g['max_pose_diff']}"
+        )
+    return out
 
 
 if __name__ == "__main__":
