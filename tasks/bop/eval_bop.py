@@ -138,6 +138,8 @@ def eval_bop(
     split: str = "test",
     targets: str = "bop19",
     detections: str | os.PathLike | None = None,
+    detector: str | None = None,
+    detections_out: str | os.PathLike | None = None,
     n_refs: int = 5,
     ref_size: int = 256,
     box_source: str = "depth",
@@ -146,8 +148,11 @@ def eval_bop(
     on_step: Callable[[str], None] | None = None,
 ) -> list[dict]:
     """The records of `estimators` (names, or "bop:RESULTS.csv") on the dataset's targets
-    (module docstring). max_targets: the first so many targets only. seed: the rng of model
-    renders where an object has no onboarding views."""
+    (module docstring). detections: a BOP detections JSON to take the queries' detections
+    from; detector: a detector name (`perception.detectors.make_detector`) to find them with
+    instead (the best it answers); neither: each instance's mask_visib. detections_out: write
+    the detections used as a BOP detections JSON. max_targets: the first so many targets
+    only. seed: the rng of model renders where an object has no onboarding views."""
     step = on_step or (lambda _m: None)
     ds = BopDataset(dataset, split)
     want = ds.targets(targets)
@@ -163,7 +168,15 @@ def eval_bop(
             runners[name] = ResultsReplay(path, want)
         else:
             runners[name] = make_estimator(name)
+    if detections is not None and detector is not None:
+        raise ConfigError("give detections (a file) or a detector, not both")
     dets = _detections(detections)
+    find = None
+    if detector is not None:
+        from perception.detectors import Frame, make_detector
+
+        find = make_detector(detector)
+    used_dets: list[dict] = []
     objects: dict[int, _Object] = {}
     records_of: dict[int, ObjectRecord] = {}
     rows: list[dict] = []
@@ -185,9 +198,19 @@ def eval_bop(
                     box_source=box_source, seed=seed,
                 )  # fmt: skip
             obj, record = objects[o], records_of[o]
+            t_det = time.perf_counter()
             det = dets.get((s, i, o)) if detections is not None else None
-            if detections is None and inst.mask_visib is not None:
+            if find is not None:
+                found = find.detect(Frame(im.rgb, im.K, im.depth), record)
+                det = found[0] if found else None
+            elif detections is None and inst.mask_visib is not None:
                 det = detection_from_mask(inst.mask_visib)
+            if det is not None:
+                used_dets.append({
+                    "scene_id": s, "im_id": i, "obj_id": o, "score": det.score,
+                    "box_xyxy": det.box_xyxy, "mask": det.mask,
+                    "time": time.perf_counter() - t_det,
+                })  # fmt: skip
             query = (
                 None if det is None else Query(im.rgb, im.K, det, im.depth, truth=inst.T_cam_obj)
             )
@@ -201,6 +224,8 @@ def eval_bop(
                     ms = 1e3 * (time.perf_counter() - t)
                 rows.append(_row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms))
         step(f"scene {s} image {i}: {len(obj_ids)} targets")
+    if detections_out is not None:
+        bf.write_detections(detections_out, used_dets)
     return rows
 
 

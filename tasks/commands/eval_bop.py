@@ -36,6 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="BOP 2D detections (e.g. CNOS's) instead of the dataset's mask_visib",
     )  # fmt: skip
     parser.add_argument(
+        "--detector", default=None, metavar="NAME",
+        help="find each target with this detector (a registered name or pkg.module:Class)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--detections-out", default=None, metavar="FILE.json",
+        help="write the detections used as BOP 2D detections (COCO RLE masks)",
+    )  # fmt: skip
+    parser.add_argument(
         "--refs", type=int, default=5,
         help="model renders per object where the dataset has no onboarding views (5)",
     )  # fmt: skip
@@ -151,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
     step = None if args.quiet else (lambda m: print(m, flush=True))
     rows = eval_bop(
         args.dataset, names, split=args.split, targets=args.targets, detections=args.detections,
+        detector=args.detector, detections_out=args.detections_out,
         n_refs=args.refs, ref_size=args.ref_size, box_source=args.box_source,
         max_targets=args.max_targets, on_step=step,
     )  # fmt: skip

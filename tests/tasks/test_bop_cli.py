@@ -62,6 +62,9 @@ def test_bad_input_is_one_line_and_exit_2(dataset, tmp_path, capsys):
     assert "unknown estimator" in err
     err = _one_line_exit_2(capsys, ["export-bop", *SCENE, "--out", str(dataset)])
     assert "exists" in err
+    err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--estimator", "oracle",
+                                    "--detector", "nosuch", "--quiet"])  # fmt: skip
+    assert "unknown detector" in err
     err = _one_line_exit_2(capsys, ["eval-bop", str(dataset), "--estimator", "oracle", "--grasp"])
     assert "grades results files" in err
 

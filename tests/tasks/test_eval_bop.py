@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from perception.bop.dataset import BopDataset
-from perception.bop.formats import BopFormatError, read_results, write_detections, write_results
+from perception.bop.formats import (
+    BopFormatError,
+    read_detections,
+    read_results,
+    write_detections,
+    write_results,
+)
 from perception.detection import detection_from_mask
 from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
 from tasks.bop.export import export_bop
@@ -108,6 +114,13 @@ def test_detections_json_of_the_masks_gives_the_same_records(ds_path, rgbd_rows,
         dets.append({"scene_id": s, "im_id": i, "obj_id": o, "score": 0.9,
                      "box_xyxy": d.box_xyxy, "mask": d.mask})  # fmt: skip
     p = write_detections(tmp_path / f"cnos_{ds.name}-test.json", dets)
+    # the detections an eval used, written out, are the same file's content
+    used = tmp_path / "used.json"
+    eval_bop(ds_path, ["oracle"], detections_out=used, **KW)
+    a, b = read_detections(used), read_detections(p)
+    assert [(x.scene_id, x.obj_id) for x in a] == [(x.scene_id, x.obj_id) for x in b]
+    for x, y in zip(a, b, strict=True):
+        assert np.allclose(x.box_xyxy, y.box_xyxy) and (x.mask == y.mask).all()
     rows = eval_bop(ds_path, ["rgbd"], detections=p, **KW)
     live = [r for r in rgbd_rows if r["estimator"] == "rgbd"]
     for a, b in zip(live, rows, strict=True):
