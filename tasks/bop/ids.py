@@ -8,7 +8,7 @@ the replay of results and the written results.
   (new ones each episode) 1 + SCENE_STRIDE x episode + the object's slot in the scene.
 - the dataset's name: "bg" and 8 hex digits of the scene options (objects, seed, visible,
   clutter, image size, lighting, textured, depth noise), so a results file named for another
-  set of scenes is refused before it is graded on these (`check_dataset_name`).
+  set of scenes is refused before it is graded on these (`tasks.bop.eval_bop`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 from tasks.evaluation.config import EvalConfig
 from tasks.exceptions import ConfigError
 
-__all__ = ["SCENE_STRIDE", "dataset_name", "object_ids", "obj_id_range", "check_dataset_name"]
+__all__ = ["SCENE_STRIDE", "dataset_name", "object_ids"]
 
 SCENE_STRIDE = 100  # procedural obj_ids per scene: scene s holds 100 s + 1 .. 100 s + 100
 
@@ -49,34 +49,3 @@ def object_ids(config: EvalConfig, index: int, scene) -> dict[str, int]:  # noqa
 
     order = {a.name: k for k, a in enumerate(object_source(config))}
     return {n: 1 + order[scene.assets[n].name] for n in scene.objects}
-
-
-def obj_id_range(config: EvalConfig, scene_id: int) -> tuple[int, int]:
-    """The obj_ids scene `scene_id` can hold, [lo, hi], without building it."""
-    if config.objects == "procedural":
-        return 1 + SCENE_STRIDE * scene_id, SCENE_STRIDE * (scene_id + 1)
-    from tasks.evaluation.episode import object_source
-
-    return 1, len(object_source(config))
-
-
-def check_dataset_name(path: str | Path, config: EvalConfig, what: str = "results") -> None:
-    """Raise ConfigError unless the file at `path` is named for `config`'s scenes
-    (METHOD_DATASET-test.csv / .json, DATASET = `dataset_name(config)`)."""
-    from perception.bop.formats import parse_result_name
-
-    want = dataset_name(config)
-    parsed = parse_result_name(path)
-    if parsed is None:
-        raise ConfigError(
-            f"{path}: a BOP {what} file is named METHOD_DATASET-test.csv as bop_toolkit expects; "
-            f"these scenes are dataset {want!r} (dataset_info.json of `boxgrasp export-bop`): "
-            f"rename it, e.g. mymethod_{want}-test{Path(path).suffix}"
-        )
-    if parsed[1] != want:
-        raise ConfigError(
-            f"{path}: {what} for dataset {parsed[1]!r}, but these scenes are {want!r}: the file "
-            "was made on other scenes (another --seed, --objects, --visible, --clutter, "
-            "--image-size, --lighting or --depth-noise); evaluate with the options it was "
-            "exported with (dataset_info.json)"
-        )
