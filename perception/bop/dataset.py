@@ -19,8 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.bop import formats as bf
-from perception.bop.formats import BopFormatError
+from perception.bop.formats import (
+    BopFormatError,
+    gt_pose,
+    read_depth,
+    read_json,
+    read_mask,
+    read_ply,
+    read_rgb,
+)
 from perception.types import ReferenceView
 
 __all__ = [
@@ -172,7 +179,7 @@ class BopDataset:
     def info(self) -> dict:
         """boxgrasp's dataset_info.json ({} for a dataset from elsewhere)."""
         p = self.root / "dataset_info.json"
-        return bf.read_json(p) if p.exists() else {}
+        return read_json(p) if p.exists() else {}
 
     @cached_property
     def scene_ids(self) -> tuple[int, ...]:
@@ -186,7 +193,7 @@ class BopDataset:
     def models_info(self) -> dict[int, dict]:
         """obj_id -> its models_info.json entry (mm, as written)."""
         p = self.root / "models" / "models_info.json"
-        info = bf.read_json(p, int_keys=True)
+        info = read_json(p, int_keys=True)
         for oid, e in info.items():
             if not isinstance(e, dict) or not isinstance(e.get("diameter"), int | float):
                 raise BopFormatError(f"{p}: object {oid} needs a numeric diameter (mm)")
@@ -197,17 +204,17 @@ class BopDataset:
         p = self.root / "models" / f"obj_{obj_id:06d}.ply"
         if not p.exists():
             raise BopFormatError(f"{p}: no model for obj_id {obj_id}")
-        v, _ = bf.read_ply(p)
+        v, _ = read_ply(p)
         check_model_units(v, str(p))
         return v * 1e-3
 
     def _scene(self, scene_id: int) -> tuple[dict, dict, dict]:
         if scene_id not in self._cache:
             d = self.split_dir / f"{scene_id:06d}"
-            cam = bf.read_json(d / "scene_camera.json", int_keys=True)
-            gt = bf.read_json(d / "scene_gt.json", int_keys=True)
+            cam = read_json(d / "scene_camera.json", int_keys=True)
+            gt = read_json(d / "scene_gt.json", int_keys=True)
             p = d / "scene_gt_info.json"
-            info = bf.read_json(p, int_keys=True) if p.exists() else {}
+            info = read_json(p, int_keys=True) if p.exists() else {}
             self._cache = {scene_id: (cam, gt, info)}  # one scene at a time
         return self._cache[scene_id]
 
@@ -223,7 +230,7 @@ class BopDataset:
         if im_id not in cams:
             raise BopFormatError(f"{d}/scene_camera.json: no image {im_id}")
         cam = cams[im_id]
-        rgb = bf.read_rgb(_image_file(d / "rgb", f"{im_id:06d}"))
+        rgb = read_rgb(_image_file(d / "rgb", f"{im_id:06d}"))
         h, w = rgb.shape[:2]
         if "cam_K" not in cam:
             raise BopFormatError(f"{d}/scene_camera.json image {im_id}: no cam_K")
@@ -234,19 +241,19 @@ class BopDataset:
             scale = cam.get("depth_scale")
             if not isinstance(scale, int | float) or not scale > 0:
                 raise BopFormatError(f"{d}/scene_camera.json image {im_id}: needs depth_scale > 0")
-            depth = bf.read_depth(_image_file(depth_dir, f"{im_id:06d}"), float(scale))
+            depth = read_depth(_image_file(depth_dir, f"{im_id:06d}"), float(scale))
             if depth.shape != (h, w):
                 raise BopFormatError(f"{where}: depth {depth.shape} but rgb {(h, w)}")
             check_depth(depth, where)
         T_world_cam = None
         if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-            T_world_cam = np.linalg.inv(bf.gt_pose(cam["cam_R_w2c"], cam["cam_t_w2c"], where))
+            T_world_cam = np.linalg.inv(gt_pose(cam["cam_R_w2c"], cam["cam_t_w2c"], where))
         inst = []
         for gt_id, g in enumerate(gts.get(im_id, [])):
             gw = f"{d.name}/scene_gt.json image {im_id} gt {gt_id}"
             if not isinstance(g, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(g):
                 raise BopFormatError(f"{gw}: needs cam_R_m2c, cam_t_m2c and obj_id")
-            T = bf.gt_pose(g["cam_R_m2c"], g["cam_t_m2c"], gw)
+            T = gt_pose(g["cam_R_m2c"], g["cam_t_m2c"], gw)
             check_pose_in_view(T, K, w, h, gw)
             m = mv = None
             if masks:
@@ -262,7 +269,7 @@ class BopDataset:
     def _mask(p: Path, hw: tuple[int, int]) -> np.ndarray | None:
         if not p.exists():
             return None
-        m = bf.read_mask(p)
+        m = read_mask(p)
         if m.shape != hw:
             raise BopFormatError(f"{p}: mask {m.shape} but the image is {hw}")
         return m
@@ -278,7 +285,7 @@ class BopDataset:
                 for i in self.im_ids(s)
                 for g in self._scene(s)[1].get(i, [])
             ]
-        data = bf.read_json(p)
+        data = read_json(p)
         if not isinstance(data, list):
             raise BopFormatError(f"{p}: a list of {{scene_id, im_id, obj_id, inst_count}}")
         out = []
@@ -301,14 +308,14 @@ class BopDataset:
             d = self.root / "onboarding_static" / f"obj_{obj_id:06d}_{side}"
             if not d.is_dir():
                 continue
-            cams = bf.read_json(d / "scene_camera.json", int_keys=True)
-            gts = bf.read_json(d / "scene_gt.json", int_keys=True)
+            cams = read_json(d / "scene_camera.json", int_keys=True)
+            gts = read_json(d / "scene_gt.json", int_keys=True)
             for im_id in sorted(cams):
                 where = f"{d.name}/{im_id:06d}"
-                rgb = bf.read_rgb(_image_file(d / "rgb", f"{im_id:06d}"))
+                rgb = read_rgb(_image_file(d / "rgb", f"{im_id:06d}"))
                 h, w = rgb.shape[:2]
                 K = check_intrinsics(np.reshape(cams[im_id]["cam_K"], (3, 3)), w, h, where)
-                depth = bf.read_depth(
+                depth = read_depth(
                     _image_file(d / "depth", f"{im_id:06d}"), float(cams[im_id]["depth_scale"])
                 )
                 mask = self._mask(d / "mask_visib" / f"{im_id:06d}_000000.png", (h, w))
@@ -317,7 +324,7 @@ class BopDataset:
                 (g,) = gts[im_id][:1] or [None]
                 if g is None:
                     raise BopFormatError(f"{d}/scene_gt.json image {im_id}: no pose")
-                T = bf.gt_pose(g["cam_R_m2c"], g["cam_t_m2c"], where)
+                T = gt_pose(g["cam_R_m2c"], g["cam_t_m2c"], where)
                 check_pose_in_view(T, K, w, h, where)
                 views.append(ReferenceView(rgb, depth, mask, K, T))
         return views or None
