@@ -178,3 +178,26 @@ def test_depth_png_steps_are_the_depth_scale(tmp_path):
     d = np.array([[0.5, 1.23456]], np.float32)
     write_depth(tmp_path / "d.png", d, 0.1)
     assert np.allclose(read_depth(tmp_path / "d.png", 0.1), [[0.5, 1.2346]], atol=1e-7)
+
+
+def test_a_folder_s_objects_keep_one_obj_id_across_scenes(tmp_path):
+    import trimesh
+
+    from scenes.importer import load_objects
+
+    folder = tmp_path / "objs"
+    folder.mkdir()
+    trimesh.creation.box((0.05, 0.04, 0.03)).export(folder / "a_box.obj")
+    trimesh.creation.cylinder(radius=0.025, height=0.08, sections=32).export(folder / "b_can.obj")
+    trimesh.creation.box((0.07, 0.03, 0.02)).export(folder / "c_bar.obj")
+    names = [a.name for a in load_objects(folder)]
+    cfg = CONFIG.with_(objects=str(folder), clutter=2, episodes=3, n_refs=2)
+    out = tmp_path / "set"
+    export_bop(cfg, out, onboarding=False)
+    ds = BopDataset(out)
+    assert set(ds.models_info) <= {1, 2, 3}
+    for oid, obj in ds.info["objects"].items():
+        assert obj["name"] == names[int(oid) - 1]
+    for s in ds.scene_ids:
+        ids = [x.obj_id for x in ds.image(s, 0, masks=False).instances]
+        assert len(ids) == 2 and all(1 <= i <= 3 for i in ids)
