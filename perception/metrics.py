@@ -4,7 +4,9 @@ error: pass T_est = None, or a pose holding NaN, and the error is inf.
 ADD and ADD-S: Hinterstoisser et al., ACCV 2012. ADD-S uses the closest model point, for
 symmetric objects. MSSD and MSPD: Hodan et al., "BOP Challenge 2020 on 6D Object
 Localization", ECCVW 2020 (defined for the BOP Challenge 2019), over an object's symmetry
-transformations as `perception.bop.models.symmetry_transforms` samples them. Proj2D:
+transformations as `perception.bop.models.symmetry_transforms` samples them. VSD: Hodan
+et al., ECCVW 2016 and ECCV 2018, in BOP 2019's form (step cost, missing depth counted
+visible). Proj2D:
 Brachmann et al., CVPR 2016. AUC over 0 to 10 cm: Xiang et al. (PoseCNN), RSS 2018.
 Model points are the mesh vertices; the diameter is their maximum pairwise distance, not the
 box diagonal.
@@ -25,6 +27,7 @@ __all__ = [
     "add_up_to",
     "mssd",
     "mspd",
+    "vsd",
     "proj2d",
     "rotation_error_deg",
     "translation_error_cm",
@@ -191,6 +194,54 @@ def mspd(
     with np.errstate(invalid="ignore"):
         e = _max_over_points_min_over_symmetries(pts, T_gt, T_est, S, uv)
     return np.where(failed | np.isnan(e), np.inf, e)
+
+
+def _distance_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Distance from the camera centre [H, W] of depth along the optical axis [H, W]."""
+    h, w = depth.shape
+    u = (np.arange(w) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h) - K[1, 2]) / K[1, 1]
+    return depth * np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1.0)
+
+
+def vsd(
+    depth_test: np.ndarray,
+    depth_est: np.ndarray,
+    depth_gt: np.ndarray,
+    K: np.ndarray,
+    diameter_m: float,
+    taus: np.ndarray,
+    delta_m: float = 0.015,
+) -> np.ndarray:
+    """VSD [T] (in [0, 1], one per tolerance tau): the share of the union of the object's
+    visible surfaces under the estimate and the truth where they disagree.
+
+    depth_test [H, W]: the test image's depth (metres, 0: no reading); depth_est, depth_gt
+    [H, W]: the model rendered alone at the estimated and the true pose (0: not the
+    object); K [3, 3]. A pixel of a render is visible where it lies at most delta_m behind
+    the test depth or the test has no reading there (BOP 2019's visibility); the estimate is
+    also visible where the truth is. Per tau (a share of the diameter): the intersection's
+    pixels whose distances differ by tau x diameter or more, plus the pixels in one visible
+    surface only, over the union; 1 where the union is empty."""
+    K = check_intrinsics(K, InvalidInputError)
+    d_test, d_est, d_gt = (np.asarray(d, np.float64) for d in (depth_test, depth_est, depth_gt))
+    if not (d_test.ndim == 2 and d_test.shape == d_est.shape == d_gt.shape):
+        raise InvalidInputError(
+            f"depths must be three [H, W] of one size, got {d_test.shape}, {d_est.shape}, "
+            f"{d_gt.shape}"
+        )
+    check_number(diameter_m, "diameter_m", 0, low_open=True, error=InvalidInputError)
+    taus = np.asarray(taus, np.float64).reshape(-1)
+    t, e, g = (_distance_image(np.nan_to_num(d), K) for d in (d_test, d_est, d_gt))
+    visib_gt = ((g - t <= delta_m) | (t == 0)) & (g > 0)
+    visib_est = (((e - t <= delta_m) | (t == 0)) & (e > 0)) | (visib_gt & (e > 0))
+    inter = visib_gt & visib_est
+    union = int((visib_gt | visib_est).sum())
+    if union == 0:
+        return np.ones(len(taus))
+    comp = union - int(inter.sum())
+    dists = np.abs(g[inter] - e[inter]) / diameter_m
+    return np.array([(int((dists >= tau).sum()) + comp) / union for tau in taus])
 
 
 def adds(

@@ -6,11 +6,13 @@ thresholds (bop_toolkit scripts/eval_bop19_pose.py and eval_bop24_pose.py).
 - MSSD (BOP 2024, absolute): correct below th mm, th = 2, 4, ..., 20.
 - MSPD: the error scaled to a 640-pixel-wide image (x 640 / width), correct below
   th px, th = 5, 10, ..., 50.
+- VSD (BOP 2019): per misalignment tolerance tau = 0.05, ..., 0.50 of the diameter (delta
+  15 mm), correct below th = 0.05, ..., 0.50; AR_VSD averages over every (tau, th).
 - Recall at a threshold: the share of the ground-truth instances whose estimate's error is
   strictly below it (a missing or failed estimate is an infinite error); AR of an error: the
-  mean recall over its thresholds; AR: the mean of the errors' ARs. BOP's AR also averages
-  AR_VSD, which needs a depth renderer of the model; `AR` here is over MSSD and MSPD only,
-  and says so in its name (`AR_MSSD_MSPD`).
+  mean recall over its thresholds; `AR` (BOP 2019's): the mean of AR_VSD, AR_MSSD and AR_MSPD
+  where VSD was computed (it needs a depth render of the model per estimate);
+  `AR_MSSD_MSPD`: the mean of the two others, always.
 - Instances visible less than `min_visib` (0.1 in BOP 2019's test targets) are not counted.
 
 One estimate per ground-truth instance: boxgrasp's records are per (target, estimator), so
@@ -28,6 +30,9 @@ __all__ = [
     "MSSD_TH_REL",
     "MSSD_TH_MM_BOP24",
     "MSPD_TH_PX",
+    "VSD_TAUS",
+    "VSD_TH",
+    "VSD_DELTA_M",
     "recall_curve",
     "average_recall",
     "bop_scores",
@@ -36,6 +41,9 @@ __all__ = [
 MSSD_TH_REL = tuple(round(0.05 * k, 2) for k in range(1, 11))  # x diameter
 MSSD_TH_MM_BOP24 = tuple(float(k) for k in range(2, 21, 2))  # mm
 MSPD_TH_PX = tuple(float(k) for k in range(5, 51, 5))  # px at 640 wide
+VSD_TAUS = MSSD_TH_REL  # x diameter
+VSD_TH = MSSD_TH_REL
+VSD_DELTA_M = 0.015
 
 
 def recall_curve(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
@@ -67,14 +75,16 @@ def bop_scores(
     image_width: np.ndarray | int,
     visib_fract: np.ndarray | None = None,
     *,
+    vsd_errors: np.ndarray | None = None,
     min_visib: float = 0.1,
 ) -> dict[str, float | int]:
     """BOP's scores of N estimates (module docstring): AR_MSSD, AR_MSPD, AR_MSSD_MSPD (their
     mean), AR_MSSD_bop24 (absolute thresholds) and n (instances counted).
 
     mssd_m [N] metres, mspd_px [N] pixels (inf: no estimate), diameter_m [N] (or one),
-    image_width [N] (or one) pixels, visib_fract [N] or None (count all). With no instance
-    left every score is NaN and n is 0."""
+    image_width [N] (or one) pixels, visib_fract [N] or None (count all), vsd_errors
+    [N, len(VSD_TAUS)] or None (then no AR_VSD or AR). With no instance left every score is
+    NaN and n is 0."""
     e_s = np.asarray(mssd_m, np.float64).reshape(-1)
     e_p = np.asarray(mspd_px, np.float64).reshape(-1)
     n = len(e_s)
@@ -94,13 +104,24 @@ def bop_scores(
         nan = float("nan")
         return {"AR_MSSD": nan, "AR_MSPD": nan, "AR_MSSD_MSPD": nan, "AR_MSSD_bop24": nan, "n": 0}
     e_s, e_p, d, w = e_s[keep], e_p[keep], d[keep], w[keep]
+    out: dict[str, float | int] = {}
+    if vsd_errors is not None:
+        e_v = np.asarray(vsd_errors, np.float64)
+        if e_v.shape != (n, len(VSD_TAUS)):
+            raise InvalidInputError(f"vsd_errors must be [{n}, {len(VSD_TAUS)}], got {e_v.shape}")
+        e_v = e_v[keep]
+        out["AR_VSD"] = float(np.mean([average_recall(e_v[:, k], np.asarray(VSD_TH))
+                                       for k in range(len(VSD_TAUS))]))  # fmt: skip
     ar_mssd = average_recall(e_s, d[:, None] * np.asarray(MSSD_TH_REL))
     ar_mspd = average_recall(e_p * 640.0 / w, np.asarray(MSPD_TH_PX))
     ar_24 = average_recall(e_s * 1e3, np.asarray(MSSD_TH_MM_BOP24))
+    if "AR_VSD" in out:
+        out["AR"] = (out["AR_VSD"] + ar_mssd + ar_mspd) / 3.0
     return {
         "AR_MSSD": ar_mssd,
         "AR_MSPD": ar_mspd,
         "AR_MSSD_MSPD": 0.5 * (ar_mssd + ar_mspd),
         "AR_MSSD_bop24": ar_24,
+        **out,
         "n": int(keep.sum()),
     }

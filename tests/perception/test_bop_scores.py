@@ -12,9 +12,15 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from perception.bop.models import model_info, symmetry_transforms
-from perception.bop.scores import MSSD_TH_REL, average_recall, bop_scores, recall_curve
+from perception.bop.scores import (
+    MSSD_TH_REL,
+    VSD_TAUS,
+    average_recall,
+    bop_scores,
+    recall_curve,
+)
 from perception.exceptions import InvalidInputError
-from perception.metrics import mspd, mssd
+from perception.metrics import mspd, mssd, vsd
 
 K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
 A, B, C = 0.08, 0.05, 0.03  # a box's extents (m)
@@ -161,3 +167,43 @@ def test_recall_and_ar_at_bop_s_thresholds_by_hand():
     assert bop_scores([0.0], [4.0], d, 320)["AR_MSPD"] == pytest.approx(0.9)
     with pytest.raises(InvalidInputError, match="NaN"):
         recall_curve([np.nan], [1.0])
+
+
+def _plate(z: float, u0: int, size: int = 10, hw=(48, 64)) -> np.ndarray:
+    d = np.zeros(hw)
+    d[19 : 19 + size, u0 : u0 + size] = z
+    return d
+
+
+K_SMALL = np.array([[500.0, 0, 31.5], [0, 500.0, 23.5], [0, 0, 1]])
+
+
+def test_vsd_of_a_plate_pushed_back_by_a_tenth_of_its_diameter_by_hand():
+    gt = _plate(0.5, 27)
+    est = _plate(0.51, 27)  # 10 mm behind: still visible (delta 15 mm)
+    taus = np.asarray(VSD_TAUS)
+    e = vsd(gt, est, gt, K_SMALL, 0.1, taus)
+    # distances differ by 0.01 m x (ray factor >= 1) = 0.1+ diameters: wrong for tau <= 0.1
+    assert list(e) == [1.0, 1.0] + [0.0] * 8
+    assert list(vsd(gt, gt, gt, K_SMALL, 0.1, taus)) == [0.0] * 10
+
+
+def test_vsd_of_a_plate_moved_half_its_width_sideways_by_hand():
+    gt = _plate(0.5, 27)
+    est = _plate(0.5, 32)  # half of the 10 columns overlap
+    e = vsd(gt, est, gt, K_SMALL, 0.1, [0.5])
+    # union 15 x 10 px, intersection 5 x 10: (0 + 100) / 150
+    assert e[0] == pytest.approx(100 / 150)
+    # where the scene's depth hides the estimate (an occluder 5 cm in front) it is not seen
+    scene = gt.copy()
+    scene[19:29, 37:42] = 0.45
+    assert vsd(scene, est, gt, K_SMALL, 0.1, [0.5])[0] == pytest.approx(50 / 100)
+    assert vsd(gt, np.zeros_like(gt), np.zeros_like(gt), K_SMALL, 0.1, [0.5])[0] == 1.0
+
+
+def test_ar_over_vsd_mssd_and_mspd():
+    s = bop_scores([0.0], [0.0], 0.1, 640, vsd_errors=[[0.2] * 10])
+    # 0.2 passes th 0.25 .. 0.5: 6 of 10, for every tau
+    assert s["AR_VSD"] == pytest.approx(0.6)
+    assert s["AR"] == pytest.approx((0.6 + 1.0 + 1.0) / 3)
+    assert "AR" not in bop_scores([0.0], [0.0], 0.1, 640)
