@@ -10,6 +10,7 @@
 3. The sim's own evaluation of the same episodes (`run_episode`, no grasp): ADD(S)-0.1d per
    estimator and the share of targets whose ADD(S)-0.1d flag agrees with eval-bop's (the
    export's depth PNG rounds depth to 0.05 mm, which an estimator may feel).
+   VSD's cost: eval-bop of the oracle with and without VSD, the difference per estimate.
 4. Each estimator's estimates written as a BOP results file and replayed (`bop:FILE`): the
    largest pose difference and whether every record's flag is the same.
 5. With --export-scenes M, the export of M more scenes (onboarding included), timed alone.
@@ -73,6 +74,14 @@ def main() -> None:
         t = time.perf_counter()
         rows = eval_bop(root, all_names)
         summary["eval_bop_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        eval_bop(root, ["oracle"])
+        t_plain = time.perf_counter() - t
+        t = time.perf_counter()
+        with_vsd = eval_bop(root, ["oracle"], vsd=True)
+        summary["vsd_ms_per_estimate"] = 1e3 * (time.perf_counter() - t - t_plain) / len(with_vsd)
+        summary["oracle_AR_VSD"] = summarize(with_vsd)["oracle"]["all"].get("AR_VSD")
+        print(f"VSD: {summary['vsd_ms_per_estimate']:.1f} ms per estimate (two 640x480 renders)")
         scores = summarize(rows)
         summary["eval_bop"] = {n: s["all"] for n, s in scores.items()}
         t = time.perf_counter()

@@ -36,7 +36,7 @@ from perception.bop.replay import ResultsReplay
 from perception.bop.scores import bop_scores
 from perception.detection import detection_from_mask
 from perception.estimators.base import make_estimator, registration_features
-from perception.metrics import add, adds, diameter, mspd, mssd, proj2d
+from perception.metrics import add, adds, diameter, mspd, mssd, proj2d, vsd
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 from tasks.evaluation.estimation import estimate_pose
@@ -144,6 +144,7 @@ def eval_bop(
     ref_size: int = 256,
     box_source: str = "depth",
     max_targets: int | None = None,
+    vsd: bool = False,
     seed: int = 0,
     on_step: Callable[[str], None] | None = None,
 ) -> list[dict]:
@@ -152,7 +153,8 @@ def eval_bop(
     from; detector: a detector name (`perception.detectors.make_detector`) to find them with
     instead (the best it answers); neither: each instance's mask_visib. detections_out: write
     the detections used as a BOP detections JSON. max_targets: the first so many targets
-    only. seed: the rng of model renders where an object has no onboarding views."""
+    only. vsd: compute VSD too (two depth renders of the model per estimate, `_vsd`).
+    seed: the rng of model renders where an object has no onboarding views."""
     step = on_step or (lambda _m: None)
     ds = BopDataset(dataset, split)
     want = ds.targets(targets)
@@ -222,11 +224,39 @@ def eval_bop(
                 else:
                     T_est, conf, failure = estimate_pose(runner, query, record)
                     ms = 1e3 * (time.perf_counter() - t)
-                rows.append(_row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms))
+                row = _row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms)
+                if vsd:
+                    row["vsd"] = _vsd(ds, o, obj, im, inst.T_cam_obj, T_est)
+                rows.append(row)
         step(f"scene {s} image {i}: {len(obj_ids)} targets")
     if detections_out is not None:
         bf.write_detections(detections_out, used_dets)
     return rows
+
+
+def _vsd(ds: BopDataset, obj_id: int, obj: _Object, im, T_gt, T_est) -> list[float] | None:  # noqa: ANN001
+    """VSD errors [len(VSD_TAUS)] of one estimate (1.0 each for a failed one), the model's
+    depth rendered by MuJoCo (`sim.object_view`); None where the image has no depth or its
+    K is not one MuJoCo's camera makes (square pixels, principal point at the centre)."""
+    from perception.bop.scores import VSD_DELTA_M, VSD_TAUS
+
+    if T_est is None:
+        return [1.0] * len(VSD_TAUS)
+    h, w = im.rgb.shape[:2]
+    K = im.K
+    centred = abs(K[0, 2] - (w - 1) / 2) < 0.5 and abs(K[1, 2] - (h - 1) / 2) < 0.5
+    if im.depth is None or not centred or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+        return None
+    from sim.camera import fovy_from_intrinsics
+    from sim.object_view import ObjectViewRenderer
+
+    with ObjectViewRenderer(
+        _asset(ds, obj_id, obj), w, h, fovy_from_intrinsics(K, h), light_dir=None,
+        multisamples=0,
+    ) as r:  # fmt: skip
+        d_gt, d_est = r.render(T_gt).depth, r.render(np.asarray(T_est)).depth
+    e = vsd(im.depth, d_est, d_gt, K, obj.diameter, VSD_TAUS, VSD_DELTA_M)
+    return [float(x) for x in e]
 
 
 def _row(s, i, o, obj: _Object, inst, im, name, T_est, conf, failure, ms) -> dict:  # noqa: ANN001
@@ -254,9 +284,11 @@ def _inf(v: float | None) -> float:
 
 def _group_scores(rows: list[dict]) -> dict:
     visib = [1.0 if r["visib_fract"] is None else r["visib_fract"] for r in rows]
+    with_vsd = all(r.get("vsd") is not None for r in rows)
     s = bop_scores(
         [_inf(r["mssd_m"]) for r in rows], [_inf(r["mspd_px"]) for r in rows],
         [r["diameter_m"] for r in rows], [r["image_width"] for r in rows], visib,
+        vsd_errors=[r["vsd"] for r in rows] if with_vsd else None,
     )  # fmt: skip
     ms = [r["estimate_ms"] for r in rows if r["estimate_ms"] is not None]
     return {
@@ -271,8 +303,9 @@ def _group_scores(rows: list[dict]) -> dict:
 
 def summarize(rows: list[dict]) -> dict:
     """{estimator: {"all": scores, "objects": {obj_id: scores}}} of eval_bop's records
-    (scores: n, adds_or_add_01d, AR_MSSD, AR_MSPD, AR_MSSD_MSPD, AR_MSSD_bop24, n_bop (the
-    instances BOP counts: visible at least 0.1), failed, median_ms)."""
+    (scores: n, adds_or_add_01d, AR_MSSD, AR_MSPD, AR_MSSD_MSPD, AR_MSSD_bop24, AR_VSD and AR
+    where every record has VSD, n_bop (the instances BOP counts: visible at least 0.1),
+    failed, median_ms)."""
     out: dict[str, dict] = {}
     for name in dict.fromkeys(r["estimator"] for r in rows):
         mine = [r for r in rows if r["estimator"] == name]

@@ -49,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--ref-size", type=int, default=256, help="render size of those (256)")
     parser.add_argument("--box-source", default="depth", choices=("depth", "rgb", "true"))
+    parser.add_argument(
+        "--vsd", action="store_true",
+        help="compute VSD too (two MuJoCo depth renders of the model per estimate) and BOP "
+        "2019's AR over VSD, MSSD and MSPD",
+    )  # fmt: skip
     parser.add_argument("--max-targets", type=int, default=None, help="the first N targets only")
     parser.add_argument(
         "--bop-results", default=None, metavar="DIR",
@@ -77,14 +82,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def print_table(summary: dict) -> None:
     """One line per estimator: n, ADD(S)-0.1d, AR_MSSD, AR_MSPD, their mean, BOP24 MSSD."""
     keys = ("n", "adds_or_add_01d", "AR_MSSD", "AR_MSPD", "AR_MSSD_MSPD", "AR_MSSD_bop24",
-            "median_ms")  # fmt: skip
-    heads = ("n", "ADD(S)-0.1d", "AR_MSSD", "AR_MSPD", "AR(MSSD,MSPD)", "AR_MSSD_24", "ms")
+            "AR_VSD", "AR", "median_ms")  # fmt: skip
+    heads = ("n", "ADD(S)-0.1d", "AR_MSSD", "AR_MSPD", "AR(MSSD,MSPD)", "AR_MSSD_24", "AR_VSD",
+             "AR", "ms")  # fmt: skip
     print(f"{'estimator':<24}" + "".join(f"{h:>14}" for h in heads))
     for name, s in summary.items():
         a = s["all"]
         cells = []
         for k in keys:
-            v = a[k]
+            v = a.get(k)
             if v is None or (isinstance(v, float) and v != v):
                 cells.append("-")
             elif k == "n":
@@ -161,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         args.dataset, names, split=args.split, targets=args.targets, detections=args.detections,
         detector=args.detector, detections_out=args.detections_out,
         n_refs=args.refs, ref_size=args.ref_size, box_source=args.box_source,
-        max_targets=args.max_targets, on_step=step,
+        max_targets=args.max_targets, vsd=args.vsd, on_step=step,
     )  # fmt: skip
     summary = summarize(rows)
     print_table(summary)

@@ -52,6 +52,21 @@ def test_the_oracle_s_poses_score_zero_and_full_recall(rgbd_rows):
     assert s["adds_or_add_01d"] == 1.0
 
 
+def test_vsd_of_the_oracle_is_zero_and_of_a_shifted_pose_is_not(ds_path, tmp_path):
+    rows = eval_bop(ds_path, ["oracle"], vsd=True, max_targets=1, **KW)
+    assert rows[0]["vsd"] == [0.0] * 10
+    s = summarize(rows)["oracle"]["all"]
+    assert s["AR_VSD"] == 1.0 and s["AR"] == 1.0
+    ds = BopDataset(ds_path)
+    T = np.asarray(rows[0]["T_cam_obj_est"])
+    T[0, 3] += 0.5 * rows[0]["diameter_m"]  # half a diameter sideways
+    p = write_results(tmp_path / f"x_{ds.name}-test.csv",
+                      [{"scene_id": rows[0]["scene_id"], "im_id": 0, "obj_id": rows[0]["obj_id"],
+                        "score": 1.0, "T_cam_obj": T}])  # fmt: skip
+    (far,) = eval_bop(ds_path, [f"bop:{p}"], vsd=True, max_targets=1, **KW)
+    assert min(far["vsd"]) > 0.3
+
+
 def test_results_written_and_replayed_give_the_same_records(ds_path, rgbd_rows, tmp_path):
     ds = BopDataset(ds_path)
     paths = write_bop_results(rgbd_rows, tmp_path, ds.name)
