@@ -36,7 +36,7 @@ from perception.bop.replay import ResultsReplay
 from perception.bop.scores import bop_scores
 from perception.detection import detection_from_mask
 from perception.estimators.base import make_estimator, registration_features
-from perception.metrics import add, adds, diameter, mspd, mssd, proj2d, vsd
+from perception.metrics import add, adds, mspd, mssd, proj2d, vsd
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 from tasks.evaluation.estimation import estimate_pose
@@ -68,7 +68,8 @@ class _Object:
             raise BopFormatError(f"{ds.root}/models/models_info.json: no object {obj_id}")
         info = ds.models_info[obj_id]
         self.points = ds.model_points(obj_id)
-        self.diameter = diameter(self.points)
+        # BOP's thresholds use models_info's diameter (mm), not one recomputed here
+        self.diameter = float(info["diameter"]) * 1e-3
         self.S = symmetry_transforms(info)
         extra = ds.info.get("objects", {}).get(str(obj_id), {}) if ds.info else {}
         self.symmetric = bool(extra.get("symmetric", len(self.S) > 1))
