@@ -275,8 +275,9 @@ class BopDataset:
         return m
 
     def targets(self, version: str = "bop19") -> list[tuple[int, int, int]]:
-        """(scene_id, im_id, obj_id) of test_targets_bop19.json (each instance of inst_count),
-        or of every annotated instance where the dataset has no targets file."""
+        """(scene_id, im_id, obj_id) of test_targets_{version}.json: BOP 2019's lists each
+        object (repeated inst_count times), BOP 2024's lists images (every annotated instance
+        in them); every annotated instance where the dataset has no such file."""
         p = self.root / f"test_targets_{version}.json"
         if not p.exists():
             return [
@@ -289,6 +290,15 @@ class BopDataset:
         if not isinstance(data, list):
             raise BopFormatError(f"{p}: a list of {{scene_id, im_id, obj_id, inst_count}}")
         out = []
+        if data and isinstance(data[0], dict) and "obj_id" not in data[0]:
+            # BOP 2024's targets name images only: every annotated instance in them
+            for k, t in enumerate(data):
+                try:
+                    s, i = int(t["scene_id"]), int(t["im_id"])
+                except (KeyError, TypeError, ValueError):
+                    raise BopFormatError(f"{p} entry {k}: needs integer scene_id, im_id") from None
+                out.extend((s, i, int(g["obj_id"])) for g in self._scene(s)[1].get(i, []))
+            return out
         for k, t in enumerate(data):
             try:
                 ids = int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"])

@@ -108,6 +108,14 @@ def test_gt_poses_project_onto_their_masks_pixel_by_pixel(exported):
     assert checked >= 2
 
 
+def test_bop19_and_bop24_targets_name_the_same_instances_here(exported):
+    ds = BopDataset(exported[0])
+    t19, t24 = ds.targets("bop19"), ds.targets("bop24")
+    assert len(t19) == CONFIG.episodes  # the eval's one target per scene
+    assert set(t19) <= set(t24)  # bop24: every annotated object of each image
+    assert len(t24) == CONFIG.episodes * CONFIG.clutter
+
+
 def test_onboarding_views_are_the_eval_s_references(exported):
     from perception.references import render_references
     from tasks.evaluation.config import phase_rng
