@@ -154,7 +154,7 @@ def eval_bop(
     from; detector: a detector name (`perception.detectors.make_detector`) to find them with
     instead (the best it answers); neither: each instance's mask_visib. detections_out: write
     the detections used as a BOP detections JSON. max_targets: the first so many targets
-    only. vsd: compute VSD too (two depth renders of the model per estimate, `_vsd`).
+    only. vsd: compute VSD too (depth renders of the model, `_VsdRenders`).
     seed: the rng of model renders where an object has no onboarding views."""
     step = on_step or (lambda _m: None)
     ds = BopDataset(dataset, split)
@@ -186,78 +186,118 @@ def eval_bop(
     by_image: dict[tuple[int, int], list[int]] = {}
     for s, i, o in want:
         by_image.setdefault((s, i), []).append(o)
-    for (s, i), obj_ids in by_image.items():
-        im = ds.image(s, i)
-        used: set[int] = set()
-        for o in obj_ids:
-            inst = next((x for x in im.instances if x.obj_id == o and x.gt_id not in used), None)
-            if inst is None:
-                raise BopFormatError(f"scene {s} image {i}: target obj_id {o} has no ground truth")
-            used.add(inst.gt_id)
-            if o not in objects:
-                objects[o] = _Object(ds, o)
-                records_of[o] = _register(
-                    ds, o, objects[o], estimators, n_refs=n_refs, ref_size=ref_size,
-                    box_source=box_source, seed=seed,
-                )  # fmt: skip
-            obj, record = objects[o], records_of[o]
-            t_det = time.perf_counter()
-            det = dets.get((s, i, o)) if detections is not None else None
-            if find is not None:
-                found = find.detect(Frame(im.rgb, im.K, im.depth), record)
-                det = found[0] if found else None
-            elif detections is None and inst.mask_visib is not None:
-                det = detection_from_mask(inst.mask_visib)
-            if det is not None:
-                used_dets.append({
-                    "scene_id": s, "im_id": i, "obj_id": o, "score": det.score,
-                    "box_xyxy": det.box_xyxy, "mask": det.mask,
-                    "time": time.perf_counter() - t_det,
-                })  # fmt: skip
-            query = (
-                None if det is None else Query(im.rgb, im.K, det, im.depth, truth=inst.T_cam_obj)
-            )
-            for name, runner in runners.items():
-                t = time.perf_counter()
-                if isinstance(runner, ResultsReplay):
-                    T_est, conf, failure, time_s = runner.pose(s, i, o)
-                    ms = 1e3 * time_s if time_s >= 0 else float("nan")
-                else:
-                    T_est, conf, failure = estimate_pose(runner, query, record)
-                    ms = 1e3 * (time.perf_counter() - t)
-                row = _row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms)
-                if vsd:
-                    row["vsd"] = _vsd(ds, o, obj, im, inst.T_cam_obj, T_est)
-                rows.append(row)
-        step(f"scene {s} image {i}: {len(obj_ids)} targets")
+    renders = _VsdRenders(ds) if vsd else None
+    try:
+        for (s, i), obj_ids in by_image.items():
+            im = ds.image(s, i)
+            used: set[int] = set()
+            for o in obj_ids:
+                inst = next(
+                    (x for x in im.instances if x.obj_id == o and x.gt_id not in used), None
+                )
+                if inst is None:
+                    raise BopFormatError(
+                        f"scene {s} image {i}: target obj_id {o} has no ground truth"
+                    )
+                used.add(inst.gt_id)
+                if o not in objects:
+                    objects[o] = _Object(ds, o)
+                    records_of[o] = _register(
+                        ds, o, objects[o], estimators, n_refs=n_refs, ref_size=ref_size,
+                        box_source=box_source, seed=seed,
+                    )  # fmt: skip
+                obj, record = objects[o], records_of[o]
+                t_det = time.perf_counter()
+                det = dets.get((s, i, o)) if detections is not None else None
+                if find is not None:
+                    found = find.detect(Frame(im.rgb, im.K, im.depth), record)
+                    det = found[0] if found else None
+                elif detections is None and inst.mask_visib is not None:
+                    det = detection_from_mask(inst.mask_visib)
+                if det is not None:
+                    used_dets.append({
+                        "scene_id": s, "im_id": i, "obj_id": o, "score": det.score,
+                        "box_xyxy": det.box_xyxy, "mask": det.mask,
+                        "time": time.perf_counter() - t_det,
+                    })  # fmt: skip
+                query = (
+                    None
+                    if det is None
+                    else Query(im.rgb, im.K, det, im.depth, truth=inst.T_cam_obj)
+                )
+                for name, runner in runners.items():
+                    t = time.perf_counter()
+                    if isinstance(runner, ResultsReplay):
+                        T_est, conf, failure, time_s = runner.pose(s, i, o)
+                        ms = 1e3 * time_s if time_s >= 0 else float("nan")
+                    else:
+                        T_est, conf, failure = estimate_pose(runner, query, record)
+                        ms = 1e3 * (time.perf_counter() - t)
+                    row = _row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms)
+                    if renders is not None:
+                        row["vsd"] = renders.errors(o, obj, im, inst.gt_id, inst.T_cam_obj, T_est)
+                    rows.append(row)
+            step(f"scene {s} image {i}: {len(obj_ids)} targets")
+    finally:
+        if renders is not None:
+            renders.close()
     if detections_out is not None:
         bf.write_detections(detections_out, used_dets)
     return rows
 
 
-def _vsd(ds: BopDataset, obj_id: int, obj: _Object, im, T_gt, T_est) -> list[float] | None:  # noqa: ANN001
-    """VSD errors [len(VSD_TAUS)] of one estimate (1.0 each for a failed one), the model's
-    depth rendered by MuJoCo (`sim.object_view`); None where the image has no depth or its
-    K is not one MuJoCo's camera makes (square pixels, principal point at the centre)."""
-    from perception.bop.scores import VSD_DELTA_M, VSD_TAUS
+class _VsdRenders:
+    """Depth renders of models for VSD: one MuJoCo renderer per object, the last few kept
+    (building one, its GL context and model upload, costs more than its renders), and the
+    true pose's render once per target."""
 
-    if T_est is None:
-        return [1.0] * len(VSD_TAUS)
-    h, w = im.rgb.shape[:2]
-    K = im.K
-    centred = abs(K[0, 2] - (w - 1) / 2) < 0.5 and abs(K[1, 2] - (h - 1) / 2) < 0.5
-    if im.depth is None or not centred or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
-        return None
-    from sim.camera import fovy_from_intrinsics
-    from sim.object_view import ObjectViewRenderer
+    KEEP = 3
 
-    with ObjectViewRenderer(
-        _asset(ds, obj_id, obj), w, h, fovy_from_intrinsics(K, h), light_dir=None,
-        multisamples=0,
-    ) as r:  # fmt: skip
-        d_gt, d_est = r.render(T_gt).depth, r.render(np.asarray(T_est)).depth
-    e = vsd(im.depth, d_est, d_gt, K, obj.diameter, VSD_TAUS, VSD_DELTA_M)
-    return [float(x) for x in e]
+    def __init__(self, ds: BopDataset) -> None:
+        self.ds = ds
+        self.renderers: dict[tuple, object] = {}
+        self.gt_key: tuple | None = None
+        self.gt_depth: np.ndarray | None = None
+
+    def _renderer(self, obj_id: int, obj: _Object, w: int, h: int, K: np.ndarray):  # noqa: ANN202
+        from sim.camera import fovy_from_intrinsics
+        from sim.object_view import ObjectViewRenderer
+
+        key = (obj_id, w, h, float(K[1, 1]))
+        if key not in self.renderers:
+            if len(self.renderers) >= self.KEEP:
+                self.renderers.pop(next(iter(self.renderers))).close()
+            self.renderers[key] = ObjectViewRenderer(
+                _asset(self.ds, obj_id, obj), w, h, fovy_from_intrinsics(K, h), light_dir=None,
+                multisamples=0,
+            )  # fmt: skip
+        return self.renderers[key]
+
+    def errors(self, obj_id: int, obj: _Object, im, gt_id: int, T_gt, T_est) -> list[float] | None:  # noqa: ANN001
+        """VSD errors [len(VSD_TAUS)] of one estimate (1.0 each for a failed one); None where
+        the image has no depth or its K is not one MuJoCo's camera makes (square pixels,
+        principal point at the centre)."""
+        from perception.bop.scores import VSD_DELTA_M, VSD_TAUS
+
+        if T_est is None:
+            return [1.0] * len(VSD_TAUS)
+        h, w = im.rgb.shape[:2]
+        K = im.K
+        centred = abs(K[0, 2] - (w - 1) / 2) < 0.5 and abs(K[1, 2] - (h - 1) / 2) < 0.5
+        if im.depth is None or not centred or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+            return None
+        r = self._renderer(obj_id, obj, w, h, K)
+        key = (im.scene_id, im.im_id, gt_id)
+        if self.gt_key != key:
+            self.gt_key, self.gt_depth = key, r.render(T_gt).depth
+        d_est = r.render(np.asarray(T_est)).depth
+        e = vsd(im.depth, d_est, self.gt_depth, K, obj.diameter, VSD_TAUS, VSD_DELTA_M)
+        return [float(x) for x in e]
+
+    def close(self) -> None:
+        for r in self.renderers.values():
+            r.close()
+        self.renderers.clear()
 
 
 def _row(s, i, o, obj: _Object, inst, im, name, T_est, conf, failure, ms) -> dict:  # noqa: ANN001
