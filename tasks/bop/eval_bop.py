@@ -158,9 +158,8 @@ def eval_bop(
     seed: the rng of model renders where an object has no onboarding views."""
     step = on_step or (lambda _m: None)
     ds = BopDataset(dataset, split)
-    want = ds.targets(targets)
-    if max_targets is not None:
-        want = want[:max_targets]
+    every = ds.targets(targets)
+    want = every if max_targets is None else every[:max_targets]
     if not want:
         raise BopFormatError(f"{ds.root}: no targets to evaluate")
     runners: dict[str, object] = {}
@@ -168,7 +167,7 @@ def eval_bop(
         if name.startswith(REPLAY_PREFIX):
             path = Path(name[len(REPLAY_PREFIX) :])
             _check_name(path, ds)
-            runners[name] = ResultsReplay(path, want)
+            runners[name] = ResultsReplay(path, every)  # a file for all of them is right
         else:
             runners[name] = make_estimator(name)
     if detections is not None and detector is not None:

@@ -98,6 +98,7 @@ def test_a_missing_row_is_a_failed_estimate_with_its_reason(ds_path, rgbd_rows, 
     p.write_text("\n".join(lines[:-1]) + "\n")  # drop the last target's row
     rows = eval_bop(ds_path, [f"bop:{p}"], **KW)
     assert rows[0]["mssd_m"] < 1e-6
+    assert len(eval_bop(ds_path, [f"bop:{p}"], max_targets=1, **KW)) == 1
     assert rows[-1]["T_cam_obj_est"] is None and "no row" in rows[-1]["failure"]
     assert rows[-1]["mssd_m"] is None and not rows[-1]["adds_or_add_01d"]
 
