@@ -94,11 +94,12 @@ def _oracle_csv(ds_path, rows, tmp_path, name=None):
 
 def test_a_missing_row_is_a_failed_estimate_with_its_reason(ds_path, rgbd_rows, tmp_path):
     p = _oracle_csv(ds_path, rgbd_rows, tmp_path)
+    # a file for every target, graded on the first only
+    assert len(eval_bop(ds_path, [f"bop:{p}"], max_targets=1, **KW)) == 1
     lines = p.read_text().splitlines()
     p.write_text("\n".join(lines[:-1]) + "\n")  # drop the last target's row
     rows = eval_bop(ds_path, [f"bop:{p}"], **KW)
     assert rows[0]["mssd_m"] < 1e-6
-    assert len(eval_bop(ds_path, [f"bop:{p}"], max_targets=1, **KW)) == 1
     assert rows[-1]["T_cam_obj_est"] is None and "no row" in rows[-1]["failure"]
     assert rows[-1]["mssd_m"] is None and not rows[-1]["adds_or_add_01d"]
 
