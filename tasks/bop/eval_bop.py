@@ -36,7 +36,7 @@ from perception.bop.replay import ResultsReplay
 from perception.bop.scores import bop_scores
 from perception.detection import detection_from_mask
 from perception.estimators.base import make_estimator, registration_features
-from perception.metrics import add, adds, diameter, mspd, mssd, proj2d
+from perception.metrics import add, adds, mspd, mssd, proj2d, vsd
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 from tasks.evaluation.estimation import estimate_pose
@@ -68,7 +68,8 @@ class _Object:
             raise BopFormatError(f"{ds.root}/models/models_info.json: no object {obj_id}")
         info = ds.models_info[obj_id]
         self.points = ds.model_points(obj_id)
-        self.diameter = diameter(self.points)
+        # BOP's thresholds use models_info's diameter (mm), not one recomputed here
+        self.diameter = float(info["diameter"]) * 1e-3
         self.S = symmetry_transforms(info)
         extra = ds.info.get("objects", {}).get(str(obj_id), {}) if ds.info else {}
         self.symmetric = bool(extra.get("symmetric", len(self.S) > 1))
@@ -138,21 +139,27 @@ def eval_bop(
     split: str = "test",
     targets: str = "bop19",
     detections: str | os.PathLike | None = None,
+    detector: str | None = None,
+    detections_out: str | os.PathLike | None = None,
     n_refs: int = 5,
     ref_size: int = 256,
     box_source: str = "depth",
     max_targets: int | None = None,
+    vsd: bool = False,
     seed: int = 0,
     on_step: Callable[[str], None] | None = None,
 ) -> list[dict]:
     """The records of `estimators` (names, or "bop:RESULTS.csv") on the dataset's targets
-    (module docstring). max_targets: the first so many targets only. seed: the rng of model
-    renders where an object has no onboarding views."""
+    (module docstring). detections: a BOP detections JSON to take the queries' detections
+    from; detector: a detector name (`perception.detectors.make_detector`) to find them with
+    instead (the best it answers); neither: each instance's mask_visib. detections_out: write
+    the detections used as a BOP detections JSON. max_targets: the first so many targets
+    only. vsd: compute VSD too (depth renders of the model, `_VsdRenders`).
+    seed: the rng of model renders where an object has no onboarding views."""
     step = on_step or (lambda _m: None)
     ds = BopDataset(dataset, split)
-    want = ds.targets(targets)
-    if max_targets is not None:
-        want = want[:max_targets]
+    every = ds.targets(targets)
+    want = every if max_targets is None else every[:max_targets]
     if not want:
         raise BopFormatError(f"{ds.root}: no targets to evaluate")
     runners: dict[str, object] = {}
@@ -160,48 +167,136 @@ def eval_bop(
         if name.startswith(REPLAY_PREFIX):
             path = Path(name[len(REPLAY_PREFIX) :])
             _check_name(path, ds)
-            runners[name] = ResultsReplay(path, want)
+            runners[name] = ResultsReplay(path, every)  # a file for all of them is right
         else:
             runners[name] = make_estimator(name)
+    if detections is not None and detector is not None:
+        raise ConfigError("give detections (a file) or a detector, not both")
     dets = _detections(detections)
+    find = None
+    if detector is not None:
+        from perception.detectors import Frame, make_detector
+
+        find = make_detector(detector)
+    used_dets: list[dict] = []
     objects: dict[int, _Object] = {}
     records_of: dict[int, ObjectRecord] = {}
     rows: list[dict] = []
     by_image: dict[tuple[int, int], list[int]] = {}
     for s, i, o in want:
         by_image.setdefault((s, i), []).append(o)
-    for (s, i), obj_ids in by_image.items():
-        im = ds.image(s, i)
-        used: set[int] = set()
-        for o in obj_ids:
-            inst = next((x for x in im.instances if x.obj_id == o and x.gt_id not in used), None)
-            if inst is None:
-                raise BopFormatError(f"scene {s} image {i}: target obj_id {o} has no ground truth")
-            used.add(inst.gt_id)
-            if o not in objects:
-                objects[o] = _Object(ds, o)
-                records_of[o] = _register(
-                    ds, o, objects[o], estimators, n_refs=n_refs, ref_size=ref_size,
-                    box_source=box_source, seed=seed,
-                )  # fmt: skip
-            obj, record = objects[o], records_of[o]
-            det = dets.get((s, i, o)) if detections is not None else None
-            if detections is None and inst.mask_visib is not None:
-                det = detection_from_mask(inst.mask_visib)
-            query = (
-                None if det is None else Query(im.rgb, im.K, det, im.depth, truth=inst.T_cam_obj)
-            )
-            for name, runner in runners.items():
-                t = time.perf_counter()
-                if isinstance(runner, ResultsReplay):
-                    T_est, conf, failure, time_s = runner.pose(s, i, o)
-                    ms = 1e3 * time_s if time_s >= 0 else float("nan")
-                else:
-                    T_est, conf, failure = estimate_pose(runner, query, record)
-                    ms = 1e3 * (time.perf_counter() - t)
-                rows.append(_row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms))
-        step(f"scene {s} image {i}: {len(obj_ids)} targets")
+    renders = _VsdRenders(ds) if vsd else None
+    try:
+        for (s, i), obj_ids in by_image.items():
+            im = ds.image(s, i)
+            used: set[int] = set()
+            for o in obj_ids:
+                inst = next(
+                    (x for x in im.instances if x.obj_id == o and x.gt_id not in used), None
+                )
+                if inst is None:
+                    raise BopFormatError(
+                        f"scene {s} image {i}: target obj_id {o} has no ground truth"
+                    )
+                used.add(inst.gt_id)
+                if o not in objects:
+                    objects[o] = _Object(ds, o)
+                    records_of[o] = _register(
+                        ds, o, objects[o], estimators, n_refs=n_refs, ref_size=ref_size,
+                        box_source=box_source, seed=seed,
+                    )  # fmt: skip
+                obj, record = objects[o], records_of[o]
+                t_det = time.perf_counter()
+                det = dets.get((s, i, o)) if detections is not None else None
+                if find is not None:
+                    found = find.detect(Frame(im.rgb, im.K, im.depth), record)
+                    det = found[0] if found else None
+                elif detections is None and inst.mask_visib is not None:
+                    det = detection_from_mask(inst.mask_visib)
+                if det is not None:
+                    used_dets.append({
+                        "scene_id": s, "im_id": i, "obj_id": o, "score": det.score,
+                        "box_xyxy": det.box_xyxy, "mask": det.mask,
+                        "time": time.perf_counter() - t_det,
+                    })  # fmt: skip
+                query = (
+                    None
+                    if det is None
+                    else Query(im.rgb, im.K, det, im.depth, truth=inst.T_cam_obj)
+                )
+                for name, runner in runners.items():
+                    t = time.perf_counter()
+                    if isinstance(runner, ResultsReplay):
+                        T_est, conf, failure, time_s = runner.pose(s, i, o)
+                        ms = 1e3 * time_s if time_s >= 0 else float("nan")
+                    else:
+                        T_est, conf, failure = estimate_pose(runner, query, record)
+                        ms = 1e3 * (time.perf_counter() - t)
+                    row = _row(s, i, o, obj, inst, im, name, T_est, conf, failure, ms)
+                    if renders is not None:
+                        row["vsd"] = renders.errors(o, obj, im, inst.gt_id, inst.T_cam_obj, T_est)
+                    rows.append(row)
+            step(f"scene {s} image {i}: {len(obj_ids)} targets")
+    finally:
+        if renders is not None:
+            renders.close()
+    if detections_out is not None:
+        bf.write_detections(detections_out, used_dets)
     return rows
+
+
+class _VsdRenders:
+    """Depth renders of models for VSD: one MuJoCo renderer per object, the last few kept
+    (building one, its GL context and model upload, costs more than its renders), and the
+    true pose's render once per target."""
+
+    KEEP = 3
+
+    def __init__(self, ds: BopDataset) -> None:
+        self.ds = ds
+        self.renderers: dict[tuple, object] = {}
+        self.gt_key: tuple | None = None
+        self.gt_depth: np.ndarray | None = None
+
+    def _renderer(self, obj_id: int, obj: _Object, w: int, h: int, K: np.ndarray):  # noqa: ANN202
+        from sim.camera import fovy_from_intrinsics
+        from sim.object_view import ObjectViewRenderer
+
+        key = (obj_id, w, h, float(K[1, 1]))
+        if key not in self.renderers:
+            if len(self.renderers) >= self.KEEP:
+                self.renderers.pop(next(iter(self.renderers))).close()
+            self.renderers[key] = ObjectViewRenderer(
+                _asset(self.ds, obj_id, obj), w, h, fovy_from_intrinsics(K, h), light_dir=None,
+                multisamples=0,
+            )  # fmt: skip
+        return self.renderers[key]
+
+    def errors(self, obj_id: int, obj: _Object, im, gt_id: int, T_gt, T_est) -> list[float] | None:  # noqa: ANN001
+        """VSD errors [len(VSD_TAUS)] of one estimate (1.0 each for a failed one); None where
+        the image has no depth or its K is not one MuJoCo's camera makes (square pixels,
+        principal point at the centre)."""
+        from perception.bop.scores import VSD_DELTA_M, VSD_TAUS
+
+        if T_est is None:
+            return [1.0] * len(VSD_TAUS)
+        h, w = im.rgb.shape[:2]
+        K = im.K
+        centred = abs(K[0, 2] - (w - 1) / 2) < 0.5 and abs(K[1, 2] - (h - 1) / 2) < 0.5
+        if im.depth is None or not centred or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+            return None
+        r = self._renderer(obj_id, obj, w, h, K)
+        key = (im.scene_id, im.im_id, gt_id)
+        if self.gt_key != key:
+            self.gt_key, self.gt_depth = key, r.render(T_gt).depth
+        d_est = r.render(np.asarray(T_est)).depth
+        e = vsd(im.depth, d_est, self.gt_depth, K, obj.diameter, VSD_TAUS, VSD_DELTA_M)
+        return [float(x) for x in e]
+
+    def close(self) -> None:
+        for r in self.renderers.values():
+            r.close()
+        self.renderers.clear()
 
 
 def _row(s, i, o, obj: _Object, inst, im, name, T_est, conf, failure, ms) -> dict:  # noqa: ANN001
@@ -229,9 +324,11 @@ def _inf(v: float | None) -> float:
 
 def _group_scores(rows: list[dict]) -> dict:
     visib = [1.0 if r["visib_fract"] is None else r["visib_fract"] for r in rows]
+    with_vsd = all(r.get("vsd") is not None for r in rows)
     s = bop_scores(
         [_inf(r["mssd_m"]) for r in rows], [_inf(r["mspd_px"]) for r in rows],
         [r["diameter_m"] for r in rows], [r["image_width"] for r in rows], visib,
+        vsd_errors=[r["vsd"] for r in rows] if with_vsd else None,
     )  # fmt: skip
     ms = [r["estimate_ms"] for r in rows if r["estimate_ms"] is not None]
     return {
@@ -246,8 +343,9 @@ def _group_scores(rows: list[dict]) -> dict:
 
 def summarize(rows: list[dict]) -> dict:
     """{estimator: {"all": scores, "objects": {obj_id: scores}}} of eval_bop's records
-    (scores: n, adds_or_add_01d, AR_MSSD, AR_MSPD, AR_MSSD_MSPD, AR_MSSD_bop24, n_bop (the
-    instances BOP counts: visible at least 0.1), failed, median_ms)."""
+    (scores: n, adds_or_add_01d, AR_MSSD, AR_MSPD, AR_MSSD_MSPD, AR_MSSD_bop24, AR_VSD and AR
+    where every record has VSD, n_bop (the instances BOP counts: visible at least 0.1),
+    failed, median_ms)."""
     out: dict[str, dict] = {}
     for name in dict.fromkeys(r["estimator"] for r in rows):
         mine = [r for r in rows if r["estimator"] == name]

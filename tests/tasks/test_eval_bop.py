@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from perception.bop.dataset import BopDataset
-from perception.bop.formats import BopFormatError, read_results, write_detections, write_results
+from perception.bop.formats import (
+    BopFormatError,
+    read_detections,
+    read_results,
+    write_detections,
+    write_results,
+)
 from perception.detection import detection_from_mask
 from tasks.bop.eval_bop import eval_bop, summarize, write_bop_results
 from tasks.bop.export import export_bop
@@ -47,6 +53,21 @@ def test_the_oracle_s_poses_score_zero_and_full_recall(rgbd_rows):
     assert s["adds_or_add_01d"] == 1.0
 
 
+def test_vsd_of_the_oracle_is_zero_and_of_a_shifted_pose_is_not(ds_path, tmp_path):
+    rows = eval_bop(ds_path, ["oracle"], vsd=True, max_targets=1, **KW)
+    assert rows[0]["vsd"] == [0.0] * 10
+    s = summarize(rows)["oracle"]["all"]
+    assert s["AR_VSD"] == 1.0 and s["AR"] == 1.0
+    ds = BopDataset(ds_path)
+    T = np.asarray(rows[0]["T_cam_obj_est"])
+    T[0, 3] += 0.5 * rows[0]["diameter_m"]  # half a diameter sideways
+    p = write_results(tmp_path / f"x_{ds.name}-test.csv",
+                      [{"scene_id": rows[0]["scene_id"], "im_id": 0, "obj_id": rows[0]["obj_id"],
+                        "score": 1.0, "T_cam_obj": T}])  # fmt: skip
+    (far,) = eval_bop(ds_path, [f"bop:{p}"], vsd=True, max_targets=1, **KW)
+    assert min(far["vsd"]) > 0.3
+
+
 def test_results_written_and_replayed_give_the_same_records(ds_path, rgbd_rows, tmp_path):
     ds = BopDataset(ds_path)
     paths = write_bop_results(rgbd_rows, tmp_path, ds.name)
@@ -74,6 +95,8 @@ def _oracle_csv(ds_path, rows, tmp_path, name=None):
 
 def test_a_missing_row_is_a_failed_estimate_with_its_reason(ds_path, rgbd_rows, tmp_path):
     p = _oracle_csv(ds_path, rgbd_rows, tmp_path)
+    # a file for every target, graded on the first only
+    assert len(eval_bop(ds_path, [f"bop:{p}"], max_targets=1, **KW)) == 1
     lines = p.read_text().splitlines()
     p.write_text("\n".join(lines[:-1]) + "\n")  # drop the last target's row
     rows = eval_bop(ds_path, [f"bop:{p}"], **KW)
@@ -109,6 +132,13 @@ def test_detections_json_of_the_masks_gives_the_same_records(ds_path, rgbd_rows,
         dets.append({"scene_id": s, "im_id": i, "obj_id": o, "score": 0.9,
                      "box_xyxy": d.box_xyxy, "mask": d.mask})  # fmt: skip
     p = write_detections(tmp_path / f"cnos_{ds.name}-test.json", dets)
+    # the detections an eval used, written out, are the same file's content
+    used = tmp_path / "used.json"
+    eval_bop(ds_path, ["oracle"], detections_out=used, **KW)
+    a, b = read_detections(used), read_detections(p)
+    assert [(x.scene_id, x.obj_id) for x in a] == [(x.scene_id, x.obj_id) for x in b]
+    for x, y in zip(a, b, strict=True):
+        assert np.allclose(x.box_xyxy, y.box_xyxy) and (x.mask == y.mask).all()
     rows = eval_bop(ds_path, ["rgbd"], detections=p, **KW)
     live = [r for r in rgbd_rows if r["estimator"] == "rgbd"]
     for a, b in zip(live, rows, strict=True):
