@@ -17,7 +17,7 @@ starts from the same settled scene (`reset(options={"keep_scene": True})`). Meth
 
 A planning failure counts as a failed grasp, as does a failed estimate.
 
-Obstacles (`--obstacles`, a comma list): `truth` (the default, `DEFAULT_OBSTACLES`) checks the
+Obstacles (`--obstacles`, a comma list): `truth` checks the
 open hand against the scene's true geometry
 (`tasks.obstacles`); `depth` against the occupancy built from the
 scene camera's depth, the estimated pose's box and the arm's measured joints

@@ -14,4 +14,6 @@ from __future__ import annotations
 __all__ = ["OBSTACLES", "DEFAULT_OBSTACLES"]
 
 OBSTACLES = ("depth", "truth")
-DEFAULT_OBSTACLES = "truth"  # the lead flips this to "depth" after measuring
+# Measured before the flip (benchmarks/results/grasp_quality.json, 100 + 100 scenes, `rgbd`
+# poses): depth 99 % single and 94 % clutter, truth 99 % and 94 %, the oracle 100 % and 95 %.
+DEFAULT_OBSTACLES = "depth"

@@ -48,7 +48,7 @@ BACKENDS = ("local", "ray")
 #: found from the target's references alone. The one place to flip it.
 DEFAULT_DETECTOR = "truth"
 # Fields a run folder written before they existed ran with (not their current default).
-_LEGACY = {"detector": "truth"}
+_LEGACY = {"detector": "truth", "obstacles": "truth"}
 # Cameras closed loop can re-estimate from ("best": of the two, the one that sees more of the
 # target, its mask clear of the image border).
 CAMERAS = ("wrist", "scene", "best")
