@@ -16,6 +16,7 @@ from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from tasks.cli import main
 from tasks.evaluation.config import EvalConfig
+from tasks.evaluation.grasping import attempt_grasp
 from tasks.exceptions import ConfigError, PlanningError
 from tasks.grasp_planner import GraspPlanner, record_points, record_symmetries
 from tasks.grasp_planner.occupancy import DepthView, OccupancyConfig, _in_box
@@ -233,3 +234,34 @@ def test_an_unknown_obstacle_source_is_refused_by_config_and_cli(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "obstacles" in err[-1] and "depth" in err[-1]
     assert EvalConfig().obstacles == DEFAULT_OBSTACLES
+
+
+def test_a_closed_loop_re_plan_sees_the_frame_it_re_estimated_from():
+    scene = build_scene(
+        SceneConfig(n_objects=1, objects=ProceduralObjects(split="test", families=("box",))),
+        np.random.default_rng(3),
+    )
+    sim = Simulation(scene)
+    name = sim.objects[0]
+    record = register(sim.asset(name), 5, np.random.default_rng(1), features=())
+    renderer = SceneRenderer(sim, 320, 240)
+    camera = scene.camera
+    T0 = sim.T_world_obj(name)
+    first = (renderer.depth(camera), renderer.K(camera), sim.T_world_cam(camera))
+    frames: list = []
+
+    def track() -> np.ndarray:  # a perfect tracker that hands over the frame it looked at
+        T = sim.T_world_obj(name)
+        frames.append((renderer.depth(camera), renderer.K(camera), sim.T_world_cam(camera), T))
+        return T
+
+    try:
+        outcome = attempt_grasp(
+            sim, name, T0, record, np.random.default_rng(4), reestimate=track, perturb_m=0.04,
+            seen=first, reestimate_frames=frames,
+        )  # fmt: skip
+    finally:
+        renderer.close()
+    assert outcome.info["replans"] >= 1
+    assert frames == []  # every frame handed over was taken into the re-plan's views
+    assert outcome.success, outcome.failure
