@@ -53,7 +53,8 @@ def run_episode(env: gym.Env, policy: ScriptedPick, seed: int, record_for) -> di
             T_true = info["T_world_target"]
             errors.append(
                 (error(asset.model_points, T_true, T_est),
-                 100 * np.linalg.norm(T_true[:3, 3] - T_est[:3, 3]))
+                 100 * np.linalg.norm(T_true[:3, 3] - T_est[:3, 3]),
+                 add(asset.model_points, T_true, T_est))
             )  # fmt: skip
         if terminated or truncated:
             break
@@ -68,6 +69,8 @@ def run_episode(env: gym.Env, policy: ScriptedPick, seed: int, record_for) -> di
     if errors:
         e = np.array(errors)
         out.update(tracked_within_01d=float(np.mean(e[:, 0] < threshold)))
+        # Plain ADD, no symmetry forgiven.
+        out.update(tracked_within_add_01d=float(np.mean(e[:, 2] < threshold)))
         out.update(trans_err_cm_median=float(np.median(e[:, 1])))
     return out
 
@@ -119,6 +122,7 @@ def main(argv: list[str] | None = None) -> None:
          f"{100 * summary['estimate_success']:.1f} %"),
         ("estimated / true", f"{100 * summary['ratio']:.1f} %" if summary["ratio"] else "-"),
         ("steps tracked within ADD(S)-0.1d", f"{100 * summary['tracked_within_01d']:.1f} %"),
+        ("steps tracked within ADD-0.1d", f"{100 * summary['tracked_within_add_01d']:.1f} %"),
         ("tracked translation error, median (cm)", f"{summary['trans_err_cm_median']:.2f}"),
         ("bare env steps/s", f"{summary['bare_steps_per_s']:.1f}"),
         ("wrapped env steps/s", f"{summary['wrapped_steps_per_s']:.1f}"),
@@ -145,6 +149,7 @@ def summarize(rows: list[dict]) -> dict:
         "ratio": es / ts if ts > 0 else None,
         "trans_err_cm_median": float(np.median([r["trans_err_cm_median"] for r in errs])),
         "tracked_within_01d": float(np.mean([r["tracked_within_01d"] for r in errs])),
+        "tracked_within_add_01d": float(np.mean([r["tracked_within_add_01d"] for r in errs])),
         "bare_steps_per_s": sum(r["steps"] for r in truth) / sum(r["step_s"] for r in truth),
         "wrapped_steps_per_s": sum(r["steps"] for r in est) / sum(r["step_s"] for r in est),
         "replans_mean": float(np.mean([r["replans"] for r in est])),
