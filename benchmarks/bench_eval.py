@@ -214,6 +214,7 @@ def main() -> None:
     if args.scenes:
         if not Path(args.scenes).is_dir():
             parser.error(f"--scenes: not a folder: {args.scenes}")
+        EvalConfig(objects=args.scenes, episodes=args.episodes, seed=args.seed)  # checked here
         trees = args.trees.split(",")
         result = bench_scenes(args.scenes, trees, args.episodes, args.seed, args.cases)
         SCENE_RESULTS.parent.mkdir(parents=True, exist_ok=True)
