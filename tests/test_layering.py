@@ -167,6 +167,9 @@ TRUTH_ABLATIONS = {
         "GraspPlanner._feasible": ("the target's geoms left out of it", "--obstacles truth"),
         "GraspPlanner._collision": ("the open hand against the true scene", "--obstacles truth"),
         "OracleGraspPlanner": ("the true pose and mesh", "the oracle's planner"),
+        # Not an ablation: the robot's own body. ArmShape reads only the arm's geoms
+        # ("panda/" prefix) and joints of the compiled model, as a robot knows its URDF.
+        "GraspPlanner.arm_shape": ("the arm's own geometry and kinematics", "none (its body)"),
     },
     "tasks/grasp_planner/points.py": {
         "surface_points": ("the true mesh's points, for the oracle", "OracleGraspPlanner"),
@@ -175,6 +178,8 @@ TRUTH_ABLATIONS = {
 # Imports that only a truth ablation needs, allowed in the modules that hold one.
 TRUTH_IMPORTS = {
     "tasks/grasp_planner/planner.py": {"sim.simulation", "mujoco"},
+    # MuJoCo as the arm's kinematics and its geoms' shapes (ArmShape), never the scene's state.
+    "tasks/grasp_planner/occupancy.py": {"mujoco"},
     "tasks/grasp_planner/points.py": {"scenes.asset"},
 }
 SIMULATOR_ROOTS = ("sim", "scenes", "mujoco")

@@ -52,7 +52,7 @@ def setup(tmp_path_factory):
     asset = make_object("lblock", TEST_SEEDS[2])
     rng = np.random.default_rng(0)
     views = render_references(asset, 3, rng)
-    record = build_record(views, rng, name=asset.name, symmetric=asset.symmetric)
+    record = build_record(views, rng, name=asset.name)
     with ObjectViewRenderer(asset, 320, 240) as r:
         v = render_query(r, asset, np.random.default_rng(5))
     env = {**os.environ, "PYTHONPATH": f"{folder}:{ROOT}"}

@@ -133,7 +133,7 @@ def test_an_unknown_detector_is_refused_with_the_valid_names(tmp_path, capsys):
     assert main([*_eval(tmp_path / "o"), "--detector", "no.such.module:Det"]) == 2
     assert "cannot import module" in _one_error_line(capsys)
     assert main([*_eval(tmp_path / "o"), "--detector", "perception.types:Query"]) == 2
-    assert "not a perception.detectors.Detector" in _one_error_line(capsys)
+    assert "not a subclass of perception.detectors.base.Detector" in _one_error_line(capsys)
     assert not (tmp_path / "o").exists() and not (tmp_path / "d").exists()
 
 
