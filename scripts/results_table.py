@@ -60,7 +60,7 @@ def _rgbd_time(d: dict) -> str:
 def _detection(d: dict) -> str:
     s = d["summary"]
     bins = ", ".join(
-        f"{_pct(b['recall_iou50'])} at visible {name}" for name, b in s["bins"].items()
+        f"{_pct(b['recall_iou50'])} at visible {name} ({b['n']})" for name, b in s["bins"].items()
     )
     poses = [
         f"{_pct(b['ADD(S)-0.1d_rgbd_detection'])} from its detections against "
@@ -68,10 +68,11 @@ def _detection(d: dict) -> str:
         for name, b in s["bins"].items()
         if "ADD(S)-0.1d_rgbd_detection" in b
     ]
+    pose_text = f"; `rgbd` ADD(S)-0.1d {'; '.join(poses)}" if poses else ""
     return (
         f"recall at IoU 0.5: {bins}; false detections with the target out of view "
-        f"{_pct(s['false_detection_rate'])}; `rgbd` ADD(S)-0.1d {'; '.join(poses)}; "
-        f"{s['cpu_ms_median']:.0f} ms CPU per frame median ({s['n']} scenes)"
+        f"{_pct(s['false_detection_rate'])}{pose_text}; {s['cpu_ms_median']:.0f} ms CPU per "
+        f"frame median ({s['n']} scenes)"
     )
 
 
@@ -109,19 +110,31 @@ class Row:
 
 
 ROWS = (
-    Row("`rgbd` pose, procedural objects, visible >= 0.9", "rgbd_procedural.json", _rgbd),
-    Row("`rgbd` pose, procedural, visible 0.1-0.5, clutter 6", "rgbd_procedural_heavy.json", _rgbd),
-    Row("`rgbd` pose, 18 real objects (objects_dev), visible >= 0.9", "rgbd_real.json", _rgbd),
-    Row("`rgbd` pose, real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
+    Row("`rgbd` pose, procedural, visible >= 0.9 (true mask)", "rgbd_fresh_procedural.json", _rgbd),
     Row(
-        "fresh seeds, never tuned on: procedural, visible >= 0.9",
-        "rgbd_fresh_procedural.json",
+        "`rgbd` pose, procedural, visible 0.1-0.5 (true mask)",
+        "rgbd_fresh_procedural_heavy.json",
         _rgbd,
     ),
-    Row("fresh seeds: procedural, visible 0.1-0.5", "rgbd_fresh_procedural_heavy.json", _rgbd),
-    Row("fresh seeds: real objects, visible >= 0.9", "rgbd_fresh_real.json", _rgbd),
-    Row("fresh seeds: real objects, visible 0.1-0.5", "rgbd_fresh_real_heavy.json", _rgbd),
-    Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd_time),
+    Row("`rgbd` pose, 18 real objects, visible >= 0.9 (true mask)", "rgbd_fresh_real.json", _rgbd),
+    Row(
+        "`rgbd` pose, real objects, visible 0.1-0.5 (true mask)",
+        "rgbd_fresh_real_heavy.json",
+        _rgbd,
+    ),
+    Row("the same on the seeds it was tuned on: procedural", "rgbd_procedural.json", _rgbd),
+    Row("tuned seeds: procedural, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd),
+    Row("tuned seeds: real objects, visible >= 0.9", "rgbd_real.json", _rgbd),
+    Row("tuned seeds: real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
+    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_procedural.json", _detection),
+    Row(
+        "`rgbd` detector, procedural, visible 0.1-0.5, clutter 6",
+        "detection_procedural_heavy.json",
+        _detection,
+    ),
+    Row("grasp success from `rgbd` poses (true mask)", "grasp_quality.json", _grasp),
+    Row("inferred symmetry agrees with the asset's", "bench_symmetry.json", _symmetry),
+    Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_time.json", _rgbd_time),
 )
 
 
