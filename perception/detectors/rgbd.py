@@ -1,26 +1,32 @@
 """`rgbd`: a model-free detector of a registered object in an RGB-D frame.
 
 From the object's record alone (its reference views and the object model fused from their
-depth, `perception.object_model`), on a CPU, in four steps:
+depth, `perception.object_model`), on a CPU, in four steps (measurements:
+docs/experiments/detection.md, `benchmarks/bench_detection.py`):
 
 1. segments (`perception.detectors.segments`): the support plane removed, the rest of the
    depth cut into pieces at depth jumps;
-2. appearance: each piece scored by how typical of the target its pixels' colours are, a
-   chromaticity histogram of the references' masked pixels read per pixel (a colour the
-   target shows often scores 1, one it never shows 0); shading changes brightness between
-   the references' light and the scene's, not chromaticity;
-3. shape: the best pieces by appearance (`candidates` of them) are each fitted with a short
-   `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) seeded on the
-   piece; the fitted model is drawn into the frame and the detection's mask is the pixels
-   whose observed depth the model explains (within `explain_m`). An occluder in front of the
-   target and a neighbour beside it are not explained, so they stay out of the mask, and
-   the two pieces of a target cut by an occluder are both explained: one detection;
-4. decision: a fit's score multiplies the mask's colour score, the share of the model's
-   unoccluded surface that the depth confirms (a model that sticks out where the camera sees
-   past it is the wrong object, or the right one in the wrong pose) and the share of the
-   fitted piece the model explains (a larger object of the target's family is not
-   explained by its smaller model). Detections below `min_score` are dropped: an empty list
-   means not found, never a guess.
+2. colour: a chromaticity histogram of the references' masked pixels, read per pixel (a
+   colour the target shows often scores 1, one it never shows 0; shading changes
+   brightness between the references' light and the scene's, not chromaticity); pixels in
+   colours the target does not show are kept out of every fit and mask (a touching
+   neighbour at the target's depth in another colour is cut off here);
+3. shape: the best pieces by colour (`candidates` of them) are each fitted with a short
+   `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) on their
+   target-coloured pixels; where a fit leaves much of its piece unexplained, the rest is
+   fitted too (another object touching it at its depth: `residual_fits`); the best fit is
+   fitted again from its pose on every piece it touches and those of fits that put the
+   object near it (a target cut in pieces by an occluder, fitted whole). The fitted model
+   is drawn into the frame and the detection's mask is the readings whose depth the model
+   explains: an occluder in front and a neighbour beside it are not explained, the two
+   parts of a target cut by an occluder both are: one detection;
+4. decision (`fit_score`): geometry (the share of the model's unoccluded surface the depth
+   confirms, of the piece the model explains, and of its outline where the seen surface
+   does not go on past it: a larger object of the target's family) times the square root
+   of appearance (`appearance`: the mask's colours carried into the references at the
+   fitted pose, agreeing where the target has them, above what chance pairing gives for a
+   printed target). Detections below `min_score` are dropped: an empty list means not
+   found, never a guess.
 
 With a prior (the caller's T_cam_obj), pieces within the prior's projected box, grown by
 half its size, are preferred and its pose seeds each fit.
@@ -83,6 +89,7 @@ def _turn_matrices(step_deg: float = 30.0) -> np.ndarray:
 
 
 _TURNS = _turn_matrices()
+_RING3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
 
 
@@ -101,6 +108,9 @@ class DetectorConfig:
             this is in a colour the target does not show: out of its fit and its mask.
         ring_px: width of the ring around a fitted model's outline where the seen surface
             must not go on (see `_explained`).
+        residual_fits: fits at most of what a fit leaves of its piece (3 px from its mask),
+            where that is at least 30 % of the piece: another object touching it at its
+            depth, in colours the target shows.
         search: the fit's hypothesis search.
     """
 
@@ -111,12 +121,16 @@ class DetectorConfig:
     min_score: float = 0.3
     plausible_colour: float = 0.05
     ring_px: int = 3
+    residual_fits: int = 2
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
         check_int(self.candidates, "DetectorConfig.candidates", 1, 64, error=InvalidInputError)
         check_int(self.min_area_px, "DetectorConfig.min_area_px", 1, error=InvalidInputError)
         check_int(self.ring_px, "DetectorConfig.ring_px", 1, 20, error=InvalidInputError)
+        check_int(
+            self.residual_fits, "DetectorConfig.residual_fits", 0, 16, error=InvalidInputError
+        )
         for key in ("min_colour", "min_score", "plausible_colour"):
             check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
         check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
@@ -175,6 +189,7 @@ class _Fit:
     score: float
     T_cam_obj: np.ndarray
     features: dict[str, float]
+    piece: np.ndarray  # [H, W] bool: the pixels it was fitted on
 
 
 class RGBDDetector(Detector):
@@ -245,12 +260,34 @@ class RGBDDetector(Detector):
                 picks = self._candidates(seg, colour, frame, record, prior)
             fits: list[_Fit] = []
             with stopwatch(timings, "fit"):
+                extra = self.config.residual_fits
                 for label in picks:
-                    fit = self._fit(frame, record, model, seg, colour, plausible, label, prior)
-                    if fit is not None:
-                        fit.features["plain"] = plain
-                        fit.score = fit_score(fit.features)
-                        fits.append(fit)
+                    region = (seg.labels == label) & plausible
+                    fit = self._fit(frame, record, model, seg, colour, plausible, region, prior)
+                    if fit is None:
+                        continue
+                    fits.append(fit)
+                    # A piece the fit leaves largely unexplained holds another object
+                    # touching it at the same depth: the rest of the piece is fitted too.
+                    rest = region & ~cv2.dilate(fit.mask.astype(np.uint8), _RING3).astype(bool)
+                    if extra > 0 and rest.sum() >= max(self.config.min_area_px, 0.3 * region.sum()):
+                        extra -= 1
+                        fit = self._fit(frame, record, model, seg, colour, plausible, rest, prior)
+                        if fit is not None:
+                            fits.append(fit)
+                for fit in fits:
+                    fit.features["plain"] = plain
+                    fit.score = fit_score(fit.features)
+                if fits:
+                    # The best fit again, seeded by its pose, on every piece its mask
+                    # touches: a target cut in pieces by an occluder is fitted whole.
+                    best = max(fits, key=lambda f: f.score)
+                    whole = self._refit(frame, record, model, seg, colour, plausible, best, fits)
+                    if whole is not None:
+                        whole.features["plain"] = plain
+                        whole.score = fit_score(whole.features)
+                        if whole.score >= best.score:
+                            fits[fits.index(best)] = whole
             detections = self._decide(fits)
         self.last_fits = fits
         self.timings_ms = timings
@@ -309,17 +346,19 @@ class RGBDDetector(Detector):
         seg: Segments,
         colour: np.ndarray,
         plausible: np.ndarray,
-        label: int,
+        piece: np.ndarray,
         prior: np.ndarray | None,
     ) -> _Fit | None:
-        """The model fitted to the pixels of piece `label` in a colour the target shows, its
-        explained mask and its score (None where the fit fails)."""
-        piece = (seg.labels == label) & plausible
+        """The model fitted to the pixels `piece` [H, W] bool (of one segment, in a colour
+        the target shows), its explained mask and its features (None where the fit fails)."""
         if piece.sum() < self.config.min_area_px:
             return None
         box = mask_box(piece)
         query = Query(frame.rgb, frame.K, Detection(box, piece), frame.depth)
-        seeds = None if prior is None else prior[None]
+        if prior is None:
+            seeds = None
+        else:
+            seeds = prior if prior.ndim == 3 else prior[None]
         est = self._fitter.search(query, record, seeds)
         if not est.ok:
             return None
@@ -340,8 +379,40 @@ class RGBDDetector(Detector):
             "seen": seen,
             "confidence": float(est.confidence),
             "area": float(mask.sum()),
+            "piece_px": float(piece.sum()),
         }
-        return _Fit(mask, 0.0, T, features)  # scored in `detect`, with the plainness
+        return _Fit(mask, 0.0, T, features, piece)  # scored in `detect`, with the plainness
+
+    def _refit(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        fit: _Fit,
+        fits: list[_Fit],
+    ) -> _Fit | None:
+        """`fit` refitted from its pose on its piece, the pieces its mask touches (at least
+        `min_area_px` of each) and those of the other fits that put the object within half
+        its box diagonal of it, where these add a fifth to the pixels it was fitted on;
+        None where they add less or the fit fails."""
+        counts = np.bincount(seg.labels[fit.mask], minlength=seg.count + 1)
+        counts[0] = 0
+        union = fit.piece | (
+            np.isin(seg.labels, np.flatnonzero(counts >= self.config.min_area_px)) & plausible
+        )
+        reach = 0.5 * float(np.linalg.norm(record.box.max - record.box.min))
+        for other in fits:
+            if (
+                other is not fit
+                and np.linalg.norm(other.T_cam_obj[:3, 3] - fit.T_cam_obj[:3, 3]) < reach
+            ):
+                union |= other.piece
+        if union.sum() < 1.2 * fit.piece.sum():
+            return None
+        return self._fit(frame, record, model, seg, colour, plausible, union, fit.T_cam_obj[None])
 
     def _agreement(
         self,
