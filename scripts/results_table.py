@@ -57,14 +57,18 @@ def _rgbd_time(d: dict) -> str:
     )
 
 
+def _bin(name: str) -> str:
+    return name if name.startswith("visible") else f"visible {name}"
+
+
 def _detection(d: dict) -> str:
     s = d["summary"]
     bins = ", ".join(
-        f"{_pct(b['recall_iou50'])} at visible {name} ({b['n']})" for name, b in s["bins"].items()
+        f"{_pct(b['recall_iou50'])} at {_bin(name)} ({b['n']})" for name, b in s["bins"].items()
     )
     poses = [
         f"{_pct(b['ADD(S)-0.1d_rgbd_detection'])} from its detections against "
-        f"{_pct(b['ADD(S)-0.1d_truth_mask'])} from the true mask (visible {name})"
+        f"{_pct(b['ADD(S)-0.1d_truth_mask'])} from the true mask ({_bin(name)})"
         for name, b in s["bins"].items()
         if "ADD(S)-0.1d_rgbd_detection" in b
     ]
