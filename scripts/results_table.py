@@ -97,6 +97,17 @@ def _grasp(d: dict) -> str:
     return "; ".join(parts)
 
 
+def _clearance(d: dict) -> str:
+    s = d["summary"]
+    dep, tru, build = s["depth_ms_per_candidate"], s["truth_ms_per_candidate"], s["build_ms"]
+    return (
+        f"{dep['median']:.2f} ms median ({dep['p90']:.2f} p90) per grasp candidate against the "
+        f"depth occupancy, {tru['median']:.2f} ms against the true meshes; the occupancy built in "
+        f"{build['median']:.0f} ms per plan ({s['candidates']['depth']} candidates, load "
+        f"{d['load_average'][0]:.1f})"
+    )
+
+
 def _symmetry(d: dict) -> str:
     s = d["summary"]
     return ", ".join(
@@ -137,6 +148,7 @@ ROWS = (
         _detection,
     ),
     Row("grasp success from `rgbd` poses (true mask)", "grasp_quality.json", _grasp),
+    Row("clearance check of a grasp, one thread", "obstacles.json", _clearance),
     Row("inferred symmetry agrees with the asset's", "bench_symmetry.json", _symmetry),
     Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_time.json", _rgbd_time),
 )
