@@ -88,7 +88,7 @@ def grasp_replay(
                 row = ep._row(config, i, seed, view, target, est)
                 outcome = ep._grasp(
                     config, sim, renderer, name, view.T_world_cam, T_est, target.record, None,
-                    (seed, ti, grasp_stream), False,
+                    (seed, ti, grasp_stream), False, ep._depth_of(view, target),
                 )  # fmt: skip
                 row.update(
                     grasp_success=bool(outcome.success), grasp_failure=outcome.failure,

@@ -610,6 +610,11 @@ def _grasp(
     reestimate, log = None, []
     seen = frames = None
     if config.obstacles == "depth":
+        if depth is None:  # nothing to see the obstacles in: a failure that says so
+            return GraspOutcome(
+                False, "no depth to see the obstacles in (--obstacles depth needs the scene "
+                "camera's depth; --obstacles truth is the ablation)",
+            )  # fmt: skip
         seen, frames = (depth, renderer.K(sim.scene.camera), T_world_cam), []
     if config.closed_loop:
         reestimate = reestimator(
