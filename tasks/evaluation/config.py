@@ -272,7 +272,7 @@ def sensor_noise(config: EvalConfig) -> dict:
     """The query's sensor-noise keywords of `config`: the depth's (drawn after the truth
     detector's box jitter and mask noise, from the same stream: off, it draws nothing and
     leaves every record as it was). The mask's noise is the truth detector's
-    (`tasks.evaluation.episode.episode_detector`)."""
+    (`tasks.evaluation.registration.episode_detector`)."""
     return {"depth_noise": as_depth_noise(config.depth_noise)}
 
 

@@ -20,13 +20,9 @@ on the estimators, nor the references on the scene's other objects.
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 import re
 import time
 import traceback
-import weakref
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,12 +31,8 @@ import numpy as np
 
 from geometry import finite_or_none
 from perception.box import Box3D
-from perception.detectors import Detector
 from perception.estimators.base import (
     Estimator,
-    make_estimator,
-    registration_features,
-    split_refinements,
 )
 from perception.metrics import add, adds, diameter, proj2d, rotation_error_deg, translation_error_cm
 from perception.record import ObjectRecord
@@ -48,7 +40,6 @@ from perception.sim_query import (
     CameraFrame,
     camera_query,
     detection_facts,
-    detector_for,
     render_frame,
 )
 from perception.types import Query
@@ -61,13 +52,22 @@ from sim.visibility import pixel_counts
 from tasks.evaluation.config import (
     LIGHTING,
     EvalConfig,
-    detector_features,
     episode_seed,
     phase_rng,
     sensor_noise,
 )
 from tasks.evaluation.estimation import Estimate, estimate_pose
 from tasks.evaluation.overlay import box_overlay
+from tasks.evaluation.registration import (
+    _DETECT,
+    _GRASP,
+    _SCENE,
+    RECORD_CACHE_SIZE,
+    _estimator_of,
+    episode_detector,
+    registration,
+    registration_rngs,
+)
 from tasks.exceptions import ConfigError
 
 __all__ = [
@@ -90,12 +90,8 @@ RECORD_KEYS = (
     "timings",
 )  # fmt: skip
 
-# Object records kept per process (`registration`): one per object and configuration. A
-# record holds its reference crops, heatmaps, features and fused points: a few MB.
-RECORD_CACHE_SIZE = 32
 _SCENE_ATTEMPTS = 3  # scenes drawn (from streams 0, 1, 2 of the seed) before the episode fails
 # Phase streams of the episode seed (registration draws from the run seed: `registration_rngs`).
-_SCENE, _REGISTER, _DETECT, _BOX_NOISE, _GRASP = range(5)
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,17 +283,6 @@ def _query(
     )  # fmt: skip
 
 
-def episode_detector(config: EvalConfig) -> Detector:
-    """The run's detector (`config.detector`, the truth detector with the config's noise),
-    one per process."""
-    return _detector(config.detector, config.detection_noise, config.mask_noise)
-
-
-@functools.lru_cache(maxsize=8)
-def _detector(name: str, detection_noise: float, mask_noise: float) -> Detector:
-    return detector_for(name, detection_noise, mask_noise)
-
-
 def _estimate_phase(name: str, estimator: Estimator, target: TargetQuery) -> Estimate:
     """Estimator `name`'s answer to the target's query, timed."""
     t = time.perf_counter()
@@ -449,92 +434,6 @@ def _build_scene(config: EvalConfig, seed: int) -> Scene:
 
 # ---------------------------------------------------------------------------------------------
 # Registration, estimation, scoring
-
-
-def _estimator_of(config: EvalConfig, name: str) -> Estimator:
-    """The estimator `name` of `config`, built with its settings (`config.estimator_args` of
-    its base name; `config.checkpoint` for "boxdreamer" and its refinements)."""
-    base = split_refinements(name)[0]
-    kwargs = dict(config.estimator_args.get(base, {}))
-    if base == "boxdreamer" and config.checkpoint is not None:
-        kwargs.setdefault("checkpoint", config.checkpoint)
-    return _estimator(name, json.dumps(kwargs, sort_keys=True))
-
-
-@functools.lru_cache(maxsize=16)
-def _estimator(name: str, kwargs_json: str = "{}") -> Estimator:
-    """One estimator per name and settings (JSON of its keywords) per process: a network
-    loads its weights once."""
-    return make_estimator(name, **json.loads(kwargs_json))
-
-
-def registration(asset: ObjectAsset, config: EvalConfig) -> ObjectRecord:
-    """The asset's ObjectRecord from `config.n_refs` rendered references (box noise applied),
-    registered once per process and kept (`RECORD_CACHE_SIZE` records, least recently used
-    dropped first).
-
-    Its references are drawn from the run seed and the object (`registration_rngs`), not from
-    the episode, so a record is the same whichever episode or worker makes it, and is kept
-    under every input it depends on: the object's content, the run seed, n_refs, box_source,
-    box_noise, ref_size, the features the estimators and the detector need, the estimators'
-    settings and the checkpoint.
-    """
-    key = (
-        _fingerprint(asset), config.seed, config.n_refs, config.box_source, config.box_noise,
-        config.ref_size, registration_features(config.estimators), config.checkpoint,
-        config.detector, json.dumps(config.estimator_args, sort_keys=True),
-    )  # fmt: skip
-    if key in _RECORDS:
-        _RECORDS.move_to_end(key)
-        return _RECORDS[key]
-    from perception.references import register
-
-    rng, box_rng = registration_rngs(config, asset)
-    record = register(
-        asset,
-        config.n_refs,
-        rng,
-        box_source=config.box_source,
-        render_size=config.ref_size,
-        features=tuple(
-            _estimator_of(config, n)
-            for n in registration_features(
-                config.estimators + detector_features(episode_detector(config))
-            )
-        ),
-        box_noise=config.box_noise,
-        box_rng=box_rng if config.box_noise else None,
-    )
-    _RECORDS[key] = record
-    while len(_RECORDS) > RECORD_CACHE_SIZE:
-        _RECORDS.popitem(last=False)
-    return record
-
-
-def registration_rngs(
-    config: EvalConfig, asset: ObjectAsset
-) -> tuple[np.random.Generator, np.random.Generator]:
-    """The streams an object's registration draws from in a run: (reference views, box
-    noise), from the run seed and the object's content (never the episode)."""
-    stream = int(_fingerprint(asset)[:8], 16)
-    return phase_rng(config.seed, _REGISTER, stream), phase_rng(config.seed, _BOX_NOISE, stream)
-
-
-_RECORDS: OrderedDict[tuple, ObjectRecord] = OrderedDict()
-_FINGERPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _fingerprint(asset: ObjectAsset) -> str:
-    """SHA-256 (hex) of everything of the asset a registration sees: name, meshes, textures,
-    colours, symmetry (once per asset object)."""
-    if asset not in _FINGERPRINTS:
-        h = hashlib.sha256(f"{asset.name}|{asset.symmetric}|{asset.mass!r}".encode())
-        for vm in asset.visual:
-            for a in (vm.vertices, vm.faces, vm.uv, vm.texture):
-                h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
-            h.update(repr(tuple(vm.rgba)).encode())
-        _FINGERPRINTS[asset] = h.hexdigest()
-    return _FINGERPRINTS[asset]
 
 
 def _diameter(asset: ObjectAsset) -> float:
