@@ -80,11 +80,7 @@ class Query:
     truth: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        rgb = np.asarray(self.rgb)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
-        object.__setattr__(self, "rgb", rgb)
-        object.__setattr__(self, "K", check_intrinsics(self.K, InvalidInputError))
+        rgb = _check_image(self, self.rgb, self.K)
         if not isinstance(self.detection, Detection):
             raise InvalidInputError(
                 f"detection must be a Detection, got {type(self.detection).__name__}"
@@ -104,6 +100,17 @@ class Query:
     def image_size(self) -> tuple[int, int]:
         """(width, height) of the image, pixels."""
         return int(self.rgb.shape[1]), int(self.rgb.shape[0])
+
+
+def _check_image(frame: object, rgb: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Set `frame`'s rgb and K (a frozen dataclass: `Query`, `perception.detectors.Frame`)
+    to the checked arrays and return the rgb [H, W, 3] uint8; InvalidInputError otherwise."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
+    object.__setattr__(frame, "rgb", rgb)
+    object.__setattr__(frame, "K", check_intrinsics(K, InvalidInputError))
+    return rgb
 
 
 def _check_depth(depth: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:

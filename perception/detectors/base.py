@@ -17,11 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry import check_intrinsics
 from perception.exceptions import InvalidInputError
 from perception.plugins import ENTRY_FORMAT, build, is_entry, load_entry
 from perception.record import ObjectRecord
-from perception.types import Detection, _check_depth
+from perception.types import Detection, _check_depth, _check_image
 
 __all__ = ["Detector", "Frame", "detector_names", "make_detector", "register_detector"]
 
@@ -40,11 +39,7 @@ class Frame:
     depth: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        rgb = np.asarray(self.rgb)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise InvalidInputError(f"rgb must be [H, W, 3] uint8, got {rgb.shape} {rgb.dtype}")
-        object.__setattr__(self, "rgb", rgb)
-        object.__setattr__(self, "K", check_intrinsics(self.K, InvalidInputError))
+        rgb = _check_image(self, self.rgb, self.K)
         if self.depth is not None:
             object.__setattr__(self, "depth", _check_depth(self.depth, rgb.shape[:2]))
 
