@@ -2,7 +2,8 @@
 
 Takes the eval's scene options (--objects, --episodes, --seed, --visible, --clutter, --refs,
 --image-size, --lighting, --depth-noise, ...); each exported image is the first frame of the
-episode of the same index, which `boxgrasp eval` with those options rebuilds.
+episode of the same index, which `boxgrasp eval` with those options rebuilds. --workers
+(default 2) spawned processes write the scenes, the same files as one process writes.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ __all__ = ["NAME", "HELP", "add_arguments", "run"]
 
 NAME = "export-bop"
 HELP = "write an eval's scenes as a BOP dataset (test images, models, onboarding views)"
+EXPORT_WORKERS = 2  # the 2-core machine's cores: one renderer each
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-onboarding", action="store_true", help="write no onboarding_static/ views"
     )
+    # Scenes are written by spawned workers in parallel (the same files as one process writes).
+    parser.set_defaults(workers=EXPORT_WORKERS)
+    for action in parser._actions:
+        if action.dest == "workers":
+            action.help = f"spawned processes writing scenes in parallel ({EXPORT_WORKERS})"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -208,3 +208,50 @@ def test_a_folder_s_objects_keep_one_obj_id_across_scenes(tmp_path):
     for s in ds.scene_ids:
         ids = [x.obj_id for x in ds.image(s, 0, masks=False).instances]
         assert len(ids) == 2 and all(1 <= i <= 3 for i in ids)
+
+
+class _CountingRenderer:
+    """A SceneRenderer that counts its segmentation passes."""
+
+    def __init__(self, renderer: SceneRenderer) -> None:
+        self.renderer, self.passes = renderer, 0
+        self.width, self.height = renderer.width, renderer.height
+
+    def geom_ids(self, *args, **kwargs):
+        self.passes += 1
+        return self.renderer.geom_ids(*args, **kwargs)
+
+
+def test_amodal_masks_drawn_together_are_each_object_drawn_alone():
+    """Objects whose projected boxes are disjoint share one segmentation pass: every mask is
+    still the one pass per object (sim.visibility's way) gives, pixel for pixel."""
+    from tasks.bop.export import amodal_masks
+
+    cfg = CONFIG.with_(clutter=6)
+    passes = 0
+    for i in range(3):
+        scene = _build_scene(cfg, episode_seed(11, i))
+        sim = Simulation(scene)
+        with SceneRenderer(sim, *cfg.image_size) as r:
+            K = r.K(scene.camera)
+            poses = [sim.T_cam_obj(scene.camera, n) for n in scene.objects]
+            counting = _CountingRenderer(r)
+            got = amodal_masks(sim, counting, scene.camera, K, poses)
+            passes += counting.passes
+            for n, m in zip(scene.objects, got, strict=True):
+                geoms = sim.object_geoms(n)
+                one = np.isin(r.geom_ids(scene.camera, only=geoms), geoms)
+                assert (m == one).all(), n
+                assert m.any()
+    assert passes < 3 * cfg.clutter  # some passes were shared
+
+
+def test_two_workers_write_the_files_one_writes(exported, tmp_path):
+    """Scenes written by two spawned workers: every file the same, byte for byte."""
+    one = exported[0]
+    two = tmp_path / "two"
+    export_bop(CONFIG, two, workers=2)
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
+    for f in files:
+        assert (one / f).read_bytes() == (two / f).read_bytes(), f
