@@ -79,6 +79,7 @@ PREFIXES = {
     "ws://": "perception.remote.client:RemoteEstimator",
     "wss://": "perception.remote.client:RemoteEstimator",
     "tcp://": "perception.remote.client:RemoteEstimator",  # the same protocol on plain TCP
+    "bop:": "perception.bop.replay:ResultsEstimator",  # a BOP results file's poses, replayed
 }
 _NAME_HINT = (
     f"or {ENTRY_FORMAT} (a class on PYTHONPATH), ws://HOST:PORT (a served estimator: "

@@ -4,7 +4,8 @@ the replay of results and the written results.
 - scene_id: the episode index (`boxgrasp eval`'s episode i is test/00000i), im_id 0: every
   exported image is the first frame of its episode, which `episode_seed(seed, i)` rebuilds.
 - obj_id: for a folder of objects, 1 + the object's index in that folder (as
-  `scenes.importer.load_objects` lists it), the same in every scene; for procedural objects
+  `scenes.importer.load_objects` lists it, before --textured / --textureless keep some),
+  the same in every scene; for procedural objects
   (new ones each episode) 1 + SCENE_STRIDE x episode + the object's slot in the scene.
 - the dataset's name: "bg" and 8 hex digits of the scene options (objects, seed, visible,
   clutter, image size, lighting, textured, depth noise), so a results file named for another
@@ -20,7 +21,7 @@ from pathlib import Path
 from tasks.evaluation.config import EvalConfig
 from tasks.exceptions import ConfigError
 
-__all__ = ["SCENE_STRIDE", "dataset_name", "object_ids"]
+__all__ = ["SCENE_STRIDE", "dataset_name", "object_ids", "folder_objects"]
 
 SCENE_STRIDE = 100  # procedural obj_ids per scene: scene s holds 100 s + 1 .. 100 s + 100
 
@@ -45,7 +46,13 @@ def object_ids(config: EvalConfig, index: int, scene) -> dict[str, int]:  # noqa
         if len(scene.objects) > SCENE_STRIDE:
             raise ConfigError(f"a scene of more than {SCENE_STRIDE} objects has no BOP ids here")
         return {n: 1 + SCENE_STRIDE * index + k for k, n in enumerate(scene.objects)}
-    from tasks.evaluation.episode import object_source
-
-    order = {a.name: k for k, a in enumerate(object_source(config))}
+    order = {a.name: k for k, a in enumerate(folder_objects(config))}
     return {n: 1 + order[scene.assets[n].name] for n in scene.objects}
+
+
+def folder_objects(config: EvalConfig) -> tuple:
+    """The objects of `config.objects` (a folder) in the order that numbers them: the
+    folder's own (`scenes.importer.load_objects`), whatever `config.textured` keeps."""
+    from scenes.importer import load_objects
+
+    return tuple(load_objects(str(Path(config.objects).resolve())))

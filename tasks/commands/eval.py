@@ -26,7 +26,7 @@ def add_arguments(
     parser: argparse.ArgumentParser, *, out_required: bool = True, rerun: bool = True
 ) -> None:
     """Options of `boxgrasp eval` (shared by `boxgrasp stress`, which passes rerun=False:
-    its many runs would overwrite one recording)."""
+    its many runs would overwrite one recording, or one --bop-results file)."""
     parser.add_argument(
         "--objects",
         default="procedural",
@@ -42,7 +42,8 @@ def add_arguments(
         f"NAME's pose){_plugin_names()}, pkg.module:Class (your Estimator subclass, imported "
         "where it runs), ws://HOST:PORT or tcp://HOST:PORT (an estimator served by "
         "`boxgrasp serve`), "
-        "comma-separated",
+        "bop:RESULTS.csv (poses from a BOP results file, on the scenes `boxgrasp export-bop` "
+        "wrote with these options), comma-separated",
     )
     parser.add_argument(
         "--estimator-arg",
@@ -184,8 +185,17 @@ def add_arguments(
         "--overlays", type=int, default=4, help="episodes whose overlay images are kept (4)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    if rerun:
+    if rerun:  # one run's outputs (stress's many runs and export-bop have none)
         add_rerun_argument(parser)
+        parser.add_argument(
+            "--bop-results",
+            default=None,
+            metavar="FILE.csv|DIR",
+            help="also write each estimator's first estimates in BOP's results format "
+            "(scene_id,im_id,obj_id,score,R,t,time; the scenes as `boxgrasp export-bop` with "
+            "these options numbers them): FILE.csv for one estimator, else "
+            "DIR/METHOD_DATASET-test.csv each. Replay one with --estimator bop:FILE.csv",
+        )
     parser.add_argument(
         "--out", required=out_required, default=None, metavar="DIR", help="output folder"
     )
@@ -291,6 +301,7 @@ def config_from_args(args: argparse.Namespace, **overrides: object):
         out=str(args.out) if args.out is not None else "eval-out",
         overlays=args.overlays,
         rerun=getattr(args, "rerun", None),
+        bop_results=getattr(args, "bop_results", None),
         obstacles=args.obstacles,
     )
     kw.update(overrides)
@@ -356,4 +367,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{result.errors} episodes failed twice (see {result.out}/errors.jsonl)")
     print_summary(result.summary)
     print(f"wrote {result.out}/summary.json, report.md, episodes.jsonl ({result.seconds:.0f} s)")
+    if config.bop_results is not None:
+        from tasks.bop.eval_link import results_paths
+
+        for p in results_paths(config).values():
+            print(f"wrote {p} (BOP results)")
     return 0

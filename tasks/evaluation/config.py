@@ -71,7 +71,9 @@ MAX_DEPTH_NOISE = 10.0
 MAX_MASK_NOISE_PX = 50.0
 
 # Fields that change how a run executes, never what it records.
-_EXECUTION_FIELDS = ("workers", "backend", "out", "overlays", "video", "episodes", "rerun")
+_EXECUTION_FIELDS = (
+    "workers", "backend", "out", "overlays", "video", "episodes", "rerun", "bop_results",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,10 @@ class EvalConfig:
     too. Recorded in config.json: a resumed run must have the same.
     obstacles: what the grasp's clearance check tests against (`tasks.obstacles`: "depth",
     the scene camera's depth and closed loop's re-estimate frames; "truth", the true scene).
+    bop_results: where the run's first estimates are written in BOP's results format
+    (`tasks.bop.eval_link`: a .csv file for one estimator, else a folder), or None. An
+    estimator "bop:RESULTS.csv" replays such a file (poses computed anywhere) on the
+    scenes `boxgrasp export-bop` wrote of the same options.
     """
 
     objects: str = "procedural"
@@ -146,6 +152,7 @@ class EvalConfig:
     detector: str = DEFAULT_DETECTOR
     estimator_args: dict[str, dict[str, object]] = field(default_factory=dict, hash=False)
     obstacles: str = DEFAULT_OBSTACLES
+    bop_results: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "estimators", tuple(self.estimators))
@@ -184,6 +191,21 @@ class EvalConfig:
             raise ConfigError("slide_speed moves the object during the grasp approach: needs grasp")
         if self.closed_loop and not self.grasp:
             raise ConfigError("closed_loop re-estimates during the grasp approach: it needs grasp")
+        replays = [e for e in self.estimators if e.startswith("bop:")]
+        if self.closed_loop and replays:
+            raise ConfigError(
+                f"closed_loop re-estimates from new frames, which a results file ({replays[0]}) "
+                "has no poses for: grasp from its poses open loop"
+            )
+        if self.bop_results is not None:
+            if not isinstance(self.bop_results, str) or not self.bop_results:
+                raise ConfigError(f"bop_results must be a path, got {self.bop_results!r}")
+            if self.bop_results.endswith(".csv") and len(self.estimators) != 1:
+                raise ConfigError(
+                    f"bop_results {self.bop_results}: a results file holds one method; with "
+                    f"{len(self.estimators)} estimators give a folder (a METHOD_DATASET-test.csv "
+                    "for each)"
+                )
         _choice("targets", self.targets, TARGETS)
         _choice("closed_loop_camera", self.closed_loop_camera, CAMERAS)
         _choice("obstacles", self.obstacles, OBSTACLES)

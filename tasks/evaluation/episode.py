@@ -87,7 +87,7 @@ RECORD_KEYS = (
     "add_m", "adds_m", "proj2d_px", "rot_err_deg", "trans_err_cm", "diameter_m", "symmetric",
     "add_01d", "adds_01d", "adds_or_add_01d", "proj2d_5px", "confidence", "grasp_success",
     "grasp_failure", "grasp_info", "failure", "error", "n_records", "T_cam_obj_gt", "T_cam_obj_est",
-    "timings",
+    "timings", "obj_id",
 )  # fmt: skip
 
 _SCENE_ATTEMPTS = 3  # scenes drawn (from streams 0, 1, 2 of the seed) before the episode fails
@@ -123,6 +123,8 @@ def run_episode(
     Estimator failures become records with a `failure` reason and infinite errors; anything
     else that goes wrong raises (the runner records it as an episode error).
     """
+    from tasks.bop.eval_link import select_targets  # BOP's ids (tasks.bop imports config)
+
     step = on_step or (lambda _msg: None)
     seed = episode_seed(config.seed, index)
     t_start = time.perf_counter()
@@ -143,6 +145,7 @@ def run_episode(
         for ti, name in enumerate(view.targets):
             target = _query(config, view, renderer, seed, ti, name, registered)
             step(f"registered {name}")
+            select_targets(estimators.values(), config, index, scene, name)  # bop: replays
             estimate_traces: list = []
             for ei, (estimator_name, estimator) in enumerate(estimators.items()):
                 est = _estimate_phase(estimator_name, estimator, target)
@@ -294,6 +297,8 @@ def _row(
     config: EvalConfig, index: int, seed: int, view: SceneView, target: TargetQuery, est: Estimate
 ) -> dict:
     """The record of one estimate: its score, what it was of, and the timings so far."""
+    from tasks.bop.ids import object_ids  # BOP's obj_id of the target (tasks.bop imports config)
+
     asset = target.asset
     row = _score(
         asset.model_points, _diameter(asset), asset.symmetric, view.frame.K, target.T_gt,
@@ -316,6 +321,7 @@ def _row(
         grasp_success=None,
         grasp_failure=None,
         grasp_info=None,
+        obj_id=object_ids(config, index, view.scene)[target.name],  # BOP's (tasks.bop.ids)
     )
     row["timings"] = {
         "scene_s": view.scene_s,
@@ -371,7 +377,7 @@ def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
             failure=f"episode error: {error.splitlines()[0] if error else 'unknown'}",
             error=error, T_cam_obj_gt=None, T_cam_obj_est=None,
             grasp_success=False if config.grasp else None, grasp_failure=None, grasp_info=None,
-            timings={},
+            timings={}, obj_id=None,
             n_records=len(config.estimators),
         )  # fmt: skip
         rows.append(row)

@@ -69,6 +69,10 @@ def check_run(config: EvalConfig) -> None:
     """Everything that can be checked before the first episode (raises the project's errors):
     estimator names, the object folder, grasping, the Rerun file and Ray availability."""
     check_estimators(config.estimators, config.estimator_args)
+    if any(e.startswith("bop:") for e in config.estimators):
+        from tasks.bop.eval_link import check_results
+
+        check_results(config)  # a results file of other scenes is refused before any episode
     if config.objects != "procedural":
         path = Path(config.objects)
         if not path.is_dir():
@@ -267,6 +271,10 @@ def write_outputs(out: Path, config: EvalConfig, *, report: bool = True) -> dict
     _, records = load_run(out)
     summary = summarize(records, config.to_dict(), config.estimators)
     write_summary(summary, out / SUMMARY_FILE)  # atomic: the old summary or the new one
+    if config.bop_results is not None:
+        from tasks.bop.eval_link import write_results
+
+        write_results(config, records)
     if report:
         from tasks.evaluation.report import write_report
 
