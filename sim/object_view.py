@@ -39,9 +39,11 @@ class ObjectViewRenderer:
     Create it in the process that uses it (never fork after) and `close()` it, or use it as a
     context manager. `light_dir` is the world direction of a directional light (None: the
     headlight only). `multisamples` is the anti-aliasing sample count (0 turns it off: about
-    twice as fast in software GL, with jagged silhouettes). InvalidValueError for a size that
-    is not an integer >= 1, a fovy_deg outside (0, 180), a non-finite or zero light_dir or a
-    negative multisamples.
+    twice as fast in software GL, with jagged silhouettes). K [3, 3]: render with these
+    pinhole intrinsics instead of fovy_deg's (any fx, fy and principal point: MuJoCo's
+    intrinsic camera, `focal_pixel` / `principal_pixel`). InvalidValueError for a size that
+    is not an integer >= 1, a fovy_deg outside (0, 180), a non-finite or zero light_dir, a
+    negative multisamples or a K that is not a pinhole camera matrix.
     """
 
     def __init__(
@@ -52,8 +54,16 @@ class ObjectViewRenderer:
         fovy_deg: float = 30.0,
         light_dir: tuple[float, float, float] | None = (0.3, 0.2, -1.0),
         multisamples: int = 4,
+        K: np.ndarray | None = None,
     ) -> None:
-        K = intrinsics_from_fovy(fovy_deg, width, height)  # checks the size and fovy
+        K_fovy = intrinsics_from_fovy(fovy_deg, width, height)  # checks the size and fovy
+        if K is not None:
+            K = np.asarray(K, dtype=np.float64)
+            if (
+                K.shape != (3, 3) or not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0)
+                or abs(K[0, 1]) > 1e-12 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0
+            ):  # fmt: skip
+                raise InvalidValueError(f"K must be a pinhole camera matrix [3, 3], got {K}")
         key_dir = None if light_dir is None else _light_direction(light_dir)
         check_int(multisamples, "multisamples", 0, error=InvalidValueError)
         spec = mujoco.MjSpec()
@@ -74,11 +84,19 @@ class ObjectViewRenderer:
                 diffuse=[0.6, 0.6, 0.6],
                 castshadow=False,
             )
-        spec.worldbody.add_camera(name="view", fovy=fovy_deg)
+        cam = spec.worldbody.add_camera(name="view", fovy=fovy_deg)
+        if K is not None:
+            # MuJoCo's intrinsic camera: focal lengths and the principal point's offset from the
+            # image centre ((W-1)/2, (H-1)/2), which MuJoCo counts the other way on both axes
+            # (checked against the projection with K in tests/sim/test_object_view.py).
+            cam.resolution = [width, height]
+            cam.sensor_size = [width * 1e-3, height * 1e-3]  # 1 mm pixels: only ratios count
+            cam.focal_pixel = [K[0, 0], K[1, 1]]
+            cam.principal_pixel = [(width - 1) / 2 - K[0, 2], (height - 1) / 2 - K[1, 2]]
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.width, self.height = width, height
-        self.K = K
+        self.K = K_fovy if K is None else K
         # One GL context serves both passes: creating a context costs more than a render.
         self._renderer = make_renderer(self.model, height, width)
 

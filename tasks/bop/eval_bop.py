@@ -259,31 +259,29 @@ class _VsdRenders:
         self.gt_depth: np.ndarray | None = None
 
     def _renderer(self, obj_id: int, obj: _Object, w: int, h: int, K: np.ndarray):  # noqa: ANN202
-        from sim.camera import fovy_from_intrinsics
         from sim.object_view import ObjectViewRenderer
 
-        key = (obj_id, w, h, float(K[1, 1]))
+        key = (obj_id, w, h, tuple(np.asarray(K, float).reshape(-1)))
         if key not in self.renderers:
             if len(self.renderers) >= self.KEEP:
                 self.renderers.pop(next(iter(self.renderers))).close()
+            # the image's own intrinsics (any fx, fy, principal point: MuJoCo's intrinsic camera)
             self.renderers[key] = ObjectViewRenderer(
-                _asset(self.ds, obj_id, obj), w, h, fovy_from_intrinsics(K, h), light_dir=None,
-                multisamples=0,
-            )  # fmt: skip
+                _asset(self.ds, obj_id, obj), w, h, light_dir=None, multisamples=0, K=K
+            )
         return self.renderers[key]
 
     def errors(self, obj_id: int, obj: _Object, im, gt_id: int, T_gt, T_est) -> list[float] | None:  # noqa: ANN001
         """VSD errors [len(VSD_TAUS)] of one estimate (1.0 each for a failed one); None where
-        the image has no depth or its K is not one MuJoCo's camera makes (square pixels,
-        principal point at the centre)."""
+        the image has no depth. The model is rendered with the image's K, whatever its focal
+        lengths and principal point."""
         from perception.bop.scores import VSD_DELTA_M, VSD_TAUS
 
         if T_est is None:
             return [1.0] * len(VSD_TAUS)
         h, w = im.rgb.shape[:2]
         K = im.K
-        centred = abs(K[0, 2] - (w - 1) / 2) < 0.5 and abs(K[1, 2] - (h - 1) / 2) < 0.5
-        if im.depth is None or not centred or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+        if im.depth is None:
             return None
         r = self._renderer(obj_id, obj, w, h, K)
         key = (im.scene_id, im.im_id, gt_id)

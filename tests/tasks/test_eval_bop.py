@@ -68,6 +68,44 @@ def test_vsd_of_the_oracle_is_zero_and_of_a_shifted_pose_is_not(ds_path, tmp_pat
     assert min(far["vsd"]) > 0.3
 
 
+def test_vsd_renders_with_the_image_s_own_k_when_pixels_are_not_square(ds_path, tmp_path):
+    """An image of a camera with fx != fy and its principal point off the centre: its depth
+    (here the target's model drawn with that K at its true pose) gives the oracle VSD 0, and
+    a pose half a diameter off does not."""
+    import json
+
+    from perception.bop.formats import write_depth, write_mask
+    from sim.object_view import ObjectViewRenderer
+    from tasks.bop.eval_bop import _asset, _Object
+
+    bad = tmp_path / "nonsquare"
+    shutil.copytree(ds_path, bad)
+    ds = BopDataset(bad)
+    s, i, o = ds.targets()[0]
+    scene = bad / "test" / f"{s:06d}"
+    cams = json.loads((scene / "scene_camera.json").read_text())
+    K = np.reshape(cams[str(i)]["cam_K"], (3, 3))
+    K[0, 0] *= 1.15
+    K[0, 2] -= 14.25
+    K[1, 2] += 9.5
+    cams[str(i)]["cam_K"] = K.reshape(-1).tolist()
+    (scene / "scene_camera.json").write_text(json.dumps(cams))
+    inst = next(x for x in ds.image(s, i, masks=False).instances if x.obj_id == o)
+    w, h = CONFIG.image_size
+    with ObjectViewRenderer(_asset(ds, o, _Object(ds, o)), w, h, K=K, multisamples=0) as r:
+        view = r.render(inst.T_cam_obj)
+    write_depth(scene / "depth" / f"{i:06d}.png", view.depth, cams[str(i)]["depth_scale"])
+    write_mask(scene / "mask_visib" / f"{i:06d}_{inst.gt_id:06d}.png", view.mask)
+    (row,) = eval_bop(bad, ["oracle"], vsd=True, max_targets=1, **KW)
+    assert row["vsd"] is not None and max(row["vsd"]) < 0.02  # the PNG's 0.1 mm steps aside
+    T = np.asarray(row["T_cam_obj_est"])
+    T[0, 3] += 0.5 * row["diameter_m"]
+    row_off = {"scene_id": s, "im_id": i, "obj_id": o, "score": 1.0, "T_cam_obj": T}
+    p = write_results(tmp_path / f"x_{ds.name}-test.csv", [row_off])
+    (far,) = eval_bop(bad, [f"bop:{p}"], vsd=True, max_targets=1, **KW)
+    assert min(far["vsd"]) > 0.3
+
+
 def test_results_written_and_replayed_give_the_same_records(ds_path, rgbd_rows, tmp_path):
     ds = BopDataset(ds_path)
     paths = write_bop_results(rgbd_rows, tmp_path, ds.name)
