@@ -18,8 +18,14 @@
    --estimators), their estimates written as BOP results files and replayed by grasping on
    the exported scenes (`eval-bop --grasp`): pose difference, same grasp outcome and same
    ADD(S)-0.1d flag per record, grasp success live and replayed.
+7. With --eval-replay-episodes E: `boxgrasp eval` of E episodes with grasping (oracle and
+   --estimators, --workers processes) writing `--bop-results`, then `boxgrasp eval` of the
+   same episodes with each file replayed (`--estimator bop:FILE`, in the same order, so each
+   grasps with its live estimator's draws): per estimator the largest pose difference, same
+   ADD(S)-0.1d flag and same grasp outcome per record, grasp success live and replayed.
+   With --only-eval-replay, parts 1-6 are skipped.
 
-Writes benchmarks/results/bench_bop.json.
+Writes benchmarks/results/bench_bop.json (--tag adds a suffix).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _cli import Parser, at_least, user_errors, write_run
+from _cli import BadArgument, Parser, at_least, user_errors, write_run
 
 from perception.bop.dataset import BopDataset
 from perception.bop.formats import write_results
@@ -52,10 +58,16 @@ def main() -> None:
     parser.add_argument("--estimators", default="rgbd")
     parser.add_argument("--export-scenes", type=int, default=0)
     parser.add_argument("--grasp-episodes", type=int, default=0)
+    parser.add_argument("--eval-replay-episodes", type=int, default=0)
+    parser.add_argument("--only-eval-replay", action="store_true")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--tag", default="")
     args = parser.parse_args()
     at_least(1, episodes=args.episodes, clutter=args.clutter)
     at_least(0, seed=args.seed, export_scenes=args.export_scenes,
-             grasp_episodes=args.grasp_episodes)  # fmt: skip
+             grasp_episodes=args.grasp_episodes,
+             eval_replay_episodes=args.eval_replay_episodes)  # fmt: skip
+    at_least(1, workers=args.workers)
     names = tuple(n.strip() for n in args.estimators.split(",") if n.strip())
     check_estimators(names)
     t_start = time.perf_counter()
@@ -65,6 +77,15 @@ def main() -> None:
         visible=None if args.visible is None else tuple(args.visible), grasp=False, overlays=0,
     )  # fmt: skip
     summary: dict = {}
+    if args.only_eval_replay:
+        if not args.eval_replay_episodes:
+            raise BadArgument("--only-eval-replay needs --eval-replay-episodes E")
+        with tempfile.TemporaryDirectory(prefix="bench_bop_") as tmp:
+            summary["eval_replay"] = _eval_replay_part(
+                config, args.eval_replay_episodes, args.workers, Path(tmp)
+            )
+        _write(args, summary, t_start)
+        return
     with tempfile.TemporaryDirectory(prefix="bench_bop_") as tmp:
         root = Path(tmp) / "set"
         ex = export_bop(config, root)
@@ -126,6 +147,10 @@ def main() -> None:
             print(f"export: {ex2['scenes']} scenes (5 refs each) in {ex2['seconds']:.1f} s")
         if args.grasp_episodes:
             summary["grasp_replay"] = _grasp_part(config, args.grasp_episodes, Path(tmp))
+        if args.eval_replay_episodes:
+            summary["eval_replay"] = _eval_replay_part(
+                config, args.eval_replay_episodes, args.workers, Path(tmp)
+            )
     heads = ("estimator", "n", "ADD(S).1d bop", "ADD(S).1d sim", "agree", "AR_MSSD", "AR_MSPD",
              "AR(2)", "AR_MSSD24", "ms")  # fmt: skip
     print("".join(f"{h:>14}" for h in heads))
@@ -137,9 +162,72 @@ def main() -> None:
         print("".join(f"{c:>14.3f}" if isinstance(c, float) else f"{c!s:>14}" for c in cells))
     for n, r in replay.items():
         print(f"replay {n}: max pose difference {r['max_pose_diff']}, same flags {r['same_flags']}")
-    out = RESULTS / "bench_bop.json"
+    _write(args, summary, t_start)
+
+
+def _write(args, summary: dict, t_start: float) -> None:  # noqa: ANN001 (argparse.Namespace)
+    out = RESULTS / f"bench_bop{('_' + args.tag) if args.tag else ''}.json"
     write_run(out, summary, [], args, t_start)
     print(f"wrote {out}")
+
+
+def _eval_replay_part(config: EvalConfig, n: int, workers: int, tmp: Path) -> dict:
+    """Step 7 of the module docstring."""
+    from tasks.bop.eval_link import results_paths
+    from tasks.evaluation.episode_log import read_records
+    from tasks.evaluation.runner import run_eval
+
+    live_cfg = config.with_(
+        episodes=n, grasp=True, video=False, overlays=0, workers=workers,
+        out=str(tmp / "live"), bop_results=str(tmp / "res"),
+    )  # fmt: skip
+    t = time.perf_counter()
+    run_eval(live_cfg, progress=False, report=False)
+    live_s = time.perf_counter() - t
+    files = results_paths(live_cfg)
+    names = {f"bop:{p}": e for e, p in files.items()}
+    replay_cfg = live_cfg.with_(estimators=tuple(names), out=str(tmp / "replay"), bop_results=None)
+    t = time.perf_counter()
+    run_eval(replay_cfg, progress=False, report=False)
+    replay_s = time.perf_counter() - t
+    live = read_records(tmp / "live" / "episodes.jsonl")
+    back = read_records(tmp / "replay" / "episodes.jsonl")
+    out: dict = {"episodes": n, "workers": workers, "live_s": live_s, "replay_s": replay_s}
+    for replay_name, name in names.items():
+        key = lambda r: (r["episode"], r["target"])  # noqa: E731
+        a = sorted((r for r in live if r["estimator"] == name), key=key)
+        b = sorted((r for r in back if r["estimator"] == replay_name), key=key)
+        pairs = list(zip(a, b, strict=True))
+        d = [
+            np.abs(np.subtract(x["T_cam_obj_est"], y["T_cam_obj_est"])).max()
+            for x, y in pairs
+            if x["T_cam_obj_est"] is not None and y["T_cam_obj_est"] is not None
+        ]
+        out[name] = {
+            "n": len(pairs),
+            "max_pose_diff": float(max(d)) if d else None,
+            "same_failed": sum((x["T_cam_obj_est"] is None) == (y["T_cam_obj_est"] is None)
+                               for x, y in pairs),
+            "same_adds_flag": sum(x["adds_or_add_01d"] == y["adds_or_add_01d"] for x, y in pairs),
+            "same_grasp": sum(x["grasp_success"] == y["grasp_success"] for x, y in pairs),
+            "same_grasp_failure": sum(x["grasp_failure"] == y["grasp_failure"] for x, y in pairs),
+            "grasp_success_live": float(np.mean([bool(x["grasp_success"]) for x, _ in pairs])),
+            "grasp_success_replay": float(np.mean([bool(y["grasp_success"]) for _, y in pairs])),
+            "adds_live": float(np.mean([x["adds_or_add_01d"] for x, _ in pairs])),
+            "adds_replay": float(np.mean([y["adds_or_add_01d"] for _, y in pairs])),
+        }  # fmt: skip
+    heads = ("estimator", "n", "max pose diff", "same fail", "same ADD(S)", "same grasp",
+             "same reason", "grasp live", "grasp replay", "ADD(S) live",
+             "ADD(S) replay")  # fmt: skip
+    print("".join(f"{h:>14}" for h in heads))
+    for name in names.values():
+        g = out[name]
+        cells = (name, g["n"], g["max_pose_diff"], g["same_failed"], g["same_adds_flag"],
+                 g["same_grasp"], g["same_grasp_failure"], g["grasp_success_live"],
+                 g["grasp_success_replay"], g["adds_live"], g["adds_replay"])  # fmt: skip
+        print("".join(f"{c:>14.3g}" if isinstance(c, float) else f"{c!s:>14}" for c in cells))
+    print(f"live eval {live_s:.0f} s, replayed eval {replay_s:.0f} s ({workers} workers)")
+    return out
 
 
 def _grasp_part(config: EvalConfig, n: int, tmp: Path) -> dict:

@@ -28,8 +28,16 @@ the sim's MuJoCo camera is converted once, in `geometry.camera`, before anything
 Which targets: the eval's (`config.targets`); every object in the scene is annotated.
 The onboarding views are the eval's reference views of that object (the same rng stream),
 so a registration from them is the eval's registration (up to the depth PNG's step). A
-folder object that is a target in several episodes keeps the views of its first one (BOP
-onboards an object once; the eval registers it afresh each episode).
+folder object that is a target in several episodes is onboarded once (BOP onboards an
+object once; its views are the same in every episode, `registration_rngs`).
+
+Scenes are written by `workers` spawned processes in parallel (a renderer each, started
+before any renderer exists here; `tasks.evaluation.backends.PoolBackend`), or here for one:
+each returns what the dataset-wide files need of its scene and this process writes those
+in scene order, so the files are the same byte for byte whatever the number of workers.
+A folder object's onboarding folder is claimed with mkdir and its model renamed into place,
+so two workers meeting it write it once. Amodal masks (`amodal_masks`) share segmentation
+passes among objects whose projected boxes are disjoint.
 
 The dataset is written into a temporary folder beside `out` and renamed into place when
 complete: an interrupted export leaves no half dataset under `out`.
