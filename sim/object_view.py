@@ -75,6 +75,9 @@ class ObjectViewRenderer:
         spec.visual.global_.offwidth = max(width, 64)
         spec.visual.global_.offheight = max(height, 64)
         spec.visual.quality.offsamples = multisamples
+        # No light here casts a shadow, so no shadow map: MuJoCo's default 4096 x 4096 one
+        # cost about 100 ms of every renderer's creation in software GL, for the same images.
+        spec.visual.quality.shadowsize = 0
         add_object(spec, asset, "object", free=False)
         if key_dir is not None:
             spec.worldbody.add_light(
