@@ -184,14 +184,13 @@ def write_ply(
     if col is not None:
         head += ["property uchar red", "property uchar green", "property uchar blue"]
     head += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
-    lines = head
-    for i in range(len(v)):
-        row = " ".join(repr(float(x)) for x in v[i]) + " " + " ".join(f"{x:.6f}" for x in n[i])
-        if col is not None:
-            row += " " + " ".join(str(int(c)) for c in col[i])
-        lines.append(row)
-    lines += [f"3 {a} {b} {c}" for a, b, c in f.tolist()]
-    Path(path).write_text("\n".join(lines) + "\n")
+    # One %-format over every row (C speed): repr of each coordinate (the shortest string
+    # that reads back to the same float64), normals to 6 decimals.
+    row = "%r %r %r %.6f %.6f %.6f" + (" %d %d %d" if col is not None else "") + "\n"
+    cols = [v.tolist(), n.tolist()] + ([col.astype(int).tolist()] if col is not None else [])
+    values = [x for parts in zip(*cols, strict=True) for part in parts for x in part]
+    body = (row * len(v)) % tuple(values) + ("3 %d %d %d\n" * len(f)) % tuple(f.ravel().tolist())
+    Path(path).write_text("\n".join(head) + "\n" + body)
 
 
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
