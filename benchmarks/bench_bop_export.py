@@ -5,8 +5,10 @@ views each, with each worker count of --workers, and where the time goes.
                                           [--clutter 5] [--seed 1] [--objects procedural]
 
 For each worker count: the export's wall time (spawned workers' start included), seconds a
-scene, and the seconds its scenes spent per stage summed over the workers (scene building
-and settling, the frame's render with the renderer's upload, the amodal masks, the scene's
+scene, the CPU seconds of this process and its workers (user + system: what the export
+costs whatever else the machine runs; over 2 it is the wall time 2 idle cores would need),
+and the seconds its scenes spent per stage summed over the workers (scene building and
+settling, the frame's render with the renderer's upload, the amodal masks, the scene's
 files, the onboarding views, the models). With more than one worker count, the datasets are
 compared file by file (they must be the same, byte for byte). Writes
 benchmarks/results/bench_bop_export.json (--tag adds a suffix).
@@ -14,6 +16,7 @@ benchmarks/results/bench_bop_export.json (--tag adds a suffix).
 
 from __future__ import annotations
 
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -53,20 +56,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_bop_export_") as tmp:
         for w in counts:
             out = Path(tmp) / f"w{w}"
+            cpu0 = _cpu_s()
             s = export_bop(config, out, workers=w)
+            cpu = _cpu_s() - cpu0
             runs.append({
                 "workers": w, "scenes": s["scenes"], "seconds": s["seconds"],
-                "s_per_scene": s["seconds"] / s["scenes"], "objects": s["objects"],
-                "stage_s": s["stage_s"],
+                "s_per_scene": s["seconds"] / s["scenes"], "cpu_s": cpu,
+                "objects": s["objects"], "stage_s": s["stage_s"],
             })  # fmt: skip
-            print(f"{w} workers: {s['scenes']} scenes in {s['seconds']:.1f} s", flush=True)
+            print(f"{w} workers: {s['scenes']} scenes in {s['seconds']:.1f} s ({cpu:.1f} CPU s)",
+                  flush=True)  # fmt: skip
         same = None
         if len(counts) > 1:
             same = _same_files([Path(tmp) / f"w{w}" for w in counts])
-    heads = ("workers", "scenes", "seconds", "s/scene", *(f"{k} s" for k in STAGES))
+    heads = ("workers", "scenes", "seconds", "s/scene", "CPU s", *(f"{k} s" for k in STAGES))
     print("".join(f"{h:>12}" for h in heads))
     for r in runs:
-        cells = (r["workers"], r["scenes"], r["seconds"], r["s_per_scene"],
+        cells = (r["workers"], r["scenes"], r["seconds"], r["s_per_scene"], r["cpu_s"],
                  *(r["stage_s"][k] for k in STAGES))  # fmt: skip
         print("".join(f"{c:>12.2f}" if isinstance(c, float) else f"{c:>12}" for c in cells))
     if same is not None:
@@ -74,6 +80,12 @@ def main() -> None:
     out = RESULTS / f"bench_bop_export{('_' + args.tag) if args.tag else ''}.json"
     write_run(out, {"runs": runs, "same_files": same}, [], args, t_start)
     print(f"wrote {out}")
+
+
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and its finished children (the workers)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def _same_files(roots: list[Path]) -> bool:
