@@ -25,7 +25,10 @@ __all__ = ["Renderer"]
 
 _CONTEXTS_PER_THREAD = 4
 _LOCAL = threading.local()
-_MAX_GEOM = 10000  # as mujoco.Renderer's default
+# Room in the abstract scene beyond the model's own geoms, for what MuJoCo adds (tendons,
+# decorations a caller turns on). mujoco.Renderer's default of 10000 geoms cost 57-95 ms to
+# allocate (MjvScene) per renderer here against 4 ms for 1000, for the same images.
+_EXTRA_GEOMS = 1000
 
 
 def _gl_context(width: int, height: int):
@@ -78,7 +81,7 @@ class Renderer(mujoco.Renderer):
             self._scene = _parent._scene
             self._gl_context, self._mjr_context = _parent._gl_context, _parent._mjr_context
             return
-        self._scene = mujoco.MjvScene(model=model, maxgeom=_MAX_GEOM)
+        self._scene = mujoco.MjvScene(model=model, maxgeom=model.ngeom + _EXTRA_GEOMS)
         self._gl_context = _gl_context(width, height)
         if self._gl_context is not None:
             self._gl_context.make_current()
