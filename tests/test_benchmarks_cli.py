@@ -68,6 +68,11 @@ CASES = [
     ("bench_remote.py --estimator bogus", "'bogus'", None),
     ("bench_remote_faults.py --kills 5 2", "--kills", None),
     ("bench_remote_faults.py --down 0", "--down", None),
+    ("bench_bop_export.py --scenes 0", "--scenes", "bench_bop_export.json"),
+    ("bench_bop_export.py --workers 2,x", "--workers", "bench_bop_export.json"),
+    ("bench_bop_export.py --workers 0", "--workers", "bench_bop_export.json"),
+    ("bench_bop.py --only-eval-replay", "--eval-replay-episodes", "bench_bop.json"),
+    ("bench_bop.py --workers 0", "--workers", "bench_bop.json"),
 ]
 
 
