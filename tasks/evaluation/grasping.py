@@ -10,6 +10,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,12 @@ from sim.scene_render import SceneRenderer
 from sim.simulation import Simulation
 from tasks.evaluation.closed_loop import TargetWatch
 from tasks.evaluation.detection_summary import WRONG_OBJECT
+
+if TYPE_CHECKING:  # the grasping modules themselves are imported where they are used
+    from sim.arm import ArmController
+    from tasks.grasp_execution import GraspOutcome as ExecutionOutcome
+    from tasks.grasp_planner import GraspCandidate, GraspPlanner
+    from tasks.grasp_planner.occupancy import DepthView
 
 __all__ = [
     "GraspOutcome",
@@ -138,10 +145,10 @@ def attempt_grasp(
             depth, K, T_world_cam = seen
             q, opening = arm.arm_qpos(), arm.opening()
             views = [DepthView(depth, K, T_world_cam, T_world_obj_est, q, opening)]
-        outcome = _attempt(
+        outcome = GraspAttempt(
             sim, arm, planner, target, T_world_obj_est, record, rng, reestimate, perturb_m, slide,
             views, reestimate_frames,
-        )  # fmt: skip
+        ).run()  # fmt: skip
         if frame_renderer is not None:
             frames.append(frame_renderer.rgb(sim.scene.camera))
     finally:
@@ -204,131 +211,200 @@ class TargetSlide:
         )
 
 
-def _attempt(
-    sim: Simulation,
-    arm,
-    planner,
-    target: str,
-    T_world_obj_est: np.ndarray,
-    record: ObjectRecord,
-    rng: np.random.Generator,
-    reestimate: Callable[[], np.ndarray | None] | None,
-    perturb_m: float,
-    slide: TargetSlide | None,
-    views: list | None = None,
-    reestimate_frames: list | None = None,
-) -> GraspOutcome:
-    from tasks.exceptions import PlanningError
-    from tasks.grasp_execution import execute_grasp
-    from tasks.grasp_planner import record_points, record_symmetries
+class GraspAttempt:
+    """One grasp attempt from an estimate, planned, executed and judged (`attempt_grasp`).
 
-    timings = {"plan": 0.0, "execute": 0.0}
-    info: dict = {}
-    t = time.perf_counter()
-    # The registration's surface points shape the grasp where it has depth (RGB-only: the box).
-    points = record_points(record)
-    points = points if len(points) else None
-    # Planned over every pose the object's symmetry makes equivalent (once per record).
-    symmetries = None if points is None else record_symmetries(record)
-    timings["plan"] += time.perf_counter() - t
+    The steps are methods: `plan` (a grasp from a T_world_obj), `waypoint` (what the hand
+    does at the pre-grasp pose and half way along the approach: start the stressors,
+    re-estimate, re-plan), `run` (plan, execute, judge) and `_outcome` (the verdict). What
+    they share is the attempt's state below; `attempt_grasp` builds the simulation, the arm,
+    the planner and the stressors it is given.
 
-    def plan(T_world_obj: np.ndarray):
+    Attributes:
+        timings: wall seconds by step: "plan" (every plan, the first and the re-plans),
+            "execute" (the motion, without the re-estimates), "reestimate" (closed loop's),
+            "ik" and "physics" (within the execution).
+        info: the attempt's JSON-able facts (`GraspOutcome.info`), filled in as it goes.
+        points: the record's surface points [N, 3], object frame, metres (None: RGB-only, the
+            box stands for the object).
+        symmetries: the record's symmetries T_obj_obj' [S, 4, 4] (None without points).
+        watch: closed loop's memory of where the grasp was planned for (set by `run`).
+        started: whether the hand has reached the first pre-grasp pose (the stressors began).
+    """
+
+    def __init__(
+        self,
+        sim: Simulation,
+        arm: ArmController,
+        planner: GraspPlanner,
+        target: str,
+        T_world_obj_est: np.ndarray,
+        record: ObjectRecord,
+        rng: np.random.Generator,
+        reestimate: Callable[[], np.ndarray | None] | None,
+        perturb_m: float,
+        slide: TargetSlide | None,
+        views: list[DepthView] | None = None,
+        reestimate_frames: list | None = None,
+    ) -> None:
+        """The attempt on `target` from T_world_obj_est [4, 4] (see `attempt_grasp` for each
+        argument); views: the `DepthView`s the obstacles are seen in (None: the true scene),
+        grown by the re-estimates' frames from `reestimate_frames`."""
+        from tasks.grasp_planner import record_points, record_symmetries
+
+        self._sim, self._arm, self._planner = sim, arm, planner
+        self._target, self._record, self._rng = target, record, rng
+        self._T_world_obj_est = T_world_obj_est
+        self._reestimate, self._perturb_m, self._slide = reestimate, perturb_m, slide
+        self._views, self._reestimate_frames = views, reestimate_frames
+        self.timings: dict[str, float] = {"plan": 0.0, "execute": 0.0}
+        self.info: dict = {}
+        t = time.perf_counter()
+        # The registration's surface points shape the grasp where it has depth (RGB-only: the box).
+        points = record_points(record)
+        self.points: np.ndarray | None = points if len(points) else None
+        # Planned over every pose the object's symmetry makes equivalent (once per record).
+        self.symmetries: np.ndarray | None = (
+            None if self.points is None else record_symmetries(record)
+        )
+        self.timings["plan"] += time.perf_counter() - t
+        self.watch: TargetWatch | None = None
+        self.started = False
+
+    def run(self) -> GraspOutcome:
+        """Plan from the estimate, execute (closed loop through `waypoint` when there is a
+        re-estimator or a stressor), and judge the result."""
+        from tasks.grasp_execution import execute_grasp
+
+        grasp, why = self.plan(self._T_world_obj_est)
+        if grasp is None:
+            return GraspOutcome(False, f"planning: {why}", self.timings, self.info)
+        self.info["grasp"] = {
+            "approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m,
+        }  # fmt: skip
+        self.watch = TargetWatch(self._T_world_obj_est, self.points)
+        if self._reestimate is not None:
+            self.info.update(reestimates=0, replans=0)
+        sim, target = self._sim, self._target
+        closed = self._reestimate is not None or self._perturb_m > 0 or self._slide is not None
+        rest_z = {n: float(sim.T_world_obj(n)[2, 3]) for n in sim.objects if n != target}
+        t = time.perf_counter()
+        outcome = execute_grasp(
+            sim, self._arm, grasp.T_world_grasp, grasp.opening_m, target,
+            waypoint=self.waypoint if closed else None,
+        )  # fmt: skip
+        # Executing, not estimating: the re-estimates' wall time is their own.
+        self.timings["execute"] += time.perf_counter() - t - self.timings.get("reestimate", 0.0)
+        self.timings["ik"] = float(outcome.timings_s.get("ik", 0.0))
+        self.timings["physics"] = float(outcome.timings_s.get("physics", 0.0))
+        return self._outcome(outcome, rest_z)
+
+    def plan(self, T_world_obj: np.ndarray) -> tuple[GraspCandidate | None, str | None]:
+        """(the best grasp, None) of the object at T_world_obj [4, 4], or (None, why not);
+        its clearance checked against the first frame's obstacles and the latest
+        re-estimate's (each with its own estimate), or the true scene without views."""
+        from tasks.exceptions import PlanningError
+
         t = time.perf_counter()
         try:
             occupancy = None
-            if views is not None:
-                # The first frame and the latest re-estimate's (each with its own estimate).
-                latest = views[1:][-1:]
-                occupancy = planner.occupancy(views[:1] + latest, record.box)
-            best = planner.plan(
-                T_world_obj, record.box, target, points_obj=points, symmetries=symmetries,
-                occupancy=occupancy,
+            if self._views is not None:
+                latest = self._views[1:][-1:]
+                occupancy = self._planner.occupancy(self._views[:1] + latest, self._record.box)
+            best = self._planner.plan(
+                T_world_obj, self._record.box, self._target, points_obj=self.points,
+                symmetries=self.symmetries, occupancy=occupancy,
             )[0]  # fmt: skip
             return best, None
         except PlanningError as exc:
             return None, str(exc)
         finally:
-            timings["plan"] += time.perf_counter() - t
+            self.timings["plan"] += time.perf_counter() - t
 
-    grasp, why = plan(T_world_obj_est)
-    if grasp is None:
-        return GraspOutcome(False, f"planning: {why}", timings, info)
-    info["grasp"] = {"approach": grasp.approach, "face": grasp.face, "opening_m": grasp.opening_m}
-    watch = TargetWatch(T_world_obj_est, points)
-    started = [False]
-    if reestimate is not None:
-        info.update(reestimates=0, replans=0)
-
-    def waypoint(stage: str, approached_m: float):
-        """Stressors start at the first pre-grasp; closed loop re-estimates and re-plans."""
-        if not started[0]:
-            started[0] = True
-            if perturb_m > 0:
-                info["perturbation_m"] = push_object(sim, target, perturb_m, rng)
-                arm.sync()
-            if slide is not None:
-                slide.start()
-        if reestimate is None:
+    def waypoint(self, stage: str, approached_m: float) -> tuple[np.ndarray, float] | None:
+        """`execute_grasp`'s waypoint callback at `stage` ("pregrasp" or on the approach,
+        `approached_m` metres along it): stressors start at the first pre-grasp; closed loop
+        re-estimates and, where the target moved, returns the re-planned (T_world_grasp
+        [4, 4], opening_m), else None (the grasp goes on as planned)."""
+        if not self.started:
+            self._start_stressors()
+        if self._reestimate is None:
             return None
-        t = time.perf_counter()
-        T_new = reestimate()
-        timings["reestimate"] = timings.get("reestimate", 0.0) + time.perf_counter() - t
-        info["reestimates"] += 1
+        T_new = self._reestimated_pose()
         if T_new is None:
             return None
-        if views is not None and reestimate_frames:
-            from tasks.grasp_planner.occupancy import DepthView
-
-            depth, K, T_world_cam, T_seen = reestimate_frames[-1]
-            # The arm's joint angles now: the frame was taken at this instant.
-            views.append(DepthView(depth, K, T_world_cam, T_seen, arm.arm_qpos(), arm.opening()))
-            reestimate_frames.clear()
-        T_plan = watch.replan_pose(stage, float(sim.data.time), T_new)
+        T_plan = self.watch.replan_pose(stage, float(self._sim.data.time), T_new)
         if T_plan is None:
             return None
-        replanned, why = plan(T_plan)
+        replanned, why = self.plan(T_plan)
         if replanned is None:
-            info["replan_failed"] = why
+            self.info["replan_failed"] = why
             return None
-        watch.planned_from = T_plan
-        info["replans"] += 1
+        self.watch.planned_from = T_plan
+        self.info["replans"] += 1
         return replanned.T_world_grasp, replanned.opening_m
 
-    closed = reestimate is not None or perturb_m > 0 or slide is not None
-    rest_z = {n: float(sim.T_world_obj(n)[2, 3]) for n in sim.objects if n != target}
-    t = time.perf_counter()
-    outcome = execute_grasp(
-        sim, arm, grasp.T_world_grasp, grasp.opening_m, target,
-        waypoint=waypoint if closed else None,
-    )  # fmt: skip
-    # Executing, not estimating: the re-estimates' wall time is their own.
-    timings["execute"] += time.perf_counter() - t - timings.get("reestimate", 0.0)
-    timings["ik"] = float(outcome.timings_s.get("ik", 0.0))
-    timings["physics"] = float(outcome.timings_s.get("physics", 0.0))
-    if slide is not None:
-        info["slide_m"] = slide.distance_m
-    info.update(
-        lift_m=float(outcome.lift_m),
-        held=bool(outcome.held),
-        touched_others=list(outcome.touched),
-        failed_phase=outcome.failed_phase,
-        corrections=outcome.corrections,
-    )
-    lifted = [n for n, z in rest_z.items() if sim.T_world_obj(n)[2, 3] - z >= LIFTED_OTHER_M]
-    if lifted:
-        info["lifted_others"] = lifted
-    failure = None
-    if not outcome.success:
+    def _start_stressors(self) -> None:
+        """The push (`perturb_m` metres, direction from the rng) and the slide, once."""
+        self.started = True
+        if self._perturb_m > 0:
+            self.info["perturbation_m"] = push_object(
+                self._sim, self._target, self._perturb_m, self._rng
+            )
+            self._arm.sync()
+        if self._slide is not None:
+            self._slide.start()
+
+    def _reestimated_pose(self) -> np.ndarray | None:
+        """Closed loop's new T_world_obj [4, 4] (None: none this time), timed; the frame it
+        came from joins the obstacle views, with the arm's joint angles at this instant."""
+        t = time.perf_counter()
+        T_new = self._reestimate()
+        self.timings["reestimate"] = self.timings.get("reestimate", 0.0) + time.perf_counter() - t
+        self.info["reestimates"] += 1
+        if T_new is None:
+            return None
+        if self._views is not None and self._reestimate_frames:
+            from tasks.grasp_planner.occupancy import DepthView
+
+            depth, K, T_world_cam, T_seen = self._reestimate_frames[-1]
+            arm = self._arm
+            # The arm's joint angles now: the frame was taken at this instant.
+            self._views.append(
+                DepthView(depth, K, T_world_cam, T_seen, arm.arm_qpos(), arm.opening())
+            )
+            self._reestimate_frames.clear()
+        return T_new
+
+    def _outcome(self, outcome: ExecutionOutcome, rest_z: dict[str, float]) -> GraspOutcome:
+        """The verdict of execution `outcome` (`tasks.grasp_execution.GraspOutcome`), with
+        the other objects' resting heights `rest_z` (name -> world z, metres) to tell a
+        neighbour lifted instead of the target."""
+        sim, info = self._sim, self.info
+        if self._slide is not None:
+            info["slide_m"] = self._slide.distance_m
+        info.update(
+            lift_m=float(outcome.lift_m),
+            held=bool(outcome.held),
+            touched_others=list(outcome.touched),
+            failed_phase=outcome.failed_phase,
+            corrections=outcome.corrections,
+        )
+        lifted = [n for n, z in rest_z.items() if sim.T_world_obj(n)[2, 3] - z >= LIFTED_OTHER_M]
         if lifted:
-            failure = WRONG_OBJECT
-        elif outcome.failed_phase is not None:
-            status = outcome.motions[outcome.failed_phase].status
-            failure = f"{outcome.failed_phase}: {status}"
-        elif not outcome.held:
-            failure = "not held after lifting"
-        else:
-            failure = f"lifted only {100 * outcome.lift_m:.1f} cm"
-    return GraspOutcome(bool(outcome.success), failure, timings, info)
+            info["lifted_others"] = lifted
+        failure = None
+        if not outcome.success:
+            if lifted:
+                failure = WRONG_OBJECT
+            elif outcome.failed_phase is not None:
+                status = outcome.motions[outcome.failed_phase].status
+                failure = f"{outcome.failed_phase}: {status}"
+            elif not outcome.held:
+                failure = "not held after lifting"
+            else:
+                failure = f"lifted only {100 * outcome.lift_m:.1f} cm"
+        return GraspOutcome(bool(outcome.success), failure, self.timings, info)
 
 
 def push_object(
