@@ -77,7 +77,7 @@ def grasp_replay(
         scene = ep._build_scene(config, seed)
         sim = Simulation(scene)
         ids = object_ids(config, i, scene)
-        rows = []
+        answers: list[ep.Answer] = []
         with SceneRenderer(sim, *config.image_size) as renderer:
             view = ep._see(config, sim, renderer, time.perf_counter() - t0)
             registered: dict = {}
@@ -85,21 +85,13 @@ def grasp_replay(
                 target = ep._query(config, view, renderer, seed, ti, name, registered)
                 T_est, score, failure, time_s = replay.pose(i, 0, ids[name])
                 est = Estimate(label, T_est, score, failure, 1e3 * time_s if time_s >= 0 else 0.0)
-                row = ep._row(config, i, seed, view, target, est)
                 outcome = ep._grasp(
                     config, sim, renderer, name, view.T_world_cam, T_est, target.record, None,
                     (seed, ti, grasp_stream), False, ep._depth_of(view, target),
                 )  # fmt: skip
-                row.update(
-                    grasp_success=bool(outcome.success), grasp_failure=outcome.failure,
-                    grasp_info=outcome.info,
-                )  # fmt: skip
-                row["timings"]["grasp_plan_s"] = outcome.timings_s.get("plan", 0.0)
-                row["timings"]["grasp_exec_s"] = outcome.timings_s.get("execute", 0.0)
-                rows.append(row)
-        for row in rows:
-            row["timings"]["episode_s"] = time.perf_counter() - t0
-            row["n_records"] = len(rows)
+                answers.append(ep.Answer(target, est, ep._score_of(view, target, est), outcome))
+        episode_s = time.perf_counter() - t0
+        rows = [ep._record(config, i, seed, view, a, len(answers), episode_s) for a in answers]
         records.extend(rows)
         step(f"scene {i}: {sum(r['grasp_success'] for r in rows)}/{len(rows)} grasped")
     return records

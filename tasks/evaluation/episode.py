@@ -26,6 +26,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -69,6 +70,9 @@ from tasks.evaluation.registration import (
     registration_rngs,
 )
 from tasks.exceptions import ConfigError
+
+if TYPE_CHECKING:  # imported where grasping is on, so --no-grasp runs never import it
+    from tasks.evaluation.grasping import GraspOutcome
 
 __all__ = [
     "EpisodeResult",
@@ -115,9 +119,11 @@ def run_episode(
 
     The phases, each a function returning a frozen value: the scene seen by its camera
     (`_see`: `SceneView`), each target's registration and query (`_query`: `TargetQuery`),
-    each estimator's answer (`_estimate_phase`: `Estimate`), its score (`_score`, the
-    record's error fields) and, with grasping on, the grasp from it (`_grasp`:
-    `tasks.evaluation.grasping.GraspOutcome`).
+    each estimator's answer (`_estimate_phase`: `Estimate`), its score (`_score_of`) and,
+    with grasping on, the grasp from it (`_grasp`: `tasks.evaluation.grasping.GraspOutcome`),
+    the three kept together as an `Answer`. From the answers, once every phase has run: the
+    overlays, the records (`_record`, the one place a record is made) and, with
+    `config.rerun`, the trace (`_episode_trace`).
 
     on_step: called with a short description after each step (progress display only).
     Estimator failures become records with a `failure` reason and infinite errors; anything
@@ -135,65 +141,50 @@ def run_episode(
     with SceneRenderer(sim, *config.image_size) as renderer:
         view = _see(config, sim, renderer, scene_s)
         step("scene rendered")
-        records: list[dict] = []
-        overlays: dict[str, np.ndarray] = {}
         video: tuple[np.ndarray, ...] = ()
         registered: dict[str, tuple[ObjectRecord, float]] = {}
-        traced: list = []  # rerun_log.TargetTrace per target, when config.rerun
+        targets: list[TargetQuery] = []
+        answers: list[Answer] = []
         for ti, name in enumerate(view.targets):
             target = _query(config, view, renderer, seed, ti, name, registered)
+            targets.append(target)
             step(f"registered {name}")
-            estimate_traces: list = []
             for ei, (estimator_name, estimator) in enumerate(estimators.items()):
                 est = _estimate_phase(estimator_name, estimator, target)
-                row = _row(config, index, seed, view, target, est)
-                grasp_trace = None
+                grasp = None
                 if config.grasp:
                     want_frames = config.video and index == 0 and not video
-                    outcome = _grasp(
+                    grasp = _grasp(
                         config, sim, renderer, name, view.T_world_cam, est.T_cam_obj,
                         target.record, estimator, (seed, ti, ei), want_frames,
                         _depth_of(view, target),
                     )  # fmt: skip
-                    row["grasp_success"] = bool(outcome.success)
-                    row["grasp_failure"] = outcome.failure
-                    row["grasp_info"] = outcome.info
-                    row["timings"]["grasp_plan_s"] = outcome.timings_s.get("plan", 0.0)
-                    row["timings"]["grasp_exec_s"] = outcome.timings_s.get("execute", 0.0)
-                    if want_frames and outcome.frames:
-                        video = outcome.frames
-                    grasp_trace = outcome.trace
+                    if want_frames and grasp.frames:
+                        video = grasp.frames
                     step(f"grasped {name} ({estimator_name})")
-                if config.rerun is not None:
-                    estimate_traces.append(
-                        _estimate_trace(
-                            estimator_name, view.T_world_cam, est.T_cam_obj, target.record,
-                            grasp_trace,
-                        )
-                    )  # fmt: skip
-                records.append(row)
-                if index < config.overlays:
-                    file_name = re.sub(r"[^\w.+-]", "_", f"ep{index:04d}_{name}_{estimator_name}")
-                    overlays[f"{file_name}.png"] = _overlay(view, target, est, row)
-            if config.rerun is not None:
-                from tasks.evaluation.rerun_log import TargetTrace
-
-                traced.append(
-                    TargetTrace(
-                        name, target.asset.name, view.T_world_cam @ target.T_gt,
-                        Box3D(target.asset.box_min, target.asset.box_max), tuple(estimate_traces),
-                    )
-                )  # fmt: skip
+                answers.append(Answer(target, est, _score_of(view, target, est), grasp))
+    overlays: dict[str, np.ndarray] = {}
+    if index < config.overlays:
+        for a in answers:
+            stem = re.sub(r"[^\w.+-]", "_", f"ep{index:04d}_{a.target.name}_{a.estimate.estimator}")
+            overlays[f"{stem}.png"] = _overlay(view, a)
     episode_s = time.perf_counter() - t_start
-    for row in records:
-        row["timings"]["episode_s"] = episode_s
-        row["n_records"] = len(records)
-    trace = None
-    if config.rerun is not None:
-        from tasks.evaluation.rerun_log import EpisodeTrace
-
-        trace = EpisodeTrace(view.frame.rgb, view.frame.K, view.T_world_cam, tuple(traced))
+    records = [_record(config, index, seed, view, a, len(answers), episode_s) for a in answers]
+    trace = None if config.rerun is None else _episode_trace(view, targets, answers)
     return EpisodeResult(index, seed, tuple(records), overlays, video, trace)
+
+
+@dataclass(frozen=True, eq=False)
+class Answer:
+    """Phases 3 to 5 for one (target, estimator): the estimate (`Estimate`, T_cam_obj in the
+    scene camera's frame), its score against the truth (`_score`: the record's error fields,
+    metres, pixels, degrees, cm; null where infinite) and the grasp from it
+    (`tasks.evaluation.grasping.GraspOutcome`, None with grasping off)."""
+
+    target: TargetQuery
+    estimate: Estimate
+    score: dict
+    grasp: GraspOutcome | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,34 +281,21 @@ def _estimate_phase(name: str, estimator: Estimator, target: TargetQuery) -> Est
     return Estimate(name, T_est, confidence, failure, 1e3 * (time.perf_counter() - t))
 
 
-def _row(
-    config: EvalConfig, index: int, seed: int, view: SceneView, target: TargetQuery, est: Estimate
+def _record(
+    config: EvalConfig,
+    index: int,
+    seed: int,
+    view: SceneView,
+    answer: Answer,
+    n_records: int,
+    episode_s: float,
 ) -> dict:
-    """The record of one estimate: its score, what it was of, and the timings so far."""
+    """The record of one answer (`RECORD_KEYS`), the one place an answered query's record is
+    made: its score, what it was of, its grasp and its timings (seconds, or ms where the key
+    says). n_records: the episode's count of records; episode_s: its wall seconds."""
+    target, est, grasp = answer.target, answer.estimate, answer.grasp
     asset = target.asset
-    row = _score(
-        asset.model_points, _diameter(asset), asset.symmetric, view.frame.K, target.T_gt,
-        est.T_cam_obj,
-    )  # fmt: skip
-    row.update(
-        episode=index,
-        seed=seed,
-        target=target.name,
-        object=asset.name,
-        estimator=est.estimator,
-        n_refs=config.n_refs,
-        visible_fraction=target.visible_fraction,
-        detection=dict(target.detection),
-        confidence=float(est.confidence),
-        failure=est.failure,
-        error=None,
-        T_cam_obj_gt=target.T_gt.tolist(),
-        T_cam_obj_est=None if est.T_cam_obj is None else est.T_cam_obj.tolist(),
-        grasp_success=None,
-        grasp_failure=None,
-        grasp_info=None,
-    )
-    row["timings"] = {
+    timings = {
         "scene_s": view.scene_s,
         "render_s": view.render_s,
         "register_s": target.register_s,
@@ -325,13 +303,47 @@ def _row(
         "detect_ms": target.detect_ms,
         "estimate_ms": est.ms,
     }
-    return row
+    if grasp is not None:
+        timings["grasp_plan_s"] = grasp.timings_s.get("plan", 0.0)
+        timings["grasp_exec_s"] = grasp.timings_s.get("execute", 0.0)
+    timings["episode_s"] = episode_s
+    return {
+        **answer.score,
+        "episode": index,
+        "seed": seed,
+        "target": target.name,
+        "object": asset.name,
+        "estimator": est.estimator,
+        "n_refs": config.n_refs,
+        "visible_fraction": target.visible_fraction,
+        "detection": dict(target.detection),
+        "confidence": float(est.confidence),
+        "failure": est.failure,
+        "error": None,
+        "T_cam_obj_gt": target.T_gt.tolist(),
+        "T_cam_obj_est": None if est.T_cam_obj is None else est.T_cam_obj.tolist(),
+        "grasp_success": None if grasp is None else bool(grasp.success),
+        "grasp_failure": None if grasp is None else grasp.failure,
+        "grasp_info": None if grasp is None else grasp.info,
+        "timings": timings,
+        "n_records": n_records,
+    }
 
 
-def _overlay(view: SceneView, target: TargetQuery, est: Estimate, row: dict) -> np.ndarray:
+def _score_of(view: SceneView, target: TargetQuery, est: Estimate) -> dict:
+    """The estimate's error fields against the target's true pose (`_score`)."""
+    asset = target.asset
+    return _score(
+        asset.model_points, _diameter(asset), asset.symmetric, view.frame.K, target.T_gt,
+        est.T_cam_obj,
+    )  # fmt: skip
+
+
+def _overlay(view: SceneView, answer: Answer) -> np.ndarray:
     """The estimate's box (blue) over the true one (green) on the scene image."""
+    target, est, score = answer.target, answer.estimate, answer.score
     label = f"{est.estimator}: " + (
-        f"{row['rot_err_deg']:.1f} deg, {row['trans_err_cm']:.1f} cm"
+        f"{score['rot_err_deg']:.1f} deg, {score['trans_err_cm']:.1f} cm"
         if est.T_cam_obj is not None
         else "failed"
     )
@@ -350,12 +362,31 @@ def _depth_of(view: SceneView, target: TargetQuery) -> np.ndarray | None:
     return view.frame.depth
 
 
-def _estimate_trace(estimator_name, T_world_cam, T_est, record, grasp_trace):
-    """A rerun_log.EstimateTrace: the estimate in the world frame, the registered box."""
-    from tasks.evaluation.rerun_log import EstimateTrace
+def _episode_trace(view: SceneView, targets: list[TargetQuery], answers: list[Answer]):
+    """The episode's rerun_log.EpisodeTrace: the scene camera's image, each target's true
+    pose and box (world frame), and each answer's estimate (world frame), the registered box
+    and the grasp's motion."""
+    from tasks.evaluation.rerun_log import EpisodeTrace, EstimateTrace, TargetTrace
 
-    T_world_obj = None if T_est is None else T_world_cam @ T_est
-    return EstimateTrace(estimator_name, T_world_obj, record.box, grasp_trace)
+    traced = []
+    for target in targets:
+        estimates = []
+        for a in answers:
+            if a.target is not target:
+                continue
+            T_est = a.estimate.T_cam_obj
+            T_world_obj = None if T_est is None else view.T_world_cam @ T_est
+            grasp_trace = None if a.grasp is None else a.grasp.trace
+            estimates.append(
+                EstimateTrace(a.estimate.estimator, T_world_obj, target.record.box, grasp_trace)
+            )
+        traced.append(
+            TargetTrace(
+                target.name, target.asset.name, view.T_world_cam @ target.T_gt,
+                Box3D(target.asset.box_min, target.asset.box_max), tuple(estimates),
+            )
+        )  # fmt: skip
+    return EpisodeTrace(view.frame.rgb, view.frame.K, view.T_world_cam, tuple(traced))
 
 
 def error_records(config: EvalConfig, index: int, error: str) -> list[dict]:
@@ -495,7 +526,7 @@ def _grasp(
     stream: tuple[int, int, int],
     record_frames: bool,
     depth: np.ndarray | None = None,
-):
+) -> GraspOutcome:
     """Grasp `target` from the estimate, starting from the scene's settled state; with
     `config.obstacles` "depth", the clearance check tests what `depth` (the scene camera's,
     the frame the estimate came from) showed."""
