@@ -1,5 +1,5 @@
-"""The combined report of a stress sweep (`tasks.evaluation.stress`), beside `report.py`'s
-report of one run.
+"""The combined report of a stress sweep (`tasks.evaluation.sweeps`, run by
+`tasks.evaluation.stress`), beside `report.py`'s report of one run.
 
 `write_stress_report(name, out)` reads every finished run of sweep `name` under `out` (each
 value's folder, `out/<label>/`, and for the grasp-time sweeps one folder per loop mode,
@@ -32,8 +32,8 @@ from tasks.evaluation.report import (
     plot_accuracy_vs_refs,
     refs_table,
 )
-from tasks.evaluation.stress import Sweep, sweep_named
 from tasks.evaluation.summary import metrics
+from tasks.evaluation.sweeps import Sweep, sweep_named
 from tasks.exceptions import ConfigError
 
 __all__ = ["write_stress_report"]
