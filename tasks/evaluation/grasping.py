@@ -27,6 +27,7 @@ if TYPE_CHECKING:  # the grasping modules themselves are imported where they are
     from tasks.grasp_planner.occupancy import DepthView
 
 __all__ = [
+    "GraspAttempt",
     "GraspOutcome",
     "TargetSlide",
     "attempt_grasp",
