@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.exceptions import InvalidInputError
-from perception.metrics import VISIBILITY_BINS, bootstrap_interval, visibility_bin
+from perception.statistics import VISIBILITY_BINS, bootstrap_interval, visibility_bin
 
 __all__ = ["load_queries", "paired_difference"]
 

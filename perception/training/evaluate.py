@@ -34,19 +34,10 @@ from perception.corner_net import ATTENTION_MODES, CornerNet
 from perception.estimators.boxdreamer import decode_pose
 from perception.exceptions import InvalidInputError, PerceptionError
 from perception.heatmap_torch import heatmap_target
-from perception.metrics import (
-    VISIBILITY_BINS,
-    add,
-    adds,
-    auc,
-    bootstrap_interval,
-    proj2d,
-    rotation_error_deg,
-    translation_error_cm,
-    visibility_bin,
-)
+from perception.metrics import add, adds, auc, proj2d, rotation_error_deg, translation_error_cm
 from perception.precision import PRECISION_CHOICES, PRECISIONS, autocast, resolve_precision
 from perception.reference_choice import select_references
+from perception.statistics import VISIBILITY_BINS, bootstrap_interval, visibility_bin
 
 __all__ = [
     "evaluate_queries",

@@ -19,7 +19,7 @@ from types import MappingProxyType
 import numpy as np
 
 from geometry import check_int, check_number
-from perception.metrics import VISIBILITY_BINS
+from perception.statistics import VISIBILITY_BINS
 from scenes.builder import LightConfig
 from sim.depth_noise import as_depth_noise
 from tasks.exceptions import ConfigError

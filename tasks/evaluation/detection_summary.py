@@ -11,7 +11,7 @@ so each frame counts once. Schema of `detection_summary(records)`:
 
 recall: the share of frames where the target is in view (target_px > 0) whose best detection
 has IoU >= `DETECTED_IOU` (0.5) with the target's visible mask, all and by visible-fraction
-bin (`perception.metrics.VISIBILITY_BINS`); false_detection_rate: the share of all frames
+bin (`perception.statistics.VISIBILITY_BINS`); false_detection_rate: the share of all frames
 whose best detection is not the target (IoU < 0.5, or of another object: a neighbour taken
 for it, or a detection where the target is out of view); not_found_rate: frames with no
 detection; mean_iou: over frames with the target in view, 0 for no detection. A value with
@@ -26,7 +26,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from perception.metrics import VISIBILITY_BINS, visibility_bin
+from perception.statistics import VISIBILITY_BINS, visibility_bin
 
 __all__ = [
     "DETECTED_IOU",

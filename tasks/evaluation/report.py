@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.metrics import MIN_INTERVAL_CLUSTERS
+from perception.statistics import MIN_INTERVAL_CLUSTERS
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig
 from tasks.evaluation.detection_summary import detection_markdown
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, errors, metrics, summarize
@@ -193,7 +193,7 @@ def paired_table(summary: dict) -> str:
 
 def _difference_ci(difference: float, ci: list | None) -> str:
     """A paired difference in points with its 95 % interval, or the word that there are too
-    few episodes for one (`perception.metrics.MIN_INTERVAL_CLUSTERS`)."""
+    few episodes for one (`perception.statistics.MIN_INTERVAL_CLUSTERS`)."""
     if ci is None:
         return f"{100 * difference:+.1f} (under {MIN_INTERVAL_CLUSTERS} episodes: no interval)"
     return f"{100 * difference:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.metrics import interval_or_none
+from perception.statistics import interval_or_none
 from tasks.evaluation.report import (
     COLORS,
     PLOTS_DIR,

@@ -12,7 +12,7 @@ in `metrics`, but not in any visibility bin, since its target's visibility is un
 "paired" compares every two estimators (A listed before B) on the queries both answered (the
 same episode and object): D is `{"n_queries": n, KEY: {"difference": A - B, "ci95": [lo,
 hi]}}` for each of `PAIRED_KEYS`, the interval a bootstrap over episodes
-(`perception.metrics.bootstrap_interval`), since the queries of one scene are not
+(`perception.statistics.bootstrap_interval`), since the queries of one scene are not
 independent. An interval that excludes 0 says the difference is more than the luck of the
 episodes drawn; null where there are no shared queries.
 """
@@ -27,15 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from geometry import finite_or_none
-from perception.metrics import (
-    VISIBILITY_BINS,
-    add_01d,
-    add_or_adds,
-    auc,
-    interval_or_none,
-    proj2d_5px,
-    visibility_bin,
-)
+from perception.metrics import add_01d, add_or_adds, auc, proj2d_5px
+from perception.statistics import VISIBILITY_BINS, interval_or_none, visibility_bin
 from tasks.evaluation.detection_summary import detection_summary
 
 __all__ = [

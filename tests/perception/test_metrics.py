@@ -95,59 +95,6 @@ def test_failed_estimates_count_as_infinite_error():
     ]
 
 
-def test_bootstrap_interval_covers_the_true_rate_about_as_often_as_its_level():
-    rng = np.random.default_rng(3)
-    covered = [
-        lo <= 0.3 <= hi
-        for lo, hi in (
-            metrics.bootstrap_interval(rng.random(200) < 0.3, seed=s, reps=1000) for s in range(200)
-        )
-    ]
-    assert 0.88 <= np.mean(covered) <= 0.99
-
-
-def test_an_interval_needs_enough_episodes():
-    # One episode's difference of +1 resamples to [+1, +1]: an interval that says nothing.
-    n = metrics.MIN_INTERVAL_CLUSTERS
-    assert metrics.interval_or_none(np.ones(3), np.zeros(3)) is None
-    few = np.repeat(np.arange(n - 1), 2)
-    assert metrics.interval_or_none(np.ones(len(few)), few) is None
-    rng = np.random.default_rng(4)
-    values, groups = rng.random(4 * n), np.repeat(np.arange(n), 4)
-    assert metrics.interval_or_none(values, groups) == metrics.bootstrap_interval(values, groups)
-    assert metrics.interval_or_none(values) == metrics.bootstrap_interval(values)
-
-
-def test_bootstrap_interval_resamples_whole_clusters():
-    # 10 objects whose queries all succeed or all fail: 500 values, but only 10 independent ones.
-    per_object = np.random.default_rng(4).random(10) < 0.5
-    values = np.repeat(per_object, 50).astype(float)
-    groups = np.repeat(np.arange(10), 50)
-    lo, hi = metrics.bootstrap_interval(values, groups)
-    lo_iid, hi_iid = metrics.bootstrap_interval(values)
-    assert hi - lo > 3 * (hi_iid - lo_iid)
-    # equal-size clusters: the same as bootstrapping the 10 cluster means
-    assert (lo, hi) == pytest.approx(metrics.bootstrap_interval(per_object.astype(float)))
-    assert lo <= values.mean() <= hi
-    assert metrics.bootstrap_interval(values, groups) == (lo, hi)  # seeded
-    assert metrics.bootstrap_interval(np.ones(7)) == (1.0, 1.0)
-
-
-@pytest.mark.parametrize(
-    ("values", "kwargs", "match"),
-    [
-        ([], {}, "at least one"),
-        ([0.0, np.nan], {}, "NaN"),
-        ([0.0, 1.0], {"groups": [0]}, "1 labels for 2"),
-        ([0.0, 1.0], {"level": 1.0}, "level"),
-        ([0.0, 1.0], {"reps": 0}, "reps"),
-    ],
-)
-def test_bootstrap_interval_refuses_bad_input(values, kwargs, match):
-    with pytest.raises(metrics.InvalidInputError, match=match):
-        metrics.bootstrap_interval(np.array(values), **kwargs)
-
-
 _EYES = np.stack([np.eye(3)] * 3)
 
 
@@ -169,9 +116,6 @@ _EYES = np.stack([np.eye(3)] * 3)
         (lambda: metrics.add_01d(np.array([0.01]), -1.0), "diameters"),
         (lambda: metrics.add_or_adds(np.ones(3), np.ones(2), True), "must match"),
         (lambda: metrics.add_or_adds(np.ones(3), np.ones(3), [True, False]), "must match"),
-        (lambda: metrics.visibility_bin(1.5), r"\[0, 1\]"),
-        (lambda: metrics.visibility_bin(-0.1), r"\[0, 1\]"),
-        (lambda: metrics.visibility_bin(float("nan")), r"\[0, 1\]"),
     ],
 )
 def test_metrics_refuse_bad_input_with_a_clear_error(call, match):
@@ -187,8 +131,6 @@ def test_metrics_keep_the_encodings_callers_use():
     assert metrics.accuracy(np.array([np.inf, 0.1]), 0.5) == 0.5
     # diameter 0 stands for an unknown object (tasks/evaluation/summary.py): never a hit
     assert metrics.add_01d(np.array([0.0, 0.001]), np.array([0.0, 0.1])) == 0.5
-    assert metrics.visibility_bin(None) is None
-    assert metrics.visibility_bin(1.0) == "0.9-1.0" and metrics.visibility_bin(0.0) == "0.0-0.3"
 
 
 def test_proj2d_is_infinite_or_an_error_where_the_truth_is_behind_the_camera():
