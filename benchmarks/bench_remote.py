@@ -12,8 +12,12 @@ the object over the wire once (the registration's transfer: its round trip minus
 server's own time), then estimates the query --rounds times in turn in process and over the
 wire. The overhead of a remote call is its round trip minus the server's own estimate time
 (the estimator's timings "total", measured in the server); the wall times of both are
-printed beside it, and whether the poses are equal bit for bit. Prints a table, writes
-benchmarks/results/bench_remote.json.
+printed beside it, and whether the poses are equal bit for bit. The overhead's stages: the
+client's (`RemoteEstimator` timings "remote_encode", "remote_send", "remote_wait",
+"remote_decode") and the server's decoding and checking of the query (its handling time
+minus the estimator's); and the CPU of each side (the client's process time per call; the
+server's from /proc, a mean over the calls), since on a loaded machine wall time is mostly
+waiting for a core. Prints a table, writes benchmarks/results/bench_remote.json.
 """
 
 from __future__ import annotations
@@ -59,6 +63,20 @@ def _serve(name: str, transport: str) -> tuple[subprocess.Popen, str]:
     return proc, line.split(" on ", 1)[1].split()[0]
 
 
+def _cpu_ms(pid: int) -> float:
+    """CPU milliseconds (user + system, all threads) process `pid` has used (Linux: clock
+    ticks of 10 ms, so only a sum over many calls means anything); NaN elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) * 1e3 / os.sysconf("SC_CLK_TCK")
+
+
+STAGES = ("remote_encode", "remote_send", "remote_wait", "remote_decode")
+
+
 def _stats(values: list[float]) -> dict:
     a = np.asarray(values, dtype=np.float64)
     return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "n": len(a)}
@@ -85,6 +103,8 @@ def main(argv: list[str] | None = None) -> None:
     t_start = time.perf_counter()
     proc, url = _serve(args.estimator, args.transport)
     rows, equal = [], 0
+    server_cpu = [0.0, 0]  # the server's CPU ms over the remote estimates, their number
+    load_start = os.getloadavg()
     try:
         remote = RemoteEstimator(url, timeout_s=120.0, register_timeout_s=120.0)
         for i in range(args.episodes):
@@ -105,17 +125,27 @@ def main(argv: list[str] | None = None) -> None:
                 "remote_ms": [],
                 "server_ms": [],
                 "handler_ms": [],
+                **{f"{k}_ms": [] for k in STAGES},
+                "local_cpu_ms": [],
+                "remote_client_cpu_ms": [],
             }
             same = True
             for _ in range(args.rounds):
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 a = local.estimate(query, rec)
                 row["local_ms"].append(1e3 * (time.perf_counter() - t))
-                t = time.perf_counter()
+                row["local_cpu_ms"].append(1e3 * (time.process_time() - c))
+                s0 = _cpu_ms(proc.pid)
+                t, c = time.perf_counter(), time.process_time()
                 b = remote.estimate(query, rec_remote)
                 row["remote_ms"].append(1e3 * (time.perf_counter() - t))
+                row["remote_client_cpu_ms"].append(1e3 * (time.process_time() - c))
+                server_cpu[0] += _cpu_ms(proc.pid) - s0
+                server_cpu[1] += 1
                 row["server_ms"].append(b.timings_ms["server_total"])
                 row["handler_ms"].append(b.timings_ms.get("server_handler", np.nan))
+                for k in STAGES:
+                    row[f"{k}_ms"].append(b.timings_ms.get(k, np.nan))
                 same &= a.ok == b.ok and (
                     not a.ok or bool(np.array_equal(a.T_cam_obj, b.T_cam_obj))
                 )
@@ -144,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
     overhead = [r - s for r, s, _ in pairs]
     wire = [r - h for r, _, h in pairs]  # the transport alone: no decoding, no estimator
     transfer = [row["register_ms"] - row["register_server_ms"] for row in rows]
+    flat = {k: [v for row in rows for v in row[k]] for k in rows[0] if isinstance(rows[0][k], list)}
+    server_side = [h - s for _, s, h in pairs]  # decoding and checking the query, the reply
     summary = {
         "local_ms": _stats([v for row in rows for v in row["local_ms"]]),
         "remote_ms": _stats([v for row in rows for v in row["remote_ms"]]),
@@ -152,6 +184,12 @@ def main(argv: list[str] | None = None) -> None:
         "transport_ms": _stats(wire),
         "register_ms": _stats([row["register_ms"] for row in rows]),
         "register_transfer_ms": _stats(transfer),
+        **{f"{k}_ms": _stats(flat[f"{k}_ms"]) for k in STAGES},
+        "server_decode_check_ms": _stats(server_side),
+        "local_cpu_ms": _stats(flat["local_cpu_ms"]),
+        "remote_client_cpu_ms": _stats(flat["remote_client_cpu_ms"]),
+        # the server's CPU per remote estimate (the estimator's included): a mean, from ticks
+        "server_cpu_ms_mean": server_cpu[0] / max(server_cpu[1], 1),
         "equal_scenes": equal,
         "scenes": len(rows),
         "query_mb": float(np.median([row["query_mb"] for row in rows])),
@@ -164,16 +202,25 @@ def main(argv: list[str] | None = None) -> None:
         ("server_ms", "  of which the server's"),
         ("overhead_ms", "remote overhead"),
         ("transport_ms", "  of which transport"),
+        ("remote_encode_ms", "    client: msgpack"),
+        ("remote_send_ms", "    client: frame + write"),
+        ("remote_wait_ms", "    client: wait for reply"),
+        ("remote_decode_ms", "    client: decode reply"),
+        ("server_decode_check_ms", "    server: decode + check"),
         ("register_ms", "registration (5 refs)"),
         ("register_transfer_ms", "  of which transfer"),
+        ("local_cpu_ms", "CPU in process"),
+        ("remote_client_cpu_ms", "CPU remote, client"),
     ]:
         s = summary[key]
         print(f"{label:<28}{s['median']:>12.2f}{s['p90']:>10.2f}")
+    print(f"{'CPU remote, server (mean)':<28}{summary['server_cpu_ms_mean']:>12.2f}")
     mb = summary["query_mb"]
     print(f"poses equal bit for bit on {equal} / {len(rows)} scenes; query {mb:.2f} MB")
     result = {
         "command": " ".join(["python", *sys.argv]),
         "load_average": os.getloadavg(),
+        "load_average_start": load_start,
         "elapsed_s": time.perf_counter() - t_start,
         "estimator": args.estimator,
         "transport": args.transport,

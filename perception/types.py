@@ -122,6 +122,9 @@ def _check_depth(depth: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
             f"{d.shape} {d.dtype}"
         )
     d = d.astype(np.float32)
+    lo, hi = float(d.min(initial=0.0)), float(d.max(initial=0.0))
+    if 0.0 <= lo and hi < np.inf:  # no NaN (it would show in min and max), none < 0, no inf
+        return d
     nan = np.isnan(d)
     if nan.all():
         raise InvalidInputError(

@@ -16,9 +16,13 @@ the next call connects again, so a server that comes back is used again.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import math
+import secrets
+import select
 import socket
+import struct
 import time
 import weakref
 from urllib.parse import urlsplit
@@ -32,8 +36,8 @@ from perception.remote.protocol import (
     MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
     RECV_BUFSIZE,
+    PackBuffer,
     ProtocolError,
-    pack,
     recv_message,
     send_message,
     unpack,
@@ -93,7 +97,9 @@ class RemoteEstimator(Estimator):
         self._registered: set[tuple[str, str]] = set()  # (server_id, key)
         self._keys: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._next_id = 0
+        self._waited_ms = 0.0
         self.last_register_ms = float("nan")  # the server's time in the last registration
+        self.last_stages_ms: dict[str, float] = {}  # the last request's stages, client side
 
     def __getstate__(self) -> dict:  # a connection does not travel to another process
         return {k: v for k, v in vars(self).items() if not k.startswith("_")}
@@ -163,6 +169,7 @@ class RemoteEstimator(Estimator):
         if T_prev is not None:
             message["T_prev"] = T_prev
         reply = self._ask(message, record, "result", timings)
+        timings.update(self.last_stages_ms)
         est = self._estimate(reply.get("result"))
         timings = {**est.timings_ms, **timings}
         timings["server_total"] = float(est.timings_ms.get("total", 0.0))
@@ -194,7 +201,9 @@ class RemoteEstimator(Estimator):
 
     def _connection(self):  # noqa: ANN202
         if self._ws is not None:
-            return self._ws
+            if self._ws.idle_ok():
+                return self._ws
+            self.close()  # closed while idle (no request lost): connect again
         try:
             link = _TcpLink(self) if self.url.startswith("tcp://") else _WsLink(self)
         except Exception as exc:  # refused, unreachable, timed out, not a WebSocket server
@@ -227,8 +236,10 @@ class RemoteEstimator(Estimator):
 
     def _receive(self, timeout_s: float, what: str) -> dict:
         assert self._ws is not None
+        t = time.perf_counter()
         try:
             frame = self._ws.recv(timeout=timeout_s)
+            self._waited_ms = 1e3 * (time.perf_counter() - t)
         except TimeoutError as exc:
             self.close()
             raise RemoteEstimatorError(
@@ -259,15 +270,25 @@ class RemoteEstimator(Estimator):
         self._next_id += 1
         message = {**message, "id": self._next_id}
         what = f"the {message['type']} request"
+        t0 = time.perf_counter()
         try:
-            self._ws.send(pack(message))
+            payload = self._ws.packer.pack(message)
+            t1 = time.perf_counter()
+            self._ws.send(payload)
         except _Closed as exc:
             self.close()
             raise RemoteEstimatorError(
                 f"{self.url} closed the connection before {what} ({exc}); the server stopped "
                 "or crashed"
             ) from exc
+        t2 = time.perf_counter()
         reply = self._receive(timeout_s, what)
+        self.last_stages_ms = {
+            "remote_encode": 1e3 * (t1 - t0),  # msgpack into the kept buffer
+            "remote_send": 1e3 * (t2 - t1),  # framing (ws: masking) and the write
+            "remote_wait": self._waited_ms,  # until the whole reply is here
+            "remote_decode": 1e3 * (time.perf_counter() - t2) - self._waited_ms,
+        }
         if reply.get("id") != self._next_id:
             self.close()
             raise RemoteEstimatorError(
@@ -397,43 +418,180 @@ class _Closed(Exception):
     """The connection is gone (the peer closed or reset it)."""
 
 
-class _WsLink:
-    """A WebSocket connection (websockets' sync client): send and receive whole messages."""
+class _Link:
+    """What both transports share: a socket closed with the link (an estimator dropped
+    without `close()` leaves no socket behind)."""
+
+    sock: socket.socket
+
+    def __del__(self) -> None:
+        sock = getattr(self, "sock", None)
+        if sock is not None:
+            sock.close()
+
+
+class _WsLink(_Link):
+    """A WebSocket connection driven in the caller's thread: websockets' Sans-I/O client
+    protocol for the handshake and what the server sends, and the client's own framing of
+    what it sends (one masked binary frame per message, built in a buffer kept from message
+    to message and written in one `sendall`).
+
+    No thread reads in the background (websockets' sync client has one, and a wake-up of it
+    per reply), so pings and a close that arrive between two calls are read by `idle_ok`
+    before the next request.
+    """
+
+    _HEAD = 16  # room before the payload for the frame's header (<= 14 bytes): body aligned
 
     def __init__(self, owner: RemoteEstimator) -> None:
-        from websockets.sync.client import connect
+        from websockets.client import ClientProtocol
+        from websockets.protocol import State
+        from websockets.uri import parse_uri
 
-        self.ws = connect(
-            owner.url,
-            open_timeout=owner.connect_timeout_s,
-            close_timeout=1.0,
-            compression=None,
-            max_size=MAX_MESSAGE_BYTES,
-        )
-        self.ws.__enter__()  # held open across calls (websockets >= 17.1 asks for this)
-        self.ws.recv_bufsize = RECV_BUFSIZE
-
-    def send(self, payload: bytes) -> None:
-        from websockets.exceptions import ConnectionClosed
-
+        uri = parse_uri(owner.url)
+        deadline = time.monotonic() + owner.connect_timeout_s
+        sock = socket.create_connection((uri.host, uri.port), timeout=owner.connect_timeout_s)
         try:
-            self.ws.send(payload)
-        except (ConnectionClosed, OSError) as exc:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if uri.secure:
+                import ssl
+
+                sock = ssl.create_default_context().wrap_socket(sock, server_hostname=uri.host)
+            self.sock = sock
+            self.protocol = ClientProtocol(uri, max_size=MAX_MESSAGE_BYTES)
+            self.protocol.send_request(self.protocol.connect())
+            self._flush()
+            self._messages: collections.deque = collections.deque()
+            self._parts: list = []
+            self._closed: str | None = None
+            while self.protocol.state is State.CONNECTING and self.protocol.handshake_exc is None:
+                if self._closed is not None:
+                    raise _Closed(f"{self._closed} during the WebSocket handshake")
+                self._read(deadline)
+            if self.protocol.handshake_exc is not None:
+                raise self.protocol.handshake_exc
+        except BaseException:
+            sock.close()
+            raise
+        self.packer = PackBuffer()
+        self._frame = bytearray(self._HEAD + 2**16)
+
+    def send(self, payload: memoryview) -> None:
+        """One binary message (masked, as a client must: RFC 6455 5.3)."""
+        if self._closed is not None:
+            raise _Closed(self._closed)
+        n = len(payload)
+        if n < 126:
+            head = struct.pack("!BB", 0x82, 0x80 | n)
+        elif n < 2**16:
+            head = struct.pack("!BBH", 0x82, 0x80 | 126, n)
+        else:
+            head = struct.pack("!BBQ", 0x82, 0x80 | 127, n)
+        key = secrets.token_bytes(4)
+        if len(self._frame) < self._HEAD + n:
+            self._frame = bytearray(self._HEAD + n + n // 4)  # grown, then kept
+        start = self._HEAD - len(head) - 4
+        self._frame[start : self._HEAD] = head + key
+        _mask(payload, key, np.frombuffer(self._frame, np.uint8, n, self._HEAD))
+        try:
+            self.sock.sendall(memoryview(self._frame)[start : self._HEAD + n])
+        except OSError as exc:
             raise _Closed(str(exc)) from exc
 
     def recv(self, timeout: float) -> object:
-        from websockets.exceptions import ConnectionClosed
+        """The next whole message (bytes; str for a text frame): TimeoutError after
+        `timeout` seconds, _Closed when the connection is gone."""
+        deadline = time.monotonic() + timeout
+        while not self._messages:
+            if self._closed is not None:
+                raise _Closed(self._closed)
+            self._read(deadline)
+        return self._messages.popleft()
 
+    def idle_ok(self) -> bool:
+        """Read what arrived since the last call (pings are answered); False when the server
+        closed the connection or sent what no request asked for."""
         try:
-            return self.ws.recv(timeout=timeout)
-        except ConnectionClosed as exc:
-            raise _Closed(str(exc)) from exc
+            while self._closed is None and (
+                select.select([self.sock], [], [], 0)[0]
+                or (hasattr(self.sock, "pending") and self.sock.pending())
+            ):
+                self._read(time.monotonic() + 1.0)
+        except (OSError, _Closed):
+            return False
+        return self._closed is None and not self._messages
 
     def close(self) -> None:
-        self.ws.close()
+        try:
+            if self._closed is None:
+                self.protocol.send_close()
+                self._flush()
+        except Exception:  # noqa: BLE001 (closing a broken connection)
+            pass
+        self.sock.close()
+
+    def _read(self, deadline: float) -> None:
+        from websockets.frames import Opcode
+
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("timed out")
+        self.sock.settimeout(left)
+        try:
+            data = self.sock.recv(RECV_BUFSIZE)
+        except TimeoutError:
+            raise
+        except OSError as exc:  # reset
+            self._closed = f"{type(exc).__name__}: {exc}"
+            raise _Closed(self._closed) from exc
+        if data:
+            self.protocol.receive_data(data)
+        else:
+            self.protocol.receive_eof()
+        try:
+            self._flush()  # pongs, the answer to a close
+        except OSError:
+            pass
+        for event in self.protocol.events_received():
+            opcode = getattr(event, "opcode", None)
+            if opcode in (Opcode.TEXT, Opcode.BINARY, Opcode.CONT):
+                self._parts.append(event)
+                if event.fin:
+                    parts, self._parts = self._parts, []
+                    body = b"".join(f.data for f in parts) if len(parts) > 1 else parts[0].data
+                    text = parts[0].opcode is Opcode.TEXT
+                    self._messages.append(bytes(body).decode() if text else body)
+            elif opcode is Opcode.CLOSE:
+                self._closed = f"closed by the server ({self.protocol.close_code})"
+        if self.protocol.parser_exc is not None:  # not WebSocket
+            self._closed = f"{type(self.protocol.parser_exc).__name__}: {self.protocol.parser_exc}"
+        if not data and self._closed is None:
+            self._closed = "the peer closed the connection"
+
+    def _flush(self) -> None:
+        for data in self.protocol.data_to_send():
+            if data:
+                self.sock.sendall(data)
+            else:  # the end of the stream after a close
+                try:
+                    self.sock.shutdown(socket.SHUT_WR)
+                except OSError:
+                    pass
 
 
-class _TcpLink:
+def _mask(payload: memoryview, key: bytes, out: np.ndarray) -> None:
+    """out[i] = payload[i] ^ key[i % 4] (RFC 6455 5.3), four bytes at a time."""
+    src = np.frombuffer(payload, np.uint8)
+    n4 = len(src) // 4 * 4
+    np.bitwise_xor(
+        src[:n4].view(np.uint32), np.frombuffer(key, np.uint32)[0], out=out[:n4].view(np.uint32)
+    )
+    tail = len(src) - n4
+    if tail:
+        out[n4:] = src[n4:] ^ np.frombuffer(key, np.uint8)[:tail]
+
+
+class _TcpLink(_Link):
     """A "tcp" transport connection: length-prefixed msgpack messages on a TCP socket."""
 
     def __init__(self, owner: RemoteEstimator) -> None:
@@ -442,8 +600,9 @@ class _TcpLink:
             (parts.hostname, parts.port), timeout=owner.connect_timeout_s
         )
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.packer = PackBuffer()
 
-    def send(self, payload: bytes) -> None:
+    def send(self, payload: memoryview) -> None:
         try:
             send_message(self.sock, payload)
         except OSError as exc:
@@ -457,6 +616,14 @@ class _TcpLink:
             raise
         except OSError as exc:  # ConnectionError: closed or reset
             raise _Closed(str(exc)) from exc
+
+    def idle_ok(self) -> bool:
+        """False when the server closed the connection (or sent what nothing asked for)
+        since the last call."""
+        try:
+            return not select.select([self.sock], [], [], 0)[0]
+        except (OSError, ValueError):
+            return False
 
     def close(self) -> None:
         self.sock.close()

@@ -38,6 +38,7 @@ import threading
 import time
 import traceback
 import uuid
+from inspect import signature
 
 import msgpack
 import numpy as np
@@ -54,7 +55,10 @@ __all__ = [
     "serve",
     "make_server",
     "send_message",
+    "send_parts",
     "recv_message",
+    "PackBuffer",
+    "keep_freed_memory",
     "TRANSPORTS",
     "MAX_MESSAGE_BYTES",
 ]
@@ -83,7 +87,8 @@ def encode(obj: object) -> object:
         if obj.dtype.kind not in _KINDS:
             raise ProtocolError(f"arrays of dtype {obj.dtype} cannot travel (numbers or bool only)")
         a = np.ascontiguousarray(obj)
-        return {_ND: True, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+        # The array's own memory: msgpack copies it once into the message, no bytes between.
+        return {_ND: True, "dtype": a.dtype.str, "shape": list(a.shape), "data": _bytes_of(a)}
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, dict):
@@ -91,6 +96,11 @@ def encode(obj: object) -> object:
     if isinstance(obj, (list, tuple)):
         return [encode(v) for v in obj]
     return obj
+
+
+def _bytes_of(a: np.ndarray) -> memoryview:
+    """The bytes of the C-contiguous array `a`, without a copy."""
+    return memoryview(a.reshape(-1).view(np.uint8))
 
 
 def decode(obj: object) -> object:
@@ -112,11 +122,17 @@ def _array(d: dict) -> np.ndarray:
         data = d["data"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ProtocolError(f"malformed array ({exc!r}): needs dtype, shape and data") from exc
-    if dtype.kind not in _KINDS or not isinstance(data, bytes) or any(n < 0 for n in shape):
+    if (
+        dtype.kind not in _KINDS
+        or not isinstance(data, (bytes, bytearray, memoryview))
+        or any(n < 0 for n in shape)
+    ):
         raise ProtocolError(f"malformed array: dtype {dtype}, shape {shape}")
     n = 1
     for s in shape:
         n *= s
+    if isinstance(data, memoryview):
+        data = data.cast("B")
     if n * dtype.itemsize != len(data):
         raise ProtocolError(
             f"malformed array: shape {shape} of {dtype} needs {n * dtype.itemsize} bytes, got "
@@ -179,6 +195,46 @@ class ServedEstimator:
 
     def track(self, key: str, query: dict, T_prev: np.ndarray) -> dict:
         return self.estimate(key, query)
+
+
+class PackBuffer:
+    """Packs messages into one buffer kept from message to message.
+
+    A fresh buffer per message would cost more than the copy into it: glibc hands a freed
+    multi-megabyte block back to the kernel, and the next one faults its pages in again (a
+    2.4 MB query: ~1200 page faults, 3 to 7 ms on the development machine against 0.15 ms for
+    the copy). Not thread-safe: one per connection.
+    """
+
+    def __init__(self) -> None:
+        self._packer = msgpack.Packer(use_bin_type=True, autoreset=False)
+        self._view: memoryview | None = None
+
+    def pack(self, message: dict) -> memoryview:
+        """The bytes of `message` (as `pack` makes them), valid until the next call."""
+        if self._view is not None:
+            self._view.release()  # the packer refuses to change while its buffer is lent
+        self._packer.reset()
+        self._packer.pack(encode(message))
+        self._view = self._packer.getbuffer()
+        return self._view
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc's allocator to keep freed blocks of up to 32 MiB in the process (no mmap of
+    their own, no trimming below 512 MiB), so that the buffers of the next message reuse
+    pages already mapped instead of faulting fresh ones in (see `PackBuffer`). Process-wide;
+    True where it took (glibc), False elsewhere (nothing changed)."""
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):  # not glibc (macOS, Windows)
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 * 2**20)) and bool(
+        mallopt(M_TRIM_THRESHOLD, 512 * 2**20)
+    )
 
 
 class _Handler:
@@ -273,11 +329,13 @@ def make_server(  # noqa: ANN201
     its `serve_forever()` (and `shutdown()` from another thread). transport: "ws"
     (WebSocket, binary frames) or "tcp" (each message an 8-byte big-endian length, then
     its msgpack bytes: the same messages without WebSocket's framing and masking). port 0
-    picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken."""
+    picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken.
+    Calls `keep_freed_memory()`: the process's freed buffers stay mapped for the next query."""
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {TRANSPORTS}, got {transport!r}")
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     handler = _Handler(estimator, log)
+    keep_freed_memory()  # each query's buffers reuse the last one's pages (see PackBuffer)
     if transport == "tcp":
         return _tcp_server(handler, host, port)
 
@@ -293,17 +351,40 @@ def make_server(  # noqa: ANN201
         except ConnectionClosed:  # a client that left without closing: nothing to answer
             pass
 
-    return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
+    # No keepalive pings: a client between two calls reads nothing, so it would not answer
+    # them, and the server would close a connection only idle (TCP tells of a dead peer).
+    # (websockets >= 15; older servers never ping).
+    quiet = {"ping_interval": None} if "ping_interval" in signature(ws_serve).parameters else {}
+    return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES, **quiet)
 
 
 TRANSPORTS = ("ws", "tcp")
 _HEADER = struct.Struct("!Q")
 
 
-def send_message(sock: socket.socket, payload: bytes) -> None:
-    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it."""
-    sock.sendall(_HEADER.pack(len(payload)))
-    sock.sendall(payload)
+def send_message(sock: socket.socket, payload: bytes | memoryview) -> None:
+    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it,
+    in one write (`sendmsg` gathers the two without joining them)."""
+    send_parts(sock, _HEADER.pack(len(payload)), payload)
+
+
+def send_parts(sock: socket.socket, head: bytes, body: bytes | memoryview) -> None:
+    """head then body on the plain socket `sock` as one write: a small head written alone
+    costs a segment and a wake-up of the peer of its own. Large bodies are not joined to
+    the head (`sendmsg` gathers them), small ones are (the copy costs nothing)."""
+    if len(body) < 2**16:
+        sock.sendall(head + bytes(body))
+        return
+    if not hasattr(sock, "sendmsg"):  # Windows
+        sock.sendall(head)
+        sock.sendall(body)
+        return
+    sent = sock.sendmsg([head, body])  # a socket with a timeout may write part of it
+    if sent < len(head):
+        sock.sendall(head[sent:])
+        sent = len(head)
+    if sent - len(head) < len(body):
+        sock.sendall(memoryview(body)[sent - len(head) :])
 
 
 def recv_message(sock: socket.socket) -> bytearray:
