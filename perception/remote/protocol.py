@@ -38,7 +38,6 @@ import threading
 import time
 import traceback
 import uuid
-from inspect import signature
 
 import msgpack
 import numpy as np
@@ -339,23 +338,7 @@ def make_server(  # noqa: ANN201
     if transport == "tcp":
         return _tcp_server(handler, host, port)
 
-    from websockets.exceptions import ConnectionClosed
-    from websockets.sync.server import serve as ws_serve
-
-    def connection(ws) -> None:  # noqa: ANN001
-        ws.recv_bufsize = RECV_BUFSIZE
-        try:
-            ws.send(pack(handler.hello))
-            for frame in ws:
-                ws.send(handler.answer(frame))
-        except ConnectionClosed:  # a client that left without closing: nothing to answer
-            pass
-
-    # No keepalive pings: a client between two calls reads nothing, so it would not answer
-    # them, and the server would close a connection only idle (TCP tells of a dead peer).
-    # (websockets >= 15; older servers never ping).
-    quiet = {"ping_interval": None} if "ping_interval" in signature(ws_serve).parameters else {}
-    return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES, **quiet)
+    return _ws_server(handler, host, port)
 
 
 TRANSPORTS = ("ws", "tcp")
@@ -428,6 +411,64 @@ def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
                         send_message(sock, pack(_error(None, "bad_request", str(exc))))
                         return
                     send_message(sock, handler.answer(frame))
+            except OSError:  # the client left (closed, reset): nothing to answer
+                return
+
+    class Server(socketserver.ThreadingTCPServer):
+        allow_reuse_address = True
+        daemon_threads = True
+
+    return Server((host, port), Connection)
+
+
+def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
+    """WebSocket connections, each in one thread of its own: websockets' Sans-I/O server
+    protocol (handshake, frames, pings, the close) driven from the socket, each message
+    answered in the thread that read it (websockets' sync server hands every frame from a
+    reader thread to the handler's, a wake-up more per query). No keepalive pings: a client
+    reads nothing between two calls, and TCP tells of a peer that died."""
+    import socketserver
+
+    from websockets.frames import Opcode
+    from websockets.protocol import State
+    from websockets.server import ServerProtocol
+
+    data_ops = (Opcode.TEXT, Opcode.BINARY, Opcode.CONT)
+
+    class Connection(socketserver.BaseRequestHandler):
+        def handle(self) -> None:
+            sock = self.request
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            ws = ServerProtocol(max_size=MAX_MESSAGE_BYTES)
+            parts: list = []
+            try:
+                while ws.state is not State.CLOSED:
+                    data = sock.recv(RECV_BUFSIZE)
+                    if data:
+                        ws.receive_data(data)
+                    else:
+                        ws.receive_eof()
+                    for event in ws.events_received():
+                        if ws.state is State.CONNECTING or not hasattr(event, "opcode"):
+                            ws.send_response(ws.accept(event))  # the upgrade request
+                            if ws.state is State.OPEN:
+                                ws.send_binary(pack(handler.hello))
+                        elif event.opcode in data_ops:
+                            parts.append(event)
+                            if event.fin:
+                                body = b"".join(f.data for f in parts) if parts[1:] else event.data
+                                if parts[0].opcode is Opcode.TEXT:  # answered "bad_request"
+                                    body = bytes(body).decode("utf-8", "replace")
+                                parts = []
+                                ws.send_binary(handler.answer(body))
+                                del body
+                    for out in ws.data_to_send():  # replies, pongs, a close, the end
+                        if out:
+                            sock.sendall(out)
+                        else:
+                            sock.shutdown(socket.SHUT_WR)
+                    if not data or ws.handshake_exc is not None or ws.parser_exc is not None:
+                        return
             except OSError:  # the client left (closed, reset): nothing to answer
                 return
 

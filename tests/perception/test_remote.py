@@ -378,3 +378,56 @@ def test_the_tcp_transport_answers_bad_messages_and_a_bad_length_and_goes_on(sce
         remote = make_estimator(url)
         assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
         assert proc.poll() is None
+
+
+def test_a_connection_closed_between_calls_is_opened_again_without_an_error(scene):
+    """A server that hangs up after each answer (as one whose keepalive gave up on an idle
+    client would): the next call finds the close before it sends and connects again."""
+    views, record, queries = scene
+    connections = []
+    T = np.eye(4)
+    T[2, 3] = 0.5
+
+    def reply(r):
+        if r["type"] == "register":
+            return pack({"type": "ok", "id": r["id"]})
+        res = {"T_cam_obj": T, "confidence": 1.0, "failure": None, "timings_ms": {}}
+        return pack({"type": "result", "id": r["id"], "result": res})
+
+    def handler(ws):
+        connections.append(ws)
+        ws.send(_hello())
+        for _ in range(2 if len(connections) == 1 else 1):  # register and estimate, then one
+            ws.send(reply(unpack(ws.recv())))
+
+    with fake_server(handler) as url:
+        remote = make_estimator(url, timeout_s=5)
+        rec = _with_remote(remote, views, record)
+        assert remote.estimate(queries[0], rec).ok
+        time.sleep(0.3)  # the server has closed by now
+        est = remote.estimate(queries[1], rec)  # same server_id: no new registration
+        assert est.ok and est.T_cam_obj[2, 3] == 0.5 and "register" not in est.timings_ms
+    assert len(connections) == 2
+
+
+def test_the_server_answers_fragments_and_pings_and_outlives_a_peer_that_is_not_websocket(
+    scene, slow
+):
+    views, record, queries = scene
+    url, proc = slow
+    port = int(url.rsplit(":", 1)[1])
+    for junk in (b"\x00\xffnot http\r\n\r\n", b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"):
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            sock.sendall(junk)
+            answer = sock.recv(4096)
+            assert answer == b"" or answer.startswith(b"HTTP/1.1 4")  # refused, hung up
+    with connect(url, compression=None) as ws:
+        assert unpack(ws.recv())["type"] == "hello"
+        assert ws.ping().wait(5)
+        frame = pack({"type": "dance", "id": 9})
+        ws.send([frame[:3], frame[3:]])  # one message in two frames
+        reply = unpack(ws.recv(timeout=5))
+        assert reply["id"] == 9 and reply["code"] == "unsupported"
+    remote = make_estimator(url)
+    assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
+    assert proc.poll() is None
