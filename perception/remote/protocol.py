@@ -422,53 +422,28 @@ def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
 
 
 def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
-    """WebSocket connections, each in one thread of its own: websockets' Sans-I/O server
-    protocol (handshake, frames, pings, the close) driven from the socket, each message
-    answered in the thread that read it (websockets' sync server hands every frame from a
-    reader thread to the handler's, a wake-up more per query). No keepalive pings: a client
-    reads nothing between two calls, and TCP tells of a peer that died."""
+    """WebSocket connections, each in one thread of its own that reads, answers and writes:
+    websockets' Sans-I/O server protocol for the opening handshake, then `_WsFrames`.
+    (websockets' sync server hands every frame from a reader thread to the handler's, a
+    wake-up more per query, and copies a frame three times between socket and message.)
+    No keepalive pings: a client reads nothing between two calls, and TCP tells of a peer
+    that died."""
     import socketserver
-
-    from websockets.frames import Opcode
-    from websockets.protocol import State
-    from websockets.server import ServerProtocol
-
-    data_ops = (Opcode.TEXT, Opcode.BINARY, Opcode.CONT)
 
     class Connection(socketserver.BaseRequestHandler):
         def handle(self) -> None:
             sock = self.request
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            ws = ServerProtocol(max_size=MAX_MESSAGE_BYTES)
-            parts: list = []
             try:
-                while ws.state is not State.CLOSED:
-                    data = sock.recv(RECV_BUFSIZE)
-                    if data:
-                        ws.receive_data(data)
-                    else:
-                        ws.receive_eof()
-                    for event in ws.events_received():
-                        if ws.state is State.CONNECTING or not hasattr(event, "opcode"):
-                            ws.send_response(ws.accept(event))  # the upgrade request
-                            if ws.state is State.OPEN:
-                                ws.send_binary(pack(handler.hello))
-                        elif event.opcode in data_ops:
-                            parts.append(event)
-                            if event.fin:
-                                body = b"".join(f.data for f in parts) if parts[1:] else event.data
-                                if parts[0].opcode is Opcode.TEXT:  # answered "bad_request"
-                                    body = bytes(body).decode("utf-8", "replace")
-                                parts = []
-                                ws.send_binary(handler.answer(body))
-                                del body
-                    for out in ws.data_to_send():  # replies, pongs, a close, the end
-                        if out:
-                            sock.sendall(out)
-                        else:
-                            sock.shutdown(socket.SHUT_WR)
-                    if not data or ws.handshake_exc is not None or ws.parser_exc is not None:
+                frames = _WsFrames.accept(sock)
+                if frames is None:  # refused: not a WebSocket upgrade
+                    return
+                frames.send(pack(handler.hello))
+                while True:
+                    message = frames.recv()
+                    if message is None:  # closed
                         return
+                    frames.send(handler.answer(message))
             except OSError:  # the client left (closed, reset): nothing to answer
                 return
 
@@ -477,6 +452,135 @@ def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
         daemon_threads = True
 
     return Server((host, port), Connection)
+
+
+class _WsFrames:
+    """The server side of an open WebSocket connection (RFC 6455 section 5): whole messages
+    read into one buffer each and unmasked in place, pings answered, a close answered.
+    A peer that breaks the framing gets a close with the reason and the connection ends."""
+
+    _MAX_HEAD = 2**16  # an HTTP upgrade request longer than this is refused
+
+    def __init__(self, sock: socket.socket, leftover: bytes) -> None:
+        self.sock = sock
+        self.pending = memoryview(leftover)  # bytes read past the handshake
+        # A one-frame message is read into this buffer, kept from message to message: what
+        # the handler makes of a message (`unpack`) copies out of it.
+        self.kept = bytearray(2**16)
+
+    @classmethod
+    def accept(cls, sock: socket.socket):  # noqa: ANN206
+        """The opened connection, or None after refusing (HTTP 4xx) what is no upgrade."""
+        from websockets.protocol import State
+        from websockets.server import ServerProtocol
+
+        head = b""
+        while b"\r\n\r\n" not in head:
+            data = sock.recv(4096)
+            if not data or len(head) > cls._MAX_HEAD:
+                return None
+            head += data
+        end = head.index(b"\r\n\r\n") + 4
+        ws = ServerProtocol(max_size=MAX_MESSAGE_BYTES)
+        ws.receive_data(head[:end])
+        requests = ws.events_received()
+        if requests:
+            ws.send_response(ws.accept(requests[0]))
+        for out in ws.data_to_send():
+            if out:
+                sock.sendall(out)
+        if ws.state is not State.OPEN:
+            return None
+        return cls(sock, head[end:])
+
+    def send(self, payload: bytes) -> None:
+        """One binary message, one unmasked frame (a server masks nothing)."""
+        self._frame(0x2, payload)
+
+    def recv(self) -> bytes | str | None:
+        """The next whole message (bytes; str for a text one), None once closed."""
+        parts: list = []
+        first = None
+        size = 0
+        while True:
+            b0, b1 = self._read(2)
+            fin, opcode, n = b0 & 0x80, b0 & 0x0F, b1 & 0x7F
+            if b0 & 0x70 or not b1 & 0x80:
+                return self._fail(1002, "reserved bits set or an unmasked frame")
+            if n == 126:
+                n = struct.unpack("!H", self._read(2))[0]
+            elif n == 127:
+                n = struct.unpack("!Q", self._read(8))[0]
+            if opcode >= 0x8 and (not fin or n > 125):
+                return self._fail(1002, "a fragmented or long control frame")
+            if opcode < 0x8:
+                size += n
+                if size > MAX_MESSAGE_BYTES:
+                    return self._fail(1009, f"a message over {MAX_MESSAGE_BYTES} bytes")
+            key = self._read(4)
+            one = fin and opcode in (0x1, 0x2) and first is None
+            body = self._read(n, self._kept(n) if one else None)
+            _unmask(body, key)
+            if opcode == 0x8:  # close: answered with its code, then the end
+                self._frame(0x8, bytes(body[:2]))
+                return None
+            if opcode == 0x9:
+                self._frame(0xA, bytes(body))
+            elif opcode == 0xA:
+                pass
+            elif opcode in (0x1, 0x2) and first is None or opcode == 0x0 and first is not None:
+                first = opcode if first is None else first
+                parts.append(body)
+                if fin:
+                    message = parts[0] if len(parts) == 1 else b"".join(parts)
+                    return bytes(message).decode("utf-8", "replace") if first == 0x1 else message
+            else:
+                return self._fail(1002, f"unexpected opcode {opcode}")
+
+    def _kept(self, n: int) -> memoryview:
+        if len(self.kept) < n:
+            self.kept = bytearray(n + n // 4)
+        return memoryview(self.kept)[:n]
+
+    def _read(self, n: int, buf: memoryview | None = None) -> bytearray | memoryview:
+        """The next n bytes (into `buf` where given)."""
+        buf = bytearray(n) if buf is None else buf
+        got = min(n, len(self.pending))
+        if got:
+            buf[:got] = self.pending[:got]
+            self.pending = self.pending[got:]
+        view = memoryview(buf)
+        while got < n:
+            k = self.sock.recv_into(view[got:], min(n - got, RECV_BUFSIZE))
+            if k == 0:
+                raise ConnectionError("the peer closed the connection")
+            got += k
+        return buf
+
+    def _frame(self, opcode: int, payload: bytes) -> None:
+        n = len(payload)
+        if n < 126:
+            head = struct.pack("!BB", 0x80 | opcode, n)
+        elif n < 2**16:
+            head = struct.pack("!BBH", 0x80 | opcode, 126, n)
+        else:
+            head = struct.pack("!BBQ", 0x80 | opcode, 127, n)
+        send_parts(self.sock, head, payload)
+
+    def _fail(self, code: int, reason: str) -> None:
+        self._frame(0x8, struct.pack("!H", code) + reason.encode()[:120])
+        return None
+
+
+def _unmask(body: bytearray | memoryview, key: bytes) -> None:
+    """body[i] ^= key[i % 4], in place, four bytes at a time."""
+    a = np.frombuffer(body, np.uint8)
+    n4 = len(a) // 4 * 4
+    if n4:
+        words = a[:n4].view(np.uint32)
+        np.bitwise_xor(words, np.frombuffer(key, np.uint32)[0], out=words)
+    if len(a) > n4:
+        a[n4:] ^= np.frombuffer(bytes(key), np.uint8)[: len(a) - n4]
 
 
 def serve(
