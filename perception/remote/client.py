@@ -58,6 +58,11 @@ class RemoteEstimator(Estimator):
     register_timeout_s: seconds a registration may take (60); connect_timeout_s: seconds to
     connect and get the server's handshake (5). InvalidInputError for a malformed url or
     timeout; nothing is contacted until the first estimate (or `handshake()`).
+
+    An estimate's timings_ms holds the served estimator's stages and: "server_total" (its
+    "total"), "server_handler" (the server's time from the query's arrival to the reply),
+    "remote_encode", "remote_send", "remote_wait", "remote_decode" (this side's stages of
+    the call), "register" (where the call registered the object first), "total" (ms).
     """
 
     def __init__(

@@ -8,7 +8,10 @@ specification; the summary:
 - Transport: one WebSocket connection per client, binary frames, each one msgpack map.
   No compression (the payload is images: deflate costs more than it saves on loopback).
   Or "tcp": the same messages on a TCP connection, each an 8-byte big-endian length and
-  its msgpack bytes (`send_message`, `recv_message`; no websockets needed).
+  its msgpack bytes (`send_message`, `recv_message`; no websockets needed). The server
+  gives each connection a thread that reads, answers and writes (WebSocket: websockets'
+  Sans-I/O handshake, then `_WsFrames`), sends no keepalive pings, and keeps freed memory
+  mapped (`keep_freed_memory`): a 2.4 MB query costs its copies, not page faults.
 - Arrays travel as maps {"__nd__": True, "dtype": "<f4", "shape": [480, 640], "data": bytes}
   (C order, the dtype a numpy `dtype.str` of a plain numeric or bool type); never pickle.
 - On connect the server sends its handshake: {"type": "hello", "protocol": PROTOCOL_VERSION,
