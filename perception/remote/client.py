@@ -481,11 +481,13 @@ class _WsLink(_Link):
         self.packer = PackBuffer()
         self._frame = bytearray(self._HEAD + 2**16)
 
-    def send(self, payload: memoryview) -> None:
-        """One binary message (masked, as a client must: RFC 6455 5.3)."""
+    def send(self, pieces: list) -> None:
+        """One binary message (its bytes in pieces, `PackBuffer.pack`) as one frame, masked
+        as a client must (RFC 6455 5.3) straight from the pieces into the kept buffer."""
         if self._closed is not None:
             raise _Closed(self._closed)
-        n = len(payload)
+        views = [memoryview(piece).cast("B") for piece in pieces]
+        n = sum(len(v) for v in views)
         if n < 126:
             head = struct.pack("!BB", 0x82, 0x80 | n)
         elif n < 2**16:
@@ -497,7 +499,11 @@ class _WsLink(_Link):
             self._frame = bytearray(self._HEAD + n + n // 4)  # grown, then kept
         start = self._HEAD - len(head) - 4
         self._frame[start : self._HEAD] = head + key
-        _mask(payload, key, np.frombuffer(self._frame, np.uint8, n, self._HEAD))
+        body = np.frombuffer(self._frame, np.uint8, n, self._HEAD)
+        at = 0
+        for view in views:
+            _mask(view, key, at, body[at : at + len(view)])
+            at += len(view)
         try:
             self.sock.sendall(memoryview(self._frame)[start : self._HEAD + n])
         except OSError as exc:
@@ -584,9 +590,12 @@ class _WsLink(_Link):
                     pass
 
 
-def _mask(payload: memoryview, key: bytes, out: np.ndarray) -> None:
-    """out[i] = payload[i] ^ key[i % 4] (RFC 6455 5.3), four bytes at a time."""
-    src = np.frombuffer(payload, np.uint8)
+def _mask(piece: memoryview, key: bytes, at: int, out: np.ndarray) -> None:
+    """out[i] = piece[i] ^ key[(at + i) % 4] (RFC 6455 5.3: `at` is the piece's offset in
+    the frame's payload), four bytes at a time."""
+    src = np.frombuffer(piece, np.uint8)
+    turn = at % 4
+    key = key[turn:] + key[:turn]
     n4 = len(src) // 4 * 4
     np.bitwise_xor(
         src[:n4].view(np.uint32), np.frombuffer(key, np.uint32)[0], out=out[:n4].view(np.uint32)
@@ -607,9 +616,9 @@ class _TcpLink(_Link):
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.packer = PackBuffer()
 
-    def send(self, payload: memoryview) -> None:
+    def send(self, pieces: list) -> None:
         try:
-            send_message(self.sock, payload)
+            send_message(self.sock, pieces)
         except OSError as exc:
             raise _Closed(str(exc)) from exc
 

@@ -57,7 +57,7 @@ __all__ = [
     "serve",
     "make_server",
     "send_message",
-    "send_parts",
+    "send_pieces",
     "recv_message",
     "PackBuffer",
     "keep_freed_memory",
@@ -200,26 +200,54 @@ class ServedEstimator:
 
 
 class PackBuffer:
-    """Packs messages into one buffer kept from message to message.
+    """Packs messages without a buffer of their size: the msgpack bytes of a message as a
+    list of pieces, the small ones packed into one msgpack buffer kept from message to
+    message, each large array (>= 64 KiB) a view of the array's own memory after its bin
+    header. Joined, the pieces are `pack(message)`'s bytes; a sender writes them with one
+    `sendmsg` or masks them into its frame, and the 2.4 MB of a query are not copied first.
 
     A fresh buffer per message would cost more than the copy into it: glibc hands a freed
     multi-megabyte block back to the kernel, and the next one faults its pages in again (a
-    2.4 MB query: ~1200 page faults, 3 to 7 ms on the development machine against 0.15 ms for
-    the copy). Not thread-safe: one per connection.
+    2.4 MB query: ~1200 page faults, 3 to 9 ms on the development machine against 0.15 ms for
+    the copy: benchmarks/bench_copy_faults.py). Not thread-safe: one per connection.
     """
+
+    LARGE = 2**16  # msgpack writes a bin of this size or more with a 5-byte header ("bin 32")
 
     def __init__(self) -> None:
         self._packer = msgpack.Packer(use_bin_type=True, autoreset=False)
-        self._view: memoryview | None = None
 
-    def pack(self, message: dict) -> memoryview:
-        """The bytes of `message` (as `pack` makes them), valid until the next call."""
-        if self._view is not None:
-            self._view.release()  # the packer refuses to change while its buffer is lent
+    def pack(self, message: dict) -> list:
+        """The pieces (bytes and memoryviews) of `message`'s bytes, valid until the arrays
+        in it change."""
+        self._parts: list = []
         self._packer.reset()
-        self._packer.pack(encode(message))
-        self._view = self._packer.getbuffer()
-        return self._view
+        self._walk(encode(message))
+        self._flush()
+        return self._parts
+
+    def _walk(self, obj: object) -> None:
+        pk = self._packer
+        if isinstance(obj, dict):
+            pk.pack_map_header(len(obj))
+            for key, value in obj.items():
+                pk.pack(key)
+                self._walk(value)
+        elif isinstance(obj, list):
+            pk.pack_array_header(len(obj))
+            for value in obj:
+                self._walk(value)
+        elif isinstance(obj, memoryview) and obj.nbytes >= self.LARGE:
+            self._flush()
+            self._parts.append(b"\xc6" + struct.pack("!I", obj.nbytes))
+            self._parts.append(obj.cast("B") if obj.format != "B" else obj)
+        else:
+            pk.pack(obj)
+
+    def _flush(self) -> None:
+        if len(self._packer.getbuffer()):
+            self._parts.append(self._packer.bytes())
+            self._packer.reset()
 
 
 def keep_freed_memory() -> bool:
@@ -348,29 +376,41 @@ TRANSPORTS = ("ws", "tcp")
 _HEADER = struct.Struct("!Q")
 
 
-def send_message(sock: socket.socket, payload: bytes | memoryview) -> None:
+def send_message(sock: socket.socket, payload: bytes | memoryview | list) -> None:
     """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it,
-    in one write (`sendmsg` gathers the two without joining them)."""
-    send_parts(sock, _HEADER.pack(len(payload)), payload)
+    in one write. payload: its bytes, or their pieces (`PackBuffer.pack`), which `sendmsg`
+    gathers without joining them."""
+    pieces = payload if isinstance(payload, list) else [payload]
+    n = sum(memoryview(piece).nbytes for piece in pieces)
+    send_pieces(sock, [_HEADER.pack(n), *pieces])
 
 
-def send_parts(sock: socket.socket, head: bytes, body: bytes | memoryview) -> None:
-    """head then body on the plain socket `sock` as one write: a small head written alone
-    costs a segment and a wake-up of the peer of its own. Large bodies are not joined to
-    the head (`sendmsg` gathers them), small ones are (the copy costs nothing)."""
-    if len(body) < 2**16:
-        sock.sendall(head + bytes(body))
+def send_pieces(sock: socket.socket, pieces: list) -> None:
+    """The bytes of `pieces` (bytes-like, in order) on the plain socket `sock`, in one write
+    where it can: a small head written alone costs a segment and a wake-up of the peer of
+    its own. Large pieces are not joined (`sendmsg` gathers them); without `sendmsg`
+    (Windows) small pieces are joined and large ones written one by one."""
+    views = [memoryview(piece).cast("B") for piece in pieces]
+    if not hasattr(sock, "sendmsg"):
+        small: list = []
+        for view in views:
+            if len(view) < 2**16:
+                small.append(view)
+                continue
+            if small:
+                sock.sendall(b"".join(small))
+                small = []
+            sock.sendall(view)
+        if small:
+            sock.sendall(b"".join(small))
         return
-    if not hasattr(sock, "sendmsg"):  # Windows
-        sock.sendall(head)
-        sock.sendall(body)
-        return
-    sent = sock.sendmsg([head, body])  # a socket with a timeout may write part of it
-    if sent < len(head):
-        sock.sendall(head[sent:])
-        sent = len(head)
-    if sent - len(head) < len(body):
-        sock.sendall(memoryview(body)[sent - len(head) :])
+    while views:
+        sent = sock.sendmsg(views[:1024])  # IOV_MAX; a socket with a timeout may write part
+        while views and sent >= len(views[0]):
+            sent -= len(views[0])
+            views.pop(0)
+        if sent:
+            views[0] = views[0][sent:]
 
 
 def recv_message(sock: socket.socket) -> bytearray:
@@ -568,7 +608,7 @@ class _WsFrames:
             head = struct.pack("!BBH", 0x80 | opcode, 126, n)
         else:
             head = struct.pack("!BBQ", 0x80 | opcode, 127, n)
-        send_parts(self.sock, head, payload)
+        send_pieces(self.sock, [head, payload])
 
     def _fail(self, code: int, reason: str) -> None:
         self._frame(0x8, struct.pack("!H", code) + reason.encode()[:120])

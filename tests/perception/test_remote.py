@@ -28,6 +28,7 @@ from perception.references import render_query, render_references
 from perception.registration import build_record
 from perception.remote.protocol import (
     PROTOCOL_VERSION,
+    PackBuffer,
     ProtocolError,
     decode,
     encode,
@@ -286,6 +287,22 @@ def test_bad_messages_never_crash_the_server(scene, slow):
     remote = make_estimator(url)
     assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
     assert proc.poll() is None
+
+
+def test_the_pieces_of_a_message_are_the_bytes_pack_makes_and_large_arrays_are_not_copied():
+    rng = np.random.default_rng(3)
+    depth = rng.random((300, 400), dtype=np.float32)
+    message = {"type": "estimate", "id": 7, "key": "k" * 37, "query": {
+        "rgb": rng.integers(0, 255, (300, 400, 3), dtype=np.uint8), "depth": depth,
+        "mask": rng.random((300, 400)) > 0.5, "K": np.eye(3), "score": 0.5, "none": None,
+        "tuple": (1, 2.5, "x"), "small": np.arange(5, dtype=np.int16), "raw": b"\x01" * 70000,
+    }}  # fmt: skip
+    buffer = PackBuffer()
+    for _ in range(2):  # the kept buffer, used again
+        pieces = buffer.pack(message)
+        assert b"".join(bytes(piece) for piece in pieces) == pack(message)
+    views = [piece for piece in pieces if isinstance(piece, memoryview)]
+    assert len(views) == 3 and any(np.shares_memory(np.asarray(v), depth) for v in views)
 
 
 def test_arrays_travel_with_dtype_shape_and_bytes_and_nothing_else():
