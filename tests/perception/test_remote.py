@@ -448,3 +448,34 @@ def test_the_server_answers_fragments_and_pings_and_outlives_a_peer_that_is_not_
     remote = make_estimator(url)
     assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
     assert proc.poll() is None
+
+
+def test_a_server_process_keeps_freed_memory_so_a_fresh_query_buffer_faults_no_pages():
+    """What `make_server` asks of glibc: a 2.4 MB buffer freed and allocated again reuses its
+    pages (each fault costs ~5 us; a query's copies fault ~600 pages each otherwise)."""
+    code = textwrap.dedent(
+        """
+        import resource, sys
+        sys.path.insert(0, sys.argv[1])
+        from perception.remote.protocol import keep_freed_memory
+
+        def faults(payload):
+            bytes(bytearray(payload))  # once, to map what is kept
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(5):
+                bytes(bytearray(payload))
+            return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+
+        payload = bytes(2_458_013)
+        before = faults(payload)
+        took = keep_freed_memory()
+        print(before, took, faults(payload))
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, check=True
+    ).stdout.split()
+    before, took, after = int(out[0]), out[1] == "True", int(out[2])
+    if not took:
+        pytest.skip("not glibc: keep_freed_memory changes nothing here")
+    assert after < 50, f"{after} page faults in 5 copies after keep_freed_memory, {before} before"
