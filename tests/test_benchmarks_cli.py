@@ -68,6 +68,9 @@ CASES = [
     ("bench_remote.py --estimator bogus", "'bogus'", None),
     ("bench_remote_faults.py --kills 5 2", "--kills", None),
     ("bench_remote_faults.py --down 0", "--down", None),
+    ("bench_remote_ab.py --baseline /nonexistent", "--baseline", None),
+    ("bench_remote_ab.py --baseline {cache} --rounds 0", "--rounds", None),
+    ("bench_copy_faults.py --rounds 0", "--rounds", None),
 ]
 
 
