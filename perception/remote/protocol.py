@@ -460,6 +460,7 @@ def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
     class Server(socketserver.ThreadingTCPServer):
         allow_reuse_address = True
         daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
 
     return Server((host, port), Connection)
 
@@ -493,6 +494,7 @@ def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
     class Server(socketserver.ThreadingTCPServer):
         allow_reuse_address = True
         daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
 
     return Server((host, port), Connection)
 
