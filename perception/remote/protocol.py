@@ -8,7 +8,10 @@ specification; the summary:
 - Transport: one WebSocket connection per client, binary frames, each one msgpack map.
   No compression (the payload is images: deflate costs more than it saves on loopback).
   Or "tcp": the same messages on a TCP connection, each an 8-byte big-endian length and
-  its msgpack bytes (`send_message`, `recv_message`; no websockets needed).
+  its msgpack bytes (`send_message`, `recv_message`; no websockets needed). The server
+  gives each connection a thread that reads, answers and writes (WebSocket: websockets'
+  Sans-I/O handshake, then `_WsFrames`), sends no keepalive pings, and keeps freed memory
+  mapped (`keep_freed_memory`): a 2.4 MB query costs its copies, not page faults.
 - Arrays travel as maps {"__nd__": True, "dtype": "<f4", "shape": [480, 640], "data": bytes}
   (C order, the dtype a numpy `dtype.str` of a plain numeric or bool type); never pickle.
 - On connect the server sends its handshake: {"type": "hello", "protocol": PROTOCOL_VERSION,
@@ -54,7 +57,10 @@ __all__ = [
     "serve",
     "make_server",
     "send_message",
+    "send_pieces",
     "recv_message",
+    "PackBuffer",
+    "keep_freed_memory",
     "TRANSPORTS",
     "MAX_MESSAGE_BYTES",
 ]
@@ -83,7 +89,8 @@ def encode(obj: object) -> object:
         if obj.dtype.kind not in _KINDS:
             raise ProtocolError(f"arrays of dtype {obj.dtype} cannot travel (numbers or bool only)")
         a = np.ascontiguousarray(obj)
-        return {_ND: True, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+        # The array's own memory: msgpack copies it once into the message, no bytes between.
+        return {_ND: True, "dtype": a.dtype.str, "shape": list(a.shape), "data": _bytes_of(a)}
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, dict):
@@ -91,6 +98,11 @@ def encode(obj: object) -> object:
     if isinstance(obj, (list, tuple)):
         return [encode(v) for v in obj]
     return obj
+
+
+def _bytes_of(a: np.ndarray) -> memoryview:
+    """The bytes of the C-contiguous array `a`, without a copy."""
+    return memoryview(a.reshape(-1).view(np.uint8))
 
 
 def decode(obj: object) -> object:
@@ -112,11 +124,17 @@ def _array(d: dict) -> np.ndarray:
         data = d["data"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ProtocolError(f"malformed array ({exc!r}): needs dtype, shape and data") from exc
-    if dtype.kind not in _KINDS or not isinstance(data, bytes) or any(n < 0 for n in shape):
+    if (
+        dtype.kind not in _KINDS
+        or not isinstance(data, (bytes, bytearray, memoryview))
+        or any(n < 0 for n in shape)
+    ):
         raise ProtocolError(f"malformed array: dtype {dtype}, shape {shape}")
     n = 1
     for s in shape:
         n *= s
+    if isinstance(data, memoryview):
+        data = data.cast("B")
     if n * dtype.itemsize != len(data):
         raise ProtocolError(
             f"malformed array: shape {shape} of {dtype} needs {n * dtype.itemsize} bytes, got "
@@ -179,6 +197,74 @@ class ServedEstimator:
 
     def track(self, key: str, query: dict, T_prev: np.ndarray) -> dict:
         return self.estimate(key, query)
+
+
+class PackBuffer:
+    """Packs messages without a buffer of their size: the msgpack bytes of a message as a
+    list of pieces, the small ones packed into one msgpack buffer kept from message to
+    message, each large array (>= 64 KiB) a view of the array's own memory after its bin
+    header. Joined, the pieces are `pack(message)`'s bytes; a sender writes them with one
+    `sendmsg` or masks them into its frame, and the 2.4 MB of a query are not copied first.
+
+    A fresh buffer per message would cost more than the copy into it: glibc hands a freed
+    multi-megabyte block back to the kernel, and the next one faults its pages in again (a
+    2.4 MB query: ~1200 page faults, 3 to 9 ms on the development machine against 0.15 ms for
+    the copy: benchmarks/bench_copy_faults.py). Not thread-safe: one per connection.
+    """
+
+    LARGE = 2**16  # msgpack writes a bin of this size or more with a 5-byte header ("bin 32")
+
+    def __init__(self) -> None:
+        self._packer = msgpack.Packer(use_bin_type=True, autoreset=False)
+
+    def pack(self, message: dict) -> list:
+        """The pieces (bytes and memoryviews) of `message`'s bytes, valid until the arrays
+        in it change."""
+        self._parts: list = []
+        self._packer.reset()
+        self._walk(encode(message))
+        self._flush()
+        return self._parts
+
+    def _walk(self, obj: object) -> None:
+        pk = self._packer
+        if isinstance(obj, dict):
+            pk.pack_map_header(len(obj))
+            for key, value in obj.items():
+                pk.pack(key)
+                self._walk(value)
+        elif isinstance(obj, list):
+            pk.pack_array_header(len(obj))
+            for value in obj:
+                self._walk(value)
+        elif isinstance(obj, memoryview) and obj.nbytes >= self.LARGE:
+            self._flush()
+            self._parts.append(b"\xc6" + struct.pack("!I", obj.nbytes))
+            self._parts.append(obj.cast("B") if obj.format != "B" else obj)
+        else:
+            pk.pack(obj)
+
+    def _flush(self) -> None:
+        if len(self._packer.getbuffer()):
+            self._parts.append(self._packer.bytes())
+            self._packer.reset()
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc's allocator to keep freed blocks of up to 32 MiB in the process (no mmap of
+    their own, no trimming below 512 MiB), so that the buffers of the next message reuse
+    pages already mapped instead of faulting fresh ones in (see `PackBuffer`). Process-wide;
+    True where it took (glibc), False elsewhere (nothing changed)."""
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):  # not glibc (macOS, Windows)
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 * 2**20)) and bool(
+        mallopt(M_TRIM_THRESHOLD, 512 * 2**20)
+    )
 
 
 class _Handler:
@@ -273,37 +359,58 @@ def make_server(  # noqa: ANN201
     its `serve_forever()` (and `shutdown()` from another thread). transport: "ws"
     (WebSocket, binary frames) or "tcp" (each message an 8-byte big-endian length, then
     its msgpack bytes: the same messages without WebSocket's framing and masking). port 0
-    picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken."""
+    picks a free port: `server.socket.getsockname()[1]`. OSError when the port is taken.
+    Calls `keep_freed_memory()`: the process's freed buffers stay mapped for the next query."""
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {TRANSPORTS}, got {transport!r}")
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     handler = _Handler(estimator, log)
+    keep_freed_memory()  # each query's buffers reuse the last one's pages (see PackBuffer)
     if transport == "tcp":
         return _tcp_server(handler, host, port)
 
-    from websockets.exceptions import ConnectionClosed
-    from websockets.sync.server import serve as ws_serve
-
-    def connection(ws) -> None:  # noqa: ANN001
-        ws.recv_bufsize = RECV_BUFSIZE
-        try:
-            ws.send(pack(handler.hello))
-            for frame in ws:
-                ws.send(handler.answer(frame))
-        except ConnectionClosed:  # a client that left without closing: nothing to answer
-            pass
-
-    return ws_serve(connection, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
+    return _ws_server(handler, host, port)
 
 
 TRANSPORTS = ("ws", "tcp")
 _HEADER = struct.Struct("!Q")
 
 
-def send_message(sock: socket.socket, payload: bytes) -> None:
-    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it."""
-    sock.sendall(_HEADER.pack(len(payload)))
-    sock.sendall(payload)
+def send_message(sock: socket.socket, payload: bytes | memoryview | list) -> None:
+    """One message on a "tcp" transport socket: its length (8 bytes, big-endian), then it,
+    in one write. payload: its bytes, or their pieces (`PackBuffer.pack`), which `sendmsg`
+    gathers without joining them."""
+    pieces = payload if isinstance(payload, list) else [payload]
+    n = sum(memoryview(piece).nbytes for piece in pieces)
+    send_pieces(sock, [_HEADER.pack(n), *pieces])
+
+
+def send_pieces(sock: socket.socket, pieces: list) -> None:
+    """The bytes of `pieces` (bytes-like, in order) on the plain socket `sock`, in one write
+    where it can: a small head written alone costs a segment and a wake-up of the peer of
+    its own. Large pieces are not joined (`sendmsg` gathers them); without `sendmsg`
+    (Windows) small pieces are joined and large ones written one by one."""
+    views = [memoryview(piece).cast("B") for piece in pieces]
+    if not hasattr(sock, "sendmsg"):
+        small: list = []
+        for view in views:
+            if len(view) < 2**16:
+                small.append(view)
+                continue
+            if small:
+                sock.sendall(b"".join(small))
+                small = []
+            sock.sendall(view)
+        if small:
+            sock.sendall(b"".join(small))
+        return
+    while views:
+        sent = sock.sendmsg(views[:1024])  # IOV_MAX; a socket with a timeout may write part
+        while views and sent >= len(views[0]):
+            sent -= len(views[0])
+            views.pop(0)
+        if sent:
+            views[0] = views[0][sent:]
 
 
 def recv_message(sock: socket.socket) -> bytearray:
@@ -353,8 +460,172 @@ def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
     class Server(socketserver.ThreadingTCPServer):
         allow_reuse_address = True
         daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
 
     return Server((host, port), Connection)
+
+
+def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
+    """WebSocket connections, each in one thread of its own that reads, answers and writes:
+    websockets' Sans-I/O server protocol for the opening handshake, then `_WsFrames`.
+    (websockets' sync server hands every frame from a reader thread to the handler's, a
+    wake-up more per query, and copies a frame three times between socket and message.)
+    No keepalive pings: a client reads nothing between two calls, and TCP tells of a peer
+    that died."""
+    import socketserver
+
+    class Connection(socketserver.BaseRequestHandler):
+        def handle(self) -> None:
+            sock = self.request
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
+                frames = _WsFrames.accept(sock)
+                if frames is None:  # refused: not a WebSocket upgrade
+                    return
+                frames.send(pack(handler.hello))
+                while True:
+                    message = frames.recv()
+                    if message is None:  # closed
+                        return
+                    frames.send(handler.answer(message))
+            except OSError:  # the client left (closed, reset): nothing to answer
+                return
+
+    class Server(socketserver.ThreadingTCPServer):
+        allow_reuse_address = True
+        daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
+
+    return Server((host, port), Connection)
+
+
+class _WsFrames:
+    """The server side of an open WebSocket connection (RFC 6455 section 5): whole messages
+    read into one buffer each and unmasked in place, pings answered, a close answered.
+    A peer that breaks the framing gets a close with the reason and the connection ends."""
+
+    _MAX_HEAD = 2**16  # an HTTP upgrade request longer than this is refused
+
+    def __init__(self, sock: socket.socket, leftover: bytes) -> None:
+        self.sock = sock
+        self.pending = memoryview(leftover)  # bytes read past the handshake
+        # A one-frame message is read into this buffer, kept from message to message: what
+        # the handler makes of a message (`unpack`) copies out of it.
+        self.kept = bytearray(2**16)
+
+    @classmethod
+    def accept(cls, sock: socket.socket):  # noqa: ANN206
+        """The opened connection, or None after refusing (HTTP 4xx) what is no upgrade."""
+        from websockets.protocol import State
+        from websockets.server import ServerProtocol
+
+        head = b""
+        while b"\r\n\r\n" not in head:
+            data = sock.recv(4096)
+            if not data or len(head) > cls._MAX_HEAD:
+                return None
+            head += data
+        end = head.index(b"\r\n\r\n") + 4
+        ws = ServerProtocol(max_size=MAX_MESSAGE_BYTES)
+        ws.receive_data(head[:end])
+        requests = ws.events_received()
+        if requests:
+            ws.send_response(ws.accept(requests[0]))
+        for out in ws.data_to_send():
+            if out:
+                sock.sendall(out)
+        if ws.state is not State.OPEN:
+            return None
+        return cls(sock, head[end:])
+
+    def send(self, payload: bytes) -> None:
+        """One binary message, one unmasked frame (a server masks nothing)."""
+        self._frame(0x2, payload)
+
+    def recv(self) -> bytes | str | None:
+        """The next whole message (bytes; str for a text one), None once closed."""
+        parts: list = []
+        first = None
+        size = 0
+        while True:
+            b0, b1 = self._read(2)
+            fin, opcode, n = b0 & 0x80, b0 & 0x0F, b1 & 0x7F
+            if b0 & 0x70 or not b1 & 0x80:
+                return self._fail(1002, "reserved bits set or an unmasked frame")
+            if n == 126:
+                n = struct.unpack("!H", self._read(2))[0]
+            elif n == 127:
+                n = struct.unpack("!Q", self._read(8))[0]
+            if opcode >= 0x8 and (not fin or n > 125):
+                return self._fail(1002, "a fragmented or long control frame")
+            if opcode < 0x8:
+                size += n
+                if size > MAX_MESSAGE_BYTES:
+                    return self._fail(1009, f"a message over {MAX_MESSAGE_BYTES} bytes")
+            key = self._read(4)
+            one = fin and opcode in (0x1, 0x2) and first is None
+            body = self._read(n, self._kept(n) if one else None)
+            _unmask(body, key)
+            if opcode == 0x8:  # close: answered with its code, then the end
+                self._frame(0x8, bytes(body[:2]))
+                return None
+            if opcode == 0x9:
+                self._frame(0xA, bytes(body))
+            elif opcode == 0xA:
+                pass
+            elif opcode in (0x1, 0x2) and first is None or opcode == 0x0 and first is not None:
+                first = opcode if first is None else first
+                parts.append(body)
+                if fin:
+                    message = parts[0] if len(parts) == 1 else b"".join(parts)
+                    return bytes(message).decode("utf-8", "replace") if first == 0x1 else message
+            else:
+                return self._fail(1002, f"unexpected opcode {opcode}")
+
+    def _kept(self, n: int) -> memoryview:
+        if len(self.kept) < n:
+            self.kept = bytearray(n + n // 4)
+        return memoryview(self.kept)[:n]
+
+    def _read(self, n: int, buf: memoryview | None = None) -> bytearray | memoryview:
+        """The next n bytes (into `buf` where given)."""
+        buf = bytearray(n) if buf is None else buf
+        got = min(n, len(self.pending))
+        if got:
+            buf[:got] = self.pending[:got]
+            self.pending = self.pending[got:]
+        view = memoryview(buf)
+        while got < n:
+            k = self.sock.recv_into(view[got:], min(n - got, RECV_BUFSIZE))
+            if k == 0:
+                raise ConnectionError("the peer closed the connection")
+            got += k
+        return buf
+
+    def _frame(self, opcode: int, payload: bytes) -> None:
+        n = len(payload)
+        if n < 126:
+            head = struct.pack("!BB", 0x80 | opcode, n)
+        elif n < 2**16:
+            head = struct.pack("!BBH", 0x80 | opcode, 126, n)
+        else:
+            head = struct.pack("!BBQ", 0x80 | opcode, 127, n)
+        send_pieces(self.sock, [head, payload])
+
+    def _fail(self, code: int, reason: str) -> None:
+        self._frame(0x8, struct.pack("!H", code) + reason.encode()[:120])
+        return None
+
+
+def _unmask(body: bytearray | memoryview, key: bytes) -> None:
+    """body[i] ^= key[i % 4], in place, four bytes at a time."""
+    a = np.frombuffer(body, np.uint8)
+    n4 = len(a) // 4 * 4
+    if n4:
+        words = a[:n4].view(np.uint32)
+        np.bitwise_xor(words, np.frombuffer(key, np.uint32)[0], out=words)
+    if len(a) > n4:
+        a[n4:] ^= np.frombuffer(bytes(key), np.uint8)[: len(a) - n4]
 
 
 def serve(

@@ -28,6 +28,7 @@ from perception.references import render_query, render_references
 from perception.registration import build_record
 from perception.remote.protocol import (
     PROTOCOL_VERSION,
+    PackBuffer,
     ProtocolError,
     decode,
     encode,
@@ -288,6 +289,22 @@ def test_bad_messages_never_crash_the_server(scene, slow):
     assert proc.poll() is None
 
 
+def test_the_pieces_of_a_message_are_the_bytes_pack_makes_and_large_arrays_are_not_copied():
+    rng = np.random.default_rng(3)
+    depth = rng.random((300, 400), dtype=np.float32)
+    message = {"type": "estimate", "id": 7, "key": "k" * 37, "query": {
+        "rgb": rng.integers(0, 255, (300, 400, 3), dtype=np.uint8), "depth": depth,
+        "mask": rng.random((300, 400)) > 0.5, "K": np.eye(3), "score": 0.5, "none": None,
+        "tuple": (1, 2.5, "x"), "small": np.arange(5, dtype=np.int16), "raw": b"\x01" * 70000,
+    }}  # fmt: skip
+    buffer = PackBuffer()
+    for _ in range(2):  # the kept buffer, used again
+        pieces = buffer.pack(message)
+        assert b"".join(bytes(piece) for piece in pieces) == pack(message)
+    views = [piece for piece in pieces if isinstance(piece, memoryview)]
+    assert len(views) == 3 and any(np.shares_memory(np.asarray(v), depth) for v in views)
+
+
 def test_arrays_travel_with_dtype_shape_and_bytes_and_nothing_else():
     a = {"x": np.arange(12, dtype=np.uint16).reshape(3, 4), "y": [np.float32(2.5), None]}
     back = decode(msgpack.unpackb(msgpack.packb(encode(a)), raw=False))
@@ -378,3 +395,87 @@ def test_the_tcp_transport_answers_bad_messages_and_a_bad_length_and_goes_on(sce
         remote = make_estimator(url)
         assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
         assert proc.poll() is None
+
+
+def test_a_connection_closed_between_calls_is_opened_again_without_an_error(scene):
+    """A server that hangs up after each answer (as one whose keepalive gave up on an idle
+    client would): the next call finds the close before it sends and connects again."""
+    views, record, queries = scene
+    connections = []
+    T = np.eye(4)
+    T[2, 3] = 0.5
+
+    def reply(r):
+        if r["type"] == "register":
+            return pack({"type": "ok", "id": r["id"]})
+        res = {"T_cam_obj": T, "confidence": 1.0, "failure": None, "timings_ms": {}}
+        return pack({"type": "result", "id": r["id"], "result": res})
+
+    def handler(ws):
+        connections.append(ws)
+        ws.send(_hello())
+        for _ in range(2 if len(connections) == 1 else 1):  # register and estimate, then one
+            ws.send(reply(unpack(ws.recv())))
+
+    with fake_server(handler) as url:
+        remote = make_estimator(url, timeout_s=5)
+        rec = _with_remote(remote, views, record)
+        assert remote.estimate(queries[0], rec).ok
+        time.sleep(0.3)  # the server has closed by now
+        est = remote.estimate(queries[1], rec)  # same server_id: no new registration
+        assert est.ok and est.T_cam_obj[2, 3] == 0.5 and "register" not in est.timings_ms
+    assert len(connections) == 2
+
+
+def test_the_server_answers_fragments_and_pings_and_outlives_a_peer_that_is_not_websocket(
+    scene, slow
+):
+    views, record, queries = scene
+    url, proc = slow
+    port = int(url.rsplit(":", 1)[1])
+    for junk in (b"\x00\xffnot http\r\n\r\n", b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"):
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            sock.sendall(junk)
+            answer = sock.recv(4096)
+            assert answer == b"" or answer.startswith(b"HTTP/1.1 4")  # refused, hung up
+    with connect(url, compression=None) as ws:
+        assert unpack(ws.recv())["type"] == "hello"
+        assert ws.ping().wait(5)
+        frame = pack({"type": "dance", "id": 9})
+        ws.send([frame[:3], frame[3:]])  # one message in two frames
+        reply = unpack(ws.recv(timeout=5))
+        assert reply["id"] == 9 and reply["code"] == "unsupported"
+    remote = make_estimator(url)
+    assert remote.estimate(queries[0], _with_remote(remote, views, record)).ok
+    assert proc.poll() is None
+
+
+def test_a_server_process_keeps_freed_memory_so_a_fresh_query_buffer_faults_no_pages():
+    """What `make_server` asks of glibc: a 2.4 MB buffer freed and allocated again reuses its
+    pages (each fault costs ~5 us; a query's copies fault ~600 pages each otherwise)."""
+    code = textwrap.dedent(
+        """
+        import resource, sys
+        sys.path.insert(0, sys.argv[1])
+        from perception.remote.protocol import keep_freed_memory
+
+        def faults(payload):
+            bytes(bytearray(payload))  # once, to map what is kept
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(5):
+                bytes(bytearray(payload))
+            return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+
+        payload = bytes(2_458_013)
+        before = faults(payload)
+        took = keep_freed_memory()
+        print(before, took, faults(payload))
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, check=True
+    ).stdout.split()
+    before, took, after = int(out[0]), out[1] == "True", int(out[2])
+    if not took:
+        pytest.skip("not glibc: keep_freed_memory changes nothing here")
+    assert after < 50, f"{after} page faults in 5 copies after keep_freed_memory, {before} before"
