@@ -66,6 +66,7 @@ from tasks.evaluation.registration import (
     RECORD_CACHE_SIZE,
     _estimator_of,
     episode_detector,
+    is_registered,
     registration,
     registration_rngs,
 )
@@ -144,7 +145,7 @@ def run_episode(
         view = _see(config, sim, renderer, scene_s)
         step("scene rendered")
         video: tuple[np.ndarray, ...] = ()
-        registered: dict[str, tuple[ObjectRecord, float]] = {}
+        registered: dict[str, tuple[ObjectRecord, float, float]] = {}
         targets: list[TargetQuery] = []
         answers: list[Answer] = []
         for ti, name in enumerate(view.targets):
@@ -216,13 +217,15 @@ class TargetQuery:
     query: None when the detector found nothing; detection: its facts against the truth
     (`perception.sim_query.detection_facts`); T_gt: its true T_cam_obj; register_s: the
     seconds its record took in this episode (about 0 when this process registered the
-    object before: `registration`)."""
+    object before: `registration`); register_render_s: the seconds of it spent rendering
+    the references (0 for a kept record)."""
 
     index: int
     name: str
     asset: ObjectAsset
     record: ObjectRecord
     register_s: float
+    register_render_s: float
     query: Query | None
     detect_ms: float
     T_gt: np.ndarray
@@ -250,18 +253,20 @@ def _query(
     seed: int,
     ti: int,
     name: str,
-    registered: dict[str, tuple[ObjectRecord, float]],
+    registered: dict[str, tuple[ObjectRecord, float, float]],
 ) -> TargetQuery:
     """Target `name` (the ti-th): its record (`registration`, kept in `registered` for the
     episode's other targets of the asset) and its query in the view's frame."""
     asset = view.scene.assets[name]
     if asset.name not in registered:
         t = time.perf_counter()
+        kept = is_registered(asset, config)
         rec = registration(asset, config)
         for estimator in config.estimators:  # each one's per-object set-up, timed here
             _estimator_of(config, estimator).load(rec)
-        registered[asset.name] = (rec, time.perf_counter() - t)
-    record, register_s = registered[asset.name]
+        render_s = 0.0 if kept else 1e-3 * rec.meta.get("timings_ms", {}).get("render", 0.0)
+        registered[asset.name] = (rec, time.perf_counter() - t, render_s)
+    record, register_s, register_render_s = registered[asset.name]
     t = time.perf_counter()
     visible, alone = view.counts[name]
     cq = camera_query(
@@ -271,7 +276,7 @@ def _query(
     )  # fmt: skip
     detect_ms = 1e3 * (time.perf_counter() - t)
     return TargetQuery(
-        ti, name, asset, record, register_s, cq.query, detect_ms,
+        ti, name, asset, record, register_s, register_render_s, cq.query, detect_ms,
         view.sim.T_cam_obj(view.camera, name), visible / alone if alone else 0.0,
         detection_facts(cq, view.sim, name),
     )  # fmt: skip
@@ -304,7 +309,7 @@ def _record(
         "scene_s": view.scene_s,
         "render_s": view.render_s,
         "register_s": target.register_s,
-        "register_render_s": 1e-3 * target.record.meta.get("timings_ms", {}).get("render", 0.0),
+        "register_render_s": target.register_render_s,
         "detect_ms": target.detect_ms,
         "estimate_ms": est.ms,
     }

@@ -72,11 +72,7 @@ def registration(asset: ObjectAsset, config: EvalConfig) -> ObjectRecord:
     box_noise, ref_size, the features the estimators and the detector need, the estimators'
     settings and the checkpoint.
     """
-    key = (
-        _fingerprint(asset), config.seed, config.n_refs, config.box_source, config.box_noise,
-        config.ref_size, registration_features(config.estimators), config.checkpoint,
-        config.detector, json.dumps(config.estimator_args, sort_keys=True),
-    )  # fmt: skip
+    key = _key(asset, config)
     if key in _RECORDS:
         _RECORDS.move_to_end(key)
         return _RECORDS[key]
@@ -102,6 +98,27 @@ def registration(asset: ObjectAsset, config: EvalConfig) -> ObjectRecord:
     while len(_RECORDS) > RECORD_CACHE_SIZE:
         _RECORDS.popitem(last=False)
     return record
+
+
+def is_registered(asset: ObjectAsset, config: EvalConfig) -> bool:
+    """Whether this process keeps `asset`'s record for `config` (`registration` returns it
+    without registering anew)."""
+    return _key(asset, config) in _RECORDS
+
+
+def clear_registrations() -> None:
+    """Forget every kept record: the next `registration` of each object registers anew (a
+    test that times registrations, a process that wants its memory back)."""
+    _RECORDS.clear()
+
+
+def _key(asset: ObjectAsset, config: EvalConfig) -> tuple:
+    """Every input an object's record depends on (`registration`)."""
+    return (
+        _fingerprint(asset), config.seed, config.n_refs, config.box_source, config.box_noise,
+        config.ref_size, registration_features(config.estimators), config.checkpoint,
+        config.detector, json.dumps(config.estimator_args, sort_keys=True),
+    )  # fmt: skip
 
 
 def registration_rngs(

@@ -22,6 +22,7 @@ from tasks.evaluation.backends import PoolBackend
 from tasks.evaluation.config import VISIBILITY_BINS, EvalConfig, episode_seed
 from tasks.evaluation.episode import run_episode
 from tasks.evaluation.episode_log import EpisodeLog, read_records
+from tasks.evaluation.registration import clear_registrations
 from tasks.evaluation.runner import run_eval
 from tasks.evaluation.summary import METRIC_KEYS, PAIRED_KEYS, TIMING_KEYS, paired
 from tasks.exceptions import TaskError
@@ -55,6 +56,7 @@ def _comparable(records: list[dict]) -> list[dict]:
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory) -> tuple[EvalConfig, list[dict], dict, Path]:
     out = tmp_path_factory.mktemp("serial")
+    clear_registrations()  # registered here, not kept from an earlier test: its timings count
     config = EvalConfig(**TINY, out=str(out))
     result = run_eval(config, progress=False)
     records = read_records(out / "episodes.jsonl")
@@ -87,7 +89,8 @@ def test_jsonl_has_one_valid_line_per_episode_target_and_estimator(serial):
 
 def test_timings_are_positive_and_the_episode_holds_its_parts(serial):
     """Every record carries each timing, finite; its detector and estimator took time; the
-    reference renders are part of the registration; and an episode's wall time (the same on
+    reference renders are part of the registration (none for a record kept from an earlier
+    episode); and an episode's wall time (the same on
     each of its records, as are its scene and render times) is at least the sum of what it
     did: scene, render, each object's registration once, each target's detection once, and
     every estimate and grasp attempt."""
@@ -102,7 +105,7 @@ def test_timings_are_positive_and_the_episode_holds_its_parts(serial):
         assert set(t) == keys
         assert all(np.isfinite(v) and v >= 0.0 for v in t.values()), t
         assert min(t["scene_s"], t["render_s"], t["detect_ms"], t["estimate_ms"]) > 0.0, t
-        assert 0.0 < t["register_render_s"] <= t["register_s"], t
+        assert 0.0 <= t["register_render_s"] <= t["register_s"], t
     for episode in range(config.episodes):
         rows = [r for r in records if r["episode"] == episode]
         assert rows and len(rows) == rows[0]["n_records"]
@@ -122,6 +125,11 @@ def test_timings_are_positive_and_the_episode_holds_its_parts(serial):
             scene_s + render_s + sum(register_s.values()) + sum(detect_s.values()) + per_record_s
         )
         assert episode_s >= parts, (episode, episode_s, parts)
+    first = {}  # object -> the episode that registered it (the run is serial, cache cleared)
+    for r in sorted(records, key=lambda r: r["episode"]):
+        first.setdefault(r["object"], r["episode"])
+        rendered = r["timings"]["register_render_s"] > 0.0
+        assert rendered == (r["episode"] == first[r["object"]]), r  # a kept record: no render
 
 
 def _recompute(rows: list[dict]) -> dict:
