@@ -18,6 +18,7 @@ with `build_scene` are re-exported here from the modules that define them.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -39,6 +40,7 @@ from scenes.config import (
 )
 from scenes.layout import GRASP_WIDTH_MAX, Layout, Placement, grasp_width, settled_layout
 from scenes.occlusion import reach_visible_fraction
+from scenes.pool import pool_for
 from scenes.stage import SCENE_CAMERA, Stage, build_stage, offscreen_size
 
 __all__ = [
@@ -103,7 +105,7 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     assets = [draw() for _ in range(config.n_objects)]
     for asset in assets:
         check_fits_table(asset, config)
-    stage = build_stage(config, rng)
+    stage = dataclasses.replace(build_stage(config, rng), pool=pool_for(config))
     world, attempts, settle_s = settled_layout(stage, assets, config, rng)
     placements = world.resting_placements()
     names = [p.name for p in placements]
@@ -144,7 +146,7 @@ def _final_spec(stage: Stage, placements: Sequence[Placement], world: Layout) ->
     spec = stage.spec.copy()
     for p in placements:
         add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
-    qpos = world.data.qpos.copy()
+    qpos = world.initial_qpos()
     ctrl = world.data.ctrl.copy()
     spec.add_key(name=INITIAL_KEY, qpos=qpos.tolist(), ctrl=ctrl.tolist() if len(ctrl) else [])
     return spec

@@ -252,8 +252,11 @@ class Layout:
     """A stage plus objects, compiled, with its MjData: what settling and occluding work on.
 
     placements: the scene's objects, in order. parked: bodies compiled into the model but not
-    (yet) part of the scene, resting on the floor out of every camera's view (occluder
-    candidates). Internal to `scenes` (the builder and `scenes.occlusion`).
+    (yet) part of the scene, out of every camera's view (occluder candidates). On a stage with
+    a pool (`scenes.pool`) the model and data are the pool's, `bodies` maps each name to its
+    copy, and parked copies collide with nothing and are drawn by no renderer; such a layout
+    is valid until the next one is made on the pool. Internal to `scenes` (the builder and
+    `scenes.occlusion`).
     """
 
     stage: Stage
@@ -262,6 +265,7 @@ class Layout:
     data: mujoco.MjData
     config: SceneConfig
     parked: list[Placement] = field(default_factory=list)
+    bodies: dict | None = None
 
     @classmethod
     def create(
@@ -272,17 +276,20 @@ class Layout:
         parked: Sequence[ObjectAsset] = (),
         parked_names: Sequence[str] = (),
     ) -> Layout:
-        """Compile `placements` at their poses (and `parked` assets off stage), arm at home.
+        """Compile `placements` at their poses (and `parked` assets off stage), arm at home;
+        on a stage with a pool, move the pool's copies there instead of compiling.
 
         Without the objects' texture images: a layout is stepped and segmented, never shown
         (physics and segmentation do not see textures; the scene's final model has them)."""
-        spec = stage.spec.copy()
-        for p in placements:
-            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         parked_p = [
             _parking(asset, name, k)
             for k, (asset, name) in enumerate(zip(parked, parked_names, strict=True))
         ]
+        if stage.pool is not None:
+            return cls._on_pool(stage, list(placements), config, parked_p)
+        spec = stage.spec.copy()
+        for p in placements:
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         for p in parked_p:
             add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         model = spec.compile()
@@ -293,11 +300,58 @@ class Layout:
         mujoco.mj_forward(model, data)
         return world
 
+    @classmethod
+    def _on_pool(
+        cls, stage: Stage, placements: list[Placement], config: SceneConfig, parked: list
+    ) -> Layout:
+        pool = stage.pool
+        pool.reset(stage)
+        everything = [*placements, *parked]
+        copies = pool.assign([p.asset for p in everything])
+        qpos = pool.data.qpos
+        for p, c in zip(placements, copies, strict=False):
+            quat = np.array(p.quat, dtype=np.float64)
+            mujoco.mju_normalize4(quat)
+            qpos[c.qposadr : c.qposadr + 3] = p.pos
+            qpos[c.qposadr + 3 : c.qposadr + 7] = quat
+        bodies = {p.name: c for p, c in zip(everything, copies, strict=True)}
+        world = cls(stage, placements, pool.model, pool.data, config, parked, bodies)
+        world.sync()
+        if stage.robot:
+            set_panda_state(pool.model, pool.data)
+        mujoco.mj_forward(pool.model, pool.data)
+        return world
+
+    def sync(self) -> None:
+        """On a pool: make the scene's objects collide and be drawn, the parked copies not."""
+        if self.bodies is not None:
+            self.stage.pool.activate([self.bodies[p.name] for p in self.placements])
+
+    def place(self, p: Placement) -> None:
+        """Bring parked body `p.name` into the scene at p's pose (a full mj_forward)."""
+        self.placements.append(p)
+        self.sync()
+        self.pose_body(p, on_table=False)
+
+    def initial_qpos(self) -> np.ndarray:
+        """qpos of the scene's model (the stage's joints, then each object's free joint in
+        placement order) at this layout's state."""
+        if self.bodies is None:
+            return self.data.qpos.copy()
+        n_stage = min(c.qposadr for c in self.stage.pool.copies_all)
+        parts = [self.data.qpos[:n_stage]]
+        for p in self.placements:
+            adr = self.bodies[p.name].qposadr
+            parts.append(self.data.qpos[adr : adr + 7])
+        return np.concatenate(parts)
+
     def without_parked(self) -> Layout:
         """A fresh layout of the scene's objects at their resting poses, nothing parked."""
         return Layout.create(self.stage, self.resting_placements(), self.config)
 
     def body_id(self, name: str) -> int:
+        if self.bodies is not None:
+            return self.bodies[name].body
         return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
 
     @property
@@ -357,6 +411,7 @@ class Layout:
         """Return to a `snapshot` (positions, velocities and the scene's object list)."""
         self.data.qpos[:], self.data.qvel[:] = snap[0], snap[1]
         self.placements = list(snap[2])
+        self.sync()
         mujoco.mj_forward(self.model, self.data)
 
     def object_speeds(self) -> np.ndarray:
@@ -408,6 +463,8 @@ class Layout:
 
     def object_geoms(self, name: str) -> np.ndarray:
         """Ids of the visual geoms of body `name`."""
+        if self.bodies is not None:
+            return self.bodies[name].visual
         b = self.body_id(name)
         return np.flatnonzero(
             (self.model.geom_bodyid == b) & (self.model.geom_group == VISUAL_GROUP)

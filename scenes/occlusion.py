@@ -66,6 +66,8 @@ def segment_geoms(
             renderer.update_scene(data, camera, scene_option=option)
         finally:
             model.geom_group[only] = saved
+    if isinstance(renderer, Renderer):
+        return renderer.render_geom_ids()
     seg = renderer.render()
     ids = seg[..., 0]
     ids[seg[..., 1] != _GEOM] = -1
@@ -229,8 +231,7 @@ def _occlude(
             pick = int(np.argmax(np.where(scores < lo, scores, -1.0)))
         chosen = candidates[pick]
         unused = [p for p in unused if p.name != chosen.name]
-        world.pose_body(chosen, on_table=False)
-        world.placements.append(chosen)
+        world.place(chosen)
         world.settle(config.settle_time, config.settle_tol)
         v_new = full.fraction(world, target) if world.problem(config.settle_tol) is None else -1.0
         if v_new >= 0.0 and abs(v_new - middle) < abs(best - middle):
@@ -284,16 +285,20 @@ class _Probe:
         cam = world.config.camera
         scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
         width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
-        self._owner = of is None
+        self._owner = of is None and world.stage.pool is None
         if of is not None:
             self.renderer = of.renderer.view(height, width)
             return
         os.environ.setdefault("MUJOCO_GL", "egl")
+        pool = world.stage.pool
         # Segmentation draws without multisampling, so the layout's model (never shown) needs
         # no multisampled buffer: same ids, half the upload and render time on a CPU rasteriser.
         world.model.vis.quality.offsamples = 0
         try:
-            self.renderer = Renderer(world.model, height=height, width=width)
+            if pool is not None:  # the pool's kept renderer: one upload per worker
+                self.renderer = pool.renderer(width, height)
+            else:
+                self.renderer = Renderer(world.model, height=height, width=width)
         except Exception as exc:
             raise SceneError(
                 f"occluder placement needs offscreen rendering, which failed "

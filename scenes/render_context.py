@@ -20,12 +20,14 @@ import threading
 from collections import OrderedDict
 
 import mujoco
+import numpy as np
 
 __all__ = ["Renderer"]
 
 _CONTEXTS_PER_THREAD = 4
 _LOCAL = threading.local()
 _MAX_GEOM = 10000  # as mujoco.Renderer's default
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
 def _gl_context(width: int, height: int):
@@ -99,6 +101,42 @@ class Renderer(mujoco.Renderer):
                 self._gl_context.make_current()
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
         return super().render(out=out)
+
+    def render_geom_ids(self) -> np.ndarray:
+        """Geom id [H, W] int32 seen at each pixel (-1: nothing, or something not a geom) of
+        the scene last updated: what segmentation rendering gives in its first channel where
+        the second is mjOBJ_GEOM, decoded with one table look-up instead of mujoco.Renderer's
+        general (id, type) decoding."""
+        if self._mjr_context is None:
+            raise RuntimeError("render cannot be called after close.")
+        scene = self._scene
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            if self._gl_context is not None:
+                self._gl_context.make_current()
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+            mujoco.mjr_render(self._rect, scene, self._mjr_context)
+            rgb = np.empty((self._height, self._width, 3), dtype=np.uint8)
+            mujoco.mjr_readPixels(rgb, None, self._rect, self._mjr_context)
+        finally:
+            np.copyto(scene.flags, flags)
+        ngeom = scene.ngeom
+        table = np.full(ngeom + 1, -1, dtype=np.int32)  # segment id + 1 -> geom id
+        for g in scene.geoms[:ngeom]:
+            if g.segid != -1 and g.objtype == _GEOM:
+                table[g.segid + 1] = g.objid
+        rgb = rgb.astype(np.int32)
+        seg = rgb[..., 0] | (rgb[..., 1] << 8) | (rgb[..., 2] << 16)
+        flip = seg[::-1] if self._gl_context is not None else seg  # EGL/OSMesa rows bottom up
+        return table[flip]
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # at interpreter exit the GL library may be torn down already
+            pass
 
     def close(self) -> None:
         """Free the model's upload (a view frees nothing); the GL context is kept."""

@@ -32,6 +32,10 @@ class Stage:
     lights: list
     robot: bool
     camera: str = SCENE_CAMERA
+    # The worker's compiled model of the scene's object set, a `scenes.pool.ObjectPool`, when
+    # there is one: layouts then move its bodies instead of compiling (typed loosely: the
+    # pool module builds on this one).
+    pool: object | None = None
 
 
 def offscreen_size(width: int, height: int) -> tuple[int, int]:

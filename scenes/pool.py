@@ -1,0 +1,216 @@
+"""A model compiled once per worker and object set, whose bodies settling and occluding move.
+
+dm_control's composer and ManiSkill's reconfiguration compile a model once and re-initialise
+it per episode. `ObjectPool` does that for the part of scene building that steps and segments
+(`scenes.layout`, `scenes.occlusion`): the stage's physics (table, floor, robot, scene camera)
+plus enough copies of every asset of a fixed object set for one scene (its objects and the
+occluder search's candidates), compiled without textures. A layout takes copies of its assets
+(`ObjectPool.assign`), puts them at their poses and resets the rest of the state; the copies it
+does not use are parked: out of collision (contype and conaffinity 0), out of every render
+(their visual geoms in `_HIDDEN_GROUP`) and far below the floor. So a scene of real objects
+pays no compile and no renderer upload for its settling and occluder search; only the final
+scene, with its textures and lights, is compiled (`scenes.builder`).
+
+What a layout computes depends only on the pool's model, which is a function of the object
+set and the stage's physics settings (`pool_for`'s key), and on the state the layout sets,
+which `mj_resetData` clears first: the same seed gives the same scene whatever the worker
+built before. The settled poses differ in their last bits from those of a model holding only
+the scene's objects (a larger model's solver), so scenes of a pooled object set are not those
+of a fresh compile.
+
+Pools are kept per thread and process (a GL context is bound to its thread), at most
+`POOLS_PER_THREAD`, least recently used dropped first (its renderer freed); object sets larger
+than `MAX_POOL_BODIES` bodies are not pooled (their layouts compile as before).
+"""
+
+from __future__ import annotations
+
+import atexit
+import math
+import os
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from scenes.asset import COLLISION_GROUP, VISUAL_GROUP, ObjectAsset, add_object
+from scenes.config import SceneConfig
+from scenes.render_context import Renderer
+from scenes.stage import FLOOR_Z, SCENE_CAMERA, Stage, build_stage
+
+__all__ = ["ObjectPool", "pool_for", "POOLS_PER_THREAD", "MAX_POOL_BODIES"]
+
+POOLS_PER_THREAD = 2
+MAX_POOL_BODIES = 64
+# Geom group of a parked copy's visual geoms: drawn by no renderer (MuJoCo's default option
+# draws groups 0-2; `scenes.occlusion.ALONE_GROUP` is 5).
+_HIDDEN_GROUP = 4
+_PARK_Z = FLOOR_Z - 2.0
+# Occluder assets the search draws per allowed occluder (`scenes.occlusion`).
+POOL_PER_OCCLUDER = 3
+
+_LOCAL = threading.local()
+
+
+@dataclass(eq=False)
+class _Copy:
+    body: int
+    qposadr: int
+    dofadr: int
+    visual: np.ndarray  # visual geom ids
+    collision: np.ndarray  # collision geom ids
+
+
+class ObjectPool:
+    """A compiled stage plus `copies` copies of each asset of `assets`, with one MjData.
+
+    A layout built on it is valid until the next `reset` (one scene is built at a time per
+    thread). Internal to `scenes`.
+    """
+
+    def __init__(self, assets: Sequence[ObjectAsset], copies: int, config: SceneConfig):
+        self.assets = tuple(assets)
+        # A canonical stage: lights, the table's tone and the camera's jitter (drawn from the
+        # scene's rng) matter to neither physics nor segmentation; the camera is moved per scene.
+        stage = build_stage(config, np.random.default_rng(0))
+        spec = stage.spec.copy()
+        spec.visual.quality.shadowsize = 0
+        names = []
+        for _ in range(copies):
+            for i, asset in enumerate(self.assets):
+                name = f"pool{len(names)}"
+                add_object(spec, asset, name, pos=(0.0, 0.0, _PARK_Z), textures=False)
+                names.append((i, name))
+        self.model = model = spec.compile()
+        # Segmentation draws without multisampling (see scenes.occlusion._Probe).
+        model.vis.quality.offsamples = 0
+        self.data = mujoco.MjData(model)
+        self.copies: dict[ObjectAsset, list[_Copy]] = {a: [] for a in self.assets}
+        for i, name in names:
+            b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+            jnt = model.body_jntadr[b]
+            mine = model.geom_bodyid == b
+            self.copies[self.assets[i]].append(
+                _Copy(
+                    b,
+                    int(model.jnt_qposadr[jnt]),
+                    int(model.jnt_dofadr[jnt]),
+                    np.flatnonzero(mine & (model.geom_group == VISUAL_GROUP)),
+                    np.flatnonzero(mine & (model.geom_group == COLLISION_GROUP)),
+                )
+            )
+        self._all = self.copies_all = [c for cs in self.copies.values() for c in cs]
+        self._contype = model.geom_contype.copy()
+        self._conaffinity = model.geom_conaffinity.copy()
+        self._group = model.geom_group.copy()
+        self._camera = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, SCENE_CAMERA)
+        self._renderer: Renderer | None = None
+        self._renderer_size: tuple[int, int] | None = None
+
+    def reset(self, stage: Stage) -> None:
+        """Clear the state (mj_resetData) and put the scene camera where `stage` has it."""
+        mujoco.mj_resetData(self.model, self.data)
+        cam = stage.spec.camera(stage.camera)
+        quat = np.array(cam.quat, dtype=np.float64)
+        mujoco.mju_normalize4(quat)
+        self.model.cam_pos[self._camera] = np.asarray(cam.pos, dtype=np.float64)
+        self.model.cam_quat[self._camera] = quat
+        self.model.cam_fovy[self._camera] = float(cam.fovy)
+        for k, c in enumerate(self._all):
+            self._park(k, c)
+
+    def _park(self, k: int, c: _Copy) -> None:
+        """Put copy `c` at rest far below the floor (slot k; it collides with nothing)."""
+        self.data.qpos[c.qposadr : c.qposadr + 7] = (
+            -1.5 - 0.5 * (k % 8), -1.5 - 0.5 * (k // 8), _PARK_Z, 1.0, 0.0, 0.0, 0.0,
+        )  # fmt: skip
+        self.data.qvel[c.dofadr : c.dofadr + 6] = 0.0
+
+    def assign(self, assets: Sequence[ObjectAsset]) -> list[_Copy]:
+        """A distinct copy for each of `assets`, in order (the first free copy of each)."""
+        used: dict[ObjectAsset, int] = {}
+        out = []
+        for a in assets:
+            k = used.get(a, 0)
+            out.append(self.copies[a][k])
+            used[a] = k + 1
+        return out
+
+    def activate(self, active: Sequence[_Copy]) -> None:
+        """Make `active` copies collide and be drawn as compiled; every other copy neither."""
+        m = self.model
+        m.geom_contype[:] = self._contype
+        m.geom_conaffinity[:] = self._conaffinity
+        m.geom_group[:] = self._group
+        ids = {id(c) for c in active}
+        off = [c for c in self._all if id(c) not in ids]
+        if off:
+            coll = np.concatenate([c.collision for c in off])
+            m.geom_contype[coll] = 0
+            m.geom_conaffinity[coll] = 0
+            m.geom_group[np.concatenate([c.visual for c in off])] = _HIDDEN_GROUP
+
+    def renderer(self, width: int, height: int) -> Renderer:
+        """The pool's segmentation renderer at width x height (made once, kept)."""
+        if self._renderer is None or self._renderer_size != (width, height):
+            self.close()
+            self._renderer = Renderer(self.model, height=height, width=width)
+            self._renderer_size = (width, height)
+        return self._renderer
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+
+def pool_for(config: SceneConfig) -> ObjectPool | None:
+    """The calling thread's pool for `config`'s object set, made on first use; None when the
+    source is not a fixed sequence of assets (procedural objects: new ones every scene) or is
+    too large to pool."""
+    source = config.objects
+    if source is None or callable(source):
+        return None
+    assets = tuple(dict.fromkeys(source))  # the set, in the source's order
+    if not assets or not all(isinstance(a, ObjectAsset) for a in assets):
+        return None
+    draws = config.n_objects
+    if config.target_visible is not None:
+        draws += POOL_PER_OCCLUDER * config.max_occluders
+    # Sequence draws go without replacement while the sequence lasts (`asset_drawer`).
+    copies = max(1, math.ceil(draws / len(source)) * max(source.count(a) for a in assets))
+    if copies * len(assets) > MAX_POOL_BODIES:
+        return None
+    key = (
+        assets,
+        copies,
+        config.table_size,
+        config.with_robot,
+        config.wrist_camera,
+        config.camera,
+    )
+    pools = getattr(_LOCAL, "pools", None)
+    if pools is None or getattr(_LOCAL, "pid", None) != os.getpid():
+        pools = _LOCAL.pools = OrderedDict()
+        _LOCAL.pid = os.getpid()
+    if key in pools:
+        pools.move_to_end(key)
+        return pools[key]
+    if not pools:
+        atexit.register(_close_all, pools)
+    pools[key] = pool = ObjectPool(assets, copies, config)
+    while len(pools) > POOLS_PER_THREAD:
+        pools.popitem(last=False)[1].close()
+    return pool
+
+
+def _close_all(pools: OrderedDict) -> None:
+    """Free the pools' renderers before the GL library is torn down at exit."""
+    while pools:
+        try:
+            pools.popitem()[1].close()
+        except Exception:  # another thread's context, or EGL already gone: nothing to free
+            pass

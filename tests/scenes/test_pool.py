@@ -1,0 +1,128 @@
+"""The per-worker object pool (`scenes.pool`): a scene does not depend on what the worker built
+before, parked copies neither collide nor show, and a changed object file gives a new pool."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import trimesh
+
+from scenes.builder import CameraConfig, SceneConfig, build_scene
+from scenes.importer import load_objects
+from scenes.layout import Layout, sample_layout
+from scenes.occlusion import segment_geoms
+from scenes.pool import MAX_POOL_BODIES, pool_for
+from scenes.render_context import Renderer
+from scenes.stage import build_stage
+
+_CAMERA = CameraConfig(width=160, height=120)
+
+
+def _write_objects(folder, sizes) -> None:
+    """Bare mesh objects, one folder each: boxes and cylinders, sizes in metres."""
+    for i, size in enumerate(sizes):
+        (folder / f"o{i}").mkdir(parents=True, exist_ok=True)
+        mesh = trimesh.creation.box(size) if i % 2 == 0 else trimesh.creation.cylinder(*size[:2])
+        mesh.export(folder / f"o{i}" / "mesh.obj")
+
+
+def _config(folder) -> SceneConfig:
+    return SceneConfig(
+        n_objects=3, objects=tuple(load_objects(folder)), camera=_CAMERA,
+        target_visible=(0.3, 0.8), max_occluders=2,
+    )  # fmt: skip
+
+
+def _digest(folder, seed: int) -> str:
+    """SHA-256 of a scene's settled state, bodies, target and build meta."""
+    scene = build_scene(_config(folder), np.random.default_rng(seed))
+    m = scene.model
+    h = hashlib.sha256()
+    for a in (m.key_qpos, m.body_pos, m.body_quat, m.body_mass, m.geom_size):
+        h.update(a.tobytes())
+    h.update(repr((scene.objects, scene.target, scene.occluders, sorted(scene.meta))).encode())
+    h.update(repr(scene.meta["target_visible_fraction"]).encode())
+    return h.hexdigest()
+
+
+def _fresh(folder, seed: int) -> str:
+    return _digest(folder, seed)
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pool")
+    _write_objects(root / "a", [(0.05, 0.04, 0.08), (0.03, 0.09), (0.06, 0.05, 0.05)])
+    _write_objects(root / "b", [(0.04, 0.04, 0.1), (0.025, 0.06)])
+    return str(root / "a"), str(root / "b")
+
+
+def test_a_scene_does_not_depend_on_the_scenes_the_worker_built_before(folders):
+    a, b = folders
+    first = _digest(b, 7)
+    for seed in (0, 1):
+        _digest(a, seed)  # another object set's pool, then back
+    _digest(b, 3)
+    assert _digest(b, 7) == first
+    assert _digest(b, 3) != first
+    with mp.get_context("spawn").Pool(1) as pool:
+        assert pool.starmap(_fresh, [(b, 7)]) == [first]  # as a fresh worker builds it
+
+
+def test_parked_copies_neither_collide_nor_show(folders):
+    config = _config(folders[0])
+    pool = pool_for(config)
+    assert pool is not None and len(pool.copies_all) > 3  # copies for the occluder search
+    rng = np.random.default_rng(2)
+    stage = build_stage(config, rng)
+    placements = sample_layout(list(config.objects[:2]), config, rng)
+    fresh = Layout.create(stage, placements, config)
+    pooled = Layout.create(dataclasses.replace(stage, pool=pool), placements, config)
+    assert pooled.model is pool.model
+    for world in (fresh, pooled):
+        world.settle(config.settle_time, config.settle_tol)
+        assert world.problem(config.settle_tol) is None
+    placed = {pooled.body_id(p.name) for p in placements}
+    parked = {c.body for c in pool.copies_all} - placed
+    d = pooled.data
+    touching = {int(pooled.model.geom_bodyid[g]) for c in d.contact[: d.ncon] for g in c.geom}
+    assert not touching & parked
+    # Each placed object covers the same pixels in both models: nothing parked is drawn.
+    masks = []
+    for world in (fresh, pooled):
+        renderer = Renderer(world.model, height=_CAMERA.height, width=_CAMERA.width)
+        ids = segment_geoms(renderer, world.data, stage.camera)
+        renderer.close()
+        drawn = {int(world.model.geom_bodyid[g]) for g in np.unique(ids[ids >= 0])}
+        if world is pooled:
+            assert not drawn & parked
+        masks.append([np.isin(ids, world.object_geoms(p.name)) for p in placements])
+    for m_fresh, m_pooled in zip(*masks, strict=True):
+        assert m_fresh.sum() > 0
+        assert np.mean(m_fresh != m_pooled) < 0.002  # the poses agree to the solver's last bits
+
+
+def test_a_changed_object_file_gives_a_new_pool_and_its_scene(tmp_path):
+    folder = tmp_path / "objects"
+    _write_objects(folder, [(0.05, 0.04, 0.08), (0.03, 0.09)])
+    before = _config(str(folder))
+    pool = pool_for(before)
+    build_scene(before, np.random.default_rng(0))
+    _write_objects(folder, [(0.04, 0.06, 0.07), (0.03, 0.09)])  # o0 changes on disk
+    after = _config(str(folder))
+    assert after.objects[0] is not before.objects[0]
+    assert np.allclose(sorted(after.objects[0].extents), [0.04, 0.06, 0.07], atol=1e-6)
+    assert pool_for(after) is not pool
+    with mp.get_context("spawn").Pool(1) as workers:
+        assert workers.starmap(_fresh, [(str(folder), 0)]) == [_digest(str(folder), 0)]
+
+
+def test_sources_that_are_not_a_fixed_set_or_too_large_are_not_pooled(folders):
+    assert pool_for(SceneConfig()) is None  # procedural objects: new ones every scene
+    one = _config(folders[0]).objects[0]
+    many = SceneConfig(objects=(one,) * (MAX_POOL_BODIES + 1), camera=_CAMERA)
+    assert pool_for(many) is None
