@@ -10,12 +10,13 @@ Scene times (issue 35), side by side with other source trees in one run:
     python benchmarks/bench_eval.py --scenes OBJECTS_DIR --trees .,/path/to/other/checkout
 runs each case (real objects at visible 0.1-0.5 with clutter 6, real objects at visible
 0.9-1.0, procedural: `--no-grasp`, estimator rgbd, 1 worker; procedural with grasps, oracle
-and rgbd, 2 workers) once per tree, the trees taking
-turns case by case so they share the machine's load, each in its own process with that tree
-first on PYTHONPATH. Per case and tree: median scene time (all episodes, and without the
-first, which loads and compiles the objects' meshes), the other stages' medians, episodes
-per minute, and a digest of the records without timings (equal digests: the trees gave the
-same records). Writes benchmarks/results/bench_eval_scenes.json.
+and rgbd, 2 workers; real objects at visible 0.1-0.5, `--no-grasp`, oracle and rgbd, 2
+workers) once per tree, the trees taking turns case by case so they share the machine's
+load, each in its own process with that tree first on PYTHONPATH. Per case and tree: median
+scene time (all episodes, and without the first, which loads and compiles the objects'
+meshes), the other stages' medians, episodes per minute, and a digest of the records without
+timings (equal digests: the trees gave the same records). Writes
+benchmarks/results/bench_eval_scenes.json (or --out).
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ SCENE_CASES = {
     "procedural clutter 5": dict(clutter=5, real=False),
     "procedural, grasps, oracle + rgbd, 2 workers": dict(
         clutter=5, real=False, grasp=True, estimators=["oracle", "rgbd"], workers=2
+    ),
+    "real visible 0.1-0.5 clutter 6, oracle + rgbd, 2 workers": dict(
+        visible=(0.1, 0.5), clutter=6, real=True, estimators=["oracle", "rgbd"], workers=2
     ),
 }
 PHASES = (
@@ -206,6 +210,7 @@ def main() -> None:
     parser.add_argument("--scenes", metavar="OBJECTS", help="scene times on this object folder")
     parser.add_argument("--trees", default=".", help="source trees for --scenes, comma-separated")
     parser.add_argument("--cases", help="only the --scenes cases whose name holds this")
+    parser.add_argument("--out", help=f"--scenes results JSON (default {SCENE_RESULTS})")
     parser.add_argument("--child", help=argparse.SUPPRESS)  # one --scenes case, JSON out
     args = parser.parse_args()
     if args.child:
@@ -217,9 +222,10 @@ def main() -> None:
         EvalConfig(objects=args.scenes, episodes=args.episodes, seed=args.seed)  # checked here
         trees = args.trees.split(",")
         result = bench_scenes(args.scenes, trees, args.episodes, args.seed, args.cases)
-        SCENE_RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        SCENE_RESULTS.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\nwrote {SCENE_RESULTS}")
+        out = Path(args.out) if args.out else SCENE_RESULTS
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"\nwrote {out}")
         return
     estimators = tuple(args.estimators.split(","))
     base = EvalConfig(
