@@ -191,6 +191,23 @@ def grasp_width(xy: np.ndarray) -> float:
     return float(np.min(proj.max(axis=0) - proj.min(axis=0)))  # rotating calipers
 
 
+_HULL_POINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _hull_points(asset: ObjectAsset) -> np.ndarray:
+    """The vertices of the convex hull of the asset's visual vertices [K, 3] (object frame;
+    cached per asset): a rotated footprint or lowest point needs only these, and a scanned
+    mesh has tens of thousands of vertices."""
+    if asset not in _HULL_POINTS:
+        points = asset.model_points
+        try:
+            points = points[ConvexHull(points).vertices]
+        except (QhullError, ValueError):  # flat: keep every vertex
+            pass
+        _HULL_POINTS[asset] = points
+    return _HULL_POINTS[asset]
+
+
 def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
     """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
     centre = hull.mean(axis=0)
@@ -437,10 +454,10 @@ class Layout:
         for p in self.placements:
             b = self.body_id(p.name)
             pos, R = self.data.xpos[b], self.data.xmat[b].reshape(3, 3)
-            z = (p.asset.model_points @ R.T + pos)[:, 2]
-            if z.min() < -0.005:
+            xyz = _hull_points(p.asset) @ R.T + pos
+            if xyz[:, 2].min() < -0.005:
                 return f"{p.name} fell below the table top"
-            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            hull = _hull2d(xyz[:, :2])
             if not _on_table(hull, self.config.table_size, margin=0.0):
                 return f"{p.name} left the table"
         obj_bodies = {self.body_id(p.name) for p in self.placements}
@@ -457,9 +474,16 @@ class Layout:
             b = self.body_id(p.name)
             pos, quat = self.data.xpos[b].copy(), self.data.xquat[b].copy()
             R = matrix_from_quat(quat)
-            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            hull = _hull2d((_hull_points(p.asset) @ R.T + pos)[:, :2])
             out.append(Placement(p.name, p.asset, pos, quat, hull))
         return out
+
+    def proxy_geoms(self, name: str) -> np.ndarray:
+        """Ids of the geoms that stand in for body `name`'s visual geoms when occluder
+        candidates are scored: decimated copies on a pool, the visual geoms otherwise."""
+        if self.bodies is not None:
+            return self.bodies[name].proxy
+        return self.object_geoms(name)
 
     def object_geoms(self, name: str) -> np.ndarray:
         """Ids of the visual geoms of body `name`."""

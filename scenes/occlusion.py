@@ -24,6 +24,7 @@ from scenes.asset import ObjectAsset
 from scenes.config import SceneConfig, check_fits_table
 from scenes.exceptions import PlacementError, SceneError
 from scenes.layout import Layout, Placement, object_name
+from scenes.pool import POOL_PER_OCCLUDER
 from scenes.render_context import Renderer
 
 __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
@@ -32,7 +33,6 @@ __all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fra
 ALONE_GROUP = 5
 
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
-_POOL_PER_OCCLUDER = 3  # occluder assets drawn from the source per allowed occluder
 _ASSETS_PER_TRY = 3  # pool assets (the tallest unused) tried for each occluder
 _CANDIDATES = 30  # candidate poses scored per occluder (kinematically), the best one settled
 _ASSET_TRIES = 4  # settled tries per allowed occluder
@@ -93,15 +93,17 @@ def reach_visible_fraction(
     assets is drawn from the source and compiled into one model, parked out of view, so the
     search needs one compile and one upload (`scenes.render_context`: the low-resolution
     probe is a view of the full-size one); a range up to 1 compiles the pool only when a
-    target needs an occluder. The target is drawn among the objects at least
-    as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
-    tallest unused pool assets are tried at poses on the ground projection of the line of
-    sight (kinematically, scored at low resolution); the best is dropped and settled and the
-    fraction measured at full size. An occluder that hides too much is taken away again.
-    Raises PlacementError saying what it reached.
+    target needs an occluder. On a stage with a worker's pool (`scenes.pool`) nothing is
+    compiled or uploaded: the occluder assets are parked copies of the pool's model, its
+    renderer kept, and candidates are scored on the copies' decimated meshes. The target is
+    drawn among the objects at least as visible as the range's minimum (up to `_TARGET_TRIES`
+    of them). For each occluder, the tallest unused pool assets are tried at poses on the
+    ground projection of the line of sight (kinematically, scored at low resolution); the best
+    is dropped and settled and the fraction measured at full size. An occluder that hides too
+    much is taken away again. Raises PlacementError saying what it reached.
     """
     lo, hi = config.target_visible
-    pool = [draw() for _ in range(_POOL_PER_OCCLUDER * config.max_occluders)]
+    pool = [draw() for _ in range(POOL_PER_OCCLUDER * config.max_occluders)]
     for asset in pool:
         check_fits_table(asset, config)
     names = [f"occluder{k}" for k in range(len(pool))]
@@ -116,7 +118,7 @@ def reach_visible_fraction(
     seen_in = search or Layout.create(stage, resting, config)
     with contextlib.ExitStack() as stack:
         full = stack.enter_context(_Probe(seen_in))
-        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full))
+        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full, proxy=True))
         start = seen_in.snapshot()
         names_now = [p.name for p in seen_in.placements]
         seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
@@ -136,7 +138,9 @@ def reach_visible_fraction(
             if search is None and not lo <= fractions[target] <= hi:
                 search = Layout.create(stage, resting, config, pool, names)
                 full = stack.enter_context(_Probe(search))
-                fast = stack.enter_context(_Probe(search, max_width=_SCORE_WIDTH, of=full))
+                fast = stack.enter_context(
+                    _Probe(search, max_width=_SCORE_WIDTH, of=full, proxy=True)
+                )
                 seen_in, start = search, search.snapshot()
             seen_in.restore(start)
             try:
@@ -213,12 +217,12 @@ def _occlude(
         # A target pixel is seen among the objects with the candidate iff it is seen among
         # them without it (one render per try) and with the candidate alone in front (two
         # objects per candidate render): the count of the render of all, in fewer triangles.
-        target_geoms = world.object_geoms(target)
-        others = fast.target_mask(world, target, _objects(world, world.placements))
+        target_geoms = world.proxy_geoms(target)
+        others = fast.target_mask(world, target, _proxies(world, world.placements))
         scores = []
         for p in candidates:
             world.pose_body(p, on_table=True)
-            pair = np.concatenate([target_geoms, world.object_geoms(p.name)])
+            pair = np.concatenate([target_geoms, world.proxy_geoms(p.name)])
             scores.append(int((others & fast.target_mask(world, target, pair)).sum()) / alone)
             world.restore(before)
         scores = np.array(scores)
@@ -244,9 +248,9 @@ def _occlude(
     return used, v
 
 
-def _objects(world: Layout, placements: list[Placement]) -> np.ndarray:
-    """Visual geom ids of `placements`."""
-    return np.concatenate([world.object_geoms(p.name) for p in placements])
+def _proxies(world: Layout, placements: list[Placement]) -> np.ndarray:
+    """Ids of the geoms standing in for the visual geoms of `placements` (`proxy_geoms`)."""
+    return np.concatenate([world.proxy_geoms(p.name) for p in placements])
 
 
 def _line_of_sight_sampler(
@@ -281,10 +285,19 @@ class _Probe:
     """A segmentation renderer on a world's model at the scene camera's resolution, or a
     view of another probe's renderer at a lower one (one upload of the model for both)."""
 
-    def __init__(self, world: Layout, max_width: int | None = None, of: _Probe | None = None):
+    def __init__(
+        self,
+        world: Layout,
+        max_width: int | None = None,
+        of: _Probe | None = None,
+        proxy: bool = False,
+    ):
         cam = world.config.camera
         scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
         width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
+        # Which geoms stand for an object: its visual geoms, or (`proxy`, for scoring) the
+        # decimated copies a pool has (`Layout.proxy_geoms`).
+        self._geoms = Layout.proxy_geoms if proxy else Layout.object_geoms
         self._owner = of is None and world.stage.pool is None
         if of is not None:
             self.renderer = of.renderer.view(height, width)
@@ -327,10 +340,10 @@ class _Probe:
         table, the floor and the robot left out: an approximation for scoring candidates,
         their many triangles cost time)."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
-        return np.isin(ids, world.object_geoms(name))
+        return np.isin(ids, self._geoms(world, name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
-        geoms = world.object_geoms(name)
+        geoms = self._geoms(world, name)
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms)
         return int(np.isin(ids, geoms).sum())
 

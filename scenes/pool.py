@@ -48,8 +48,13 @@ MAX_POOL_BODIES = 64
 # Geom group of a parked copy's visual geoms: drawn by no renderer (MuJoCo's default option
 # draws groups 0-2; `scenes.occlusion.ALONE_GROUP` is 5).
 _HIDDEN_GROUP = 4
+# Geom group of the decimated copies of a body's visual meshes that score occluder candidates
+# (`PROXY_FACES` faces per object; drawn only alone, by `scenes.occlusion`).
+_PROXY_GROUP = 4
+PROXY_FACES = 1500
+_MIN_PROXY_FACES = 200
 _PARK_Z = FLOOR_Z - 2.0
-# Occluder assets the search draws per allowed occluder (`scenes.occlusion`).
+# Occluder assets the occluder search draws per allowed occluder (`scenes.occlusion`).
 POOL_PER_OCCLUDER = 3
 
 _LOCAL = threading.local()
@@ -62,6 +67,7 @@ class _Copy:
     dofadr: int
     visual: np.ndarray  # visual geom ids
     collision: np.ndarray  # collision geom ids
+    proxy: np.ndarray  # decimated visual geom ids (never drawn but alone)
 
 
 class ObjectPool:
@@ -78,11 +84,18 @@ class ObjectPool:
         stage = build_stage(config, np.random.default_rng(0))
         spec = stage.spec.copy()
         spec.visual.quality.shadowsize = 0
+        proxies = [_add_proxy_meshes(spec, asset, f"proxy{i}") for i, asset in enumerate(assets)]
         names = []
         for _ in range(copies):
             for i, asset in enumerate(self.assets):
                 name = f"pool{len(names)}"
-                add_object(spec, asset, name, pos=(0.0, 0.0, _PARK_Z), textures=False)
+                body = add_object(spec, asset, name, pos=(0.0, 0.0, _PARK_Z), textures=False)
+                for j, mesh in enumerate(proxies[i]):
+                    body.add_geom(
+                        name=f"{name}/proxy{j}", type=mujoco.mjtGeom.mjGEOM_MESH,
+                        meshname=mesh, contype=0, conaffinity=0, group=_PROXY_GROUP,
+                        density=0.0,
+                    )  # fmt: skip
                 names.append((i, name))
         self.model = model = spec.compile()
         # Segmentation draws without multisampling (see scenes.occlusion._Probe).
@@ -100,6 +113,7 @@ class ObjectPool:
                     int(model.jnt_dofadr[jnt]),
                     np.flatnonzero(mine & (model.geom_group == VISUAL_GROUP)),
                     np.flatnonzero(mine & (model.geom_group == COLLISION_GROUP)),
+                    np.flatnonzero(mine & (model.geom_group == _PROXY_GROUP)),
                 )
             )
         self._all = self.copies_all = [c for cs in self.copies.values() for c in cs]
@@ -214,3 +228,23 @@ def _close_all(pools: OrderedDict) -> None:
             pools.popitem()[1].close()
         except Exception:  # another thread's context, or EGL already gone: nothing to free
             pass
+
+
+def _add_proxy_meshes(spec: mujoco.MjSpec, asset: ObjectAsset, prefix: str) -> list[str]:
+    """Add the asset's visual meshes decimated to about PROXY_FACES faces in all (quadric
+    error, `fast-simplification`; deterministic) to `spec`; returns their mesh names."""
+    import fast_simplification
+
+    total = sum(len(vm.faces) for vm in asset.visual)
+    names = []
+    for j, vm in enumerate(asset.visual):
+        v = np.asarray(vm.vertices, dtype=np.float32)
+        f = np.asarray(vm.faces, dtype=np.int32)
+        target = max(_MIN_PROXY_FACES, round(PROXY_FACES * len(f) / total))
+        if target < len(f):
+            v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - target / len(f))
+        mesh = spec.add_mesh(name=f"{prefix}/visual{j}")
+        mesh.uservert = np.asarray(v, dtype=np.float64).ravel().tolist()
+        mesh.userface = np.asarray(f, dtype=np.int32).ravel().tolist()
+        names.append(mesh.name)
+    return names
