@@ -9,6 +9,7 @@ interpenetrating, off the table or still moving. `scenes.occlusion` works on a `
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import weakref
@@ -58,6 +59,11 @@ class Placement:
     quat: np.ndarray
     hull: np.ndarray
 
+    @functools.cached_property
+    def circle(self) -> tuple[np.ndarray, float]:
+        """A circle (centre [2], radius) around the footprint: a cheap first overlap test."""
+        return _circle(self.hull)
+
 
 def sample_layout(
     assets: Sequence[ObjectAsset], config: SceneConfig, rng: np.random.Generator
@@ -102,7 +108,9 @@ def sample_placement(
     poses = _rest_poses(asset)
     lying = [q for q in poses[1:] if q.graspable]
     always_lying = not poses[0].graspable and bool(lying)
-    circles = [_circle(q.hull) for q in placed]
+    circles = [q.circle for q in placed]
+    centres = np.array([c for c, _ in circles]).reshape(-1, 2)
+    radii = np.array([r for _, r in circles])
     for _ in range(tries):
         yaw = rng.uniform(-math.pi, math.pi)
         tip = poses[0]
@@ -120,11 +128,9 @@ def sample_placement(
         if config.with_robot and np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT:
             continue
         centre_xy, radius = _circle(hull)
-        if any(
-            np.linalg.norm(centre_xy - cq) < radius + rq + _FOOTPRINT_GAP
-            and polygons_overlap(hull, q.hull, _FOOTPRINT_GAP)
-            for q, (cq, rq) in zip(placed, circles, strict=True)
-        ):
+        d = centres - centre_xy
+        near = np.flatnonzero(np.sqrt((d * d).sum(axis=1)) < radius + radii + _FOOTPRINT_GAP)
+        if any(polygons_overlap(hull, placed[k].hull, _FOOTPRINT_GAP) for k in near):
             continue
         quat = np.empty(4)
         mujoco.mju_mulQuat(
@@ -283,6 +289,9 @@ class Layout:
     config: SceneConfig
     parked: list[Placement] = field(default_factory=list)
     bodies: dict | None = None
+    _speed_key: tuple = field(default=(), repr=False)
+    _speed_dofs: np.ndarray | None = field(default=None, repr=False)
+    _speed_radii: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def create(
@@ -433,15 +442,20 @@ class Layout:
 
     def object_speeds(self) -> np.ndarray:
         """Surface speed bound (m/s) of each object: |v| + |w| * radius."""
-        speeds = []
-        for p in self.placements:
-            b = self.body_id(p.name)
-            dof = self.model.jnt_dofadr[self.model.body_jntadr[b]]
-            v = self.data.qvel[dof : dof + 3]
-            w = self.data.qvel[dof + 3 : dof + 6]
-            radius = float(np.linalg.norm(p.asset.extents)) / 2
-            speeds.append(np.linalg.norm(v) + np.linalg.norm(w) * radius)
-        return np.array(speeds)
+        if not self.placements:
+            return np.zeros(0)
+        key = tuple(p.name for p in self.placements)
+        if self._speed_key != key:  # dof addresses [N, 6] and radii [N] of the objects
+            dofs = [self.model.jnt_dofadr[self.model.body_jntadr[self.body_id(n)]] for n in key]
+            self._speed_dofs = np.asarray(dofs)[:, None] + np.arange(6)
+            self._speed_radii = np.array(
+                [float(np.linalg.norm(p.asset.extents)) / 2 for p in self.placements]
+            )
+            self._speed_key = key
+        qvel = self.data.qvel[self._speed_dofs]
+        v = np.sqrt((qvel[:, :3] ** 2).sum(axis=1))
+        w = np.sqrt((qvel[:, 3:] ** 2).sum(axis=1))
+        return v + w * self._speed_radii
 
     def settle(self, max_time: float, tol: float) -> float:
         """Step until every object moves slower than `tol` (m/s) for 0.1 s; returns the time."""
