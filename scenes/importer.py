@@ -86,7 +86,12 @@ def _fingerprint(path: Path) -> tuple[tuple[str, int, int], ...]:
     """(path, mtime_ns, size) of every file an object at `path` may be read from: all files
     under an object folder (or beside its model.xml), or a mesh file's folder's files."""
     root = path if path.is_dir() else path.parent
-    files = root.rglob("*") if path.is_dir() or path.suffix.lower() == ".xml" else root.iterdir()
+    if path.is_dir() or path.suffix.lower() == ".xml":  # os.walk: several times rglob's speed
+        files = (
+            os.path.join(top, f) for top, _, names in os.walk(root, followlinks=True) for f in names
+        )
+    else:
+        files = (str(f) for f in root.iterdir())
     out = []
     for f in files:
         try:
@@ -94,7 +99,7 @@ def _fingerprint(path: Path) -> tuple[tuple[str, int, int], ...]:
         except OSError:
             continue
         if not stat.S_ISDIR(st.st_mode):
-            out.append((str(f), st.st_mtime_ns, st.st_size))
+            out.append((f, st.st_mtime_ns, st.st_size))
     return tuple(sorted(out))
 
 
