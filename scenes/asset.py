@@ -21,7 +21,15 @@ import numpy as np
 from geometry import check_number
 from scenes.exceptions import AssetError
 
-__all__ = ["VisualMesh", "ObjectAsset", "add_object", "hull_volume", "mesh_cache_dir", "read_msh"]
+__all__ = [
+    "VisualMesh",
+    "ObjectAsset",
+    "add_object",
+    "hull_volume",
+    "mesh_cache_dir",
+    "mesh_file",
+    "read_msh",
+]
 
 # Geom groups: visual geoms are drawn, collision geoms are not (MuJoCo convention of the
 # Google Scanned Objects / YCB conversions).
@@ -281,6 +289,17 @@ def _mesh_files(asset: ObjectAsset) -> tuple[tuple[str, ...], tuple[str, ...]] |
         return None
     _FILES[asset] = files = (visual, collision)
     return files
+
+
+def mesh_file(vertices: np.ndarray, faces: np.ndarray | None = None) -> str | None:
+    """A mesh (vertices [V, 3], faces [F, 3] or None for a convex hull's points) as a .msh file
+    in the mesh cache (`mesh_cache_dir`, content-addressed), for MuJoCo's in-process mesh
+    cache to serve every later compile; None when the folder cannot be written (then pass
+    the arrays inline)."""
+    try:
+        return _write_msh(vertices, None, faces)
+    except OSError:
+        return None
 
 
 def _write_msh(

@@ -30,12 +30,14 @@ Every arm body has `gravcomp = 1`, so the position servos need no gravity feed-f
 from __future__ import annotations
 
 import math
+import os
 from typing import Literal
 
 import mujoco
 import numpy as np
 
 from geometry import check_number, quat_from_matrix
+from scenes.asset import mesh_file
 from scenes.exceptions import AssetError
 from scenes.panda_meshes import franka_mesh_dir, reduced_visual_mesh
 
@@ -184,9 +186,17 @@ def add_panda(
         path = mesh_dir / kind / f"{name}.stl"
         if kind == "visual" and visual_detail == "reduced":
             vertices, faces = reduced_visual_mesh(path)
-            spec.add_mesh(
-                name=mesh_name, uservert=vertices.ravel().tolist(), userface=faces.ravel().tolist()
-            )
+            # Through the mesh cache's files: MuJoCo then processes them once per process,
+            # not at every compile (the same model as inline arrays).
+            file = _reduced_file(str(path), vertices, faces)
+            if file is not None:
+                spec.add_mesh(name=mesh_name, file=file)
+            else:
+                spec.add_mesh(
+                    name=mesh_name,
+                    uservert=vertices.ravel().tolist(),
+                    userface=faces.ravel().tolist(),
+                )
         else:
             spec.add_mesh(name=mesh_name, file=str(path))
         return mesh_name
@@ -269,6 +279,24 @@ def add_panda(
         _GRIP_KV,
         _GRIP_FORCE_N,
     )
+
+
+# (STL path, id of its decimated vertices) -> (those vertices, kept so the id stays theirs;
+# the mesh-cache file). `reduced_visual_mesh` returns the same arrays per file version.
+_REDUCED_FILES: dict[tuple[str, int], tuple[np.ndarray, str]] = {}
+
+
+def _reduced_file(path: str, vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """The decimated visual mesh of the STL at `path` as a mesh-cache file (written once per
+    process and mesh, again when removed); None when it cannot be written."""
+    key = (path, id(vertices))
+    kept = _REDUCED_FILES.get(key)
+    if kept is not None and os.path.exists(kept[1]):
+        return kept[1]
+    file = mesh_file(vertices, faces)
+    if file is not None:
+        _REDUCED_FILES[key] = (vertices, file)
+    return file
 
 
 def _collision_kw() -> dict:

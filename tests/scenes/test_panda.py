@@ -273,3 +273,27 @@ def test_reduced_visuals_keep_about_15k_faces_and_the_shape(tmp_path, monkeypatc
         np.testing.assert_allclose(vertices.max(axis=0), bounds[1], atol=0.003, err_msg=path.name)
     with pytest.raises(AssetError, match="visual_detail"):
         add_panda(mujoco.MjSpec(), visual_detail="medium")
+
+
+def test_reduced_visuals_through_mesh_files_compile_to_the_inline_model(monkeypatch):
+    import scenes.panda as panda
+
+    def compiled() -> mujoco.MjModel:
+        spec = mujoco.MjSpec()
+        add_panda(spec)
+        return spec.compile()
+
+    from_files = compiled()
+    monkeypatch.setattr(panda, "mesh_file", lambda *a, **k: None)  # an unwritable cache
+    monkeypatch.setattr(panda, "_REDUCED_FILES", {})
+    inline = compiled()
+    assert from_files.npaths > inline.npaths  # the visuals did come from files
+    path_fields = {"paths", "npaths", "mesh_pathadr", "narena", "nbuffer"}
+    for name in sorted(dir(inline)):
+        value = getattr(inline, name)
+        if name.startswith("_") or name in path_fields:
+            continue
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(getattr(from_files, name), value), name
+        elif isinstance(value, int | float):
+            assert getattr(from_files, name) == value, name
