@@ -13,6 +13,7 @@ import `sim`.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +28,13 @@ from scenes.layout import Layout, Placement, object_name
 from scenes.pool import POOL_PER_OCCLUDER
 from scenes.render_context import Renderer
 
-__all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
+__all__ = [
+    "ALONE_GROUP",
+    "segment_geoms",
+    "screen_box",
+    "OcclusionResult",
+    "reach_visible_fraction",
+]
 
 # Geom group a geom is moved to while it is rendered alone (no model geom uses it).
 ALONE_GROUP = 5
@@ -45,11 +52,13 @@ def segment_geoms(
     data: mujoco.MjData,
     camera: int | str,
     only: np.ndarray | None = None,
+    box: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
     """Geom id seen at each pixel [H, W] int32 (-1: nothing, or something not a geom).
 
     only: geom ids to render alone (every other geom hidden); None renders the whole scene.
-    The renderer is left in segmentation mode.
+    box: (u0, v0, u1, v1), only the pixels u0 <= u < u1, v0 <= v < v1 (top row 0), as that
+    crop of the whole image [v1 - v0, u1 - u0]. The renderer is left in segmentation mode.
     """
     model = renderer.model
     renderer.enable_segmentation_rendering()
@@ -67,11 +76,55 @@ def segment_geoms(
         finally:
             model.geom_group[only] = saved
     if isinstance(renderer, Renderer):
-        return renderer.render_geom_ids()
+        return renderer.render_geom_ids(box)
     seg = renderer.render()
     ids = seg[..., 0]
     ids[seg[..., 1] != _GEOM] = -1
+    if box is not None:
+        u0, v0, u1, v1 = box
+        ids = ids[v0:v1, u0:u1]
     return ids
+
+
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+def screen_box(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: int,
+    geoms: np.ndarray,
+    width: int,
+    height: int,
+    margin: int = 2,
+) -> tuple[int, int, int, int] | None:
+    """A pixel box (u0, v0, u1, v1) of a width x height image of `camera` holding every pixel
+    the geoms can cover: the corners of their bounding boxes (`geom_aabb`, posed by `data`)
+    projected, widened by `margin` pixels, clipped to the image; the whole image when a corner
+    is not in front of the camera; None when the box misses the image."""
+    geoms = np.asarray(geoms, dtype=np.int64)
+    if len(geoms) == 0:
+        return None
+    aabb = model.geom_aabb[geoms]
+    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
+    R = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[geoms][:, None]
+    c = (xyz.reshape(-1, 3) - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)
+    depth = -c[:, 2]  # MuJoCo cameras look down their -z, y up
+    if np.any(depth <= 1e-6):
+        return 0, 0, width, height
+    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
+    u = 0.5 * width + f * c[:, 0] / depth
+    v = 0.5 * height - f * c[:, 1] / depth
+    u0, u1 = max(0, math.floor(u.min()) - margin), min(width, math.ceil(u.max()) + margin + 1)
+    v0, v1 = max(0, math.floor(v.min()) - margin), min(height, math.ceil(v.max()) + margin + 1)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return u0, v0, u1, v1
+
+
+def _meets(a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int]) -> bool:
+    return a is not None and a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 @dataclass(frozen=True, eq=False)
@@ -326,10 +379,6 @@ class _Probe:
         if self._owner:
             self.renderer.close()
 
-    def visible_pixels(self, world: Layout, name: str) -> int:
-        """Pixels of `name` seen in the scene."""
-        return self.visible_counts(world, [name])[name]
-
     def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
         """Pixels of each of `names` seen in the scene, from one render."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera)
@@ -344,9 +393,44 @@ class _Probe:
 
     def alone_pixels(self, world: Layout, name: str) -> int:
         geoms = self._geoms(world, name)
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms)
+        box = self._box(world, geoms)
+        if box is None:
+            return 0
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms, box=box)
         return int(np.isin(ids, geoms).sum())
 
     def fraction(self, world: Layout, name: str) -> float:
-        alone = self.alone_pixels(world, name)
-        return self.visible_pixels(world, name) / alone if alone else 0.0
+        """Visible fraction of `name`: its pixels seen in the scene / its pixels alone.
+
+        Both counted inside the box its geoms can cover (`screen_box`), and the scene drawn
+        without the objects whose boxes miss that one: a geom covers no pixel outside its box
+        and depth testing is per pixel, so the counts are those of the whole image."""
+        geoms = world.object_geoms(name)
+        box = self._box(world, geoms)
+        if box is None:
+            return 0.0
+        cam = world.stage.camera
+        ids = segment_geoms(self.renderer, world.data, cam, only=geoms, box=box)
+        alone = int(np.isin(ids, geoms).sum())
+        if not alone:
+            return 0.0
+        model = world.model
+        objects = [p.name for p in (*world.placements, *world.parked)]
+        object_bodies = [world.body_id(n) for n in objects]
+        if world.bodies is not None:
+            object_bodies += [c.body for c in world.stage.pool.copies_all]
+        drawn = model.geom_group <= 2  # what the default option draws
+        stage = np.flatnonzero(drawn & ~np.isin(model.geom_bodyid, object_bodies))
+        near = [
+            world.object_geoms(n)
+            for n in objects
+            if n == name or _meets(self._box(world, world.object_geoms(n)), box)
+        ]
+        only = np.concatenate([stage, *near])
+        ids = segment_geoms(self.renderer, world.data, cam, only=only, box=box)
+        return int(np.isin(ids, geoms).sum()) / alone
+
+    def _box(self, world: Layout, geoms: np.ndarray) -> tuple[int, int, int, int] | None:
+        cam = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, world.stage.camera)
+        w, h = self.renderer.width, self.renderer.height
+        return screen_box(world.model, world.data, cam, geoms, w, h)

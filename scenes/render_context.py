@@ -102,13 +102,25 @@ class Renderer(mujoco.Renderer):
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
         return super().render(out=out)
 
-    def render_geom_ids(self) -> np.ndarray:
+    def render_geom_ids(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """Geom id [H, W] int32 seen at each pixel (-1: nothing, or something not a geom) of
         the scene last updated: what segmentation rendering gives in its first channel where
         the second is mjOBJ_GEOM, decoded with one table look-up instead of mujoco.Renderer's
-        general (id, type) decoding."""
+        general (id, type) decoding.
+
+        box: (u0, v0, u1, v1), pixel columns u0 <= u < u1 and rows v0 <= v < v1 (top row 0),
+        within the image: only those pixels are read back and decoded ([v1 - v0, u1 - u0]),
+        the same ids as that crop of the whole image."""
         if self._mjr_context is None:
             raise RuntimeError("render cannot be called after close.")
+        u0, v0, u1, v1 = (0, 0, self._width, self._height) if box is None else box
+        if not (0 <= u0 < u1 <= self._width and 0 <= v0 < v1 <= self._height):
+            raise ValueError(f"box {box} is not within the {self._width}x{self._height} image")
+        crop = self._gl_context is None and box is not None  # rows top down: crop after
+        if self._gl_context is None or box is None:
+            rect = self._rect
+        else:  # GL rows go bottom up
+            rect = mujoco.MjrRect(u0, self._height - v1, u1 - u0, v1 - v0)
         scene = self._scene
         flags = scene.flags.copy()
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
@@ -118,8 +130,8 @@ class Renderer(mujoco.Renderer):
                 self._gl_context.make_current()
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
             mujoco.mjr_render(self._rect, scene, self._mjr_context)
-            rgb = np.empty((self._height, self._width, 3), dtype=np.uint8)
-            mujoco.mjr_readPixels(rgb, None, self._rect, self._mjr_context)
+            rgb = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
+            mujoco.mjr_readPixels(rgb, None, rect, self._mjr_context)
         finally:
             np.copyto(scene.flags, flags)
         ngeom = scene.ngeom
@@ -129,8 +141,9 @@ class Renderer(mujoco.Renderer):
                 table[g.segid + 1] = g.objid
         rgb = rgb.astype(np.int32)
         seg = rgb[..., 0] | (rgb[..., 1] << 8) | (rgb[..., 2] << 16)
-        flip = seg[::-1] if self._gl_context is not None else seg  # EGL/OSMesa rows bottom up
-        return table[flip]
+        if crop:
+            return table[seg[v0:v1, u0:u1]]
+        return table[seg[::-1] if self._gl_context is not None else seg]
 
     def __del__(self) -> None:
         try:

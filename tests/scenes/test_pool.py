@@ -7,14 +7,15 @@ import dataclasses
 import hashlib
 import multiprocessing as mp
 
+import mujoco
 import numpy as np
 import pytest
 import trimesh
 
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from scenes.importer import load_objects
-from scenes.layout import Layout, sample_layout
-from scenes.occlusion import segment_geoms
+from scenes.layout import Layout, Placement, sample_layout
+from scenes.occlusion import _Probe, screen_box, segment_geoms
 from scenes.pool import MAX_POOL_BODIES, pool_for
 from scenes.render_context import Renderer
 from scenes.stage import build_stage
@@ -126,3 +127,33 @@ def test_sources_that_are_not_a_fixed_set_or_too_large_are_not_pooled(folders):
     one = _config(folders[0]).objects[0]
     many = SceneConfig(objects=(one,) * (MAX_POOL_BODIES + 1), camera=_CAMERA)
     assert pool_for(many) is None
+
+
+def test_boxed_visible_fractions_are_those_of_the_whole_image(folders):
+    config = _config(folders[0])
+    scene = build_scene(config, np.random.default_rng(5))
+    assert scene.occluders  # something hides the target
+    stage = dataclasses.replace(build_stage(config, np.random.default_rng(5)), pool=None)
+    placements = [
+        Placement(n, scene.assets[n], scene.model.body(n).pos.copy(),
+                  scene.model.body(n).quat.copy(), np.zeros((3, 2)))
+        for n in scene.objects
+    ]  # fmt: skip
+    for world in (
+        Layout.create(stage, placements, config),
+        Layout.create(dataclasses.replace(stage, pool=pool_for(config)), placements, config),
+    ):
+        with _Probe(world) as probe:
+            cam = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, stage.camera)
+            whole = segment_geoms(probe.renderer, world.data, stage.camera)
+            for n in scene.objects:
+                geoms = world.object_geoms(n)
+                alone = segment_geoms(probe.renderer, world.data, stage.camera, only=geoms)
+                mask = np.isin(alone, geoms)
+                v, u = np.nonzero(mask)
+                u0, v0, u1, v1 = screen_box(
+                    world.model, world.data, cam, geoms, _CAMERA.width, _CAMERA.height
+                )
+                assert u0 <= u.min() and u.max() < u1 and v0 <= v.min() and v.max() < v1
+                expected = np.isin(whole, geoms).sum() / mask.sum()
+                assert probe.fraction(world, n) == expected
