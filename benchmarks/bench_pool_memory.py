@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _cli import Parser, user_errors
+from _cli import Parser, at_least, user_errors
 from _proc import rss_mb
 
 from scenes.builder import CameraConfig, SceneConfig, build_scene
@@ -36,6 +36,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(RESULTS))
     args = parser.parse_args()
     with user_errors():
+        at_least(1, scenes=args.scenes, sets=args.sets)
         assets = tuple(load_objects(args.objects))
     half = max(1, len(assets) // 2)
     sets = [assets, assets[:half], assets[half:]][: max(1, args.sets)]

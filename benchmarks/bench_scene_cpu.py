@@ -1,0 +1,100 @@
+"""CPU seconds of the eval's scene building, per source tree (issue 35): less sensitive to a
+shared machine's load than wall time.
+
+Run: python benchmarks/bench_scene_cpu.py --objects DIR --trees TREE1,TREE2 [--case occluded]
+         [--scenes 6] [--rounds 2]
+For each round and tree (alternating), a process with that tree first on PYTHONPATH builds the
+scenes of episodes 1..--scenes of `boxgrasp eval` (after episode 0, which loads the objects and
+compiles their meshes or the pool), case occluded (visible 0.1-0.5, clutter 6), visible
+(0.9-1.0, clutter 5) or procedural (clutter 5), 640x480, seed 0, and reports each scene's CPU
+seconds (`time.process_time`: every thread of the process, the software rasteriser's
+included) and wall seconds. Prints a line per round and tree; writes
+benchmarks/results/bench_scene_cpu.json (or --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _cli import Parser, at_least, user_errors
+
+RESULTS = Path(__file__).parent / "results" / "bench_scene_cpu.json"
+CASES = {
+    "occluded": dict(visible=(0.1, 0.5), clutter=6),
+    "visible": dict(visible=(0.9, 1.0), clutter=5),
+    "procedural": dict(clutter=5),
+}
+
+
+def child(case: str, objects: str, n: int) -> dict:
+    from tasks.evaluation import episode as ep
+    from tasks.evaluation.config import EvalConfig, episode_seed
+
+    source = "procedural" if case == "procedural" else objects
+    config = EvalConfig(objects=source, estimators=("rgbd",), grasp=False, **CASES[case])
+    ep._build_scene(config, episode_seed(config.seed, 0))
+    cpu, wall = [], []
+    for i in range(1, n + 1):
+        c, w = time.process_time(), time.perf_counter()
+        ep._build_scene(config, episode_seed(config.seed, i))
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return {"cpu_s": cpu, "wall_s": wall, "load": os.getloadavg()[0]}
+
+
+def main() -> None:
+    parser = Parser(description=__doc__.splitlines()[0])
+    parser.add_argument("--objects", required=True, help="a folder of objects")
+    parser.add_argument("--trees", required=True, help="source trees, comma-separated")
+    parser.add_argument("--case", choices=sorted(CASES), default="occluded")
+    parser.add_argument("--scenes", type=int, default=6)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(child(args.case, args.objects, args.scenes)))
+        return
+    with user_errors():
+        at_least(1, scenes=args.scenes, rounds=args.rounds)
+    if not Path(args.objects).is_dir():
+        parser.error(f"--objects: not a folder: {args.objects}")
+    for tree in args.trees.split(","):
+        if not (Path(tree) / "scenes").is_dir():
+            parser.error(f"--trees: {tree} is not a boxgrasp source tree (no scenes/)")
+    runs = []
+    for r in range(args.rounds):
+        for tree in args.trees.split(","):
+            env = dict(
+                os.environ, PYTHONPATH=str(Path(tree).resolve()), PYTHONDONTWRITEBYTECODE="1"
+            )
+            cmd = [
+                sys.executable, str(Path(__file__).resolve()), "--child", "--case", args.case,
+                "--objects", args.objects, "--trees", tree, "--scenes", str(args.scenes),
+            ]  # fmt: skip
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+            if out.returncode != 0:
+                raise SystemExit(f"{tree} failed:\n{out.stderr[-3000:]}")
+            run = json.loads(out.stdout.strip().splitlines()[-1])
+            run.update(tree=tree, round=r + 1)
+            runs.append(run)
+            print(
+                f"{args.case:10} {tree:30} round {r + 1}: cpu median "
+                f"{statistics.median(run['cpu_s']):.3f} s, wall median "
+                f"{statistics.median(run['wall_s']):.3f} s, load {run['load']:.1f}",
+                flush=True,
+            )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"case": args.case, "runs": runs}, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
