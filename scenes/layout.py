@@ -64,6 +64,11 @@ class Placement:
         """A circle (centre [2], radius) around the footprint: a cheap first overlap test."""
         return _circle(self.hull)
 
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Unit normals [M, 2] of the footprint's edges (`edge_normals`)."""
+        return edge_normals(self.hull)
+
 
 def sample_layout(
     assets: Sequence[ObjectAsset], config: SceneConfig, rng: np.random.Generator
@@ -130,8 +135,13 @@ def sample_placement(
         centre_xy, radius = _circle(hull)
         d = centres - centre_xy
         near = np.flatnonzero(np.sqrt((d * d).sum(axis=1)) < radius + radii + _FOOTPRINT_GAP)
-        if any(polygons_overlap(hull, placed[k].hull, _FOOTPRINT_GAP) for k in near):
-            continue
+        if len(near):
+            normals = edge_normals(hull)
+            if any(
+                _overlap(hull, normals, placed[k].hull, placed[k].normals, _FOOTPRINT_GAP)
+                for k in near
+            ):
+                continue
         quat = np.empty(4)
         mujoco.mju_mulQuat(
             quat, np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), tip.quat
@@ -249,10 +259,20 @@ def polygons_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
 
     Conservative near corners (the gap is measured along edge normals only).
     """
-    for poly in (a, b):
-        edges = np.roll(poly, -1, axis=0) - poly
-        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    return _overlap(a, edge_normals(a), b, edge_normals(b), gap)
+
+
+def edge_normals(poly: np.ndarray) -> np.ndarray:
+    """Unit normals [N, 2] of the edges of polygon `poly` [N, 2] (edge i from vertex i)."""
+    edges = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    return normals
+
+
+def _overlap(a: np.ndarray, na: np.ndarray, b: np.ndarray, nb: np.ndarray, gap: float) -> bool:
+    """`polygons_overlap` of a and b with their edge normals na, nb given."""
+    for normals in (na, nb):
         pa, pb = a @ normals.T, b @ normals.T
         if np.any(
             (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
