@@ -156,11 +156,12 @@ def _median(values: list[float]) -> float | None:
 def bench_scenes(
     objects: str, trees: list[str], episodes: int, seed: int, only: str | None = None
 ) -> dict:
-    """Every case of `SCENE_CASES` (those whose name holds `only`, when given) on every tree,
+    """Every case of `SCENE_CASES` (those whose name holds `only` or one of its |-separated
+    parts, when given) on every tree,
     the trees alternating case by case."""
     cases = {}
     for name, case in SCENE_CASES.items():
-        if only and only not in name:
+        if only and not any(part in name for part in only.split("|")):
             continue
         fields = dict(estimators=["rgbd"], grasp=False, workers=1)
         fields.update({k: v for k, v in case.items() if k != "real"})
@@ -209,7 +210,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenes", metavar="OBJECTS", help="scene times on this object folder")
     parser.add_argument("--trees", default=".", help="source trees for --scenes, comma-separated")
-    parser.add_argument("--cases", help="only the --scenes cases whose name holds this")
+    parser.add_argument(
+        "--cases", help="only the --scenes cases whose name holds this (or one of A|B|...)"
+    )
     parser.add_argument("--out", help=f"--scenes results JSON (default {SCENE_RESULTS})")
     parser.add_argument("--child", help=argparse.SUPPRESS)  # one --scenes case, JSON out
     args = parser.parse_args()
