@@ -189,7 +189,9 @@ def pool_for(config: SceneConfig) -> ObjectPool | None:
     if source is None or callable(source):
         return None
     assets = tuple(dict.fromkeys(source))  # the set, in the source's order
-    if not assets or not all(isinstance(a, ObjectAsset) for a in assets):
+    if not assets or len(assets) > MAX_POOL_BODIES:
+        return None
+    if not all(isinstance(a, ObjectAsset) for a in assets):
         return None
     draws = config.n_objects
     if config.target_visible is not None:
