@@ -175,10 +175,8 @@ def reach_visible_fraction(
         start = seen_in.snapshot()
         names_now = [p.name for p in seen_in.placements]
         seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
-        fractions = {
-            n: seen[n] / alone if (alone := full.alone_pixels(seen_in, n)) else 0.0
-            for n in names_now
-        }
+        alone = full.alone_counts(seen_in, names_now)
+        fractions = {n: seen[n] / alone[n] if alone[n] else 0.0 for n in names_now}
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
         if not eligible:
             raise PlacementError(
@@ -398,6 +396,36 @@ class _Probe:
             return 0
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms, box=box)
         return int(np.isin(ids, geoms).sum())
+
+    def alone_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
+        """Pixels of each of `names` rendered alone: several objects in one render where
+        their boxes (`screen_box`) are disjoint, each counted inside its own box, where no
+        other object of the render can draw; the counts of one render per object."""
+        boxes = {n: self._box(world, self._geoms(world, n)) for n in names}
+        out = {n: 0 for n in names}
+        groups: list[list[str]] = []
+        for n in names:
+            if boxes[n] is None:
+                continue
+            for group in groups:
+                if not any(_meets(boxes[m], boxes[n]) for m in group):
+                    group.append(n)
+                    break
+            else:
+                groups.append([n])
+        cam = world.stage.camera
+        for group in groups:
+            geoms = [self._geoms(world, n) for n in group]
+            u0, v0 = min(boxes[n][0] for n in group), min(boxes[n][1] for n in group)
+            u1, v1 = max(boxes[n][2] for n in group), max(boxes[n][3] for n in group)
+            ids = segment_geoms(
+                self.renderer, world.data, cam, only=np.concatenate(geoms), box=(u0, v0, u1, v1)
+            )
+            for n, g in zip(group, geoms, strict=True):
+                b = boxes[n]
+                crop = ids[b[1] - v0 : b[3] - v0, b[0] - u0 : b[2] - u0]
+                out[n] = int(np.isin(crop, g).sum())
+        return out
 
     def fraction(self, world: Layout, name: str) -> float:
         """Visible fraction of `name`: its pixels seen in the scene / its pixels alone.

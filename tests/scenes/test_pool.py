@@ -157,3 +157,6 @@ def test_boxed_visible_fractions_are_those_of_the_whole_image(folders):
                 assert u0 <= u.min() and u.max() < u1 and v0 <= v.min() and v.max() < v1
                 expected = np.isin(whole, geoms).sum() / mask.sum()
                 assert probe.fraction(world, n) == expected
+                assert probe.alone_pixels(world, n) == mask.sum()
+            alone = probe.alone_counts(world, list(scene.objects))
+            assert alone == {n: probe.alone_pixels(world, n) for n in scene.objects}
