@@ -9,6 +9,7 @@ interpenetrating, off the table or still moving. `scenes.occlusion` works on a `
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import weakref
@@ -58,6 +59,16 @@ class Placement:
     quat: np.ndarray
     hull: np.ndarray
 
+    @functools.cached_property
+    def circle(self) -> tuple[np.ndarray, float]:
+        """A circle (centre [2], radius) around the footprint: a cheap first overlap test."""
+        return _circle(self.hull)
+
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Unit normals [M, 2] of the footprint's edges (`edge_normals`)."""
+        return edge_normals(self.hull)
+
 
 def sample_layout(
     assets: Sequence[ObjectAsset], config: SceneConfig, rng: np.random.Generator
@@ -102,7 +113,9 @@ def sample_placement(
     poses = _rest_poses(asset)
     lying = [q for q in poses[1:] if q.graspable]
     always_lying = not poses[0].graspable and bool(lying)
-    circles = [_circle(q.hull) for q in placed]
+    circles = [q.circle for q in placed]
+    centres = np.array([c for c, _ in circles]).reshape(-1, 2)
+    radii = np.array([r for _, r in circles])
     for _ in range(tries):
         yaw = rng.uniform(-math.pi, math.pi)
         tip = poses[0]
@@ -120,12 +133,15 @@ def sample_placement(
         if config.with_robot and np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT:
             continue
         centre_xy, radius = _circle(hull)
-        if any(
-            np.linalg.norm(centre_xy - cq) < radius + rq + _FOOTPRINT_GAP
-            and polygons_overlap(hull, q.hull, _FOOTPRINT_GAP)
-            for q, (cq, rq) in zip(placed, circles, strict=True)
-        ):
-            continue
+        d = centres - centre_xy
+        near = np.flatnonzero(np.sqrt((d * d).sum(axis=1)) < radius + radii + _FOOTPRINT_GAP)
+        if len(near):
+            normals = edge_normals(hull)
+            if any(
+                _overlap(hull, normals, placed[k].hull, placed[k].normals, _FOOTPRINT_GAP)
+                for k in near
+            ):
+                continue
         quat = np.empty(4)
         mujoco.mju_mulQuat(
             quat, np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), tip.quat
@@ -191,6 +207,23 @@ def grasp_width(xy: np.ndarray) -> float:
     return float(np.min(proj.max(axis=0) - proj.min(axis=0)))  # rotating calipers
 
 
+_HULL_POINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _hull_points(asset: ObjectAsset) -> np.ndarray:
+    """The vertices of the convex hull of the asset's visual vertices [K, 3] (object frame;
+    cached per asset): a rotated footprint or lowest point needs only these, and a scanned
+    mesh has tens of thousands of vertices."""
+    if asset not in _HULL_POINTS:
+        points = asset.model_points
+        try:
+            points = points[ConvexHull(points).vertices]
+        except (QhullError, ValueError):  # flat: keep every vertex
+            pass
+        _HULL_POINTS[asset] = points
+    return _HULL_POINTS[asset]
+
+
 def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
     """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
     centre = hull.mean(axis=0)
@@ -226,10 +259,20 @@ def polygons_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
 
     Conservative near corners (the gap is measured along edge normals only).
     """
-    for poly in (a, b):
-        edges = np.roll(poly, -1, axis=0) - poly
-        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    return _overlap(a, edge_normals(a), b, edge_normals(b), gap)
+
+
+def edge_normals(poly: np.ndarray) -> np.ndarray:
+    """Unit normals [N, 2] of the edges of polygon `poly` [N, 2] (edge i from vertex i)."""
+    edges = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    return normals
+
+
+def _overlap(a: np.ndarray, na: np.ndarray, b: np.ndarray, nb: np.ndarray, gap: float) -> bool:
+    """`polygons_overlap` of a and b with their edge normals na, nb given."""
+    for normals in (na, nb):
         pa, pb = a @ normals.T, b @ normals.T
         if np.any(
             (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
@@ -252,8 +295,11 @@ class Layout:
     """A stage plus objects, compiled, with its MjData: what settling and occluding work on.
 
     placements: the scene's objects, in order. parked: bodies compiled into the model but not
-    (yet) part of the scene, resting on the floor out of every camera's view (occluder
-    candidates). Internal to `scenes` (the builder and `scenes.occlusion`).
+    (yet) part of the scene, out of every camera's view (occluder candidates). On a stage with
+    a pool (`scenes.pool`) the model and data are the pool's, `bodies` maps each name to its
+    copy, and parked copies collide with nothing and are drawn by no renderer; such a layout
+    is valid until the next one is made on the pool. Internal to `scenes` (the builder and
+    `scenes.occlusion`).
     """
 
     stage: Stage
@@ -262,6 +308,10 @@ class Layout:
     data: mujoco.MjData
     config: SceneConfig
     parked: list[Placement] = field(default_factory=list)
+    bodies: dict | None = None
+    _speed_key: tuple = field(default=(), repr=False)
+    _speed_dofs: np.ndarray | None = field(default=None, repr=False)
+    _speed_radii: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def create(
@@ -272,17 +322,20 @@ class Layout:
         parked: Sequence[ObjectAsset] = (),
         parked_names: Sequence[str] = (),
     ) -> Layout:
-        """Compile `placements` at their poses (and `parked` assets off stage), arm at home.
+        """Compile `placements` at their poses (and `parked` assets off stage), arm at home;
+        on a stage with a pool, move the pool's copies there instead of compiling.
 
         Without the objects' texture images: a layout is stepped and segmented, never shown
         (physics and segmentation do not see textures; the scene's final model has them)."""
-        spec = stage.spec.copy()
-        for p in placements:
-            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         parked_p = [
             _parking(asset, name, k)
             for k, (asset, name) in enumerate(zip(parked, parked_names, strict=True))
         ]
+        if stage.pool is not None:
+            return cls._on_pool(stage, list(placements), config, parked_p)
+        spec = stage.spec.copy()
+        for p in placements:
+            add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         for p in parked_p:
             add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat, textures=False)
         model = spec.compile()
@@ -293,11 +346,58 @@ class Layout:
         mujoco.mj_forward(model, data)
         return world
 
+    @classmethod
+    def _on_pool(
+        cls, stage: Stage, placements: list[Placement], config: SceneConfig, parked: list
+    ) -> Layout:
+        pool = stage.pool
+        pool.reset(stage)
+        everything = [*placements, *parked]
+        copies = pool.assign([p.asset for p in everything])
+        qpos = pool.data.qpos
+        for p, c in zip(placements, copies, strict=False):
+            quat = np.array(p.quat, dtype=np.float64)
+            mujoco.mju_normalize4(quat)
+            qpos[c.qposadr : c.qposadr + 3] = p.pos
+            qpos[c.qposadr + 3 : c.qposadr + 7] = quat
+        bodies = {p.name: c for p, c in zip(everything, copies, strict=True)}
+        world = cls(stage, placements, pool.model, pool.data, config, parked, bodies)
+        world.sync()
+        if stage.robot:
+            set_panda_state(pool.model, pool.data)
+        mujoco.mj_forward(pool.model, pool.data)
+        return world
+
+    def sync(self) -> None:
+        """On a pool: make the scene's objects collide and be drawn, the parked copies not."""
+        if self.bodies is not None:
+            self.stage.pool.activate([self.bodies[p.name] for p in self.placements])
+
+    def place(self, p: Placement) -> None:
+        """Bring parked body `p.name` into the scene at p's pose (a full mj_forward)."""
+        self.placements.append(p)
+        self.sync()
+        self.pose_body(p, on_table=False)
+
+    def initial_qpos(self) -> np.ndarray:
+        """qpos of the scene's model (the stage's joints, then each object's free joint in
+        placement order) at this layout's state."""
+        if self.bodies is None:
+            return self.data.qpos.copy()
+        n_stage = min(c.qposadr for c in self.stage.pool.copies_all)
+        parts = [self.data.qpos[:n_stage]]
+        for p in self.placements:
+            adr = self.bodies[p.name].qposadr
+            parts.append(self.data.qpos[adr : adr + 7])
+        return np.concatenate(parts)
+
     def without_parked(self) -> Layout:
         """A fresh layout of the scene's objects at their resting poses, nothing parked."""
         return Layout.create(self.stage, self.resting_placements(), self.config)
 
     def body_id(self, name: str) -> int:
+        if self.bodies is not None:
+            return self.bodies[name].body
         return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
 
     @property
@@ -357,19 +457,25 @@ class Layout:
         """Return to a `snapshot` (positions, velocities and the scene's object list)."""
         self.data.qpos[:], self.data.qvel[:] = snap[0], snap[1]
         self.placements = list(snap[2])
+        self.sync()
         mujoco.mj_forward(self.model, self.data)
 
     def object_speeds(self) -> np.ndarray:
         """Surface speed bound (m/s) of each object: |v| + |w| * radius."""
-        speeds = []
-        for p in self.placements:
-            b = self.body_id(p.name)
-            dof = self.model.jnt_dofadr[self.model.body_jntadr[b]]
-            v = self.data.qvel[dof : dof + 3]
-            w = self.data.qvel[dof + 3 : dof + 6]
-            radius = float(np.linalg.norm(p.asset.extents)) / 2
-            speeds.append(np.linalg.norm(v) + np.linalg.norm(w) * radius)
-        return np.array(speeds)
+        if not self.placements:
+            return np.zeros(0)
+        key = tuple(p.name for p in self.placements)
+        if self._speed_key != key:  # dof addresses [N, 6] and radii [N] of the objects
+            dofs = [self.model.jnt_dofadr[self.model.body_jntadr[self.body_id(n)]] for n in key]
+            self._speed_dofs = np.asarray(dofs)[:, None] + np.arange(6)
+            self._speed_radii = np.array(
+                [float(np.linalg.norm(p.asset.extents)) / 2 for p in self.placements]
+            )
+            self._speed_key = key
+        qvel = self.data.qvel[self._speed_dofs]
+        v = np.sqrt((qvel[:, :3] ** 2).sum(axis=1))
+        w = np.sqrt((qvel[:, 3:] ** 2).sum(axis=1))
+        return v + w * self._speed_radii
 
     def settle(self, max_time: float, tol: float) -> float:
         """Step until every object moves slower than `tol` (m/s) for 0.1 s; returns the time."""
@@ -382,10 +488,10 @@ class Layout:
         for p in self.placements:
             b = self.body_id(p.name)
             pos, R = self.data.xpos[b], self.data.xmat[b].reshape(3, 3)
-            z = (p.asset.model_points @ R.T + pos)[:, 2]
-            if z.min() < -0.005:
+            xyz = _hull_points(p.asset) @ R.T + pos
+            if xyz[:, 2].min() < -0.005:
                 return f"{p.name} fell below the table top"
-            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            hull = _hull2d(xyz[:, :2])
             if not _on_table(hull, self.config.table_size, margin=0.0):
                 return f"{p.name} left the table"
         obj_bodies = {self.body_id(p.name) for p in self.placements}
@@ -402,12 +508,21 @@ class Layout:
             b = self.body_id(p.name)
             pos, quat = self.data.xpos[b].copy(), self.data.xquat[b].copy()
             R = matrix_from_quat(quat)
-            hull = _hull2d((p.asset.model_points @ R.T + pos)[:, :2])
+            hull = _hull2d((_hull_points(p.asset) @ R.T + pos)[:, :2])
             out.append(Placement(p.name, p.asset, pos, quat, hull))
         return out
 
+    def proxy_geoms(self, name: str) -> np.ndarray:
+        """Ids of the geoms that stand in for body `name`'s visual geoms when occluder
+        candidates are scored: decimated copies on a pool, the visual geoms otherwise."""
+        if self.bodies is not None:
+            return self.bodies[name].proxy
+        return self.object_geoms(name)
+
     def object_geoms(self, name: str) -> np.ndarray:
         """Ids of the visual geoms of body `name`."""
+        if self.bodies is not None:
+            return self.bodies[name].visual
         b = self.body_id(name)
         return np.flatnonzero(
             (self.model.geom_bodyid == b) & (self.model.geom_group == VISUAL_GROUP)

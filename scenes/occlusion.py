@@ -13,6 +13,7 @@ import `sim`.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,15 +25,21 @@ from scenes.asset import ObjectAsset
 from scenes.config import SceneConfig, check_fits_table
 from scenes.exceptions import PlacementError, SceneError
 from scenes.layout import Layout, Placement, object_name
+from scenes.pool import POOL_PER_OCCLUDER
 from scenes.render_context import Renderer
 
-__all__ = ["ALONE_GROUP", "segment_geoms", "OcclusionResult", "reach_visible_fraction"]
+__all__ = [
+    "ALONE_GROUP",
+    "segment_geoms",
+    "screen_box",
+    "OcclusionResult",
+    "reach_visible_fraction",
+]
 
 # Geom group a geom is moved to while it is rendered alone (no model geom uses it).
 ALONE_GROUP = 5
 
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
-_POOL_PER_OCCLUDER = 3  # occluder assets drawn from the source per allowed occluder
 _ASSETS_PER_TRY = 3  # pool assets (the tallest unused) tried for each occluder
 _CANDIDATES = 30  # candidate poses scored per occluder (kinematically), the best one settled
 _ASSET_TRIES = 4  # settled tries per allowed occluder
@@ -45,11 +52,13 @@ def segment_geoms(
     data: mujoco.MjData,
     camera: int | str,
     only: np.ndarray | None = None,
+    box: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
     """Geom id seen at each pixel [H, W] int32 (-1: nothing, or something not a geom).
 
     only: geom ids to render alone (every other geom hidden); None renders the whole scene.
-    The renderer is left in segmentation mode.
+    box: (u0, v0, u1, v1), only the pixels u0 <= u < u1, v0 <= v < v1 (top row 0), as that
+    crop of the whole image [v1 - v0, u1 - u0]. The renderer is left in segmentation mode.
     """
     model = renderer.model
     renderer.enable_segmentation_rendering()
@@ -66,10 +75,56 @@ def segment_geoms(
             renderer.update_scene(data, camera, scene_option=option)
         finally:
             model.geom_group[only] = saved
+    if isinstance(renderer, Renderer):
+        return renderer.render_geom_ids(box)
     seg = renderer.render()
     ids = seg[..., 0]
     ids[seg[..., 1] != _GEOM] = -1
+    if box is not None:
+        u0, v0, u1, v1 = box
+        ids = ids[v0:v1, u0:u1]
     return ids
+
+
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+def screen_box(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: int,
+    geoms: np.ndarray,
+    width: int,
+    height: int,
+    margin: int = 2,
+) -> tuple[int, int, int, int] | None:
+    """A pixel box (u0, v0, u1, v1) of a width x height image of `camera` holding every pixel
+    the geoms can cover: the corners of their bounding boxes (`geom_aabb`, posed by `data`)
+    projected, widened by `margin` pixels, clipped to the image; the whole image when a corner
+    is not in front of the camera; None when the box misses the image."""
+    geoms = np.asarray(geoms, dtype=np.int64)
+    if len(geoms) == 0:
+        return None
+    aabb = model.geom_aabb[geoms]
+    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
+    R = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[geoms][:, None]
+    c = (xyz.reshape(-1, 3) - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)
+    depth = -c[:, 2]  # MuJoCo cameras look down their -z, y up
+    if np.any(depth <= 1e-6):
+        return 0, 0, width, height
+    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
+    u = 0.5 * width + f * c[:, 0] / depth
+    v = 0.5 * height - f * c[:, 1] / depth
+    u0, u1 = max(0, math.floor(u.min()) - margin), min(width, math.ceil(u.max()) + margin + 1)
+    v0, v1 = max(0, math.floor(v.min()) - margin), min(height, math.ceil(v.max()) + margin + 1)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return u0, v0, u1, v1
+
+
+def _meets(a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int]) -> bool:
+    return a is not None and a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,15 +146,17 @@ def reach_visible_fraction(
     assets is drawn from the source and compiled into one model, parked out of view, so the
     search needs one compile and one upload (`scenes.render_context`: the low-resolution
     probe is a view of the full-size one); a range up to 1 compiles the pool only when a
-    target needs an occluder. The target is drawn among the objects at least
-    as visible as the range's minimum (up to `_TARGET_TRIES` of them). For each occluder, the
-    tallest unused pool assets are tried at poses on the ground projection of the line of
-    sight (kinematically, scored at low resolution); the best is dropped and settled and the
-    fraction measured at full size. An occluder that hides too much is taken away again.
-    Raises PlacementError saying what it reached.
+    target needs an occluder. On a stage with a worker's pool (`scenes.pool`) nothing is
+    compiled or uploaded: the occluder assets are parked copies of the pool's model, its
+    renderer kept, and candidates are scored on the copies' decimated meshes. The target is
+    drawn among the objects at least as visible as the range's minimum (up to `_TARGET_TRIES`
+    of them). For each occluder, the tallest unused pool assets are tried at poses on the
+    ground projection of the line of sight (kinematically, scored at low resolution); the best
+    is dropped and settled and the fraction measured at full size. An occluder that hides too
+    much is taken away again. Raises PlacementError saying what it reached.
     """
     lo, hi = config.target_visible
-    pool = [draw() for _ in range(_POOL_PER_OCCLUDER * config.max_occluders)]
+    pool = [draw() for _ in range(POOL_PER_OCCLUDER * config.max_occluders)]
     for asset in pool:
         check_fits_table(asset, config)
     names = [f"occluder{k}" for k in range(len(pool))]
@@ -114,14 +171,12 @@ def reach_visible_fraction(
     seen_in = search or Layout.create(stage, resting, config)
     with contextlib.ExitStack() as stack:
         full = stack.enter_context(_Probe(seen_in))
-        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full))
+        fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full, proxy=True))
         start = seen_in.snapshot()
         names_now = [p.name for p in seen_in.placements]
         seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
-        fractions = {
-            n: seen[n] / alone if (alone := full.alone_pixels(seen_in, n)) else 0.0
-            for n in names_now
-        }
+        alone = full.alone_counts(seen_in, names_now)
+        fractions = {n: seen[n] / alone[n] if alone[n] else 0.0 for n in names_now}
         eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
         if not eligible:
             raise PlacementError(
@@ -134,7 +189,9 @@ def reach_visible_fraction(
             if search is None and not lo <= fractions[target] <= hi:
                 search = Layout.create(stage, resting, config, pool, names)
                 full = stack.enter_context(_Probe(search))
-                fast = stack.enter_context(_Probe(search, max_width=_SCORE_WIDTH, of=full))
+                fast = stack.enter_context(
+                    _Probe(search, max_width=_SCORE_WIDTH, of=full, proxy=True)
+                )
                 seen_in, start = search, search.snapshot()
             seen_in.restore(start)
             try:
@@ -211,12 +268,12 @@ def _occlude(
         # A target pixel is seen among the objects with the candidate iff it is seen among
         # them without it (one render per try) and with the candidate alone in front (two
         # objects per candidate render): the count of the render of all, in fewer triangles.
-        target_geoms = world.object_geoms(target)
-        others = fast.target_mask(world, target, _objects(world, world.placements))
+        target_geoms = world.proxy_geoms(target)
+        others = fast.target_mask(world, target, _proxies(world, world.placements))
         scores = []
         for p in candidates:
             world.pose_body(p, on_table=True)
-            pair = np.concatenate([target_geoms, world.object_geoms(p.name)])
+            pair = np.concatenate([target_geoms, world.proxy_geoms(p.name)])
             scores.append(int((others & fast.target_mask(world, target, pair)).sum()) / alone)
             world.restore(before)
         scores = np.array(scores)
@@ -229,8 +286,7 @@ def _occlude(
             pick = int(np.argmax(np.where(scores < lo, scores, -1.0)))
         chosen = candidates[pick]
         unused = [p for p in unused if p.name != chosen.name]
-        world.pose_body(chosen, on_table=False)
-        world.placements.append(chosen)
+        world.place(chosen)
         world.settle(config.settle_time, config.settle_tol)
         v_new = full.fraction(world, target) if world.problem(config.settle_tol) is None else -1.0
         if v_new >= 0.0 and abs(v_new - middle) < abs(best - middle):
@@ -243,9 +299,9 @@ def _occlude(
     return used, v
 
 
-def _objects(world: Layout, placements: list[Placement]) -> np.ndarray:
-    """Visual geom ids of `placements`."""
-    return np.concatenate([world.object_geoms(p.name) for p in placements])
+def _proxies(world: Layout, placements: list[Placement]) -> np.ndarray:
+    """Ids of the geoms standing in for the visual geoms of `placements` (`proxy_geoms`)."""
+    return np.concatenate([world.proxy_geoms(p.name) for p in placements])
 
 
 def _line_of_sight_sampler(
@@ -280,20 +336,33 @@ class _Probe:
     """A segmentation renderer on a world's model at the scene camera's resolution, or a
     view of another probe's renderer at a lower one (one upload of the model for both)."""
 
-    def __init__(self, world: Layout, max_width: int | None = None, of: _Probe | None = None):
+    def __init__(
+        self,
+        world: Layout,
+        max_width: int | None = None,
+        of: _Probe | None = None,
+        proxy: bool = False,
+    ):
         cam = world.config.camera
         scale = 1.0 if max_width is None else min(1.0, max_width / cam.width)
         width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
-        self._owner = of is None
+        # Which geoms stand for an object: its visual geoms, or (`proxy`, for scoring) the
+        # decimated copies a pool has (`Layout.proxy_geoms`).
+        self._geoms = Layout.proxy_geoms if proxy else Layout.object_geoms
+        self._owner = of is None and world.stage.pool is None
         if of is not None:
             self.renderer = of.renderer.view(height, width)
             return
         os.environ.setdefault("MUJOCO_GL", "egl")
+        pool = world.stage.pool
         # Segmentation draws without multisampling, so the layout's model (never shown) needs
         # no multisampled buffer: same ids, half the upload and render time on a CPU rasteriser.
         world.model.vis.quality.offsamples = 0
         try:
-            self.renderer = Renderer(world.model, height=height, width=width)
+            if pool is not None:  # the pool's kept renderer: one upload per worker
+                self.renderer = pool.renderer(width, height)
+            else:
+                self.renderer = Renderer(world.model, height=height, width=width)
         except Exception as exc:
             raise SceneError(
                 f"occluder placement needs offscreen rendering, which failed "
@@ -308,10 +377,6 @@ class _Probe:
         if self._owner:
             self.renderer.close()
 
-    def visible_pixels(self, world: Layout, name: str) -> int:
-        """Pixels of `name` seen in the scene."""
-        return self.visible_counts(world, [name])[name]
-
     def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
         """Pixels of each of `names` seen in the scene, from one render."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera)
@@ -322,13 +387,78 @@ class _Probe:
         table, the floor and the robot left out: an approximation for scoring candidates,
         their many triangles cost time)."""
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
-        return np.isin(ids, world.object_geoms(name))
+        return np.isin(ids, self._geoms(world, name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
-        geoms = world.object_geoms(name)
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms)
+        geoms = self._geoms(world, name)
+        box = self._box(world, geoms)
+        if box is None:
+            return 0
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms, box=box)
         return int(np.isin(ids, geoms).sum())
 
+    def alone_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
+        """Pixels of each of `names` rendered alone: several objects in one render where
+        their boxes (`screen_box`) are disjoint, each counted inside its own box, where no
+        other object of the render can draw; the counts of one render per object."""
+        boxes = {n: self._box(world, self._geoms(world, n)) for n in names}
+        out = {n: 0 for n in names}
+        groups: list[list[str]] = []
+        for n in names:
+            if boxes[n] is None:
+                continue
+            for group in groups:
+                if not any(_meets(boxes[m], boxes[n]) for m in group):
+                    group.append(n)
+                    break
+            else:
+                groups.append([n])
+        cam = world.stage.camera
+        for group in groups:
+            geoms = [self._geoms(world, n) for n in group]
+            u0, v0 = min(boxes[n][0] for n in group), min(boxes[n][1] for n in group)
+            u1, v1 = max(boxes[n][2] for n in group), max(boxes[n][3] for n in group)
+            ids = segment_geoms(
+                self.renderer, world.data, cam, only=np.concatenate(geoms), box=(u0, v0, u1, v1)
+            )
+            for n, g in zip(group, geoms, strict=True):
+                b = boxes[n]
+                crop = ids[b[1] - v0 : b[3] - v0, b[0] - u0 : b[2] - u0]
+                out[n] = int(np.isin(crop, g).sum())
+        return out
+
     def fraction(self, world: Layout, name: str) -> float:
-        alone = self.alone_pixels(world, name)
-        return self.visible_pixels(world, name) / alone if alone else 0.0
+        """Visible fraction of `name`: its pixels seen in the scene / its pixels alone.
+
+        Both counted inside the box its geoms can cover (`screen_box`), and the scene drawn
+        without the objects whose boxes miss that one: a geom covers no pixel outside its box
+        and depth testing is per pixel, so the counts are those of the whole image."""
+        geoms = world.object_geoms(name)
+        box = self._box(world, geoms)
+        if box is None:
+            return 0.0
+        cam = world.stage.camera
+        ids = segment_geoms(self.renderer, world.data, cam, only=geoms, box=box)
+        alone = int(np.isin(ids, geoms).sum())
+        if not alone:
+            return 0.0
+        model = world.model
+        objects = [p.name for p in (*world.placements, *world.parked)]
+        object_bodies = [world.body_id(n) for n in objects]
+        if world.bodies is not None:
+            object_bodies += [c.body for c in world.stage.pool.copies_all]
+        drawn = model.geom_group <= 2  # what the default option draws
+        stage = np.flatnonzero(drawn & ~np.isin(model.geom_bodyid, object_bodies))
+        near = [
+            world.object_geoms(n)
+            for n in objects
+            if n == name or _meets(self._box(world, world.object_geoms(n)), box)
+        ]
+        only = np.concatenate([stage, *near])
+        ids = segment_geoms(self.renderer, world.data, cam, only=only, box=box)
+        return int(np.isin(ids, geoms).sum()) / alone
+
+    def _box(self, world: Layout, geoms: np.ndarray) -> tuple[int, int, int, int] | None:
+        cam = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, world.stage.camera)
+        w, h = self.renderer.width, self.renderer.height
+        return screen_box(world.model, world.data, cam, geoms, w, h)
