@@ -117,6 +117,17 @@ def _symmetry(d: dict) -> str:
     )
 
 
+def _remote(d: dict) -> str:
+    s = d["summary"]
+    over, reg = s["overhead_ms"], s["register_transfer_ms"]
+    return (
+        f"**{over['median']:.1f} ms** median ({over['p90']:.1f} p90) over the in-process "
+        f"estimate for a {s['query_mb']:.1f} MB RGB-D query on loopback; registration transfer "
+        f"(5 references) {reg['median']:.1f} ms; poses equal bit for bit on "
+        f"{s['equal_scenes']} of {s['scenes']} scenes (load {d['load_average'][0]:.1f})"
+    )
+
+
 @dataclass(frozen=True)
 class Row:
     what: str
@@ -151,6 +162,8 @@ ROWS = (
     Row("clearance check of a grasp, one thread", "obstacles.json", _clearance),
     Row("inferred symmetry agrees with the asset's", "bench_symmetry.json", _symmetry),
     Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_time.json", _rgbd_time),
+    Row("`rgbd` served by `boxgrasp serve`, over `ws://`", "remote_ws.json", _remote),
+    Row("the same over `tcp://`", "remote_tcp.json", _remote),
 )
 
 
