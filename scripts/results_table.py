@@ -128,6 +128,15 @@ def _remote(d: dict) -> str:
     )
 
 
+def _bop_export(d: dict) -> str:
+    (run,) = d["summary"]["runs"]
+    return (
+        f"**{run['seconds']:.0f} s** for {run['scenes']} scenes ({run['objects']} objects, "
+        f"{d['args']['refs']} onboarding views each) with {run['workers']} workers, "
+        f"{run['cpu_s']:.0f} CPU s (load {d['load_average'][0]:.1f})"
+    )
+
+
 @dataclass(frozen=True)
 class Row:
     what: str
@@ -164,6 +173,7 @@ ROWS = (
     Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_time.json", _rgbd_time),
     Row("`rgbd` served by `boxgrasp serve`, over `ws://`", "remote_ws.json", _remote),
     Row("the same over `tcp://`", "remote_tcp.json", _remote),
+    Row("`boxgrasp export-bop`, procedural clutter", "bench_bop_export_main.json", _bop_export),
 )
 
 
