@@ -3,6 +3,7 @@
     python benchmarks/bench_detection.py                               # 30 scenes, visible >= 0.9
     python benchmarks/bench_detection.py --visible 0.1 0.5 --clutter 6 # heavy occlusion
     python benchmarks/bench_detection.py --objects ../shared/assets/objects_dev --scenes 100
+    python benchmarks/bench_detection.py --prior --scenes 30 --seed 26 --out ...  # re-detection
 
 Scenes as `boxgrasp eval` builds them (same config fields, same episode seeds; 640 x 480, 5
 references): the target of each scene is registered from its 5 rendered RGB-D views (with
@@ -120,6 +121,100 @@ def _scene_row(cfg: EvalConfig, index: int, detector, estimator, with_pose: bool
     return row
 
 
+def _prior_rows(cfg: EvalConfig, index: int, detector, push_m: float) -> list[dict]:  # noqa: ANN001
+    """Closed loop's re-detection, episode `index`: the hand at the pre-grasp pose of the
+    target's oracle grasp (as `bench_wrist_camera`), the target pushed `push_m` in a random
+    direction (`push_object`, as `stress perturb` does); each camera (wrist, scene) searched
+    with the prior the tracker would give it (the target's pose before the push, in that
+    camera) and without one. [] where no grasp is reachable."""
+    from sim.arm import ArmController
+    from tasks.evaluation.grasping import push_object
+    from tasks.exceptions import PlanningError
+    from tasks.grasp_planner import OracleGraspPlanner
+
+    seed = episode_seed(cfg.seed, index)
+    scene = _scene(cfg, seed)
+    sim = Simulation(scene)
+    target = scene.target
+    arm = ArmController(sim.model, sim.data)
+    try:
+        grasp = OracleGraspPlanner(sim, arm).plan_object(target)[0]
+    except PlanningError:
+        return []
+    T_pre = grasp.T_world_grasp.copy()
+    T_pre[:3, 3] -= 0.10 * T_pre[:3, 2]
+    arm.open_gripper(grasp.opening_m)
+    if not arm.move_to(T_pre).arrived:
+        return []
+    asset = scene.assets[target]
+    views, record = reference_views(cfg, asset, seed)
+    record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+    cameras = {"wrist": "panda/wrist", "scene": scene.camera}
+    priors = {c: sim.T_cam_obj(cam, target) for c, cam in cameras.items()}
+    if push_m > 0:
+        push_object(sim, target, push_m, np.random.default_rng(seed))
+        arm.sync()
+    rows = []
+    with SceneRenderer(sim, *cfg.image_size) as renderer:
+        for name, cam in cameras.items():
+            f = render_frame(renderer, cam)
+            truth = f.segmentation == sim.object_id(target)
+            frame = Frame(f.rgb, f.K, f.depth)
+            for with_prior in (True, False):
+                c = time.thread_time()
+                dets = detector.detect(frame, record, prior=priors[name] if with_prior else None)
+                ious = [_iou(d.mask, truth) for d in dets]
+                rows.append(
+                    {"seed": seed, "object": asset.name, "camera": name, "prior": with_prior,
+                     "pixels": int(truth.sum()), "detections": len(dets),
+                     "iou": ious[0] if ious else 0.0, "best_iou_any": max(ious, default=0.0),
+                     "cpu_ms": 1e3 * (time.thread_time() - c)}
+                )  # fmt: skip
+    return rows
+
+
+def _prior_main(args, detector) -> None:  # noqa: ANN001
+    """`--prior`: re-detection at the pre-grasp pose, pushed, with and without the prior."""
+    cfg = EvalConfig(
+        objects=args.objects, estimators=("rgbd",), episodes=args.scenes, seed=args.seed,
+        clutter=args.clutter, closed_loop=True,
+    )  # fmt: skip
+    rows = []
+    for i in range(args.scenes):
+        got = _prior_rows(cfg, i, detector, args.push)
+        rows += got
+        line = "  ".join(
+            f"{r['camera']}{'+prior' if r['prior'] else ''} {r['iou']:.2f}" for r in got
+        )
+        print(f"scene {i + 1}/{args.scenes}: {line or 'no reachable pre-grasp pose'}", flush=True)
+    summary: dict = {}
+    for cam in ("wrist", "scene"):
+        for with_prior in (True, False):
+            sel = [r for r in rows if r["camera"] == cam and r["prior"] == with_prior]
+            if not sel:
+                continue
+            key = f"{cam}{'+prior' if with_prior else ''}"
+            summary[key] = {
+                "n": len(sel),
+                "found_iou50": float(np.mean([r["iou"] >= 0.5 for r in sel])),
+                "none": float(np.mean([r["detections"] == 0 for r in sel])),
+                "cpu_ms_median": float(np.median([r["cpu_ms"] for r in sel])),
+            }
+            s = summary[key]
+            print(
+                f"{key:<14} n {s['n']:>3}  best detection IoU >= 0.5: "
+                f"{100 * s['found_iou50']:5.1f}%  none: {100 * s['none']:5.1f}%  "
+                f"CPU ms median {s['cpu_ms_median']:.0f}"
+            )
+    result = {
+        "command": " ".join(["python benchmarks/bench_detection.py", *sys.argv[1:]]),
+        "load_average": list(os.getloadavg()),
+        "summary": summary,
+        "scenes": rows,
+    }
+    write_result(args.out, result)
+
+
 def _bin_of(visible: float) -> str:
     return next(name for name, lo, hi in BINS if lo <= visible < hi)
 
@@ -170,6 +265,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--clutter", type=int, default=5, help="objects on the table (5)")
     p.add_argument("--detector", default="rgbd", help="a registered detector name (rgbd)")
     p.add_argument("--no-pose", action="store_true", help="skip the end-to-end poses")
+    p.add_argument(
+        "--prior", action="store_true",
+        help="closed loop's re-detection instead: the hand at the pre-grasp pose, the target "
+        "pushed by --push, wrist and scene camera, with the tracker's prior and without",
+    )  # fmt: skip
+    p.add_argument("--push", type=float, default=0.03, help="with --prior: push, m (0.03)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_detection.json")
     args = p.parse_args(argv)
     at_least(1, scenes=args.scenes, clutter=args.clutter)
@@ -178,6 +279,11 @@ def main(argv: list[str] | None = None) -> None:
         raise BadArgument(f"--out {args.out} is a folder; give a .json file")
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
+    if args.prior:
+        if not args.push >= 0:
+            raise BadArgument("--push must be >= 0")
+        _prior_main(args, make_detector(args.detector))
+        return
     cfg = EvalConfig(
         objects=args.objects, estimators=("rgbd",), n_refs=5, episodes=args.scenes,
         seed=args.seed, visible=tuple(args.visible), clutter=args.clutter, grasp=False,

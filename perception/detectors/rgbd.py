@@ -49,10 +49,13 @@ from geometry import check_int, check_number
 from perception.detection import mask_box
 from perception.detectors.base import Detector, Frame
 from perception.detectors.segments import Segments, back_project, segment_frame
-from perception.estimators.base import stopwatch
+from perception.estimators.base import implausible_pose, stopwatch
 from perception.estimators.rgbd import RGBDEstimator, SearchConfig
+from perception.estimators.rgbd_search import fine_stage
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
 from perception.object_model import FEATURE_KEY, ObjectModel
+from perception.observation import observe
+from perception.pose_search import to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 
@@ -91,6 +94,8 @@ def _turn_matrices(step_deg: float = 30.0) -> np.ndarray:
 _TURNS = _turn_matrices()
 _RING3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
+_DISC_PX = 6  # the largest disc a model point is drawn as (pixels of the buffer)
+_GAP_FROM_PX = 100.0  # objects larger in the image than this get a gap before the ring
 
 
 @dataclass(frozen=True)
@@ -111,6 +116,19 @@ class DetectorConfig:
         residual_fits: fits at most of what a fit leaves of its piece (3 px from its mask),
             where that is at least 30 % of the piece: another object touching it at its
             depth, in colours the target shows.
+        agree_window_px: the colour agreement compares a reference colour with the observed
+            ones in a (2 r + 1)^2 window about each point (0: the point's own pixel).
+        ring_gap: close up, the outline ring starts this share of the object's size in
+            pixels beyond `_GAP_FROM_PX` off the drawn outline (0: at the outline).
+        prior_min_score: with a prior, a fit within `prior_reach_m` of it is kept from this
+            score on (the lower of it and min_score).
+        prior_reach_m: how far from the prior's position a fit counts as near it.
+        refine: the best fits whose pose the `rgbd` estimator's own fine stage refines and
+            that are judged again at the refined pose (0: none).
+        split_area: a piece larger than this times the square of the target's box diagonal
+            in pixels at its depth is replaced by its connected parts in the target's colours.
+        plain_power, leak_power: the powers of the agreement (plain targets) and of
+            1 - leak in `fit_score`.
         search: the fit's hypothesis search.
     """
 
@@ -122,18 +140,36 @@ class DetectorConfig:
     plausible_colour: float = 0.05
     ring_px: int = 3
     residual_fits: int = 2
+    agree_window_px: int = 0
+    ring_gap: float = 0.0
+    prior_min_score: float = 0.3
+    refine: int = 0
+    split_area: float = 1e9
+    plain_power: float = 1.0
+    leak_power: float = 2.0
+    prior_reach_m: float = 0.06
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
         check_int(self.candidates, "DetectorConfig.candidates", 1, 64, error=InvalidInputError)
         check_int(self.min_area_px, "DetectorConfig.min_area_px", 1, error=InvalidInputError)
         check_int(self.ring_px, "DetectorConfig.ring_px", 1, 20, error=InvalidInputError)
+        check_int(self.refine, "DetectorConfig.refine", 0, 16, error=InvalidInputError)
+        check_int(
+            self.agree_window_px, "DetectorConfig.agree_window_px", 0, 5, error=InvalidInputError
+        )
         check_int(
             self.residual_fits, "DetectorConfig.residual_fits", 0, 16, error=InvalidInputError
         )
-        for key in ("min_colour", "min_score", "plausible_colour"):
+        for key in ("min_colour", "min_score", "plausible_colour", "ring_gap", "prior_min_score"):
             check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
         check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
+        check_number(self.split_area, "DetectorConfig.split_area", 0, error=InvalidInputError)
+        for key in ("plain_power", "leak_power"):
+            check_number(
+                getattr(self, key), f"DetectorConfig.{key}", 0, 16, error=InvalidInputError
+            )
+        check_number(self.prior_reach_m, "DetectorConfig.prior_reach_m", 0, error=InvalidInputError)
         if not isinstance(self.search, SearchConfig):
             raise InvalidInputError("DetectorConfig.search must be a SearchConfig")
 
@@ -190,6 +226,7 @@ class _Fit:
     T_cam_obj: np.ndarray
     features: dict[str, float]
     piece: np.ndarray  # [H, W] bool: the pixels it was fitted on
+    near_prior: bool = False  # its position within `prior_reach_m` of the prior's
 
 
 class RGBDDetector(Detector):
@@ -203,6 +240,7 @@ class RGBDDetector(Detector):
         if not isinstance(self.config, DetectorConfig):
             raise InvalidInputError(f"config must be a DetectorConfig, got {type(config).__name__}")
         self._fitter = RGBDEstimator(self.config.search)
+        self._refiner = RGBDEstimator(SearchConfig(appearance="none"))
         self._cached: tuple[ObjectRecord, np.ndarray, ObjectModel, float] | None = None
         self.timings_ms: dict[str, float] = {}
         self.last_fits: list[_Fit] = []  # the last call's fits, for diagnostics
@@ -261,8 +299,8 @@ class RGBDDetector(Detector):
             fits: list[_Fit] = []
             with stopwatch(timings, "fit"):
                 extra = self.config.residual_fits
-                for label in picks:
-                    region = (seg.labels == label) & plausible
+                for pick in picks:
+                    region = pick & plausible
                     fit = self._fit(frame, record, model, seg, colour, plausible, region, prior)
                     if fit is None:
                         continue
@@ -277,7 +315,7 @@ class RGBDDetector(Detector):
                             fits.append(fit)
                 for fit in fits:
                     fit.features["plain"] = plain
-                    fit.score = fit_score(fit.features)
+                    fit.score = self._score(fit.features)
                 if fits:
                     # The best fit again, seeded by its pose, on every piece its mask
                     # touches: a target cut in pieces by an occluder is fitted whole.
@@ -285,9 +323,20 @@ class RGBDDetector(Detector):
                     whole = self._refit(frame, record, model, seg, colour, plausible, best, fits)
                     if whole is not None:
                         whole.features["plain"] = plain
-                        whole.score = fit_score(whole.features)
+                        whole.score = self._score(whole.features)
                         if whole.score >= best.score:
                             fits[fits.index(best)] = whole
+                # The best fits' poses refined, and judged again at the better pose.
+                for fit in sorted(fits, key=lambda f: -f.score)[: self.config.refine]:
+                    better = self._refine(frame, record, model, seg, colour, plausible, fit)
+                    if better is not None:
+                        better.features["plain"] = plain
+                        better.score = self._score(better.features)
+                        fits.append(better)
+                if prior is not None:
+                    for fit in fits:
+                        step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
+                        fit.near_prior = bool(step <= self.config.prior_reach_m)
             detections = self._decide(fits)
         self.last_fits = fits
         self.timings_ms = timings
@@ -302,41 +351,64 @@ class RGBDDetector(Detector):
         frame: Frame,
         record: ObjectRecord,
         prior: np.ndarray | None,
-    ) -> list[int]:
-        """Labels of the pieces to fit: at least min_area_px and min_colour, the best
-        `candidates` by colour score (with a prior, those near its projection first)."""
+    ) -> list[np.ndarray]:
+        """The regions [H, W] bool to fit: pieces of at least min_area_px and min_colour, the
+        best `candidates` by colour score (with a prior, those near its projection first). A
+        piece larger than the target can look at its depth (the square of its box diagonal
+        in pixels there, times `split_area`) holds other objects at the target's depth: its
+        connected parts in the target's colours (5 x 5 mean colour score at least 0.3)
+        stand in for it, each scored by its own colour."""
         cfg = self.config
         flat = seg.labels.ravel()
-        sums = np.bincount(flat, weights=colour.ravel(), minlength=seg.count + 1)
+        n = seg.count + 1
+        sums = np.bincount(flat, weights=colour.ravel(), minlength=n)
         score = sums / np.maximum(seg.areas, 1)
         ok = (seg.areas >= cfg.min_area_px) & (score >= cfg.min_colour)
         ok[0] = False
-        labels = np.flatnonzero(ok)
-        rank = score[labels].copy()
-        if prior is not None and len(labels):
-            near = self._near_prior(seg, labels, frame, record, prior)
-            rank = rank + near  # the pieces near the prior first
-        order = labels[np.argsort(-rank, kind="stable")]
-        return [int(i) for i in order[: cfg.candidates]]
+        z = np.bincount(flat, weights=frame.depth.ravel(), minlength=n) / np.maximum(seg.areas, 1)
+        span = float(max(frame.K[0, 0], frame.K[1, 1])) * record.box.diagonal / np.maximum(z, 1e-3)
+        big = (seg.areas >= cfg.min_area_px) & (seg.areas > cfg.split_area * span**2)
+        big[0] = False
+        regions: list[tuple[float, np.ndarray]] = []
+        for label in np.flatnonzero(ok & ~big):
+            regions.append((float(score[label]), seg.labels == label))
+        if big.any():
+            strong = cv2.blur(colour, (5, 5)) >= 0.3
+            for label in np.flatnonzero(big):
+                part = ((seg.labels == label) & strong).astype(np.uint8)
+                k, lab, stats, _ = cv2.connectedComponentsWithStats(part, connectivity=4)
+                for j in range(1, k):
+                    if stats[j, cv2.CC_STAT_AREA] < cfg.min_area_px:
+                        continue
+                    sub = lab == j
+                    sub_score = float(colour[sub].mean())
+                    if sub_score >= cfg.min_colour:
+                        regions.append((sub_score, sub))
+        if not regions:
+            return []
+        rank = np.array([r[0] for r in regions])
+        if prior is not None:
+            rank = rank + self._near_prior([r[1] for r in regions], frame, record, prior)
+        order = np.argsort(-rank, kind="stable")
+        return [regions[i][1] for i in order[: cfg.candidates]]
 
     @staticmethod
     def _near_prior(
-        seg: Segments, labels: np.ndarray, frame: Frame, record: ObjectRecord, prior: np.ndarray
+        regions: list[np.ndarray], frame: Frame, record: ObjectRecord, prior: np.ndarray
     ) -> np.ndarray:
-        """[len(labels)] 1.0 for the pieces with a pixel in the prior's projected box grown
+        """[len(regions)] 1.0 for the regions with a pixel in the prior's projected box grown
         by half its size, else 0."""
         corners = record.box.corners()
         p = corners @ prior[:3, :3].T + prior[:3, 3]
         if (p[:, 2] <= 0).any():
-            return np.zeros(len(labels))
+            return np.zeros(len(regions))
         uv = p[:, :2] / p[:, 2:] * [frame.K[0, 0], frame.K[1, 1]] + frame.K[:2, 2]
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         grow = 0.5 * (hi - lo)
-        h, w = seg.labels.shape
+        h, w = frame.depth.shape
         u0, v0 = np.clip(np.floor(lo - grow), 0, [w, h]).astype(int)
         u1, v1 = np.clip(np.ceil(hi + grow) + 1, 0, [w, h]).astype(int)
-        inside = np.unique(seg.labels[v0:v1, u0:u1])
-        return np.isin(labels, inside).astype(np.float64)
+        return np.array([float(r[v0:v1, u0:u1].any()) for r in regions])
 
     def _fit(
         self,
@@ -363,6 +435,22 @@ class RGBDDetector(Detector):
         if not est.ok:
             return None
         T = np.asarray(est.T_cam_obj, dtype=np.float64)
+        return self._judge(frame, record, model, seg, colour, plausible, piece, T, est.confidence)
+
+    def _judge(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        piece: np.ndarray,
+        T: np.ndarray,
+        confidence: float,
+    ) -> _Fit | None:
+        """The fit of the model at pose T [4, 4] to `piece`: its explained mask and its
+        features (None where it explains too little)."""
         mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
         if mask.sum() < self.config.min_area_px:
             return None
@@ -377,11 +465,46 @@ class RGBDDetector(Detector):
             "agree": agree,
             "chance": chance,
             "seen": seen,
-            "confidence": float(est.confidence),
+            "confidence": float(confidence),
             "area": float(mask.sum()),
             "piece_px": float(piece.sum()),
         }
         return _Fit(mask, 0.0, T, features, piece)  # scored in `detect`, with the plainness
+
+    def _refine(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        fit: _Fit,
+    ) -> _Fit | None:
+        """`fit` with its pose refined by the `rgbd` estimator's own fine stage (its default
+        settings: more points and steps than the short fit's) on the same piece, judged
+        again; None where the refinement fails."""
+        piece = fit.piece
+        query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
+        est = self._refiner
+        cfg = est.config
+        index = est.model_index(record)
+        obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+        if isinstance(obs, str):
+            return None
+        T0 = fit.T_cam_obj
+        A = T0[:3, :3].T[None]
+        b = (-T0[:3, :3].T @ T0[:3, 3])[None]
+        fine = fine_stage(obs, index, A, b, cfg)
+        T = to_T_cam_obj(fine.A[0], fine.b[0])
+        if implausible_pose(T, frame.K, query.detection, record) is not None:
+            return None
+        fit_q = float(np.exp(-float(fine.fit[0]) / (2.0 * index.model.voxel_m)))
+        conf = fit_q * (1.0 - float(fine.free[0]))
+        out = self._judge(frame, record, model, seg, colour, plausible, piece, T, conf)
+        if out is not None:
+            out.features["refined"] = 1.0
+        return out
 
     def _refit(
         self,
@@ -461,17 +584,29 @@ class RGBDDetector(Detector):
         seen = count > 0
         ref = total / np.maximum(count, 1)[..., None] + 8.0
         ref = ref / ref.sum(-1, keepdims=True)
-        obs = frame.rgb[v, u].astype(np.float64) + 8.0
+        # Each point's observed colours in a (2 r + 1)^2 window: the fit's pose error of a
+        # pixel or two does not read as a print that is not there.
+        r = self.config.agree_window_px
+        h, w = mask.shape
+        d = np.arange(-r, r + 1)
+        vv = np.clip(v[:, None, None] + d[None, :, None], 0, h - 1)
+        uu = np.clip(u[:, None, None] + d[None, None, :], 0, w - 1)
+        obs = frame.rgb[vv, uu].reshape(len(u), -1, 3).astype(np.float64) + 8.0  # [M, W, 3]
         obs = obs / obs.sum(-1, keepdims=True)
         n_seen = seen.sum(axis=1)
-        agree = ((np.abs(ref - obs).sum(-1) < 0.1) & seen).sum(axis=1) / np.maximum(n_seen, 0.5 * M)
+        close = np.abs(ref[:, :, None, :] - obs[None]).sum(-1).min(axis=-1) < 0.1  # [R, M]
+        agree = (close & seen).sum(axis=1) / np.maximum(n_seen, 0.5 * M)
         best = int(np.argmax(agree))
         if n_seen[best] < 10:
             return 0.0, 0.0, float(n_seen[best] / M)
         ref_b = ref[best][seen[best]]
-        shuffled = np.roll(ref_b, len(ref_b) // 2, axis=0)
-        chance = float((np.abs(shuffled - obs[seen[best]]).sum(-1) < 0.1).mean())
-        return float(agree[best]), chance, float(n_seen[best] / M)
+        obs_b = obs[seen[best]]
+        chances = []
+        for k in (3, 2, 4):  # the reference colours paired with the points at random, thrice
+            shuffled = np.roll(ref_b, len(ref_b) // k, axis=0)
+            near = np.abs(shuffled[:, None, :] - obs_b).sum(-1).min(axis=-1) < 0.1
+            chances.append(float(near.mean()))
+        return float(agree[best]), float(np.mean(chances)), float(n_seen[best] / M)
 
     def _explained(
         self,
@@ -503,17 +638,29 @@ class RGBDDetector(Detector):
             return np.zeros((h, w), bool), 0.0, 0.0
         u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.intp)
         v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.intp)
-        radius = int(np.clip(np.ceil(0.75 * model.voxel_m * K[0, 0] / np.median(p[:, 2])), 1, 6))
-        reach = radius + self.config.ring_px
+        radius = int(max(np.ceil(0.75 * model.voxel_m * K[0, 0] / np.median(p[:, 2])), 1))
+        # Close up (the object over `GAP_FROM_PX` pixels across) the ring starts `gap`
+        # pixels off the outline, a share of the size beyond that: a close object's pose
+        # error of a few millimetres is many pixels.
+        span = float(np.sqrt(max(u.max() - u.min(), 1) * max(v.max() - v.min(), 1)))
+        gap = int(self.config.ring_gap * max(span - _GAP_FROM_PX, 0.0))
+        reach = radius + gap + self.config.ring_px
         u0, v0 = max(u.min() - reach, 0), max(v.min() - reach, 0)
         u1, v1 = min(u.max() + reach + 1, w), min(v.max() + reach + 1, h)
         if u1 <= u0 or v1 <= v0:
             return np.zeros((h, w), bool), 0.0, 0.0
         inside = (u >= u0) & (u < u1) & (v >= v0) & (v < v1)
-        buf = np.full((v1 - v0, u1 - u0), np.inf, dtype=np.float32)
-        np.minimum.at(buf, (v[inside] - v0, u[inside] - u0), p[inside, 2].astype(np.float32))
-        k = 2 * radius + 1
+        # Close up a voxel spans many pixels: the points are drawn at 1 / s of the
+        # resolution (discs of at most `_DISC_PX` there) and the buffer scaled back up.
+        s = max(int(np.ceil(radius / _DISC_PX)), 1)
+        bh, bw = -(-(v1 - v0) // s), -(-(u1 - u0) // s)
+        buf = np.full((bh, bw), np.inf, dtype=np.float32)
+        iv, iu = (v[inside] - v0) // s, (u[inside] - u0) // s
+        np.minimum.at(buf, (iv, iu), p[inside, 2].astype(np.float32))
+        k = 2 * int(np.ceil(radius / s)) + 1
         buf = cv2.erode(buf, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        if s > 1:
+            buf = np.repeat(np.repeat(buf, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
         drawn = np.isfinite(buf)
         tol = max(self.config.explain_m, 3.0 * model.voxel_m, 4.0 * seg.noise_m)
         z = depth[v0:v1, u0:u1]
@@ -522,10 +669,15 @@ class RGBDDetector(Detector):
         colour_ok = plausible[v0:v1, u0:u1]
         explained = drawn & read & (np.abs(z - buf) <= tol) & off_plane & colour_ok
         seen_past = drawn & read & (z > buf + tol)  # the camera sees behind the model
-        r = self.config.ring_px
+        r = gap + self.config.ring_px
         ring_k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
         nearest = cv2.erode(buf, ring_k)  # the least drawn depth within r pixels
-        ring = np.isfinite(nearest) & ~drawn & read
+        ring = np.isfinite(nearest) & read
+        if gap > 0:
+            gap_k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * gap + 1, 2 * gap + 1))
+            ring &= ~np.isfinite(cv2.erode(buf, gap_k))
+        else:
+            ring &= ~drawn
         continues = ring & off_plane & colour_ok & (np.abs(z - nearest) <= 2.0 * tol)
         mask = np.zeros((h, w), bool)
         mask[v0:v1, u0:u1] = explained
@@ -533,36 +685,45 @@ class RGBDDetector(Detector):
         leak = int(continues.sum()) / max(int(ring.sum()), 1)
         return mask, n_exp / max(n_exp + n_past, 1), leak
 
+    def _score(self, features: dict[str, float]) -> float:
+        """`fit_score` with this detector's powers."""
+        return fit_score(features, self.config.plain_power, self.config.leak_power)
+
     def _decide(self, fits: list[_Fit]) -> list[Detection]:
         """Detections of the fits scoring at least min_score, best first, a fit dropped
         where its mask mostly repeats a better one's (IoU over 0.5)."""
         kept: list[_Fit] = []
+        cfg = self.config
         for fit in sorted(fits, key=lambda f: -f.score):
-            if fit.score < self.config.min_score:
-                break
+            if fit.score < (
+                min(cfg.prior_min_score, cfg.min_score) if fit.near_prior else cfg.min_score
+            ):
+                continue
             if any(_iou(fit.mask, k.mask) > 0.5 for k in kept):
                 continue
             kept.append(fit)
         return [Detection(mask_box(f.mask), f.mask, f.score) for f in kept]
 
 
-def appearance(f: dict[str, float]) -> float:
+def appearance(f: dict[str, float], plain_power: float = 1.0) -> float:
     """How much the fit's colours say it is the target, in [0, 1], from its features
-    (`RGBDDetector._fit`): for a plain target (plainness p near 1) the agreement itself,
-    for a printed one the agreement above chance, (agree - chance) / (1 - chance), which a
-    region in the print's dominant colour does not earn; weighed by p in between."""
+    (`RGBDDetector._fit`): for a plain target (plainness p near 1) the agreement itself
+    (raised to `plain_power`: a plain target's own colours agree almost everywhere, another
+    object's in a similar colour only in part), for a printed one the agreement above
+    chance, (agree - chance) / (1 - chance), which a region in the print's dominant colour
+    does not earn; weighed by p in between."""
     p = f["plain"]
     above = max(f["agree"] - f["chance"], 0.0) / max(1.0 - f["chance"], 1e-3)
-    return p * f["agree"] + (1.0 - p) * above
+    return p * f["agree"] ** plain_power + (1.0 - p) * above
 
 
-def fit_score(f: dict[str, float]) -> float:
+def fit_score(f: dict[str, float], plain_power: float = 1.0, leak_power: float = 2.0) -> float:
     """A fit's score in [0, 1] from its features (`RGBDDetector._fit`): the share of the
     model the depth confirms x the square root of the share of its piece it explains x
-    (1 - the share of its outline the surface goes on past)^2 x the square root of its
-    `appearance`."""
-    geometry = f["confirmed"] * np.sqrt(f["piece_explained"]) * (1.0 - f["leak"]) ** 2
-    return float(np.clip(geometry * np.sqrt(appearance(f)), 0.0, 1.0))
+    (1 - the share of its outline the surface goes on past)^leak_power x the square root of
+    its `appearance`."""
+    geometry = f["confirmed"] * np.sqrt(f["piece_explained"]) * (1.0 - f["leak"]) ** leak_power
+    return float(np.clip(geometry * np.sqrt(appearance(f, plain_power)), 0.0, 1.0))
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

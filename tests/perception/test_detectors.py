@@ -35,7 +35,7 @@ class _Table:
     1.5 times its size in its colour, and a thin pole; `arrange` puts some of them where a
     test wants them (upright, at (x, y) on the table) and parks the rest under the table."""
 
-    def __init__(self) -> None:
+    def __init__(self, camera: CameraConfig | None = None) -> None:
         box = make_object("box", TEST_SEEDS[3], textured=False)
         self.target = _recoloured(box, "target", (0.8, 0.2, 0.15, 1.0))
         self.other_colour = _recoloured(box, "blue", (0.15, 0.3, 0.8, 1.0))
@@ -51,7 +51,9 @@ class _Table:
         can = make_object("cylinder", TEST_SEEDS[5], textured=False)
         self.same_colour = _recoloured(can, "redcan", self.target.visual[0].rgba)
         assets = [self.target, self.other_colour, self.bigger, self.pole, self.same_colour]
-        config = SceneConfig(n_objects=5, objects=assets, camera=CameraConfig(), lying_prob=0.0)
+        config = SceneConfig(
+            n_objects=5, objects=assets, camera=camera or CameraConfig(), lying_prob=0.0
+        )
         scene = build_scene(config, np.random.default_rng(3))
         self.sim = Simulation(scene)
         self.renderer = SceneRenderer(self.sim, 640, 480)
@@ -212,3 +214,39 @@ def test_a_record_without_an_object_model_is_a_record_error(table, record, detec
     bare = dataclasses.replace(record, features={})
     with pytest.raises(RecordError, match="no object model"):
         detector.detect(frame, bare)
+
+
+@pytest.fixture(scope="module")
+def close_table():
+    """The same objects seen from 0.2 m, as the wrist camera sees them at the pre-grasp pose:
+    the target fills much of the view and the image border cuts it."""
+    t = _Table(CameraConfig(eye=(0.5, -0.12, 0.2), target=(0.46, 0.0, 0.03)))
+    yield t
+    t.renderer.close()
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_a_close_target_cut_by_the_image_border_is_found(close_table, record, detector, with_prior):
+    frame, masks = close_table.arrange({"target": XY, "blue": (0.42, 0.14)})
+    target = masks["target"]
+    h, w = target.shape
+    assert target.sum() > 0.2 * h * w and (target[0].any() or target[:, -1].any())
+    prior = None
+    if with_prior:
+        # The tracker's last pose: where the target stood 2 cm ago (pushed since).
+        prior = close_table.sim.T_cam_obj(close_table.camera, close_table.name(close_table.target))
+        prior = prior.copy()
+        prior[:3, 3] += prior[:3, :3] @ np.array([0.02, 0.0, 0.0])
+    dets = detector.detect(frame, record, prior=prior)
+    assert dets and _iou(dets[0].mask, target) > 0.85
+    assert (dets[0].mask & masks["blue"]).sum() == 0
+
+
+def test_a_neighbour_where_the_prior_says_the_target_was_is_not_taken(table, record, detector):
+    frame, masks = table.arrange({"target": XY})
+    prior = table.sim.T_cam_obj(table.camera, table.name(table.target)).copy()
+    frame, masks = table.arrange({"blue": XY})
+    assert not masks["target"].any()
+    assert detector.detect(frame, record, prior=prior) == []
+    frame, masks = table.arrange({"bigger": XY})
+    assert detector.detect(frame, record, prior=prior) == []
