@@ -92,6 +92,7 @@ def _turn_matrices(step_deg: float = 30.0) -> np.ndarray:
 
 
 _TURNS = _turn_matrices()
+_CROSS3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _RING3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
 _DISC_PX = 6  # the largest disc a model point is drawn as (pixels of the buffer)
@@ -129,6 +130,8 @@ class DetectorConfig:
             in pixels at its depth is replaced by its connected parts in the target's colours.
         plain_power, leak_power: the powers of the agreement (plain targets) and of
             1 - leak in `fit_score`.
+        conf_floor, conf_width: a fit's confidence gates its score from conf_floor on,
+            fully past conf_floor + conf_width (`fit_score`; 0: no gate).
         search: the fit's hypothesis search.
     """
 
@@ -136,17 +139,19 @@ class DetectorConfig:
     min_area_px: int = 20
     min_colour: float = 0.2
     explain_m: float = 0.006
-    min_score: float = 0.3
+    min_score: float = 0.22
     plausible_colour: float = 0.05
     ring_px: int = 3
     residual_fits: int = 2
     agree_window_px: int = 0
-    ring_gap: float = 0.0
-    prior_min_score: float = 0.3
-    refine: int = 0
+    ring_gap: float = 0.05
+    prior_min_score: float = 0.15
+    refine: int = 1
     split_area: float = 1e9
-    plain_power: float = 1.0
+    plain_power: float = 2.0
     leak_power: float = 2.0
+    conf_floor: float = 0.65
+    conf_width: float = 0.2
     prior_reach_m: float = 0.06
     search: SearchConfig = FIT_SEARCH
 
@@ -165,7 +170,7 @@ class DetectorConfig:
             check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
         check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
         check_number(self.split_area, "DetectorConfig.split_area", 0, error=InvalidInputError)
-        for key in ("plain_power", "leak_power"):
+        for key in ("plain_power", "leak_power", "conf_floor", "conf_width"):
             check_number(
                 getattr(self, key), f"DetectorConfig.{key}", 0, 16, error=InvalidInputError
             )
@@ -326,13 +331,19 @@ class RGBDDetector(Detector):
                         whole.score = self._score(whole.features)
                         if whole.score >= best.score:
                             fits[fits.index(best)] = whole
-                # The best fits' poses refined, and judged again at the better pose.
+                # The best fits' poses refined by the estimator's own fine stage, and judged
+                # again there (with its confidence in the refined fit).
                 for fit in sorted(fits, key=lambda f: -f.score)[: self.config.refine]:
                     better = self._refine(frame, record, model, seg, colour, plausible, fit)
                     if better is not None:
                         better.features["plain"] = plain
                         better.score = self._score(better.features)
-                        fits.append(better)
+                        fits[fits.index(fit)] = better
+                # The fits' own confidence (the refined ones' from the fine stage) gates their
+                # scores last: the ranking above is by the evidence of the short fits alone.
+                if self.config.conf_floor > 0:
+                    for fit in fits:
+                        fit.score = self._score(fit.features, gated=True)
                 if prior is not None:
                     for fit in fits:
                         step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
@@ -666,7 +677,9 @@ class RGBDDetector(Detector):
         z = depth[v0:v1, u0:u1]
         read = z > 0
         off_plane = ~seg.on_plane[v0:v1, u0:u1]
-        colour_ok = plausible[v0:v1, u0:u1]
+        # One pixel in from where the colours stop being the target's: the 5 x 5 mean that
+        # keeps a print's rare pixels also reaches two pixels into a touching neighbour.
+        colour_ok = cv2.erode(plausible[v0:v1, u0:u1].astype(np.uint8), _CROSS3).astype(bool)
         explained = drawn & read & (np.abs(z - buf) <= tol) & off_plane & colour_ok
         seen_past = drawn & read & (z > buf + tol)  # the camera sees behind the model
         r = gap + self.config.ring_px
@@ -685,9 +698,11 @@ class RGBDDetector(Detector):
         leak = int(continues.sum()) / max(int(ring.sum()), 1)
         return mask, n_exp / max(n_exp + n_past, 1), leak
 
-    def _score(self, features: dict[str, float]) -> float:
-        """`fit_score` with this detector's powers."""
-        return fit_score(features, self.config.plain_power, self.config.leak_power)
+    def _score(self, features: dict[str, float], gated: bool = False) -> float:
+        """`fit_score` with this detector's powers (and its confidence gate where gated)."""
+        cfg = self.config
+        floor = cfg.conf_floor if gated else 0.0
+        return fit_score(features, cfg.plain_power, cfg.leak_power, floor, cfg.conf_width)
 
     def _decide(self, fits: list[_Fit]) -> list[Detection]:
         """Detections of the fits scoring at least min_score, best first, a fit dropped
@@ -717,13 +732,24 @@ def appearance(f: dict[str, float], plain_power: float = 1.0) -> float:
     return p * f["agree"] ** plain_power + (1.0 - p) * above
 
 
-def fit_score(f: dict[str, float], plain_power: float = 1.0, leak_power: float = 2.0) -> float:
+def fit_score(
+    f: dict[str, float],
+    plain_power: float = 1.0,
+    leak_power: float = 2.0,
+    conf_floor: float = 0.0,
+    conf_width: float = 0.2,
+) -> float:
     """A fit's score in [0, 1] from its features (`RGBDDetector._fit`): the share of the
     model the depth confirms x the square root of the share of its piece it explains x
     (1 - the share of its outline the surface goes on past)^leak_power x the square root of
-    its `appearance`."""
+    its `appearance`; with conf_floor > 0, times clip((confidence - conf_floor) /
+    conf_width, 0, 1), where confidence is the fit's own (the `rgbd` estimator's: how close
+    the model lies to the depth and how little of it is in free space)."""
     geometry = f["confirmed"] * np.sqrt(f["piece_explained"]) * (1.0 - f["leak"]) ** leak_power
-    return float(np.clip(geometry * np.sqrt(appearance(f, plain_power)), 0.0, 1.0))
+    score = geometry * np.sqrt(appearance(f, plain_power))
+    if conf_floor > 0:
+        score *= np.clip((f["confidence"] - conf_floor) / max(conf_width, 1e-6), 0.0, 1.0)
+    return float(np.clip(score, 0.0, 1.0))
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
