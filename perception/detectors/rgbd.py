@@ -122,8 +122,9 @@ class DetectorConfig:
         ring_gap: close up, the outline ring starts this share of the object's size in
             pixels beyond `_GAP_FROM_PX` off the drawn outline (0: at the outline).
         prior_min_score: with a prior, a fit within `prior_reach_m` of it is kept from this
-            score on (the lower of it and min_score).
+            score (before the confidence gate) on, and ranked first.
         prior_reach_m: how far from the prior's position a fit counts as near it.
+        prior_conf_floor: the confidence gate's floor for a fit near the prior.
         refine: the best fits whose pose the `rgbd` estimator's own fine stage refines and
             that are judged again at the refined pose (0: none).
         split_area: a piece larger than this times the square of the target's box diagonal
@@ -153,6 +154,7 @@ class DetectorConfig:
     conf_floor: float = 0.65
     conf_width: float = 0.2
     prior_reach_m: float = 0.06
+    prior_conf_floor: float = 0.5
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -170,7 +172,7 @@ class DetectorConfig:
             check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
         check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
         check_number(self.split_area, "DetectorConfig.split_area", 0, error=InvalidInputError)
-        for key in ("plain_power", "leak_power", "conf_floor", "conf_width"):
+        for key in ("plain_power", "leak_power", "conf_floor", "conf_width", "prior_conf_floor"):
             check_number(
                 getattr(self, key), f"DetectorConfig.{key}", 0, 16, error=InvalidInputError
             )
@@ -706,18 +708,28 @@ class RGBDDetector(Detector):
 
     def _decide(self, fits: list[_Fit]) -> list[Detection]:
         """Detections of the fits scoring at least min_score, best first, a fit dropped
-        where its mask mostly repeats a better one's (IoU over 0.5)."""
-        kept: list[_Fit] = []
+        where its mask mostly repeats a better one's (IoU over 0.5). The fits near a prior
+        come first, scored with the confidence gate from prior_conf_floor (the prior says
+        much of what the fit's confidence says) and kept from prior_min_score."""
         cfg = self.config
-        for fit in sorted(fits, key=lambda f: -f.score):
-            if fit.score < (
-                min(cfg.prior_min_score, cfg.min_score) if fit.near_prior else cfg.min_score
-            ):
+        ranked = []
+        for fit in fits:
+            if fit.near_prior:
+                floor = min(cfg.prior_conf_floor, cfg.conf_floor)
+                score = fit_score(
+                    fit.features, cfg.plain_power, cfg.leak_power, floor, cfg.conf_width
+                )
+                keep = cfg.prior_min_score
+            else:
+                score, keep = fit.score, cfg.min_score
+            if score >= keep:
+                ranked.append((not fit.near_prior, -score, fit))
+        kept: list[tuple[float, _Fit]] = []
+        for _, neg, fit in sorted(ranked, key=lambda r: r[:2]):
+            if any(_iou(fit.mask, k.mask) > 0.5 for _, k in kept):
                 continue
-            if any(_iou(fit.mask, k.mask) > 0.5 for k in kept):
-                continue
-            kept.append(fit)
-        return [Detection(mask_box(f.mask), f.mask, f.score) for f in kept]
+            kept.append((-neg, fit))
+        return [Detection(mask_box(f.mask), f.mask, float(s)) for s, f in kept]
 
 
 def appearance(f: dict[str, float], plain_power: float = 1.0) -> float:
