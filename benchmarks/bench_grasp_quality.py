@@ -15,7 +15,11 @@ starts from the same settled scene (`reset(options={"keep_scene": True})`). Meth
 - `points+EST`: the same plus the registration's surface points (`record_points`: masked
   reference depth back-projected), to which the candidates are fitted.
 
-A planning failure counts as a failed grasp, as does a failed estimate.
+A planning failure counts as a failed grasp, as does a failed estimate. `--detector rgbd`:
+the estimators' query is made from the `rgbd` detector's best detection (found from the
+target's record alone) instead of the segmentation; a target not found is a failed grasp.
+Each record carries the detection's facts (`detection`: box, score, IoU with the target's
+visible mask).
 
 Obstacles (`--obstacles`, a comma list): `truth` checks the
 open hand against the scene's true geometry
@@ -40,10 +44,12 @@ import numpy as np
 from _cli import BadArgument, Parser, at_least, user_errors, write_run
 
 from geometry import invert
+from perception.detectors import make_detector
 from perception.estimators import make_estimator
 from perception.estimators.base import registration_features
 from perception.references import register
 from tasks.envs.grasp_pose import GraspPoseEnv, grasp_action
+from tasks.evaluation.config import detector_features
 from tasks.exceptions import PlanningError
 from tasks.grasp_planner import GraspPlanner, OracleGraspPlanner, record_points, record_symmetries
 from tasks.grasp_planner.occupancy import DepthView, OccupancyConfig
@@ -85,6 +91,7 @@ def run_scene(
     planners: tuple[str, ...] = PLANNERS,
     obstacles: tuple[str, ...] = (DEFAULT_OBSTACLES,),
     occupancy_config: OccupancyConfig | None = None,
+    detector=None,  # noqa: ANN001 (a perception.detectors.Detector; None: the segmentation)
 ) -> list[dict]:
     """Every method on the scene of `seed`: one record per method (and obstacle source)."""
     t0 = time.perf_counter()
@@ -116,7 +123,7 @@ def run_scene(
         out.extend(
             _estimated(
                 env, kind, base, estimators, rng, n_views, box_planners, obstacles,
-                occupancy_config,
+                occupancy_config, detector,
             )
         )  # fmt: skip
     for rec in out:
@@ -125,24 +132,31 @@ def run_scene(
 
 
 def _estimated(
-    env, kind, base, estimators, rng, n_views, box_planners, obstacles, occupancy_config
-) -> list[dict]:
+    env, kind, base, estimators, rng, n_views, box_planners, obstacles, occupancy_config,
+    detector=None,
+) -> list[dict]:  # fmt: skip
     """The `box+EST` and `points+EST` records of the scene `env` holds (see `run_scene`)."""
     out: list[dict] = []
     target, asset = base["target"], env.target_asset
     env.reset(options={"keep_scene": True, "target": target})
-    view = env.perception_view()
+    features = registration_features(tuple(estimators))
+    if detector is not None:
+        features = tuple(dict.fromkeys((*features, *detector_features(detector))))
+    t = time.perf_counter()
+    record = register(asset, n_views, rng, features=features)
+    register_s = time.perf_counter() - t
+    # The target found by `detector` from its record (None: the segmentation).
+    view = env.perception_view(detector=detector, record=record if detector else None)
     # The arm's proprioception when the frame was taken (the depth path's only robot state).
     q_arm, opening = env.arm.arm_qpos(), env.arm.opening()
-    t = time.perf_counter()
-    record = register(asset, n_views, rng, features=registration_features(tuple(estimators)))
-    register_s = time.perf_counter() - t
+    base = {**base, "detection": view.detection}
     points = record_points(record)
     symmetries = record_symmetries(record)  # as the evaluation's grasps plan
     for name, est in estimators.items():
         base_est = {**base, "register_s": register_s}
         if view.query is None:
-            failed = {**base_est, "success": False, "estimate_error": "target not in view"}
+            why = "target not detected" if detector is not None else "target not in view"
+            failed = {**base_est, "success": False, "estimate_error": why}
             out.extend({**failed, "method": f"{p}+{name}"} for p in box_planners)
             continue
         t = time.perf_counter()
@@ -291,6 +305,11 @@ def main(argv: list[str] | None = None) -> int:
         default=OccupancyConfig().shadow_m,
         help="depth obstacles: unseen space occupied this far behind each seen surface (m)",
     )
+    p.add_argument(
+        "--detector", default="truth",
+        help="what finds the target for the estimators: truth (the segmentation) or a "
+        "perception.detectors name such as rgbd (from the target's references alone)",
+    )  # fmt: skip
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--seed0", type=int, default=0, help="first scene seed")
@@ -315,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     if not names and "oracle" not in planners:
         raise BadArgument("--planners box and points grasp from estimates: give --estimators")
     estimators = {name: make_estimator(name) for name in names}
+    detector = None if args.detector == "truth" else make_detector(args.detector)
     partial = args.out.with_suffix(".partial.json")
     rng = np.random.default_rng(12345)
     records: list[dict] = []
@@ -334,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed = args.seed0 + i
                 recs = run_scene(
                     env, kind, seed, estimators, rng, args.views, planners, obstacles,
-                    OccupancyConfig(shadow_m=args.shadow_m),
+                    OccupancyConfig(shadow_m=args.shadow_m), detector,
                 )  # fmt: skip
                 records.extend(recs)
                 line = " ".join(f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in recs)
