@@ -19,6 +19,13 @@ reads on an idle core, where a shared machine's load inflates the wall clock). E
 end: ADD(S)-0.1d of `rgbd` poses from the best detection against from the truth mask (the
 eval's `truth` detection with no noise), same scenes, by bin; a frame without a detection
 counts as a wrong pose. Writes benchmarks/results/bench_detection.json.
+
+`--prior`: closed loop's re-detection instead. The hand at the pre-grasp pose of the
+target's oracle grasp (as `bench_wrist_camera`), the target pushed `--push` (3 cm) as
+`stress perturb` pushes it; the wrist and the scene camera are each searched with the prior
+the tracker would hold (the target's pose before the push, in that camera) and without one.
+Prints per camera and prior the share of frames whose best detection has IoU >= 0.5, the
+share with none, and the CPU milliseconds.
 """
 
 from __future__ import annotations

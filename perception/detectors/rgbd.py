@@ -25,11 +25,15 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    does not go on past it: a larger object of the target's family) times the square root
    of appearance (`appearance`: the mask's colours carried into the references at the
    fitted pose, agreeing where the target has them, above what chance pairing gives for a
-   printed target). Detections below `min_score` are dropped: an empty list means not
-   found, never a guess.
+   printed target). The best fit's pose is then refined by the `rgbd` estimator's own
+   fine stage and judged again, and every fit's score is gated by its confidence (the
+   estimator's: how close the model lies to the depth, how little of it is in free space).
+   Detections below `min_score` are dropped: an empty list means not found, never a guess.
 
 With a prior (the caller's T_cam_obj), pieces within the prior's projected box, grown by
-half its size, are preferred and its pose seeds each fit.
+half its size, are preferred and its pose seeds each fit; fits near it come first, kept
+from a lower score (`prior_min_score`, `prior_conf_floor`). Close up (the wrist camera) the
+model is drawn at a lower resolution, so that a voxel's many pixels leave no holes.
 
 Failures, by input:
 - RGB-only frame (depth None) or a depth map without one reading: `DepthRequiredError`
