@@ -45,6 +45,8 @@ CASES = [
     ("bench_grasp_quality.py --planners box --estimators ''", "--estimators", None),
     ("bench_grasp_quality.py --obstacles lidar", "'lidar'", None),
     ("bench_grasp_quality.py --shadow-m -1", "shadow_m", None),
+    ("bench_grasp_quality.py --detector nope", "'nope'", None),
+    ("bench_detection.py --prior --push -1", "--push", None),
     ("bench_obstacles.py --scenes 0", "--scenes", None),
     ("bench_refinements.py --objects 0", "--objects", None),
     ("bench_refinements.py --seed -1", "--seed", None),
