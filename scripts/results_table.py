@@ -76,8 +76,33 @@ def _detection(d: dict) -> str:
     return (
         f"recall at IoU 0.5: {bins}; false detections with the target out of view "
         f"{_pct(s['false_detection_rate'])}{pose_text}; {s['cpu_ms_median']:.0f} ms CPU per "
-        f"frame median ({s['n']} scenes)"
+        f"frame median ({s['n']} scenes, load {d['load_average'][0]:.1f})"
     )
+
+
+def _detection_time(d: dict) -> str:
+    s = d["summary"]
+    stages = ", ".join(f"{k} {ms:.0f}" for k, ms in s["stage_median_ms"].items() if k != "total")
+    return (
+        f"{s['cpu_ms_median']:.0f} ms CPU median, {s['cpu_ms_p90']:.0f} ms p90 per frame "
+        f"({stages} ms; {s['n']} scenes, load {d['load_average'][0]:.1f})"
+    )
+
+
+def _grasp_detected(d: dict) -> str:
+    s, parts = d["summary"], []
+    for kind in ("single", "clutter"):
+        runs = {k: v for k, v in s.items() if k.startswith(f"{kind}/box+")}
+        oracle = s.get(f"{kind}/oracle_planner")
+        if not runs or not oracle:
+            continue
+        n = sum(v["n"] for v in runs.values())
+        won = sum(round(v["success_rate"] * v["n"]) for v in runs.values())
+        parts.append(
+            f"{kind}: **{_pct(won / n)}** ({won} of {n}), oracle planner on the true pose "
+            f"{_pct(oracle['success_rate'])}"
+        )
+    return "; ".join(parts) + f" (load {d['load_average'][0]:.1f})"
 
 
 def _grasp(d: dict) -> str:
@@ -161,13 +186,24 @@ ROWS = (
     Row("tuned seeds: procedural, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd),
     Row("tuned seeds: real objects, visible >= 0.9", "rgbd_real.json", _rgbd),
     Row("tuned seeds: real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
-    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_procedural.json", _detection),
+    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_fresh_51.json", _detection),
     Row(
         "`rgbd` detector, procedural, visible 0.1-0.5, clutter 6",
-        "detection_procedural_heavy.json",
+        "detection_fresh_52_heavy.json",
         _detection,
     ),
+    Row("`rgbd` detector time, one thread", "detection_timing_51.json", _detection_time),
     Row("grasp success from `rgbd` poses (true mask)", "grasp_quality.json", _grasp),
+    Row(
+        "grasp success from `rgbd` poses and `rgbd` detections (box planner)",
+        "grasp_quality_rgbd_detector_100.json",
+        _grasp_detected,
+    ),
+    Row(
+        "the same from the true mask (box planner)",
+        "grasp_quality_truth_detector_100.json",
+        _grasp_detected,
+    ),
     Row("clearance check of a grasp, one thread", "obstacles.json", _clearance),
     Row("inferred symmetry agrees with the asset's", "bench_symmetry.json", _symmetry),
     Row("`rgbd` time, one thread, visible 0.1-0.5", "rgbd_time.json", _rgbd_time),
