@@ -438,6 +438,19 @@ def _recv_exact(sock: socket.socket, n: int) -> bytearray:
     return buf
 
 
+def _threading_server(host: str, port: int, connection: type):  # noqa: ANN202
+    """A socketserver serving each connection with `connection` in a daemon thread of its
+    own, bound to (host, port): IPv6 where the host is one ("::1", "::")."""
+    import socketserver
+
+    class Server(socketserver.ThreadingTCPServer):
+        allow_reuse_address = True
+        daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
+
+    return Server((host, port), connection)
+
+
 def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
     import socketserver
 
@@ -457,12 +470,7 @@ def _tcp_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
             except OSError:  # the client left (closed, reset): nothing to answer
                 return
 
-    class Server(socketserver.ThreadingTCPServer):
-        allow_reuse_address = True
-        daemon_threads = True
-        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
-
-    return Server((host, port), Connection)
+    return _threading_server(host, port, Connection)
 
 
 def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
@@ -491,12 +499,7 @@ def _ws_server(handler: _Handler, host: str, port: int):  # noqa: ANN202
             except OSError:  # the client left (closed, reset): nothing to answer
                 return
 
-    class Server(socketserver.ThreadingTCPServer):
-        allow_reuse_address = True
-        daemon_threads = True
-        address_family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::"
-
-    return Server((host, port), Connection)
+    return _threading_server(host, port, Connection)
 
 
 class _WsFrames:
