@@ -39,6 +39,7 @@ __all__ = [
     "half_turns",
     "turned_poses",
     "turn_between",
+    "from_T_cam_obj",
     "to_T_cam_obj",
 ]
 
@@ -340,6 +341,13 @@ def turn_between(
     axis = w / max(float(np.linalg.norm(w)), 1e-12)
     offset = np.linalg.lstsq(np.eye(3) - M, t - (np.eye(3) - M) @ near, rcond=None)[0]
     return axis, near + offset - axis * float(axis @ offset)
+
+
+def from_T_cam_obj(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (A [3, 3], b [3]) of a pose T_cam_obj [4, 4], i.e. T_obj_cam: `to_T_cam_obj`'s
+    inverse."""
+    R = T[:3, :3]
+    return R.T, -R.T @ T[:3, 3]
 
 
 def to_T_cam_obj(A: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -59,7 +59,7 @@ from perception.estimators.rgbd_search import fine_stage
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
 from perception.object_model import FEATURE_KEY, ObjectModel
 from perception.observation import observe
-from perception.pose_search import to_T_cam_obj
+from perception.pose_search import from_T_cam_obj, to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
 
@@ -509,9 +509,7 @@ class RGBDDetector(Detector):
         obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
         if isinstance(obs, str):
             return None
-        T0 = fit.T_cam_obj
-        A = T0[:3, :3].T[None]
-        b = (-T0[:3, :3].T @ T0[:3, 3])[None]
+        A, b = (x[None] for x in from_T_cam_obj(fit.T_cam_obj))
         fine = fine_stage(obs, index, A, b, cfg)
         T = to_T_cam_obj(fine.A[0], fine.b[0])
         if implausible_pose(T, frame.K, query.detection, record) is not None:

@@ -41,7 +41,7 @@ from perception.estimators.rgbd_search import (
 from perception.exceptions import InvalidInputError
 from perception.object_model import FEATURE_KEY, fuse_object_model
 from perception.observation import observe
-from perception.pose_search import ModelIndex, half_turns, to_T_cam_obj
+from perception.pose_search import ModelIndex, from_T_cam_obj, half_turns, to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.rotations import icosphere, rotation_grid
 from perception.types import PoseEstimate, Query, ReferenceView
@@ -240,7 +240,7 @@ class Seeded(Refinement):
         if not first.ok:
             return self.search.search(query, record, timings=timings)
         T = np.asarray(first.T_cam_obj, dtype=np.float64)
-        A, b = T[:3, :3].T[None], (-T[:3, :3].T @ T[:3, 3])[None]
+        A, b = (x[None] for x in from_T_cam_obj(T))
         At, bt = half_turns(A, b, record.box.center)
         seeds = np.stack(
             [
