@@ -46,7 +46,10 @@ def observe(
     neighbours on the target before it is read."""
     mask = query.detection.mask
     depth = query.depth
-    valid = mask & (depth > 0)
+    # The mask's box grown by the erosion and the 2 pixels read around the readings: the
+    # same readings as over the whole frame, from a small part of it.
+    r0, r1, c0, c1 = _grown_box(mask, max(erode_px, 2) + 1)
+    valid = mask[r0:r1, c0:c1] & (depth[r0:r1, c0:c1] > 0)
     if erode_px > 0:
         k = 2 * erode_px + 1
         eroded = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
@@ -55,10 +58,14 @@ def observe(
     v, u = np.nonzero(valid)
     if len(u) < 10:
         return f"no depth inside the detection mask ({len(u)} valid pixels; need 10)"
-    z = depth[v, u].astype(np.float64)
     rows = slice(max(v.min() - 2, 0), v.max() + 3)
     cols = slice(max(u.min() - 2, 0), u.max() + 3)
-    crop, on = depth[rows, cols].astype(np.float32), valid[rows, cols].astype(np.float32)
+    on = valid[rows, cols].astype(np.float32)
+    v, u = v + r0, u + c0
+    rows = slice(rows.start + r0, rows.stop + r0)
+    cols = slice(cols.start + c0, cols.stop + c0)
+    z = depth[v, u].astype(np.float64)
+    crop = depth[rows, cols].astype(np.float32)
     noise = depth_noise_m(crop, on > 0)
     if smooth_above_m is not None and noise > smooth_above_m:
         total = cv2.boxFilter(crop * on, -1, (5, 5), normalize=False)
@@ -91,6 +98,20 @@ def observe(
     )
     allowed_uv = np.stack([au, av])
     return Observation(points, colors, win, u0, v0, K, mask_win, allowed_uv, plane, noise)
+
+
+def _grown_box(mask: np.ndarray, grow: int) -> tuple[int, int, int, int]:
+    """(row start, row stop, column start, column stop) of the box of mask [H, W] bool grown
+    by `grow` pixels each way, within the image (an empty box for an empty mask)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows) == 0:
+        return 0, 0, 0, 0
+    cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
+    h, w = mask.shape
+    return (
+        max(int(rows[0]) - grow, 0), min(int(rows[-1]) + 1 + grow, h),
+        max(int(cols[0]) - grow, 0), min(int(cols[-1]) + 1 + grow, w),
+    )  # fmt: skip
 
 
 def support_plane(

@@ -60,6 +60,7 @@ class ModelIndex:
     facing_centroids: np.ndarray
     points_planes: np.ndarray  # [3, N]: points.T, contiguous
     normals_planes: np.ndarray
+    spins: bool | None = None  # the record's shape has an axis (`rgbd_search.spins`), once known
 
 
 def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -180,7 +181,11 @@ def project_samples(
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
     p = apply_poses(R, t, index.points[index.sample])  # camera frame [3, H, S]
-    n = apply_poses(R, np.zeros_like(t), index.normals[index.sample])
+    # The normals turned (no translation); only the sign of p . n is read.
+    m = index.normals[index.sample]
+    n = (
+        R[:, :, 0, None] * m[:, 0] + R[:, :, 1, None] * m[:, 1] + R[:, :, 2, None] * m[:, 2]
+    ).transpose(1, 0, 2)  # fmt: skip
     facing = (p * n).sum(axis=0) < 0.0
     z = np.maximum(p[2], 1e-6)
     K = obs.K
@@ -188,8 +193,8 @@ def project_samples(
     v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
     h, w = obs.window.shape
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
-    seen = np.full(z.shape, np.inf, dtype=np.float64)
-    seen[inside] = obs.window[v[inside], u[inside]]
+    read = obs.window.ravel()[np.where(inside, v * w + u, 0)]
+    seen = np.where(inside, read, np.float64(np.inf))  # float64, as the window's depth is read
     return p, facing, u, v, inside, seen
 
 
@@ -208,7 +213,7 @@ def free_space_violations(
     pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
     in front of what lies behind) in front of the observed depth."""
     h, w = obs.window.shape
-    in_mask = obs.mask_window[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    in_mask = obs.mask_window.ravel()[np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)]
     bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
     return bad, in_mask
 
@@ -223,14 +228,16 @@ def free_space_pairs(
     behind the support plane by more than tol_out (`below_support`), onto the plane."""
     p, facing, u, v, inside, seen = project_samples(obs, index, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
-    uc, vc = np.clip(u, 0, obs.window.shape[1] - 1), np.clip(v, 0, obs.window.shape[0] - 1)
+    h, w = obs.window.shape
+    flat = np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)
     target = p.copy()
     back = bad & in_mask
     scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
     target *= scale[None]
     side = bad & ~in_mask
-    tu = obs.allowed_uv[0][vc, uc] + obs.u0
-    tv = obs.allowed_uv[1][vc, uc] + obs.v0
+    allowed = obs.allowed_uv.reshape(2, -1)
+    tu = allowed[0][flat] + obs.u0
+    tv = allowed[1][flat] + obs.v0
     K = obs.K
     z = p[2]
     target[0] = np.where(side, (tu - K[0, 2]) * z / K[0, 0], target[0])

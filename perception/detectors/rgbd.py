@@ -58,7 +58,7 @@ from perception.estimators.rgbd import RGBDEstimator, SearchConfig
 from perception.estimators.rgbd_search import fine_stage
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
 from perception.object_model import FEATURE_KEY, ObjectModel
-from perception.observation import observe
+from perception.observation import Observation, observe
 from perception.pose_search import from_T_cam_obj, to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.types import Detection, Query
@@ -253,6 +253,9 @@ class RGBDDetector(Detector):
         self._fitter = RGBDEstimator(self.config.search)
         self._refiner = RGBDEstimator(SearchConfig(appearance="none"))
         self._cached: tuple[ObjectRecord, np.ndarray, ObjectModel, float] | None = None
+        self._ref_pixels: tuple[ObjectRecord, np.ndarray, np.ndarray] | None = None
+        # The frame's observations by piece (`_observe`), emptied by each `detect`.
+        self._observations: dict[tuple, tuple[np.ndarray, Observation | str]] = {}
         self.timings_ms: dict[str, float] = {}
         self.last_fits: list[_Fit] = []  # the last call's fits, for diagnostics
 
@@ -272,6 +275,16 @@ class RGBDDetector(Detector):
         model = ObjectModel.from_arrays(arrays)
         self._cached = (record, colour_table(record), model, plainness(record))
         return self._cached[1:]
+
+    def _reference_pixels(self, record: ObjectRecord) -> tuple[np.ndarray, np.ndarray]:
+        """The references' depth [N, S * S] float32 (inf off their masks) and colours
+        [N, S * S, 3] uint8, flattened, cached for the last record (`_agreement`)."""
+        if self._ref_pixels is not None and self._ref_pixels[0] is record:
+            return self._ref_pixels[1:]
+        n, s = record.n_views, record.crop_size
+        depth = np.where(record.masks, record.depths, np.float32(np.inf)).reshape(n, s * s)
+        self._ref_pixels = (record, depth, record.crops.reshape(n, s * s, 3))
+        return self._ref_pixels[1:]
 
     def detect(
         self, frame: Frame, record: ObjectRecord, *, prior: np.ndarray | None = None
@@ -297,6 +310,7 @@ class RGBDDetector(Detector):
                     f"prior must be a finite [4, 4] T_cam_obj, got {prior!r:.60}"
                 )
         timings: dict[str, float] = {}
+        self._observations = {}
         with stopwatch(timings, "total"):
             table, model, plain = self._state(record)
             with stopwatch(timings, "segments"):
@@ -355,6 +369,7 @@ class RGBDDetector(Detector):
                         step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
                         fit.near_prior = bool(step <= self.config.prior_reach_m)
             detections = self._decide(fits)
+        self._observations = {}
         self.last_fits = fits
         self.timings_ms = timings
         return detections
@@ -448,7 +463,10 @@ class RGBDDetector(Detector):
             seeds = None
         else:
             seeds = prior if prior.ndim == 3 else prior[None]
-        est = self._fitter.search(query, record, seeds)
+        obs = self._observe(query, record, piece, self._fitter.config)
+        if isinstance(obs, str):
+            return None
+        est = self._fitter.search(query, record, seeds, observation=obs)
         if not est.ok:
             return None
         T = np.asarray(est.T_cam_obj, dtype=np.float64)
@@ -506,7 +524,7 @@ class RGBDDetector(Detector):
         est = self._refiner
         cfg = est.config
         index = est.model_index(record)
-        obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+        obs = self._observe(query, record, piece, cfg)
         if isinstance(obs, str):
             return None
         A, b = (x[None] for x in from_T_cam_obj(fit.T_cam_obj))
@@ -520,6 +538,19 @@ class RGBDDetector(Detector):
         if out is not None:
             out.features["refined"] = 1.0
         return out
+
+    def _observe(
+        self, query: Query, record: ObjectRecord, piece: np.ndarray, cfg: SearchConfig
+    ) -> Observation | str:
+        """`observe` of the query on `piece` with cfg's erosion and smoothing, kept for the
+        frame: the refinement reads the same piece's observation again."""
+        key = (id(piece), cfg.mask_erosion_px, cfg.smooth_above_m)
+        hit = self._observations.get(key)
+        if hit is not None and hit[0] is piece:
+            return hit[1]
+        obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+        self._observations[key] = (piece, obs)
+        return obs
 
     def _refit(
         self,
@@ -569,19 +600,25 @@ class RGBDDetector(Detector):
         and a box's half turns to chance); chance: the same with the reference colours paired
         with the points at random (what a region in the target's dominant colour earns
         whatever the pose); seen: the share of points some reference sees at that turn."""
-        v, u = np.nonzero(mask)
+        v, u = _mask_pixels(mask)
         if len(u) > n_points:
             sel = np.linspace(0, len(u) - 1, n_points).astype(np.intp)
             u, v = u[sel], v[sel]
         p = back_project(u, v, frame.depth[v, u], frame.K)
         c = record.box.center
         x = (p - T[:3, 3]) @ T[:3, :3] - c  # object frame, about the box centre [M, 3]
-        x = np.einsum("rij,mj->rmi", _TURNS, x) + c  # [R, M, 3]
+        # The turns of x [R, M, 3] (einsum "rij,mj->rmi", written out: the same sums, faster).
+        x = (
+            _TURNS[:, None, :, 0] * x[None, :, None, 0]
+            + _TURNS[:, None, :, 1] * x[None, :, None, 1]
+            + _TURNS[:, None, :, 2] * x[None, :, None, 2]
+        ) + c
         R, M = x.shape[:2]
         total = np.zeros((R, M, 3))
         count = np.zeros((R, M))
         s = record.crop_size
         tol = max(3.0 * model.voxel_m, 0.01)
+        ref_depth, ref_rgb = self._reference_pixels(record)
         for j in range(record.n_views):
             Tj = record.T_cam_obj[j]
             q = x @ Tj[:3, :3].T + Tj[:3, 3]
@@ -590,12 +627,12 @@ class RGBDDetector(Detector):
             uu = np.rint(K[0, 0] * q[..., 0] / z + K[0, 2]).astype(np.intp)
             vv = np.rint(K[1, 1] * q[..., 1] / z + K[1, 2]).astype(np.intp)
             ok = (uu >= 0) & (uu < s) & (vv >= 0) & (vv < s)
-            uo, vo = uu[ok], vv[ok]
-            good = record.masks[j][vo, uo] & (np.abs(record.depths[j][vo, uo] - z[ok]) < tol)
-            hit = np.zeros_like(ok)
-            hit[ok] = good
-            total[hit] += record.crops[j][vo[good], uo[good]]
-            count[hit] += 1
+            flat = np.where(ok, vv * s + uu, 0)
+            # Off the reference's mask its depth reads inf: never within tol.
+            hit = ok & (np.abs(ref_depth[j][flat] - z) < tol)
+            # The colours are whole numbers: their sums are exact in any order.
+            total += np.where(hit[..., None], ref_rgb[j][flat], 0)
+            count += hit
         seen = count > 0
         ref = total / np.maximum(count, 1)[..., None] + 8.0
         ref = ref / ref.sum(-1, keepdims=True)
@@ -764,6 +801,20 @@ def fit_score(
     if conf_floor > 0:
         score *= np.clip((f["confidence"] - conf_floor) / max(conf_width, 1e-6), 0.0, 1.0)
     return float(np.clip(score, 0.0, 1.0))
+
+
+def _mask_pixels(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`np.nonzero(mask)` of a mask [H, W] bool, in the same order, read from its bounding
+    box only (a fit's mask covers a small part of the frame)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows) == 0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    v0, v1 = int(rows[0]), int(rows[-1]) + 1
+    band = mask[v0:v1]
+    cols = np.flatnonzero(band.any(axis=0))
+    u0, u1 = int(cols[0]), int(cols[-1]) + 1
+    v, u = np.nonzero(band[:, u0:u1])
+    return v + v0, u + u0
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

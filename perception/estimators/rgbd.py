@@ -40,7 +40,7 @@ from perception.estimators.rgbd_search import (
 )
 from perception.exceptions import InvalidInputError
 from perception.object_model import FEATURE_KEY, fuse_object_model
-from perception.observation import observe
+from perception.observation import Observation, observe
 from perception.pose_search import ModelIndex, from_T_cam_obj, half_turns, to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.rotations import icosphere, rotation_grid
@@ -102,10 +102,14 @@ class RGBDEstimator(Estimator):
         *,
         grid: bool = True,
         timings: dict[str, float] | None = None,
+        observation: Observation | None = None,
     ) -> PoseEstimate:
         """The search from the rotation grid (unless grid=False) and from `seeds`: poses
         T_cam_obj [S, 4, 4] (e.g. another estimator's), each entered with its own
-        translation and with the facing-surface one. `timings` (stage -> ms) are added to."""
+        translation and with the facing-surface one. `timings` (stage -> ms) are added to.
+        `observation`: the query's `observe(query, record, mask_erosion_px,
+        smooth_above_m)` where the caller has it already (a detector that reads the same
+        observation again), else it is made here."""
         check_query(query, record)
         timings = dict(timings or {})
         t_before = timings.get("total", 0.0)
@@ -120,7 +124,9 @@ class RGBDEstimator(Estimator):
             cfg = self.config
             with stopwatch(timings, "prepare"):
                 index = self.model_index(record)
-                obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+                obs = observation
+                if obs is None:
+                    obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
             if isinstance(obs, str):
                 return _failed(obs, timings, t_before)
             with stopwatch(timings, "hypotheses"):

@@ -447,7 +447,7 @@ def try_free_turns(
     shape has an axis (`spins`: its turns are one pose) nor without appearance."""
     cfg = config
     best, margin = choose_winner(index, poses.A, poses.b, poses.cost, appearance, cfg)
-    if appearance is None or not cfg.free_turn_deg or spins(index.record):
+    if appearance is None or not cfg.free_turn_deg or _index_spins(index):
         return poses, best, margin
     for _ in range(cfg.free_turn_rounds):
         A, b, cost = poses.A, poses.b, poses.cost
@@ -524,6 +524,14 @@ def spins(record: ObjectRecord) -> bool:
     return record.symmetry.axis(record.box) is not None
 
 
+def _index_spins(index: ModelIndex) -> bool:
+    """`spins` of the index's record, worked out once per index (it tests the record's
+    symmetries, and the search asks for every query)."""
+    if index.spins is None:
+        index.spins = spins(index.record)
+    return index.spins
+
+
 def elsewhere(index: ModelIndex, A: np.ndarray, b: np.ndarray, best: int) -> np.ndarray:
     """[H] bool: the poses (A, b) that put the object somewhere else than pose `best` does,
     a mean distance of the model samples (ADD; ADD-S where the record's shape has an axis,
@@ -533,7 +541,7 @@ def elsewhere(index: ModelIndex, A: np.ndarray, b: np.ndarray, best: int) -> np.
     t = -(R @ b[:, :, None])[..., 0]
     p = apply_poses(R, t, x)  # camera frame [3, H, S]
     ref = p[:, best]  # [3, S]
-    if spins(index.record):
+    if _index_spins(index):
         tree = cKDTree(ref.T)
         flat = np.stack([p[0].ravel(), p[1].ravel(), p[2].ravel()], 1)
         dist = tree.query(flat, k=1)[0].reshape(p.shape[1:])
