@@ -278,12 +278,15 @@ class RGBDDetector(Detector):
 
     def _reference_pixels(self, record: ObjectRecord) -> tuple[np.ndarray, np.ndarray]:
         """The references' depth [N, S * S] float32 (inf off their masks) and colours
-        [N, S * S, 3] uint8, flattened, cached for the last record (`_agreement`)."""
+        [N, S * S] int64 (r << 32 | g << 16 | b), flattened, cached for the last record
+        (`_agreement`)."""
         if self._ref_pixels is not None and self._ref_pixels[0] is record:
             return self._ref_pixels[1:]
         n, s = record.n_views, record.crop_size
         depth = np.where(record.masks, record.depths, np.float32(np.inf)).reshape(n, s * s)
-        self._ref_pixels = (record, depth, record.crops.reshape(n, s * s, 3))
+        rgb = record.crops.reshape(n, s * s, 3).astype(np.int64)
+        packed = (rgb[..., 0] << 32) | (rgb[..., 1] << 16) | rgb[..., 2]
+        self._ref_pixels = (record, depth, packed)
         return self._ref_pixels[1:]
 
     def detect(
@@ -614,7 +617,7 @@ class RGBDDetector(Detector):
             + _TURNS[:, None, :, 2] * x[None, :, None, 2]
         ) + c
         R, M = x.shape[:2]
-        total = np.zeros((R, M, 3))
+        packed = np.zeros((R, M), np.int64)  # the colours' sums, 16 bits a channel
         count = np.zeros((R, M))
         s = record.crop_size
         tol = max(3.0 * model.voxel_m, 0.01)
@@ -630,9 +633,10 @@ class RGBDDetector(Detector):
             flat = np.where(ok, vv * s + uu, 0)
             # Off the reference's mask its depth reads inf: never within tol.
             hit = ok & (np.abs(ref_depth[j][flat] - z) < tol)
-            # The colours are whole numbers: their sums are exact in any order.
-            total += np.where(hit[..., None], ref_rgb[j][flat], 0)
+            packed += np.where(hit, ref_rgb[j][flat], 0)
             count += hit
+        # Whole numbers: the same sums as adding the colours channel by channel.
+        total = np.stack([packed >> 32, (packed >> 16) & 0xFFFF, packed & 0xFFFF], axis=-1)
         seen = count > 0
         ref = total / np.maximum(count, 1)[..., None] + 8.0
         ref = ref / ref.sum(-1, keepdims=True)
