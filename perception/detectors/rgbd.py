@@ -226,8 +226,8 @@ def _chroma_bins(rgb: np.ndarray) -> np.ndarray:
 
 def _colour_index(rgb: np.ndarray) -> np.ndarray:
     """The lookup index [H, W] of each pixel of rgb [H, W, 3] uint8 (see `colour_table`)."""
-    q = (rgb >> 3).astype(np.int32)
-    return (q[..., 0] << 10) | (q[..., 1] << 5) | q[..., 2]
+    q = rgb >> 3
+    return (q[..., 0].astype(np.uint16) << 10) | (q[..., 1].astype(np.uint16) << 5) | q[..., 2]
 
 
 @dataclass(eq=False)
@@ -458,7 +458,7 @@ class RGBDDetector(Detector):
     ) -> _Fit | None:
         """The model fitted to the pixels `piece` [H, W] bool (of one segment, in a colour
         the target shows), its explained mask and its features (None where the fit fails)."""
-        if piece.sum() < self.config.min_area_px:
+        if np.count_nonzero(piece) < self.config.min_area_px:
             return None
         box = mask_box(piece)
         query = Query(frame.rgb, frame.K, Detection(box, piece), frame.depth)
@@ -490,10 +490,11 @@ class RGBDDetector(Detector):
         """The fit of the model at pose T [4, 4] to `piece`: its explained mask and its
         features (None where it explains too little)."""
         mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
-        if mask.sum() < self.config.min_area_px:
+        if np.count_nonzero(mask) < self.config.min_area_px:
             return None
-        colour_score = float(colour[mask].mean())
-        piece_explained = float((mask & piece).sum() / max(piece.sum(), 1))
+        colour_score = float(colour[_mask_pixels(mask)].mean())  # colour[mask], from its box
+        piece_px = np.count_nonzero(piece)
+        piece_explained = float(np.count_nonzero(mask & piece) / max(piece_px, 1))
         agree, chance, seen = self._agreement(frame, record, model, mask, T)
         features = {
             "colour": colour_score,
@@ -504,8 +505,8 @@ class RGBDDetector(Detector):
             "chance": chance,
             "seen": seen,
             "confidence": float(confidence),
-            "area": float(mask.sum()),
-            "piece_px": float(piece.sum()),
+            "area": float(np.count_nonzero(mask)),
+            "piece_px": float(piece_px),
         }
         return _Fit(mask, 0.0, T, features, piece)  # scored in `detect`, with the plainness
 
