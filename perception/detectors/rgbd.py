@@ -257,6 +257,7 @@ class RGBDDetector(Detector):
         # The frame's observations by piece (`_observe`), emptied by each `detect`.
         self._observations: dict[tuple, tuple[np.ndarray, Observation | str]] = {}
         self.timings_ms: dict[str, float] = {}
+        self._timings: dict[str, float] = {}
         self.last_fits: list[_Fit] = []  # the last call's fits, for diagnostics
 
     def _state(self, record: ObjectRecord) -> tuple[np.ndarray, ObjectModel, float]:
@@ -293,7 +294,12 @@ class RGBDDetector(Detector):
         self, frame: Frame, record: ObjectRecord, *, prior: np.ndarray | None = None
     ) -> list[Detection]:
         """The target's detections in `frame`, best first; [] when it is not in view. The
-        stages' milliseconds of the last call are in `timings_ms`."""
+        stages' milliseconds of the last call are in `timings_ms` (wall clock): "segments",
+        "appearance" (the colour table and the candidates), "fit" (every fit, refit and
+        refinement) and "total"; within "fit", summed over the fits: "fit: observe" (the
+        piece's depth read for the search), "fit: search" (the short search), "fit: draw"
+        (the model drawn into the frame, `_explained`), "fit: agreement" (the colours
+        carried into the references) and "fit: refine" (the refinement's fine stage)."""
         if not isinstance(frame, Frame):
             raise InvalidInputError(f"frame must be a Frame, got {type(frame).__name__}")
         if frame.depth is None or not (frame.depth > 0).any():
@@ -313,6 +319,7 @@ class RGBDDetector(Detector):
                     f"prior must be a finite [4, 4] T_cam_obj, got {prior!r:.60}"
                 )
         timings: dict[str, float] = {}
+        self._timings = timings  # the steps below add their parts (`_fit`, `_judge`)
         self._observations = {}
         with stopwatch(timings, "total"):
             table, model, plain = self._state(record)
@@ -466,10 +473,12 @@ class RGBDDetector(Detector):
             seeds = None
         else:
             seeds = prior if prior.ndim == 3 else prior[None]
-        obs = self._observe(query, record, piece, self._fitter.config)
+        with stopwatch(self._timings, "fit: observe"):
+            obs = self._observe(query, record, piece, self._fitter.config)
         if isinstance(obs, str):
             return None
-        est = self._fitter.search(query, record, seeds, observation=obs)
+        with stopwatch(self._timings, "fit: search"):
+            est = self._fitter.search(query, record, seeds, observation=obs)
         if not est.ok:
             return None
         T = np.asarray(est.T_cam_obj, dtype=np.float64)
@@ -489,13 +498,15 @@ class RGBDDetector(Detector):
     ) -> _Fit | None:
         """The fit of the model at pose T [4, 4] to `piece`: its explained mask and its
         features (None where it explains too little)."""
-        mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
+        with stopwatch(self._timings, "fit: draw"):
+            mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
         if np.count_nonzero(mask) < self.config.min_area_px:
             return None
         colour_score = float(colour[_mask_pixels(mask)].mean())  # colour[mask], from its box
         piece_px = np.count_nonzero(piece)
         piece_explained = float(np.count_nonzero(mask & piece) / max(piece_px, 1))
-        agree, chance, seen = self._agreement(frame, record, model, mask, T)
+        with stopwatch(self._timings, "fit: agreement"):
+            agree, chance, seen = self._agreement(frame, record, model, mask, T)
         features = {
             "colour": colour_score,
             "confirmed": confirmed,
@@ -532,7 +543,8 @@ class RGBDDetector(Detector):
         if isinstance(obs, str):
             return None
         A, b = (x[None] for x in from_T_cam_obj(fit.T_cam_obj))
-        fine = fine_stage(obs, index, A, b, cfg)
+        with stopwatch(self._timings, "fit: refine"):
+            fine = fine_stage(obs, index, A, b, cfg)
         T = to_T_cam_obj(fine.A[0], fine.b[0])
         if implausible_pose(T, frame.K, query.detection, record) is not None:
             return None
