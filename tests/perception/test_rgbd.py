@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -106,6 +107,45 @@ def test_same_inputs_give_the_same_estimate(lblock):
     b = RGBDEstimator().estimate(_query(views[0]), record)
     np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
     assert a.confidence == b.confidence
+
+
+def test_a_search_given_its_observation_is_the_search_that_makes_it(lblock):
+    asset, record, views = lblock
+    est = RGBDEstimator()
+    query = _query(views[0])
+    cfg = est.config
+    obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+    a = est.search(query, record)
+    b = est.search(query, record, observation=obs)
+    np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
+    assert a.confidence == b.confidence
+
+
+def test_observe_reads_the_mask_s_depth_as_over_the_whole_frame(lblock):
+    _, record, _ = lblock
+    h, w = 120, 160
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    v, u = np.mgrid[0:h, 0:w]
+    depth = (0.5 + 0.001 * u + 0.0005 * v).astype(np.float32)  # a tilted plane, no noise
+    depth[50:53, 70:90] = 0.0  # a strip without readings
+    masks = []
+    for rows, cols in ((slice(30, 80), slice(40, 100)), (slice(0, 25), slice(0, 30)),
+                       (slice(100, h), slice(130, w)), (slice(0, h), slice(0, w))):  # fmt: skip
+        m = np.zeros((h, w), bool)
+        m[rows, cols] = True
+        masks.append(m)
+    for mask in masks:
+        query = Query(np.zeros((h, w, 3), np.uint8), K, detection_from_mask(mask), depth)
+        obs = observe(query, record, 1)
+        # The reference: the erosion and the readings over the whole frame.
+        valid = mask & (depth > 0)
+        eroded = cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        rv, ru = np.nonzero(eroded if eroded.sum() >= 10 else valid)
+        z = depth[rv, ru].astype(np.float64)
+        near = np.abs(z - np.median(z)) <= record.box.diagonal
+        ru, rv, z = ru[near], rv[near], z[near]
+        ref = np.stack([(ru - K[0, 2]) * z / K[0, 0], (rv - K[1, 2]) * z / K[1, 1], z], axis=1)
+        np.testing.assert_array_equal(obs.points, ref)
 
 
 def test_a_saved_and_loaded_record_gives_the_same_estimate(estimator, lblock, tmp_path):
