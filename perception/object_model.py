@@ -266,11 +266,14 @@ def _seen_free(
     mask) is not free."""
     free = np.zeros(len(centres), dtype=bool)
     k = 2 * edge_px + 1
+    rest = np.arange(len(centres))  # the cells no view has carved yet: only these are tested
     for view in views:
         seen = view.mask & (view.depth > 0)
         near = cv2.dilate(view.mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         free_to = np.where(seen, view.depth, np.where(near, 0.0, np.inf))
-        free |= in_free_space(centres, view.K, view.T_cam_obj, free_to, tol_m)
+        carved = in_free_space(centres[rest], view.K, view.T_cam_obj, free_to, tol_m)
+        free[rest[carved]] = True
+        rest = rest[~carved]
     return free
 
 
