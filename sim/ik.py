@@ -18,6 +18,7 @@ configuration of its own without building a controller:
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -277,34 +278,89 @@ def site_pose(data: mujoco.MjData, site: int) -> np.ndarray:
 def build_ik_model(
     model: mujoco.MjModel, data: mujoco.MjData, prefix: str, avoid: tuple[str, ...]
 ) -> mujoco.MjModel:
-    """The arm alone at its base pose in the scene, plus static copies of the avoid geoms."""
+    """The arm alone at its base pose in the scene, plus static copies of the avoid geoms.
+
+    Compiled once per process for each base pose and set of avoid geoms (their type, size,
+    pose and mesh; `IK_MODEL_CACHE_SIZE` kept, least recently used dropped first): every grasp
+    of an evaluation builds a controller on a new scene with the same arm and table, and the
+    copy is only ever read (each controller's `mink.Configuration` has its own `MjData`)."""
     scratch = mujoco.MjData(model)
     scratch.qpos[:] = data.qpos
     mujoco.mj_kinematics(model, scratch)
     base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{prefix}link0")
-    spec = mujoco.MjSpec()
-    add_panda(spec, scratch.xpos[base], scratch.xquat[base], prefix=prefix, visual=False)
+    geoms = []
     for name in avoid:
         g = avoid_geom_id(model, name)
         if model.body_weldid[model.geom_bodyid[g]] != 0:
             raise ControlError(f"avoid geom {name!r} moves; only static geoms (a table) work")
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_HFIELD:
+            raise ControlError(f"avoid geom {name!r} is a height field, which is not supported")
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, scratch.geom_xmat[g])
-        kw = {}
+        vert = None
         if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
             m = model.geom_dataid[g]
             adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
-            mesh = spec.add_mesh(name=f"{name}/mesh")
-            mesh.uservert = model.mesh_vert[adr : adr + n].ravel().tolist()
+            vert = model.mesh_vert[adr : adr + n].copy()
+        geoms.append(
+            _AvoidGeom(
+                name, int(model.geom_type[g]), model.geom_size[g].copy(),
+                scratch.geom_xpos[g].copy(), quat, vert,
+            )
+        )  # fmt: skip
+    xpos, xquat = scratch.xpos[base].copy(), scratch.xquat[base].copy()
+    key = (prefix, xpos.tobytes(), xquat.tobytes(), tuple(a.key() for a in geoms))
+    ik_model = _IK_MODELS.get(key)
+    if ik_model is None:
+        ik_model = _compile_ik_model(prefix, xpos, xquat, geoms)
+        _IK_MODELS[key] = ik_model
+        while len(_IK_MODELS) > IK_MODEL_CACHE_SIZE:
+            _IK_MODELS.popitem(last=False)
+    else:
+        _IK_MODELS.move_to_end(key)
+    return ik_model
+
+
+# IK copies kept per process (`build_ik_model`): one per base pose and avoid geoms.
+IK_MODEL_CACHE_SIZE = 8
+_IK_MODELS: OrderedDict[tuple, mujoco.MjModel] = OrderedDict()
+
+
+@dataclass(frozen=True, eq=False)
+class _AvoidGeom:
+    """A static geom the IK keeps the hand off: name, mjtGeom type, size [3], world position
+    [3] and quaternion [4] (wxyz), mesh vertices [V, 3] (meshes only)."""
+
+    name: str
+    type: int
+    size: np.ndarray
+    pos: np.ndarray
+    quat: np.ndarray
+    vert: np.ndarray | None
+
+    def key(self) -> tuple:
+        arrays = (self.size, self.pos, self.quat, self.vert)
+        return (self.name, self.type) + tuple(b"" if a is None else a.tobytes() for a in arrays)
+
+
+def _compile_ik_model(
+    prefix: str, xpos: np.ndarray, xquat: np.ndarray, geoms: list[_AvoidGeom]
+) -> mujoco.MjModel:
+    """The IK copy: the bare arm at base pose (xpos [3], xquat [4]) and the avoid geoms."""
+    spec = mujoco.MjSpec()
+    add_panda(spec, xpos, xquat, prefix=prefix, visual=False)
+    for a in geoms:
+        kw = {}
+        if a.vert is not None:
+            mesh = spec.add_mesh(name=f"{a.name}/mesh")
+            mesh.uservert = a.vert.ravel().tolist()
             kw["meshname"] = mesh.name
-        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_HFIELD:
-            raise ControlError(f"avoid geom {name!r} is a height field, which is not supported")
         spec.worldbody.add_geom(
-            name=name,
-            type=mujoco.mjtGeom(model.geom_type[g]),
-            size=model.geom_size[g].tolist(),
-            pos=scratch.geom_xpos[g].tolist(),
-            quat=quat.tolist(),
+            name=a.name,
+            type=mujoco.mjtGeom(a.type),
+            size=a.size.tolist(),
+            pos=a.pos.tolist(),
+            quat=a.quat.tolist(),
             contype=1,
             conaffinity=1,
             **kw,

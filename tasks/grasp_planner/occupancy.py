@@ -155,9 +155,7 @@ class ArmShape:
         self._chunks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._verts: dict[int, np.ndarray] = {}
         for g in self.all_geoms:
-            A, b, V = _polytope(model, int(g))
-            self._verts[int(g)] = V
-            self._chunks[int(g)] = _plane_chunks(V, A, b)
+            self._verts[int(g)], self._chunks[int(g)] = _shape(model, int(g))
         self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
         # The tested geoms' vertices stacked [V, 3], each row's geom index, each geom's first.
         sizes = [len(self._verts[int(g)]) for g in self.geoms]
@@ -429,6 +427,35 @@ def _plane_chunks(
     d = -np.max(V @ _DOP.T, axis=0)
     out = [(_DOP[:6], d[:6]), (_DOP[6:], d[6:])]
     return out + [(A[i : i + size], b[i : i + size]) for i in range(0, len(A), size)]
+
+
+def _shape(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """Geom g's polytope vertices [V, 3] and its test chunks (`_polytope`, `_plane_chunks`),
+    kept per process under the geom's type, size and mesh vertices (read-only arrays): each
+    grasp plans on a new scene with the same arm, and its meshes' hulls cost most of an
+    `ArmShape`."""
+    kind = int(model.geom_type[g])
+    mesh = b""
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        m = model.geom_dataid[g]
+        adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
+        mesh = model.mesh_vert[adr : adr + n].tobytes()
+    key = (kind, model.geom_size[g].tobytes(), mesh)
+    shape = _SHAPES.get(key)
+    if shape is None:
+        A, b, V = _polytope(model, g)
+        chunks = _plane_chunks(V, A, b)
+        for a in (V, *(x for chunk in chunks for x in chunk)):
+            a.flags.writeable = False
+        shape = _SHAPES[key] = (V, chunks)
+        while len(_SHAPES) > _SHAPE_CACHE_SIZE:
+            _SHAPES.pop(next(iter(_SHAPES)))
+    return shape
+
+
+# Arm geom shapes kept per process (`_shape`): the Panda has about 20 collision geoms.
+_SHAPE_CACHE_SIZE = 128
+_SHAPES: dict[tuple, tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]] = {}
 
 
 def _polytope(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
