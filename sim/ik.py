@@ -131,8 +131,8 @@ def arm_kinematics(
         model=ik_model,
         frame_task=frame_task,
         posture_task=posture_task,
-        configuration_limit=mink.ConfigurationLimit(ik_model),
-        velocity_limit=mink.VelocityLimit(
+        configuration_limit=_JointRangeLimit(ik_model),
+        velocity_limit=_SpeedLimit(
             ik_model, dict(zip(joints, config.joint_speed_limits, strict=True))
         ),
         collision_limit=collision_limit,
@@ -209,6 +209,47 @@ def _error(
     configuration: mink.Configuration, kinematics: ArmKinematics, T: np.ndarray
 ) -> PoseError:
     return pose_error(site_pose(configuration.data, kinematics.site), T)
+
+
+class _JointRangeLimit(mink.ConfigurationLimit):
+    """mink's joint range limit for hinge and slide joints, its constant G built once: the
+    same (G, h) as mink's, without stacking the projection anew every step (the IK of a grasp
+    takes about a thousand steps)."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        super().__init__(model)
+        if len(self._ball_qposadr) or self.projection_matrix is None:
+            raise ControlError("the IK copy's joints must be hinges or slides with ranges")
+        self._G = np.vstack([self.projection_matrix, -self.projection_matrix])
+        self._G.flags.writeable = False
+        self._up = np.empty(model.nv)
+        self._down = np.empty(model.nv)
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> Constraint:
+        del dt  # a position limit
+        q = configuration.q
+        mujoco.mj_differentiatePos(self.model, self._up, 1.0, q, self.upper)
+        mujoco.mj_differentiatePos(self.model, self._down, 1.0, self.lower, q)
+        h = np.hstack([self.gain * self._up[self.indices], self.gain * self._down[self.indices]])
+        return Constraint(G=self._G, h=h)
+
+
+class _SpeedLimit(mink.VelocityLimit):
+    """mink's joint speed limit, its (G, h) built once per dt (they depend on nothing else)."""
+
+    def __init__(self, model: mujoco.MjModel, velocities: dict[str, float]) -> None:
+        super().__init__(model, velocities)
+        self._by_dt: dict[float, Constraint] = {}
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> Constraint:
+        c = self._by_dt.get(dt)
+        if c is None:
+            c = super().compute_qp_inequalities(configuration, dt)
+            for a in c:
+                if a is not None:
+                    a.flags.writeable = False
+            self._by_dt[dt] = c
+        return c
 
 
 class ClearanceLimit(mink.CollisionAvoidanceLimit):

@@ -360,6 +360,27 @@ def _unpack(keys: np.ndarray, vox: float) -> np.ndarray:
 def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points [N, 3] of the view's valid pixels within the workspace, and the camera
     centre [3]."""
+    T = np.asarray(view.T_world_cam, dtype=np.float64)
+    xyz = _valid_points(view, cfg)
+    centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
+    near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
+    return xyz[near], T[:3, 3].copy()
+
+
+def _valid_points(view: DepthView, cfg: OccupancyConfig) -> np.ndarray:
+    """World points [N, 3] (read-only) of the view's valid pixels (every `pixel_stride`-th,
+    depth > 0, finite, under `max_range_m`). The last view's are kept, under a copy of its
+    depth, K, T_world_cam and the settings: an episode plans a grasp for each estimator from
+    the same depth image, and only the workspace around each estimate differs."""
+    key = (cfg.pixel_stride, cfg.max_range_m)
+    last = _LAST_POINTS.get("view")
+    if last is not None:
+        depth, K, T, last_key, xyz = last
+        if (
+            last_key == key and np.array_equal(K, view.K)
+            and np.array_equal(T, view.T_world_cam) and np.array_equal(depth, view.depth)
+        ):  # fmt: skip
+            return xyz
     depth = np.asarray(view.depth, dtype=np.float64)
     K = np.asarray(view.K, dtype=np.float64)
     T = np.asarray(view.T_world_cam, dtype=np.float64)
@@ -370,9 +391,14 @@ def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np
     z, u, v = z[ok], u[ok], v[ok]
     cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
     xyz = cam @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
-    centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
-    near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
-    return xyz[near], T[:3, 3].copy()
+    xyz.flags.writeable = False
+    _LAST_POINTS["view"] = (np.array(view.depth), K.copy(), T.copy(), key, xyz)
+    return xyz
+
+
+# The last view's valid points (`_valid_points`): copies of its depth, K and T_world_cam,
+# the settings, the points.
+_LAST_POINTS: dict[str, tuple] = {}
 
 
 def _support_height(z: np.ndarray, cfg: OccupancyConfig) -> float:
