@@ -53,6 +53,14 @@ class ExecutionConfig:
     high the object must end up above its resting height; hold_s: holding time before judging.
     approach_checks: waypoints along the approach (evenly spaced, besides the pre-grasp pose)
     where a `waypoint` callback is asked; max_corrections: new grasps it may give in all.
+    sleep: let the objects at rest sleep during the attempt (MuJoCo's sleeping islands,
+    `mjENBL_SLEEP`, at the model's `sleep_tolerance`, 1 mm/s by default): a tree still for 10
+    steps drops out of the dynamics and of collision detection with the table and its
+    neighbours until an awake body touches it or its state is set. The arm is actuated and
+    never sleeps, nor does anything touching it (a held object), so what the hand meets
+    behaves as awake; the resting clutter costs nothing. The physics is not bit-identical to
+    the flag off (a sleeping object's last sub-millimetre creep is stopped). The evaluation's
+    grasps turn it on (`tasks.evaluation.grasping.attempt_grasp`).
     """
 
     pregrasp_m: float = 0.10
@@ -62,6 +70,7 @@ class ExecutionConfig:
     hold_s: float = 1.0
     approach_checks: int = 1
     max_corrections: int = 3
+    sleep: bool = False
 
     def __post_init__(self) -> None:
         for key in ("pregrasp_m", "overshoot_m", "lift_m", "success_lift_m", "hold_s"):
@@ -72,6 +81,8 @@ class ExecutionConfig:
             )
         for key in ("approach_checks", "max_corrections"):
             check_int(getattr(self, key), f"ExecutionConfig.{key}", 0, error=ConfigError)
+        if not isinstance(self.sleep, bool):
+            raise ConfigError(f"ExecutionConfig.sleep must be True or False, got {self.sleep!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,6 +211,9 @@ def execute_grasp(
     arm.on_tick = log if previous_tick is None else chain_ticks(previous_tick, log)
     motions: dict[str, MotionResult] = {}
     corrections = 0
+    flags = sim.model.opt.enableflags
+    if config.sleep:
+        sim.model.opt.enableflags = flags | int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     try:
         failed = _reach(arm, T, opening_m, target, config, waypoint, motions)
         if isinstance(failed, int):
@@ -215,6 +229,7 @@ def execute_grasp(
                     break
     finally:
         arm.on_tick = previous_tick
+        sim.model.opt.enableflags = flags
     lift = float(sim.T_world_obj(target)[2, 3]) - rest_z
     both = target in arm.held_bodies()
     between = held_between_pads(sim, target)

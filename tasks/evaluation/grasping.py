@@ -38,6 +38,10 @@ VIDEO_WIDTH = 320  # width of recorded grasp frames (pixels)
 # A failed grasp that raised another object this high (m) lifted it instead of its target: a
 # detection of the neighbour grasped as the target.
 LIFTED_OTHER_M = 0.05
+# The objects at rest sleep while a grasp executes (`tasks.grasp_execution.ExecutionConfig`
+# sleep: MuJoCo's sleeping islands; the arm and what touches it stay awake): about a third of
+# the physics' time per grasp (docs/experiments/scene_cache.md, "Grasp throughput").
+EXECUTION_SLEEP = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,7 +279,7 @@ class GraspAttempt:
     def run(self) -> GraspOutcome:
         """Plan from the estimate, execute (closed loop through `waypoint` when there is a
         re-estimator or a stressor), and judge the result."""
-        from tasks.grasp_execution import execute_grasp
+        from tasks.grasp_execution import ExecutionConfig, execute_grasp
 
         grasp, why = self.plan(self._T_world_obj_est)
         if grasp is None:
@@ -292,7 +296,7 @@ class GraspAttempt:
         t = time.perf_counter()
         outcome = execute_grasp(
             sim, self._arm, grasp.T_world_grasp, grasp.opening_m, target,
-            waypoint=self.waypoint if closed else None,
+            ExecutionConfig(sleep=EXECUTION_SLEEP), waypoint=self.waypoint if closed else None,
         )  # fmt: skip
         # Executing, not estimating: the re-estimates' wall time is their own.
         self.timings["execute"] += time.perf_counter() - t - self.timings.get("reestimate", 0.0)
