@@ -10,6 +10,8 @@ grasp=True, clutter=5)` (procedural objects, 640x480, seed 0), in-process, and r
 stages below, measured by wrapping the functions that do them (stages nest: grasp holds
 grasp_plan, grasp_exec and grasp_arm; grasp_exec holds exec_ik and exec_tick; register holds
 reg_render, reg_fuse and reg_symmetry). Functions a tree lacks are left out of its stages.
+`--no-sleep`: the grasps with every object awake, where a tree can (records comparable with
+a tree from before `tasks.evaluation.grasping.EXECUTION_SLEEP`).
 Prints a table (seconds per episode, each tree's rounds) and the load average, and writes
 benchmarks/results/bench_episode_cpu.json (or --out), with a digest of the records without
 timings per tree (equal digests: the trees gave the same records).
@@ -73,10 +75,17 @@ def _wrap(acc: dict, stage: str, module: str, path: str) -> None:
     setattr(owner, name, timed)
 
 
-def child(episodes: int) -> dict:
-    """This process's tree: CPU seconds per episode by stage, after one warm-up episode."""
+def child(episodes: int, sleep: bool = True) -> dict:
+    """This process's tree: CPU seconds per episode by stage, after one warm-up episode;
+    sleep False: the grasps execute with every object awake (where the tree has the switch,
+    `tasks.evaluation.grasping.EXECUTION_SLEEP`), for records comparable with a tree
+    without it."""
     from tasks.evaluation import episode as ep
+    from tasks.evaluation import grasping
     from tasks.evaluation.config import EvalConfig
+
+    if hasattr(grasping, "EXECUTION_SLEEP"):
+        grasping.EXECUTION_SLEEP = sleep
 
     acc: dict[str, float] = {}
     for stage, (module, path) in STAGES.items():
@@ -109,10 +118,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", help=f"results JSON (default {RESULTS})")
+    parser.add_argument(
+        "--no-sleep", action="store_true", help="grasps with every object awake (records as before)"
+    )
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(child(args.child)))
+        print(json.dumps(child(args.child, sleep=not args.no_sleep)))
         return
     trees = args.trees.split(",")
     runs: dict[str, list[dict]] = {t: [] for t in trees}
@@ -122,7 +134,8 @@ def main() -> None:
             env["PYTHONDONTWRITEBYTECODE"] = "1"
             load = os.getloadavg()[0]
             out = subprocess.run(
-                [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes)],
+                [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes)]
+                + (["--no-sleep"] if args.no_sleep else []),
                 env=env, capture_output=True, text=True, check=False,
             )  # fmt: skip
             if out.returncode != 0:

@@ -297,7 +297,10 @@ def _with_grid(
     # up there is ever used (within a cell's diagonal of its centre, point 0 is as far off as
     # the nearest is). Looking them up exactly took about half the grid's time.
     reach = _GRID_REACH * max(box.diagonal, 40.0 * voxel) + np.sqrt(3.0) * cell
-    dist, nearest = cKDTree(points).query(centres, k=1, distance_upper_bound=reach)
+    # A tree of a few thousand points queried ~10^5 times: the unbalanced, uncompacted build
+    # answers those queries about a fifth faster (the same nearest points).
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    dist, nearest = tree.query(centres, k=1, distance_upper_bound=reach)
     nearest[~np.isfinite(dist)] = 0
     return ObjectModel(
         points=points.astype(np.float32),
