@@ -204,7 +204,8 @@ class _Test:
         min_agreement: float,
         min_decided: float,
     ) -> None:
-        self.tree = cKDTree(pts)
+        # Only distances are read (the same from any tree): the cheaper, unbalanced build.
+        self.tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
         self.sample = pts[:: max(1, math.ceil(len(pts) / max_points))]
         self.tol, self.min_agreement, self.min_decided = tol, min_agreement, min_decided
         self.views = [] if views is None else [_free_space(v, edge_px) for v in views]
