@@ -184,10 +184,18 @@ class ArmShape:
         if len(points) == 0:
             return out
         pos, rot = self.geom_poses(q_arm, opening_m, self.all_geoms)
+        boxes = []
         for g, p, R in zip(self.all_geoms, pos, rot, strict=True):
             world = self._verts[int(g)] @ R.T + p
-            lo, hi = world.min(axis=0) - margin_m, world.max(axis=0) + margin_m
-            near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+            boxes.append((world.min(axis=0) - margin_m, world.max(axis=0) + margin_m))
+        # Only points in the box around every geom's box can be in one (most of a depth
+        # image's points are far from the arm): each geom tests those.
+        lo_all = np.min([lo for lo, _ in boxes], axis=0)
+        hi_all = np.max([hi for _, hi in boxes], axis=0)
+        some = np.flatnonzero(np.all((points >= lo_all) & (points <= hi_all), axis=1))
+        candidates = points[some]
+        for g, p, R, (lo, hi) in zip(self.all_geoms, pos, rot, boxes, strict=True):
+            near = some[np.all((candidates >= lo) & (candidates <= hi), axis=1)]
             if len(near):
                 local = (points[near] - p) @ R
                 out[near[_inside(local, self._chunks[int(g)], margin_m)]] = True
