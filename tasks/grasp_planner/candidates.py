@@ -230,14 +230,14 @@ def grasp_candidates(
                     # Tilted about the closing axis, the hand's back edge dips toward the face:
                     # the pads go less deep.
                     p_obj[j] += s * abs(math.sin(pitch)) * HAND_HALF_Y
-                    za = math.cos(pitch) * z + math.sin(pitch) * np.cross(z, x)
+                    za = math.cos(pitch) * z + math.sin(pitch) * _cross3(z, x)
                     if za[2] > config.max_approach_up:
                         continue
                     p = t + R @ p_obj
                     p[2] = _respect_table(p[2], za, config)
                     T = np.eye(4)
                     T[:3, 0], T[:3, 2] = x, za
-                    T[:3, 1] = np.cross(za, x)
+                    T[:3, 1] = _cross3(za, x)
                     T[:3, 3] = p
                     T = closer_flip(T_ref, T)
                     opening = min(GRIPPER_MAX_OPENING, width + 2 * config.finger_clearance_m)
@@ -263,6 +263,14 @@ def grasp_candidates(
                         )
                     )
     return out, rejected
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors, as np.cross computes it (the same products and differences)
+    without its axis handling, which cost most of the candidates' layout."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def _respect_table(z_site: float, approach: np.ndarray, config: PlannerConfig) -> float:
