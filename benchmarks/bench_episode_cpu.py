@@ -2,8 +2,9 @@
 
 Run: python benchmarks/bench_episode_cpu.py --trees .,/tmp/base [--episodes 5] [--rounds 2]
 
-Each tree runs in its own process with that tree first on PYTHONPATH, the trees taking
-turns round by round so they share the machine's load. A process runs one warm-up episode
+Each tree runs in its own process with that tree first on PYTHONPATH and an eval worker's
+thread limits (`WORKER_ENV`), the trees taking turns round by round so they share the
+machine's load. A process runs one warm-up episode
 (episode 0), then `--episodes` more (1..N) of `EvalConfig(estimators=("oracle", "rgbd"),
 grasp=True, clutter=5)` (procedural objects, 640x480, seed 0), in-process, and reports
 `time.process_time` (every thread of the process) per episode: the whole episode and the
@@ -29,6 +30,10 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results" / "bench_episode_cpu.json"
+# As an eval's pool worker runs (`tasks.evaluation.worker.WORKER_ENV`): one thread for
+# rendering, OpenMP and BLAS. Without it OpenBLAS spins a thread per core on every small
+# matrix product, and its CPU time is several times the single thread's.
+WORKER_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 # stage -> (module, attribute path) of the function whose CPU time it is.
 STAGES = {
     "scene": ("tasks.evaluation.episode", "_build_scene"),
@@ -130,7 +135,7 @@ def main() -> None:
     runs: dict[str, list[dict]] = {t: [] for t in trees}
     for r in range(args.rounds):
         for tree in trees:
-            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()))
+            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), **WORKER_ENV)
             env["PYTHONDONTWRITEBYTECODE"] = "1"
             load = os.getloadavg()[0]
             out = subprocess.run(

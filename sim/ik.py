@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import mink
 import mujoco
 import numpy as np
+import qpsolvers
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 from mink.limits.limit import Constraint
 
@@ -150,8 +151,16 @@ def ik_step(
 ) -> np.ndarray:
     """One differential-IK solve: the joint velocity [nv] (rad/s) that moves `configuration`
     toward its tasks' targets over `dt` s inside `limits` (`mink.solve_ik`, solver daqp).
-    Raises mink.NoSolutionFound when the QP has none."""
-    return mink.solve_ik(configuration, tasks, dt, SOLVER, damping, limits=limits)
+    Raises mink.NoSolutionFound when the QP has none.
+
+    mink.solve_ik's QP and solve, without its joint-limit check (with safety_break off it
+    only logs at debug level, and the configurations here are clipped to the limits): the
+    same velocity, and ~10 us less of the ~110 us a step takes."""
+    problem = mink.build_ik(configuration, tasks, dt, damping, limits)
+    result = qpsolvers.solve_problem(problem, solver=SOLVER)
+    if not result.found:
+        raise mink.NoSolutionFound(SOLVER)
+    return result.x / dt
 
 
 def solve_ik(
