@@ -266,11 +266,14 @@ def _seen_free(
     mask) is not free."""
     free = np.zeros(len(centres), dtype=bool)
     k = 2 * edge_px + 1
+    rest = np.arange(len(centres))  # the cells no view has carved yet: only these are tested
     for view in views:
         seen = view.mask & (view.depth > 0)
         near = cv2.dilate(view.mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         free_to = np.where(seen, view.depth, np.where(near, 0.0, np.inf))
-        free |= in_free_space(centres, view.K, view.T_cam_obj, free_to, tol_m)
+        carved = in_free_space(centres[rest], view.K, view.T_cam_obj, free_to, tol_m)
+        free[rest[carved]] = True
+        rest = rest[~carved]
     return free
 
 
@@ -294,7 +297,10 @@ def _with_grid(
     # up there is ever used (within a cell's diagonal of its centre, point 0 is as far off as
     # the nearest is). Looking them up exactly took about half the grid's time.
     reach = _GRID_REACH * max(box.diagonal, 40.0 * voxel) + np.sqrt(3.0) * cell
-    dist, nearest = cKDTree(points).query(centres, k=1, distance_upper_bound=reach)
+    # A tree of a few thousand points queried ~10^5 times: the unbalanced, uncompacted build
+    # answers those queries about a fifth faster (the same nearest points).
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    dist, nearest = tree.query(centres, k=1, distance_upper_bound=reach)
     nearest[~np.isfinite(dist)] = 0
     return ObjectModel(
         points=points.astype(np.float32),

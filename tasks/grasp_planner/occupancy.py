@@ -155,9 +155,7 @@ class ArmShape:
         self._chunks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._verts: dict[int, np.ndarray] = {}
         for g in self.all_geoms:
-            A, b, V = _polytope(model, int(g))
-            self._verts[int(g)] = V
-            self._chunks[int(g)] = _plane_chunks(V, A, b)
+            self._verts[int(g)], self._chunks[int(g)] = _shape(model, int(g))
         self._names = {int(g): model.geom(int(g)).name or f"geom {int(g)}" for g in ids}
         # The tested geoms' vertices stacked [V, 3], each row's geom index, each geom's first.
         sizes = [len(self._verts[int(g)]) for g in self.geoms]
@@ -186,10 +184,18 @@ class ArmShape:
         if len(points) == 0:
             return out
         pos, rot = self.geom_poses(q_arm, opening_m, self.all_geoms)
+        boxes = []
         for g, p, R in zip(self.all_geoms, pos, rot, strict=True):
             world = self._verts[int(g)] @ R.T + p
-            lo, hi = world.min(axis=0) - margin_m, world.max(axis=0) + margin_m
-            near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+            boxes.append((world.min(axis=0) - margin_m, world.max(axis=0) + margin_m))
+        # Only points in the box around every geom's box can be in one (most of a depth
+        # image's points are far from the arm): each geom tests those.
+        lo_all = np.min([lo for lo, _ in boxes], axis=0)
+        hi_all = np.max([hi for _, hi in boxes], axis=0)
+        some = np.flatnonzero(np.all((points >= lo_all) & (points <= hi_all), axis=1))
+        candidates = points[some]
+        for g, p, R, (lo, hi) in zip(self.all_geoms, pos, rot, boxes, strict=True):
+            near = some[np.all((candidates >= lo) & (candidates <= hi), axis=1)]
             if len(near):
                 local = (points[near] - p) @ R
                 out[near[_inside(local, self._chunks[int(g)], margin_m)]] = True
@@ -362,6 +368,27 @@ def _unpack(keys: np.ndarray, vox: float) -> np.ndarray:
 def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points [N, 3] of the view's valid pixels within the workspace, and the camera
     centre [3]."""
+    T = np.asarray(view.T_world_cam, dtype=np.float64)
+    xyz = _valid_points(view, cfg)
+    centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
+    near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
+    return xyz[near], T[:3, 3].copy()
+
+
+def _valid_points(view: DepthView, cfg: OccupancyConfig) -> np.ndarray:
+    """World points [N, 3] (read-only) of the view's valid pixels (every `pixel_stride`-th,
+    depth > 0, finite, under `max_range_m`). The last view's are kept, under a copy of its
+    depth, K, T_world_cam and the settings: an episode plans a grasp for each estimator from
+    the same depth image, and only the workspace around each estimate differs."""
+    key = (cfg.pixel_stride, cfg.max_range_m)
+    last = _LAST_POINTS.get("view")
+    if last is not None:
+        depth, K, T, last_key, xyz = last
+        if (
+            last_key == key and np.array_equal(K, view.K)
+            and np.array_equal(T, view.T_world_cam) and np.array_equal(depth, view.depth)
+        ):  # fmt: skip
+            return xyz
     depth = np.asarray(view.depth, dtype=np.float64)
     K = np.asarray(view.K, dtype=np.float64)
     T = np.asarray(view.T_world_cam, dtype=np.float64)
@@ -372,9 +399,14 @@ def _back_project(view: DepthView, cfg: OccupancyConfig) -> tuple[np.ndarray, np
     z, u, v = z[ok], u[ok], v[ok]
     cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
     xyz = cam @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
-    centre = np.asarray(view.T_world_obj, dtype=np.float64)[:2, 3]
-    near = np.sum((xyz[:, :2] - centre) ** 2, axis=1) <= cfg.workspace_m**2
-    return xyz[near], T[:3, 3].copy()
+    xyz.flags.writeable = False
+    _LAST_POINTS["view"] = (np.array(view.depth), K.copy(), T.copy(), key, xyz)
+    return xyz
+
+
+# The last view's valid points (`_valid_points`): copies of its depth, K and T_world_cam,
+# the settings, the points.
+_LAST_POINTS: dict[str, tuple] = {}
 
 
 def _support_height(z: np.ndarray, cfg: OccupancyConfig) -> float:
@@ -429,6 +461,35 @@ def _plane_chunks(
     d = -np.max(V @ _DOP.T, axis=0)
     out = [(_DOP[:6], d[:6]), (_DOP[6:], d[6:])]
     return out + [(A[i : i + size], b[i : i + size]) for i in range(0, len(A), size)]
+
+
+def _shape(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """Geom g's polytope vertices [V, 3] and its test chunks (`_polytope`, `_plane_chunks`),
+    kept per process under the geom's type, size and mesh vertices (read-only arrays): each
+    grasp plans on a new scene with the same arm, and its meshes' hulls cost most of an
+    `ArmShape`."""
+    kind = int(model.geom_type[g])
+    mesh = b""
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        m = model.geom_dataid[g]
+        adr, n = model.mesh_vertadr[m], model.mesh_vertnum[m]
+        mesh = model.mesh_vert[adr : adr + n].tobytes()
+    key = (kind, model.geom_size[g].tobytes(), mesh)
+    shape = _SHAPES.get(key)
+    if shape is None:
+        A, b, V = _polytope(model, g)
+        chunks = _plane_chunks(V, A, b)
+        for a in (V, *(x for chunk in chunks for x in chunk)):
+            a.flags.writeable = False
+        shape = _SHAPES[key] = (V, chunks)
+        while len(_SHAPES) > _SHAPE_CACHE_SIZE:
+            _SHAPES.pop(next(iter(_SHAPES)))
+    return shape
+
+
+# Arm geom shapes kept per process (`_shape`): the Panda has about 20 collision geoms.
+_SHAPE_CACHE_SIZE = 128
+_SHAPES: dict[tuple, tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]] = {}
 
 
 def _polytope(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
