@@ -351,9 +351,9 @@ class Layout:
         cls, stage: Stage, placements: list[Placement], config: SceneConfig, parked: list
     ) -> Layout:
         pool = stage.pool
-        pool.reset(stage)
         everything = [*placements, *parked]
         copies = pool.assign([p.asset for p in everything])
+        pool.reset(stage, awake=copies[: len(placements)])
         qpos = pool.data.qpos
         for p, c in zip(placements, copies, strict=False):
             quat = np.array(p.quat, dtype=np.float64)
@@ -376,6 +376,8 @@ class Layout:
     def place(self, p: Placement) -> None:
         """Bring parked body `p.name` into the scene at p's pose (a full mj_forward)."""
         self.placements.append(p)
+        if self.bodies is not None:
+            self.stage.pool.join_scene(self.bodies[p.name])
         self.sync()
         self.pose_body(p, on_table=False)
 
@@ -495,7 +497,9 @@ class Layout:
             if not _on_table(hull, self.config.table_size, margin=0.0):
                 return f"{p.name} left the table"
         obj_bodies = {self.body_id(p.name) for p in self.placements}
-        for c in self.data.contact[: self.data.ncon]:
+        # A pool's sleeping objects have no contacts computed: look for them as if awake.
+        data = self.data if self.bodies is None else self.stage.pool.contacts(self.data)
+        for c in data.contact[: data.ncon]:
             bodies = {self.model.geom_bodyid[c.geom[0]], self.model.geom_bodyid[c.geom[1]]}
             if bodies & obj_bodies and c.dist < -0.003:
                 return f"interpenetration of {c.dist * 1000:.1f} mm"

@@ -11,9 +11,17 @@ does not use are parked: out of collision (contype and conaffinity 0), out of ev
 pays no compile and no renderer upload for its settling and occluder search; only the final
 scene, with its textures and lights, is compiled (`scenes.builder`).
 
+The pool steps with MuJoCo's sleeping islands: parked copies start every layout asleep (no
+physics cost), the scene's objects fall asleep once at rest (velocities under
+`opt.sleep_tolerance` for `mjMINAWAKE` steps; a contact with an awake body wakes them: an
+occluder dropped among them), so settling and each occluder's settling step only what moves.
+A sleeping tree has no contacts computed, so the layout checks look for interpenetration in
+a second MjData with sleeping off (`contacts`).
+
 What a layout computes depends only on the pool's model, which is a function of the object
 set and the stage's physics settings (`pool_for`'s key), and on the state the layout sets,
-which `mj_resetData` clears first: the same seed gives the same scene whatever the worker
+which `mj_resetData` clears first (the sleep state included; the sleep policies are set at
+every reset): the same seed gives the same scene whatever the worker
 built before. The settled poses differ in their last bits from those of a model holding only
 the scene's objects (a larger model's solver), so scenes of a pooled object set are not those
 of a fresh compile.
@@ -58,6 +66,11 @@ _PARK_Z = FLOOR_Z - 2.0
 POOL_PER_OCCLUDER = 3
 
 _LOCAL = threading.local()
+# Sleep policy of the copies a layout uses: at rest they sleep (MuJoCo's islands), so a
+# settled object costs nothing while the rest settles or an occluder drops.
+_SCENE_SLEEP = int(mujoco.mjtSleepPolicy.mjSLEEP_ALLOWED)
+_PARKED_SLEEP = int(mujoco.mjtSleepPolicy.mjSLEEP_INIT)
+_SLEEP = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
 
 
 @dataclass(eq=False)
@@ -89,7 +102,8 @@ class ObjectPool:
         for _ in range(copies):
             for i, asset in enumerate(self.assets):
                 name = f"pool{len(names)}"
-                body = add_object(spec, asset, name, pos=(0.0, 0.0, _PARK_Z), textures=False)
+                # Compiled at its parking slot: mj_resetData puts it there, asleep (below).
+                body = add_object(spec, asset, name, pos=_park_pos(len(names)), textures=False)
                 for j, mesh in enumerate(proxies[i]):
                     body.add_geom(
                         name=f"{name}/proxy{j}", type=mujoco.mjtGeom.mjGEOM_MESH,
@@ -100,7 +114,14 @@ class ObjectPool:
         self.model = model = spec.compile()
         # Segmentation draws without multisampling (see scenes.occlusion._Probe).
         model.vis.quality.offsamples = 0
+        # Sleeping trees (MuJoCo's islands): a copy a layout does not use starts asleep at
+        # every reset (policy INIT) and costs the physics nothing; MuJoCo wakes it when a
+        # layout moves it. The scene's objects fall asleep once at rest (a contact with an
+        # awake tree wakes them); the stage's trees (the robot) never sleep.
+        model.opt.enableflags |= _SLEEP
+        model.tree_sleep_policy[:] = int(mujoco.mjtSleepPolicy.mjSLEEP_NEVER)
         self.data = mujoco.MjData(model)
+        self._check = mujoco.MjData(model)  # for `contacts`
         self.copies: dict[ObjectAsset, list[_Copy]] = {a: [] for a in self.assets}
         for i, name in names:
             b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
@@ -117,6 +138,7 @@ class ObjectPool:
                 )
             )
         self._all = self.copies_all = [c for cs in self.copies.values() for c in cs]
+        self._copy_trees = np.array([model.body_treeid[c.body] for c in self._all])
         self._contype = model.geom_contype.copy()
         self._conaffinity = model.geom_conaffinity.copy()
         self._group = model.geom_group.copy()
@@ -124,8 +146,14 @@ class ObjectPool:
         self._renderer: Renderer | None = None
         self._renderer_size: tuple[int, int] | None = None
 
-    def reset(self, stage: Stage) -> None:
-        """Clear the state (mj_resetData) and put the scene camera where `stage` has it."""
+    def reset(self, stage: Stage, awake: Sequence[_Copy] = ()) -> None:
+        """Clear the state (mj_resetData: every copy at its parking slot, at rest, asleep
+        but the scene's copies `awake`, which sleep only once at rest) and put the scene
+        camera where `stage` has it."""
+        policy = self.model.tree_sleep_policy
+        policy[self._copy_trees] = _PARKED_SLEEP
+        for c in awake:
+            policy[self.model.body_treeid[c.body]] = _SCENE_SLEEP
         mujoco.mj_resetData(self.model, self.data)
         cam = stage.spec.camera(stage.camera)
         quat = np.array(cam.quat, dtype=np.float64)
@@ -133,15 +161,23 @@ class ObjectPool:
         self.model.cam_pos[self._camera] = np.asarray(cam.pos, dtype=np.float64)
         self.model.cam_quat[self._camera] = quat
         self.model.cam_fovy[self._camera] = float(cam.fovy)
-        for k, c in enumerate(self._all):
-            self._park(k, c)
 
-    def _park(self, k: int, c: _Copy) -> None:
-        """Put copy `c` at rest far below the floor (slot k; it collides with nothing)."""
-        self.data.qpos[c.qposadr : c.qposadr + 7] = (
-            -1.5 - 0.5 * (k % 8), -1.5 - 0.5 * (k // 8), _PARK_Z, 1.0, 0.0, 0.0, 0.0,
-        )  # fmt: skip
-        self.data.qvel[c.dofadr : c.dofadr + 6] = 0.0
+    def contacts(self, data: mujoco.MjData) -> mujoco.MjData:
+        """An MjData at `data`'s positions with every contact found as if no tree slept
+        (MuJoCo computes no contact of a sleeping tree); valid until the next call."""
+        m, d = self.model, self._check
+        d.qpos[:] = data.qpos
+        flags = m.opt.enableflags
+        m.opt.enableflags = flags & ~_SLEEP
+        try:
+            mujoco.mj_fwdPosition(m, d)
+        finally:
+            m.opt.enableflags = flags
+        return d
+
+    def join_scene(self, c: _Copy) -> None:
+        """Copy `c` joins the scene: it sleeps only once at rest, as the scene's objects."""
+        self.model.tree_sleep_policy[self.model.body_treeid[c.body]] = _SCENE_SLEEP
 
     def assign(self, assets: Sequence[ObjectAsset]) -> list[_Copy]:
         """A distinct copy for each of `assets`, in order (the first free copy of each)."""
@@ -221,6 +257,12 @@ def pool_for(config: SceneConfig) -> ObjectPool | None:
     while len(pools) > POOLS_PER_THREAD:
         pools.popitem(last=False)[1].close()
     return pool
+
+
+def _park_pos(k: int) -> tuple[float, float, float]:
+    """Parking slot k: far below the floor, behind the robot (a parked copy collides with
+    nothing and is drawn by no renderer)."""
+    return (-1.5 - 0.5 * (k % 8), -1.5 - 0.5 * (k // 8), _PARK_Z)
 
 
 def _close_all(pools: OrderedDict) -> None:

@@ -89,7 +89,7 @@ def test_parked_copies_neither_collide_nor_show(folders):
         assert world.problem(config.settle_tol) is None
     placed = {pooled.body_id(p.name) for p in placements}
     parked = {c.body for c in pool.copies_all} - placed
-    d = pooled.data
+    d = pool.contacts(pooled.data)  # the objects sleep: their contacts as if awake
     touching = {int(pooled.model.geom_bodyid[g]) for c in d.contact[: d.ncon] for g in c.geom}
     assert not touching & parked
     # Each placed object covers the same pixels in both models: nothing parked is drawn.
@@ -105,6 +105,54 @@ def test_parked_copies_neither_collide_nor_show(folders):
     for m_fresh, m_pooled in zip(*masks, strict=True):
         assert m_fresh.sum() > 0
         assert np.mean(m_fresh != m_pooled) < 0.002  # the poses agree to the solver's last bits
+
+
+def test_resting_objects_and_parked_copies_sleep_and_their_contacts_are_checked(folders):
+    config = _config(folders[0])
+    pool = pool_for(config)
+    rng = np.random.default_rng(4)
+    stage = dataclasses.replace(build_stage(config, rng), pool=pool)
+    placements = sample_layout(list(config.objects[:2]), config, rng)
+    world = Layout.create(stage, placements, config)
+    m, d = world.model, world.data
+    trees = {p.name: m.body_treeid[world.body_id(p.name)] for p in placements}
+    placed = set(trees.values())
+    parked = [m.body_treeid[c.body] for c in pool.copies_all if m.body_treeid[c.body] not in placed]
+    assert parked and np.all(d.tree_asleep[parked] >= 0)  # asleep from the reset
+    assert np.all(d.tree_asleep[list(placed)] < 0)  # dropped: awake
+    world.settle(config.settle_time, config.settle_tol)
+    assert np.all(d.tree_asleep[list(placed)] >= 0)  # at rest: asleep
+    assert np.all(d.tree_asleep[parked] >= 0)
+    # MuJoCo computes no contact of a sleeping tree; the layout's check finds them all.
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    for data, expect in ((d, False), (pool.contacts(d), True)):
+        geoms = {int(g) for c in data.contact[: data.ncon] if table in c.geom for g in c.geom}
+        bodies = {int(m.geom_bodyid[g]) for g in geoms}
+        for p in placements:
+            assert (world.body_id(p.name) in bodies) is expect
+    assert world.problem(config.settle_tol) is None
+    assert np.all(d.tree_asleep[list(placed)] >= 0)  # the check woke nothing
+
+
+def test_an_interpenetration_among_sleeping_objects_is_found(folders):
+    config = _config(folders[0])
+    pool = pool_for(config)
+    rng = np.random.default_rng(6)
+    stage = dataclasses.replace(build_stage(config, rng), pool=pool)
+    a, b = sample_layout(list(config.objects[:2]), config, rng)
+    pos = np.array([a.pos[0] + 0.01, a.pos[1], b.pos[2]])  # 1 cm from a: deep in it
+    b = Placement(b.name, b.asset, pos, b.quat, b.hull)
+    m = pool.model
+    off = int(mujoco.mjtDisableBit.mjDSBL_GRAVITY) | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    m.opt.disableflags |= off  # no force moves them: they fall asleep where they overlap
+    try:
+        world = Layout.create(stage, [a, b], config)
+        mujoco.mj_step(m, world.data, nstep=2 * mujoco.mjMINAWAKE)
+    finally:
+        m.opt.disableflags &= ~off
+    trees = [m.body_treeid[world.body_id(p.name)] for p in (a, b)]
+    assert np.all(world.data.tree_asleep[trees] >= 0)
+    assert "interpenetration" in world.problem(config.settle_tol)
 
 
 def test_a_changed_object_file_gives_a_new_pool_and_its_scene(tmp_path):
