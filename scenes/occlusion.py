@@ -268,13 +268,22 @@ def _occlude(
         # A target pixel is seen among the objects with the candidate iff it is seen among
         # them without it (one render per try) and with the candidate alone in front (two
         # objects per candidate render): the count of the render of all, in fewer triangles.
+        # Only the pixels of the target's box are drawn: it has none outside.
         target_geoms = world.proxy_geoms(target)
-        others = fast.target_mask(world, target, _proxies(world, world.placements))
+        box = fast.box(world, target_geoms)
+        if box is None:
+            others = None
+        else:
+            others = fast.target_mask(world, target, _proxies(world, world.placements), box)
         scores = []
         for p in candidates:
+            if others is None:
+                scores.append(0.0)
+                continue
             world.pose_body(p, on_table=True)
             pair = np.concatenate([target_geoms, world.proxy_geoms(p.name)])
-            scores.append(int((others & fast.target_mask(world, target, pair)).sum()) / alone)
+            mask = fast.target_mask(world, target, pair, box)
+            scores.append(int((others & mask).sum()) / alone)
             world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
@@ -378,20 +387,27 @@ class _Probe:
             self.renderer.close()
 
     def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
-        """Pixels of each of `names` seen in the scene, from one render."""
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera)
-        return {n: int(np.isin(ids, world.object_geoms(n)).sum()) for n in names}
+        """Pixels of each of `names` seen in the scene, from one render of the box that
+        holds all their boxes (`screen_box`; none of their pixels is outside it)."""
+        geoms = {n: world.object_geoms(n) for n in names}
+        box = self.box(world, np.concatenate(list(geoms.values())))
+        if box is None:
+            return {n: 0 for n in names}
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera, box=box)
+        return {n: int(np.isin(ids, g).sum()) for n, g in geoms.items()}
 
-    def target_mask(self, world: Layout, name: str, only: np.ndarray) -> np.ndarray:
-        """Pixels [H, W] bool where `name` is seen when only the geoms `only` are drawn (the
-        table, the floor and the robot left out: an approximation for scoring candidates,
-        their many triangles cost time)."""
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only)
+    def target_mask(
+        self, world: Layout, name: str, only: np.ndarray, box: tuple[int, int, int, int]
+    ) -> np.ndarray:
+        """Pixels [v1 - v0, u1 - u0] bool of `box` where `name` is seen when only the geoms
+        `only` are drawn (the table, the floor and the robot left out: an approximation for
+        scoring candidates, their many triangles cost time)."""
+        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only, box=box)
         return np.isin(ids, self._geoms(world, name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
         geoms = self._geoms(world, name)
-        box = self._box(world, geoms)
+        box = self.box(world, geoms)
         if box is None:
             return 0
         ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms, box=box)
@@ -401,7 +417,7 @@ class _Probe:
         """Pixels of each of `names` rendered alone: several objects in one render where
         their boxes (`screen_box`) are disjoint, each counted inside its own box, where no
         other object of the render can draw; the counts of one render per object."""
-        boxes = {n: self._box(world, self._geoms(world, n)) for n in names}
+        boxes = {n: self.box(world, self._geoms(world, n)) for n in names}
         out = {n: 0 for n in names}
         groups: list[list[str]] = []
         for n in names:
@@ -434,7 +450,7 @@ class _Probe:
         without the objects whose boxes miss that one: a geom covers no pixel outside its box
         and depth testing is per pixel, so the counts are those of the whole image."""
         geoms = world.object_geoms(name)
-        box = self._box(world, geoms)
+        box = self.box(world, geoms)
         if box is None:
             return 0.0
         cam = world.stage.camera
@@ -452,13 +468,14 @@ class _Probe:
         near = [
             world.object_geoms(n)
             for n in objects
-            if n == name or _meets(self._box(world, world.object_geoms(n)), box)
+            if n == name or _meets(self.box(world, world.object_geoms(n)), box)
         ]
         only = np.concatenate([stage, *near])
         ids = segment_geoms(self.renderer, world.data, cam, only=only, box=box)
         return int(np.isin(ids, geoms).sum()) / alone
 
-    def _box(self, world: Layout, geoms: np.ndarray) -> tuple[int, int, int, int] | None:
+    def box(self, world: Layout, geoms: np.ndarray) -> tuple[int, int, int, int] | None:
+        """`screen_box` of `geoms` in this probe's image (None: off the image)."""
         cam = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, world.stage.camera)
         w, h = self.renderer.width, self.renderer.height
         return screen_box(world.model, world.data, cam, geoms, w, h)

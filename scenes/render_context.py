@@ -7,6 +7,8 @@ size (`_CONTEXTS_PER_THREAD` at most), so only the upload is paid per model; `Re
 renders the same model at another size from the same upload (what a separate renderer of
 that size draws: MuJoCo always draws into the model's offscreen buffer with a viewport of the
 requested size). The images are those of a plain `mujoco.Renderer`, byte for byte.
+`Renderer.render_geom_ids` decodes segmentation in one look-up and, given a pixel box, draws
+only that box (the frustum cut to it), at a fraction of a whole image's cost.
 
 A GL context must not cross a fork: create renderers in the process that uses them (the
 evaluation's pools and the data workers use the spawn start method); a forked child gets a
@@ -52,6 +54,26 @@ def _gl_context(width: int, height: int):
     while len(contexts) > _CONTEXTS_PER_THREAD:
         contexts.popitem(last=False)  # freed when the last renderer on it is gone
     return gl
+
+
+def _cut_frustum(
+    scene: mujoco.MjvScene, width: int, height: int, box: tuple[int, int, int, int]
+) -> list[tuple[float, float, float, float]]:
+    """Cut the scene's cameras' frusta (as `mjr_render` reads them for a width x height
+    viewport) to the pixel box (u0, v0, u1, v1), top row 0, for a viewport of the box's
+    size; returns each camera's (center, width, bottom, top) before, to restore."""
+    u0, v0, u1, v1 = box
+    saved = []
+    for cam in scene.camera:
+        bottom, top = float(cam.frustum_bottom), float(cam.frustum_top)
+        half = float(cam.frustum_width) or 0.5 * width / height * (top - bottom)
+        left = float(cam.frustum_center) - half
+        saved.append((cam.frustum_center, cam.frustum_width, bottom, top))
+        du, dv = 2.0 * half / width, (top - bottom) / height
+        cam.frustum_center = left + 0.5 * (u0 + u1) * du
+        cam.frustum_width = 0.5 * (u1 - u0) * du
+        cam.frustum_bottom, cam.frustum_top = top - v1 * dv, top - v0 * dv
+    return saved
 
 
 class Renderer(mujoco.Renderer):
@@ -112,19 +134,22 @@ class Renderer(mujoco.Renderer):
         general (id, type) decoding.
 
         box: (u0, v0, u1, v1), pixel columns u0 <= u < u1 and rows v0 <= v < v1 (top row 0),
-        within the image: only those pixels are read back and decoded ([v1 - v0, u1 - u0]),
-        the same ids as that crop of the whole image."""
+        within the image: only those pixels are drawn, read back and decoded
+        ([v1 - v0, u1 - u0]): a viewport of the box's size with the camera's frustum cut to
+        it, so that each pixel samples the ray it samples in the whole image (the same ids
+        but where a triangle's edge passes within the rasteriser's sub-pixel precision of a
+        pixel centre, ~1/256 px: `tests/scenes/test_render_context.py`)."""
         if self._mjr_context is None:
             raise RuntimeError("render cannot be called after close.")
         u0, v0, u1, v1 = (0, 0, self._width, self._height) if box is None else box
         if not (0 <= u0 < u1 <= self._width and 0 <= v0 < v1 <= self._height):
             raise ValueError(f"box {box} is not within the {self._width}x{self._height} image")
         crop = self._gl_context is None and box is not None  # rows top down: crop after
-        if self._gl_context is None or box is None:
-            rect = self._rect
-        else:  # GL rows go bottom up
-            rect = mujoco.MjrRect(u0, self._height - v1, u1 - u0, v1 - v0)
         scene = self._scene
+        viewport, frustum = self._rect, None
+        if not crop and (u1 - u0, v1 - v0) != (self._width, self._height):
+            viewport = mujoco.MjrRect(0, 0, u1 - u0, v1 - v0)
+            frustum = _cut_frustum(scene, self._width, self._height, (u0, v0, u1, v1))
         flags = scene.flags.copy()
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -132,11 +157,15 @@ class Renderer(mujoco.Renderer):
             if self._gl_context is not None:
                 self._gl_context.make_current()
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
-            mujoco.mjr_render(self._rect, scene, self._mjr_context)
-            rgb = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
-            mujoco.mjr_readPixels(rgb, None, rect, self._mjr_context)
+            mujoco.mjr_render(viewport, scene, self._mjr_context)
+            rgb = np.empty((viewport.height, viewport.width, 3), dtype=np.uint8)
+            mujoco.mjr_readPixels(rgb, None, viewport, self._mjr_context)
         finally:
             np.copyto(scene.flags, flags)
+            if frustum is not None:
+                for cam, saved in zip(scene.camera, frustum, strict=True):
+                    cam.frustum_center, cam.frustum_width = saved[0], saved[1]
+                    cam.frustum_bottom, cam.frustum_top = saved[2], saved[3]
         ngeom = scene.ngeom
         table = np.full(ngeom + 1, -1, dtype=np.int32)  # segment id + 1 -> geom id
         for g in scene.geoms[:ngeom]:

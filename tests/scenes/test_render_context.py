@@ -76,3 +76,30 @@ def test_a_size_over_the_offscreen_buffer_is_a_value_error(scenes):
     model = scenes[0].model
     with pytest.raises(ValueError, match="offscreen buffer"):
         Renderer(model, 72, model.vis.global_.offwidth + 1)
+
+
+def test_a_boxed_render_draws_the_ids_of_that_crop_of_the_whole_image(scenes):
+    model = scenes[0].model
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    mujoco.mj_forward(model, data)
+    rng = np.random.default_rng(0)
+    with Renderer(model, 72, 96) as full:
+        for r in (full, full.view(36, 48)):
+            r.update_scene(data, "scene")
+            whole = r.render_geom_ids()
+            assert len(np.unique(whole)) > 3  # table, floor, objects: something to compare
+            frustum = [(c.frustum_center, c.frustum_width) for c in r.scene.camera]
+            differ = total = 0
+            for _ in range(30):
+                u0, u1 = sorted(int(x) for x in rng.choice(r.width + 1, 2, replace=False))
+                v0, v1 = sorted(int(x) for x in rng.choice(r.height + 1, 2, replace=False))
+                got = r.render_geom_ids((u0, v0, u1, v1))
+                want = whole[v0:v1, u0:u1]
+                assert got.shape == want.shape
+                differ, total = differ + int((got != want).sum()), total + want.size
+            # A pixel centre within the rasteriser's sub-pixel precision of an edge may fall
+            # on the other side: a few pixels in ten thousands at most.
+            assert differ <= max(2, total // 5000)
+            assert [(c.frustum_center, c.frustum_width) for c in r.scene.camera] == frustum
+            np.testing.assert_array_equal(r.render_geom_ids(), whole)  # the camera restored
