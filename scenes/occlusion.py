@@ -280,11 +280,13 @@ def _occlude(
             if others is None:
                 scores.append(0.0)
                 continue
+            # Kinematics only, and no restore between candidates: a render draws the target
+            # and this candidate alone, so where an earlier candidate was left does not matter.
             world.pose_body(p, on_table=True)
             pair = np.concatenate([target_geoms, world.proxy_geoms(p.name)])
             mask = fast.target_mask(world, target, pair, box)
             scores.append(int((others & mask).sum()) / alone)
-            world.restore(before)
+        world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
         if len(inside):
