@@ -24,8 +24,10 @@ from sim.simulation import Simulation
 from tasks.evaluation import episode as ep
 from tasks.evaluation.config import EvalConfig, episode_seed
 
-# Where a mesh file's path is recorded: the only model fields that may differ.
-_PATH_FIELDS = {"paths", "npaths", "mesh_pathadr", "narena", "nbuffer"}
+# Where a mesh or texture file's path is recorded: the only model fields that may differ.
+_PATH_FIELDS = {
+    "paths", "npaths", "mesh_pathadr", "tex_pathadr", "tex_contenttypeadr", "narena", "nbuffer",
+}  # fmt: skip
 
 
 def model_digest(model) -> str:

@@ -183,7 +183,11 @@ def add_object(
                 height=vm.texture.shape[0],
                 nchannel=3,
             )
-            tex.data = np.ascontiguousarray(vm.texture).tobytes()
+            png = None if files is None else _texture_file(vm)
+            if png is not None:
+                tex.file, tex.content_type = png, "image/png"
+            else:
+                tex.data = np.ascontiguousarray(vm.texture).tobytes()
             material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
             material.rgba = [1.0, 1.0, 1.0, 1.0]
         else:
@@ -291,6 +295,52 @@ def _mesh_files(asset: ObjectAsset) -> tuple[tuple[str, ...], tuple[str, ...]] |
     return files
 
 
+_TEXTURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _texture_file(vm: VisualMesh) -> str | None:
+    """The visual mesh's texture as a PNG file in the mesh cache (`mesh_cache_dir`, named by
+    the SHA-256 of its pixels), or None when the folder cannot be written.
+
+    Why a file: MuJoCo keeps a texture read from a file in the same cache as meshes, so a
+    compile copies it from there, where an in-memory texture is copied into the spec (about
+    2 ms for a 1024 x 1024 one) and again by the compiler at every scene. Same pixels in the
+    model (PNG is lossless: tests/scenes/test_asset_cache.py). Checked for existence at
+    every call, as the meshes."""
+    path = _TEXTURES.get(vm)
+    if path is not None and os.path.exists(path):
+        return path
+    rgb = np.ascontiguousarray(vm.texture, dtype=np.uint8)
+    digest = hashlib.sha256(repr(rgb.shape).encode() + rgb.tobytes()).hexdigest()[:32]
+    folder = mesh_cache_dir()
+    path = str(folder / f"{digest}.png")
+    try:
+        if not os.path.exists(path):
+            import cv2
+
+            ok, png = cv2.imencode(".png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            if not ok:
+                return None
+            _write_atomic(folder, Path(path), png.tobytes())
+    except OSError:
+        return None
+    _TEXTURES[vm] = path
+    return path
+
+
+def _write_atomic(folder: Path, path: Path, data: bytes) -> None:
+    """Write `data` to `path` in `folder` so that a concurrent reader sees no half file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as out:
+            out.write(data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def mesh_file(vertices: np.ndarray, faces: np.ndarray | None = None) -> str | None:
     """A mesh (vertices [V, 3], faces [F, 3] or None for a convex hull's points) as a .msh file
     in the mesh cache (`mesh_cache_dir`, content-addressed), for MuJoCo's in-process mesh
@@ -315,15 +365,7 @@ def _write_msh(
     folder = mesh_cache_dir()
     path = folder / f"{hashlib.sha256(data).hexdigest()[:32]}.msh"
     if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as out:
-                out.write(data)
-            os.replace(tmp, path)  # atomic: a concurrent reader sees no half-written file
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        _write_atomic(folder, path, data)
     return str(path)
 
 

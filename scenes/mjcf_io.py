@@ -2,11 +2,12 @@
 
 `MjSpec.to_xml` cannot write in-memory textures ("no support for buffer textures"), so each
 one is written as a PNG into an `assets/` folder beside the XML and referenced by file on a
-copy of the spec. Meshes built from vertex arrays are written inline, and so are the meshes
-`scenes.asset` keeps as files in its mesh cache (a saved scene must not depend on a cache
-folder). The settled object poses are in the bodies' pos/quat and in the keyframe `initial`
-(which also holds the arm's home pose and servo targets): `mj_resetDataKeyframe(model, data,
-0)` restores the scene.
+copy of the spec, as are the textures `scenes.asset` keeps as PNG files in its mesh cache.
+Meshes built from vertex arrays are written inline, and so are the meshes `scenes.asset`
+keeps as files in its mesh cache (a saved scene must not depend on a cache folder). The
+settled object poses are in the bodies' pos/quat and in the keyframe `initial` (which also
+holds the arm's home pose and servo targets): `mj_resetDataKeyframe(model, data, 0)`
+restores the scene.
 """
 
 from __future__ import annotations
@@ -42,11 +43,16 @@ def save_scene(scene: Scene, path: str | Path, copy_files: bool = False) -> Path
     assets = out_dir / ASSETS_DIR
     assets.mkdir(parents=True, exist_ok=True)
     spec = scene.spec.copy()
+    cache = mesh_cache_dir().resolve()
     for i, tex in enumerate(spec.textures):
         data = bytes(tex.data)
-        if not data:
+        if tex.file and Path(tex.file).resolve().parent == cache:  # the cache's PNG
+            image = cv2.imread(tex.file, cv2.IMREAD_UNCHANGED)[..., ::-1]
+        elif not data:
             continue  # a builtin or file texture writes itself
-        image = np.frombuffer(data, dtype=np.uint8).reshape(tex.height, tex.width, tex.nchannel)
+        else:
+            shape = (tex.height, tex.width, tex.nchannel)
+            image = np.frombuffer(data, dtype=np.uint8).reshape(shape)
         rel = f"{ASSETS_DIR}/{i:03d}_{_slug(tex.name)}.png"
         if tex.nchannel == 3:
             image = image[..., ::-1]
@@ -54,9 +60,8 @@ def save_scene(scene: Scene, path: str | Path, copy_files: bool = False) -> Path
             image = image[..., [2, 1, 0, 3]]
         if not cv2.imwrite(str(out_dir / rel), np.ascontiguousarray(image)):
             raise SceneError(f"could not write texture {rel} under {out_dir}")
-        tex.file = rel
+        tex.file, tex.content_type = rel, ""
         tex.data = b""
-    cache = mesh_cache_dir().resolve()
     for mesh in spec.meshes:
         if mesh.file and Path(mesh.file).resolve().parent == cache:
             v, t, f = read_msh(mesh.file)

@@ -1,5 +1,5 @@
-"""Asset caches: collision meshes through MuJoCo's mesh cache compile to the same model as
-inline vertices; loaded objects are kept per process and a changed file is loaded anew."""
+"""Asset caches: meshes and textures through MuJoCo's cache compile to the same model as
+inline arrays; loaded objects are kept per process and a changed file is loaded anew."""
 
 from __future__ import annotations
 
@@ -24,8 +24,13 @@ def cache_home(tmp_path, monkeypatch):
     return tmp_path / "cache"
 
 
-# Where a mesh file's path is recorded: the only fields a file mesh may change.
-_PATH_FIELDS = {"paths", "npaths", "mesh_pathadr", "narena", "nbuffer"}
+# Where a mesh or texture file's path is recorded: the only fields a file may change; and a
+# PNG texture's colour space, which compiles from the file to LINEAR where an in-memory
+# texture keeps AUTO (both drawn as linear: the images are compared instead).
+_PATH_FIELDS = {
+    "paths", "npaths", "mesh_pathadr", "tex_pathadr", "tex_contenttypeadr", "narena", "nbuffer",
+    "tex_colorspace",
+}  # fmt: skip
 
 
 def _model_bytes(model: mujoco.MjModel) -> bytes:
@@ -62,6 +67,18 @@ def test_file_collision_meshes_compile_to_the_model_inline_vertices_give(cache_h
     assert not any(mesh_cache_dir().glob("*.tmp"))
     assert _model_bytes(from_files) == _model_bytes(inline)
     assert _model_bytes(again) == _model_bytes(inline)
+    n_textures = sum(vm.texture is not None for a in imported for vm in a.visual)
+    assert n_textures and len(list(mesh_cache_dir().glob("*.png"))) == n_textures
+    np.testing.assert_array_equal(from_files.tex_data, inline.tex_data)
+    np.testing.assert_array_equal(_image(from_files), _image(inline))
+
+
+def _image(model: mujoco.MjModel) -> np.ndarray:
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    with mujoco.Renderer(model, 48, 64) as renderer:
+        renderer.update_scene(data, 0)
+        return renderer.render().copy()
 
 
 def test_a_removed_cache_file_is_written_again(cache_home):
@@ -73,7 +90,7 @@ def test_a_removed_cache_file_is_written_again(cache_home):
     assert any(mesh_cache_dir().glob("*.msh"))
 
 
-def test_saved_scene_holds_cached_collision_meshes_inline(cache_home, tmp_path):
+def test_saved_scene_holds_cached_meshes_inline_and_textures_beside_it(cache_home, tmp_path):
     assets = tuple(
         dataclasses.replace(make_object(f, 2), source=f"/objects/{f}") for f in ("box", "cylinder")
     )
@@ -84,7 +101,10 @@ def test_saved_scene_holds_cached_collision_meshes_inline(cache_home, tmp_path):
     assert any(m.file for m in scene.spec.meshes)  # built from the cache files
     path = save_scene(scene, tmp_path / "out" / "scene.xml")
     assert ".msh" not in path.read_text()
+    assert any(t.file for t in scene.spec.textures)  # textures from the cache's PNG files
+    assert str(mesh_cache_dir()) not in path.read_text()  # the saved scene needs no cache
     reloaded = mujoco.MjModel.from_xml_path(str(path))
+    np.testing.assert_array_equal(reloaded.tex_data, scene.model.tex_data)
     # XML holds floats to about 7 digits, inline vertices as before.
     np.testing.assert_allclose(reloaded.mesh_vert, scene.model.mesh_vert, atol=1e-6)
     np.testing.assert_allclose(reloaded.body_mass, scene.model.body_mass, rtol=1e-5)
