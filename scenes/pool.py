@@ -22,9 +22,9 @@ What a layout computes depends only on the pool's model, which is a function of 
 set and the stage's physics settings (`pool_for`'s key), and on the state the layout sets,
 which `mj_resetData` clears first (the sleep state included; the sleep policies are set at
 every reset): the same seed gives the same scene whatever the worker
-built before. The settled poses differ in their last bits from those of a model holding only
-the scene's objects (a larger model's solver), so scenes of a pooled object set are not those
-of a fresh compile.
+built before. The settled poses differ from those of a model holding only the scene's objects
+(a larger model's solver, and objects that stop once asleep), so scenes of a pooled object set
+are not those of a fresh compile.
 
 Pools are kept per thread and process (a GL context is bound to its thread), at most
 `POOLS_PER_THREAD`, least recently used dropped first (its renderer freed); object sets larger
