@@ -52,7 +52,13 @@ import numpy as np
 from geometry import check_int, check_number
 from perception.detection import mask_box
 from perception.detectors.base import Detector, Frame
-from perception.detectors.segments import Segments, back_project, segment_frame
+from perception.detectors.segments import (
+    JUMP_M,
+    JUMP_PER_M,
+    Segments,
+    back_project,
+    segment_frame,
+)
 from perception.estimators.base import implausible_pose, stopwatch
 from perception.estimators.rgbd import RGBDEstimator, SearchConfig
 from perception.estimators.rgbd_search import fine_stage
@@ -101,6 +107,16 @@ _RING3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
 _DISC_PX = 6  # the largest disc a model point is drawn as (pixels of the buffer)
 _GAP_FROM_PX = 100.0  # objects larger in the image than this get a gap before the ring
+_GROW_PX = 4  # `_completed`: how far from the explained mask a sliver of its piece is taken
+_GROW = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _GROW_PX + 1, 2 * _GROW_PX + 1))
+_THIN = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))  # a sliver: gone when opened
+# (a pixel, its 4-neighbour) as slices of an image: the neighbour below, above, right, left
+_NEIGHBOURS = (
+    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+    ((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
+    ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+    ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+)
 
 
 @dataclass(frozen=True)
@@ -129,6 +145,15 @@ class DetectorConfig:
             score (before the confidence gate) on, and ranked first.
         prior_reach_m: how far from the prior's position a fit counts as near it.
         prior_conf_floor: the confidence gate's floor for a fit near the prior.
+        complete_share: the thin slivers along the mask of a piece it explains at least
+            this share of are taken into the detection's mask (`_completed`; 1.01: the mask
+            is the explained readings alone).
+        sibling_extent: the refit also takes in the candidate pieces whose points lie
+            within this many box diagonals of every point of the fit's piece (`_siblings`;
+            0: none).
+        refit_keep: the refit replaces the fit where it explains a fifth more pixels and
+            scores at least this share of the fit's score (a fit of one part of an object
+            explains its own piece better than the whole's fit explains the whole).
         refine: the best fits whose pose the `rgbd` estimator's own fine stage refines and
             that are judged again at the refined pose (0: none).
         split_area: a piece larger than this times the square of the target's box diagonal
@@ -159,6 +184,9 @@ class DetectorConfig:
     conf_width: float = 0.2
     prior_reach_m: float = 0.06
     prior_conf_floor: float = 0.5
+    complete_share: float = 0.5
+    sibling_extent: float = 0.85
+    refit_keep: float = 0.9
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -172,7 +200,16 @@ class DetectorConfig:
         check_int(
             self.residual_fits, "DetectorConfig.residual_fits", 0, 16, error=InvalidInputError
         )
-        for key in ("min_colour", "min_score", "plausible_colour", "ring_gap", "prior_min_score"):
+        check_number(
+            self.complete_share, "DetectorConfig.complete_share", 0, 1.01, error=InvalidInputError
+        )
+        check_number(
+            self.sibling_extent, "DetectorConfig.sibling_extent", 0, 4, error=InvalidInputError
+        )
+        for key in (
+            "min_colour", "min_score", "plausible_colour", "ring_gap", "prior_min_score",
+            "refit_keep",
+        ):  # fmt: skip
             check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 1, error=InvalidInputError)
         check_number(self.explain_m, "DetectorConfig.explain_m", 0, error=InvalidInputError)
         check_number(self.split_area, "DetectorConfig.split_area", 0, error=InvalidInputError)
@@ -335,7 +372,9 @@ class RGBDDetector(Detector):
                     if whole is not None:
                         whole.features["plain"] = plain
                         whole.score = self._score(whole.features)
-                        if whole.score >= best.score:
+                        larger = whole.mask.sum() >= 1.2 * best.mask.sum()
+                        keep = self.config.refit_keep if larger else 1.0
+                        if whole.score >= keep * best.score:
                             fits[fits.index(best)] = whole
                 # The best fits' poses refined by the estimator's own fine stage, and judged
                 # again there (with its confidence in the refined fit).
@@ -354,6 +393,8 @@ class RGBDDetector(Detector):
                     for fit in fits:
                         step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
                         fit.near_prior = bool(step <= self.config.prior_reach_m)
+                for fit in fits:
+                    fit.mask = self._completed(fit.mask, seg, plausible, frame.depth)
             detections = self._decide(fits)
         self.last_fits = fits
         self.timings_ms = timings
@@ -534,8 +575,9 @@ class RGBDDetector(Detector):
     ) -> _Fit | None:
         """`fit` refitted from its pose on its piece, the pieces its mask touches (at least
         `min_area_px` of each) and those of the other fits that put the object within half
-        its box diagonal of it, where these add a fifth to the pixels it was fitted on;
-        None where they add less or the fit fails."""
+        its box diagonal of it, where these add a fifth to the pixels it was fitted on, and
+        its `_siblings` (each a part of the object however small); None where they add
+        less and there are none, or the fit fails."""
         counts = np.bincount(seg.labels[fit.mask], minlength=seg.count + 1)
         counts[0] = 0
         union = fit.piece | (
@@ -548,9 +590,109 @@ class RGBDDetector(Detector):
                 and np.linalg.norm(other.T_cam_obj[:3, 3] - fit.T_cam_obj[:3, 3]) < reach
             ):
                 union |= other.piece
-        if union.sum() < 1.2 * fit.piece.sum():
+        siblings = self._siblings(frame, record, seg, colour, plausible, fit) & ~fit.piece
+        if union.sum() < 1.2 * fit.piece.sum() and not siblings.any():
             return None
+        union |= siblings
         return self._fit(frame, record, model, seg, colour, plausible, union, fit.T_cam_obj[None])
+
+    def _siblings(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        fit: _Fit,
+        n_points: int = 150,
+    ) -> np.ndarray:
+        """[H, W] bool: the pixels, in the target's colours, of the pieces that may be other
+        parts of the fitted object cut off by an occluder: candidates by size and colour
+        (as `_candidates`) within the box diagonal of the fit's piece in the image (at its
+        depth), together with it no larger than the box's largest face looks there, where
+        no two points of the piece and the fit's piece (`n_points` of each,
+        the 95th percentile of their distances) lie farther apart than `sibling_extent`
+        box diagonals: together they fit in the object. The short fit of one part of an
+        object cut in pieces can sit centimetres off (an L-block's arm taken for a bar),
+        so the test is on the pieces' points, not the fitted pose."""
+        cfg = self.config
+        out = np.zeros(seg.labels.shape, bool)
+        if cfg.sibling_extent <= 0:
+            return out
+        diag = cfg.sibling_extent * float(record.box.diagonal)
+        v, u = np.nonzero(fit.piece)
+        if len(u) < cfg.min_area_px:
+            return out
+        sel = np.linspace(0, len(u) - 1, min(n_points, len(u))).astype(np.intp)
+        q = back_project(u[sel], v[sel], frame.depth[v[sel], u[sel]], frame.K)
+        r_px = (
+            float(max(frame.K[0, 0], frame.K[1, 1])) * diag / max(float(np.median(q[:, 2])), 1e-3)
+        )
+        h, w = seg.labels.shape
+        u0, u1 = int(max(u.min() - r_px, 0)), int(min(u.max() + r_px + 1, w))
+        v0, v1 = int(max(v.min() - r_px, 0)), int(min(v.max() + r_px + 1, h))
+        # Together no larger than the object's largest face can look at their depth.
+        ext = np.sort(np.asarray(record.box.max) - np.asarray(record.box.min))
+        f2 = float(frame.K[0, 0] * frame.K[1, 1]) / max(float(np.median(q[:, 2])), 1e-3) ** 2
+        room = f2 * float(ext[1] * ext[2]) - len(u)
+        near = np.unique(seg.labels[v0:v1, u0:u1])
+        near = near[(near > 0) & (seg.areas[near] >= cfg.min_area_px)]
+        own = np.unique(seg.labels[fit.piece])
+        for label in near[~np.isin(near, own)]:
+            piece = (seg.labels == label) & plausible
+            pv, pu = np.nonzero(piece)
+            if len(pu) < cfg.min_area_px or len(pu) > room:
+                continue
+            if colour[pv, pu].mean() < cfg.min_colour:
+                continue
+            sel = np.linspace(0, len(pu) - 1, min(n_points, len(pu))).astype(np.intp)
+            p = back_project(pu[sel], pv[sel], frame.depth[pv[sel], pu[sel]], frame.K)
+            far = np.linalg.norm(p[:, None, :] - q[None, :, :], axis=-1)
+            if np.percentile(far, 95) <= diag:
+                out |= piece
+        return out
+
+    def _completed(
+        self, mask: np.ndarray, seg: Segments, plausible: np.ndarray, depth: np.ndarray
+    ) -> np.ndarray:
+        """`mask` [H, W] bool with the readings along it that are the target's too, in the
+        target's colours: (1) the thin slivers (under 5 px wide, within 4 px of it) of the
+        pieces it explains at least `complete_share` of, where the fitted model sits a few
+        millimetres off (the short fit's error on an object partly hidden, along its
+        outline); a wider rest of a piece is another object (one touching it at its
+        depth, in its colours) and stays out; (2) the readings of its outline that the
+        segmentation leaves out where it cuts at a depth jump (`segment_frame` drops the
+        pixel on one side of a jump), a 4-neighbour of the mask within the jump's
+        tolerance of its depth (depth [H, W] metres)."""
+        share = self.config.complete_share
+        if share > 1.0 or not mask.any():
+            return mask
+        ys, xs = np.nonzero(mask)
+        h, w = mask.shape
+        v0, v1 = max(ys.min() - _GROW_PX, 0), min(ys.max() + _GROW_PX + 1, h)
+        u0, u1 = max(xs.min() - _GROW_PX, 0), min(xs.max() + _GROW_PX + 1, w)
+        m = mask[v0:v1, u0:u1]
+        labels = seg.labels[v0:v1, u0:u1]
+        # As in `_explained`: one pixel in from where the colours stop being the target's.
+        colour_ok = cv2.erode(plausible[v0:v1, u0:u1].astype(np.uint8), _CROSS3).astype(bool)
+        out = m.copy()
+        counts = np.bincount(seg.labels[mask], minlength=seg.count + 1)
+        counts[0] = 0
+        whole = np.flatnonzero((counts > 0) & (counts >= share * np.maximum(seg.areas, 1)))
+        if len(whole):
+            rest = np.isin(labels, whole) & colour_ok & ~m
+            opened = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, _THIN)
+            near = cv2.dilate(m.astype(np.uint8), _GROW).astype(bool)
+            out |= rest & ~opened.astype(bool) & near
+        z = depth[v0:v1, u0:u1]
+        edge = seg.foreground[v0:v1, u0:u1] & (labels == 0) & colour_ok & ~out
+        tol = JUMP_M + 4.0 * seg.noise_m + JUMP_PER_M * z
+        src = out.copy()
+        for here, there in _NEIGHBOURS:
+            out[here] |= edge[here] & src[there] & (np.abs(z[here] - z[there]) <= tol[here])
+        full = mask.copy()
+        full[v0:v1, u0:u1] = out
+        return full
 
     def _agreement(
         self,

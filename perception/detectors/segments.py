@@ -20,9 +20,11 @@ import numpy as np
 
 from perception.observation import depth_noise_m, support_plane
 
-__all__ = ["Segments", "back_project", "segment_frame"]
+__all__ = ["JUMP_M", "JUMP_PER_M", "Segments", "back_project", "segment_frame"]
 
 _STRIDE = 4
+JUMP_M = 0.008  # `segment_frame`'s depth jump: this + JUMP_PER_M x depth + 4 x noise, metres
+JUMP_PER_M = 0.015
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,8 +71,8 @@ def segment_frame(
     K: np.ndarray,
     *,
     above_m: float = 0.004,
-    jump_m: float = 0.008,
-    jump_per_m: float = 0.015,
+    jump_m: float = JUMP_M,
+    jump_per_m: float = JUMP_PER_M,
 ) -> Segments:
     """Segments of a depth map [H, W] float32 metres (0: no reading) with intrinsics K.
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -168,8 +169,6 @@ def test_one_of_its_family_of_another_size_is_not_taken(table, record, detector)
 def test_a_target_split_by_an_occluder_is_one_detection_covering_both_parts(
     table, record, detector
 ):
-    import cv2
-
     frame, masks = table.arrange({"target": XY, "pole": table.between(table.target, XY, 0.4)})
     n, parts = cv2.connectedComponents(masks["target"].astype(np.uint8))
     sizes = np.bincount(parts.ravel())[1:]
@@ -250,3 +249,66 @@ def test_a_neighbour_where_the_prior_says_the_target_was_is_not_taken(table, rec
     assert detector.detect(frame, record, prior=prior) == []
     frame, masks = table.arrange({"bigger": XY})
     assert detector.detect(frame, record, prior=prior) == []
+
+
+def _episode(run_seed: int, index: int):
+    """(frame, record, the target's visible mask) of heavy-occlusion episode `index` of run
+    seed `run_seed` as `benchmarks/bench_detection.py --visible 0.1 0.5 --clutter 6` builds
+    it (the scene camera; the target registered from its 5 reference views)."""
+    from scenes.exceptions import PlacementError
+    from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
+    from tasks.evaluation.episode import scene_config
+
+    cfg = EvalConfig(
+        estimators=("rgbd",), n_refs=5, episodes=index + 1, seed=run_seed, visible=(0.1, 0.5),
+        clutter=6, grasp=False,
+    )  # fmt: skip
+    seed = episode_seed(cfg.seed, index)
+    for attempt in range(3):
+        try:
+            scene = build_scene(scene_config(cfg), phase_rng(seed, 0, attempt))
+            break
+        except PlacementError:
+            if attempt == 2:
+                raise
+    sim = Simulation(scene)
+    rng = phase_rng(seed, 1, 0)
+    views = render_references(scene.assets[scene.target], cfg.n_refs, rng, size=cfg.ref_size)
+    record = build_record(views, rng, name=scene.assets[scene.target].name)
+    record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+    with SceneRenderer(sim, *cfg.image_size) as renderer:
+        f = render_frame(renderer, scene.camera)
+    return Frame(f.rgb, f.K, f.depth), record, f.segmentation == sim.object_id(scene.target)
+
+
+def test_an_l_block_cut_in_two_by_an_occluder_is_one_detection_of_both_arms():
+    # Episode 46 of run seed 52: an L-block 46 % visible, an occluder cutting its two arms
+    # apart. The fit of one arm alone explains its own piece better than the fit of both
+    # explains the two (IoU 0.57 with the one arm's fit): the larger fit is kept.
+    frame, record, target = _episode(52, 46)
+    n, parts = cv2.connectedComponents(target.astype(np.uint8))
+    sizes = np.bincount(parts.ravel())[1:]
+    assert (sizes > 300).sum() == 2, "the occluder must cut the target in two"
+    dets = make_detector("rgbd").detect(frame, record)
+    assert dets and _iou(dets[0].mask, target) > 0.75
+    for label in np.flatnonzero(sizes > 300) + 1:
+        part = parts == label
+        assert (dets[0].mask & part).sum() > 0.7 * part.sum()
+
+
+def test_the_mask_takes_in_the_slivers_of_a_hidden_target_the_fit_misses():
+    # Episode 4 of run seed 52: a cylinder 20 % visible, whose short fit explains its piece
+    # but for slivers along the outline (IoU 0.83 without them).
+    frame, record, target = _episode(52, 4)
+    dets = make_detector("rgbd").detect(frame, record)
+    assert dets and _iou(dets[0].mask, target) > 0.93
+    assert (dets[0].mask & ~target).sum() < 0.03 * target.sum()
+
+
+def test_a_part_of_the_target_cut_off_at_a_depth_jump_is_taken_in():
+    # Episode 86 of run seed 52: an L-block 31 % visible whose short arm is a piece of its
+    # own (a depth jump between the arms) that the fit of the long arm neither touches nor
+    # explains (IoU 0.82 without it): a sibling piece, within the object's size of it.
+    frame, record, target = _episode(52, 86)
+    dets = make_detector("rgbd").detect(frame, record)
+    assert dets and _iou(dets[0].mask, target) > 0.9
