@@ -15,11 +15,14 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) on their
    target-coloured pixels; where a fit leaves much of its piece unexplained, the rest is
    fitted too (another object touching it at its depth: `residual_fits`); the best fit is
-   fitted again from its pose on every piece it touches and those of fits that put the
-   object near it (a target cut in pieces by an occluder, fitted whole). The fitted model
-   is drawn into the frame and the detection's mask is the readings whose depth the model
-   explains: an occluder in front and a neighbour beside it are not explained, the two
-   parts of a target cut by an occluder both are: one detection;
+   fitted again from its pose on every piece it touches, those of fits that put the
+   object near it and those that fit within the object's size with its own (a target cut
+   in pieces by an occluder, fitted whole: `_siblings`). The fitted model is drawn into the
+   frame and the detection's mask is the readings whose depth the model explains: an
+   occluder in front and a neighbour beside it are not explained, the two parts of a
+   target cut by an occluder both are: one detection; the slivers along the mask that a
+   fit a few millimetres off leaves out, and the outline readings the segmentation drops
+   at a jump, are taken in (`_completed`);
 4. decision (`fit_score`): geometry (the share of the model's unoccluded surface the depth
    confirms, of the piece the model explains, and of its outline where the seen surface
    does not go on past it: a larger object of the target's family) times the square root
