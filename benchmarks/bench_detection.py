@@ -31,6 +31,13 @@ share with none, and the CPU milliseconds.
 from __future__ import annotations
 
 import os
+
+# One BLAS/OpenMP thread, as in an eval worker (tasks.evaluation.worker.WORKER_ENV): set
+# before numpy loads OpenBLAS, whose idle threads otherwise spin beside the detector.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
 import sys
 import time
 from pathlib import Path

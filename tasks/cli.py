@@ -15,6 +15,11 @@ from collections.abc import Sequence
 
 # MuJoCo picks its GL backend when first imported: headless EGL unless the user chose one.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One BLAS/OpenMP thread unless the user chose more, as in every eval worker
+# (`tasks.evaluation.worker.WORKER_ENV`): the arrays here are small, and OpenBLAS's idle
+# threads spin beside the work (`boxgrasp eval --workers 1`, 6 episodes: 12.8 -> 11.5 CPU s).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from perception.exceptions import PerceptionError
 from scenes.exceptions import SceneError
