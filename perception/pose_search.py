@@ -24,6 +24,8 @@ from perception.record import ObjectRecord
 
 __all__ = [
     "ModelIndex",
+    "ObservationRows",
+    "stack_observations",
     "subsample",
     "apply_poses",
     "nearest_points",
@@ -63,10 +65,84 @@ class ModelIndex:
     spins: bool | None = None  # the record's shape has an axis (`rgbd_search.spins`), once known
 
 
+@dataclass(frozen=True)
+class ObservationRows:
+    """Several observations of one frame (one K) as each hypothesis row's own: their windows
+    (depth, mask, allowed pixels) flattened into one store, and per row [H, 1] the start of
+    its observation's window there, its shape (h, w), its offset (u0, v0), its support plane
+    (`plane` [4, H, 1], zeros and has_plane False where it has none) and depth noise. The
+    free-space functions below read it as they read one `Observation` (`stack_observations`
+    builds it; a batched search of several pieces runs all its hypotheses at once)."""
+
+    K: np.ndarray
+    window: np.ndarray  # [N] float32: the windows' min-filtered depth, one after another
+    mask_window: np.ndarray  # [N] bool
+    allowed_uv: np.ndarray  # [2, N]
+    base: np.ndarray  # [H, 1] intp
+    h: np.ndarray  # [H, 1] intp
+    w: np.ndarray  # [H, 1] intp
+    u0: np.ndarray  # [H, 1] intp
+    v0: np.ndarray  # [H, 1] intp
+    plane: np.ndarray | None  # [4, H, 1]; None where no observation has one
+    has_plane: np.ndarray  # [H, 1] bool
+    noise_m: np.ndarray  # [H, 1]
+
+
+def stack_observations(observations: list[Observation], rows: np.ndarray) -> ObservationRows:
+    """The observations (of one frame: one K) as the rows' own, row h reading
+    observations[rows[h]] (`ObservationRows`)."""
+    K = observations[0].K
+    if any(not np.array_equal(o.K, K) for o in observations):
+        raise ValueError("stack_observations needs the observations of one frame (one K)")
+    sizes = np.array([o.window.size for o in observations], dtype=np.intp)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+    col = rows[:, None]
+    shapes = np.array([o.window.shape for o in observations], dtype=np.intp)
+    has = np.array([o.plane is not None for o in observations])
+    plane = None
+    if has.any():
+        planes = np.stack([np.zeros(4) if o.plane is None else o.plane for o in observations])
+        plane = planes[rows].T[:, :, None]
+    return ObservationRows(
+        K, np.concatenate([o.window.ravel() for o in observations]),
+        np.concatenate([o.mask_window.ravel() for o in observations]),
+        np.concatenate([o.allowed_uv.reshape(2, -1) for o in observations], axis=1),
+        starts[col], shapes[rows, 0][:, None], shapes[rows, 1][:, None],
+        np.array([o.u0 for o in observations], dtype=np.intp)[col],
+        np.array([o.v0 for o in observations], dtype=np.intp)[col],
+        plane, has[col], np.array([o.noise_m for o in observations])[col],
+    )  # fmt: skip
+
+
+def _window(obs: Observation | ObservationRows) -> tuple:
+    """(depth [N], mask [N], allowed [2, N], h, w, start) of the observation's window, flat:
+    ints for one `Observation`, [H, 1] per row for `ObservationRows`."""
+    if isinstance(obs, ObservationRows):
+        return obs.window, obs.mask_window, obs.allowed_uv, obs.h, obs.w, obs.base
+    h, w = obs.window.shape
+    return obs.window.ravel(), obs.mask_window.ravel(), obs.allowed_uv.reshape(2, -1), h, w, 0
+
+
+def _flat(v: np.ndarray, u: np.ndarray, w: int | np.ndarray, start: int | np.ndarray) -> np.ndarray:
+    """Flat index of window pixels (u, v) [H, S]: into one window (start 0), or into each
+    row's window of an `ObservationRows` (w, start [H, 1])."""
+    flat = v * w + u
+    if isinstance(start, np.ndarray):
+        flat += start
+    return flat
+
+
 def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] under each
-    (A, b). Planes of [H, M], not [H, M, 3]: the small products then run as wide array
-    operations instead of einsum's 3-vectors (about 5x faster here)."""
+    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] (or each
+    pose its own, q [H, M, 3]) under each (A, b). Planes of [H, M], not [H, M, 3]: the small
+    products then run as wide array operations instead of einsum's 3-vectors (about 5x
+    faster here)."""
+    if q.ndim == 3:
+        q = q.transpose(2, 0, 1)[:, :, None, :]  # [3, H, 1, M]: each pose's own points
+        return (
+            A[:, :, 0, None] * q[0] + A[:, :, 1, None] * q[1] + A[:, :, 2, None] * q[2]
+            + b[:, :, None]
+        ).transpose(1, 0, 2)  # fmt: skip
     return (
         A[:, :, 0, None] * q[:, 0] + A[:, :, 1, None] * q[:, 1] + A[:, :, 2, None] * q[:, 2]
         + b[:, :, None]
@@ -191,9 +267,9 @@ def project_samples(
     K = obs.K
     u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
     v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
-    h, w = obs.window.shape
+    depth, _, _, h, w, start = _window(obs)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
-    read = obs.window.ravel()[np.where(inside, v * w + u, 0)]
+    read = depth[np.where(inside, _flat(v, u, w, start), 0)]
     seen = np.where(inside, read, np.float64(np.inf))  # float64, as the window's depth is read
     return p, facing, u, v, inside, seen
 
@@ -212,8 +288,8 @@ def free_space_violations(
     camera and more than tol (on the detection mask: the target's own surface, whose depth the
     pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
     in front of what lies behind) in front of the observed depth."""
-    h, w = obs.window.shape
-    in_mask = obs.mask_window.ravel()[np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)]
+    _, mask, _, h, w, start = _window(obs)
+    in_mask = mask[_flat(np.clip(v, 0, h - 1), np.clip(u, 0, w - 1), w, start)]
     bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
     return bad, in_mask
 
@@ -228,14 +304,13 @@ def free_space_pairs(
     behind the support plane by more than tol_out (`below_support`), onto the plane."""
     p, facing, u, v, inside, seen = project_samples(obs, index, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
-    h, w = obs.window.shape
-    flat = np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)
+    _, _, allowed, h, w, start = _window(obs)
+    flat = _flat(np.clip(v, 0, h - 1), np.clip(u, 0, w - 1), w, start)
     target = p.copy()
     back = bad & in_mask
     scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
     target *= scale[None]
     side = bad & ~in_mask
-    allowed = obs.allowed_uv.reshape(2, -1)
     tu = allowed[0][flat] + obs.u0
     tv = allowed[1][flat] + obs.v0
     K = obs.K
@@ -246,7 +321,8 @@ def free_space_pairs(
     below, signed = below_support(obs, p, facing, tol_out)
     below &= ~bad
     if below.any():
-        target = np.where(below[None], p - signed[None] * obs.plane[:3, None, None], target)
+        normal = obs.plane[:3] if obs.plane.ndim == 3 else obs.plane[:3, None, None]
+        target = np.where(below[None], p - signed[None] * normal, target)
     target_obj = apply_planes(A, b, target)
     model = np.broadcast_to(
         index.points_planes[:, index.sample][:, None, :], (3, len(A), len(index.sample))
@@ -285,6 +361,8 @@ def below_support(
         return np.zeros(facing.shape, bool), np.zeros(facing.shape)
     n, d = obs.plane[:3], obs.plane[3]
     signed = n[0] * p[0] + n[1] * p[1] + n[2] * p[2] + d
+    if isinstance(obs, ObservationRows):  # each row its own plane [H, 1] and noise
+        return facing & obs.has_plane & (signed < -np.maximum(tol, 3.0 * obs.noise_m)), signed
     return facing & (signed < -max(tol, 3.0 * obs.noise_m)), signed
 
 

@@ -61,7 +61,7 @@ from perception.object_model import FEATURE_KEY, ObjectModel
 from perception.observation import Observation, observe
 from perception.pose_search import from_T_cam_obj, to_T_cam_obj
 from perception.record import ObjectRecord
-from perception.types import Detection, Query
+from perception.types import Detection, PoseEstimate, Query
 
 __all__ = ["DetectorConfig", "RGBDDetector", "colour_table", "appearance", "fit_score", "plainness"]
 
@@ -334,9 +334,10 @@ class RGBDDetector(Detector):
             fits: list[_Fit] = []
             with stopwatch(timings, "fit"):
                 extra = self.config.residual_fits
-                for pick in picks:
-                    region = pick & plausible
-                    fit = self._fit(frame, record, model, seg, colour, plausible, region, prior)
+                regions = [pick & plausible for pick in picks]
+                searched = self._search_many(frame, record, regions, prior)
+                for region, est in zip(regions, searched, strict=True):
+                    fit = self._judged(frame, record, model, seg, colour, plausible, region, est)
                     if fit is None:
                         continue
                     fits.append(fit)
@@ -479,7 +480,48 @@ class RGBDDetector(Detector):
             return None
         with stopwatch(self._timings, "fit: search"):
             est = self._fitter.search(query, record, seeds, observation=obs)
-        if not est.ok:
+        return self._judged(frame, record, model, seg, colour, plausible, piece, est)
+
+    def _search_many(
+        self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray], prior: np.ndarray | None
+    ) -> list[PoseEstimate | None]:
+        """The short search of each piece [H, W] bool, as `_fit` runs it, all of them in one
+        `RGBDEstimator.search_many` (each estimate the same as its own search's); None for
+        a piece too small or without an observation."""
+        seeds = None if prior is None else (prior if prior.ndim == 3 else prior[None])
+        out: list[PoseEstimate | None] = [None] * len(pieces)
+        queries, observations, which = [], [], []
+        with stopwatch(self._timings, "fit: observe"):
+            for i, piece in enumerate(pieces):
+                if np.count_nonzero(piece) < self.config.min_area_px:
+                    continue
+                query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
+                obs = self._observe(query, record, piece, self._fitter.config)
+                if not isinstance(obs, str):
+                    queries.append(query)
+                    observations.append(obs)
+                    which.append(i)
+        if queries:
+            with stopwatch(self._timings, "fit: search"):
+                found = self._fitter.search_many(queries, record, seeds, observations=observations)
+            for i, est in zip(which, found, strict=True):
+                out[i] = est
+        return out
+
+    def _judged(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        piece: np.ndarray,
+        est: PoseEstimate | None,
+    ) -> _Fit | None:
+        """`_judge` of the searched estimate `est` of `piece` (None where there is none or
+        it failed)."""
+        if est is None or not est.ok:
             return None
         T = np.asarray(est.T_cam_obj, dtype=np.float64)
         return self._judge(frame, record, model, seg, colour, plausible, piece, T, est.confidence)

@@ -9,8 +9,8 @@ rival that puts the object elsewhere. docs/rgbd.md tells the algorithm; its stag
 functions of `perception.estimators.rgbd_search` (their settings: `SearchConfig`), built
 from `perception.observation` and `perception.pose_search`.
 
-- `RGBDEstimator`: the search from the rotation grid (`estimate`), from seeds (`search`), or
-  from a previous pose (`track`);
+- `RGBDEstimator`: the search from the rotation grid (`estimate`), from seeds (`search`; of
+  several pieces of one frame at once, `search_many`), or from a previous pose (`track`);
 - `Seeded` ("NAME+rgbd"): NAME's pose and its box half turns seed the search.
 """
 
@@ -29,13 +29,17 @@ from perception.estimators.base import (
 )
 from perception.estimators.matching import MatchingEstimator
 from perception.estimators.rgbd_search import (
+    FinePoses,
     SearchConfig,
     coarse_stage,
+    coarse_stage_many,
     fine_candidates,
     fine_stage,
+    fine_stage_many,
     hypotheses,
     judge_appearance,
     model_index,
+    stage_points,
     try_free_turns,
 )
 from perception.exceptions import InvalidInputError
@@ -144,6 +148,101 @@ class RGBDEstimator(Estimator):
             query, record, index, poses.A[best], poses.b[best], poses.fit[best],
             poses.free[best], margin, timings,
         )  # fmt: skip
+
+    def search_many(
+        self,
+        queries: list[Query],
+        record: ObjectRecord,
+        seeds: np.ndarray | None = None,
+        *,
+        grid: bool = True,
+        observations: list[Observation | str | None] | None = None,
+    ) -> list[PoseEstimate]:
+        """`search` of each query (pieces of one frame: one K, e.g. a detector's candidates),
+        each estimate the same as its own `search`'s, with the searches of the queries whose
+        observations are alike (`stage_points`) run together: their hypotheses in one array,
+        each keeping its query's observation, so that each Gauss-Newton step is one set of
+        array operations for all of them (a step is bound by the count of those, not by the
+        arithmetic). `seeds` [S, 4, 4] seed every query; `observations`: each query's
+        `observe` where the caller has it (None: made here). The estimates' timings are the
+        whole call's (their stages shared), "total" included."""
+        obs_in = observations if observations is not None else [None] * len(queries)
+        if len(obs_in) != len(queries):
+            raise InvalidInputError(
+                f"observations must be one per query: {len(obs_in)} for {len(queries)} queries"
+            )
+        out: list[PoseEstimate | None] = [None] * len(queries)
+        groups: dict[tuple[int, ...], list[int]] = {}
+        found: list[Observation | None] = [None] * len(queries)
+        timings: dict[str, float] = {"total": 0.0}
+        cfg = self.config
+        with stopwatch(timings, "total"):
+            with stopwatch(timings, "prepare"):
+                index = self.model_index(record)
+                for i, (query, obs) in enumerate(zip(queries, obs_in, strict=True)):
+                    check_query(query, record)
+                    if query.depth is None or query.detection.mask is None:
+                        out[i] = self.search(query, record, seeds, grid=grid)  # its failure
+                        continue
+                    if obs is None:
+                        obs = observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m)
+                    if isinstance(obs, str):
+                        out[i] = PoseEstimate.failed(obs, {"total": 0.0})
+                        continue
+                    found[i] = obs
+                    groups.setdefault(stage_points(obs, cfg), []).append(i)
+            picked: dict[int, tuple] = {}
+            for members in groups.values():
+                picked.update(
+                    self._search_group(queries, found, members, index, seeds, grid, timings)
+                )
+        for i, chosen in picked.items():
+            out[i] = self._result(queries[i], record, index, *chosen, dict(timings))
+        return out  # type: ignore[return-value]
+
+    def _search_group(
+        self,
+        queries: list[Query],
+        found: list[Observation | None],
+        members: list[int],
+        index: ModelIndex,
+        seeds: np.ndarray | None,
+        grid: bool,
+        timings: dict[str, float],
+    ) -> dict[int, tuple]:
+        """`search_many`'s stages for the queries `members` (observations alike): query i ->
+        its winner's (A, b, fit, free, margin)."""
+        cfg = self.config
+        obs = [found[i] for i in members]
+        with stopwatch(timings, "hypotheses"):
+            made = [
+                hypotheses(o, index, self._rotations, self._viewpoint, seeds, grid) for o in obs
+            ]
+            A = np.concatenate([m[0] for m in made])
+            b = np.concatenate([m[1] for m in made])
+            piece = np.repeat(np.arange(len(obs)), [len(m[0]) for m in made])
+        with stopwatch(timings, "coarse"):
+            A, b, cost, piece = coarse_stage_many(obs, index, A, b, piece, cfg)
+        with stopwatch(timings, "fine"):
+            looks, fine_A, fine_b = [], [], []
+            for k, i in enumerate(members):
+                rows = np.flatnonzero(piece == k)
+                looks.append(judge_appearance(queries[i], obs[k], index, cfg, self._matcher))
+                Ak, bk = fine_candidates(index.record, A[rows], b[rows], cost[rows], looks[-1], cfg)
+                fine_A.append(Ak)
+                fine_b.append(bk)
+            piece = np.repeat(np.arange(len(obs)), [len(x) for x in fine_A])
+            poses = fine_stage_many(
+                obs, index, np.concatenate(fine_A), np.concatenate(fine_b), piece, cfg
+            )
+        chosen = {}
+        with stopwatch(timings, "scoring"):
+            for k, i in enumerate(members):
+                rows = np.flatnonzero(piece == k)
+                own = FinePoses(*(x[rows] for x in poses))
+                own, best, margin = try_free_turns(obs[k], index, own, looks[k], cfg)
+                chosen[i] = (own.A[best], own.b[best], own.fit[best], own.free[best], margin)
+        return chosen
 
     def track(
         self,

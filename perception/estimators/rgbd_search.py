@@ -36,6 +36,7 @@ from perception.pose_search import (
     gauss_newton_step,
     half_turns,
     nearest_points,
+    stack_observations,
     turn_between,
     turned_poses,
 )
@@ -50,9 +51,12 @@ __all__ = [
     "model_index",
     "hypotheses",
     "coarse_stage",
+    "coarse_stage_many",
     "judge_appearance",
     "fine_candidates",
     "fine_stage",
+    "fine_stage_many",
+    "stage_points",
     "pose_cost",
     "choose_winner",
     "spins",
@@ -311,6 +315,62 @@ def coarse_stage(
     return A, b, cost
 
 
+def stage_points(obs: Observation, config: SearchConfig) -> tuple[int, ...]:
+    """How many observed points each coarse round and the fine stage use on `obs` (all
+    where it has fewer): observations alike in these can be searched together
+    (`coarse_stage_many`, `fine_stage_many`)."""
+    n = len(obs.points)
+    return tuple(min(n, m) for m in (*(r[1] for r in config.rounds), config.fine_points))
+
+
+def _stacked_points(observations: list[Observation], n_points: int) -> np.ndarray:
+    """Each observation's `subsample` of n_points observed points, stacked [P, M, 3] (the
+    observations alike in `stage_points`)."""
+    return np.stack([o.points[subsample(len(o.points), n_points)] for o in observations])
+
+
+def coarse_stage_many(
+    observations: list[Observation],
+    index: ModelIndex,
+    A: np.ndarray,
+    b: np.ndarray,
+    piece: np.ndarray,
+    config: SearchConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`coarse_stage` of several observations of one frame at once (alike in `stage_points`):
+    hypothesis h (A, b) [H] belongs to observations[piece[h]] ([H] int, each observation's
+    rows together) and keeps it; each Gauss-Newton step is one set of array operations for
+    all of them. Returns the survivors, their costs and their `piece`, each observation's
+    the same as its own `coarse_stage`'s."""
+    cfg = config
+    diag = index.record.box.diagonal
+    cost = np.zeros(len(A))
+    for round_index, (n_keep, n_points, steps) in enumerate(cfg.rounds):
+        keep = [
+            rows[np.argsort(cost[rows], kind="stable")[:n_keep]] if len(rows) > n_keep else rows
+            for rows in _rows_of(piece, len(observations))
+        ]
+        keep = np.concatenate(keep)
+        A, b, piece = A[keep], b[keep], piece[keep]
+        rows_obs = stack_observations(observations, piece)
+        push = rows_obs if cfg.free_space_push and round_index > 0 else None
+        q = _stacked_points(observations, n_points)[piece]
+        thr = max(0.1 * diag, 4 * index.model.voxel_m)
+        for _ in range(steps):
+            A, b = gauss_newton_step(
+                A, b, q, index, thr, grid=True, obs=push,
+                free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+                facing_cos=cfg.facing_cos,
+            )  # fmt: skip
+        cost, _, _ = pose_cost(rows_obs, index, A, b, q, cfg, grid=True, unexplained=False)
+    return A, b, cost, piece
+
+
+def _rows_of(piece: np.ndarray, count: int) -> list[np.ndarray]:
+    """The rows [n] of each of `count` observations, in order, from `piece` [H]."""
+    return [np.flatnonzero(piece == i) for i in range(count)]
+
+
 def judge_appearance(
     query: Query,
     obs: Observation,
@@ -385,6 +445,34 @@ def fine_stage(
             facing_cos=cfg.facing_cos,
         )  # fmt: skip
     cost, fit, free = pose_cost(obs, index, A, b, q, cfg, grid=False)
+    return FinePoses(A, b, cost, fit, free)
+
+
+def fine_stage_many(
+    observations: list[Observation],
+    index: ModelIndex,
+    A: np.ndarray,
+    b: np.ndarray,
+    piece: np.ndarray,
+    config: SearchConfig,
+) -> FinePoses:
+    """`fine_stage` of several observations of one frame at once, pose h (A, b) [H] on
+    observations[piece[h]] (as `coarse_stage_many`); each pose's result is the same as its
+    own observation's `fine_stage`'s."""
+    cfg = config
+    q = _stacked_points(observations, cfg.fine_points)[piece]
+    rows_obs = stack_observations(observations, piece)
+    voxel = index.model.voxel_m
+    hi = max(0.1 * index.record.box.diagonal, 4 * voxel)
+    schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
+    for i, thr in enumerate(schedule):
+        exact = i >= len(schedule) - cfg.fine_exact_iterations
+        A, b = gauss_newton_step(
+            A, b, q, index, thr, grid=not exact, obs=rows_obs if cfg.free_space_push else None,
+            free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
+            facing_cos=cfg.facing_cos,
+        )  # fmt: skip
+    cost, fit, free = pose_cost(rows_obs, index, A, b, q, cfg, grid=False)
     return FinePoses(A, b, cost, fit, free)
 
 

@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from perception.detection import detection_from_mask
 from perception.detectors import Frame, detector_names, make_detector
 from perception.detectors.rgbd import RGBDDetector
 from perception.estimators.rgbd import RGBDEstimator
@@ -12,6 +13,7 @@ from perception.exceptions import DepthRequiredError, InvalidInputError, RecordE
 from perception.references import render_references
 from perception.registration import build_record
 from perception.sim_query import render_frame
+from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from scenes.procedural import TEST_SEEDS, make_object
@@ -250,3 +252,33 @@ def test_a_neighbour_where_the_prior_says_the_target_was_is_not_taken(table, rec
     assert detector.detect(frame, record, prior=prior) == []
     frame, masks = table.arrange({"bigger": XY})
     assert detector.detect(frame, record, prior=prior) == []
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_the_batched_search_of_the_pieces_equals_each_piece_s_own_search(table, record, with_prior):
+    # Five objects on the table, each its own piece, and the target's left half (fewer
+    # points than the fine stage's 300: it is searched in a group of its own).
+    frame, masks = table.arrange(
+        {"target": XY, "blue": (0.45, 0.15), "bigger": (0.58, -0.14), "redcan": (0.42, -0.12),
+         "pole": (0.6, 0.12)}
+    )  # fmt: skip
+    pieces = [masks[name] for name in ("target", "blue", "bigger", "redcan", "pole")]
+    v, u = np.nonzero(masks["target"])
+    half = np.zeros_like(masks["target"])
+    keep = u < np.percentile(u, 4)
+    half[v[keep], u[keep]] = True
+    pieces.append(half)
+    assert 10 < half.sum() < 300
+    search = RGBDDetector()._fitter
+    queries = [Query(frame.rgb, frame.K, detection_from_mask(p), frame.depth) for p in pieces]
+    seeds = None
+    if with_prior:
+        seeds = table.sim.T_cam_obj(table.camera, table.name(table.target))[None]
+    together = search.search_many(queries, record, seeds)
+    alone = [search.search(q, record, seeds) for q in queries]
+    assert sum(e.ok for e in alone) >= 3
+    for a, b in zip(alone, together, strict=True):
+        assert a.ok == b.ok
+        if a.ok:
+            np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
+            assert a.confidence == b.confidence
