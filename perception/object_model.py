@@ -133,11 +133,11 @@ class ObjectModel:
 
     def _flat_cells(self, xyz: np.ndarray) -> np.ndarray:
         dims = self.grid_nearest.shape
-        flat = np.zeros(xyz.shape[1:], dtype=np.intp)
+        flat = None
         for axis in range(3):
             i = np.rint((xyz[axis] - self.grid_origin[axis]) * (1.0 / self.grid_cell_m))
             np.clip(i, 0, dims[axis] - 1, out=i)
-            flat = flat * dims[axis] + i.astype(np.intp)
+            flat = i.astype(np.intp) if flat is None else flat * dims[axis] + i.astype(np.intp)
         return flat
 
     def to_arrays(self) -> dict[str, np.ndarray]:

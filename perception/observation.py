@@ -90,7 +90,7 @@ def observe(
     # Where the target may be: on its mask, where nothing was read, or behind something that
     # stands in front of it (an occluder).
     allowed = mask_win | ~np.isfinite(win) | (win < np.median(z) - 0.01)
-    _, (av, au) = distance_transform_edt(~allowed, return_indices=True)
+    av, au = distance_transform_edt(~allowed, return_distances=False, return_indices=True)
     around = depth[v0:v1, u0:u1] > 0
     around &= ~cv2.dilate(mask_win.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
     plane = support_plane(

@@ -165,9 +165,19 @@ def nearest_points(
         p = index.points_planes[:, idx].reshape(x.shape)
         dist = dist.reshape(x.shape[1:])
         return idx.reshape(x.shape[1:]), p, dist
+    idx, p, _, dist = _nearest_on_grid(x, index)
+    return idx, p, dist
+
+
+def _nearest_on_grid(
+    x: np.ndarray, index: ModelIndex
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`nearest_points` from the grid, with the offsets d = x - p [3, H, M] beside them (a
+    Gauss-Newton step reads them again)."""
+    idx = index.model.nearest_index_planes(x)
     p = index.points_planes[:, idx]
     d = x - p
-    return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    return idx, p, d, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
 def gauss_newton_step(
@@ -190,17 +200,21 @@ def gauss_newton_step(
     surface that faces the camera, so its partner cannot be the far side of a thin wall.
     A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = apply_poses(A, b, q)
-    idx, p, dist = nearest_points(x, index, grid, bound=thr)
+    if grid:
+        idx, p, d, dist = _nearest_on_grid(x, index)
+    else:
+        idx, p, dist = nearest_points(x, index, grid, bound=thr)
+        d = x - p
     n = index.normals_planes[:, idx]  # [3, H, M]
-    d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
-    w = (dist < thr).astype(np.float64)
+    paired = dist < thr
     if facing_cos is not None:
-        w *= facing(n, p, b) >= facing_cos
+        paired &= facing(n, p, b) >= facing_cos
+    w = paired.astype(np.float64)
     if obs is not None:
         xf, pf, wf = free_space_pairs(obs, index, A, b, *free_space_tol)
         df = xf - pf
-        rf = np.sqrt((df * df).sum(axis=0))
+        rf = np.sqrt(df[0] * df[0] + df[1] * df[1] + df[2] * df[2])
         nf = df / np.maximum(rf, 1e-12)
         x, n = np.concatenate([x, xf], axis=2), np.concatenate([n, nf], axis=2)
         r, w = np.concatenate([r, rf], axis=1), np.concatenate([w, wf], axis=1)
@@ -217,16 +231,15 @@ def gauss_newton_step(
     # direction the points leave free (a wedge's faces do not fix its slide along its edge)
     # takes a small step instead of one driven by noise over a vanishing curvature.
     diag = np.einsum("hii->hi", H)
-    lam = DAMPING * np.concatenate(
-        [diag[:, :3].mean(axis=1, keepdims=True).repeat(3, 1),
-         diag[:, 3:].mean(axis=1, keepdims=True).repeat(3, 1)],
-        axis=1,
-    )  # fmt: skip
-    H[:, np.arange(6), np.arange(6)] += lam + 1e-12
+    lam = DAMPING * diag.reshape(-1, 2, 3).mean(axis=2).repeat(3, axis=1)
+    H[:, _SIX, _SIX] += lam + 1e-12
     ok = w.sum(axis=1) >= 6
     step = np.zeros((len(A), 6))
     try:
-        step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+        if ok.all():
+            step = -np.linalg.solve(H, g[..., None])[..., 0]
+        else:
+            step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
     except np.linalg.LinAlgError:
         for i in np.flatnonzero(ok):
             try:
@@ -238,14 +251,15 @@ def gauss_newton_step(
 
 
 DAMPING = 1e-3
+_SIX = np.arange(6)
 
 
 def facing(n: np.ndarray, p: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cosine [H, M] between model normals n [3, H, M] at points p [3, H, M] and the
     direction from them to the camera, which stands at b [H, 3] in the object frame."""
-    to_cam = b.T[:, :, None] - p
-    norm = np.sqrt((to_cam * to_cam).sum(axis=0))
-    return (n * to_cam).sum(axis=0) / np.maximum(norm, 1e-12)
+    t = b.T[:, :, None] - p
+    norm = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    return (n[0] * t[0] + n[1] * t[1] + n[2] * t[2]) / np.maximum(norm, 1e-12)
 
 
 def project_samples(
@@ -262,7 +276,7 @@ def project_samples(
     n = (
         R[:, :, 0, None] * m[:, 0] + R[:, :, 1, None] * m[:, 1] + R[:, :, 2, None] * m[:, 2]
     ).transpose(1, 0, 2)  # fmt: skip
-    facing = (p * n).sum(axis=0) < 0.0
+    facing = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] < 0.0
     z = np.maximum(p[2], 1e-6)
     K = obs.K
     u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
