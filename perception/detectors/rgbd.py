@@ -196,23 +196,37 @@ def colour_table(record: ObjectRecord) -> np.ndarray:
     hist = cv2.GaussianBlur(hist.reshape(_BINS, _BINS), (5, 5), 1.0).ravel()
     occupied = hist[hist > 1e-3 * hist.max()]
     scale = np.percentile(occupied, 90) if len(occupied) else 1.0
-    levels = (np.arange(_LEVELS, dtype=np.int64) * 8 + 4).astype(np.uint8)
-    r, g, b = np.meshgrid(levels, levels, levels, indexing="ij")
-    grid = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)
-    return np.minimum(hist[_chroma_bins(grid)] / max(scale, 1e-9), 1.0).astype(np.float32)
+    return np.minimum(hist[_level_bins()] / max(scale, 1e-9), 1.0).astype(np.float32)
+
+
+def _level_bins() -> np.ndarray:
+    """The chromaticity bin [32768] of each 5-bit colour (at its levels' centres), the same
+    for every record: worked out once."""
+    global _LEVEL_BINS
+    if _LEVEL_BINS is None:
+        levels = (np.arange(_LEVELS, dtype=np.int64) * 8 + 4).astype(np.uint8)
+        r, g, b = np.meshgrid(levels, levels, levels, indexing="ij")
+        _LEVEL_BINS = _chroma_bins(np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1))
+    return _LEVEL_BINS
+
+
+_LEVEL_BINS: np.ndarray | None = None
 
 
 def plainness(record: ObjectRecord, pairs: int = 4000) -> float:
     """How plain the target is, in [0, 1]: the chance that two of its references' masked
     pixels (a fixed sample of pairs) have chromaticities within 0.1 (L1) of each other; 1 for
     an object of one colour, about 0.1-0.3 for a printed one."""
-    pixels = record.crops[record.masks].reshape(-1, 3).astype(np.float64) + 8.0
-    if len(pixels) < 2:
+    on = np.flatnonzero(record.masks)  # the masked pixels, in the order crops[masks] has them
+    if len(on) < 2:
         return 1.0
-    c = pixels / pixels.sum(axis=1, keepdims=True)
     rng = np.random.default_rng(0)
-    i, j = rng.integers(len(c), size=(2, pairs))
-    return float((np.abs(c[i] - c[j]).sum(axis=1) < 0.1).mean())
+    i, j = rng.integers(len(on), size=(2, pairs))
+    # Only the sampled pixels' chromaticities (each pixel's own: the same as over them all).
+    pixels = record.crops.reshape(-1, 3)
+    ci, cj = (pixels[on[k]].astype(np.float64) + 8.0 for k in (i, j))
+    ci, cj = ci / ci.sum(axis=1, keepdims=True), cj / cj.sum(axis=1, keepdims=True)
+    return float((np.abs(ci - cj).sum(axis=1) < 0.1).mean())
 
 
 def _chroma_bins(rgb: np.ndarray) -> np.ndarray:
