@@ -136,7 +136,7 @@ class ObjectModel:
         flat = None
         for axis in range(3):
             i = np.rint((xyz[axis] - self.grid_origin[axis]) * (1.0 / self.grid_cell_m))
-            np.clip(i, 0, dims[axis] - 1, out=i)
+            np.minimum(np.maximum(i, 0.0, out=i), dims[axis] - 1, out=i)  # np.clip, cheaper
             flat = i.astype(np.intp) if flat is None else flat * dims[axis] + i.astype(np.intp)
         return flat
 

@@ -132,6 +132,12 @@ def _flat(v: np.ndarray, u: np.ndarray, w: int | np.ndarray, start: int | np.nda
     return flat
 
 
+def _clamp(x: np.ndarray, hi: int | np.ndarray) -> np.ndarray:
+    """x clipped to [0, hi], as `np.clip` (two ufuncs: without its Python wrapper, which
+    costs more than the clip on these arrays)."""
+    return np.minimum(np.maximum(x, 0), hi)
+
+
 def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] (or each
     pose its own, q [H, M, 3]) under each (A, b). Planes of [H, M], not [H, M, 3]: the small
@@ -303,7 +309,7 @@ def free_space_violations(
     pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
     in front of what lies behind) in front of the observed depth."""
     _, mask, _, h, w, start = _window(obs)
-    in_mask = mask[_flat(np.clip(v, 0, h - 1), np.clip(u, 0, w - 1), w, start)]
+    in_mask = mask[_flat(_clamp(v, h - 1), _clamp(u, w - 1), w, start)]
     bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
     return bad, in_mask
 
@@ -319,7 +325,7 @@ def free_space_pairs(
     p, facing, u, v, inside, seen = project_samples(obs, index, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
     _, _, allowed, h, w, start = _window(obs)
-    flat = _flat(np.clip(v, 0, h - 1), np.clip(u, 0, w - 1), w, start)
+    flat = _flat(_clamp(v, h - 1), _clamp(u, w - 1), w, start)
     target = p.copy()
     back = bad & in_mask
     scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
