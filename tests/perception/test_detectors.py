@@ -9,7 +9,10 @@ from perception.detection import detection_from_mask
 from perception.detectors import Frame, detector_names, make_detector
 from perception.detectors.rgbd import RGBDDetector
 from perception.estimators.rgbd import RGBDEstimator
+from perception.estimators.rgbd_search import hypotheses
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
+from perception.observation import observe
+from perception.pose_search import free_space_pairs, free_space_share, stack_observations
 from perception.references import render_references
 from perception.registration import build_record
 from perception.sim_query import render_frame
@@ -282,3 +285,32 @@ def test_the_batched_search_of_the_pieces_equals_each_piece_s_own_search(table, 
         if a.ok:
             np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
             assert a.confidence == b.confidence
+
+
+def test_stacked_observations_give_each_row_its_own_free_space(table, record):
+    # Rows of pieces with and without a support plane read each its own window and plane.
+    frame, masks = table.arrange({"target": XY, "blue": (0.45, 0.15), "bigger": (0.58, -0.14)})
+    search = RGBDDetector()._fitter
+    cfg, index = search.config, search.model_index(record)
+    obs = []
+    for name in ("target", "blue", "bigger"):
+        query = Query(frame.rgb, frame.K, detection_from_mask(masks[name]), frame.depth)
+        obs.append(observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m))
+    assert all(o.plane is not None for o in obs)
+    obs[0] = dataclasses.replace(obs[0], plane=None)
+    made = [hypotheses(o, index, search._rotations, search._viewpoint, None, True) for o in obs]
+    # Each pose sunk 8 cm (along the table's normal): some of it then lies inside the table.
+    sink = -0.08 * obs[2].plane[:3]  # camera frame
+    made = [(Ak, bk - Ak @ sink) for Ak, bk in made]
+    piece = np.repeat(np.arange(3), [len(m[0]) for m in made])
+    rows = stack_observations(obs, piece)
+    A, b = np.concatenate([m[0] for m in made]), np.concatenate([m[1] for m in made])
+    tol = (cfg.free_space_tol_m, 0.0)  # a support plane's test at its strictest
+    share = free_space_share(rows, index, A, b, *tol)
+    pairs = free_space_pairs(rows, index, A, b, *tol)
+    assert share.max() > 0
+    for k, (Ak, bk) in enumerate(made):
+        at = piece == k
+        np.testing.assert_array_equal(share[at], free_space_share(obs[k], index, Ak, bk, *tol))
+        for got, own in zip(pairs, free_space_pairs(obs[k], index, Ak, bk, *tol), strict=True):
+            np.testing.assert_array_equal(got[..., at, :] if got.ndim == 3 else got[at], own)
