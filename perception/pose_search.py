@@ -24,6 +24,8 @@ from perception.record import ObjectRecord
 
 __all__ = [
     "ModelIndex",
+    "ObservationRows",
+    "stack_observations",
     "subsample",
     "apply_poses",
     "nearest_points",
@@ -63,10 +65,90 @@ class ModelIndex:
     spins: bool | None = None  # the record's shape has an axis (`rgbd_search.spins`), once known
 
 
+@dataclass(frozen=True)
+class ObservationRows:
+    """Several observations of one frame (one K) as each hypothesis row's own: their windows
+    (depth, mask, allowed pixels) flattened into one store, and per row [H, 1] the start of
+    its observation's window there, its shape (h, w), its offset (u0, v0), its support plane
+    (`plane` [4, H, 1], zeros and has_plane False where it has none) and depth noise. The
+    free-space functions below read it as they read one `Observation` (`stack_observations`
+    builds it; a batched search of several pieces runs all its hypotheses at once)."""
+
+    K: np.ndarray
+    window: np.ndarray  # [N] float32: the windows' min-filtered depth, one after another
+    mask_window: np.ndarray  # [N] bool
+    allowed_uv: np.ndarray  # [2, N]
+    base: np.ndarray  # [H, 1] intp
+    h: np.ndarray  # [H, 1] intp
+    w: np.ndarray  # [H, 1] intp
+    u0: np.ndarray  # [H, 1] intp
+    v0: np.ndarray  # [H, 1] intp
+    plane: np.ndarray | None  # [4, H, 1]; None where no observation has one
+    has_plane: np.ndarray  # [H, 1] bool
+    noise_m: np.ndarray  # [H, 1]
+
+
+def stack_observations(observations: list[Observation], rows: np.ndarray) -> ObservationRows:
+    """The observations (of one frame: one K) as the rows' own, row h reading
+    observations[rows[h]] (`ObservationRows`)."""
+    K = observations[0].K
+    if any(not np.array_equal(o.K, K) for o in observations):
+        raise ValueError("stack_observations needs the observations of one frame (one K)")
+    sizes = np.array([o.window.size for o in observations], dtype=np.intp)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+    col = rows[:, None]
+    shapes = np.array([o.window.shape for o in observations], dtype=np.intp)
+    has = np.array([o.plane is not None for o in observations])
+    plane = None
+    if has.any():
+        planes = np.stack([np.zeros(4) if o.plane is None else o.plane for o in observations])
+        plane = planes[rows].T[:, :, None]
+    return ObservationRows(
+        K, np.concatenate([o.window.ravel() for o in observations]),
+        np.concatenate([o.mask_window.ravel() for o in observations]),
+        np.concatenate([o.allowed_uv.reshape(2, -1) for o in observations], axis=1),
+        starts[col], shapes[rows, 0][:, None], shapes[rows, 1][:, None],
+        np.array([o.u0 for o in observations], dtype=np.intp)[col],
+        np.array([o.v0 for o in observations], dtype=np.intp)[col],
+        plane, has[col], np.array([o.noise_m for o in observations])[col],
+    )  # fmt: skip
+
+
+def _window(obs: Observation | ObservationRows) -> tuple:
+    """(depth [N], mask [N], allowed [2, N], h, w, start) of the observation's window, flat:
+    ints for one `Observation`, [H, 1] per row for `ObservationRows`."""
+    if isinstance(obs, ObservationRows):
+        return obs.window, obs.mask_window, obs.allowed_uv, obs.h, obs.w, obs.base
+    h, w = obs.window.shape
+    return obs.window.ravel(), obs.mask_window.ravel(), obs.allowed_uv.reshape(2, -1), h, w, 0
+
+
+def _flat(v: np.ndarray, u: np.ndarray, w: int | np.ndarray, start: int | np.ndarray) -> np.ndarray:
+    """Flat index of window pixels (u, v) [H, S]: into one window (start 0), or into each
+    row's window of an `ObservationRows` (w, start [H, 1])."""
+    flat = v * w + u
+    if isinstance(start, np.ndarray):
+        flat += start
+    return flat
+
+
+def _clamp(x: np.ndarray, hi: int | np.ndarray) -> np.ndarray:
+    """x clipped to [0, hi], as `np.clip` (two ufuncs: without its Python wrapper, which
+    costs more than the clip on these arrays)."""
+    return np.minimum(np.maximum(x, 0), hi)
+
+
 def apply_poses(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] under each
-    (A, b). Planes of [H, M], not [H, M, 3]: the small products then run as wide array
-    operations instead of einsum's 3-vectors (about 5x faster here)."""
+    """Object-frame points [3, H, M] (x, y, z planes) of camera points q [M, 3] (or each
+    pose its own, q [H, M, 3]) under each (A, b). Planes of [H, M], not [H, M, 3]: the small
+    products then run as wide array operations instead of einsum's 3-vectors (about 5x
+    faster here)."""
+    if q.ndim == 3:
+        q = q.transpose(2, 0, 1)[:, :, None, :]  # [3, H, 1, M]: each pose's own points
+        return (
+            A[:, :, 0, None] * q[0] + A[:, :, 1, None] * q[1] + A[:, :, 2, None] * q[2]
+            + b[:, :, None]
+        ).transpose(1, 0, 2)  # fmt: skip
     return (
         A[:, :, 0, None] * q[:, 0] + A[:, :, 1, None] * q[:, 1] + A[:, :, 2, None] * q[:, 2]
         + b[:, :, None]
@@ -89,9 +171,19 @@ def nearest_points(
         p = index.points_planes[:, idx].reshape(x.shape)
         dist = dist.reshape(x.shape[1:])
         return idx.reshape(x.shape[1:]), p, dist
+    idx, p, _, dist = _nearest_on_grid(x, index)
+    return idx, p, dist
+
+
+def _nearest_on_grid(
+    x: np.ndarray, index: ModelIndex
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`nearest_points` from the grid, with the offsets d = x - p [3, H, M] beside them (a
+    Gauss-Newton step reads them again)."""
+    idx = index.model.nearest_index_planes(x)
     p = index.points_planes[:, idx]
     d = x - p
-    return idx, p, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    return idx, p, d, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
 def gauss_newton_step(
@@ -114,17 +206,21 @@ def gauss_newton_step(
     surface that faces the camera, so its partner cannot be the far side of a thin wall.
     A hypothesis with fewer than 6 pairs, or a singular system, is given no step."""
     x = apply_poses(A, b, q)
-    idx, p, dist = nearest_points(x, index, grid, bound=thr)
+    if grid:
+        idx, p, d, dist = _nearest_on_grid(x, index)
+    else:
+        idx, p, dist = nearest_points(x, index, grid, bound=thr)
+        d = x - p
     n = index.normals_planes[:, idx]  # [3, H, M]
-    d = x - p
     r = d[0] * n[0] + d[1] * n[1] + d[2] * n[2]
-    w = (dist < thr).astype(np.float64)
+    paired = dist < thr
     if facing_cos is not None:
-        w *= facing(n, p, b) >= facing_cos
+        paired &= facing(n, p, b) >= facing_cos
+    w = paired.astype(np.float64)
     if obs is not None:
         xf, pf, wf = free_space_pairs(obs, index, A, b, *free_space_tol)
         df = xf - pf
-        rf = np.sqrt((df * df).sum(axis=0))
+        rf = np.sqrt(df[0] * df[0] + df[1] * df[1] + df[2] * df[2])
         nf = df / np.maximum(rf, 1e-12)
         x, n = np.concatenate([x, xf], axis=2), np.concatenate([n, nf], axis=2)
         r, w = np.concatenate([r, rf], axis=1), np.concatenate([w, wf], axis=1)
@@ -141,16 +237,15 @@ def gauss_newton_step(
     # direction the points leave free (a wedge's faces do not fix its slide along its edge)
     # takes a small step instead of one driven by noise over a vanishing curvature.
     diag = np.einsum("hii->hi", H)
-    lam = DAMPING * np.concatenate(
-        [diag[:, :3].mean(axis=1, keepdims=True).repeat(3, 1),
-         diag[:, 3:].mean(axis=1, keepdims=True).repeat(3, 1)],
-        axis=1,
-    )  # fmt: skip
-    H[:, np.arange(6), np.arange(6)] += lam + 1e-12
+    lam = DAMPING * diag.reshape(-1, 2, 3).mean(axis=2).repeat(3, axis=1)
+    H[:, _SIX, _SIX] += lam + 1e-12
     ok = w.sum(axis=1) >= 6
     step = np.zeros((len(A), 6))
     try:
-        step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+        if ok.all():
+            step = -np.linalg.solve(H, g[..., None])[..., 0]
+        else:
+            step[ok] = -np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
     except np.linalg.LinAlgError:
         for i in np.flatnonzero(ok):
             try:
@@ -162,14 +257,15 @@ def gauss_newton_step(
 
 
 DAMPING = 1e-3
+_SIX = np.arange(6)
 
 
 def facing(n: np.ndarray, p: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cosine [H, M] between model normals n [3, H, M] at points p [3, H, M] and the
     direction from them to the camera, which stands at b [H, 3] in the object frame."""
-    to_cam = b.T[:, :, None] - p
-    norm = np.sqrt((to_cam * to_cam).sum(axis=0))
-    return (n * to_cam).sum(axis=0) / np.maximum(norm, 1e-12)
+    t = b.T[:, :, None] - p
+    norm = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    return (n[0] * t[0] + n[1] * t[1] + n[2] * t[2]) / np.maximum(norm, 1e-12)
 
 
 def project_samples(
@@ -186,14 +282,14 @@ def project_samples(
     n = (
         R[:, :, 0, None] * m[:, 0] + R[:, :, 1, None] * m[:, 1] + R[:, :, 2, None] * m[:, 2]
     ).transpose(1, 0, 2)  # fmt: skip
-    facing = (p * n).sum(axis=0) < 0.0
+    facing = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] < 0.0
     z = np.maximum(p[2], 1e-6)
     K = obs.K
     u = np.rint(K[0, 0] * p[0] / z + K[0, 2]).astype(np.intp) - obs.u0
     v = np.rint(K[1, 1] * p[1] / z + K[1, 2]).astype(np.intp) - obs.v0
-    h, w = obs.window.shape
+    depth, _, _, h, w, start = _window(obs)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (p[2] > 0)
-    read = obs.window.ravel()[np.where(inside, v * w + u, 0)]
+    read = depth[np.where(inside, _flat(v, u, w, start), 0)]
     seen = np.where(inside, read, np.float64(np.inf))  # float64, as the window's depth is read
     return p, facing, u, v, inside, seen
 
@@ -212,8 +308,8 @@ def free_space_violations(
     camera and more than tol (on the detection mask: the target's own surface, whose depth the
     pose may not match exactly yet) or tol_out (off it: the model sticks out of the silhouette
     in front of what lies behind) in front of the observed depth."""
-    h, w = obs.window.shape
-    in_mask = obs.mask_window.ravel()[np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)]
+    _, mask, _, h, w, start = _window(obs)
+    in_mask = mask[_flat(_clamp(v, h - 1), _clamp(u, w - 1), w, start)]
     bad = facing & np.isfinite(seen) & (p[2] < seen - np.where(in_mask, tol, tol_out))
     return bad, in_mask
 
@@ -228,14 +324,13 @@ def free_space_pairs(
     behind the support plane by more than tol_out (`below_support`), onto the plane."""
     p, facing, u, v, inside, seen = project_samples(obs, index, A, b)
     bad, in_mask = free_space_violations(obs, p, facing, u, v, seen, tol, tol_out)
-    h, w = obs.window.shape
-    flat = np.clip(v, 0, h - 1) * w + np.clip(u, 0, w - 1)
+    _, _, allowed, h, w, start = _window(obs)
+    flat = _flat(_clamp(v, h - 1), _clamp(u, w - 1), w, start)
     target = p.copy()
     back = bad & in_mask
     scale = np.where(back, seen / np.maximum(p[2], 1e-6), 1.0)
     target *= scale[None]
     side = bad & ~in_mask
-    allowed = obs.allowed_uv.reshape(2, -1)
     tu = allowed[0][flat] + obs.u0
     tv = allowed[1][flat] + obs.v0
     K = obs.K
@@ -246,7 +341,8 @@ def free_space_pairs(
     below, signed = below_support(obs, p, facing, tol_out)
     below &= ~bad
     if below.any():
-        target = np.where(below[None], p - signed[None] * obs.plane[:3, None, None], target)
+        normal = obs.plane[:3] if obs.plane.ndim == 3 else obs.plane[:3, None, None]
+        target = np.where(below[None], p - signed[None] * normal, target)
     target_obj = apply_planes(A, b, target)
     model = np.broadcast_to(
         index.points_planes[:, index.sample][:, None, :], (3, len(A), len(index.sample))
@@ -285,6 +381,8 @@ def below_support(
         return np.zeros(facing.shape, bool), np.zeros(facing.shape)
     n, d = obs.plane[:3], obs.plane[3]
     signed = n[0] * p[0] + n[1] * p[1] + n[2] * p[2] + d
+    if isinstance(obs, ObservationRows):  # each row its own plane [H, 1] and noise
+        return facing & obs.has_plane & (signed < -np.maximum(tol, 3.0 * obs.noise_m)), signed
     return facing & (signed < -max(tol, 3.0 * obs.noise_m)), signed
 
 

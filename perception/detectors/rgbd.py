@@ -70,7 +70,7 @@ from perception.object_model import FEATURE_KEY, ObjectModel
 from perception.observation import Observation, observe
 from perception.pose_search import from_T_cam_obj, to_T_cam_obj
 from perception.record import ObjectRecord
-from perception.types import Detection, Query
+from perception.types import Detection, PoseEstimate, Query
 
 __all__ = ["DetectorConfig", "RGBDDetector", "colour_table", "appearance", "fit_score", "plainness"]
 
@@ -236,23 +236,37 @@ def colour_table(record: ObjectRecord) -> np.ndarray:
     hist = cv2.GaussianBlur(hist.reshape(_BINS, _BINS), (5, 5), 1.0).ravel()
     occupied = hist[hist > 1e-3 * hist.max()]
     scale = np.percentile(occupied, 90) if len(occupied) else 1.0
-    levels = (np.arange(_LEVELS, dtype=np.int64) * 8 + 4).astype(np.uint8)
-    r, g, b = np.meshgrid(levels, levels, levels, indexing="ij")
-    grid = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)
-    return np.minimum(hist[_chroma_bins(grid)] / max(scale, 1e-9), 1.0).astype(np.float32)
+    return np.minimum(hist[_level_bins()] / max(scale, 1e-9), 1.0).astype(np.float32)
+
+
+def _level_bins() -> np.ndarray:
+    """The chromaticity bin [32768] of each 5-bit colour (at its levels' centres), the same
+    for every record: worked out once."""
+    global _LEVEL_BINS
+    if _LEVEL_BINS is None:
+        levels = (np.arange(_LEVELS, dtype=np.int64) * 8 + 4).astype(np.uint8)
+        r, g, b = np.meshgrid(levels, levels, levels, indexing="ij")
+        _LEVEL_BINS = _chroma_bins(np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1))
+    return _LEVEL_BINS
+
+
+_LEVEL_BINS: np.ndarray | None = None
 
 
 def plainness(record: ObjectRecord, pairs: int = 4000) -> float:
     """How plain the target is, in [0, 1]: the chance that two of its references' masked
     pixels (a fixed sample of pairs) have chromaticities within 0.1 (L1) of each other; 1 for
     an object of one colour, about 0.1-0.3 for a printed one."""
-    pixels = record.crops[record.masks].reshape(-1, 3).astype(np.float64) + 8.0
-    if len(pixels) < 2:
+    on = np.flatnonzero(record.masks)  # the masked pixels, in the order crops[masks] has them
+    if len(on) < 2:
         return 1.0
-    c = pixels / pixels.sum(axis=1, keepdims=True)
     rng = np.random.default_rng(0)
-    i, j = rng.integers(len(c), size=(2, pairs))
-    return float((np.abs(c[i] - c[j]).sum(axis=1) < 0.1).mean())
+    i, j = rng.integers(len(on), size=(2, pairs))
+    # Only the sampled pixels' chromaticities (each pixel's own: the same as over them all).
+    pixels = record.crops.reshape(-1, 3)
+    ci, cj = (pixels[on[k]].astype(np.float64) + 8.0 for k in (i, j))
+    ci, cj = ci / ci.sum(axis=1, keepdims=True), cj / cj.sum(axis=1, keepdims=True)
+    return float((np.abs(ci - cj).sum(axis=1) < 0.1).mean())
 
 
 def _chroma_bins(rgb: np.ndarray) -> np.ndarray:
@@ -374,9 +388,10 @@ class RGBDDetector(Detector):
             fits: list[_Fit] = []
             with stopwatch(timings, "fit"):
                 extra = self.config.residual_fits
-                for pick in picks:
-                    region = pick & plausible
-                    fit = self._fit(frame, record, model, seg, colour, plausible, region, prior)
+                regions = [pick & plausible for pick in picks]
+                searched = self._search_many(frame, record, regions, prior)
+                for region, est in zip(regions, searched, strict=True):
+                    fit = self._judged(frame, record, model, seg, colour, plausible, region, est)
                     if fit is None:
                         continue
                     fits.append(fit)
@@ -523,7 +538,48 @@ class RGBDDetector(Detector):
             return None
         with stopwatch(self._timings, "fit: search"):
             est = self._fitter.search(query, record, seeds, observation=obs)
-        if not est.ok:
+        return self._judged(frame, record, model, seg, colour, plausible, piece, est)
+
+    def _search_many(
+        self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray], prior: np.ndarray | None
+    ) -> list[PoseEstimate | None]:
+        """The short search of each piece [H, W] bool, as `_fit` runs it, all of them in one
+        `RGBDEstimator.search_many` (each estimate the same as its own search's); None for
+        a piece too small or without an observation."""
+        seeds = None if prior is None else (prior if prior.ndim == 3 else prior[None])
+        out: list[PoseEstimate | None] = [None] * len(pieces)
+        queries, observations, which = [], [], []
+        with stopwatch(self._timings, "fit: observe"):
+            for i, piece in enumerate(pieces):
+                if np.count_nonzero(piece) < self.config.min_area_px:
+                    continue
+                query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
+                obs = self._observe(query, record, piece, self._fitter.config)
+                if not isinstance(obs, str):
+                    queries.append(query)
+                    observations.append(obs)
+                    which.append(i)
+        if queries:
+            with stopwatch(self._timings, "fit: search"):
+                found = self._fitter.search_many(queries, record, seeds, observations=observations)
+            for i, est in zip(which, found, strict=True):
+                out[i] = est
+        return out
+
+    def _judged(
+        self,
+        frame: Frame,
+        record: ObjectRecord,
+        model: ObjectModel,
+        seg: Segments,
+        colour: np.ndarray,
+        plausible: np.ndarray,
+        piece: np.ndarray,
+        est: PoseEstimate | None,
+    ) -> _Fit | None:
+        """`_judge` of the searched estimate `est` of `piece` (None where there is none or
+        it failed)."""
+        if est is None or not est.ok:
             return None
         T = np.asarray(est.T_cam_obj, dtype=np.float64)
         return self._judge(frame, record, model, seg, colour, plausible, piece, T, est.confidence)

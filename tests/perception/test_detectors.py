@@ -6,13 +6,18 @@ import cv2
 import numpy as np
 import pytest
 
+from perception.detection import detection_from_mask
 from perception.detectors import Frame, detector_names, make_detector
 from perception.detectors.rgbd import RGBDDetector
 from perception.estimators.rgbd import RGBDEstimator
+from perception.estimators.rgbd_search import hypotheses
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
+from perception.observation import observe
+from perception.pose_search import free_space_pairs, free_space_share, stack_observations
 from perception.references import render_references
 from perception.registration import build_record
 from perception.sim_query import render_frame
+from perception.types import Query
 from scenes.asset import ObjectAsset
 from scenes.builder import CameraConfig, SceneConfig, build_scene
 from scenes.procedural import TEST_SEEDS, make_object
@@ -312,3 +317,62 @@ def test_a_part_of_the_target_cut_off_at_a_depth_jump_is_taken_in():
     frame, record, target = _episode(52, 86)
     dets = make_detector("rgbd").detect(frame, record)
     assert dets and _iou(dets[0].mask, target) > 0.9
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_the_batched_search_of_the_pieces_equals_each_piece_s_own_search(table, record, with_prior):
+    # Five objects on the table, each its own piece, and the target's left half (fewer
+    # points than the fine stage's 300: it is searched in a group of its own).
+    frame, masks = table.arrange(
+        {"target": XY, "blue": (0.45, 0.15), "bigger": (0.58, -0.14), "redcan": (0.42, -0.12),
+         "pole": (0.6, 0.12)}
+    )  # fmt: skip
+    pieces = [masks[name] for name in ("target", "blue", "bigger", "redcan", "pole")]
+    v, u = np.nonzero(masks["target"])
+    half = np.zeros_like(masks["target"])
+    keep = u < np.percentile(u, 4)
+    half[v[keep], u[keep]] = True
+    pieces.append(half)
+    assert 10 < half.sum() < 300
+    search = RGBDDetector()._fitter
+    queries = [Query(frame.rgb, frame.K, detection_from_mask(p), frame.depth) for p in pieces]
+    seeds = None
+    if with_prior:
+        seeds = table.sim.T_cam_obj(table.camera, table.name(table.target))[None]
+    together = search.search_many(queries, record, seeds)
+    alone = [search.search(q, record, seeds) for q in queries]
+    assert sum(e.ok for e in alone) >= 3
+    for a, b in zip(alone, together, strict=True):
+        assert a.ok == b.ok
+        if a.ok:
+            np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
+            assert a.confidence == b.confidence
+
+
+def test_stacked_observations_give_each_row_its_own_free_space(table, record):
+    # Rows of pieces with and without a support plane read each its own window and plane.
+    frame, masks = table.arrange({"target": XY, "blue": (0.45, 0.15), "bigger": (0.58, -0.14)})
+    search = RGBDDetector()._fitter
+    cfg, index = search.config, search.model_index(record)
+    obs = []
+    for name in ("target", "blue", "bigger"):
+        query = Query(frame.rgb, frame.K, detection_from_mask(masks[name]), frame.depth)
+        obs.append(observe(query, record, cfg.mask_erosion_px, cfg.smooth_above_m))
+    assert all(o.plane is not None for o in obs)
+    obs[0] = dataclasses.replace(obs[0], plane=None)
+    made = [hypotheses(o, index, search._rotations, search._viewpoint, None, True) for o in obs]
+    # Each pose sunk 8 cm (along the table's normal): some of it then lies inside the table.
+    sink = -0.08 * obs[2].plane[:3]  # camera frame
+    made = [(Ak, bk - Ak @ sink) for Ak, bk in made]
+    piece = np.repeat(np.arange(3), [len(m[0]) for m in made])
+    rows = stack_observations(obs, piece)
+    A, b = np.concatenate([m[0] for m in made]), np.concatenate([m[1] for m in made])
+    tol = (cfg.free_space_tol_m, 0.0)  # a support plane's test at its strictest
+    share = free_space_share(rows, index, A, b, *tol)
+    pairs = free_space_pairs(rows, index, A, b, *tol)
+    assert share.max() > 0
+    for k, (Ak, bk) in enumerate(made):
+        at = piece == k
+        np.testing.assert_array_equal(share[at], free_space_share(obs[k], index, Ak, bk, *tol))
+        for got, own in zip(pairs, free_space_pairs(obs[k], index, Ak, bk, *tol), strict=True):
+            np.testing.assert_array_equal(got[..., at, :] if got.ndim == 3 else got[at], own)
