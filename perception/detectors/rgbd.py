@@ -15,7 +15,7 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) on their
    target-coloured pixels; where a fit leaves much of its piece unexplained, the rest is
    fitted too (another object touching it at its depth: `residual_fits`); the best fit is
-   fitted again from its pose on every piece it touches, those of fits that put the
+   searched again on every piece it touches, those of fits that put the
    object near it and those that fit within the object's size with its own (a target cut
    in pieces by an occluder, fitted whole: `_siblings`). The fitted model is drawn into the
    frame and the detection's mask is the readings whose depth the model explains: an
@@ -34,7 +34,7 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    Detections below `min_score` are dropped: an empty list means not found, never a guess.
 
 With a prior (the caller's T_cam_obj), pieces within the prior's projected box, grown by
-half its size, are preferred and its pose seeds each fit; fits near it come first, kept
+half its size, are preferred; fits near it come first, kept
 from a lower score (`prior_min_score`, `prior_conf_floor`). Close up (the wrist camera) the
 model is drawn at a lower resolution, so that a voxel's many pixels leave no holes.
 
@@ -389,7 +389,7 @@ class RGBDDetector(Detector):
             with stopwatch(timings, "fit"):
                 extra = self.config.residual_fits
                 regions = [pick & plausible for pick in picks]
-                searched = self._search_many(frame, record, regions, prior)
+                searched = self._search_many(frame, record, regions)
                 for region, est in zip(regions, searched, strict=True):
                     fit = self._judged(frame, record, model, seg, colour, plausible, region, est)
                     if fit is None:
@@ -400,14 +400,14 @@ class RGBDDetector(Detector):
                     rest = region & ~cv2.dilate(fit.mask.astype(np.uint8), _RING3).astype(bool)
                     if extra > 0 and rest.sum() >= max(self.config.min_area_px, 0.3 * region.sum()):
                         extra -= 1
-                        fit = self._fit(frame, record, model, seg, colour, plausible, rest, prior)
+                        fit = self._fit(frame, record, model, seg, colour, plausible, rest)
                         if fit is not None:
                             fits.append(fit)
                 for fit in fits:
                     fit.features["plain"] = plain
                     fit.score = self._score(fit.features)
                 if fits:
-                    # The best fit again, seeded by its pose, on every piece its mask
+                    # The best fit's target searched again on every piece its mask
                     # touches: a target cut in pieces by an occluder is fitted whole.
                     best = max(fits, key=lambda f: f.score)
                     whole = self._refit(frame, record, model, seg, colour, plausible, best, fits)
@@ -520,33 +520,31 @@ class RGBDDetector(Detector):
         colour: np.ndarray,
         plausible: np.ndarray,
         piece: np.ndarray,
-        prior: np.ndarray | None,
     ) -> _Fit | None:
         """The model fitted to the pixels `piece` [H, W] bool (of one segment, in a colour
-        the target shows), its explained mask and its features (None where the fit fails)."""
+        the target shows), its explained mask and its features (None where the fit fails).
+        The short search starts from its rotation grid alone: no prior or earlier fit seeds
+        it (until the estimator kept seeds beside the grid, they were dropped there, and
+        the detector was measured so; seeding the refit from the best fit's pose then lost
+        2 of seed 52's 100 heavy-occlusion targets: docs/experiments/detection.md)."""
         if np.count_nonzero(piece) < self.config.min_area_px:
             return None
         box = mask_box(piece)
         query = Query(frame.rgb, frame.K, Detection(box, piece), frame.depth)
-        if prior is None:
-            seeds = None
-        else:
-            seeds = prior if prior.ndim == 3 else prior[None]
         with stopwatch(self._timings, "fit: observe"):
             obs = self._observe(query, record, piece, self._fitter.config)
         if isinstance(obs, str):
             return None
         with stopwatch(self._timings, "fit: search"):
-            est = self._fitter.search(query, record, seeds, observation=obs)
+            est = self._fitter.search(query, record, observation=obs)
         return self._judged(frame, record, model, seg, colour, plausible, piece, est)
 
     def _search_many(
-        self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray], prior: np.ndarray | None
+        self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray]
     ) -> list[PoseEstimate | None]:
         """The short search of each piece [H, W] bool, as `_fit` runs it, all of them in one
         `RGBDEstimator.search_many` (each estimate the same as its own search's); None for
         a piece too small or without an observation."""
-        seeds = None if prior is None else (prior if prior.ndim == 3 else prior[None])
         out: list[PoseEstimate | None] = [None] * len(pieces)
         queries, observations, which = [], [], []
         with stopwatch(self._timings, "fit: observe"):
@@ -561,7 +559,7 @@ class RGBDDetector(Detector):
                     which.append(i)
         if queries:
             with stopwatch(self._timings, "fit: search"):
-                found = self._fitter.search_many(queries, record, seeds, observations=observations)
+                found = self._fitter.search_many(queries, record, observations=observations)
             for i, est in zip(which, found, strict=True):
                 out[i] = est
         return out
@@ -679,7 +677,7 @@ class RGBDDetector(Detector):
         fit: _Fit,
         fits: list[_Fit],
     ) -> _Fit | None:
-        """`fit` refitted from its pose on its piece, the pieces its mask touches (at least
+        """`fit`'s target searched again on its piece, the pieces its mask touches (at least
         `min_area_px` of each) and those of the other fits that put the object within half
         its box diagonal of it, where these add a fifth to the pixels it was fitted on, and
         its `_siblings` (each a part of the object however small); None where they add
@@ -700,7 +698,7 @@ class RGBDDetector(Detector):
         if union.sum() < 1.2 * fit.piece.sum() and not siblings.any():
             return None
         union |= siblings
-        return self._fit(frame, record, model, seg, colour, plausible, union, fit.T_cam_obj[None])
+        return self._fit(frame, record, model, seg, colour, plausible, union)
 
     def _siblings(
         self,

@@ -78,7 +78,9 @@ class SearchConfig:
         inplane: In-plane angles about the optical axis per viewpoint (42 x 12 = 504
             rotation hypotheses).
         rounds: The coarse stage's successive halving: per round (hypotheses kept, observed
-            points, Gauss-Newton steps) against the model's nearest-point grid.
+            points, Gauss-Newton steps) against the model's nearest-point grid. The first
+            round's count is the rotation grid's size: it takes every hypothesis, the
+            seeds' beside the grid's (nothing has been scored yet to choose by).
         keep: Fine poses: the distinct coarse survivors refined by the fine stage (besides
             the box half turns of the best two).
         min_separation_deg: The least rotation between two fine poses; also the least turn a
@@ -300,7 +302,7 @@ def coarse_stage(
     cost = np.zeros(len(A))
     for round_index, (n_keep, n_points, steps) in enumerate(cfg.rounds):
         push = obs if cfg.free_space_push and round_index > 0 else None
-        if len(A) > n_keep:
+        if round_index > 0 and len(A) > n_keep:  # the first round has no costs to cut by
             order = np.argsort(cost, kind="stable")[:n_keep]
             A, b = A[order], b[order]
         q = obs.points[subsample(len(obs.points), n_points)]
@@ -347,7 +349,9 @@ def coarse_stage_many(
     cost = np.zeros(len(A))
     for round_index, (n_keep, n_points, steps) in enumerate(cfg.rounds):
         keep = [
-            rows[np.argsort(cost[rows], kind="stable")[:n_keep]] if len(rows) > n_keep else rows
+            rows[np.argsort(cost[rows], kind="stable")[:n_keep]]
+            if round_index > 0 and len(rows) > n_keep  # the first round: every hypothesis
+            else rows
             for rows in _rows_of(piece, len(observations))
         ]
         keep = np.concatenate(keep)

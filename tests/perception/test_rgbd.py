@@ -502,3 +502,21 @@ def test_a_pose_sunk_into_the_table_is_space_the_model_may_not_fill():
     tol = (estimator.config.free_space_tol_m, estimator.config.silhouette_tol_m)
     assert free_space_share(obs, index, A, b, *tol)[0] == 0.0
     assert free_space_share(obs, index, A, sunk, *tol)[0] > 0.05
+
+
+def test_a_seed_beside_the_grid_survives_the_first_round(lblock):
+    """The first coarse round has nothing scored to cut by: a seed near the truth is searched
+    beside a grid too coarse to find it (its first round's count is the grid's own size)."""
+    asset, record, views = lblock
+    view = views[2]  # half a turn from the grid's nearest rotation
+    coarse = SearchConfig(
+        subdivisions=0, inplane=1, rounds=((12, 64, 2), (4, 200, 2)), keep=2, free_turn_deg=()
+    )
+    est = RGBDEstimator(coarse)
+    query = _query(view)
+    alone = est.search(query, record)
+    near = view.T_cam_obj @ make_T(Rotation.from_rotvec([0.15, -0.1, 0.1]).as_matrix(), [0, 0, 0])
+    seeded = est.search(query, record, near[None])
+    assert seeded.ok and rotation_error_deg(view.T_cam_obj, seeded.T_cam_obj) < 3.0
+    # The grid alone lands elsewhere: the seed, not the grid, found the pose.
+    assert not alone.ok or rotation_error_deg(view.T_cam_obj, alone.T_cam_obj) > 10.0
