@@ -403,30 +403,46 @@ def colour_agreement(
         samples.append((X, record.crops[i][v, u].astype(np.float64)))
         targets.append((K, T, depth, inner, record.crops[i].astype(np.float64)))
 
+    # Every target view at once (the same arithmetic per point and view as one at a time):
+    # the rotations side by side [3, 3 n], translations [3 n], images stacked [n, S, S].
+    R_all = np.concatenate([T[:3, :3].T for _, T, *_ in targets], axis=1)
+    t_all = np.concatenate([T[:3, 3] for _, T, *_ in targets])
+    fx, cx, fy, cy = (np.array([t[0][a, b] for t in targets]) for a, b in _K_ENTRIES)
+    depths = np.stack([t[2] for t in targets])
+    inners = np.stack([t[3] for t in targets])
+    rgbs = np.stack([t[4] for t in targets])
+    h, w = depths.shape[1:]
+    views = np.arange(n)
+
     def share(S: np.ndarray, same_view: bool) -> float:
         agree = total = 0
         for i, (X, colour) in enumerate(samples):
             Y = X @ S[:3, :3].T + S[:3, 3]
-            for j, (K, T, depth, inner, rgb) in enumerate(targets):
-                if j == i and not same_view:
-                    continue
-                cam = Y @ T[:3, :3].T + T[:3, 3]
-                z = cam[:, 2]
-                ok = z > 1e-6
-                u = np.round(K[0, 0] * cam[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
-                v = np.round(K[1, 1] * cam[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
-                h, w = depth.shape
-                ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-                u, v = np.where(ok, u, 0), np.where(ok, v, 0)
-                ok &= inner[v, u] & (np.abs(depth[v, u] - z) < tol)
-                if not ok.any():
-                    continue
-                agree += int(_same_colour(colour[ok], rgb[v[ok], u[ok]]).sum())
-                total += int(ok.sum())
+            cam = (Y @ R_all + t_all).reshape(len(Y), n, 3)
+            z = cam[..., 2]
+            ok = z > 1e-6
+            zs = np.where(ok, z, 1)
+            u = np.round(fx * cam[..., 0] / zs + cx).astype(np.int64)
+            v = np.round(fy * cam[..., 1] / zs + cy).astype(np.int64)
+            ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            if not same_view:
+                ok[:, i] = False
+            u, v = np.where(ok, u, 0), np.where(ok, v, 0)
+            j = np.broadcast_to(views, ok.shape)
+            ok &= inners[j, v, u] & (np.abs(depths[j, v, u] - z) < tol)
+            if not ok.any():
+                continue
+            pix, jj = np.nonzero(ok)
+            agree += int(_same_colour(colour[pix], rgbs[jj, v[pix, jj], u[pix, jj]]).sum())
+            total += len(pix)
         return agree / total if total else 0.0
 
     base = share(np.eye(4), same_view=False)
     return np.array([share(S, same_view=True) for S in transforms]), base
+
+
+# (row, column) of fx, cx, fy, cy in an intrinsics matrix K.
+_K_ENTRIES = ((0, 0), (0, 2), (1, 1), (1, 2))
 
 
 def _same_colour(a: np.ndarray, b: np.ndarray) -> np.ndarray:
