@@ -209,6 +209,7 @@ class _Test:
         self.sample = pts[:: max(1, math.ceil(len(pts) / max_points))]
         self.tol, self.min_agreement, self.min_decided = tol, min_agreement, min_decided
         self.views = [] if views is None else [_free_space(v, edge_px) for v in views]
+        self.stacked = _stack_views(self.views)
 
     def __call__(self, S: np.ndarray) -> bool:
         return all(self._agrees(T) for T in (S, np.linalg.inv(S)))
@@ -220,9 +221,12 @@ class _Test:
         if not self.views:
             return float(matched.mean()) >= self.min_agreement
         rest = q[~matched]
-        contradicted = np.zeros(len(rest), dtype=bool)
-        for K, T_cam_obj, free_to in self.views:
-            contradicted |= in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
+        if self.stacked is not None:
+            contradicted = _in_free_space_any(rest, *self.stacked, 2.0 * self.tol)
+        else:
+            contradicted = np.zeros(len(rest), dtype=bool)
+            for K, T_cam_obj, free_to in self.views:
+                contradicted |= in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
         n_matched, n_contradicted = int(matched.sum()), int(contradicted.sum())
         decided = n_matched + n_contradicted
         if decided == 0 or decided < self.min_decided * len(q):
@@ -265,6 +269,45 @@ def in_free_space(
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     idx = np.flatnonzero(front)[inside]
     out[idx] = z[idx] < free_to[v[inside], u[inside]] - margin
+    return out
+
+
+def _stack_views(
+    views: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """`_in_free_space_any`'s form of `_free_space` views (K, T_cam_obj, free_to [H, W]):
+    rotations side by side [3, 3 V], translations [3 V], intrinsics (fx, cx, fy, cy) [4, V]
+    and free_to stacked [V, H, W]; None without views or when their images differ in size."""
+    if not views or len({v[2].shape for v in views}) != 1:
+        return None
+    R_all = np.concatenate([T[:3, :3].T for _, T, _ in views], axis=1)
+    t_all = np.concatenate([T[:3, 3] for _, T, _ in views])
+    K = np.array([[k[a, b] for k, _, _ in views] for a, b in ((0, 0), (0, 2), (1, 1), (1, 2))])
+    return R_all, t_all, K, np.stack([f for _, _, f in views])
+
+
+def _in_free_space_any(
+    xyz: np.ndarray,
+    R_all: np.ndarray,
+    t_all: np.ndarray,
+    K: np.ndarray,
+    free_to: np.ndarray,
+    margin: float,
+) -> np.ndarray:
+    """[N] bool: the points xyz [N, 3] (object frame) that any of V views saw as empty by
+    `margin` m (`in_free_space` of each, or-ed; the views as `_stack_views` gives them; the
+    same arithmetic per point and view)."""
+    n_views, h, w = free_to.shape
+    cam = (xyz @ R_all + t_all).reshape(len(xyz), n_views, 3)
+    z = cam[..., 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = np.round(K[0] * cam[..., 0] / zs + K[1]).astype(np.int64)
+    v = np.round(K[2] * cam[..., 1] / zs + K[3]).astype(np.int64)
+    ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    n, j = np.nonzero(ok)
+    out = np.zeros(len(xyz), dtype=bool)
+    out[n[z[n, j] < free_to[j, v[n, j], u[n, j]] - margin]] = True
     return out
 
 

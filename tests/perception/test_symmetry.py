@@ -245,3 +245,29 @@ def test_a_registration_without_depth_infers_the_identity(inferred):
 def test_a_malformed_symmetry_is_refused(turns, looks, match):
     with pytest.raises(InvalidInputError, match=match):
         Symmetry(turns, np.array(looks))
+
+
+def test_in_free_space_any_equals_each_view_or_ed():
+    """The stacked free-space test gives exactly the or of `in_free_space` per view, with
+    points behind a camera, off its image, in front of and behind its depth."""
+    from perception.symmetry import _in_free_space_any, _stack_views, in_free_space
+
+    rng = np.random.default_rng(3)
+    K = np.array([[120.0, 0.0, 64.0], [0.0, 118.0, 63.5], [0.0, 0.0, 1.0]])
+    views = []
+    for a in range(4):
+        T = rotation_about(rng.normal(size=3), 0.8 * a, np.zeros(3))
+        T[:3, 3] += [0.01 * a, -0.02, 0.4]
+        free_to = rng.uniform(0.3, 0.5, size=(128, 128))
+        free_to[rng.random((128, 128)) < 0.3] = np.inf
+        views.append((K, T, free_to))
+    xyz = rng.normal(scale=0.25, size=(5000, 3))
+    xyz[:50] -= [0.0, 0.0, 2.0]  # behind some cameras
+    expected = np.zeros(len(xyz), dtype=bool)
+    for v in views:
+        expected |= in_free_space(xyz, *v, 0.004)
+    got = _in_free_space_any(xyz, *_stack_views(views), 0.004)
+    assert 0.05 < expected.mean() < 0.95
+    np.testing.assert_array_equal(got, expected)
+    assert _stack_views([]) is None
+    assert _stack_views([views[0], (K, views[1][1], np.zeros((64, 64)))]) is None
