@@ -191,6 +191,11 @@ def _known(S: np.ndarray, seen: list[np.ndarray]) -> bool:
     return bool((np.abs(R - S[:3, :3]).max(axis=(1, 2)) < 1e-6).any())
 
 
+# The match search's distance bound over the match distance (a bound just past it: only
+# whether a point lies within the match distance is read).
+_BOUND_SLACK = 1.001
+
+
 class _Test:
     """Whether a candidate maps the points onto themselves (module docstring)."""
 
@@ -216,7 +221,9 @@ class _Test:
 
     def _agrees(self, T: np.ndarray) -> bool:
         q = self.sample @ T[:3, :3].T + T[:3, 3]
-        d, _ = self.tree.query(q, distance_upper_bound=2.0 * self.tol)
+        # Only "within tol" is read: a bound just past it prunes the search (the nearest
+        # distance is the same wherever it is below the bound).
+        d, _ = self.tree.query(q, distance_upper_bound=_BOUND_SLACK * self.tol)
         matched = d <= self.tol
         if not self.views:
             return float(matched.mean()) >= self.min_agreement
