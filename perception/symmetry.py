@@ -463,6 +463,8 @@ def colour_agreement(
     rgbs = np.stack([t[4] for t in targets])
     h, w = depths.shape[1:]
     views = np.arange(n)
+    inners_flat, depths_flat = inners.ravel(), depths.ravel()
+    rgbs_flat = rgbs.reshape(-1, 3)
 
     def share(S: np.ndarray, same_view: bool) -> float:
         agree = total = 0
@@ -477,14 +479,13 @@ def colour_agreement(
             ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
             if not same_view:
                 ok[:, i] = False
-            u, v = np.where(ok, u, 0), np.where(ok, v, 0)
-            j = np.broadcast_to(views, ok.shape)
-            ok &= inners[j, v, u] & (np.abs(depths[j, v, u] - z) < tol)
+            flat = np.where(ok, (views * h + v) * w + u, 0)  # pixel of the stacked images
+            ok &= inners_flat[flat] & (np.abs(depths_flat[flat] - z) < tol)
             if not ok.any():
                 continue
-            pix, jj = np.nonzero(ok)
-            agree += int(_same_colour(colour[pix], rgbs[jj, v[pix, jj], u[pix, jj]]).sum())
-            total += len(pix)
+            pix = np.nonzero(ok)
+            agree += int(_same_colour(colour[pix[0]], rgbs_flat[flat[pix]]).sum())
+            total += len(pix[0])
         return agree / total if total else 0.0
 
     base = share(np.eye(4), same_view=False)
