@@ -271,7 +271,8 @@ def _seen_free(
         seen = view.mask & (view.depth > 0)
         near = cv2.dilate(view.mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         free_to = np.where(seen, view.depth, np.where(near, 0.0, np.inf))
-        carved = in_free_space(centres[rest], view.K, view.T_cam_obj, free_to, tol_m)
+        cells = centres if len(rest) == len(centres) else centres[rest]
+        carved = in_free_space(cells, view.K, view.T_cam_obj, free_to, tol_m)
         free[rest[carved]] = True
         rest = rest[~carved]
     return free

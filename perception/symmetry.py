@@ -270,12 +270,17 @@ def in_free_space(
     z = cam[:, 2]
     out = np.zeros(len(xyz), dtype=bool)
     front = z > 1e-6
-    u = np.round(K[0, 0] * cam[front, 0] / z[front] + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * cam[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+    if front.all():  # as a rule: no copies of the points in front
+        x, y, zf, idx = cam[:, 0], cam[:, 1], z, np.arange(len(z))
+    else:
+        idx = np.flatnonzero(front)
+        x, y, zf = cam[idx, 0], cam[idx, 1], z[idx]
+    u = np.round(K[0, 0] * x / zf + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * y / zf + K[1, 2]).astype(np.int64)
     h, w = free_to.shape
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    idx = np.flatnonzero(front)[inside]
-    out[idx] = z[idx] < free_to[v[inside], u[inside]] - margin
+    idx = idx[inside]
+    out[idx] = z[idx] < free_to.ravel()[v[inside] * w + u[inside]] - margin
     return out
 
 

@@ -271,3 +271,30 @@ def test_in_free_space_any_equals_each_view_or_ed():
     np.testing.assert_array_equal(got, expected)
     assert _stack_views([]) is None
     assert _stack_views([views[0], (K, views[1][1], np.zeros((64, 64)))]) is None
+
+
+def test_in_free_space_matches_a_point_by_point_projection():
+    """`in_free_space` against the projection written out for each point, with points
+    behind the camera and off its image."""
+    from perception.symmetry import in_free_space
+
+    rng = np.random.default_rng(4)
+    K = np.array([[120.0, 0.0, 64.0], [0.0, 118.0, 63.5], [0.0, 0.0, 1.0]])
+    T = rotation_about(np.array([0.3, 1.0, 0.2]), 0.7, np.zeros(3))
+    T[:3, 3] += [0.02, -0.01, 0.4]
+    free_to = rng.uniform(0.3, 0.5, size=(128, 128))
+    free_to[rng.random((128, 128)) < 0.3] = np.inf
+    xyz = rng.normal(scale=0.3, size=(600, 3))
+    xyz[:40] -= T[:3, :3].T @ [0.0, 0.0, 1.5]  # behind the camera
+    expected = np.zeros(len(xyz), dtype=bool)
+    for n, p in enumerate(xyz):
+        x, y, z = T[:3, :3] @ p + T[:3, 3]
+        if z <= 1e-6:
+            continue
+        u, v = round(K[0, 0] * x / z + K[0, 2]), round(K[1, 1] * y / z + K[1, 2])
+        if 0 <= u < 128 and 0 <= v < 128:
+            expected[n] = z < free_to[v, u] - 0.004
+    got = in_free_space(xyz, K, T, free_to, 0.004)
+    assert 0.05 < expected.mean() < 0.95 and (xyz @ T[:3, 2] + T[2, 3] <= 0).sum() >= 40
+    np.testing.assert_array_equal(got, expected)
+    assert not in_free_space(xyz[:40], K, T, free_to, 0.004).any()
