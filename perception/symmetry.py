@@ -441,6 +441,8 @@ def colour_agreement(
     twice: what rendering, shading and resampling leave of agreement). At most max_pairs
     pixels per view, evenly thinned."""
     n = len(record.crops)
+    if n == 0:
+        return np.zeros(len(transforms)), 0.0
     tol = max(0.015 * record.box.diagonal, 1e-4)
     samples, targets = [], []
     for i in range(n):
@@ -469,11 +471,12 @@ def colour_agreement(
     h, w = depths.shape[1:]
     views = np.arange(n)
     inners_flat, depths_flat = inners.ravel(), depths.ravel()
-    rgbs_flat = rgbs.reshape(-1, 3)
+    chroma_flat, bright_flat = _chroma(rgbs.reshape(-1, 3))
+    sample_chroma = [_chroma(colour) for _, colour in samples]
 
     def share(S: np.ndarray, same_view: bool) -> float:
         agree = total = 0
-        for i, (X, colour) in enumerate(samples):
+        for i, (X, _) in enumerate(samples):
             Y = X @ S[:3, :3].T + S[:3, 3]
             cam = (Y @ R_all + t_all).reshape(len(Y), n, 3)
             z = cam[..., 2]
@@ -489,7 +492,11 @@ def colour_agreement(
             if not ok.any():
                 continue
             pix = np.nonzero(ok)
-            agree += int(_same_colour(colour[pix[0]], rgbs_flat[flat[pix]]).sum())
+            (ca, sa), at = sample_chroma[i], flat[pix]
+            chroma = np.abs(ca[pix[0]] - chroma_flat[at]).sum(axis=1)
+            # Alike: chromaticity within CHROMA_TOL, 8-bit steps weighing more in the darker.
+            limit = CHROMA_TOL + CHROMA_DARK / np.minimum(sa[pix[0]], bright_flat[at])
+            agree += int((chroma <= limit).sum())
             total += len(pix[0])
         return agree / total if total else 0.0
 
@@ -501,12 +508,12 @@ def colour_agreement(
 _K_ENTRIES = ((0, 0), (0, 2), (1, 1), (1, 2))
 
 
-def _same_colour(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[M] bool: colours a, b [M, 3] (0-255) alike in chromaticity and brightness."""
-    sa, sb = a.sum(axis=1) + 3.0, b.sum(axis=1) + 3.0
-    chroma = np.abs((a + 1.0) / sa[:, None] - (b + 1.0) / sb[:, None]).sum(axis=1)
-    # 8-bit steps weigh more in a dark colour's shares.
-    return chroma <= CHROMA_TOL + CHROMA_DARK / np.minimum(sa, sb)
+def _chroma(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(shares [M, 3], r + g + b + 3 [M]) of colours c [M, 3] (0-255): each colour's
+    chromaticity ((r + 1) / (r + g + b + 3), ...) and brightness, as `colour_agreement`
+    compares them."""
+    total = c.sum(axis=1) + 3.0
+    return (c + 1.0) / total[:, None], total
 
 
 def _eroded(mask: np.ndarray) -> np.ndarray:

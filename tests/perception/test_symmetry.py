@@ -298,3 +298,22 @@ def test_in_free_space_matches_a_point_by_point_projection():
     assert 0.05 < expected.mean() < 0.95 and (xyz @ T[:3, 2] + T[2, 3] <= 0).sum() >= 40
     np.testing.assert_array_equal(got, expected)
     assert not in_free_space(xyz[:40], K, T, free_to, 0.004).any()
+
+
+def test_colour_agreement_without_views_agrees_nowhere():
+    """A record with no reference views: every share 0 (nothing to compare), no error."""
+    from types import SimpleNamespace
+
+    from perception.symmetry import colour_agreement
+
+    empty = SimpleNamespace(
+        box=Box3D(np.full(3, -0.02), np.full(3, 0.02)),
+        crops=np.zeros((0, 8, 8, 3), np.uint8),
+        masks=np.zeros((0, 8, 8), bool),
+        depths=np.zeros((0, 8, 8), np.float32),
+        K_crops=np.zeros((0, 3, 3)),
+        T_cam_obj=np.zeros((0, 4, 4)),
+    )
+    share, base = colour_agreement(empty, np.stack([np.eye(4), np.eye(4)]))
+    np.testing.assert_array_equal(share, [0.0, 0.0])
+    assert base == 0.0
