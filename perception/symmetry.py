@@ -191,6 +191,11 @@ def _known(S: np.ndarray, seen: list[np.ndarray]) -> bool:
     return bool((np.abs(R - S[:3, :3]).max(axis=(1, 2)) < 1e-6).any())
 
 
+# The match search's distance bound over the match distance (a bound just past it: only
+# whether a point lies within the match distance is read).
+_BOUND_SLACK = 1.001
+
+
 class _Test:
     """Whether a candidate maps the points onto themselves (module docstring)."""
 
@@ -209,20 +214,26 @@ class _Test:
         self.sample = pts[:: max(1, math.ceil(len(pts) / max_points))]
         self.tol, self.min_agreement, self.min_decided = tol, min_agreement, min_decided
         self.views = [] if views is None else [_free_space(v, edge_px) for v in views]
+        self.stacked = _stack_views(self.views)
 
     def __call__(self, S: np.ndarray) -> bool:
         return all(self._agrees(T) for T in (S, np.linalg.inv(S)))
 
     def _agrees(self, T: np.ndarray) -> bool:
         q = self.sample @ T[:3, :3].T + T[:3, 3]
-        d, _ = self.tree.query(q, distance_upper_bound=2.0 * self.tol)
+        # Only "within tol" is read: a bound just past it prunes the search (the nearest
+        # distance is the same wherever it is below the bound).
+        d, _ = self.tree.query(q, distance_upper_bound=_BOUND_SLACK * self.tol)
         matched = d <= self.tol
         if not self.views:
             return float(matched.mean()) >= self.min_agreement
         rest = q[~matched]
-        contradicted = np.zeros(len(rest), dtype=bool)
-        for K, T_cam_obj, free_to in self.views:
-            contradicted |= in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
+        if self.stacked is not None:
+            contradicted = _in_free_space_any(rest, *self.stacked, 2.0 * self.tol)
+        else:
+            contradicted = np.zeros(len(rest), dtype=bool)
+            for K, T_cam_obj, free_to in self.views:
+                contradicted |= in_free_space(rest, K, T_cam_obj, free_to, 2.0 * self.tol)
         n_matched, n_contradicted = int(matched.sum()), int(contradicted.sum())
         decided = n_matched + n_contradicted
         if decided == 0 or decided < self.min_decided * len(q):
@@ -259,12 +270,56 @@ def in_free_space(
     z = cam[:, 2]
     out = np.zeros(len(xyz), dtype=bool)
     front = z > 1e-6
-    u = np.round(K[0, 0] * cam[front, 0] / z[front] + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * cam[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+    if front.all():  # as a rule: no copies of the points in front
+        x, y, zf, idx = cam[:, 0], cam[:, 1], z, np.arange(len(z))
+    else:
+        idx = np.flatnonzero(front)
+        x, y, zf = cam[idx, 0], cam[idx, 1], z[idx]
+    u = np.round(K[0, 0] * x / zf + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * y / zf + K[1, 2]).astype(np.int64)
     h, w = free_to.shape
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    idx = np.flatnonzero(front)[inside]
-    out[idx] = z[idx] < free_to[v[inside], u[inside]] - margin
+    idx = idx[inside]
+    out[idx] = z[idx] < free_to.ravel()[v[inside] * w + u[inside]] - margin
+    return out
+
+
+def _stack_views(
+    views: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """`_in_free_space_any`'s form of `_free_space` views (K, T_cam_obj, free_to [H, W]):
+    rotations side by side [3, 3 V], translations [3 V], intrinsics (fx, cx, fy, cy) [4, V]
+    and free_to stacked [V, H, W]; None without views or when their images differ in size."""
+    if not views or len({v[2].shape for v in views}) != 1:
+        return None
+    R_all = np.concatenate([T[:3, :3].T for _, T, _ in views], axis=1)
+    t_all = np.concatenate([T[:3, 3] for _, T, _ in views])
+    K = np.array([[k[a, b] for k, _, _ in views] for a, b in ((0, 0), (0, 2), (1, 1), (1, 2))])
+    return R_all, t_all, K, np.stack([f for _, _, f in views])
+
+
+def _in_free_space_any(
+    xyz: np.ndarray,
+    R_all: np.ndarray,
+    t_all: np.ndarray,
+    K: np.ndarray,
+    free_to: np.ndarray,
+    margin: float,
+) -> np.ndarray:
+    """[N] bool: the points xyz [N, 3] (object frame) that any of V views saw as empty by
+    `margin` m (`in_free_space` of each, or-ed; the views as `_stack_views` gives them; the
+    same arithmetic per point and view)."""
+    n_views, h, w = free_to.shape
+    cam = (xyz @ R_all + t_all).reshape(len(xyz), n_views, 3)
+    z = cam[..., 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = np.round(K[0] * cam[..., 0] / zs + K[1]).astype(np.int64)
+    v = np.round(K[2] * cam[..., 1] / zs + K[3]).astype(np.int64)
+    ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    n, j = np.nonzero(ok)
+    out = np.zeros(len(xyz), dtype=bool)
+    out[n[z[n, j] < free_to[j, v[n, j], u[n, j]] - margin]] = True
     return out
 
 
@@ -386,6 +441,8 @@ def colour_agreement(
     twice: what rendering, shading and resampling leave of agreement). At most max_pairs
     pixels per view, evenly thinned."""
     n = len(record.crops)
+    if n == 0:
+        return np.zeros(len(transforms)), 0.0
     tol = max(0.015 * record.box.diagonal, 1e-4)
     samples, targets = [], []
     for i in range(n):
@@ -403,38 +460,60 @@ def colour_agreement(
         samples.append((X, record.crops[i][v, u].astype(np.float64)))
         targets.append((K, T, depth, inner, record.crops[i].astype(np.float64)))
 
+    # Every target view at once (the same arithmetic per point and view as one at a time):
+    # the rotations side by side [3, 3 n], translations [3 n], images stacked [n, S, S].
+    R_all = np.concatenate([T[:3, :3].T for _, T, *_ in targets], axis=1)
+    t_all = np.concatenate([T[:3, 3] for _, T, *_ in targets])
+    fx, cx, fy, cy = (np.array([t[0][a, b] for t in targets]) for a, b in _K_ENTRIES)
+    depths = np.stack([t[2] for t in targets])
+    inners = np.stack([t[3] for t in targets])
+    rgbs = np.stack([t[4] for t in targets])
+    h, w = depths.shape[1:]
+    views = np.arange(n)
+    inners_flat, depths_flat = inners.ravel(), depths.ravel()
+    chroma_flat, bright_flat = _chroma(rgbs.reshape(-1, 3))
+    sample_chroma = [_chroma(colour) for _, colour in samples]
+
     def share(S: np.ndarray, same_view: bool) -> float:
         agree = total = 0
-        for i, (X, colour) in enumerate(samples):
+        for i, (X, _) in enumerate(samples):
             Y = X @ S[:3, :3].T + S[:3, 3]
-            for j, (K, T, depth, inner, rgb) in enumerate(targets):
-                if j == i and not same_view:
-                    continue
-                cam = Y @ T[:3, :3].T + T[:3, 3]
-                z = cam[:, 2]
-                ok = z > 1e-6
-                u = np.round(K[0, 0] * cam[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
-                v = np.round(K[1, 1] * cam[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
-                h, w = depth.shape
-                ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-                u, v = np.where(ok, u, 0), np.where(ok, v, 0)
-                ok &= inner[v, u] & (np.abs(depth[v, u] - z) < tol)
-                if not ok.any():
-                    continue
-                agree += int(_same_colour(colour[ok], rgb[v[ok], u[ok]]).sum())
-                total += int(ok.sum())
+            cam = (Y @ R_all + t_all).reshape(len(Y), n, 3)
+            z = cam[..., 2]
+            ok = z > 1e-6
+            zs = np.where(ok, z, 1)
+            u = np.round(fx * cam[..., 0] / zs + cx).astype(np.int64)
+            v = np.round(fy * cam[..., 1] / zs + cy).astype(np.int64)
+            ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            if not same_view:
+                ok[:, i] = False
+            flat = np.where(ok, (views * h + v) * w + u, 0)  # pixel of the stacked images
+            ok &= inners_flat[flat] & (np.abs(depths_flat[flat] - z) < tol)
+            if not ok.any():
+                continue
+            pix = np.nonzero(ok)
+            (ca, sa), at = sample_chroma[i], flat[pix]
+            chroma = np.abs(ca[pix[0]] - chroma_flat[at]).sum(axis=1)
+            # Alike: chromaticity within CHROMA_TOL, 8-bit steps weighing more in the darker.
+            limit = CHROMA_TOL + CHROMA_DARK / np.minimum(sa[pix[0]], bright_flat[at])
+            agree += int((chroma <= limit).sum())
+            total += len(pix[0])
         return agree / total if total else 0.0
 
     base = share(np.eye(4), same_view=False)
     return np.array([share(S, same_view=True) for S in transforms]), base
 
 
-def _same_colour(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[M] bool: colours a, b [M, 3] (0-255) alike in chromaticity and brightness."""
-    sa, sb = a.sum(axis=1) + 3.0, b.sum(axis=1) + 3.0
-    chroma = np.abs((a + 1.0) / sa[:, None] - (b + 1.0) / sb[:, None]).sum(axis=1)
-    # 8-bit steps weigh more in a dark colour's shares.
-    return chroma <= CHROMA_TOL + CHROMA_DARK / np.minimum(sa, sb)
+# (row, column) of fx, cx, fy, cy in an intrinsics matrix K.
+_K_ENTRIES = ((0, 0), (0, 2), (1, 1), (1, 2))
+
+
+def _chroma(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(shares [M, 3], r + g + b + 3 [M]) of colours c [M, 3] (0-255): each colour's
+    chromaticity ((r + 1) / (r + g + b + 3), ...) and brightness, as `colour_agreement`
+    compares them."""
+    total = c.sum(axis=1) + 3.0
+    return (c + 1.0) / total[:, None], total
 
 
 def _eroded(mask: np.ndarray) -> np.ndarray:

@@ -245,3 +245,75 @@ def test_a_registration_without_depth_infers_the_identity(inferred):
 def test_a_malformed_symmetry_is_refused(turns, looks, match):
     with pytest.raises(InvalidInputError, match=match):
         Symmetry(turns, np.array(looks))
+
+
+def test_in_free_space_any_equals_each_view_or_ed():
+    """The stacked free-space test gives exactly the or of `in_free_space` per view, with
+    points behind a camera, off its image, in front of and behind its depth."""
+    from perception.symmetry import _in_free_space_any, _stack_views, in_free_space
+
+    rng = np.random.default_rng(3)
+    K = np.array([[120.0, 0.0, 64.0], [0.0, 118.0, 63.5], [0.0, 0.0, 1.0]])
+    views = []
+    for a in range(4):
+        T = rotation_about(rng.normal(size=3), 0.8 * a, np.zeros(3))
+        T[:3, 3] += [0.01 * a, -0.02, 0.4]
+        free_to = rng.uniform(0.3, 0.5, size=(128, 128))
+        free_to[rng.random((128, 128)) < 0.3] = np.inf
+        views.append((K, T, free_to))
+    xyz = rng.normal(scale=0.25, size=(5000, 3))
+    xyz[:50] -= [0.0, 0.0, 2.0]  # behind some cameras
+    expected = np.zeros(len(xyz), dtype=bool)
+    for v in views:
+        expected |= in_free_space(xyz, *v, 0.004)
+    got = _in_free_space_any(xyz, *_stack_views(views), 0.004)
+    assert 0.05 < expected.mean() < 0.95
+    np.testing.assert_array_equal(got, expected)
+    assert _stack_views([]) is None
+    assert _stack_views([views[0], (K, views[1][1], np.zeros((64, 64)))]) is None
+
+
+def test_in_free_space_matches_a_point_by_point_projection():
+    """`in_free_space` against the projection written out for each point, with points
+    behind the camera and off its image."""
+    from perception.symmetry import in_free_space
+
+    rng = np.random.default_rng(4)
+    K = np.array([[120.0, 0.0, 64.0], [0.0, 118.0, 63.5], [0.0, 0.0, 1.0]])
+    T = rotation_about(np.array([0.3, 1.0, 0.2]), 0.7, np.zeros(3))
+    T[:3, 3] += [0.02, -0.01, 0.4]
+    free_to = rng.uniform(0.3, 0.5, size=(128, 128))
+    free_to[rng.random((128, 128)) < 0.3] = np.inf
+    xyz = rng.normal(scale=0.3, size=(600, 3))
+    xyz[:40] -= T[:3, :3].T @ [0.0, 0.0, 1.5]  # behind the camera
+    expected = np.zeros(len(xyz), dtype=bool)
+    for n, p in enumerate(xyz):
+        x, y, z = T[:3, :3] @ p + T[:3, 3]
+        if z <= 1e-6:
+            continue
+        u, v = round(K[0, 0] * x / z + K[0, 2]), round(K[1, 1] * y / z + K[1, 2])
+        if 0 <= u < 128 and 0 <= v < 128:
+            expected[n] = z < free_to[v, u] - 0.004
+    got = in_free_space(xyz, K, T, free_to, 0.004)
+    assert 0.05 < expected.mean() < 0.95 and (xyz @ T[:3, 2] + T[2, 3] <= 0).sum() >= 40
+    np.testing.assert_array_equal(got, expected)
+    assert not in_free_space(xyz[:40], K, T, free_to, 0.004).any()
+
+
+def test_colour_agreement_without_views_agrees_nowhere():
+    """A record with no reference views: every share 0 (nothing to compare), no error."""
+    from types import SimpleNamespace
+
+    from perception.symmetry import colour_agreement
+
+    empty = SimpleNamespace(
+        box=Box3D(np.full(3, -0.02), np.full(3, 0.02)),
+        crops=np.zeros((0, 8, 8, 3), np.uint8),
+        masks=np.zeros((0, 8, 8), bool),
+        depths=np.zeros((0, 8, 8), np.float32),
+        K_crops=np.zeros((0, 3, 3)),
+        T_cam_obj=np.zeros((0, 4, 4)),
+    )
+    share, base = colour_agreement(empty, np.stack([np.eye(4), np.eye(4)]))
+    np.testing.assert_array_equal(share, [0.0, 0.0])
+    assert base == 0.0
