@@ -82,7 +82,14 @@ def _detection(d: dict) -> str:
 
 def _detection_time(d: dict) -> str:
     s = d["summary"]
-    stages = ", ".join(f"{k} {ms:.0f}" for k, ms in s["stage_median_ms"].items() if k != "total")
+    medians = s["stage_median_ms"]
+    parts = {k[len("fit: ") :]: ms for k, ms in medians.items() if k.startswith("fit: ")}
+    inner = ", ".join(f"{k} {ms:.0f}" for k, ms in parts.items())
+    stages = ", ".join(
+        f"{k} {ms:.0f}" + (f" ({inner})" if k == "fit" and inner else "")
+        for k, ms in medians.items()
+        if k != "total" and not k.startswith("fit: ")
+    )
     return (
         f"{s['cpu_ms_median']:.0f} ms CPU median, {s['cpu_ms_p90']:.0f} ms p90 per frame "
         f"({stages} ms; {s['n']} scenes, load {d['load_average'][0]:.1f})"
