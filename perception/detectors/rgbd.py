@@ -527,17 +527,25 @@ class RGBDDetector(Detector):
         it (until the estimator kept seeds beside the grid, they were dropped there, and
         the detector was measured so; seeding the refit from the best fit's pose then lost
         2 of seed 52's 100 heavy-occlusion targets: docs/experiments/detection.md)."""
-        if np.count_nonzero(piece) < self.config.min_area_px:
-            return None
-        box = mask_box(piece)
-        query = Query(frame.rgb, frame.K, Detection(box, piece), frame.depth)
         with stopwatch(self._timings, "fit: observe"):
-            obs = self._observe(query, record, piece, self._fitter.config)
-        if isinstance(obs, str):
+            observed = self._observed(frame, record, piece)
+        if observed is None:
             return None
+        query, obs = observed
         with stopwatch(self._timings, "fit: search"):
             est = self._fitter.search(query, record, observation=obs)
         return self._judged(frame, record, model, seg, colour, plausible, piece, est)
+
+    def _observed(
+        self, frame: Frame, record: ObjectRecord, piece: np.ndarray
+    ) -> tuple[Query, Observation] | None:
+        """The query of the pixels `piece` [H, W] bool and the short search's observation of
+        it; None for a piece under `min_area_px` or without an observation."""
+        if np.count_nonzero(piece) < self.config.min_area_px:
+            return None
+        query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
+        obs = self._observe(query, record, piece, self._fitter.config)
+        return None if isinstance(obs, str) else (query, obs)
 
     def _search_many(
         self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray]
@@ -549,13 +557,10 @@ class RGBDDetector(Detector):
         queries, observations, which = [], [], []
         with stopwatch(self._timings, "fit: observe"):
             for i, piece in enumerate(pieces):
-                if np.count_nonzero(piece) < self.config.min_area_px:
-                    continue
-                query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
-                obs = self._observe(query, record, piece, self._fitter.config)
-                if not isinstance(obs, str):
-                    queries.append(query)
-                    observations.append(obs)
+                observed = self._observed(frame, record, piece)
+                if observed is not None:
+                    queries.append(observed[0])
+                    observations.append(observed[1])
                     which.append(i)
         if queries:
             with stopwatch(self._timings, "fit: search"):

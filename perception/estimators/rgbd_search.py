@@ -30,6 +30,7 @@ from perception.object_model import FEATURE_KEY, ObjectModel
 from perception.observation import Observation, subsample
 from perception.pose_search import (
     ModelIndex,
+    ObservationRows,
     apply_poses,
     distinct_poses,
     free_space_share,
@@ -436,8 +437,21 @@ def fine_stage(
     """Trimmed point-to-plane ICP of each pose (A, b) against the exact nearest points, the
     correspondence distance shrinking from max(0.1 d, 4 voxels) to half a voxel, and the
     refined poses' cost (`pose_cost`, the unexplained share included)."""
+    q = obs.points[subsample(len(obs.points), config.fine_points)]
+    return _fine_icp(obs, index, A, b, q, config)
+
+
+def _fine_icp(
+    obs: Observation | ObservationRows,
+    index: ModelIndex,
+    A: np.ndarray,
+    b: np.ndarray,
+    q: np.ndarray,
+    config: SearchConfig,
+) -> FinePoses:
+    """The fine stage's ICP of poses (A, b) on the observed points q (one observation's
+    [N, 3], or one set per pose [H, N, 3] with `obs` its rows), and their cost."""
     cfg = config
-    q = obs.points[subsample(len(obs.points), cfg.fine_points)]
     voxel = index.model.voxel_m
     hi = max(0.1 * index.record.box.diagonal, 4 * voxel)
     schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
@@ -463,21 +477,8 @@ def fine_stage_many(
     """`fine_stage` of several observations of one frame at once, pose h (A, b) [H] on
     observations[piece[h]] (as `coarse_stage_many`); each pose's result is the same as its
     own observation's `fine_stage`'s."""
-    cfg = config
-    q = _stacked_points(observations, cfg.fine_points)[piece]
-    rows_obs = stack_observations(observations, piece)
-    voxel = index.model.voxel_m
-    hi = max(0.1 * index.record.box.diagonal, 4 * voxel)
-    schedule = np.geomspace(hi, 0.5 * voxel, cfg.fine_iterations)
-    for i, thr in enumerate(schedule):
-        exact = i >= len(schedule) - cfg.fine_exact_iterations
-        A, b = gauss_newton_step(
-            A, b, q, index, thr, grid=not exact, obs=rows_obs if cfg.free_space_push else None,
-            free_space_tol=(cfg.free_space_tol_m, cfg.silhouette_tol_m),
-            facing_cos=cfg.facing_cos,
-        )  # fmt: skip
-    cost, fit, free = pose_cost(rows_obs, index, A, b, q, cfg, grid=False)
-    return FinePoses(A, b, cost, fit, free)
+    q = _stacked_points(observations, config.fine_points)[piece]
+    return _fine_icp(stack_observations(observations, piece), index, A, b, q, config)
 
 
 def pose_cost(
