@@ -149,8 +149,12 @@ class DetectorConfig:
         prior_reach_m: how far from the prior's position a fit counts as near it.
         prior_conf_floor: the confidence gate's floor for a fit near the prior.
         complete_share: the thin slivers along the mask of a piece it explains at least
-            this share of are taken into the detection's mask (`_completed`; 1.01: the mask
-            is the explained readings alone).
+            this share of are taken into the detection's mask (`_completed`; 1.01 here and
+            in whole_share: the mask is the explained readings alone).
+        whole_share: the readings of a piece the mask covers at least this share of are
+            taken in where the fitted model's silhouette covers them, in the target's
+            colours (a fit that sits wrong on part of the object explains less of it than
+            it covers; `_completed`; 1.01: none).
         sibling_extent: the refit also takes in the candidate pieces whose points lie
             within this many box diagonals of every point of the fit's piece (`_siblings`;
             0: none).
@@ -188,6 +192,7 @@ class DetectorConfig:
     prior_reach_m: float = 0.06
     prior_conf_floor: float = 0.5
     complete_share: float = 0.5
+    whole_share: float = 0.5
     sibling_extent: float = 0.85
     refit_keep: float = 0.9
     search: SearchConfig = FIT_SEARCH
@@ -203,9 +208,10 @@ class DetectorConfig:
         check_int(
             self.residual_fits, "DetectorConfig.residual_fits", 0, 16, error=InvalidInputError
         )
-        check_number(
-            self.complete_share, "DetectorConfig.complete_share", 0, 1.01, error=InvalidInputError
-        )
+        for key in ("complete_share", "whole_share"):
+            check_number(
+                getattr(self, key), f"DetectorConfig.{key}", 0, 1.01, error=InvalidInputError
+            )
         check_number(
             self.sibling_extent, "DetectorConfig.sibling_extent", 0, 4, error=InvalidInputError
         )
@@ -436,7 +442,8 @@ class RGBDDetector(Detector):
                         step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
                         fit.near_prior = bool(step <= self.config.prior_reach_m)
                 for fit in fits:
-                    fit.mask = self._completed(fit.mask, seg, plausible, frame.depth)
+                    drawn = _silhouette(frame.K, model, fit.T_cam_obj, frame.depth.shape)
+                    fit.mask = self._completed(fit.mask, seg, plausible, frame.depth, drawn)
             detections = self._decide(fits)
         self._observations = {}
         self.last_fits = fits
@@ -762,10 +769,18 @@ class RGBDDetector(Detector):
         return out
 
     def _completed(
-        self, mask: np.ndarray, seg: Segments, plausible: np.ndarray, depth: np.ndarray
+        self,
+        mask: np.ndarray,
+        seg: Segments,
+        plausible: np.ndarray,
+        depth: np.ndarray,
+        drawn: np.ndarray | None = None,
     ) -> np.ndarray:
         """`mask` [H, W] bool with the readings along it that are the target's too, in the
-        target's colours: (1) the thin slivers (under 5 px wide, within 4 px of it) of the
+        target's colours: (0) the readings of a piece it covers at least `whole_share` of
+        that the fitted model's silhouette `drawn` [H, W] bool covers (`_silhouette`, one
+        pixel in from its outline);
+        (1) the thin slivers (under 5 px wide, within 4 px of it) of the
         pieces it explains at least `complete_share` of, where the fitted model sits a few
         millimetres off (the short fit's error on an object partly hidden, along its
         outline); a wider rest of a piece is another object (one touching it at its
@@ -773,10 +788,25 @@ class RGBDDetector(Detector):
         segmentation leaves out where it cuts at a depth jump (`segment_frame` drops the
         pixel on one side of a jump), a 4-neighbour of the mask within the jump's
         tolerance of its depth (depth [H, W] metres)."""
-        share = self.config.complete_share
-        if share > 1.0 or not mask.any():
+        share, whole_share = self.config.complete_share, self.config.whole_share
+        if min(share, whole_share) > 1.0 or not mask.any():
             return mask
-        ys, xs = np.nonzero(mask)
+        counts = np.bincount(seg.labels[mask], minlength=seg.count + 1)
+        counts[0] = 0
+        areas = np.maximum(seg.areas, 1)
+        # A fit that sits wrong on part of the object (a box turned, a mug's handle off)
+        # explains less of its piece than its silhouette covers, and the pose search given
+        # that mask finds the same wrong pose again: the piece's readings under the
+        # silhouette are taken in (docs/experiments/detection.md, "The mask's extent").
+        # A neighbour in the piece, at the target's depth and in its colours, lies outside
+        # the silhouette of a fit that is right, and stays out: the silhouette one pixel in
+        # from its outline, whose discs reach a pixel or two past the model.
+        taken = np.flatnonzero((counts > 0) & (counts >= whole_share * areas))
+        under = np.zeros_like(mask)
+        if len(taken) and drawn is not None:
+            inner = cv2.erode(drawn.astype(np.uint8), _CROSS3).astype(bool)
+            under = np.isin(seg.labels, taken) & inner
+        ys, xs = np.nonzero(mask | under)
         h, w = mask.shape
         v0, v1 = max(ys.min() - _GROW_PX, 0), min(ys.max() + _GROW_PX + 1, h)
         u0, u1 = max(xs.min() - _GROW_PX, 0), min(xs.max() + _GROW_PX + 1, w)
@@ -785,14 +815,13 @@ class RGBDDetector(Detector):
         # As in `_explained`: one pixel in from where the colours stop being the target's.
         colour_ok = cv2.erode(plausible[v0:v1, u0:u1].astype(np.uint8), _CROSS3).astype(bool)
         out = m.copy()
-        counts = np.bincount(seg.labels[mask], minlength=seg.count + 1)
-        counts[0] = 0
-        whole = np.flatnonzero((counts > 0) & (counts >= share * np.maximum(seg.areas, 1)))
+        whole = np.flatnonzero((counts > 0) & (counts >= share * areas))
         if len(whole):
             rest = np.isin(labels, whole) & colour_ok & ~m
             opened = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, _THIN)
             near = cv2.dilate(m.astype(np.uint8), _GROW).astype(bool)
             out |= rest & ~opened.astype(bool) & near
+        out |= under[v0:v1, u0:u1] & colour_ok
         z = depth[v0:v1, u0:u1]
         edge = seg.foreground[v0:v1, u0:u1] & (labels == 0) & colour_ok & ~out
         tol = JUMP_M + 4.0 * seg.noise_m + JUMP_PER_M * z
@@ -1022,6 +1051,37 @@ def fit_score(
     if conf_floor > 0:
         score *= np.clip((f["confidence"] - conf_floor) / max(conf_width, 1e-6), 0.0, 1.0)
     return float(np.clip(score, 0.0, 1.0))
+
+
+def _silhouette(
+    K: np.ndarray, model: ObjectModel, T: np.ndarray, shape: tuple[int, ...]
+) -> np.ndarray:
+    """[H, W] bool: the pixels the object model at pose T_cam_obj [4, 4] covers in an image
+    of `shape` (H, W) with intrinsics K [3, 3], its points drawn as discs a voxel wide (at
+    a lower resolution close up, as `RGBDDetector._explained` draws them)."""
+    h, w = shape[:2]
+    out = np.zeros((h, w), bool)
+    p = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    p = p[p[:, 2] > 1e-3]
+    if len(p) == 0:
+        return out
+    u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.intp)
+    v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.intp)
+    radius = int(max(np.ceil(0.75 * model.voxel_m * K[0, 0] / np.median(p[:, 2])), 1))
+    u0, v0 = max(u.min() - radius, 0), max(v.min() - radius, 0)
+    u1, v1 = min(u.max() + radius + 1, w), min(v.max() + radius + 1, h)
+    if u1 <= u0 or v1 <= v0:
+        return out
+    s = max(int(np.ceil(radius / _DISC_PX)), 1)
+    inside = (u >= u0) & (u < u1) & (v >= v0) & (v < v1)
+    buf = np.zeros((-(-(v1 - v0) // s), -(-(u1 - u0) // s)), np.uint8)
+    buf[(v[inside] - v0) // s, (u[inside] - u0) // s] = 1
+    k = 2 * int(np.ceil(radius / s)) + 1
+    buf = cv2.dilate(buf, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    if s > 1:
+        buf = np.repeat(np.repeat(buf, s, axis=0), s, axis=1)
+    out[v0:v1, u0:u1] = buf[: v1 - v0, : u1 - u0].astype(bool)
+    return out
 
 
 def _mask_pixels(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,10 +8,11 @@ import pytest
 
 from perception.detection import detection_from_mask
 from perception.detectors import Frame, detector_names, make_detector
-from perception.detectors.rgbd import RGBDDetector
+from perception.detectors.rgbd import DetectorConfig, RGBDDetector
 from perception.estimators.rgbd import RGBDEstimator
 from perception.estimators.rgbd_search import hypotheses
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
+from perception.metrics import add, add_or_adds, adds, diameter
 from perception.observation import observe
 from perception.pose_search import free_space_pairs, free_space_share, stack_observations
 from perception.references import render_references
@@ -256,17 +257,19 @@ def test_a_neighbour_where_the_prior_says_the_target_was_is_not_taken(table, rec
     assert detector.detect(frame, record, prior=prior) == []
 
 
-def _episode(run_seed: int, index: int):
+def _episode(run_seed: int, index: int, visible=(0.1, 0.5), clutter: int = 6, truth=False):
     """(frame, record, the target's visible mask) of heavy-occlusion episode `index` of run
     seed `run_seed` as `benchmarks/bench_detection.py --visible 0.1 0.5 --clutter 6` builds
-    it (the scene camera; the target registered from its 5 reference views)."""
+    it (the scene camera; the target registered from its 5 reference views); of another
+    set with `visible` and `clutter`; with truth, also (asset, true T_cam_obj) to score a
+    pose with."""
     from scenes.exceptions import PlacementError
     from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
     from tasks.evaluation.episode import scene_config
 
     cfg = EvalConfig(
-        estimators=("rgbd",), n_refs=5, episodes=index + 1, seed=run_seed, visible=(0.1, 0.5),
-        clutter=6, grasp=False,
+        estimators=("rgbd",), n_refs=5, episodes=index + 1, seed=run_seed, visible=visible,
+        clutter=clutter, grasp=False,
     )  # fmt: skip
     seed = episode_seed(cfg.seed, index)
     for attempt in range(3):
@@ -283,7 +286,10 @@ def _episode(run_seed: int, index: int):
     record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
     with SceneRenderer(sim, *cfg.image_size) as renderer:
         f = render_frame(renderer, scene.camera)
-    return Frame(f.rgb, f.K, f.depth), record, f.segmentation == sim.object_id(scene.target)
+    out = Frame(f.rgb, f.K, f.depth), record, f.segmentation == sim.object_id(scene.target)
+    if truth:
+        return *out, scene.assets[scene.target], sim.T_cam_obj(scene.camera, scene.target)
+    return out
 
 
 def test_an_l_block_cut_in_two_by_an_occluder_is_one_detection_of_both_arms():
@@ -317,6 +323,30 @@ def test_a_part_of_the_target_cut_off_at_a_depth_jump_is_taken_in():
     frame, record, target = _episode(52, 86)
     dets = make_detector("rgbd").detect(frame, record)
     assert dets and _iou(dets[0].mask, target) > 0.9
+
+
+def _err_d(asset, T_gt, T) -> float:
+    """ADD(S) of pose T against T_gt over the object's diameter."""
+    pts = asset.model_points
+    e = add_or_adds(add(pts, T_gt, T), adds(pts, T_gt, T), asset.symmetric)
+    return float(e) / diameter(pts)
+
+
+@pytest.mark.parametrize("index", [56, 42])
+def test_the_mask_takes_in_what_a_wrong_fit_covers_but_does_not_explain(index):
+    # Episodes 56 (a box) and 42 (a mug) of run seed 71, in view: the short fit sits wrong
+    # on the target, turned, and explains 92 % and 90 % of its piece; the rest, under the
+    # fit's silhouette but a band too wide to be a sliver, was left out (IoU 0.91, 0.90),
+    # and the `rgbd` pose searched on that mask found the same wrong pose again (0.31 and
+    # 0.35 diameters off; 0.00 from the true mask).
+    frame, record, target, asset, T_gt = _episode(71, index, (0.9, 1.0), 5, truth=True)
+    dets = make_detector("rgbd").detect(frame, record)
+    alone = RGBDDetector(DetectorConfig(whole_share=1.01)).detect(frame, record)
+    assert dets and alone
+    assert _iou(dets[0].mask, target) > _iou(alone[0].mask, target) + 0.02
+    assert (dets[0].mask & ~target).sum() < 0.01 * target.sum()
+    est = RGBDEstimator().estimate(Query(frame.rgb, frame.K, dets[0], frame.depth), record)
+    assert est.ok and _err_d(asset, T_gt, est.T_cam_obj) < 0.1
 
 
 @pytest.mark.parametrize("with_prior", [False, True])
