@@ -20,9 +20,10 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    in pieces by an occluder, fitted whole: `_siblings`). The fitted model is drawn into the
    frame and the detection's mask is the readings whose depth the model explains: an
    occluder in front and a neighbour beside it are not explained, the two parts of a
-   target cut by an occluder both are: one detection; the slivers along the mask that a
-   fit a few millimetres off leaves out, and the outline readings the segmentation drops
-   at a jump, are taken in (`_completed`);
+   target cut by an occluder both are: one detection; the readings of its piece that the
+   fitted model covers but, sitting turned, does not explain, the slivers along the mask
+   that a fit a few millimetres off leaves out, and the outline readings the segmentation
+   drops at a jump, are taken in (`_completed`);
 4. decision (`fit_score`): geometry (the share of the model's unoccluded surface the depth
    confirms, of the piece the model explains, and of its outline where the seen surface
    does not go on past it: a larger object of the target's family) times the square root
