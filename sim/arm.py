@@ -36,6 +36,8 @@ from sim.motions import (
     pose_error,
     smoothstep,
 )
+from sim.motions import _so3_exp as so3_exp
+from sim.motions import _so3_log as so3_log
 
 __all__ = ["ArmController", "MotionResult", "ControllerConfig", "IKSolution", "PoseError"]
 
@@ -344,11 +346,15 @@ class ArmController:
         )
         deadline = _deadline(duration + cfg.settle_s, timeout_s)
         tasks = [self._frame_task, self._posture_task]
+        path = _StraightLine(T_start, T_goal)
         ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
         status: MotionStatus = "timeout"
+        s_set = None  # the reference's last fraction: once at the goal it stays set
         while t < deadline - 1e-9:
             s = smoothstep(t / duration)
-            self._frame_task.set_target(mink.SE3.from_matrix(interpolate_pose(T_start, T_goal, s)))
+            if s != s_set:
+                self._frame_task.set_target(mink.SE3.from_matrix(path(s)))
+                s_set = s
             self._ik_step(tasks)
             unexpected = self._tick(allowed_mask)
             ticks, t = ticks + 1, t + cfg.control_dt
@@ -356,10 +362,11 @@ class ArmController:
                 status = "unexpected_contact"
                 self._freeze()
                 break
-            e = pose_error(self.grasp_pose(), T_goal)
-            if t >= duration and e.pos_m < cfg.pos_tol_m and e.rot_rad < cfg.rot_tol_rad:
-                status = "arrived"
-                break
+            if t >= duration:
+                e = pose_error(self.grasp_pose(), T_goal)
+                if e.pos_m < cfg.pos_tol_m and e.rot_rad < cfg.rot_tol_rad:
+                    status = "arrived"
+                    break
             still_s = still_s + cfg.control_dt if self._arm_blocked() else 0.0
             if still_s >= cfg.stall_s:
                 status = "stalled"
@@ -432,14 +439,15 @@ class ArmController:
         self._physics_wall += time.perf_counter() - t0
         if self.on_tick is not None:
             self.on_tick(self.model, self.data)
-        if allowed_mask is None:
+        n = self.data.ncon
+        if allowed_mask is None or n == 0:
             return ()
-        return tuple(
-            self._name_pair(g1, g2)
-            for g1, g2 in self._contact_pairs()
-            if self._arm_geom[g1] != self._arm_geom[g2]
-            and not (allowed_mask[g1] or allowed_mask[g2])
-        )
+        g = self.data.contact.geom[:n]
+        a, b = g[:, 0], g[:, 1]
+        hit = (self._arm_geom[a] != self._arm_geom[b]) & ~(allowed_mask[a] | allowed_mask[b])
+        if not hit.any():
+            return ()
+        return tuple(self._name_pair(int(g1), int(g2)) for g1, g2 in g[hit])
 
     def _contact_pairs(self) -> list[tuple[int, int]]:
         n = self.data.ncon
@@ -571,6 +579,22 @@ class _PandaIds:
         G = mujoco.mjtObj.mjOBJ_GEOM
         self.pad_left = lookup(G, "geom", f"{prefix}pad_left")
         self.pad_right = lookup(G, "geom", f"{prefix}pad_right")
+
+
+class _StraightLine:
+    """`sim.motions.interpolate_pose` from T_start to T_goal [4, 4] with the relative
+    rotation's log taken once per motion: the same arithmetic, so the same poses."""
+
+    def __init__(self, T_start: np.ndarray, T_goal: np.ndarray) -> None:
+        self._p0, self._p1 = T_start[:3, 3], T_goal[:3, 3]
+        self._R0 = T_start[:3, :3]
+        self._w = so3_log(T_start[:3, :3].T @ T_goal[:3, :3])
+
+    def __call__(self, s: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = (1.0 - s) * self._p0 + s * self._p1
+        T[:3, :3] = self._R0 @ so3_exp(s * self._w)
+        return T
 
 
 def _deadline(default_s: float, timeout_s: float | None) -> float:

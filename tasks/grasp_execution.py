@@ -172,9 +172,12 @@ class ContactLog:
             return
         g = data.contact.geom[:n]
         a, b = g[:, 0], g[:, 1]
-        hit = np.concatenate([self._object[b][self._arm[a]], self._object[a][self._arm[b]]])
-        for i in np.unique(hit[hit >= 0]):
-            self.touched.add(self._names[int(i)])
+        arm_a, arm_b = self._arm[a], self._arm[b]
+        if not (arm_a.any() or arm_b.any()):
+            return
+        hit = np.concatenate([self._object[b][arm_a], self._object[a][arm_b]])
+        for i in set(hit[hit >= 0].tolist()):
+            self.touched.add(self._names[i])
 
 
 #: Closed loop's callback: asked at the pre-grasp pose (`stage` "pregrasp", approached_m 0)
