@@ -12,7 +12,9 @@ stages below, measured by wrapping the functions that do them (stages nest: gras
 grasp_plan, grasp_exec and grasp_arm; grasp_exec holds exec_ik and exec_tick; register holds
 reg_render, reg_fuse and reg_symmetry). Functions a tree lacks are left out of its stages.
 `--no-sleep`: the grasps with every object awake, where a tree can (records comparable with
-a tree from before `tasks.evaluation.grasping.EXECUTION_SLEEP`).
+a tree from before `tasks.evaluation.grasping.EXECUTION_SLEEP`). `--pregrasp-speed-scale X`:
+the move to the pre-grasp pose at X times the controller's speeds where a tree has the setting
+(`tasks.evaluation.grasping.PREGRASP_SPEED_SCALE`; 1: records comparable with a tree before it).
 Prints a table (seconds per episode, each tree's rounds) and the load average, and writes
 benchmarks/results/bench_episode_cpu.json (or --out), with a digest of the records without
 timings per tree (equal digests: the trees gave the same records).
@@ -80,7 +82,7 @@ def _wrap(acc: dict, stage: str, module: str, path: str) -> None:
     setattr(owner, name, timed)
 
 
-def child(episodes: int, sleep: bool = True) -> dict:
+def child(episodes: int, sleep: bool = True, pregrasp_scale: float | None = None) -> dict:
     """This process's tree: CPU seconds per episode by stage, after one warm-up episode;
     sleep False: the grasps execute with every object awake (where the tree has the switch,
     `tasks.evaluation.grasping.EXECUTION_SLEEP`), for records comparable with a tree
@@ -91,6 +93,8 @@ def child(episodes: int, sleep: bool = True) -> dict:
 
     if hasattr(grasping, "EXECUTION_SLEEP"):
         grasping.EXECUTION_SLEEP = sleep
+    if pregrasp_scale is not None and hasattr(grasping, "PREGRASP_SPEED_SCALE"):
+        grasping.PREGRASP_SPEED_SCALE = pregrasp_scale
 
     acc: dict[str, float] = {}
     for stage, (module, path) in STAGES.items():
@@ -126,11 +130,19 @@ def main() -> None:
     parser.add_argument(
         "--no-sleep", action="store_true", help="grasps with every object awake (records as before)"
     )
+    parser.add_argument(
+        "--pregrasp-speed-scale",
+        type=float,
+        help="the pre-grasp move's speed factor, where a tree has it",
+    )
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(child(args.child, sleep=not args.no_sleep)))
+        print(json.dumps(child(args.child, not args.no_sleep, args.pregrasp_speed_scale)))
         return
+    extra = ["--no-sleep"] if args.no_sleep else []
+    if args.pregrasp_speed_scale is not None:
+        extra += ["--pregrasp-speed-scale", str(args.pregrasp_speed_scale)]
     trees = args.trees.split(",")
     runs: dict[str, list[dict]] = {t: [] for t in trees}
     for r in range(args.rounds):
@@ -140,7 +152,7 @@ def main() -> None:
             load = os.getloadavg()[0]
             out = subprocess.run(
                 [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes)]
-                + (["--no-sleep"] if args.no_sleep else []),
+                + extra,
                 env=env, capture_output=True, text=True, check=False,
             )  # fmt: skip
             if out.returncode != 0:

@@ -69,15 +69,66 @@ def record_symmetries(record: ObjectRecord) -> np.ndarray:
 def fit_candidates(
     candidates: list[GraspCandidate], points_world: np.ndarray, config: PlannerConfig, rejected
 ) -> list[GraspCandidate]:
-    """The candidates fitted to the points (`fit_to_points`); failures counted in rejected."""
+    """The candidates fitted to the points (`fit_to_points`); failures counted in rejected.
+
+    The same tests as `fit_to_points` on `_FIT_CHUNK` candidates at a time, their points in
+    the grasp frames computed together (one product per candidate, as there)."""
     out = []
-    for c in candidates:
-        r = fit_to_points(c, points_world, config)
-        if isinstance(r, str):
-            rejected[r] += 1
-        else:
-            out.append(r)
+    points_world = np.asarray(points_world, dtype=np.float64)
+    max_width = GRIPPER_MAX_OPENING - config.oracle_width_margin_m
+    for start in range(0, len(candidates), _FIT_CHUNK):
+        chunk = candidates[start : start + _FIT_CHUNK]
+        T = np.stack([c.T_world_grasp for c in chunk])  # [C, 4, 4]
+        local = np.matmul(points_world[None] - T[:, None, :3, 3], T[:, :3, :3])  # [C, N, 3]
+        in_slab = np.abs(local[..., 1]) <= PAD_HALF_WIDTH + 0.002
+        swept = in_slab & (local[..., 2] <= PAD_HALF_LENGTH)
+        pinched = (in_slab & (np.abs(local[..., 2]) <= PAD_HALF_LENGTH)).any(axis=1)
+        x = local[..., 0]
+        lo = np.where(swept, x, np.inf).min(axis=1)
+        hi = np.where(swept, x, -np.inf).max(axis=1)
+        with np.errstate(invalid="ignore"):  # inf - inf where nothing is swept: rejected
+            shift = 0.5 * (lo + hi)
+        body = (
+            (local[..., 2] < -HAND_BACK_OFFSET + 0.004)
+            & (np.abs(x - shift[:, None]) <= HAND_HALF_X)
+            & (np.abs(local[..., 1]) <= HAND_HALF_Y)
+        ).any(axis=1)
+        for i, c in enumerate(chunk):
+            if not pinched[i]:
+                rejected["pads close on nothing (mesh)"] += 1
+                continue
+            width = float(hi[i]) - float(lo[i])
+            if width > max_width:
+                rejected[f"mesh slice over {max_width:.3f} m"] += 1
+            elif body[i]:
+                rejected["hand body would hit the object (mesh)"] += 1
+            else:
+                out.append(_fitted(c, 0.5 * (float(lo[i]) + float(hi[i])), width, config))
     return out
+
+
+# Candidates fitted together in `fit_candidates` (their points in the grasp frames: C x N x 3).
+_FIT_CHUNK = 32
+
+
+def _fitted(c: GraspCandidate, shift: float, width: float, config: PlannerConfig) -> GraspCandidate:
+    """c with its pads centred `shift` metres along its closing axis and its opening sized to
+    a slice `width` metres wide."""
+    T = c.T_world_grasp
+    T_new = T.copy()
+    T_new[:3, 3] += shift * T[:3, 0]
+    return GraspCandidate(
+        T_world_grasp=T_new,
+        T_world_pregrasp=pregrasp_pose(T_new, config.pregrasp_m),
+        opening_m=float(min(GRIPPER_MAX_OPENING, width + 2 * config.finger_clearance_m)),
+        width_m=width,
+        approach=c.approach,
+        face=c.face,
+        closing_axis=c.closing_axis,
+        roll_rad=c.roll_rad,
+        pitch_rad=c.pitch_rad,
+        terms={**c.terms, "width": float(1.0 - width / GRIPPER_MAX_OPENING)},
+    )
 
 
 def fit_to_points(
@@ -106,20 +157,7 @@ def fit_to_points(
     )
     if body.any():
         return "hand body would hit the object (mesh)"
-    T_new = T.copy()
-    T_new[:3, 3] += shift * T[:3, 0]
-    return GraspCandidate(
-        T_world_grasp=T_new,
-        T_world_pregrasp=pregrasp_pose(T_new, config.pregrasp_m),
-        opening_m=float(min(GRIPPER_MAX_OPENING, width + 2 * config.finger_clearance_m)),
-        width_m=width,
-        approach=c.approach,
-        face=c.face,
-        closing_axis=c.closing_axis,
-        roll_rad=c.roll_rad,
-        pitch_rad=c.pitch_rad,
-        terms={**c.terms, "width": float(1.0 - width / GRIPPER_MAX_OPENING)},
-    )
+    return _fitted(c, shift, width, config)
 
 
 def surface_points(asset: ObjectAsset, n: int = 6000) -> np.ndarray:

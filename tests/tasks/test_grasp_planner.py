@@ -247,3 +247,39 @@ def test_malformed_symmetries_are_refused(single_scene, symmetries, match):
     box = Box3D([-0.02, -0.02, -0.05], [0.02, 0.02, 0.05])
     with pytest.raises(PlanningError, match=match):
         GraspPlanner(sim, arm).plan(sim.T_world_obj(sim.objects[0]), box, symmetries=symmetries)
+
+
+def test_fitting_candidates_together_gives_each_one_s_own_fit_exactly(single_scene):
+    """`fit_candidates` (chunks of candidates at once) against `fit_to_points` one by one:
+    the same grasps bit for bit and the same reasons, over more than one chunk."""
+    from collections import Counter
+
+    from tasks.grasp_planner.points import fit_candidates, fit_to_points, surface_points
+
+    sim, _ = single_scene
+    name = sim.objects[0]
+    asset = sim.asset(name)
+    box = Box3D(asset.box_min, asset.box_max)
+    config = PlannerConfig()
+    candidates, fitted, alone = [], [], []
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        T = random_pose(rng, upright=False)
+        candidates += grasp_candidates(T, box, config, max_width_m=np.inf)[0]
+    points = surface_points(asset) @ T[:3, :3].T + T[:3, 3]  # fits the last pose's candidates
+    assert len(candidates) > 40
+    together = Counter()
+    fitted = fit_candidates(candidates, points, config, together)
+    alone = Counter()
+    expected = []
+    for c in candidates:
+        r = fit_to_points(c, points, config)
+        if isinstance(r, str):
+            alone[r] += 1
+        else:
+            expected.append(r)
+    assert together == alone and len(expected) > 0 and sum(alone.values()) > 0
+    assert len(fitted) == len(expected)
+    for a, b in zip(fitted, expected, strict=True):
+        assert np.array_equal(a.T_world_grasp, b.T_world_grasp)
+        assert a.width_m == b.width_m and a.opening_m == b.opening_m and a.terms == b.terms
