@@ -191,6 +191,7 @@ class ArmController:
         allowed: Iterable[str] = (),
         timeout_s: float | None = None,
         allow_flip: bool = True,
+        speed_scale: float = 1.0,
     ) -> MotionResult:
         """Move the grasp site to T_world_grasp [4, 4] along a straight line.
 
@@ -199,13 +200,19 @@ class ArmController:
         or an unexpected contact. The two-finger gripper is symmetric under a half turn about
         the approach (z) axis: with `allow_flip` the goal is whichever of T_world_grasp and its
         half-turned twin is closer to the current hand orientation (the result's errors refer
-        to that one).
+        to that one). speed_scale: the reference moves at this multiple of the controller's
+        `max_linear_speed` and `max_angular_speed` (a free-space move can go faster than one
+        among objects; the IK's joint speed limits still hold).
         """
         T_goal = check_transform(T_world_grasp, "move_to target T_world_grasp")
+        check_number(
+            speed_scale, "move_to speed_scale", 0, low_open=True, what="a factor",
+            error=ControlError,
+        )  # fmt: skip
         if allow_flip:
             self._resync_if_diverged()
             T_goal = closer_flip(self.commanded_grasp_pose(), T_goal)
-        return self._cartesian(T_goal, allowed, timeout_s)
+        return self._cartesian(T_goal, allowed, timeout_s, speed_scale)
 
     def approach(
         self,
@@ -334,7 +341,11 @@ class ArmController:
     # --------------------------------------------------------------- internals
 
     def _cartesian(
-        self, T_goal: np.ndarray, allowed: Iterable[str], timeout_s: float | None
+        self,
+        T_goal: np.ndarray,
+        allowed: Iterable[str],
+        timeout_s: float | None,
+        speed_scale: float = 1.0,
     ) -> MotionResult:
         self._resync_if_diverged()
         allowed_mask = self._allowed_mask(allowed)
@@ -342,7 +353,9 @@ class ArmController:
         err = pose_error(T_start, T_goal)
         cfg = self.config
         duration = max(
-            1.5 * err.pos_m / cfg.max_linear_speed, 1.5 * err.rot_rad / cfg.max_angular_speed, 0.1
+            1.5 * err.pos_m / (speed_scale * cfg.max_linear_speed),
+            1.5 * err.rot_rad / (speed_scale * cfg.max_angular_speed),
+            0.1,
         )
         deadline = _deadline(duration + cfg.settle_s, timeout_s)
         tasks = [self._frame_task, self._posture_task]

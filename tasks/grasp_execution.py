@@ -61,6 +61,10 @@ class ExecutionConfig:
     behaves as awake; the resting clutter costs nothing. The physics is not bit-identical to
     the flag off (a sleeping object's last sub-millimetre creep is stopped). The evaluation's
     grasps turn it on (`tasks.evaluation.grasping.attempt_grasp`).
+    pregrasp_speed_scale: the move to the pre-grasp pose (through free space above the
+    clutter, the approach and lift after it at the controller's speeds) at this multiple of
+    the controller's speeds (`ArmController.move_to`'s speed_scale); the evaluation's grasps
+    use 2 (`tasks.evaluation.grasping.PREGRASP_SPEED_SCALE`).
     """
 
     pregrasp_m: float = 0.10
@@ -71,10 +75,15 @@ class ExecutionConfig:
     approach_checks: int = 1
     max_corrections: int = 3
     sleep: bool = False
+    pregrasp_speed_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for key in ("pregrasp_m", "overshoot_m", "lift_m", "success_lift_m", "hold_s"):
             check_number(getattr(self, key), f"ExecutionConfig.{key}", 0, error=ConfigError)
+        check_number(
+            self.pregrasp_speed_scale, "ExecutionConfig.pregrasp_speed_scale", 0,
+            low_open=True, error=ConfigError,
+        )  # fmt: skip
         if self.lift_m < self.success_lift_m:
             raise ConfigError(
                 f"lift_m {self.lift_m} must be at least success_lift_m {self.success_lift_m}"
@@ -278,7 +287,7 @@ def _reach(
         T_pre = T.copy()
         T_pre[:3, 3] -= config.pregrasp_m * approach
         motions["open"] = arm.open_gripper(opening_m)
-        motions["pregrasp"] = arm.move_to(T_pre)
+        motions["pregrasp"] = arm.move_to(T_pre, speed_scale=config.pregrasp_speed_scale)
         if not _phase_ok("pregrasp", motions["pregrasp"]):
             return "pregrasp"
         done, new = 0.0, None

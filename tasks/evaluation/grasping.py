@@ -42,6 +42,9 @@ LIFTED_OTHER_M = 0.05
 # sleep: MuJoCo's sleeping islands; the arm and what touches it stay awake): about a third of
 # the physics' time per grasp (docs/experiments/scene_cache.md, "Grasp throughput").
 EXECUTION_SLEEP = True
+# The move to the pre-grasp pose (free space, above the clutter) at twice the controller's
+# speeds (`ExecutionConfig.pregrasp_speed_scale`): ~0.7 s less of a grasp's ~4.4 simulated s.
+PREGRASP_SPEED_SCALE = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,7 +299,8 @@ class GraspAttempt:
         t = time.perf_counter()
         outcome = execute_grasp(
             sim, self._arm, grasp.T_world_grasp, grasp.opening_m, target,
-            ExecutionConfig(sleep=EXECUTION_SLEEP), waypoint=self.waypoint if closed else None,
+            ExecutionConfig(sleep=EXECUTION_SLEEP, pregrasp_speed_scale=PREGRASP_SPEED_SCALE),
+            waypoint=self.waypoint if closed else None,
         )  # fmt: skip
         # Executing, not estimating: the re-estimates' wall time is their own.
         self.timings["execute"] += time.perf_counter() - t - self.timings.get("reestimate", 0.0)

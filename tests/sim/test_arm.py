@@ -85,6 +85,19 @@ def test_move_to_reaches_reachable_targets_within_5mm_and_3deg(model):
         assert err == pytest.approx(result.final_pos_err_m, abs=1e-9)
 
 
+def test_move_to_at_twice_the_speed_arrives_sooner_and_as_close(model):
+    T = pose([0.4, -0.2, 0.3], rot_z(0.8) @ R_TOP_DOWN)
+    results = {}
+    for scale in (1.0, 2.0):
+        data, arm = fresh(model)
+        results[scale] = arm.move_to(T, speed_scale=scale)
+        assert results[scale].status == "arrived", results[scale]
+        assert results[scale].final_pos_err_m < 0.002
+    assert results[2.0].sim_time < 0.8 * results[1.0].sim_time
+    with pytest.raises(ControlError, match="speed_scale"):
+        arm.move_to(T, speed_scale=0.0)
+
+
 def test_servo_tracks_a_small_step_in_whole_ticks_and_rejects_bad_durations(model):
     data, arm = fresh(model, config=ControllerConfig(control_dt=0.05))
     start = arm.commanded_grasp_pose()

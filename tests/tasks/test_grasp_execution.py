@@ -68,3 +68,8 @@ def test_after_a_sleeping_grasp_a_reset_starts_every_tree_awake(clutter):
 def test_sleep_must_be_a_bool():
     with pytest.raises(ConfigError, match="sleep"):
         ExecutionConfig(sleep="yes")
+
+
+def test_pregrasp_speed_scale_must_be_a_positive_number():
+    with pytest.raises(ConfigError, match="pregrasp_speed_scale"):
+        ExecutionConfig(pregrasp_speed_scale=0.0)
