@@ -200,18 +200,23 @@ def _view_surface(view: ReferenceView, erode_px: int) -> tuple[np.ndarray, np.nd
     inner[[0, -1], :] = False
     inner[:, [0, -1]] = False
     K = view.K
-    h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    xyz = np.stack(
-        [(u - K[0, 2]) * depth / K[0, 0], (v - K[1, 2]) * depth / K[1, 1], depth], axis=-1
-    )
     vi, ui = np.nonzero(inner)
-    du = xyz[vi, ui + 1] - xyz[vi, ui - 1]
-    dv = xyz[vi + 1, ui] - xyz[vi - 1, ui]
+
+    def xyz(v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        # Back-projected pixels (v, u), only those read: the whole image's arithmetic.
+        z = depth[v, u]
+        return np.stack(
+            [(u.astype(np.float64) - K[0, 2]) * z / K[0, 0],
+             (v.astype(np.float64) - K[1, 2]) * z / K[1, 1], z],
+            axis=-1,
+        )  # fmt: skip
+
+    du = xyz(vi, ui + 1) - xyz(vi, ui - 1)
+    dv = xyz(vi + 1, ui) - xyz(vi - 1, ui)
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=1)
     ok = norm > 1e-12
-    p, n = xyz[vi, ui][ok], n[ok] / norm[ok, None]
+    p, n = xyz(vi[ok], ui[ok]), n[ok] / norm[ok, None]
     n *= -np.sign(np.einsum("ij,ij->i", n, p))[:, None]  # towards the camera
     return p, n, view.rgb[vi[ok], ui[ok]]
 

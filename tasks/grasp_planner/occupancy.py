@@ -352,9 +352,24 @@ def build_occupancy(
 _KEY_BITS = 20  # voxel indices in [-2^19, 2^19): +-2 km at 4 mm
 
 
+# A dense grid over the voxels' bounds finds `_pack`'s unique keys when it has at most this
+# many cells (else a sort does).
+_DENSE_MAX_CELLS = 1 << 24
+
+
 def _pack(xyz: np.ndarray, vox: float) -> np.ndarray:
     """Sorted unique int64 keys [M] of the voxels holding points xyz [N, 3]."""
     ijk = np.floor(xyz / vox).astype(np.int64) + (1 << (_KEY_BITS - 1))
+    if len(ijk):
+        lo = ijk.min(axis=0)
+        dims = ijk.max(axis=0) - lo + 1
+        if int(np.prod(dims)) <= _DENSE_MAX_CELLS:
+            # The keys order voxels as (i, j, k) lexicographically: a C-order grid's cells,
+            # so the grid's marked cells in order are np.unique's keys, without the sort.
+            grid = np.zeros(tuple(dims), dtype=bool)
+            grid[tuple((ijk - lo).T)] = True
+            ijk = np.argwhere(grid) + lo
+            return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
     return np.unique((ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2])
 
 

@@ -265,3 +265,23 @@ def test_a_closed_loop_re_plan_sees_the_frame_it_re_estimated_from():
     assert outcome.info["replans"] >= 1
     assert frames == []  # every frame handed over was taken into the re-plan's views
     assert outcome.success, outcome.failure
+
+
+def test_voxel_keys_from_the_dense_grid_are_np_unique_s_keys_in_its_order():
+    """`_pack` marks a dense grid where the voxels' bounds allow: the same sorted keys as
+    np.unique of the packed indices, for clustered, scattered, negative and no points."""
+    from tasks.grasp_planner.occupancy import _KEY_BITS, _pack
+
+    rng = np.random.default_rng(0)
+    clouds = [
+        np.zeros((0, 3)),
+        rng.normal(0.0, 0.01, (5, 3)),
+        rng.uniform(-0.4, 0.6, (50000, 3)),
+        np.concatenate([rng.normal(0.2, 0.02, (3000, 3)), rng.normal(-0.3, 0.05, (3000, 3))]),
+        np.array([[0.0, 0.0, 0.0], [900.0, -900.0, 5.0]]),  # too far apart for a dense grid
+    ]
+    for xyz in clouds:
+        ijk = np.floor(xyz / 0.004).astype(np.int64) + (1 << (_KEY_BITS - 1))
+        packed = (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+        keys = _pack(xyz, 0.004)
+        assert keys.dtype == np.int64 and np.array_equal(keys, np.unique(packed))
