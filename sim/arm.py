@@ -46,6 +46,10 @@ TickCallback = Callable[[mujoco.MjModel, mujoco.MjData], None]
 _TRACKING_STALL_RAD = 0.005  # commanded minus measured joint angle that counts as blocked
 _STILL_RAD_S = 0.02  # joint speed norm under which the arm counts as standing still
 _STILL_M_S = 0.004  # opening speed under which the fingers count as standing still
+# With `ik_when_settled` off, a Cartesian motion stops solving IK once its reference is at
+# the goal, the commanded pose within half the tolerances of it, and an IK step moves it less
+# than this share of the tolerances.
+_SETTLED_SHARE = 0.01
 
 
 class ArmController:
@@ -58,6 +62,10 @@ class ArmController:
 
     The controller keeps the commanded joint angles between motions (so a held object's weight
     does not make the arm creep); after changing `data.qpos` yourself, call `sync()`.
+    `ik_when_settled` (attribute, default True): a Cartesian motion solves IK every tick; set
+    False, it stops solving once its reference is at the goal, the commanded pose within half
+    the tolerances of it and a solve moves it less than 1 % of the tolerances, and the servos
+    settle on that command.
     """
 
     def __init__(
@@ -98,6 +106,7 @@ class ArmController:
         self._gripper_cmd = float(data.ctrl[self._ids.gripper_act])
         self._ik_wall = 0.0
         self._physics_wall = 0.0
+        self.ik_when_settled = True
         self.sync()
 
     # ---------------------------------------------------------------- state
@@ -363,12 +372,20 @@ class ArmController:
         ticks, t, still_s, unexpected = 0, 0.0, 0.0, ()
         status: MotionStatus = "timeout"
         s_set = None  # the reference's last fraction: once at the goal it stays set
+        settled = False
         while t < deadline - 1e-9:
             s = smoothstep(t / duration)
             if s != s_set:
                 self._frame_task.set_target(mink.SE3.from_matrix(path(s)))
                 s_set = s
-            self._ik_step(tasks)
+            if not settled:
+                before = self.commanded_grasp_pose() if s == 1.0 else None
+                self._ik_step(tasks)
+                # The reference at the goal and the solve no longer moving the commanded pose:
+                # what is left is a slow creep of the posture; the servos settle on the command.
+                settled = (
+                    before is not None and not self.ik_when_settled and self._still(before, T_goal)
+                )
             unexpected = self._tick(allowed_mask)
             ticks, t = ticks + 1, t + cfg.control_dt
             if unexpected:
@@ -385,6 +402,20 @@ class ArmController:
                 status = "stalled"
                 break
         return self._result(status, ticks, T_goal, unexpected)
+
+    def _still(self, T_before: np.ndarray, T_goal: np.ndarray) -> bool:
+        """Whether the commanded grasp pose moved less than `_SETTLED_SHARE` of the
+        tolerances from T_before [4, 4] (the last IK step's) and lies within half the
+        tolerances of T_goal [4, 4] (a command short of the goal keeps being solved)."""
+        cfg = self.config
+        T_cmd = self.commanded_grasp_pose()
+        step, off = pose_error(T_cmd, T_before), pose_error(T_cmd, T_goal)
+        return (
+            step.pos_m < _SETTLED_SHARE * cfg.pos_tol_m
+            and step.rot_rad < _SETTLED_SHARE * cfg.rot_tol_rad
+            and off.pos_m < 0.5 * cfg.pos_tol_m
+            and off.rot_rad < 0.5 * cfg.rot_tol_rad
+        )
 
     def _gripper(
         self, target: float, allowed: Iterable[str] | None, timeout_s: float

@@ -65,6 +65,9 @@ class ExecutionConfig:
     clutter, the approach and lift after it at the controller's speeds) at this multiple of
     the controller's speeds (`ArmController.move_to`'s speed_scale); the evaluation's grasps
     use 2 (`tasks.evaluation.grasping.PREGRASP_SPEED_SCALE`).
+    ik_when_settled: solve IK every tick of a motion (True), or stop once the reference and
+    the commanded pose are at the goal (`ArmController.ik_when_settled`; the evaluation's
+    grasps: False, `tasks.evaluation.grasping.IK_WHEN_SETTLED`).
     """
 
     pregrasp_m: float = 0.10
@@ -76,6 +79,7 @@ class ExecutionConfig:
     max_corrections: int = 3
     sleep: bool = False
     pregrasp_speed_scale: float = 1.0
+    ik_when_settled: bool = True
 
     def __post_init__(self) -> None:
         for key in ("pregrasp_m", "overshoot_m", "lift_m", "success_lift_m", "hold_s"):
@@ -90,8 +94,11 @@ class ExecutionConfig:
             )
         for key in ("approach_checks", "max_corrections"):
             check_int(getattr(self, key), f"ExecutionConfig.{key}", 0, error=ConfigError)
-        if not isinstance(self.sleep, bool):
-            raise ConfigError(f"ExecutionConfig.sleep must be True or False, got {self.sleep!r}")
+        for key in ("sleep", "ik_when_settled"):
+            if not isinstance(getattr(self, key), bool):
+                raise ConfigError(
+                    f"ExecutionConfig.{key} must be True or False, got {getattr(self, key)!r}"
+                )
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,6 +231,8 @@ def execute_grasp(
     motions: dict[str, MotionResult] = {}
     corrections = 0
     flags = sim.model.opt.enableflags
+    ik_when_settled = arm.ik_when_settled
+    arm.ik_when_settled = config.ik_when_settled
     if config.sleep:
         sim.model.opt.enableflags = flags | int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     try:
@@ -241,6 +250,7 @@ def execute_grasp(
                     break
     finally:
         arm.on_tick = previous_tick
+        arm.ik_when_settled = ik_when_settled
         sim.model.opt.enableflags = flags
     lift = float(sim.T_world_obj(target)[2, 3]) - rest_z
     both = target in arm.held_bodies()

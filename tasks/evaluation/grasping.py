@@ -45,6 +45,9 @@ EXECUTION_SLEEP = True
 # The move to the pre-grasp pose (free space, above the clutter) at twice the controller's
 # speeds (`ExecutionConfig.pregrasp_speed_scale`): ~0.7 s less of a grasp's ~4.4 simulated s.
 PREGRASP_SPEED_SCALE = 2.0
+# No IK solves once a motion's reference and command are at the goal
+# (`ExecutionConfig.ik_when_settled`): the servos settle on the command.
+IK_WHEN_SETTLED = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -299,7 +302,10 @@ class GraspAttempt:
         t = time.perf_counter()
         outcome = execute_grasp(
             sim, self._arm, grasp.T_world_grasp, grasp.opening_m, target,
-            ExecutionConfig(sleep=EXECUTION_SLEEP, pregrasp_speed_scale=PREGRASP_SPEED_SCALE),
+            ExecutionConfig(
+                sleep=EXECUTION_SLEEP, pregrasp_speed_scale=PREGRASP_SPEED_SCALE,
+                ik_when_settled=IK_WHEN_SETTLED,
+            ),
             waypoint=self.waypoint if closed else None,
         )  # fmt: skip
         # Executing, not estimating: the re-estimates' wall time is their own.

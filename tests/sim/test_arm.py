@@ -98,6 +98,31 @@ def test_move_to_at_twice_the_speed_arrives_sooner_and_as_close(model):
         arm.move_to(T, speed_scale=0.0)
 
 
+def test_without_ik_when_settled_a_move_arrives_as_close_with_fewer_solves(model, monkeypatch):
+    import sim.arm
+
+    solves = []
+
+    def counted(*args, **kwargs):
+        solves.append(1)
+        return ik_step(*args, **kwargs)
+
+    ik_step = sim.arm.ik_step
+    monkeypatch.setattr(sim.arm, "ik_step", counted)
+    T = pose([0.45, 0.1, 0.25], rot_z(-0.6) @ R_TOP_DOWN)
+    n = {}
+    for every_tick in (True, False):
+        data, arm = fresh(model)
+        arm.ik_when_settled = every_tick
+        solves.clear()
+        result = arm.move_to(T)
+        assert result.status == "arrived", result
+        assert result.final_pos_err_m < 0.002 and result.final_rot_err_rad < math.radians(1)
+        n[every_tick] = (len(solves), result.steps // arm.steps_per_tick)
+    assert n[True][0] == n[True][1]  # one solve a tick
+    assert n[False][0] < n[False][1] and n[False][0] < n[True][0]
+
+
 def test_servo_tracks_a_small_step_in_whole_ticks_and_rejects_bad_durations(model):
     data, arm = fresh(model, config=ControllerConfig(control_dt=0.05))
     start = arm.commanded_grasp_pose()

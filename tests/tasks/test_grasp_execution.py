@@ -73,3 +73,8 @@ def test_sleep_must_be_a_bool():
 def test_pregrasp_speed_scale_must_be_a_positive_number():
     with pytest.raises(ConfigError, match="pregrasp_speed_scale"):
         ExecutionConfig(pregrasp_speed_scale=0.0)
+
+
+def test_ik_when_settled_must_be_a_bool():
+    with pytest.raises(ConfigError, match="ik_when_settled"):
+        ExecutionConfig(ik_when_settled=1)
