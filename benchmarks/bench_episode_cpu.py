@@ -1,6 +1,7 @@
 """CPU seconds of an evaluation episode by stage, side by side for source trees (issue 35).
 
 Run: python benchmarks/bench_episode_cpu.py --trees .,/tmp/base [--episodes 5] [--rounds 2]
+    [--together]
 
 Each tree runs in its own process with that tree first on PYTHONPATH and an eval worker's
 thread limits (`WORKER_ENV`), the trees taking turns round by round so they share the
@@ -15,6 +16,8 @@ reg_render, reg_fuse and reg_symmetry). Functions a tree lacks are left out of i
 a tree from before `tasks.evaluation.grasping.EXECUTION_SLEEP`). `--pregrasp-speed-scale X`:
 the move to the pre-grasp pose at X times the controller's speeds where a tree has the setting
 (`tasks.evaluation.grasping.PREGRASP_SPEED_SCALE`; 1: records comparable with a tree before it).
+`--together`: each round starts every tree's process at once (in turns, the order reversed
+every other round), so that on a machine others load unevenly each tree sees the same load.
 Prints a table (seconds per episode, each tree's rounds) and the load average, and writes
 benchmarks/results/bench_episode_cpu.json (or --out), with a digest of the records without
 timings per tree (equal digests: the trees gave the same records).
@@ -135,6 +138,11 @@ def main() -> None:
         type=float,
         help="the pre-grasp move's speed factor, where a tree has it",
     )
+    parser.add_argument(
+        "--together",
+        action="store_true",
+        help="run the trees' processes at the same time each round (the same load on each)",
+    )
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
@@ -145,26 +153,33 @@ def main() -> None:
         extra += ["--pregrasp-speed-scale", str(args.pregrasp_speed_scale)]
     trees = args.trees.split(",")
     runs: dict[str, list[dict]] = {t: [] for t in trees}
+    command = [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes)]
     for r in range(args.rounds):
-        for tree in trees:
-            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), **WORKER_ENV)
-            env["PYTHONDONTWRITEBYTECODE"] = "1"
+        # One tree after the other, or (--together) all at once, started in turns.
+        order = trees if r % 2 == 0 or not args.together else trees[::-1]
+        groups = [order] if args.together else [[t] for t in order]
+        for group in groups:
             load = os.getloadavg()[0]
-            out = subprocess.run(
-                [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes)]
-                + extra,
-                env=env, capture_output=True, text=True, check=False,
-            )  # fmt: skip
-            if out.returncode != 0:
-                raise SystemExit(f"{tree} failed:\n{out.stderr[-3000:]}")
-            run = json.loads(out.stdout.strip().splitlines()[-1])
-            run["load_before"] = load
-            runs[tree].append(run)
-            print(
-                f"round {r} {tree}: {run['cpu_s']['episode']:.3f} CPU s/episode, "
-                f"load {load:.1f}, records {run['records_digest']}",
-                flush=True,
-            )
+            procs = {}
+            for tree in group:
+                env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), **WORKER_ENV)
+                env["PYTHONDONTWRITEBYTECODE"] = "1"
+                procs[tree] = subprocess.Popen(
+                    command + extra, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                    text=True,
+                )  # fmt: skip
+            for tree, proc in procs.items():
+                stdout, stderr = proc.communicate()
+                if proc.returncode != 0:
+                    raise SystemExit(f"{tree} failed:\n{stderr[-3000:]}")
+                run = json.loads(stdout.strip().splitlines()[-1])
+                run["load_before"] = load
+                runs[tree].append(run)
+                print(
+                    f"round {r} {tree}: {run['cpu_s']['episode']:.3f} CPU s/episode, "
+                    f"load {load:.1f}, records {run['records_digest']}",
+                    flush=True,
+                )
     stages = list(STAGES) + ["other", "episode"]
     cols = [f"{t} r{i}" for t in trees for i in range(args.rounds)]
     print("\nCPU s per episode" + "".join(f"{c:>16}" for c in cols))
