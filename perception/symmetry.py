@@ -557,10 +557,11 @@ def symmetry_axis(
     is among `symmetries` (a continuous symmetry, as `object_symmetries` samples one), or
     None."""
     S = np.asarray(symmetries, dtype=np.float64)
+    R = S[:, :3, :3]  # all turn about the same centre: rotations decide (`_known`)
     n = round(360.0 / spin_step_deg)
     for a in range(3):
         axis = np.eye(3)[a]
-        turns = [rotation_about(axis, 2.0 * math.pi * k / n, box.center) for k in range(1, n)]
-        if all(_known(T, list(S)) for T in turns):
+        turns = (rotation_about(axis, 2.0 * math.pi * k / n, box.center) for k in range(1, n))
+        if all((np.abs(R - T[:3, :3]).max(axis=(1, 2)) < 1e-6).any() for T in turns):
             return axis
     return None
