@@ -13,7 +13,9 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    neighbour at the target's depth in another colour is cut off here);
 3. shape: the best pieces by colour (`candidates` of them) are each fitted with a short
    `rgbd` hypothesis search (`perception.estimators.rgbd`, a coarse grid) on their
-   target-coloured pixels; where a fit leaves much of its piece unexplained, the rest is
+   target-coloured pixels (the first alone first: where its fit is confident and explains
+   its piece, `early_stop`, the others are not fitted; else the others together); where
+   a fit leaves much of its piece unexplained, the rest is
    fitted too (another object touching it at its depth: `residual_fits`); the best fit is
    searched again on every piece it touches, those of fits that put the
    object near it and those that fit within the object's size with its own (a target cut
@@ -162,6 +164,11 @@ class DetectorConfig:
         refit_keep: the refit replaces the fit where it explains a fifth more pixels and
             scores at least this share of the fit's score (a fit of one part of an object
             explains its own piece better than the whole's fit explains the whole).
+        early_stop: the first candidate is fitted alone first; where its fit scores at
+            least this (`fit_score` before the confidence gate) and explains at least
+            `early_explained` of its piece, the other candidates are not fitted (an easy
+            frame; 1.01: every candidate is fitted, together).
+        early_explained: the least share of its piece that fit must explain.
         refine: the best fits whose pose the `rgbd` estimator's own fine stage refines and
             that are judged again at the refined pose (0: none).
         split_area: a piece larger than this times the square of the target's box diagonal
@@ -196,6 +203,8 @@ class DetectorConfig:
     whole_share: float = 0.5
     sibling_extent: float = 0.85
     refit_keep: float = 0.9
+    early_stop: float = 0.5
+    early_explained: float = 0.8
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -228,6 +237,10 @@ class DetectorConfig:
                 getattr(self, key), f"DetectorConfig.{key}", 0, 16, error=InvalidInputError
             )
         check_number(self.prior_reach_m, "DetectorConfig.prior_reach_m", 0, error=InvalidInputError)
+        check_number(self.early_stop, "DetectorConfig.early_stop", 0, 1.01, error=InvalidInputError)
+        check_number(
+            self.early_explained, "DetectorConfig.early_explained", 0, 1, error=InvalidInputError
+        )
         if not isinstance(self.search, SearchConfig):
             raise InvalidInputError("DetectorConfig.search must be a SearchConfig")
 
@@ -396,8 +409,14 @@ class RGBDDetector(Detector):
             with stopwatch(timings, "fit"):
                 extra = self.config.residual_fits
                 regions = [pick & plausible for pick in picks]
-                searched = self._search_many(frame, record, regions)
-                for region, est in zip(regions, searched, strict=True):
+                # The first candidate alone first, where the rest may be left out: a fit
+                # that scores `early_stop` and explains its piece ends the round.
+                early = self.config.early_stop <= 1.0 and len(regions) > 1
+                searched = self._search_many(frame, record, regions[:1] if early else regions)
+                for k, region in enumerate(regions):
+                    if k == len(searched):
+                        searched += self._search_many(frame, record, regions[k:])
+                    est = searched[k]
                     fit = self._judged(frame, record, model, seg, colour, plausible, region, est)
                     if fit is None:
                         continue
@@ -410,6 +429,8 @@ class RGBDDetector(Detector):
                         fit = self._fit(frame, record, model, seg, colour, plausible, rest)
                         if fit is not None:
                             fits.append(fit)
+                    elif early and k == 0 and self._confident(fit, plain):
+                        break
                 for fit in fits:
                     fit.features["plain"] = plain
                     fit.score = self._score(fit.features)
@@ -450,6 +471,17 @@ class RGBDDetector(Detector):
         self.last_fits = fits
         self.timings_ms = timings
         return detections
+
+    def _confident(self, fit: _Fit, plain: float) -> bool:
+        """Whether the first candidate's fit ends the first round (`early_stop`): its score
+        (before the confidence gate) at least early_stop, and it explains at least
+        `early_explained` of its piece."""
+        cfg = self.config
+        features = dict(fit.features, plain=plain)
+        return (
+            features["piece_explained"] >= cfg.early_explained
+            and self._score(features) >= cfg.early_stop
+        )
 
     # -- the steps ---------------------------------------------------------------------------
 
@@ -649,7 +681,10 @@ class RGBDDetector(Detector):
         query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
         est = self._refiner
         cfg = est.config
-        index = est.model_index(record)
+        # The fine stage reads no grid viewpoint: the short fit's index serves where it
+        # samples the model alike (one index a record, not two).
+        same = self._fitter.config.model_samples == cfg.model_samples
+        index = (self._fitter if same else est).model_index(record)
         obs = self._observe(query, record, piece, cfg)
         if isinstance(obs, str):
             return None

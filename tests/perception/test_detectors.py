@@ -199,6 +199,18 @@ def test_the_same_inputs_give_the_same_detections(table, record):
         assert x.score == y.score
 
 
+def test_a_confident_first_fit_ends_the_round_with_the_same_detection(table, record):
+    frame, masks = table.arrange({"target": XY, "redcan": (0.45, 0.15)})
+    full = RGBDDetector(DetectorConfig(early_stop=1.01))
+    early = RGBDDetector(DetectorConfig(early_stop=0.5))
+    a, b = full.detect(frame, record), early.detect(frame, record)
+    assert len(full.last_fits) >= 2, "the can in the target's colour must be a candidate too"
+    assert len(early.last_fits) < len(full.last_fits)  # the can was not fitted
+    assert a and b and _iou(b[0].mask, masks["target"]) > 0.8
+    np.testing.assert_array_equal(a[0].mask, b[0].mask)
+    assert a[0].score == b[0].score
+
+
 def test_without_depth_it_fails_saying_depth_is_needed(table, record, detector):
     frame, _ = table.arrange({"target": XY})
     with pytest.raises(DepthRequiredError, match="needs depth"):
