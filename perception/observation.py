@@ -149,13 +149,17 @@ def support_plane(
         return None
     n = n[ok] / length[ok, None]
     d = -(n * tri[ok, 0]).sum(axis=1)
-    inliers = np.abs(x @ n.T + d) < tol  # [P, T]
-    best = int(np.argmax(inliers.sum(axis=0)))
+    residual = x @ n.T  # [P, T]
+    residual += d
+    inliers = np.abs(residual, out=residual) < tol
+    # count_nonzero down the columns: the same counts, several times faster than a bool sum.
+    best = int(np.argmax(np.count_nonzero(inliers, axis=0)))
     on = inliers[:, best]
-    if on.sum() < min_share * len(x):
+    if np.count_nonzero(on) < min_share * len(x):
         return None
-    centre = x[on].mean(axis=0)
-    normal = np.linalg.svd(x[on] - centre, full_matrices=False)[2][2]
+    x_on = x[on]
+    centre = x_on.mean(axis=0)
+    normal = np.linalg.svd(x_on - centre, full_matrices=False)[2][2]
     offset = -float(normal @ centre)
     if offset < 0:  # the camera, at the origin, on the positive side
         normal, offset = -normal, -offset

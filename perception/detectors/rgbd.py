@@ -900,7 +900,7 @@ class RGBDDetector(Detector):
         ) + c
         R, M = x.shape[:2]
         packed = np.zeros((R, M), np.int64)  # the colours' sums, 16 bits a channel
-        count = np.zeros((R, M))
+        count = np.zeros((R, M), np.int64)
         s = record.crop_size
         tol = max(3.0 * model.voxel_m, 0.01)
         ref_depth, ref_rgb = self._reference_pixels(record)
@@ -911,16 +911,23 @@ class RGBDDetector(Detector):
             z = np.maximum(q[..., 2], 1e-6)
             uu = np.rint(K[0, 0] * q[..., 0] / z + K[0, 2]).astype(np.intp)
             vv = np.rint(K[1, 1] * q[..., 1] / z + K[1, 2]).astype(np.intp)
-            ok = (uu >= 0) & (uu < s) & (vv >= 0) & (vv < s)
-            flat = np.where(ok, vv * s + uu, 0)
+            # Read unsigned, a negative pixel lies past s: one comparison a coordinate.
+            ok = (uu.view(np.uintp) < s) & (vv.view(np.uintp) < s)
+            flat = vv * s + uu
+            flat[~ok] = 0
             # Off the reference's mask its depth reads inf: never within tol.
             hit = ok & (np.abs(ref_depth[j][flat] - z) < tol)
-            packed += np.where(hit, ref_rgb[j][flat], 0)
+            packed += ref_rgb[j][flat] * hit
             count += hit
-        # Whole numbers: the same sums as adding the colours channel by channel.
-        total = np.stack([packed >> 32, (packed >> 16) & 0xFFFF, packed & 0xFFFF], axis=-1)
+        # Only the (turn, point) pairs some reference sees are compared: row-major, each
+        # turn's seen points in their order.
         seen = count > 0
-        ref = total / np.maximum(count, 1)[..., None] + 8.0
+        rows, cols = np.nonzero(seen)
+        n_seen = np.bincount(rows, minlength=R)
+        # Whole numbers: the same sums as adding the colours channel by channel.
+        tot = packed[rows, cols]
+        total = np.stack([tot >> 32, (tot >> 16) & 0xFFFF, tot & 0xFFFF], axis=-1)
+        ref = total / count[rows, cols].astype(np.float64)[:, None] + 8.0  # [S, 3]
         ref = ref / ref.sum(-1, keepdims=True)
         # Each point's observed colours in a (2 r + 1)^2 window: the fit's pose error of a
         # pixel or two does not read as a print that is not there.
@@ -931,14 +938,14 @@ class RGBDDetector(Detector):
         uu = np.clip(u[:, None, None] + d[None, None, :], 0, w - 1)
         obs = frame.rgb[vv, uu].reshape(len(u), -1, 3).astype(np.float64) + 8.0  # [M, W, 3]
         obs = obs / obs.sum(-1, keepdims=True)
-        n_seen = seen.sum(axis=1)
-        close = np.abs(ref[:, :, None, :] - obs[None]).sum(-1).min(axis=-1) < 0.1  # [R, M]
-        agree = (close & seen).sum(axis=1) / np.maximum(n_seen, 0.5 * M)
+        close = np.abs(ref[:, None, :] - obs[cols]).sum(-1).min(axis=-1) < 0.1  # [S]
+        agree = np.bincount(rows[close], minlength=R) / np.maximum(n_seen, 0.5 * M)
         best = int(np.argmax(agree))
         if n_seen[best] < 10:
             return 0.0, 0.0, float(n_seen[best] / M)
-        ref_b = ref[best][seen[best]]
-        obs_b = obs[seen[best]]
+        on = rows == best
+        ref_b = ref[on]
+        obs_b = obs[cols[on]]
         chances = []
         for k in (3, 2, 4):  # the reference colours paired with the points at random, thrice
             shuffled = np.roll(ref_b, len(ref_b) // k, axis=0)
