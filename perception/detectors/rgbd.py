@@ -591,8 +591,9 @@ class RGBDDetector(Detector):
         self, frame: Frame, record: ObjectRecord, pieces: list[np.ndarray]
     ) -> list[PoseEstimate | None]:
         """The short search of each piece [H, W] bool, as `_fit` runs it, all of them in one
-        `RGBDEstimator.search_many` (each estimate the same as its own search's); None for
-        a piece too small or without an observation."""
+        `RGBDEstimator.search_many` (each estimate the same as its own search's; a piece
+        alone by `search`, skipping the batch's stacking); None for a piece too small or
+        without an observation."""
         out: list[PoseEstimate | None] = [None] * len(pieces)
         queries, observations, which = [], [], []
         with stopwatch(self._timings, "fit: observe"):
@@ -604,7 +605,10 @@ class RGBDDetector(Detector):
                     which.append(i)
         if queries:
             with stopwatch(self._timings, "fit: search"):
-                found = self._fitter.search_many(queries, record, observations=observations)
+                if len(queries) == 1:  # the same estimate, without the batch's stacking
+                    found = [self._fitter.search(queries[0], record, observation=observations[0])]
+                else:
+                    found = self._fitter.search_many(queries, record, observations=observations)
             for i, est in zip(which, found, strict=True):
                 out[i] = est
         return out
