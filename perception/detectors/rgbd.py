@@ -776,7 +776,7 @@ class RGBDDetector(Detector):
         if cfg.sibling_extent <= 0:
             return out
         diag = cfg.sibling_extent * float(record.box.diagonal)
-        v, u = np.nonzero(fit.piece)
+        v, u = _mask_pixels(fit.piece)  # np.nonzero's order, from the piece's box
         if len(u) < cfg.min_area_px:
             return out
         sel = np.linspace(0, len(u) - 1, min(n_points, len(u))).astype(np.intp)
@@ -793,10 +793,14 @@ class RGBDDetector(Detector):
         room = f2 * float(ext[1] * ext[2]) - len(u)
         near = np.unique(seg.labels[v0:v1, u0:u1])
         near = near[(near > 0) & (seg.areas[near] >= cfg.min_area_px)]
-        own = np.unique(seg.labels[fit.piece])
+        own = np.unique(seg.labels[v, u])
         for label in near[~np.isin(near, own)]:
-            piece = (seg.labels == label) & plausible
+            # The label's pixels from its bounding box (in np.nonzero's order).
+            c0, r0, bw, bh = seg.boxes[label] if seg.boxes is not None else (0, 0, w, h)
+            box = (slice(r0, r0 + bh), slice(c0, c0 + bw))
+            piece = (seg.labels[box] == label) & plausible[box]
             pv, pu = np.nonzero(piece)
+            pv, pu = pv + r0, pu + c0
             if len(pu) < cfg.min_area_px or len(pu) > room:
                 continue
             if colour[pv, pu].mean() < cfg.min_colour:
@@ -805,7 +809,7 @@ class RGBDDetector(Detector):
             p = back_project(pu[sel], pv[sel], frame.depth[pv[sel], pu[sel]], frame.K)
             far = np.linalg.norm(p[:, None, :] - q[None, :, :], axis=-1)
             if np.percentile(far, 95) <= diag:
-                out |= piece
+                out[box] |= piece
         return out
 
     def _completed(

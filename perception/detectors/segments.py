@@ -36,7 +36,8 @@ class Segments:
     rest); foreground [H, W] bool: readings above the support plane; on_plane [H, W] bool:
     readings on it; plane [4] (n, d) with n . x + d > 0 on the camera's side, or None where
     no plane holds enough of the frame (then every reading is foreground); noise_m: the
-    depth's noise (`depth_noise_m`).
+    depth's noise (`depth_noise_m`); boxes [n + 1, 4] int64: each label's bounding box
+    (column, row, width, height; OpenCV's component stats), or None.
     """
 
     labels: np.ndarray
@@ -45,6 +46,7 @@ class Segments:
     on_plane: np.ndarray
     plane: np.ndarray | None
     noise_m: float
+    boxes: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -112,4 +114,5 @@ def segment_frame(
     n, labels, stats, _ = cv2.connectedComponentsWithStats(keep.astype(np.uint8), connectivity=4)
     areas = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
     areas[0] = 0
-    return Segments(labels.astype(np.int32), areas, foreground, on_plane, plane, noise)
+    boxes = stats[:, :4].astype(np.int64)
+    return Segments(labels.astype(np.int32), areas, foreground, on_plane, plane, noise, boxes)
