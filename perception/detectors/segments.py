@@ -102,7 +102,7 @@ def segment_frame(
     lift = max(above_m, 3.0 * noise)
     foreground = valid & (height > lift)
     on_plane = valid & (np.abs(height) <= lift)
-    z = depth.astype(np.float32)
+    z = np.asarray(depth, dtype=np.float32)  # read only: a float32 depth is not copied
     tol = np.float32(jump_m + 4.0 * noise) + np.float32(jump_per_m) * z
     keep = foreground.copy()
     # A pixel whose neighbour below or to the right lies across a jump is dropped, so no
@@ -115,4 +115,5 @@ def segment_frame(
     areas = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
     areas[0] = 0
     boxes = stats[:, :4].astype(np.int64)
-    return Segments(labels.astype(np.int32), areas, foreground, on_plane, plane, noise, boxes)
+    labels = np.asarray(labels, dtype=np.int32)  # OpenCV's labels are int32 already
+    return Segments(labels, areas, foreground, on_plane, plane, noise, boxes)
