@@ -418,3 +418,18 @@ def test_stacked_observations_give_each_row_its_own_free_space(table, record):
         np.testing.assert_array_equal(share[at], free_space_share(obs[k], index, Ak, bk, *tol))
         for got, own in zip(pairs, free_space_pairs(obs[k], index, Ak, bk, *tol), strict=True):
             np.testing.assert_array_equal(got[..., at, :] if got.ndim == 3 else got[at], own)
+
+
+def test_each_segment_s_box_bounds_exactly_its_pixels(table):
+    # `_siblings` reads a label's pixels from Segments.boxes alone: a box one pixel short
+    # (or OpenCV's stats in another order) would drop part of an object's other piece.
+    from perception.detectors.segments import segment_frame
+
+    frame, _ = table.arrange({table.target.name: XY, table.other_colour.name: (0.5, 0.12)})
+    seg = segment_frame(frame.depth, frame.K)
+    assert seg.boxes is not None and seg.boxes.shape == (seg.count + 1, 4)
+    assert seg.count >= 2
+    for label in range(1, seg.count + 1):
+        v, u = np.nonzero(seg.labels == label)
+        c0, r0, bw, bh = seg.boxes[label]
+        assert (c0, r0, bw, bh) == (u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1)
