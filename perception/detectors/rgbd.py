@@ -32,7 +32,9 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    of appearance (`appearance`: the mask's colours carried into the references at the
    fitted pose, agreeing where the target has them, above what chance pairing gives for a
    printed target). The best fit's pose is then refined by the `rgbd` estimator's own
-   fine stage and judged again, and every fit's score is gated by its confidence (the
+   fine stage, from it and from it turned a quarter and a half turn about each box axis
+   (the short fit of a target seen in part often sits a turn off; the colours tell), and
+   judged again, and every fit's score is gated by its confidence (the
    estimator's: how close the model lies to the depth, how little of it is in free space).
    Detections below `min_score` are dropped: an empty list means not found, never a guess.
 
@@ -108,6 +110,8 @@ def _turn_matrices(step_deg: float = 30.0) -> np.ndarray:
 
 
 _TURNS = _turn_matrices()
+# `_refine`'s extra starts: a quarter turn each way and a half turn about each box axis.
+_START_TURNS = _TURNS[[k for k in range(1, len(_TURNS)) if (k - 1) % 11 in (2, 5, 8)]]
 _CROSS3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _RING3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 _LEVELS = 32  # colour levels per channel of the lookup table (5 bits)
@@ -171,6 +175,11 @@ class DetectorConfig:
         early_explained: the least share of its piece that fit must explain.
         refine: the best fits whose pose the `rgbd` estimator's own fine stage refines and
             that are judged again at the refined pose (0: none).
+        refine_turns: the refinement also starts from the fit's pose turned a quarter and a
+            half turn about each box axis (`_refine`).
+        turn_cost_m: of the refined poses, those whose fine cost is within this of the
+            least are judged (metres, as the fine stage's cost).
+        turn_judged: at most this many of them, the cheapest first.
         split_area: a piece larger than this times the square of the target's box diagonal
             in pixels at its depth is replaced by its connected parts in the target's colours.
         plain_power, leak_power: the powers of the agreement (plain targets) and of
@@ -205,6 +214,10 @@ class DetectorConfig:
     refit_keep: float = 0.9
     early_stop: float = 0.5
     early_explained: float = 0.8
+
+    refine_turns: bool = True
+    turn_cost_m: float = 0.002
+    turn_judged: int = 3
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -212,6 +225,12 @@ class DetectorConfig:
         check_int(self.min_area_px, "DetectorConfig.min_area_px", 1, error=InvalidInputError)
         check_int(self.ring_px, "DetectorConfig.ring_px", 1, 20, error=InvalidInputError)
         check_int(self.refine, "DetectorConfig.refine", 0, 16, error=InvalidInputError)
+        check_int(self.turn_judged, "DetectorConfig.turn_judged", 1, 10, error=InvalidInputError)
+        check_number(self.turn_cost_m, "DetectorConfig.turn_cost_m", 0, error=InvalidInputError)
+        if not isinstance(self.refine_turns, bool):
+            raise InvalidInputError(
+                f"DetectorConfig.refine_turns must be a bool, got {self.refine_turns!r}"
+            )
         check_int(
             self.agree_window_px, "DetectorConfig.agree_window_px", 0, 5, error=InvalidInputError
         )
@@ -449,10 +468,8 @@ class RGBDDetector(Detector):
                 # The best fits' poses refined by the estimator's own fine stage, and judged
                 # again there (with its confidence in the refined fit).
                 for fit in sorted(fits, key=lambda f: -f.score)[: self.config.refine]:
-                    better = self._refine(frame, record, model, seg, colour, plausible, fit)
+                    better = self._refine(frame, record, model, seg, colour, plausible, fit, plain)
                     if better is not None:
-                        better.features["plain"] = plain
-                        better.score = self._score(better.features)
                         fits[fits.index(fit)] = better
                 # The fits' own confidence (the refined ones' from the fine stage) gates their
                 # scores last: the ranking above is by the evidence of the short fits alone.
@@ -677,10 +694,18 @@ class RGBDDetector(Detector):
         colour: np.ndarray,
         plausible: np.ndarray,
         fit: _Fit,
+        plain: float,
     ) -> _Fit | None:
         """`fit` with its pose refined by the `rgbd` estimator's own fine stage (its default
         settings: more points and steps than the short fit's) on the same piece, judged
-        again; None where the refinement fails."""
+        again and scored (plainness `plain`); None where the refinement fails. With
+        `refine_turns`, the fine stage also starts from the pose turned by a quarter and a
+        half turn about each box axis (through the box centre): the short fit of a target
+        seen in part often sits a quarter or half turn off (a box, a wedge or an L-block
+        whose visible faces fit either way), which the geometry barely tells apart but the
+        colours do; of the refined poses whose fine cost lies within `turn_cost_m` of the
+        least, the one scoring best (`fit_score`, its confidence gate included) is kept."""
+        cfg_d = self.config
         piece = fit.piece
         query = Query(frame.rgb, frame.K, Detection(mask_box(piece), piece), frame.depth)
         est = self._refiner
@@ -692,18 +717,37 @@ class RGBDDetector(Detector):
         obs = self._observe(query, record, piece, cfg)
         if isinstance(obs, str):
             return None
-        A, b = (x[None] for x in from_T_cam_obj(fit.T_cam_obj))
+        starts = [fit.T_cam_obj]
+        if cfg_d.refine_turns:
+            c = np.asarray(record.box.center, dtype=np.float64)
+            for S in _START_TURNS:
+                about = np.eye(4)
+                about[:3, :3] = S
+                about[:3, 3] = c - S @ c
+                starts.append(fit.T_cam_obj @ about)
+        A, b = (np.stack(x) for x in zip(*(from_T_cam_obj(T) for T in starts), strict=True))
         with stopwatch(self._timings, "fit: refine"):
             fine = fine_stage(obs, index, A, b, cfg)
-        T = to_T_cam_obj(fine.A[0], fine.b[0])
-        if implausible_pose(T, frame.K, query.detection, record) is not None:
-            return None
-        fit_q = float(np.exp(-float(fine.fit[0]) / (2.0 * index.model.voxel_m)))
-        conf = fit_q * (1.0 - float(fine.free[0]))
-        out = self._judge(frame, record, model, seg, colour, plausible, piece, T, conf)
-        if out is not None:
+        order = np.argsort(fine.cost, kind="stable")
+        close = [int(h) for h in order if fine.cost[h] <= fine.cost[order[0]] + cfg_d.turn_cost_m]
+        best: _Fit | None = None
+        for h in close[: cfg_d.turn_judged]:
+            T = to_T_cam_obj(fine.A[h], fine.b[h])
+            if implausible_pose(T, frame.K, query.detection, record) is not None:
+                continue
+            fit_q = float(np.exp(-float(fine.fit[h]) / (2.0 * index.model.voxel_m)))
+            conf = fit_q * (1.0 - float(fine.free[h]))
+            out = self._judge(frame, record, model, seg, colour, plausible, piece, T, conf)
+            if out is None:
+                continue
             out.features["refined"] = 1.0
-        return out
+            out.features["plain"] = plain
+            out.score = self._score(out.features)
+            if best is None or self._score(out.features, gated=True) > self._score(
+                best.features, gated=True
+            ):
+                best = out
+        return best
 
     def _observe(
         self, query: Query, record: ObjectRecord, piece: np.ndarray, cfg: SearchConfig
