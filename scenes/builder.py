@@ -11,6 +11,9 @@ them, rejects and resamples a layout that ends interpenetrating, off the table o
 camera and the target until its visible fraction is in range (`scenes.occlusion`). The settled
 poses are written back into the spec (body pos/quat and a keyframe named `initial`), so the
 compiled model, a saved MJCF file and `Simulation.reset` all start from the same resting state.
+With `config.shared_model` and a pooled object set (`scenes.pool`) nothing is compiled: the
+scene's model is the worker's pool, its objects the pool's copies (the others parked: out of
+collision and of every render, asleep, below the floor), valid until the next scene is built.
 
 This module is the package's front door: the config types and constants that callers use
 with `build_scene` are re-exported here from the modules that define them.
@@ -40,7 +43,7 @@ from scenes.config import (
 )
 from scenes.layout import GRASP_WIDTH_MAX, Layout, Placement, grasp_width, settled_layout
 from scenes.occlusion import reach_visible_fraction
-from scenes.pool import pool_for
+from scenes.pool import INITIAL_KEY, ObjectPool, pool_for
 from scenes.stage import SCENE_CAMERA, Stage, build_stage, offscreen_size
 
 __all__ = [
@@ -60,8 +63,6 @@ __all__ = [
     "grasp_width",
 ]
 
-INITIAL_KEY = "initial"
-
 
 @dataclass(frozen=True, eq=False)
 class Scene:
@@ -73,6 +74,14 @@ class Scene:
     the target; camera: the scene camera's name; meta: how it was built (camera eye/target,
     lights, attempts, settle time, visible fraction reached, ...).
     The model's keyframe `initial` holds the settled state (arm at home).
+
+    pool: the worker's `scenes.pool.ObjectPool` whose model `model` is, for a scene built with
+    `SceneConfig.shared_model` (None otherwise). Its model holds the scene's objects plus
+    parked copies of the object set (out of collision and of every render, asleep, below the
+    floor; no body of `objects`), so `spec` (the scene alone, what `scenes.mjcf_io` saves)
+    compiles to the scene without them. Such a scene is valid until the next scene is built
+    on the same pool (the same thread and object set); its renderers come from the pool
+    (`renderer`).
     """
 
     spec: mujoco.MjSpec
@@ -85,11 +94,19 @@ class Scene:
     config: SceneConfig
     camera: str = SCENE_CAMERA
     meta: Mapping[str, object] = field(default_factory=dict)
+    pool: ObjectPool | None = None
 
     @property
     def initial_key(self) -> int:
         """Id of the keyframe holding the settled state."""
         return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, INITIAL_KEY)
+
+    def renderer(self, width: int, height: int):  # noqa: ANN201 (a render_context.Renderer)
+        """The pool's kept renderer of a shared scene at width x height (owned by the pool:
+        do not close it), or None for a scene with a model of its own."""
+        if self.pool is None:
+            return None
+        return self.pool.scene_renderer(width, height)
 
 
 def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
@@ -117,8 +134,17 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         world, target = result.world, result.target
         occluders, reached = list(result.occluders), result.visible_fraction
         placements = world.resting_placements()
+    shared = stage.pool if config.shared_model else None
+    if shared is not None:  # the pool's copies are the scene's objects: take their names
+        names = {p.name: shared.model.body(world.body_id(p.name)).name for p in placements}
+        target = None if target is None else names[target]
+        occluders = [names[n] for n in occluders]
+        placements = [dataclasses.replace(p, name=names[p.name]) for p in placements]
     spec = _final_spec(stage, placements, world)
-    model = spec.compile()
+    if shared is not None:
+        model = shared.scene_model(stage, world.data.qpos, world.data.ctrl)
+    else:
+        model = spec.compile()
     objects = tuple(p.name for p in placements)
     meta = {
         "attempts": attempts,
@@ -138,6 +164,7 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         occluders=tuple(occluders),
         config=config,
         meta=meta,
+        pool=shared,
     )
 
 

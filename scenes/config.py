@@ -111,6 +111,10 @@ class SceneConfig:
     lying_prob: probability of dropping an object lying on a face (where that is stable).
     settle_time / settle_tol: cap (s) and surface-speed threshold (m/s) of settling.
     shadows: shadow maps (about 7x the cost of an RGB frame without them).
+    shared_model: for a pooled object set (a fixed sequence of assets, `scenes.pool`), the
+        scene's model is the worker's pool itself, not a compile of its own: no compile and
+        no renderer upload per scene, but the scene is valid only until the next one is
+        built on the same thread and object set (what an evaluation worker does).
     """
 
     n_objects: int = 5
@@ -128,6 +132,7 @@ class SceneConfig:
     settle_tol: float = 0.005
     shadows: bool = False
     max_attempts: int = 6
+    shared_model: bool = False
 
 
 def check_fits_table(asset: ObjectAsset, config: SceneConfig) -> None:

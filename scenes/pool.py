@@ -4,12 +4,17 @@ dm_control's composer and ManiSkill's reconfiguration compile a model once and r
 it per episode. `ObjectPool` does that for the part of scene building that steps and segments
 (`scenes.layout`, `scenes.occlusion`): the stage's physics (table, floor, robot, scene camera)
 plus enough copies of every asset of a fixed object set for one scene (its objects and the
-occluder search's candidates), compiled without textures. A layout takes copies of its assets
-(`ObjectPool.assign`), puts them at their poses and resets the rest of the state; the copies it
-does not use are parked: out of collision (contype and conaffinity 0), out of every render
-(their visual geoms in `_HIDDEN_GROUP`) and far below the floor. So a scene of real objects
-pays no compile and no renderer upload for its settling and occluder search; only the final
-scene, with its textures and lights, is compiled (`scenes.builder`).
+occluder search's candidates), compiled with their textures, the most lights a scene draws
+and a keyframe. A layout takes copies of its assets (`ObjectPool.assign`), puts them at their
+poses and resets the rest of the state; the copies it does not use are parked: out of
+collision (contype and conaffinity 0), out of every render (their visual geoms in
+`_HIDDEN_GROUP`), asleep and far below the floor. So a scene of real objects pays no compile
+and no renderer upload for its settling and occluder search. With
+`SceneConfig.shared_model` the pool is the final scene's model too (`ObjectPool.scene_model`:
+the scene's lights, table tone, camera and settled keyframe written into it, its copies
+named as the scene's objects) and its renderers are kept per image size
+(`ObjectPool.scene_renderer`): no compile and no upload per scene at all. Without it the final
+scene is compiled from its own spec (`scenes.builder`).
 
 The pool steps with MuJoCo's sleeping islands: parked copies start every layout asleep (no
 physics cost), the scene's objects fall asleep once at rest (velocities under
@@ -27,13 +32,16 @@ built before. The settled poses differ from those of a model holding only the sc
 are not those of a fresh compile.
 
 Pools are kept per thread and process (a GL context is bound to its thread), at most
-`POOLS_PER_THREAD`, least recently used dropped first (its renderer freed); object sets larger
-than `MAX_POOL_BODIES` bodies are not pooled (their layouts compile as before).
+`POOLS_PER_THREAD`, least recently used dropped first (its renderers freed); object sets larger
+than `MAX_POOL_BODIES` bodies are not pooled (their layouts compile as before). A scene on a
+shared model is valid until the next scene is built on the same pool (one at a time per
+thread, as an evaluation worker builds them).
 """
 
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import math
 import os
 import threading
@@ -46,13 +54,18 @@ import numpy as np
 
 from scenes.asset import COLLISION_GROUP, VISUAL_GROUP, ObjectAsset, add_object
 from scenes.config import SceneConfig
+from scenes.layout import object_name
 from scenes.render_context import Renderer
 from scenes.stage import FLOOR_Z, SCENE_CAMERA, Stage, build_stage
 
-__all__ = ["ObjectPool", "pool_for", "POOLS_PER_THREAD", "MAX_POOL_BODIES"]
+__all__ = ["ObjectPool", "pool_for", "POOLS_PER_THREAD", "MAX_POOL_BODIES", "INITIAL_KEY"]
 
 POOLS_PER_THREAD = 2
 MAX_POOL_BODIES = 64
+# Keyframe of a scene's settled state (the builder's name for it, in every scene model).
+INITIAL_KEY = "initial"
+# Scene renderers kept per pool (one per image size: the scene camera, a wrist camera, ...).
+_SCENE_RENDERERS = 3
 # Geom group of a parked copy's visual geoms: drawn by no renderer (MuJoCo's default option
 # draws groups 0-2; `scenes.occlusion.ALONE_GROUP` is 5).
 _HIDDEN_GROUP = 4
@@ -92,18 +105,22 @@ class ObjectPool:
 
     def __init__(self, assets: Sequence[ObjectAsset], copies: int, config: SceneConfig):
         self.assets = tuple(assets)
-        # A canonical stage: lights, the table's tone and the camera's jitter (drawn from the
-        # scene's rng) matter to neither physics nor segmentation; the camera is moved per scene.
-        stage = build_stage(config, np.random.default_rng(0))
+        # A canonical stage with the most lights a scene draws: lights, the table's tone and
+        # the camera's jitter (drawn from the scene's rng) matter to neither physics nor
+        # segmentation, and a shared scene writes its own into the model (`scene_model`).
+        most = config.lights.count[1]
+        lights = dataclasses.replace(config.lights, count=(most, most))
+        stage = build_stage(dataclasses.replace(config, lights=lights), np.random.default_rng(0))
         spec = stage.spec.copy()
-        spec.visual.quality.shadowsize = 0
         proxies = [_add_proxy_meshes(spec, asset, f"proxy{i}") for i, asset in enumerate(assets)]
         names = []
         for _ in range(copies):
             for i, asset in enumerate(self.assets):
-                name = f"pool{len(names)}"
-                # Compiled at its parking slot: mj_resetData puts it there, asleep (below).
-                body = add_object(spec, asset, name, pos=_park_pos(len(names)), textures=False)
+                # Named as a scene's object (`object_name`): a shared scene's objects are
+                # these bodies. Compiled at its parking slot: mj_resetData puts it there,
+                # asleep (below).
+                name = object_name(len(names), asset)
+                body = add_object(spec, asset, name, pos=_park_pos(len(names)))
                 for j, mesh in enumerate(proxies[i]):
                     body.add_geom(
                         name=f"{name}/proxy{j}", type=mujoco.mjtGeom.mjGEOM_MESH,
@@ -111,8 +128,11 @@ class ObjectPool:
                         density=0.0,
                     )  # fmt: skip
                 names.append((i, name))
+        spec.add_key(name=INITIAL_KEY)
         self.model = model = spec.compile()
-        # Segmentation draws without multisampling (see scenes.occlusion._Probe).
+        # Segmentation draws without multisampling (see scenes.occlusion._Probe); the scene
+        # renderers draw with the compiled count.
+        self._offsamples = int(model.vis.quality.offsamples)
         model.vis.quality.offsamples = 0
         # Sleeping trees (MuJoCo's islands): a copy a layout does not use starts asleep at
         # every reset (policy INIT) and costs the physics nothing; MuJoCo wakes it when a
@@ -143,8 +163,14 @@ class ObjectPool:
         self._conaffinity = model.geom_conaffinity.copy()
         self._group = model.geom_group.copy()
         self._camera = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, SCENE_CAMERA)
+        self._lights = [
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_LIGHT, f"light{i}") for i in range(most)
+        ]
+        self._table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "table")
+        self._key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, INITIAL_KEY)
         self._renderer: Renderer | None = None
         self._renderer_size: tuple[int, int] | None = None
+        self._scene_renderers: OrderedDict[tuple[int, int], Renderer] = OrderedDict()
 
     def reset(self, stage: Stage, awake: Sequence[_Copy] = ()) -> None:
         """Clear the state (mj_resetData: every copy at its parking slot, at rest, asleep
@@ -155,6 +181,10 @@ class ObjectPool:
         for c in awake:
             policy[self.model.body_treeid[c.body]] = _SCENE_SLEEP
         mujoco.mj_resetData(self.model, self.data)
+        self.reset_camera(stage)
+
+    def reset_camera(self, stage: Stage) -> None:
+        """Put the scene camera where `stage` has it."""
         cam = stage.spec.camera(stage.camera)
         quat = np.array(cam.quat, dtype=np.float64)
         mujoco.mju_normalize4(quat)
@@ -211,10 +241,67 @@ class ObjectPool:
             self._renderer_size = (width, height)
         return self._renderer
 
+    def scene_model(self, stage: Stage, qpos: np.ndarray, ctrl: np.ndarray) -> mujoco.MjModel:
+        """The pool's model as the final scene of `stage`: its lights (the rest switched
+        off), table colour and camera, and the keyframe `INITIAL_KEY` at `qpos` [nq] (the
+        layout's settled state, parked copies in their slots) with `ctrl` [nu], at rest.
+
+        The scene's copies must be the active ones (`activate`) with their sleep policies
+        set (`reset`, `join_scene`), as the layout the scene comes from leaves them; every
+        field a scene sets is set here, so nothing of an earlier scene remains."""
+        m = self.model
+        lights = list(stage.spec.lights)
+        if len(lights) > len(self._lights):
+            raise ValueError(f"{len(lights)} lights, the pool has room for {len(self._lights)}")
+        m.light_active[self._lights] = 0
+        for lid, light in zip(self._lights, lights, strict=False):
+            direction = np.array(light.dir, dtype=np.float64)
+            direction /= np.linalg.norm(direction)
+            m.light_pos[lid] = light.pos
+            m.light_dir[lid] = direction
+            m.light_diffuse[lid] = light.diffuse
+            m.light_specular[lid] = light.specular
+            m.light_castshadow[lid] = light.castshadow
+            m.light_active[lid] = 1
+        m.mat_rgba[self._table] = stage.spec.material("table").rgba
+        self.reset_camera(stage)
+        k = self._key
+        m.key_qpos[k] = qpos
+        m.key_qvel[k] = 0.0
+        m.key_act[k] = 0.0
+        m.key_time[k] = 0.0
+        m.key_ctrl[k] = ctrl
+        return m
+
+    def scene_renderer(self, width: int, height: int) -> Renderer:
+        """A renderer of the pool's model as a scene (multisampled as compiled) at
+        width x height, made once per size and kept (`_SCENE_RENDERERS` sizes, least recently
+        used freed first); its scene flags back at their defaults. Owned by the pool."""
+        key = (width, height)
+        r = self._scene_renderers.get(key)
+        if r is None:
+            m = self.model
+            m.vis.quality.offsamples = self._offsamples
+            try:
+                r = Renderer(m, height=height, width=width)
+            finally:
+                m.vis.quality.offsamples = 0
+            self._flags = r.scene.flags.copy()
+            self._scene_renderers[key] = r
+            while len(self._scene_renderers) > _SCENE_RENDERERS:
+                self._scene_renderers.popitem(last=False)[1].close()
+        self._scene_renderers.move_to_end(key)
+        np.copyto(r.scene.flags, self._flags)
+        r.disable_depth_rendering()
+        r.disable_segmentation_rendering()
+        return r
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
         self._renderer = None
+        while self._scene_renderers:
+            self._scene_renderers.popitem()[1].close()
 
 
 def pool_for(config: SceneConfig) -> ObjectPool | None:
@@ -243,6 +330,9 @@ def pool_for(config: SceneConfig) -> ObjectPool | None:
         config.with_robot,
         config.wrist_camera,
         config.camera,
+        config.lights.count[1],
+        config.lights.ambient,
+        config.shadows,
     )
     pools = getattr(_LOCAL, "pools", None)
     if pools is None or getattr(_LOCAL, "pid", None) != os.getpid():

@@ -45,7 +45,13 @@ class SceneRenderer:
                 "CameraConfig width/height when building the scene"
             )
         self.sim = sim
-        self._renderer = make_renderer(sim.model, self.height, self.width)
+        # A scene on a worker's shared model (`scenes.pool`) renders with the pool's kept
+        # renderer (its meshes and textures uploaded once per worker); others get their own.
+        shared = sim.scene.renderer(self.width, self.height)
+        self._owner = shared is None
+        if shared is None:
+            shared = make_renderer(sim.model, self.height, self.width)
+        self._renderer = shared
         # The sky is a textured sphere drawn behind everything: ~15 % of a software-GL frame.
         # Without it the background is black; tabletop views from above rarely see the sky.
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = bool(skybox)
@@ -89,10 +95,10 @@ class SceneRenderer:
         return self._lut[self.geom_ids(camera) + 1]
 
     def close(self) -> None:
-        """Free the GL context (idempotent)."""
-        if self._renderer is not None:
+        """Free the model's upload (idempotent; a shared scene's renderer stays its pool's)."""
+        if self._renderer is not None and self._owner:
             self._renderer.close()
-            self._renderer = None
+        self._renderer = None
 
     def __enter__(self) -> SceneRenderer:
         return self

@@ -451,7 +451,9 @@ def _load_folder(folder: str) -> tuple[ObjectAsset, ...]:
 
 
 def scene_config(config: EvalConfig) -> SceneConfig:
-    """The SceneConfig an episode of `config` builds."""
+    """The SceneConfig an episode of `config` builds: on the worker's shared model for a
+    folder of objects (`SceneConfig.shared_model`; an episode's scene lives until the next
+    episode builds its own)."""
     w, h = config.image_size
     return SceneConfig(
         n_objects=config.clutter,
@@ -460,6 +462,7 @@ def scene_config(config: EvalConfig) -> SceneConfig:
         lights=LIGHTING[config.lighting],
         target_visible=config.visible,
         wrist_camera=config.closed_loop,
+        shared_model=True,
     )
 
 

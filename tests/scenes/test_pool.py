@@ -208,3 +208,89 @@ def test_boxed_visible_fractions_are_those_of_the_whole_image(folders):
                 assert probe.alone_pixels(world, n) == mask.sum()
             alone = probe.alone_counts(world, list(scene.objects))
             assert alone == {n: probe.alone_pixels(world, n) for n in scene.objects}
+
+
+def _shared_digest(folder, seed: int) -> str:
+    """SHA-256 of a shared scene's images (RGB, depth, segmentation), keyframe, lights,
+    names and meta: what its consumers see."""
+    from sim.scene_render import SceneRenderer
+    from sim.simulation import Simulation
+
+    config = dataclasses.replace(_config(folder), shared_model=True)
+    scene = build_scene(config, np.random.default_rng(seed))
+    sim = Simulation(scene)
+    h = hashlib.sha256()
+    with SceneRenderer(sim) as r:
+        for image in (r.rgb(scene.camera), r.depth(scene.camera), r.segmentation(scene.camera)):
+            h.update(image.tobytes())
+    m = scene.model
+    for a in (m.key_qpos[scene.initial_key], m.light_active, m.light_dir, m.light_diffuse):
+        h.update(a.tobytes())
+    h.update(repr((scene.objects, scene.target, scene.occluders, sorted(scene.meta))).encode())
+    h.update(repr(scene.meta["target_visible_fraction"]).encode())
+    return h.hexdigest()
+
+
+def test_a_shared_scene_is_seen_as_its_own_compiled_model(folders):
+    from sim.scene_render import SceneRenderer
+    from sim.simulation import Simulation
+
+    config = dataclasses.replace(_config(folders[0]), shared_model=True)
+    scene = build_scene(config, np.random.default_rng(5))
+    pool = pool_for(config)
+    assert scene.pool is pool and scene.model is pool.model  # no compile
+    own = build_scene(config, np.random.default_rng(5))  # the same seed, built again
+    assert own.objects == scene.objects and own.target == scene.target
+    model = scene.spec.compile()  # the scene alone, as main compiled it
+    ids = {n: model.body(n).id for n in scene.objects}
+    compiled = dataclasses.replace(scene, model=model, pool=None, body_ids=ids)
+    sims = [Simulation(s) for s in (own, compiled)]
+    images = []
+    for sim in sims:
+        with SceneRenderer(sim) as r:
+            images.append(
+                (r.rgb(scene.camera), r.depth(scene.camera), r.segmentation(scene.camera))
+            )
+            assert r.mj_renderer is not None
+        for name in scene.objects:
+            assert sim.asset(name) is scene.assets[name]
+    for a, b in zip(*images, strict=True):
+        assert np.array_equal(a, b)  # the same pixels: lights, table, textures, objects
+    assert set(np.unique(images[0][2])) == set(range(len(scene.objects) + 1))
+    for name in scene.objects:
+        assert np.allclose(sims[0].T_world_obj(name), sims[1].T_world_obj(name), atol=1e-12)
+    # The pool's renderer is kept: closing a SceneRenderer leaves it to the next scene.
+    with SceneRenderer(sims[0]) as r:
+        kept = r.mj_renderer
+    assert own.renderer(_CAMERA.width, _CAMERA.height) is kept
+    # Parked copies collide with nothing, sleep from the reset and stay where they are.
+    sim = sims[0]
+    m = sim.model
+    mine = {sim.body_id(n) for n in scene.objects}
+    parked = [c for c in pool.copies_all if c.body not in mine]
+    assert parked
+    trees = [m.body_treeid[c.body] for c in parked]
+    assert np.all(sim.data.tree_asleep[trees] >= 0)
+    before = sim.data.qpos.copy()
+    sim.step(200)
+    for c in parked:
+        q = slice(c.qposadr, c.qposadr + 7)
+        assert np.array_equal(sim.data.qpos[q], before[q])
+        assert not np.any(m.geom_contype[c.collision] | m.geom_conaffinity[c.collision])
+
+
+def test_a_shared_scene_does_not_depend_on_the_scenes_the_worker_built_before(folders):
+    a, b = folders
+    first = _shared_digest(b, 7)
+    for seed in (0, 1):
+        _shared_digest(a, seed)  # another object set's pool, then back
+    _shared_digest(b, 3)
+    _digest(b, 2)  # a scene of its own model on the same pool
+    assert _shared_digest(b, 7) == first
+    assert _shared_digest(b, 3) != first
+    with mp.get_context("spawn").Pool(1) as pool:
+        assert pool.starmap(_shared_fresh, [(b, 7)]) == [first]  # as a fresh worker builds it
+
+
+def _shared_fresh(folder, seed: int) -> str:
+    return _shared_digest(folder, seed)

@@ -79,3 +79,17 @@ def test_an_object_is_registered_once_per_configuration(configs):
 
 def _moved(vm):
     return dataclasses.replace(vm, vertices=vm.vertices + 0.001)
+
+
+def test_grasps_on_the_shared_model_leave_nothing_to_the_next_episode(configs):
+    # An episode's scene is the worker's pool model (`SceneConfig.shared_model`): the grasps
+    # step it, stress it and change its flags; the next episode on it gets what a fresh
+    # worker gets, whatever ran on it before.
+    a, b = (c.with_(grasp=True, visible=None) for c in configs)
+    run_episode(a, 1)
+    run_episode(b, 0)  # another set's pool in between
+    warm = _bytes(run_episode(a, 0))
+    with mp.get_context("spawn").Pool(1) as pool:
+        assert pool.starmap(_fresh, [(a, 0)]) == [warm]
+    records = json.loads(warm)
+    assert records and all(r["grasp_success"] is not None for r in records)
