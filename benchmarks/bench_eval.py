@@ -14,8 +14,10 @@ and rgbd, 2 workers; real objects at visible 0.1-0.5, `--no-grasp`, oracle and r
 workers) once per tree, the trees taking turns case by case so they share the machine's
 load, each in its own process with that tree first on PYTHONPATH. Per case and tree: median
 scene time (all episodes, and without the first, which loads and compiles the objects'
-meshes), the other stages' medians, episodes per minute, and a digest of the records without
-timings (equal digests: the trees gave the same records). Writes
+meshes), the other stages' medians, the CPU seconds of each scene build (1 worker: the
+episode's `_build_scene` timed with `time.process_time`, every thread of the process) and of
+the whole run per episode (the process and its workers), episodes per minute, and a digest of
+the records without timings (equal digests: the trees gave the same records). Writes
 benchmarks/results/bench_eval_scenes.json (or --out).
 """
 
@@ -124,13 +126,33 @@ def bench(base: EvalConfig) -> list[dict]:
 def scene_case(fields: dict) -> dict:
     """Run one scene-time case in this process (its tree first on the path): timings by stage
     of every episode, the run's wall time and a digest of its records without timings."""
+    import resource
+
+    from tasks.evaluation import episode
+
     fields = dict(fields)
+    scene_cpu: list[float] = []
+    build = episode._build_scene
+
+    def timed_build(*args, **kwargs):  # in-process episodes only (1 worker)
+        c = time.process_time()
+        try:
+            return build(*args, **kwargs)
+        finally:
+            scene_cpu.append(time.process_time() - c)
+
+    episode._build_scene = timed_build
     with tempfile.TemporaryDirectory() as tmp:
         config = EvalConfig(**fields, out=tmp, overlays=0, video=False)
         load = os.getloadavg()[0]
         t = time.perf_counter()
+        c = time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+        c += resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
         result = run_eval(config, progress=False, report=False)
         wall = time.perf_counter() - t
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = time.process_time() + children.ru_utime + children.ru_stime - c
+        load_after = os.getloadavg()[0]
         records = read_records(Path(tmp) / "episodes.jsonl")
     rows = sorted(records, key=lambda r: (r["episode"], r["target"] or "", r["estimator"]))
     plain = [{k: v for k, v in r.items() if k != "timings"} for r in rows]
@@ -143,6 +165,9 @@ def scene_case(fields: dict) -> dict:
         "wall_s": wall,
         "episodes_per_min": 60.0 * config.episodes / wall,
         "load_before": load,
+        "load_after": load_after,
+        "cpu_s_per_episode": cpu / config.episodes,
+        "scene_cpu_s": scene_cpu,
         "records_digest": digest,
         "rgbd_estimate_s": rgbd,
         "timings": [per_episode[e] for e in sorted(per_episode)],
@@ -184,6 +209,7 @@ def bench_scenes(
             run["median_s"] = {
                 "scene_s": _median(scene),
                 "scene_s_warm": _median(scene[1:]),
+                "scene_cpu_s": _median(run["scene_cpu_s"]),
                 "render_s": _median([t["render_s"] for t in run["timings"]]),
                 "register_s": _median([t["register_s"] for t in run["timings"]]),
                 "detect_s": _median([t["detect_ms"] / 1e3 for t in run["timings"]]),
@@ -193,11 +219,13 @@ def bench_scenes(
             }
             cases[name][tree] = run
             m = run["median_s"]
+            cpu = "" if m["scene_cpu_s"] is None else f" cpu {m['scene_cpu_s']:5.3f}"
             print(
-                f"{name:32} {tree:14} scene {m['scene_s']:6.2f} s (warm {m['scene_s_warm']:6.2f})"
-                f"  rgbd estimate {m['estimate_s_rgbd']:5.2f} s  episode {m['episode_s']:6.2f} s  "
-                f"{run['episodes_per_min']:5.1f}/min  load {run['load_before']:.1f}  "
-                f"records {run['records_digest']}",
+                f"{name:32} {tree:14} scene {m['scene_s']:6.3f} s (warm {m['scene_s_warm']:6.3f}"
+                f"{cpu})  rgbd estimate {m['estimate_s_rgbd']:5.3f} s  episode "
+                f"{m['episode_s']:6.2f} s  {run['episodes_per_min']:5.1f}/min  run cpu/episode "
+                f"{run['cpu_s_per_episode']:5.2f} s  load {run['load_before']:.1f}-"
+                f"{run['load_after']:.1f}  records {run['records_digest']}",
                 flush=True,
             )
     return {"objects": str(objects), "episodes": episodes, "seed": seed, "cases": cases}
