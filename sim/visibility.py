@@ -17,14 +17,19 @@ __all__ = ["visible_fraction", "visible_fractions", "pixel_counts"]
 
 
 def pixel_counts(
-    sim: Simulation, renderer: SceneRenderer, camera: str | int, names: list[str] | None = None
+    sim: Simulation,
+    renderer: SceneRenderer,
+    camera: str | int,
+    names: list[str] | None = None,
+    segmentation: np.ndarray | None = None,
 ) -> dict[str, tuple[int, int]]:
     """(visible pixels, pixels alone) of each object in `names` (default: all) from `camera`.
 
-    One segmentation pass of the scene plus one pass per object alone.
+    One segmentation pass of the scene (none when `segmentation` [H, W], the renderer's
+    `segmentation(camera)` of the current state, is given) plus one pass per object alone.
     """
     names = list(sim.objects) if names is None else list(names)
-    seg = renderer.segmentation(camera)
+    seg = renderer.segmentation(camera) if segmentation is None else segmentation
     visible = np.bincount(seg.ravel(), minlength=len(sim.objects) + 1)
     out = {}
     for name in names:

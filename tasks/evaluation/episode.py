@@ -239,7 +239,7 @@ def _see(config: EvalConfig, sim: Simulation, renderer: SceneRenderer, scene_s: 
     scene = sim.scene
     frame = render_frame(renderer, scene.camera)
     targets = (scene.target,) if config.targets == "target" else tuple(scene.objects)
-    counts = pixel_counts(sim, renderer, scene.camera, list(targets))
+    counts = pixel_counts(sim, renderer, scene.camera, list(targets), frame.segmentation)
     return SceneView(
         scene, sim, scene.camera, frame, sim.T_world_cam(scene.camera), targets, counts,
         scene_s, time.perf_counter() - t,
