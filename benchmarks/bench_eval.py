@@ -132,7 +132,8 @@ def scene_case(fields: dict) -> dict:
 
     fields = dict(fields)
     scene_cpu: list[float] = []
-    build = episode._build_scene
+    rgbd_cpu: list[float] = []
+    build, estimate = episode._build_scene, episode._estimate_phase
 
     def timed_build(*args, **kwargs):  # in-process episodes only (1 worker)
         c = time.process_time()
@@ -141,7 +142,15 @@ def scene_case(fields: dict) -> dict:
         finally:
             scene_cpu.append(time.process_time() - c)
 
-    episode._build_scene = timed_build
+    def timed_estimate(name, *args, **kwargs):
+        c = time.process_time()
+        try:
+            return estimate(name, *args, **kwargs)
+        finally:
+            if name == "rgbd":
+                rgbd_cpu.append(time.process_time() - c)
+
+    episode._build_scene, episode._estimate_phase = timed_build, timed_estimate
     with tempfile.TemporaryDirectory() as tmp:
         config = EvalConfig(**fields, out=tmp, overlays=0, video=False)
         load = os.getloadavg()[0]
@@ -168,6 +177,7 @@ def scene_case(fields: dict) -> dict:
         "load_after": load_after,
         "cpu_s_per_episode": cpu / config.episodes,
         "scene_cpu_s": scene_cpu,
+        "rgbd_estimate_cpu_s": rgbd_cpu,
         "records_digest": digest,
         "rgbd_estimate_s": rgbd,
         "timings": [per_episode[e] for e in sorted(per_episode)],
@@ -182,12 +192,13 @@ def bench_scenes(
     objects: str, trees: list[str], episodes: int, seed: int, only: str | None = None
 ) -> dict:
     """Every case of `SCENE_CASES` (those whose name holds `only` or one of its |-separated
-    parts, when given) on every tree,
+    parts, when given; a part that is a case's whole name selects that case only) on every tree,
     the trees alternating case by case."""
     cases = {}
     for name, case in SCENE_CASES.items():
-        if only and not any(part in name for part in only.split("|")):
-            continue
+        parts = [] if not only else only.split("|")
+        if parts and not (name in parts or any(p in name for p in parts if p not in SCENE_CASES)):
+            continue  # a part naming a case exactly selects that case only
         fields = dict(estimators=["rgbd"], grasp=False, workers=1)
         fields.update({k: v for k, v in case.items() if k != "real"})
         fields.update(
@@ -210,6 +221,7 @@ def bench_scenes(
                 "scene_s": _median(scene),
                 "scene_s_warm": _median(scene[1:]),
                 "scene_cpu_s": _median(run["scene_cpu_s"]),
+                "estimate_cpu_s_rgbd": _median(run["rgbd_estimate_cpu_s"]),
                 "render_s": _median([t["render_s"] for t in run["timings"]]),
                 "register_s": _median([t["register_s"] for t in run["timings"]]),
                 "detect_s": _median([t["detect_ms"] / 1e3 for t in run["timings"]]),
@@ -219,7 +231,12 @@ def bench_scenes(
             }
             cases[name][tree] = run
             m = run["median_s"]
-            cpu = "" if m["scene_cpu_s"] is None else f" cpu {m['scene_cpu_s']:5.3f}"
+            cpu = ""
+            if m["scene_cpu_s"] is not None and m["estimate_cpu_s_rgbd"] is not None:
+                cpu = (
+                    f"; cpu {m['scene_cpu_s']:5.3f} s, rgbd {m['estimate_cpu_s_rgbd']:5.3f} s:"
+                    f" {m['scene_cpu_s'] / m['estimate_cpu_s_rgbd']:4.2f}x"
+                )
             print(
                 f"{name:32} {tree:14} scene {m['scene_s']:6.3f} s (warm {m['scene_s_warm']:6.3f}"
                 f"{cpu})  rgbd estimate {m['estimate_s_rgbd']:5.3f} s  episode "
