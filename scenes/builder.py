@@ -22,7 +22,8 @@ with `build_scene` are re-exported here from the modules that define them.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import mujoco
@@ -41,7 +42,7 @@ from scenes.config import (
     check_config,
     check_fits_table,
 )
-from scenes.layout import GRASP_WIDTH_MAX, Layout, Placement, grasp_width, settled_layout
+from scenes.layout import GRASP_WIDTH_MAX, Placement, grasp_width, settled_layout
 from scenes.occlusion import reach_visible_fraction
 from scenes.pool import INITIAL_KEY, ObjectPool, pool_for
 from scenes.stage import SCENE_CAMERA, Stage, build_stage, offscreen_size
@@ -84,7 +85,6 @@ class Scene:
     (`renderer`).
     """
 
-    spec: mujoco.MjSpec
     model: mujoco.MjModel
     objects: tuple[str, ...]
     assets: Mapping[str, ObjectAsset]
@@ -95,6 +95,18 @@ class Scene:
     camera: str = SCENE_CAMERA
     meta: Mapping[str, object] = field(default_factory=dict)
     pool: ObjectPool | None = None
+    # The spec, or (a shared scene) a function making it: most episodes never ask for it.
+    spec_source: mujoco.MjSpec | Callable[[], mujoco.MjSpec] | None = field(
+        default=None, repr=False
+    )
+
+    @functools.cached_property
+    def spec(self) -> mujoco.MjSpec:
+        """The scene as an MjSpec: the stage and exactly the scene's objects at rest, with
+        the keyframe `initial` (what `scenes.mjcf_io` saves; compiled, the scene's model
+        without a pool's parked copies). Made on first use for a shared scene."""
+        source = self.spec_source
+        return source() if callable(source) else source
 
     @property
     def initial_key(self) -> int:
@@ -140,10 +152,12 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         target = None if target is None else names[target]
         occluders = [names[n] for n in occluders]
         placements = [dataclasses.replace(p, name=names[p.name]) for p in placements]
-    spec = _final_spec(stage, placements, world)
+    qpos, ctrl = world.initial_qpos(), world.data.ctrl.copy()
     if shared is not None:
         model = shared.scene_model(stage, world.data.qpos, world.data.ctrl)
+        spec = functools.partial(_final_spec, stage, placements, qpos, ctrl)
     else:
+        spec = _final_spec(stage, placements, qpos, ctrl)
         model = spec.compile()
     objects = tuple(p.name for p in placements)
     meta = {
@@ -155,7 +169,7 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         "target_visible_fraction": reached,
     }
     return Scene(
-        spec=spec,
+        spec_source=spec,
         model=model,
         objects=objects,
         assets={p.name: p.asset for p in placements},
@@ -168,12 +182,13 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     )
 
 
-def _final_spec(stage: Stage, placements: Sequence[Placement], world: Layout) -> mujoco.MjSpec:
-    """The stage with every object at its resting pose and a keyframe of the settled state."""
+def _final_spec(
+    stage: Stage, placements: Sequence[Placement], qpos: np.ndarray, ctrl: np.ndarray
+) -> mujoco.MjSpec:
+    """The stage with every object at its resting pose and a keyframe of the settled state
+    (`qpos` [nq] of the scene alone, `ctrl` [nu])."""
     spec = stage.spec.copy()
     for p in placements:
         add_object(spec, p.asset, p.name, pos=p.pos, quat=p.quat)
-    qpos = world.initial_qpos()
-    ctrl = world.data.ctrl.copy()
     spec.add_key(name=INITIAL_KEY, qpos=qpos.tolist(), ctrl=ctrl.tolist() if len(ctrl) else [])
     return spec

@@ -56,7 +56,7 @@ from scenes.asset import COLLISION_GROUP, VISUAL_GROUP, ObjectAsset, add_object
 from scenes.config import SceneConfig
 from scenes.layout import object_name
 from scenes.render_context import Renderer
-from scenes.stage import FLOOR_Z, SCENE_CAMERA, Stage, build_stage
+from scenes.stage import FLOOR_Z, SCENE_CAMERA, Stage, add_lights, build_stage
 
 __all__ = ["ObjectPool", "pool_for", "POOLS_PER_THREAD", "MAX_POOL_BODIES", "INITIAL_KEY"]
 
@@ -185,12 +185,11 @@ class ObjectPool:
 
     def reset_camera(self, stage: Stage) -> None:
         """Put the scene camera where `stage` has it."""
-        cam = stage.spec.camera(stage.camera)
-        quat = np.array(cam.quat, dtype=np.float64)
+        quat = np.array(stage.camera_quat, dtype=np.float64)
         mujoco.mju_normalize4(quat)
-        self.model.cam_pos[self._camera] = np.asarray(cam.pos, dtype=np.float64)
+        self.model.cam_pos[self._camera] = stage.eye
         self.model.cam_quat[self._camera] = quat
-        self.model.cam_fovy[self._camera] = float(cam.fovy)
+        self.model.cam_fovy[self._camera] = float(stage.config.camera.fovy_deg)
 
     def contacts(self, data: mujoco.MjData) -> mujoco.MjData:
         """An MjData at `data`'s positions with every contact found as if no tree slept
@@ -250,21 +249,26 @@ class ObjectPool:
         set (`reset`, `join_scene`), as the layout the scene comes from leaves them; every
         field a scene sets is set here, so nothing of an earlier scene remains."""
         m = self.model
-        lights = list(stage.spec.lights)
-        if len(lights) > len(self._lights):
-            raise ValueError(f"{len(lights)} lights, the pool has room for {len(self._lights)}")
+        if len(stage.lights) > len(self._lights):
+            n = len(stage.lights)
+            raise ValueError(f"{n} lights, the pool has room for {len(self._lights)}")
+        # The compiler's own arrays for these lights and the camera (its normalisation of a
+        # direction or a quaternion differs from numpy's in the last bits): a spec of them
+        # alone compiles in ~0.7 ms.
+        spec = mujoco.MjSpec()
+        add_lights(spec, stage.lights, stage.config.shadows)
+        spec.worldbody.add_camera(
+            name=stage.camera, pos=stage.eye.tolist(), quat=stage.camera_quat.tolist(),
+            fovy=stage.config.camera.fovy_deg,
+        )  # fmt: skip
+        own = spec.compile()
         m.light_active[self._lights] = 0
-        for lid, light in zip(self._lights, lights, strict=False):
-            direction = np.array(light.dir, dtype=np.float64)
-            direction /= np.linalg.norm(direction)
-            m.light_pos[lid] = light.pos
-            m.light_dir[lid] = direction
-            m.light_diffuse[lid] = light.diffuse
-            m.light_specular[lid] = light.specular
-            m.light_castshadow[lid] = light.castshadow
-            m.light_active[lid] = 1
-        m.mat_rgba[self._table] = stage.spec.material("table").rgba
-        self.reset_camera(stage)
+        ids = self._lights[: own.nlight]
+        for field in ("pos", "dir", "diffuse", "specular", "castshadow", "active"):
+            getattr(m, f"light_{field}")[ids] = getattr(own, f"light_{field}")
+        m.mat_rgba[self._table] = stage.table_rgba
+        for field in ("pos", "quat", "fovy"):
+            getattr(m, f"cam_{field}")[self._camera] = getattr(own, f"cam_{field}")[0]
         k = self._key
         m.key_qpos[k] = qpos
         m.key_qvel[k] = 0.0

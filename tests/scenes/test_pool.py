@@ -256,6 +256,14 @@ def test_a_shared_scene_is_seen_as_its_own_compiled_model(folders):
             assert sim.asset(name) is scene.assets[name]
     for a, b in zip(*images, strict=True):
         assert np.array_equal(a, b)  # the same pixels: lights, table, textures, objects
+    m, c = own.model, compiled.model  # and the compiler's very numbers for what was set
+    on = np.flatnonzero(m.light_active)
+    assert len(on) == c.nlight
+    for f in ("pos", "dir", "diffuse", "specular", "castshadow"):
+        assert np.array_equal(getattr(m, f"light_{f}")[on], getattr(c, f"light_{f}")), f
+    for f in ("cam_pos", "cam_quat", "cam_fovy"):
+        assert np.array_equal(getattr(m, f)[m.camera(scene.camera).id], getattr(c, f)[0]), f
+    assert np.array_equal(m.material("table").rgba, c.material("table").rgba)
     assert set(np.unique(images[0][2])) == set(range(len(scene.objects) + 1))
     for name in scene.objects:
         assert np.allclose(sims[0].T_world_obj(name), sims[1].T_world_obj(name), atol=1e-12)
