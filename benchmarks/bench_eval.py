@@ -39,6 +39,7 @@ from _cli import Parser, user_errors
 from tasks.evaluation.config import EvalConfig
 from tasks.evaluation.episode_log import read_records
 from tasks.evaluation.runner import check_run, run_eval
+from tasks.evaluation.worker import WORKER_ENV
 
 RESULTS = Path(__file__).parent / "results" / "bench_eval.json"
 SCENE_RESULTS = Path(__file__).parent / "results" / "bench_eval_scenes.json"
@@ -209,6 +210,9 @@ def bench_scenes(
         for tree in trees:
             env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()))
             env["PYTHONDONTWRITEBYTECODE"] = "1"  # leave the other checkout as it is
+            # One BLAS/OpenMP thread, as `boxgrasp eval` and every eval worker have: with
+            # more, a 1-worker case's estimate runs on two cores and its CPU time doubles.
+            env.update(WORKER_ENV, OPENBLAS_NUM_THREADS="1")
             out = subprocess.run(
                 [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(fields)],
                 env=env, capture_output=True, text=True, check=False,

@@ -193,15 +193,15 @@ ROWS = (
     Row("tuned seeds: procedural, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd),
     Row("tuned seeds: real objects, visible >= 0.9", "rgbd_real.json", _rgbd),
     Row("tuned seeds: real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
-    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_fresh_71.json", _detection),
+    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_fresh_75.json", _detection),
     Row(
         "`rgbd` detector, procedural, visible 0.1-0.5, clutter 6",
-        "detection_fresh_72_heavy.json",
+        "detection_fresh_76_heavy.json",
         _detection,
     ),
     Row(
         "`rgbd` detector, 18 real objects, visible >= 0.9",
-        "detection_fresh_73_objects_dev.json",
+        "detection_fresh_77_objects_dev.json",
         _detection,
     ),
     Row("`rgbd` detector time, one thread", "detection_timing_51.json", _detection_time),
