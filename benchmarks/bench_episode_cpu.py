@@ -4,7 +4,7 @@ Run: python benchmarks/bench_episode_cpu.py --trees .,/tmp/base [--episodes 5] [
     [--together]
 
 Each tree runs in its own process with that tree first on PYTHONPATH and an eval worker's
-thread limits (`WORKER_ENV`), the trees taking turns round by round so they share the
+thread limits (`_trees.tree_env`), the trees taking turns round by round so they share the
 machine's load. A process runs one warm-up episode
 (episode 0), then `--episodes` more (1..N) of `EvalConfig(estimators=("oracle", "rgbd"),
 grasp=True, clutter=5)` (procedural objects, 640x480, seed 0), in-process, and reports
@@ -34,11 +34,9 @@ import sys
 import time
 from pathlib import Path
 
+from _trees import child_result, tree_env
+
 RESULTS = Path(__file__).parent / "results" / "bench_episode_cpu.json"
-# As an eval's pool worker runs (`tasks.evaluation.worker.WORKER_ENV`): one thread for
-# rendering, OpenMP and BLAS. Without it OpenBLAS spins a thread per core on every small
-# matrix product, and its CPU time is several times the single thread's.
-WORKER_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 # stage -> (module, attribute path) of the function whose CPU time it is.
 STAGES = {
     "scene": ("tasks.evaluation.episode", "_build_scene"),
@@ -162,17 +160,13 @@ def main() -> None:
             load = os.getloadavg()[0]
             procs = {}
             for tree in group:
-                env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), **WORKER_ENV)
-                env["PYTHONDONTWRITEBYTECODE"] = "1"
                 procs[tree] = subprocess.Popen(
-                    command + extra, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                    text=True,
+                    command + extra, env=tree_env(tree), stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE, text=True,
                 )  # fmt: skip
             for tree, proc in procs.items():
                 stdout, stderr = proc.communicate()
-                if proc.returncode != 0:
-                    raise SystemExit(f"{tree} failed:\n{stderr[-3000:]}")
-                run = json.loads(stdout.strip().splitlines()[-1])
+                run = child_result(tree, proc.returncode, stdout, stderr)
                 run["load_before"] = load
                 runs[tree].append(run)
                 print(

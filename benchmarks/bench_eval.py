@@ -27,7 +27,6 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,11 +34,11 @@ from pathlib import Path
 
 import numpy as np
 from _cli import Parser, user_errors
+from _trees import run_child
 
 from tasks.evaluation.config import EvalConfig
 from tasks.evaluation.episode_log import read_records
 from tasks.evaluation.runner import check_run, run_eval
-from tasks.evaluation.worker import WORKER_ENV
 
 RESULTS = Path(__file__).parent / "results" / "bench_eval.json"
 SCENE_RESULTS = Path(__file__).parent / "results" / "bench_eval_scenes.json"
@@ -208,18 +207,10 @@ def bench_scenes(
         )  # fmt: skip
         cases[name] = {}
         for tree in trees:
-            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()))
-            env["PYTHONDONTWRITEBYTECODE"] = "1"  # leave the other checkout as it is
-            # One BLAS/OpenMP thread, as `boxgrasp eval` and every eval worker have: with
-            # more, a 1-worker case's estimate runs on two cores and its CPU time doubles.
-            env.update(WORKER_ENV, OPENBLAS_NUM_THREADS="1")
-            out = subprocess.run(
-                [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(fields)],
-                env=env, capture_output=True, text=True, check=False,
-            )  # fmt: skip
-            if out.returncode != 0:
-                raise SystemExit(f"{name} on {tree} failed:\n{out.stderr[-3000:]}")
-            run = json.loads(out.stdout.strip().splitlines()[-1])
+            # One thread, as `boxgrasp eval` and its workers have (`_trees`): with more, a
+            # 1-worker case's estimate ran on two cores and its CPU time doubled.
+            command = [sys.executable, str(Path(__file__).resolve()), "--child"]
+            run = run_child(tree, [*command, json.dumps(fields)], f"{name} on {tree}")
             scene = [t["scene_s"] for t in run["timings"]]
             run["median_s"] = {
                 "scene_s": _median(scene),

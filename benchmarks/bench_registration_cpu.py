@@ -4,7 +4,7 @@
 Run: python benchmarks/bench_registration_cpu.py --trees .,/tmp/base [--episodes 10] [--rounds 3]
 
 Each tree runs in its own process with that tree first on PYTHONPATH and an eval worker's
-thread limits (`bench_episode_cpu.WORKER_ENV`), the trees taking turns round by round. A
+thread limits (`_trees.tree_env`), the trees taking turns round by round. A
 process runs episodes 0..N-1 of `EvalConfig(estimators=("oracle", "rgbd"), clutter=5)`
 (procedural objects, seed 0, no grasps: registration comes before them), keeping the inputs
 of every `fuse_object_model` (rgbd's prepare) and `infer_symmetry` (the registration's) call,
@@ -20,13 +20,13 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from _trees import run_child
+
 RESULTS = Path(__file__).parent / "results" / "bench_registration_cpu.json"
-WORKER_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def child(episodes: int, repeats: int) -> dict:
@@ -94,17 +94,12 @@ def main() -> None:
     runs: dict[str, list[dict]] = {t: [] for t in trees}
     for r in range(args.rounds):
         for tree in trees:
-            env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), **WORKER_ENV)
-            env["PYTHONDONTWRITEBYTECODE"] = "1"
             load = os.getloadavg()[0]
-            out = subprocess.run(
+            run = run_child(
+                tree,
                 [sys.executable, str(Path(__file__).resolve()), "--child", str(args.episodes),
                  "--repeats", str(args.repeats)],
-                env=env, capture_output=True, text=True, check=False,
             )  # fmt: skip
-            if out.returncode != 0:
-                raise SystemExit(f"{tree} failed:\n{out.stderr[-3000:]}")
-            run = json.loads(out.stdout.strip().splitlines()[-1])
             run["load_before"] = load
             runs[tree].append(run)
             print(

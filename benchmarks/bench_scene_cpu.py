@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from _cli import Parser, at_least, user_errors
+from _trees import run_child, tree_env
 
 RESULTS = Path(__file__).parent / "results" / "bench_scene_cpu.json"
 CASES = {
@@ -76,7 +77,7 @@ def lockstep(case: str, objects: str, trees: list[str], n: int) -> list[dict]:
     """Episodes 1..n on every tree, the trees taking turns scene by scene."""
     procs = []
     for tree in trees:
-        env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()), PYTHONDONTWRITEBYTECODE="1")
+        env = tree_env(tree)
         cmd = [
             sys.executable, str(Path(__file__).resolve()), "--child", "--lockstep",
             "--case", case, "--objects", objects, "--trees", tree,
@@ -148,17 +149,11 @@ def main() -> None:
     runs = []
     for r in range(args.rounds):
         for tree in args.trees.split(","):
-            env = dict(
-                os.environ, PYTHONPATH=str(Path(tree).resolve()), PYTHONDONTWRITEBYTECODE="1"
-            )
             cmd = [
                 sys.executable, str(Path(__file__).resolve()), "--child", "--case", args.case,
                 "--objects", args.objects, "--trees", tree, "--scenes", str(args.scenes),
             ]  # fmt: skip
-            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-            if out.returncode != 0:
-                raise SystemExit(f"{tree} failed:\n{out.stderr[-3000:]}")
-            run = json.loads(out.stdout.strip().splitlines()[-1])
+            run = run_child(tree, cmd)
             run.update(tree=tree, round=r + 1)
             runs.append(run)
             print(
