@@ -145,13 +145,14 @@ class CameraQuery:
 def render_frame(
     renderer: SceneRenderer, camera: str | int, *, with_depth: bool = True
 ) -> CameraFrame:
-    """RGB, segmentation, depth (unless with_depth=False) and K of `camera` now."""
-    return CameraFrame(
-        rgb=renderer.rgb(camera),
-        segmentation=renderer.segmentation(camera),
-        depth=renderer.depth(camera) if with_depth else None,
-        K=renderer.K(camera),
-    )
+    """RGB, segmentation, depth (unless with_depth=False) and K of `camera` now; the
+    segmentation and the depth from one draw (`SceneRenderer.segmentation_and_depth`)."""
+    rgb = renderer.rgb(camera)
+    if with_depth:
+        segmentation, depth = renderer.segmentation_and_depth(camera)
+    else:
+        segmentation, depth = renderer.segmentation(camera), None
+    return CameraFrame(rgb=rgb, segmentation=segmentation, depth=depth, K=renderer.K(camera))
 
 
 def camera_query(

@@ -127,7 +127,9 @@ class Renderer(mujoco.Renderer):
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
         return super().render(out=out)
 
-    def render_geom_ids(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    def render_geom_ids(
+        self, box: tuple[int, int, int, int] | None = None, *, _depth_out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Geom id [H, W] int32 seen at each pixel (-1: nothing, or something not a geom) of
         the scene last updated: what segmentation rendering gives in its first channel where
         the second is mjOBJ_GEOM, decoded with one table look-up instead of mujoco.Renderer's
@@ -159,7 +161,7 @@ class Renderer(mujoco.Renderer):
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
             mujoco.mjr_render(viewport, scene, self._mjr_context)
             rgb = np.empty((viewport.height, viewport.width, 3), dtype=np.uint8)
-            mujoco.mjr_readPixels(rgb, None, viewport, self._mjr_context)
+            mujoco.mjr_readPixels(rgb, _depth_out, viewport, self._mjr_context)
         finally:
             np.copyto(scene.flags, flags)
             if frustum is not None:
@@ -177,6 +179,19 @@ class Renderer(mujoco.Renderer):
             return table[seg[v0:v1, u0:u1]]
         return table[seg[::-1] if self._gl_context is not None else seg]
 
+    def render_geom_ids_and_depth(self) -> tuple[np.ndarray, np.ndarray]:
+        """`render_geom_ids()` of the whole image and the depth [H, W] float32 (metres along
+        the optical axis, as `mujoco.Renderer`'s depth mode gives, far plane where nothing is
+        hit) from the same draw: depth mode draws with the segmentation flags too, so one
+        `mjr_render` gives both, read back together (one render instead of two, the same
+        images: `tests/sim/test_scene_render.py`)."""
+        if self._mjr_context is None:
+            raise RuntimeError("render cannot be called after close.")
+        z = np.empty((self._height, self._width), dtype=np.float32)
+        ids = self.render_geom_ids(None, _depth_out=z)
+        depth = _metric_depth(z, self._model, bool(self._scene.camera[0].orthographic))
+        return ids, depth[::-1] if self._gl_context is not None else depth
+
     def __del__(self) -> None:
         try:
             self.close()
@@ -192,3 +207,22 @@ class Renderer(mujoco.Renderer):
         self._mjr_context = None
         self._gl_context = None
         self._parent = None
+
+
+def _metric_depth(z: np.ndarray, model: mujoco.MjModel, orthographic: bool) -> np.ndarray:
+    """Metres [H, W] float32 from the depth buffer z [H, W] (MuJoCo's reversed-Z window
+    depth, rows as read back): `mujoco.Renderer.render`'s depth-mode conversion, the same
+    arithmetic step by step (float32 planes, float64 division), so the same values."""
+    extent = model.stat.extent
+    zfar = np.float32(model.vis.map.zfar * extent)
+    znear = np.float32(model.vis.map.znear * extent)
+    out_64 = z.astype(np.float64)
+    if orthographic:
+        out_64 = zfar - out_64 * (zfar - znear)
+    else:
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)
+        d_coef = np.float32(-0.5) * d_coef
+        out_64 = d_coef / (out_64 + c_coef)
+    return out_64.astype(np.float32)

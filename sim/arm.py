@@ -12,6 +12,7 @@ says so. `solve_ik` answers with `sim.ik.solve_ik` on a scratch configuration.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
 
@@ -539,10 +540,14 @@ class ArmController:
         return mask
 
     def _arm_blocked(self) -> bool:
-        """The servos lag their command and the arm stands still: something holds it."""
-        lag = np.max(np.abs(self._cfg.q[:7] - self.arm_qpos()))
-        speed = np.linalg.norm(self.data.qvel[self._ids.arm_dofadr])
-        return bool(lag > _TRACKING_STALL_RAD and speed < _STILL_RAD_S)
+        """The servos lag their command and the arm stands still: something holds it.
+        (Called every tick of a Cartesian motion: the speed is looked at only when the arm
+        lags, which it mostly does not.)"""
+        lag = np.max(np.abs(self._cfg.q[:7] - self.data.qpos[self._ids.arm_qadr]))
+        if not lag > _TRACKING_STALL_RAD:
+            return False
+        qvel = self.data.qvel[self._ids.arm_dofadr]
+        return bool(math.sqrt(qvel.dot(qvel)) < _STILL_RAD_S)  # np.linalg.norm's arithmetic
 
     def _freeze(self) -> None:
         """Stop where the arm is: command the measured angles."""

@@ -18,16 +18,18 @@ configuration of its own without building a controller:
 
 from __future__ import annotations
 
+import ctypes
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+import daqp
 import mink
 import mujoco
 import numpy as np
-import qpsolvers
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 from mink.limits.limit import Constraint
+from mink.solve_ik import _compute_qp_inequalities, _compute_qp_objective
 
 from scenes.panda import GRIPPER_MAX_OPENING, HOME_QPOS, add_panda
 from sim.exceptions import ControlError, InvalidName
@@ -154,13 +156,19 @@ def ik_step(
     Raises mink.NoSolutionFound when the QP has none.
 
     mink.solve_ik's QP and solve, without its joint-limit check (with safety_break off it
-    only logs at debug level, and the configurations here are clipped to the limits): the
-    same velocity, and ~10 us less of the ~110 us a step takes."""
-    problem = mink.build_ik(configuration, tasks, dt, damping, limits)
-    result = qpsolvers.solve_problem(problem, solver=SOLVER)
-    if not result.found:
+    only logs at debug level, and the configurations here are clipped to the limits), and
+    with daqp called directly on the arrays qpsolvers would hand it (its inequalities
+    G x <= h, lower bounds -1e30, no equalities or box): the same velocity, bit for bit,
+    ~20 us less of a step's ~85 (`tests/sim/test_ik.py`)."""
+    H, c = _compute_qp_objective(configuration, tasks, damping)
+    G, h = _compute_qp_inequalities(configuration, limits, dt)
+    if G is None:
+        G, h = np.zeros((0, len(c))), np.zeros(0)
+    m = len(h)
+    x, _, exitflag, _ = daqp.solve(H, c, G, h, np.full(m, -1e30), np.zeros(m, dtype=ctypes.c_int))
+    if exitflag <= 0:
         raise mink.NoSolutionFound(SOLVER)
-    return result.x / dt
+    return x / dt
 
 
 def solve_ik(

@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 
 from scenes.occlusion import segment_geoms
+from scenes.render_context import Renderer
 from sim.exceptions import SimError
 from sim.render import make_renderer
 from sim.simulation import Simulation
@@ -85,6 +86,19 @@ class SceneRenderer:
         depth = r.render()
         depth[depth >= self._far] = 0.0
         return depth
+
+    def segmentation_and_depth(self, camera: str | int) -> tuple[np.ndarray, np.ndarray]:
+        """(`segmentation(camera)`, `depth(camera)`) from one draw where the renderer can read
+        both back together (`scenes.render_context.Renderer.render_geom_ids_and_depth`: depth
+        mode draws with the segmentation flags), else from two; the same arrays either way."""
+        r = self.mj_renderer
+        if not isinstance(r, Renderer):
+            return self.segmentation(camera), self.depth(camera)
+        r.enable_segmentation_rendering()
+        r.update_scene(self.sim.data, self.sim.camera_id(camera))
+        ids, depth = r.render_geom_ids_and_depth()
+        depth[depth >= self._far] = 0.0
+        return self._lut[ids + 1], depth
 
     def geom_ids(self, camera: str | int, only: np.ndarray | None = None) -> np.ndarray:
         """Geom id seen at each pixel [H, W] int32 (-1: nothing); `only`: render those alone."""

@@ -80,3 +80,28 @@ def test_one_ik_step_moves_toward_the_target_within_the_joint_speed_limit(scene)
     assert np.all(np.abs(v[:7]) <= np.asarray(config.joint_speed_limits) + 1e-9)
     configuration.integrate_inplace(v, dt)
     assert site_pose(configuration.data, kin.site)[2, 3] < start[2, 3]
+
+
+def test_ik_step_is_mink_solve_ik_bit_for_bit(scene):
+    # ik_step calls daqp itself; mink.solve_ik goes through qpsolvers: the same QP, the same
+    # answer to the last bit, near the table (clearance rows), near joint limits and far off.
+    model, data = scene
+    config = ControllerConfig()
+    kin = arm_kinematics(model, data, config=config)
+    rng = np.random.default_rng(0)
+    configuration = mink.Configuration(kin.model)
+    tasks = [kin.frame_task, kin.posture_task]
+    for i in range(40):
+        q = np.concatenate([HOME_QPOS, [GRIPPER_MAX_OPENING / 2] * 2])
+        q[:7] += rng.normal(0, 0.6 if i % 2 else 0.1, 7)
+        configuration.update(np.clip(q, kin.q_lo, kin.q_hi))
+        T = site_pose(configuration.data, kin.site)
+        T[:3, 3] += rng.normal(0, 0.05, 3)
+        T[2, 3] = max(T[2, 3], 0.0) if i % 4 == 0 else T[2, 3]
+        kin.frame_task.set_target(mink.SE3.from_matrix(T))
+        for dt, limits in ((config.control_dt, kin.limits), (1.0, [kin.configuration_limit])):
+            v = ik_step(configuration, tasks, dt, config.ik_damping, limits)
+            v_mink = mink.solve_ik(
+                configuration, tasks, dt, "daqp", config.ik_damping, limits=limits
+            )
+            np.testing.assert_array_equal(v, v_mink)

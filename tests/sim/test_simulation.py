@@ -115,6 +115,24 @@ def test_renderer_gives_rgb_depth_and_object_ids(sim, renderer):
     assert wrist.shape == rgb.shape and not np.array_equal(wrist, rgb)
 
 
+def test_segmentation_and_depth_from_one_draw_equal_the_two_renders(sim, renderer):
+    # From the scene camera and from the wrist camera (another view, near and far).
+    for camera in (sim.scene.camera, "panda/wrist"):
+        seg, depth = renderer.segmentation_and_depth(camera)
+        np.testing.assert_array_equal(seg, renderer.segmentation(camera))
+        np.testing.assert_array_equal(depth, renderer.depth(camera))
+        assert depth.dtype == np.float32 and (depth > 0).any()
+    # The arm moved: both follow the new state, still equal.
+    sim.data.qpos[:7] += 0.3
+    sim.forward()
+    try:
+        seg, depth = renderer.segmentation_and_depth(sim.scene.camera)
+        np.testing.assert_array_equal(depth, renderer.depth(sim.scene.camera))
+        np.testing.assert_array_equal(seg, renderer.segmentation(sim.scene.camera))
+    finally:
+        sim.reset()
+
+
 def test_renderer_refuses_images_larger_than_the_offscreen_buffer(sim):
     with pytest.raises(SimError, match="offscreen buffer"):
         SceneRenderer(sim, width=5000, height=100)
