@@ -143,12 +143,12 @@ def object_symmetries(
     test = _Test(pts, views, tol, edge_px, max_test_points, min_agreement, min_decided)
 
     accepted = [np.eye(4)]
-    tried = [np.eye(4)]
+    tried = _Tried()
     generators = []
     for S in _candidates(box, round(n_steps), equal_extents_rel):
-        if _known(S, tried):
+        if tried.holds(S):
             continue
-        tried.append(S)
+        tried.add(S)
         if test(S):
             accepted.append(S)
             generators.append(S)
@@ -159,9 +159,9 @@ def object_symmetries(
     while i < len(accepted):
         for G in generators:
             S = accepted[i] @ G
-            if _known(S, tried):
+            if tried.holds(S):
                 continue
-            tried.append(S)
+            tried.add(S)
             if test(S):
                 accepted.append(S)
                 if len(accepted) >= max_symmetries:
@@ -185,10 +185,25 @@ def _candidates(box: Box3D, n_steps: int, equal_rel: float) -> list[np.ndarray]:
     return out
 
 
-def _known(S: np.ndarray, seen: list[np.ndarray]) -> bool:
-    """Whether S equals one of `seen` (all turn about the same centre: rotations decide)."""
-    R = np.stack([T[:3, :3] for T in seen])
-    return bool((np.abs(R - S[:3, :3]).max(axis=(1, 2)) < 1e-6).any())
+class _Tried:
+    """The transforms tried so far (identity first), their rotations kept stacked [T, 3, 3]
+    as they come (stacking them anew for every look-up cost more than the look-ups)."""
+
+    def __init__(self) -> None:
+        self._R = np.empty((16, 3, 3))
+        self._R[0] = np.eye(3)
+        self._n = 1
+
+    def add(self, S: np.ndarray) -> None:
+        if self._n == len(self._R):
+            self._R = np.concatenate([self._R, np.empty_like(self._R)])
+        self._R[self._n] = S[:3, :3]
+        self._n += 1
+
+    def holds(self, S: np.ndarray) -> bool:
+        """Whether S equals one tried (all turn about the same centre: rotations decide)."""
+        R = self._R[: self._n]
+        return bool((np.abs(R - S[:3, :3]).max(axis=(1, 2)) < 1e-6).any())
 
 
 # The match search's distance bound over the match distance (a bound just past it: only
@@ -557,7 +572,7 @@ def symmetry_axis(
     is among `symmetries` (a continuous symmetry, as `object_symmetries` samples one), or
     None."""
     S = np.asarray(symmetries, dtype=np.float64)
-    R = S[:, :3, :3]  # all turn about the same centre: rotations decide (`_known`)
+    R = S[:, :3, :3]  # all turn about the same centre: rotations decide (`_Tried.holds`)
     n = round(360.0 / spin_step_deg)
     for a in range(3):
         axis = np.eye(3)[a]
