@@ -527,9 +527,11 @@ class RGBDDetector(Detector):
         span = float(max(frame.K[0, 0], frame.K[1, 1])) * record.box.diagonal / np.maximum(z, 1e-3)
         big = (seg.areas >= cfg.min_area_px) & (seg.areas > cfg.split_area * span**2)
         big[0] = False
-        regions: list[tuple[float, np.ndarray]] = []
+        # A whole piece is kept as its label until it is chosen: its mask is made for the
+        # `candidates` returned only (a frame holds dozens of pieces).
+        regions: list[tuple[float, np.ndarray | int]] = []
         for label in np.flatnonzero(ok & ~big):
-            regions.append((float(score[label]), seg.labels == label))
+            regions.append((float(score[label]), int(label)))
         if big.any():
             strong = cv2.blur(colour, (5, 5)) >= 0.3
             for label in np.flatnonzero(big):
@@ -546,16 +548,20 @@ class RGBDDetector(Detector):
             return []
         rank = np.array([r[0] for r in regions])
         if prior is not None:
-            rank = rank + self._near_prior([r[1] for r in regions], frame, record, prior)
+            rank = rank + self._near_prior([r[1] for r in regions], seg, frame, record, prior)
         order = np.argsort(-rank, kind="stable")
-        return [regions[i][1] for i in order[: cfg.candidates]]
+        return [_region_mask(seg, regions[i][1]) for i in order[: cfg.candidates]]
 
     @staticmethod
     def _near_prior(
-        regions: list[np.ndarray], frame: Frame, record: ObjectRecord, prior: np.ndarray
+        regions: list[np.ndarray | int],
+        seg: Segments,
+        frame: Frame,
+        record: ObjectRecord,
+        prior: np.ndarray,
     ) -> np.ndarray:
-        """[len(regions)] 1.0 for the regions with a pixel in the prior's projected box grown
-        by half its size, else 0."""
+        """[len(regions)] 1.0 for the regions (masks [H, W] bool, or labels of `seg`'s pieces)
+        with a pixel in the prior's projected box grown by half its size, else 0."""
         corners = record.box.corners()
         p = corners @ prior[:3, :3].T + prior[:3, 3]
         if (p[:, 2] <= 0).any():
@@ -566,7 +572,13 @@ class RGBDDetector(Detector):
         h, w = frame.depth.shape
         u0, v0 = np.clip(np.floor(lo - grow), 0, [w, h]).astype(int)
         u1, v1 = np.clip(np.ceil(hi + grow) + 1, 0, [w, h]).astype(int)
-        return np.array([float(r[v0:v1, u0:u1].any()) for r in regions])
+        inside = np.unique(seg.labels[v0:v1, u0:u1])
+        return np.array(
+            [
+                float(r[v0:v1, u0:u1].any() if isinstance(r, np.ndarray) else r in inside)
+                for r in regions
+            ]
+        )
 
     def _fit(
         self,
@@ -1176,6 +1188,20 @@ def _silhouette(
     if s > 1:
         buf = np.repeat(np.repeat(buf, s, axis=0), s, axis=1)
     out[v0:v1, u0:u1] = buf[: v1 - v0, : u1 - u0].astype(bool)
+    return out
+
+
+def _region_mask(seg: Segments, region: np.ndarray | int) -> np.ndarray:
+    """The mask [H, W] bool of a region: itself, or the piece of `seg` with that label (read
+    from its bounding box: `seg.labels == label`, faster)."""
+    if isinstance(region, np.ndarray):
+        return region
+    if seg.boxes is None:
+        return seg.labels == region
+    c0, r0, bw, bh = seg.boxes[region]
+    out = np.zeros(seg.labels.shape, bool)
+    box = (slice(r0, r0 + bh), slice(c0, c0 + bw))
+    out[box] = seg.labels[box] == region
     return out
 
 
