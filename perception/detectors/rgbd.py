@@ -32,8 +32,9 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    of appearance (`appearance`: the mask's colours carried into the references at the
    fitted pose, agreeing where the target has them, above what chance pairing gives for a
    printed target). The best fit's pose is then refined by the `rgbd` estimator's own
-   fine stage, from it and from it turned a quarter and a half turn about each box axis
-   (the short fit of a target seen in part often sits a turn off; the colours tell), and
+   fine stage, from it and, where it scores under `turns_below`, from it turned a quarter
+   and a half turn about each box axis (the short fit of a target seen in part often sits
+   a turn off; the colours tell), and
    judged again, and every fit's score is gated by its confidence (the
    estimator's: how close the model lies to the depth, how little of it is in free space).
    Detections below `min_score` are dropped: an empty list means not found, never a guess.
@@ -180,6 +181,10 @@ class DetectorConfig:
         turn_cost_m: of the refined poses, those whose fine cost is within this of the
             least are judged (metres, as the fine stage's cost).
         turn_judged: at most this many of them, the cheapest first.
+        turns_below: the turned starts are tried for a fit scoring under this only
+            (`fit_score` before the confidence gate): the fit a turn off scores low, and a
+            confident fit's turned starts move its score by a few hundredths (1.01: every
+            fit; docs/experiments/detection.md, "Fifth round: time").
         split_area: a piece larger than this times the square of the target's box diagonal
             in pixels at its depth is replaced by its connected parts in the target's colours.
         plain_power, leak_power: the powers of the agreement (plain targets) and of
@@ -218,6 +223,7 @@ class DetectorConfig:
     refine_turns: bool = True
     turn_cost_m: float = 0.002
     turn_judged: int = 3
+    turns_below: float = 0.6
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -227,6 +233,9 @@ class DetectorConfig:
         check_int(self.refine, "DetectorConfig.refine", 0, 16, error=InvalidInputError)
         check_int(self.turn_judged, "DetectorConfig.turn_judged", 1, 10, error=InvalidInputError)
         check_number(self.turn_cost_m, "DetectorConfig.turn_cost_m", 0, error=InvalidInputError)
+        check_number(
+            self.turns_below, "DetectorConfig.turns_below", 0, 1.01, error=InvalidInputError
+        )
         if not isinstance(self.refine_turns, bool):
             raise InvalidInputError(
                 f"DetectorConfig.refine_turns must be a bool, got {self.refine_turns!r}"
@@ -711,7 +720,8 @@ class RGBDDetector(Detector):
         """`fit` with its pose refined by the `rgbd` estimator's own fine stage (its default
         settings: more points and steps than the short fit's) on the same piece, judged
         again and scored (plainness `plain`); None where the refinement fails. With
-        `refine_turns`, the fine stage also starts from the pose turned by a quarter and a
+        `refine_turns`, for a fit scoring under `turns_below` (its score before the gate),
+        the fine stage also starts from the pose turned by a quarter and a
         half turn about each box axis (through the box centre): the short fit of a target
         seen in part often sits a quarter or half turn off (a box, a wedge or an L-block
         whose visible faces fit either way), which the geometry barely tells apart but the
@@ -730,7 +740,7 @@ class RGBDDetector(Detector):
         if isinstance(obs, str):
             return None
         starts = [fit.T_cam_obj]
-        if cfg_d.refine_turns:
+        if cfg_d.refine_turns and fit.score < cfg_d.turns_below:
             c = np.asarray(record.box.center, dtype=np.float64)
             for S in _START_TURNS:
                 about = np.eye(4)

@@ -211,6 +211,21 @@ def test_a_confident_first_fit_ends_the_round_with_the_same_detection(table, rec
     assert a[0].score == b[0].score
 
 
+def test_a_confident_fit_is_refined_from_its_own_pose_alone(table, record):
+    # `turns_below`: the target alone scores over it before the refinement, so no turned
+    # start is tried: its detection is the refinement's without turns, bit for bit; with
+    # every fit's turns tried, a turned start wins here (a score a hundredth apart).
+    frame, masks = table.arrange({"target": (0.45, 0.1)})
+    gated = RGBDDetector().detect(frame, record)
+    plain = RGBDDetector(DetectorConfig(refine_turns=False)).detect(frame, record)
+    every = RGBDDetector(DetectorConfig(turns_below=1.01)).detect(frame, record)
+    assert gated and _iou(gated[0].mask, masks["target"]) > 0.9
+    np.testing.assert_array_equal(gated[0].mask, plain[0].mask)
+    assert gated[0].score == plain[0].score
+    assert every and _iou(every[0].mask, masks["target"]) > 0.9
+    assert every[0].score != gated[0].score
+
+
 def test_without_depth_it_fails_saying_depth_is_needed(table, record, detector):
     frame, _ = table.arrange({"target": XY})
     with pytest.raises(DepthRequiredError, match="needs depth"):
