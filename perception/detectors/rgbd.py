@@ -966,13 +966,14 @@ class RGBDDetector(Detector):
         p = back_project(u, v, frame.depth[v, u], frame.K)
         c = record.box.center
         x = (p - T[:3, 3]) @ T[:3, :3] - c  # object frame, about the box centre [M, 3]
-        # The turns of x [R, M, 3] (einsum "rij,mj->rmi", written out: the same sums, faster).
-        x = (
-            _TURNS[:, None, :, 0] * x[None, :, None, 0]
-            + _TURNS[:, None, :, 1] * x[None, :, None, 1]
-            + _TURNS[:, None, :, 2] * x[None, :, None, 2]
-        ) + c
-        R, M = x.shape[:2]
+        # The turns of x as planes [R, M] (einsum "rij,mj->rmi", written out: the same sums).
+        x0, x1, x2 = (np.ascontiguousarray(x[:, k]) for k in range(3))
+        X = [
+            (_TURNS[:, i, 0, None] * x0 + _TURNS[:, i, 1, None] * x1 + _TURNS[:, i, 2, None] * x2)
+            + c[i]
+            for i in range(3)
+        ]
+        R, M = X[0].shape
         packed = np.zeros((R, M), np.int64)  # the colours' sums, 16 bits a channel
         count = np.zeros((R, M), np.int64)
         s = record.crop_size
@@ -980,11 +981,14 @@ class RGBDDetector(Detector):
         ref_depth, ref_rgb = self._reference_pixels(record)
         for j in range(record.n_views):
             Tj = record.T_cam_obj[j]
-            q = x @ Tj[:3, :3].T + Tj[:3, 3]
+            Rj, tj = Tj[:3, :3], Tj[:3, 3]
+            q0, q1, q2 = (
+                X[0] * Rj[k, 0] + X[1] * Rj[k, 1] + X[2] * Rj[k, 2] + tj[k] for k in range(3)
+            )
             K = record.K_crops[j]
-            z = np.maximum(q[..., 2], 1e-6)
-            uu = np.rint(K[0, 0] * q[..., 0] / z + K[0, 2]).astype(np.intp)
-            vv = np.rint(K[1, 1] * q[..., 1] / z + K[1, 2]).astype(np.intp)
+            z = np.maximum(q2, 1e-6)
+            uu = np.rint(K[0, 0] * q0 / z + K[0, 2]).astype(np.intp)
+            vv = np.rint(K[1, 1] * q1 / z + K[1, 2]).astype(np.intp)
             # Read unsigned, a negative pixel lies past s: one comparison a coordinate.
             ok = (uu.view(np.uintp) < s) & (vv.view(np.uintp) < s)
             flat = vv * s + uu
@@ -995,14 +999,16 @@ class RGBDDetector(Detector):
             count += hit
         # Only the (turn, point) pairs some reference sees are compared: row-major, each
         # turn's seen points in their order.
-        seen = count > 0
-        rows, cols = np.nonzero(seen)
+        seen = np.flatnonzero(count)
+        rows, cols = np.divmod(seen, M)
         n_seen = np.bincount(rows, minlength=R)
-        # Whole numbers: the same sums as adding the colours channel by channel.
-        tot = packed[rows, cols]
-        total = np.stack([tot >> 32, (tot >> 16) & 0xFFFF, tot & 0xFFFF], axis=-1)
-        ref = total / count[rows, cols].astype(np.float64)[:, None] + 8.0  # [S, 3]
-        ref = ref / ref.sum(-1, keepdims=True)
+        # Whole numbers: the same sums as adding the colours channel by channel; the colours
+        # as planes [S] (r, g, b).
+        tot = packed.ravel()[seen]
+        n = count.ravel()[seen].astype(np.float64)
+        ref = [(tot >> 32) / n + 8.0, ((tot >> 16) & 0xFFFF) / n + 8.0, (tot & 0xFFFF) / n + 8.0]
+        total = (ref[0] + ref[1]) + ref[2]
+        ref = [c / total for c in ref]
         # Each point's observed colours in a (2 r + 1)^2 window: the fit's pose error of a
         # pixel or two does not read as a print that is not there.
         r = self.config.agree_window_px
@@ -1010,21 +1016,23 @@ class RGBDDetector(Detector):
         d = np.arange(-r, r + 1)
         vv = np.clip(v[:, None, None] + d[None, :, None], 0, h - 1)
         uu = np.clip(u[:, None, None] + d[None, None, :], 0, w - 1)
-        obs = frame.rgb[vv, uu].reshape(len(u), -1, 3).astype(np.float64) + 8.0  # [M, W, 3]
-        obs = obs / obs.sum(-1, keepdims=True)
-        close = np.abs(ref[:, None, :] - obs[cols]).sum(-1).min(axis=-1) < 0.1  # [S]
+        rgb = frame.rgb[vv, uu].reshape(len(u), -1, 3).astype(np.float64) + 8.0  # [M, W, 3]
+        obs = [rgb[..., k] for k in range(3)]
+        total = (obs[0] + obs[1]) + obs[2]
+        obs = [c / total for c in obs]  # [M, W] each
+        close = _near_colours(ref, obs, cols)  # [S]
         agree = np.bincount(rows[close], minlength=R) / np.maximum(n_seen, 0.5 * M)
         best = int(np.argmax(agree))
         if n_seen[best] < 10:
             return 0.0, 0.0, float(n_seen[best] / M)
         on = rows == best
-        ref_b = ref[on]
-        obs_b = obs[cols[on]]
+        ref_b = [c[on] for c in ref]
+        cols_b = cols[on]
         chances = []
         for k in (3, 2, 4):  # the reference colours paired with the points at random, thrice
-            shuffled = np.roll(ref_b, len(ref_b) // k, axis=0)
-            near = np.abs(shuffled[:, None, :] - obs_b).sum(-1).min(axis=-1) < 0.1
-            chances.append(float(near.mean()))
+            shift = len(cols_b) // k
+            shuffled = [np.roll(c, shift) for c in ref_b]
+            chances.append(float(_near_colours(shuffled, obs, cols_b).mean()))
         return float(agree[best]), float(np.mean(chances)), float(n_seen[best] / M)
 
     def _explained(
@@ -1199,6 +1207,18 @@ def _silhouette(
         buf = np.repeat(np.repeat(buf, s, axis=0), s, axis=1)
     out[v0:v1, u0:u1] = buf[: v1 - v0, : u1 - u0].astype(bool)
     return out
+
+
+def _near_colours(ref: list[np.ndarray], obs: list[np.ndarray], at: np.ndarray) -> np.ndarray:
+    """[S] bool: whether each reference chromaticity (planes ref, 3 x [S]) lies within 0.1
+    (L1) of the observed one of point at[i] (planes obs, 3 x [M, W]) in some pixel of its
+    window (`RGBDDetector._agreement`)."""
+    gap = (
+        np.abs(ref[0][:, None] - obs[0][at])
+        + np.abs(ref[1][:, None] - obs[1][at])
+        + np.abs(ref[2][:, None] - obs[2][at])
+    )
+    return gap.min(axis=1) < 0.1
 
 
 def _region_mask(seg: Segments, region: np.ndarray | int) -> np.ndarray:
