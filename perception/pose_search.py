@@ -11,7 +11,7 @@ sets of poses the search builds (`distinct_poses`, `half_turns`, `turned_poses`,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -63,6 +63,15 @@ class ModelIndex:
     points_planes: np.ndarray  # [3, N]: points.T, contiguous
     normals_planes: np.ndarray
     spins: bool | None = None  # the record's shape has an axis (`rgbd_search.spins`), once known
+    # The sample's points and normals [S, 3] and points as planes [3, S], read once.
+    sample_points: np.ndarray = field(init=False, repr=False)
+    sample_normals: np.ndarray = field(init=False, repr=False)
+    sample_planes: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.sample_points = self.points[self.sample]
+        self.sample_normals = self.normals[self.sample]
+        self.sample_planes = self.points_planes[:, self.sample]
 
 
 @dataclass(frozen=True)
@@ -276,9 +285,9 @@ def project_samples(
     or off the window)."""
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
-    p = apply_poses(R, t, index.points[index.sample])  # camera frame [3, H, S]
+    p = apply_poses(R, t, index.sample_points)  # camera frame [3, H, S]
     # The normals turned (no translation); only the sign of p . n is read.
-    m = index.normals[index.sample]
+    m = index.sample_normals
     n = (
         R[:, :, 0, None] * m[:, 0] + R[:, :, 1, None] * m[:, 1] + R[:, :, 2, None] * m[:, 2]
     ).transpose(1, 0, 2)  # fmt: skip
@@ -344,9 +353,7 @@ def free_space_pairs(
         normal = obs.plane[:3] if obs.plane.ndim == 3 else obs.plane[:3, None, None]
         target = np.where(below[None], p - signed[None] * normal, target)
     target_obj = apply_planes(A, b, target)
-    model = np.broadcast_to(
-        index.points_planes[:, index.sample][:, None, :], (3, len(A), len(index.sample))
-    )
+    model = np.broadcast_to(index.sample_planes[:, None, :], (3, len(A), len(index.sample)))
     return target_obj, model, (bad | below).astype(np.float64)
 
 

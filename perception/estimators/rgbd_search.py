@@ -629,7 +629,7 @@ def elsewhere(index: ModelIndex, A: np.ndarray, b: np.ndarray, best: int) -> np.
     """[H] bool: the poses (A, b) that put the object somewhere else than pose `best` does,
     a mean distance of the model samples (ADD; ADD-S where the record's shape has an axis,
     `spins`) over a tenth of the box diagonal."""
-    x = index.points[index.sample]
+    x = index.sample_points
     R = A.transpose(0, 2, 1)
     t = -(R @ b[:, :, None])[..., 0]
     p = apply_poses(R, t, x)  # camera frame [3, H, S]
