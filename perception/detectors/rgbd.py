@@ -223,7 +223,7 @@ class DetectorConfig:
     refine_turns: bool = True
     turn_cost_m: float = 0.002
     turn_judged: int = 3
-    turns_below: float = 0.6
+    turns_below: float = 0.55
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
