@@ -526,13 +526,17 @@ class RGBDDetector(Detector):
         connected parts in the target's colours (5 x 5 mean colour score at least 0.3)
         stand in for it, each scored by its own colour."""
         cfg = self.config
-        flat = seg.labels.ravel()
+        # The pieces' pixels alone (label 0, the rest of the frame, is never a candidate):
+        # each piece's sums the same, in the same order, from a fraction of the frame.
+        on = np.flatnonzero(seg.labels)
+        flat = seg.labels.ravel()[on]
         n = seg.count + 1
-        sums = np.bincount(flat, weights=colour.ravel(), minlength=n)
+        sums = np.bincount(flat, weights=colour.ravel()[on], minlength=n)
         score = sums / np.maximum(seg.areas, 1)
         ok = (seg.areas >= cfg.min_area_px) & (score >= cfg.min_colour)
         ok[0] = False
-        z = np.bincount(flat, weights=frame.depth.ravel(), minlength=n) / np.maximum(seg.areas, 1)
+        depth_sums = np.bincount(flat, weights=frame.depth.ravel()[on], minlength=n)
+        z = depth_sums / np.maximum(seg.areas, 1)
         span = float(max(frame.K[0, 0], frame.K[1, 1])) * record.box.diagonal / np.maximum(z, 1e-3)
         big = (seg.areas >= cfg.min_area_px) & (seg.areas > cfg.split_area * span**2)
         big[0] = False
