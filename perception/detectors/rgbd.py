@@ -452,7 +452,8 @@ class RGBDDetector(Detector):
                     # A piece the fit leaves largely unexplained holds another object
                     # touching it at the same depth: the rest of the piece is fitted too.
                     rest = region & ~cv2.dilate(fit.mask.astype(np.uint8), _RING3).astype(bool)
-                    if extra > 0 and rest.sum() >= max(self.config.min_area_px, 0.3 * region.sum()):
+                    least = max(self.config.min_area_px, 0.3 * np.count_nonzero(region))
+                    if extra > 0 and np.count_nonzero(rest) >= least:
                         extra -= 1
                         fit = self._fit(frame, record, model, seg, colour, plausible, rest)
                         if fit is not None:
@@ -470,7 +471,7 @@ class RGBDDetector(Detector):
                     if whole is not None:
                         whole.features["plain"] = plain
                         whole.score = self._score(whole.features)
-                        larger = whole.mask.sum() >= 1.2 * best.mask.sum()
+                        larger = np.count_nonzero(whole.mask) >= 1.2 * np.count_nonzero(best.mask)
                         keep = self.config.refit_keep if larger else 1.0
                         if whole.score >= keep * best.score:
                             fits[fits.index(best)] = whole
@@ -807,7 +808,7 @@ class RGBDDetector(Detector):
         counts = np.bincount(seg.labels[fit.mask], minlength=seg.count + 1)
         counts[0] = 0
         union = fit.piece | (
-            np.isin(seg.labels, np.flatnonzero(counts >= self.config.min_area_px)) & plausible
+            _labelled(seg, np.flatnonzero(counts >= self.config.min_area_px)) & plausible
         )
         reach = 0.5 * float(np.linalg.norm(record.box.max - record.box.min))
         for other in fits:
@@ -817,7 +818,7 @@ class RGBDDetector(Detector):
             ):
                 union |= other.piece
         siblings = self._siblings(frame, record, seg, colour, plausible, fit) & ~fit.piece
-        if union.sum() < 1.2 * fit.piece.sum() and not siblings.any():
+        if np.count_nonzero(union) < 1.2 * np.count_nonzero(fit.piece) and not siblings.any():
             return None
         union |= siblings
         return self._fit(frame, record, model, seg, colour, plausible, union)
@@ -919,7 +920,7 @@ class RGBDDetector(Detector):
         under = np.zeros_like(mask)
         if len(taken) and drawn is not None:
             inner = cv2.erode(drawn.astype(np.uint8), _CROSS3).astype(bool)
-            under = np.isin(seg.labels, taken) & inner
+            under = _labelled(seg, taken) & inner
         ys, xs = np.nonzero(mask | under)
         h, w = mask.shape
         v0, v1 = max(ys.min() - _GROW_PX, 0), min(ys.max() + _GROW_PX + 1, h)
@@ -1223,6 +1224,14 @@ def _near_colours(ref: list[np.ndarray], obs: list[np.ndarray], at: np.ndarray) 
         + np.abs(ref[2][:, None] - obs[2][at])
     )
     return gap.min(axis=1) < 0.1
+
+
+def _labelled(seg: Segments, labels: np.ndarray) -> np.ndarray:
+    """[H, W] bool: the pixels of `seg`'s pieces with one of `labels` [k] (`np.isin` of the
+    labels, by a lookup table: faster on a whole frame)."""
+    chosen = np.zeros(seg.count + 1, bool)
+    chosen[labels] = True
+    return np.take(chosen, seg.labels)
 
 
 def _region_mask(seg: Segments, region: np.ndarray | int) -> np.ndarray:
