@@ -32,6 +32,7 @@ __all__ = [
     "ALONE_GROUP",
     "segment_geoms",
     "screen_box",
+    "drawn_in_box",
     "OcclusionResult",
     "reach_visible_fraction",
 ]
@@ -127,6 +128,51 @@ def _meets(a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int]) ->
     return a is not None and a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
+_MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
+
+
+def drawn_in_box(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: int,
+    geoms: np.ndarray,
+    box: tuple[int, int, int, int],
+    width: int,
+    height: int,
+    margin: int = 2,
+) -> np.ndarray:
+    """The ids of `geoms` that can cover a pixel of `box` (u0, v0, u1, v1) of a width x height
+    image of `camera`: a mesh geom is left out when the projected corners of its bounding box
+    (`geom_aabb`, widened by `margin` pixels, as `screen_box`) miss the box; other geoms (the
+    table, the floor) and any geom with a corner behind the camera are kept. A geom left out
+    draws no pixel of the box, so a segmentation of the box is the same without it."""
+    geoms = np.asarray(geoms, dtype=np.int64)
+    mesh = geoms[model.geom_type[geoms] == _MESH]
+    if len(mesh) == 0:
+        return geoms
+    aabb = model.geom_aabb[mesh]
+    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
+    R = data.geom_xmat[mesh].reshape(-1, 3, 3)
+    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[mesh][:, None]
+    c = (xyz - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)  # [G, 8, 3]
+    depth = -c[..., 2]
+    behind = np.any(depth <= 1e-6, axis=1)
+    depth = np.where(depth <= 1e-6, 1.0, depth)
+    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
+    u = 0.5 * width + f * c[..., 0] / depth
+    v = 0.5 * height - f * c[..., 1] / depth
+    u0, v0, u1, v1 = box
+    meets = (
+        (np.floor(u.min(axis=1)) - margin < u1)
+        & (np.ceil(u.max(axis=1)) + margin + 1 > u0)
+        & (np.floor(v.min(axis=1)) - margin < v1)
+        & (np.ceil(v.max(axis=1)) + margin + 1 > v0)
+    )
+    out = np.ones(len(geoms), dtype=bool)
+    out[model.geom_type[geoms] == _MESH] = meets | behind
+    return geoms[out]
+
+
 @dataclass(frozen=True, eq=False)
 class OcclusionResult:
     """What `reach_visible_fraction` reached: the new world, target, occluder names, fraction."""
@@ -175,18 +221,32 @@ def reach_visible_fraction(
         start = seen_in.snapshot()
         names_now = [p.name for p in seen_in.placements]
         seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
-        alone = full.alone_counts(seen_in, names_now)
-        fractions = {n: seen[n] / alone[n] if alone[n] else 0.0 for n in names_now}
-        eligible = [n for n, v in fractions.items() if v >= lo and v > 0.0]
+        # An object's pixels alone lie in its box, so one seen on at least `lo` of its box's
+        # pixels is at least `lo` visible, and one not seen is not: only the others, and the
+        # targets tried, are drawn alone.
+        sure = {n for n in names_now if seen[n] > 0 and seen[n] >= lo * _area(full, seen_in, n)}
+        undecided = [n for n in names_now if seen[n] > 0 and n not in sure]
+        alone = full.alone_counts(seen_in, names_now, need=undecided)
+        eligible = [
+            n for n in names_now
+            if n in sure or (alone.get(n, 0) > 0 and seen[n] / alone[n] >= lo)
+        ]  # fmt: skip
         if not eligible:
+            alone = full.alone_counts(seen_in, names_now)
+            best = max(seen[n] / alone[n] if alone[n] else 0.0 for n in names_now)
             raise PlacementError(
                 f"no object is at least {lo:.2f} visible before occluders (best "
-                f"{max(fractions.values()):.2f}); lower the minimum visible fraction"
+                f"{best:.2f}); lower the minimum visible fraction"
             )
+        # A target's pixels alone are counted with the objects as they were then.
+        counted = (seen_in, full, seen_in.data.geom_xpos.copy(), seen_in.data.geom_xmat.copy())
         failures = []
         for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
             target = eligible[int(k)]
-            if search is None and not lo <= fractions[target] <= hi:
+            if target not in alone:
+                alone.update(_alone_as_counted(counted, names_now, target))
+            fraction = seen[target] / alone[target] if alone[target] else 0.0
+            if search is None and not lo <= fraction <= hi:
                 search = Layout.create(stage, resting, config, pool, names)
                 full = stack.enter_context(_Probe(search))
                 fast = stack.enter_context(
@@ -195,9 +255,7 @@ def reach_visible_fraction(
                 seen_in, start = search, search.snapshot()
             seen_in.restore(start)
             try:
-                used, v = _occlude(
-                    seen_in, target, fractions[target], seen_in.parked, full, fast, rng
-                )
+                used, v = _occlude(seen_in, target, fraction, seen_in.parked, full, fast, rng)
             except _Unreached as exc:
                 failures.append(f"{target} reached {exc.best:.2f} in {exc.tries} tries")
                 continue
@@ -220,6 +278,25 @@ def reach_visible_fraction(
     result = Layout.create(stage, final, config)
     occluders = tuple(p.name for p in final[n_base:])
     return OcclusionResult(world=result, target=target, occluders=occluders, visible_fraction=v)
+
+
+def _alone_as_counted(counted: tuple, names: list[str], name: str) -> dict[str, int]:
+    """`alone_counts` of `name` among `names` with every geom posed as when the scene's
+    pixels were counted: `counted` is (layout, probe, geom_xpos, geom_xmat) of then."""
+    world, probe, xpos, xmat = counted
+    data = world.data
+    now = data.geom_xpos.copy(), data.geom_xmat.copy()
+    data.geom_xpos[:], data.geom_xmat[:] = xpos, xmat
+    try:
+        return probe.alone_counts(world, names, need=[name])
+    finally:
+        data.geom_xpos[:], data.geom_xmat[:] = now
+
+
+def _area(probe: _Probe, world: Layout, name: str) -> int:
+    """Pixels of the box `name`'s geoms can cover in the probe's image (0: off the image)."""
+    box = probe.box(world, world.object_geoms(name))
+    return 0 if box is None else (box[2] - box[0]) * (box[3] - box[1])
 
 
 class _Unreached(Exception):
@@ -274,7 +351,9 @@ def _occlude(
         if box is None:
             others = None
         else:
-            others = fast.target_mask(world, target, _proxies(world, world.placements), box)
+            others = fast.target_mask(
+                world, target, _proxies(world, world.placements), box, keep=True
+            )
         scores = []
         for p in candidates:
             if others is None:
@@ -361,6 +440,9 @@ class _Probe:
         # decimated copies a pool has (`Layout.proxy_geoms`).
         self._geoms = Layout.proxy_geoms if proxy else Layout.object_geoms
         self._owner = of is None and world.stage.pool is None
+        # Segmentations of geoms drawn alone, by what they depend on: the geoms, the box and
+        # the poses of the geoms and the camera, bit for bit (`_segment`).
+        self._kept: dict[tuple, np.ndarray] = {}
         if of is not None:
             self.renderer = of.renderer.view(height, width)
             return
@@ -388,23 +470,59 @@ class _Probe:
         if self._owner:
             self.renderer.close()
 
+    def _segment(
+        self, world: Layout, only: np.ndarray, box: tuple[int, int, int, int], keep: bool = False
+    ) -> np.ndarray:
+        """`segment_geoms` of `only` in `box`; with `keep`, a segmentation already made of the
+        same geoms in the same box with them and the camera at the same poses (bit for bit)
+        is given again instead of drawn: it would be the same image."""
+        cam = world.stage.camera
+        if not keep:
+            return segment_geoms(self.renderer, world.data, cam, only=only, box=box)
+        d, c = world.data, self._camera(world)
+        key = (
+            only.tobytes(), box, d.geom_xpos[only].tobytes(), d.geom_xmat[only].tobytes(),
+            d.cam_xpos[c].tobytes(), d.cam_xmat[c].tobytes(),
+        )  # fmt: skip
+        ids = self._kept.get(key)
+        if ids is None:
+            ids = self._kept[key] = segment_geoms(self.renderer, d, cam, only=only, box=box)
+        return ids
+
+    def _camera(self, world: Layout) -> int:
+        return mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, world.stage.camera)
+
+    def _drawn(self, world: Layout, box: tuple[int, int, int, int]) -> np.ndarray:
+        """The geoms a default render draws (groups 0-2) that can cover a pixel of `box`
+        (`drawn_in_box`): a segmentation of the box from them alone is the whole scene's."""
+        model = world.model
+        w, h = self.renderer.width, self.renderer.height
+        drawn = np.flatnonzero(model.geom_group <= 2)  # what the default option draws
+        return drawn_in_box(model, world.data, self._camera(world), drawn, box, w, h)
+
     def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
         """Pixels of each of `names` seen in the scene, from one render of the box that
-        holds all their boxes (`screen_box`; none of their pixels is outside it)."""
+        holds all their boxes (`screen_box`; none of their pixels is outside it), drawing
+        only the geoms that can cover a pixel of it (`_drawn`)."""
         geoms = {n: world.object_geoms(n) for n in names}
         box = self.box(world, np.concatenate(list(geoms.values())))
         if box is None:
             return {n: 0 for n in names}
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, box=box)
+        ids = self._segment(world, self._drawn(world, box), box)
         return {n: int(np.isin(ids, g).sum()) for n, g in geoms.items()}
 
     def target_mask(
-        self, world: Layout, name: str, only: np.ndarray, box: tuple[int, int, int, int]
+        self,
+        world: Layout,
+        name: str,
+        only: np.ndarray,
+        box: tuple[int, int, int, int],
+        keep: bool = False,
     ) -> np.ndarray:
         """Pixels [v1 - v0, u1 - u0] bool of `box` where `name` is seen when only the geoms
         `only` are drawn (the table, the floor and the robot left out: an approximation for
-        scoring candidates, their many triangles cost time)."""
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=only, box=box)
+        scoring candidates, their many triangles cost time); `keep`: see `_segment`."""
+        ids = self._segment(world, only, box, keep=keep)
         return np.isin(ids, self._geoms(world, name))
 
     def alone_pixels(self, world: Layout, name: str) -> int:
@@ -412,15 +530,21 @@ class _Probe:
         box = self.box(world, geoms)
         if box is None:
             return 0
-        ids = segment_geoms(self.renderer, world.data, world.stage.camera, only=geoms, box=box)
+        ids = self._segment(world, geoms, box, keep=True)
         return int(np.isin(ids, geoms).sum())
 
-    def alone_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
+    def alone_counts(
+        self, world: Layout, names: list[str], need: list[str] | None = None
+    ) -> dict[str, int]:
         """Pixels of each of `names` rendered alone: several objects in one render where
         their boxes (`screen_box`) are disjoint, each counted inside its own box, where no
-        other object of the render can draw; the counts of one render per object."""
+        other object of the render can draw; the counts of one render per object.
+
+        need: only these of `names` (default all) are drawn and counted, each in the render
+        it has among all `names` (the same box, so the same pixels)."""
         boxes = {n: self.box(world, self._geoms(world, n)) for n in names}
-        out = {n: 0 for n in names}
+        wanted = set(names if need is None else need)
+        out = {n: 0 for n in names if n in wanted}
         groups: list[list[str]] = []
         for n in names:
             if boxes[n] is None:
@@ -433,9 +557,12 @@ class _Probe:
                 groups.append([n])
         cam = world.stage.camera
         for group in groups:
-            geoms = [self._geoms(world, n) for n in group]
             u0, v0 = min(boxes[n][0] for n in group), min(boxes[n][1] for n in group)
             u1, v1 = max(boxes[n][2] for n in group), max(boxes[n][3] for n in group)
+            group = [n for n in group if n in wanted]
+            if not group:
+                continue
+            geoms = [self._geoms(world, n) for n in group]
             ids = segment_geoms(
                 self.renderer, world.data, cam, only=np.concatenate(geoms), box=(u0, v0, u1, v1)
             )
@@ -455,29 +582,14 @@ class _Probe:
         box = self.box(world, geoms)
         if box is None:
             return 0.0
-        cam = world.stage.camera
-        ids = segment_geoms(self.renderer, world.data, cam, only=geoms, box=box)
+        ids = self._segment(world, geoms, box, keep=True)
         alone = int(np.isin(ids, geoms).sum())
         if not alone:
             return 0.0
-        model = world.model
-        objects = [p.name for p in (*world.placements, *world.parked)]
-        object_bodies = [world.body_id(n) for n in objects]
-        if world.bodies is not None:
-            object_bodies += [c.body for c in world.stage.pool.copies_all]
-        drawn = model.geom_group <= 2  # what the default option draws
-        stage = np.flatnonzero(drawn & ~np.isin(model.geom_bodyid, object_bodies))
-        near = [
-            world.object_geoms(n)
-            for n in objects
-            if n == name or _meets(self.box(world, world.object_geoms(n)), box)
-        ]
-        only = np.concatenate([stage, *near])
-        ids = segment_geoms(self.renderer, world.data, cam, only=only, box=box)
+        ids = self._segment(world, self._drawn(world, box), box)
         return int(np.isin(ids, geoms).sum()) / alone
 
     def box(self, world: Layout, geoms: np.ndarray) -> tuple[int, int, int, int] | None:
         """`screen_box` of `geoms` in this probe's image (None: off the image)."""
-        cam = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, world.stage.camera)
         w, h = self.renderer.width, self.renderer.height
-        return screen_box(world.model, world.data, cam, geoms, w, h)
+        return screen_box(world.model, world.data, self._camera(world), geoms, w, h)
