@@ -130,7 +130,8 @@ def sample_placement(
         hull = tip.hull @ np.array([[c, s], [-s, c]]) + xy
         if not _on_table(hull, config.table_size):
             continue
-        if config.with_robot and np.min(np.linalg.norm(hull, axis=1)) < _ROBOT_KEEPOUT:
+        # The nearest vertex's distance, as np.linalg.norm computes it (sqrt is monotonic).
+        if config.with_robot and math.sqrt((hull * hull).sum(axis=1).min()) < _ROBOT_KEEPOUT:
             continue
         centre_xy, radius = _circle(hull)
         d = centres - centre_xy
@@ -224,10 +225,34 @@ def _hull_points(asset: ObjectAsset) -> np.ndarray:
     return _HULL_POINTS[asset]
 
 
+_POSED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_POSED_PER_ASSET = 32
+
+
+def _posed_hull(asset: ObjectAsset, pos: np.ndarray, rot: np.ndarray) -> tuple[float, np.ndarray]:
+    """(lowest z, footprint [M, 2]) of `asset` at world position `pos` [3] and rotation `rot`:
+    a quaternion [4] (w, x, y, z) or a flattened matrix [9] (as MuJoCo's xquat and xmat).
+    Kept per asset under the pose's bits (an object at rest is asked again and again, and
+    the same bits give the same hull)."""
+    kept = _POSED.setdefault(asset, {})
+    key = (pos.tobytes(), rot.tobytes())
+    hit = kept.get(key)
+    if hit is None:
+        R = matrix_from_quat(rot) if rot.size == 4 else rot.reshape(3, 3)
+        xyz = _hull_points(asset) @ R.T + pos
+        if len(kept) >= _POSED_PER_ASSET:
+            kept.clear()
+        hull = _hull2d(xyz[:, :2])
+        hull.flags.writeable = False  # shared by every placement at this pose
+        hit = kept[key] = (float(xyz[:, 2].min()), hull)
+    return hit
+
+
 def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
     """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
     centre = hull.mean(axis=0)
-    return centre, float(np.max(np.linalg.norm(hull - centre, axis=1)))
+    d = hull - centre
+    return centre, math.sqrt((d * d).sum(axis=1).max())  # np.linalg.norm's arithmetic
 
 
 def _is_stable(points: np.ndarray, band: float = 0.002) -> bool:
@@ -264,9 +289,10 @@ def polygons_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
 
 def edge_normals(poly: np.ndarray) -> np.ndarray:
     """Unit normals [N, 2] of the edges of polygon `poly` [N, 2] (edge i from vertex i)."""
-    edges = np.roll(poly, -1, axis=0) - poly
-    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    edges = np.concatenate([poly[1:], poly[:1]]) - poly
+    normals = np.empty_like(edges)
+    normals[:, 0], normals[:, 1] = edges[:, 1], -edges[:, 0]
+    normals /= np.sqrt((normals * normals).sum(axis=1, keepdims=True)) + 1e-12
     return normals
 
 
@@ -274,19 +300,19 @@ def _overlap(a: np.ndarray, na: np.ndarray, b: np.ndarray, nb: np.ndarray, gap: 
     """`polygons_overlap` of a and b with their edge normals na, nb given."""
     for normals in (na, nb):
         pa, pb = a @ normals.T, b @ normals.T
-        if np.any(
+        if (
             (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
-        ):
+        ).any():
             return False
     return True
 
 
 def _on_table(hull: np.ndarray, table_size: tuple[float, float], margin: float = 0.02) -> bool:
     sx, sy = table_size
+    lo, hi = hull.min(axis=0), hull.max(axis=0)
+    half = sy / 2 - margin
     return bool(
-        np.all(hull[:, 0] > -0.3 + margin)
-        and np.all(hull[:, 0] < -0.3 + sx - margin)
-        and np.all(np.abs(hull[:, 1]) < sy / 2 - margin)
+        lo[0] > -0.3 + margin and hi[0] < -0.3 + sx - margin and -lo[1] < half and hi[1] < half
     )
 
 
@@ -489,11 +515,9 @@ class Layout:
             return "objects still moving when settling ran out of time"
         for p in self.placements:
             b = self.body_id(p.name)
-            pos, R = self.data.xpos[b], self.data.xmat[b].reshape(3, 3)
-            xyz = _hull_points(p.asset) @ R.T + pos
-            if xyz[:, 2].min() < -0.005:
+            z_min, hull = _posed_hull(p.asset, self.data.xpos[b], self.data.xmat[b])
+            if z_min < -0.005:
                 return f"{p.name} fell below the table top"
-            hull = _hull2d(xyz[:, :2])
             if not _on_table(hull, self.config.table_size, margin=0.0):
                 return f"{p.name} left the table"
         obj_bodies = {self.body_id(p.name) for p in self.placements}
@@ -511,9 +535,7 @@ class Layout:
         for p in self.placements:
             b = self.body_id(p.name)
             pos, quat = self.data.xpos[b].copy(), self.data.xquat[b].copy()
-            R = matrix_from_quat(quat)
-            hull = _hull2d((_hull_points(p.asset) @ R.T + pos)[:, :2])
-            out.append(Placement(p.name, p.asset, pos, quat, hull))
+            out.append(Placement(p.name, p.asset, pos, quat, _posed_hull(p.asset, pos, quat)[1]))
         return out
 
     def proxy_geoms(self, name: str) -> np.ndarray:

@@ -355,6 +355,7 @@ def _occlude(
                 world, target, _proxies(world, world.placements), box, keep=True
             )
         scores = []
+        seen_now = 0 if others is None else int(others.sum())
         for p in candidates:
             if others is None:
                 scores.append(0.0)
@@ -362,7 +363,12 @@ def _occlude(
             # Kinematics only, and no restore between candidates: a render draws the target
             # and this candidate alone, so where an earlier candidate was left does not matter.
             world.pose_body(p, on_table=True)
-            pair = np.concatenate([target_geoms, world.proxy_geoms(p.name)])
+            proxy = world.proxy_geoms(p.name)
+            if not _meets(fast.box(world, proxy), box):
+                # Drawing nothing in the target's box, it hides none of the pixels seen.
+                scores.append(seen_now / alone)
+                continue
+            pair = np.concatenate([target_geoms, proxy])
             mask = fast.target_mask(world, target, pair, box)
             scores.append(int((others & mask).sum()) / alone)
         world.restore(before)
