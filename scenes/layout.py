@@ -399,13 +399,14 @@ class Layout:
         if self.bodies is not None:
             self.stage.pool.activate([self.bodies[p.name] for p in self.placements])
 
-    def place(self, p: Placement) -> None:
-        """Bring parked body `p.name` into the scene at p's pose (a full mj_forward)."""
+    def place(self, p: Placement, on_table: bool = False) -> None:
+        """Bring parked body `p.name` into the scene at p's pose (lowered by the drop height
+        when on_table: standing on the table rather than dropped), with a full mj_forward."""
         self.placements.append(p)
         if self.bodies is not None:
             self.stage.pool.join_scene(self.bodies[p.name])
         self.sync()
-        self.pose_body(p, on_table=False)
+        self.pose_body(p, on_table=on_table, forward=True)
 
     def initial_qpos(self) -> np.ndarray:
         """qpos of the scene's model (the stage's joints, then each object's free joint in
@@ -460,9 +461,10 @@ class Layout:
             upright=True,
         )
 
-    def pose_body(self, p: Placement, on_table: bool) -> None:
+    def pose_body(self, p: Placement, on_table: bool, forward: bool | None = None) -> None:
         """Put body `p.name` at rest at p's pose (lowered by the drop height when on_table);
-        kinematics only when on_table (for a quick look), a full mj_forward otherwise."""
+        a full mj_forward when `forward` (default: when not on_table), kinematics only
+        otherwise (for a quick look)."""
         b = self.body_id(p.name)
         jnt = self.model.body_jntadr[b]
         adr, dof = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
@@ -472,10 +474,12 @@ class Layout:
         self.data.qpos[adr : adr + 3] = pos
         self.data.qpos[adr + 3 : adr + 7] = p.quat
         self.data.qvel[dof : dof + 6] = 0.0
-        if on_table:
-            mujoco.mj_kinematics(self.model, self.data)
-        else:
+        if forward is None:
+            forward = not on_table
+        if forward:
             mujoco.mj_forward(self.model, self.data)
+        else:
+            mujoco.mj_kinematics(self.model, self.data)
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, list[Placement]]:
         """State to come back to with `restore`: (qpos, qvel, placements)."""

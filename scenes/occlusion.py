@@ -46,6 +46,9 @@ _CANDIDATES = 30  # candidate poses scored per occluder (kinematically), the bes
 _ASSET_TRIES = 4  # settled tries per allowed occluder
 _TARGET_TRIES = 3  # targets tried before giving up
 _SCORE_WIDTH = 240  # image width at which candidates are scored (the final check is full size)
+# A candidate scored within this share of the range's width from its middle is taken at once
+# (0.25: within 0.1 of 0.3 for the range 0.1-0.5), the rest of the try's candidates not drawn.
+_GOOD_ENOUGH = 0.25
 
 
 def segment_geoms(
@@ -197,9 +200,11 @@ def reach_visible_fraction(
     renderer kept, and candidates are scored on the copies' decimated meshes. The target is
     drawn among the objects at least as visible as the range's minimum (up to `_TARGET_TRIES`
     of them). For each occluder, the tallest unused pool assets are tried at poses on the
-    ground projection of the line of sight (kinematically, scored at low resolution); the best
-    is dropped and settled and the fraction measured at full size. An occluder that hides too
-    much is taken away again. Raises PlacementError saying what it reached.
+    ground projection of the line of sight (kinematically, scored at low resolution), drawn
+    and scored one at a time until one scores near the range's middle (`_GOOD_ENOUGH`); the
+    best is stood on the table where it was scored, settled, and the fraction measured at full
+    size. An occluder that hides too much is taken away again. Raises PlacementError saying
+    what it reached.
     """
     lo, hi = config.target_visible
     pool = [draw() for _ in range(POOL_PER_OCCLUDER * config.max_occluders)]
@@ -318,6 +323,7 @@ def _occlude(
     config = world.config
     lo, hi = config.target_visible
     middle = 0.5 * (lo + hi)
+    good = _GOOD_ENOUGH * (hi - lo)
     best = v
     used: list[str] = []
     unused = sorted(pool, key=lambda p: -float(p.asset.extents[2]))  # tallest first
@@ -331,46 +337,29 @@ def _occlude(
         before = world.snapshot()
         resting = world.resting_placements()
         target_p = next(p for p in resting if p.name == target)
-        candidates = []
+        # Candidates are drawn and scored one by one, and the search stops at the first whose
+        # score is within `_GOOD_ENOUGH` of the range's width from its middle.
+        candidates: list[Placement] = []
+        scores: list[float] = []
+        score = None
         for parked in unused[:_ASSETS_PER_TRY]:
             centre = _line_of_sight_sampler(world.eye, target_p, parked.asset)
             for _ in range(_CANDIDATES // _ASSETS_PER_TRY):
                 p = world.draw_placement(parked.asset, parked.name, rng, centre, placed=resting)
-                if p is not None:
-                    candidates.append(p)
+                if p is None:
+                    continue
+                if score is None:
+                    score = _scorer(world, target, fast)
+                candidates.append(p)
+                scores.append(score(p))
+                if abs(scores[-1] - middle) <= good:
+                    break
+            else:
+                continue
+            break
         if not candidates:
             unused = unused[_ASSETS_PER_TRY:]
             continue
-        alone = max(fast.alone_pixels(world, target), 1)
-        # A target pixel is seen among the objects with the candidate iff it is seen among
-        # them without it (one render per try) and with the candidate alone in front (two
-        # objects per candidate render): the count of the render of all, in fewer triangles.
-        # Only the pixels of the target's box are drawn: it has none outside.
-        target_geoms = world.proxy_geoms(target)
-        box = fast.box(world, target_geoms)
-        if box is None:
-            others = None
-        else:
-            others = fast.target_mask(
-                world, target, _proxies(world, world.placements), box, keep=True
-            )
-        scores = []
-        seen_now = 0 if others is None else int(others.sum())
-        for p in candidates:
-            if others is None:
-                scores.append(0.0)
-                continue
-            # Kinematics only, and no restore between candidates: a render draws the target
-            # and this candidate alone, so where an earlier candidate was left does not matter.
-            world.pose_body(p, on_table=True)
-            proxy = world.proxy_geoms(p.name)
-            if not _meets(fast.box(world, proxy), box):
-                # Drawing nothing in the target's box, it hides none of the pixels seen.
-                scores.append(seen_now / alone)
-                continue
-            pair = np.concatenate([target_geoms, proxy])
-            mask = fast.target_mask(world, target, pair, box)
-            scores.append(int((others & mask).sum()) / alone)
         world.restore(before)
         scores = np.array(scores)
         inside = np.flatnonzero((scores >= lo) & (scores <= hi))
@@ -382,7 +371,9 @@ def _occlude(
             pick = int(np.argmax(np.where(scores < lo, scores, -1.0)))
         chosen = candidates[pick]
         unused = [p for p in unused if p.name != chosen.name]
-        world.place(chosen)
+        # Stood where it was scored rather than dropped: it settles at once (a dropped one
+        # rocks on landing for up to seconds) and hides what its score said.
+        world.place(chosen, on_table=True)
         world.settle(config.settle_time, config.settle_tol)
         v_new = full.fraction(world, target) if world.problem(config.settle_tol) is None else -1.0
         if v_new >= 0.0 and abs(v_new - middle) < abs(best - middle):
@@ -393,6 +384,34 @@ def _occlude(
         v = v_new
         used.append(chosen.name)
     return used, v
+
+
+def _scorer(world: Layout, target: str, fast: _Probe) -> Callable[[Placement], float]:
+    """The low-resolution visible fraction of `target` with a candidate placement added, as a
+    function of the candidate (posed kinematically, left where it is: each render draws the
+    target and one candidate alone, so where an earlier candidate was left does not matter).
+
+    A target pixel is seen among the objects with the candidate iff it is seen among them
+    without it (one render, here) and with the candidate alone in front (two objects per
+    candidate render): the count of the render of all, in fewer triangles. Only the pixels of
+    the target's box are drawn: it has none outside."""
+    alone = max(fast.alone_pixels(world, target), 1)
+    target_geoms = world.proxy_geoms(target)
+    box = fast.box(world, target_geoms)
+    if box is None:
+        return lambda p: 0.0
+    others = fast.target_mask(world, target, _proxies(world, world.placements), box, keep=True)
+    seen_now = int(others.sum())
+
+    def score(p: Placement) -> float:
+        world.pose_body(p, on_table=True)
+        proxy = world.proxy_geoms(p.name)
+        if not _meets(fast.box(world, proxy), box):
+            return seen_now / alone  # drawing nothing in the target's box, it hides nothing
+        mask = fast.target_mask(world, target, np.concatenate([target_geoms, proxy]), box)
+        return int((others & mask).sum()) / alone
+
+    return score
 
 
 def _proxies(world: Layout, placements: list[Placement]) -> np.ndarray:
