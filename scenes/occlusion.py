@@ -225,32 +225,26 @@ def reach_visible_fraction(
         fast = stack.enter_context(_Probe(seen_in, max_width=_SCORE_WIDTH, of=full, proxy=True))
         start = seen_in.snapshot()
         names_now = [p.name for p in seen_in.placements]
-        seen = full.visible_counts(seen_in, names_now)  # one render of the scene for all
-        # An object's pixels alone lie in its box, so one seen on at least `lo` of its box's
-        # pixels is at least `lo` visible, and one not seen is not: only the others, and the
-        # targets tried, are drawn alone.
-        sure = {n for n in names_now if seen[n] > 0 and seen[n] >= lo * _area(full, seen_in, n)}
-        undecided = [n for n in names_now if seen[n] > 0 and n not in sure]
-        alone = full.alone_counts(seen_in, names_now, need=undecided)
-        eligible = [
-            n for n in names_now
-            if n in sure or (alone.get(n, 0) > 0 and seen[n] / alone[n] >= lo)
-        ]  # fmt: skip
+        # Which objects may be targets, from low-resolution counts on the decimated meshes
+        # (one render of the scene, one per group of objects alone); a target's fraction is
+        # then measured at full size, and one under the range's minimum is passed over.
+        seen = fast.visible_counts(seen_in, names_now)
+        alone = fast.alone_counts(seen_in, names_now)
+        rough = {n: seen[n] / alone[n] if alone[n] else 0.0 for n in names_now}
+        eligible = [n for n, v in rough.items() if v >= lo and v > 0.0]
         if not eligible:
-            alone = full.alone_counts(seen_in, names_now)
-            best = max(seen[n] / alone[n] if alone[n] else 0.0 for n in names_now)
             raise PlacementError(
-                f"no object is at least {lo:.2f} visible before occluders (best "
-                f"{best:.2f}); lower the minimum visible fraction"
+                f"no object is at least {lo:.2f} visible before occluders (best about "
+                f"{max(rough.values()):.2f}); lower the minimum visible fraction"
             )
-        # A target's pixels alone are counted with the objects as they were then.
-        counted = (seen_in, full, seen_in.data.geom_xpos.copy(), seen_in.data.geom_xmat.copy())
         failures = []
         for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
             target = eligible[int(k)]
-            if target not in alone:
-                alone.update(_alone_as_counted(counted, names_now, target))
-            fraction = seen[target] / alone[target] if alone[target] else 0.0
+            seen_in.restore(start)
+            fraction = full.fraction(seen_in, target)
+            if fraction < lo:
+                failures.append(f"{target} is {fraction:.2f} visible without occluders")
+                continue
             if search is None and not lo <= fraction <= hi:
                 search = Layout.create(stage, resting, config, pool, names)
                 full = stack.enter_context(_Probe(search))
@@ -283,25 +277,6 @@ def reach_visible_fraction(
     result = Layout.create(stage, final, config)
     occluders = tuple(p.name for p in final[n_base:])
     return OcclusionResult(world=result, target=target, occluders=occluders, visible_fraction=v)
-
-
-def _alone_as_counted(counted: tuple, names: list[str], name: str) -> dict[str, int]:
-    """`alone_counts` of `name` among `names` with every geom posed as when the scene's
-    pixels were counted: `counted` is (layout, probe, geom_xpos, geom_xmat) of then."""
-    world, probe, xpos, xmat = counted
-    data = world.data
-    now = data.geom_xpos.copy(), data.geom_xmat.copy()
-    data.geom_xpos[:], data.geom_xmat[:] = xpos, xmat
-    try:
-        return probe.alone_counts(world, names, need=[name])
-    finally:
-        data.geom_xpos[:], data.geom_xmat[:] = now
-
-
-def _area(probe: _Probe, world: Layout, name: str) -> int:
-    """Pixels of the box `name`'s geoms can cover in the probe's image (0: off the image)."""
-    box = probe.box(world, world.object_geoms(name))
-    return 0 if box is None else (box[2] - box[0]) * (box[3] - box[1])
 
 
 class _Unreached(Exception):
@@ -528,12 +503,17 @@ class _Probe:
     def visible_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
         """Pixels of each of `names` seen in the scene, from one render of the box that
         holds all their boxes (`screen_box`; none of their pixels is outside it), drawing
-        only the geoms that can cover a pixel of it (`_drawn`)."""
-        geoms = {n: world.object_geoms(n) for n in names}
+        only the geoms that can cover a pixel of it (`_drawn`); the objects (`names` among
+        them) as this probe draws them (visual or decimated meshes)."""
+        geoms = {n: self._geoms(world, n) for n in names}
         box = self.box(world, np.concatenate(list(geoms.values())))
         if box is None:
             return {n: 0 for n in names}
-        ids = self._segment(world, self._drawn(world, box), box)
+        only = self._drawn(world, box)
+        if self._geoms is Layout.proxy_geoms:  # the objects' decimated copies instead
+            mine = np.concatenate([world.object_geoms(p.name) for p in world.placements])
+            only = np.concatenate([only[~np.isin(only, mine)], *geoms.values()])
+        ids = self._segment(world, only, box)
         return {n: int(np.isin(ids, g).sum()) for n, g in geoms.items()}
 
     def target_mask(
@@ -558,18 +538,12 @@ class _Probe:
         ids = self._segment(world, geoms, box, keep=True)
         return int(np.isin(ids, geoms).sum())
 
-    def alone_counts(
-        self, world: Layout, names: list[str], need: list[str] | None = None
-    ) -> dict[str, int]:
+    def alone_counts(self, world: Layout, names: list[str]) -> dict[str, int]:
         """Pixels of each of `names` rendered alone: several objects in one render where
         their boxes (`screen_box`) are disjoint, each counted inside its own box, where no
-        other object of the render can draw; the counts of one render per object.
-
-        need: only these of `names` (default all) are drawn and counted, each in the render
-        it has among all `names` (the same box, so the same pixels)."""
+        other object of the render can draw; the counts of one render per object."""
         boxes = {n: self.box(world, self._geoms(world, n)) for n in names}
-        wanted = set(names if need is None else need)
-        out = {n: 0 for n in names if n in wanted}
+        out = {n: 0 for n in names}
         groups: list[list[str]] = []
         for n in names:
             if boxes[n] is None:
@@ -584,9 +558,6 @@ class _Probe:
         for group in groups:
             u0, v0 = min(boxes[n][0] for n in group), min(boxes[n][1] for n in group)
             u1, v1 = max(boxes[n][2] for n in group), max(boxes[n][3] for n in group)
-            group = [n for n in group if n in wanted]
-            if not group:
-                continue
             geoms = [self._geoms(world, n) for n in group]
             ids = segment_geoms(
                 self.renderer, world.data, cam, only=np.concatenate(geoms), box=(u0, v0, u1, v1)
