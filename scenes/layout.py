@@ -250,7 +250,7 @@ def _posed_hull(asset: ObjectAsset, pos: np.ndarray, rot: np.ndarray) -> tuple[f
 
 def _circle(hull: np.ndarray) -> tuple[np.ndarray, float]:
     """A circle (centre [2], radius) around a polygon [M, 2]: a cheap first overlap test."""
-    centre = hull.mean(axis=0)
+    centre = hull.sum(axis=0) / len(hull)  # np.mean's arithmetic
     d = hull - centre
     return centre, math.sqrt((d * d).sum(axis=1).max())  # np.linalg.norm's arithmetic
 
@@ -298,13 +298,11 @@ def edge_normals(poly: np.ndarray) -> np.ndarray:
 
 def _overlap(a: np.ndarray, na: np.ndarray, b: np.ndarray, nb: np.ndarray, gap: float) -> bool:
     """`polygons_overlap` of a and b with their edge normals na, nb given."""
-    for normals in (na, nb):
-        pa, pb = a @ normals.T, b @ normals.T
-        if (
-            (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
-        ).any():
-            return False
-    return True
+    normals = np.concatenate([na, nb]).T  # both polygons' edge normals in one projection
+    pa, pb = a @ normals, b @ normals
+    return not (
+        (pa.min(axis=0) > pb.max(axis=0) + gap) | (pb.min(axis=0) > pa.max(axis=0) + gap)
+    ).any()
 
 
 def _on_table(hull: np.ndarray, table_size: tuple[float, float], margin: float = 0.02) -> bool:
