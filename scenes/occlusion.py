@@ -46,6 +46,9 @@ _CANDIDATES = 30  # candidate poses scored per occluder (kinematically), the bes
 _ASSET_TRIES = 4  # settled tries per allowed occluder
 _TARGET_TRIES = 3  # targets tried before giving up
 _SCORE_WIDTH = 240  # image width at which candidates are scored (the final check is full size)
+# A target whose low-resolution fraction is this far above the range is not measured at full
+# size before occluders are placed (its fraction is measured after each one).
+_ROUGH_MARGIN = 0.1
 # A candidate scored within this share of the range's width from its middle is taken at once
 # (0.25: within 0.1 of 0.3 for the range 0.1-0.5), the rest of the try's candidates not drawn.
 _GOOD_ENOUGH = 0.25
@@ -227,7 +230,8 @@ def reach_visible_fraction(
         names_now = [p.name for p in seen_in.placements]
         # Which objects may be targets, from low-resolution counts on the decimated meshes
         # (one render of the scene, one per group of objects alone); a target's fraction is
-        # then measured at full size, and one under the range's minimum is passed over.
+        # then measured at full size (unless surely above the range), and one under the
+        # range's minimum is passed over.
         seen = fast.visible_counts(seen_in, names_now)
         alone = fast.alone_counts(seen_in, names_now)
         rough = {n: seen[n] / alone[n] if alone[n] else 0.0 for n in names_now}
@@ -241,7 +245,10 @@ def reach_visible_fraction(
         for k in rng.permutation(len(eligible))[:_TARGET_TRIES]:
             target = eligible[int(k)]
             seen_in.restore(start)
-            fraction = full.fraction(seen_in, target)
+            if rough[target] > hi + _ROUGH_MARGIN:  # surely above the range: occluders needed
+                fraction = rough[target]
+            else:
+                fraction = full.fraction(seen_in, target)
             if fraction < lo:
                 failures.append(f"{target} is {fraction:.2f} visible without occluders")
                 continue
