@@ -50,8 +50,8 @@ _SCORE_WIDTH = 240  # image width at which candidates are scored (the final chec
 # size before occluders are placed (its fraction is measured after each one).
 _ROUGH_MARGIN = 0.1
 # A candidate scored within this share of the range's width from its middle is taken at once
-# (0.25: within 0.1 of 0.3 for the range 0.1-0.5), the rest of the try's candidates not drawn.
-_GOOD_ENOUGH = 0.25
+# (0.375: within 0.15 of 0.3 for the range 0.1-0.5), the rest of the try's candidates not drawn.
+_GOOD_ENOUGH = 0.375
 
 
 def segment_geoms(
