@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from geometry import check_int, check_number
 from perception.detection import mask_box
@@ -78,7 +79,15 @@ from perception.pose_search import from_T_cam_obj, to_T_cam_obj
 from perception.record import ObjectRecord
 from perception.types import Detection, PoseEstimate, Query
 
-__all__ = ["DetectorConfig", "RGBDDetector", "colour_table", "appearance", "fit_score", "plainness"]
+__all__ = [
+    "DetectorConfig",
+    "RGBDDetector",
+    "colour_table",
+    "colour_match",
+    "appearance",
+    "fit_score",
+    "plainness",
+]
 
 # The short fit: 12 viewpoints x 6 in-plane turns, two coarse rounds, a brief fine stage.
 FIT_SEARCH = SearchConfig(
@@ -191,6 +200,17 @@ class DetectorConfig:
             1 - leak in `fit_score`.
         conf_floor, conf_width: a fit's confidence gates its score from conf_floor on,
             fully past conf_floor + conf_width (`fit_score`; 0: no gate).
+        verify: a fit that may be kept is verified last (`_verified`): its score is
+            multiplied by the two factors below (False: not verified).
+        surface_leak_max, surface_leak_width: the factor of the outline leak in any colour
+            (`_explained`): 1 up to surface_leak_max - surface_leak_width, 0 from
+            surface_leak_max on (the fitted model is a patch of a larger surface: a print
+            on a neighbour's face, the top of a can).
+        foreign_max, foreign_width: the same for the share of the model's drawn pixels at
+            its depth in colours the target does not show (`_explained`: another object
+            where the model is).
+        match_floor, match_width: the factor of the colour match (`colour_match`): 0 up to
+            match_floor, 1 from match_floor + match_width on.
         search: the fit's hypothesis search.
     """
 
@@ -224,6 +244,13 @@ class DetectorConfig:
     turn_cost_m: float = 0.002
     turn_judged: int = 3
     turns_below: float = 0.55
+    verify: bool = True
+    surface_leak_max: float = 0.4
+    surface_leak_width: float = 0.2
+    foreign_max: float = 0.65
+    foreign_width: float = 0.2
+    match_floor: float = 0.4
+    match_width: float = 0.2
     search: SearchConfig = FIT_SEARCH
 
     def __post_init__(self) -> None:
@@ -236,10 +263,21 @@ class DetectorConfig:
         check_number(
             self.turns_below, "DetectorConfig.turns_below", 0, 1.01, error=InvalidInputError
         )
-        if not isinstance(self.refine_turns, bool):
-            raise InvalidInputError(
-                f"DetectorConfig.refine_turns must be a bool, got {self.refine_turns!r}"
-            )
+        for key in ("refine_turns", "verify"):
+            if not isinstance(getattr(self, key), bool):
+                raise InvalidInputError(
+                    f"DetectorConfig.{key} must be a bool, got {getattr(self, key)!r}"
+                )
+        for key in (
+            "surface_leak_max", "surface_leak_width", "foreign_max", "foreign_width",
+            "match_floor", "match_width",
+        ):  # fmt: skip
+            check_number(getattr(self, key), f"DetectorConfig.{key}", 0, 2, error=InvalidInputError)
+        for key in ("surface_leak_width", "foreign_width", "match_width"):
+            if getattr(self, key) <= 0:
+                raise InvalidInputError(
+                    f"DetectorConfig.{key} must be > 0, got {getattr(self, key)}"
+                )
         check_int(
             self.agree_window_px, "DetectorConfig.agree_window_px", 0, 5, error=InvalidInputError
         )
@@ -340,6 +378,9 @@ class _Fit:
     features: dict[str, float]
     piece: np.ndarray  # [H, W] bool: the pixels it was fitted on
     near_prior: bool = False  # its position within `prior_reach_m` of the prior's
+    # (references', observed) chromaticities [S, 3] of the mask's points at the best turn
+    # (`_agreement`), for `_verified`
+    colours: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class RGBDDetector(Detector):
@@ -486,6 +527,13 @@ class RGBDDetector(Detector):
                 if self.config.conf_floor > 0:
                     for fit in fits:
                         fit.score = self._score(fit.features, gated=True)
+                # Last, the fits that may be kept are verified (`_verified`).
+                if self.config.verify:
+                    least = min(self.config.min_score, self.config.prior_min_score)
+                    for fit in fits:
+                        if self._score(fit.features) >= least:
+                            fit.features["verified"] = self._verified(fit)
+                            fit.score *= fit.features["verified"]
                 if prior is not None:
                     for fit in fits:
                         step = np.linalg.norm(fit.T_cam_obj[:3, 3] - prior[:3, 3])
@@ -689,19 +737,23 @@ class RGBDDetector(Detector):
         """The fit of the model at pose T [4, 4] to `piece`: its explained mask and its
         features (None where it explains too little)."""
         with stopwatch(self._timings, "fit: draw"):
-            mask, confirmed, leak = self._explained(frame, model, seg, plausible, T)
+            mask, confirmed, leak, leak_any, foreign = self._explained(
+                frame, model, seg, plausible, T
+            )
         if np.count_nonzero(mask) < self.config.min_area_px:
             return None
         colour_score = float(colour[_mask_pixels(mask)].mean())  # colour[mask], from its box
         piece_px = np.count_nonzero(piece)
         piece_explained = float(np.count_nonzero(mask & piece) / max(piece_px, 1))
         with stopwatch(self._timings, "fit: agreement"):
-            agree, chance, seen = self._agreement(frame, record, model, mask, T)
+            agree, chance, seen, colours = self._agreement(frame, record, model, mask, T)
         features = {
             "colour": colour_score,
             "confirmed": confirmed,
             "piece_explained": piece_explained,
             "leak": leak,
+            "leak_any": leak_any,
+            "foreign": foreign,
             "agree": agree,
             "chance": chance,
             "seen": seen,
@@ -709,7 +761,8 @@ class RGBDDetector(Detector):
             "area": float(np.count_nonzero(mask)),
             "piece_px": float(piece_px),
         }
-        return _Fit(mask, 0.0, T, features, piece)  # scored in `detect`, with the plainness
+        # Scored in `detect`, with the plainness.
+        return _Fit(mask, 0.0, T, features, piece, colours=colours)
 
     def _refine(
         self,
@@ -955,15 +1008,17 @@ class RGBDDetector(Detector):
         mask: np.ndarray,
         T: np.ndarray,
         n_points: int = 400,
-    ) -> tuple[float, float, float]:
-        """(agreement, chance, seen) of the mask's colours with the references' at the fitted
-        pose T: the share of up to `n_points` mask pixels whose chromaticity lies within 0.1
+    ) -> tuple[float, float, float, tuple[np.ndarray, np.ndarray] | None]:
+        """(agreement, chance, seen, colours) of the mask's colours with the references' at the
+        fitted pose T: the share of up to `n_points` mask pixels whose chromaticity lies within 0.1
         (L1) of the references' mean colour at the same point of the object, counted over
         the points some reference sees (at least half of them), at the best of the pose's
         turns about the box axes by multiples of 30 degrees (the short fit leaves a can's spin
         and a box's half turns to chance); chance: the same with the reference colours paired
         with the points at random (what a region in the target's dominant colour earns
-        whatever the pose); seen: the share of points some reference sees at that turn."""
+        whatever the pose); seen: the share of points some reference sees at that turn;
+        colours: (the references' mean, the observed) chromaticities [S, 3] of the seen points
+        at that turn (None where under 10 are seen)."""
         v, u = _mask_pixels(mask)
         if len(u) > n_points:
             sel = np.linspace(0, len(u) - 1, n_points).astype(np.intp)
@@ -1029,7 +1084,7 @@ class RGBDDetector(Detector):
         agree = np.bincount(rows[close], minlength=R) / np.maximum(n_seen, 0.5 * M)
         best = int(np.argmax(agree))
         if n_seen[best] < 10:
-            return 0.0, 0.0, float(n_seen[best] / M)
+            return 0.0, 0.0, float(n_seen[best] / M), None
         on = rows == best
         ref_b = [c[on] for c in ref]
         cols_b = cols[on]
@@ -1038,7 +1093,11 @@ class RGBDDetector(Detector):
             shift = len(cols_b) // k
             shuffled = [np.roll(c, shift) for c in ref_b]
             chances.append(float(_near_colours(shuffled, obs, cols_b).mean()))
-        return float(agree[best]), float(np.mean(chances)), float(n_seen[best] / M)
+        colours = (
+            np.stack(ref_b, axis=1),
+            np.stack([o[cols_b, o.shape[1] // 2] for o in obs], axis=1),
+        )
+        return float(agree[best]), float(np.mean(chances)), float(n_seen[best] / M), colours
 
     def _explained(
         self,
@@ -1047,10 +1106,13 @@ class RGBDDetector(Detector):
         seg: Segments,
         plausible: np.ndarray,
         T: np.ndarray,
-    ) -> tuple[np.ndarray, float, float]:
+    ) -> tuple[np.ndarray, float, float, float, float]:
         """(mask [H, W] bool of the readings the model at pose T explains, the share of the
         model's unoccluded drawn pixels the depth confirms, the share of the readings in a
-        ring `ring_px` wide around the drawn silhouette that continue its surface). The
+        ring `ring_px` wide around the drawn silhouette that continue its surface in the
+        target's colours, the same in any colour, the share of the drawn pixels whose
+        reading the model explains but for its colour that are in colours the target does
+        not show: `foreign`). The
         model's camera-facing points are drawn as discs a voxel wide into a depth buffer; a
         pixel is explained where its reading lies within the tolerance of the buffer, off the
         support plane, in a colour the target shows; a drawn pixel is unoccluded where the
@@ -1067,7 +1129,7 @@ class RGBDDetector(Detector):
         front = ((p * n).sum(axis=1) < 0) & (p[:, 2] > 1e-3)
         p = p[front]
         if len(p) < 10:
-            return np.zeros((h, w), bool), 0.0, 0.0
+            return np.zeros((h, w), bool), 0.0, 0.0, 0.0, 0.0
         u = np.rint(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.intp)
         v = np.rint(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.intp)
         radius = int(max(np.ceil(0.75 * model.voxel_m * K[0, 0] / np.median(p[:, 2])), 1))
@@ -1080,7 +1142,7 @@ class RGBDDetector(Detector):
         u0, v0 = max(u.min() - reach, 0), max(v.min() - reach, 0)
         u1, v1 = min(u.max() + reach + 1, w), min(v.max() + reach + 1, h)
         if u1 <= u0 or v1 <= v0:
-            return np.zeros((h, w), bool), 0.0, 0.0
+            return np.zeros((h, w), bool), 0.0, 0.0, 0.0, 0.0
         inside = (u >= u0) & (u < u1) & (v >= v0) & (v < v1)
         # Close up a voxel spans many pixels: the points are drawn at 1 / s of the
         # resolution (discs of at most `_DISC_PX` there) and the buffer scaled back up.
@@ -1101,7 +1163,8 @@ class RGBDDetector(Detector):
         # One pixel in from where the colours stop being the target's: the 5 x 5 mean that
         # keeps a print's rare pixels also reaches two pixels into a touching neighbour.
         colour_ok = cv2.erode(plausible[v0:v1, u0:u1].astype(np.uint8), _CROSS3).astype(bool)
-        explained = drawn & read & (np.abs(z - buf) <= tol) & off_plane & colour_ok
+        at_depth = drawn & read & (np.abs(z - buf) <= tol) & off_plane
+        explained = at_depth & colour_ok
         seen_past = drawn & read & (z > buf + tol)  # the camera sees behind the model
         r = gap + self.config.ring_px
         ring_k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
@@ -1112,12 +1175,37 @@ class RGBDDetector(Detector):
             ring &= ~np.isfinite(cv2.erode(buf, gap_k))
         else:
             ring &= ~drawn
-        continues = ring & off_plane & colour_ok & (np.abs(z - nearest) <= 2.0 * tol)
+        goes_on = ring & off_plane & (np.abs(z - nearest) <= 2.0 * tol)
+        continues = goes_on & colour_ok
         mask = np.zeros((h, w), bool)
         mask[v0:v1, u0:u1] = explained
-        n_exp, n_past = int(explained.sum()), int(seen_past.sum())
-        leak = int(continues.sum()) / max(int(ring.sum()), 1)
-        return mask, n_exp / max(n_exp + n_past, 1), leak
+        n_exp, n_past, n_ring = int(explained.sum()), int(seen_past.sum()), max(int(ring.sum()), 1)
+        leak, leak_any = int(continues.sum()) / n_ring, int(goes_on.sum()) / n_ring
+        n_at = int(at_depth.sum())
+        foreign = (n_at - n_exp) / max(n_at, 1)
+        return mask, n_exp / max(n_exp + n_past, 1), leak, leak_any, foreign
+
+    def _verified(self, fit: _Fit) -> float:
+        """The factor in [0, 1] of a fit's score from three checks of what the fitted model
+        predicts against what the frame shows (docs/experiments/detection.md, "Fifth
+        round"): the outline leak in any colour (`leak_any`: where the seen surface goes on
+        past much of the model's outline at its depth, whatever its colour, the model is a
+        patch of a larger surface, a print on a neighbour's face or the top of a can, not an
+        object), the foreign colours where the model is (`foreign`: much of the surface
+        found at the model's depth is in colours the target never shows: another object)
+        and the colour match (`colour_match` of the references' colours at the mask's
+        points with the observed ones: a neighbour of the target's shape in a print of other
+        colours or proportions, or plain where the target is printed, matches little even
+        where its colours agree at some points). Sets features["match"]."""
+        cfg = self.config
+        match = 0.0 if fit.colours is None else colour_match(*fit.colours)
+        fit.features["match"] = match
+        leak = fit.features["leak_any"]
+        by_leak = np.clip((cfg.surface_leak_max - leak) / cfg.surface_leak_width, 0.0, 1.0)
+        by_match = np.clip((match - cfg.match_floor) / cfg.match_width, 0.0, 1.0)
+        foreign = fit.features["foreign"]
+        by_foreign = np.clip((cfg.foreign_max - foreign) / cfg.foreign_width, 0.0, 1.0)
+        return float(by_leak * by_foreign * by_match)
 
     def _score(self, features: dict[str, float], gated: bool = False) -> float:
         """`fit_score` with this detector's powers (and its confidence gate where gated)."""
@@ -1137,7 +1225,7 @@ class RGBDDetector(Detector):
                 floor = min(cfg.prior_conf_floor, cfg.conf_floor)
                 score = fit_score(
                     fit.features, cfg.plain_power, cfg.leak_power, floor, cfg.conf_width
-                )
+                ) * fit.features.get("verified", 1.0)
                 keep = cfg.prior_min_score
             else:
                 score, keep = fit.score, cfg.min_score
@@ -1149,6 +1237,22 @@ class RGBDDetector(Detector):
                 continue
             kept.append((-neg, fit))
         return [Detection(mask_box(f.mask), f.mask, float(s)) for s, f in kept]
+
+
+def colour_match(ref: np.ndarray, obs: np.ndarray, n_points: int = 200, tol: float = 0.1) -> float:
+    """The share in [0, 1] of up to `n_points` points (evenly spaced) whose colours pair one
+    to one within `tol` (L1 chromaticity): the references' colours ref [S, 3] at the points
+    with the observed ones obs [S, 3] (each row a chromaticity, summing to 1), paired by the
+    assignment of least total distance (each distance capped at tol). Unlike the agreement
+    point by point it asks whether the observed colours come in the proportions the target
+    shows there, whatever their places: a pose a pixel or a turn off keeps it, a neighbour in
+    one of a printed target's colours, or plain where it is printed, does not."""
+    if len(ref) == 0:
+        return 0.0
+    sel = np.linspace(0, len(ref) - 1, min(n_points, len(ref))).astype(np.intp)
+    dist = np.abs(ref[sel][:, None, :] - obs[sel][None, :, :]).sum(-1)
+    rows, cols = linear_sum_assignment(np.minimum(dist, tol))
+    return float((dist[rows, cols] < tol).mean())
 
 
 def appearance(f: dict[str, float], plain_power: float = 1.0) -> float:

@@ -8,7 +8,7 @@ import pytest
 
 from perception.detection import detection_from_mask
 from perception.detectors import Frame, detector_names, make_detector
-from perception.detectors.rgbd import DetectorConfig, RGBDDetector
+from perception.detectors.rgbd import DetectorConfig, RGBDDetector, colour_match
 from perception.estimators.rgbd import RGBDEstimator
 from perception.estimators.rgbd_search import hypotheses
 from perception.exceptions import DepthRequiredError, InvalidInputError, RecordError
@@ -284,12 +284,15 @@ def test_a_neighbour_where_the_prior_says_the_target_was_is_not_taken(table, rec
     assert detector.detect(frame, record, prior=prior) == []
 
 
-def _episode(run_seed: int, index: int, visible=(0.1, 0.5), clutter: int = 6, truth=False):
+def _episode(
+    run_seed: int, index: int, visible=(0.1, 0.5), clutter: int = 6, truth=False, hidden=False
+):
     """(frame, record, the target's visible mask) of heavy-occlusion episode `index` of run
     seed `run_seed` as `benchmarks/bench_detection.py --visible 0.1 0.5 --clutter 6` builds
     it (the scene camera; the target registered from its 5 reference views); of another
     set with `visible` and `clutter`; with truth, also (asset, true T_cam_obj) to score a
-    pose with."""
+    pose with; hidden: the frame with the target moved under the table, as the bench's
+    false-detection frames are (its mask then empty)."""
     from scenes.exceptions import PlacementError
     from tasks.evaluation.config import EvalConfig, episode_seed, phase_rng
     from tasks.evaluation.episode import scene_config
@@ -311,6 +314,11 @@ def _episode(run_seed: int, index: int, visible=(0.1, 0.5), clutter: int = 6, tr
     views = render_references(scene.assets[scene.target], cfg.n_refs, rng, size=cfg.ref_size)
     record = build_record(views, rng, name=scene.assets[scene.target].name)
     record = record.with_features("rgbd", RGBDEstimator().prepare(views, record))
+    if hidden:
+        body = sim.body_id(scene.target)
+        adr = sim.model.jnt_qposadr[sim.model.body_jntadr[body]]
+        sim.data.qpos[adr : adr + 3] = (0.0, 0.0, -5.0)
+        sim.forward()
     with SceneRenderer(sim, *cfg.image_size) as renderer:
         f = render_frame(renderer, scene.camera)
     out = Frame(f.rgb, f.K, f.depth), record, f.segmentation == sim.object_id(scene.target)
@@ -468,3 +476,27 @@ def test_a_target_whose_short_fit_sits_a_turn_off_is_found_from_the_turned_start
     assert dets and _iou(dets[0].mask, target) > 0.9
     plain = RGBDDetector(dataclasses.replace(RGBDDetector().config, refine_turns=False))
     assert not any(_iou(d.mask, target) > 0.5 for d in plain.detect(frame, record))
+
+
+def test_the_colour_match_pairs_colours_in_their_proportions_whatever_their_places():
+    a, b = np.array([0.5, 0.3, 0.2]), np.array([0.2, 0.3, 0.5])  # chromaticities
+    ref = np.array([a] * 60 + [b] * 40)
+    shuffled = ref[np.random.default_rng(0).permutation(len(ref))]
+    assert colour_match(ref, shuffled) == 1.0
+    assert colour_match(ref, np.array([a] * 100)) == pytest.approx(0.6)  # plain, not printed
+    assert colour_match(ref, ref + [0.02, -0.02, 0.0]) == 1.0  # within the tolerance
+
+
+@pytest.mark.parametrize(("run_seed", "index"), [(76, 29), (76, 0)])
+def test_a_neighbour_is_not_taken_for_the_target_once_it_is_out_of_view(run_seed, index):
+    # Heavy-occlusion episodes of run seed 76 with the target moved out of view (the bench's
+    # false-detection frames). Episode 29: the plain L-block's model fitted behind a brown
+    # print on a box's face, the face going on past its outline in other colours (outline
+    # leak in any colour 0.48; a target's at most 0.11 on the tuning sets). Episode 0: the
+    # printed mug's fitted to a striped can, whose colours agree at 20 % of the points but
+    # come in other proportions (colour match 0.43; a target's 0.64 and more). Both were
+    # detections before the verification (scores 0.41 and 0.31).
+    frame, record, _ = _episode(run_seed, index, hidden=True)
+    assert make_detector("rgbd").detect(frame, record) == []
+    unverified = RGBDDetector(dataclasses.replace(RGBDDetector().config, verify=False))
+    assert unverified.detect(frame, record)
