@@ -37,6 +37,12 @@ docs/experiments/detection.md, `benchmarks/bench_detection.py`):
    a turn off; the colours tell), and
    judged again, and every fit's score is gated by its confidence (the
    estimator's: how close the model lies to the depth, how little of it is in free space).
+   Last, a fit that may be kept is verified against what the fitted model predicts
+   (`_verified`): its score falls where the seen surface goes on past its outline in any
+   colour (a patch of a larger surface: a print on a neighbour's face), where the surface
+   at its depth is in colours the target never shows (another object), and where the
+   mask's colours do not come in the proportions the references show there
+   (`colour_match`: a neighbour of the target's shape in another print, or plain).
    Detections below `min_score` are dropped: an empty list means not found, never a guess.
 
 With a prior (the caller's T_cam_obj), pieces within the prior's projected box, grown by
