@@ -255,7 +255,7 @@ class DetectorConfig:
     surface_leak_width: float = 0.2
     foreign_max: float = 0.65
     foreign_width: float = 0.2
-    match_floor: float = 0.4
+    match_floor: float = 0.3
     match_width: float = 0.2
     search: SearchConfig = FIT_SEARCH
 
