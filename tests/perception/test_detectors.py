@@ -464,13 +464,14 @@ def test_each_segment_s_box_bounds_exactly_its_pixels(table):
         assert (c0, r0, bw, bh) == (u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1)
 
 
-@pytest.mark.parametrize(("run_seed", "index"), [(45, 58), (42, 48)])
+@pytest.mark.parametrize(("run_seed", "index"), [(45, 31), (45, 55)])
 def test_a_target_whose_short_fit_sits_a_turn_off_is_found_from_the_turned_starts(run_seed, index):
-    # Heavy-occlusion boxes (seed 45 episode 58: 31 % visible; seed 42 episode 48: 36 %)
-    # whose short fit explains their piece a quarter or half turn and 2-3.5 cm off the true
-    # pose: their visible faces fit either way, but the colours then sit wrong (agreement
-    # 0.2-0.3 against 0.6-0.8 at the true pose) and the fit scores under `min_score`. The
-    # refinement's turned starts find the pose whose colours agree.
+    # Heavy-occlusion targets (seed 45: episode 31 a box, episode 55 an L-block) whose short
+    # fit explains their piece a quarter or half turn off the true pose: their visible faces
+    # fit either way, but the colours then sit wrong and the fit scores under `min_score`
+    # (or its mask misses the target). The refinement's turned starts find the pose whose
+    # colours agree. (Episodes found on the scenes of session 42's occluder search, whose
+    # scenes differ from the ones this test was first written on: 45/58 and 42/48.)
     frame, record, target = _episode(run_seed, index)
     dets = make_detector("rgbd").detect(frame, record)
     assert dets and _iou(dets[0].mask, target) > 0.9
