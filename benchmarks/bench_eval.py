@@ -27,13 +27,14 @@ import argparse
 import hashlib
 import json
 import os
+import shlex
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from _cli import Parser, user_errors
+from _cli import Parser, user_errors, write_result
 from _trees import run_child
 
 from tasks.evaluation.config import EvalConfig
@@ -264,11 +265,11 @@ def main() -> None:
             parser.error(f"--scenes: not a folder: {args.scenes}")
         EvalConfig(objects=args.scenes, episodes=args.episodes, seed=args.seed)  # checked here
         trees = args.trees.split(",")
+        load = list(os.getloadavg())  # before the runs; each run records its own beside it
         result = bench_scenes(args.scenes, trees, args.episodes, args.seed, args.cases)
         out = Path(args.out) if args.out else SCENE_RESULTS
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\nwrote {out}")
+        command = " ".join(["python benchmarks/bench_eval.py", *map(shlex.quote, sys.argv[1:])])
+        write_result(out, {"command": command, "load_average": load, **result})
         return
     estimators = tuple(args.estimators.split(","))
     base = EvalConfig(
