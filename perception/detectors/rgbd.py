@@ -224,7 +224,7 @@ class DetectorConfig:
     min_area_px: int = 20
     min_colour: float = 0.2
     explain_m: float = 0.006
-    min_score: float = 0.26
+    min_score: float = 0.24
     plausible_colour: float = 0.05
     ring_px: int = 3
     residual_fits: int = 2

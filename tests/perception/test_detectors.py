@@ -464,9 +464,9 @@ def test_each_segment_s_box_bounds_exactly_its_pixels(table):
         assert (c0, r0, bw, bh) == (u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1)
 
 
-@pytest.mark.parametrize(("run_seed", "index"), [(45, 31), (45, 55)])
+@pytest.mark.parametrize(("run_seed", "index"), [(45, 55), (45, 13)])
 def test_a_target_whose_short_fit_sits_a_turn_off_is_found_from_the_turned_starts(run_seed, index):
-    # Heavy-occlusion targets (seed 45: episode 31 a box, episode 55 an L-block) whose short
+    # Heavy-occlusion targets (seed 45: episode 55 an L-block, episode 13 a cylinder) whose short
     # fit explains their piece a quarter or half turn off the true pose: their visible faces
     # fit either way, but the colours then sit wrong and the fit scores under `min_score`
     # (or its mask misses the target). The refinement's turned starts find the pose whose
