@@ -96,6 +96,40 @@ def _detection_time(d: dict) -> str:
     )
 
 
+def _eval_case(d: dict, name: str) -> dict:
+    try:
+        return d["cases"][name]["."]  # the tree the bench ran in; others are its comparisons
+    except KeyError:
+        raise ResultsError(f"bench_eval results lack the case {name!r} of this tree") from None
+
+
+def _scene_times(d: dict) -> str:
+    parts = []
+    for name, label in (
+        ("real visible 0.1-0.5 clutter 6", "real objects, visible 0.1-0.5, clutter 6"),
+        ("real visible 0.9-1.0 clutter 5", "real objects, visible 0.9-1.0"),
+    ):
+        m = _eval_case(d, name)["median_s"]
+        scene, est = m["scene_cpu_s"], m["estimate_cpu_s_rgbd"]
+        parts.append(
+            f"{label}: **{scene / est:.2f} x** (scene {scene:.3f} s, estimate {est:.3f} s)"
+        )
+    procedural = _eval_case(d, "procedural clutter 5")["median_s"]["scene_cpu_s"]
+    parts.append(f"procedural scene {procedural:.3f} s")
+    return "; ".join(parts) + f" (CPU medians, {d['episodes']} episodes a case)"
+
+
+def _eval_rate(d: dict) -> str:
+    grasps = _eval_case(d, "procedural, grasps, oracle + rgbd, 2 workers")
+    real = _eval_case(d, "real visible 0.1-0.5 clutter 6, oracle + rgbd, 2 workers")
+    return (
+        f"procedural with grasps: **{grasps['episodes_per_min']:.0f}** episodes/min "
+        f"({grasps['cpu_s_per_episode']:.2f} CPU s an episode); real objects, visible 0.1-0.5, "
+        f"no grasp: **{real['episodes_per_min']:.0f}** episodes/min ({d['episodes']} episodes a "
+        f"case, load {grasps['load_before']:.1f}-{real['load_after']:.1f})"
+    )
+
+
 def _grasp_detected(d: dict) -> str:
     s, parts = d["summary"], []
     for kind in ("single", "clutter"):
@@ -193,18 +227,18 @@ ROWS = (
     Row("tuned seeds: procedural, visible 0.1-0.5", "rgbd_procedural_heavy.json", _rgbd),
     Row("tuned seeds: real objects, visible >= 0.9", "rgbd_real.json", _rgbd),
     Row("tuned seeds: real objects, visible 0.1-0.5", "rgbd_real_heavy.json", _rgbd),
-    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_fresh_75.json", _detection),
+    Row("`rgbd` detector, procedural, visible >= 0.9", "detection_fresh_79.json", _detection),
     Row(
         "`rgbd` detector, procedural, visible 0.1-0.5, clutter 6",
-        "detection_fresh_76_heavy.json",
+        "detection_fresh_78_heavy.json",
         _detection,
     ),
     Row(
         "`rgbd` detector, 18 real objects, visible >= 0.9",
-        "detection_fresh_77_objects_dev.json",
+        "detection_fresh_80_objects_dev.json",
         _detection,
     ),
-    Row("`rgbd` detector time, one thread", "detection_timing_51.json", _detection_time),
+    Row("`rgbd` detector time, one thread", "detection_timing_51_s42.json", _detection_time),
     Row("grasp success from `rgbd` poses (true mask)", "grasp_quality.json", _grasp),
     Row(
         "grasp success from `rgbd` poses and `rgbd` detections (box planner)",
@@ -222,6 +256,16 @@ ROWS = (
     Row("`rgbd` served by `boxgrasp serve`, over `ws://`", "remote_ws.json", _remote),
     Row("the same over `tcp://`", "remote_tcp.json", _remote),
     Row("`boxgrasp export-bop`, procedural clutter", "bench_bop_export_main.json", _bop_export),
+    Row(
+        "scene build against `rgbd`'s estimate, one thread",
+        "bench_eval_scenes_quiet_s42.json",
+        _scene_times,
+    ),
+    Row(
+        "`boxgrasp eval`, 2 workers, oracle + `rgbd`",
+        "bench_eval_scenes_quiet_s42.json",
+        _eval_rate,
+    ),
 )
 
 
