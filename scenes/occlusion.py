@@ -96,6 +96,32 @@ def segment_geoms(
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 
 
+def _projected_corners(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: int,
+    geoms: np.ndarray,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, behind), each [G, 8]: the pixel coordinates in a width x height image of
+    `camera` of the corners of the geoms' bounding boxes (`geom_aabb`, posed by `data`), and
+    whether a corner lies not in front of the camera (its u, v then meaningless)."""
+    aabb = model.geom_aabb[geoms]
+    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
+    R = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[geoms][:, None]
+    c = (xyz.reshape(-1, 3) - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)
+    depth = -c[:, 2]  # MuJoCo cameras look down their -z, y up
+    behind = depth <= 1e-6
+    depth = np.where(behind, 1.0, depth)
+    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
+    u = 0.5 * width + f * c[:, 0] / depth
+    v = 0.5 * height - f * c[:, 1] / depth
+    shape = (len(geoms), 8)
+    return u.reshape(shape), v.reshape(shape), behind.reshape(shape)
+
+
 def screen_box(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -112,17 +138,9 @@ def screen_box(
     geoms = np.asarray(geoms, dtype=np.int64)
     if len(geoms) == 0:
         return None
-    aabb = model.geom_aabb[geoms]
-    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
-    R = data.geom_xmat[geoms].reshape(-1, 3, 3)
-    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[geoms][:, None]
-    c = (xyz.reshape(-1, 3) - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)
-    depth = -c[:, 2]  # MuJoCo cameras look down their -z, y up
-    if np.any(depth <= 1e-6):
+    u, v, behind = _projected_corners(model, data, camera, geoms, width, height)
+    if np.any(behind):
         return 0, 0, width, height
-    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
-    u = 0.5 * width + f * c[:, 0] / depth
-    v = 0.5 * height - f * c[:, 1] / depth
     u0, u1 = max(0, math.floor(u.min()) - margin), min(width, math.ceil(u.max()) + margin + 1)
     v0, v1 = max(0, math.floor(v.min()) - margin), min(height, math.ceil(v.max()) + margin + 1)
     if u0 >= u1 or v0 >= v1:
@@ -156,17 +174,8 @@ def drawn_in_box(
     mesh = geoms[model.geom_type[geoms] == _MESH]
     if len(mesh) == 0:
         return geoms
-    aabb = model.geom_aabb[mesh]
-    local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS  # [G, 8, 3] geom frames
-    R = data.geom_xmat[mesh].reshape(-1, 3, 3)
-    xyz = np.einsum("gij,gkj->gki", R, local) + data.geom_xpos[mesh][:, None]
-    c = (xyz - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)  # [G, 8, 3]
-    depth = -c[..., 2]
-    behind = np.any(depth <= 1e-6, axis=1)
-    depth = np.where(depth <= 1e-6, 1.0, depth)
-    f = 0.5 * height / math.tan(math.radians(model.cam_fovy[camera]) / 2)
-    u = 0.5 * width + f * c[..., 0] / depth
-    v = 0.5 * height - f * c[..., 1] / depth
+    u, v, behind = _projected_corners(model, data, camera, mesh, width, height)
+    behind = np.any(behind, axis=1)
     u0, v0, u1, v1 = box
     meets = (
         (np.floor(u.min(axis=1)) - margin < u1)
